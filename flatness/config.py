@@ -1,0 +1,77 @@
+"""Structured-config schemas registered with Hydra's ConfigStore.
+
+Hydra composes ``conf/`` on top of these dataclasses, so an unknown key or a value of
+the wrong type is rejected with the key's name before any work starts; the parameter
+dataclasses (:class:`~flatness.plant.MillParams`, :class:`~flatness.plant.PIParams`)
+then check the values themselves. Every default lives in the code, once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, make_dataclass
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+
+from flatness import schema
+from flatness.plant.mill import MillParams
+from flatness.plant.pi import PIParams
+
+
+@dataclass
+class SplitConfig:
+    train: float = 0.8
+    val: float = 0.1
+    test: float = 0.1
+
+
+@dataclass
+class SyntheticDataConfig:
+    """``conf/data/synthetic.yaml``: the simulated mill under PI control."""
+
+    source: str = "synthetic"
+    num_coils: int = 100
+    coil_length: int = 1000
+    batch_coils: int | None = None
+    seed: int = 0
+    coil_gap_s: float = 60.0
+    split: SplitConfig = field(default_factory=SplitConfig)
+    mill: MillParams = field(default_factory=MillParams)
+    controller: PIParams = field(default_factory=PIParams)
+
+
+@dataclass
+class MDPConfig:
+    """``conf/mdp/*.yaml``: how transitions are built from the log."""
+
+    name: str = "paper"
+
+
+# ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are
+# made from flatness.schema so that the schema stays the one source of truth.
+BoundsConfig = make_dataclass(
+    "BoundsConfig",
+    [(name, list[float] | None, field(default=None)) for name in schema.SIGNALS],
+)
+
+
+@dataclass
+class PathsConfig:
+    cache_dir: str = "outputs/cache"
+
+
+@dataclass
+class RootConfig:
+    seed: int = 0
+    bounds: Any = field(default_factory=BoundsConfig)
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    data: Any = None
+    mdp: Any = None
+
+
+def register_configs() -> None:
+    """Register the schemas (idempotent); called by every Hydra entry point."""
+    cs = ConfigStore.instance()
+    cs.store(name="root_schema", node=RootConfig)
+    cs.store(group="data", name="synthetic_schema", node=SyntheticDataConfig)
+    cs.store(group="mdp", name="mdp_schema", node=MDPConfig)

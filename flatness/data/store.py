@@ -1,0 +1,65 @@
+"""Content-addressed caches under ``outputs/cache/<kind>/<hash>``, written atomically.
+
+A cache entry is built in a temporary sibling directory and renamed into place only when
+complete, so parallel jobs of a sweep share one entry and an interrupted job leaves
+nothing that a later run would read: readers only look at final names, and a final name
+exists only once everything in it was written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+TMP_PREFIX = ".tmp-"
+
+
+def config_hash(obj: Any, length: int = 16) -> str:
+    """A stable hash of a JSON-serialisable config (key order does not matter)."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+def cache_entry(cache_dir: str | os.PathLike, kind: str, key: str) -> Path:
+    """Final path of the entry ``key`` of ``kind`` (it may not exist yet)."""
+    return Path(cache_dir) / kind / key
+
+
+@contextmanager
+def atomic_directory(final: Path) -> Iterator[Path]:
+    """Yield a temporary directory that becomes ``final`` when the block succeeds.
+
+    If the block raises (or the process dies), the temporary directory is removed (or
+    left under a ``.tmp-`` name that no reader uses). If another job created ``final``
+    first, that entry is kept and ours is discarded.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f"{TMP_PREFIX}{final.name}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    try:
+        os.rename(tmp, final)
+    except OSError:
+        if not final.exists():
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)  # another job won the race; its entry is equal
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write JSON to ``path`` via a temporary file and an atomic replace."""
+    path = Path(path)
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}-{uuid.uuid4().hex[:8]}")
+    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
+    os.replace(tmp, path)

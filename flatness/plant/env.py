@@ -1,0 +1,125 @@
+"""``MillEnv``: the simulated stand as a TorchRL environment (the ground truth).
+
+Observation: the four measured flatness values (``mdp="paper"``), or those followed by the
+four actual actuator positions (``mdp="markov"``, Markov under actuator lag). Action: the
+four actuator setpoints in physical units, bounded by the schema (the plant saturates
+there). Reward: paper Eq. 9, ``-mean_i |flatness_i|`` of the next measurement. A coil ends
+after ``coil_length`` steps as *truncated*; it is never *terminated* (rolling goes on).
+
+Example:
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> from flatness.plant import MillEnv
+    >>> env = MillEnv(batch_size=8, coil_length=50, seed=0)
+    >>> check_env_specs(env)
+    >>> td = env.rollout(5)
+    >>> td["next", "reward"].shape
+    torch.Size([8, 5, 1])
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from flatness import schema
+from flatness.plant.mill import MillParams, MillPlant
+from flatness.schema import ConfigError
+
+MDPS = ("paper", "markov")
+
+
+class MillEnv(EnvBase):
+    """The simulated cold-rolling stand, ``batch_size=[B]`` independent coils.
+
+    Args:
+        batch_size: number of coils rolled in parallel.
+        params: :class:`~flatness.plant.mill.MillParams` (physics and disturbances).
+        coil_length: steps per coil; the step that reaches it is truncated.
+        mdp: ``"paper"`` (observation = 4 flatness) or ``"markov"`` (+ 4 actuator positions).
+        bounds: signal bounds ``{name: (low, high)}``; default the schema's Table 1.
+        seed: seed of the plant's generator.
+
+    ``self.plant`` holds the true state, for reference controllers and checks.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        batch_size: int = 1,
+        params: MillParams | None = None,
+        coil_length: int = 1000,
+        mdp: str = "paper",
+        bounds: dict[str, tuple[float, float]] | None = None,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        if isinstance(coil_length, bool) or not isinstance(coil_length, int) or coil_length < 1:
+            raise ConfigError(f"coil_length must be an integer >= 1, got {coil_length!r}")
+        if mdp not in MDPS:
+            raise ConfigError(f"mdp must be one of {MDPS}, got {mdp!r}")
+        super().__init__(batch_size=torch.Size([batch_size]), device=device)
+        self.coil_length = coil_length
+        self.mdp = mdp
+        self.plant = MillPlant(params, batch_size=batch_size, bounds=bounds, seed=seed)
+        low, high = self.plant.low, self.plant.high
+        b = batch_size
+        obs_dim = schema.N_FLATNESS + (schema.N_ACTIONS if mdp == "markov" else 0)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=self.device),
+            shape=(b,),
+        )
+        self.action_spec = Bounded(
+            low=low.expand(b, 4).clone(),
+            high=high.expand(b, 4).clone(),
+            shape=(b, 4),
+            dtype=torch.float32,
+            device=self.device,
+        )
+        self.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=self.device)
+        flag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool, device=self.device)  # noqa: E731
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
+        if seed is not None:
+            self.set_seed(seed)
+
+    def _observation(self, measured: torch.Tensor) -> torch.Tensor:
+        if self.mdp == "markov":
+            measured = torch.cat((measured, self.plant.position), -1)
+        return measured.to(self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(self.batch_size).cpu()
+        measured = self.plant.reset(mask)
+        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            observation=self._observation(measured),
+            done=false,
+            terminated=false.clone(),
+            truncated=false.clone(),
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").cpu()
+        measured = self.plant.step(action)
+        reward = -measured.abs().mean(-1, keepdim=True)
+        truncated = (self.plant.step_count >= self.coil_length).unsqueeze(-1).to(self.device)
+        return TensorDict(
+            observation=self._observation(measured),
+            reward=reward.to(self.device),
+            done=truncated.clone(),
+            terminated=torch.zeros_like(truncated),
+            truncated=truncated,
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.plant.generator.manual_seed(0 if seed is None else int(seed))

@@ -1,0 +1,418 @@
+"""A simulated final stand of a cold tandem mill: the flatness physics.
+
+This is the embedded default plant of ``flatness``: a batched torch simulator in which
+every batch row is one coil rolled independently. It is deliberately neither linear nor
+noise-free, so that a controller has something to learn, and it is the ground truth
+against which learned policies and the learned PNN model are checked.
+
+Physics
+-------
+**Profile.** The flatness (I-units, positive = long fibre) across the normalised strip
+width ``x in [-1, 1]`` (``x = -1`` drive side, ``x = +1`` operator side) is a sum of four
+shape components with zero mean across the width, the Legendre polynomials
+
+* ``P1 = x``                         linear / tilt (wedge-like, one side long)
+* ``P2 = (3x^2 - 1) / 2``            quadratic: ``> 0`` edge wave, ``< 0`` centre buckle
+* ``P3 = (5x^3 - 3x) / 2``           cubic / asymmetric
+* ``P4 = (35x^4 - 30x^2 + 3) / 8``   quartic: ``< 0`` quarter buckle
+
+with coefficients ``c = (c1, c2, c3, c4)`` in I. Four sensors (the paper's reference
+points) read the profile at fixed positions ``sensor_positions``: ``y = S c`` with
+``S[k, j] = P_j(x_k)``. The default positions avoid the zeros of ``P4`` so that all four
+components are observable.
+
+**Roll bite.** At step ``t`` the profile leaving the roll bite is
+
+    c(t) = c_dist(t) + E(F, w, h) (a(t) - a_ref)
+
+where ``a = (F, S_wr, S_ir, tilt)`` are the *actual* actuator positions, ``a_ref`` the
+reference operating point and ``E`` the 4x4 efficiency (influence) matrix, components x
+actuators, in I per kN or I per mm:
+
+* rolling force ``F`` deflects the roll stack: more force, longer edges
+  (``eff_force``, ``+`` on P2, the opposite sign of bending);
+* work-roll bending ``S_wr``: mostly quadratic, more bending, longer centre
+  (``eff_wr``, ``-`` on P2, a little quartic);
+* intermediate-roll bending ``S_ir``: mostly quartic with a quadratic coupling
+  (``eff_ir``, ``-`` on P4 and on P2);
+* tilting (drive side open ``> 0``): drive side less reduced, so shorter there, the operator
+  side longer: ``eff_tilt``, ``+`` on P1 with a cubic coupling.
+
+The efficiencies depend on the operating point, which makes the plant nonlinear
+(bilinear in force x bending): the bending columns scale with
+``(w / width_ref_mm) ** width_exponent * (1 - bending_force_coeff_per_kN (F - F_ref)) * (1 - h)``,
+the force column with ``(w / width_ref_mm) ** width_exponent``, the tilt column with
+``w / width_ref_mm``; ``w`` is the coil's width and ``h`` its relative hardness.
+
+**Actuators.** Each actuator follows its setpoint with a first-order lag
+(``actuator_time_constant_s``), a rate limit (``actuator_rate_limit`` per second) and
+saturates at the schema bounds.
+
+**Hard-to-control factors** in ``c_dist`` (all in I, per component unless noted):
+
+* per-coil incoming profile: ``incoming_mean + incoming_coil_sd * N(0, 1)``, plus a slow
+  drift along the coil (AR(1), ``incoming_drift_sd``, ``incoming_drift_time_s``);
+* hardness ``h ~ N(0, hardness_sd)`` (relative): lowers the bending efficiency and adds
+  ``hardness_crown`` * h to the profile;
+* thermal crown of the rolls: grows from a random initial fraction towards its steady state
+  ``thermal_crown`` (component vector) with time constant ``thermal_time_constant_s``;
+* mill vibration: a narrow-band AR(2) process per component, stationary std
+  ``vibration_sd``, centre period ``vibration_period_s``, damping ratio
+  ``vibration_damping``; plus broadband AR(1) noise ``broadband_sd``,
+  ``broadband_time_s``;
+* the weld seam at the coil head: a transient ``head_mean + head_sd * N(0, 1)`` that
+  decays with ``head_time_constant_s`` (the rare large excursions of Table 1);
+* step disturbances (speed changes, upstream stand): at rate ``step_rate_per_s`` a step of
+  ``step_sd * N(0, 1)`` is added and held to the end of the coil.
+
+**Measurement.** The shapemeter sits downstream of the roll bite: the sensors see the
+profile ``measurement_delay_steps`` samples late, plus white sensor noise of std
+``sensor_noise_sd`` (I).
+
+All random draws come from the plant's own ``torch.Generator`` in an order that does not
+depend on the actions, so two controllers run from the same seed see the same coils and
+the same disturbance realisations (common random numbers).
+
+Example:
+    >>> import torch
+    >>> from flatness.plant.mill import MillParams, MillPlant
+    >>> plant = MillPlant(MillParams(), batch_size=3, seed=0)
+    >>> y = plant.reset()
+    >>> y.shape
+    torch.Size([3, 4])
+    >>> y = plant.step(plant.position.clone())
+    >>> plant.step_count.tolist()
+    [1, 1, 1]
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from flatness import schema
+from flatness.params import Params
+from flatness.schema import ConfigError
+
+N_COMPONENTS = 4
+COMPONENT_NAMES = ("tilt", "quadratic", "cubic", "quartic")
+
+# The documented direction of each actuator at the sensors, checked by the tests:
+# ``edge - quarter`` is the mean of sensors 1 and 4 minus the mean of sensors 2 and 3,
+# ``operator - drive`` is sensor 4 minus sensor 1. +1: raising the actuator raises it.
+INFLUENCE_SIGNS: dict[str, dict[str, int]] = {
+    "rolling_force_kN": {"edge - quarter": +1},  # roll-stack deflection: edges longer
+    "wr_bending_kN": {"edge - quarter": -1},  # bending crowns the rolls: centre longer
+    "ir_bending_kN": {"edge - quarter": -1},  # quarters and centre longer
+    "roll_tilt_mm": {"operator - drive": +1},  # drive side opened: operator side longer
+}
+
+
+def legendre_basis(x: torch.Tensor) -> torch.Tensor:
+    """Shape components ``P1..P4`` at positions ``x``: shape ``[*x.shape, 4]``."""
+    x2 = x * x
+    return torch.stack(
+        (x, 0.5 * (3 * x2 - 1), 0.5 * (5 * x2 - 3) * x, (35 * x2 * x2 - 30 * x2 + 3) / 8),
+        dim=-1,
+    )
+
+
+def _vec(*values: float) -> list[float]:
+    return field(default_factory=lambda: list(values))
+
+
+@dataclass
+class MillParams(Params):
+    """Parameters of the simulated stand; units in the names, meaning in the module doc.
+
+    Vectors of four are per shape component (tilt, quadratic, cubic, quartic) unless the
+    name says actuator, in which case they follow :data:`flatness.schema.ACTION_NAMES`.
+    """
+
+    sample_period_s: float = 0.2
+    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)
+    measurement_delay_steps: int = 2
+    # operating point
+    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)
+    width_range_mm: list[float] = _vec(1000.0, 1400.0)
+    width_ref_mm: float = 1200.0
+    width_exponent: float = 1.5
+    hardness_sd: float = 0.08
+    hardness_crown: list[float] = _vec(0.0, 2.0, 0.0, 0.5)
+    # efficiencies at the reference point, I per actuator unit, per component
+    eff_force: list[float] = _vec(0.0, 0.025, 0.0, 0.006)
+    eff_wr: list[float] = _vec(0.0, -0.35, 0.0, 0.05)
+    eff_ir: list[float] = _vec(0.0, -0.05, 0.0, -0.12)
+    eff_tilt: list[float] = _vec(60.0, 0.0, 8.0, 0.0)
+    bending_force_coeff_per_kN: float = 8e-4
+    # actuators, per actuator
+    actuator_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)
+    actuator_rate_limit: list[float] = _vec(500.0, 40.0, 60.0, 0.1)
+    initial_actuator_sd_frac: float = 0.1
+    # disturbances, per component, I
+    incoming_mean: list[float] = _vec(0.0, -0.2, -0.4, -2.7)
+    incoming_coil_sd: list[float] = _vec(1.3, 1.2, 0.4, 1.8)
+    incoming_drift_sd: list[float] = _vec(0.3, 0.6, 0.2, 0.5)
+    incoming_drift_time_s: float = 30.0
+    thermal_crown: list[float] = _vec(-2.0, -3.0, 0.0, -1.0)
+    thermal_time_constant_s: float = 120.0
+    vibration_sd: list[float] = _vec(0.2, 0.4, 0.1, 0.3)
+    vibration_period_s: float = 1.6
+    vibration_damping: float = 0.08
+    broadband_sd: list[float] = _vec(0.15, 0.2, 0.08, 0.15)
+    broadband_time_s: float = 0.6
+    head_mean: list[float] = _vec(-8.0, 0.0, -1.5, 1.0)
+    head_sd: list[float] = _vec(4.0, 2.0, 1.0, 1.0)
+    head_time_constant_s: float = 3.0
+    step_rate_per_s: float = 0.0125
+    step_sd: list[float] = _vec(0.4, 1.0, 0.3, 0.8)
+    sensor_noise_sd: float = 0.2
+
+    def check_values(self, key: str) -> None:
+        self.require_positive(
+            key,
+            "sample_period_s",
+            "width_ref_mm",
+            "incoming_drift_time_s",
+            "thermal_time_constant_s",
+            "vibration_period_s",
+            "broadband_time_s",
+            "head_time_constant_s",
+            "actuator_time_constant_s",
+            "actuator_rate_limit",
+        )
+        if any(not -1.0 <= v <= 1.0 for v in self.sensor_positions):
+            raise self.error(key, "sensor_positions", "must lie in [-1, 1] (normalised width)")
+        s = legendre_basis(torch.tensor(self.sensor_positions, dtype=torch.float64))
+        if abs(torch.linalg.det(s).item()) < 1e-3:
+            raise self.error(key, "sensor_positions", "cannot tell the four shape components apart")
+        delay = self.measurement_delay_steps
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise self.error(key, "measurement_delay_steps", "must be an integer >= 0")
+        lo, hi = self.width_range_mm
+        if not 0 < lo <= hi:
+            raise self.error(key, "width_range_mm", "must be [low, high] with 0 < low <= high")
+        if not 0 <= self.vibration_damping < 1:
+            raise self.error(key, "vibration_damping", "must be in [0, 1)")
+        if not 0 <= self.step_rate_per_s * self.sample_period_s <= 1:
+            raise self.error(
+                key, "step_rate_per_s", "must be >= 0 and at most one per sample period"
+            )
+        if 2 * self.sample_period_s > self.vibration_period_s:
+            raise self.error(
+                key, "vibration_period_s", "must be at least two sample periods (Nyquist)"
+            )
+        if abs(self.hardness_sd) >= 0.3:
+            raise self.error(key, "hardness_sd", "must be < 0.3 (relative hardness)")
+
+
+class MillPlant:
+    """The batched flatness plant: state, disturbances and one step of the physics.
+
+    Args:
+        params: physical parameters (:class:`MillParams`).
+        batch_size: number of coils rolled in parallel.
+        bounds: actuator bounds ``{name: (low, high)}``; default Table 1.
+        seed: seed of the plant's own generator (disturbances only).
+        dtype: float dtype of the state.
+
+    The state is public so that reference controllers and tests can read the truth:
+    ``position`` (actual actuator positions ``[B, 4]``), ``width_mm``, ``hardness``,
+    ``step_count`` and the disturbance states.
+    """
+
+    def __init__(
+        self,
+        params: MillParams | None = None,
+        batch_size: int = 1,
+        bounds: dict[str, tuple[float, float]] | None = None,
+        seed: int | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.params = p = params if params is not None else MillParams()
+        p.check("mill")
+        if batch_size < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
+        self.batch_size = batch_size
+        self.dtype = dtype
+        self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        self.low, self.high = schema.action_bounds(bounds, dtype=dtype)
+
+        def t(v: object) -> torch.Tensor:
+            return torch.as_tensor(v, dtype=dtype)
+
+        dt = p.sample_period_s
+        self.dt = dt
+        self.sensor_matrix = legendre_basis(t(p.sensor_positions))  # [4 sensors, 4 comps]
+        self.a_ref = t(p.reference_actuators)
+        self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
+        self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
+        self._max_rate = t(p.actuator_rate_limit) * dt
+        self._drift_phi = math.exp(-dt / p.incoming_drift_time_s)
+        self._bb_phi = math.exp(-dt / p.broadband_time_s)
+        self._thermal_gain = 1.0 - math.exp(-dt / p.thermal_time_constant_s)
+        self._head_decay = math.exp(-dt / p.head_time_constant_s)
+        self._step_prob = p.step_rate_per_s * dt
+        # narrow-band AR(2) x_t = phi1 x_{t-1} + phi2 x_{t-2} + e with unit stationary variance
+        omega = 2 * math.pi * dt / p.vibration_period_s
+        r = math.exp(-p.vibration_damping * omega)
+        self._phi1, self._phi2 = 2 * r * math.cos(omega), -(r * r)
+        var_unit = (1 - self._phi2) / ((1 + self._phi2) * ((1 - self._phi2) ** 2 - self._phi1**2))
+        self._vib_innov = 1.0 / math.sqrt(var_unit)
+        self._buffer_len = p.measurement_delay_steps + 1
+        self._alloc()
+
+    # ------------------------------------------------------------------ state
+    def _alloc(self) -> None:
+        b, z = self.batch_size, lambda *s: torch.zeros(*s, dtype=self.dtype)
+        self.step_count = torch.zeros(b, dtype=torch.int64)
+        self.position = self.a_ref.expand(b, 4).clone()
+        self.width_mm = z(b)
+        self.hardness = z(b)
+        self.incoming = z(b, 4)
+        self.drift = z(b, 4)
+        self.thermal = z(b)
+        self.vib = z(b, 4)
+        self.vib_prev = z(b, 4)
+        self.broadband = z(b, 4)
+        self.head = z(b, 4)
+        self.steps = z(b, 4)
+        self.profile_buffer = z(self._buffer_len, b, 4)  # [0] newest roll-bite profile
+        self.measured = z(b, 4)
+
+    def _randn(self, *shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=self.generator, dtype=self.dtype)
+
+    def _rand(self, *shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=self.generator, dtype=self.dtype)
+
+    def reset(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Start new coils in the rows of ``mask`` (all rows if None); returns measured y."""
+        p, b = self.params, self.batch_size
+        idx = torch.arange(b) if mask is None else mask.reshape(b).nonzero().squeeze(-1)
+        n = idx.numel()
+        t = lambda v: torch.as_tensor(v, dtype=self.dtype)  # noqa: E731
+        # draw everything for all rows, use the masked ones: draw order is row-independent
+        lo_w, hi_w = p.width_range_mm
+        width = lo_w + (hi_w - lo_w) * self._rand(b)
+        hardness = p.hardness_sd * self._randn(b)
+        incoming = t(p.incoming_mean) + t(p.incoming_coil_sd) * self._randn(b, 4)
+        drift = t(p.incoming_drift_sd) * self._randn(b, 4)
+        thermal = self._rand(b)
+        head = t(p.head_mean) + t(p.head_sd) * self._randn(b, 4)
+        span = self.high - self.low
+        pos = self.a_ref + p.initial_actuator_sd_frac * span * self._randn(b, 4)
+        vib = t(p.vibration_sd) * self._randn(b, 4)
+        bb = t(p.broadband_sd) * self._randn(b, 4)
+        if n == 0:
+            return self.measured.clone()
+        self.width_mm[idx] = width[idx]
+        self.hardness[idx] = hardness[idx]
+        self.incoming[idx] = incoming[idx]
+        self.drift[idx] = drift[idx]
+        self.thermal[idx] = thermal[idx]
+        self.head[idx] = head[idx]
+        self.steps[idx] = 0.0
+        self.vib[idx] = vib[idx]
+        self.vib_prev[idx] = vib[idx] * self._phi1 / (1 - self._phi2)
+        self.broadband[idx] = bb[idx]
+        self.position[idx] = torch.minimum(torch.maximum(pos[idx], self.low), self.high)
+        self.step_count[idx] = 0
+        c0 = self.roll_bite_profile()[idx]
+        self.profile_buffer[:, idx] = c0
+        noise = p.sensor_noise_sd * self._randn(b, 4)
+        self.measured[idx] = (c0 @ self.sensor_matrix.T) + noise[idx]
+        return self.measured.clone()
+
+    # ---------------------------------------------------------------- physics
+    def efficiency(self, position: torch.Tensor | None = None) -> torch.Tensor:
+        """True efficiency matrix ``E`` ``[B, 4 comps, 4 actuators]`` at the operating point."""
+        p = self.params
+        pos = self.position if position is None else position
+        w = self.width_mm / p.width_ref_mm
+        wf = w**p.width_exponent
+        bend = wf * (1 - p.bending_force_coeff_per_kN * (pos[:, 0] - self.a_ref[0]))
+        bend = bend * (1 - self.hardness)
+        scale = torch.stack((wf, bend, bend, w), dim=-1)  # per actuator [B, 4]
+        return self._eff.unsqueeze(0) * scale.unsqueeze(1)
+
+    def disturbance(self) -> torch.Tensor:
+        """Current disturbance profile ``c_dist`` ``[B, 4]`` (I, per component)."""
+        p = self.params
+        t = lambda v: torch.as_tensor(v, dtype=self.dtype)  # noqa: E731
+        return (
+            self.incoming
+            + self.drift
+            + self.hardness.unsqueeze(-1) * t(p.hardness_crown)
+            + self.thermal.unsqueeze(-1) * t(p.thermal_crown)
+            + self.vib
+            + self.broadband
+            + self.head
+            + self.steps
+        )
+
+    def roll_bite_profile(self, position: torch.Tensor | None = None) -> torch.Tensor:
+        """Profile components leaving the roll bite for actuator ``position`` (default: actual)."""
+        pos = self.position if position is None else position
+        eff = self.efficiency(pos)
+        return self.disturbance() + (eff @ (pos - self.a_ref).unsqueeze(-1)).squeeze(-1)
+
+    def actuator_response(self, setpoint: torch.Tensor) -> torch.Tensor:
+        """Positions after one sample for ``setpoint``: saturation, lag, rate limit."""
+        sp = torch.minimum(torch.maximum(setpoint, self.low), self.high)
+        move = self._lag * (sp - self.position)
+        move = torch.maximum(torch.minimum(move, self._max_rate), -self._max_rate)
+        return torch.minimum(torch.maximum(self.position + move, self.low), self.high)
+
+    def expected_disturbance_next(self) -> torch.Tensor:
+        """One-step prediction of ``c_dist`` from the current state (no new innovations)."""
+        p = self.params
+        t = lambda v: torch.as_tensor(v, dtype=self.dtype)  # noqa: E731
+        thermal = self.thermal + self._thermal_gain * (1 - self.thermal)
+        return (
+            self.incoming
+            + self._drift_phi * self.drift
+            + self.hardness.unsqueeze(-1) * t(p.hardness_crown)
+            + thermal.unsqueeze(-1) * t(p.thermal_crown)
+            + self._phi1 * self.vib
+            + self._phi2 * self.vib_prev
+            + self._bb_phi * self.broadband
+            + self._head_decay * self.head
+            + self.steps
+        )
+
+    def step(self, setpoint: torch.Tensor) -> torch.Tensor:
+        """Apply actuator setpoints ``[B, 4]`` for one sample; returns measured flatness."""
+        p = self.params
+        t = lambda v: torch.as_tensor(v, dtype=self.dtype)  # noqa: E731
+        b = self.batch_size
+        # random draws first, always the same ones whatever the actions
+        e_drift, e_vib, e_bb = self._randn(b, 4), self._randn(b, 4), self._randn(b, 4)
+        step_event = self._rand(b) < self._step_prob
+        e_step = self._randn(b, 4)
+        e_noise = self._randn(b, 4)
+
+        self.position = self.actuator_response(setpoint.to(self.dtype))
+        self.drift = (
+            self._drift_phi * self.drift
+            + math.sqrt(1 - self._drift_phi**2) * t(p.incoming_drift_sd) * e_drift
+        )
+        self.thermal = self.thermal + self._thermal_gain * (1 - self.thermal)
+        vib = self._phi1 * self.vib + self._phi2 * self.vib_prev
+        vib = vib + self._vib_innov * t(p.vibration_sd) * e_vib
+        self.vib_prev, self.vib = self.vib, vib
+        self.broadband = (
+            self._bb_phi * self.broadband
+            + math.sqrt(1 - self._bb_phi**2) * t(p.broadband_sd) * e_bb
+        )
+        self.head = self._head_decay * self.head
+        self.steps = self.steps + step_event.unsqueeze(-1) * t(p.step_sd) * e_step
+        self.step_count += 1
+
+        c = self.roll_bite_profile()
+        self.profile_buffer = torch.cat((c.unsqueeze(0), self.profile_buffer[:-1]), 0)
+        delayed = self.profile_buffer[-1]
+        self.measured = delayed @ self.sensor_matrix.T + p.sensor_noise_sd * e_noise
+        return self.measured.clone()

@@ -1,0 +1,372 @@
+"""The factory's flatness controller: decoupled PI loops, as mills run them.
+
+This is the behaviour policy of the embedded default data: the controller whose logged
+actions the offline learner sees, and the baseline a learned policy must beat.
+
+How it works, per sample:
+
+1. **Decomposition.** The four measured flatness values are split into the four shape
+   components (tilt, quadratic, cubic, quartic) with the *nominal* sensor model
+   ``c_hat = S^-1 y`` (same Legendre basis as the plant, see :mod:`flatness.plant.mill`).
+2. **Error.** ``e = c_hat - target_components`` (the product's target flatness curve;
+   mills usually run slightly tight edges), passed through a per-component deadband
+   ``deadband`` so that the loops do not chase noise.
+3. **Decoupled loops.** Each shape component is assigned to one actuator (``loops``:
+   actuator name -> component name; default tilt -> roll tilting, quadratic -> work-roll
+   bending, quartic -> intermediate-roll bending; the cubic has no actuator). Each loop is
+   a positional PI ``u = u_I - (Kp e) / b``, ``u_I <- u_I - (Ki dt e) / b`` with ``b`` the
+   *nominal* efficiency of that actuator on that component (``nominal_eff_*``, deliberately
+   mismatched with the true plant and blind to cross-couplings and to the operating
+   point). Gains follow IMC / lambda tuning for a first-order lag ``tau`` with dead time
+   ``theta = (delay + 1) dt``: ``Kp = tau / (lambda + theta)``, ``Ki = Kp / tau``, where
+   ``lambda = closed_loop_time_s`` of the loop times the coil's shift factor.
+4. **Anti-windup.** The integrator runs only up to the value that puts the setpoint at an
+   actuator limit, never beyond (clamping), and stays within the bounds; setpoints are
+   clamped to the bounds.
+5. **Rolling force** is not a flatness loop (it belongs to thickness control): it follows
+   a per-coil pass-schedule level ``force_schedule_mean_kN + force_schedule_sd_kN N(0,1)``
+   plus a slow wander (``force_wander_sd_kN``, ``force_wander_time_s``), and the work-roll
+   bending gets the classic force-bending feedforward compensation with nominal gains
+   (``force_bending_compensation``).
+6. **Shifts, operators, dither.** Each coil is rolled by one of the shifts, whose tuning
+   multiplies ``lambda`` by ``shift_lambda_factors[k]`` (times a lognormal jitter
+   ``tuning_jitter_sd``). Operators intervene at rate ``operator_rate_per_s``: one loop goes
+   to manual, its setpoint moved by ``operator_offset_frac`` x range x N(0, 1) for a
+   duration drawn from ``operator_duration_s``, then back to automatic bumplessly. Small
+   white dithering (``dither_frac`` x range) rides on every setpoint. These give the logged
+   data the action diversity offline RL needs.
+7. **Head end.** As in most mills, the loops switch to automatic only ``start_delay_s``
+   after the coil head (weld seam) has passed; until then the setpoints stay at their
+   presets (plus dither), and the head transient passes uncontrolled.
+
+Coil starts are detected by the ``"is_init"`` entry that TorchRL's ``InitTracker``
+transform writes; wrap the environment with it.
+
+Example:
+    >>> from torchrl.envs import InitTracker, TransformedEnv
+    >>> from flatness.plant import MillEnv, PIController
+    >>> env = TransformedEnv(MillEnv(batch_size=4, coil_length=20, seed=0), InitTracker())
+    >>> pi = PIController(batch_size=4, sample_period_s=env.base_env.plant.dt, seed=1)
+    >>> rollout = env.rollout(20, pi, break_when_any_done=False)
+    >>> rollout["action"].shape
+    torch.Size([4, 20, 4])
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from flatness import schema
+from flatness.params import Params
+from flatness.plant.mill import COMPONENT_NAMES, legendre_basis
+
+
+def _vec(*values: object) -> list:
+    return field(default_factory=lambda: list(values))
+
+
+@dataclass
+class PIParams(Params):
+    """Parameters of the factory PI controller; meaning in the module docstring.
+
+    Vectors of four follow :data:`flatness.schema.ACTION_NAMES` when named per actuator
+    (``closed_loop_time_s``, ``nominal_time_constant_s``), shape components otherwise.
+    """
+
+    target_components: list[float] = _vec(0.0, -1.7, 0.0, -1.4)
+    deadband: list[float] = _vec(0.6, 0.4, 0.3, 2.0)
+    loops: dict[str, str] = field(
+        default_factory=lambda: {
+            "wr_bending_kN": "quadratic",
+            "ir_bending_kN": "quartic",
+            "roll_tilt_mm": "tilt",
+        }
+    )
+    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)
+    nominal_eff_force: list[float] = _vec(0.0, 0.02, 0.0, 0.0)
+    nominal_eff_wr: list[float] = _vec(0.0, -0.26, 0.0, 0.0)
+    nominal_eff_ir: list[float] = _vec(0.0, 0.0, 0.0, -0.09)
+    nominal_eff_tilt: list[float] = _vec(45.0, 0.0, 0.0, 0.0)
+    nominal_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)
+    nominal_delay_steps: int = 2
+    closed_loop_time_s: list[float] = _vec(2.0, 2.0, 3.0, 2.0)
+    shift_lambda_factors: list[float] = _vec(0.6, 1.0, 1.8)
+    tuning_jitter_sd: float = 0.15
+    force_schedule_mean_kN: float = 7250.0
+    force_schedule_sd_kN: float = 55.0
+    force_wander_sd_kN: float = 15.0
+    force_wander_time_s: float = 20.0
+    force_bending_compensation: bool = True
+    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)
+    preset_sd_frac: float = 0.08
+    operator_rate_per_s: float = 0.02
+    operator_offset_frac: list[float] = _vec(0.06, 0.06, 0.06, 0.04)
+    operator_duration_s: list[float] = _vec(3.0, 15.0)
+    dither_frac: float = 0.01
+    start_delay_s: float = 4.0
+
+    def check_values(self, key: str) -> None:
+        if not isinstance(self.loops, dict):
+            raise self.error(key, "loops", "must map actuator names to component names")
+        for act, comp in self.loops.items():
+            if act not in schema.ACTION_NAMES:
+                raise self.error(
+                    key, "loops", f"names unknown actuator {act!r}; use {schema.ACTION_NAMES}"
+                )
+            if comp not in COMPONENT_NAMES:
+                raise self.error(
+                    key, "loops", f"names unknown component {comp!r}; use {COMPONENT_NAMES}"
+                )
+        if len(set(self.loops.values())) != len(self.loops):
+            raise self.error(key, "loops", "assigns one component to two actuators")
+        eff = self.nominal_efficiency()
+        for act, comp in self.loops.items():
+            j, k = schema.ACTION_NAMES.index(act), COMPONENT_NAMES.index(comp)
+            if eff[k, j] == 0:
+                raise self.error(
+                    key, "loops", f"pairs {act} with {comp}, whose nominal efficiency is 0"
+                )
+        if any(not -1.0 <= v <= 1.0 for v in self.sensor_positions):
+            raise self.error(key, "sensor_positions", "must lie in [-1, 1] (normalised width)")
+        self.require_positive(
+            key,
+            "nominal_time_constant_s",
+            "closed_loop_time_s",
+            "shift_lambda_factors",
+            "force_wander_time_s",
+        )
+        if self.start_delay_s < 0:
+            raise self.error(key, "start_delay_s", "must be >= 0")
+        if any(d < 0 for d in self.deadband):
+            raise self.error(key, "deadband", "must be >= 0")
+        if self.operator_rate_per_s < 0:
+            raise self.error(key, "operator_rate_per_s", "must be >= 0")
+        lo, hi = self.operator_duration_s
+        if not 0 < lo <= hi:
+            raise self.error(key, "operator_duration_s", "must be [low, high] with 0 < low <= high")
+        d = self.nominal_delay_steps
+        if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+            raise self.error(key, "nominal_delay_steps", "must be an integer >= 0")
+
+    def nominal_efficiency(self) -> torch.Tensor:
+        """The setup model's efficiency matrix ``[4 components, 4 actuators]``."""
+        cols = (self.nominal_eff_force, self.nominal_eff_wr, self.nominal_eff_ir)
+        return torch.tensor([*cols, self.nominal_eff_tilt], dtype=torch.float32).T
+
+
+class PIController(TensorDictModuleBase):
+    """Factory PI flatness controller as a TorchRL policy (reads observation, writes action).
+
+    Args:
+        params: :class:`PIParams`.
+        batch_size: number of coils controlled in parallel (the env's batch size).
+        sample_period_s: controller sample period; must match the plant's.
+        bounds: actuator bounds ``{name: (low, high)}``; default Table 1.
+        seed: seed of the controller's own generator (shifts, operators, dither, force).
+        observation_key: where the four flatness values are (first four entries).
+
+    The controller keeps per-coil state (integrators, force schedule, operator
+    interventions) and resets a row when the input's ``"is_init"`` is True.
+    """
+
+    def __init__(
+        self,
+        params: PIParams | None = None,
+        batch_size: int = 1,
+        sample_period_s: float = 0.2,
+        bounds: dict[str, tuple[float, float]] | None = None,
+        seed: int | None = None,
+        observation_key: str = "observation",
+    ) -> None:
+        super().__init__()
+        self.params = p = params if params is not None else PIParams()
+        p.check("controller")
+        self.in_keys = [observation_key, "is_init"]
+        self.out_keys = ["action"]
+        self.observation_key = observation_key
+        self.batch_size = batch_size
+        self.dt = dt = float(sample_period_s)
+        self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        self.low, self.high = schema.action_bounds(bounds)
+        self.span = self.high - self.low
+        f32 = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+        self.sensor_inverse = torch.linalg.inv(legendre_basis(f32(p.sensor_positions)))
+        self.target = f32(p.target_components)
+        self.deadband = f32(p.deadband)
+        eff = p.nominal_efficiency()
+        # loop table: per actuator, the component index and nominal efficiency (0: no loop)
+        self.loop_component = torch.zeros(4, dtype=torch.int64)
+        self.loop_gain = torch.zeros(4)
+        for act, comp in p.loops.items():
+            j, k = schema.ACTION_NAMES.index(act), COMPONENT_NAMES.index(comp)
+            self.loop_component[j], self.loop_gain[j] = k, eff[k, j]
+        self.looped = self.loop_gain != 0
+        tau = f32(p.nominal_time_constant_s)
+        self.tau = tau
+        self.theta = (p.nominal_delay_steps + 1) * dt
+        self.lambda_nominal = f32(p.closed_loop_time_s)
+        self.ff_gain = 0.0
+        wr = schema.ACTION_NAMES.index("wr_bending_kN")
+        if p.force_bending_compensation and eff[1, wr] != 0 and not self.looped[0]:
+            self.ff_gain = float(-eff[1, 0] / eff[1, wr])
+        self.force_phi = math.exp(-dt / p.force_wander_time_s)
+        self.reference = f32(p.reference_actuators)
+        self.operator_offset = f32(p.operator_offset_frac)
+        self._alloc()
+
+    def _alloc(self) -> None:
+        b = self.batch_size
+        self.integrator = self.reference.expand(b, 4).clone()
+        self.force_level = torch.full((b,), self.reference[0].item())
+        self.force_preset = self.force_level.clone()
+        self.force_wander = torch.zeros(b)
+        self.lambda_ = self.lambda_nominal.expand(b, 4).clone()
+        self.shift = torch.zeros(b, dtype=torch.int64)
+        self.op_remaining = torch.zeros(b, dtype=torch.int64)
+        self.op_actuator = torch.zeros(b, dtype=torch.int64)
+        self.op_setpoint = torch.zeros(b)
+        self.steps_in_coil = torch.zeros(b, dtype=torch.int64)
+        self.setpoint = self.reference.expand(b, 4).clone()
+        self.initialised = False
+
+    def _randn(self, *shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=self.generator)
+
+    def _rand(self, *shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=self.generator)
+
+    def reset_rows(self, mask: torch.Tensor) -> None:
+        """Start a new coil in the rows of ``mask``: shift, tuning, force level, presets."""
+        p, b = self.params, self.batch_size
+        shifts = torch.randint(len(p.shift_lambda_factors), (b,), generator=self.generator)
+        jitter = torch.exp(p.tuning_jitter_sd * self._randn(b, 4))
+        force = p.force_schedule_mean_kN + p.force_schedule_sd_kN * self._randn(b)
+        preset = self.reference + p.preset_sd_frac * self.span * self._randn(b, 4)
+        idx = mask.reshape(b).nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            return
+        factors = torch.tensor(p.shift_lambda_factors)[shifts]
+        self.shift[idx] = shifts[idx]
+        self.lambda_[idx] = (self.lambda_nominal * factors.unsqueeze(-1) * jitter)[idx]
+        force = force.clamp(self.low[0].item(), self.high[0].item())
+        self.force_level[idx] = force[idx]
+        self.force_preset[idx] = force[idx]
+        self.force_wander[idx] = 0.0
+        preset = torch.minimum(torch.maximum(preset, self.low), self.high)
+        self.integrator[idx] = preset[idx]
+        self.setpoint[idx] = preset[idx]
+        self.op_remaining[idx] = 0
+        self.steps_in_coil[idx] = 0
+
+    def control(self, flatness: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
+        """One PI sample: measured flatness ``[B, 4]`` -> actuator setpoints ``[B, 4]``."""
+        p, b, dt = self.params, self.batch_size, self.dt
+        if flatness.shape != (b, 4):
+            raise ValueError(
+                f"PIController was built for batch_size={b}; got flatness of shape "
+                f"{tuple(flatness.shape)}"
+            )
+        if is_init is None:
+            if self.initialised:
+                raise KeyError(
+                    "PIController needs 'is_init' to know when a coil starts: wrap the "
+                    "environment in TransformedEnv(env, InitTracker())"
+                )
+            is_init = torch.ones(b, dtype=torch.bool)
+        self.initialised = True
+        # random draws first, in a fixed order
+        e_force = self._randn(b)
+        op_start = self._rand(b) < p.operator_rate_per_s * dt
+        op_act = torch.randint(4, (b,), generator=self.generator)
+        op_offset = self._randn(b)
+        op_len = self._rand(b)
+        e_dither = self._randn(b, 4)
+        if is_init.any():
+            self.reset_rows(is_init)
+
+        # 1-2. decomposition, error and deadband
+        c_hat = flatness.float() @ self.sensor_inverse.T
+        err = c_hat - self.target
+        err = torch.sign(err) * torch.clamp(err.abs() - self.deadband, min=0.0)
+        err_loop = err[:, self.loop_component]  # [B, 4] error seen by each actuator's loop
+        holding = self.steps_in_coil < round(p.start_delay_s / dt)  # head end: loops on hold
+        err_loop = torch.where(holding.unsqueeze(-1), torch.zeros(()), err_loop)
+        self.steps_in_coil += 1
+        # 3. lambda-tuned positional PI in actuator units
+        kp = self.tau / (self.lambda_ + self.theta)
+        ki = kp / self.tau
+        gain = torch.where(self.looped, self.loop_gain, torch.ones(4))
+        d_int = torch.where(self.looped, -(ki * dt * err_loop) / gain, torch.zeros(()))
+        prop = torch.where(self.looped, -(kp * err_loop) / gain, torch.zeros(()))
+        # 5. rolling force from the pass schedule + wander; force-bending feedforward
+        self.force_wander = (
+            self.force_phi * self.force_wander
+            + math.sqrt(1 - self.force_phi**2) * p.force_wander_sd_kN * e_force
+        )
+        force = self.force_level + self.force_wander
+        ff = torch.zeros(b, 4)
+        ff[:, 1] = self.ff_gain * (force - self.force_preset)
+        # 4. anti-windup: integrate only up to the limit, never beyond it
+        manual = torch.zeros(b, 4, dtype=torch.bool)
+        active = self.op_remaining > 0
+        manual[active, self.op_actuator[active]] = True
+        d_int = torch.where(manual, torch.zeros(()), d_int)
+        integ = self.integrator + d_int
+        room_hi, room_lo = self.high - prop - ff, self.low - prop - ff
+        up = (d_int > 0) & (integ > room_hi)
+        down = (d_int < 0) & (integ < room_lo)
+        integ = torch.where(up, torch.maximum(self.integrator, room_hi), integ)
+        integ = torch.where(down, torch.minimum(self.integrator, room_lo), integ)
+        self.integrator = torch.minimum(torch.maximum(integ, self.low), self.high)
+        auto = self.integrator + prop + ff
+        auto[:, 0] = torch.where(self.looped[0], auto[:, 0], force)
+        # 6. operator interventions: the chosen loop goes to manual for a while
+        start = op_start & ~active & ~is_init.reshape(b)
+        if start.any():
+            lo, hi = p.operator_duration_s
+            steps = torch.round((lo + (hi - lo) * op_len) / dt).long().clamp(min=1)
+            rows = start.nonzero().squeeze(-1)
+            acts = op_act[rows]
+            self.op_remaining[rows] = steps[rows]
+            self.op_actuator[rows] = acts
+            self.op_setpoint[rows] = (
+                self.setpoint[rows, acts]
+                + self.operator_offset[acts] * self.span[acts] * op_offset[rows]
+            )
+        active = self.op_remaining > 0
+        setpoint = auto
+        if active.any():
+            rows = active.nonzero().squeeze(-1)
+            acts = self.op_actuator[rows]
+            setpoint[rows, acts] = self.op_setpoint[rows]
+            self.op_remaining[rows] -= 1
+            ended = rows[self.op_remaining[rows] == 0]
+            if ended.numel():  # bumpless return to automatic: integrator takes the setpoint
+                a = self.op_actuator[ended]
+                self.integrator[ended, a] = (
+                    self.op_setpoint[ended].clamp(self.low[a], self.high[a]) - (prop + ff)[ended, a]
+                )
+                if not self.looped[0]:
+                    force_rows = ended[a == 0]
+                    self.force_level[force_rows] = (
+                        self.op_setpoint[force_rows] - self.force_wander[force_rows]
+                    )
+        setpoint = setpoint + p.dither_frac * self.span * e_dither
+        setpoint = torch.minimum(torch.maximum(setpoint, self.low), self.high)
+        self.setpoint = setpoint
+        self.manual = active
+        return setpoint.clone()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.observation_key)
+        is_init = tensordict.get("is_init", None)
+        if is_init is not None:
+            is_init = is_init.reshape(self.batch_size)
+        action = self.control(obs[..., : schema.N_FLATNESS], is_init)
+        tensordict.set("action", action.to(obs.dtype))
+        return tensordict

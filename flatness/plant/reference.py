@@ -1,0 +1,87 @@
+"""Reference controllers that know the true plant: how much room PI leaves.
+
+:class:`OneStepMPC` is a one-step model-predictive controller on the *true* model of a
+:class:`~flatness.plant.env.MillEnv`. At every sample it reads the plant's true state
+(actuator positions, operating point, disturbance states) and picks the setpoints whose
+roll-bite profile one sample ahead is closest, at the four sensors, to the same target
+curve the factory PI regulates to, with a small move penalty:
+
+    min_a'  || S (d_hat + E(a) (a' - a_ref) - c_target) ||^2 + rho || (a' - a) / span ||^2
+
+where ``d_hat`` is the one-step prediction of the disturbance profile (no future
+innovations), ``E(a)`` the true efficiency matrix linearised at the current operating
+point and ``a'`` the actuator positions after one sample. The solution is clipped to what
+the actuators can reach in one sample (lag, rate limit, bounds) and turned into a
+setpoint by inverting the first-order lag.
+
+It is an oracle: it sees disturbance states that no sensor measures, so it bounds from
+above what a controller on measured flatness can reach. It is used by the headroom check
+(``tests/test_plant.py``) and by nothing a user deploys.
+
+Example:
+    >>> from flatness.plant import MillEnv
+    >>> from flatness.plant.reference import OneStepMPC
+    >>> env = MillEnv(batch_size=2, coil_length=10, seed=0)
+    >>> td = env.rollout(10, OneStepMPC(env), break_when_any_done=False)
+    >>> bool((td["action"] >= env.plant.low).all() and (td["action"] <= env.plant.high).all())
+    True
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from flatness.plant.env import MillEnv
+from flatness.plant.pi import PIParams
+
+
+class OneStepMPC(TensorDictModuleBase):
+    """One-step MPC on the true plant of ``env`` (an oracle; see the module docstring).
+
+    Args:
+        env: the :class:`MillEnv` whose true state is read at each call.
+        target_components: target curve (I, per shape component); default the PI's.
+        move_penalty: ``rho``, weight of the move per full actuator range.
+    """
+
+    def __init__(
+        self,
+        env: MillEnv,
+        target_components: list[float] | None = None,
+        move_penalty: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.in_keys = ["observation"]
+        self.out_keys = ["action"]
+        self.plant = env.plant
+        target = (
+            target_components if target_components is not None else PIParams().target_components
+        )
+        self.target = torch.tensor(target, dtype=self.plant.dtype)
+        span = self.plant.high - self.plant.low
+        self.penalty = move_penalty * torch.diag(1.0 / span**2)
+
+    def setpoint(self) -> torch.Tensor:
+        """Setpoints ``[B, 4]`` for the plant's current state."""
+        plant = self.plant
+        s = plant.sensor_matrix
+        a = plant.position
+        m = s @ plant.efficiency(a)  # [B, sensors, actuators]
+        r = (plant.expected_disturbance_next() - self.target) @ s.T  # [B, sensors]
+        z0 = a - plant.a_ref
+        lhs = m.transpose(-1, -2) @ m + self.penalty
+        rhs = -(m.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1) + z0 @ self.penalty
+        want = plant.a_ref + torch.linalg.solve(lhs, rhs)
+        # what one sample can reach: lag towards a bound, rate limit
+        lag, rate = plant._lag, plant._max_rate
+        lo = a + torch.maximum(lag * (plant.low - a), -rate)
+        hi = a + torch.minimum(lag * (plant.high - a), rate)
+        reach = torch.minimum(torch.maximum(want, lo), hi)
+        sp = a + (reach - a) / lag
+        return torch.minimum(torch.maximum(sp, plant.low), plant.high)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", self.setpoint().to(tensordict.get("observation").dtype))
+        return tensordict

@@ -1,0 +1,101 @@
+"""Roll the PI-controlled simulated mill over many coils and log it like a historian.
+
+The output is the per-step log of DESIGN.md (one row per sample: ``coil_id, step,
+time_s``, the four flatness values, the four actuator setpoints) plus the actual actuator
+positions (``<actuator>_actual``) and the strip width (``width_mm``), which a historian
+export may or may not carry.
+
+Row ``t`` of a coil holds the flatness measured at sample ``t``, the setpoints the
+controller sent after seeing it, and the actuator positions at the time of the
+measurement.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pandas as pd
+import torch
+from torchrl.envs import InitTracker, TransformedEnv
+
+from flatness import schema
+from flatness.plant.env import MillEnv
+from flatness.plant.mill import MillParams
+from flatness.plant.pi import PIController, PIParams
+from flatness.schema import ConfigError
+
+
+def chunk_seeds(seed: int, chunk: int) -> tuple[int, int]:
+    """Independent plant and controller seeds for one chunk of coils."""
+    plant_seed, ctrl_seed = np.random.SeedSequence([int(seed), int(chunk)]).generate_state(2)
+    return int(plant_seed), int(ctrl_seed)
+
+
+def simulate_log(
+    num_coils: int = 100,
+    coil_length: int = 1000,
+    seed: int = 0,
+    mill: MillParams | None = None,
+    controller: PIParams | None = None,
+    bounds: dict[str, tuple[float, float]] | None = None,
+    batch_coils: int | None = None,
+    coil_gap_s: float = 60.0,
+    on_step: Callable[[int], None] | None = None,
+) -> pd.DataFrame:
+    """Simulate ``num_coils`` coils of ``coil_length`` samples under PI control.
+
+    Args:
+        num_coils: coils to roll (``C >= 1``).
+        coil_length: samples per coil (``T >= 2``, so that each coil has a transition).
+        seed: one seed for everything; the same seed gives the same log.
+        mill, controller: plant and PI parameters (defaults: the embedded mill).
+        bounds: signal bounds overrides, ``{name: (low, high)}``.
+        batch_coils: coils simulated in parallel (default: all at once).
+        coil_gap_s: idle time between coils on the log's clock.
+        on_step: called with the number of coil-samples done after each step (progress).
+
+    Returns:
+        The per-step log as a DataFrame, sorted by coil then step.
+
+    Example:
+        >>> log = simulate_log(num_coils=2, coil_length=5, seed=0)
+        >>> log.shape[0], list(log.columns[:4])
+        (10, ['coil_id', 'step', 'time_s', 'flatness_1'])
+    """
+    for key, value, least in (("num_coils", num_coils, 1), ("coil_length", coil_length, 2)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ConfigError(f"data.{key} must be an integer >= {least}, got {value!r}")
+    batch = num_coils if batch_coils is None else batch_coils
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ConfigError(f"data.batch_coils must be an integer >= 1, got {batch_coils!r}")
+    mill = mill if mill is not None else MillParams()
+    dt = mill.sample_period_s
+    frames = []
+    for chunk, start in enumerate(range(0, num_coils, batch)):
+        n = min(batch, num_coils - start)
+        plant_seed, ctrl_seed = chunk_seeds(seed, chunk)
+        base = MillEnv(n, mill, coil_length, mdp="markov", bounds=bounds, seed=plant_seed)
+        env = TransformedEnv(base, InitTracker())
+        pi = PIController(controller, n, dt, bounds=bounds, seed=ctrl_seed)
+        callback = None if on_step is None else (lambda _env, _td, n=n: on_step(n))
+        with torch.no_grad():
+            td = env.rollout(coil_length, pi, break_when_any_done=False, callback=callback)
+        obs = td["observation"].numpy()  # [n, T, 8]
+        act = td["action"].numpy()  # [n, T, 4]
+        coil = np.arange(start, start + n)
+        step = np.arange(coil_length)
+        cols: dict[str, np.ndarray] = {
+            "coil_id": np.repeat(coil + 1, coil_length).astype(np.int64),
+            "step": np.tile(step, n).astype(np.int64),
+            "time_s": (coil[:, None] * (coil_length * dt + coil_gap_s) + step[None] * dt).ravel(),
+        }
+        for j, name in enumerate(schema.FLATNESS_NAMES):
+            cols[name] = obs[..., j].ravel()
+        for j, name in enumerate(schema.ACTION_NAMES):
+            cols[name] = act[..., j].ravel()
+        for j, name in enumerate(schema.ACTUAL_NAMES):
+            cols[name] = obs[..., schema.N_FLATNESS + j].ravel()
+        cols["width_mm"] = np.repeat(base.plant.width_mm.numpy(), coil_length)
+        frames.append(pd.DataFrame(cols))
+    return pd.concat(frames, ignore_index=True)

@@ -1,0 +1,154 @@
+"""The dataset: TorchRL offline layout, coil-wise split, stats from train, atomic store."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from flatness import schema
+from flatness.data.dataset import load_dataset, split_coils
+from flatness.data.mdp import build_transitions
+from flatness.data.store import TMP_PREFIX
+from flatness.make_dataset import build
+from flatness.plant.simulate import simulate_log
+from flatness.schema import ConfigError
+
+CONF = str((__import__("pathlib").Path(__file__).parents[1] / "conf").resolve())
+
+
+def compose_cfg(tmp_path, *overrides):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=[f"paths.cache_dir={tmp_path}/cache", *overrides])
+
+
+@pytest.fixture(scope="module")
+def small_log():
+    return simulate_log(num_coils=4, coil_length=30, seed=3)
+
+
+@pytest.mark.parametrize("mdp", ["paper", "markov"])
+def test_transition_layout(small_log, mdp):
+    td, coils = build_transitions(small_log, mdp)
+    n, d = 4 * 29, 4 if mdp == "paper" else 8
+    assert td.batch_size == torch.Size([n]) and coils == [1, 2, 3, 4]
+    spec = {
+        "observation": ((n, d), torch.float32),
+        "action": ((n, 4), torch.float32),
+        ("next", "observation"): ((n, d), torch.float32),
+        ("next", "reward"): ((n, 1), torch.float32),
+        "coil_id": ((n,), torch.int64),
+        "step": ((n,), torch.int64),
+    }
+    for flag in ("done", "terminated", "truncated"):
+        spec[flag] = spec[("next", flag)] = ((n, 1), torch.bool)
+    for key, (shape, dtype) in spec.items():
+        assert td[key].shape == shape and td[key].dtype == dtype, key
+    # coil ends are truncated, never terminated; done mirrors truncated
+    last = td["step"] == 28
+    assert torch.equal(td["next", "truncated"].squeeze(-1), last)
+    assert torch.equal(td["next", "done"], td["next", "truncated"])
+    assert not td["next", "terminated"].any() and not td["done"].any()
+    # transitions chain within a coil and never cross a boundary
+    inner = ~last
+    assert torch.equal(td["next", "observation"][inner], td["observation"][1:][inner[:-1]])
+    assert (td["coil_id"][1:][inner[:-1]] == td["coil_id"][:-1][inner[:-1]]).all()
+    # reward: paper Eq. 9 on the next observation, physical units
+    flat_next = td["next", "observation"][:, :4]
+    assert torch.allclose(td["next", "reward"].squeeze(-1), -flat_next.abs().mean(-1))
+    # physical units, straight from the log
+    first = small_log[(small_log.coil_id == 1) & (small_log.step == 0)]
+    assert np.allclose(td["action"][0].numpy(), first[list(schema.ACTION_NAMES)].to_numpy()[0])
+
+
+def test_markov_needs_actual_positions(small_log):
+    with pytest.raises(ValueError, match="wr_bending_kN_actual"):
+        build_transitions(small_log.drop(columns=["wr_bending_kN_actual"]), "markov")
+
+
+def test_split_is_by_coil_deterministic_and_disjoint():
+    ids = list(range(100, 200))
+    fr = {"train": 0.8, "val": 0.1, "test": 0.1}
+    a, b = split_coils(ids, fr, seed=0), split_coils(ids, fr, seed=0)
+    assert a == b and split_coils(ids, fr, seed=1) != a
+    sets = [set(a[k]) for k in ("train", "val", "test")]
+    assert [len(s) for s in sets] == [80, 10, 10]
+    assert set.union(*sets) == set(ids) and sum(len(s) for s in sets) == len(ids)
+    with pytest.raises(ConfigError, match=r"data.split: train \+ val \+ test must be 1"):
+        split_coils(ids, {"train": 0.8, "val": 0.3, "test": 0.1}, seed=0)
+
+
+def test_flatness_data_writes_dataset_and_reuses_it(tmp_path, capsys):
+    cfg = compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "seed=4")
+    path, meta, cached = build(cfg)
+    assert not cached and (path / "log.parquet").is_file()
+    td, meta2 = load_dataset(path)
+    assert meta2 == json.loads(json.dumps(meta))
+    assert td.batch_size[0] == meta["n_transitions"] == 10 * 39
+    # split by coil, disjoint, recorded by original coil id
+    split = meta["split"]
+    assert sorted(split["train"] + split["val"] + split["test"]) == meta["coil_ids"]
+    assert len(set(split["train"]) & set(split["val"] + split["test"])) == 0
+    # normalisation from train transitions only
+    code_of = {c: i for i, c in enumerate(meta["coil_ids"])}
+    train = torch.isin(td["coil_id"], torch.tensor([code_of[c] for c in split["train"]]))
+    obs = td["observation"][train].double()
+    assert np.allclose(meta["normalisation"]["observation"]["mean"], obs.mean(0), atol=1e-6)
+    low, high = schema.action_bounds()
+    assert meta["normalisation"]["action"]["low"] == low.tolist()
+    assert meta["mdp"]["name"] == "paper" and meta["content_hash"].startswith("sha256:")
+    # same configs: the cached entry is found, nothing rebuilt
+    again = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "seed=4"))
+    assert again[0] == path and again[2]
+    other = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "seed=5"))
+    assert other[0] != path and other[1]["content_hash"] != meta["content_hash"]
+
+
+def test_interrupted_write_leaves_nothing_to_read(tmp_path, monkeypatch):
+    import flatness.data.dataset as dataset
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dataset.pd.DataFrame, "to_parquet", interrupted)
+    cfg = compose_cfg(tmp_path, "data.num_coils=2", "data.coil_length=10")
+    with pytest.raises(KeyboardInterrupt):
+        build(cfg)
+    entries = list((tmp_path / "cache" / "dataset").iterdir())
+    assert entries == []  # neither a final entry nor a temporary one
+    monkeypatch.undo()
+    path, _, cached = build(cfg)  # the next run builds it from scratch
+    assert not cached and not any(p.name.startswith(TMP_PREFIX) for p in path.parent.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("data.num_coils=0", "data.num_coils must be >= 1"),
+        ("data.coil_length=1", "data.coil_length must be >= 2"),
+        ("data.mill.sensor_noise_sd=-0.2", "data.mill.sensor_noise_sd is a noise level"),
+        ("data.mill.sensor_positions=[-0.9,-0.6,0.6,1.5]", "data.mill.sensor_positions must lie"),
+        ("bounds.wr_bending_kN=[104,65]", "bounds.wr_bending_kN: low must be below high"),
+        ("data.split.val=0.5", "data.split: train \\+ val \\+ test must be 1"),
+        ("mdp.name=bellman", "mdp.name must be one of"),
+    ],
+)
+def test_bad_config_stops_before_any_work(tmp_path, override, message):
+    with pytest.raises(ConfigError, match=message):
+        build(compose_cfg(tmp_path, override))
+    assert not (tmp_path / "cache").exists()
+
+
+def test_cli_reports_config_errors_without_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "flatness.make_dataset", "data.num_coils=0",
+         f"paths.cache_dir={tmp_path}", f"hydra.run.dir={tmp_path}/run"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2
+    assert "flatness-data: config error: data.num_coils must be >= 1" in out.stderr
+    assert "Traceback" not in out.stderr

@@ -1,0 +1,278 @@
+"""The simulated mill: calibration against the paper's Table 1, headroom over PI, physics."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from flatness import schema
+from flatness.plant import MillEnv, MillParams, MillPlant, PIController, PIParams
+from flatness.plant.mill import INFLUENCE_SIGNS
+from flatness.plant.reference import OneStepMPC
+from flatness.plant.simulate import simulate_log
+from flatness.schema import ConfigError
+
+
+# ----------------------------------------------------------------------------- calibration
+@pytest.mark.parametrize("signal", schema.FLATNESS + schema.ACTUATORS, ids=lambda s: s.name)
+def test_percentile_range_inside_table1(default_log, signal):
+    x = default_log[signal.name].to_numpy()
+    lo, hi = np.quantile(x, [0.005, 0.995]).astype(x.dtype)  # compare in the data's dtype
+    print(f"{signal.name}: p0.5 {lo:.3f}, p99.5 {hi:.3f}, Table 1 [{signal.low}, {signal.high}]")
+    assert x.dtype.type(signal.low) <= lo and hi <= x.dtype.type(signal.high)
+
+
+@pytest.mark.parametrize("signal", schema.ACTUATORS, ids=lambda s: s.name)
+def test_actuators_cover_half_their_range(default_log, signal):
+    lo, hi = np.quantile(default_log[signal.name].to_numpy(np.float64), [0.005, 0.995])
+    print(f"{signal.name}: p0.5-p99.5 covers {(hi - lo) / signal.span:.2f} of Table 1")
+    assert hi - lo >= 0.5 * signal.span
+
+
+@pytest.mark.parametrize("signal", schema.FLATNESS, ids=lambda s: s.name)
+def test_flatness_excursions_cover_half_the_range(default_log, signal):
+    x = default_log[signal.name].to_numpy(np.float64)
+    print(
+        f"{signal.name}: min {x.min():.2f}, max {x.max():.2f}, span/Table 1 span "
+        f"{(x.max() - x.min()) / signal.span:.2f}"
+    )
+    assert x.max() - x.min() >= 0.5 * signal.span
+
+
+def test_pi_mean_abs_flatness_per_state(default_log):
+    per_state = default_log[list(schema.FLATNESS_NAMES)].abs().mean()
+    print("PI mean |flatness| per state:", per_state.round(3).to_dict())
+    assert ((per_state >= 0.8) & (per_state <= 2.5)).all()
+
+
+def test_actuators_rarely_sit_at_a_bound(default_log):
+    for s in schema.ACTUATORS:
+        x = default_log[s.name].to_numpy(np.float64)
+        at_bound = np.mean((x <= s.low + 1e-4 * s.span) | (x >= s.high - 1e-4 * s.span))
+        print(f"{s.name} at a bound {at_bound:.2%} of the time")
+        assert at_bound < 0.05, f"{s.name} at a bound {at_bound:.1%} of the time"
+
+
+# -------------------------------------------------------------------------------- headroom
+def _rollout(policy_fn, batch=50, steps=1000, seed=0):
+    env = MillEnv(batch, coil_length=steps, seed=seed)
+    with torch.no_grad():
+        td = TransformedEnv(env, InitTracker()).rollout(
+            steps, policy_fn(env), break_when_any_done=False
+        )
+    return td["next", "observation"].abs().mean().item()
+
+
+def test_true_model_controller_beats_pi_by_15_percent():
+    """Same coils and disturbances (common random numbers): PI vs one-step MPC on the truth.
+
+    The MPC regulates to the PI's own target curve, so the gain is control quality
+    (deadbands, lags, mismatch, couplings), not a different target.
+    """
+    pi = _rollout(lambda env: PIController(batch_size=50, seed=1))
+    quiet = PIParams(operator_rate_per_s=0.0, dither_frac=0.0)
+    pi_quiet = _rollout(lambda env: PIController(quiet, batch_size=50, seed=1))
+    mpc = _rollout(lambda env: OneStepMPC(env))
+    mpc_zero = _rollout(lambda env: OneStepMPC(env, target_components=[0.0] * 4))
+    gain, gain_quiet = 1 - mpc / pi, 1 - mpc / pi_quiet
+    print(
+        f"\nmean |flatness|: PI {pi:.3f}, PI without operators/dither {pi_quiet:.3f}, "
+        f"true-model MPC {mpc:.3f} -> {gain:.1%} lower than PI, {gain_quiet:.1%} than quiet PI; "
+        f"MPC regulating to zero {mpc_zero:.3f} ({1 - mpc_zero / pi:.1%} lower than PI)"
+    )
+    assert gain >= 0.15
+    assert gain_quiet >= 0.15
+    assert mpc_zero < mpc
+
+
+def test_pi_beats_open_loop():
+    """PI must do real work: holding the presets leaves much more flatness error."""
+    pi = _rollout(lambda env: PIController(batch_size=20, seed=1), batch=20, steps=500)
+    frozen = PIParams(closed_loop_time_s=[1e9] * 4, operator_rate_per_s=0.0, dither_frac=0.0)
+    hold = _rollout(lambda env: PIController(frozen, batch_size=20, seed=1), batch=20, steps=500)
+    print(f"\nmean |flatness|: PI {pi:.3f}, presets held {hold:.3f}")
+    assert pi < 0.8 * hold
+
+
+# --------------------------------------------------------------------------------- physics
+def _quiet_mill() -> MillParams:
+    zero4 = [0.0] * 4
+    return MillParams(
+        incoming_mean=zero4, incoming_coil_sd=zero4, incoming_drift_sd=zero4,
+        thermal_crown=zero4, vibration_sd=zero4, broadband_sd=zero4, head_mean=zero4,
+        head_sd=zero4, step_rate_per_s=0.0, sensor_noise_sd=0.0, hardness_sd=0.0,
+        initial_actuator_sd_frac=0.0,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("actuator", schema.ACTION_NAMES)
+def test_influence_signs(actuator):
+    plant = MillPlant(_quiet_mill(), batch_size=1, seed=0)
+    plant.reset()
+    setpoint = plant.a_ref.expand(1, 4).clone()
+    for _ in range(20):
+        before = plant.step(setpoint)
+    j = schema.ACTION_NAMES.index(actuator)
+    setpoint[0, j] += 0.1 * (plant.high[j] - plant.low[j])
+    for _ in range(40):
+        after = plant.step(setpoint)
+    d = (after - before)[0]
+    measures = {
+        "edge - quarter": ((d[0] + d[3]) - (d[1] + d[2])).item() / 2,
+        "operator - drive": (d[3] - d[0]).item(),
+    }
+    for measure, sign in INFLUENCE_SIGNS[actuator].items():
+        print(f"{actuator} +10% range: {measure} changes by {measures[measure]:+.3f} I")
+        assert np.sign(measures[measure]) == sign and abs(measures[measure]) > 0.5
+
+
+def test_saturation_and_rate_limit():
+    plant = MillPlant(MillParams(), batch_size=4, seed=0)
+    plant.reset()
+    rate = torch.tensor(plant.params.actuator_rate_limit) * plant.dt
+    for target in (1e9, -1e9):
+        for _ in range(300):
+            before = plant.position.clone()
+            plant.step(torch.full((4, 4), target))
+            assert ((plant.position - before).abs() <= rate + 1e-4 * rate).all()
+            assert (plant.position >= plant.low).all() and (plant.position <= plant.high).all()
+        bound = plant.high if target > 0 else plant.low
+        span = plant.high - plant.low
+        assert ((plant.position - bound).abs() <= 1e-5 * span).all()
+
+
+def test_measurement_delay():
+    p = _quiet_mill()
+    plant = MillPlant(p, batch_size=1, seed=0)
+    plant.reset()
+    setpoint = plant.a_ref.expand(1, 4).clone()
+    base = plant.step(setpoint)
+    setpoint[0, 1] = plant.high[1]
+    seen = [plant.step(setpoint) for _ in range(p.measurement_delay_steps + 1)]
+    for y in seen[:-1]:  # nothing reaches the sensors before the delay has passed
+        assert torch.allclose(y, base)
+    assert not torch.allclose(seen[-1], base)
+
+
+def test_same_seed_same_log_other_seed_other_log():
+    a = simulate_log(num_coils=3, coil_length=50, seed=7)
+    b = simulate_log(num_coils=3, coil_length=50, seed=7)
+    c = simulate_log(num_coils=3, coil_length=50, seed=8)
+    pd.testing.assert_frame_equal(a, b)
+    assert not np.allclose(a["flatness_1"], c["flatness_1"])
+
+
+def test_common_random_numbers_across_controllers():
+    """The plant's disturbances do not depend on the actions taken."""
+    dist = []
+    for policy in ("pi", "mpc"):
+        env = MillEnv(3, coil_length=30, seed=5)
+        pol = PIController(batch_size=3, seed=1) if policy == "pi" else OneStepMPC(env)
+        tenv = TransformedEnv(env, InitTracker())
+        seen = []
+        td = tenv.reset()
+        for _ in range(30):
+            td = tenv.step(pol(td))
+            seen.append(env.plant.disturbance().clone())
+            td = td["next"]
+        dist.append(torch.stack(seen))
+    assert torch.equal(dist[0], dist[1])
+
+
+# ------------------------------------------------------------------------------- env / PI
+@pytest.mark.parametrize("mdp", ["paper", "markov"])
+def test_check_env_specs(mdp):
+    check_env_specs(MillEnv(batch_size=5, coil_length=20, mdp=mdp, seed=0))
+
+
+def test_env_truncates_coils_and_never_terminates():
+    env = TransformedEnv(MillEnv(batch_size=3, coil_length=7, seed=0), InitTracker())
+    pi = PIController(batch_size=3, seed=0)
+    td = env.rollout(21, pi, break_when_any_done=False)
+    truncated = td["next", "truncated"].squeeze(-1)
+    assert not td["next", "terminated"].any()
+    assert torch.equal(td["next", "done"], td["next", "truncated"])
+    expected = torch.zeros(21, dtype=torch.bool)
+    expected[6::7] = True
+    assert torch.equal(truncated, expected.expand(3, 21))
+    # a new coil starts after each truncation and the PI sees it through is_init
+    assert td["is_init"].squeeze(-1)[:, ::7].all() and td["is_init"].sum() == 9
+    r = td["next", "reward"].squeeze(-1)
+    assert torch.allclose(r, -td["next", "observation"].abs().mean(-1))
+
+
+def test_pi_actions_inside_bounds_and_antiwindup():
+    params = PIParams(operator_rate_per_s=0.0, dither_frac=0.0, start_delay_s=0.0)
+    pi = PIController(params, batch_size=1, seed=0)
+    low, high = schema.action_bounds()
+    wr = schema.ACTION_NAMES.index("wr_bending_kN")
+    # a huge edge wave asks for more work-roll bending than the mill has
+    edge_wave = torch.tensor([[20.0, -5.0, -5.0, 20.0]])
+    for t in range(200):
+        a = pi.control(edge_wave, torch.tensor([t == 0]))
+        assert (a >= low).all() and (a <= high).all()
+    assert a[0, wr] == high[wr]
+    assert pi.integrator[0, wr] <= high[wr]
+    # the error reverses: without windup the setpoint leaves the limit at once
+    centre_buckle = torch.tensor([[-20.0, 5.0, 5.0, -20.0]])
+    a = pi.control(centre_buckle, torch.tensor([False]))
+    assert a[0, wr] < high[wr] - 1.0
+
+
+def test_pi_needs_is_init_after_first_call():
+    pi = PIController(batch_size=2, seed=0)
+    y = torch.zeros(2, 4)
+    pi.control(y)  # first call: every row starts a coil
+    with pytest.raises(KeyError, match="InitTracker"):
+        pi.control(y)
+
+
+# ------------------------------------------------------------------------------ bad config
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"sensor_noise_sd": -0.1}, "data.mill.sensor_noise_sd is a noise level"),
+        ({"vibration_sd": [0.1, -0.1, 0.1, 0.1]}, "data.mill.vibration_sd is a noise level"),
+        ({"sensor_positions": [-1.2, -0.6, 0.6, 0.9]}, "data.mill.sensor_positions must lie"),
+        ({"sensor_positions": [0.5, 0.5, 0.6, 0.9]}, "data.mill.sensor_positions cannot tell"),
+        ({"actuator_time_constant_s": [0.3, 0, 0.6, 0.5]}, "actuator_time_constant_s must be > 0"),
+        ({"measurement_delay_steps": -1}, "data.mill.measurement_delay_steps must be an integer"),
+        ({"width_range_mm": [1400, 1000]}, "data.mill.width_range_mm must be"),
+        ({"eff_wr": [0, 1]}, "data.mill.eff_wr must be a list of 4"),
+        ({"no_such_thing": 1}, r"data.mill: unknown parameter\(s\) \['no_such_thing'\]"),
+    ],
+)
+def test_bad_mill_params_name_the_key(values, message):
+    with pytest.raises(ConfigError, match=message):
+        MillParams.from_dict(values, "data.mill")
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"dither_frac": -0.01}, "data.controller.dither_frac is a noise level"),
+        ({"loops": {"wr_bending_kN": "quartic", "ir_bending_kN": "quartic"}}, "assigns one"),
+        ({"loops": {"wr_bending_kN": "twist"}}, "unknown component 'twist'"),
+        ({"loops": {"rolling_force_kN": "tilt"}}, "nominal efficiency is 0"),
+        ({"operator_duration_s": [5, 1]}, "operator_duration_s must be"),
+        ({"closed_loop_time_s": [2, 2, -3, 2]}, "closed_loop_time_s must be > 0"),
+    ],
+)
+def test_bad_pi_params_name_the_key(values, message):
+    with pytest.raises(ConfigError, match=message):
+        PIParams.from_dict(values, "data.controller")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"num_coils": 0}, "data.num_coils must be an integer >= 1"),
+        ({"coil_length": 1}, "data.coil_length must be an integer >= 2"),
+        ({"batch_coils": 0}, "data.batch_coils must be an integer >= 1"),
+    ],
+)
+def test_bad_simulation_sizes(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        simulate_log(**{"num_coils": 2, "coil_length": 5, **kwargs})
