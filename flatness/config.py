@@ -9,6 +9,7 @@ then check the values themselves. Every default lives in the code, once.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, make_dataclass
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
@@ -16,6 +17,10 @@ from hydra.core.config_store import ConfigStore
 from flatness import schema
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
+
+# The Hydra configs beside the package (DESIGN.md layout); an absolute path, so that the
+# console scripts find them whatever the working directory and the kind of install.
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 
 
 @dataclass

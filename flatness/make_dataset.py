@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from flatness import schema
-from flatness.config import register_configs
+from flatness.config import CONF_DIR, register_configs
 from flatness.data.dataset import (
     check_split_fractions,
     is_complete,
@@ -134,7 +134,7 @@ def build(cfg: DictConfig) -> tuple[Path, dict[str, Any], bool]:
     return final, meta, False
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
     try:
         path, meta, cached = build(cfg)

@@ -8,14 +8,13 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from flatness import schema
+from flatness.config import CONF_DIR as CONF
 from flatness.data.dataset import load_dataset, split_coils
 from flatness.data.mdp import build_transitions
 from flatness.data.store import TMP_PREFIX
 from flatness.make_dataset import build
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
-
-CONF = str((__import__("pathlib").Path(__file__).parents[1] / "conf").resolve())
 
 
 def compose_cfg(tmp_path, *overrides):
