@@ -125,50 +125,51 @@ def _vec(*values: float) -> list[float]:
 
 @dataclass
 class MillParams(Params):
-    """Parameters of the simulated stand; units in the names, meaning in the module doc.
+    """Parameters of the simulated stand: unit and meaning beside each, physics in the module doc.
 
     Vectors of four are per shape component (tilt, quadratic, cubic, quartic) unless the
     name says actuator, in which case they follow :data:`flatness.schema.ACTION_NAMES`.
     """
 
-    sample_period_s: float = 0.2
-    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)
-    measurement_delay_steps: int = 2
-    # operating point
-    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)
-    width_range_mm: list[float] = _vec(1000.0, 1400.0)
-    width_ref_mm: float = 1200.0
-    width_exponent: float = 1.5
-    hardness_sd: float = 0.08
-    hardness_crown: list[float] = _vec(0.0, 2.0, 0.0, 0.5)
-    # efficiencies at the reference point, I per actuator unit, per component
-    eff_force: list[float] = _vec(0.0, 0.025, 0.0, 0.006)
-    eff_wr: list[float] = _vec(0.0, -0.35, 0.0, 0.05)
-    eff_ir: list[float] = _vec(0.0, -0.05, 0.0, -0.12)
-    eff_tilt: list[float] = _vec(60.0, 0.0, 8.0, 0.0)
-    bending_force_coeff_per_kN: float = 8e-4
-    # actuators, per actuator
-    actuator_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)
-    actuator_rate_limit: list[float] = _vec(500.0, 40.0, 60.0, 0.1)
-    initial_actuator_sd_frac: float = 0.1
-    # disturbances, per component, I
-    incoming_mean: list[float] = _vec(0.0, -0.2, -0.4, -2.7)
-    incoming_coil_sd: list[float] = _vec(1.3, 1.2, 0.4, 1.8)
-    incoming_drift_sd: list[float] = _vec(0.3, 0.6, 0.2, 0.5)
-    incoming_drift_time_s: float = 30.0
-    thermal_crown: list[float] = _vec(-2.0, -3.0, 0.0, -1.0)
-    thermal_time_constant_s: float = 120.0
-    vibration_sd: list[float] = _vec(0.2, 0.4, 0.1, 0.3)
-    vibration_period_s: float = 1.6
-    vibration_damping: float = 0.08
-    broadband_sd: list[float] = _vec(0.15, 0.2, 0.08, 0.15)
-    broadband_time_s: float = 0.6
-    head_mean: list[float] = _vec(-8.0, 0.0, -1.5, 1.0)
-    head_sd: list[float] = _vec(4.0, 2.0, 1.0, 1.0)
-    head_time_constant_s: float = 3.0
-    step_rate_per_s: float = 0.0125
-    step_sd: list[float] = _vec(0.4, 1.0, 0.3, 0.8)
-    sensor_noise_sd: float = 0.2
+    # --- timing and sensors
+    sample_period_s: float = 0.2  # [s] sample period of plant, shapemeter and controller
+    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)  # [-] x of the 4 sensors
+    measurement_delay_steps: int = 2  # [samples] roll bite -> shapemeter transport delay
+    # --- operating point
+    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)  # a_ref [kN, kN, kN, mm]
+    width_range_mm: list[float] = _vec(1000.0, 1400.0)  # [mm] strip widths, uniform per coil
+    width_ref_mm: float = 1200.0  # [mm] width at which the efficiencies eff_* hold
+    width_exponent: float = 1.5  # [-] efficiency of bending and force ~ (w / w_ref)^this
+    hardness_sd: float = 0.08  # [-] std of the relative strip hardness h per coil
+    hardness_crown: list[float] = _vec(0.0, 2.0, 0.0, 0.5)  # [I per unit h] profile from h
+    # --- efficiencies at the reference point, per component (tilt, quad, cubic, quartic)
+    eff_force: list[float] = _vec(0.0, 0.025, 0.0, 0.006)  # [I/kN] roll-stack deflection
+    eff_wr: list[float] = _vec(0.0, -0.35, 0.0, 0.05)  # [I/kN] work-roll bending
+    eff_ir: list[float] = _vec(0.0, -0.05, 0.0, -0.12)  # [I/kN] intermediate-roll bending
+    eff_tilt: list[float] = _vec(60.0, 0.0, 8.0, 0.0)  # [I/mm] roll-gap tilting
+    bending_force_coeff_per_kN: float = 8e-4  # [1/kN] relative bending efficiency lost per kN
+    # --- actuators, per actuator (force, WR bending, IR bending, tilt)
+    actuator_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)  # [s] first-order lag
+    actuator_rate_limit: list[float] = _vec(500.0, 40.0, 60.0, 0.1)  # [kN/s or mm/s]
+    initial_actuator_sd_frac: float = 0.1  # [-] std of the positions at a coil start / range
+    # --- disturbances, per component, in I
+    incoming_mean: list[float] = _vec(0.0, -0.2, -0.4, -2.7)  # [I] mean incoming profile
+    incoming_coil_sd: list[float] = _vec(1.3, 1.2, 0.4, 1.8)  # [I] coil-to-coil std
+    incoming_drift_sd: list[float] = _vec(0.3, 0.6, 0.2, 0.5)  # [I] std of the drift
+    incoming_drift_time_s: float = 30.0  # [s] correlation time of the drift along a coil
+    thermal_crown: list[float] = _vec(-2.0, -3.0, 0.0, -1.0)  # [I] steady thermal crown
+    thermal_time_constant_s: float = 120.0  # [s] thermal crown time constant
+    vibration_sd: list[float] = _vec(0.2, 0.4, 0.1, 0.3)  # [I] narrow-band vibration std
+    vibration_period_s: float = 1.6  # [s] centre period of the vibration
+    vibration_damping: float = 0.08  # [-] damping ratio (bandwidth) of the vibration
+    broadband_sd: list[float] = _vec(0.15, 0.2, 0.08, 0.15)  # [I] broadband noise std
+    broadband_time_s: float = 0.6  # [s] correlation time of the broadband noise
+    head_mean: list[float] = _vec(-8.0, 0.0, -1.5, 1.0)  # [I] weld-seam transient, mean
+    head_sd: list[float] = _vec(4.0, 2.0, 1.0, 1.0)  # [I] weld-seam transient, std per coil
+    head_time_constant_s: float = 3.0  # [s] decay of the weld-seam transient
+    step_rate_per_s: float = 0.0125  # [1/s] rate of step disturbances (speed changes)
+    step_sd: list[float] = _vec(0.4, 1.0, 0.3, 0.8)  # [I] std of one step
+    sensor_noise_sd: float = 0.2  # [I] white noise of each sensor
 
     def check_values(self, key: str) -> None:
         self.require_positive(

@@ -72,14 +72,16 @@ def _vec(*values: object) -> list:
 
 @dataclass
 class PIParams(Params):
-    """Parameters of the factory PI controller; meaning in the module docstring.
+    """Parameters of the factory PI controller: unit and meaning beside each.
 
-    Vectors of four follow :data:`flatness.schema.ACTION_NAMES` when named per actuator
-    (``closed_loop_time_s``, ``nominal_time_constant_s``), shape components otherwise.
+    Vectors of four follow :data:`flatness.schema.ACTION_NAMES` when per actuator, the
+    shape components (tilt, quadratic, cubic, quartic) when per component.
     """
 
+    # [I] per component: the target flatness curve (tight edges, loose quarters)
     target_components: list[float] = _vec(0.0, -1.7, 0.0, -1.4)
-    deadband: list[float] = _vec(0.6, 0.4, 0.3, 2.0)
+    deadband: list[float] = _vec(0.6, 0.4, 0.3, 2.0)  # [I] per component; wide on the quartic
+    # actuator -> shape component it regulates; actuators not named follow their schedule
     loops: dict[str, str] = field(
         default_factory=lambda: {
             "wr_bending_kN": "quadratic",
@@ -87,28 +89,29 @@ class PIParams(Params):
             "roll_tilt_mm": "tilt",
         }
     )
-    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)
+    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)  # [-] the PI's sensor model
+    # the setup model's efficiencies [I per kN or mm] per component: mismatched, no couplings
     nominal_eff_force: list[float] = _vec(0.0, 0.02, 0.0, 0.0)
     nominal_eff_wr: list[float] = _vec(0.0, -0.26, 0.0, 0.0)
     nominal_eff_ir: list[float] = _vec(0.0, 0.0, 0.0, -0.09)
     nominal_eff_tilt: list[float] = _vec(45.0, 0.0, 0.0, 0.0)
-    nominal_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)
-    nominal_delay_steps: int = 2
-    closed_loop_time_s: list[float] = _vec(2.0, 2.0, 3.0, 2.0)
-    shift_lambda_factors: list[float] = _vec(0.6, 1.0, 1.8)
-    tuning_jitter_sd: float = 0.15
-    force_schedule_mean_kN: float = 7250.0
-    force_schedule_sd_kN: float = 55.0
-    force_wander_sd_kN: float = 15.0
-    force_wander_time_s: float = 20.0
-    force_bending_compensation: bool = True
-    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)
-    preset_sd_frac: float = 0.08
-    operator_rate_per_s: float = 0.02
-    operator_offset_frac: list[float] = _vec(0.06, 0.06, 0.06, 0.04)
-    operator_duration_s: list[float] = _vec(3.0, 15.0)
-    dither_frac: float = 0.01
-    start_delay_s: float = 4.0
+    nominal_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)  # [s] tau per actuator
+    nominal_delay_steps: int = 2  # [samples] dead time assumed by the tuning
+    closed_loop_time_s: list[float] = _vec(2.0, 2.0, 3.0, 2.0)  # [s] lambda per actuator
+    shift_lambda_factors: list[float] = _vec(0.6, 1.0, 1.8)  # [-] lambda factor per shift
+    tuning_jitter_sd: float = 0.15  # [-] lognormal std of lambda per coil and loop
+    force_schedule_mean_kN: float = 7250.0  # [kN] mean pass-schedule rolling force
+    force_schedule_sd_kN: float = 55.0  # [kN] coil-to-coil std of the scheduled force
+    force_wander_sd_kN: float = 15.0  # [kN] std of the slow force wander (thickness control)
+    force_wander_time_s: float = 20.0  # [s] correlation time of the force wander
+    force_bending_compensation: bool = True  # feed force changes forward to WR bending
+    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)  # presets' centre
+    preset_sd_frac: float = 0.08  # [-] std of the setup model's presets / range
+    operator_rate_per_s: float = 0.02  # [1/s] rate of operator interventions
+    operator_offset_frac: list[float] = _vec(0.06, 0.06, 0.06, 0.04)  # [-] std / range
+    operator_duration_s: list[float] = _vec(3.0, 15.0)  # [s] uniform duration of one
+    dither_frac: float = 0.01  # [-] std of the white dither on every setpoint / range
+    start_delay_s: float = 4.0  # [s] loops held at the presets after the coil head
 
     def check_values(self, key: str) -> None:
         if not isinstance(self.loops, dict):
