@@ -13,8 +13,11 @@ from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
 
 from flatness import schema
+from flatness.data.historian import HistorianSpec
+from flatness.data.validate import ValidationParams
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 
@@ -41,8 +44,30 @@ class SyntheticDataConfig:
     seed: int = 0
     coil_gap_s: float = 60.0
     split: SplitConfig = field(default_factory=SplitConfig)
+    validation: ValidationParams = field(default_factory=ValidationParams)
     mill: MillParams = field(default_factory=MillParams)
     controller: PIParams = field(default_factory=PIParams)
+
+
+_SPEC = HistorianSpec()
+
+
+@dataclass
+class HistorianDataConfig:
+    """``conf/data/historian.yaml``: a mill's own log files (see flatness.data.historian)."""
+
+    source: str = "historian"
+    path: str = MISSING
+    format: str = "auto"
+    columns: dict[str, str | None] = field(default_factory=lambda: dict(_SPEC.columns))
+    units: dict[str, float] = field(default_factory=lambda: dict(_SPEC.units))
+    csv_sep: str = _SPEC.csv_sep
+    csv_decimal: str = _SPEC.csv_decimal
+    csv_encoding: str = _SPEC.csv_encoding
+    chunk_rows: int = _SPEC.chunk_rows
+    seed: int = 0
+    split: SplitConfig = field(default_factory=SplitConfig)
+    validation: ValidationParams = field(default_factory=ValidationParams)
 
 
 @dataclass
@@ -50,6 +75,7 @@ class MDPConfig:
     """``conf/mdp/*.yaml``: how transitions are built from the log."""
 
     name: str = "paper"
+    action: str = "absolute"  # or "increment": setpoint minus the previous setpoint
 
 
 # ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are
@@ -79,4 +105,5 @@ def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="root_schema", node=RootConfig)
     cs.store(group="data", name="synthetic_schema", node=SyntheticDataConfig)
+    cs.store(group="data", name="historian_schema", node=HistorianDataConfig)
     cs.store(group="mdp", name="mdp_schema", node=MDPConfig)

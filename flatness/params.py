@@ -35,8 +35,10 @@ class Params:
                 if not isinstance(value, bool):
                     raise self.error(key, f.name, "must be true or false")
                 continue
-            if not isinstance(default, int | float | list):
-                continue  # mappings and strings: check_values decides
+            if not isinstance(default, int | float | list) or (
+                isinstance(default, list) and default and isinstance(default[0], str)
+            ):
+                continue  # mappings, strings, lists of names: check_values decides
             for v in value if isinstance(value, list) else [value]:
                 if isinstance(v, bool) or not isinstance(v, int | float):
                     raise self.error(key, f.name, "must hold numbers")

@@ -78,22 +78,28 @@ def test_split_is_by_coil_deterministic_and_disjoint():
         split_coils(ids, {"train": 0.8, "val": 0.3, "test": 0.1}, seed=0)
 
 
-def test_flatness_data_writes_dataset_and_reuses_it(tmp_path, capsys):
+def test_flatness_data_writes_dataset_and_reuses_it(tmp_path):
     cfg = compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "seed=4")
     path, meta, cached = build(cfg)
-    assert not cached and (path / "log.parquet").is_file()
+    assert not cached and (path / "log.parquet").is_file() and (path / "report.json").is_file()
     td, meta2 = load_dataset(path)
     assert meta2 == json.loads(json.dumps(meta))
     assert td.batch_size[0] == meta["n_transitions"] == 10 * 39
-    # split by coil, disjoint, recorded by original coil id
+    # split by coil, disjoint, recorded by original coil id; each split one slice
     split = meta["split"]
     assert sorted(split["train"] + split["val"] + split["test"]) == meta["coil_ids"]
     assert len(set(split["train"]) & set(split["val"] + split["test"])) == 0
-    # normalisation from train transitions only
     code_of = {c: i for i, c in enumerate(meta["coil_ids"])}
+    for name, (a, b) in meta["split_ranges"].items():
+        coils = {meta["coil_ids"][c] for c in td["coil_id"][a:b].tolist()}
+        assert coils == set(split[name])
+    # normalisation from train transitions only
     train = torch.isin(td["coil_id"], torch.tensor([code_of[c] for c in split["train"]]))
     obs = td["observation"][train].double()
     assert np.allclose(meta["normalisation"]["observation"]["mean"], obs.mean(0), atol=1e-6)
+    assert np.allclose(meta["normalisation"]["observation"]["std"], obs.std(0, unbiased=False))
+    everything = td["observation"].double().mean(0)
+    assert not np.allclose(meta["normalisation"]["observation"]["mean"], everything, atol=1e-6)
     low, high = schema.action_bounds()
     assert meta["normalisation"]["action"]["low"] == low.tolist()
     assert meta["mdp"]["name"] == "paper" and meta["content_hash"].startswith("sha256:")
@@ -105,13 +111,13 @@ def test_flatness_data_writes_dataset_and_reuses_it(tmp_path, capsys):
 
 
 def test_interrupted_write_leaves_nothing_to_read(tmp_path, monkeypatch):
-    import flatness.data.dataset as dataset
+    import flatness.data.ingest as ingest
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(dataset.pd.DataFrame, "to_parquet", interrupted)
-    cfg = compose_cfg(tmp_path, "data.num_coils=2", "data.coil_length=10")
+    monkeypatch.setattr(ingest.TransitionWriter, "write", interrupted)
+    cfg = compose_cfg(tmp_path, "data.num_coils=2", "data.coil_length=30")
     with pytest.raises(KeyboardInterrupt):
         build(cfg)
     entries = list((tmp_path / "cache" / "dataset").iterdir())
@@ -131,6 +137,9 @@ def test_interrupted_write_leaves_nothing_to_read(tmp_path, monkeypatch):
         ("bounds.wr_bending_kN=[104,65]", "bounds.wr_bending_kN: low must be below high"),
         ("data.split.val=0.5", "data.split: train \\+ val \\+ test must be 1"),
         ("mdp.name=bellman", "mdp.name must be one of"),
+        ("mdp.action=delta", "mdp.action must be one of"),
+        ("data.validation.policy.gap=clip", "data.validation.policy.gap must be one of"),
+        ("data.validation.min_coil_length=1", "data.validation.min_coil_length must be"),
     ],
 )
 def test_bad_config_stops_before_any_work(tmp_path, override, message):

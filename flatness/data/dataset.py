@@ -2,9 +2,13 @@
 
 Layout of a dataset directory (DESIGN.md)::
 
-    <dir>/td/          TensorDict.memmap of the transitions (TorchRL offline layout)
+    <dir>/td/          TensorDict.memmap of the transitions (TorchRL offline layout),
+                       train coils first, then val, then test (``meta["split_ranges"]``)
     <dir>/meta.json    schema and bounds, mdp, split (coil ids), normalisation, hashes
-    <dir>/log.parquet  the per-step log it was built from (when written by flatness-data)
+    <dir>/report.json  what validation found and did (:mod:`flatness.data.validate`)
+    <dir>/log.parquet  the simulated per-step log (embedded default only)
+
+It is written by :func:`flatness.data.ingest.ingest`.
 
 Observations and actions are stored in physical units; the normalisation statistics
 (from the train split only) and the action bounds travel in ``meta.json`` so that the
@@ -13,20 +17,15 @@ modules can normalise internally and a policy takes and returns physical units.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
-import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 
 from flatness import schema
-from flatness.data.mdp import observation_names
-from flatness.data.store import atomic_directory, write_json_atomic
 from flatness.schema import ConfigError
 
 FORMAT_VERSION = 1
@@ -73,34 +72,6 @@ def split_coils(coil_ids: Sequence, fractions: Mapping[str, float], seed: int) -
     return {k: sorted(ids[j] for j in v) for k, v in cut.items()}
 
 
-def _moments(x: torch.Tensor) -> dict[str, list[float]]:
-    x = x.double()
-    std = x.std(0, unbiased=False).clamp_min(1e-6) if len(x) else torch.ones(x.shape[-1])
-    return {"mean": x.mean(0).tolist(), "std": std.tolist()}
-
-
-def normalisation_stats(
-    td: TensorDictBase, train_mask: torch.Tensor, bounds: Mapping[str, tuple[float, float]]
-) -> dict[str, Any]:
-    """Mean/std of observation, action and reward over the train transitions, plus bounds."""
-    train = td[train_mask]
-    low, high = schema.action_bounds(bounds)
-    return {
-        "observation": _moments(train["observation"]),
-        "action": {**_moments(train["action"]), "low": low.tolist(), "high": high.tolist()},
-        "reward": _moments(train["next", "reward"]),
-    }
-
-
-def content_hash(td: TensorDictBase) -> str:
-    """sha256 over every tensor of ``td`` (sorted keys): the identity of the data."""
-    h = hashlib.sha256()
-    for key in sorted(td.keys(True, True), key=str):
-        h.update(str(key).encode())
-        h.update(td.get(key).contiguous().numpy().tobytes())
-    return "sha256:" + h.hexdigest()
-
-
 def describe_schema(bounds: Mapping[str, tuple[float, float]]) -> dict[str, Any]:
     def entry(s: schema.Signal) -> dict[str, Any]:
         lo, hi = bounds[s.name]
@@ -110,56 +81,6 @@ def describe_schema(bounds: Mapping[str, tuple[float, float]]) -> dict[str, Any]
         "flatness": [entry(s) for s in schema.FLATNESS],
         "actions": [entry(s) for s in schema.ACTUATORS],
     }
-
-
-def make_meta(
-    td: TensorDictBase,
-    coil_ids: Sequence,
-    split: Mapping[str, Sequence],
-    mdp: str,
-    bounds: Mapping[str, tuple[float, float]],
-    source: Mapping[str, Any],
-    config_key: str | None = None,
-) -> dict[str, Any]:
-    """Everything a reader needs beside the tensors (see the module docstring)."""
-    code_of = {c: i for i, c in enumerate(coil_ids)}
-    train_codes = torch.tensor([code_of[c] for c in split["train"]], dtype=torch.int64)
-    train_mask = torch.isin(td["coil_id"], train_codes)
-    return {
-        "format_version": FORMAT_VERSION,
-        "source": dict(source),
-        "schema": describe_schema(bounds),
-        "mdp": {
-            "name": mdp,
-            "observation": list(observation_names(mdp)),
-            "action": list(schema.ACTION_NAMES),
-            "action_kind": "absolute setpoint",
-            "reward": "-mean_i |flatness_i| of the next observation (paper Eq. 9)",
-        },
-        "n_transitions": int(td.batch_size[0]),
-        "n_coils": len(coil_ids),
-        "coil_ids": list(coil_ids),
-        "split": {k: list(v) for k, v in split.items()},
-        "split_transitions": {
-            k: int(torch.isin(td["coil_id"], torch.tensor([code_of[c] for c in v])).sum())
-            for k, v in split.items()
-        },
-        "normalisation": normalisation_stats(td, train_mask, bounds),
-        "content_hash": content_hash(td),
-        "config_key": config_key,
-    }
-
-
-def write_dataset(
-    final: Path, td: TensorDictBase, meta: Mapping[str, Any], log: pd.DataFrame | None = None
-) -> Path:
-    """Write ``td`` (memmap), ``meta.json`` and the log under ``final``, atomically."""
-    with atomic_directory(Path(final)) as tmp:
-        td.memmap(tmp / "td")
-        if log is not None:
-            log.to_parquet(tmp / "log.parquet", index=False)
-        write_json_atomic(tmp / "meta.json", dict(meta))
-    return Path(final)
 
 
 def is_complete(path: Path) -> bool:

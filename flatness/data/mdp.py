@@ -31,12 +31,100 @@ def observation_names(mdp: str) -> tuple[str, ...]:
     raise ConfigError(f"mdp.name must be one of {MDPS}, got {mdp!r}")
 
 
-def build_transitions(log: pd.DataFrame, mdp: str = "paper") -> tuple[TensorDict, list]:
-    """Turn a per-step log into a transition TensorDict.
+ACTIONS = ("absolute", "increment")
+
+
+def check_mdp(mdp: str, action: str = "absolute") -> None:
+    """Reject an unknown mdp or action kind, naming the config key."""
+    observation_names(mdp)
+    if action not in ACTIONS:
+        raise ConfigError(f"mdp.action must be one of {ACTIONS}, got {action!r}")
+
+
+def action_bounds(
+    action: str, bounds: dict[str, tuple[float, float]] | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds of the stored action: the schema bounds, or +-range for increments."""
+    low, high = schema.action_bounds(bounds)
+    if action == "increment":
+        span = high - low
+        return -span, span
+    return low, high
+
+
+def transition_rows(piece: np.ndarray, action: str = "absolute") -> np.ndarray:
+    """Rows ``i`` that start a transition ``i -> i + 1`` (both rows in one piece)."""
+    same = piece[1:] == piece[:-1]  # row i and i + 1 in one piece
+    if action == "increment" and len(same):
+        prev = same[:-1].copy()
+        same[1:] &= prev  # row i - 1 in the piece too: the previous setpoint exists
+        same[0] = False
+    return np.flatnonzero(same)
+
+
+def transitions(
+    obs: np.ndarray,
+    setpoint: np.ndarray,
+    piece: np.ndarray,
+    coil: np.ndarray,
+    step: np.ndarray,
+    action: str = "absolute",
+) -> TensorDict:
+    """Transitions between consecutive rows of the same piece (episode) of a coil.
+
+    Args:
+        obs: ``[N, d]`` observation rows, physical units.
+        setpoint: ``[N, 4]`` actuator setpoints of the same rows.
+        piece: ``[N]`` episode index; rows of a piece are consecutive samples.
+        coil: ``[N]`` coil code stored as ``coil_id``.
+        step: ``[N]`` sample index within the coil.
+        action: ``"absolute"`` (the setpoint) or ``"increment"`` (setpoint minus the
+            previous setpoint; the first row of a piece then has no transition).
+    """
+    i = transition_rows(piece, action)
+    same = piece[1:] == piece[:-1]
+    last = np.ones(len(piece), dtype=bool)
+    last[:-1] = ~same  # the last row of its piece
+    n = len(i)
+    act = setpoint[i] - setpoint[i - 1] if action == "increment" else setpoint[i]
+    flatness_next = obs[i + 1, : schema.N_FLATNESS]
+    truncated = torch.from_numpy(last[i + 1]).unsqueeze(-1)
+    false = torch.zeros(n, 1, dtype=torch.bool)
+    return TensorDict(
+        {
+            "observation": torch.from_numpy(np.ascontiguousarray(obs[i], np.float32)),
+            "action": torch.from_numpy(np.ascontiguousarray(act, np.float32)),
+            "done": false,
+            "terminated": false.clone(),
+            "truncated": false.clone(),
+            "next": {
+                "observation": torch.from_numpy(np.ascontiguousarray(obs[i + 1], np.float32)),
+                "reward": torch.from_numpy(
+                    -np.abs(flatness_next).mean(-1, keepdims=True).astype(np.float32)
+                ),
+                "done": truncated.clone(),
+                "terminated": false.clone(),
+                "truncated": truncated,
+            },
+            "coil_id": torch.from_numpy(coil[i].astype(np.int64)),
+            "step": torch.from_numpy(step[i].astype(np.int64)),
+        },
+        batch_size=[n],
+    )
+
+
+def build_transitions(
+    log: pd.DataFrame, mdp: str = "paper", action: str = "absolute"
+) -> tuple[TensorDict, list]:
+    """Turn a clean per-step log held in memory into a transition TensorDict.
+
+    The streaming path for files (:mod:`flatness.data.ingest`) validates first and ends in
+    the same :func:`transitions`; this one trusts the log (each coil one piece).
 
     Args:
         log: per-step log (DESIGN.md historian format), any row order.
         mdp: ``"paper"`` or ``"markov"``.
+        action: ``"absolute"`` or ``"increment"``.
 
     Returns:
         ``(td, coil_ids)``: ``td`` has batch ``[n]`` and keys ``observation``, ``action``,
@@ -45,46 +133,24 @@ def build_transitions(log: pd.DataFrame, mdp: str = "paper") -> tuple[TensorDict
         ``coil_ids``, the sorted original ids) and ``step``.
 
     Example:
-        >>> import pandas as pd
         >>> from flatness.plant.simulate import simulate_log
         >>> td, coils = build_transitions(simulate_log(num_coils=2, coil_length=4))
         >>> td.batch_size, int(td["next", "truncated"].sum()), coils
         (torch.Size([6]), 2, [1, 2])
     """
+    check_mdp(mdp, action)
     obs_names = observation_names(mdp)
     missing = [c for c in ("coil_id", "step", *obs_names, *schema.ACTION_NAMES) if c not in log]
     if missing:
         raise ValueError(f"mdp {mdp!r} needs column(s) {missing}, which the log does not have")
     log = log.sort_values(["coil_id", "step"], kind="stable")
     codes, coil_ids = pd.factorize(log["coil_id"], sort=True)
-    obs = log[list(obs_names)].to_numpy(np.float32)
-    act = log[list(schema.ACTION_NAMES)].to_numpy(np.float32)
-    step = log["step"].to_numpy(np.int64)
-    same_coil = codes[1:] == codes[:-1]
-    i = np.flatnonzero(same_coil)  # transition from row i to row i + 1
-    last = np.ones(len(codes), dtype=bool)
-    last[:-1] = ~same_coil  # row is the last of its coil
-    n = len(i)
-    flatness_next = obs[i + 1, : schema.N_FLATNESS]
-    truncated = torch.from_numpy(last[i + 1]).unsqueeze(-1)
-    false = torch.zeros(n, 1, dtype=torch.bool)
-    td = TensorDict(
-        {
-            "observation": torch.from_numpy(obs[i]),
-            "action": torch.from_numpy(act[i]),
-            "done": false,
-            "terminated": false.clone(),
-            "truncated": false.clone(),
-            "next": {
-                "observation": torch.from_numpy(obs[i + 1]),
-                "reward": -torch.from_numpy(np.abs(flatness_next).mean(-1, keepdims=True)),
-                "done": truncated.clone(),
-                "terminated": false.clone(),
-                "truncated": truncated,
-            },
-            "coil_id": torch.from_numpy(codes[i].astype(np.int64)),
-            "step": torch.from_numpy(step[i]),
-        },
-        batch_size=[n],
+    td = transitions(
+        log[list(obs_names)].to_numpy(np.float32),
+        log[list(schema.ACTION_NAMES)].to_numpy(np.float32),
+        codes,
+        codes,
+        log["step"].to_numpy(np.int64),
+        action,
     )
     return td, [v.item() if hasattr(v, "item") else v for v in coil_ids]

@@ -1,0 +1,41 @@
+# A mill's own historian export: a CSV or Parquet file, or a directory of them.
+#   flatness-data data=historian data.path=mill_log.parquet
+# Map the file's column names to the schema's (flatness/schema.py) and give unit factors
+# that turn the file's values into schema units, e.g. for a force logged in MN and a tilt
+# in µm:
+#   data.columns.rolling_force_kN=RF_MN data.units.rolling_force_kN=1000
+#   data.columns.roll_tilt_mm=TILT_UM data.units.roll_tilt_mm=0.001
+# A datetime time column is parsed; a numeric one is seconds times data.units.time_s.
+# Validation findings stop the run unless their policy says otherwise, e.g.
+#   data.validation.policy.gap=split_coil data.validation.policy.nan=drop_rows
+defaults:
+  - historian_schema
+  - _self_
+
+source: historian
+path: ???
+format: auto          # auto (by the file name) | csv | parquet
+columns:
+  coil_id: coil_id
+  time_s: time_s
+  step: null          # optional: the sample index within the coil (else from time_s)
+  flatness_1: flatness_1
+  flatness_2: flatness_2
+  flatness_3: flatness_3
+  flatness_4: flatness_4
+  rolling_force_kN: rolling_force_kN
+  wr_bending_kN: wr_bending_kN
+  ir_bending_kN: ir_bending_kN
+  roll_tilt_mm: roll_tilt_mm
+  # actual actuator positions, needed by mdp=markov
+  rolling_force_kN_actual: null
+  wr_bending_kN_actual: null
+  ir_bending_kN_actual: null
+  roll_tilt_mm_actual: null
+csv_sep: ","
+csv_decimal: "."
+seed: ${seed}
+split:
+  train: 0.8
+  val: 0.1
+  test: 0.1

@@ -1,0 +1,254 @@
+"""Reading a mill's historian export: CSV or Parquet, a file or a directory, streamed.
+
+:class:`HistorianSpec` says where each schema signal is in the file (``columns``) and by
+what factor the file's values become schema units (``units``: 1000 for a force logged in
+MN, 0.001 for a tilt in µm); :func:`iter_chunks` reads the files in bounded chunks and
+yields frames with canonical column names, in physical units, plus the file index and row
+of every sample so that findings can point at the source.
+
+Errors a user can cause (a missing file, an empty or truncated file, a wrong separator, a
+column that is not there) raise :class:`DataError` with the file, the column and the config
+key to change.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from flatness import schema
+from flatness.params import Params
+from flatness.schema import ConfigError
+
+PARQUET_SUFFIXES = (".parquet", ".pq")
+CSV_SUFFIXES = (".csv", ".txt", ".csv.gz")
+FORMATS = ("auto", "csv", "parquet")
+TIME = "time_s"
+OPTIONAL = ("step", *schema.ACTUAL_NAMES)
+REQUIRED = ("coil_id", TIME, *schema.FLATNESS_NAMES, *schema.ACTION_NAMES)
+
+
+class DataError(ValueError):
+    """The user's data cannot be read or fails validation; the message says what to change."""
+
+
+def _identity_columns() -> dict[str, str | None]:
+    cols: dict[str, str | None] = {name: name for name in REQUIRED}
+    cols.update({"step": None, **{name: None for name in schema.ACTUAL_NAMES}})
+    return cols
+
+
+def _unit_ones() -> dict[str, float]:
+    return {name: 1.0 for name in (TIME, *schema.FLATNESS_NAMES, *schema.ACTION_NAMES)}
+
+
+@dataclass
+class HistorianSpec(Params):
+    """Where the signals are in the user's files and in what units.
+
+    ``columns`` maps each schema name (``coil_id``, ``time_s``, ``step``, the 4 flatness,
+    the 4 actuators, optionally the 4 ``<actuator>_actual`` positions) to the file's column
+    name, ``None`` for an optional one that is absent. ``units`` maps a schema name to the
+    factor that turns the file's value into schema units (``time_s``: seconds per file
+    unit; a datetime column needs none). Actual positions use their actuator's factor.
+    """
+
+    columns: dict[str, str | None] = field(default_factory=_identity_columns)
+    units: dict[str, float] = field(default_factory=_unit_ones)
+    format: str = "auto"
+    csv_sep: str = ","
+    csv_decimal: str = "."
+    csv_encoding: str = "utf-8"
+    chunk_rows: int = 1_000_000
+
+    def check_values(self, key: str) -> None:
+        for name in self.columns:
+            if name not in REQUIRED and name not in OPTIONAL:
+                raise ConfigError(
+                    f"{key}.columns.{name}: not a schema signal; use one of {REQUIRED + OPTIONAL}"
+                )
+        for name in REQUIRED:
+            if not self.columns.get(name):
+                raise ConfigError(
+                    f"{key}.columns.{name} must name the file's column for {name} (required)"
+                )
+        for name, factor in self.units.items():
+            if name not in (TIME, *schema.FLATNESS_NAMES, *schema.ACTION_NAMES):
+                raise ConfigError(f"{key}.units.{name}: not a signal with a unit")
+            if isinstance(factor, bool) or not isinstance(factor, int | float) or not factor > 0:
+                raise ConfigError(f"{key}.units.{name} must be a number > 0, got {factor!r}")
+        if self.format not in FORMATS:
+            raise ConfigError(f"{key}.format must be one of {FORMATS}, got {self.format!r}")
+        if self.chunk_rows < 1000:
+            raise ConfigError(f"{key}.chunk_rows must be >= 1000, got {self.chunk_rows}")
+        if self.csv_sep == self.csv_decimal:
+            raise ConfigError(f"{key}.csv_sep and {key}.csv_decimal must differ")
+
+    def file_columns(self) -> dict[str, str]:
+        """Schema name -> file column for every mapped signal."""
+        return {k: v for k, v in self.columns.items() if v}
+
+    def factor(self, name: str) -> float:
+        if name == "step":
+            return 1.0
+        base = name[: -len(schema.ACTUAL_SUFFIX)] if name.endswith(schema.ACTUAL_SUFFIX) else name
+        return float(self.units.get(base, 1.0))
+
+
+def list_files(path: str | Path, fmt: str = "auto") -> list[Path]:
+    """The files to read: ``path`` itself, or the CSV / Parquet files in a directory."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise DataError(f"data.path: {p} does not exist; give a CSV or Parquet file or a directory")
+    if p.is_file():
+        return [p]
+    suffixes = {"csv": CSV_SUFFIXES, "parquet": PARQUET_SUFFIXES}.get(
+        fmt, CSV_SUFFIXES + PARQUET_SUFFIXES
+    )
+    files = sorted(f for f in p.iterdir() if f.is_file() and f.name.lower().endswith(suffixes))
+    if not files:
+        raise DataError(f"data.path: the directory {p} holds no {' / '.join(suffixes)} file")
+    return files
+
+
+def file_format(path: Path, fmt: str) -> str:
+    if fmt != "auto":
+        return fmt
+    name = path.name.lower()
+    if name.endswith(PARQUET_SUFFIXES):
+        return "parquet"
+    if name.endswith(CSV_SUFFIXES):
+        return "csv"
+    raise DataError(f"{path}: cannot tell CSV from Parquet by the name; set data.format")
+
+
+def _check_header(path: Path, present: list[str], spec: HistorianSpec, is_csv: bool) -> None:
+    missing = {k: v for k, v in spec.file_columns().items() if v not in present}
+    if not missing:
+        return
+    hint = ""
+    if is_csv and len(present) == 1:
+        for sep in (";", "\t", "|", ","):
+            if sep != spec.csv_sep and sep in present[0]:
+                hint = (
+                    f" The header is one column holding {sep!r}: set data.csv_sep to {sep!r}"
+                    f' (on the command line: "data.csv_sep={sep!r}").'
+                )
+                break
+    lines = ", ".join(f"data.columns.{k} (looked for {v!r})" for k, v in missing.items())
+    shown = ", ".join(repr(c) for c in present[:20])
+    raise DataError(
+        f"{path}: missing column(s) for {lines}. The file has {shown}"
+        f"{' ...' if len(present) > 20 else ''}. Map them with data.columns.<signal>=<column>."
+        + hint
+    )
+
+
+def _read_parquet(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
+    try:
+        pf = pq.ParquetFile(path)
+        names = pf.schema_arrow.names
+    except (pa.ArrowException, OSError) as err:
+        raise DataError(f"{path}: cannot read as Parquet ({err}); is the file complete?") from None
+    _check_header(path, names, spec, is_csv=False)
+    wanted = list(dict.fromkeys(spec.file_columns().values()))
+    try:
+        for batch in pf.iter_batches(batch_size=spec.chunk_rows, columns=wanted):
+            yield batch.to_pandas()
+    except (pa.ArrowException, OSError) as err:
+        raise DataError(f"{path}: Parquet data is damaged ({err}); re-export the file") from None
+
+
+def _read_csv(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
+    opts = {"sep": spec.csv_sep, "decimal": spec.csv_decimal, "encoding": spec.csv_encoding}
+    try:
+        header = pd.read_csv(path, nrows=0, **opts)
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: the file is empty (no header, no rows)") from None
+    except (UnicodeDecodeError, pd.errors.ParserError, OSError) as err:
+        raise DataError(f"{path}: cannot read as CSV ({err}); check data.csv_*") from None
+    _check_header(path, [str(c) for c in header.columns], spec, is_csv=True)
+    wanted = list(dict.fromkeys(spec.file_columns().values()))
+    try:
+        yield from pd.read_csv(path, usecols=wanted, chunksize=spec.chunk_rows, **opts)
+    except (UnicodeDecodeError, pd.errors.ParserError, ValueError) as err:
+        raise DataError(f"{path}: malformed CSV ({err}); check data.csv_* and the rows") from None
+
+
+@dataclass
+class RawChunk:
+    """Canonical columns of one chunk, before validation.
+
+    ``numeric`` holds float64 arrays in schema units (NaN where the file had none or a
+    value that is not a number); ``bad_text`` marks the entries that were text, not numbers;
+    ``coil`` the coil ids as read; ``file`` and ``row`` where each sample came from.
+    """
+
+    coil: np.ndarray
+    numeric: dict[str, np.ndarray]
+    bad_text: dict[str, np.ndarray]
+    text: dict[str, np.ndarray]  # the file's values, only for columns with bad text
+    file: np.ndarray
+    row: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.row)
+
+
+def _to_seconds(col: pd.Series, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    if pd.api.types.is_datetime64_any_dtype(col):
+        ns = col.to_numpy("datetime64[ns]").astype("int64").astype(np.float64)
+        out = ns / 1e9
+        out[col.isna().to_numpy()] = np.nan
+        return out, np.zeros(len(col), dtype=bool)
+    values, bad = _to_float(col, 1.0)
+    if len(bad) and bad.mean() > 0.5:  # mostly text: timestamps as strings
+        parsed = pd.to_datetime(col, errors="coerce", format="mixed")
+        ok = parsed.notna().to_numpy()
+        secs = parsed.to_numpy("datetime64[ns]").astype("int64").astype(np.float64) / 1e9
+        secs[~ok] = np.nan
+        return secs, ~ok & col.notna().to_numpy()
+    return values * factor, bad
+
+
+def _to_float(col: pd.Series, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
+        return col.to_numpy(np.float64, na_value=np.nan) * factor, np.zeros(len(col), bool)
+    num = pd.to_numeric(col, errors="coerce")
+    bad = (num.isna() & col.notna()).to_numpy()
+    return num.to_numpy(np.float64, na_value=np.nan) * factor, bad
+
+
+def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
+    """Stream the files as :class:`RawChunk` s of at most ``spec.chunk_rows`` rows."""
+    cols = spec.file_columns()
+    for index, path in enumerate(files):
+        reader = _read_parquet if file_format(path, spec.format) == "parquet" else _read_csv
+        row0 = 0
+        for frame in reader(path, spec):
+            n = len(frame)
+            numeric, bad_text, text = {}, {}, {}
+            for name, col in cols.items():
+                if name == "coil_id":
+                    continue
+                convert = _to_seconds if name == TIME else _to_float
+                numeric[name], bad_text[name] = convert(frame[col], spec.factor(name))
+                if bad_text[name].any():
+                    text[name] = frame[col].to_numpy()
+            yield RawChunk(
+                coil=frame[cols["coil_id"]].to_numpy(),
+                numeric=numeric,
+                bad_text=bad_text,
+                text=text,
+                file=np.full(n, index, dtype=np.int32),
+                row=np.arange(row0, row0 + n, dtype=np.int64),
+            )
+            row0 += n
+        if row0 == 0:
+            raise DataError(f"{path}: the file has a header but no rows")

@@ -1,0 +1,265 @@
+"""From log files to a dataset directory, streamed in two passes with bounded memory.
+
+Pass 1 reads the files chunk by chunk through the :class:`~flatness.data.validate.Cleaner`
+and only counts: findings, coils, transitions per coil. If a finding's policy is
+``error``, it stops there with the report, before anything is written. Otherwise the coils
+are split into train / val / test and pass 2 reads the files again through a fresh,
+identical cleaner and writes each coil's transitions straight into memory-mapped files at
+their final place: the train coils first, then val, then test, so each split is one
+contiguous slice (``meta["split_ranges"]``). Normalisation statistics accumulate over the
+train transitions only, in float64.
+
+Both the embedded simulator (whose Parquet log is written first) and a mill's historian
+export come through here, so they give the same transitions for the same log.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from flatness import schema
+from flatness.data.dataset import FORMAT_VERSION, SPLITS, describe_schema, split_coils
+from flatness.data.historian import DataError, HistorianSpec, iter_chunks
+from flatness.data.mdp import (
+    action_bounds,
+    check_mdp,
+    observation_names,
+    transition_rows,
+    transitions,
+)
+from flatness.data.store import write_json_atomic
+from flatness.data.validate import Cleaner, Report, ValidationParams
+
+HASH_CHUNK = 1 << 20
+
+
+def _sort_key(coil: Any) -> tuple[str, Any]:
+    return (type(coil).__name__, coil)
+
+
+def _plain(value: Any) -> Any:
+    return value.item() if isinstance(value, np.generic) else value
+
+
+class Moments:
+    """Streaming mean and std (population) per feature, in float64."""
+
+    def __init__(self, dim: int) -> None:
+        self.n = 0
+        self.sum = np.zeros(dim)
+        self.sumsq = np.zeros(dim)
+
+    def update(self, x: np.ndarray) -> None:
+        x = x.astype(np.float64)
+        self.n += len(x)
+        self.sum += x.sum(0)
+        self.sumsq += (x * x).sum(0)
+
+    def result(self) -> dict[str, list[float]]:
+        if not self.n:
+            return {"mean": [0.0] * len(self.sum), "std": [1.0] * len(self.sum)}
+        mean = self.sum / self.n
+        var = np.maximum(self.sumsq / self.n - mean**2, 0.0)
+        return {"mean": mean.tolist(), "std": np.maximum(np.sqrt(var), 1e-6).tolist()}
+
+
+class TransitionWriter:
+    """Preallocated memory-mapped transition storage, filled by plain file writes.
+
+    The layout is ``TensorDict.memmap``'s (``TensorDict.load_memmap`` opens it); writing
+    through file handles instead of a mapping keeps the process's memory flat.
+    """
+
+    def __init__(self, prefix: Path, n: int, obs_dim: int) -> None:
+        f32 = torch.zeros((), dtype=torch.float32)
+        flag = torch.zeros((), dtype=torch.bool)
+        i64 = torch.zeros((), dtype=torch.int64)
+        layout = TensorDict(
+            {
+                "observation": f32.expand(n, obs_dim),
+                "action": f32.expand(n, schema.N_ACTIONS),
+                "done": flag.expand(n, 1),
+                "terminated": flag.expand(n, 1),
+                "truncated": flag.expand(n, 1),
+                "next": {
+                    "observation": f32.expand(n, obs_dim),
+                    "reward": f32.expand(n, 1),
+                    "done": flag.expand(n, 1),
+                    "terminated": flag.expand(n, 1),
+                    "truncated": flag.expand(n, 1),
+                },
+                "coil_id": i64.expand(n),
+                "step": i64.expand(n),
+            },
+            batch_size=[n],
+        )
+        mapped = layout.memmap_like(prefix)
+        self.files = {}
+        self.row_bytes = {}
+        for key in mapped.keys(True, True):
+            t = mapped.get(key)
+            self.files[key] = open(t.filename, "r+b")  # noqa: SIM115 (closed in close())
+            self.row_bytes[key] = t[0].numel() * t.element_size() if n else 0
+        del mapped
+
+    def write(self, start: int, td: TensorDictBase) -> None:
+        for key, f in self.files.items():
+            f.seek(start * self.row_bytes[key])
+            f.write(td.get(key).contiguous().numpy().tobytes())
+
+    def close(self) -> None:
+        for f in self.files.values():
+            f.close()
+
+
+def content_hash(td: TensorDictBase) -> str:
+    """sha256 over every tensor of ``td`` (sorted keys), read in bounded chunks."""
+    h = hashlib.sha256()
+    n = td.batch_size[0]
+    for key in sorted(td.keys(True, True), key=str):
+        h.update(str(key).encode())
+        t = td.get(key)
+        for start in range(0, n, HASH_CHUNK):
+            h.update(t[start : start + HASH_CHUNK].contiguous().numpy().tobytes())
+    return "sha256:" + h.hexdigest()
+
+
+def _arrays(batch, names: Sequence[str]) -> np.ndarray:
+    return np.stack([batch.values[n] for n in names], axis=-1).astype(np.float32)
+
+
+def ingest(
+    files: list[Path],
+    spec: HistorianSpec,
+    validation: ValidationParams,
+    out_dir: Path,
+    *,
+    mdp: str = "paper",
+    action: str = "absolute",
+    split_fractions: Mapping[str, float],
+    seed: int = 0,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    source: Mapping[str, Any] | None = None,
+    report_path: Path | None = None,
+) -> tuple[dict[str, Any], Report]:
+    """Validate ``files`` and write the dataset's ``td/`` under ``out_dir``.
+
+    Returns ``(meta, report)``; the caller writes ``meta.json`` (last, see
+    :func:`flatness.data.store.atomic_directory`). Raises :class:`DataError` with the
+    report's summary when a finding's policy is ``error``; the report is then saved to
+    ``report_path`` if given.
+    """
+    check_mdp(mdp, action)
+    bounds = dict(bounds) if bounds is not None else schema.resolve_bounds()
+    obs_names = observation_names(mdp)
+    columns = spec.file_columns()
+    missing = [n for n in obs_names if n not in columns]
+    if missing:
+        raise DataError(
+            f"mdp {mdp!r} needs {missing}: map them with data.columns.<name>=<file column>"
+        )
+    # pass 1: validate and count
+    cleaner = Cleaner(validation, bounds, files, columns)
+    per_coil: dict[Any, int] = {}
+    for batch in cleaner.run(iter_chunks(files, spec)):
+        counts = _transitions_per_coil(batch, action)
+        for coil, k in counts.items():
+            per_coil[coil] = per_coil.get(coil, 0) + k
+    report = cleaner.report
+    if report.fatal:
+        if report_path is not None:
+            write_json_atomic(report_path, report.to_dict())
+        raise DataError(report.error_message(str(report_path) if report_path else None))
+    coil_ids = sorted((c for c, k in per_coil.items() if k > 0), key=_sort_key)
+    if not coil_ids:
+        raise DataError(
+            f"no transitions left after validation of {len(files)} file(s) "
+            f"({report.rows_read} rows read, {report.rows_kept} kept); see the report"
+        )
+    split = split_coils(coil_ids, split_fractions, seed)
+    code_of = {c: i for i, c in enumerate(coil_ids)}
+    cursor, ranges, start = {}, {}, 0
+    for name in SPLITS:
+        first = start
+        for c in split[name]:
+            cursor[code_of[c]] = start
+            start += per_coil[c]
+        ranges[name] = [first, start]
+    n = start
+    train_codes = np.array(sorted(code_of[c] for c in split["train"]), dtype=np.int64)
+
+    # pass 2: write every coil's transitions at its place
+    writer = TransitionWriter(Path(out_dir) / "td", n, len(obs_names))
+    moments = {
+        "observation": Moments(len(obs_names)),
+        "action": Moments(schema.N_ACTIONS),
+        "reward": Moments(1),
+    }
+    fixed = ValidationParams(**{**validation.__dict__, "sample_period_s": report.sample_period_s})
+    try:
+        for batch in Cleaner(fixed, bounds, files, columns).run(iter_chunks(files, spec)):
+            codes = pd.Index(coil_ids).get_indexer(batch.coil).astype(np.int64)
+            td = transitions(
+                _arrays(batch, obs_names), _arrays(batch, schema.ACTION_NAMES),
+                batch.piece, codes, batch.step, action,
+            )  # fmt: skip
+            if not td.batch_size[0]:
+                continue
+            c = td["coil_id"].numpy()
+            bounds_idx = np.flatnonzero(np.r_[True, c[1:] != c[:-1], True])
+            for a, b in zip(bounds_idx[:-1], bounds_idx[1:], strict=True):
+                code = int(c[a])
+                writer.write(cursor[code], td[a:b])
+                cursor[code] += b - a
+            train = np.isin(c, train_codes)
+            if train.any():
+                moments["observation"].update(td["observation"].numpy()[train])
+                moments["action"].update(td["action"].numpy()[train])
+                moments["reward"].update(td["next", "reward"].numpy()[train])
+    finally:
+        writer.close()
+    stored = TensorDict.load_memmap(Path(out_dir) / "td")
+    low, high = action_bounds(action, bounds)
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "source": dict(source or {}),
+        "schema": describe_schema(bounds),
+        "mdp": {
+            "name": mdp,
+            "observation": list(obs_names),
+            "action": list(schema.ACTION_NAMES),
+            "action_kind": action,
+            "reward": "-mean_i |flatness_i| of the next observation (paper Eq. 9)",
+        },
+        "sample_period_s": report.sample_period_s,
+        "n_transitions": n,
+        "n_coils": len(coil_ids),
+        "coil_ids": [_plain(c) for c in coil_ids],
+        "split": {k: [_plain(c) for c in v] for k, v in split.items()},
+        "split_ranges": ranges,
+        "split_transitions": {k: b - a for k, (a, b) in ranges.items()},
+        "normalisation": {
+            "observation": moments["observation"].result(),
+            "action": {**moments["action"].result(), "low": low.tolist(), "high": high.tolist()},
+            "reward": moments["reward"].result(),
+        },
+        "content_hash": content_hash(stored),
+    }
+    return meta, report
+
+
+def _transitions_per_coil(batch, action: str) -> dict[Any, int]:
+    """Number of transitions each coil of ``batch`` gives."""
+    coils = batch.coil[transition_rows(batch.piece, action)]
+    if not len(coils):
+        return {}
+    codes, uniques = pd.factorize(coils)
+    return {_plain(u): int(k) for u, k in zip(uniques, np.bincount(codes), strict=True)}

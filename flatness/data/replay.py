@@ -1,0 +1,70 @@
+"""Replay buffers over a stored dataset, one split at a time, for the trainer.
+
+Each split is one contiguous slice of the memory-mapped transitions (train coils first,
+then val, then test), so a split's buffer is a view of the file: nothing is copied unless
+``in_memory=True`` asks for it (faster sampling, RAM for the split).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+
+from flatness.data.dataset import SPLITS, load_dataset
+from flatness.schema import ConfigError
+
+
+def split_view(td: TensorDictBase, meta: dict[str, Any], split: str) -> TensorDictBase:
+    """The transitions of ``split`` (a view of the stored slice)."""
+    if split not in SPLITS:
+        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
+    start, stop = meta["split_ranges"][split]
+    return td[start:stop]
+
+
+def make_replay_buffer(
+    dataset: str | Path | tuple[TensorDictBase, dict[str, Any]],
+    split: str = "train",
+    batch_size: int = 256,
+    seed: int | None = None,
+    in_memory: bool = False,
+    device: str | torch.device = "cpu",
+    **kwargs: Any,
+) -> TensorDictReplayBuffer:
+    """A ``TensorDictReplayBuffer`` sampling uniformly (with replacement) from one split.
+
+    Args:
+        dataset: a dataset directory, or ``(td, meta)`` as :func:`load_dataset` returns.
+        split: ``"train"``, ``"val"`` or ``"test"``.
+        batch_size: transitions per sample.
+        seed: seeds the buffer's own generator: the same seed gives the same batches.
+        in_memory: copy the split into RAM first (faster sampling) instead of a view.
+        device: where sampled batches go.
+        **kwargs: passed to ``TensorDictReplayBuffer`` (``transform``, ``prefetch``, ...).
+
+    Example:
+        >>> from flatness.data.replay import make_replay_buffer
+        >>> rb = make_replay_buffer(path, "train", batch_size=256, seed=0)  # doctest: +SKIP
+        >>> rb.sample()["action"].shape  # doctest: +SKIP
+        torch.Size([256, 4])
+    """
+    td, meta = load_dataset(dataset) if isinstance(dataset, str | Path) else dataset
+    view = split_view(td, meta, split)
+    if view.batch_size[0] == 0:
+        raise ConfigError(f"split {split!r} of the dataset is empty; change data.split")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+    if in_memory:
+        view = view.clone()
+    generator = None if seed is None else torch.Generator().manual_seed(int(seed))
+    return TensorDictReplayBuffer(
+        storage=TensorStorage(view, device=device),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        generator=generator,
+        **kwargs,
+    )

@@ -1,0 +1,330 @@
+"""A mill's own data: historian files, validation findings and policies, replay buffers."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from flatness import schema
+from flatness.config import CONF_DIR
+from flatness.data.dataset import load_dataset
+from flatness.data.historian import DataError
+from flatness.data.mdp import build_transitions
+from flatness.data.replay import make_replay_buffer
+from flatness.make_dataset import build
+from flatness.plant.simulate import simulate_log
+from flatness.schema import ConfigError
+
+SIGNALS = list(schema.FLATNESS_NAMES + schema.ACTION_NAMES)
+
+
+def compose_cfg(tmp_path, *overrides):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=[f"paths.cache_dir={tmp_path}/cache", *overrides])
+
+
+def historian(tmp_path, path, *overrides):
+    return compose_cfg(
+        tmp_path, "data=historian", f"data.path={path}", "data.validation.min_coil_length=10",
+        *overrides,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def log():
+    """A clean historian-format log: 4 coils x 60 samples, columns as DESIGN.md names them."""
+    return simulate_log(num_coils=4, coil_length=60, seed=11)[list(schema.LOG_COLUMNS)]
+
+
+def write(df, path):
+    if path.suffix == ".parquet":
+        df.to_parquet(path, index=False)
+    else:
+        df.to_csv(path, index=False)
+    return path
+
+
+def assert_fails(tmp_path, path, match, *overrides, error=DataError):
+    with pytest.raises(error, match=match) as info:
+        build(historian(tmp_path, path, *overrides), report_dir=tmp_path)
+    cache = tmp_path / "cache" / "dataset"
+    assert not cache.exists() or not any(cache.iterdir()), "a dataset was written"
+    return str(info.value)
+
+
+def report_of(tmp_path, path, *overrides):
+    out, meta, _ = build(historian(tmp_path, path, *overrides), report_dir=tmp_path)
+    report = json.loads((out / "report.json").read_text())
+    assert report == meta["validation"]
+    return out, meta, report
+
+
+# ------------------------------------------------------------------------- round trip
+def test_synthetic_log_through_historian_gives_identical_dataset(tmp_path):
+    synth, meta_s, _ = build(compose_cfg(tmp_path, "data.num_coils=6", "data.coil_length=50"))
+    path = synth / "log.parquet"
+    hist, meta_h, _ = build(compose_cfg(tmp_path, "data=historian", f"data.path={path}"))
+    assert hist != synth
+    a, _ = load_dataset(synth)
+    b, _ = load_dataset(hist)
+    assert (a == b).all()
+    for key in ("split", "split_ranges", "normalisation", "content_hash", "coil_ids"):
+        assert meta_s[key] == meta_h[key], key
+    # and the same transitions as the in-memory builder, up to the split order
+    ref, coils = build_transitions(pd.read_parquet(path))
+    order = torch.argsort(a["coil_id"] * 10_000 + a["step"])
+    assert coils == meta_s["coil_ids"]
+    assert (a[order] == ref).all()
+
+
+def test_csv_and_parquet_directory_and_units(tmp_path, log):
+    d = tmp_path / "export"
+    d.mkdir()
+    mn = log.assign(rolling_force_kN=log.rolling_force_kN / 1000.0)  # logged in MN
+    mn = mn.rename(columns={"rolling_force_kN": "RF_MN", "coil_id": "Coil"})
+    write(mn[mn.Coil <= 2], d / "a.csv")
+    write(mn[mn.Coil > 2], d / "b.parquet")
+    msg = assert_fails(tmp_path, d, "data.columns.coil_id")
+    assert "data.columns.rolling_force_kN" in msg
+    _, meta, report = report_of(
+        tmp_path, d, "data.columns.coil_id=Coil", "data.columns.rolling_force_kN=RF_MN",
+        "data.units.rolling_force_kN=1000",
+    )  # fmt: skip
+    assert meta["n_coils"] == 4 and report["rows_kept"] == len(log)
+    ref, _ = build_transitions(log)
+    td, _ = load_dataset(tmp_path / "cache" / "dataset" / meta["source"]["config_key"])
+    assert torch.allclose(td["action"].sort(0).values, ref["action"].sort(0).values)
+
+
+def test_markov_observation_holds_actual_positions_of_the_same_step(tmp_path):
+    log = simulate_log(num_coils=3, coil_length=40, seed=2)
+    path = write(log, tmp_path / "log.parquet")
+    actual = [f"data.columns.{n}={n}" for n in schema.ACTUAL_NAMES]
+    msg = assert_fails(tmp_path, path, "needs", "mdp=markov", error=DataError)
+    assert "rolling_force_kN_actual" in msg
+    out, meta, _ = report_of(tmp_path, path, "mdp=markov", *actual)
+    td, _ = load_dataset(out)
+    assert td["observation"].shape[-1] == 8
+    assert meta["mdp"]["observation"][4:] == list(schema.ACTUAL_NAMES)
+    rows = log.set_index(["coil_id", "step"])
+    for k in (0, 17, len(td) - 1):
+        coil = meta["coil_ids"][int(td["coil_id"][k])]
+        row = rows.loc[(coil, int(td["step"][k]))]
+        assert np.allclose(td["observation"][k, 4:].numpy(), row[list(schema.ACTUAL_NAMES)])
+        assert np.allclose(td["observation"][k, :4].numpy(), row[list(schema.FLATNESS_NAMES)])
+
+
+def test_increment_actions(tmp_path, log):
+    path = write(log, tmp_path / "log.parquet")
+    out, meta, _ = report_of(tmp_path, path, "mdp.action=increment")
+    td, _ = load_dataset(out)
+    assert len(td) == 4 * 58 and meta["mdp"]["action_kind"] == "increment"
+    rows = log.set_index(["coil_id", "step"])
+    k = 5
+    coil, step = meta["coil_ids"][int(td["coil_id"][k])], int(td["step"][k])
+    want = rows.loc[(coil, step), SIGNALS[4:]].to_numpy() - rows.loc[(coil, step - 1), SIGNALS[4:]]
+    assert np.allclose(td["action"][k].numpy(), want.to_numpy(np.float32), atol=1e-4)
+    span = (schema.action_bounds()[1] - schema.action_bounds()[0]).tolist()
+    assert meta["normalisation"]["action"]["high"] == pytest.approx(span)
+
+
+# --------------------------------------------------------------------- malformed files
+def test_empty_file(tmp_path):
+    (tmp_path / "empty.csv").write_text("")
+    assert_fails(tmp_path, tmp_path / "empty.csv", "is empty")
+
+
+def test_header_without_rows(tmp_path, log):
+    path = write(log.iloc[:0], tmp_path / "none.csv")
+    assert_fails(tmp_path, path, "has a header but no rows")
+
+
+def test_truncated_parquet(tmp_path, log):
+    path = write(log, tmp_path / "log.parquet")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    assert_fails(tmp_path, path, "cannot read as Parquet")
+
+
+def test_wrong_separator(tmp_path, log):
+    path = tmp_path / "semicolon.csv"
+    log.to_csv(path, index=False, sep=";")
+    assert_fails(tmp_path, path, r"set data.csv_sep to ';'")
+
+
+def test_wrong_decimal(tmp_path, log):
+    path = tmp_path / "decimal.csv"
+    log.to_csv(path, index=False, sep=";", decimal=",")
+    msg = assert_fails(tmp_path, path, "text that is not a number", "data.csv_sep=';'")
+    assert "data.csv_decimal to ','" in msg
+    _, meta, _ = report_of(tmp_path, path, "data.csv_sep=';'", "data.csv_decimal=','")
+    assert meta["validation"]["rows_kept"] == len(log)
+
+
+def test_missing_coil_id_column(tmp_path, log):
+    path = write(log.drop(columns=["coil_id"]), tmp_path / "nocoil.parquet")
+    assert_fails(tmp_path, path, r"data.columns.coil_id \(looked for 'coil_id'\)")
+
+
+def test_missing_file(tmp_path):
+    assert_fails(tmp_path, tmp_path / "nope.csv", "does not exist")
+
+
+def _broken(log, column, rows, value):
+    bad = log.copy()
+    bad[column] = bad[column].astype(object if isinstance(value, str) else bad[column].dtype)
+    bad.loc[rows, column] = value
+    return bad
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_nan_and_inf(tmp_path, log, value):
+    path = write(_broken(log, "flatness_2", [10, 11, 12], value), tmp_path / "nan.parquet")
+    msg = assert_fails(tmp_path, path, "3 missing, NaN or Inf")
+    assert "row 10 column flatness_2" in msg and "data.validation.policy.nan" in msg
+    out, meta, report = report_of(tmp_path, path, "data.validation.policy.nan=drop_rows")
+    f = report["findings"]["nan"]
+    assert f["count"] == 3 and f["rows_dropped"] == 3 and report["rows_kept"] == len(log) - 3
+    # no transition crosses the dropped rows: coil 1 is in two pieces (10 and 47 samples)
+    assert meta["n_transitions"] == (len(log) - 3) - 4 - 1
+    assert report["coil_pieces"] == 5
+
+
+def test_non_numeric_text(tmp_path, log):
+    path = write(_broken(log, "wr_bending_kN", [30], "broken"), tmp_path / "text.csv")
+    msg = assert_fails(tmp_path, path, "1 text that is not a number")
+    assert "column wr_bending_kN (value broken)" in msg
+    _, _, report = report_of(tmp_path, path, "data.validation.policy.non_numeric=drop_rows")
+    assert report["findings"]["non_numeric"]["rows_dropped"] == 1
+
+
+def test_out_of_bounds_and_unit_hint(tmp_path, log):
+    path = write(log.assign(rolling_force_kN=log.rolling_force_kN / 1000), tmp_path / "mn.csv")
+    msg = assert_fails(tmp_path, path, "outside the schema bounds")
+    assert (
+        "data.units.rolling_force_kN=1000" in msg and "data.validation.policy.out_of_bounds" in msg
+    )
+    path = write(_broken(log, "ir_bending_kN", [5, 6], 250.0), tmp_path / "oob.parquet")
+    _, meta, report = report_of(tmp_path, path, "data.validation.policy.out_of_bounds=clip")
+    f = report["findings"]["out_of_bounds"]
+    assert f["count"] == 2 and f["values_clipped"] == 2 and f["rows_dropped"] == 0
+    assert meta["summary"]["ranges"]["ir_bending_kN"]["max"] == pytest.approx(180.0)
+
+
+def test_duplicated_timestamps(tmp_path, log):
+    bad = log.copy()
+    bad.loc[20, "time_s"] = bad.loc[19, "time_s"]
+    path = write(bad, tmp_path / "dup.parquet")
+    assert_fails(tmp_path, path, "1 duplicated timestamp")
+    _, _, report = report_of(tmp_path, path, "data.validation.policy.duplicate_time=drop_rows")
+    assert report["findings"]["duplicate_time"]["rows_dropped"] == 1
+
+
+def test_non_monotonic_timestamps(tmp_path, log):
+    bad = log.copy()
+    bad.loc[30:, "time_s"] -= 100.0  # a clock reset in coil 1 at row 30 (and later coils)
+    bad.loc[60:, "time_s"] += 100.0
+    path = write(bad, tmp_path / "back.parquet")
+    assert_fails(tmp_path, path, "going back in time")
+    _, meta, report = report_of(
+        tmp_path, path, "data.validation.policy.non_monotonic_time=split_coil"
+    )
+    f = report["findings"]["non_monotonic_time"]
+    assert f["coils_split"] == 1 and f["rows_dropped"] == 0 and report["coil_pieces"] == 5
+    _, _, report = report_of(tmp_path, path, "data.validation.policy.non_monotonic_time=drop_rows")
+    assert report["findings"]["non_monotonic_time"]["rows_dropped"] == 30
+
+
+def test_gap(tmp_path, log):
+    bad = log.copy()
+    bad.loc[(bad.coil_id == 2) & (bad.step >= 25), "time_s"] += 5.0  # 25 periods missing
+    path = write(bad, tmp_path / "gap.parquet")
+    msg = assert_fails(tmp_path, path, "1 gap")
+    assert "data.validation.policy.gap to split_coil" in msg
+    _, meta, report = report_of(tmp_path, path, "data.validation.policy.gap=split_coil")
+    assert report["findings"]["gap"]["coils_split"] == 1 and report["coil_pieces"] == 5
+    assert meta["n_transitions"] == len(log) - 5
+
+
+def test_short_coil(tmp_path, log):
+    short = log[~((log.coil_id == 3) & (log.step >= 6))]
+    path = write(short, tmp_path / "short.parquet")
+    assert_fails(tmp_path, path, "1 coil piece")
+    _, meta, report = report_of(tmp_path, path, "data.validation.policy.short_coil=drop_rows")
+    assert report["findings"]["short_coil"]["rows_dropped"] == 6 and meta["n_coils"] == 3
+    assert 3 not in meta["coil_ids"]
+
+
+def test_stuck_sensor(tmp_path, log):
+    bad = log.copy()
+    rows = (bad.coil_id == 4) & bad.step.between(20, 49)
+    bad.loc[rows, "flatness_3"] = 1.25
+    path = write(bad, tmp_path / "stuck.parquet")
+    msg = assert_fails(tmp_path, path, "1 stuck sensor", "data.validation.stuck_window=30")
+    assert "column flatness_3" in msg
+    drop = "data.validation.policy.stuck_sensor=drop_rows"
+    _, meta, report = report_of(tmp_path, path, "data.validation.stuck_window=30", drop)
+    assert report["findings"]["stuck_sensor"]["rows_dropped"] == 30 and report["coil_pieces"] == 5
+    _, _, report = report_of(tmp_path, path, "data.validation.stuck_window=31")
+    assert report["findings"]["stuck_sensor"]["count"] == 0
+
+
+def test_interleaved_coils(tmp_path, log):
+    bad = pd.concat(
+        [log[log.coil_id == 1].iloc[:30], log[log.coil_id == 2], log[log.coil_id == 1].iloc[30:]]
+    )
+    path = write(bad, tmp_path / "interleaved.parquet")
+    assert_fails(tmp_path, path, "not contiguous.*sort the export")
+
+
+def test_findings_stream_across_chunks(tmp_path):
+    """Coils longer than a chunk, findings near chunk edges: the same as in one chunk."""
+    log = simulate_log(num_coils=5, coil_length=700, seed=1)[list(schema.LOG_COLUMNS)]
+    log.loc[[999, 1000, 1001, 2500], "flatness_1"] = np.nan  # around the first chunk edge
+    path = write(log, tmp_path / "long.parquet")
+    outs = []
+    for chunk in (1000, 1_000_000):
+        out, meta, report = report_of(
+            tmp_path, path, f"data.chunk_rows={chunk}", "data.validation.policy.nan=drop_rows"
+        )
+        outs.append((load_dataset(out)[0], meta["split"], report["coil_pieces"]))
+    (a, split_a, pieces_a), (b, split_b, pieces_b) = outs
+    assert (a == b).all() and split_a == split_b and pieces_a == pieces_b == 7
+
+
+def test_cli_exit_code_and_report_file(tmp_path, log):
+    path = write(_broken(log, "flatness_1", [3], np.nan), tmp_path / "nan.parquet")
+    run = tmp_path / "run"
+    out = subprocess.run(
+        [sys.executable, "-m", "flatness.make_dataset", "data=historian", f"data.path={path}",
+         f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={run}"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 3, out.stderr
+    assert "the data failed validation" in out.stderr and "Traceback" not in out.stderr
+    report = json.loads((run / "validation_report.json").read_text())
+    assert report["status"] == "error" and report["findings"]["nan"]["first"][0]["row"] == 3
+
+
+# ----------------------------------------------------------------------- replay buffer
+def test_replay_buffer_split_and_seed(tmp_path):
+    path, meta, _ = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40"))
+    code_of = {c: i for i, c in enumerate(meta["coil_ids"])}
+    for split in ("train", "val", "test"):
+        rb = make_replay_buffer(path, split, batch_size=64, seed=3)
+        assert len(rb) == meta["split_transitions"][split]
+        batch = rb.sample()
+        allowed = torch.tensor([code_of[c] for c in meta["split"][split]])
+        assert torch.isin(batch["coil_id"], allowed).all()
+        assert batch["observation"].shape == (64, 4) and batch["next", "reward"].shape == (64, 1)
+    a = make_replay_buffer(path, "train", 32, seed=5).sample()
+    b = make_replay_buffer(path, "train", 32, seed=5).sample()
+    c = make_replay_buffer(path, "train", 32, seed=6).sample()
+    assert (a == b).all() and not (a["index"] == c["index"]).all()
+    with pytest.raises(ConfigError, match="split must be one of"):
+        make_replay_buffer(path, "holdout")
