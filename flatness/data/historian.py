@@ -65,7 +65,7 @@ class HistorianSpec(Params):
     csv_sep: str = ","
     csv_decimal: str = "."
     csv_encoding: str = "utf-8"
-    chunk_rows: int = 1_000_000
+    chunk_rows: int = 250_000
 
     def check_values(self, key: str) -> None:
         for name in self.columns:
@@ -152,7 +152,7 @@ def _check_header(path: Path, present: list[str], spec: HistorianSpec, is_csv: b
 
 def _read_parquet(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
     try:
-        pf = pq.ParquetFile(path)
+        pf = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 23)  # memory flat in file size
         names = pf.schema_arrow.names
     except (pa.ArrowException, OSError) as err:
         raise DataError(f"{path}: cannot read as Parquet ({err}); is the file complete?") from None
@@ -160,9 +160,20 @@ def _read_parquet(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
     wanted = list(dict.fromkeys(spec.file_columns().values()))
     try:
         for batch in pf.iter_batches(batch_size=spec.chunk_rows, columns=wanted):
-            yield batch.to_pandas()
+            yield _batch_frame(batch)
     except (pa.ArrowException, OSError) as err:
         raise DataError(f"{path}: Parquet data is damaged ({err}); re-export the file") from None
+
+
+def _batch_frame(batch: pa.RecordBatch) -> pd.DataFrame:
+    """A record batch as a DataFrame; numeric columns without nulls are not copied."""
+    cols = {}
+    for name, arr in zip(batch.schema.names, batch.columns, strict=True):
+        if pa.types.is_floating(arr.type) or (pa.types.is_integer(arr.type) and not arr.null_count):
+            cols[name] = arr.to_numpy(zero_copy_only=False)
+        else:
+            cols[name] = arr.to_pandas()
+    return pd.DataFrame(cols, copy=False)
 
 
 def _read_csv(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
@@ -185,9 +196,10 @@ def _read_csv(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
 class RawChunk:
     """Canonical columns of one chunk, before validation.
 
-    ``numeric`` holds float64 arrays in schema units (NaN where the file had none or a
-    value that is not a number); ``bad_text`` marks the entries that were text, not numbers;
-    ``coil`` the coil ids as read; ``file`` and ``row`` where each sample came from.
+    ``numeric`` holds arrays in schema units (float32 signals, float64 time and step;
+    NaN where the file had none or a value that is not a number); ``bad_text`` marks the
+    entries that were text, not numbers; ``coil`` the coil ids as read; ``file`` and
+    ``row`` where each sample came from.
     """
 
     coil: np.ndarray
@@ -207,7 +219,7 @@ def _to_seconds(col: pd.Series, factor: float) -> tuple[np.ndarray, np.ndarray]:
         out = ns / 1e9
         out[col.isna().to_numpy()] = np.nan
         return out, np.zeros(len(col), dtype=bool)
-    values, bad = _to_float(col, 1.0)
+    values, bad = _to_float(col, 1.0, np.float64)
     if len(bad) and bad.mean() > 0.5:  # mostly text: timestamps as strings
         parsed = pd.to_datetime(col, errors="coerce", format="mixed")
         ok = parsed.notna().to_numpy()
@@ -217,12 +229,20 @@ def _to_seconds(col: pd.Series, factor: float) -> tuple[np.ndarray, np.ndarray]:
     return values * factor, bad
 
 
-def _to_float(col: pd.Series, factor: float) -> tuple[np.ndarray, np.ndarray]:
-    if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
-        return col.to_numpy(np.float64, na_value=np.nan) * factor, np.zeros(len(col), bool)
-    num = pd.to_numeric(col, errors="coerce")
-    bad = (num.isna() & col.notna()).to_numpy()
-    return num.to_numpy(np.float64, na_value=np.nan) * factor, bad
+def _to_float(
+    col: pd.Series, factor: float, dtype: type = np.float32
+) -> tuple[np.ndarray, np.ndarray]:
+    """Values as ``dtype`` times ``factor`` (NaN where missing) and where they were text."""
+    bad = np.zeros(len(col), dtype=bool)
+    if col.dtype.kind == "f":  # plain numpy floats: no copy when the dtype matches
+        values = col.to_numpy(dtype=dtype, copy=False)
+    elif pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
+        values = col.to_numpy(dtype=dtype, na_value=np.nan)
+    else:
+        num = pd.to_numeric(col, errors="coerce")
+        bad = (num.isna() & col.notna()).to_numpy()
+        values = num.to_numpy(dtype=dtype, na_value=np.nan)
+    return (values * dtype(factor) if factor != 1 else values), bad
 
 
 def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
@@ -237,8 +257,11 @@ def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
             for name, col in cols.items():
                 if name == "coil_id":
                     continue
-                convert = _to_seconds if name == TIME else _to_float
-                numeric[name], bad_text[name] = convert(frame[col], spec.factor(name))
+                if name == TIME:
+                    numeric[name], bad_text[name] = _to_seconds(frame[col], spec.factor(name))
+                else:
+                    dtype = np.float64 if name == "step" else np.float32
+                    numeric[name], bad_text[name] = _to_float(frame[col], spec.factor(name), dtype)
                 if bad_text[name].any():
                     text[name] = frame[col].to_numpy()
             yield RawChunk(

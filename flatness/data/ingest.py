@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 
 from flatness import schema
 from flatness.data.dataset import FORMAT_VERSION, SPLITS, describe_schema, split_coils
@@ -32,13 +32,13 @@ from flatness.data.mdp import (
     action_bounds,
     check_mdp,
     observation_names,
+    transition_arrays,
     transition_rows,
-    transitions,
 )
 from flatness.data.store import write_json_atomic
 from flatness.data.validate import Cleaner, Report, ValidationParams
 
-HASH_CHUNK = 1 << 20
+HASH_CHUNK = 1 << 24
 
 
 def _sort_key(coil: Any) -> tuple[str, Any]:
@@ -58,10 +58,9 @@ class Moments:
         self.sumsq = np.zeros(dim)
 
     def update(self, x: np.ndarray) -> None:
-        x = x.astype(np.float64)
         self.n += len(x)
-        self.sum += x.sum(0)
-        self.sumsq += (x * x).sum(0)
+        self.sum += x.sum(0, dtype=np.float64)
+        self.sumsq += np.einsum("ij,ij->j", x, x, dtype=np.float64)
 
     def result(self) -> dict[str, list[float]]:
         if not self.n:
@@ -110,26 +109,29 @@ class TransitionWriter:
             self.row_bytes[key] = t[0].numel() * t.element_size() if n else 0
         del mapped
 
-    def write(self, start: int, td: TensorDictBase) -> None:
+    def write(self, start: int, arrays: Mapping[tuple[str, ...], np.ndarray]) -> None:
+        """Write rows ``start, start + 1, ...`` of every key from ``arrays``."""
         for key, f in self.files.items():
             f.seek(start * self.row_bytes[key])
-            f.write(td.get(key).contiguous().numpy().tobytes())
+            f.write(np.ascontiguousarray(arrays[key if isinstance(key, tuple) else (key,)]).data)
 
     def close(self) -> None:
         for f in self.files.values():
             f.close()
 
+    def content_hash(self) -> str:
+        """sha256 over every stored tensor (sorted keys), read from the files in chunks.
 
-def content_hash(td: TensorDictBase) -> str:
-    """sha256 over every tensor of ``td`` (sorted keys), read in bounded chunks."""
-    h = hashlib.sha256()
-    n = td.batch_size[0]
-    for key in sorted(td.keys(True, True), key=str):
-        h.update(str(key).encode())
-        t = td.get(key)
-        for start in range(0, n, HASH_CHUNK):
-            h.update(t[start : start + HASH_CHUNK].contiguous().numpy().tobytes())
-    return "sha256:" + h.hexdigest()
+        Plain reads, not the memory map, so hashing a large dataset does not fill the
+        process's resident memory.
+        """
+        h = hashlib.sha256()
+        for key in sorted(self.files, key=str):
+            h.update(str(key).encode())
+            with open(self.files[key].name, "rb") as f:
+                while block := f.read(HASH_CHUNK):
+                    h.update(block)
+        return "sha256:" + h.hexdigest()
 
 
 def _arrays(batch, names: Sequence[str]) -> np.ndarray:
@@ -167,7 +169,7 @@ def ingest(
             f"mdp {mdp!r} needs {missing}: map them with data.columns.<name>=<file column>"
         )
     # pass 1: validate and count
-    cleaner = Cleaner(validation, bounds, files, columns)
+    cleaner = Cleaner(validation, bounds, files, columns, need_values=False)
     per_coil: dict[Any, int] = {}
     for batch in cleaner.run(iter_chunks(files, spec)):
         counts = _transitions_per_coil(batch, action)
@@ -207,26 +209,34 @@ def ingest(
     try:
         for batch in Cleaner(fixed, bounds, files, columns).run(iter_chunks(files, spec)):
             codes = pd.Index(coil_ids).get_indexer(batch.coil).astype(np.int64)
-            td = transitions(
+            arrays = transition_arrays(
                 _arrays(batch, obs_names), _arrays(batch, schema.ACTION_NAMES),
                 batch.piece, codes, batch.step, action,
             )  # fmt: skip
-            if not td.batch_size[0]:
+            c = arrays[("coil_id",)]
+            if not len(c):
                 continue
-            c = td["coil_id"].numpy()
-            bounds_idx = np.flatnonzero(np.r_[True, c[1:] != c[:-1], True])
-            for a, b in zip(bounds_idx[:-1], bounds_idx[1:], strict=True):
-                code = int(c[a])
-                writer.write(cursor[code], td[a:b])
-                cursor[code] += b - a
-            train = np.isin(c, train_codes)
+            # destination of every transition: its coil's cursor + its rank in the coil
+            starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+            lengths = np.diff(np.r_[starts, len(c)])
+            first = np.array([cursor[int(g)] for g in c[starts]], dtype=np.int64)
+            for g, k in zip(c[starts].tolist(), lengths.tolist(), strict=True):
+                cursor[g] += k
+            dest = np.repeat(first - starts, lengths) + np.arange(len(c))
+            order = np.argsort(dest, kind="stable")
+            dest = dest[order]
+            if not (order == np.arange(len(c))).all():
+                arrays = {k: v[order] for k, v in arrays.items()}
+            runs = np.r_[np.flatnonzero(np.r_[True, np.diff(dest) != 1]), len(dest)]
+            for a, b in zip(runs[:-1], runs[1:], strict=True):
+                writer.write(int(dest[a]), {k: v[a:b] for k, v in arrays.items()})
+            train = np.isin(arrays[("coil_id",)], train_codes)
             if train.any():
-                moments["observation"].update(td["observation"].numpy()[train])
-                moments["action"].update(td["action"].numpy()[train])
-                moments["reward"].update(td["next", "reward"].numpy()[train])
+                moments["observation"].update(arrays[("observation",)][train])
+                moments["action"].update(arrays[("action",)][train])
+                moments["reward"].update(arrays[("next", "reward")][train])
     finally:
         writer.close()
-    stored = TensorDict.load_memmap(Path(out_dir) / "td")
     low, high = action_bounds(action, bounds)
     meta = {
         "format_version": FORMAT_VERSION,
@@ -251,7 +261,7 @@ def ingest(
             "action": {**moments["action"].result(), "low": low.tolist(), "high": high.tolist()},
             "reward": moments["reward"].result(),
         },
-        "content_hash": content_hash(stored),
+        "content_hash": writer.content_hash(),
     }
     return meta, report
 

@@ -62,6 +62,44 @@ def transition_rows(piece: np.ndarray, action: str = "absolute") -> np.ndarray:
     return np.flatnonzero(same)
 
 
+def transition_arrays(
+    obs: np.ndarray,
+    setpoint: np.ndarray,
+    piece: np.ndarray,
+    coil: np.ndarray,
+    step: np.ndarray,
+    action: str = "absolute",
+) -> dict[tuple[str, ...], np.ndarray]:
+    """:func:`transitions` as numpy arrays keyed like the TensorDict (tuples of names)."""
+    i = transition_rows(piece, action)
+    same = piece[1:] == piece[:-1]
+    last = np.ones(len(piece), dtype=bool)
+    last[:-1] = ~same  # the last row of its piece
+    n = len(i)
+    act = setpoint[i] - setpoint[i - 1] if action == "increment" else setpoint[i]
+    truncated = last[i + 1][:, None]
+
+    def false() -> np.ndarray:
+        return np.zeros((n, 1), dtype=bool)
+
+    return {
+        ("observation",): np.ascontiguousarray(obs[i], np.float32),
+        ("action",): np.ascontiguousarray(act, np.float32),
+        ("done",): false(),
+        ("terminated",): false(),
+        ("truncated",): false(),
+        ("next", "observation"): np.ascontiguousarray(obs[i + 1], np.float32),
+        ("next", "reward"): -np.abs(obs[i + 1, : schema.N_FLATNESS])
+        .mean(-1, keepdims=True)
+        .astype(np.float32),
+        ("next", "done"): truncated.copy(),
+        ("next", "terminated"): false(),
+        ("next", "truncated"): truncated,
+        ("coil_id",): coil[i].astype(np.int64),
+        ("step",): step[i].astype(np.int64),
+    }
+
+
 def transitions(
     obs: np.ndarray,
     setpoint: np.ndarray,
@@ -81,36 +119,11 @@ def transitions(
         action: ``"absolute"`` (the setpoint) or ``"increment"`` (setpoint minus the
             previous setpoint; the first row of a piece then has no transition).
     """
-    i = transition_rows(piece, action)
-    same = piece[1:] == piece[:-1]
-    last = np.ones(len(piece), dtype=bool)
-    last[:-1] = ~same  # the last row of its piece
-    n = len(i)
-    act = setpoint[i] - setpoint[i - 1] if action == "increment" else setpoint[i]
-    flatness_next = obs[i + 1, : schema.N_FLATNESS]
-    truncated = torch.from_numpy(last[i + 1]).unsqueeze(-1)
-    false = torch.zeros(n, 1, dtype=torch.bool)
-    return TensorDict(
-        {
-            "observation": torch.from_numpy(np.ascontiguousarray(obs[i], np.float32)),
-            "action": torch.from_numpy(np.ascontiguousarray(act, np.float32)),
-            "done": false,
-            "terminated": false.clone(),
-            "truncated": false.clone(),
-            "next": {
-                "observation": torch.from_numpy(np.ascontiguousarray(obs[i + 1], np.float32)),
-                "reward": torch.from_numpy(
-                    -np.abs(flatness_next).mean(-1, keepdims=True).astype(np.float32)
-                ),
-                "done": truncated.clone(),
-                "terminated": false.clone(),
-                "truncated": truncated,
-            },
-            "coil_id": torch.from_numpy(coil[i].astype(np.int64)),
-            "step": torch.from_numpy(step[i].astype(np.int64)),
-        },
-        batch_size=[n],
-    )
+    arrays = transition_arrays(obs, setpoint, piece, coil, step, action)
+    td = TensorDict(batch_size=[len(arrays[("step",)])])
+    for key, value in arrays.items():
+        td.set(key, torch.from_numpy(value))
+    return td
 
 
 def build_transitions(

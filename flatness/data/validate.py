@@ -246,6 +246,8 @@ def _concat(a: dict[str, np.ndarray] | None, b: dict[str, np.ndarray]) -> dict[s
 
 
 def _take(cols: dict[str, np.ndarray], index: np.ndarray | slice) -> dict[str, np.ndarray]:
+    if isinstance(index, np.ndarray) and index.dtype == bool and index.all():
+        return cols  # nothing removed: no copy
     return {k: v[index] for k, v in cols.items()}
 
 
@@ -257,6 +259,7 @@ class Cleaner:
         bounds: signal bounds ``{name: (low, high)}``.
         files: the file names, for the report's row references.
         file_columns: schema name -> the file's column name, for the report.
+        need_values: False to emit only coils, pieces and steps (a counting pass).
     """
 
     def __init__(
@@ -265,7 +268,9 @@ class Cleaner:
         bounds: Mapping[str, tuple[float, float]],
         files: list[Path],
         file_columns: Mapping[str, str],
+        need_values: bool = True,
     ) -> None:
+        self.need_values = need_values
         self.p = params
         self.bounds = bounds
         self.file_names = [str(f) for f in files]
@@ -489,7 +494,7 @@ class Cleaner:
                 if self.p.policy_of("stuck_sensor") == "drop_rows":
                     self.report.findings["stuck_sensor"].rows_dropped += int(mask.sum())
                 keep &= ~mask
-        # pieces and their lengths
+        # pieces and their lengths (dropping whole pieces below leaves the other starts as is)
         piece_start = self._piece_starts(keep, brk, new_coil)
         idx = np.flatnonzero(keep)
         piece_local = np.cumsum(piece_start[idx]) - 1
@@ -516,7 +521,7 @@ class Cleaner:
         idx = np.flatnonzero(keep)
         if not len(idx):
             return
-        starts = self._piece_starts(keep, brk, new_coil)[idx]
+        starts = piece_start[idx]
         piece = self._pieces + np.cumsum(starts) - 1
         self._pieces += int(starts.sum())
         self.report.coil_pieces = self._pieces
@@ -527,11 +532,18 @@ class Cleaner:
         else:
             first_t = pd.Series(t).groupby(block).transform("first").to_numpy()
             step = np.rint((t - first_t) / self.period).astype(np.int64)[idx]
+        everything = len(idx) == n
         values = {
-            k: v[idx] for k, v in cols.items() if not k.startswith("_") and k not in (TIME, "step")
+            k: (v if everything else v[idx])
+            for k, v in cols.items()
+            if self.need_values and not k.startswith("_") and k not in (TIME, "step")
         }
         yield CleanBatch(
-            coil=cols["_coil"][idx], piece=piece, step=step, time=t[idx], values=values
+            coil=cols["_coil"] if everything else cols["_coil"][idx],
+            piece=piece,
+            step=step,
+            time=t if everything else t[idx],
+            values=values,
         )
 
     @staticmethod
