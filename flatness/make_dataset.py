@@ -132,6 +132,11 @@ def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[s
     the validation report is then saved under ``report_dir``).
     """
     bounds = schema.resolve_bounds(OmegaConf.to_container(cfg.bounds, resolve=True))
+    if cfg.data.get("source") == "historian" and OmegaConf.is_missing(cfg.data, "path"):
+        raise ConfigError(
+            "data.path is required with data=historian: flatness-data data=historian "
+            "data.path=<CSV or Parquet file, or a directory of them>"
+        )
     data = OmegaConf.to_container(cfg.data, resolve=True)
     mdp, action = cfg.mdp.name, cfg.mdp.action
     check_mdp(mdp, action)

@@ -328,3 +328,26 @@ def test_replay_buffer_split_and_seed(tmp_path):
     assert (a == b).all() and not (a["index"] == c["index"]).all()
     with pytest.raises(ConfigError, match="split must be one of"):
         make_replay_buffer(path, "holdout")
+
+
+def test_all_findings_reported_together(tmp_path, log):
+    bad = log.assign(rolling_force_kN=log.rolling_force_kN / 1000)  # every row out of bounds
+    bad.loc[5, "flatness_1"] = np.nan
+    bad.loc[40, "time_s"] = bad.loc[39, "time_s"]
+    path = write(bad, tmp_path / "many.csv")
+    msg = assert_fails(tmp_path, path, "failed validation")
+    assert "missing, NaN or Inf" in msg and "outside the schema bounds" in msg
+    assert "duplicated timestamp" in msg and "row 40 (line 42) column time_s" in msg
+    report = json.loads((tmp_path / "validation_report.json").read_text())
+    assert report["status"] == "error" and report["findings"]["out_of_bounds"]["count"] == 239
+
+
+def test_historian_needs_a_path(tmp_path):
+    with pytest.raises(ConfigError, match="data.path is required"):
+        build(compose_cfg(tmp_path, "data=historian"))
+
+
+def test_few_coils_still_fill_every_split(tmp_path, log):
+    path = write(log[log.coil_id <= 3], tmp_path / "three.parquet")
+    _, meta, _ = report_of(tmp_path, path)
+    assert [len(meta["split"][k]) for k in ("train", "val", "test")] == [1, 1, 1]

@@ -16,3 +16,5 @@ split:
   train: 0.8
   val: 0.1
   test: 0.1
+validation:
+  min_coil_length: 2  # the simulator's coils are as long as asked; all other checks apply

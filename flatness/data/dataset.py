@@ -50,8 +50,9 @@ def check_split_fractions(fractions: Mapping[str, float], key: str = "data.split
 def split_coils(coil_ids: Sequence, fractions: Mapping[str, float], seed: int) -> dict[str, list]:
     """Deterministic split of coils (not transitions) into train / val / test.
 
-    The coils are shuffled with ``seed`` and cut by the fractions (rounded, train first);
-    no coil is in two splits.
+    The coils are shuffled with ``seed`` and cut by the fractions (rounded; a non-zero
+    val or test share gets at least one coil once there are 3 coils); no coil is in two
+    splits.
 
     Example:
         >>> s = split_coils(list(range(10)), {"train": 0.8, "val": 0.1, "test": 0.1}, seed=0)
@@ -62,8 +63,12 @@ def split_coils(coil_ids: Sequence, fractions: Mapping[str, float], seed: int) -
     ids = sorted(coil_ids)
     order = np.random.default_rng(seed).permutation(len(ids))
     n = len(ids)
-    n_val = int(round(fractions["val"] * n))
-    n_test = int(round(fractions["test"] * n))
+
+    def share(name: str) -> int:  # at least one coil for a non-zero share once n >= 3
+        k = int(round(fractions[name] * n))
+        return max(k, 1) if fractions[name] > 0 and n >= 3 else k
+
+    n_val, n_test = share("val"), share("test")
     n_train = max(n - n_val - n_test, 1 if n else 0)
     n_val = min(n_val, n - n_train)
     n_test = n - n_train - n_val

@@ -19,11 +19,13 @@ for all; ``data.validation.policy.<kind>`` chooses another):
 * ``interleaved_coil``: the coil id appeared before, separated by other coils. error
   (sort the file)
 
-``drop_rows`` removes the flagged rows (no transition crosses a removed row), ``clip``
-moves the value to the bound, ``split_coil`` starts a new coil piece at the row. Every
-row dropped, value clipped or coil split is counted in the :class:`Report`; nothing is
-altered silently. The Table 1 flatness ranges describe the paper's data, not a physical
-limit, so flatness outside them is only counted (``flatness_outside_table1``).
+Rows are counted from 0 in each file, the header not included (in a CSV file, row ``r``
+is on line ``r + 2``). ``drop_rows`` removes the flagged rows (no transition crosses a
+removed row), ``clip`` moves the value to the bound, ``split_coil`` starts a new coil
+piece at the row. Every row dropped, value clipped or coil split is counted in the
+:class:`Report`; nothing is altered silently. The Table 1 flatness ranges describe the
+paper's data, not a physical limit, so flatness outside them is only counted
+(``flatness_outside_table1``).
 
 The :class:`Cleaner` consumes chunks in file order and emits whole coils, carrying the
 last, possibly incomplete coil of a chunk over to the next, so memory stays bounded by the
@@ -175,8 +177,9 @@ class Report:
         parts = []
         for f in self.fatal:
             ex = f.examples[0] if f.examples else None
+            line = f" (line {ex['line']})" if ex and ex.get("line") else ""
             where = (
-                f", first at {ex['file']} row {ex['row']} column {ex['column']} "
+                f", first at {ex['file']} row {ex['row']}{line} column {ex['column']} "
                 f"(value {ex['value']})"
                 if ex
                 else ""
@@ -316,10 +319,13 @@ class Cleaner:
                     value = float(value) if np.isfinite(value) else str(float(value))
                 elif isinstance(value, np.generic):
                     value = value.item()
+                file = self.file_names[int(cols["_file"][i])]
                 f.examples.append(
                     {
-                        "file": self.file_names[int(cols["_file"][i])],
+                        "file": file,
                         "row": int(cols["_row"][i]),
+                        # the line in a text file: the header is line 1
+                        "line": int(cols["_row"][i]) + 2 if not file.endswith(".parquet") else None,
                         "column": self.colname.get(column, column),
                         "value": value
                         if value is None or isinstance(value, int | float)
@@ -383,8 +389,9 @@ class Cleaner:
                 if clip:
                     cols[name] = np.clip(v, lo, hi)
                     f.values_clipped += int(bad.sum())
-                else:
+                elif f.policy == "drop_rows":
                     drop |= bad
+                # error: keep the rows, so that the checks below still see them
         # holes: a kept row right after a dropped one starts a new piece
         prev_dropped = np.concatenate(([self._prev_dropped], drop[:-1]))
         self._prev_dropped = bool(drop[-1]) if n else self._prev_dropped
