@@ -110,15 +110,23 @@ def resolve_bounds(
     return bounds
 
 
+def _bounds(
+    names: tuple[str, ...],
+    bounds: Mapping[str, tuple[float, float]] | None,
+    dtype: torch.dtype,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    b = bounds if bounds is not None else resolve_bounds()
+    low = torch.tensor([b[n][0] for n in names], dtype=dtype)
+    high = torch.tensor([b[n][1] for n in names], dtype=dtype)
+    return low, high
+
+
 def action_bounds(
     bounds: Mapping[str, tuple[float, float]] | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Low and high actuator bounds as tensors of shape ``[4]`` in physical units."""
-    b = bounds if bounds is not None else resolve_bounds()
-    low = torch.tensor([b[n][0] for n in ACTION_NAMES], dtype=dtype)
-    high = torch.tensor([b[n][1] for n in ACTION_NAMES], dtype=dtype)
-    return low, high
+    return _bounds(ACTION_NAMES, bounds, dtype)
 
 
 def flatness_bounds(
@@ -126,10 +134,7 @@ def flatness_bounds(
     dtype: torch.dtype = torch.float32,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Low and high flatness bounds (Table 1 ranges) as tensors of shape ``[4]``."""
-    b = bounds if bounds is not None else resolve_bounds()
-    low = torch.tensor([b[n][0] for n in FLATNESS_NAMES], dtype=dtype)
-    high = torch.tensor([b[n][1] for n in FLATNESS_NAMES], dtype=dtype)
-    return low, high
+    return _bounds(FLATNESS_NAMES, bounds, dtype)
 
 
 def scale_action(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
