@@ -3,6 +3,7 @@ defaults:
   - root_schema
   - data: synthetic
   - mdp: paper
+  - algo: sql
   - _self_
 
 seed: 0

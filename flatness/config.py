@@ -18,6 +18,7 @@ from omegaconf import MISSING
 from flatness import schema
 from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
+from flatness.objectives.recipes import OptimSettings, TrainSettings
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 
@@ -78,6 +79,33 @@ class MDPConfig:
     action: str = "absolute"  # or "increment": setpoint minus the previous setpoint
 
 
+@dataclass
+class NetworksConfig:
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+    activation: str = "relu"
+
+
+_TRAIN = TrainSettings()
+
+
+@dataclass
+class AlgoConfig:
+    """``conf/algo/*.yaml``: a loss (``loss._target_`` + its options) and how to train it.
+
+    :mod:`flatness.objectives.recipes` checks the values and knows, per loss class, which
+    networks to build and which terms train what.
+    """
+
+    name: str = MISSING
+    loss: dict[str, Any] = MISSING
+    networks: NetworksConfig = field(default_factory=NetworksConfig)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    gamma: float = _TRAIN.gamma
+    tau: float = _TRAIN.tau
+    policy_delay: int = _TRAIN.policy_delay
+    batch_size: int = _TRAIN.batch_size
+
+
 # ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are
 # made from flatness.schema so that the schema stays the one source of truth.
 BoundsConfig = make_dataclass(
@@ -98,6 +126,7 @@ class RootConfig:
     paths: PathsConfig = field(default_factory=PathsConfig)
     data: Any = None
     mdp: Any = None
+    algo: Any = None
 
 
 def register_configs() -> None:
@@ -107,3 +136,4 @@ def register_configs() -> None:
     cs.store(group="data", name="synthetic_schema", node=SyntheticDataConfig)
     cs.store(group="data", name="historian_schema", node=HistorianDataConfig)
     cs.store(group="mdp", name="mdp_schema", node=MDPConfig)
+    cs.store(group="algo", name="algo_schema", node=AlgoConfig)

@@ -328,6 +328,13 @@ def test_replay_buffer_split_and_seed(tmp_path):
     assert (a == b).all() and not (a["index"] == c["index"]).all()
     with pytest.raises(ConfigError, match="split must be one of"):
         make_replay_buffer(path, "holdout")
+    # scaled actions, as the losses take them: the stored actions stay physical
+    scaled = make_replay_buffer(path, "train", 32, seed=5, scale_actions=True).sample()
+    low, high = (torch.tensor(meta["normalisation"]["action"][k]) for k in ("low", "high"))
+    torch.testing.assert_close(scaled["action"], schema.scale_action(a["action"], low, high))
+    assert scaled["action"].abs().max() <= 1 and (scaled["observation"] == a["observation"]).all()
+    td, _ = load_dataset(path)
+    assert td["action"][:, 0].min() > 1000  # rolling force in kN, untouched
 
 
 def test_all_findings_reported_together(tmp_path, log):

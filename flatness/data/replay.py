@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs.transforms import ActionScaling
 
 from flatness.data.dataset import SPLITS, load_dataset
 from flatness.schema import ConfigError
@@ -26,6 +27,23 @@ def split_view(td: TensorDictBase, meta: dict[str, Any], split: str) -> TensorDi
     return td[start:stop]
 
 
+def action_scaling(meta: dict[str, Any], replay: bool = True) -> ActionScaling:
+    """TorchRL's ``ActionScaling`` between the dataset's action bounds and ``[-1, 1]``.
+
+    ``replay=True``: a forward-only transform for a replay buffer, mapping the stored
+    physical actions to ``[-1, 1]`` on sampling (the stored data is untouched). ``False``:
+    the two-way transform for an environment, so that a policy acting in ``[-1, 1]`` drives
+    the mill in physical units.
+    """
+    action = meta["normalisation"]["action"]
+    low = torch.tensor(action["low"], dtype=torch.float32)
+    high = torch.tensor(action["high"], dtype=torch.float32)
+    loc, scale = (high + low) / 2, (high - low) / 2
+    if replay:
+        return ActionScaling(in_keys_inv=[], in_keys=["action"], loc=loc, scale=scale)
+    return ActionScaling(loc=loc, scale=scale)
+
+
 def make_replay_buffer(
     dataset: str | Path | tuple[TensorDictBase, dict[str, Any]],
     split: str = "train",
@@ -33,6 +51,7 @@ def make_replay_buffer(
     seed: int | None = None,
     in_memory: bool = False,
     device: str | torch.device = "cpu",
+    scale_actions: bool = False,
     **kwargs: Any,
 ) -> TensorDictReplayBuffer:
     """A ``TensorDictReplayBuffer`` sampling uniformly (with replacement) from one split.
@@ -44,6 +63,8 @@ def make_replay_buffer(
         seed: seeds the buffer's own generator: the same seed gives the same batches.
         in_memory: copy the split into RAM first (faster sampling) instead of a view.
         device: where sampled batches go.
+        scale_actions: sample ``"action"`` mapped to ``[-1, 1]`` by the dataset's action
+            bounds (:func:`action_scaling`), as the losses of :mod:`flatness.objectives` take it.
         **kwargs: passed to ``TensorDictReplayBuffer`` (``transform``, ``prefetch``, ...).
 
     Example:
@@ -61,10 +82,13 @@ def make_replay_buffer(
     if in_memory:
         view = view.clone()
     generator = None if seed is None else torch.Generator().manual_seed(int(seed))
-    return TensorDictReplayBuffer(
+    rb = TensorDictReplayBuffer(
         storage=TensorStorage(view, device=device),
         sampler=RandomSampler(),
         batch_size=batch_size,
         generator=generator,
         **kwargs,
     )
+    if scale_actions:
+        rb.append_transform(action_scaling(meta))
+    return rb

@@ -1,0 +1,28 @@
+# CQL (Kumar et al. 2020) with TorchRL's CQLLoss: a tanh-normal actor with SAC's entropy
+# tuning and 2 critics penalised for valuing actions outside the data. The paper gives no
+# settings for its baselines; these follow the CQL paper / CORL for continuous control.
+defaults:
+  - algo_schema
+  - _self_
+
+name: cql
+loss:
+  _target_: torchrl.objectives.CQLLoss
+  min_q_weight: 5.0           # weight of the conservative penalty
+  temperature: 1.0
+  num_random: 10              # random actions per state in the penalty
+  with_lagrange: false
+  deterministic_backup: true
+  max_q_backup: false
+  loss_function: l2
+networks:
+  hidden_sizes: [256, 256]
+  activation: relu
+optim:
+  actor_lr: 1.0e-4
+  critic_lr: 3.0e-4
+  alpha_lr: 3.0e-4
+gamma: 0.99
+tau: 0.005
+policy_delay: 1
+batch_size: 256

@@ -1,0 +1,24 @@
+# IQL (Kostrikov et al. 2021) with TorchRL's IQLLoss: expectile regression of V on Q,
+# advantage-weighted regression of a tanh-normal actor. Settings of the IQL paper (MuJoCo).
+defaults:
+  - algo_schema
+  - _self_
+
+name: iql
+loss:
+  _target_: torchrl.objectives.IQLLoss
+  num_qvalue_nets: 2
+  expectile: 0.7
+  temperature: 3.0            # β of the advantage weights exp(β A)
+  loss_function: l2
+networks:
+  hidden_sizes: [256, 256]
+  activation: relu
+optim:
+  actor_lr: 3.0e-4
+  critic_lr: 3.0e-4
+  value_lr: 3.0e-4
+gamma: 0.99
+tau: 0.005
+policy_delay: 1
+batch_size: 256

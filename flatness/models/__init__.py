@@ -1,0 +1,25 @@
+"""Networks: actor / critic / value builders (and, later, the PNN dynamics ensemble)."""
+
+from flatness.models.networks import (
+    Normalize,
+    QValueNet,
+    Unscale,
+    make_actor,
+    make_critics,
+    make_tanh_normal_actor,
+    make_value,
+    physical_policy,
+    scaled_action_spec,
+)
+
+__all__ = [
+    "Normalize",
+    "QValueNet",
+    "Unscale",
+    "make_actor",
+    "make_critics",
+    "make_tanh_normal_actor",
+    "make_value",
+    "physical_policy",
+    "scaled_action_spec",
+]

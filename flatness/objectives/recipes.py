@@ -1,0 +1,386 @@
+"""Which networks each algorithm needs, which loss terms train what, and how often.
+
+This is the one place that knows, per loss class, the optimiser groups (loss terms summed
+into one objective, the parameters it trains, its learning rate) and which of them wait for
+the policy delay; the trainer is then the same for every algorithm: sample a batch, call
+:meth:`Updater.update`.
+
+=========  ======================  ======================================  ==============
+algorithm  loss class              optimiser groups (terms → parameters)   delayed
+=========  ======================  ======================================  ==============
+sql        SQLLoss                 critic: loss_qvalue → N critics;        actor, targets
+                                   actor: loss_actor → actor
+td3bc      torchrl TD3BCLoss       as sql (2 critics, first-critic actor)  actor, targets
+cql        torchrl CQLLoss         critic: loss_qvalue + loss_cql;         none
+                                   actor: loss_actor; alpha: loss_alpha;
+                                   alpha_prime: loss_alpha_prime (Lagrange)
+iql        torchrl IQLLoss         critic: loss_qvalue; value: loss_value;  none
+                                   actor: loss_actor
+bc         torchrl BCLoss          actor: loss_bc                          none
+=========  ======================  ======================================  ==============
+
+An algorithm is described by a mapping (``conf/algo/<name>.yaml``)::
+
+    name: sql
+    loss: {_target_: flatness.objectives.SQLLoss, num_qvalue_nets: 4, alpha: 20.0, ...}
+    networks: {hidden_sizes: [256, 256], activation: relu}
+    optim: {actor_lr: 3e-4, critic_lr: 3e-4, ...}
+    gamma: 0.99
+    tau: 0.005
+    policy_delay: 2
+    batch_size: 256
+
+:func:`make_loss` builds the networks the loss class needs and the loss itself from
+``loss._target_`` (any subclass of a class in the table works, e.g. your own variant of
+``SQLLoss``); :func:`make_updater` builds the optimisers and the target-network updater.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import hydra.utils
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import BCLoss, CQLLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
+
+from flatness.models.networks import (
+    check_network_args,
+    make_actor,
+    make_critics,
+    make_tanh_normal_actor,
+    make_value,
+    scaled_action_spec,
+)
+from flatness.objectives.sql import SQLLoss
+from flatness.params import Params
+from flatness.schema import ConfigError
+
+
+@dataclass(frozen=True)
+class Group:
+    """One optimiser: the loss terms it minimises and the loss attributes it trains."""
+
+    name: str
+    terms: tuple[str, ...]
+    params: tuple[str, ...]
+    lr: str  # key of algo.optim
+    delayed: bool = False  # every ``policy_delay``-th update instead of every update
+    optional: bool = False  # present only for some options (e.g. CQL's Lagrange multiplier)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How to build and train one loss class."""
+
+    loss_class: type
+    actor: str  # "deterministic" or "tanh_normal"
+    critics: int | str  # a count, or the loss option that holds it
+    value: bool
+    action_spec: str | None  # the keyword under which the loss takes the action spec
+    groups: tuple[Group, ...]
+    # loss term -> method computing it alone, so a delayed group costs nothing when not due
+    methods: Mapping[str, str] = field(default_factory=dict)
+    targets_delayed: bool = False
+
+
+_CRITIC = Group("critic", ("loss_qvalue",), ("qvalue_network_params",), "critic_lr")
+_TD3_GROUPS = (
+    _CRITIC,
+    Group("actor", ("loss_actor",), ("actor_network_params",), "actor_lr", True),
+)
+_TD3_METHODS = {"loss_qvalue": "qvalue_loss", "loss_actor": "actor_loss"}
+
+RECIPES: dict[str, Recipe] = {
+    "sql": Recipe(SQLLoss, "deterministic", "num_qvalue_nets", False, "action_spec",
+                  _TD3_GROUPS, _TD3_METHODS, targets_delayed=True),
+    "td3bc": Recipe(TD3BCLoss, "deterministic", "num_qvalue_nets", False, "action_spec",
+                    _TD3_GROUPS, _TD3_METHODS, targets_delayed=True),
+    "cql": Recipe(CQLLoss, "tanh_normal", 2, False, "action_spec", (
+        Group("critic", ("loss_qvalue", "loss_cql"), ("qvalue_network_params",), "critic_lr"),
+        Group("actor", ("loss_actor",), ("actor_network_params",), "actor_lr"),
+        Group("alpha", ("loss_alpha",), ("log_alpha",), "alpha_lr", optional=True),
+        Group("alpha_prime", ("loss_alpha_prime",), ("log_alpha_prime",), "alpha_lr",
+              optional=True),
+    )),
+    "iql": Recipe(IQLLoss, "tanh_normal", "num_qvalue_nets", True, None, (
+        Group("critic", ("loss_qvalue",), ("qvalue_network_params",), "critic_lr"),
+        Group("value", ("loss_value",), ("value_network_params",), "value_lr"),
+        Group("actor", ("loss_actor",), ("actor_network_params",), "actor_lr"),
+    )),
+    "bc": Recipe(BCLoss, "deterministic", 0, False, None, (
+        Group("actor", ("loss_bc",), ("actor_network_params",), "actor_lr"),
+    )),
+}  # fmt: skip
+
+
+@dataclass
+class OptimSettings(Params):
+    """``algo.optim``: Adam's learning rate per group, weight decay, gradient clipping."""
+
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    value_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    weight_decay: float = 0.0
+    max_grad_norm: float = 0.0  # 0: no clipping
+
+    def check_values(self, key: str) -> None:
+        self.require_positive(key, "actor_lr", "critic_lr", "value_lr", "alpha_lr")
+        for name in ("weight_decay", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise self.error(key, name, "must be >= 0")
+
+
+@dataclass
+class TrainSettings(Params):
+    """The scalar options of an algorithm config (``algo.*``)."""
+
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_delay: int = 2
+    batch_size: int = 256
+
+    def check_values(self, key: str) -> None:
+        if not 0 <= self.gamma < 1:
+            raise self.error(key, "gamma", "must be in [0, 1)")
+        if not 0 < self.tau <= 1:
+            raise self.error(key, "tau", "must be in (0, 1]")
+        for name in ("policy_delay", "batch_size"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise self.error(key, name, "must be an integer >= 1")
+
+
+SETTING_KEYS = ("name", "loss", "networks", "optim", "gamma", "tau", "policy_delay", "batch_size")
+
+
+def _plain(cfg: Mapping | DictConfig) -> dict[str, Any]:
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in cfg.items()}
+
+
+def recipe_for(loss_class: type) -> Recipe:
+    """The recipe of ``loss_class`` or of the nearest of its bases that has one."""
+    for cls in loss_class.__mro__:
+        for recipe in RECIPES.values():
+            if recipe.loss_class is cls:
+                return recipe
+    known = ", ".join(
+        f"{r.loss_class.__module__}.{r.loss_class.__name__}" for r in RECIPES.values()
+    )
+    raise ConfigError(
+        f"algo.loss._target_: {loss_class.__name__} is not one of the supported losses "
+        f"({known}) nor a subclass of one"
+    )
+
+
+def read_algo(algo: Mapping | DictConfig) -> tuple[dict[str, Any], Recipe, TrainSettings]:
+    """Check an algorithm mapping; return its plain form, its recipe and its settings."""
+    cfg = _plain(algo)
+    unknown = sorted(set(cfg) - set(SETTING_KEYS))
+    if unknown:
+        raise ConfigError(f"algo: unknown key(s) {unknown}; known: {list(SETTING_KEYS)}")
+    loss = cfg.get("loss")
+    if not isinstance(loss, Mapping) or "_target_" not in loss:
+        raise ConfigError("algo.loss must be a mapping with a _target_ (the loss class)")
+    try:
+        loss_class = hydra.utils.get_class(loss["_target_"])
+    except Exception as err:  # hydra wraps import errors in several types
+        raise ConfigError(f"algo.loss._target_: cannot import {loss['_target_']!r}: {err}") from err
+    recipe = recipe_for(loss_class)
+    networks = dict(cfg.get("networks") or {})
+    unknown = sorted(set(networks) - {"hidden_sizes", "activation"})
+    if unknown:
+        raise ConfigError(
+            f"algo.networks: unknown key(s) {unknown}; known: hidden_sizes, activation"
+        )
+    check_network_args(networks.get("hidden_sizes", [256, 256]), networks.get("activation", "relu"))
+    OptimSettings.from_dict(cfg.get("optim"), "algo.optim")
+    settings = TrainSettings.from_dict({k: cfg[k] for k in TrainSettings.__dataclass_fields__
+                                        if k in cfg}, "algo")  # fmt: skip
+    return cfg, recipe, settings
+
+
+def make_loss(
+    algo: Mapping | DictConfig,
+    obs_stats: Mapping[str, Sequence[float]],
+    action_dim: int = 4,
+) -> LossModule:
+    """Build the networks and the loss of an algorithm config, with γ set.
+
+    ``obs_stats`` (``{"mean": [...], "std": [...]}``, the train split's) sizes and feeds the
+    networks' input normalisation. Actions are in ``[-1, 1]`` (see :mod:`flatness.models`).
+
+    Example:
+        >>> stats = {"mean": [0.0] * 4, "std": [1.0] * 4}
+        >>> algo = {"name": "sql", "networks": {"hidden_sizes": [32, 32]},
+        ...         "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 4}}
+        >>> loss = make_loss(algo, stats)
+        >>> type(loss).__name__, loss.num_qvalue_nets
+        ('SQLLoss', 4)
+    """
+    cfg, recipe, settings = read_algo(algo)
+    net = {"hidden_sizes": [256, 256], "activation": "relu", **(cfg.get("networks") or {})}
+    loss_kwargs = {k: v for k, v in cfg["loss"].items() if k != "_target_"}
+    build_actor = make_actor if recipe.actor == "deterministic" else make_tanh_normal_actor
+    networks: dict[str, Any] = {"actor_network": build_actor(obs_stats, action_dim, **net)}
+    n = recipe.critics
+    if isinstance(n, str):
+        n = loss_kwargs.get(n, _default_option(recipe.loss_class, n))
+    if n:
+        networks["qvalue_network"] = make_critics(n, obs_stats, action_dim, **net)
+    if recipe.value:
+        networks["value_network"] = make_value(obs_stats, **net)
+    if recipe.action_spec and recipe.action_spec not in loss_kwargs:
+        networks[recipe.action_spec] = scaled_action_spec(action_dim)
+    try:
+        # networks cannot pass through Hydra's config merge: instantiate a partial, then call
+        loss = hydra.utils.instantiate(cfg["loss"], _partial_=True, _convert_="all")(**networks)
+    except Exception as err:
+        cause = err.__cause__ or err
+        raise ConfigError(
+            f"algo.loss ({cfg['loss']['_target_']}): {type(cause).__name__}: {cause}"
+        ) from err
+    if recipe.loss_class is not BCLoss:
+        loss.make_value_estimator(gamma=settings.gamma)
+    return loss
+
+
+def _default_option(loss_class: type, name: str) -> Any:
+    """A loss option's default value (SQLLoss's ``num_qvalue_nets=None`` means 4)."""
+    default = inspect.signature(loss_class).parameters[name].default
+    return 4 if default is None else default
+
+
+class Updater:
+    """One gradient update of any algorithm: the trainer's only contact with the loss.
+
+    Each call of :meth:`update` computes the loss terms of the groups that are due (a
+    delayed group every ``policy_delay``-th call, starting with the ``policy_delay``-th),
+    back-propagates their sum once, steps those groups' optimisers and then the target
+    networks (with the delayed groups for TD3-style losses, else every call).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> stats = {"mean": [0.0] * 4, "std": [1.0] * 4}
+        >>> algo = {"name": "td3bc", "networks": {"hidden_sizes": [32, 32]},
+        ...         "loss": {"_target_": "torchrl.objectives.TD3BCLoss"}}
+        >>> updater = make_updater(make_loss(algo, stats), algo)
+        >>> n = 64
+        >>> batch = TensorDict({"observation": torch.randn(n, 4),
+        ...     "action": torch.rand(n, 4) * 2 - 1, ("next", "observation"): torch.randn(n, 4),
+        ...     ("next", "reward"): -torch.rand(n, 1),
+        ...     ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool)}, [n])
+        >>> sorted(updater.update(batch).keys())   # 1st update: critic only
+        ['loss_qvalue', 'next_state_value', 'pred_value', 'target_value']
+        >>> updater.due()                          # 2nd: critic, actor and targets
+        ['critic', 'actor']
+    """
+
+    def __init__(
+        self,
+        loss: LossModule,
+        recipe: Recipe,
+        optim: OptimSettings,
+        settings: TrainSettings,
+    ) -> None:
+        self.loss = loss
+        self.recipe = recipe
+        self.policy_delay = settings.policy_delay
+        self.max_grad_norm = optim.max_grad_norm
+        self.groups: list[Group] = []
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        self._params: dict[str, list[torch.Tensor]] = {}
+        for group in recipe.groups:
+            params = self._group_params(group)
+            if not params:
+                if group.optional:
+                    continue
+                raise RuntimeError(f"{type(loss).__name__} has no trainable {group.params}")
+            self.groups.append(group)
+            self._params[group.name] = params
+            self.optimizers[group.name] = torch.optim.Adam(
+                params, lr=getattr(optim, group.lr), weight_decay=optim.weight_decay
+            )
+        has_targets = any(k.startswith("target_") for k, _ in loss.named_children())
+        self.target_updater = SoftUpdate(loss, tau=settings.tau) if has_targets else None
+        self.steps = 0
+
+    def _group_params(self, group: Group) -> list[torch.Tensor]:
+        params = []
+        for attr in group.params:
+            value = getattr(self.loss, attr, None)
+            if value is None:
+                continue
+            if isinstance(value, TensorDictBase):
+                params += [p for p in value.values(True, True) if p.requires_grad]
+            elif isinstance(value, torch.nn.Parameter) and value.requires_grad:
+                params.append(value)
+        return params
+
+    def due(self, step: int | None = None) -> list[str]:
+        """Names of the groups that update at ``step`` (default: the next update)."""
+        step = self.steps if step is None else step
+        delayed_due = (step + 1) % self.policy_delay == 0
+        return [g.name for g in self.groups if delayed_due or not g.delayed]
+
+    def _terms(self, batch: TensorDictBase, groups: list[Group]) -> dict[str, torch.Tensor]:
+        needed = [t for g in groups for t in g.terms]
+        if not self.recipe.methods:
+            return dict(self.loss(batch).items())
+        out: dict[str, torch.Tensor] = {}
+        for term in needed:
+            if term not in out:
+                value, metadata = getattr(self.loss, self.recipe.methods[term])(batch)
+                out[term] = value
+                # diagnostics as batch means (TD3BCLoss returns per-sample values)
+                out.update({k: v.detach().float().mean() for k, v in metadata.items()
+                            if k != "td_error" and torch.is_tensor(v)})  # fmt: skip
+        return out
+
+    def update(self, batch: TensorDictBase) -> TensorDict:
+        """One update on ``batch``; returns the detached loss terms and diagnostics."""
+        names = set(self.due())
+        groups = [g for g in self.groups if g.name in names]
+        terms = self._terms(batch, groups)
+        total = sum(terms[t] for g in groups for t in g.terms)
+        for g in groups:
+            self.optimizers[g.name].zero_grad(set_to_none=True)
+        total.backward()
+        for g in groups:
+            if self.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(self._params[g.name], self.max_grad_norm)
+            self.optimizers[g.name].step()
+        if self.target_updater is not None and (
+            not self.recipe.targets_delayed or any(g.delayed for g in groups)
+        ):
+            self.target_updater.step()
+        self.steps += 1
+        return TensorDict({k: v.detach() for k, v in terms.items() if v.ndim == 0})
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"steps": self.steps, **{k: o.state_dict() for k, o in self.optimizers.items()}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.steps = int(state["steps"])
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state[name])
+
+
+def make_updater(loss: LossModule, algo: Mapping | DictConfig) -> Updater:
+    """Optimisers and target updates for ``loss`` as the algorithm config asks."""
+    cfg, recipe, settings = read_algo(algo)
+    if not isinstance(loss, recipe.loss_class):
+        raise ConfigError(
+            f"the loss is a {type(loss).__name__} but algo.loss._target_ is "
+            f"{cfg['loss']['_target_']}"
+        )
+    return Updater(loss, recipe, OptimSettings.from_dict(cfg.get("optim"), "algo.optim"), settings)
