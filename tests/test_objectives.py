@@ -19,7 +19,7 @@ from flatness.config import CONF_DIR
 from flatness.data.replay import make_replay_buffer
 from flatness.make_dataset import build
 from flatness.models import make_actor, make_critics, physical_policy
-from flatness.objectives import RECIPES, SQLLoss, make_loss, make_updater
+from flatness.objectives import RECIPES, SQLLoss, algo_defaults, make_loss, make_updater
 from flatness.schema import ConfigError
 
 STATS = {"mean": [0.0] * 4, "std": [1.0] * 4}
@@ -290,8 +290,7 @@ def toy_data(n: int = 4096, seed: int = 0) -> tuple[TensorDict, torch.Tensor]:
 
 
 def algo_config(name: str) -> dict:
-    cfg = OmegaConf.to_container(OmegaConf.load(f"{CONF_DIR}/algo/{name}.yaml"), resolve=True)
-    cfg.pop("defaults", None)
+    cfg = algo_defaults(name)
     cfg["networks"] = {"hidden_sizes": [64, 64], "activation": "relu"}
     cfg["gamma"] = 0.5
     return cfg
@@ -389,6 +388,7 @@ def test_sql_config_is_the_papers_table_2():
         ({"loss": {"_target_": "torch.nn.Linear"}}, "not one of the supported losses"),
         ({"loss": {"_target_": "flatness.nothing.Here"}}, "cannot import"),
         ({"lr": 3e-4}, "algo: unknown key"),
+        ({"loss": {"alpha": 2.0}}, "algo.loss must be a mapping with a _target_"),
     ],
 )
 def test_bad_algo_config_names_the_key(change, match):
@@ -422,3 +422,8 @@ def test_updates_on_the_mill_dataset_and_the_policy_stays_in_the_mills_range(tmp
         act = policy(TensorDict({"observation": obs}, [1000]))["action"]
     assert ((act >= low) & (act <= high)).all()
     assert act[:, 0].min() > 7000  # rolling force in kN: physical units come out
+
+
+def test_unknown_algo_name():
+    with pytest.raises(ConfigError, match="algo 'sqll' is not shipped; choose one of"):
+        make_loss("sqll", STATS)

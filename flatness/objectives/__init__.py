@@ -4,7 +4,22 @@
 ``make_updater`` holds the optimisers and the policy delay (:mod:`.recipes`).
 """
 
-from flatness.objectives.recipes import RECIPES, Updater, make_loss, make_updater, read_algo
+from flatness.objectives.recipes import (
+    RECIPES,
+    Updater,
+    algo_defaults,
+    make_loss,
+    make_updater,
+    read_algo,
+)
 from flatness.objectives.sql import SQLLoss
 
-__all__ = ["RECIPES", "SQLLoss", "Updater", "make_loss", "make_updater", "read_algo"]
+__all__ = [
+    "RECIPES",
+    "SQLLoss",
+    "Updater",
+    "algo_defaults",
+    "make_loss",
+    "make_updater",
+    "read_algo",
+]

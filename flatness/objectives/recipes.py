@@ -180,9 +180,24 @@ def recipe_for(loss_class: type) -> Recipe:
     )
 
 
-def read_algo(algo: Mapping | DictConfig) -> tuple[dict[str, Any], Recipe, TrainSettings]:
-    """Check an algorithm mapping; return its plain form, its recipe and its settings."""
-    cfg = _plain(algo)
+def algo_defaults(name: str) -> dict[str, Any]:
+    """The shipped ``conf/algo/<name>.yaml`` as a plain mapping (no Hydra composition)."""
+    from flatness.config import CONF_DIR  # the config schemas import this module
+
+    path = f"{CONF_DIR}/algo/{name}.yaml"
+    if name not in RECIPES:
+        raise ConfigError(f"algo {name!r} is not shipped; choose one of {sorted(RECIPES)}")
+    cfg = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    cfg.pop("defaults", None)
+    return cfg
+
+
+def read_algo(algo: str | Mapping | DictConfig) -> tuple[dict[str, Any], Recipe, TrainSettings]:
+    """Check an algorithm config; return its plain form, its recipe and its settings.
+
+    ``algo`` is a mapping as in ``conf/algo/`` or the name of a shipped one (``"sql"``).
+    """
+    cfg = algo_defaults(algo) if isinstance(algo, str) else _plain(algo)
     unknown = sorted(set(cfg) - set(SETTING_KEYS))
     if unknown:
         raise ConfigError(f"algo: unknown key(s) {unknown}; known: {list(SETTING_KEYS)}")
@@ -208,11 +223,11 @@ def read_algo(algo: Mapping | DictConfig) -> tuple[dict[str, Any], Recipe, Train
 
 
 def make_loss(
-    algo: Mapping | DictConfig,
+    algo: str | Mapping | DictConfig,
     obs_stats: Mapping[str, Sequence[float]],
     action_dim: int = 4,
 ) -> LossModule:
-    """Build the networks and the loss of an algorithm config, with γ set.
+    """Build the networks and the loss of an algorithm config (or shipped name), with γ set.
 
     ``obs_stats`` (``{"mean": [...], "std": [...]}``, the train split's) sizes and feeds the
     networks' input normalisation. Actions are in ``[-1, 1]`` (see :mod:`flatness.models`).
@@ -224,6 +239,8 @@ def make_loss(
         >>> loss = make_loss(algo, stats)
         >>> type(loss).__name__, loss.num_qvalue_nets
         ('SQLLoss', 4)
+        >>> type(make_loss("iql", stats)).__name__   # conf/algo/iql.yaml as shipped
+        'IQLLoss'
     """
     cfg, recipe, settings = read_algo(algo)
     net = {"hidden_sizes": [256, 256], "activation": "relu", **(cfg.get("networks") or {})}
@@ -375,7 +392,7 @@ class Updater:
             opt.load_state_dict(state[name])
 
 
-def make_updater(loss: LossModule, algo: Mapping | DictConfig) -> Updater:
+def make_updater(loss: LossModule, algo: str | Mapping | DictConfig) -> Updater:
     """Optimisers and target updates for ``loss`` as the algorithm config asks."""
     cfg, recipe, settings = read_algo(algo)
     if not isinstance(loss, recipe.loss_class):
