@@ -427,3 +427,26 @@ def test_updates_on_the_mill_dataset_and_the_policy_stays_in_the_mills_range(tmp
 def test_unknown_algo_name():
     with pytest.raises(ConfigError, match="algo 'sqll' is not shipped; choose one of"):
         make_loss("sqll", STATS)
+
+
+def test_loop_instead_of_vmap_and_keyword_call_give_the_same_losses():
+    data = batch()
+    vmapped, looped = sql(3), sql(3, deactivate_vmap=True)
+    torch.manual_seed(0)
+    a = vmapped(data.clone())
+    torch.manual_seed(0)
+    b = looped(data.clone())
+    for key in ("loss_actor", "loss_qvalue", "q_policy_spread"):
+        torch.testing.assert_close(a[key], b[key])
+    # TorchRL's tensordict-free call: keyword tensors in, the out_keys' tensors out
+    torch.manual_seed(0)
+    loss_actor, loss_qvalue, *_ = vmapped(
+        observation=data["observation"],
+        action=data["action"],
+        next_observation=data["next", "observation"],
+        next_reward=data["next", "reward"],
+        next_done=data["next", "done"],
+        next_terminated=data["next", "terminated"],
+    )
+    torch.testing.assert_close(loss_qvalue, a["loss_qvalue"])
+    torch.testing.assert_close(loss_actor, a["loss_actor"])
