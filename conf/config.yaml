@@ -3,6 +3,7 @@ defaults:
   - root_schema
   - data: synthetic
   - mdp: paper
+  - model: pnn
   - algo: sql
   - _self_
 

@@ -18,6 +18,8 @@ from omegaconf import MISSING
 from flatness import schema
 from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
+from flatness.models.cache import QualitySettings
+from flatness.models.pnn import PNNParams
 from flatness.objectives.recipes import OptimSettings, TrainSettings
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
@@ -106,6 +108,16 @@ class AlgoConfig:
     batch_size: int = _TRAIN.batch_size
 
 
+@dataclass
+class ModelConfig:
+    """``conf/model/pnn.yaml``: the PNN ensemble (:class:`~flatness.models.pnn.PNNParams`)
+    and its quality report (:class:`~flatness.models.cache.QualitySettings`)."""
+
+    name: str = "pnn"
+    pnn: PNNParams = field(default_factory=PNNParams)
+    quality: QualitySettings = field(default_factory=QualitySettings)
+
+
 # ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are
 # made from flatness.schema so that the schema stays the one source of truth.
 BoundsConfig = make_dataclass(
@@ -126,6 +138,7 @@ class RootConfig:
     paths: PathsConfig = field(default_factory=PathsConfig)
     data: Any = None
     mdp: Any = None
+    model: Any = None
     algo: Any = None
 
 
@@ -136,4 +149,5 @@ def register_configs() -> None:
     cs.store(group="data", name="synthetic_schema", node=SyntheticDataConfig)
     cs.store(group="data", name="historian_schema", node=HistorianDataConfig)
     cs.store(group="mdp", name="mdp_schema", node=MDPConfig)
+    cs.store(group="model", name="model_schema", node=ModelConfig)
     cs.store(group="algo", name="algo_schema", node=AlgoConfig)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 from flatness.schema import ConfigError
 
@@ -18,9 +18,12 @@ from flatness.schema import ConfigError
 class Params:
     """Base of the parameter dataclasses: generic checks plus :meth:`check_values`.
 
-    Generic rules: lists have the length of their default, every number is finite, and a
-    field whose name ends in ``_sd`` or ``_frac`` (a noise level or a share) is ``>= 0``.
+    Generic rules: lists have the length of their default (unless named in
+    ``VARIABLE_LENGTH``, then they must be non-empty), every number is finite, and a field
+    whose name ends in ``_sd`` or ``_frac`` (a noise level or a share) is ``>= 0``.
     """
+
+    VARIABLE_LENGTH: ClassVar[tuple[str, ...]] = ()
 
     def check(self, key: str) -> None:
         """Raise :class:`ConfigError` naming ``key.<field>`` for an impossible value."""
@@ -29,7 +32,10 @@ class Params:
             value = getattr(self, f.name)
             default = getattr(template, f.name)
             if isinstance(default, list):
-                if not isinstance(value, list) or len(value) != len(default):
+                if f.name in self.VARIABLE_LENGTH:
+                    if not isinstance(value, list) or not value:
+                        raise self.error(key, f.name, "must be a non-empty list")
+                elif not isinstance(value, list) or len(value) != len(default):
                     raise self.error(key, f.name, f"must be a list of {len(default)} entries")
             if isinstance(default, bool):
                 if not isinstance(value, bool):

@@ -1,0 +1,22 @@
+# The PNN dynamics ensemble, the learned evaluation environment (paper Eq. 10; PETS style).
+# Meaning of every entry: flatness.models.pnn.PNNParams and flatness.models.cache.
+defaults:
+  - model_schema
+  - _self_
+
+name: pnn
+pnn:
+  ensemble_size: 7        # E members, each on its own bootstrap resample
+  num_elites: 5           # K best on the validation coils, used for prediction
+  hidden_sizes: [64, 64]
+  activation: relu
+  lr: 1.0e-3
+  weight_decay: 5.0e-3    # L2 on the weights
+  batch_size: 256
+  max_epochs: 100
+  patience: 5             # early stopping on the validation NLL
+  seed: ${seed}
+quality:                  # open-loop predictions on the test coils vs persistence and linear
+  horizons: [1, 10, 50]
+  particles: 32
+  max_windows: 2000

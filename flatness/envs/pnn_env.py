@@ -1,0 +1,213 @@
+"""``PNNEnv``: the learned PNN ensemble as a TorchRL environment (paper Sect. 4.4).
+
+It has the specs and keys of :class:`flatness.plant.MillEnv` — ``observation``, ``action``
+(physical units, the dataset's bounds), ``reward`` (paper Eq. 9, ``-mean_i |flatness_i|``
+of the next observation), ``done`` / ``terminated`` / ``truncated`` — so the evaluation
+code cannot tell them apart, plus ``model_disagreement``: the spread (std across the elites,
+averaged over the four flatness values, I-units) of the elites' predicted means at that
+step. A large disagreement says the policy has driven the model where the data is thin.
+
+* **Reset** draws initial observations from a pool (:func:`initial_states`: the test coils
+  by default, at coil starts or at any step) at random with the env's own generator, or
+  in order (``draw="in_order"``: row i of the first reset gets pool entry i, and so on
+  cyclically), e.g. to start where the true plant started, for a like-for-like comparison.
+* **Step**, ``mode="ts1"`` (default): each row draws one elite at random per step and samples
+  the next observation from its Gaussian (PETS's TS1); ``mode="mean"``: the mean of the
+  elites' means, deterministic. Actions are clamped to the bounds first (the mill saturates
+  there), predicted observations are clipped to the model's observation range (schema
+  ranges widened to the logged data) and the clipped values counted in ``clip_count``.
+* A rollout is truncated after ``horizon`` steps (default 50, the paper's evaluation
+  episodes); it is never terminated.
+
+Example:
+    >>> import torch
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> from flatness.envs import PNNEnv
+    >>> from flatness.models.pnn import PNNEnsemble, PNNParams
+    >>> model = PNNEnsemble(4, 4, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
+    >>> env = PNNEnv(model, torch.randn(100, 4), (-torch.ones(4), torch.ones(4)),
+    ...              batch_size=8, horizon=10, seed=0)
+    >>> check_env_specs(env)
+    >>> td = env.rollout(10)
+    >>> td["next", "model_disagreement"].shape, bool(td["next", "truncated"][:, -1].all())
+    (torch.Size([8, 10, 1]), True)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from flatness import schema
+from flatness.data.dataset import SPLITS
+from flatness.models.pnn import PNNEnsemble
+from flatness.schema import ConfigError
+
+MODES = ("ts1", "mean")
+DRAWS = ("random", "in_order")
+STARTS = ("coil_start", "any")
+
+
+def initial_states(
+    td: TensorDictBase, meta: dict[str, Any], split: str = "test", start: str = "coil_start"
+) -> torch.Tensor:
+    """Observations to start evaluation episodes from: one split's, at coil starts or all.
+
+    A coil start is the first transition of a coil (or of a piece of one that validation
+    split at a gap): a transition whose predecessor is of another coil or not one step back.
+    """
+    if split not in SPLITS:
+        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
+    if start not in STARTS:
+        raise ConfigError(f"start must be one of {STARTS}, got {start!r}")
+    a, b = meta["split_ranges"][split]
+    if b <= a:
+        raise ConfigError(f"split {split!r} of the dataset is empty; change data.split")
+    part = td[a:b]
+    obs = part["observation"].float().clone()
+    if start == "any":
+        return obs
+    coil, step = part["coil_id"].reshape(-1), part["step"].reshape(-1)
+    first = torch.ones(len(coil), dtype=torch.bool)
+    first[1:] = (coil[1:] != coil[:-1]) | (step[1:] != step[:-1] + 1)
+    return obs[first]
+
+
+class PNNEnv(EnvBase):
+    """The PNN ensemble as an environment, ``batch_size=[B]``; see the module docstring.
+
+    Args:
+        model: a fitted :class:`~flatness.models.pnn.PNNEnsemble` (its elites are used).
+        initial_states: ``[N, obs_dim]`` pool of initial observations.
+        action_bounds: ``(low, high)`` of the action in physical units.
+        batch_size: B rollouts in parallel.
+        horizon: steps per episode (truncation).
+        mode: ``"ts1"`` (random elite per row and step, sampled) or ``"mean"``.
+        draw: how resets take initial states from the pool, ``"random"`` or ``"in_order"``.
+        seed: seed of the env's generator (initial states, elites, noise).
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        model: PNNEnsemble,
+        initial_states: torch.Tensor,
+        action_bounds: tuple[Sequence[float] | torch.Tensor, Sequence[float] | torch.Tensor],
+        batch_size: int = 1,
+        horizon: int = 50,
+        mode: str = "ts1",
+        draw: str = "random",
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        for name, value in (("batch_size", batch_size), ("horizon", horizon)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        if mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+        if draw not in DRAWS:
+            raise ConfigError(f"draw must be one of {DRAWS}, got {draw!r}")
+        pool = torch.as_tensor(initial_states, dtype=torch.float32)
+        if pool.ndim != 2 or pool.shape[1] != model.obs_dim or not len(pool):
+            raise ConfigError(
+                f"initial_states must be [N >= 1, {model.obs_dim}], got {tuple(pool.shape)}"
+            )
+        super().__init__(batch_size=torch.Size([batch_size]), device=device)
+        self.model = model.select(model.elites).to(device)  # only the elites, contiguous
+        self.n_elites = len(model.elites)
+        self.pool = pool.to(device)
+        self.horizon, self.mode, self.draw = horizon, mode, draw
+        self._cursor = 0  # next pool entry for draw="in_order"
+        low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
+        self.low, self.high = low, high
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(0 if seed is None else int(seed))
+        b, d = batch_size, model.obs_dim
+        self.obs = torch.zeros(b, d, device=device)
+        self.step_count = torch.zeros(b, dtype=torch.long, device=device)
+        self.clip_count = torch.zeros(b, dtype=torch.long, device=device)  # since each reset
+        self._rows = torch.arange(b, device=device)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(b, d), dtype=torch.float32, device=device),
+            model_disagreement=Unbounded(shape=(b, 1), dtype=torch.float32, device=device),
+            shape=(b,),
+        )
+        self.action_spec = Bounded(
+            low=low.expand(b, -1).clone(), high=high.expand(b, -1).clone(),
+            shape=(b, len(low)), dtype=torch.float32, device=device,
+        )  # fmt: skip
+        self.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=device)
+        flag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool, device=device)  # noqa: E731
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        rows = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            rows = tensordict.get("_reset").reshape(self.batch_size)
+        if self.draw == "in_order":
+            idx = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
+            k = int(rows.sum())
+            idx[rows] = (self._cursor + torch.arange(k, device=self.device)) % len(self.pool)
+            self._cursor = (self._cursor + k) % len(self.pool)
+        else:
+            idx = torch.randint(len(self.pool), self.batch_size, generator=self.generator,
+                                device=self.device)  # fmt: skip
+        start = self.pool[idx]
+        self.obs = torch.where(rows.unsqueeze(-1), start, self.obs)
+        self.step_count = torch.where(rows, 0, self.step_count)
+        self.clip_count = torch.where(rows, 0, self.clip_count)
+        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            observation=self.obs.clone(),
+            model_disagreement=torch.zeros(*self.batch_size, 1, device=self.device),
+            done=false,
+            terminated=false.clone(),
+            truncated=false.clone(),
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
+        model, obs = self.model, self.obs
+        with torch.no_grad():
+            x = model.normalize_inputs(obs, action).expand(self.n_elites, -1, -1)
+            delta, raw = model.forward_normalized(x, bound=False)  # [K, B, D]
+        mean = obs + model.delta_mean + model.delta_std * delta  # each elite's next-obs mean
+        ensemble_mean = mean.mean(0)
+        flat = (mean - ensemble_mean)[..., : schema.N_FLATNESS]
+        disagreement = flat.square().mean(0).sqrt().mean(-1, keepdim=True)
+        if self.mode == "mean":
+            nxt = ensemble_mean
+        else:  # TS1: one elite per row, its Gaussian sampled (variance only where needed)
+            k = torch.randint(self.n_elites, self.batch_size, generator=self.generator,
+                              device=self.device)  # fmt: skip
+            logvar = model.bound_logvar(raw[k, self._rows], k)
+            noise = torch.randn(obs.shape, generator=self.generator, device=self.device)
+            nxt = mean[k, self._rows] + model.delta_std * (0.5 * logvar).exp() * noise
+        nxt, clipped = self.model.clip(nxt)
+        self.clip_count += clipped
+        self.obs = nxt
+        self.step_count += 1
+        reward = -nxt[:, : schema.N_FLATNESS].abs().mean(-1, keepdim=True)
+        truncated = (self.step_count >= self.horizon).unsqueeze(-1)
+        return TensorDict(
+            observation=nxt.clone(),
+            model_disagreement=disagreement,
+            reward=reward,
+            done=truncated.clone(),
+            terminated=torch.zeros_like(truncated),
+            truncated=truncated,
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.generator.manual_seed(0 if seed is None else int(seed))
+        self._cursor = 0

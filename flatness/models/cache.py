@@ -1,0 +1,123 @@
+"""Fit the PNN on a stored dataset, measure it, and cache it for every later run.
+
+The fitted model lives under ``<cache_dir>/pnn/<hash>``, ``<hash>`` covering the dataset's
+content hash and the model and quality settings, written atomically
+(:func:`flatness.data.store.atomic_directory`): the jobs of a sweep that share a dataset
+share one evaluation model, and none reads a half-written one. The entry holds
+``model.pt`` (parameters, normalisation, elites, metrics), ``quality.json``
+(:func:`flatness.models.quality.model_quality`) and ``fit.json`` (the fit log).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from flatness import schema
+from flatness.data.dataset import load_dataset
+from flatness.data.replay import split_view
+from flatness.data.store import atomic_directory, cache_entry, config_hash, write_json_atomic
+from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
+from flatness.models.quality import model_quality
+from flatness.params import Params
+from flatness.schema import ConfigError
+
+CACHE_VERSION = 1  # bump when fitting or the quality report changes what a config produces
+
+
+@dataclass
+class QualitySettings(Params):
+    """``model.quality``: the open-loop horizons of the quality report and its sampling."""
+
+    horizons: list[int] = None  # type: ignore[assignment]
+    particles: int = 32
+    max_windows: int = 2000
+
+    VARIABLE_LENGTH = ("horizons",)
+
+    def __post_init__(self) -> None:
+        if self.horizons is None:
+            self.horizons = [1, 10, 50]
+
+    def check_values(self, key: str) -> None:
+        for name in ("particles", "max_windows"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise self.error(key, name, "must be an integer >= 1")
+        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.horizons):
+            raise self.error(key, "horizons", "must hold integers >= 1")
+
+
+def schema_observation_range(meta: dict[str, Any]) -> tuple[list[float], list[float]]:
+    """Table 1 ranges (as stored with the dataset) of each observation entry."""
+    ranges = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["flatness"]}
+    for e in meta["schema"]["actions"]:
+        ranges[e["name"] + schema.ACTUAL_SUFFIX] = (e["low"], e["high"])
+    names = meta["mdp"]["observation"]
+    return [ranges[n][0] for n in names], [ranges[n][1] for n in names]
+
+
+def fit_on_dataset(
+    td: TensorDictBase,
+    meta: dict[str, Any],
+    params: PNNParams,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> tuple[PNNEnsemble, dict[str, Any]]:
+    """Fit on the train split with early stopping on the val split of a stored dataset."""
+    train = arrays(split_view(td, meta, "train"))
+    val = arrays(split_view(td, meta, "val"))
+    if not len(val[0]):
+        raise ConfigError(
+            "the PNN needs validation coils for early stopping and elites; the dataset's val "
+            "split is empty: set data.split.val > 0"
+        )
+    norm = meta["normalisation"]
+    obs_stats = (
+        torch.tensor(norm["observation"]["mean"]),
+        torch.tensor(norm["observation"]["std"]),
+    )
+    action_stats = (torch.tensor(norm["action"]["mean"]), torch.tensor(norm["action"]["std"]))
+    low, high = schema_observation_range(meta)
+    return fit_pnn(train, val, params, observation_range(train[0], low, high), obs_stats,
+                   action_stats, progress)  # fmt: skip
+
+
+def load_or_fit(
+    dataset: str | Path,
+    params: PNNParams,
+    quality: QualitySettings,
+    cache_dir: str | Path,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> tuple[PNNEnsemble, dict[str, Any], Path, bool]:
+    """The cached model of ``dataset`` with ``params``, fitting and measuring it if needed.
+
+    Returns ``(model, metrics, entry directory, cached)``; ``metrics`` holds ``"quality"``
+    and ``"fit"``.
+    """
+    td, meta = load_dataset(dataset)
+    key = config_hash({"version": CACHE_VERSION, "dataset": meta["content_hash"],
+                       "model": asdict(params), "quality": asdict(quality)})  # fmt: skip
+    entry = cache_entry(cache_dir, "pnn", key)
+    if (entry / "model.pt").is_file():
+        model, metrics = PNNEnsemble.load(entry / "model.pt")
+        return model, metrics, entry, True
+    model, log = fit_on_dataset(td, meta, params, progress)
+    test = split_view(td, meta, "test")
+    if not test.batch_size[0]:
+        raise ConfigError("the dataset's test split is empty: set data.split.test > 0")
+    report = model_quality(model, split_view(td, meta, "train"), test,
+                           meta["mdp"]["observation"], quality.horizons, quality.particles,
+                           quality.max_windows, params.seed)  # fmt: skip
+    metrics = {"quality": report, "fit": {k: v for k, v in log.items() if k != "history"}}
+    with atomic_directory(entry) as tmp:
+        model.save(tmp / "model.pt", metrics)
+        write_json_atomic(tmp / "quality.json", report)
+        write_json_atomic(tmp / "fit.json", log)
+        (tmp / "source.json").write_text(json.dumps({"dataset": str(dataset)}, indent=1))
+    return model, metrics, entry, False
