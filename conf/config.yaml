@@ -5,9 +5,22 @@ defaults:
   - mdp: paper
   - model: pnn
   - algo: sql
+  - eval: default
+  - logger: csv
   - _self_
+  - optional experiment: null   # conf/experiment/<name>.yaml, e.g. experiment=paper_fig3b
 
+# Seeds training and evaluation. The dataset (data.seed) and the evaluation model
+# (model.pnn.seed) have their own, so that a sweep over seeds shares one of each.
 seed: 0
+device: auto       # auto (cuda if available), cpu, cuda, cuda:<i>
+resume: false      # continue the run in hydra.run.dir from its last checkpoint
+train:
+  steps: 30000           # gradient updates
+  eval_every: 1000       # PNNEnv evaluation (the reward curve)
+  checkpoint_every: 5000
+  log_every: 100
+  in_memory: true
 # bounds.<signal>=[low,high] overrides a Table 1 range of flatness/schema.py, e.g.
 #   bounds.rolling_force_kN=[7000,7600]   (null: Table 1)
 paths:
@@ -18,5 +31,9 @@ hydra:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    sweep_status:
+      _target_: flatness.train.SweepStatus

@@ -18,9 +18,11 @@ from omegaconf import MISSING
 from flatness import schema
 from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
+from flatness.evaluate import EvalParams
 from flatness.models.cache import QualitySettings
 from flatness.models.pnn import PNNParams
 from flatness.objectives.recipes import OptimSettings, TrainSettings
+from flatness.params import Params
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 
@@ -118,6 +120,32 @@ class ModelConfig:
     quality: QualitySettings = field(default_factory=QualitySettings)
 
 
+@dataclass
+class TrainParams(Params):
+    """``train.*``: the training budget and how often to log, evaluate and checkpoint."""
+
+    steps: int = 30_000  # gradient updates (critic steps)
+    eval_every: int = 1_000  # updates between evaluations in PNNEnv (the reward curve)
+    checkpoint_every: int = 5_000  # updates between checkpoints (atomic; resume=true)
+    log_every: int = 100  # updates between loss rows in metrics.csv
+    in_memory: bool = True  # replay buffer over a RAM copy of the train split
+
+    def check_values(self, key: str) -> None:
+        for name in ("steps", "eval_every", "checkpoint_every", "log_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise self.error(key, name, "must be an integer >= 1")
+
+
+@dataclass
+class LoggerConfig:
+    """``conf/logger/*.yaml``: the TorchRL logger beside metrics.csv."""
+
+    backend: str = "csv"  # csv | tensorboard | wandb | mlflow | none
+    project: str = "flatness"  # experiment name (W&B project, MLflow experiment)
+    kwargs: dict[str, Any] = field(default_factory=dict)  # passed to the backend
+
+
 # ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are
 # made from flatness.schema so that the schema stays the one source of truth.
 BoundsConfig = make_dataclass(
@@ -134,12 +162,17 @@ class PathsConfig:
 @dataclass
 class RootConfig:
     seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:<i>
+    resume: bool = False
     bounds: Any = field(default_factory=BoundsConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
+    train: TrainParams = field(default_factory=TrainParams)
     data: Any = None
     mdp: Any = None
     model: Any = None
     algo: Any = None
+    eval: Any = None
+    logger: Any = None
 
 
 def register_configs() -> None:
@@ -151,3 +184,5 @@ def register_configs() -> None:
     cs.store(group="mdp", name="mdp_schema", node=MDPConfig)
     cs.store(group="model", name="model_schema", node=ModelConfig)
     cs.store(group="algo", name="algo_schema", node=AlgoConfig)
+    cs.store(group="eval", name="eval_schema", node=EvalParams)
+    cs.store(group="logger", name="logger_schema", node=LoggerConfig)

@@ -1,7 +1,7 @@
 """``flatness-data``: build a dataset (Hydra entry point).
 
     flatness-data                                   # embedded default: the simulated mill
-    flatness-data data.num_coils=20 seed=3          # smaller, another seed
+    flatness-data data.num_coils=20 data.seed=3     # smaller, another seed
     flatness-data data=historian data.path=FILE     # a mill's CSV / Parquet export
 
 The embedded default rolls the PI-controlled plant and writes its per-step log as Parquet;
@@ -32,7 +32,13 @@ from flatness.data.dataset import check_split_fractions, is_complete
 from flatness.data.historian import DataError, HistorianSpec, list_files
 from flatness.data.ingest import ingest
 from flatness.data.mdp import check_mdp
-from flatness.data.store import atomic_directory, cache_entry, config_hash, write_json_atomic
+from flatness.data.store import (
+    atomic_directory,
+    cache_entry,
+    config_hash,
+    exclusive,
+    write_json_atomic,
+)
 from flatness.data.validate import ValidationParams, report_lines
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
@@ -143,6 +149,7 @@ def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[s
     check_split_fractions(data["split"])
     validation = ValidationParams.from_dict(data["validation"], "data.validation")
     identity: dict[str, Any] = {"version": CACHE_VERSION, "mdp": [mdp, action], "bounds": bounds}
+    mill = controller = None
     if data["source"] == "synthetic":
         mill, controller = _check_synthetic(data)
         spec, files = synthetic_spec(), None
@@ -160,6 +167,15 @@ def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[s
     if is_complete(final):
         return final, json.loads((final / "meta.json").read_text()), True
 
+    with exclusive(final):  # parallel jobs of a sweep: one builds, the others wait
+        if is_complete(final):
+            return final, json.loads((final / "meta.json").read_text()), True
+        return _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
+                            mill, controller, report_dir)  # fmt: skip
+
+
+def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds, mill,
+                 controller, report_dir) -> tuple[Path, dict[str, Any], bool]:  # fmt: skip
     source: dict[str, Any] = {"kind": data["source"], "config": data, "config_key": key}
     with atomic_directory(final) as tmp:
         if files is None:

@@ -79,7 +79,7 @@ def test_split_is_by_coil_deterministic_and_disjoint():
 
 
 def test_flatness_data_writes_dataset_and_reuses_it(tmp_path):
-    cfg = compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "seed=4")
+    cfg = compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "data.seed=4")
     path, meta, cached = build(cfg)
     assert not cached and (path / "log.parquet").is_file() and (path / "report.json").is_file()
     td, meta2 = load_dataset(path)
@@ -104,9 +104,9 @@ def test_flatness_data_writes_dataset_and_reuses_it(tmp_path):
     assert meta["normalisation"]["action"]["low"] == low.tolist()
     assert meta["mdp"]["name"] == "paper" and meta["content_hash"].startswith("sha256:")
     # same configs: the cached entry is found, nothing rebuilt
-    again = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "seed=4"))
+    again = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "data.seed=4"))
     assert again[0] == path and again[2]
-    other = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "seed=5"))
+    other = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "data.seed=5"))
     assert other[0] != path and other[1]["content_hash"] != meta["content_hash"]
 
 

@@ -34,7 +34,7 @@ columns:
   roll_tilt_mm_actual: null
 csv_sep: ","
 csv_decimal: "."
-seed: ${seed}
+seed: 0             # coil split (and the simulation); independent of the training seed
 split:
   train: 0.8
   val: 0.1

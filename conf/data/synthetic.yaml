@@ -11,7 +11,7 @@ source: synthetic
 num_coils: 100        # C: coils rolled
 coil_length: 1000     # T: samples per coil (0.2 s each)
 batch_coils: null     # coils simulated in parallel; null = all at once
-seed: ${seed}
+seed: 0             # coil split (and the simulation); independent of the training seed
 split:
   train: 0.8
   val: 0.1

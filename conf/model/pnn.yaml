@@ -15,7 +15,7 @@ pnn:
   batch_size: 256
   max_epochs: 100
   patience: 5             # early stopping on the validation NLL
-  seed: ${seed}
+  seed: 0                # independent of the training seed: one model per dataset
 quality:                  # open-loop predictions on the test coils vs persistence and linear
   horizons: [1, 10, 50]
   particles: 32

@@ -52,6 +52,7 @@ def make_replay_buffer(
     in_memory: bool = False,
     device: str | torch.device = "cpu",
     scale_actions: bool = False,
+    generator: torch.Generator | None = None,
     **kwargs: Any,
 ) -> TensorDictReplayBuffer:
     """A ``TensorDictReplayBuffer`` sampling uniformly (with replacement) from one split.
@@ -61,6 +62,8 @@ def make_replay_buffer(
         split: ``"train"``, ``"val"`` or ``"test"``.
         batch_size: transitions per sample.
         seed: seeds the buffer's own generator: the same seed gives the same batches.
+        generator: use this generator instead (its state can then be saved and restored,
+            e.g. by a checkpoint); ``seed`` is then ignored.
         in_memory: copy the split into RAM first (faster sampling) instead of a view.
         device: where sampled batches go.
         scale_actions: sample ``"action"`` mapped to ``[-1, 1]`` by the dataset's action
@@ -81,7 +84,8 @@ def make_replay_buffer(
         raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
     if in_memory:
         view = view.clone()
-    generator = None if seed is None else torch.Generator().manual_seed(int(seed))
+    if generator is None and seed is not None:
+        generator = torch.Generator().manual_seed(int(seed))
     rb = TensorDictReplayBuffer(
         storage=TensorStorage(view, device=device),
         sampler=RandomSampler(),

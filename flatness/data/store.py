@@ -8,6 +8,7 @@ exists only once everything in it was written.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -55,6 +56,31 @@ def atomic_directory(final: Path) -> Iterator[Path]:
         if not final.exists():
             raise
         shutil.rmtree(tmp, ignore_errors=True)  # another job won the race; its entry is equal
+
+
+@contextmanager
+def exclusive(final: Path) -> Iterator[None]:
+    """An exclusive lock for building the entry ``final`` of ``<cache>/<kind>/``
+    (the lock file is ``<cache>/locks/<kind>/<name>.lock``, out of the entries' way).
+
+    The jobs of a sweep that need the same entry then build it once: the first holds the
+    lock, the others wait and find the entry complete. (``flock``; on a network file
+    system without locks the atomic rename still keeps readers safe, only work is
+    repeated.)
+    """
+    final = Path(final)
+    locks = final.parent.parent / "locks" / final.parent.name
+    locks.mkdir(parents=True, exist_ok=True)
+    with open(locks / f"{final.name}.lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        except OSError:  # no locking here: fall back to atomic renames alone
+            yield
+            return
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:

@@ -22,7 +22,13 @@ from tensordict import TensorDictBase
 from flatness import schema
 from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
-from flatness.data.store import atomic_directory, cache_entry, config_hash, write_json_atomic
+from flatness.data.store import (
+    atomic_directory,
+    cache_entry,
+    config_hash,
+    exclusive,
+    write_json_atomic,
+)
 from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
 from flatness.models.quality import model_quality
 from flatness.params import Params
@@ -107,6 +113,14 @@ def load_or_fit(
     if (entry / "model.pt").is_file():
         model, metrics = PNNEnsemble.load(entry / "model.pt")
         return model, metrics, entry, True
+    with exclusive(entry):  # parallel jobs of a sweep: one fits, the others wait
+        if (entry / "model.pt").is_file():
+            model, metrics = PNNEnsemble.load(entry / "model.pt")
+            return model, metrics, entry, True
+        return _fit_entry(entry, dataset, td, meta, params, quality, progress)
+
+
+def _fit_entry(entry, dataset, td, meta, params, quality, progress):
     model, log = fit_on_dataset(td, meta, params, progress)
     test = split_view(td, meta, "test")
     if not test.batch_size[0]:

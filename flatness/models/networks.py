@@ -37,7 +37,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import (
@@ -150,8 +150,9 @@ def make_tanh_normal_actor(
 ) -> ProbabilisticActor:
     """Stochastic actor: a tanh-normal on ``[-1, 1]`` whose loc and scale the MLP gives.
 
-    Deterministic use (evaluation) takes the distribution's mode-like deterministic sample
-    (``tanh(loc)``).
+    Its default interaction is deterministic (the distribution's deterministic sample,
+    ``tanh(loc)``), so evaluation and deployment need no exploration context; the losses
+    that sample (CQL) ask for random actions explicitly.
     """
     norm = _normalize(obs_stats)
     net = nn.Sequential(
@@ -166,6 +167,7 @@ def make_tanh_normal_actor(
         spec=scaled_action_spec(action_dim),
         distribution_class=TanhNormal,
         distribution_kwargs={"low": -1.0, "high": 1.0},
+        default_interaction_type=InteractionType.DETERMINISTIC,
     )
 
 

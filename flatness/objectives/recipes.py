@@ -249,7 +249,9 @@ def make_loss(
     networks: dict[str, Any] = {"actor_network": build_actor(obs_stats, action_dim, **net)}
     n = recipe.critics
     if isinstance(n, str):
-        n = loss_kwargs.get(n, _default_option(recipe.loss_class, n))
+        option, n = n, loss_kwargs.get(n, _default_option(recipe.loss_class, n))
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"algo.loss.{option} must be an integer >= 1, got {n!r}")
     if n:
         networks["qvalue_network"] = make_critics(n, obs_stats, action_dim, **net)
     if recipe.value:

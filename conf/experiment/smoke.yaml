@@ -1,0 +1,26 @@
+# @package _global_
+# End to end in well under a minute on 2 cores (tests): a small mill, a small model, a short
+# training. `flatness-train experiment=smoke`.
+defaults:
+  - override /logger: csv
+
+data:
+  num_coils: 20
+  coil_length: 200
+model:
+  pnn:
+    max_epochs: 5
+  quality:
+    horizons: [1, 10]
+    max_windows: 500
+algo:
+  networks:
+    hidden_sizes: [64, 64]
+train:
+  steps: 600
+  eval_every: 100
+  checkpoint_every: 200
+  log_every: 50
+eval:
+  episodes: 16
+  final_episodes: 32

@@ -1,0 +1,87 @@
+"""A trained policy on disk: the actor, its normalisation and the mill's action bounds.
+
+``policy.pt`` holds what it takes to rebuild the policy without the training config: the
+actor kind and layers, its parameters (observation normalisation included), the action
+bounds and the names of the observation and action entries. :func:`load_policy` returns
+a TensorDict module that reads ``"observation"`` and writes ``"action"`` in physical
+units, clamped to the bounds — what a mill would run, and what ``flatness-export`` reads.
+
+Example:
+    >>> import torch, tempfile
+    >>> from tensordict import TensorDict
+    >>> from flatness.models import make_actor
+    >>> stats = {"mean": [0.0] * 4, "std": [1.0] * 4}
+    >>> actor = make_actor(stats, hidden_sizes=[16])
+    >>> low, high = torch.zeros(4), torch.ones(4) * 10
+    >>> path = tempfile.mktemp(suffix=".pt")
+    >>> save_policy(path, actor, "deterministic", {"hidden_sizes": [16], "activation": "relu"},
+    ...             stats, low, high, {"algo": "sql"})
+    >>> policy = load_policy(path)
+    >>> a = policy(TensorDict({"observation": torch.randn(3, 4)}, [3]))["action"]
+    >>> bool(((a >= low) & (a <= high)).all())
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+
+from flatness import schema
+from flatness.models.networks import make_actor, make_tanh_normal_actor, physical_policy
+
+FORMAT_VERSION = 1
+BUILDERS = {"deterministic": make_actor, "tanh_normal": make_tanh_normal_actor}
+
+
+def save_policy(
+    path: str | Path,
+    actor: TensorDictModule,
+    kind: str,
+    networks: Mapping[str, Any],
+    obs_stats: Mapping[str, Sequence[float]],
+    low: torch.Tensor,
+    high: torch.Tensor,
+    info: Mapping[str, Any] | None = None,
+    observation_names: Sequence[str] = schema.FLATNESS_NAMES,
+) -> None:
+    """Write the policy file atomically (``info``: provenance, e.g. algo and run dir)."""
+    path = Path(path)
+    blob = {
+        "format_version": FORMAT_VERSION,
+        "kind": kind,
+        "networks": dict(networks),
+        "obs_stats": {k: list(map(float, v)) for k, v in obs_stats.items()},
+        "low": torch.as_tensor(low, dtype=torch.float32).tolist(),
+        "high": torch.as_tensor(high, dtype=torch.float32).tolist(),
+        "observation_names": list(observation_names),
+        "action_names": list(schema.ACTION_NAMES),
+        "state_dict": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
+        "info": dict(info or {}),
+    }
+    tmp = path.with_name(f".tmp-{path.name}")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+
+
+def load_policy(path: str | Path) -> TensorDictSequential:
+    """The physical-units policy saved by :func:`save_policy` (eval mode)."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if blob.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: not a flatness policy file (format {blob.get('format_version')})"
+        )
+    actor = BUILDERS[blob["kind"]](blob["obs_stats"], len(blob["low"]), **blob["networks"])
+    actor.load_state_dict(blob["state_dict"])
+    policy = physical_policy(actor, torch.tensor(blob["low"]), torch.tensor(blob["high"]))
+    return policy.eval()
+
+
+def policy_info(path: str | Path) -> dict[str, Any]:
+    """The metadata of a policy file (everything but the parameters)."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    return {k: v for k, v in blob.items() if k != "state_dict"}

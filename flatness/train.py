@@ -1,0 +1,475 @@
+"""``flatness-train``: the main job (Hydra entry point).
+
+    flatness-train                                    # SQL on the embedded default
+    flatness-train algo=cql seed=3                    # a baseline, another seed
+    flatness-train experiment=smoke                   # end to end in well under a minute
+    flatness-train -m experiment=paper_fig3b hydra/launcher=local   # a sweep, in parallel
+    flatness-train resume=true hydra.run.dir=outputs/2026-12-13/10-00-00   # continue a run
+
+dataset (cached, :mod:`flatness.make_dataset`) → PNN evaluation model (cached,
+:mod:`flatness.models.cache`) → training of the algorithm of ``conf/algo`` with
+:class:`~flatness.objectives.Updater` → an evaluation in :class:`~flatness.envs.PNNEnv`
+every ``train.eval_every`` updates (same initial states and noise each time: the paper's
+reward curve) → the final comparison with the factory PI in PNNEnv and, when the data is
+the simulated mill, on :class:`~flatness.plant.MillEnv`, the ground truth.
+
+The run directory (Hydra's) gets ``config.yaml`` (resolved), ``metrics.csv`` (one row per
+log or evaluation), ``logs/`` (the TorchRL logger of ``conf/logger``),
+``checkpoints/last.pt`` (atomic; ``resume=true`` continues from it and reproduces the
+uninterrupted run), ``policy.pt`` (:mod:`flatness.policy`), ``summary.json`` and
+``status.json`` (running / complete / failed). In a sweep a failing job records its error
+in its ``status.json`` and the others go on; the sweep directory's ``sweep_status.json``
+says which jobs failed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import hydra
+import pandas as pd
+import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
+from hydra.types import RunMode
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from flatness.config import CONF_DIR, TrainParams, register_configs
+from flatness.data.dataset import load_dataset
+from flatness.data.historian import DataError
+from flatness.data.mdp import observation_names
+from flatness.data.replay import make_replay_buffer
+from flatness.data.store import write_json_atomic
+from flatness.envs import PNNEnv, initial_states
+from flatness.evaluate import EvalParams, closed_loop, compare_with_pi, flatness_stats
+from flatness.fit_model import evaluation_model, model_settings
+from flatness.make_dataset import build
+from flatness.objectives import make_loss, make_updater, read_algo
+from flatness.plant import MillEnv
+from flatness.plant.mill import MillParams
+from flatness.plant.pi import PIParams
+from flatness.policy import save_policy
+from flatness.schema import ConfigError
+
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "none")
+HALT_ENV = "FLATNESS_HALT_AFTER"  # tests: die like a killed job right after this update
+# keys a resumed run may change: the flag itself, and where its outputs go
+RESUMABLE_CHANGES = ("resume",)
+
+
+@dataclass
+class Settings:
+    """Everything checked before any work starts."""
+
+    train: TrainParams
+    eval: EvalParams
+    algo: dict[str, Any]
+    actor_kind: str  # "deterministic" or "tanh_normal" (the loss's recipe)
+    device: torch.device
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ConfigError(f"device must be auto, cpu, cuda or cuda:<i>, got {name!r}") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={name}: CUDA is not available here; use device=cpu or auto")
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be auto, cpu, cuda or cuda:<i>, got {name!r}")
+    return device
+
+
+def check_config(cfg: DictConfig) -> Settings:
+    """Reject a bad config, naming the key, before the dataset or any model is built."""
+    train = TrainParams.from_dict(OmegaConf.to_container(cfg.train, resolve=True), "train")
+    evaluation = EvalParams.from_dict(OmegaConf.to_container(cfg.eval, resolve=True), "eval")
+    model_settings(cfg)
+    algo, recipe, _ = read_algo(cfg.algo)
+    # build the loss once on placeholder statistics: every loss option is checked now
+    dim = len(observation_names(cfg.mdp.name))
+    make_loss(algo, {"mean": [0.0] * dim, "std": [1.0] * dim})
+    if cfg.logger.backend not in LOGGERS:
+        raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {cfg.logger.backend!r}")
+    return Settings(train, evaluation, algo, recipe.actor, resolve_device(cfg.device))
+
+
+# ------------------------------------------------------------------------------ pieces
+def make_logger(cfg: DictConfig, run_dir: Path):
+    """The TorchRL logger of ``conf/logger`` writing under ``<run dir>/logs`` (or None)."""
+    backend = cfg.logger.backend
+    if backend == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs = dict(cfg.logger.kwargs or {})
+    extra = {"wandb": {"wandb_kwargs": {"project": cfg.logger.project, "dir": str(run_dir),
+                                        **kwargs}},
+             "mlflow": {"mlflow_kwargs": kwargs}}.get(backend, {})  # fmt: skip
+    try:
+        return get_logger(backend, logger_name=str(run_dir / "logs"),
+                          experiment_name=cfg.logger.project, **extra)  # fmt: skip
+    except ImportError as err:
+        raise ConfigError(
+            f"logger={backend} needs its package: pip install -e '.[{backend}]' ({err})"
+        ) from err
+
+
+def flat_config(obj: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(obj, dict):
+        out: dict[str, Any] = {}
+        for k, v in obj.items():
+            out.update(flat_config(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: obj}
+
+
+def check_resume(saved: dict[str, Any], current: dict[str, Any]) -> None:
+    """A resumed run must have the config of the run it continues."""
+    a, b = flat_config(saved), flat_config(current)
+    changed = sorted(k for k in set(a) | set(b)
+                     if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES)  # fmt: skip
+    if changed:
+        shown = ", ".join(f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in changed[:8])
+        raise ConfigError(
+            f"resume=true: the config differs from the run's checkpoint in {shown}; resume "
+            "with the run's own overrides (see its config.yaml) or start a new run"
+        )
+
+
+class Metrics:
+    """``metrics.csv``: one row per loss log or evaluation, rewritten atomically."""
+
+    def __init__(self, path: Path, rows: list[dict[str, Any]] | None = None) -> None:
+        self.path, self.rows = path, list(rows or [])
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+
+    def write(self) -> None:
+        tmp = self.path.with_name(f".tmp-{self.path.name}")
+        pd.DataFrame(self.rows).to_csv(tmp, index=False)
+        tmp.replace(self.path)
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{path.name}")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def rng_state(generator: torch.Generator) -> dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "replay": generator.get_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any], generator: torch.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    generator.set_state(state["replay"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ---------------------------------------------------------------------------- training
+def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, Any]:
+    """The whole job; returns the summary (also written to ``summary.json``)."""
+    t_start = time.perf_counter()
+    settings = check_config(cfg)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    checkpoint = None
+    if cfg.resume:
+        if not ckpt_path.is_file():
+            raise ConfigError(
+                f"resume=true but {ckpt_path} does not exist; point hydra.run.dir at the run "
+                "to continue (its directory under outputs/)"
+            )
+        checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        check_resume(checkpoint["config"], resolved)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
+
+    path, meta, _ = build(cfg)
+    n_train = meta["split_transitions"]["train"]
+    batch_size = int(settings.algo.get("batch_size", 256))
+    if batch_size > n_train:
+        raise ConfigError(
+            f"algo.batch_size={batch_size} is larger than the {n_train} train transitions of "
+            "the dataset; lower algo.batch_size or use more data (data.num_coils)"
+        )
+    model, model_metrics, model_info = evaluation_model(cfg, verbose=progress)
+    td, meta = load_dataset(path)
+    obs_stats = meta["normalisation"]["observation"]
+    action = meta["normalisation"]["action"]
+    low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
+    device, tp, ep = settings.device, settings.train, settings.eval
+
+    torch.manual_seed(cfg.seed)
+    loss = make_loss(settings.algo, obs_stats).to(device)
+    updater = make_updater(loss, settings.algo)
+    generator = torch.Generator().manual_seed(int(cfg.seed))
+    rb = make_replay_buffer((td, meta), "train", batch_size, in_memory=tp.in_memory,
+                            device=device, scale_actions=True, generator=generator)  # fmt: skip
+    pool = initial_states(td, meta, ep.split, ep.start)
+    networks = {"hidden_sizes": [256, 256], "activation": "relu",
+                **settings.algo.get("networks", {})}  # fmt: skip
+
+    def physical_actor():
+        from flatness.models import physical_policy
+
+        actor = loss.get_stateful_net("actor_network").to("cpu").eval()
+        return actor, physical_policy(actor, low, high)
+
+    def evaluate_now(step: int) -> dict[str, Any]:
+        _, policy = physical_actor()
+        env = PNNEnv(model, pool, (low, high), batch_size=ep.episodes, horizon=ep.horizon,
+                     mode=ep.mode, seed=ep.seed)  # fmt: skip
+        rollout = closed_loop(env, policy, ep.horizon)
+        stats = flatness_stats(rollout)
+        disagreement = float(rollout["next", "model_disagreement"].mean())
+        row = {
+            "step": step,
+            "kind": "eval",
+            "eval_return": stats["return"],
+            "eval_mean_abs": stats["mean_abs_all"],
+            "eval_disagreement": disagreement,
+        }
+        row.update({f"eval_mean_abs_{i + 1}": v for i, v in enumerate(stats["mean_abs"])})
+        return row
+
+    metrics = Metrics(run_dir / "metrics.csv")
+    logger = make_logger(cfg, run_dir)
+    start = 0
+    if checkpoint is not None:
+        loss.load_state_dict(checkpoint["loss"])
+        updater.load_state_dict(checkpoint["updater"])
+        set_rng_state(checkpoint["rng"], generator)
+        metrics = Metrics(run_dir / "metrics.csv", checkpoint["metrics"])
+        start = checkpoint["step"]
+    elif tp.steps:
+        metrics.add(evaluate_now(0))
+
+    def log(row: dict[str, Any]) -> None:
+        metrics.add(row)
+        if logger is not None:
+            for k, v in row.items():
+                if k not in ("step", "kind") and isinstance(v, int | float):
+                    logger.log_scalar(k, v, step=row["step"])
+
+    halt = int(os.environ.get(HALT_ENV, "0") or 0)
+    bar = tqdm(total=tp.steps, initial=start, desc=f"{cfg.algo.name} seed {cfg.seed}",
+               unit="upd", file=sys.stderr, disable=not progress, mininterval=1.0)  # fmt: skip
+    last_eval = metrics.rows[-1].get("eval_return") if metrics.rows else None
+    sums: dict[str, float] = {}
+    count = 0
+    t_train = time.perf_counter()
+    for step in range(start + 1, tp.steps + 1):
+        out = updater.update(rb.sample())
+        for k, v in out.items():
+            if k.startswith("loss_") or k in ("q_data", "q_policy", "lmbd", "bc_loss"):
+                sums[k] = sums.get(k, 0.0) + float(v)
+        count += 1
+        if step % tp.log_every == 0:
+            row = {"step": step, "kind": "train", **{k: v / count for k, v in sums.items()}}
+            if any(k.startswith("loss_") and not math.isfinite(v) for k, v in row.items()):
+                raise FloatingPointError(
+                    f"a loss is not finite at update {step}: {row}; lower the learning rates "
+                    "(algo.optim.*) or check the data"
+                )
+            log(row)
+            sums, count = {}, 0
+            bar.set_postfix(
+                {k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")}
+                | ({"eval": f"{last_eval:.1f}"} if last_eval is not None else {})
+            )
+        if step % tp.eval_every == 0 or step == tp.steps:
+            row = evaluate_now(step)
+            last_eval = row["eval_return"]
+            log(row)
+        if step % tp.log_every == 0 or step % tp.eval_every == 0:
+            metrics.write()
+        if step % tp.checkpoint_every == 0 or step == tp.steps:
+            save_checkpoint(ckpt_path, {
+                "step": step, "config": resolved, "loss": loss.state_dict(),
+                "updater": updater.state_dict(), "rng": rng_state(generator),
+                "metrics": metrics.rows,
+            })  # fmt: skip
+        bar.update(1)
+        if halt and step == halt:
+            bar.close()
+            metrics.write()
+            os._exit(75)  # a kill, as far as the run directory can tell
+    bar.close()
+    metrics.write()
+    train_seconds = time.perf_counter() - t_train
+
+    # final comparison with the factory PI, from the same states with the same noise
+    actor, policy = physical_actor()
+    is_synthetic = cfg.data.source == "synthetic"
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    pi_params = PIParams.from_dict(data["controller"], "data.controller") if is_synthetic else None
+    pi_kwargs = {"pi_params": pi_params, "sample_period_s": meta["sample_period_s"],
+                 "bounds": {e["name"]: (e["low"], e["high"])
+                            for e in meta["schema"]["actions"]}}  # fmt: skip
+    final: dict[str, Any] = {}
+    if meta["mdp"]["action_kind"] == "increment":
+        final["note"] = ("actions are increments: the PI (absolute setpoints) cannot run in "
+                         "this env; no comparison with PI")  # fmt: skip
+    else:
+        final["pnn"] = compare_with_pi(
+            lambda s: PNNEnv(model, pool, (low, high), batch_size=ep.final_episodes,
+                             horizon=ep.horizon, mode=ep.mode, seed=s),
+            policy, ep.horizon, pi_seed=ep.seed, env_seed=ep.seed, **pi_kwargs,
+        )  # fmt: skip
+        if is_synthetic and ep.plant:
+            mill = MillParams.from_dict(data["mill"], "data.mill")
+            final["plant"] = compare_with_pi(
+                lambda s: MillEnv(ep.final_episodes, mill, coil_length=max(ep.horizon,
+                                  data["coil_length"]), mdp=meta["mdp"]["name"], seed=s),
+                policy, ep.horizon, pi_seed=ep.seed, env_seed=ep.seed, **pi_kwargs,
+            )  # fmt: skip
+        if not is_synthetic:
+            final["pi"] = "the tool's generic factory PI (flatness.plant.pi defaults)"
+    save_policy(run_dir / "policy.pt", actor, settings.actor_kind, networks, obs_stats, low, high,
+                {"algo": cfg.algo.name, "seed": cfg.seed, "steps": tp.steps,
+                 "run_dir": str(run_dir), "mdp": meta["mdp"]},
+                observation_names=meta["mdp"]["observation"])  # fmt: skip
+    evals = [r for r in metrics.rows if r.get("kind") == "eval"]
+    summary = {
+        "algo": cfg.algo.name,
+        "seed": cfg.seed,
+        "steps": tp.steps,
+        "device": str(device),
+        "seconds": {"total": time.perf_counter() - t_start, "training": train_seconds},
+        "run_dir": str(run_dir),
+        "dataset": str(path),
+        "pnn": {"entry": str(model_info["entry"]), "fit": model_metrics["fit"],
+                "one_step_rmse": model_metrics["quality"]["horizons"].get("1", {}).get("pnn")},
+        "eval_curve": [{"step": r["step"], "return": r["eval_return"]} for r in evals],
+        "final": final,
+        "files": {name: str(run_dir / name) for name in
+                  ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints")},
+    }  # fmt: skip
+    write_json_atomic(run_dir / "summary.json", summary)
+    if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "close"):
+        try:
+            logger.experiment.close()
+        except Exception:  # a logger that cannot close cleanly must not fail the run
+            pass
+    return summary
+
+
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """The one-screen summary printed at the end."""
+    lines = [f"flatness-train: {summary['algo']} seed {summary['seed']}, {summary['steps']} "
+             f"updates in {summary['seconds']['total']:.0f} s on {summary['device']}"]  # fmt: skip
+    curve = summary["eval_curve"]
+    if curve:
+        lines.append(
+            f"  PNNEnv return (E episodes x H steps): {curve[0]['return']:.1f} at step "
+            f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at step {curve[-1]['step']}"
+        )
+    for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
+        res = summary["final"].get(where)
+        if not res:
+            continue
+        lines.append(
+            f"  vs factory PI {label}: return {res['policy']['return']:.1f} vs "
+            f"{res['pi']['return']:.1f}"
+        )
+        lines.append("    mean |flatness| per state  policy " + " ".join(
+            f"{v:6.3f}" for v in res["policy"]["mean_abs"]) + "   PI " + " ".join(
+            f"{v:6.3f}" for v in res["pi"]["mean_abs"]))  # fmt: skip
+        lines.append("    change vs PI, mean / STD [%]     " + " ".join(
+            f"{v:+6.1f}" for v in res["mean_abs_change_pct"]) + "   /  " + " ".join(
+            f"{v:+6.1f}" for v in res["std_abs_change_pct"]))  # fmt: skip
+    if "note" in summary["final"]:
+        lines.append(f"  {summary['final']['note']}")
+    lines.append(
+        f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
+        "summary.json, checkpoints/"
+    )
+    return lines
+
+
+def write_status(run_dir: Path, status: str, **extra: Any) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        overrides = list(HydraConfig.get().overrides.task)
+    except ValueError:
+        overrides = []
+    write_json_atomic(run_dir / "status.json", {"status": status, "overrides": overrides,
+                                                "time": time.time(), **extra})  # fmt: skip
+
+
+class SweepStatus(Callback):
+    """Hydra callback: at the end of a sweep, ``sweep_status.json`` lists every job's state."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep = Path(config.hydra.sweep.dir)
+        jobs = []
+        for status_file in sorted(sweep.glob("*/status.json")):
+            entry = json.loads(status_file.read_text())
+            jobs.append(
+                {
+                    "dir": str(status_file.parent),
+                    "status": entry.get("status"),
+                    "overrides": entry.get("overrides"),
+                    "error": entry.get("error"),
+                }
+            )
+        failed = [j for j in jobs if j["status"] != "complete"]
+        write_json_atomic(sweep / "sweep_status.json",
+                          {"jobs": jobs, "complete": len(jobs) - len(failed),
+                           "failed": len(failed)})  # fmt: skip
+        print(f"sweep {sweep}: {len(jobs) - len(failed)} of {len(jobs)} jobs complete")
+        for j in failed:
+            print(f"  FAILED {j['dir']} {' '.join(j['overrides'] or [])}: {j['error']}")
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def main(cfg: DictConfig) -> None:
+    hc = HydraConfig.get()
+    run_dir = Path(hc.runtime.output_dir)
+    multirun = hc.mode == RunMode.MULTIRUN
+    write_status(run_dir, "running")
+    try:
+        summary = train(cfg, run_dir)
+    except (ConfigError, DataError) as err:
+        kind = "config error" if isinstance(err, ConfigError) else "data error"
+        write_status(run_dir, "failed", error=f"{kind}: {err}")
+        print(f"flatness-train: {kind}: {err}", file=sys.stderr)
+        if not multirun:
+            sys.exit(2 if isinstance(err, ConfigError) else 3)
+        return
+    except Exception as err:
+        write_status(run_dir, "failed", error=f"{type(err).__name__}: {err}",
+                     traceback=traceback.format_exc())  # fmt: skip
+        if not multirun:
+            raise
+        print(f"flatness-train: job {run_dir} failed: {type(err).__name__}: {err}",
+              file=sys.stderr)  # fmt: skip
+        return
+    write_status(run_dir, "complete")
+    for line in summary_lines(summary):
+        print(line)
+
+
+register_configs()
+
+if __name__ == "__main__":
+    main()

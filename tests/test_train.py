@@ -1,0 +1,220 @@
+"""flatness-train end to end: files, resume, sweeps with both launchers, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException, MissingConfigException
+from omegaconf.errors import ConfigKeyError
+from tensordict import TensorDict
+
+from flatness.config import CONF_DIR
+from flatness.policy import load_policy
+from flatness.schema import ConfigError
+from flatness.train import HALT_ENV, check_config, train
+
+FILES = ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints/last.pt")
+
+
+def compose_cfg(tmp, *overrides, hydra_cfg: bool = False):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=[f"paths.cache_dir={tmp}/cache", *overrides],
+                       return_hydra_config=hydra_cfg)  # fmt: skip
+
+
+def cli(*args, cwd=None, env=None, timeout=300):
+    return subprocess.run([sys.executable, "-m", "flatness.train", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd, env=env)  # fmt: skip
+
+
+def entries(cache: Path, kind: str) -> list[Path]:
+    return list((cache / kind).iterdir())
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("smoke")
+    run = tmp / "run"
+    summary = train(compose_cfg(tmp, "experiment=smoke"), run, progress=False)
+    return {"tmp": tmp, "run": run, "summary": summary}
+
+
+# ---------------------------------------------------------------------------- configs
+def conf_options():
+    for group in ("data", "mdp", "model", "algo", "eval", "logger", "experiment"):
+        for f in sorted((Path(CONF_DIR) / group).glob("*.yaml")):
+            yield group, f.stem
+
+
+@pytest.mark.parametrize("group, name", list(conf_options()))
+def test_every_conf_file_composes_and_passes_the_checks(tmp_path, group, name):
+    extra = ["data.path=somewhere.csv"] if (group, name) == ("data", "historian") else []
+    cfg = compose_cfg(tmp_path, f"{group}={name}", *extra)
+    if group != "logger" or name in ("csv", "none"):  # other loggers need their packages
+        check_config(cfg)
+
+
+@pytest.mark.parametrize("launcher", ["local", "slurm", "joblib", "submitit_local"])
+def test_launcher_presets_compose(tmp_path, launcher):
+    cfg = compose_cfg(tmp_path, f"hydra/launcher={launcher}", hydra_cfg=True)
+    assert "_target_" in cfg.hydra.launcher
+
+
+def test_paper_sweeps_are_in_the_experiment_files(tmp_path):
+    sweeps = {
+        "paper_fig3a": {"algo.loss.num_qvalue_nets": "2,4,6,8,10", "seed": "0,1,2,3,4"},
+        "paper_fig3b": {"algo.loss.alpha": "1.5,2.5,3.5,5,10,20,30", "seed": "0,1,2,3,4"},
+        "paper_fig4": {"algo": "bc,cql,iql,td3bc,sql", "seed": "0,1,2,3,4"},
+        "paper_table2": {"seed": "0,1,2,3,4"},
+    }
+    for name, params in sweeps.items():
+        cfg = compose_cfg(tmp_path, f"experiment={name}", hydra_cfg=True)
+        assert dict(cfg.hydra.sweeper.params) == params, name
+    assert compose_cfg(tmp_path, "experiment=paper_fig3a").algo.loss.alpha == 2.5
+    assert compose_cfg(tmp_path, "experiment=paper_fig3b").algo.loss.num_qvalue_nets == 4
+
+
+# ------------------------------------------------------------------------- end to end
+def test_smoke_writes_the_documented_files_and_sql_improves(smoke):
+    run, summary = smoke["run"], smoke["summary"]
+    for name in FILES:
+        assert (run / name).is_file(), name
+    metrics = pd.read_csv(run / "metrics.csv")
+    evals = metrics[metrics["kind"] == "eval"]
+    assert list(evals["step"]) == [0, 100, 200, 300, 400, 500, 600]
+    assert {"loss_actor", "loss_qvalue", "eval_return", "eval_disagreement"} <= set(metrics)
+    assert evals["eval_return"].iloc[-1] > evals["eval_return"].iloc[0]
+    saved = json.loads((run / "summary.json").read_text())
+    assert saved["final"]["pnn"]["policy"]["mean_abs"] and saved["final"]["plant"]["pi"]
+    assert len(saved["final"]["plant"]["mean_abs_change_pct"]) == 4
+    assert summary["eval_curve"][0]["step"] == 0
+    assert (run / "logs").is_dir()  # TorchRL's CSVLogger
+
+
+def test_saved_policy_runs_in_physical_units_within_the_bounds(smoke):
+    policy = load_policy(smoke["run"] / "policy.pt")
+    obs = torch.randn(500, 4) * 50
+    action = policy(TensorDict({"observation": obs}, [500]))["action"]
+    meta = json.loads((Path(smoke["summary"]["dataset"]) / "meta.json").read_text())
+    low = torch.tensor(meta["normalisation"]["action"]["low"])
+    high = torch.tensor(meta["normalisation"]["action"]["high"])
+    assert ((action >= low) & (action <= high)).all() and action[:, 0].min() > 7000
+
+
+def test_resume_reproduces_the_uninterrupted_run(smoke, tmp_path):
+    cache = smoke["tmp"] / "cache"
+    common = ["experiment=smoke", f"paths.cache_dir={cache}"]
+    killed = tmp_path / "killed"
+    env = {**os.environ, HALT_ENV: "300"}
+    out = cli(*common, f"hydra.run.dir={killed}", env=env)
+    assert out.returncode == 75, out.stderr
+    assert not (killed / "summary.json").exists()
+    out = cli(*common, "resume=true", f"hydra.run.dir={killed}")
+    assert out.returncode == 0, out.stderr
+    a = pd.read_csv(smoke["run"] / "metrics.csv")
+    b = pd.read_csv(killed / "metrics.csv")
+    pd.testing.assert_frame_equal(a, b)
+    sa = json.loads((smoke["run"] / "summary.json").read_text())["final"]
+    sb = json.loads((killed / "summary.json").read_text())["final"]
+    assert sa == sb
+    status = json.loads((killed / "status.json").read_text())
+    assert status["status"] == "complete"
+
+
+def test_resume_refuses_a_changed_config(smoke):
+    cfg = compose_cfg(smoke["tmp"], "experiment=smoke", "resume=true", "algo.loss.alpha=2.5")
+    with pytest.raises(ConfigError, match=r"resume=true: .*algo\.loss\.alpha \(20\.0 -> 2\.5\)"):
+        train(cfg, smoke["run"], progress=False)
+    cfg = compose_cfg(smoke["tmp"], "experiment=smoke", "resume=true")
+    with pytest.raises(ConfigError, match="does not exist; point hydra.run.dir"):
+        train(cfg, smoke["tmp"] / "never-ran", progress=False)
+
+
+@pytest.mark.parametrize("launcher", ["local", "submitit_local"])
+def test_two_job_sweep_shares_dataset_and_model(tmp_path, launcher):
+    sweep = tmp_path / "sweep"
+    cache = tmp_path / "cache"
+    out = cli("-m", "experiment=smoke", "seed=0,1", "train.steps=100", "train.eval_every=50",
+              f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}",
+              f"paths.cache_dir={cache}", timeout=600)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    for job in ("0", "1"):
+        for name in FILES:
+            assert (sweep / job / name).is_file(), (job, name)
+    status = json.loads((sweep / "sweep_status.json").read_text())
+    assert status["complete"] == 2 and status["failed"] == 0
+    assert len(entries(cache, "dataset")) == 1 and len(entries(cache, "pnn")) == 1
+    s0 = json.loads((sweep / "0" / "summary.json").read_text())
+    s1 = json.loads((sweep / "1" / "summary.json").read_text())
+    assert s0["pnn"]["entry"] == s1["pnn"]["entry"] and s0["seed"] != s1["seed"]
+
+
+def test_a_failing_job_does_not_lose_the_others(tmp_path):
+    sweep = tmp_path / "sweep"
+    out = cli("-m", "experiment=smoke", "train.steps=50", "algo.batch_size=64,999999",
+              "hydra/launcher=local", f"hydra.sweep.dir={sweep}",
+              f"paths.cache_dir={tmp_path}/cache", timeout=600)  # fmt: skip
+    status = json.loads((sweep / "sweep_status.json").read_text())
+    assert status["complete"] == 1 and status["failed"] == 1, status
+    failed = next(j for j in status["jobs"] if j["status"] == "failed")
+    assert "algo.batch_size=999999" in failed["overrides"] and "algo.batch_size" in failed["error"]
+    assert (sweep / "0" / "summary.json").is_file()
+    assert "FAILED" in out.stdout
+
+
+# ------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["algo.loss.num_qvalue_nets=0"], "algo.loss.num_qvalue_nets must be an integer >= 1"),
+        (["algo.loss.alpha=-1"], "algo.loss .*alpha must be a finite number >= 0"),
+        (["train.steps=0"], "train.steps must be an integer >= 1"),
+        (["eval.mode=best"], "eval.mode must be one of"),
+        (["device=tpu"], "device must be auto, cpu, cuda"),
+        (["logger.backend=paper"], "logger.backend must be one of"),
+    ],
+)
+def test_bad_values_are_named_before_any_work(tmp_path, overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        check_config(compose_cfg(tmp_path, *overrides))
+    assert not (tmp_path / "cache").exists()  # nothing was built
+
+
+def test_unknown_algo_and_unknown_key_are_rejected_by_the_schema(tmp_path):
+    with pytest.raises(MissingConfigException, match="algo/sqll"):
+        compose_cfg(tmp_path, "algo=sqll")
+    with pytest.raises((ConfigCompositionException, ConfigKeyError), match="trian"):
+        compose_cfg(tmp_path, "trian.steps=5")
+    with pytest.raises((ConfigCompositionException, ConfigKeyError), match="algo.alpah"):
+        compose_cfg(tmp_path, "algo.alpah=5")
+    # forced in with Hydra's "+": the checks before any work still name it
+    with pytest.raises(ConfigError, match=r"algo: unknown key\(s\) \['alpah'\]"):
+        check_config(compose_cfg(tmp_path, "+algo.alpah=5"))
+    with pytest.raises(ConfigError, match="algo.loss .*alpah"):
+        check_config(compose_cfg(tmp_path, "+algo.loss.alpah=5"))
+
+
+def test_batch_larger_than_the_dataset_and_missing_path(tmp_path):
+    cfg = compose_cfg(tmp_path, "experiment=smoke", "algo.batch_size=1000000")
+    with pytest.raises(ConfigError, match="algo.batch_size=1000000 is larger than the"):
+        train(cfg, tmp_path / "run", progress=False)
+    cfg = compose_cfg(tmp_path, "data=historian")
+    with pytest.raises(ConfigError, match="data.path is required"):
+        train(cfg, tmp_path / "run2", progress=False)
+
+
+def test_cli_config_error_exit_code(tmp_path):
+    out = cli("algo.loss.num_qvalue_nets=0", f"paths.cache_dir={tmp_path}/cache",
+              f"hydra.run.dir={tmp_path}/run")  # fmt: skip
+    assert out.returncode == 2 and "num_qvalue_nets" in out.stderr
+    assert "Traceback" not in out.stderr
+    status = json.loads((tmp_path / "run" / "status.json").read_text())
+    assert status["status"] == "failed" and "num_qvalue_nets" in status["error"]
