@@ -114,6 +114,14 @@ def make_logger(cfg: DictConfig, run_dir: Path):
     from torchrl.record.loggers import get_logger
 
     kwargs = dict(cfg.logger.kwargs or {})
+    if backend == "mlflow" and "tracking_uri" in kwargs:  # a server; get_logger sets a file URI
+        try:
+            from torchrl.record.loggers.mlflow import MLFlowLogger
+
+            return MLFlowLogger(exp_name=cfg.logger.project, **kwargs)
+        except ImportError as err:
+            raise ConfigError(f"logger=mlflow needs its package: pip install -e '.[mlflow]' ({err})"
+                              ) from err  # fmt: skip
     extra = {"wandb": {"wandb_kwargs": {"project": cfg.logger.project, "dir": str(run_dir),
                                         **kwargs}},
              "mlflow": {"mlflow_kwargs": kwargs}}.get(backend, {})  # fmt: skip

@@ -218,3 +218,16 @@ def test_cli_config_error_exit_code(tmp_path):
     assert "Traceback" not in out.stderr
     status = json.loads((tmp_path / "run" / "status.json").read_text())
     assert status["status"] == "failed" and "num_qvalue_nets" in status["error"]
+
+
+@pytest.mark.parametrize("backend", ["tensorboard", "wandb", "mlflow"])
+def test_optional_logger_without_its_package_says_what_to_install(tmp_path, backend):
+    from flatness.train import make_logger
+
+    cfg = compose_cfg(tmp_path, f"logger={backend}")
+    try:
+        logger = make_logger(cfg, tmp_path)
+    except ConfigError as err:
+        assert f"pip install -e '.[{backend}]'" in str(err)
+    else:  # the package is installed here
+        assert logger is not None

@@ -1,8 +1,7 @@
-# TorchRL's MLFlowLogger (pip install -e ".[mlflow]"); a local file store by default.
+# TorchRL's MLFlowLogger (pip install -e ".[mlflow]"): a file store under <run dir>/logs by
+# default; logger.kwargs.tracking_uri=http://host:5000 logs to a tracking server instead.
 defaults:
   - logger_schema
   - _self_
 backend: mlflow
 project: flatness
-kwargs:
-  tracking_uri: file:./outputs/mlruns
