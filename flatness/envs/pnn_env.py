@@ -39,13 +39,13 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from flatness import schema
 from flatness.data.dataset import SPLITS
 from flatness.models.pnn import PNNEnsemble
+from flatness.plant.env import flatness_output, set_flatness_specs
 from flatness.schema import ConfigError
 
 MODES = ("ts1", "mean")
@@ -133,18 +133,7 @@ class PNNEnv(EnvBase):
         self.step_count = torch.zeros(b, dtype=torch.long, device=device)
         self.clip_count = torch.zeros(b, dtype=torch.long, device=device)  # since each reset
         self._rows = torch.arange(b, device=device)
-        self.observation_spec = Composite(
-            observation=Unbounded(shape=(b, d), dtype=torch.float32, device=device),
-            model_disagreement=Unbounded(shape=(b, 1), dtype=torch.float32, device=device),
-            shape=(b,),
-        )
-        self.action_spec = Bounded(
-            low=low.expand(b, -1).clone(), high=high.expand(b, -1).clone(),
-            shape=(b, len(low)), dtype=torch.float32, device=device,
-        )  # fmt: skip
-        self.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=device)
-        flag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool, device=device)  # noqa: E731
-        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
+        set_flatness_specs(self, d, low, high, "model_disagreement")
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         rows = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
@@ -162,16 +151,8 @@ class PNNEnv(EnvBase):
         self.obs = torch.where(rows.unsqueeze(-1), start, self.obs)
         self.step_count = torch.where(rows, 0, self.step_count)
         self.clip_count = torch.where(rows, 0, self.clip_count)
-        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(
-            observation=self.obs.clone(),
-            model_disagreement=torch.zeros(*self.batch_size, 1, device=self.device),
-            done=false,
-            terminated=false.clone(),
-            truncated=false.clone(),
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        zero = torch.zeros(*self.batch_size, 1, device=self.device)
+        return flatness_output(self, self.obs.clone(), model_disagreement=zero)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
@@ -195,18 +176,8 @@ class PNNEnv(EnvBase):
         self.clip_count += clipped
         self.obs = nxt
         self.step_count += 1
-        reward = -nxt[:, : schema.N_FLATNESS].abs().mean(-1, keepdim=True)
-        truncated = (self.step_count >= self.horizon).unsqueeze(-1)
-        return TensorDict(
-            observation=nxt.clone(),
-            model_disagreement=disagreement,
-            reward=reward,
-            done=truncated.clone(),
-            terminated=torch.zeros_like(truncated),
-            truncated=truncated,
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        return flatness_output(self, nxt.clone(), self.step_count >= self.horizon,
+                               model_disagreement=disagreement)  # fmt: skip
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(0 if seed is None else int(seed))

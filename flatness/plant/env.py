@@ -30,6 +30,43 @@ from flatness.schema import ConfigError
 MDPS = ("paper", "markov")
 
 
+def set_flatness_specs(
+    env: EnvBase, obs_dim: int, low: torch.Tensor, high: torch.Tensor, *extra: str
+) -> None:
+    """The specs every flatness environment shares (MillEnv, PNNEnv): ``observation``
+    ``[B, obs_dim]`` (plus ``[B, 1]`` entries named in ``extra``), the bounded physical
+    action, a ``[B, 1]`` reward and the done / terminated / truncated flags."""
+    b, dev = int(env.batch_size[0]), env.device
+    entries = {"observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev)}
+    entries.update({k: Unbounded(shape=(b, 1), dtype=torch.float32, device=dev) for k in extra})
+    env.observation_spec = Composite(**entries, shape=(b,))
+    env.action_spec = Bounded(
+        low=low.to(dev).expand(b, -1).clone(), high=high.to(dev).expand(b, -1).clone(),
+        shape=(b, len(low)), dtype=torch.float32, device=dev,
+    )  # fmt: skip
+    env.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=dev)
+    flag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool, device=dev)  # noqa: E731
+    env.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
+
+
+def flatness_output(
+    env: EnvBase, observation: torch.Tensor, truncated: torch.Tensor | None = None, **extra
+) -> TensorDict:
+    """A reset output (``truncated=None``) or a step output with the Eq. 9 reward,
+    ``-mean_i |flatness_i|`` of the observation's first four entries; never terminated."""
+    dev = env.device
+    false = torch.zeros(*env.batch_size, 1, dtype=torch.bool, device=dev)
+    out = {"observation": observation.to(dev), **{k: v.to(dev) for k, v in extra.items()}}
+    if truncated is None:
+        out.update(done=false, terminated=false.clone(), truncated=false.clone())
+    else:
+        truncated = truncated.reshape(*env.batch_size, 1).to(dev)
+        flat = observation[..., : schema.N_FLATNESS]
+        out.update(reward=-flat.abs().mean(-1, keepdim=True).to(dev), done=truncated.clone(),
+                   terminated=torch.zeros_like(truncated), truncated=truncated)  # fmt: skip
+    return TensorDict(out, batch_size=env.batch_size, device=dev)
+
+
 class MillEnv(EnvBase):
     """The simulated cold-rolling stand, ``batch_size=[B]`` independent coils.
 
@@ -66,23 +103,8 @@ class MillEnv(EnvBase):
         self.coil_length = coil_length
         self.mdp = mdp
         self.plant = MillPlant(params, batch_size=batch_size, bounds=bounds, seed=seed)
-        low, high = self.plant.low, self.plant.high
-        b = batch_size
         obs_dim = schema.N_FLATNESS + (schema.N_ACTIONS if mdp == "markov" else 0)
-        self.observation_spec = Composite(
-            observation=Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=self.device),
-            shape=(b,),
-        )
-        self.action_spec = Bounded(
-            low=low.expand(b, 4).clone(),
-            high=high.expand(b, 4).clone(),
-            shape=(b, 4),
-            dtype=torch.float32,
-            device=self.device,
-        )
-        self.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=self.device)
-        flag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool, device=self.device)  # noqa: E731
-        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
+        set_flatness_specs(self, obs_dim, self.plant.low, self.plant.high)
         if seed is not None:
             self.set_seed(seed)
 
@@ -95,31 +117,13 @@ class MillEnv(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.batch_size).cpu()
-        measured = self.plant.reset(mask)
-        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(
-            observation=self._observation(measured),
-            done=false,
-            terminated=false.clone(),
-            truncated=false.clone(),
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        return flatness_output(self, self._observation(self.plant.reset(mask)))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").cpu()
         measured = self.plant.step(action)
-        reward = -measured.abs().mean(-1, keepdim=True)
-        truncated = (self.plant.step_count >= self.coil_length).unsqueeze(-1).to(self.device)
-        return TensorDict(
-            observation=self._observation(measured),
-            reward=reward.to(self.device),
-            done=truncated.clone(),
-            terminated=torch.zeros_like(truncated),
-            truncated=truncated,
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        return flatness_output(self, self._observation(measured),
+                               self.plant.step_count >= self.coil_length)  # fmt: skip
 
     def _set_seed(self, seed: int | None) -> None:
         self.plant.generator.manual_seed(0 if seed is None else int(seed))
