@@ -90,6 +90,37 @@ def percent_change(value: list[float], reference: list[float]) -> list[float]:
     ]
 
 
+def paired_bootstrap(
+    policy_abs: torch.Tensor,
+    pi_abs: torch.Tensor,
+    n_boot: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, list[list[float]]]:
+    """Paired bootstrap intervals of the % change of mean and STD of |flatness| per state.
+
+    ``policy_abs`` and ``pi_abs`` are ``[episodes, steps, states]`` from the same initial
+    states and random numbers; episodes are resampled with replacement, the *same* indices
+    for both (the pairing), and the percentile interval at ``level`` is returned per state.
+    """
+    g = torch.Generator().manual_seed(seed)
+    b = policy_abs.shape[0]
+    idx = torch.randint(0, b, (n_boot, b), generator=g)
+    p, q = policy_abs[idx].flatten(1, 2), pi_abs[idx].flatten(1, 2)  # [n_boot, b*T, S]
+    mean_change = 100 * (p.mean(1) / q.mean(1) - 1)
+    std_change = 100 * (p.std(1) / q.std(1) - 1)
+    lo, hi = (1 - level) / 2, 1 - (1 - level) / 2
+
+    def interval(x: torch.Tensor) -> list[list[float]]:
+        qs = torch.quantile(x.double(), torch.tensor([lo, hi], dtype=torch.float64), dim=0)
+        return qs.T.tolist()
+
+    return {
+        "mean_abs_change_pct": interval(mean_change),
+        "std_abs_change_pct": interval(std_change),
+    }
+
+
 def compare_with_pi(
     make_env: Any,
     policy: Any,
@@ -99,24 +130,65 @@ def compare_with_pi(
     pi_params: PIParams | None = None,
     sample_period_s: float = 0.2,
     bounds: dict[str, tuple[float, float]] | None = None,
-) -> dict[str, Any]:
+    n_boot: int = 2000,
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """``policy`` and the factory PI on two fresh envs from ``make_env(seed)``.
 
     Both envs get ``env_seed``: the same initial states and the same disturbance and noise
     draws where the env's randomness does not depend on the actions (common random
-    numbers). ``pi_params`` are the PI's (for the simulated mill: the controller that made
-    the data). Returns both stats and the % change of the policy against PI.
+    numbers: PI against itself gives exactly 0 %). ``pi_params`` are the PI's (for the
+    simulated mill: the controller that made the data). Returns the comparison — both
+    stats, the % change of mean and STD of |flatness| per state with paired bootstrap 95 %
+    intervals over episodes, the same split into the head end (the steps in which the PI
+    holds its presets) and the rest — and the traces (signed flatness ``[B, T, 4]`` of
+    policy and PI, and the model disagreement where the env reports it).
     """
-    env = make_env(env_seed)
-    stats_policy = flatness_stats(closed_loop(env, policy, steps))
-    env = make_env(env_seed)
-    pi = PIController(pi_params, batch_size=int(env.batch_size[0]),
-                      sample_period_s=sample_period_s, bounds=bounds, seed=pi_seed)  # fmt: skip
-    stats_pi = flatness_stats(closed_loop(env, pi, steps))
-    return {
-        "policy": stats_policy,
-        "pi": stats_pi,
-        "mean_abs_change_pct": percent_change(stats_policy["mean_abs"], stats_pi["mean_abs"]),
-        "std_abs_change_pct": percent_change(stats_policy["std_abs"], stats_pi["std_abs"]),
-        "return_gain": stats_policy["return"] - stats_pi["return"],
+    params = pi_params if pi_params is not None else PIParams()
+    rollouts = {}
+    for name in ("policy", "pi"):
+        env = make_env(env_seed)
+        actor = policy if name == "policy" else PIController(
+            params, batch_size=int(env.batch_size[0]), sample_period_s=sample_period_s,
+            bounds=bounds, seed=pi_seed)  # fmt: skip
+        rollouts[name] = closed_loop(env, actor, steps)
+    stats = {k: flatness_stats(v) for k, v in rollouts.items()}
+    flat = {k: v["next", "observation"][..., : schema.N_FLATNESS] for k, v in rollouts.items()}
+    head = min(steps, int(round(params.start_delay_s / sample_period_s)))
+    phases = {}
+    for phase, sl in (("head", slice(0, head)), ("rest", slice(head, steps))):
+        if sl.start == sl.stop:
+            continue
+        mp = flat["policy"][:, sl].abs().mean((0, 1)).tolist()
+        mq = flat["pi"][:, sl].abs().mean((0, 1)).tolist()
+        phases[phase] = {"steps": [sl.start, sl.stop], "policy_mean_abs": mp, "pi_mean_abs": mq,
+                         "mean_abs_change_pct": percent_change(mp, mq)}  # fmt: skip
+    result = {
+        "policy": stats["policy"],
+        "pi": stats["pi"],
+        "mean_abs_change_pct": percent_change(stats["policy"]["mean_abs"], stats["pi"]["mean_abs"]),
+        "std_abs_change_pct": percent_change(stats["policy"]["std_abs"], stats["pi"]["std_abs"]),
+        "ci95": paired_bootstrap(flat["policy"].abs(), flat["pi"].abs(), n_boot, env_seed),
+        "return_gain": stats["policy"]["return"] - stats["pi"]["return"],
+        "phases": phases,
+        "episodes": int(flat["policy"].shape[0]),
+        "steps": steps,
     }
+    traces = {f"{k}_flatness": v.clone() for k, v in flat.items()}
+    for k, v in rollouts.items():
+        if ("next", "model_disagreement") in v.keys(True):
+            d = v["next", "model_disagreement"].squeeze(-1)
+            traces[f"{k}_disagreement"] = d
+            result[k]["disagreement_mean"] = float(d.mean())
+            result[k]["disagreement_p95"] = float(torch.quantile(d.flatten(), 0.95))
+    return result, traces
+
+
+@torch.no_grad()
+def logged_disagreement(env_factory: Any, observation: torch.Tensor, action: torch.Tensor):
+    """The PNN's disagreement at logged (observation, action) pairs: the reference that
+    tells whether a policy drives the model beyond the data (mean and 95th percentile)."""
+    env = env_factory(observation)
+    start = env.reset()
+    start["action"] = action
+    d = env.step(start)["next", "model_disagreement"].flatten()
+    return {"mean": float(d.mean()), "p95": float(torch.quantile(d, 0.95))}

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+import numpy as np
 import pandas as pd
 import torch
 from hydra.core.hydra_config import HydraConfig
@@ -47,10 +48,16 @@ from flatness.config import CONF_DIR, TrainParams, register_configs
 from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import observation_names
-from flatness.data.replay import make_replay_buffer
+from flatness.data.replay import make_replay_buffer, split_view
 from flatness.data.store import write_json_atomic
 from flatness.envs import PNNEnv, initial_states
-from flatness.evaluate import EvalParams, closed_loop, compare_with_pi, flatness_stats
+from flatness.evaluate import (
+    EvalParams,
+    closed_loop,
+    compare_with_pi,
+    flatness_stats,
+    logged_disagreement,
+)
 from flatness.fit_model import evaluation_model, model_settings
 from flatness.make_dataset import build
 from flatness.objectives import make_loss, make_updater, read_algo
@@ -334,24 +341,36 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
                  "bounds": {e["name"]: (e["low"], e["high"])
                             for e in meta["schema"]["actions"]}}  # fmt: skip
     final: dict[str, Any] = {}
+    traces: dict[str, Any] = {}
     if meta["mdp"]["action_kind"] == "increment":
         final["note"] = ("actions are increments: the PI (absolute setpoints) cannot run in "
                          "this env; no comparison with PI")  # fmt: skip
     else:
-        final["pnn"] = compare_with_pi(
+        final["pnn"], tr = compare_with_pi(
             lambda s: PNNEnv(model, pool, (low, high), batch_size=ep.final_episodes,
                              horizon=ep.horizon, mode=ep.mode, seed=s),
             policy, ep.horizon, pi_seed=ep.seed, env_seed=ep.seed, **pi_kwargs,
         )  # fmt: skip
+        traces.update({f"pnn_{k}": v for k, v in tr.items()})
+        test = split_view(td, meta, ep.split)
+        test = test[:: max(1, test.batch_size[0] // 2000)]
+        final["pnn"]["disagreement_logged"] = logged_disagreement(
+            lambda obs: PNNEnv(model, obs, (low, high), batch_size=len(obs), draw="in_order"),
+            test["observation"].float(), test["action"].float(),
+        )  # fmt: skip
         if is_synthetic and ep.plant:
             mill = MillParams.from_dict(data["mill"], "data.mill")
-            final["plant"] = compare_with_pi(
+            final["plant"], tr = compare_with_pi(
                 lambda s: MillEnv(ep.final_episodes, mill, coil_length=max(ep.horizon,
                                   data["coil_length"]), mdp=meta["mdp"]["name"], seed=s),
                 policy, ep.horizon, pi_seed=ep.seed, env_seed=ep.seed, **pi_kwargs,
             )  # fmt: skip
+            traces.update({f"plant_{k}": v for k, v in tr.items()})
         if not is_synthetic:
             final["pi"] = "the tool's generic factory PI (flatness.plant.pi defaults)"
+    if traces:
+        np.savez_compressed(run_dir / "eval_traces.npz",
+                            **{k: v.numpy() for k, v in traces.items()})  # fmt: skip
     save_policy(run_dir / "policy.pt", actor, settings.actor_kind, networks, obs_stats, low, high,
                 {"algo": cfg.algo.name, "seed": cfg.seed, "steps": tp.steps,
                  "run_dir": str(run_dir), "mdp": meta["mdp"]},
@@ -370,7 +389,8 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
         "eval_curve": [{"step": r["step"], "return": r["eval_return"]} for r in evals],
         "final": final,
         "files": {name: str(run_dir / name) for name in
-                  ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints")},
+                  ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints",
+                   "eval_traces.npz")},
     }  # fmt: skip
     write_json_atomic(run_dir / "summary.json", summary)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "close"):
@@ -405,12 +425,25 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         lines.append("    change vs PI, mean / STD [%]     " + " ".join(
             f"{v:+6.1f}" for v in res["mean_abs_change_pct"]) + "   /  " + " ".join(
             f"{v:+6.1f}" for v in res["std_abs_change_pct"]))  # fmt: skip
+        lines.append("    95 % interval of the mean change " + " ".join(
+            f"[{a:+.1f},{b:+.1f}]" for a, b in res["ci95"]["mean_abs_change_pct"]))  # fmt: skip
+        for phase, label in (("head", "head end (PI on presets)"), ("rest", "after")):
+            if phase in res["phases"]:
+                ph = res["phases"][phase]
+                lines.append(f"    {label}, steps {ph['steps'][0]}-{ph['steps'][1]}: mean "
+                             "change [%] " + " ".join(f"{v:+6.1f}" for v in
+                                                      ph["mean_abs_change_pct"]))  # fmt: skip
     if "note" in summary["final"]:
         lines.append(f"  {summary['final']['note']}")
-    lines.append(
-        f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
-        "summary.json, checkpoints/"
-    )
+    pnn = summary["final"].get("pnn", {})
+    if pnn.get("disagreement_logged") and "disagreement_mean" in pnn.get("policy", {}):
+        ref, got = pnn["disagreement_logged"]["p95"], pnn["policy"]["disagreement_mean"]
+        if got > ref:
+            lines.append(f"  WARNING: the policy drives the PNN beyond the data: mean "
+                         f"disagreement {got:.3f} I > {ref:.3f} I (95th percentile at logged "
+                         "actions); trust its PNN scores less")  # fmt: skip
+    lines.append(f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
+                 "summary.json, eval_traces.npz, checkpoints/")  # fmt: skip
     return lines
 
 

@@ -18,6 +18,7 @@ from tensordict import TensorDict
 
 from flatness.config import CONF_DIR
 from flatness.policy import load_policy
+from flatness.report import FIGURES as REPORT_FIGURES
 from flatness.schema import ConfigError
 from flatness.train import HALT_ENV, check_config, train
 
@@ -155,6 +156,17 @@ def test_two_job_sweep_shares_dataset_and_model(tmp_path, launcher):
     s0 = json.loads((sweep / "0" / "summary.json").read_text())
     s1 = json.loads((sweep / "1" / "summary.json").read_text())
     assert s0["pnn"]["entry"] == s1["pnn"]["entry"] and s0["seed"] != s1["seed"]
+    if launcher == "local":  # flatness-report on the sweep: every figure and the report
+        out = subprocess.run([sys.executable, "-m", "flatness.report", str(sweep)],
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        for name in REPORT_FIGURES:
+            for ext in ("png", "pdf"):
+                assert (sweep / "report" / f"{name}.{ext}").stat().st_size > 1000, name
+        md = (sweep / "report" / "report.md").read_text()
+        assert "![learning curves](learning_curves.png)" in md and "Spearman" in md
+        groups = pd.read_csv(sweep / "report" / "groups.csv")
+        assert list(groups["seeds"]) == [2]  # one configuration over its two seeds
 
 
 def test_a_failing_job_does_not_lose_the_others(tmp_path):

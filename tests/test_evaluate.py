@@ -1,0 +1,69 @@
+"""Evaluation statistics on known answers, common random numbers, and the report's pieces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from flatness.envs import PNNEnv
+from flatness.evaluate import compare_with_pi, flatness_stats, paired_bootstrap, percent_change
+from flatness.models.pnn import PNNEnsemble, PNNParams
+from flatness.plant import MillEnv, PIController
+from flatness.report import iqm, iqm_interval, probability_of_improvement
+
+
+def test_flatness_stats_on_a_hand_made_rollout():
+    obs = torch.tensor([[[1.0, -2.0, 3.0, -4.0], [-3.0, 2.0, -1.0, 0.0]]])  # [1, 2 steps, 4]
+    reward = -obs.abs().mean(-1, keepdim=True)
+    rollout = TensorDict({("next", "observation"): obs, ("next", "reward"): reward}, [1, 2])
+    s = flatness_stats(rollout)
+    assert s["mean_abs"] == [2.0, 2.0, 2.0, 2.0]
+    assert s["std_abs"] == pytest.approx([2**0.5, 0.0, 2**0.5, 8**0.5])
+    assert s["return"] == pytest.approx(-(2.5 + 1.5))
+    assert percent_change([0.9, 1.5], [1.0, 1.0]) == pytest.approx([-10.0, 50.0])
+
+
+def test_paired_bootstrap_covers_the_true_change_at_the_nominal_rate():
+    g = torch.Generator().manual_seed(0)
+    hits, reps = 0, 300
+    true = 100 * (0.9 * 2.0 / 2.0 - 1)  # policy = 0.9 x PI + zero-mean noise: -10 %
+    for r in range(reps):
+        pi = 2.0 + 0.5 * torch.randn(60, 1, 1, generator=g)
+        policy = 0.9 * pi + 0.3 * torch.randn(60, 1, 1, generator=g)
+        lo, hi = paired_bootstrap(policy, pi, n_boot=400, seed=r)["mean_abs_change_pct"][0]
+        hits += lo <= true <= hi
+    assert 0.91 <= hits / reps <= 0.99, hits / reps
+
+
+def test_robust_aggregates():
+    assert iqm(np.array([0.0, 1, 2, 3, 4, 5, 6, 100])) == pytest.approx(3.5)
+    lo, hi = iqm_interval(np.array([1.0, 2, 3, 4, 5]))
+    assert lo <= iqm(np.array([1.0, 2, 3, 4, 5])) <= hi
+    assert iqm_interval(np.array([3.0])) == (3.0, 3.0)
+    assert probability_of_improvement(np.array([2.0, 3]), np.array([1.0, 2])) == 0.875
+
+
+def _pi_vs_pi(make_env):
+    pi = PIController(batch_size=8, seed=7)
+    result, traces = compare_with_pi(make_env, pi, 40, pi_seed=7, env_seed=3)
+    return result, traces
+
+
+def test_common_random_numbers_pi_against_itself_is_exactly_zero():
+    result, traces = _pi_vs_pi(lambda s: MillEnv(8, coil_length=100, seed=s))
+    assert result["mean_abs_change_pct"] == [0.0] * 4 and result["std_abs_change_pct"] == [0.0] * 4
+    assert result["ci95"]["mean_abs_change_pct"] == [[0.0, 0.0]] * 4
+    assert torch.equal(traces["policy_flatness"], traces["pi_flatness"])
+    assert set(result["phases"]) == {"head", "rest"} and result["phases"]["head"]["steps"] == [
+        0,
+        20,
+    ]
+    model = PNNEnsemble(4, 4, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
+    low, high = torch.tensor([7056.0, 65, 77, -0.01]), torch.tensor([7448.0, 104, 180, 0.18])
+    pool = torch.randn(50, 4)
+    result, _ = _pi_vs_pi(lambda s: PNNEnv(model, pool, (low, high), batch_size=8, horizon=40,
+                                           seed=s))  # fmt: skip
+    assert result["mean_abs_change_pct"] == [0.0] * 4
+    assert "disagreement_mean" in result["policy"]
