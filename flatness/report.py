@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -91,13 +92,27 @@ def load_runs(runs: list[Path]) -> pd.DataFrame:
                 row[f"{where}_pi_mean_{i + 1}"] = res["pi"]["mean_abs"][i]
                 row[f"{where}_policy_std_{i + 1}"] = res["policy"]["std_abs"][i]
                 row[f"{where}_pi_std_{i + 1}"] = res["pi"]["std_abs"][i]
+        if "plant_return" in row:
+            row["reality_gap"] = row["plant_return"] - row["pnn_return"]  # plant − PNN
         pnn = final.get("pnn", {})
         if "disagreement_mean" in pnn.get("policy", {}):
             row["disagreement"] = pnn["policy"]["disagreement_mean"]
             row["disagreement_pi"] = pnn["pi"].get("disagreement_mean")
             row["disagreement_logged_p95"] = pnn.get("disagreement_logged", {}).get("p95")
+            row["disagreement_reference"] = max(row["disagreement_logged_p95"] or 0.0,
+                                                pnn["pi"].get("disagreement_p95", 0.0))  # fmt: skip
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def natural_key(label: str) -> list[Any]:
+    """Sort ``alpha=2.5`` before ``alpha=10``: numbers compare as numbers."""
+    parts = re.split(r"(-?\d+(?:\.\d+)?)", label)
+    return [(0, float(p)) if re.fullmatch(r"-?\d+(?:\.\d+)?", p) else (1, p) for p in parts]
+
+
+def ordered_groups(runs: pd.DataFrame) -> list[str]:
+    return sorted(runs["group"].unique(), key=natural_key)
 
 
 def iqm(x: np.ndarray) -> float:
@@ -122,7 +137,8 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
 
 def group_table(runs: pd.DataFrame) -> pd.DataFrame:
     rows = []
-    for name, g in runs.groupby("group", sort=True):
+    for name in ordered_groups(runs):
+        g = runs[runs.group == name]
         row: dict[str, Any] = {"group": name, "seeds": len(g)}
         for where in ("pnn", "plant"):
             col = f"{where}_return"
@@ -144,7 +160,7 @@ def group_table(runs: pd.DataFrame) -> pd.DataFrame:
 
 def improvement_table(runs: pd.DataFrame, where: str = "pnn") -> pd.DataFrame:
     col = f"{where}_return"
-    groups = sorted(runs["group"].unique())
+    groups = ordered_groups(runs)
     table = pd.DataFrame(index=groups, columns=groups, dtype=float)
     for a in groups:
         for b in groups:
@@ -163,7 +179,8 @@ def _save(fig, out: Path, name: str) -> None:
 
 def plot_learning_curves(runs: pd.DataFrame, out: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
-    for name, g in runs.groupby("group", sort=True):
+    for name in ordered_groups(runs):
+        g = runs[runs.group == name]
         curves = []
         for run in g["run"]:
             m = pd.read_csv(Path(run) / "metrics.csv")
@@ -208,7 +225,7 @@ def plot_traces(runs: pd.DataFrame, groups: pd.DataFrame, out: Path) -> str:
 
 def plot_mean_std(runs: pd.DataFrame, out: Path) -> None:
     where = "plant" if "plant_return" in runs and runs["plant_return"].notna().any() else "pnn"
-    names = sorted(runs["group"].unique())
+    names = ordered_groups(runs)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     width = 0.8 / (len(names) + 1)
     x = np.arange(schema.N_FLATNESS)
@@ -235,7 +252,8 @@ def plot_reality_gap(runs: pd.DataFrame, out: Path) -> dict[str, Any]:
     result: dict[str, Any] = {"available": False}
     if "plant_return" in runs and runs["plant_return"].notna().any():
         r = runs.dropna(subset=["plant_return"])
-        for name, g in r.groupby("group", sort=True):
+        for name in ordered_groups(r):
+            g = r[r.group == name]
             ax.scatter(g["pnn_return"], g["plant_return"], label=name, s=18)
         rho = (
             stats.spearmanr(r["pnn_return"], r["plant_return"]).statistic
@@ -267,19 +285,19 @@ def plot_disagreement(runs: pd.DataFrame, out: Path) -> list[str]:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     warnings = []
     if "disagreement" in runs:
-        names = sorted(runs["group"].unique())
+        names = ordered_groups(runs)
         means = [runs[runs.group == n]["disagreement"].mean() for n in names]
         ax.bar(range(len(names)), means, color="tab:blue", label="policy rollouts")
-        ref = runs["disagreement_logged_p95"].max()
+        ref = runs["disagreement_reference"].max()
         pi = runs["disagreement_pi"].mean()
-        ax.axhline(ref, color="tab:red", ls="--", label="95th pct. at logged actions")
+        ax.axhline(ref, color="tab:red", ls="--", label="95th pct. on the data (logged, PI)")
         ax.axhline(pi, color="tab:gray", ls=":", label="PI rollouts")
         ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=7)
         for n, m in zip(names, means, strict=True):
             if m > ref:
                 warnings.append(f"{n}: mean disagreement {m:.3f} I exceeds the 95th percentile "
-                                f"at logged actions ({ref:.3f} I): its PNN scores are less "
-                                "trustworthy")  # fmt: skip
+                                f"on the data ({ref:.3f} I, logged actions and PI rollouts): "
+                                "its PNN scores are less trustworthy")  # fmt: skip
         ax.legend(fontsize=7)
     ax.set_ylabel("PNN disagreement [I]")
     ax.set_title("Model uncertainty along evaluation rollouts", fontsize=9)

@@ -401,6 +401,12 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     return summary
 
 
+def disagreement_reference(pnn: dict[str, Any]) -> float:
+    """The disagreement the data itself shows: the larger 95th percentile of the PNN's
+    disagreement at logged (observation, action) pairs and along the PI's rollouts."""
+    return max(pnn["disagreement_logged"]["p95"], pnn["pi"].get("disagreement_p95", 0.0))
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
     """The one-screen summary printed at the end."""
     lines = [f"flatness-train: {summary['algo']} seed {summary['seed']}, {summary['steps']} "
@@ -437,11 +443,13 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         lines.append(f"  {summary['final']['note']}")
     pnn = summary["final"].get("pnn", {})
     if pnn.get("disagreement_logged") and "disagreement_mean" in pnn.get("policy", {}):
-        ref, got = pnn["disagreement_logged"]["p95"], pnn["policy"]["disagreement_mean"]
+        ref, got = disagreement_reference(pnn), pnn["policy"]["disagreement_mean"]
         if got > ref:
-            lines.append(f"  WARNING: the policy drives the PNN beyond the data: mean "
-                         f"disagreement {got:.3f} I > {ref:.3f} I (95th percentile at logged "
-                         "actions); trust its PNN scores less")  # fmt: skip
+            lines.append(
+                f"  WARNING: the policy drives the PNN beyond the data: mean "
+                f"disagreement {got:.3f} I > {ref:.3f} I (95th percentile at logged "
+                "actions and along the PI's rollouts); trust its PNN scores less"
+            )
     lines.append(f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
                  "summary.json, eval_traces.npz, checkpoints/")  # fmt: skip
     return lines
