@@ -32,6 +32,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from flatness import schema
+from flatness.data.store import replace_atomically
 from flatness.models.networks import make_actor, make_tanh_normal_actor, physical_policy
 
 FORMAT_VERSION = 1
@@ -63,9 +64,7 @@ def save_policy(
         "state_dict": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
         "info": dict(info or {}),
     }
-    tmp = path.with_name(f".tmp-{path.name}")
-    torch.save(blob, tmp)
-    tmp.replace(path)
+    replace_atomically(path, lambda tmp: torch.save(blob, tmp))
 
 
 def load_policy(path: str | Path) -> TensorDictSequential:

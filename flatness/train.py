@@ -49,7 +49,7 @@ from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import observation_names
 from flatness.data.replay import make_replay_buffer, split_view
-from flatness.data.store import write_json_atomic
+from flatness.data.store import replace_atomically, write_json_atomic
 from flatness.envs import PNNEnv, initial_states
 from flatness.evaluate import (
     EvalParams,
@@ -173,16 +173,13 @@ class Metrics:
         self.rows.append(row)
 
     def write(self) -> None:
-        tmp = self.path.with_name(f".tmp-{self.path.name}")
-        pd.DataFrame(self.rows).to_csv(tmp, index=False)
-        tmp.replace(self.path)
+        frame = pd.DataFrame(self.rows)
+        replace_atomically(self.path, lambda tmp: frame.to_csv(tmp, index=False))
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{path.name}")
-    torch.save(state, tmp)
-    tmp.replace(path)
+    replace_atomically(path, lambda tmp: torch.save(state, tmp))
 
 
 def rng_state(generator: torch.Generator) -> dict[str, Any]:

@@ -14,7 +14,7 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -83,9 +83,20 @@ def exclusive(final: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON to ``path`` via a temporary file and an atomic replace."""
+def replace_atomically(path: str | os.PathLike, write: Callable[[Path], Any]) -> None:
+    """Have ``write(tmp)`` write a temporary sibling of ``path``, then rename it into place:
+    a reader sees the old file or the new one, never half of one."""
     path = Path(path)
     tmp = path.with_name(f"{TMP_PREFIX}{path.name}-{uuid.uuid4().hex[:8]}")
-    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write JSON to ``path`` via a temporary file and an atomic replace."""
+    text = json.dumps(obj, indent=2, default=str) + "\n"
+    replace_atomically(path, lambda tmp: tmp.write_text(text))
