@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import hydra
@@ -21,12 +22,10 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from flatness.config import CONF_DIR, register_configs
-from flatness.data.historian import DataError
-from flatness.make_dataset import build
+from flatness.make_dataset import build, user_errors
 from flatness.models.cache import QualitySettings, load_or_fit
 from flatness.models.pnn import PNNEnsemble, PNNParams
 from flatness.models.quality import quality_lines
-from flatness.schema import ConfigError
 
 
 def model_settings(cfg: DictConfig) -> tuple[PNNParams, QualitySettings]:
@@ -38,11 +37,17 @@ def model_settings(cfg: DictConfig) -> tuple[PNNParams, QualitySettings]:
 
 
 def evaluation_model(
-    cfg: DictConfig, verbose: bool = True
+    cfg: DictConfig,
+    verbose: bool = True,
+    dataset: tuple[Path, dict[str, Any]] | None = None,
 ) -> tuple[PNNEnsemble, dict[str, Any], dict[str, Any]]:
-    """Dataset and fitted PNN for ``cfg`` (built or found); returns (model, metrics, info)."""
+    """Dataset and fitted PNN for ``cfg`` (built or found); returns (model, metrics, info).
+
+    ``dataset``: ``(path, meta)`` as :func:`~flatness.make_dataset.build` returned them for
+    ``cfg``, when the caller has built it already.
+    """
     params, quality = model_settings(cfg)  # checked before any work
-    path, meta, _ = build(cfg)
+    path, meta, _ = build(cfg) if dataset is None else (*dataset, True)
     bar = tqdm(total=params.max_epochs, desc="fitting PNN", unit="epoch", file=sys.stderr,
                disable=not verbose)  # fmt: skip
 
@@ -61,14 +66,8 @@ def evaluation_model(
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
-    try:
+    with user_errors("flatness-model"):
         model, metrics, info = evaluation_model(cfg)
-    except ConfigError as err:
-        print(f"flatness-model: config error: {err}", file=sys.stderr)
-        sys.exit(2)
-    except DataError as err:
-        print(f"flatness-model: {err}", file=sys.stderr)
-        sys.exit(3)
     fit = metrics["fit"]
     state = "cached" if info["cached"] else "fitted"
     print(f"PNN ({state}) {info['entry']}")

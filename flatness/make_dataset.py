@@ -17,6 +17,8 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -221,19 +223,27 @@ def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
     return final, meta, False
 
 
+@contextmanager
+def user_errors(prog: str) -> Iterator[None]:
+    """A CLI's handling of errors the user can cause: the message without a traceback and
+    exit code 2 for a bad config, 3 for bad data."""
+    try:
+        yield
+    except ConfigError as err:
+        print(f"{prog}: config error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except DataError as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        sys.exit(3)
+
+
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    try:
+    with user_errors("flatness-data"):
         path, meta, cached = build(cfg, report_dir=run_dir)
-    except ConfigError as err:
-        print(f"flatness-data: config error: {err}", file=sys.stderr)
-        sys.exit(2)
-    except DataError as err:
-        print(f"flatness-data: {err}", file=sys.stderr)
-        sys.exit(3)
     for line in report_lines(meta["validation"]):
         print(line)
     print_summary(meta, path, cached)

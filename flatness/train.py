@@ -60,7 +60,9 @@ from flatness.evaluate import (
 )
 from flatness.fit_model import evaluation_model, model_settings
 from flatness.make_dataset import build
+from flatness.models import physical_policy
 from flatness.objectives import make_loss, make_updater, read_algo
+from flatness.objectives.recipes import TrainSettings, network_settings
 from flatness.plant import MillEnv
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
@@ -80,6 +82,7 @@ class Settings:
     train: TrainParams
     eval: EvalParams
     algo: dict[str, Any]
+    algo_settings: TrainSettings  # gamma, tau, policy_delay, batch_size (checked)
     actor_kind: str  # "deterministic" or "tanh_normal" (the loss's recipe)
     device: torch.device
 
@@ -103,13 +106,14 @@ def check_config(cfg: DictConfig) -> Settings:
     train = TrainParams.from_dict(OmegaConf.to_container(cfg.train, resolve=True), "train")
     evaluation = EvalParams.from_dict(OmegaConf.to_container(cfg.eval, resolve=True), "eval")
     model_settings(cfg)
-    algo, recipe, _ = read_algo(cfg.algo)
+    algo, recipe, algo_settings = read_algo(cfg.algo)
     # build the loss once on placeholder statistics: every loss option is checked now
     dim = len(observation_names(cfg.mdp.name))
     make_loss(algo, {"mean": [0.0] * dim, "std": [1.0] * dim})
     if cfg.logger.backend not in LOGGERS:
         raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {cfg.logger.backend!r}")
-    return Settings(train, evaluation, algo, recipe.actor, resolve_device(cfg.device))
+    return Settings(train, evaluation, algo, algo_settings, recipe.actor,
+                    resolve_device(cfg.device))  # fmt: skip
 
 
 # ------------------------------------------------------------------------------ pieces
@@ -217,13 +221,14 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
 
     path, meta, _ = build(cfg)
     n_train = meta["split_transitions"]["train"]
-    batch_size = int(settings.algo.get("batch_size", 256))
+    batch_size = settings.algo_settings.batch_size
     if batch_size > n_train:
         raise ConfigError(
             f"algo.batch_size={batch_size} is larger than the {n_train} train transitions of "
             "the dataset; lower algo.batch_size or use more data (data.num_coils)"
         )
-    model, model_metrics, model_info = evaluation_model(cfg, verbose=progress)
+    model, model_metrics, model_info = evaluation_model(cfg, verbose=progress,
+                                                        dataset=(path, meta))  # fmt: skip
     td, meta = load_dataset(path)
     obs_stats = meta["normalisation"]["observation"]
     action = meta["normalisation"]["action"]
@@ -237,12 +242,9 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     rb = make_replay_buffer((td, meta), "train", batch_size, in_memory=tp.in_memory,
                             device=device, scale_actions=True, generator=generator)  # fmt: skip
     pool = initial_states(td, meta, ep.split, ep.start)
-    networks = {"hidden_sizes": [256, 256], "activation": "relu",
-                **settings.algo.get("networks", {})}  # fmt: skip
+    networks = network_settings(settings.algo)
 
     def physical_actor():
-        from flatness.models import physical_policy
-
         actor = loss.get_stateful_net("actor_network").to("cpu").eval()
         return actor, physical_policy(actor, low, high)
 
@@ -272,7 +274,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
         set_rng_state(checkpoint["rng"], generator)
         metrics = Metrics(run_dir / "metrics.csv", checkpoint["metrics"])
         start = checkpoint["step"]
-    elif tp.steps:
+    else:
         metrics.add(evaluate_now(0))
 
     def log(row: dict[str, Any]) -> None:

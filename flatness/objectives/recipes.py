@@ -222,6 +222,11 @@ def read_algo(algo: str | Mapping | DictConfig) -> tuple[dict[str, Any], Recipe,
     return cfg, recipe, settings
 
 
+def network_settings(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """``algo.networks`` with its defaults filled in: the layers every network is built with."""
+    return {"hidden_sizes": [256, 256], "activation": "relu", **(cfg.get("networks") or {})}
+
+
 def make_loss(
     algo: str | Mapping | DictConfig,
     obs_stats: Mapping[str, Sequence[float]],
@@ -243,7 +248,7 @@ def make_loss(
         'IQLLoss'
     """
     cfg, recipe, settings = read_algo(algo)
-    net = {"hidden_sizes": [256, 256], "activation": "relu", **(cfg.get("networks") or {})}
+    net = network_settings(cfg)
     loss_kwargs = {k: v for k, v in cfg["loss"].items() if k != "_target_"}
     build_actor = make_actor if recipe.actor == "deterministic" else make_tanh_normal_actor
     networks: dict[str, Any] = {"actor_network": build_actor(obs_stats, action_dim, **net)}
