@@ -48,7 +48,7 @@ from flatness.config import CONF_DIR, TrainParams, register_configs
 from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import observation_names
-from flatness.data.replay import make_replay_buffer, split_view
+from flatness.data.replay import IndexSampler, split_view
 from flatness.data.store import replace_atomically, write_json_atomic
 from flatness.envs import PNNEnv, initial_states
 from flatness.evaluate import (
@@ -239,8 +239,8 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     loss = make_loss(settings.algo, obs_stats).to(device)
     updater = make_updater(loss, settings.algo)
     generator = torch.Generator().manual_seed(int(cfg.seed))
-    rb = make_replay_buffer((td, meta), "train", batch_size, in_memory=tp.in_memory,
-                            device=device, scale_actions=True, generator=generator)  # fmt: skip
+    rb = IndexSampler((td, meta), "train", batch_size, in_memory=tp.in_memory,
+                      device=device, scale_actions=True, generator=generator)  # fmt: skip
     pool = initial_states(td, meta, ep.split, ep.start)
     networks = network_settings(settings.algo)
 
@@ -288,17 +288,18 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     bar = tqdm(total=tp.steps, initial=start, desc=f"{cfg.algo.name} seed {cfg.seed}",
                unit="upd", file=sys.stderr, disable=not progress, mininterval=1.0)  # fmt: skip
     last_eval = metrics.rows[-1].get("eval_return") if metrics.rows else None
-    sums: dict[str, float] = {}
+    sums: dict[str, torch.Tensor] = {}
     count = 0
     t_train = time.perf_counter()
     for step in range(start + 1, tp.steps + 1):
         out = updater.update(rb.sample())
-        for k, v in out.items():
+        for k, v in out.items():  # summed as tensors: no device sync per update
             if k.startswith("loss_") or k in ("q_data", "q_policy", "lmbd", "bc_loss"):
-                sums[k] = sums.get(k, 0.0) + float(v)
+                sums[k] = sums[k] + v if k in sums else v
         count += 1
         if step % tp.log_every == 0:
-            row = {"step": step, "kind": "train", **{k: v / count for k, v in sums.items()}}
+            row = {"step": step, "kind": "train",
+                   **{k: float(v) / count for k, v in sums.items()}}  # fmt: skip
             if any(k.startswith("loss_") and not math.isfinite(v) for k, v in row.items()):
                 raise FloatingPointError(
                     f"a loss is not finite at update {step}: {row}; lower the learning rates "

@@ -61,7 +61,8 @@ def grads(params) -> dict:
 
 
 # ------------------------------------------------------------------ TD3+BC special case
-def test_first_critic_with_two_equals_torchrl_td3bc():
+@pytest.mark.parametrize("impl", ["batched", "vmap"])
+def test_first_critic_with_two_equals_torchrl_td3bc(impl):
     torch.manual_seed(0)
     actor = make_actor(STATS, 4, **SMALL)
     critic = make_critics(1, STATS, 4, **SMALL)[0]
@@ -70,7 +71,8 @@ def test_first_critic_with_two_equals_torchrl_td3bc():
     ref = TD3BCLoss(copy.deepcopy(actor), copy.deepcopy(critic), action_spec=spec,
                     num_qvalue_nets=2, **kw)  # fmt: skip
     ours = SQLLoss(copy.deepcopy(actor), copy.deepcopy(critic), num_qvalue_nets=2,
-                   actor_q_aggregation="first", **kw)  # fmt: skip
+                   actor_q_aggregation="first", impl=impl, **kw)  # fmt: skip
+    assert ours.impl == impl
     for name in ("actor_network_params", "qvalue_network_params",
                  "target_actor_network_params", "target_qvalue_network_params"):  # fmt: skip
         getattr(ours, name).data.update_(getattr(ref, name).data)
@@ -431,7 +433,7 @@ def test_unknown_algo_name():
 
 def test_loop_instead_of_vmap_and_keyword_call_give_the_same_losses():
     data = batch()
-    vmapped, looped = sql(3), sql(3, deactivate_vmap=True)
+    vmapped, looped = sql(3, impl="vmap"), sql(3, impl="vmap", deactivate_vmap=True)
     torch.manual_seed(0)
     a = vmapped(data.clone())
     torch.manual_seed(0)

@@ -11,9 +11,11 @@ from flatness.models.networks import (
     physical_policy,
     scaled_action_spec,
 )
+from flatness.models.stacked import Plan, plan_of, run_plan
 
 __all__ = [
     "Normalize",
+    "Plan",
     "QValueNet",
     "Unscale",
     "make_actor",
@@ -21,5 +23,7 @@ __all__ = [
     "make_tanh_normal_actor",
     "make_value",
     "physical_policy",
+    "plan_of",
+    "run_plan",
     "scaled_action_spec",
 ]

@@ -45,7 +45,7 @@ from typing import Any
 import hydra.utils
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.objectives import BCLoss, CQLLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
 
 from flatness.models.networks import (
@@ -128,6 +128,9 @@ class OptimSettings(Params):
     alpha_lr: float = 3e-4
     weight_decay: float = 0.0
     max_grad_norm: float = 0.0  # 0: no clipping
+    # fused Adam (one kernel for all tensors, where torch supports it) and one fused target
+    # update; false: torch's default Adam and TorchRL's SoftUpdate (the same arithmetic)
+    fused: bool = True
 
     def check_values(self, key: str) -> None:
         self.require_positive(key, "actor_lr", "critic_lr", "value_lr", "alpha_lr")
@@ -282,6 +285,34 @@ def _default_option(loss_class: type, name: str) -> Any:
     return 4 if default is None else default
 
 
+def _fusable(params: list[torch.Tensor]) -> bool:
+    """Whether torch's fused Adam takes these tensors (floating point, on CPU or CUDA)."""
+    return all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
+
+
+class ForeachSoftUpdate(SoftUpdate):
+    """TorchRL's ``SoftUpdate`` (``target ← (1 − τ)·target + τ·source``) in one fused call.
+
+    TorchRL's updater lerps one tensor at a time; this one gathers every target and source
+    tensor and updates them with one ``torch._foreach_lerp_``: the same arithmetic, without
+    a kernel launch per tensor. Tensors are gathered at each step, so moving the loss to
+    another device or loading a state dict is safe.
+    """
+
+    def step(self) -> None:
+        if not self.initialized:
+            return super().step()
+        targets, sources = [], []
+        for key, source in self._sources.items():
+            target = self._targets.get(f"target_{key}")
+            for name, value in source.items(True, True):
+                targets.append(target.get(name).data)
+                sources.append(value.data)
+        if any(t.requires_grad for t in targets):
+            raise RuntimeError("the target parameter is part of a graph.")
+        torch._foreach_lerp_(targets, sources, 1 - self.eps)
+
+
 class Updater:
     """One gradient update of any algorithm: the trainer's only contact with the loss.
 
@@ -332,10 +363,14 @@ class Updater:
             self.groups.append(group)
             self._params[group.name] = params
             self.optimizers[group.name] = torch.optim.Adam(
-                params, lr=getattr(optim, group.lr), weight_decay=optim.weight_decay
+                params,
+                lr=getattr(optim, group.lr),
+                weight_decay=optim.weight_decay,
+                fused=optim.fused and _fusable(params),
             )
         has_targets = any(k.startswith("target_") for k, _ in loss.named_children())
-        self.target_updater = SoftUpdate(loss, tau=settings.tau) if has_targets else None
+        soft_update = ForeachSoftUpdate if optim.fused else SoftUpdate
+        self.target_updater = soft_update(loss, tau=settings.tau) if has_targets else None
         self.steps = 0
 
     def _group_params(self, group: Group) -> list[torch.Tensor]:
@@ -370,8 +405,8 @@ class Updater:
                             if k != "td_error" and torch.is_tensor(v)})  # fmt: skip
         return out
 
-    def update(self, batch: TensorDictBase) -> TensorDict:
-        """One update on ``batch``; returns the detached loss terms and diagnostics."""
+    def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """One update on ``batch``; returns the detached scalar loss terms and diagnostics."""
         names = set(self.due())
         groups = [g for g in self.groups if g.name in names]
         terms = self._terms(batch, groups)
@@ -388,7 +423,7 @@ class Updater:
         ):
             self.target_updater.step()
         self.steps += 1
-        return TensorDict({k: v.detach() for k, v in terms.items() if v.ndim == 0})
+        return {k: v.detach() for k, v in terms.items() if v.ndim == 0}
 
     def state_dict(self) -> dict[str, Any]:
         return {"steps": self.steps, **{k: o.state_dict() for k, o in self.optimizers.items()}}

@@ -25,9 +25,13 @@ The whole algorithm is this file, read top to bottom:
   ensemble minimum instead, ``"first"`` uses critic 0 only — with N = 2 that is TorchRL's
   ``TD3BCLoss`` exactly, so TD3+BC is a special case of this loss.
 
-The critics are held as stacked functional parameters (leading dim N) and evaluated with
-one ``vmap``; gradients of ``loss_qvalue`` reach only the critics, those of
-``loss_actor`` only the actor (the critics enter it with detached parameters). The target
+The critics are held as stacked functional parameters (leading dim N). For the networks of
+:mod:`flatness.models.networks` they are evaluated straight from those parameters with one
+batched matrix product per layer (``impl="batched"``, :mod:`flatness.models.stacked`; about
+twice the speed on a CPU), for any other critic with TorchRL's ``vmap`` (``impl="vmap"``, the
+reference: both give the same losses and gradients). Gradients of ``loss_qvalue`` reach only
+the critics, those of ``loss_actor`` only the actor (the critics enter it with detached
+parameters). The target
 networks follow by ``SoftUpdate``/``HardUpdate``, and how often the actor and the targets
 update (the policy delay) is up to the training loop: see :mod:`flatness.objectives.recipes`.
 """
@@ -51,6 +55,8 @@ from torchrl.objectives.utils import (
     distance_loss,
 )
 from torchrl.objectives.value import ValueEstimatorBase
+
+from flatness.models.stacked import plan_of, run_plan
 
 
 class SQLLoss(LossModule):
@@ -82,7 +88,12 @@ class SQLLoss(LossModule):
         delay_actor, delay_qvalue (bool): keep target copies of the actor / critics
             (default True; TD3's target networks).
         reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch.
-        deactivate_vmap (bool): evaluate the critics in a loop instead of ``vmap``.
+        impl (str): how the networks are evaluated. ``"batched"``: straight from the
+            stacked parameters with batched matrix products (networks of
+            :mod:`flatness.models.networks` only); ``"vmap"``: TorchRL's generic ``vmap`` over
+            the critic module (any critic; the reference); ``"auto"`` (default): batched
+            when the critic allows it, else vmap. The chosen one is ``loss.impl``.
+        deactivate_vmap (bool): with ``impl="vmap"``, evaluate the critics in a loop.
         use_prioritized_weights (bool or "auto"): weight the losses by the batch's
             ``priority_weight`` entry when present (prioritised replay).
 
@@ -151,6 +162,7 @@ class SQLLoss(LossModule):
     # Offline batches are independent transitions, not trajectories: one-step targets only.
     SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
     AGGREGATIONS = ("mean", "min", "first")
+    IMPLS = ("auto", "batched", "vmap")
     LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
     out_keys = [
         "loss_actor",
@@ -189,12 +201,13 @@ class SQLLoss(LossModule):
         reduction: str = "mean",
         deactivate_vmap: bool = False,
         use_prioritized_weights: str | bool = "auto",
+        impl: str = "auto",
     ) -> None:
         critics = list(qvalue_network) if isinstance(qvalue_network, list | tuple) else None
         if num_qvalue_nets is None:
             num_qvalue_nets = len(critics) if critics is not None else 4
         self._check_args(num_qvalue_nets, alpha, policy_noise, noise_clip, loss_function,
-                         actor_q_aggregation, reduction, critics)  # fmt: skip
+                         actor_q_aggregation, reduction, critics, impl)  # fmt: skip
         super().__init__()
         self.use_prioritized_weights = use_prioritized_weights
         self._in_keys = None
@@ -212,6 +225,10 @@ class SQLLoss(LossModule):
         for critic in critics if critics is not None else [qvalue_network]:
             self._check_critic(critic, actor_network)
         low, high = self._action_bounds(actor_network, action_spec, bounds)
+        self._critic_plan, self._actor_plan = self._plans(
+            impl, critics[0] if critics is not None else qvalue_network, actor_network
+        )
+        self.impl = "batched" if self._critic_plan is not None else "vmap"
 
         self.convert_to_functional(
             actor_network, "actor_network", create_target_params=delay_actor
@@ -222,6 +239,14 @@ class SQLLoss(LossModule):
             self.num_qvalue_nets,
             create_target_params=delay_qvalue,
         )
+        if critics is not None and len(critics) == 1:
+            # TensorDict.from_modules stacks a single module as a non-leaf view, which no
+            # optimiser takes: hold it as leaf parameters like the N > 1 stack
+            params = self.qvalue_network_params.unlock_()
+            for key, value in list(params.items(True, True)):
+                if isinstance(value, torch.Tensor) and not value.is_leaf:
+                    params.set(key, torch.nn.Parameter(value.detach().clone()))
+            params.lock_()
         device = next((p.device for p in self.parameters()), None)
         self.register_buffer("min_action", low.to(device) if device is not None else low)
         self.register_buffer("max_action", high.to(device) if device is not None else high)
@@ -232,7 +257,9 @@ class SQLLoss(LossModule):
     # ---------------------------------------------------------------- construction checks
     @classmethod
     def _check_args(cls, n, alpha, policy_noise, noise_clip, loss_function, aggregation,
-                    reduction, critics) -> None:  # fmt: skip
+                    reduction, critics, impl) -> None:  # fmt: skip
+        if impl not in cls.IMPLS:
+            raise ValueError(f"impl must be one of {cls.IMPLS}, got {impl!r}")
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"num_qvalue_nets must be an integer >= 1, got {n!r}")
         if critics is not None and len(critics) != n:
@@ -276,6 +303,25 @@ class SQLLoss(LossModule):
                 f"the critic must write {self.tensor_keys.state_action_value!r}, its out_keys "
                 f"are {out_keys}; or call set_keys(state_action_value=...) first"
             )
+
+    def _plans(self, impl: str, critic: TensorDictModule, actor: TensorDictModule) -> tuple:
+        """The critic's and actor's evaluation plans for ``impl="batched"`` (None: vmap)."""
+        if impl == "vmap":
+            return None, None
+        critic_plan = plan_of(critic)
+        action = self.tensor_keys.action
+        if critic_plan is not None and action not in critic_plan.in_keys:
+            critic_plan = None
+        if critic_plan is None and impl == "batched":
+            raise ValueError(
+                "impl='batched' needs a critic built like flatness.models.make_critics (a "
+                f"QValueNet of Linear and activation layers); got {type(critic).__name__} "
+                f"around {type(getattr(critic, 'module', None)).__name__}; use impl='vmap'"
+            )
+        actor_plan = plan_of(actor) if critic_plan is not None else None
+        if actor_plan is not None and list(getattr(actor, "out_keys", [])) != [action]:
+            actor_plan = None  # an actor writing more than the action runs as a module
+        return critic_plan, actor_plan
 
     def _action_bounds(self, actor, action_spec, bounds) -> tuple[torch.Tensor, torch.Tensor]:
         """``(low, high)`` from ``bounds``, ``action_spec`` or the actor's own spec."""
@@ -356,12 +402,29 @@ class SQLLoss(LossModule):
     def _cached_detach_qvalue_network_params(self):
         return self.qvalue_network_params.detach()
 
-    def _q_values(self, td: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
-        """All N critics at the (observation, action) of ``td``: shape ``[N, *batch]``."""
+    def _q_values(
+        self, td: TensorDictBase, action: torch.Tensor, params: TensorDictBase
+    ) -> torch.Tensor:
+        """All N critics at ``td``'s observation and ``action``: shape ``[N, *batch]``."""
+        key = self.tensor_keys.action
+        if self._critic_plan is not None:
+            inputs = [action if k == key else td.get(k) for k in self._critic_plan.in_keys]
+            return run_plan(self._critic_plan, params, *inputs).squeeze(-1)
         inputs = td.select(*self.qvalue_network.in_keys, strict=False)
+        inputs.set(key, action)
         inputs = inputs.expand(self.num_qvalue_nets, *td.batch_size)
         out = self._vmap_qvalue(inputs, params)
         return out.get(self.tensor_keys.state_action_value).squeeze(-1)
+
+    def _act(self, td: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
+        """The actor's action on ``td``'s observation with the given parameters."""
+        if self._actor_plan is not None:
+            inputs = [td.get(k) for k in self._actor_plan.in_keys]
+            return run_plan(self._actor_plan, params, *inputs)
+        actor_td = td.select(*self.actor_network.in_keys, strict=False)
+        with params.to_module(self.actor_network, preserve_module_state=False):
+            actor_td = self.actor_network(actor_td)
+        return actor_td.get(self.tensor_keys.action)
 
     def _aggregate(self, q: torch.Tensor) -> torch.Tensor:
         """What the actor maximises, from the ``[N, *batch]`` critic values."""
@@ -385,21 +448,15 @@ class SQLLoss(LossModule):
             -self.noise_clip, self.noise_clip
         )
         with torch.no_grad():
-            next_td = tensordict.get("next").select(*self.actor_network.in_keys, strict=False)
-            with self.target_actor_network_params.to_module(
-                self.actor_network, preserve_module_state=False
-            ):
-                next_td = self.actor_network(next_td)
-            next_action = (next_td.get(self.tensor_keys.action) + noise).clamp(
-                self.min_action, self.max_action
-            )
-            next_td.set(self.tensor_keys.action, next_action)
-            next_value = self._q_values(next_td, self.target_qvalue_network_params).min(0).values
+            next_td = tensordict.get("next")
+            next_action = self._act(next_td, self.target_actor_network_params)
+            next_action = (next_action + noise).clamp(self.min_action, self.max_action)
+            next_q = self._q_values(next_td, next_action, self.target_qvalue_network_params)
             target = self.value_estimator.value_estimate(
-                tensordict, next_value=next_value.unsqueeze(-1)
+                tensordict, next_value=next_q.min(0).values.unsqueeze(-1)
             ).squeeze(-1)
 
-        q = self._q_values(tensordict, self.qvalue_network_params)  # [N, batch]
+        q = self._q_values(tensordict, action, self.qvalue_network_params)  # [N, batch]
         loss = distance_loss(q, target.expand_as(q), loss_function=self.loss_function).sum(0)
         loss = self._reduce_loss(loss, tensordict=tensordict, weights=weights)
         q_detached = q.detach()
@@ -421,12 +478,11 @@ class SQLLoss(LossModule):
         ``lmbd``, ``q_policy`` and ``q_policy_spread``.
         """
         weights = self._maybe_get_priority_weight(tensordict)
-        actor_td = tensordict.select(*self.actor_network.in_keys, strict=False)
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            actor_td = self.actor_network(actor_td)
-        policy_action = actor_td.get(self.tensor_keys.action)
+        policy_action = self._act(tensordict, self.actor_network_params)
         # the critics' parameters are detached: this loss trains the actor only
-        q = self._q_values(actor_td, self._cached_detach_qvalue_network_params)  # [N, batch]
+        q = self._q_values(
+            tensordict, policy_action, self._cached_detach_qvalue_network_params
+        )  # [N, batch]
         q_agg = self._aggregate(q)
         lmbd = self.alpha / q_agg.abs().mean().detach()
         bc = (policy_action - tensordict.get(self.tensor_keys.action)).pow(2)
