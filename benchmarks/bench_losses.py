@@ -1,6 +1,7 @@
 """Training-step speed of SQL against TorchRL and d3rlpy, with the machine's GEMM roofline.
 
     python benchmarks/bench_losses.py [--updates 300] [--rounds 5] [--transitions 1000000]
+    python benchmarks/bench_losses.py --threads 1   # as one job of a 2-job local sweep
     python benchmarks/bench_losses.py --tiny        # a few updates of small nets (the tests)
 
 One update as a trainer runs it: sample a batch of 256 from ``--transitions`` stored
@@ -133,9 +134,10 @@ def gemm_rate(n: int, hidden: int, seconds: float = 1.0) -> float:
 
 def torch_step(cfg: dict, data: tuple, fast: bool) -> Callable[[], object]:
     updater = make_updater(make_loss(cfg, STATS), cfg)
-    sampler = (IndexSampler if fast else make_replay_buffer)(
-        data, "train", 256, seed=0, scale_actions=True
-    )
+    if fast:  # as flatness-train samples (train.in_memory=true)
+        sampler = IndexSampler(data, "train", 256, seed=0, scale_actions=True, in_memory=True)
+    else:
+        sampler = make_replay_buffer(data, "train", 256, seed=0, scale_actions=True)
     return lambda: updater.update(sampler.sample())
 
 
@@ -172,11 +174,16 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--transitions", type=int, default=1_000_000)
     ap.add_argument("--hidden", type=int, default=256)
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads (0: torch's default); 1 is what each job of a "
+                    "2-job local sweep gets with OMP_NUM_THREADS=1")  # fmt: skip
     ap.add_argument("--no-d3rlpy", action="store_true", help="skip d3rlpy even if installed")
     ap.add_argument("--tiny", action="store_true", help="a smoke run: 32-wide nets, 3 updates")
     args = ap.parse_args(argv)
     if args.tiny:
         args.updates, args.rounds, args.transitions, args.hidden = 3, 1, 2000, 32
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     data = dataset(args.transitions)
     h = args.hidden
@@ -218,7 +225,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"2nd; {args.transitions:,} transitions; torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads; median of {args.rounds} rounds of {args.updates}"
     )
-    print("GEMM rate (N stacked 256x%d @ %dx%d, fp32): " % (h, h, h)
+    print(f"GEMM rate (N stacked 256x{h} @ {h}x{h}, fp32): "
           + ", ".join(f"N={n} {r / 1e9:.0f} GFLOP/s" for n, r in gemm.items()))  # fmt: skip
     ref = "stock  TD3BCLoss + mean actor N=4"
     d3 = "d3rlpy TD3PlusBC 4 critics"

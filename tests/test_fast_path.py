@@ -165,13 +165,16 @@ def test_index_sampler_draws_the_replay_buffers_batches():
 
     data = dataset(500)
     rb = make_replay_buffer(data, "train", 32, seed=4, scale_actions=True)
-    sampler = IndexSampler(data, "train", 32, seed=4, scale_actions=True)
-    assert len(sampler) == 500
+    sampler = IndexSampler(data, "train", 32, seed=4, scale_actions=True, in_memory=True)
+    unpacked = IndexSampler(data, "train", 32, seed=4, scale_actions=True)
+    assert len(sampler) == 500 and sampler._packed and not unpacked._packed
     for _ in range(3):
-        a, b = rb.sample(), sampler.sample()
+        a, b, c = rb.sample(), sampler.sample(), unpacked.sample()
         assert set(a.keys(True, True)) - set(b.keys(True, True)) == {"index"}
+        assert set(b.keys(True, True)) == set(c.keys(True, True))
         for k in b.keys(True, True):
             torch.testing.assert_close(b[k], a[k], msg=str(k))
+            torch.testing.assert_close(c[k], a[k], msg=str(k))
     assert b["action"].abs().max() <= 1
 
 

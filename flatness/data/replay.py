@@ -142,7 +142,13 @@ class IndexSampler:
         self.generator = generator  # None: torch's global generator, as the buffer
         self.batch_size = batch_size
         self._n = view.batch_size[0]
-        self._leaves = {key: view.get(key) for key in view.keys(True, True)}
+        self._packed = in_memory or self.device.type != "cpu"
+        if self._packed:
+            # one [n, width] block per dtype: a batch is then one row gather per dtype (one
+            # cache line per sampled row) instead of one gather per key
+            self._blocks, self._layout = _pack(view)
+        else:  # a view of the memory-mapped file: gather key by key
+            self._leaves = {key: view.get(key) for key in view.keys(True, True)}
         self._scaling = None
         if scale_actions:
             scaling = action_scaling(meta)
@@ -156,8 +162,34 @@ class IndexSampler:
         index = torch.randint(0, self._n, (self.batch_size,), generator=self.generator)
         if self.device.type != "cpu":
             index = index.to(self.device, non_blocking=True)
-        batch = TensorDict({k: v[index] for k, v in self._leaves.items()}, [self.batch_size])
+        if self._packed:
+            rows = [block[index] for block in self._blocks]
+            batch = TensorDict(
+                {key: rows[b][:, lo:hi].view(-1, *shape) for key, b, lo, hi, shape in self._layout},
+                [self.batch_size],
+            )
+        else:
+            batch = TensorDict({k: v[index] for k, v in self._leaves.items()}, [self.batch_size])
         if self._scaling is not None:
             loc, scale = self._scaling
             batch.set("action", (batch.get("action") - loc) / scale)
         return batch
+
+
+def _pack(view: TensorDictBase) -> tuple[list[torch.Tensor], list[tuple]]:
+    """The leaves of ``view`` as one ``[n, width]`` block per dtype, and where each lies."""
+    n = view.batch_size[0]
+    groups: dict[torch.dtype, list] = {}
+    for key in view.keys(True, True):
+        groups.setdefault(view.get(key).dtype, []).append(key)
+    blocks, layout = [], []
+    for b, keys in enumerate(groups.values()):
+        columns, lo = [], 0
+        for key in keys:
+            leaf = view.get(key)
+            columns.append(leaf.reshape(n, -1))
+            width = columns[-1].shape[1]
+            layout.append((key, b, lo, lo + width, tuple(leaf.shape[1:])))
+            lo += width
+        blocks.append(torch.cat(columns, 1))
+    return blocks, layout

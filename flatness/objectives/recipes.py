@@ -401,7 +401,8 @@ class Updater:
                 value, metadata = getattr(self.loss, self.recipe.methods[term])(batch)
                 out[term] = value
                 # diagnostics as batch means (TD3BCLoss returns per-sample values)
-                out.update({k: v.detach().float().mean() for k, v in metadata.items()
+                out.update({k: v.detach() if v.ndim == 0 else v.detach().float().mean()
+                            for k, v in metadata.items()
                             if k != "td_error" and torch.is_tensor(v)})  # fmt: skip
         return out
 
