@@ -44,6 +44,17 @@ def action_scaling(meta: dict[str, Any], replay: bool = True) -> ActionScaling:
     return ActionScaling(loc=loc, scale=scale)
 
 
+def _sampling_view(dataset, split: str, batch_size: int) -> tuple[TensorDictBase, dict]:
+    """The split to sample from and the dataset's meta, with the arguments checked."""
+    td, meta = load_dataset(dataset) if isinstance(dataset, str | Path) else dataset
+    view = split_view(td, meta, split)
+    if view.batch_size[0] == 0:
+        raise ConfigError(f"split {split!r} of the dataset is empty; change data.split")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+    return view, meta
+
+
 def make_replay_buffer(
     dataset: str | Path | tuple[TensorDictBase, dict[str, Any]],
     split: str = "train",
@@ -76,12 +87,7 @@ def make_replay_buffer(
         >>> rb.sample()["action"].shape  # doctest: +SKIP
         torch.Size([256, 4])
     """
-    td, meta = load_dataset(dataset) if isinstance(dataset, str | Path) else dataset
-    view = split_view(td, meta, split)
-    if view.batch_size[0] == 0:
-        raise ConfigError(f"split {split!r} of the dataset is empty; change data.split")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+    view, meta = _sampling_view(dataset, split, batch_size)
     if in_memory:
         view = view.clone()
     if generator is None and seed is not None:
@@ -128,12 +134,7 @@ class IndexSampler:
         scale_actions: bool = False,
         generator: torch.Generator | None = None,
     ) -> None:
-        td, meta = load_dataset(dataset) if isinstance(dataset, str | Path) else dataset
-        view = split_view(td, meta, split)
-        if view.batch_size[0] == 0:
-            raise ConfigError(f"split {split!r} of the dataset is empty; change data.split")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+        view, meta = _sampling_view(dataset, split, batch_size)
         self.device = torch.device(device)
         if in_memory or self.device.type != "cpu":
             view = view.to(self.device) if self.device.type != "cpu" else view.clone()
