@@ -129,12 +129,17 @@ class TrainParams(Params):
     checkpoint_every: int = 5_000  # updates between checkpoints (atomic; resume=true)
     log_every: int = 100  # updates between loss rows in metrics.csv
     in_memory: bool = True  # replay buffer over a RAM copy of the train split
+    # a non-finite loss or gradient: "stop" (name the term and update, keep the last good
+    # checkpoint) or "skip" (leave the parameters as they are, count the batch, go on)
+    on_nonfinite: str = "stop"
 
     def check_values(self, key: str) -> None:
         for name in ("steps", "eval_every", "checkpoint_every", "log_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise self.error(key, name, "must be an integer >= 1")
+        if self.on_nonfinite not in ("stop", "skip"):
+            raise self.error(key, "on_nonfinite", "must be 'stop' or 'skip'")
 
 
 @dataclass

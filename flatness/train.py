@@ -24,8 +24,9 @@ says which jobs failed.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
-import math
 import os
 import sys
 import time
@@ -61,7 +62,7 @@ from flatness.evaluate import (
 from flatness.fit_model import evaluation_model, model_settings
 from flatness.make_dataset import build
 from flatness.models import physical_policy
-from flatness.objectives import make_loss, make_updater, read_algo
+from flatness.objectives import NonFiniteError, make_loss, make_updater, read_algo
 from flatness.objectives.recipes import TrainSettings, network_settings
 from flatness.plant import MillEnv
 from flatness.plant.mill import MillParams
@@ -181,9 +182,67 @@ class Metrics:
         replace_atomically(self.path, lambda tmp: frame.to_csv(tmp, index=False))
 
 
+CHECKPOINT_FORMAT = "flatness-checkpoint-1"
+PREVIOUS_CHECKPOINT = "previous.pt"
+
+
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Write ``state`` to ``path`` atomically, the one before it kept as ``previous.pt``.
+
+    The file holds the serialised state and its SHA-256, so a truncated or altered file is
+    recognised on load (:func:`load_checkpoint`) instead of resuming from bad numbers.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    replace_atomically(path, lambda tmp: torch.save(state, tmp))
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    payload = buffer.getvalue()
+    blob = {"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(payload).hexdigest(),
+            "payload": torch.frombuffer(bytearray(payload), dtype=torch.uint8)}  # fmt: skip
+
+    def write(tmp: Path) -> None:
+        torch.save(blob, tmp)
+        if path.exists():  # a kill from here to the rename leaves previous.pt to resume from
+            os.replace(path, path.with_name(PREVIOUS_CHECKPOINT))
+
+    replace_atomically(path, write)
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """One checkpoint file, checked against its hash (``weights_only``: nothing executes)."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError("not a flatness checkpoint")
+    payload = blob["payload"].numpy().tobytes()
+    if hashlib.sha256(payload).hexdigest() != blob["sha256"]:
+        raise ValueError("its content does not match its SHA-256 (altered or damaged)")
+    return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """The newest readable checkpoint: ``path`` (``last.pt``), else ``previous.pt``.
+
+    A damaged ``last.pt`` is reported on stderr, naming the file and what is wrong, and the
+    run resumes from the one before; if neither can be read, a ConfigError names both.
+    """
+    problems = []
+    for candidate in (path, path.with_name(PREVIOUS_CHECKPOINT)):
+        if not candidate.is_file():
+            problems.append(f"{candidate}: missing")
+            continue
+        try:
+            state = read_checkpoint(candidate)
+        except Exception as err:  # truncated zip, wrong hash, not a checkpoint, ...
+            problems.append(f"{candidate}: {type(err).__name__}: {err}")
+            continue
+        if problems:
+            print(f"flatness-train: warning: {problems[0]}; resuming from {candidate} "
+                  f"(update {state['step']})", file=sys.stderr)  # fmt: skip
+        return state
+    raise ConfigError(
+        "resume=true but no checkpoint of this run can be read ("
+        + "; ".join(problems)
+        + "); point hydra.run.dir at the run to continue, or start it afresh"
+    )
 
 
 def rng_state(generator: torch.Generator) -> dict[str, Any]:
@@ -209,12 +268,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     ckpt_path = run_dir / "checkpoints" / "last.pt"
     checkpoint = None
     if cfg.resume:
-        if not ckpt_path.is_file():
-            raise ConfigError(
-                f"resume=true but {ckpt_path} does not exist; point hydra.run.dir at the run "
-                "to continue (its directory under outputs/)"
-            )
-        checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        checkpoint = load_checkpoint(ckpt_path)
         check_resume(checkpoint["config"], resolved)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
@@ -237,7 +291,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
 
     torch.manual_seed(cfg.seed)
     loss = make_loss(settings.algo, obs_stats).to(device)
-    updater = make_updater(loss, settings.algo)
+    updater = make_updater(loss, settings.algo, on_nonfinite=tp.on_nonfinite)
     generator = torch.Generator().manual_seed(int(cfg.seed))
     rb = IndexSampler((td, meta), "train", batch_size, in_memory=tp.in_memory,
                       device=device, scale_actions=True, generator=generator)  # fmt: skip
@@ -291,20 +345,26 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     sums: dict[str, torch.Tensor] = {}
     count = 0
     t_train = time.perf_counter()
+    last_checkpoint = start
     for step in range(start + 1, tp.steps + 1):
-        out = updater.update(rb.sample())
+        try:
+            out = updater.update(rb.sample())
+        except NonFiniteError as err:  # nothing stepped; the last checkpoint is still good
+            bar.close()
+            err.checkpoint = (ckpt_path, last_checkpoint)
+            raise
+        if "skipped" in out:
+            out = {}
+        else:
+            count += 1
         for k, v in out.items():  # summed as tensors: no device sync per update
             if k.startswith("loss_") or k in ("q_data", "q_policy", "lmbd", "bc_loss"):
                 sums[k] = sums[k] + v if k in sums else v
-        count += 1
         if step % tp.log_every == 0:
             row = {"step": step, "kind": "train",
                    **{k: float(v) / count for k, v in sums.items()}}  # fmt: skip
-            if any(k.startswith("loss_") and not math.isfinite(v) for k, v in row.items()):
-                raise FloatingPointError(
-                    f"a loss is not finite at update {step}: {row}; lower the learning rates "
-                    "(algo.optim.*) or check the data"
-                )
+            if updater.skipped:
+                row["skipped_batches"] = updater.skipped
             log(row)
             sums, count = {}, 0
             bar.set_postfix(
@@ -323,6 +383,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
                 "updater": updater.state_dict(), "rng": rng_state(generator),
                 "metrics": metrics.rows,
             })  # fmt: skip
+            last_checkpoint = step
         bar.update(1)
         if halt and step == halt:
             bar.close()
@@ -380,6 +441,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
         "algo": cfg.algo.name,
         "seed": cfg.seed,
         "steps": tp.steps,
+        "skipped_batches": updater.skipped,
         "device": str(device),
         "seconds": {"total": time.perf_counter() - t_start, "training": train_seconds},
         "run_dir": str(run_dir),
@@ -504,6 +566,18 @@ def main(cfg: DictConfig) -> None:
         print(f"flatness-train: {kind}: {err}", file=sys.stderr)
         if not multirun:
             sys.exit(2 if isinstance(err, ConfigError) else 3)
+        return
+    except NonFiniteError as err:
+        path, step = getattr(err, "checkpoint", (None, 0))
+        if step:
+            where = f"the last good checkpoint, {path} (update {step}), is kept: resume=true "
+            where += "continues from it"
+        else:
+            where = "no checkpoint was written before it"
+        write_status(run_dir, "failed", error=f"numerical failure: {err}; {where}")
+        print(f"flatness-train: numerical failure: {err}; {where}", file=sys.stderr)
+        if not multirun:
+            sys.exit(4)
         return
     except Exception as err:
         write_status(run_dir, "failed", error=f"{type(err).__name__}: {err}",

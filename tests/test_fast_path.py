@@ -21,7 +21,7 @@ from torchrl.objectives import SoftUpdate
 from flatness.data.replay import IndexSampler, make_replay_buffer
 from flatness.models import make_actor, make_critics, plan_of, run_plan
 from flatness.models.networks import Normalize, QValueNet
-from flatness.objectives import SQLLoss, make_loss, make_updater
+from flatness.objectives import NonFiniteError, SQLLoss, make_loss, make_updater
 from flatness.objectives.recipes import ForeachSoftUpdate
 
 STATS = {"mean": [0.5, -1.0, 2.0, 0.0], "std": [1.5, 0.5, 2.0, 1.0]}
@@ -186,3 +186,38 @@ def test_the_speed_benchmark_runs(capsys):
     out = capsys.readouterr().out
     assert "GEMM rate" in out and "fast   SQLLoss N=4" in out
     assert all(rate > 0 for rate in medians.values()) and len(medians) == 6
+
+
+# ------------------------------------------------------------------ numerical failure
+def _sql_updater(on_nonfinite: str):
+    algo = {"name": "sql", "networks": {"hidden_sizes": [16, 16]},
+            "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 2}}  # fmt: skip
+    torch.manual_seed(0)
+    return make_updater(make_loss(algo, STATS), algo, on_nonfinite=on_nonfinite)
+
+
+def test_a_non_finite_loss_stops_naming_the_term_and_update_and_changes_nothing():
+    updater = _sql_updater("stop")
+    updater.update(batch())
+    before = updater.loss.state_dict()
+    bad = batch()
+    bad["next", "reward"][3] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"loss_qvalue = nan at update 2") as info:
+        updater.update(bad)
+    assert info.value.update == 2 and "loss_qvalue" in info.value.terms
+    after = updater.loss.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_a_non_finite_batch_can_be_skipped_and_is_counted():
+    updater = _sql_updater("skip")
+    bad = batch()
+    bad["observation"][0] = 1e38  # finite inputs whose squared error overflows to inf
+    before = updater.loss.state_dict()
+    out = updater.update(bad)
+    assert "skipped" in out and updater.skipped == 1 and updater.steps == 1
+    after = updater.loss.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    out = updater.update(batch())  # the next good batch trains as usual
+    assert "loss_qvalue" in out and torch.isfinite(out["loss_qvalue"])
+    assert updater.state_dict()["skipped"] == 1

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 import os
+import random
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -20,7 +23,7 @@ from flatness.config import CONF_DIR
 from flatness.policy import load_policy
 from flatness.report import FIGURES as REPORT_FIGURES
 from flatness.schema import ConfigError
-from flatness.train import HALT_ENV, check_config, train
+from flatness.train import HALT_ENV, check_config, read_checkpoint, train
 
 FILES = ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints/last.pt")
 
@@ -130,12 +133,72 @@ def test_resume_reproduces_the_uninterrupted_run(smoke, tmp_path):
     assert status["status"] == "complete"
 
 
+def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_result(smoke, tmp_path):
+    """SIGKILL the CLI at 5 seeded random moments (one run, killed again after each resume;
+    checkpoints every 50 updates), resume each time, and compare with the uninterrupted run."""
+    common = ["experiment=smoke", f"paths.cache_dir={smoke['tmp'] / 'cache'}",
+              "train.checkpoint_every=50"]  # fmt: skip
+    reference = tmp_path / "reference"
+    assert cli(*common, f"hydra.run.dir={reference}").returncode == 0
+    run = tmp_path / "killed"
+    rng = random.Random(2026)
+    kills = 0
+    for _trial in range(5):
+        args = [sys.executable, "-m", "flatness.train", *common, f"hydra.run.dir={run}"]
+        if any((run / "checkpoints" / f).is_file() for f in ("last.pt", "previous.pt")):
+            args.append("resume=true")
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        time.sleep(rng.uniform(3.0, 9.0))  # start-up takes ~3 s, the whole run ~10 s
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait(timeout=120)
+    out = cli(*common, f"hydra.run.dir={run}", "resume=true")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert kills >= 3, kills  # most trials must really have killed a running job
+    a = pd.read_csv(reference / "metrics.csv")
+    b = pd.read_csv(run / "metrics.csv")
+    pd.testing.assert_frame_equal(a, b)
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (reference, run))
+    assert sa["final"] == sb["final"]
+
+
+def test_a_damaged_last_checkpoint_resumes_from_the_previous_one(smoke, tmp_path):
+    cache = smoke["tmp"] / "cache"
+    common = ["experiment=smoke", f"paths.cache_dir={cache}", "train.checkpoint_every=100"]
+    run = tmp_path / "run"
+    out = cli(*common, f"hydra.run.dir={run}", env={**os.environ, HALT_ENV: "350"})
+    assert out.returncode == 75
+    last, previous = run / "checkpoints" / "last.pt", run / "checkpoints" / "previous.pt"
+    assert read_checkpoint(last)["step"] == 300 and read_checkpoint(previous)["step"] == 200
+    data = last.read_bytes()
+    last.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk
+    out = cli(*common, f"hydra.run.dir={run}", "resume=true")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"warning: {last}: " in out.stderr and f"resuming from {previous} (update 200)" in (
+        out.stderr
+    )
+    pd.testing.assert_frame_equal(
+        pd.read_csv(smoke["run"] / "metrics.csv"), pd.read_csv(run / "metrics.csv")
+    )
+    # a bit flipped inside: the hash catches what torch.load would read without complaint
+    blob = bytearray(last.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    last.write_bytes(bytes(blob))
+    with pytest.raises(Exception, match="SHA-256|zip|archive|corrupt|invalid|load"):
+        read_checkpoint(last)
+    previous.unlink()
+    cfg = compose_cfg(smoke["tmp"], *common[:1], "resume=true", "train.checkpoint_every=100")
+    with pytest.raises(ConfigError, match=f"{last}: .*; {previous}: missing"):
+        train(cfg, run, progress=False)
+
+
 def test_resume_refuses_a_changed_config(smoke):
     cfg = compose_cfg(smoke["tmp"], "experiment=smoke", "resume=true", "algo.loss.alpha=2.5")
     with pytest.raises(ConfigError, match=r"resume=true: .*algo\.loss\.alpha \(20\.0 -> 2\.5\)"):
         train(cfg, smoke["run"], progress=False)
     cfg = compose_cfg(smoke["tmp"], "experiment=smoke", "resume=true")
-    with pytest.raises(ConfigError, match="does not exist; point hydra.run.dir"):
+    with pytest.raises(ConfigError, match="no checkpoint of this run can be read .*missing"):
         train(cfg, smoke["tmp"] / "never-ran", progress=False)
 
 
@@ -221,6 +284,23 @@ def test_batch_larger_than_the_dataset_and_missing_path(tmp_path):
     cfg = compose_cfg(tmp_path, "data=historian")
     with pytest.raises(ConfigError, match="data.path is required"):
         train(cfg, tmp_path / "run2", progress=False)
+
+
+def test_a_numerical_failure_stops_naming_term_and_update_and_keeps_the_checkpoint(smoke, tmp_path):
+    run = tmp_path / "run"
+    out = cli("experiment=smoke", f"paths.cache_dir={smoke['tmp'] / 'cache'}",
+              f"hydra.run.dir={run}", "algo.optim.critic_lr=1e30",
+              "train.checkpoint_every=1")  # fmt: skip
+    assert out.returncode == 4, out.stderr[-2000:]
+    assert "Traceback" not in out.stderr
+    message = next(line for line in out.stderr.splitlines() if "numerical failure" in line)
+    assert "numerical failure: non-finite loss_" in message and "at update" in message
+    update = int(message.split("at update ")[1].split(";")[0])
+    assert f"(update {update - 1}), is kept" in message
+    checkpoint = read_checkpoint(run / "checkpoints" / "last.pt")
+    assert checkpoint["step"] == update - 1
+    assert all(torch.isfinite(v).all() for v in checkpoint["loss"].values())
+    assert json.loads((run / "status.json").read_text())["status"] == "failed"
 
 
 def test_cli_config_error_exit_code(tmp_path):

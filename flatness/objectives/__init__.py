@@ -6,6 +6,7 @@
 
 from flatness.objectives.recipes import (
     RECIPES,
+    NonFiniteError,
     Updater,
     algo_defaults,
     make_loss,
@@ -16,6 +17,7 @@ from flatness.objectives.sql import SQLLoss
 
 __all__ = [
     "RECIPES",
+    "NonFiniteError",
     "SQLLoss",
     "Updater",
     "algo_defaults",

@@ -313,6 +313,22 @@ class ForeachSoftUpdate(SoftUpdate):
         torch._foreach_lerp_(targets, sources, 1 - self.eps)
 
 
+class NonFiniteError(FloatingPointError):
+    """A loss term or a gradient of an update is NaN or infinite; nothing was stepped."""
+
+    def __init__(self, update: int, terms: Mapping[str, float], groups: Sequence[str]):
+        self.update, self.terms, self.groups = update, dict(terms), list(groups)
+        if terms:
+            what = ", ".join(f"{k} = {v}" for k, v in terms.items())
+        else:
+            what = f"the gradients of the {'/'.join(groups)} parameters (the losses are finite)"
+        super().__init__(
+            f"non-finite {what} at update {update}; no parameter was changed by it. Lower "
+            "the learning rates (algo.optim.*) or clip gradients (algo.optim.max_grad_norm), "
+            "check the data, or set train.on_nonfinite=skip to skip such batches"
+        )
+
+
 class Updater:
     """One gradient update of any algorithm: the trainer's only contact with the loss.
 
@@ -372,6 +388,8 @@ class Updater:
         soft_update = ForeachSoftUpdate if optim.fused else SoftUpdate
         self.target_updater = soft_update(loss, tau=settings.tau) if has_targets else None
         self.steps = 0
+        self.on_nonfinite = "stop"  # or "skip": see update()
+        self.skipped = 0
 
     def _group_params(self, group: Group) -> list[torch.Tensor]:
         params = []
@@ -407,14 +425,35 @@ class Updater:
         return out
 
     def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-        """One update on ``batch``; returns the detached scalar loss terms and diagnostics."""
+        """One update on ``batch``; returns the detached scalar loss terms and diagnostics.
+
+        A non-finite loss term or gradient changes no parameter: with ``on_nonfinite =
+        "stop"`` it raises :class:`NonFiniteError` naming the term (or the parameter group)
+        and the update; with ``"skip"`` the batch is dropped, counted in ``skipped``, and
+        the update counter still advances (one check, one host sync, per update).
+        """
         names = set(self.due())
         groups = [g for g in self.groups if g.name in names]
         terms = self._terms(batch, groups)
         total = sum(terms[t] for g in groups for t in g.terms)
         for g in groups:
             self.optimizers[g.name].zero_grad(set_to_none=True)
-        total.backward()
+        bad_terms = {}
+        if not torch.isfinite(total):
+            bad_terms = {t: float(terms[t].detach()) for g in groups for t in g.terms
+                         if not torch.isfinite(terms[t])}  # fmt: skip
+            bad_groups = [g.name for g in groups]
+        else:
+            total.backward()
+            bad_groups = [g.name for g in groups if not _finite_grads(self._params[g.name])]
+        if bad_groups:
+            if self.on_nonfinite == "stop":
+                raise NonFiniteError(self.steps + 1, bad_terms, bad_groups)
+            for g in groups:
+                self.optimizers[g.name].zero_grad(set_to_none=True)
+            self.skipped += 1
+            self.steps += 1
+            return {"skipped": torch.ones(())}
         for g in groups:
             if self.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(self._params[g.name], self.max_grad_norm)
@@ -427,20 +466,40 @@ class Updater:
         return {k: v.detach() for k, v in terms.items() if v.ndim == 0}
 
     def state_dict(self) -> dict[str, Any]:
-        return {"steps": self.steps, **{k: o.state_dict() for k, o in self.optimizers.items()}}
+        return {"steps": self.steps, "skipped": self.skipped,
+                **{k: o.state_dict() for k, o in self.optimizers.items()}}  # fmt: skip
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.steps = int(state["steps"])
+        self.skipped = int(state.get("skipped", 0))
         for name, opt in self.optimizers.items():
             opt.load_state_dict(state[name])
 
 
-def make_updater(loss: LossModule, algo: str | Mapping | DictConfig) -> Updater:
-    """Optimisers and target updates for ``loss`` as the algorithm config asks."""
+def _finite_grads(params: list[torch.Tensor]) -> bool:
+    """Whether every gradient of ``params`` is finite (one fused norm, one host sync)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    return not grads or bool(torch.isfinite(torch.stack(torch._foreach_norm(grads)).sum()))
+
+
+def make_updater(
+    loss: LossModule, algo: str | Mapping | DictConfig, on_nonfinite: str = "stop"
+) -> Updater:
+    """Optimisers and target updates for ``loss`` as the algorithm config asks.
+
+    ``on_nonfinite``: ``"stop"`` or ``"skip"`` a batch whose loss or gradient is not
+    finite (:meth:`Updater.update`).
+    """
+    if on_nonfinite not in ("stop", "skip"):
+        raise ConfigError(f"on_nonfinite must be 'stop' or 'skip', got {on_nonfinite!r}")
     cfg, recipe, settings = read_algo(algo)
     if not isinstance(loss, recipe.loss_class):
         raise ConfigError(
             f"the loss is a {type(loss).__name__} but algo.loss._target_ is "
             f"{cfg['loss']['_target_']}"
         )
-    return Updater(loss, recipe, OptimSettings.from_dict(cfg.get("optim"), "algo.optim"), settings)
+    updater = Updater(
+        loss, recipe, OptimSettings.from_dict(cfg.get("optim"), "algo.optim"), settings
+    )
+    updater.on_nonfinite = on_nonfinite
+    return updater
