@@ -67,8 +67,14 @@ def save_policy(
     replace_atomically(path, lambda tmp: torch.save(blob, tmp))
 
 
-def load_policy(path: str | Path) -> TensorDictSequential:
-    """The physical-units policy saved by :func:`save_policy` (eval mode)."""
+def load_policy(
+    path: str | Path, on_nonfinite: str = "raise", max_rate: Sequence[float] | None = None
+) -> TensorDictSequential:
+    """The physical-units policy saved by :func:`save_policy` (eval mode).
+
+    ``on_nonfinite`` (``"raise"`` or ``"hold"``) and ``max_rate`` (per actuator, physical
+    units per step) configure its :class:`~flatness.models.networks.ActionGuard`.
+    """
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if blob.get("format_version") != FORMAT_VERSION:
         raise ValueError(
@@ -76,7 +82,8 @@ def load_policy(path: str | Path) -> TensorDictSequential:
         )
     actor = BUILDERS[blob["kind"]](blob["obs_stats"], len(blob["low"]), **blob["networks"])
     actor.load_state_dict(blob["state_dict"])
-    policy = physical_policy(actor, torch.tensor(blob["low"]), torch.tensor(blob["high"]))
+    policy = physical_policy(actor, torch.tensor(blob["low"]), torch.tensor(blob["high"]),
+                             on_nonfinite, max_rate)  # fmt: skip
     return policy.eval()
 
 

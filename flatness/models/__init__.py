@@ -1,6 +1,7 @@
 """Networks: actor / critic / value builders (and, later, the PNN dynamics ensemble)."""
 
 from flatness.models.networks import (
+    ActionGuard,
     Normalize,
     QValueNet,
     Unscale,
@@ -14,6 +15,7 @@ from flatness.models.networks import (
 from flatness.models.stacked import Plan, plan_of, run_plan
 
 __all__ = [
+    "ActionGuard",
     "Normalize",
     "Plan",
     "QValueNet",

@@ -55,7 +55,15 @@ ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU}
 
 
 class Normalize(nn.Module):
-    """``(x - mean) / std`` with the statistics held as buffers (saved with the network)."""
+    """``(x - mean) / std`` with the statistics held as buffers (saved with the network).
+
+    The result is clipped to ±``LIMIT`` (10^4 train standard deviations): no plausible
+    reading comes near it, and beyond it the products of a network could overflow to inf
+    and NaN for a finite but absurd input (a failed sensor reporting 1e30). NaN stays NaN,
+    for :class:`ActionGuard` to refuse.
+    """
+
+    LIMIT = 1e4
 
     def __init__(self, mean: Sequence[float] | torch.Tensor, std: Sequence[float] | torch.Tensor):
         super().__init__()
@@ -69,7 +77,7 @@ class Normalize(nn.Module):
         self.register_buffer("std", std)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.mean) / self.std
+        return ((x - self.mean) / self.std).clamp(-self.LIMIT, self.LIMIT)
 
 
 class QValueNet(nn.Module):
@@ -204,11 +212,80 @@ def make_value(
     return ValueOperator(net, in_keys=["observation"], out_keys=["state_value"])
 
 
-def physical_policy(actor: TensorDictModule, low: torch.Tensor, high: torch.Tensor):
+class ActionGuard(nn.Module):
+    """The last gate before the mill: finite observations only, bounded and rate-limited actions.
+
+    * A row whose observation is not finite (NaN, ±inf: a failed sensor), or whose action
+      came out non-finite, gets no new action: ``on_nonfinite="raise"`` (default) raises
+      ``ValueError`` naming the rows and signals; ``"hold"`` repeats that row's previous
+      action (and raises if there is none yet). Never a silent NaN.
+    * ``max_rate`` (optional, physical units per call, one value per actuator): each action
+      moves at most this far from the row's previous action.
+    * The result is clamped to ``[low, high]``.
+
+    It remembers the previous action per row between calls; :meth:`reset` forgets it (a new
+    coil), as does a change of batch size.
+    """
+
+    MODES = ("raise", "hold")
+
+    def __init__(self, low, high, on_nonfinite: str = "raise", max_rate=None):
+        super().__init__()
+        if on_nonfinite not in self.MODES:
+            raise ValueError(f"on_nonfinite must be one of {self.MODES}, got {on_nonfinite!r}")
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32))
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
+        rate = None
+        if max_rate is not None:
+            rate = torch.as_tensor(max_rate, dtype=torch.float32).expand_as(self.low).clone()
+            if not (torch.isfinite(rate).all() and (rate > 0).all()):
+                raise ValueError(f"max_rate must be finite and > 0 per actuator, got {rate}")
+        self.register_buffer("max_rate", rate)
+        self.on_nonfinite = on_nonfinite
+        self.last: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        self.last = None
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        last = self.last if self.last is not None and self.last.shape == action.shape else None
+        bad_obs = ~torch.isfinite(observation).all(-1)
+        bad = bad_obs | ~torch.isfinite(action).all(-1)
+        if bad.any():
+            if self.on_nonfinite == "raise" or last is None:
+                rows = bad.nonzero().flatten().tolist()
+                if bad_obs.any():
+                    where = (~torch.isfinite(observation[bad_obs])).nonzero()[:, -1]
+                    what = f"observation rows {rows[:10]} (signals {sorted(set(where.tolist()))})"
+                    what += " are not finite"
+                else:
+                    what = f"the actor's output for observation rows {rows[:10]} is not finite"
+                hold = "" if self.on_nonfinite == "raise" else " and has none to hold yet"
+                raise ValueError(f"{what}: the policy gives no action for them{hold}")
+            action = torch.where(bad.unsqueeze(-1), last, action)
+        if self.max_rate is not None and last is not None:
+            action = torch.minimum(torch.maximum(action, last - self.max_rate),
+                                   last + self.max_rate)  # fmt: skip
+        action = torch.minimum(torch.maximum(action, self.low), self.high)
+        self.last = action.detach().clone()
+        return action
+
+
+def physical_policy(
+    actor: TensorDictModule,
+    low: torch.Tensor,
+    high: torch.Tensor,
+    on_nonfinite: str = "raise",
+    max_rate: Sequence[float] | None = None,
+):
     """The actor followed by the map ``[-1, 1]`` → physical units: what a mill would run.
 
     ``low`` and ``high`` are the dataset's action bounds (``meta["normalisation"]["action"]``).
-    The output is clamped to the bounds, so no action outside the mill's range can leave it.
+    The output is clamped to the bounds, so no action outside the mill's range can leave it;
+    an :class:`ActionGuard` refuses non-finite observations (or holds the last action) and
+    optionally limits the rate of change per actuator.
     """
     unscale = TensorDictModule(Unscale(low, high), in_keys=["action"], out_keys=["action"])
-    return TensorDictSequential(actor, unscale)
+    guard = TensorDictModule(ActionGuard(low, high, on_nonfinite, max_rate),
+                             in_keys=["observation", "action"], out_keys=["action"])  # fmt: skip
+    return TensorDictSequential(actor, unscale, guard)
