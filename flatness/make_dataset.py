@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from flatness import schema
 from flatness.config import CONF_DIR, register_configs
-from flatness.data.dataset import check_split_fractions, is_complete
+from flatness.data.dataset import check_split_fractions, is_complete, verify_dataset
 from flatness.data.historian import DataError, HistorianSpec, list_files
 from flatness.data.ingest import ingest
 from flatness.data.mdp import check_mdp
@@ -39,6 +39,7 @@ from flatness.data.store import (
     cache_entry,
     config_hash,
     exclusive,
+    set_aside,
     write_json_atomic,
 )
 from flatness.data.validate import ValidationParams, report_lines
@@ -166,14 +167,26 @@ def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[s
     identity["data"] = data
     key = config_hash(identity)
     final = cache_entry(cfg.paths.cache_dir, "dataset", key)
-    if is_complete(final):
+    if is_complete(final) and intact(final, "dataset"):
         return final, json.loads((final / "meta.json").read_text()), True
 
     with exclusive(final):  # parallel jobs of a sweep: one builds, the others wait
         if is_complete(final):
-            return final, json.loads((final / "meta.json").read_text()), True
+            if intact(final, "dataset", warn=False):
+                return final, json.loads((final / "meta.json").read_text()), True
+            set_aside(final)  # damaged since it was written: rebuilt below
         return _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
                             mill, controller, report_dir)  # fmt: skip
+
+
+def intact(entry: Path, kind: str, warn: bool = True) -> bool:
+    """Whether a cache entry still matches its recorded hash; a damaged one is reported on
+    stderr (and rebuilt by the caller), never read."""
+    problem = verify_dataset(entry)
+    if problem and warn:
+        print(f"flatness: warning: {kind} cache entry {entry} is damaged ({problem}); "
+              "rebuilding it", file=sys.stderr)  # fmt: skip
+    return problem is None
 
 
 def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds, mill,

@@ -434,7 +434,8 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
                             **{k: v.numpy() for k, v in traces.items()})  # fmt: skip
     save_policy(run_dir / "policy.pt", actor, settings.actor_kind, networks, obs_stats, low, high,
                 {"algo": cfg.algo.name, "seed": cfg.seed, "steps": tp.steps,
-                 "run_dir": str(run_dir), "mdp": meta["mdp"]},
+                 "run_dir": str(run_dir), "mdp": meta["mdp"],
+                 "dataset_hash": meta.get("content_hash")},
                 observation_names=meta["mdp"]["observation"])  # fmt: skip
     evals = [r for r in metrics.rows if r.get("kind") == "eval"]
     summary = {

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -134,28 +135,37 @@ def test_resume_reproduces_the_uninterrupted_run(smoke, tmp_path):
 
 
 def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_result(smoke, tmp_path):
-    """SIGKILL the CLI at 5 seeded random moments (one run, killed again after each resume;
-    checkpoints every 50 updates), resume each time, and compare with the uninterrupted run."""
+    """SIGKILL the CLI at seeded random moments until 5 kills hit a running job (one run,
+    killed again after each resume; checkpoints every 50 updates), resume each time, and
+    compare with the uninterrupted run."""
     common = ["experiment=smoke", f"paths.cache_dir={smoke['tmp'] / 'cache'}",
               "train.checkpoint_every=50"]  # fmt: skip
     reference = tmp_path / "reference"
     assert cli(*common, f"hydra.run.dir={reference}").returncode == 0
     run = tmp_path / "killed"
     rng = random.Random(2026)
-    kills = 0
-    for _trial in range(5):
+    kills = attempts = 0
+
+    def resume() -> list[str]:  # a run killed before its first checkpoint starts afresh
+        done = any((run / "checkpoints" / f).is_file() for f in ("last.pt", "previous.pt"))
+        return ["resume=true"] if done else []
+
+    while kills < 5 and attempts < 12:
+        attempts += 1
         args = [sys.executable, "-m", "flatness.train", *common, f"hydra.run.dir={run}"]
-        if any((run / "checkpoints" / f).is_file() for f in ("last.pt", "previous.pt")):
-            args.append("resume=true")
-        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        time.sleep(rng.uniform(3.0, 9.0))  # start-up takes ~3 s, the whole run ~10 s
+        proc = subprocess.Popen([*args, *resume()], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)  # fmt: skip
+        time.sleep(rng.uniform(2.0, 6.0))  # start-up ~3 s, training ~4 s, final ~2 s
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             kills += 1
         proc.wait(timeout=120)
-    out = cli(*common, f"hydra.run.dir={run}", "resume=true")
+        if (run / "summary.json").exists() and kills < 5:  # finished before a kill: again
+            shutil.rmtree(run)
+    out = cli(*common, f"hydra.run.dir={run}", *resume())
     assert out.returncode == 0, out.stderr[-2000:]
-    assert kills >= 3, kills  # most trials must really have killed a running job
+    print(f"flatness-train: {kills} SIGKILLs hit a running job in {attempts} attempts")
+    assert kills == 5, (kills, attempts)
     a = pd.read_csv(reference / "metrics.csv")
     b = pd.read_csv(run / "metrics.csv")
     pd.testing.assert_frame_equal(a, b)

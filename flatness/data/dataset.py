@@ -26,6 +26,7 @@ import numpy as np
 from tensordict import TensorDict
 
 from flatness import schema
+from flatness.data.store import files_sha256
 from flatness.schema import ConfigError
 
 FORMAT_VERSION = 1
@@ -91,6 +92,22 @@ def describe_schema(bounds: Mapping[str, tuple[float, float]]) -> dict[str, Any]
 def is_complete(path: Path) -> bool:
     """True for a finished dataset directory (atomic writes: meta.json comes last)."""
     return (Path(path) / "meta.json").is_file() and (Path(path) / "td").is_dir()
+
+
+def verify_dataset(path: str | Path) -> str | None:
+    """None if the stored transitions still hash to ``meta.json``'s ``content_hash``, else
+    what is wrong (a file changed, cut short or unreadable since it was written)."""
+    path = Path(path)
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+        td = TensorDict.load_memmap(path / "td")
+        files = {key: td.get(key).filename for key in td.keys(True, True)}
+        digest = files_sha256(files)
+    except Exception as err:  # unreadable meta.json, missing or short memmap files, ...
+        return f"cannot be read: {type(err).__name__}: {err}"
+    if digest != meta.get("content_hash"):
+        return f"its files hash to {digest[:19]}..., meta.json records {meta.get('content_hash')}"
+    return None
 
 
 def load_dataset(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:

@@ -15,7 +15,6 @@ export come through here, so they give the same transitions for the same log.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,10 +34,8 @@ from flatness.data.mdp import (
     transition_arrays,
     transition_rows,
 )
-from flatness.data.store import write_json_atomic
+from flatness.data.store import files_sha256, write_json_atomic
 from flatness.data.validate import Cleaner, Report, ValidationParams
-
-HASH_CHUNK = 1 << 24
 
 
 def _sort_key(coil: Any) -> tuple[str, Any]:
@@ -123,15 +120,9 @@ class TransitionWriter:
         """sha256 over every stored tensor (sorted keys), read from the files in chunks.
 
         Plain reads, not the memory map, so hashing a large dataset does not fill the
-        process's resident memory.
+        process's resident memory (:func:`flatness.data.dataset.verify_dataset` checks it).
         """
-        h = hashlib.sha256()
-        for key in sorted(self.files, key=str):
-            h.update(str(key).encode())
-            with open(self.files[key].name, "rb") as f:
-                while block := f.read(HASH_CHUNK):
-                    h.update(block)
-        return "sha256:" + h.hexdigest()
+        return files_sha256({key: f.name for key, f in self.files.items()})
 
 
 def _arrays(batch, names: Sequence[str]) -> np.ndarray:

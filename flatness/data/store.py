@@ -14,7 +14,7 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -81,6 +81,28 @@ def exclusive(final: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+HASH_CHUNK = 1 << 22
+
+
+def files_sha256(files: Mapping[Any, str | os.PathLike]) -> str:
+    """``"sha256:<hex>"`` over the files (sorted by ``str(key)``, each key then its bytes),
+    read in chunks so that hashing a large memory-mapped dataset keeps memory flat."""
+    h = hashlib.sha256()
+    for key in sorted(files, key=str):
+        h.update(str(key).encode())
+        with open(files[key], "rb") as f:
+            while block := f.read(HASH_CHUNK):
+                h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def set_aside(entry: Path) -> None:
+    """Remove a damaged cache entry: first renamed out of the readers' way, then deleted."""
+    aside = entry.parent / f"{TMP_PREFIX}damaged-{entry.name}-{uuid.uuid4().hex[:8]}"
+    os.rename(entry, aside)
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 def replace_atomically(path: str | os.PathLike, write: Callable[[Path], Any]) -> None:

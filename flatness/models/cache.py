@@ -11,6 +11,7 @@ share one evaluation model, and none reads a half-written one. The entry holds
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,6 +28,8 @@ from flatness.data.store import (
     cache_entry,
     config_hash,
     exclusive,
+    files_sha256,
+    set_aside,
     write_json_atomic,
 )
 from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
@@ -34,7 +37,7 @@ from flatness.models.quality import model_quality
 from flatness.params import Params
 from flatness.schema import ConfigError
 
-CACHE_VERSION = 1  # bump when fitting or the quality report changes what a config produces
+CACHE_VERSION = 2  # bump when fitting or the quality report changes what a config produces
 
 
 @dataclass
@@ -110,14 +113,32 @@ def load_or_fit(
     key = config_hash({"version": CACHE_VERSION, "dataset": meta["content_hash"],
                        "model": asdict(params), "quality": asdict(quality)})  # fmt: skip
     entry = cache_entry(cache_dir, "pnn", key)
-    if (entry / "model.pt").is_file():
-        model, metrics = PNNEnsemble.load(entry / "model.pt")
-        return model, metrics, entry, True
+    if entry.is_dir() and (cached := _load_entry(entry)) is not None:
+        return (*cached, entry, True)
     with exclusive(entry):  # parallel jobs of a sweep: one fits, the others wait
-        if (entry / "model.pt").is_file():
-            model, metrics = PNNEnsemble.load(entry / "model.pt")
-            return model, metrics, entry, True
+        if entry.is_dir():
+            if (cached := _load_entry(entry, warn=False)) is not None:
+                return (*cached, entry, True)
+            set_aside(entry)  # damaged since it was written: refitted below
         return _fit_entry(entry, dataset, td, meta, params, quality, progress)
+
+
+def _load_entry(entry: Path, warn: bool = True) -> tuple[PNNEnsemble, dict] | None:
+    """The entry's model if ``model.pt`` matches the SHA-256 recorded beside it, else None
+    (reported on stderr; the caller refits)."""
+    try:
+        recorded = (entry / "model.pt.sha256").read_text().strip()
+        problem = None
+        if files_sha256({"model.pt": entry / "model.pt"}) != recorded:
+            problem = "model.pt does not match its recorded SHA-256"
+        else:
+            return PNNEnsemble.load(entry / "model.pt")
+    except Exception as err:  # missing files, unreadable model
+        problem = f"{type(err).__name__}: {err}"
+    if warn:
+        print(f"flatness: warning: pnn cache entry {entry} is damaged ({problem}); refitting",
+              file=sys.stderr)  # fmt: skip
+    return None
 
 
 def _fit_entry(entry, dataset, td, meta, params, quality, progress):
@@ -131,6 +152,7 @@ def _fit_entry(entry, dataset, td, meta, params, quality, progress):
     metrics = {"quality": report, "fit": {k: v for k, v in log.items() if k != "history"}}
     with atomic_directory(entry) as tmp:
         model.save(tmp / "model.pt", metrics)
+        (tmp / "model.pt.sha256").write_text(files_sha256({"model.pt": tmp / "model.pt"}))
         write_json_atomic(tmp / "quality.json", report)
         write_json_atomic(tmp / "fit.json", log)
         (tmp / "source.json").write_text(json.dumps({"dataset": str(dataset)}, indent=1))
