@@ -221,3 +221,12 @@ def test_a_non_finite_batch_can_be_skipped_and_is_counted():
     out = updater.update(batch())  # the next good batch trains as usual
     assert "loss_qvalue" in out and torch.isfinite(out["loss_qvalue"])
     assert updater.state_dict()["skipped"] == 1
+
+
+def test_a_step_that_overflows_the_parameters_stops_even_under_skip():
+    updater = _sql_updater("skip")
+    for opt in updater.optimizers.values():
+        for group in opt.param_groups:
+            group["lr"] = 1e39  # Adam's first step is about lr: finite grads, inf weights
+    with pytest.raises(NonFiniteError, match="critic parameters after the optimiser step"):
+        updater.update(batch())

@@ -316,16 +316,23 @@ class ForeachSoftUpdate(SoftUpdate):
 class NonFiniteError(FloatingPointError):
     """A loss term or a gradient of an update is NaN or infinite; nothing was stepped."""
 
-    def __init__(self, update: int, terms: Mapping[str, float], groups: Sequence[str]):
+    def __init__(self, update: int, terms: Mapping[str, float], groups: Sequence[str],
+                 stepped: bool = False):  # fmt: skip
         self.update, self.terms, self.groups = update, dict(terms), list(groups)
-        if terms:
+        names = "/".join(groups)
+        if stepped:
+            what = f"{names} parameters after the optimiser step"
+            effect = "these parameters are unusable (not saved: the checkpoints before stay)"
+        elif terms:
             what = ", ".join(f"{k} = {v}" for k, v in terms.items())
+            effect = "no parameter was changed by it"
         else:
-            what = f"the gradients of the {'/'.join(groups)} parameters (the losses are finite)"
+            what = f"gradients of the {names} parameters (the losses are finite)"
+            effect = "no parameter was changed by it"
+        skip = "" if stepped else ", or set train.on_nonfinite=skip to skip such batches"
         super().__init__(
-            f"non-finite {what} at update {update}; no parameter was changed by it. Lower "
-            "the learning rates (algo.optim.*) or clip gradients (algo.optim.max_grad_norm), "
-            "check the data, or set train.on_nonfinite=skip to skip such batches"
+            f"non-finite {what} at update {update}; {effect}. Lower the learning rates "
+            f"(algo.optim.*) or clip gradients (algo.optim.max_grad_norm), check the data{skip}"
         )
 
 
@@ -458,6 +465,11 @@ class Updater:
             if self.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(self._params[g.name], self.max_grad_norm)
             self.optimizers[g.name].step()
+        # finite gradients can still step a parameter to inf (a huge learning rate): that
+        # cannot be undone, so it stops even under "skip" (the checkpoints before stay good)
+        overflowed = [g.name for g in groups if not _all_finite(self._params[g.name])]
+        if overflowed:
+            raise NonFiniteError(self.steps + 1, {}, overflowed, stepped=True)
         if self.target_updater is not None and (
             not self.recipe.targets_delayed or any(g.delayed for g in groups)
         ):
@@ -476,10 +488,17 @@ class Updater:
             opt.load_state_dict(state[name])
 
 
+def _all_finite(tensors: list[torch.Tensor]) -> bool:
+    """Whether every tensor is finite (one fused max-abs, which cannot overflow; one sync)."""
+    tensors = [t.detach() for t in tensors]
+    if not tensors:
+        return True
+    return bool(torch.isfinite(torch.stack(torch._foreach_norm(tensors, float("inf")))).all())
+
+
 def _finite_grads(params: list[torch.Tensor]) -> bool:
-    """Whether every gradient of ``params`` is finite (one fused norm, one host sync)."""
-    grads = [p.grad for p in params if p.grad is not None]
-    return not grads or bool(torch.isfinite(torch.stack(torch._foreach_norm(grads)).sum()))
+    """Whether every gradient of ``params`` is finite."""
+    return _all_finite([p.grad for p in params if p.grad is not None])
 
 
 def make_updater(
