@@ -349,7 +349,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     for step in range(start + 1, tp.steps + 1):
         try:
             out = updater.update(rb.sample())
-        except NonFiniteError as err:  # nothing stepped; the last checkpoint is still good
+        except NonFiniteError as err:  # no checkpoint holds a non-finite value: the last is good
             bar.close()
             err.checkpoint = (ckpt_path, last_checkpoint)
             raise
