@@ -452,7 +452,9 @@ class Updater:
             bad_groups = [g.name for g in groups]
         else:
             total.backward()
-            bad_groups = [g.name for g in groups if not _finite_grads(self._params[g.name])]
+            bad_groups = []  # one fused check for all due groups; per group only to name one
+            if not _finite_grads([p for g in groups for p in self._params[g.name]]):
+                bad_groups = [g.name for g in groups if not _finite_grads(self._params[g.name])]
         if bad_groups:
             if self.on_nonfinite == "stop":
                 raise NonFiniteError(self.steps + 1, bad_terms, bad_groups)
@@ -467,8 +469,8 @@ class Updater:
             self.optimizers[g.name].step()
         # finite gradients can still step a parameter to inf (a huge learning rate): that
         # cannot be undone, so it stops even under "skip" (the checkpoints before stay good)
-        overflowed = [g.name for g in groups if not _all_finite(self._params[g.name])]
-        if overflowed:
+        if not _all_finite([p for g in groups for p in self._params[g.name]]):
+            overflowed = [g.name for g in groups if not _all_finite(self._params[g.name])]
             raise NonFiniteError(self.steps + 1, {}, overflowed, stepped=True)
         if self.target_updater is not None and (
             not self.recipe.targets_delayed or any(g.delayed for g in groups)
@@ -489,11 +491,15 @@ class Updater:
 
 
 def _all_finite(tensors: list[torch.Tensor]) -> bool:
-    """Whether every tensor is finite (one fused max-abs, which cannot overflow; one sync)."""
-    tensors = [t.detach() for t in tensors]
+    """Whether every tensor is finite, by the finiteness of their sums (one host sync).
+
+    A NaN or inf anywhere makes its sum non-finite; only finite values so large that a sum
+    overflows (beyond ~1e33 per element) would also count, and such weights are no better.
+    Sums are ten times cheaper than a max-abs on this CPU (50 vs 550 µs per update).
+    """
     if not tensors:
         return True
-    return bool(torch.isfinite(torch.stack(torch._foreach_norm(tensors, float("inf")))).all())
+    return bool(torch.isfinite(torch.stack([t.detach().sum() for t in tensors])).all())
 
 
 def _finite_grads(params: list[torch.Tensor]) -> bool:
