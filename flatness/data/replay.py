@@ -136,8 +136,6 @@ class IndexSampler:
     ) -> None:
         view, meta = _sampling_view(dataset, split, batch_size)
         self.device = torch.device(device)
-        if in_memory or self.device.type != "cpu":
-            view = view.to(self.device) if self.device.type != "cpu" else view.clone()
         if generator is None and seed is not None:
             generator = torch.Generator().manual_seed(int(seed))
         self.generator = generator  # None: torch's global generator, as the buffer
@@ -145,9 +143,10 @@ class IndexSampler:
         self._n = view.batch_size[0]
         self._packed = in_memory or self.device.type != "cpu"
         if self._packed:
-            # one [n, width] block per dtype: a batch is then one row gather per dtype (one
-            # cache line per sampled row) instead of one gather per key
-            self._blocks, self._layout = _pack(view)
+            # the split's copy, as one [n, width] block per dtype on the device: a batch is
+            # then one row gather per dtype (one cache line per row), not one per key
+            blocks, self._layout = _pack(view)
+            self._blocks = [block.to(self.device) for block in blocks]
         else:  # a view of the memory-mapped file: gather key by key
             self._leaves = {key: view.get(key) for key in view.keys(True, True)}
         self._scaling = None
