@@ -94,8 +94,9 @@ def _units(names) -> list[str]:
     return [schema.SIGNALS[n].unit if n in schema.SIGNALS else "" for n in names]
 
 
-def sidecar(policy_path: Path, fmt: str, max_rate, output: Path) -> dict[str, Any]:
-    info = policy_info(policy_path)
+def sidecar(policy_path: Path, info: dict[str, Any], fmt: str, max_rate, output: Path
+            ) -> dict[str, Any]:  # fmt: skip
+    """The JSON beside an exported file; ``info`` is the policy file's :func:`policy_info`."""
     obs, act = info["observation_names"], info["action_names"]
     run_dir = Path(info.get("info", {}).get("run_dir", policy_path.parent))
     config = None
@@ -169,7 +170,7 @@ def export(policy_path: str | Path, fmt: str = "onnx", output: str | Path | None
 
         replace_atomically(output, write)
     write_json_atomic(output.with_name(output.name + ".json"),
-                      sidecar(policy_path, fmt, max_rate, output))  # fmt: skip
+                      sidecar(policy_path, info, fmt, max_rate, output))  # fmt: skip
     return output
 
 

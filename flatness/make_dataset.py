@@ -167,24 +167,24 @@ def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[s
     identity["data"] = data
     key = config_hash(identity)
     final = cache_entry(cfg.paths.cache_dir, "dataset", key)
-    if is_complete(final) and intact(final, "dataset"):
+    if is_complete(final) and intact(final):
         return final, json.loads((final / "meta.json").read_text()), True
 
     with exclusive(final):  # parallel jobs of a sweep: one builds, the others wait
         if is_complete(final):
-            if intact(final, "dataset", warn=False):
+            if intact(final, warn=False):
                 return final, json.loads((final / "meta.json").read_text()), True
             set_aside(final)  # damaged since it was written: rebuilt below
         return _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
                             mill, controller, report_dir)  # fmt: skip
 
 
-def intact(entry: Path, kind: str, warn: bool = True) -> bool:
-    """Whether a cache entry still matches its recorded hash; a damaged one is reported on
-    stderr (and rebuilt by the caller), never read."""
+def intact(entry: Path, warn: bool = True) -> bool:
+    """Whether a dataset cache entry still matches its recorded hash; a damaged one is
+    reported on stderr (and rebuilt by the caller), never read."""
     problem = verify_dataset(entry)
     if problem and warn:
-        print(f"flatness: warning: {kind} cache entry {entry} is damaged ({problem}); "
+        print(f"flatness: warning: dataset cache entry {entry} is damaged ({problem}); "
               "rebuilding it", file=sys.stderr)  # fmt: skip
     return problem is None
 

@@ -128,11 +128,9 @@ def _load_entry(entry: Path, warn: bool = True) -> tuple[PNNEnsemble, dict] | No
     (reported on stderr; the caller refits)."""
     try:
         recorded = (entry / "model.pt.sha256").read_text().strip()
-        problem = None
-        if files_sha256({"model.pt": entry / "model.pt"}) != recorded:
-            problem = "model.pt does not match its recorded SHA-256"
-        else:
+        if files_sha256({"model.pt": entry / "model.pt"}) == recorded:
             return PNNEnsemble.load(entry / "model.pt")
+        problem = "model.pt does not match its recorded SHA-256"
     except Exception as err:  # missing files, unreadable model
         problem = f"{type(err).__name__}: {err}"
     if warn:

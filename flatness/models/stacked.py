@@ -7,8 +7,8 @@ the machinery around the matrix products (TensorDict rebuilding, batching rules,
 For the plain layer chains this project builds (:mod:`flatness.models.networks`: normalise
 → Linear/activation … → optional tanh), this module reads the *same* parameter tensors and
 evaluates the whole ensemble with one batched matrix product per layer
-(``torch.baddbmm``); autograd differentiates it as usual, so gradients land in the loss's
-own parameters, optimisers and target updaters are unchanged.
+(:class:`StackedLinear`); autograd differentiates it, so gradients land in the loss's own
+parameters, optimisers and target updaters are unchanged.
 
 * :func:`plan_of` inspects a network and returns its :class:`Plan` (the parameter keys of
   each layer and the activations), or ``None`` when the network is not such a chain (then

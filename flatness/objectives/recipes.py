@@ -314,7 +314,7 @@ class ForeachSoftUpdate(SoftUpdate):
 
 
 class NonFiniteError(FloatingPointError):
-    """A loss term or a gradient of an update is NaN or infinite; nothing was stepped."""
+    """A loss term, a gradient or (``stepped``) a parameter after its step is NaN or inf."""
 
     def __init__(self, update: int, terms: Mapping[str, float], groups: Sequence[str],
                  stepped: bool = False):  # fmt: skip
@@ -369,7 +369,11 @@ class Updater:
         recipe: Recipe,
         optim: OptimSettings,
         settings: TrainSettings,
+        on_nonfinite: str = "stop",
     ) -> None:
+        if on_nonfinite not in ("stop", "skip"):
+            raise ConfigError(f"on_nonfinite must be 'stop' or 'skip', got {on_nonfinite!r}")
+        self.on_nonfinite = on_nonfinite  # see update()
         self.loss = loss
         self.recipe = recipe
         self.policy_delay = settings.policy_delay
@@ -395,7 +399,6 @@ class Updater:
         soft_update = ForeachSoftUpdate if optim.fused else SoftUpdate
         self.target_updater = soft_update(loss, tau=settings.tau) if has_targets else None
         self.steps = 0
-        self.on_nonfinite = "stop"  # or "skip": see update()
         self.skipped = 0
 
     def _group_params(self, group: Group) -> list[torch.Tensor]:
@@ -437,12 +440,14 @@ class Updater:
         A non-finite loss term or gradient changes no parameter: with ``on_nonfinite =
         "stop"`` it raises :class:`NonFiniteError` naming the term (or the parameter group)
         and the update; with ``"skip"`` the batch is dropped, counted in ``skipped``, and
-        the update counter still advances (one check, one host sync, per update).
+        the update counter still advances. A parameter left non-finite by its step raises
+        in either mode. (Three checks, each one host sync, per update.)
         """
         names = set(self.due())
         groups = [g for g in self.groups if g.name in names]
         terms = self._terms(batch, groups)
         total = sum(terms[t] for g in groups for t in g.terms)
+        params = [p for g in groups for p in self._params[g.name]]
         for g in groups:
             self.optimizers[g.name].zero_grad(set_to_none=True)
         bad_terms = {}
@@ -453,7 +458,7 @@ class Updater:
         else:
             total.backward()
             bad_groups = []  # one fused check for all due groups; per group only to name one
-            if not _finite_grads([p for g in groups for p in self._params[g.name]]):
+            if not _finite_grads(params):
                 bad_groups = [g.name for g in groups if not _finite_grads(self._params[g.name])]
         if bad_groups:
             if self.on_nonfinite == "stop":
@@ -469,7 +474,7 @@ class Updater:
             self.optimizers[g.name].step()
         # finite gradients can still step a parameter to inf (a huge learning rate): that
         # cannot be undone, so it stops even under "skip" (the checkpoints before stay good)
-        if not _all_finite([p for g in groups for p in self._params[g.name]]):
+        if not _all_finite(params):
             overflowed = [g.name for g in groups if not _all_finite(self._params[g.name])]
             raise NonFiniteError(self.steps + 1, {}, overflowed, stepped=True)
         if self.target_updater is not None and (
@@ -515,16 +520,11 @@ def make_updater(
     ``on_nonfinite``: ``"stop"`` or ``"skip"`` a batch whose loss or gradient is not
     finite (:meth:`Updater.update`).
     """
-    if on_nonfinite not in ("stop", "skip"):
-        raise ConfigError(f"on_nonfinite must be 'stop' or 'skip', got {on_nonfinite!r}")
     cfg, recipe, settings = read_algo(algo)
     if not isinstance(loss, recipe.loss_class):
         raise ConfigError(
             f"the loss is a {type(loss).__name__} but algo.loss._target_ is "
             f"{cfg['loss']['_target_']}"
         )
-    updater = Updater(
-        loss, recipe, OptimSettings.from_dict(cfg.get("optim"), "algo.optim"), settings
-    )
-    updater.on_nonfinite = on_nonfinite
-    return updater
+    optim = OptimSettings.from_dict(cfg.get("optim"), "algo.optim")
+    return Updater(loss, recipe, optim, settings, on_nonfinite)
