@@ -141,6 +141,67 @@ def test_target_is_min_over_target_critics_and_terminal_rows_take_the_reward(n):
     assert meta["target_value"].shape == ()
 
 
+@pytest.mark.parametrize("impl", ["batched", "vmap"])
+def test_the_smoothed_target_action_is_clamped_to_the_bounds(impl):
+    """A saturated target actor (outputs near ±1): the noise pushes past the bounds and the
+    clamp (Eq. 5) is what brings the action back; the target must use the clamped one."""
+    loss = sql(2, policy_noise=0.5, noise_clip=0.5, impl=impl)
+    with torch.no_grad():
+        loss.target_actor_network_params.apply_(lambda p: p * 30.0)
+    data = batch(64)
+    torch.manual_seed(5)
+    loss.qvalue_loss(data)
+    torch.manual_seed(5)
+    noise = (torch.randn(64, 4) * 0.5).clamp(-0.5, 0.5)
+    with torch.no_grad():
+        nxt = data["next"].select("observation")
+        with loss.target_actor_network_params.to_module(loss.actor_network):
+            nxt = loss.actor_network(nxt)
+        raw = nxt["action"] + noise
+        assert (raw.abs() > 1.05).float().mean() > 0.2  # the clamp is active here
+        nxt["action"] = raw.clamp(-1, 1)
+        q_next = by_hand_q(loss, loss.target_qvalue_network_params, nxt).min(0).values
+        y = data["next", "reward"].squeeze(-1) + 0.9 * q_next
+        q = by_hand_q(loss, loss.qvalue_network_params, data)
+    torch.testing.assert_close(data["td_error"], (q - y).abs().max(0).values)
+
+
+@pytest.mark.parametrize("impl", ["batched", "vmap"])
+@pytest.mark.parametrize("aggregation", ["mean", "min", "first"])
+def test_actor_loss_is_eq_8_by_hand(impl, aggregation):
+    """Eq. 8: -λ·agg_i Q_i(s, π(s)) + mean_j (π_j(s) - a_j)², λ = α / mean_batch |agg Q|
+    (detached); SQL's agg is the mean over the critics (Eq. 7), not their min."""
+    loss = sql(4, alpha=20.0, actor_q_aggregation=aggregation, impl=impl)
+    with torch.no_grad():  # critics that disagree, so that mean, min and first differ
+        for i in range(4):
+            loss.qvalue_network_params[_last_layer(loss.qvalue_network_params)][i] *= 1 + i
+    data = batch(64)
+    value, meta = loss.actor_loss(data.clone())
+    value.backward()
+    want_grads = grads(loss.actor_network_params)
+
+    hand = sql(4, alpha=20.0, actor_q_aggregation=aggregation, impl="vmap")
+    hand.qvalue_network_params.data.update_(loss.qvalue_network_params.data)
+    params = hand.actor_network_params
+    with params.to_module(hand.actor_network):
+        pi = hand.actor_network(data.select("observation").clone())["action"]
+    q = by_hand_q(hand, hand.qvalue_network_params.detach(),
+                  data.select("observation").clone().set("action", pi))  # fmt: skip
+    agg = {"mean": q.mean(0), "min": q.min(0).values, "first": q[0]}[aggregation]
+    assert not torch.allclose(q.mean(0), q.min(0).values)
+    lmbd = 20.0 / agg.abs().mean().detach()
+    bc = (pi - data["action"]).pow(2).mean(-1)
+    expected = (-lmbd * agg + bc).mean()
+    torch.testing.assert_close(value, expected)
+    torch.testing.assert_close(meta["lmbd"], lmbd)
+    torch.testing.assert_close(meta["q_policy"], agg.detach().mean())
+    torch.testing.assert_close(meta["bc_loss"], bc.detach().mean())
+    expected.backward()
+    got_grads = grads(params)
+    for k, g in want_grads.items():
+        torch.testing.assert_close(g, got_grads[k], msg=k)
+
+
 # ------------------------------------------------------------------- gradient routing
 def test_critic_loss_trains_every_critic_slice_and_not_the_actor():
     loss = sql(4)

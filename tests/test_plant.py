@@ -221,6 +221,25 @@ def test_pi_actions_inside_bounds_and_antiwindup():
     assert a[0, wr] < high[wr] - 1.0
 
 
+def test_the_integrator_stops_where_the_setpoint_reaches_the_limit():
+    """Clamping anti-windup: saturated, the integrator holds the value that puts the setpoint
+    at the limit (integrator + proportional + feedforward = bound), not the bound itself, so
+    that once the error is gone the setpoint is the integrator's, well inside the range."""
+    params = PIParams(operator_rate_per_s=0.0, dither_frac=0.0, start_delay_s=0.0)
+    pi = PIController(params, batch_size=1, seed=0)
+    low, high = schema.action_bounds()
+    bending = [schema.ACTION_NAMES.index(n) for n in ("wr_bending_kN", "ir_bending_kN")]
+    edge_wave = torch.tensor([[20.0, -5.0, -5.0, 20.0]])
+    for t in range(200):
+        a = pi.control(edge_wave, torch.tensor([t == 0]))
+    assert torch.equal(a[0, bending], high[bending])  # both bending loops saturated
+    assert (pi.integrator[0, bending] < high[bending] - 5.0).all(), pi.integrator
+    # flatness on the PI's target: no error, no proportional part
+    on_target = torch.linalg.solve(pi.sensor_inverse, pi.target)[None]
+    a = pi.control(on_target, torch.tensor([False]))
+    assert (a[0, bending] < high[bending] - 5.0).all(), a
+
+
 def test_pi_needs_is_init_after_first_call():
     pi = PIController(batch_size=2, seed=0)
     y = torch.zeros(2, 4)

@@ -113,3 +113,25 @@ def test_a_non_finite_actor_output_is_refused_too():
         next(pol.parameters()).fill_(float("nan"))  # a corrupted network
     with pytest.raises(ValueError, match=r"the actor's output for observation rows \[0, 1\]"):
         act(pol, torch.zeros(2, 4))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.lists(st.one_of(finite, extreme), min_size=4, max_size=4), min_size=1,
+                max_size=16))  # fmt: skip
+def test_the_guard_alone_clamps_any_finite_action_to_the_bounds(values):
+    """The last gate before the mill, on its own: whatever finite action reaches it (from an
+    actor not followed by Unscale's clamp, say) leaves it inside the bounds."""
+    action = torch.tensor(values, dtype=torch.float32)
+    obs = torch.zeros(len(action), 4)
+    for guard in (ActionGuard(LOW, HIGH), ActionGuard(LOW, HIGH, "hold", [5.0, 1.0, 2.0, 0.005])):
+        out = guard(obs, action)
+        assert torch.equal(out, torch.minimum(torch.maximum(action, LOW), HIGH))
+        out = guard(obs, action * -1.0)  # a second call: within the rate limit of the first
+        assert ((out >= LOW) & (out <= HIGH)).all()
+
+
+def test_the_guard_clamps_actions_far_outside_the_bounds():
+    span = HIGH - LOW
+    action = torch.stack([LOW - span, HIGH + span, LOW - 1e30, HIGH + 1e30])
+    out = ActionGuard(LOW, HIGH)(torch.zeros(4, 4), action)
+    assert torch.equal(out, torch.stack([LOW, HIGH, LOW, HIGH]))
