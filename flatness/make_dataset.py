@@ -9,7 +9,10 @@ a historian export is read where it lies. Either way the log goes through the sa
 validation and MDP builder (:func:`flatness.data.ingest.ingest`), and the dataset lands in
 ``<paths.cache_dir>/dataset/<hash>``, ``<hash>`` being a hash of the configs (and, for
 files, their size and modification time). A second run with the same inputs finds it and
-only prints the summary. Writes are atomic: an interrupted run leaves no entry.
+only prints the summary (and the validation report of when it was built). Writes are
+atomic: an interrupted run leaves no entry. :func:`dataset_for_run` is the same for a job
+of another tool (``flatness-train``): it also leaves ``validation_report.json`` and
+``dataset.json`` (the entry's path and content hash) in the job's run directory.
 """
 
 from __future__ import annotations
@@ -22,14 +25,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from flatness import schema
-from flatness.config import CONF_DIR, register_configs
+from flatness.config import hydra_command, register_configs
 from flatness.data.dataset import check_split_fractions, is_complete, verify_dataset
 from flatness.data.historian import DataError, HistorianSpec, list_files
 from flatness.data.ingest import ingest
@@ -214,6 +216,9 @@ def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
             files = [tmp / "log.parquet"]
             log.to_parquet(files[0], index=False)
             del log
+            names = [str(final / "log.parquet")]  # where the log is once the entry is final
+        else:
+            names = [str(f) for f in files]
         report_path = Path(report_dir) / "validation_report.json" if report_dir else None
         meta, report = ingest(
             files,
@@ -227,6 +232,7 @@ def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
             bounds=bounds,
             source=source,
             report_path=report_path,
+            names=names,
         )
         td = TensorDict.load_memmap(tmp / "td")
         meta["summary"] = signal_summary(td, meta)
@@ -234,6 +240,37 @@ def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
         write_json_atomic(tmp / "report.json", report.to_dict())
         write_json_atomic(tmp / "meta.json", meta)  # last: marks the entry complete
     return final, meta, False
+
+
+def dataset_for_run(
+    cfg: DictConfig, run_dir: Path, verbose: bool = True
+) -> tuple[Path, dict[str, Any], bool]:
+    """:func:`build` for a job whose outputs go to ``run_dir``; returns (path, meta, cached).
+
+    Prints the validation summary (marked as cached when the entry was built before, so a
+    reused dataset says what validation found as a fresh one does), keeps a copy of the
+    report as ``run_dir/validation_report.json`` (also when validation stops the run) and
+    records the dataset in ``run_dir/dataset.json``: its path, content hash and config key.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path, meta, cached = build(cfg, report_dir=run_dir)
+    write_json_atomic(run_dir / "validation_report.json", meta["validation"])
+    write_json_atomic(
+        run_dir / "dataset.json",
+        {
+            "path": str(Path(path).resolve()),
+            "content_hash": meta["content_hash"],
+            "config_key": meta["source"].get("config_key"),
+            "cached": cached,
+            "n_transitions": meta["n_transitions"],
+            "n_coils": meta["n_coils"],
+        },
+    )
+    if verbose:
+        for line in report_lines(meta["validation"], cached=cached):
+            print(line)
+    return path, meta, cached
 
 
 @contextmanager
@@ -250,15 +287,13 @@ def user_errors(prog: str) -> Iterator[None]:
         sys.exit(3)
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+@hydra_command
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     with user_errors("flatness-data"):
-        path, meta, cached = build(cfg, report_dir=run_dir)
-    for line in report_lines(meta["validation"]):
-        print(line)
+        path, meta, cached = dataset_for_run(cfg, run_dir)
     print_summary(meta, path, cached)
 
 

@@ -1,6 +1,7 @@
 """The dataset: TorchRL offline layout, coil-wise split, stats from train, atomic store."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -160,3 +161,53 @@ def test_cli_reports_config_errors_without_traceback(tmp_path):
     assert out.returncode == 2
     assert "flatness-data: config error: data.num_coils must be >= 1" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_synthetic_report_names_the_final_log(tmp_path):
+    path, meta, _ = build(compose_cfg(tmp_path, "data.num_coils=2", "data.coil_length=30"))
+    report = json.loads((path / "report.json").read_text())
+    assert report["files"] == [str(path / "log.parquet")] == meta["validation"]["files"]
+    assert all(Path(f).is_file() for f in report["files"])
+
+
+def test_a_run_keeps_the_validation_report_and_links_its_dataset(tmp_path, capsys):
+    from flatness.make_dataset import dataset_for_run
+
+    cfg = compose_cfg(tmp_path, "data.num_coils=3", "data.coil_length=30")
+    first, second = tmp_path / "run1", tmp_path / "run2"
+    path, meta, cached = dataset_for_run(cfg, first)
+    fresh = capsys.readouterr().out
+    again, _, cached_again = dataset_for_run(cfg, second)
+    reused = capsys.readouterr().out
+    assert not cached and cached_again and again == path
+    assert fresh.startswith("validation: ") and reused.startswith("validation (cached")
+    assert reused.split(": ", 1)[1] == fresh.split(": ", 1)[1]  # the same summary
+    for run in (first, second):
+        assert json.loads((run / "validation_report.json").read_text()) == meta["validation"]
+        link = json.loads((run / "dataset.json").read_text())
+        assert link["path"] == str(path.resolve()) and link["content_hash"] == meta["content_hash"]
+    assert json.loads((second / "dataset.json").read_text())["cached"]
+
+
+def test_build_lock_is_a_filelock_that_excludes(tmp_path):
+    import threading
+    import time
+
+    import flatness.data.store as store
+
+    assert "fcntl" not in vars(store)  # portable: filelock, also on Windows
+    final = tmp_path / "cache" / "dataset" / "abc"
+    order = []
+
+    def other():
+        with store.exclusive(final):
+            order.append("other")
+
+    with store.exclusive(final):
+        thread = threading.Thread(target=other)
+        thread.start()
+        time.sleep(0.3)
+        order.append("first")
+    thread.join(10)
+    assert order == ["first", "other"]
+    assert (tmp_path / "cache" / "locks" / "dataset").is_dir()  # out of the entries' way

@@ -358,3 +358,204 @@ def test_few_coils_still_fill_every_split(tmp_path, log):
     path = write(log[log.coil_id <= 3], tmp_path / "three.parquet")
     _, meta, _ = report_of(tmp_path, path)
     assert [len(meta["split"][k]) for k in ("train", "val", "test")] == [1, 1, 1]
+
+
+# ------------------------------------------------- a mill's own export, as a mill writes it
+# Its tag names, ISO timestamps, force in MN, tilt in µm, extra columns, `;` and `,`.
+MILL_TAGS = {
+    "coil_id": "COIL_NO", "time_s": "TIMESTAMP",
+    "flatness_1": "FLT_DS_EDGE", "flatness_2": "FLT_DS_QTR", "flatness_3": "FLT_OS_QTR",
+    "flatness_4": "FLT_OS_EDGE", "rolling_force_kN": "RF_MN", "wr_bending_kN": "WRB_KN",
+    "ir_bending_kN": "IRB_KN", "roll_tilt_mm": "TILT_UM",
+}  # fmt: skip
+MILL_COLUMNS = [f"data.columns.{k}={v}" for k, v in MILL_TAGS.items()]
+MILL_UNITS = ["data.units.rolling_force_kN=1000", "data.units.roll_tilt_mm=0.001"]
+MILL = ["data.csv_sep=';'", "data.csv_decimal=','", *MILL_COLUMNS, *MILL_UNITS]
+
+
+def mill_frame(log, day=1):
+    """``log`` as the mill's historian exports it, starting on 2026-12-<day> 06:00."""
+    start = pd.Timestamp(f"2026-12-{day:02d}T06:00:00")
+    stamp = start + pd.to_timedelta(log.time_s.round(6), unit="s")
+    return pd.DataFrame(
+        {
+            "TIMESTAMP": stamp.dt.strftime("%Y-%m-%dT%H:%M:%S.%f").str[:-3].to_numpy(),
+            "STAND": "S5",
+            "COIL_NO": [f"C{day:02d}{c:04d}" for c in log.coil_id],
+            "LINE_SPEED_MPM": 612.5,
+            **{MILL_TAGS[n]: log[n].to_numpy() for n in schema.FLATNESS_NAMES},
+            "RF_MN": (log.rolling_force_kN / 1000).to_numpy(),
+            "WRB_KN": log.wr_bending_kN.to_numpy(),
+            "IRB_KN": log.ir_bending_kN.to_numpy(),
+            "TILT_UM": (log.roll_tilt_mm * 1000).to_numpy(),
+            "STRIP_TEMP_C": 41.0,
+        }
+    )
+
+
+def write_mill_csv(frame, path, cells=None, decimal=","):
+    """Write ``frame`` as the mill does (``;``, decimal comma); ``cells``: {(row, column):
+    text} written over the file's own text, as a historian writes a bad value."""
+    frame.to_csv(path, sep=";", decimal=decimal, index=False)
+    if cells:
+        lines = path.read_text().splitlines()
+        header = lines[0].split(";")
+        for (row, column), text in cells.items():
+            fields = lines[row + 1].split(";")
+            fields[header.index(column)] = text
+            lines[row + 1] = ";".join(fields)
+        path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("decimal", [",", "."])
+def test_one_text_cell_flags_only_its_row_in_both_decimal_modes(tmp_path, log, decimal):
+    path = write_mill_csv(
+        mill_frame(log), tmp_path / "mill.csv", {(30, "WRB_KN"): "Bad Input"}, decimal
+    )
+    mode = [*MILL, f"data.csv_decimal='{decimal}'"]
+    msg = assert_fails(tmp_path, path, "1 text that is not a number", *mode)
+    assert "row 30 (line 32) column WRB_KN (value Bad Input)" in msg
+    assert "csv_decimal" not in msg  # the decimal mark is not the cause
+    _, meta, report = report_of(
+        tmp_path, path, *mode, "data.validation.policy.non_numeric=drop_rows"
+    )
+    f = report["findings"]["non_numeric"]
+    assert f["count"] == 1 and f["rows_dropped"] == 1 and report["rows_kept"] == len(log) - 1
+    assert meta["summary"]["ranges"]["wr_bending_kN"]["min"] > 60  # the numbers read as numbers
+
+
+def daily_files(tmp_path, slow_day=None):
+    """Four daily files of 2 coils each, the mill's format; ``slow_day`` logged at 0.4 s."""
+    d = tmp_path / "export"
+    d.mkdir()
+    for day in range(1, 5):
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        if day == slow_day:
+            log = log[log.step % 2 == 0]  # every other sample: 0.4 s
+        write_mill_csv(mill_frame(log, day), d / f"mill_2026-12-{day:02d}.csv")
+    return d
+
+
+def test_a_file_at_another_sample_period_is_found(tmp_path):
+    d = daily_files(tmp_path, slow_day=3)
+    slow = str(d / "mill_2026-12-03.csv")
+    msg = assert_fails(tmp_path, d, "2 coil.s. logged at another sample period", *MILL)
+    assert f"first at {slow} row 0 (line 2) column TIMESTAMP" in msg
+    assert "(value sample period 0.4 s, expected 0.2 s)" in msg
+    assert "data.validation.policy.sample_period to drop_rows" in msg
+    _, meta, report = report_of(
+        tmp_path, d, *MILL, "data.validation.policy.sample_period=drop_rows"
+    )
+    f = report["findings"]["sample_period"]
+    assert f["count"] == 2 and f["rows_dropped"] == 60 and meta["n_coils"] == 6
+    assert report["file_sample_periods_s"][slow] == pytest.approx(0.4)
+    assert report["sample_period_s"] == pytest.approx(0.2)
+    assert "mill_2026-12-01.csv" in report["sample_period_from"]
+    assert all(not c.startswith("C03") for c in meta["coil_ids"])
+
+
+def test_a_first_file_at_another_period_names_the_typical_one(tmp_path):
+    d = daily_files(tmp_path, slow_day=1)
+    msg = assert_fails(tmp_path, d, "6 coil.s. logged at another sample period", *MILL)
+    assert "expected 0.4 s" in msg and "set data.validation.sample_period_s=0.2" in msg
+    chosen = [*MILL, "data.validation.sample_period_s=0.2"]
+    msg = assert_fails(tmp_path, d, "2 coil.s. logged at another sample period", *chosen)
+    assert "mill_2026-12-01.csv row 0" in msg and "(data.validation.sample_period_s)" in msg
+
+
+def test_clipping_a_whole_signal_stops_as_a_unit_error(tmp_path, log):
+    path = write_mill_csv(mill_frame(log), tmp_path / "mill.csv")
+    no_tilt_unit = [*MILL[:-1], "data.validation.policy.out_of_bounds=clip"]  # µm read as mm
+    msg = assert_fails(tmp_path, path, "looks like a unit error", *no_tilt_unit)
+    assert f"would clip {len(log)} of the {len(log)} values (100.0%) of column 'TILT_UM'" in msg
+    assert "set data.units.roll_tilt_mm=0.001" in msg and "1000x too large" in msg
+    assert "the bounds are [-0.01, 0.18] mm" in msg
+    assert "data.validation.max_fix_fraction (now 0.05)" in msg
+    report = json.loads((tmp_path / "validation_report.json").read_text())
+    assert report["status"] == "error" and report["too_many_fixes"][0]["signal"] == "roll_tilt_mm"
+    # dropping instead: the same; and a factor set wrong by hand is corrected from it
+    drop = [*MILL[:-1], "data.units.roll_tilt_mm=0.1"]
+    drop.append("data.validation.policy.out_of_bounds=drop_rows")
+    msg = assert_fails(tmp_path, path, "would drop the rows of", *drop)
+    assert "set data.units.roll_tilt_mm=0.001." in msg and "100x too large" in msg
+    # asked for: the limit raised, every value clipped and counted
+    _, _, report = report_of(tmp_path, path, *no_tilt_unit, "data.validation.max_fix_fraction=1")
+    assert report["findings"]["out_of_bounds"]["values_clipped"] == len(log)
+    # a spike is still clipped without a stop
+    spiky = write_mill_csv(
+        mill_frame(_broken(log, "ir_bending_kN", [5], 900.0)), tmp_path / "s.csv"
+    )
+    _, _, report = report_of(tmp_path, spiky, *MILL, "data.validation.policy.out_of_bounds=clip")
+    assert (
+        report["findings"]["out_of_bounds"]["values_clipped"] == 1 and not report["too_many_fixes"]
+    )
+
+
+def test_dropped_duplicate_rows_do_not_split_the_coil(tmp_path, log):
+    frame = mill_frame(log)
+    rows = list(range(70, 80))  # coil 2: ten samples each exported twice
+    dup = pd.concat([frame, frame.iloc[rows]]).sort_index(kind="stable").reset_index(drop=True)
+    path = write_mill_csv(dup, tmp_path / "dup.csv")
+    msg = assert_fails(tmp_path, path, "10 duplicated timestamp", *MILL)
+    assert "10 of them are exact copies of the previous row" in msg
+    _, ref, _ = report_of(tmp_path, write_mill_csv(frame, tmp_path / "clean.csv"), *MILL)
+    _, meta, report = report_of(
+        tmp_path, path, *MILL, "data.validation.policy.duplicate_time=drop_rows"
+    )
+    assert report["findings"]["duplicate_time"]["rows_dropped"] == 10
+    assert report["findings"]["short_coil"]["count"] == 0 and report["coil_pieces"] == 4
+    assert meta["content_hash"] == ref["content_hash"]  # the very transitions of the clean file
+    # a same-time row with other values: dropped, the coil stays whole too
+    other = dup.copy()
+    other.loc[71, "WRB_KN"] += 1.0
+    path = write_mill_csv(other, tmp_path / "dup2.csv")
+    _, meta, report = report_of(
+        tmp_path, path, *MILL, "data.validation.policy.duplicate_time=drop_rows"
+    )
+    assert report["coil_pieces"] == 4 and meta["n_transitions"] == ref["n_transitions"]
+
+
+def test_timestamps_in_findings_as_the_file_wrote_them(tmp_path, log):
+    frame = mill_frame(log)
+    frame.loc[40, "TIMESTAMP"] = frame.loc[39, "TIMESTAMP"]
+    path = write_mill_csv(frame, tmp_path / "mill.csv")
+    msg = assert_fails(tmp_path, path, "1 duplicated timestamp", *MILL)
+    assert f"column TIMESTAMP (value {frame.loc[39, 'TIMESTAMP']})" in msg
+    assert "2026-12-01T06:00:07.800" in msg and "179" not in msg  # no epoch seconds
+    # a Parquet datetime column: ISO 8601
+    pq = frame.assign(TIMESTAMP=pd.to_datetime(frame.TIMESTAMP))
+    path = write(pq, tmp_path / "mill.parquet")
+    msg = assert_fails(tmp_path, path, "1 duplicated timestamp", *MILL[2:])
+    assert "column TIMESTAMP (value 2026-12-01T06:00:07.800)" in msg
+
+
+def test_files_are_read_in_name_order_with_a_warning_when_not_time_order(tmp_path):
+    d = tmp_path / "export"
+    d.mkdir()
+    for day, name in ((1, "b_first_day.csv"), (2, "a_second_day.csv")):
+        log = simulate_log(num_coils=2, coil_length=40, seed=day)[list(schema.LOG_COLUMNS)]
+        write_mill_csv(mill_frame(log, day), d / name)
+    _, _, report = report_of(tmp_path, d, *MILL)
+    assert [p.rsplit("/", 1)[-1] for p in report["files"]] == [
+        "a_second_day.csv",
+        "b_first_day.csv",
+    ]
+    (warning,) = report["warnings"]
+    assert "b_first_day.csv starts at 2026-12-01T06:00:00" in warning and "name order" in warning
+
+
+def test_readme_documents_the_data_keys():
+    from dataclasses import fields
+    from pathlib import Path
+
+    from flatness.data.validate import POLICIES, ValidationParams
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    section = readme.split("## Your own mill's data", 1)[1].split("\n## ", 1)[0]
+    for key in ("csv_sep", "csv_decimal", "csv_encoding", "chunk_rows", "name order"):
+        assert key in section, key
+    for f in fields(ValidationParams):
+        assert f"`data.validation.{f.name}" in section, f.name
+    for kind in POLICIES:
+        assert f"| `{kind}` |" in section, kind

@@ -102,7 +102,11 @@ class HistorianSpec(Params):
 
 
 def list_files(path: str | Path, fmt: str = "auto") -> list[Path]:
-    """The files to read: ``path`` itself, or the CSV / Parquet files in a directory."""
+    """The files to read: ``path`` itself, or the CSV / Parquet files in a directory,
+    sorted by file name (Python's string order, the same on every platform: ``day10``
+    before ``day2``, upper case before lower case). They are read in that order, so name
+    them so that name order is time order (ISO dates do); the validation report warns when
+    a file starts before the one read before it ends."""
     p = Path(path).expanduser()
     if not p.exists():
         raise DataError(f"data.path: {p} does not exist; give a CSV or Parquet file or a directory")
@@ -111,7 +115,10 @@ def list_files(path: str | Path, fmt: str = "auto") -> list[Path]:
     suffixes = {"csv": CSV_SUFFIXES, "parquet": PARQUET_SUFFIXES}.get(
         fmt, CSV_SUFFIXES + PARQUET_SUFFIXES
     )
-    files = sorted(f for f in p.iterdir() if f.is_file() and f.name.lower().endswith(suffixes))
+    files = sorted(
+        (f for f in p.iterdir() if f.is_file() and f.name.lower().endswith(suffixes)),
+        key=lambda f: f.name,
+    )
     if not files:
         raise DataError(f"data.path: the directory {p} holds no {' / '.join(suffixes)} file")
     return files
@@ -199,7 +206,9 @@ class RawChunk:
     ``numeric`` holds arrays in schema units (float32 signals, float64 time and step;
     NaN where the file had none or a value that is not a number); ``bad_text`` marks the
     entries that were text, not numbers; ``coil`` the coil ids as read; ``file`` and
-    ``row`` where each sample came from.
+    ``row`` where each sample came from; ``time_raw`` the time column as the file wrote
+    it (for the report); ``decimal`` the decimal mark a CSV file was read with (None for
+    Parquet).
     """
 
     coil: np.ndarray
@@ -208,29 +217,52 @@ class RawChunk:
     text: dict[str, np.ndarray]  # the file's values, only for columns with bad text
     file: np.ndarray
     row: np.ndarray
+    time_raw: np.ndarray | None = None
+    time_is_datetime: bool = False
+    decimal: str | None = None
 
     def __len__(self) -> int:
         return len(self.row)
 
 
-def _to_seconds(col: pd.Series, factor: float) -> tuple[np.ndarray, np.ndarray]:
+def _to_seconds(
+    col: pd.Series, factor: float, decimal: str = "."
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Seconds (NaN where missing), where the value was unreadable, and whether the column
+    holds datetimes (native, or text such as ISO 8601; offsets are converted to UTC)."""
     if pd.api.types.is_datetime64_any_dtype(col):
         ns = col.to_numpy("datetime64[ns]").astype("int64").astype(np.float64)
         out = ns / 1e9
         out[col.isna().to_numpy()] = np.nan
-        return out, np.zeros(len(col), dtype=bool)
-    values, bad = _to_float(col, 1.0, np.float64)
-    if len(bad) and bad.mean() > 0.5:  # mostly text: timestamps as strings
-        parsed = pd.to_datetime(col, errors="coerce", format="mixed")
-        ok = parsed.notna().to_numpy()
-        secs = parsed.to_numpy("datetime64[ns]").astype("int64").astype(np.float64) / 1e9
-        secs[~ok] = np.nan
-        return secs, ~ok & col.notna().to_numpy()
-    return values * factor, bad
+        return out, np.zeros(len(col), dtype=bool), True
+    if not pd.api.types.is_numeric_dtype(col):
+        head = col.dropna().head(1000)
+        looks_numeric = len(head) and (
+            pd.to_numeric(_point_decimal(head, decimal), errors="coerce").notna().mean() > 0.5
+        )
+        if not looks_numeric:  # mostly text: timestamps as strings
+            parsed = pd.to_datetime(col, errors="coerce", format="mixed", utc=True)
+            ok = parsed.notna().to_numpy()
+            secs = parsed.to_numpy("datetime64[ns]").astype("int64").astype(np.float64) / 1e9
+            secs[~ok] = np.nan
+            return secs, ~ok & col.notna().to_numpy(), True
+    values, bad = _to_float(col, factor, np.float64, decimal)
+    return values, bad, False
+
+
+def _point_decimal(col: pd.Series, decimal: str) -> pd.Series:
+    """Text numbers written with ``decimal`` as the decimal mark, rewritten with a point.
+
+    The CSV reader applies ``data.csv_decimal`` only to columns that are numbers
+    throughout; a column with one text cell stays text, its numbers as written.
+    """
+    if decimal == ".":
+        return col
+    return col.astype("string").str.replace(decimal, ".", regex=False)
 
 
 def _to_float(
-    col: pd.Series, factor: float, dtype: type = np.float32
+    col: pd.Series, factor: float, dtype: type = np.float32, decimal: str = "."
 ) -> tuple[np.ndarray, np.ndarray]:
     """Values as ``dtype`` times ``factor`` (NaN where missing) and where they were text."""
     bad = np.zeros(len(col), dtype=bool)
@@ -239,29 +271,37 @@ def _to_float(
     elif pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
         values = col.to_numpy(dtype=dtype, na_value=np.nan)
     else:
-        num = pd.to_numeric(col, errors="coerce")
+        num = pd.to_numeric(_point_decimal(col, decimal), errors="coerce")
         bad = (num.isna() & col.notna()).to_numpy()
         values = num.to_numpy(dtype=dtype, na_value=np.nan)
     return (values * dtype(factor) if factor != 1 else values), bad
 
 
 def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
-    """Stream the files as :class:`RawChunk` s of at most ``spec.chunk_rows`` rows."""
+    """Stream the files, in the given order, as :class:`RawChunk` s of at most
+    ``spec.chunk_rows`` rows."""
     cols = spec.file_columns()
     for index, path in enumerate(files):
-        reader = _read_parquet if file_format(path, spec.format) == "parquet" else _read_csv
+        is_csv = file_format(path, spec.format) != "parquet"
+        reader = _read_csv if is_csv else _read_parquet
+        decimal = spec.csv_decimal if is_csv else "."
         row0 = 0
         for frame in reader(path, spec):
             n = len(frame)
             numeric, bad_text, text = {}, {}, {}
+            is_datetime = False
             for name, col in cols.items():
                 if name == "coil_id":
                     continue
                 if name == TIME:
-                    numeric[name], bad_text[name] = _to_seconds(frame[col], spec.factor(name))
+                    numeric[name], bad_text[name], is_datetime = _to_seconds(
+                        frame[col], spec.factor(name), decimal
+                    )
                 else:
                     dtype = np.float64 if name == "step" else np.float32
-                    numeric[name], bad_text[name] = _to_float(frame[col], spec.factor(name), dtype)
+                    numeric[name], bad_text[name] = _to_float(
+                        frame[col], spec.factor(name), dtype, decimal
+                    )
                 if bad_text[name].any():
                     text[name] = frame[col].to_numpy()
             yield RawChunk(
@@ -271,6 +311,9 @@ def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
                 text=text,
                 file=np.full(n, index, dtype=np.int32),
                 row=np.arange(row0, row0 + n, dtype=np.int64),
+                time_raw=frame[cols[TIME]].to_numpy(),
+                time_is_datetime=is_datetime,
+                decimal=spec.csv_decimal if is_csv else None,
             )
             row0 += n
         if row0 == 0:

@@ -142,13 +142,16 @@ def ingest(
     bounds: Mapping[str, tuple[float, float]] | None = None,
     source: Mapping[str, Any] | None = None,
     report_path: Path | None = None,
+    names: Sequence[str] | None = None,
 ) -> tuple[dict[str, Any], Report]:
     """Validate ``files`` and write the dataset's ``td/`` under ``out_dir``.
 
     Returns ``(meta, report)``; the caller writes ``meta.json`` (last, see
     :func:`flatness.data.store.atomic_directory`). Raises :class:`DataError` with the
-    report's summary when a finding's policy is ``error``; the report is then saved to
-    ``report_path`` if given.
+    report's summary when a finding's policy is ``error`` or a fix touches too much of a
+    signal (``data.validation.max_fix_fraction``); the report is then saved to
+    ``report_path`` if given. ``names``: what the report calls the files (default: their
+    paths), e.g. the final path of a file written in a temporary directory.
     """
     check_mdp(mdp, action)
     bounds = dict(bounds) if bounds is not None else schema.resolve_bounds()
@@ -160,14 +163,15 @@ def ingest(
             f"mdp {mdp!r} needs {missing}: map them with data.columns.<name>=<file column>"
         )
     # pass 1: validate and count
-    cleaner = Cleaner(validation, bounds, files, columns, need_values=False)
+    names = [str(f) for f in files] if names is None else list(names)
+    cleaner = Cleaner(validation, bounds, names, columns, need_values=False, units=spec.units)
     per_coil: dict[Any, int] = {}
     for batch in cleaner.run(iter_chunks(files, spec)):
         counts = _transitions_per_coil(batch, action)
         for coil, k in counts.items():
             per_coil[coil] = per_coil.get(coil, 0) + k
     report = cleaner.report
-    if report.fatal:
+    if report.failed:
         if report_path is not None:
             write_json_atomic(report_path, report.to_dict())
         raise DataError(report.error_message(str(report_path) if report_path else None))
@@ -198,7 +202,8 @@ def ingest(
     }
     fixed = ValidationParams(**{**validation.__dict__, "sample_period_s": report.sample_period_s})
     try:
-        for batch in Cleaner(fixed, bounds, files, columns).run(iter_chunks(files, spec)):
+        cleaner = Cleaner(fixed, bounds, names, columns, units=spec.units)
+        for batch in cleaner.run(iter_chunks(files, spec)):
             codes = pd.Index(coil_ids).get_indexer(batch.coil).astype(np.int64)
             arrays = transition_arrays(
                 _arrays(batch, obs_names), _arrays(batch, schema.ACTION_NAMES),

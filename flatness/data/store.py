@@ -8,7 +8,6 @@ exists only once everything in it was written.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
@@ -18,6 +17,8 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+from filelock import FileLock
 
 TMP_PREFIX = ".tmp-"
 
@@ -64,23 +65,24 @@ def exclusive(final: Path) -> Iterator[None]:
     (the lock file is ``<cache>/locks/<kind>/<name>.lock``, out of the entries' way).
 
     The jobs of a sweep that need the same entry then build it once: the first holds the
-    lock, the others wait and find the entry complete. (``flock``; on a network file
-    system without locks the atomic rename still keeps readers safe, only work is
-    repeated.)
+    lock, the others wait and find the entry complete. (:mod:`filelock`: ``flock`` on
+    Unix, ``LockFileEx`` on Windows; where the file system cannot lock, the atomic rename
+    still keeps readers safe, only work is repeated.)
     """
     final = Path(final)
     locks = final.parent.parent / "locks" / final.parent.name
     locks.mkdir(parents=True, exist_ok=True)
-    with open(locks / f"{final.name}.lock", "w") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX)
-        except OSError:  # no locking here: fall back to atomic renames alone
-            yield
-            return
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    lock = FileLock(locks / f"{final.name}.lock")
+    try:
+        lock.acquire()
+        locked = True
+    except (OSError, NotImplementedError):  # no locking here: atomic renames alone
+        locked = False
+    try:
+        yield
+    finally:
+        if locked:
+            lock.release()
 
 
 HASH_CHUNK = 1 << 22
