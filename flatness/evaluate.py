@@ -141,7 +141,8 @@ def compare_with_pi(
     stats, the % change of mean and STD of |flatness| per state with paired bootstrap 95 %
     intervals over episodes, the same split into the head end (the steps in which the PI
     holds its presets) and the rest — and the traces (signed flatness ``[B, T, 4]`` of
-    policy and PI, and the model disagreement where the env reports it).
+    policy and PI, their actions ``[B, T, 4]`` in physical units, the initial observations
+    ``[B, obs_dim]`` and the model disagreement where the env reports it).
     """
     params = pi_params if pi_params is not None else PIParams()
     rollouts = {}
@@ -174,6 +175,10 @@ def compare_with_pi(
         "steps": steps,
     }
     traces = {f"{k}_flatness": v.clone() for k, v in flat.items()}
+    # what the actuators did (the commanded setpoints, physical units, [B, T, 4]) and where
+    # the episodes started (the same for both: common random numbers)
+    traces.update({f"{k}_action": v["action"].clone() for k, v in rollouts.items()})
+    traces["initial_observation"] = rollouts["policy"]["observation"][:, 0].clone()
     for k, v in rollouts.items():
         if ("next", "model_disagreement") in v.keys(True):
             d = v["next", "model_disagreement"].squeeze(-1)
@@ -181,6 +186,50 @@ def compare_with_pi(
             result[k]["disagreement_mean"] = float(d.mean())
             result[k]["disagreement_p95"] = float(torch.quantile(d.flatten(), 0.95))
     return result, traces
+
+
+def pi_return(
+    env: EnvBase,
+    steps: int,
+    pi_seed: int,
+    pi_params: PIParams | None = None,
+    sample_period_s: float = 0.2,
+    bounds: dict[str, tuple[float, float]] | None = None,
+) -> float:
+    """The factory PI's mean return on ``env``: the baseline of the learning curve when
+    ``env`` is built like the curve's evaluation env (same episodes, same random numbers)."""
+    pi = PIController(pi_params if pi_params is not None else PIParams(),
+                      batch_size=int(env.batch_size[0]), sample_period_s=sample_period_s,
+                      bounds=bounds, seed=pi_seed)  # fmt: skip
+    return flatness_stats(closed_loop(env, pi, steps))["return"]
+
+
+def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """How the report labels the traced signals: for each flatness and actuator signal its
+    schema name, its tag (the column of the mill's log it came from: ``data.columns`` of a
+    historian export, the schema name for the simulator), unit, bounds and description."""
+    columns = (meta.get("source", {}).get("config") or {}).get("columns") or {}
+    out = []
+    for kind, entries in (("flatness", meta["schema"]["flatness"]),
+                          ("action", meta["schema"]["actions"])):  # fmt: skip
+        for e in entries:
+            sig = schema.SIGNALS[e["name"]]
+            out.append({"name": e["name"], "kind": kind, "tag": columns.get(e["name"]) or e["name"],
+                        "unit": e["unit"], "low": e["low"], "high": e["high"],
+                        "description": sig.description})  # fmt: skip
+    return out
+
+
+def trace_start(view: TensorDictBase, meta: dict[str, Any], observation: torch.Tensor):
+    """The logged coil an evaluation episode started from: ``{"coil_id", "step"}`` of the
+    first transition of ``view`` (a split) whose observation is ``observation``, or None."""
+    obs = view["observation"].float()
+    hit = (obs == observation.float().reshape(1, -1)).all(-1).nonzero()
+    if not len(hit):
+        return None
+    row = int(hit[0, 0])
+    return {"coil_id": meta["coil_ids"][int(view["coil_id"][row])],
+            "step": int(view["step"][row])}  # fmt: skip
 
 
 @torch.no_grad()

@@ -4,16 +4,21 @@
     flatness-report outputs/multirun/2026-12-13/10-00-00 # a sweep (its job directories)
 
 Runs are grouped by their overrides without the seed (``algo=cql``, ``algo.loss.alpha=20``,
-...), so a group is one configuration over its seeds. Written to ``DIR/report/``:
+...), so a group is one configuration over its seeds. The figures speak the mill's language:
+signals by their tag in the mill's log (``data.columns`` of a historian export, the schema
+names for the simulator), a unit on every axis, time in seconds. Written to ``DIR/report/``:
 
-* ``learning_curves.png|pdf`` — PNNEnv evaluation return against updates, mean ± std over
-  seeds per group (paper Figs. 3, 4);
-* ``traces.png|pdf`` — signed flatness per state, PI against the policy, one episode of the
-  best group's first seed, on the true plant when there is one (Fig. 5);
-* ``mean_std.png|pdf`` — mean and STD of |flatness| per state, PI against each group, with
-  the % change (Figs. 6, 7);
-* ``reality_gap.png|pdf`` — every policy's return in the PNN against the true plant, with
-  the Spearman rank correlation (simulated mill only);
+* ``learning_curves.png|pdf`` — the return in the PNN model against gradient updates, mean ±
+  std over seeds per group, with the factory PI's return on the same evaluation episodes as
+  a baseline and, on the right axis, the same scale as mean |flatness| per sample;
+* ``traces.png|pdf`` — one episode of the best group's first seed against the factory PI
+  from the same start, on the true plant when there is one, else in the PNN (naming the
+  logged coil it starts from): signed flatness per reference point beside the four actuator
+  setpoints (rolling force, WR bending, IR bending, tilting) with their bounds;
+* ``mean_std.png|pdf`` — mean and STD of |flatness| per reference point, PI against each
+  group, and their % change against PI with 95 % intervals (paired bootstrap over episodes);
+* ``reality_gap.png|pdf`` — every policy's return in the PNN against the true plant, with the
+  Spearman rank correlation from 3 policies on; only when there is a true plant;
 * ``disagreement.png|pdf`` — the PNN's disagreement along each group's rollouts against
   the disagreement at logged actions;
 * ``runs.csv``, ``groups.csv``, ``improvement.csv`` and ``report.md``.
@@ -21,7 +26,8 @@ Runs are grouped by their overrides without the seed (``algo=cql``, ``algo.loss.
 Statistics follow the rliable recommendations (Agarwal et al. 2021), computed with SciPy:
 the interquartile mean (IQM) over seeds with a percentile bootstrap 95 % interval
 (resampling seeds within each group: one task, so stratified = per group), and the
-probability of improvement ``P(X > Y)`` between groups over pairs of seeds.
+probability of improvement ``P(X > Y)`` between groups over pairs of seeds (and against the
+factory PI: the share of seeds whose policy beats the PI on the same episodes).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import json
 import math
 import re
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +47,22 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from flatness import schema  # noqa: E402
 
 FIGURES = ("learning_curves", "traces", "mean_std", "reality_gap", "disagreement")
+# readable on a screen and printed: nothing below 9 pt
+STYLE = {"font.size": 10, "axes.titlesize": 10, "axes.labelsize": 10, "xtick.labelsize": 9,
+         "ytick.labelsize": 9, "legend.fontsize": 9, "figure.titlesize": 11}  # fmt: skip
+PI_COLOR = "tab:gray"
+LIMIT_COLOR = "tab:red"
+PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
+           "tab:pink", "tab:olive", "tab:cyan")  # fmt: skip
+SHORT = {"rolling_force_kN": "rolling force", "wr_bending_kN": "WR bending",
+         "ir_bending_kN": "IR bending", "roll_tilt_mm": "tilting"}  # fmt: skip
+WHERE = {"pnn": "in the PNN model", "plant": "on the true plant"}
 
 
 def find_runs(root: Path) -> list[Path]:
@@ -79,12 +97,20 @@ def load_runs(runs: list[Path]) -> pd.DataFrame:
         final = s["final"]
         row: dict[str, Any] = {"run": str(run), "group": label, "algo": s["algo"],
                                "seed": s["seed"], "steps": s["steps"]}  # fmt: skip
+        setting = s.get("eval_setting") or {}
+        row["curve_episodes"] = setting.get("curve_episodes")
+        row["curve_pi_return"] = setting.get("curve_pi_return")
+        row["horizon"] = setting.get("steps")
+        row["sample_period_s"] = run_signals(s)[1]
         for where in ("pnn", "plant"):
             res = final.get(where)
             if not res:
                 continue
             row[f"{where}_return"] = res["policy"]["return"]
             row[f"{where}_pi_return"] = res["pi"]["return"]
+            row[f"{where}_episodes"] = res.get("episodes")
+            row["horizon"] = row["horizon"] or res.get("steps")
+            ci = res.get("ci95", {})
             for i in range(schema.N_FLATNESS):
                 row[f"{where}_mean_change_{i + 1}"] = res["mean_abs_change_pct"][i]
                 row[f"{where}_std_change_{i + 1}"] = res["std_abs_change_pct"][i]
@@ -92,6 +118,11 @@ def load_runs(runs: list[Path]) -> pd.DataFrame:
                 row[f"{where}_pi_mean_{i + 1}"] = res["pi"]["mean_abs"][i]
                 row[f"{where}_policy_std_{i + 1}"] = res["policy"]["std_abs"][i]
                 row[f"{where}_pi_std_{i + 1}"] = res["pi"]["std_abs"][i]
+                for stat in ("mean", "std"):
+                    if f"{stat}_abs_change_pct" in ci:  # paired bootstrap 95 % interval
+                        lo, hi = ci[f"{stat}_abs_change_pct"][i]
+                        row[f"{where}_{stat}_change_lo_{i + 1}"] = lo
+                        row[f"{where}_{stat}_change_hi_{i + 1}"] = hi
         if "plant_return" in row:
             row["reality_gap"] = row["plant_return"] - row["pnn_return"]  # plant − PNN
         pnn = final.get("pnn", {})
@@ -105,6 +136,28 @@ def load_runs(runs: list[Path]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def run_signals(summary: dict[str, Any]) -> tuple[list[dict[str, Any]], float | None]:
+    """The run's signals (tag in the mill's log, unit, bounds) and its sample period [s].
+
+    From the summary's ``traces`` entry; a run from before it was stored falls back to its
+    dataset's ``meta.json`` (when still there) and the schema."""
+    tr = summary.get("traces") or {}
+    if tr.get("signals"):
+        return tr["signals"], tr.get("sample_period_s")
+    meta_path = Path(summary.get("dataset", "")) / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    columns = (meta.get("source", {}).get("config") or {}).get("columns") or {}
+    bounds = {e["name"]: e for e in meta.get("schema", {}).get("flatness", [])
+              + meta.get("schema", {}).get("actions", [])}  # fmt: skip
+    signals = [{"name": sig.name, "kind": "flatness" if sig in schema.FLATNESS else "action",
+                "tag": columns.get(sig.name) or sig.name, "unit": sig.unit,
+                "low": bounds.get(sig.name, {}).get("low", sig.low),
+                "high": bounds.get(sig.name, {}).get("high", sig.high),
+                "description": sig.description}
+               for sig in schema.FLATNESS + schema.ACTUATORS]  # fmt: skip
+    return signals, meta.get("sample_period_s")
+
+
 def natural_key(label: str) -> list[Any]:
     """Sort ``alpha=2.5`` before ``alpha=10``: numbers compare as numbers."""
     parts = re.split(r"(-?\d+(?:\.\d+)?)", label)
@@ -113,6 +166,11 @@ def natural_key(label: str) -> list[Any]:
 
 def ordered_groups(runs: pd.DataFrame) -> list[str]:
     return sorted(runs["group"].unique(), key=natural_key)
+
+
+def group_colors(runs: pd.DataFrame) -> dict[str, str]:
+    """One colour per group, the same in every figure (grey is the PI's)."""
+    return {g: PALETTE[i % len(PALETTE)] for i, g in enumerate(ordered_groups(runs))}
 
 
 def iqm(x: np.ndarray) -> float:
@@ -159,155 +217,375 @@ def group_table(runs: pd.DataFrame) -> pd.DataFrame:
 
 
 def improvement_table(runs: pd.DataFrame, where: str = "pnn") -> pd.DataFrame:
+    """``P(row beats column)`` over seed pairs, between groups when there are at least two,
+    and against the factory PI (column ``factory PI``: each seed's policy against the PI on
+    the same episodes, ties counting half). Empty when ``where`` has no returns."""
     col = f"{where}_return"
+    if col not in runs or runs[col].isna().all():
+        return pd.DataFrame()
     groups = ordered_groups(runs)
-    table = pd.DataFrame(index=groups, columns=groups, dtype=float)
-    for a in groups:
+    table = pd.DataFrame(index=pd.Index(groups, name="group"), dtype=float)
+    if len(groups) >= 2:
         for b in groups:
-            xa = runs.loc[runs.group == a, col].to_numpy()
             xb = runs.loc[runs.group == b, col].to_numpy()
-            table.loc[a, b] = probability_of_improvement(xa, xb)
+            table[b] = [float("nan") if a == b else probability_of_improvement(
+                runs.loc[runs.group == a, col].to_numpy(), xb) for a in groups]  # fmt: skip
+    beats = []
+    for a in groups:
+        g = runs[runs.group == a]
+        x, y = g[col].to_numpy(float), g[f"{where}_pi_return"].to_numpy(float)
+        beats.append(float(((x > y) + 0.5 * (x == y)).mean()))
+    table["factory PI"] = beats
     return table
 
 
-def _save(fig, out: Path, name: str) -> None:
-    fig.tight_layout()
+# ------------------------------------------------------------------------------ figures
+def _save(fig: Figure, out: Path, name: str) -> None:
     for ext in ("png", "pdf"):
         fig.savefig(out / f"{name}.{ext}", dpi=120)
     plt.close(fig)
 
 
-def plot_learning_curves(runs: pd.DataFrame, out: Path) -> None:
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name in ordered_groups(runs):
-        g = runs[runs.group == name]
-        curves = []
-        for run in g["run"]:
-            m = pd.read_csv(Path(run) / "metrics.csv")
-            e = m[m["kind"] == "eval"][["step", "eval_return"]].set_index("step")["eval_return"]
-            curves.append(e)
-        frame = pd.concat(curves, axis=1)
-        mean, std = frame.mean(axis=1), frame.std(axis=1).fillna(0)
-        ax.plot(mean.index, mean.values, label=name)
-        ax.fill_between(mean.index, mean - std, mean + std, alpha=0.2)
-    ax.set_xlabel("updates")
-    ax.set_ylabel("PNNEnv return (mean ± std over seeds)")
-    ax.legend(fontsize=8)
-    ax.set_title("Learning curves (paper Figs. 3, 4)")
-    _save(fig, out, "learning_curves")
+def _unique(values: pd.Series) -> Any:
+    """The one value of a column (None when it is missing, empty or not the same for all)."""
+    v = values.dropna().unique() if values is not None else []
+    return v[0] if len(v) == 1 else None
+
+
+def _column(runs: pd.DataFrame, name: str) -> pd.Series:
+    return runs[name] if name in runs else pd.Series(dtype=float)
+
+
+def _seconds(steps: int | None, dt: float | None) -> str:
+    return f" ({steps * dt:.3g} s)" if steps and dt else ""
+
+
+def panel_title(sig: dict[str, Any]) -> str:
+    """``tag: what it is``, e.g. ``flatness_1: reference point 1 (drive-side edge)``."""
+    what = sig["description"].replace("flatness at ", "")
+    return f"{sig['tag']}: {what}"
+
+
+def _position(sig: dict[str, Any]) -> str:
+    """Where across the strip width, short: ``DS edge`` (drive side), ``OS quarter``, ..."""
+    m = re.search(r"\(([^)]*)\)", sig["description"])
+    where = m.group(1) if m else sig["name"]
+    return where.replace("drive-side", "DS").replace("operator-side", "OS")
+
+
+def fig_learning_curves(runs: pd.DataFrame) -> Figure:
+    """Return in the PNN against updates per group, with the factory PI's return on the same
+    evaluation episodes as a horizontal baseline."""
+    colors = group_colors(runs)
+    episodes = _unique(_column(runs, "curve_episodes"))
+    horizon = _unique(_column(runs, "horizon"))
+    dt = _unique(_column(runs, "sample_period_s"))
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(8.5, 4.8), layout="constrained")
+        for name in ordered_groups(runs):
+            g = runs[runs.group == name]
+            curves = []
+            for run in g["run"]:
+                m = pd.read_csv(Path(run) / "metrics.csv")
+                e = m[m["kind"] == "eval"][["step", "eval_return"]].set_index("step")
+                curves.append(e["eval_return"])
+            frame = pd.concat(curves, axis=1)
+            mean = frame.mean(axis=1)
+            n = frame.shape[1]
+            label = name if n == 1 else f"{name}: mean ± std over {n} seeds"
+            ax.plot(mean.index, mean.values, color=colors[name], marker="o", ms=3, label=label)
+            if n > 1:
+                std = frame.std(axis=1)
+                ax.fill_between(mean.index, mean - std, mean + std, color=colors[name],
+                                alpha=0.2, lw=0)  # fmt: skip
+        pis = _column(runs, "curve_pi_return").dropna()
+        if len(pis) and np.allclose(pis, pis.iloc[0]):
+            ax.axhline(pis.iloc[0], color=PI_COLOR, ls="--", lw=1.5,
+                       label=f"factory PI, same episodes ({pis.iloc[0]:.1f})")  # fmt: skip
+        elif len(pis):  # the groups were evaluated on different episodes or models
+            for name in ordered_groups(runs):
+                v = runs.loc[runs.group == name, "curve_pi_return"].dropna()
+                if len(v):
+                    ax.axhline(v.mean(), color=colors[name], ls="--", lw=1,
+                               label=f"factory PI, {name}'s episodes ({v.mean():.1f})")  # fmt: skip
+        ax.set_xlabel("training progress [gradient updates]")
+        ax.set_ylabel("return = −Σ mean |flatness| [I]")
+        if horizon:
+            h = float(horizon)
+            sec = ax.secondary_yaxis("right", functions=(lambda r: -r / h, lambda m: -m * h))
+            sec.set_ylabel("mean |flatness| per sample [I]")
+        what = (f"{int(episodes)} episodes × {int(horizon)} samples{_seconds(horizon, dt)}, "
+                "the same starts at every evaluation" if episodes and horizon else
+                "evaluation episodes in the PNN model")  # fmt: skip
+        ax.set_title(f"Learning curves in the PNN model of the mill (higher is better)\n{what}")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best")
+    return fig
 
 
 def best_group(groups: pd.DataFrame) -> str:
     return str(groups.sort_values("pnn_return_iqm", ascending=False)["group"].iloc[0])
 
 
-def plot_traces(runs: pd.DataFrame, groups: pd.DataFrame, out: Path) -> str:
-    name = best_group(groups)
-    run = Path(runs[runs.group == name]["run"].iloc[0])
-    tr = np.load(run / "eval_traces.npz")
+def fig_traces(run: Path, label: str) -> Figure | None:
+    """One episode of ``run``'s policy against the factory PI from the same start: signed
+    flatness per reference point (left) beside the actuator setpoints with their bounds
+    (right). None when the run stored no traces (no comparison with PI)."""
+    path = run / "eval_traces.npz"
+    if not path.is_file():
+        return None
+    summary = json.loads((run / "summary.json").read_text())
+    signals, dt = run_signals(summary)
+    info = summary.get("traces") or {}
+    tr = np.load(path)
     where = "plant" if "plant_policy_flatness" in tr else "pnn"
-    fig, axes = plt.subplots(2, 2, figsize=(9, 5), sharex=True)
-    for i, ax in enumerate(axes.flat):
-        ax.plot(tr[f"{where}_pi_flatness"][0, :, i], label="PI", color="tab:gray")
-        ax.plot(tr[f"{where}_policy_flatness"][0, :, i], label=name, color="tab:blue")
-        ax.axhline(0, color="k", lw=0.5)
-        ax.set_title(f"state {i + 1} ({schema.FLATNESS_NAMES[i]})", fontsize=9)
-        ax.set_ylabel("flatness [I]")
-    axes[-1, 0].set_xlabel("step")
-    axes[-1, 1].set_xlabel("step")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle(
-        f"Flatness, PI vs policy, one episode ({'true plant' if where == 'plant' else 'PNN'})"
-    )
-    _save(fig, out, "traces")
-    return where
+    k = int(info.get("episode", 0))
+    unit, scale = ("s", dt) if dt else ("samples", 1.0)
+    flat = {who: tr[f"{where}_{who}_flatness"][k] for who in ("pi", "policy")}
+    n_episodes, horizon = tr[f"{where}_policy_flatness"].shape[:2]
+    t = np.arange(1, horizon + 1) * scale  # flatness measured after each step
+    if f"{where}_initial_observation" in tr:  # the common start, at t = 0
+        start = tr[f"{where}_initial_observation"][k, : schema.N_FLATNESS]
+        flat = {who: np.vstack([start, v]) for who, v in flat.items()}
+        t = np.arange(0, horizon + 1) * scale
+    actions = ({who: tr[f"{where}_{who}_action"][k] for who in ("pi", "policy")}
+               if f"{where}_policy_action" in tr else None)  # fmt: skip
+    head = summary["final"].get(where, {}).get("phases", {}).get("head", {}).get("steps")
+    style = {
+        "pi": {"color": PI_COLOR, "label": "factory PI", "lw": 1.6},
+        "policy": {"color": PALETTE[0], "label": f"policy: {label}", "lw": 1.6},
+    }
+    flat_sigs = [s for s in signals if s["kind"] == "flatness"]
+    act_sigs = [s for s in signals if s["kind"] == "action"]
+    with plt.rc_context(STYLE):
+        ncols = 2 if actions is not None else 1
+        fig, axes = plt.subplots(4, ncols, figsize=(6.2 * ncols + 1, 10), sharex=True,
+                                 squeeze=False, layout="constrained")  # fmt: skip
+        for ax in axes.flat:
+            if head and head[1] > head[0]:
+                ax.axvspan(head[0] * scale, head[1] * scale, color="0.92", lw=0,
+                           label="head end: PI holds its presets")  # fmt: skip
+            ax.grid(alpha=0.3)
+        for i, sig in enumerate(flat_sigs):
+            ax = axes[i, 0]
+            for who in ("pi", "policy"):
+                ax.plot(t, flat[who][:, i], **style[who])
+            ax.axhline(0, color="k", lw=0.6)
+            ax.set_title(panel_title(sig))
+            ax.set_ylabel(f"flatness [{sig['unit']}]")
+        if actions is not None:
+            ta = np.arange(0, horizon + 1) * scale  # setpoint k is held from t_k to t_k+1
+            for j, sig in enumerate(act_sigs):
+                ax = axes[j, 1]
+                for who in ("pi", "policy"):
+                    a = actions[who][:, j]
+                    ax.step(ta, np.append(a, a[-1]), where="post", **style[who])
+                for b in (sig["low"], sig["high"]):
+                    ax.axhline(b, color=LIMIT_COLOR, ls="--", lw=1, label="actuator bound")
+                both = np.concatenate([actions["pi"][:, j], actions["policy"][:, j]])
+                lo, hi = min(both.min(), sig["low"]), max(both.max(), sig["high"])
+                ax.set_ylim(lo - 0.06 * (hi - lo), hi + 0.06 * (hi - lo))
+                ax.set_title(f"{panel_title(sig)}, setpoint")
+                ax.set_ylabel(f"{SHORT.get(sig['name'], sig['name'])} [{sig['unit']}]")
+        for ax in axes[-1]:
+            ax.set_xlabel(f"time [{unit}]")
+        handles, labels = {}, []
+        for ax in axes.flat:
+            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+                if lab not in handles:
+                    handles[lab] = h
+                    labels.append(lab)
+        fig.legend([handles[lab] for lab in labels], labels, loc="outside lower center",
+                   ncol=len(labels))  # fmt: skip
+        period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
+        if where == "plant":
+            seed = (info.get("plant") or {}).get("start", {}).get("env_seed")
+            coil = "a simulated coil" + (f" (MillEnv seed {seed})" if seed is not None else "")
+            head_line = "One episode on the true plant (the simulated mill)"
+        else:
+            start = (info.get("pnn") or {}).get("start")
+            if start:
+                at = start["step"] * dt if dt else start["step"]
+                coil = f"logged coil {start['coil_id']} from t = {at:.3g} {unit} into the coil"
+            else:
+                coil = "a logged coil start"
+            head_line = "One episode in the PNN model of the mill (no true plant: a model rollout)"
+        missing = "" if actions is not None else " (this run stored no actuator setpoints)"
+        fig.suptitle(f"{head_line}\nfactory PI against the policy, same start and noise{missing}"
+                     f"\n{coil}, episode {k + 1} of {n_episodes}{period}")  # fmt: skip
+    return fig
 
 
-def plot_mean_std(runs: pd.DataFrame, out: Path) -> None:
-    where = "plant" if "plant_return" in runs and runs["plant_return"].notna().any() else "pnn"
+def _where(runs: pd.DataFrame) -> str:
+    return "plant" if "plant_return" in runs and runs["plant_return"].notna().any() else "pnn"
+
+
+def fig_mean_std(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> Figure:
+    """Mean and STD of |flatness| per reference point, PI against each group (top), and
+    their % change against PI with the paired bootstrap 95 % intervals (bottom)."""
+    where = _where(runs)
     names = ordered_groups(runs)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    width = 0.8 / (len(names) + 1)
+    colors = group_colors(runs)
+    flat_sigs = [s for s in signals if s["kind"] == "flatness"]
+    ticks = [f"{s['tag']}\n{_position(s)}" for s in flat_sigs]
     x = np.arange(schema.N_FLATNESS)
-    for k, (stat, ax) in enumerate(zip(("mean", "std"), axes, strict=True)):
-        pi = [runs[f"{where}_pi_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
-        ax.bar(x, pi, width, label="PI", color="tab:gray")
-        for j, name in enumerate(names):
-            g = runs[runs.group == name]
-            v = [g[f"{where}_policy_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
-            bars = ax.bar(x + (j + 1) * width, v, width, label=name)
-            for b, val, ref in zip(bars, v, pi, strict=True):
-                ax.annotate(f"{100 * (val / ref - 1):+.0f}%", (b.get_x() + b.get_width() / 2,
-                            b.get_height()), ha="center", va="bottom", fontsize=6)  # fmt: skip
-        ax.set_xticks(x + width * len(names) / 2, [f"state {i + 1}" for i in x])
-        ax.set_ylabel(f"{'mean' if k == 0 else 'STD'} of |flatness| [I]")
-        ax.set_title(f"{'Mean (Fig. 6)' if k == 0 else 'STD (Fig. 7)'}, "
-                     f"{'true plant' if where == 'plant' else 'PNN'}")  # fmt: skip
-    axes[0].legend(fontsize=7)
-    _save(fig, out, "mean_std")
+    episodes = _unique(_column(runs, f"{where}_episodes"))
+    horizon = _unique(_column(runs, "horizon"))
+    size = f", {int(episodes)} episodes × {int(horizon)} samples" if episodes and horizon else ""
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(2, 2, figsize=(12, 8), layout="constrained")
+        width = 0.8 / (len(names) + 1)
+        for col, (stat, word) in enumerate((("mean", "mean"), ("std", "STD"))):
+            ax = axes[0, col]
+            pi = [runs[f"{where}_pi_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
+            ax.bar(x, pi, width, label="factory PI", color=PI_COLOR)
+            for j, name in enumerate(names):
+                g = runs[runs.group == name]
+                v = [g[f"{where}_policy_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
+                ax.bar(x + (j + 1) * width, v, width, label=name, color=colors[name])
+            ax.set_xticks(x + width * len(names) / 2, ticks)
+            ax.set_ylabel(f"{word} of |flatness| [I]")
+            ax.set_title(f"{word[0].upper() + word[1:]} of |flatness| {WHERE[where]}{size}")
+            ax.grid(axis="y", alpha=0.3)
+            ax.legend(loc="best")
+            ax = axes[1, col]
+            w2 = 0.8 / len(names)
+            intervals = False
+            for j, name in enumerate(names):
+                g = runs[runs.group == name]
+                v = np.array([g[f"{where}_{stat}_change_{i + 1}"].mean()
+                              for i in range(schema.N_FLATNESS)])  # fmt: skip
+                lo_cols = [f"{where}_{stat}_change_lo_{i + 1}" for i in range(schema.N_FLATNESS)]
+                err = None
+                if all(c in g for c in lo_cols) and g[lo_cols].notna().all().all():
+                    lo = np.array([g[c].min() for c in lo_cols])
+                    hi = np.array([g[c.replace("_lo_", "_hi_")].max() for c in lo_cols])
+                    err = np.vstack([np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)])
+                    intervals = True
+                xs = x + (j - (len(names) - 1) / 2) * w2
+                bars = ax.bar(xs, v, w2, yerr=err, capsize=4, color=colors[name], label=name,
+                              error_kw={"lw": 1.2})  # fmt: skip
+                for b, val in zip(bars, v, strict=True):
+                    up = val < 0  # the label on the other side of zero than the bar
+                    ax.annotate(f"{val:+.0f} %", (b.get_x() + b.get_width() / 2, 0),
+                                xytext=(0, 3 if up else -3), textcoords="offset points",
+                                ha="center", va="bottom" if up else "top", fontsize=9)  # fmt: skip
+            ax.axhline(0, color="k", lw=0.8)
+            lo, hi = ax.get_ylim()  # room for the labels on both sides of zero
+            ax.set_ylim(min(lo, -0.12 * (hi - lo)), max(hi, 0.12 * (hi - lo)))
+            ax.set_xticks(x, ticks)
+            ax.set_ylabel(f"change of the {word} against PI [%]")
+            seeds = runs.groupby("group").size().max()
+            note = ""
+            if intervals and seeds == 1:
+                note = "\nwhiskers: 95 % interval, paired bootstrap over episodes"
+            elif intervals:
+                note = "\nwhiskers: outermost bounds of the seeds' 95 % intervals"
+            ax.set_title(f"Change of the {word} against PI (< 0: flatter){note}")
+            ax.grid(axis="y", alpha=0.3)
+            if len(names) > 1:
+                ax.legend(loc="best")
+    return fig
 
 
-def plot_reality_gap(runs: pd.DataFrame, out: Path) -> dict[str, Any]:
-    fig, ax = plt.subplots(figsize=(5, 4.5))
-    result: dict[str, Any] = {"available": False}
-    if "plant_return" in runs and runs["plant_return"].notna().any():
-        r = runs.dropna(subset=["plant_return"])
+def reality_gap(runs: pd.DataFrame) -> dict[str, Any]:
+    """Does the PNN rank the policies as the true plant does? (``available``: a true plant)."""
+    if "plant_return" not in runs or runs["plant_return"].isna().all():
+        return {"available": False}
+    r = runs.dropna(subset=["plant_return"])
+    rho = float("nan")
+    if len(r) >= 3:
+        rho = float(stats.spearmanr(r["pnn_return"], r["plant_return"]).statistic)
+    best_pnn = r.loc[r["pnn_return"].idxmax()]
+    best_plant = r.loc[r["plant_return"].idxmax()]
+    return {"available": True, "spearman": rho, "n": len(r),
+            "picked_by_pnn": best_pnn["run"], "best_on_plant": best_plant["run"],
+            "picked_right": bool(best_pnn["run"] == best_plant["run"]),
+            "picked_plant_return": float(best_pnn["plant_return"]),
+            "best_plant_return": float(best_plant["plant_return"]),
+            "mean_gap": float((r["plant_return"] - r["pnn_return"]).mean())}  # fmt: skip
+
+
+def _rho_text(gap: dict[str, Any]) -> str:
+    if gap["n"] < 3:
+        return f"Spearman ρ: needs ≥ 3 runs (here {gap['n']})"
+    if not math.isfinite(gap["spearman"]):
+        return f"Spearman ρ undefined: the returns are all tied ({gap['n']} policies)"
+    return f"Spearman ρ = {gap['spearman']:.2f} over {gap['n']} policies"
+
+
+def fig_reality_gap(runs: pd.DataFrame, gap: dict[str, Any]) -> Figure | None:
+    """Each policy's return in the PNN against the true plant; None without a true plant."""
+    if not gap["available"]:
+        return None
+    r = runs.dropna(subset=["plant_return"])
+    colors = group_colors(runs)
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(6.5, 5.5), layout="constrained")
         for name in ordered_groups(r):
             g = r[r.group == name]
-            ax.scatter(g["pnn_return"], g["plant_return"], label=name, s=18)
-        rho = (
-            stats.spearmanr(r["pnn_return"], r["plant_return"]).statistic
-            if len(r) > 2
-            else float("nan")
-        )
-        best_pnn = r.loc[r["pnn_return"].idxmax()]
-        best_plant = r.loc[r["plant_return"].idxmax()]
-        result = {"available": True, "spearman": float(rho), "n": len(r),
-                  "picked_by_pnn": best_pnn["run"], "best_on_plant": best_plant["run"],
-                  "picked_right": best_pnn["run"] == best_plant["run"],
-                  "picked_plant_return": float(best_pnn["plant_return"]),
-                  "best_plant_return": float(best_plant["plant_return"]),
-                  "mean_gap": float((r["plant_return"] - r["pnn_return"]).mean())}  # fmt: skip
-        lo = min(r["pnn_return"].min(), r["plant_return"].min())
-        hi = max(r["pnn_return"].max(), r["plant_return"].max())
-        ax.plot([lo, hi], [lo, hi], "k--", lw=0.7)
-        ax.set_title(f"Reality gap: Spearman ρ = {rho:.2f} over {len(r)} policies", fontsize=9)
-        ax.legend(fontsize=7)
-    else:
-        ax.text(0.5, 0.5, "no true plant for this data", ha="center", transform=ax.transAxes)
-    ax.set_xlabel("return in the PNN model")
-    ax.set_ylabel("return on the true plant")
-    _save(fig, out, "reality_gap")
-    return result
+            ax.scatter(g["pnn_return"], g["plant_return"], label=name, s=30, color=colors[name])
+        ax.scatter(r["pnn_pi_return"].mean(), r["plant_pi_return"].mean(), marker="*", s=160,
+                   color=PI_COLOR, edgecolor="k", label="factory PI", zorder=3)  # fmt: skip
+        limits = []
+        for a, b in (("pnn_return", "pnn_pi_return"), ("plant_return", "plant_pi_return")):
+            v = np.concatenate([r[a], r[b]])  # zoomed on the points: the ranking is the point
+            pad = 0.08 * (v.max() - v.min() or abs(v.max()) or 1.0)
+            limits.append((v.min() - pad, v.max() + pad))
+        (x0, x1), (y0, y1) = limits
+        if max(x0, y0) < min(x1, y1):  # the diagonal crosses the view (not for a large gap)
+            ax.plot([max(x0, y0), min(x1, y1)], [max(x0, y0), min(x1, y1)], "k--", lw=0.8,
+                    label="plant = PNN")  # fmt: skip
+        ax.set_xlim(*limits[0])
+        ax.set_ylim(*limits[1])
+        ax.set_xlabel("return in the PNN model [I]")
+        ax.set_ylabel("return on the true plant [I]")
+        ax.set_title(f"Does the PNN rank policies as the plant does?\n{_rho_text(gap)}; mean "
+                     f"gap plant − PNN {gap['mean_gap']:+.1f} I")  # fmt: skip
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best")
+    return fig
 
 
-def plot_disagreement(runs: pd.DataFrame, out: Path) -> list[str]:
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    warnings = []
-    if "disagreement" in runs:
-        names = ordered_groups(runs)
-        means = [runs[runs.group == n]["disagreement"].mean() for n in names]
-        ax.bar(range(len(names)), means, color="tab:blue", label="policy rollouts")
-        ref = runs["disagreement_reference"].max()
-        pi = runs["disagreement_pi"].mean()
-        ax.axhline(ref, color="tab:red", ls="--", label="95th pct. on the data (logged, PI)")
-        ax.axhline(pi, color="tab:gray", ls=":", label="PI rollouts")
-        ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=7)
-        for n, m in zip(names, means, strict=True):
-            if m > ref:
-                warnings.append(f"{n}: mean disagreement {m:.3f} I exceeds the 95th percentile "
-                                f"on the data ({ref:.3f} I, logged actions and PI rollouts): "
-                                "its PNN scores are less trustworthy")  # fmt: skip
-        ax.legend(fontsize=7)
-    ax.set_ylabel("PNN disagreement [I]")
-    ax.set_title("Model uncertainty along evaluation rollouts", fontsize=9)
-    _save(fig, out, "disagreement")
-    return warnings
+def fig_disagreement(runs: pd.DataFrame) -> tuple[Figure | None, list[str]]:
+    """Mean PNN disagreement along each group's rollouts against the data's own 95th
+    percentile; None when the runs stored no disagreement."""
+    warnings: list[str] = []
+    if "disagreement" not in runs or runs["disagreement"].isna().all():
+        return None, warnings
+    names = ordered_groups(runs)
+    colors = group_colors(runs)
+    means = [runs[runs.group == n]["disagreement"].mean() for n in names]
+    ref = runs["disagreement_reference"].max()
+    pi = runs["disagreement_pi"].mean()
+    for n, m in zip(names, means, strict=True):
+        if m > ref:
+            warnings.append(f"{n}: mean disagreement {m:.3f} I exceeds the 95th percentile "
+                            f"on the data ({ref:.3f} I, logged actions and PI rollouts): "
+                            "its PNN scores are less trustworthy")  # fmt: skip
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 0.9 * len(names)), 4.2),
+                               layout="constrained")  # fmt: skip
+        ax.bar(range(len(names)), means, 0.6, color=[colors[n] for n in names],
+               label="policy rollouts (mean)")  # fmt: skip
+        ax.set_xlim(-0.7, len(names) - 0.3)
+        ax.set_ylim(0, 1.45 * max(*means, ref, pi))  # room for the legend above the bars
+        ax.axhline(ref, color=LIMIT_COLOR, ls="--", label="95th percentile on the data")
+        ax.axhline(pi, color=PI_COLOR, ls=":", lw=2, label="factory PI rollouts (mean)")
+        ax.set_xticks(range(len(names)), names, rotation=30 if len(names) > 3 else 0,
+                      ha="right" if len(names) > 3 else "center")  # fmt: skip
+        ax.set_ylabel("PNN disagreement [I]")
+        ax.set_title("Model uncertainty along the evaluation rollouts in the PNN\n"
+                     "above the red line: the policy drives the model beyond the data")  # fmt: skip
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(loc="upper center", ncol=2)
+    return fig, warnings
 
 
+# ------------------------------------------------------------------------------- report
 def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return "nan" if math.isnan(v) else f"{v:.3g}" if abs(v) < 1e4 else f"{v:.0f}"
+    if isinstance(v, float | np.floating):
+        return "–" if math.isnan(v) else f"{v:.3g}" if abs(v) < 1e4 else f"{v:.0f}"
     return str(v)
 
 
@@ -319,61 +597,178 @@ def markdown_table(df: pd.DataFrame, columns: list[str]) -> str:
     return "\n".join(lines)
 
 
-def report(root: Path, out: Path | None = None) -> Path:
-    """Write the report of the run or sweep in ``root``; returns the report directory."""
+def change_table(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> str:
+    """% change of mean / STD of |flatness| against PI per group, where and reference point,
+    mean over seeds with the 95 % interval (the outermost over seeds)."""
+    tags = [s["tag"] for s in signals if s["kind"] == "flatness"]
+    lines = ["| group | where | statistic | " + " | ".join(tags) + " |",
+             "|" + "---|" * (3 + len(tags))]  # fmt: skip
+    for name in ordered_groups(runs):
+        g = runs[runs.group == name]
+        for where in ("pnn", "plant"):
+            if f"{where}_return" not in g or g[f"{where}_return"].isna().all():
+                continue
+            for stat in ("mean", "std"):
+                cells = []
+                for i in range(1, schema.N_FLATNESS + 1):
+                    cell = f"{g[f'{where}_{stat}_change_{i}'].mean():+.1f}"
+                    lo, hi = f"{where}_{stat}_change_lo_{i}", f"{where}_{stat}_change_hi_{i}"
+                    if lo in g and g[lo].notna().all():
+                        cell += f" [{g[lo].min():+.1f}, {g[hi].max():+.1f}]"
+                    cells.append(cell)
+                lines.append(f"| {name} | {WHERE[where]} | {stat.replace('std', 'STD')} | "
+                             + " | ".join(cells) + " |")  # fmt: skip
+    return "\n".join(lines)
+
+
+@dataclass
+class Report:
+    """Everything a report shows, before it is written: the tables and the figures (None:
+    not drawn, the reason in ``notes``)."""
+
+    runs: pd.DataFrame
+    groups: pd.DataFrame
+    improvement: dict[str, pd.DataFrame]
+    gap: dict[str, Any]
+    warnings: list[str]
+    traced: str | None
+    figures: dict[str, Figure | None] = field(default_factory=dict)
+    notes: dict[str, str] = field(default_factory=dict)
+    signals: list[dict[str, Any]] = field(default_factory=list)
+
+    def close(self) -> None:
+        for fig in self.figures.values():
+            if fig is not None:
+                plt.close(fig)
+
+
+def build(root: Path) -> Report:
+    """Load the runs in ``root`` (a run or a sweep) and draw the figures (not written)."""
     runs_dirs = find_runs(root)
     if not runs_dirs:
         raise FileNotFoundError(
             f"{root}: no run found (a run directory holds summary.json; a sweep directory "
             "holds job directories that do); is the run finished?"
         )
-    out = out or root / "report"
-    out.mkdir(parents=True, exist_ok=True)
     runs = load_runs(runs_dirs)
     groups = group_table(runs)
-    improvement = improvement_table(runs)
+    improvement = {w: t for w in ("pnn", "plant") if not (t := improvement_table(runs, w)).empty}
+    gap = reality_gap(runs)
+    first = json.loads((runs_dirs[0] / "summary.json").read_text())
+    signals, _ = run_signals(first)
+    rep = Report(runs, groups, improvement, gap, [], None, signals=signals)
+    rep.figures["learning_curves"] = fig_learning_curves(runs)
+    if "pnn_return_iqm" in groups:
+        name = best_group(groups)
+        g = runs[runs.group == name].iloc[0]
+        label = name if len(runs[runs.group == name]) == 1 else f"{name}, seed {g['seed']}"
+        rep.traced = f"{name}, seed {g['seed']}"
+        rep.figures["traces"] = fig_traces(Path(g["run"]), label)
+        rep.figures["mean_std"] = fig_mean_std(runs, signals)
+    else:
+        rep.figures["traces"] = rep.figures["mean_std"] = None
+        rep.notes["traces"] = rep.notes["mean_std"] = "no comparison with PI in these runs"
+    if rep.figures["traces"] is None and "traces" not in rep.notes:
+        rep.notes["traces"] = "the traced run stored no eval_traces.npz"
+    rep.figures["reality_gap"] = fig_reality_gap(runs, gap)
+    if not gap["available"]:
+        rep.notes["reality_gap"] = ("not drawn: this data has no true plant (a mill's own "
+                                    "log), so the PNN is all there is")  # fmt: skip
+    rep.figures["disagreement"], rep.warnings = fig_disagreement(runs)
+    if rep.figures["disagreement"] is None:
+        rep.notes["disagreement"] = "the runs stored no PNN disagreement"
+    return rep
+
+
+def _setting_text(runs: pd.DataFrame) -> str:
+    e = _unique(_column(runs, "curve_episodes"))
+    h = _unique(_column(runs, "horizon"))
+    f = _unique(_column(runs, "pnn_episodes"))
+    dt = _unique(_column(runs, "sample_period_s"))
+    if not h:
+        return "Returns are of evaluation episodes (`eval.horizon`) from coil starts."
+    ep = f"{int(h)} samples{_seconds(h, dt)}"
+    curve = f"learning curves: {int(e)} episodes × {ep} in the PNN, " if e else ""
+    final = (
+        f"final comparison with PI: {int(f)} episodes × {ep}, other episodes than the "
+        "curves' (so its returns differ from the curves' last points)"
+        if f
+        else ""
+    )
+    return f"Evaluation: {curve}{final}."
+
+
+def report(root: Path, out: Path | None = None) -> Path:
+    """Write the report of the run or sweep in ``root``; returns the report directory."""
+    rep = build(root)
+    out = out or root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    runs, groups = rep.runs, rep.groups
     runs.to_csv(out / "runs.csv", index=False)
     groups.to_csv(out / "groups.csv", index=False)
-    improvement.to_csv(out / "improvement.csv")
-    plot_learning_curves(runs, out)
-    where = plot_traces(runs, groups, out)
-    plot_mean_std(runs, out)
-    gap = plot_reality_gap(runs, out)
-    warnings = plot_disagreement(runs, out)
+    if rep.improvement:
+        pd.concat(rep.improvement, names=["where"]).to_csv(out / "improvement.csv")
+    for name, fig in rep.figures.items():
+        if fig is not None:
+            _save(fig, out, name)
+        else:  # no stale figure of an earlier report beside this one
+            for ext in ("png", "pdf"):
+                (out / f"{name}.{ext}").unlink(missing_ok=True)
 
     md = [f"# flatness report: {root}", "",
-          f"{len(runs)} run(s) in {len(groups)} group(s). Returns are of 50-step-style "
-          "evaluation episodes (`eval.horizon`) from coil starts; higher is better.", "",
+          f"{len(runs)} run(s) in {len(groups)} group(s). {_setting_text(runs)} Returns are "
+          "−Σ mean |flatness| over an episode [I]; higher is better.", "",
           "## Scores (IQM over seeds, percentile bootstrap 95 % interval)", "",
           markdown_table(groups, ["group", "seeds", "pnn_return_iqm", "pnn_ci_low", "pnn_ci_high",
                                   "pnn_pi_return", "pnn_p_beats_pi", "plant_return_iqm",
                                   "plant_ci_low", "plant_ci_high", "plant_pi_return",
                                   "plant_p_beats_pi"]), "",
-          "## Change of mean / STD of |flatness| against PI, per state [%]", "",
-          markdown_table(groups, ["group"] + [f"{w}_{s}_change_{i}" for w in ("pnn", "plant")
-                                              for s in ("mean", "std") for i in range(1, 5)]),
-          "", "## Probability of improvement (row beats column, PNN return, over seed pairs)", "",
-          markdown_table(improvement.reset_index().rename(columns={"index": "group"}),
-                         ["group", *improvement.columns]), "",
-          "## Figures", "", "![learning curves](learning_curves.png)", "",
-          f"![traces](traces.png) (best group by PNN IQM, {where})", "",
-          "![mean and STD](mean_std.png)", "", "![reality gap](reality_gap.png)", "",
-          "![disagreement](disagreement.png)", "", "## Reality gap", ""]  # fmt: skip
+          "## Change of mean / STD of |flatness| against PI, per reference point [%]", "",
+          "Mean over seeds [95 % interval: paired bootstrap over episodes; with several "
+          "seeds the outermost bounds of theirs]; negative: flatter than PI.", "",
+          change_table(runs, rep.signals), ""]  # fmt: skip
+    if rep.improvement:
+        md += ["## Probability of improvement", "",
+               "P(row beats column) over pairs of seeds, between configurations when there are "
+               "two or more; against the factory PI: the share of seeds whose policy beats the "
+               "PI on the same episodes (ties count half).", ""]  # fmt: skip
+    for where, table in rep.improvement.items():
+        md += [f"Return {WHERE[where]}:", "",
+               markdown_table(table.reset_index(), ["group", *table.columns]), ""]  # fmt: skip
+    md += ["## Figures", ""]
+    captions = {"learning_curves": "learning curves",
+                "traces": f"traces (best group by PNN IQM: {rep.traced})",
+                "mean_std": "mean and STD", "reality_gap": "reality gap",
+                "disagreement": "disagreement"}  # fmt: skip
+    for name in FIGURES:
+        if rep.figures.get(name) is not None:
+            md += [f"![{captions[name]}]({name}.png)", ""]
+        elif name in rep.notes:
+            md += [f"- {name}: {rep.notes[name]}.", ""]
+    md += ["## Reality gap", ""]
+    gap = rep.gap
     if gap["available"]:
         verdict = "would have picked the policy that is best on the true plant" if gap[
             "picked_right"] else (f"would NOT have picked the best policy: its pick scores "
                                   f"{gap['picked_plant_return']:.1f} on the true plant, the best "
                                   f"{gap['best_plant_return']:.1f}")  # fmt: skip
-        md.append(f"Across {gap['n']} policies the PNN's ranking agrees with the true plant's "
-                  f"with Spearman ρ = {gap['spearman']:.2f}; the PNN {verdict}. Mean gap "
-                  f"(plant − PNN return): {gap['mean_gap']:+.1f}.")  # fmt: skip
+        if gap["n"] >= 3 and math.isfinite(gap["spearman"]):
+            rank = (f"Across {gap['n']} policies the PNN's ranking agrees with the true plant's "
+                    f"with Spearman ρ = {gap['spearman']:.2f}; the PNN {verdict}.")  # fmt: skip
+        elif gap["n"] >= 2:
+            rank = f"{_rho_text(gap)}; the PNN {verdict}."
+        else:
+            rank = f"{_rho_text(gap)}; one policy: no ranking to compare."
+        md.append(f"{rank} Mean gap (plant − PNN return): {gap['mean_gap']:+.1f}.")
     else:
-        md.append("No true plant for this data (a mill's own log): the PNN is all there is.")
+        md.append("No true plant for this data (a mill's own log): the PNN is all there is, so "
+                  "no reality-gap figure is drawn.")  # fmt: skip
     md += ["", "## Model uncertainty", ""]
     calm = "No policy drives the PNN beyond the disagreement seen at logged actions."
-    md += [f"- WARNING {w}" for w in warnings] or [calm]
+    md += [f"- WARNING {w}" for w in rep.warnings] or [calm]
     (out / "report.md").write_text("\n".join(md) + "\n")
     (out / "reality_gap.json").write_text(json.dumps(gap, indent=1, default=str))
+    rep.close()
     return out
 
 
@@ -387,7 +782,8 @@ def main(argv: list[str] | None = None) -> None:
     except FileNotFoundError as err:
         print(f"flatness-report: {err}", file=sys.stderr)
         sys.exit(2)
-    print(f"flatness-report: {out}/report.md and figures {', '.join(FIGURES)} (PNG, PDF)")
+    drawn = [n for n in FIGURES if (out / f"{n}.png").is_file()]
+    print(f"flatness-report: {out}/report.md and figures {', '.join(drawn)} (PNG, PDF)")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,243 @@
+"""flatness-report in the mill's language: units, tags, time, actuator traces, no empty or
+NaN-titled figures; and the one-screen summary of flatness-train."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from matplotlib.container import ErrorbarContainer
+from matplotlib.figure import Figure
+
+from flatness import schema
+from flatness.config import CONF_DIR
+from flatness.evaluate import compare_with_pi, trace_start
+from flatness.plant import MillEnv, PIController
+from flatness.plant.simulate import simulate_log
+from flatness.report import FIGURES, build, improvement_table, main
+from flatness.train import summary_lines, train
+
+SMOKE = ["logger=csv", "model.pnn.max_epochs=5", "model.quality.horizons=[1,10]",
+         "model.quality.max_windows=500", "algo.networks.hidden_sizes=[64,64]",
+         "train.steps=300", "train.eval_every=100", "train.checkpoint_every=300",
+         "train.log_every=50", "eval.episodes=16", "eval.final_episodes=32"]  # fmt: skip
+# a historian export whose columns carry the mill's own tag names
+TAGS = {"coil_id": "COIL", "time_s": "TS", "flatness_1": "FLT_DS_EDGE",
+        "flatness_2": "FLT_DS_QTR", "flatness_3": "FLT_OS_QTR", "flatness_4": "FLT_OS_EDGE",
+        "rolling_force_kN": "S5_RF", "wr_bending_kN": "S5_WRB", "ir_bending_kN": "S5_IRB",
+        "roll_tilt_mm": "S5_TILT"}  # fmt: skip
+
+
+def compose_cfg(tmp, *overrides):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=[f"paths.cache_dir={tmp}/cache", *overrides])
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A two-seed sweep on the simulated mill (``sweep/0`` doubles as the single run) and a
+    run on a historian export with its own tag names (no true plant)."""
+    tmp = tmp_path_factory.mktemp("report")
+    sweep = tmp / "sweep"
+    summaries = {}
+    for seed in (0, 1):
+        cfg = compose_cfg(tmp, "data.num_coils=20", "data.coil_length=200", f"seed={seed}", *SMOKE)
+        summaries[seed] = train(cfg, sweep / str(seed), progress=False)
+    log = simulate_log(num_coils=20, coil_length=200, seed=5)[list(schema.LOG_COLUMNS)]
+    log = log.drop(columns=["step"]).rename(columns=TAGS)
+    log["COIL"] = "C" + log["COIL"].astype(str).str.zfill(5)
+    log.to_csv(tmp / "mill.csv", index=False)
+    columns = [f"data.columns.{k}={v}" for k, v in TAGS.items()]
+    cfg = compose_cfg(tmp, "data=historian", f"data.path={tmp / 'mill.csv'}", *columns, *SMOKE)
+    summaries["historian"] = train(cfg, tmp / "historian", progress=False)
+    return {"tmp": tmp, "run": sweep / "0", "sweep": sweep, "historian": tmp / "historian",
+            "summaries": summaries}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def reports(runs):
+    """The figures of each report, built once (closed at the end)."""
+    built = {name: build(runs[name]) for name in ("run", "sweep", "historian")}
+    yield built
+    for rep in built.values():
+        rep.close()
+
+
+def _all_axes(fig: Figure):
+    for ax in fig.axes:
+        yield ax
+        yield from ax.child_axes  # the secondary y axis of the learning curves
+
+
+def _texts(fig: Figure) -> list[str]:
+    out = [fig.get_suptitle()]
+    for ax in _all_axes(fig):
+        out += [ax.title.get_text(), ax.get_xlabel(), ax.get_ylabel()]
+        out += [t.get_text() for t in ax.get_xticklabels() + ax.get_yticklabels()]
+        if ax.get_legend() is not None:
+            out += [t.get_text() for t in ax.get_legend().get_texts()]
+    for legend in fig.legends:
+        out += [t.get_text() for t in legend.get_texts()]
+    return out
+
+
+def _categorical(ax) -> bool:
+    labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    return bool(labels) and not all(re.fullmatch(r"[−\-+\d.,e ]+", t) for t in labels)
+
+
+# ------------------------------------------------------------------------------ summary
+def test_summary_lines_give_the_real_episode_counts_of_curve_and_final(runs):
+    summary = runs["summaries"][0]
+    text = "\n".join(summary_lines(summary))
+    assert "E episodes" not in text and "H steps" not in text
+    curve = next(line for line in text.splitlines() if "learning curve" in line)
+    assert "16 episodes × 50 steps" in curve and "factory PI on these episodes" in curve
+    assert f"{summary['eval_setting']['curve_pi_return']:.1f}" in curve
+    final = [line for line in text.splitlines() if "final comparison" in line]
+    assert len(final) == 2 and all("32 episodes × 50 steps" in line for line in final)
+    assert "not the curve's 16" in final[0]
+
+
+# ------------------------------------------------------------------------------ figures
+@pytest.mark.parametrize("which", ["run", "sweep", "historian"])
+def test_every_figure_has_units_on_its_axes_and_no_nan_or_paper_titles(reports, which):
+    figures = {k: f for k, f in reports[which].figures.items() if f is not None}
+    assert {"learning_curves", "traces", "mean_std", "disagreement"} <= set(figures)
+    for name, fig in figures.items():
+        for ax in _all_axes(fig):
+            assert re.search(r"\[.+\]", ax.get_ylabel()), (name, ax.get_ylabel())
+            if _categorical(ax) or not ax.get_xticklabels():
+                continue
+            siblings = ax.get_shared_x_axes().get_siblings(ax)  # shared x: the bottom row's
+            assert any(re.search(r"\[.+\]", s.get_xlabel()) for s in siblings), (name, ax)
+        for text in _texts(fig):
+            assert not re.search(r"\bnan\b", text, re.IGNORECASE), (name, text)
+            assert "Fig." not in text, (name, text)
+        for ax in fig.axes:  # readable at a glance: nothing below 9 pt
+            for t in [ax.title, ax.xaxis.label, ax.yaxis.label, *ax.get_xticklabels()]:
+                assert not t.get_text() or t.get_fontsize() >= 9, (name, t.get_text())
+
+
+def test_traces_show_flatness_beside_the_four_actuators_with_bounds_in_seconds(runs, reports):
+    fig = reports["run"].figures["traces"]
+    axes = np.array(fig.axes).reshape(4, 2)
+    summary = runs["summaries"][0]
+    signals = {s["name"]: s for s in summary["traces"]["signals"]}
+    tr = np.load(runs["run"] / "eval_traces.npz")
+    where = "plant"  # the simulated mill: the true plant is traced
+    for j, name in enumerate(schema.ACTION_NAMES):
+        ax = axes[j, 1]
+        assert name in ax.get_title() and f"[{schema.SIGNALS[name].unit}]" in ax.get_ylabel()
+        lines = {ln.get_label(): ln for ln in ax.get_lines()}
+        policy = next(ln for lab, ln in lines.items() if lab.startswith("policy"))
+        np.testing.assert_allclose(policy.get_ydata()[:-1], tr[f"{where}_policy_action"][0, :, j])
+        np.testing.assert_allclose(lines["factory PI"].get_ydata()[:-1],
+                                   tr[f"{where}_pi_action"][0, :, j])  # fmt: skip
+        bounds = sorted(ln.get_ydata()[0] for ln in ax.get_lines()
+                        if ln.get_label() == "actuator bound")  # fmt: skip
+        assert bounds == pytest.approx([signals[name]["low"], signals[name]["high"]])
+    for i, name in enumerate(schema.FLATNESS_NAMES):
+        assert axes[i, 0].get_title().startswith(name) and "[I]" in axes[i, 0].get_ylabel()
+    assert axes[-1, 0].get_xlabel() == "time [s]" == axes[-1, 1].get_xlabel()
+    t = axes[0, 0].get_lines()[0].get_xdata()
+    assert t[0] == 0 and t[-1] == pytest.approx(50 * 0.2)  # 50 samples of 0.2 s
+    assert "MillEnv seed 1000" in fig.get_suptitle() and "episode 1 of 32" in fig.get_suptitle()
+
+
+def test_historian_run_names_the_mills_tags_and_coil_and_has_no_reality_gap(runs, reports):
+    rep = reports["historian"]
+    assert rep.figures["reality_gap"] is None and not rep.gap["available"]
+    fig = rep.figures["traces"]
+    titles = [ax.get_title() for ax in fig.axes]
+    for name, tag in TAGS.items():
+        if name in schema.SIGNALS:
+            assert any(t.startswith(tag) for t in titles), (tag, titles)
+    start = runs["summaries"]["historian"]["traces"]["pnn"]["start"]
+    assert re.fullmatch(r"C\d{5}", start["coil_id"])
+    assert f"logged coil {start['coil_id']}" in fig.get_suptitle()
+    ticks = [t.get_text() for t in rep.figures["mean_std"].axes[0].get_xticklabels()]
+    assert ticks[0].startswith("FLT_DS_EDGE")
+    out = runs["tmp"] / "historian-report"
+    main([str(runs["historian"]), "--out", str(out)])
+    assert not (out / "reality_gap.png").exists() and (out / "traces.png").is_file()
+    md = (out / "report.md").read_text()
+    assert "no reality-gap figure is drawn" in md and "![reality gap]" not in md
+    assert not re.search(r"\bnan\b", md, re.IGNORECASE)
+
+
+def test_learning_curves_have_the_pi_baseline_on_the_same_episodes(runs, reports):
+    fig = reports["run"].figures["learning_curves"]
+    pi = runs["summaries"][0]["eval_setting"]["curve_pi_return"]
+    lines = [ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("factory PI")]
+    assert len(lines) == 1 and lines[0].get_ydata()[0] == pytest.approx(pi)
+    assert "16 episodes × 50 samples (10 s)" in fig.axes[0].get_title()
+
+
+def test_mean_std_change_bars_carry_the_bootstrap_intervals(runs, reports):
+    fig = reports["run"].figures["mean_std"]
+    ci = runs["summaries"][0]["final"]["plant"]["ci95"]
+    for ax, stat in zip(fig.axes[2:], ("mean", "std"), strict=True):
+        (whiskers,) = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
+        segments = whiskers.lines[2][0].get_segments()  # one vertical line per bar
+        got = [sorted((s[0][1], s[1][1])) for s in segments]
+        np.testing.assert_allclose(got, ci[f"{stat}_abs_change_pct"], atol=1e-4)
+
+
+def test_sweep_of_two_seeds_reports_without_nan_and_without_a_self_comparison(runs, reports):
+    rep = reports["sweep"]
+    gap = rep.figures["reality_gap"]
+    assert gap is not None and "needs ≥ 3 runs" in gap.axes[0].get_title()
+    assert list(rep.groups["seeds"]) == [2]
+    table = rep.improvement["pnn"]
+    assert list(table.columns) == ["factory PI"]  # one group: nothing to compare it with
+    out = runs["sweep"] / "report"
+    shutil.rmtree(out, ignore_errors=True)
+    main([str(runs["sweep"])])
+    for name in FIGURES:
+        assert (out / f"{name}.png").stat().st_size > 1000, name
+    md = (out / "report.md").read_text()
+    assert "Spearman ρ: needs ≥ 3 runs (here 2)" in md and "E episodes" not in md
+    assert not re.search(r"\bnan\b", md, re.IGNORECASE)
+    assert "16 episodes × 50 samples (10 s)" in md and "32 episodes" in md
+
+
+def test_improvement_table_compares_groups_only_when_there_are_two():
+    runs = pd.DataFrame({"group": ["a", "a", "b", "b"], "pnn_return": [1.0, 2.0, 3.0, 0.0],
+                         "pnn_pi_return": [1.5, 1.5, 1.5, 1.5]})  # fmt: skip
+    table = improvement_table(runs)
+    assert list(table.columns) == ["a", "b", "factory PI"]
+    assert np.isnan(table.loc["a", "a"]) and table.loc["a", "b"] == 0.5
+    assert list(table["factory PI"]) == [0.5, 0.5]
+    one = improvement_table(runs[runs.group == "a"])
+    assert list(one.columns) == ["factory PI"]
+    assert improvement_table(runs, "plant").empty
+
+
+# --------------------------------------------------------------------------- evaluation
+def test_compare_with_pi_stores_the_actions_and_start_of_the_traced_episodes():
+    pi = PIController(batch_size=4, seed=7)
+    _, traces = compare_with_pi(lambda s: MillEnv(4, coil_length=100, seed=s), pi, 30,
+                                pi_seed=7, env_seed=3)  # fmt: skip
+    low, high = schema.action_bounds()
+    for who in ("policy", "pi"):
+        a = traces[f"{who}_action"]
+        assert a.shape == (4, 30, schema.N_ACTIONS)
+        assert ((a >= low - 1e-4) & (a <= high + 1e-4)).all()
+    assert torch.equal(traces["policy_action"], traces["pi_action"])  # PI against itself
+    assert traces["initial_observation"].shape == (4, schema.N_FLATNESS)
+
+
+def test_trace_start_finds_the_logged_coil_of_an_initial_state():
+    view = {"observation": torch.tensor([[0.0, 1], [2, 3], [2, 3]]),
+            "coil_id": torch.tensor([0, 1, 2]), "step": torch.tensor([0, 0, 5])}  # fmt: skip
+    meta = {"coil_ids": ["A7", "B2", "C9"]}
+    assert trace_start(view, meta, torch.tensor([2.0, 3])) == {"coil_id": "B2", "step": 0}
+    assert trace_start(view, meta, torch.tensor([9.0, 9])) is None
+    assert json.dumps(trace_start(view, meta, torch.tensor([0.0, 1])))  # JSON for the summary
