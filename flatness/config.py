@@ -8,12 +8,16 @@ then check the values themselves. Every default lives in the code, once.
 
 from __future__ import annotations
 
+import functools
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
 from typing import Any
 
+import hydra
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig
 
 from flatness import schema
 from flatness.data.historian import HistorianSpec
@@ -181,13 +185,47 @@ class RootConfig:
 
 
 def register_configs() -> None:
-    """Register the schemas (idempotent); called by every Hydra entry point."""
+    """Register the schemas (idempotent); called by every Hydra entry point.
+
+    They live in their own group, ``schema``, which the group files name in their defaults
+    (``- /schema/algo@_here_``), so that Hydra's list of a group's options (``algo=sql2``:
+    "Available options in 'algo'") holds only the options a user can choose.
+    """
     cs = ConfigStore.instance()
     cs.store(name="root_schema", node=RootConfig)
-    cs.store(group="data", name="synthetic_schema", node=SyntheticDataConfig)
-    cs.store(group="data", name="historian_schema", node=HistorianDataConfig)
-    cs.store(group="mdp", name="mdp_schema", node=MDPConfig)
-    cs.store(group="model", name="model_schema", node=ModelConfig)
-    cs.store(group="algo", name="algo_schema", node=AlgoConfig)
-    cs.store(group="eval", name="eval_schema", node=EvalParams)
-    cs.store(group="logger", name="logger_schema", node=LoggerConfig)
+    cs.store(group="schema", name="synthetic", node=SyntheticDataConfig)
+    cs.store(group="schema", name="historian", node=HistorianDataConfig)
+    cs.store(group="schema", name="mdp", node=MDPConfig)
+    cs.store(group="schema", name="model", node=ModelConfig)
+    cs.store(group="schema", name="algo", node=AlgoConfig)
+    cs.store(group="schema", name="eval", node=EvalParams)
+    cs.store(group="schema", name="logger", node=LoggerConfig)
+
+
+def hydra_command(task: Callable[[DictConfig], None]) -> Callable[[], None]:
+    """``task`` as a Hydra command on ``conf/config.yaml``, for a console script.
+
+    A config Hydra cannot compose (a typo in an override, an unknown key or group option)
+    ends the command with exit code 2, as every other config error does, instead of
+    Hydra's 1; a failure inside ``task`` keeps its own code.
+    """
+    started = False
+
+    @functools.wraps(task)
+    def run(cfg: DictConfig) -> None:
+        nonlocal started
+        started = True
+        task(cfg)
+
+    hydra_main = hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(run)
+
+    @functools.wraps(task)
+    def command() -> None:
+        try:
+            hydra_main()
+        except SystemExit as end:
+            if end.code == 1 and not started:
+                sys.exit(2)
+            raise
+
+    return command

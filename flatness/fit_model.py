@@ -17,11 +17,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import hydra
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from flatness.config import CONF_DIR, register_configs
+from flatness.config import hydra_command, register_configs
 from flatness.make_dataset import build, user_errors
 from flatness.models.cache import QualitySettings, load_or_fit
 from flatness.models.pnn import PNNEnsemble, PNNParams
@@ -64,7 +63,7 @@ def evaluation_model(
                             "params": asdict(params)}  # fmt: skip
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+@hydra_command
 def main(cfg: DictConfig) -> None:
     with user_errors("flatness-model"):
         model, metrics, info = evaluation_model(cfg)

@@ -35,7 +35,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 import pandas as pd
 import torch
@@ -45,9 +44,10 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from flatness.config import CONF_DIR, TrainParams, register_configs
+from flatness.config import TrainParams, hydra_command, register_configs
 from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
+from flatness.data.limits import operating_limits
 from flatness.data.mdp import observation_names
 from flatness.data.replay import IndexSampler, split_view
 from flatness.data.store import replace_atomically, write_json_atomic
@@ -58,9 +58,12 @@ from flatness.evaluate import (
     compare_with_pi,
     flatness_stats,
     logged_disagreement,
+    pi_return,
+    trace_signals,
+    trace_start,
 )
 from flatness.fit_model import evaluation_model, model_settings
-from flatness.make_dataset import build
+from flatness.make_dataset import dataset_for_run
 from flatness.models import physical_policy
 from flatness.objectives import NonFiniteError, make_loss, make_updater, read_algo
 from flatness.objectives.recipes import TrainSettings, network_settings
@@ -273,7 +276,8 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
 
-    path, meta, _ = build(cfg)
+    # the validation summary (cached or not), validation_report.json and dataset.json
+    path, meta, _ = dataset_for_run(cfg, run_dir, verbose=progress)
     n_train = meta["split_transitions"]["train"]
     batch_size = settings.algo_settings.batch_size
     if batch_size > n_train:
@@ -403,6 +407,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
                             for e in meta["schema"]["actions"]}}  # fmt: skip
     final: dict[str, Any] = {}
     traces: dict[str, Any] = {}
+    curve_pi, trace_info = None, None
     if meta["mdp"]["action_kind"] == "increment":
         final["note"] = ("actions are increments: the PI (absolute setpoints) cannot run in "
                          "this env; no comparison with PI")  # fmt: skip
@@ -413,6 +418,11 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
             policy, ep.horizon, pi_seed=ep.seed, env_seed=ep.seed, **pi_kwargs,
         )  # fmt: skip
         traces.update({f"pnn_{k}": v for k, v in tr.items()})
+        curve_pi = pi_return(  # the learning curve's baseline: the PI on the curve's episodes
+            PNNEnv(model, pool, (low, high), batch_size=ep.episodes, horizon=ep.horizon,
+                   mode=ep.mode, seed=ep.seed),
+            ep.horizon, pi_seed=ep.seed, **pi_kwargs,
+        )  # fmt: skip
         test = split_view(td, meta, ep.split)
         test = test[:: max(1, test.batch_size[0] // 2000)]
         final["pnn"]["disagreement_logged"] = logged_disagreement(
@@ -432,10 +442,20 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     if traces:
         np.savez_compressed(run_dir / "eval_traces.npz",
                             **{k: v.numpy() for k, v in traces.items()})  # fmt: skip
+        # what the report needs to label the traced episode (index 0) in the mill's terms
+        trace_from = trace_start(split_view(td, meta, ep.split), meta,
+                                 traces["pnn_initial_observation"][0])  # fmt: skip
+        trace_info = {"file": "eval_traces.npz", "episode": 0, "pnn": {"start": trace_from},
+                      "sample_period_s": meta["sample_period_s"],
+                      "signals": trace_signals(meta)}  # fmt: skip
+        if "plant_policy_flatness" in traces:
+            trace_info["plant"] = {"start": {"coil_id": None, "simulated": True,
+                                             "env_seed": ep.seed}}  # fmt: skip
     save_policy(run_dir / "policy.pt", actor, settings.actor_kind, networks, obs_stats, low, high,
                 {"algo": cfg.algo.name, "seed": cfg.seed, "steps": tp.steps,
                  "run_dir": str(run_dir), "mdp": meta["mdp"],
-                 "dataset_hash": meta.get("content_hash")},
+                 "dataset_hash": meta.get("content_hash"),
+                 "limits": policy_limits(td, meta, cfg)},
                 observation_names=meta["mdp"]["observation"])  # fmt: skip
     evals = [r for r in metrics.rows if r.get("kind") == "eval"]
     summary = {
@@ -451,9 +471,13 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
                 "one_step_rmse": model_metrics["quality"]["horizons"].get("1", {}).get("pnn")},
         "eval_curve": [{"step": r["step"], "return": r["eval_return"]} for r in evals],
         "final": final,
+        "eval_setting": {"curve_episodes": ep.episodes, "final_episodes": ep.final_episodes,
+                         "steps": ep.horizon, "mode": ep.mode, "split": ep.split,
+                         "start": ep.start, "curve_pi_return": curve_pi},
+        "traces": trace_info,
         "files": {name: str(run_dir / name) for name in
                   ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints",
-                   "eval_traces.npz")},
+                   "eval_traces.npz", "dataset.json", "validation_report.json")},
     }  # fmt: skip
     write_json_atomic(run_dir / "summary.json", summary)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "close"):
@@ -462,6 +486,13 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
         except Exception:  # a logger that cannot close cleanly must not fail the run
             pass
     return summary
+
+
+def policy_limits(td, meta: dict[str, Any], cfg: DictConfig) -> dict[str, Any] | None:
+    """The log's operating limits stored with the policy (absolute setpoints only)."""
+    if meta["mdp"]["action_kind"] != "absolute":
+        return None
+    return operating_limits(td, meta, float(cfg.data.validation.flatness_limit))
 
 
 def disagreement_reference(pnn: dict[str, Any]) -> float:
@@ -474,18 +505,25 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     """The one-screen summary printed at the end."""
     lines = [f"flatness-train: {summary['algo']} seed {summary['seed']}, {summary['steps']} "
              f"updates in {summary['seconds']['total']:.0f} s on {summary['device']}"]  # fmt: skip
-    curve = summary["eval_curve"]
+    curve, setting = summary["eval_curve"], summary.get("eval_setting") or {}
     if curve:
+        size = (f", {setting['curve_episodes']} episodes × {setting['steps']} steps, the same "
+                "starts each time" if setting else "")  # fmt: skip
+        pi = setting.get("curve_pi_return")
         lines.append(
-            f"  PNNEnv return (E episodes x H steps): {curve[0]['return']:.1f} at step "
-            f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at step {curve[-1]['step']}"
+            f"  learning curve (return in the PNN{size}): {curve[0]['return']:.1f} at update "
+            f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at update {curve[-1]['step']}"
+            + (f"; factory PI on these episodes {pi:.1f}" if pi is not None else "")
         )
     for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
         res = summary["final"].get(where)
         if not res:
             continue
+        other = (f", not the curve's {setting['curve_episodes']}" if where == "pnn" and setting
+                 and res["episodes"] != setting["curve_episodes"] else "")  # fmt: skip
         lines.append(
-            f"  vs factory PI {label}: return {res['policy']['return']:.1f} vs "
+            f"  final comparison {label} ({res['episodes']} episodes × {res['steps']} steps"
+            f"{other}): return {res['policy']['return']:.1f} vs factory PI "
             f"{res['pi']['return']:.1f}"
         )
         lines.append("    mean |flatness| per state  policy " + " ".join(
@@ -514,7 +552,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
                 "actions and along the PI's rollouts); trust its PNN scores less"
             )
     lines.append(f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
-                 "summary.json, eval_traces.npz, checkpoints/")  # fmt: skip
+                 "summary.json, eval_traces.npz, dataset.json, validation_report.json, "
+                 "checkpoints/")  # fmt: skip
     return lines
 
 
@@ -526,6 +565,19 @@ def write_status(run_dir: Path, status: str, **extra: Any) -> None:
         overrides = []
     write_json_atomic(run_dir / "status.json", {"status": status, "overrides": overrides,
                                                 "time": time.time(), **extra})  # fmt: skip
+
+
+def remove_fresh_run_dir(run_dir: Path) -> None:
+    """Remove what Hydra put in a run directory it has just made (``.hydra/``, the job's
+    log), and the directory itself if that leaves it empty; nothing else."""
+    hydra_dir = run_dir / ".hydra"
+    for f in list(hydra_dir.glob("*.yaml")) + list(run_dir.glob("*.log")):
+        f.unlink(missing_ok=True)
+    for d in (hydra_dir, run_dir):
+        try:
+            d.rmdir()  # only an empty directory goes
+        except OSError:
+            pass
 
 
 class SweepStatus(Callback):
@@ -553,11 +605,21 @@ class SweepStatus(Callback):
             print(f"  FAILED {j['dir']} {' '.join(j['overrides'] or [])}: {j['error']}")
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+@hydra_command
 def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
+    if cfg.resume and not (run_dir / "config.yaml").is_file():
+        # no run was ever started here (its config.yaml comes first, before any checkpoint):
+        # Hydra has just made this directory; take it away again rather than leave a stray
+        remove_fresh_run_dir(run_dir)
+        print(f"flatness-train: config error: resume=true but {run_dir} holds no run to "
+              "continue (no config.yaml, no checkpoints); point hydra.run.dir at the run "
+              "directory, or start it afresh without resume=true", file=sys.stderr)  # fmt: skip
+        if not multirun:
+            sys.exit(2)
+        return
     write_status(run_dir, "running")
     try:
         summary = train(cfg, run_dir)

@@ -333,3 +333,29 @@ def test_optional_logger_without_its_package_says_what_to_install(tmp_path, back
         assert f"pip install -e '.[{backend}]'" in str(err)
     else:  # the package is installed here
         assert logger is not None
+
+
+@pytest.mark.parametrize("command", ["flatness.train", "flatness.make_dataset",
+                                     "flatness.fit_model"])  # fmt: skip
+def test_an_override_hydra_cannot_compose_exits_2_like_any_config_error(tmp_path, command):
+    run = tmp_path / "run"
+    cases = [("traim.steps=3", "Key 'traim' not in")]
+    if command == "flatness.train":
+        cases.append(("algo=sql2", "Could not find 'algo/sql2'"))
+    for override, message in cases:
+        out = subprocess.run([sys.executable, "-m", command, override, f"hydra.run.dir={run}"],
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert out.returncode == 2, (override, out.stderr[-2000:])
+        assert message in out.stderr
+    if command != "flatness.train":
+        return
+    options = out.stderr.split("Available options in 'algo':")[1].split("Config search")[0]
+    assert options.split() == ["bc", "cql", "iql", "sql", "td3bc"]  # no internal schema
+
+
+def test_resume_of_a_run_that_does_not_exist_leaves_nothing_behind(tmp_path):
+    run = tmp_path / "outputs" / "2026-12-13" / "10-00-00"  # a typo of a real run's time
+    out = cli("resume=true", f"hydra.run.dir={run}", f"paths.cache_dir={tmp_path}/cache")
+    assert out.returncode == 2 and "holds no run to continue" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert not run.exists() and not (tmp_path / "cache").exists()

@@ -1,7 +1,7 @@
 # Behaviour cloning with TorchRL's BCLoss: the deterministic actor regresses on the logged
 # actions (mean squared error in the scaled action space). A copy of the PI controller.
 defaults:
-  - algo_schema
+  - /schema/algo@_here_
   - _self_
 
 name: bc

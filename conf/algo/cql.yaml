@@ -2,7 +2,7 @@
 # tuning and 2 critics penalised for valuing actions outside the data. The paper gives no
 # settings for its baselines; these follow the CQL paper / CORL for continuous control.
 defaults:
-  - algo_schema
+  - /schema/algo@_here_
   - _self_
 
 name: cql

@@ -1,7 +1,7 @@
 # IQL (Kostrikov et al. 2021) with TorchRL's IQLLoss: expectile regression of V on Q,
 # advantage-weighted regression of a tanh-normal actor. Settings of the IQL paper (MuJoCo).
 defaults:
-  - algo_schema
+  - /schema/algo@_here_
   - _self_
 
 name: iql

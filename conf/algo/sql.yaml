@@ -2,7 +2,7 @@
 # their mean. Defaults = the paper's Table 2. Table 2's "exploration noise 0.1" is for
 # online data collection and has no role offline. Options: flatness.objectives.SQLLoss.
 defaults:
-  - algo_schema
+  - /schema/algo@_here_
   - _self_
 
 name: sql

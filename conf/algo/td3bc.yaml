@@ -1,7 +1,7 @@
 # TD3+BC (Fujimoto & Gu 2021) with TorchRL's TD3BCLoss: 2 critics, the actor uses the first.
 # The paper's Fig. 4 baseline; α = 2.5 as recommended there. Other settings as sql.yaml.
 defaults:
-  - algo_schema
+  - /schema/algo@_here_
   - _self_
 
 name: td3bc

@@ -9,7 +9,7 @@
 # Validation findings stop the run unless their policy says otherwise, e.g.
 #   data.validation.policy.gap=split_coil data.validation.policy.nan=drop_rows
 defaults:
-  - historian_schema
+  - /schema/historian@_here_
   - _self_
 
 source: historian
@@ -32,8 +32,12 @@ columns:
   wr_bending_kN_actual: null
   ir_bending_kN_actual: null
   roll_tilt_mm_actual: null
-csv_sep: ","
-csv_decimal: "."
+csv_sep: ","          # e.g. "data.csv_sep=';'"
+csv_decimal: "."      # "data.csv_decimal=','" for a decimal comma
+csv_encoding: utf-8   # e.g. cp1252 for a Windows export
+# A directory's files are read in name order (name them so that it is time order).
+# data.validation.* (thresholds, max_fix_fraction, sample_period_s, policy.<kind>): the
+# defaults are in flatness/data/validate.py (ValidationParams), listed in the README.
 seed: 0             # coil split (and the simulation); independent of the training seed
 split:
   train: 0.8

@@ -4,7 +4,7 @@
 # `flatness-data --cfg job` prints them all, their meaning is in the docstrings of
 # flatness.plant.mill and flatness.plant.pi.
 defaults:
-  - synthetic_schema
+  - /schema/synthetic@_here_
   - _self_
 
 source: synthetic

@@ -4,7 +4,7 @@
 # and of the factory PI from the same states, in PNNEnv and, for the simulated mill, on the
 # true plant (MillEnv).
 defaults:
-  - eval_schema
+  - /schema/eval@_here_
   - _self_
 
 episodes: 32

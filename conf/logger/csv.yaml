@@ -1,5 +1,5 @@
 # TorchRL's CSVLogger (one CSV per scalar under <run dir>/logs); metrics.csv is always written.
 defaults:
-  - logger_schema
+  - /schema/logger@_here_
   - _self_
 backend: csv

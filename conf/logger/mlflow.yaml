@@ -1,7 +1,7 @@
 # TorchRL's MLFlowLogger (pip install -e ".[mlflow]"): a file store under <run dir>/logs by
 # default; logger.kwargs.tracking_uri=http://host:5000 logs to a tracking server instead.
 defaults:
-  - logger_schema
+  - /schema/logger@_here_
   - _self_
 backend: mlflow
 project: flatness

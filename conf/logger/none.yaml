@@ -1,5 +1,5 @@
 # No TorchRL logger: metrics.csv only.
 defaults:
-  - logger_schema
+  - /schema/logger@_here_
   - _self_
 backend: none

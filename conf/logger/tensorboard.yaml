@@ -1,5 +1,5 @@
 # TorchRL's TensorboardLogger under <run dir>/logs (pip install -e ".[tensorboard]").
 defaults:
-  - logger_schema
+  - /schema/logger@_here_
   - _self_
 backend: tensorboard

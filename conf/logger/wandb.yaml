@@ -1,6 +1,6 @@
 # TorchRL's WandbLogger (pip install -e ".[wandb]"); offline by default, `wandb sync` later.
 defaults:
-  - logger_schema
+  - /schema/logger@_here_
   - _self_
 backend: wandb
 project: flatness

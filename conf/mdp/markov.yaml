@@ -1,6 +1,6 @@
 # The observation also holds the 4 actual actuator positions (Markov under actuator lag).
 defaults:
-  - mdp_schema
+  - /schema/mdp@_here_
   - _self_
 
 name: markov

@@ -1,7 +1,7 @@
 # Paper (Deng et al. 2023): observation = 4 flatness values, action = 4 actuator
 # setpoints, reward = -mean |flatness| of the next state (Eq. 9).
 defaults:
-  - mdp_schema
+  - /schema/mdp@_here_
   - _self_
 
 name: paper

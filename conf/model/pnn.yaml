@@ -1,7 +1,7 @@
 # The PNN dynamics ensemble, the learned evaluation environment (paper Eq. 10; PETS style).
 # Meaning of every entry: flatness.models.pnn.PNNParams and flatness.models.cache.
 defaults:
-  - model_schema
+  - /schema/model@_here_
   - _self_
 
 name: pnn
