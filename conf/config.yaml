@@ -9,6 +9,8 @@ defaults:
   - logger: csv
   - _self_
   - optional experiment: null   # conf/experiment/<name>.yaml, e.g. experiment=paper_fig3b
+  # an experiment's settings for one data source: conf/experiment_data/<experiment>_<data>.yaml
+  - optional experiment_data: ${experiment}_${data}
 
 # Seeds training and evaluation. The dataset (data.seed) and the evaluation model
 # (model.pnn.seed) have their own, so that a sweep over seeds shares one of each.

@@ -67,6 +67,23 @@ def test_every_conf_file_composes_and_passes_the_checks(tmp_path, group, name):
         check_config(cfg)
 
 
+@pytest.mark.parametrize("data", ["synthetic", "historian"])
+def test_every_experiment_composes_with_either_data_source(tmp_path, data):
+    """An experiment's data settings apply to the source they are for (the simulator's size
+    is no key of a mill's log): experiment=smoke runs on a mill's own data too."""
+    extra = ["data.path=somewhere.csv"] if data == "historian" else []
+    for f in sorted((Path(CONF_DIR) / "experiment").glob("*.yaml")):
+        cfg = compose_cfg(tmp_path, f"experiment={f.stem}", f"data={data}", *extra)
+        check_config(cfg)
+        assert cfg.data.source == data
+    smoke = compose_cfg(tmp_path, "experiment=smoke", f"data={data}", *extra)
+    assert smoke.train.steps == 600
+    if data == "synthetic":
+        assert (smoke.data.num_coils, smoke.data.coil_length) == (20, 200)
+    else:
+        assert "num_coils" not in smoke.data
+
+
 @pytest.mark.parametrize("launcher", ["local", "slurm", "joblib", "submitit_local"])
 def test_launcher_presets_compose(tmp_path, launcher):
     cfg = compose_cfg(tmp_path, f"hydra/launcher={launcher}", hydra_cfg=True)

@@ -4,9 +4,7 @@
 defaults:
   - override /logger: csv
 
-data:
-  num_coils: 20
-  coil_length: 200
+# the small simulated mill: conf/experiment_data/smoke_synthetic.yaml (data=synthetic only)
 model:
   pnn:
     max_epochs: 5
