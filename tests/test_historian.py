@@ -309,6 +309,7 @@ def test_cli_exit_code_and_report_file(tmp_path, log):
     assert "the data failed validation" in out.stderr and "Traceback" not in out.stderr
     report = json.loads((run / "validation_report.json").read_text())
     assert report["status"] == "error" and report["findings"]["nan"]["first"][0]["row"] == 3
+    assert "wrote no dataset" in report["note"]  # its row counts are not a dataset's
 
 
 # ----------------------------------------------------------------------- replay buffer
@@ -440,7 +441,7 @@ def daily_files(tmp_path, slow_day=None):
 def test_a_file_at_another_sample_period_is_found(tmp_path):
     d = daily_files(tmp_path, slow_day=3)
     slow = str(d / "mill_2026-12-03.csv")
-    msg = assert_fails(tmp_path, d, "2 coil.s. logged at another sample period", *MILL)
+    msg = assert_fails(tmp_path, d, "2 coil.s. .or a coil.s rows in one file. logged", *MILL)
     assert f"first at {slow} row 0 (line 2) column TIMESTAMP" in msg
     assert "(value sample period 0.4 s, expected 0.2 s)" in msg
     assert "data.validation.policy.sample_period to drop_rows" in msg
@@ -455,12 +456,35 @@ def test_a_file_at_another_sample_period_is_found(tmp_path):
     assert all(not c.startswith("C03") for c in meta["coil_ids"])
 
 
+def test_a_coil_that_runs_on_into_a_file_at_another_period_is_found(tmp_path):
+    """Coil 2 has its first 60 samples in one file at 0.2 s and its next 60 in the next file
+    at 0.4 s (every other sample), where coil 3 follows at 0.4 s: coil 2's median step is
+    0.2 s and a 0.4 s step is no gap (< max_gap_periods); only a check per file finds it."""
+    d = tmp_path / "export"
+    d.mkdir()
+    log = simulate_log(num_coils=3, coil_length=120, seed=4)[list(schema.LOG_COLUMNS)]
+    in_first = (log.coil_id == 1) | ((log.coil_id == 2) & (log.step < 60))
+    first, rest = log[in_first], log[~in_first & (log.step % 2 == 0)]
+    write_mill_csv(mill_frame(first), d / "mill_2026-12-01.csv")
+    write_mill_csv(mill_frame(rest), d / "mill_2026-12-02.csv")
+    second = str(d / "mill_2026-12-02.csv")
+    msg = assert_fails(tmp_path, d, "2 coil.s. .or a coil.s rows in one file. logged", *MILL)
+    assert f"first at {second} row 0 (line 2) column TIMESTAMP" in msg
+    _, meta, report = report_of(
+        tmp_path, d, *MILL, "data.validation.policy.sample_period=drop_rows"
+    )
+    f = report["findings"]["sample_period"]
+    assert f["count"] == 2 and f["rows_dropped"] == len(rest)
+    assert report["rows_kept"] == len(first) and meta["n_coils"] == 2  # coil 3: all at 0.4 s
+    assert report["file_sample_periods_s"][second] == pytest.approx(0.4)
+
+
 def test_a_first_file_at_another_period_names_the_typical_one(tmp_path):
     d = daily_files(tmp_path, slow_day=1)
-    msg = assert_fails(tmp_path, d, "6 coil.s. logged at another sample period", *MILL)
+    msg = assert_fails(tmp_path, d, "6 coil.s. .or a coil.s rows in one file. logged", *MILL)
     assert "expected 0.4 s" in msg and "set data.validation.sample_period_s=0.2" in msg
     chosen = [*MILL, "data.validation.sample_period_s=0.2"]
-    msg = assert_fails(tmp_path, d, "2 coil.s. logged at another sample period", *chosen)
+    msg = assert_fails(tmp_path, d, "2 coil.s. .or a coil.s rows in one file. logged", *chosen)
     assert "mill_2026-12-01.csv row 0" in msg and "(data.validation.sample_period_s)" in msg
 
 
@@ -545,6 +569,20 @@ def test_files_are_read_in_name_order_with_a_warning_when_not_time_order(tmp_pat
     assert "b_first_day.csv starts at 2026-12-01T06:00:00" in warning and "name order" in warning
 
 
+def test_files_out_of_time_order_are_named_when_they_interleave_a_coil(tmp_path):
+    """Daily files named so that name order is not time order, with a coil running on over
+    midnight: its rows are not contiguous, and the message says why (the file order)."""
+    d = tmp_path / "export"
+    d.mkdir()
+    log = simulate_log(num_coils=3, coil_length=60, seed=2)[list(schema.LOG_COLUMNS)]
+    day_one = (log.coil_id == 1) | ((log.coil_id == 2) & (log.step < 30))
+    write_mill_csv(mill_frame(log[day_one]), d / "mill_30-11-2026.csv")
+    write_mill_csv(mill_frame(log[~day_one]), d / "mill_01-12-2026.csv")  # read first
+    msg = assert_fails(tmp_path, d, "whose rows are not contiguous", *MILL)
+    assert "warning: " in msg and "mill_30-11-2026.csv starts at 2026-12-01T06:00:00" in msg
+    assert "read in name order; if that is not their time order, rename them" in msg
+
+
 def test_readme_documents_the_data_keys():
     from dataclasses import fields
     from pathlib import Path
@@ -559,3 +597,27 @@ def test_readme_documents_the_data_keys():
         assert f"`data.validation.{f.name}" in section, f.name
     for kind in POLICIES:
         assert f"| `{kind}` |" in section, kind
+
+
+def test_flatness_outside_table1_counts_only_the_rows_kept(tmp_path, log):
+    """A spike of 500 I dropped by drop_rows is not among the values 'kept, counted'."""
+    clean = write_mill_csv(mill_frame(log), tmp_path / "clean.csv")
+    _, _, ref = report_of(tmp_path / "a", clean, *MILL)
+    spiked = mill_frame(log)
+    spiked.loc[17, "FLT_DS_EDGE"] = 500.0
+    path = write_mill_csv(spiked, tmp_path / "spiked.csv")
+    _, _, report = report_of(
+        tmp_path / "b", path, *MILL, "data.validation.policy.out_of_bounds=drop_rows"
+    )
+    assert report["findings"]["out_of_bounds"]["rows_dropped"] == 1
+    outside = dict(ref["flatness_outside_table1"])
+    outside["flatness_1"] -= int(not -4.5 <= log.flatness_1.iloc[17] <= 21.0)  # row 17 gone
+    assert report["flatness_outside_table1"] == outside
+
+
+def test_a_numeric_value_in_a_finding_reads_as_in_the_file_not_as_float32_noise(tmp_path, log):
+    frame = mill_frame(log)
+    frame.loc[5, "WRB_KN"] = 123.456789  # beyond the 104 kN bound
+    path = write_mill_csv(frame, tmp_path / "mill.csv")
+    msg = assert_fails(tmp_path, path, "outside", *MILL)
+    assert "row 5 (line 7) column WRB_KN (value 123.45679)" in msg  # not 123.45678710937500

@@ -14,9 +14,9 @@ for all; ``data.validation.policy.<kind>`` chooses another):
   error, drop_rows, split_coil
 * ``gap``: more than ``max_gap_periods`` sample periods after the previous sample of the
   coil. error, split_coil
-* ``sample_period``: the coil's median step differs from the dataset's sample period by
-  more than ``sample_period_tolerance`` (a file logged at another rate); the MDP assumes
-  one period. error, drop_rows (the whole coil)
+* ``sample_period``: the median step of a coil's rows in one file differs from the
+  dataset's sample period by more than ``sample_period_tolerance`` (a file logged at another
+  rate); the MDP assumes one period. error, drop_rows (those rows; the coil splits there)
 * ``stuck_sensor``: a flatness signal constant for ``stuck_window`` samples or more.
   error, drop_rows
 * ``short_coil``: the coil (or a piece of it after a split or dropped rows) has fewer
@@ -74,7 +74,7 @@ DESCRIPTION = {
     "duplicate_time": "duplicated timestamp(s)",
     "non_monotonic_time": "timestamp(s) going back in time",
     "gap": "gap(s) longer than max_gap_periods sample periods",
-    "sample_period": "coil(s) logged at another sample period",
+    "sample_period": "coil(s) (or a coil's rows in one file) logged at another sample period",
     "stuck_sensor": "stuck sensor run(s)",
     "short_coil": "coil piece(s) shorter than min_coil_length",
     "interleaved_coil": "coil(s) whose rows are not contiguous",
@@ -184,8 +184,14 @@ class Report:
         return bool(self.fatal or self.too_many_fixes)
 
     def to_dict(self) -> dict[str, Any]:
+        stopped = {
+            "note": "the run stopped and wrote no dataset: rows_kept, rows_dropped, coils and "
+            "coil_pieces count the rows that passed the checks (a row with a finding under "
+            "policy error is set aside from the later checks), not rows written"
+        }
         return {
             "status": "error" if self.failed else "ok",
+            **(stopped if self.failed else {}),
             "files": self.files,
             "rows_read": self.rows_read,
             "rows_kept": self.rows_kept,
@@ -224,6 +230,8 @@ class Report:
             hint = f" {f.hint}" if f.hint else ""
             parts.append(f"{f.count} {DESCRIPTION[f.kind]}{where}; {fix}.{hint}")
         parts.extend(t["message"] for t in self.too_many_fixes)
+        # e.g. the file order: often the cause of the findings above (interleaved coils)
+        parts.extend(f"warning: {w}" for w in self.warnings)
         tail = f" Full report: {report_path}" if report_path else ""
         return "the data failed validation:\n  " + "\n  ".join(parts) + tail
 
@@ -322,6 +330,8 @@ def _shown(value: Any) -> Any:
         return _iso(value)
     if isinstance(value, pd.Timestamp):
         return value.isoformat()
+    if isinstance(value, np.float32 | np.float16):  # its shortest repr, not float64 noise
+        return float(str(value)) if np.isfinite(value) else str(float(value))
     if isinstance(value, float | np.floating):
         return float(value) if np.isfinite(value) else str(float(value))
     if isinstance(value, np.generic):
@@ -502,10 +512,6 @@ class Cleaner:
                 lo, hi = lo - tol, hi + tol
             elif base in schema.FLATNESS_NAMES:
                 lo, hi = -self.p.flatness_limit, self.p.flatness_limit
-                tlo, thi = self.bounds[base]
-                self.report.flatness_outside_table1[base] += int(
-                    ((v < tlo) | (v > thi))[~drop].sum()
-                )
             else:
                 continue
             self._observe(name, v[~drop])
@@ -686,6 +692,11 @@ class Cleaner:
         self.report.coil_pieces = self._pieces
         self.report.coils += int(len(np.unique(codes[idx])))
         self.report.rows_kept += len(idx)
+        for name in schema.FLATNESS_NAMES:  # of the rows kept, after every fix
+            if name in cols:
+                tlo, thi = self.bounds[name]
+                v = cols[name][idx]
+                self.report.flatness_outside_table1[name] += int(((v < tlo) | (v > thi)).sum())
         if "step" in cols:
             step = cols["step"][idx].astype(np.int64)
         else:
@@ -726,15 +737,19 @@ class Cleaner:
         dt: np.ndarray,
         contiguous: np.ndarray,
     ) -> None:
-        """``sample_period``: each coil's median step against the dataset's period."""
+        """``sample_period``: the median step of each coil in each file (a coil that runs on
+        into the next file is two segments) against the dataset's period."""
         ok = contiguous & (dt > 0)
         if not ok.any():
             return
-        per_coil = pd.Series(dt[ok]).groupby(block[idx[1:][ok]]).median()
-        coils = per_coil.index.to_numpy()
-        periods = per_coil.to_numpy()
-        rows = np.bincount(block[keep], minlength=int(block[-1]) + 1)[coils]
-        first_row = np.flatnonzero(new_coil)[coils]
+        # a segment: the rows of one coil in one file
+        segment = block.astype(np.int64) * len(self.file_names) + cols["_file"].astype(np.int64)
+        per_segment = pd.Series(dt[ok]).groupby(segment[idx[1:][ok]]).median()
+        segments = per_segment.index.to_numpy()
+        periods = per_segment.to_numpy()
+        kept = pd.Series(np.arange(len(keep))[keep]).groupby(segment[keep])
+        rows = kept.size().reindex(segments).to_numpy()
+        first_row = kept.min().reindex(segments).to_numpy()
         for c, period, k in zip(first_row, periods, rows, strict=True):
             self._coil_periods.append((int(cols["_file"][c]), float(period), int(k)))
         off = np.abs(periods / self.period - 1) > self.p.sample_period_tolerance
@@ -748,7 +763,7 @@ class Cleaner:
         ]
         self._flag("sample_period", mask, cols, TIME, values=shown, count=int(off.sum()))
         if self.p.policy_of("sample_period") == "drop_rows":
-            rows_off = keep & np.isin(block, coils[off])
+            rows_off = keep & np.isin(segment, segments[off])
             self.report.findings["sample_period"].rows_dropped += int(rows_off.sum())
             keep &= ~rows_off
 
