@@ -149,6 +149,20 @@ def stored_limits(info: dict[str, Any]) -> dict[str, Any] | None:
     return info.get("info", {}).get("limits")
 
 
+def check_exportable(policy_path, info: dict[str, Any]) -> None:
+    """Refuse what export cannot take: stochastic actors, policies of setpoint increments."""
+    if info["kind"] != "deterministic":
+        raise ValueError(
+            f"{policy_path}: a {info['kind']} actor; export takes deterministic actors "
+            "(sql, td3bc, bc)"
+        )
+    if info.get("info", {}).get("mdp", {}).get("action_kind", "absolute") != "absolute":
+        raise ValueError(
+            f"{policy_path}: a policy of setpoint increments (mdp.action=increment); export "
+            "takes policies of absolute setpoints"
+        )
+
+
 def exportable(
     policy_path: str | Path,
     max_rate=None,
@@ -162,16 +176,7 @@ def exportable(
     """
     policy = load_policy(policy_path)
     info = policy_info(policy_path)
-    if info["kind"] != "deterministic":
-        raise ValueError(
-            f"{policy_path}: a {info['kind']} actor; export takes deterministic actors "
-            "(sql, td3bc, bc)"
-        )
-    if info.get("info", {}).get("mdp", {}).get("action_kind", "absolute") != "absolute":
-        raise ValueError(
-            f"{policy_path}: a policy of setpoint increments (mdp.action=increment); export "
-            "takes policies of absolute setpoints"
-        )
+    check_exportable(policy_path, info)
     limits = limits or stored_limits(info) or {}
     names = list(info["observation_names"])
     if "observation" in limits:
@@ -306,6 +311,7 @@ def export(policy_path: str | Path, fmt: str = "onnx", output: str | Path | None
     if fmt not in FORMATS:
         raise ValueError(f"--format must be one of {sorted(FORMATS)}, got {fmt!r}")
     info = policy_info(policy_path)
+    check_exportable(policy_path, info)
     rate, rate_source = resolve_rate(max_rate, info)
     if preset is not None:
         preset = _per_actuator(preset, "--preset", info, positive=False)
