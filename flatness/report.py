@@ -375,45 +375,56 @@ def fig_traces(run: Path, label: str) -> Figure | None:
             ax.set_ylabel(f"flatness [{sig['unit']}]")
         if actions is not None:
             ta = np.arange(0, horizon + 1) * scale  # setpoint k is held from t_k to t_k+1
-            for j, sig in enumerate(act_sigs):
-                ax = axes[j, 1]
-                for who in ("pi", "policy"):
-                    a = actions[who][:, j]
-                    ax.step(ta, np.append(a, a[-1]), where="post", **style[who])
-                for b in (sig["low"], sig["high"]):
-                    ax.axhline(b, color=LIMIT_COLOR, ls="--", lw=1, label="actuator bound")
-                both = np.concatenate([actions["pi"][:, j], actions["policy"][:, j]])
-                lo, hi = min(both.min(), sig["low"]), max(both.max(), sig["high"])
-                ax.set_ylim(lo - 0.06 * (hi - lo), hi + 0.06 * (hi - lo))
-                ax.set_title(f"{panel_title(sig)}, setpoint")
-                ax.set_ylabel(f"{SHORT.get(sig['name'], sig['name'])} [{sig['unit']}]")
+            _plot_setpoints(axes[:, 1], ta, actions, act_sigs, style)
         for ax in axes[-1]:
             ax.set_xlabel(f"time [{unit}]")
-        handles, labels = {}, []
-        for ax in axes.flat:
-            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-                if lab not in handles:
-                    handles[lab] = h
-                    labels.append(lab)
-        fig.legend([handles[lab] for lab in labels], labels, loc="outside lower center",
-                   ncol=len(labels))  # fmt: skip
+        _shared_legend(fig, axes)
         period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
-        if where == "plant":
-            seed = (info.get("plant") or {}).get("start", {}).get("env_seed")
-            coil = "a simulated coil" + (f" (MillEnv seed {seed})" if seed is not None else "")
-            head_line = "One episode on the true plant (the simulated mill)"
-        else:
-            start = (info.get("pnn") or {}).get("start")
-            if start:
-                at = start["step"] * dt if dt else start["step"]
-                coil = f"logged coil {start['coil_id']} from t = {at:.3g} {unit} into the coil"
-            else:
-                coil = "a logged coil start"
-            head_line = "One episode in the PNN model of the mill (no true plant: a model rollout)"
+        head_line, coil = _trace_origin(where, info, dt, unit)
         missing = "" if actions is not None else " (this run stored no actuator setpoints)"
         fig.suptitle(f"{head_line}\nfactory PI against the policy, same start and noise{missing}"
                      f"\n{coil}, episode {k + 1} of {n_episodes}{period}")  # fmt: skip
     return fig
+
+
+def _plot_setpoints(axes, t, actions, signals, style) -> None:
+    """Each actuator's setpoint of PI and policy as a step trace, with its bounds."""
+    for j, (ax, sig) in enumerate(zip(axes, signals, strict=True)):
+        for who in ("pi", "policy"):
+            a = actions[who][:, j]
+            ax.step(t, np.append(a, a[-1]), where="post", **style[who])
+        for b in (sig["low"], sig["high"]):
+            ax.axhline(b, color=LIMIT_COLOR, ls="--", lw=1, label="actuator bound")
+        both = np.concatenate([actions["pi"][:, j], actions["policy"][:, j]])
+        lo, hi = min(both.min(), sig["low"]), max(both.max(), sig["high"])
+        ax.set_ylim(lo - 0.06 * (hi - lo), hi + 0.06 * (hi - lo))
+        ax.set_title(f"{panel_title(sig)}, setpoint")
+        ax.set_ylabel(f"{SHORT.get(sig['name'], sig['name'])} [{sig['unit']}]")
+
+
+def _shared_legend(fig: Figure, axes) -> None:
+    """One legend below the figure with every label of its panels, once each."""
+    handles: dict[str, Any] = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center",
+               ncol=len(handles))  # fmt: skip
+
+
+def _trace_origin(where: str, info: dict[str, Any], dt: float | None, unit: str):
+    """The title's first line and where the traced episode comes from."""
+    if where == "plant":
+        seed = (info.get("plant") or {}).get("start", {}).get("env_seed")
+        coil = "a simulated coil" + (f" (MillEnv seed {seed})" if seed is not None else "")
+        return "One episode on the true plant (the simulated mill)", coil
+    start = (info.get("pnn") or {}).get("start")
+    if start:
+        at = start["step"] * dt if dt else start["step"]
+        coil = f"logged coil {start['coil_id']} from t = {at:.3g} {unit} into the coil"
+    else:
+        coil = "a logged coil start"
+    return "One episode in the PNN model of the mill (no true plant: a model rollout)", coil
 
 
 def _where(runs: pd.DataFrame) -> str:
