@@ -148,9 +148,8 @@ def compare_with_pi(
     rollouts = {}
     for name in ("policy", "pi"):
         env = make_env(env_seed)
-        actor = policy if name == "policy" else PIController(
-            params, batch_size=int(env.batch_size[0]), sample_period_s=sample_period_s,
-            bounds=bounds, seed=pi_seed)  # fmt: skip
+        actor = policy if name == "policy" else factory_pi(
+            env, pi_seed, params, sample_period_s, bounds)  # fmt: skip
         rollouts[name] = closed_loop(env, actor, steps)
     stats = {k: flatness_stats(v) for k, v in rollouts.items()}
     flat = {k: v["next", "observation"][..., : schema.N_FLATNESS] for k, v in rollouts.items()}
@@ -198,10 +197,21 @@ def pi_return(
 ) -> float:
     """The factory PI's mean return on ``env``: the baseline of the learning curve when
     ``env`` is built like the curve's evaluation env (same episodes, same random numbers)."""
-    pi = PIController(pi_params if pi_params is not None else PIParams(),
-                      batch_size=int(env.batch_size[0]), sample_period_s=sample_period_s,
-                      bounds=bounds, seed=pi_seed)  # fmt: skip
+    pi = factory_pi(env, pi_seed, pi_params, sample_period_s, bounds)
     return flatness_stats(closed_loop(env, pi, steps))["return"]
+
+
+def factory_pi(
+    env: EnvBase,
+    pi_seed: int,
+    pi_params: PIParams | None = None,
+    sample_period_s: float = 0.2,
+    bounds: dict[str, tuple[float, float]] | None = None,
+) -> PIController:
+    """The factory PI (``pi_params``, default :class:`PIParams`) for every row of ``env``."""
+    return PIController(pi_params if pi_params is not None else PIParams(),
+                        batch_size=int(env.batch_size[0]), sample_period_s=sample_period_s,
+                        bounds=bounds, seed=pi_seed)  # fmt: skip
 
 
 def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:

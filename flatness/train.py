@@ -306,11 +306,13 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
         actor = loss.get_stateful_net("actor_network").to("cpu").eval()
         return actor, physical_policy(actor, low, high)
 
+    def curve_env() -> PNNEnv:  # the learning curve's episodes, the same at every evaluation
+        return PNNEnv(model, pool, (low, high), batch_size=ep.episodes, horizon=ep.horizon,
+                      mode=ep.mode, seed=ep.seed)  # fmt: skip
+
     def evaluate_now(step: int) -> dict[str, Any]:
         _, policy = physical_actor()
-        env = PNNEnv(model, pool, (low, high), batch_size=ep.episodes, horizon=ep.horizon,
-                     mode=ep.mode, seed=ep.seed)  # fmt: skip
-        rollout = closed_loop(env, policy, ep.horizon)
+        rollout = closed_loop(curve_env(), policy, ep.horizon)
         stats = flatness_stats(rollout)
         disagreement = float(rollout["next", "model_disagreement"].mean())
         row = {
@@ -418,11 +420,8 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
             policy, ep.horizon, pi_seed=ep.seed, env_seed=ep.seed, **pi_kwargs,
         )  # fmt: skip
         traces.update({f"pnn_{k}": v for k, v in tr.items()})
-        curve_pi = pi_return(  # the learning curve's baseline: the PI on the curve's episodes
-            PNNEnv(model, pool, (low, high), batch_size=ep.episodes, horizon=ep.horizon,
-                   mode=ep.mode, seed=ep.seed),
-            ep.horizon, pi_seed=ep.seed, **pi_kwargs,
-        )  # fmt: skip
+        # the learning curve's baseline: the PI on the curve's episodes
+        curve_pi = pi_return(curve_env(), ep.horizon, pi_seed=ep.seed, **pi_kwargs)
         test = split_view(td, meta, ep.split)
         test = test[:: max(1, test.batch_size[0] // 2000)]
         final["pnn"]["disagreement_logged"] = logged_disagreement(
@@ -442,15 +441,7 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
     if traces:
         np.savez_compressed(run_dir / "eval_traces.npz",
                             **{k: v.numpy() for k, v in traces.items()})  # fmt: skip
-        # what the report needs to label the traced episode (index 0) in the mill's terms
-        trace_from = trace_start(split_view(td, meta, ep.split), meta,
-                                 traces["pnn_initial_observation"][0])  # fmt: skip
-        trace_info = {"file": "eval_traces.npz", "episode": 0, "pnn": {"start": trace_from},
-                      "sample_period_s": meta["sample_period_s"],
-                      "signals": trace_signals(meta)}  # fmt: skip
-        if "plant_policy_flatness" in traces:
-            trace_info["plant"] = {"start": {"coil_id": None, "simulated": True,
-                                             "env_seed": ep.seed}}  # fmt: skip
+        trace_info = trace_labels(split_view(td, meta, ep.split), meta, traces, ep.seed)
     save_policy(run_dir / "policy.pt", actor, settings.actor_kind, networks, obs_stats, low, high,
                 {"algo": cfg.algo.name, "seed": cfg.seed, "steps": tp.steps,
                  "run_dir": str(run_dir), "mdp": meta["mdp"],
@@ -486,6 +477,19 @@ def train(cfg: DictConfig, run_dir: Path, progress: bool = True) -> dict[str, An
         except Exception:  # a logger that cannot close cleanly must not fail the run
             pass
     return summary
+
+
+def trace_labels(test, meta: dict[str, Any], traces: dict[str, Any], env_seed: int
+                 ) -> dict[str, Any]:  # fmt: skip
+    """What the report needs to label the traced episode (index 0) in the mill's terms: the
+    logged coil it starts from (``test``: the evaluation split), the sample period and the
+    signals' tags, units and bounds."""
+    info = {"file": "eval_traces.npz", "episode": 0,
+            "pnn": {"start": trace_start(test, meta, traces["pnn_initial_observation"][0])},
+            "sample_period_s": meta["sample_period_s"], "signals": trace_signals(meta)}  # fmt: skip
+    if "plant_policy_flatness" in traces:
+        info["plant"] = {"start": {"coil_id": None, "simulated": True, "env_seed": env_seed}}
+    return info
 
 
 def policy_limits(td, meta: dict[str, Any], cfg: DictConfig) -> dict[str, Any] | None:
