@@ -313,7 +313,7 @@ def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
                 row=np.arange(row0, row0 + n, dtype=np.int64),
                 time_raw=frame[cols[TIME]].to_numpy(),
                 time_is_datetime=is_datetime,
-                decimal=spec.csv_decimal if is_csv else None,
+                decimal=decimal if is_csv else None,
             )
             row0 += n
         if row0 == 0:

@@ -613,18 +613,7 @@ class Cleaner:
         # sample period (between consecutive kept rows of a coil)
         idx, dt, contiguous = self._steps(t, keep, soft, new_coil, cols["_hole"])
         if self.period is None:
-            steps = dt[contiguous & (dt > 0)]
-            if not len(steps):
-                raise ConfigError(
-                    "data.validation.sample_period_s: cannot infer the sample period (no two "
-                    "consecutive samples in the first coils); set it"
-                )
-            self.period = float(np.median(steps))
-            self.report.sample_period_s = self.period
-            first_file = self.file_names[int(cols["_file"][0])]
-            self.report.sample_period_from = (
-                f"the median step of the first {len(block_codes)} coil(s), in {first_file}"
-            )
+            self._infer_period(dt[contiguous & (dt > 0)], len(block_codes), cols["_file"][0])
         self._check_period(cols, keep, block, new_coil, idx, dt, contiguous)
         # gaps
         idx, dt, contiguous = self._steps(t, keep, soft, new_coil, cols["_hole"])
@@ -692,11 +681,7 @@ class Cleaner:
         self.report.coil_pieces = self._pieces
         self.report.coils += int(len(np.unique(codes[idx])))
         self.report.rows_kept += len(idx)
-        for name in schema.FLATNESS_NAMES:  # of the rows kept, after every fix
-            if name in cols:
-                tlo, thi = self.bounds[name]
-                v = cols[name][idx]
-                self.report.flatness_outside_table1[name] += int(((v < tlo) | (v > thi)).sum())
+        self._count_outside_table1(cols, idx)
         if "step" in cols:
             step = cols["step"][idx].astype(np.int64)
         else:
@@ -715,6 +700,27 @@ class Cleaner:
             time=t if everything else t[idx],
             values=values,
         )
+
+    def _infer_period(self, steps: np.ndarray, n_coils: int, file: int) -> None:
+        """The dataset's sample period: the median step of the first coils (``steps``)."""
+        if not len(steps):
+            raise ConfigError(
+                "data.validation.sample_period_s: cannot infer the sample period (no two "
+                "consecutive samples in the first coils); set it"
+            )
+        self.period = float(np.median(steps))
+        self.report.sample_period_s = self.period
+        self.report.sample_period_from = (
+            f"the median step of the first {n_coils} coil(s), in {self.file_names[int(file)]}"
+        )
+
+    def _count_outside_table1(self, cols: dict[str, np.ndarray], idx: np.ndarray) -> None:
+        """Count the kept rows (``idx``, after every fix) whose flatness is outside Table 1."""
+        for name in schema.FLATNESS_NAMES:
+            if name in cols:
+                tlo, thi = self.bounds[name]
+                v = cols[name][idx]
+                self.report.flatness_outside_table1[name] += int(((v < tlo) | (v > thi)).sum())
 
     @staticmethod
     def _steps(
@@ -892,7 +898,7 @@ class Cleaner:
             else (-self.p.flatness_limit, self.p.flatness_limit)
         )
         vmin, vmax = self._range.get(name, [np.nan, np.nan])
-        unit = next((s.unit for s in schema.FLATNESS + schema.ACTUATORS if s.name == base), "")
+        unit = schema.SIGNALS[base].unit if base in schema.SIGNALS else ""
         current = float(self.units.get(base, 1.0))
         seen = (
             f"its values span [{vmin:.4g}, {vmax:.4g}] {unit} (after data.units.{base}="
