@@ -110,6 +110,21 @@ def by_hand_q(loss: SQLLoss, params, td: TensorDict) -> torch.Tensor:
     return torch.stack(out)
 
 
+def by_hand_target_action(loss: SQLLoss, data: TensorDict) -> torch.Tensor:
+    """The target actor's action at the next observations, before the smoothing noise."""
+    nxt = data["next"].select("observation")
+    with loss.target_actor_network_params.to_module(loss.actor_network):
+        return loss.actor_network(nxt)["action"]
+
+
+def by_hand_q_next(loss: SQLLoss, data: TensorDict, noise: torch.Tensor) -> torch.Tensor:
+    """Eq. 5's bootstrap: min over the target critics at the smoothed target action, clamped
+    to the bounds [-1, 1]."""
+    nxt = data["next"].select("observation").clone()
+    nxt["action"] = (by_hand_target_action(loss, data) + noise).clamp(-1, 1)
+    return by_hand_q(loss, loss.target_qvalue_network_params, nxt).min(0).values
+
+
 @pytest.mark.parametrize("n", [1, 3])
 def test_target_is_min_over_target_critics_and_terminal_rows_take_the_reward(n):
     loss = sql(n, policy_noise=0.3, noise_clip=0.4)
@@ -126,11 +141,7 @@ def test_target_is_min_over_target_critics_and_terminal_rows_take_the_reward(n):
     torch.manual_seed(3)
     noise = (torch.randn(64, 4) * 0.3).clamp(-0.4, 0.4)
     with torch.no_grad():
-        nxt = data["next"].select("observation")
-        with loss.target_actor_network_params.to_module(loss.actor_network):
-            nxt = loss.actor_network(nxt)
-        nxt["action"] = (nxt["action"] + noise).clamp(-1, 1)
-        q_next = by_hand_q(loss, loss.target_qvalue_network_params, nxt).min(0).values
+        q_next = by_hand_q_next(loss, data, noise)
         r = data["next", "reward"].squeeze(-1)
         y = torch.where(terminated.squeeze(-1), r, r + 0.9 * q_next)
         q = by_hand_q(loss, loss.qvalue_network_params, data)
@@ -154,14 +165,9 @@ def test_the_smoothed_target_action_is_clamped_to_the_bounds(impl):
     torch.manual_seed(5)
     noise = (torch.randn(64, 4) * 0.5).clamp(-0.5, 0.5)
     with torch.no_grad():
-        nxt = data["next"].select("observation")
-        with loss.target_actor_network_params.to_module(loss.actor_network):
-            nxt = loss.actor_network(nxt)
-        raw = nxt["action"] + noise
+        raw = by_hand_target_action(loss, data) + noise
         assert (raw.abs() > 1.05).float().mean() > 0.2  # the clamp is active here
-        nxt["action"] = raw.clamp(-1, 1)
-        q_next = by_hand_q(loss, loss.target_qvalue_network_params, nxt).min(0).values
-        y = data["next", "reward"].squeeze(-1) + 0.9 * q_next
+        y = data["next", "reward"].squeeze(-1) + 0.9 * by_hand_q_next(loss, data, noise)
         q = by_hand_q(loss, loss.qvalue_network_params, data)
     torch.testing.assert_close(data["td_error"], (q - y).abs().max(0).values)
 
