@@ -254,6 +254,7 @@ def sidecar(policy_path: Path, info: dict[str, Any], fmt: str, module: Exportabl
 
 
 def _per_actuator(values, name: str, info: dict[str, Any], positive: bool) -> list[float]:
+    given = " ".join(map(str, values))
     try:
         values = [float(v) for v in values]
     except (TypeError, ValueError):
@@ -266,7 +267,7 @@ def _per_actuator(values, name: str, info: dict[str, Any], positive: bool) -> li
         what = "finite values > 0" if positive else "finite values"
         raise ValueError(
             f"{name} needs {n} {what} (one per actuator: {', '.join(info['action_names'])}), "
-            f"got {' '.join(map(str, values)) or 'something else'}"
+            f"got {given}"
         )
     return values
 
