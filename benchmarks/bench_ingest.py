@@ -106,8 +106,10 @@ def main() -> None:
         out.mkdir()
         res = subprocess.run(
             [sys.executable, __file__, "--child", str(log), str(out)],
-            capture_output=True, text=True, check=True,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         r = json.loads(res.stdout.strip().splitlines()[-1])
         print(
             f"  {rows:>11,d} rows: {r['seconds']:6.2f} s, "

@@ -19,8 +19,9 @@ shared machine hits them alike; the median of the rounds is printed):
   (``impl="vmap"``).
 * ``fast``: this project's training step as ``flatness-train`` runs it: ``SQLLoss`` with
   ``impl="batched"`` (critics evaluated from their stacked weights with batched matrix
-  products), fused Adam, one fused target update, index sampling
-  (:class:`flatness.data.replay.IndexSampler`); N = 2, 4, 10.
+  products), fused Adam, one fused target update, the trainer's replay buffer
+  (:func:`flatness.data.replay.make_replay_buffer` with ``in_memory=True``: TorchRL's
+  buffer and ``RandomSampler`` over a packed ``GatherStorage``); N = 2, 4, 10.
 * d3rlpy's ``TD3PlusBC`` with 2 and 4 critics, when d3rlpy is installed
   (``pip install -e ".[bench]"``), with its own replay buffer and update.
 
@@ -41,9 +42,10 @@ from collections.abc import Callable
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.objectives import TD3BCLoss
 
-from flatness.data.replay import IndexSampler, make_replay_buffer
+from flatness.data.replay import action_scaling, make_replay_buffer, split_view
 from flatness.objectives import make_loss, make_updater
 
 STATS = {"mean": [0.0] * 4, "std": [1.0] * 4}
@@ -135,9 +137,16 @@ def gemm_rate(n: int, hidden: int, seconds: float = 1.0) -> float:
 def torch_step(cfg: dict, data: tuple, fast: bool) -> Callable[[], object]:
     updater = make_updater(make_loss(cfg, STATS), cfg)
     if fast:  # as flatness-train samples (train.in_memory=true)
-        sampler = IndexSampler(data, "train", 256, seed=0, scale_actions=True, in_memory=True)
-    else:
-        sampler = make_replay_buffer(data, "train", 256, seed=0, scale_actions=True)
+        sampler = make_replay_buffer(data, "train", 256, seed=0, scale_actions=True, in_memory=True)
+    else:  # TorchRL's buffer as documented: TensorStorage, RandomSampler, ActionScaling
+        td, meta = data
+        sampler = TensorDictReplayBuffer(
+            storage=TensorStorage(split_view(td, meta, "train")),
+            sampler=RandomSampler(),
+            batch_size=256,
+            generator=torch.Generator().manual_seed(0),
+            transform=action_scaling(meta),
+        )
     return lambda: updater.update(sampler.sample())
 
 
@@ -154,16 +163,19 @@ def d3rlpy_step(n_critics: int, hidden: int, data: tuple) -> Callable[[], object
         observations=td["observation"].numpy(),
         actions=(
             2 * (td["action"] - torch.tensor(LOW)) / (torch.tensor(HIGH) - torch.tensor(LOW)) - 1
-        ).numpy(),  # fmt: skip
+        ).numpy(),
         rewards=td["next", "reward"].numpy(),
         terminals=np.zeros(size, dtype=np.float32),
         timeouts=timeouts,
     )
     encoder = d3rlpy.models.VectorEncoderFactory(hidden_units=[hidden, hidden])
     algo = d3rlpy.algos.TD3PlusBCConfig(
-        batch_size=256, n_critics=n_critics, update_actor_interval=2,
-        actor_encoder_factory=encoder, critic_encoder_factory=encoder,
-    ).create(device="cpu:0")  # fmt: skip
+        batch_size=256,
+        n_critics=n_critics,
+        update_actor_interval=2,
+        actor_encoder_factory=encoder,
+        critic_encoder_factory=encoder,
+    ).create(device="cpu:0")
     algo.build_with_dataset(dataset)
     return lambda: algo.update(dataset.sample_transition_batch(256))
 
@@ -174,9 +186,13 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--transitions", type=int, default=1_000_000)
     ap.add_argument("--hidden", type=int, default=256)
-    ap.add_argument("--threads", type=int, default=0,
-                    help="torch threads (0: torch's default); 1 is what each job of a "
-                    "2-job local sweep gets with OMP_NUM_THREADS=1")  # fmt: skip
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch threads (0: torch's default); 1 is what each job of a "
+        "2-job local sweep gets with OMP_NUM_THREADS=1",
+    )
     ap.add_argument("--no-d3rlpy", action="store_true", help="skip d3rlpy even if installed")
     ap.add_argument("--tiny", action="store_true", help="a smoke run: 32-wide nets, 3 updates")
     args = ap.parse_args(argv)
@@ -192,10 +208,14 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     configs: dict[str, tuple[int, Callable | None]] = {
         "stock  TorchRL TD3BCLoss N=2": (2, torch_step(algo(td3bc, 2, h, False), data, False)),
         "stock  TD3BCLoss + mean actor N=4": (
-            4, torch_step(algo(mean_td3bc, 4, h, False, alpha=20.0), data, False)),
+            4,
+            torch_step(algo(mean_td3bc, 4, h, False, alpha=20.0), data, False),
+        ),
         "stock  SQLLoss impl=vmap N=4": (
-            4, torch_step(algo(sql, 4, h, False, alpha=20.0, impl="vmap"), data, False)),
-    }  # fmt: skip
+            4,
+            torch_step(algo(sql, 4, h, False, alpha=20.0, impl="vmap"), data, False),
+        ),
+    }
     for n in (2, 4, 10):
         cfg = algo(sql, n, h, True, alpha=20.0, impl="batched")
         configs[f"fast   SQLLoss N={n}"] = (n, torch_step(cfg, data, True))
@@ -225,19 +245,25 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"2nd; {args.transitions:,} transitions; torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads; median of {args.rounds} rounds of {args.updates}"
     )
-    print(f"GEMM rate (N stacked 256x{h} @ {h}x{h}, fp32): "
-          + ", ".join(f"N={n} {r / 1e9:.0f} GFLOP/s" for n, r in gemm.items()))  # fmt: skip
+    print(
+        f"GEMM rate (N stacked 256x{h} @ {h}x{h}, fp32): "
+        + ", ".join(f"N={n} {r / 1e9:.0f} GFLOP/s" for n, r in gemm.items())
+    )
     ref = "stock  TD3BCLoss + mean actor N=4"
     d3 = "d3rlpy TD3PlusBC 4 critics"
-    print(f"  {'configuration':36s} {'upd/s':>7s} {'GFLOP/upd':>9s} {'roofline':>8s} "
-          f"{'x mean-actor':>12s} {'x d3rlpy-4':>10s}")  # fmt: skip
+    print(
+        f"  {'configuration':36s} {'upd/s':>7s} {'GFLOP/upd':>9s} {'roofline':>8s} "
+        f"{'x mean-actor':>12s} {'x d3rlpy-4':>10s}"
+    )
     for name, med in medians.items():
         n = configs[name][0]
         flops = flops_per_update(n, h)
         roof = med * flops / gemm[n]
         vs_d3 = f"{med / medians[d3]:10.2f}" if d3 in medians else f"{'-':>10s}"
-        print(f"  {name:36s} {med:7.1f} {flops / 1e9:9.3f} {roof:8.0%} "
-              f"{med / medians[ref]:12.2f} {vs_d3}")  # fmt: skip
+        print(
+            f"  {name:36s} {med:7.1f} {flops / 1e9:9.3f} {roof:8.0%} "
+            f"{med / medians[ref]:12.2f} {vs_d3}"
+        )
     return medians
 
 

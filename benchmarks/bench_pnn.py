@@ -20,13 +20,12 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictModule
 
-from flatness.config import CONF_DIR, register_configs
+from flatness.cli.config import CONF_DIR, dataset_request_of, model_settings_of, register_configs
+from flatness.data.build import build_dataset
 from flatness.data.dataset import load_dataset
 from flatness.envs import PNNEnv, initial_states
-from flatness.fit_model import model_settings
-from flatness.make_dataset import build
 from flatness.models import make_actor, physical_policy
-from flatness.models.cache import fit_on_dataset
+from flatness.models.evaluation import fit_on_dataset
 
 
 def main() -> None:
@@ -39,30 +38,35 @@ def main() -> None:
     register_configs()
     with tempfile.TemporaryDirectory() as tmp:
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            cfg = compose("config", overrides=[f"paths.cache_dir={tmp}",
-                                               f"data.num_coils={args.coils}"])  # fmt: skip
-        path, meta, _ = build(cfg)
+            cfg = compose(
+                "config", overrides=[f"paths.cache_dir={tmp}", f"data.num_coils={args.coils}"]
+            )
+        path, meta, _ = build_dataset(dataset_request_of(cfg), cfg.paths.cache_dir)
         td, meta = load_dataset(path)
-        params, _ = model_settings(cfg)
+        params = model_settings_of(cfg).pnn
         t0 = time.perf_counter()
         model, log = fit_on_dataset(td, meta, params)
         fit_s = time.perf_counter() - t0
         pool = initial_states(td, meta, "test", "any")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"fit: {log['train_transitions']:,} train transitions, {params.ensemble_size} members "
-          f"{params.hidden_sizes}, {log['epochs']} epochs (early stop: {log['stopped_early']}): "
-          f"{fit_s:.1f} s  ({fit_s / log['epochs']:.2f} s/epoch)")  # fmt: skip
+    print(
+        f"fit: {log['train_transitions']:,} train transitions, {params.ensemble_size} members "
+        f"{params.hidden_sizes}, {log['epochs']} epochs (early stop: {log['stopped_early']}): "
+        f"{fit_s:.1f} s  ({fit_s / log['epochs']:.2f} s/epoch)"
+    )
     action = meta["normalisation"]["action"]
     low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
     b = args.batch
     env = PNNEnv(model, pool, (low, high), batch_size=b, horizon=args.steps, seed=0)
     mid = (low + high) / 2
     policies = {
-        "constant action": TensorDictModule(lambda o: mid.expand(o.shape[0], 4),
-                                            in_keys=["observation"], out_keys=["action"]),
-        "256x256 actor": physical_policy(make_actor(meta["normalisation"]["observation"]),
-                                         low, high),
-    }  # fmt: skip
+        "constant action": TensorDictModule(
+            lambda o: mid.expand(o.shape[0], 4), in_keys=["observation"], out_keys=["action"]
+        ),
+        "256x256 actor": physical_policy(
+            make_actor(meta["normalisation"]["observation"]), low, high
+        ),
+    }
     for name, policy in policies.items():
         times = []
         with torch.no_grad():

@@ -15,7 +15,8 @@ import time
 import torch
 from torchrl.envs import InitTracker, TransformedEnv
 
-from flatness.plant import MillEnv, MillPlant, PIController
+from flatness.envs import MillEnv
+from flatness.plant import MillPlant, PIController
 from flatness.plant.simulate import simulate_log
 
 
@@ -56,9 +57,11 @@ def main() -> None:
         f"simulating {c} coils x {t} steps, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, best of {args.repeat}"
     )
-    results = {"plant + PI, no TorchRL": best_of(bare, args.repeat),
-               "MillEnv.rollout with PI": best_of(rollout, args.repeat),
-               "simulate_log (flatness-data)": best_of(full, args.repeat)}  # fmt: skip
+    results = {
+        "plant + PI, no TorchRL": best_of(bare, args.repeat),
+        "MillEnv.rollout with PI": best_of(rollout, args.repeat),
+        "simulate_log (flatness-data)": best_of(full, args.repeat),
+    }
     for name, sec in results.items():
         rate = c * t / sec
         print(f"  {name:30s} {sec:7.3f} s   {rate / 1e3:8.1f} k coil-steps/s")

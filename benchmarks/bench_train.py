@@ -23,8 +23,14 @@ def main() -> None:
     extra = sys.argv[1:]
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "flatness.train", f"paths.cache_dir={tmp}/cache",
-               f"hydra.run.dir={run}", *extra]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "flatness.cli.train",
+            f"paths.cache_dir={tmp}/cache",
+            f"hydra.run.dir={run}",
+            *extra,
+        ]
         t0 = time.perf_counter()
         out = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
@@ -35,8 +41,10 @@ def main() -> None:
         summary = json.loads((run / "summary.json").read_text())
     print(" ".join(["flatness-train", *extra]))
     print(out.stdout.strip())
-    print(f"wall time {wall:.0f} s (training {summary['seconds']['training']:.0f} s), "
-          f"peak RSS {peak_mb:.0f} MB")  # fmt: skip
+    print(
+        f"wall time {wall:.0f} s (training {summary['seconds']['training']:.0f} s), "
+        f"peak RSS {peak_mb:.0f} MB"
+    )
 
 
 if __name__ == "__main__":

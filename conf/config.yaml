@@ -38,4 +38,4 @@ hydra:
     chdir: false
   callbacks:
     sweep_status:
-      _target_: flatness.train.SweepStatus
+      _target_: flatness.cli.train.SweepStatus

@@ -9,7 +9,8 @@ with the same random numbers (the env is re-seeded for each) and gives the per-s
 change of mean and STD of |flatness| in percent.
 
 Example:
-    >>> from flatness.plant import MillEnv, PIController
+    >>> from flatness.envs import MillEnv
+    >>> from flatness.plant import PIController
     >>> env = MillEnv(batch_size=4, coil_length=100, seed=0)
     >>> rollout = closed_loop(env, PIController(batch_size=4, seed=1), steps=20)
     >>> stats = flatness_stats(rollout)
@@ -27,6 +28,8 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from flatness import schema
+from flatness.data.replay import split_view
+from flatness.envs import MillEnv, PNNEnv, initial_states
 from flatness.envs.pnn_env import MODES, STARTS
 from flatness.params import Params
 from flatness.plant.pi import PIController, PIParams
@@ -50,8 +53,11 @@ class EvalParams(Params):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise self.error(key, name, "must be an integer >= 1")
-        for name, allowed in (("mode", MODES), ("start", STARTS),
-                              ("split", ("train", "val", "test"))):  # fmt: skip
+        for name, allowed in (
+            ("mode", MODES),
+            ("start", STARTS),
+            ("split", ("train", "val", "test")),
+        ):
             if getattr(self, name) not in allowed:
                 raise self.error(key, name, f"must be one of {allowed}")
 
@@ -66,8 +72,9 @@ def closed_loop(env: EnvBase, policy: Any, steps: int) -> TensorDictBase:
     """
     tracked = TransformedEnv(env, InitTracker())
     start = tracked.reset()
-    return tracked.rollout(steps, policy, auto_reset=False, tensordict=start,
-                           break_when_any_done=False)  # fmt: skip
+    return tracked.rollout(
+        steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
+    )
 
 
 def flatness_stats(rollout: TensorDictBase) -> dict[str, Any]:
@@ -148,8 +155,11 @@ def compare_with_pi(
     rollouts = {}
     for name in ("policy", "pi"):
         env = make_env(env_seed)
-        actor = policy if name == "policy" else factory_pi(
-            env, pi_seed, params, sample_period_s, bounds)  # fmt: skip
+        actor = (
+            policy
+            if name == "policy"
+            else factory_pi(env, pi_seed, params, sample_period_s, bounds)
+        )
         rollouts[name] = closed_loop(env, actor, steps)
     stats = {k: flatness_stats(v) for k, v in rollouts.items()}
     flat = {k: v["next", "observation"][..., : schema.N_FLATNESS] for k, v in rollouts.items()}
@@ -160,8 +170,12 @@ def compare_with_pi(
             continue
         mp = flat["policy"][:, sl].abs().mean((0, 1)).tolist()
         mq = flat["pi"][:, sl].abs().mean((0, 1)).tolist()
-        phases[phase] = {"steps": [sl.start, sl.stop], "policy_mean_abs": mp, "pi_mean_abs": mq,
-                         "mean_abs_change_pct": percent_change(mp, mq)}  # fmt: skip
+        phases[phase] = {
+            "steps": [sl.start, sl.stop],
+            "policy_mean_abs": mp,
+            "pi_mean_abs": mq,
+            "mean_abs_change_pct": percent_change(mp, mq),
+        }
     result = {
         "policy": stats["policy"],
         "pi": stats["pi"],
@@ -209,9 +223,13 @@ def factory_pi(
     bounds: dict[str, tuple[float, float]] | None = None,
 ) -> PIController:
     """The factory PI (``pi_params``, default :class:`PIParams`) for every row of ``env``."""
-    return PIController(pi_params if pi_params is not None else PIParams(),
-                        batch_size=int(env.batch_size[0]), sample_period_s=sample_period_s,
-                        bounds=bounds, seed=pi_seed)  # fmt: skip
+    return PIController(
+        pi_params if pi_params is not None else PIParams(),
+        batch_size=int(env.batch_size[0]),
+        sample_period_s=sample_period_s,
+        bounds=bounds,
+        seed=pi_seed,
+    )
 
 
 def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
@@ -220,13 +238,23 @@ def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
     historian export, the schema name for the simulator), unit, bounds and description."""
     columns = (meta.get("source", {}).get("config") or {}).get("columns") or {}
     out = []
-    for kind, entries in (("flatness", meta["schema"]["flatness"]),
-                          ("action", meta["schema"]["actions"])):  # fmt: skip
+    for kind, entries in (
+        ("flatness", meta["schema"]["flatness"]),
+        ("action", meta["schema"]["actions"]),
+    ):
         for e in entries:
             sig = schema.SIGNALS[e["name"]]
-            out.append({"name": e["name"], "kind": kind, "tag": columns.get(e["name"]) or e["name"],
-                        "unit": e["unit"], "low": e["low"], "high": e["high"],
-                        "description": sig.description})  # fmt: skip
+            out.append(
+                {
+                    "name": e["name"],
+                    "kind": kind,
+                    "tag": columns.get(e["name"]) or e["name"],
+                    "unit": e["unit"],
+                    "low": e["low"],
+                    "high": e["high"],
+                    "description": sig.description,
+                }
+            )
     return out
 
 
@@ -238,8 +266,7 @@ def trace_start(view: TensorDictBase, meta: dict[str, Any], observation: torch.T
     if not len(hit):
         return None
     row = int(hit[0, 0])
-    return {"coil_id": meta["coil_ids"][int(view["coil_id"][row])],
-            "step": int(view["step"][row])}  # fmt: skip
+    return {"coil_id": meta["coil_ids"][int(view["coil_id"][row])], "step": int(view["step"][row])}
 
 
 @torch.no_grad()
@@ -251,3 +278,156 @@ def logged_disagreement(env_factory: Any, observation: torch.Tensor, action: tor
     start["action"] = action
     d = env.step(start)["next", "model_disagreement"].flatten()
     return {"mean": float(d.mean()), "p95": float(torch.quantile(d, 0.95))}
+
+
+class Evaluator:
+    """The evaluations of one training run, with the same episodes and noise every time.
+
+    * :meth:`curve_row`: the learning curve — ``params.episodes`` PNNEnv episodes from the
+      evaluation split's states (``params.seed``: the same starts and noise at every call).
+    * :meth:`final`: the comparison with the factory PI in PNNEnv (``final_episodes``) and,
+      when ``mill`` is given (the data is the simulated mill), on the true plant (MillEnv).
+
+    Args:
+        model: the PNN evaluation model.
+        td, meta: the stored dataset.
+        params: ``eval.*``.
+        pi_params: the factory PI's parameters (the controller that made the simulated
+            data), or None for the tool's generic PI (a mill's own data).
+        mill: the simulated mill's parameters, or None when there is no true plant.
+        coil_length: the simulated coils' length (MillEnv episodes are at least this long).
+    """
+
+    def __init__(
+        self,
+        model,
+        td: TensorDictBase,
+        meta: dict[str, Any],
+        params: EvalParams,
+        pi_params: PIParams | None = None,
+        mill=None,
+        coil_length: int = 0,
+    ) -> None:
+        self.model, self.meta, self.params = model, meta, params
+        self.pi_params, self.mill, self.coil_length = pi_params, mill, coil_length
+        self.pool = initial_states(td, meta, params.split, params.start)
+        self.test = split_view(td, meta, params.split)
+        action = meta["normalisation"]["action"]
+        self.low, self.high = torch.tensor(action["low"]), torch.tensor(action["high"])
+        bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+        self.pi_kwargs = {
+            "pi_params": pi_params,
+            "sample_period_s": meta["sample_period_s"],
+            "bounds": bounds,
+        }
+
+    def pnn_env(self, batch_size: int, seed: int):
+        p = self.params
+        return PNNEnv(
+            self.model,
+            self.pool,
+            (self.low, self.high),
+            batch_size=batch_size,
+            horizon=p.horizon,
+            mode=p.mode,
+            seed=seed,
+        )
+
+    def curve_row(self, policy: Any, step: int) -> dict[str, Any]:
+        """One point of the learning curve, as a ``metrics.csv`` row (``kind="eval"``)."""
+        rollout = closed_loop(
+            self.pnn_env(self.params.episodes, self.params.seed), policy, self.params.horizon
+        )
+        stats = flatness_stats(rollout)
+        row = {
+            "step": step,
+            "kind": "eval",
+            "eval_return": stats["return"],
+            "eval_mean_abs": stats["mean_abs_all"],
+            "eval_disagreement": float(rollout["next", "model_disagreement"].mean()),
+        }
+        row.update({f"eval_mean_abs_{i + 1}": v for i, v in enumerate(stats["mean_abs"])})
+        return row
+
+    def curve_pi_return(self) -> float:
+        """The factory PI on the learning curve's episodes: the curve's baseline."""
+        env = self.pnn_env(self.params.episodes, self.params.seed)
+        return pi_return(env, self.params.horizon, pi_seed=self.params.seed, **self.pi_kwargs)
+
+    def final(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor], float | None]:
+        """The final comparison: ``(results, traces, the PI's return on the curve's
+        episodes)``; results per env (``pnn``, ``plant``) as :func:`compare_with_pi`."""
+        p = self.params
+        if self.meta["mdp"]["action_kind"] == "increment":
+            note = (
+                "actions are increments: the PI (absolute setpoints) cannot run in this "
+                "env; no comparison with PI"
+            )
+            return {"note": note}, {}, None
+        final: dict[str, Any] = {}
+        final["pnn"], tr = compare_with_pi(
+            lambda s: self.pnn_env(p.final_episodes, s),
+            policy,
+            p.horizon,
+            pi_seed=p.seed,
+            env_seed=p.seed,
+            **self.pi_kwargs,
+        )
+        traces = {f"pnn_{k}": v for k, v in tr.items()}
+        curve_pi = self.curve_pi_return()
+        final["pnn"]["disagreement_logged"] = self.logged_disagreement()
+        if self.mill is not None and p.plant:
+            final["plant"], tr = compare_with_pi(
+                lambda s: MillEnv(
+                    p.final_episodes,
+                    self.mill,
+                    coil_length=max(p.horizon, self.coil_length),
+                    mdp=self.meta["mdp"]["name"],
+                    seed=s,
+                ),
+                policy,
+                p.horizon,
+                pi_seed=p.seed,
+                env_seed=p.seed,
+                **self.pi_kwargs,
+            )
+            traces.update({f"plant_{k}": v for k, v in tr.items()})
+        if self.pi_params is None:
+            final["pi"] = "the tool's generic factory PI (flatness.plant.pi defaults)"
+        return final, traces, curve_pi
+
+    def logged_disagreement(self) -> dict[str, float]:
+        """The PNN's disagreement at (at most ~2000) logged pairs of the evaluation split."""
+        test = self.test[:: max(1, self.test.batch_size[0] // 2000)]
+        return logged_disagreement(
+            lambda obs: PNNEnv(
+                self.model, obs, (self.low, self.high), batch_size=len(obs), draw="in_order"
+            ),
+            test["observation"].float(),
+            test["action"].float(),
+        )
+
+    def trace_info(self, traces: dict[str, Any]) -> dict[str, Any]:
+        """What the report needs to label the traced episode (index 0) in the mill's terms:
+        the logged coil it starts from, the sample period and the signals' tags, units and
+        bounds."""
+        meta = self.meta
+        start = trace_start(self.test, meta, traces["pnn_initial_observation"][0])
+        info = {
+            "file": "eval_traces.npz",
+            "episode": 0,
+            "pnn": {"start": start},
+            "sample_period_s": meta["sample_period_s"],
+            "signals": trace_signals(meta),
+        }
+        if "plant_policy_flatness" in traces:
+            info["plant"] = {
+                "start": {"coil_id": None, "simulated": True, "env_seed": self.params.seed}
+            }
+        return info
+
+
+def disagreement_reference(pnn: dict[str, Any]) -> float:
+    """The disagreement the data itself shows: the larger 95th percentile of the PNN's
+    disagreement at logged (observation, action) pairs and along the PI's rollouts."""
+    return max(pnn["disagreement_logged"]["p95"], pnn["pi"].get("disagreement_p95", 0.0))

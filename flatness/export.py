@@ -34,20 +34,18 @@ policy's provenance and the run's config.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+import yaml
 from torch import nn
 
 from flatness import schema
+from flatness.cache import replace_atomically, write_json_atomic
 from flatness.data.limits import observation_limits
-from flatness.data.store import replace_atomically, write_json_atomic
 from flatness.data.validate import ValidationParams
 from flatness.policy import load_policy, policy_info
 
@@ -70,8 +68,18 @@ class ExportablePolicy(nn.Module):
 
     __constants__ = ["obs_names", "action_names", "n_obs", "n_act"]
 
-    def __init__(self, actor_net: nn.Module, low, high, obs_low, obs_high, preset,
-                 max_rate=None, obs_names=(), action_names=schema.ACTION_NAMES):  # fmt: skip
+    def __init__(
+        self,
+        actor_net: nn.Module,
+        low,
+        high,
+        obs_low,
+        obs_high,
+        preset,
+        max_rate=None,
+        obs_names=(),
+        action_names=schema.ACTION_NAMES,
+    ):
         super().__init__()
         self.actor_net = actor_net
         f32 = torch.float32
@@ -80,8 +88,11 @@ class ExportablePolicy(nn.Module):
         self.register_buffer("obs_low", torch.as_tensor(obs_low, dtype=f32))
         self.register_buffer("obs_high", torch.as_tensor(obs_high, dtype=f32))
         preset = torch.as_tensor(preset, dtype=f32)
-        if not (torch.isfinite(preset).all() and (preset >= self.low).all()
-                and (preset <= self.high).all()):  # fmt: skip
+        if not (
+            torch.isfinite(preset).all()
+            and (preset >= self.low).all()
+            and (preset <= self.high).all()
+        ):
             raise ValueError(f"the preset {preset.tolist()} is not finite inside the bounds")
         self.register_buffer("preset", preset)
         rate = torch.full_like(self.low, float("inf")) if max_rate is None else max_rate
@@ -103,9 +114,14 @@ class ExportablePolicy(nn.Module):
                 + str(observation.shape)
             )
         if previous_action.dim() != 2 or previous_action.size(1) != self.n_act:
-            raise ValueError("previous_action must have shape [batch, " + str(self.n_act)
-                             + "] (" + self.action_names + "), got "
-                             + str(previous_action.shape))  # fmt: skip
+            raise ValueError(
+                "previous_action must have shape [batch, "
+                + str(self.n_act)
+                + "] ("
+                + self.action_names
+                + "), got "
+                + str(previous_action.shape)
+            )
         if observation.size(0) != previous_action.size(0):
             raise ValueError("observation and previous_action must have the same batch size")
         if (
@@ -193,30 +209,52 @@ def exportable(
     if preset is None:
         raise ValueError(f"{policy_path}: no preset stored with the policy; give --preset")
     actor = policy[0]
-    return ExportablePolicy(
-        actor.module, info["low"], info["high"], obs_low, obs_high, preset, max_rate,
-        names, info["action_names"],
-    ).eval().requires_grad_(False)  # fmt: skip
+    return (
+        ExportablePolicy(
+            actor.module,
+            info["low"],
+            info["high"],
+            obs_low,
+            obs_high,
+            preset,
+            max_rate,
+            names,
+            info["action_names"],
+        )
+        .eval()
+        .requires_grad_(False)
+    )
 
 
 def _units(names) -> list[str]:
     return [schema.SIGNALS[n].unit if n in schema.SIGNALS else "" for n in names]
 
 
-def sidecar(policy_path: Path, info: dict[str, Any], fmt: str, module: ExportablePolicy,
-            rate_source: str, output: Path) -> dict[str, Any]:  # fmt: skip
+def sidecar(
+    policy_path: Path,
+    info: dict[str, Any],
+    fmt: str,
+    module: ExportablePolicy,
+    rate_source: str,
+    output: Path,
+) -> dict[str, Any]:
     """The JSON beside an exported file; ``info`` is the policy file's :func:`policy_info`."""
     obs, act = info["observation_names"], info["action_names"]
     run_dir = Path(info.get("info", {}).get("run_dir", policy_path.parent))
     config = None
     if (run_dir / "config.yaml").is_file():
-        config = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"))
+        config = yaml.safe_load((run_dir / "config.yaml").read_text())
     rate = module.max_rate.tolist()
     limited = all(np.isfinite(rate))
 
     def signals(names, **extra):
-        return {"shape": ["batch", len(names)], "dtype": "float32", "signals": list(names),
-                "units": _units(names), **extra}  # fmt: skip
+        return {
+            "shape": ["batch", len(names)],
+            "dtype": "float32",
+            "signals": list(names),
+            "units": _units(names),
+            **extra,
+        }
 
     plausible = {
         n: [lo, hi]
@@ -297,8 +335,13 @@ def resolve_rate(max_rate, info: dict[str, Any]) -> tuple[list[float] | None, st
     )
 
 
-def export(policy_path: str | Path, fmt: str = "onnx", output: str | Path | None = None,
-           max_rate=None, preset=None) -> Path:  # fmt: skip
+def export(
+    policy_path: str | Path,
+    fmt: str = "onnx",
+    output: str | Path | None = None,
+    max_rate=None,
+    preset=None,
+) -> Path:
     """Write the exported policy and its JSON sidecar; return the file's path.
 
     ``max_rate``: ``None`` for the limit stored with the policy, ``"none"`` for no limit, or
@@ -333,16 +376,23 @@ def export(policy_path: str | Path, fmt: str = "onnx", output: str | Path | None
 
         def write(tmp: Path) -> None:
             torch.onnx.export(
-                module, example, str(tmp), dynamo=False,  # the TorchScript-based exporter
+                module,
+                example,
+                str(tmp),
+                dynamo=False,  # the TorchScript-based exporter
                 input_names=["observation", "previous_action"],
                 output_names=["action", "valid"],
-                dynamic_axes={name: {0: "batch"} for name in
-                              ("observation", "previous_action", "action", "valid")},
-            )  # fmt: skip
+                dynamic_axes={
+                    name: {0: "batch"}
+                    for name in ("observation", "previous_action", "action", "valid")
+                },
+            )
 
         replace_atomically(output, write)
-    write_json_atomic(output.with_name(output.name + ".json"),
-                      sidecar(policy_path, info, fmt, module, rate_source, output))  # fmt: skip
+    write_json_atomic(
+        output.with_name(output.name + ".json"),
+        sidecar(policy_path, info, fmt, module, rate_source, output),
+    )
     return output
 
 
@@ -368,8 +418,9 @@ class ExportedController:
         if self.sidecar["export_format"] == "onnx":
             import onnxruntime
 
-            session = onnxruntime.InferenceSession(str(self.path),
-                                                   providers=["CPUExecutionProvider"])  # fmt: skip
+            session = onnxruntime.InferenceSession(
+                str(self.path), providers=["CPUExecutionProvider"]
+            )
             self._run = lambda o, p: tuple(
                 session.run(None, {"observation": o, "previous_action": p})
             )
@@ -384,15 +435,19 @@ class ExportedController:
 
     def _check(self, x, name: str, names: list[str]) -> np.ndarray:
         arr = np.asarray(x)
-        if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.floating)
-                                     or np.issubdtype(arr.dtype, np.integer)):  # fmt: skip
-            raise ValueError(f"{name} must hold real numbers ({', '.join(names)}), got dtype "
-                             f"{arr.dtype}")  # fmt: skip
+        if arr.dtype == bool or not (
+            np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+        ):
+            raise ValueError(
+                f"{name} must hold real numbers ({', '.join(names)}), got dtype {arr.dtype}"
+            )
         if arr.ndim == 1:
             arr = arr[None]
         if arr.ndim != 2 or arr.shape[1] != len(names):
-            raise ValueError(f"{name} must have shape [batch, {len(names)}] or [{len(names)}] "
-                             f"({', '.join(names)}), got {list(np.shape(x))}")  # fmt: skip
+            raise ValueError(
+                f"{name} must have shape [batch, {len(names)}] or [{len(names)}] "
+                f"({', '.join(names)}), got {list(np.shape(x))}"
+            )
         with np.errstate(over="ignore"):  # beyond float32: inf, which is refused as invalid
             return np.ascontiguousarray(arr, dtype=np.float32)
 
@@ -404,29 +459,3 @@ class ExportedController:
             raise ValueError(f"observation has {len(obs)} rows, previous_action {len(prev)}")
         action, valid = self._run(obs, prev)
         return (action[0], valid[0]) if one_row else (action, valid)
-
-
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="flatness-export", description=__doc__.splitlines()[0])
-    ap.add_argument("policy", help="a run directory (outputs/...) or its policy.pt")
-    ap.add_argument("--format", choices=sorted(FORMATS), default="onnx")
-    ap.add_argument("--output", help="the file to write (default: beside policy.pt)")
-    ap.add_argument("--max-rate", nargs="+", metavar="R",
-                    help="per-actuator limit of the change per sample, physical units, or "
-                         "'none' (default: the logged limit stored with the policy)")  # fmt: skip
-    ap.add_argument("--preset", type=float, nargs="+", metavar="P",
-                    help="the safe setpoints when no valid previous one is known "
-                         "(default: the logged preset stored with the policy)")  # fmt: skip
-    args = ap.parse_args(argv)
-    try:
-        out = export(args.policy, args.format, args.output, args.max_rate, args.preset)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"flatness-export: {err}", file=sys.stderr)
-        sys.exit(2)
-    side = json.loads(out.with_name(out.name + ".json").read_text())
-    print(f"flatness-export: wrote {out} and {out.name}.json; rate limit: "
-          f"{side['max_rate'] or 'none'} ({side['max_rate_source']})")  # fmt: skip
-
-
-if __name__ == "__main__":
-    main()

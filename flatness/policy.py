@@ -32,7 +32,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from flatness import schema
-from flatness.data.store import replace_atomically
+from flatness.cache import replace_atomically
 from flatness.models.networks import make_actor, make_tanh_normal_actor, physical_policy
 
 FORMAT_VERSION = 1
@@ -82,8 +82,9 @@ def load_policy(
         )
     actor = BUILDERS[blob["kind"]](blob["obs_stats"], len(blob["low"]), **blob["networks"])
     actor.load_state_dict(blob["state_dict"])
-    policy = physical_policy(actor, torch.tensor(blob["low"]), torch.tensor(blob["high"]),
-                             on_nonfinite, max_rate)  # fmt: skip
+    policy = physical_policy(
+        actor, torch.tensor(blob["low"]), torch.tensor(blob["high"]), on_nonfinite, max_rate
+    )
     return policy.eval()
 
 

@@ -32,11 +32,9 @@ factory PI: the share of seeds whose policy beats the PI on the same episodes).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,52 +49,69 @@ from matplotlib.figure import Figure  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from flatness import schema  # noqa: E402
+from flatness.runs import RunDir, find_runs  # noqa: E402
 
 FIGURES = ("learning_curves", "traces", "mean_std", "reality_gap", "disagreement")
 # readable on a screen and printed: nothing below 9 pt
-STYLE = {"font.size": 10, "axes.titlesize": 10, "axes.labelsize": 10, "xtick.labelsize": 9,
-         "ytick.labelsize": 9, "legend.fontsize": 9, "figure.titlesize": 11}  # fmt: skip
+STYLE = {
+    "font.size": 10,
+    "axes.titlesize": 10,
+    "axes.labelsize": 10,
+    "xtick.labelsize": 9,
+    "ytick.labelsize": 9,
+    "legend.fontsize": 9,
+    "figure.titlesize": 11,
+}
 PI_COLOR = "tab:gray"
 LIMIT_COLOR = "tab:red"
-PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
-           "tab:pink", "tab:olive", "tab:cyan")  # fmt: skip
-SHORT = {"rolling_force_kN": "rolling force", "wr_bending_kN": "WR bending",
-         "ir_bending_kN": "IR bending", "roll_tilt_mm": "tilting"}  # fmt: skip
+PALETTE = (
+    "tab:blue",
+    "tab:orange",
+    "tab:green",
+    "tab:red",
+    "tab:purple",
+    "tab:brown",
+    "tab:pink",
+    "tab:olive",
+    "tab:cyan",
+)
+SHORT = {
+    "rolling_force_kN": "rolling force",
+    "wr_bending_kN": "WR bending",
+    "ir_bending_kN": "IR bending",
+    "roll_tilt_mm": "tilting",
+}
 WHERE = {"pnn": "in the PNN model", "plant": "on the true plant"}
 
 
-def find_runs(root: Path) -> list[Path]:
-    """``root`` itself if it is a run, else its job directories that hold a summary."""
-    if (root / "summary.json").is_file():
-        return [root]
-    runs = sorted((p.parent for p in root.glob("*/summary.json")), key=lambda p: str(p))
-    return runs
-
-
-def _overrides(run: Path) -> list[str]:
-    status = run / "status.json"
-    overrides = json.loads(status.read_text()).get("overrides", []) if status.is_file() else []
+def _overrides(run: RunDir) -> list[str]:
+    overrides = run.overrides()
     return [o for o in overrides if not o.startswith(("seed=", "hydra", "paths.", "resume"))]
 
 
-def group_labels(runs: list[Path]) -> list[str]:
+def group_labels(runs: list[RunDir]) -> list[str]:
     """Each run's overrides that are not the same for every run (the seed left out)."""
     per_run = [_overrides(r) for r in runs]
     common = set.intersection(*(set(o) for o in per_run)) if per_run else set()
     labels = []
     for run, overrides in zip(runs, per_run, strict=True):
         kept = sorted(o for o in overrides if o not in common)
-        labels.append(" ".join(kept) or json.loads((run / "summary.json").read_text())["algo"])
+        labels.append(" ".join(kept) or run.summary()["algo"])
     return labels
 
 
-def load_runs(runs: list[Path]) -> pd.DataFrame:
+def load_runs(runs: list[RunDir]) -> pd.DataFrame:
     rows = []
     for run, label in zip(runs, group_labels(runs), strict=True):
-        s = json.loads((run / "summary.json").read_text())
+        s = run.summary()
         final = s["final"]
-        row: dict[str, Any] = {"run": str(run), "group": label, "algo": s["algo"],
-                               "seed": s["seed"], "steps": s["steps"]}  # fmt: skip
+        row: dict[str, Any] = {
+            "run": str(run.path),
+            "group": label,
+            "algo": s["algo"],
+            "seed": s["seed"],
+            "steps": s["steps"],
+        }
         setting = s.get("eval_setting") or {}
         row["curve_episodes"] = setting.get("curve_episodes")
         row["curve_pi_return"] = setting.get("curve_pi_return")
@@ -130,8 +145,9 @@ def load_runs(runs: list[Path]) -> pd.DataFrame:
             row["disagreement"] = pnn["policy"]["disagreement_mean"]
             row["disagreement_pi"] = pnn["pi"].get("disagreement_mean")
             row["disagreement_logged_p95"] = pnn.get("disagreement_logged", {}).get("p95")
-            row["disagreement_reference"] = max(row["disagreement_logged_p95"] or 0.0,
-                                                pnn["pi"].get("disagreement_p95", 0.0))  # fmt: skip
+            row["disagreement_reference"] = max(
+                row["disagreement_logged_p95"] or 0.0, pnn["pi"].get("disagreement_p95", 0.0)
+            )
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -147,14 +163,23 @@ def run_signals(summary: dict[str, Any]) -> tuple[list[dict[str, Any]], float | 
     meta_path = Path(summary.get("dataset", "")) / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
     columns = (meta.get("source", {}).get("config") or {}).get("columns") or {}
-    bounds = {e["name"]: e for e in meta.get("schema", {}).get("flatness", [])
-              + meta.get("schema", {}).get("actions", [])}  # fmt: skip
-    signals = [{"name": sig.name, "kind": "flatness" if sig in schema.FLATNESS else "action",
-                "tag": columns.get(sig.name) or sig.name, "unit": sig.unit,
-                "low": bounds.get(sig.name, {}).get("low", sig.low),
-                "high": bounds.get(sig.name, {}).get("high", sig.high),
-                "description": sig.description}
-               for sig in schema.FLATNESS + schema.ACTUATORS]  # fmt: skip
+    bounds = {
+        e["name"]: e
+        for e in meta.get("schema", {}).get("flatness", [])
+        + meta.get("schema", {}).get("actions", [])
+    }
+    signals = [
+        {
+            "name": sig.name,
+            "kind": "flatness" if sig in schema.FLATNESS else "action",
+            "tag": columns.get(sig.name) or sig.name,
+            "unit": sig.unit,
+            "low": bounds.get(sig.name, {}).get("low", sig.low),
+            "high": bounds.get(sig.name, {}).get("high", sig.high),
+            "description": sig.description,
+        }
+        for sig in schema.FLATNESS + schema.ACTUATORS
+    ]
     return signals, meta.get("sample_period_s")
 
 
@@ -182,8 +207,9 @@ def iqm_interval(x: np.ndarray, seed: int = 0) -> tuple[float, float]:
     x = np.asarray(x, dtype=float)
     if len(x) < 2 or np.allclose(x, x[0]):
         return float(x[0]), float(x[0])
-    res = stats.bootstrap((x,), iqm, n_resamples=2000, method="percentile",
-                          random_state=np.random.default_rng(seed))  # fmt: skip
+    res = stats.bootstrap(
+        (x,), iqm, n_resamples=2000, method="percentile", random_state=np.random.default_rng(seed)
+    )
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
@@ -204,9 +230,15 @@ def group_table(runs: pd.DataFrame) -> pd.DataFrame:
                 continue
             lo, hi = iqm_interval(g[col].to_numpy())
             pi = g[f"{where}_pi_return"]
-            row.update({f"{where}_return_iqm": iqm(g[col].to_numpy()), f"{where}_ci_low": lo,
-                        f"{where}_ci_high": hi, f"{where}_pi_return": float(pi.mean()),
-                        f"{where}_p_beats_pi": float((g[col] > pi).mean())})  # fmt: skip
+            row.update(
+                {
+                    f"{where}_return_iqm": iqm(g[col].to_numpy()),
+                    f"{where}_ci_low": lo,
+                    f"{where}_ci_high": hi,
+                    f"{where}_pi_return": float(pi.mean()),
+                    f"{where}_p_beats_pi": float((g[col] > pi).mean()),
+                }
+            )
             for i in range(schema.N_FLATNESS):
                 row[f"{where}_mean_change_{i + 1}"] = float(
                     g[f"{where}_mean_change_{i + 1}"].mean()
@@ -228,8 +260,12 @@ def improvement_table(runs: pd.DataFrame, where: str = "pnn") -> pd.DataFrame:
     if len(groups) >= 2:
         for b in groups:
             xb = runs.loc[runs.group == b, col].to_numpy()
-            table[b] = [float("nan") if a == b else probability_of_improvement(
-                runs.loc[runs.group == a, col].to_numpy(), xb) for a in groups]  # fmt: skip
+            table[b] = [
+                float("nan")
+                if a == b
+                else probability_of_improvement(runs.loc[runs.group == a, col].to_numpy(), xb)
+                for a in groups
+            ]
     beats = []
     for a in groups:
         g = runs[runs.group == a]
@@ -286,9 +322,7 @@ def fig_learning_curves(runs: pd.DataFrame) -> Figure:
             g = runs[runs.group == name]
             curves = []
             for run in g["run"]:
-                m = pd.read_csv(Path(run) / "metrics.csv")
-                e = m[m["kind"] == "eval"][["step", "eval_return"]].set_index("step")
-                curves.append(e["eval_return"])
+                curves.append(RunDir(run).eval_curve())
             frame = pd.concat(curves, axis=1)
             mean = frame.mean(axis=1)
             n = frame.shape[1]
@@ -296,27 +330,41 @@ def fig_learning_curves(runs: pd.DataFrame) -> Figure:
             ax.plot(mean.index, mean.values, color=colors[name], marker="o", ms=3, label=label)
             if n > 1:
                 std = frame.std(axis=1)
-                ax.fill_between(mean.index, mean - std, mean + std, color=colors[name],
-                                alpha=0.2, lw=0)  # fmt: skip
+                ax.fill_between(
+                    mean.index, mean - std, mean + std, color=colors[name], alpha=0.2, lw=0
+                )
         pis = _column(runs, "curve_pi_return").dropna()
         if len(pis) and np.allclose(pis, pis.iloc[0]):
-            ax.axhline(pis.iloc[0], color=PI_COLOR, ls="--", lw=1.5,
-                       label=f"factory PI, same episodes ({pis.iloc[0]:.1f})")  # fmt: skip
+            ax.axhline(
+                pis.iloc[0],
+                color=PI_COLOR,
+                ls="--",
+                lw=1.5,
+                label=f"factory PI, same episodes ({pis.iloc[0]:.1f})",
+            )
         elif len(pis):  # the groups were evaluated on different episodes or models
             for name in ordered_groups(runs):
                 v = runs.loc[runs.group == name, "curve_pi_return"].dropna()
                 if len(v):
-                    ax.axhline(v.mean(), color=colors[name], ls="--", lw=1,
-                               label=f"factory PI, {name}'s episodes ({v.mean():.1f})")  # fmt: skip
+                    ax.axhline(
+                        v.mean(),
+                        color=colors[name],
+                        ls="--",
+                        lw=1,
+                        label=f"factory PI, {name}'s episodes ({v.mean():.1f})",
+                    )
         ax.set_xlabel("training progress [gradient updates]")
         ax.set_ylabel("return = −Σ mean |flatness| [I]")
         if horizon:
             h = float(horizon)
             sec = ax.secondary_yaxis("right", functions=(lambda r: -r / h, lambda m: -m * h))
             sec.set_ylabel("mean |flatness| per sample [I]")
-        what = (f"{int(episodes)} episodes × {int(horizon)} samples{_seconds(horizon, dt)}, "
-                "the same starts at every evaluation" if episodes and horizon else
-                "evaluation episodes in the PNN model")  # fmt: skip
+        what = (
+            f"{int(episodes)} episodes × {int(horizon)} samples{_seconds(horizon, dt)}, "
+            "the same starts at every evaluation"
+            if episodes and horizon
+            else "evaluation episodes in the PNN model"
+        )
         ax.set_title(f"Learning curves in the PNN model of the mill (higher is better)\n{what}")
         ax.grid(alpha=0.3)
         ax.legend(loc="best")
@@ -331,13 +379,12 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     """One episode of ``run``'s policy against the factory PI from the same start: signed
     flatness per reference point (left) beside the actuator setpoints with their bounds
     (right). None when the run stored no traces (no comparison with PI)."""
-    path = run / "eval_traces.npz"
-    if not path.is_file():
+    tr = RunDir(run).traces()
+    if tr is None:
         return None
-    summary = json.loads((run / "summary.json").read_text())
+    summary = RunDir(run).summary()
     signals, dt = run_signals(summary)
     info = summary.get("traces") or {}
-    tr = np.load(path)
     where = "plant" if "plant_policy_flatness" in tr else "pnn"
     k = int(info.get("episode", 0))
     unit, scale = ("s", dt) if dt else ("samples", 1.0)
@@ -348,8 +395,11 @@ def fig_traces(run: Path, label: str) -> Figure | None:
         start = tr[f"{where}_initial_observation"][k, : schema.N_FLATNESS]
         flat = {who: np.vstack([start, v]) for who, v in flat.items()}
         t = np.arange(0, horizon + 1) * scale
-    actions = ({who: tr[f"{where}_{who}_action"][k] for who in ("pi", "policy")}
-               if f"{where}_policy_action" in tr else None)  # fmt: skip
+    actions = (
+        {who: tr[f"{where}_{who}_action"][k] for who in ("pi", "policy")}
+        if f"{where}_policy_action" in tr
+        else None
+    )
     head = summary["final"].get(where, {}).get("phases", {}).get("head", {}).get("steps")
     style = {
         "pi": {"color": PI_COLOR, "label": "factory PI", "lw": 1.6},
@@ -359,12 +409,23 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     act_sigs = [s for s in signals if s["kind"] == "action"]
     with plt.rc_context(STYLE):
         ncols = 2 if actions is not None else 1
-        fig, axes = plt.subplots(4, ncols, figsize=(6.2 * ncols + 1, 10), sharex=True,
-                                 squeeze=False, layout="constrained")  # fmt: skip
+        fig, axes = plt.subplots(
+            4,
+            ncols,
+            figsize=(6.2 * ncols + 1, 10),
+            sharex=True,
+            squeeze=False,
+            layout="constrained",
+        )
         for ax in axes.flat:
             if head and head[1] > head[0]:
-                ax.axvspan(head[0] * scale, head[1] * scale, color="0.92", lw=0,
-                           label="head end: PI holds its presets")  # fmt: skip
+                ax.axvspan(
+                    head[0] * scale,
+                    head[1] * scale,
+                    color="0.92",
+                    lw=0,
+                    label="head end: PI holds its presets",
+                )
             ax.grid(alpha=0.3)
         for i, sig in enumerate(flat_sigs):
             ax = axes[i, 0]
@@ -382,8 +443,10 @@ def fig_traces(run: Path, label: str) -> Figure | None:
         period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
         head_line, coil = _trace_origin(where, info, dt, unit)
         missing = "" if actions is not None else " (this run stored no actuator setpoints)"
-        fig.suptitle(f"{head_line}\nfactory PI against the policy, same start and noise{missing}"
-                     f"\n{coil}, episode {k + 1} of {n_episodes}{period}")  # fmt: skip
+        fig.suptitle(
+            f"{head_line}\nfactory PI against the policy, same start and noise{missing}"
+            f"\n{coil}, episode {k + 1} of {n_episodes}{period}"
+        )
     return fig
 
 
@@ -408,8 +471,7 @@ def _shared_legend(fig: Figure, axes) -> None:
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-    fig.legend(list(handles.values()), list(handles), loc="outside lower center",
-               ncol=len(handles))  # fmt: skip
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=len(handles))
 
 
 def _trace_origin(where: str, info: dict[str, Any], dt: float | None, unit: str):
@@ -459,44 +521,66 @@ def fig_mean_std(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> Figure:
             ax.set_title(f"{word[0].upper() + word[1:]} of |flatness| {WHERE[where]}{size}")
             ax.grid(axis="y", alpha=0.3)
             ax.legend(loc="best")
-            ax = axes[1, col]
-            w2 = 0.8 / len(names)
-            intervals = False
-            for j, name in enumerate(names):
-                g = runs[runs.group == name]
-                v = np.array([g[f"{where}_{stat}_change_{i + 1}"].mean()
-                              for i in range(schema.N_FLATNESS)])  # fmt: skip
-                lo_cols = [f"{where}_{stat}_change_lo_{i + 1}" for i in range(schema.N_FLATNESS)]
-                err = None
-                if all(c in g for c in lo_cols) and g[lo_cols].notna().all().all():
-                    lo = np.array([g[c].min() for c in lo_cols])
-                    hi = np.array([g[c.replace("_lo_", "_hi_")].max() for c in lo_cols])
-                    err = np.vstack([np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)])
-                    intervals = True
-                xs = x + (j - (len(names) - 1) / 2) * w2
-                bars = ax.bar(xs, v, w2, yerr=err, capsize=4, color=colors[name], label=name,
-                              error_kw={"lw": 1.2})  # fmt: skip
-                for b, val in zip(bars, v, strict=True):
-                    up = val < 0  # the label on the other side of zero than the bar
-                    ax.annotate(f"{val:+.0f} %", (b.get_x() + b.get_width() / 2, 0),
-                                xytext=(0, 3 if up else -3), textcoords="offset points",
-                                ha="center", va="bottom" if up else "top", fontsize=9)  # fmt: skip
-            ax.axhline(0, color="k", lw=0.8)
-            lo, hi = ax.get_ylim()  # room for the labels on both sides of zero
-            ax.set_ylim(min(lo, -0.12 * (hi - lo)), max(hi, 0.12 * (hi - lo)))
-            ax.set_xticks(x, ticks)
-            ax.set_ylabel(f"change of the {word} against PI [%]")
-            seeds = runs.groupby("group").size().max()
-            note = ""
-            if intervals and seeds == 1:
-                note = "\nwhiskers: 95 % interval, paired bootstrap over episodes"
-            elif intervals:
-                note = "\nwhiskers: outermost bounds of the seeds' 95 % intervals"
-            ax.set_title(f"Change of the {word} against PI (< 0: flatter){note}")
-            ax.grid(axis="y", alpha=0.3)
-            if len(names) > 1:
-                ax.legend(loc="best")
+            _change_panel(axes[1, col], runs, where, stat, word, ticks)
     return fig
+
+
+def _change_panel(
+    ax, runs: pd.DataFrame, where: str, stat: str, word: str, ticks: list[str]
+) -> None:
+    """The % change of the ``stat`` of |flatness| against PI per group, with the paired
+    bootstrap 95 % intervals as whiskers and the value on each bar."""
+    names, colors = ordered_groups(runs), group_colors(runs)
+    x = np.arange(schema.N_FLATNESS)
+    w2 = 0.8 / len(names)
+    intervals = False
+    for j, name in enumerate(names):
+        g = runs[runs.group == name]
+        v = np.array([g[f"{where}_{stat}_change_{i + 1}"].mean() for i in range(schema.N_FLATNESS)])
+        lo_cols = [f"{where}_{stat}_change_lo_{i + 1}" for i in range(schema.N_FLATNESS)]
+        err = None
+        if all(c in g for c in lo_cols) and g[lo_cols].notna().all().all():
+            lo = np.array([g[c].min() for c in lo_cols])
+            hi = np.array([g[c.replace("_lo_", "_hi_")].max() for c in lo_cols])
+            err = np.vstack([np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)])
+            intervals = True
+        xs = x + (j - (len(names) - 1) / 2) * w2
+        bars = ax.bar(
+            xs,
+            v,
+            w2,
+            yerr=err,
+            capsize=4,
+            color=colors[name],
+            label=name,
+            error_kw={"lw": 1.2},
+        )
+        for b, val in zip(bars, v, strict=True):
+            up = val < 0  # the label on the other side of zero than the bar
+            ax.annotate(
+                f"{val:+.0f} %",
+                (b.get_x() + b.get_width() / 2, 0),
+                xytext=(0, 3 if up else -3),
+                textcoords="offset points",
+                ha="center",
+                va="bottom" if up else "top",
+                fontsize=9,
+            )
+    ax.axhline(0, color="k", lw=0.8)
+    lo, hi = ax.get_ylim()  # room for the labels on both sides of zero
+    ax.set_ylim(min(lo, -0.12 * (hi - lo)), max(hi, 0.12 * (hi - lo)))
+    ax.set_xticks(x, ticks)
+    ax.set_ylabel(f"change of the {word} against PI [%]")
+    seeds = runs.groupby("group").size().max()
+    note = ""
+    if intervals and seeds == 1:
+        note = "\nwhiskers: 95 % interval, paired bootstrap over episodes"
+    elif intervals:
+        note = "\nwhiskers: outermost bounds of the seeds' 95 % intervals"
+    ax.set_title(f"Change of the {word} against PI (< 0: flatter){note}")
+    ax.grid(axis="y", alpha=0.3)
+    if len(names) > 1:
+        ax.legend(loc="best")
 
 
 def reality_gap(runs: pd.DataFrame) -> dict[str, Any]:
@@ -509,12 +593,17 @@ def reality_gap(runs: pd.DataFrame) -> dict[str, Any]:
         rho = float(stats.spearmanr(r["pnn_return"], r["plant_return"]).statistic)
     best_pnn = r.loc[r["pnn_return"].idxmax()]
     best_plant = r.loc[r["plant_return"].idxmax()]
-    return {"available": True, "spearman": rho, "n": len(r),
-            "picked_by_pnn": best_pnn["run"], "best_on_plant": best_plant["run"],
-            "picked_right": bool(best_pnn["run"] == best_plant["run"]),
-            "picked_plant_return": float(best_pnn["plant_return"]),
-            "best_plant_return": float(best_plant["plant_return"]),
-            "mean_gap": float((r["plant_return"] - r["pnn_return"]).mean())}  # fmt: skip
+    return {
+        "available": True,
+        "spearman": rho,
+        "n": len(r),
+        "picked_by_pnn": best_pnn["run"],
+        "best_on_plant": best_plant["run"],
+        "picked_right": bool(best_pnn["run"] == best_plant["run"]),
+        "picked_plant_return": float(best_pnn["plant_return"]),
+        "best_plant_return": float(best_plant["plant_return"]),
+        "mean_gap": float((r["plant_return"] - r["pnn_return"]).mean()),
+    }
 
 
 def _rho_text(gap: dict[str, Any]) -> str:
@@ -536,8 +625,16 @@ def fig_reality_gap(runs: pd.DataFrame, gap: dict[str, Any]) -> Figure | None:
         for name in ordered_groups(r):
             g = r[r.group == name]
             ax.scatter(g["pnn_return"], g["plant_return"], label=name, s=30, color=colors[name])
-        ax.scatter(r["pnn_pi_return"].mean(), r["plant_pi_return"].mean(), marker="*", s=160,
-                   color=PI_COLOR, edgecolor="k", label="factory PI", zorder=3)  # fmt: skip
+        ax.scatter(
+            r["pnn_pi_return"].mean(),
+            r["plant_pi_return"].mean(),
+            marker="*",
+            s=160,
+            color=PI_COLOR,
+            edgecolor="k",
+            label="factory PI",
+            zorder=3,
+        )
         limits = []
         for a, b in (("pnn_return", "pnn_pi_return"), ("plant_return", "plant_pi_return")):
             v = np.concatenate([r[a], r[b]])  # zoomed on the points: the ranking is the point
@@ -545,14 +642,21 @@ def fig_reality_gap(runs: pd.DataFrame, gap: dict[str, Any]) -> Figure | None:
             limits.append((v.min() - pad, v.max() + pad))
         (x0, x1), (y0, y1) = limits
         if max(x0, y0) < min(x1, y1):  # the diagonal crosses the view (not for a large gap)
-            ax.plot([max(x0, y0), min(x1, y1)], [max(x0, y0), min(x1, y1)], "k--", lw=0.8,
-                    label="plant = PNN")  # fmt: skip
+            ax.plot(
+                [max(x0, y0), min(x1, y1)],
+                [max(x0, y0), min(x1, y1)],
+                "k--",
+                lw=0.8,
+                label="plant = PNN",
+            )
         ax.set_xlim(*limits[0])
         ax.set_ylim(*limits[1])
         ax.set_xlabel("return in the PNN model [I]")
         ax.set_ylabel("return on the true plant [I]")
-        ax.set_title(f"Does the PNN rank policies as the plant does?\n{_rho_text(gap)}; mean "
-                     f"gap plant − PNN {gap['mean_gap']:+.1f} I")  # fmt: skip
+        ax.set_title(
+            f"Does the PNN rank policies as the plant does?\n{_rho_text(gap)}; mean "
+            f"gap plant − PNN {gap['mean_gap']:+.1f} I"
+        )
         ax.grid(alpha=0.3)
         ax.legend(loc="best")
     return fig
@@ -571,23 +675,37 @@ def fig_disagreement(runs: pd.DataFrame) -> tuple[Figure | None, list[str]]:
     pi = runs["disagreement_pi"].mean()
     for n, m in zip(names, means, strict=True):
         if m > ref:
-            warnings.append(f"{n}: mean disagreement {m:.3f} I exceeds the 95th percentile "
-                            f"on the data ({ref:.3f} I, logged actions and PI rollouts): "
-                            "its PNN scores are less trustworthy")  # fmt: skip
+            warnings.append(
+                f"{n}: mean disagreement {m:.3f} I exceeds the 95th percentile "
+                f"on the data ({ref:.3f} I, logged actions and PI rollouts): "
+                "its PNN scores are less trustworthy"
+            )
     with plt.rc_context(STYLE):
-        fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 0.9 * len(names)), 4.2),
-                               layout="constrained")  # fmt: skip
-        ax.bar(range(len(names)), means, 0.6, color=[colors[n] for n in names],
-               label="policy rollouts (mean)")  # fmt: skip
+        fig, ax = plt.subplots(
+            figsize=(max(6.0, 1.0 + 0.9 * len(names)), 4.2), layout="constrained"
+        )
+        ax.bar(
+            range(len(names)),
+            means,
+            0.6,
+            color=[colors[n] for n in names],
+            label="policy rollouts (mean)",
+        )
         ax.set_xlim(-0.7, len(names) - 0.3)
         ax.set_ylim(0, 1.45 * max(*means, ref, pi))  # room for the legend above the bars
         ax.axhline(ref, color=LIMIT_COLOR, ls="--", label="95th percentile on the data")
         ax.axhline(pi, color=PI_COLOR, ls=":", lw=2, label="factory PI rollouts (mean)")
-        ax.set_xticks(range(len(names)), names, rotation=30 if len(names) > 3 else 0,
-                      ha="right" if len(names) > 3 else "center")  # fmt: skip
+        ax.set_xticks(
+            range(len(names)),
+            names,
+            rotation=30 if len(names) > 3 else 0,
+            ha="right" if len(names) > 3 else "center",
+        )
         ax.set_ylabel("PNN disagreement [I]")
-        ax.set_title("Model uncertainty along the evaluation rollouts in the PNN\n"
-                     "above the red line: the policy drives the model beyond the data")  # fmt: skip
+        ax.set_title(
+            "Model uncertainty along the evaluation rollouts in the PNN\n"
+            "above the red line: the policy drives the model beyond the data"
+        )
         ax.grid(axis="y", alpha=0.3)
         ax.legend(loc="upper center", ncol=2)
     return fig, warnings
@@ -612,8 +730,10 @@ def change_table(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> str:
     """% change of mean / STD of |flatness| against PI per group, where and reference point,
     mean over seeds with the 95 % interval (the outermost over seeds)."""
     tags = [s["tag"] for s in signals if s["kind"] == "flatness"]
-    lines = ["| group | where | statistic | " + " | ".join(tags) + " |",
-             "|" + "---|" * (3 + len(tags))]  # fmt: skip
+    lines = [
+        "| group | where | statistic | " + " | ".join(tags) + " |",
+        "|" + "---|" * (3 + len(tags)),
+    ]
     for name in ordered_groups(runs):
         g = runs[runs.group == name]
         for where in ("pnn", "plant"):
@@ -627,8 +747,11 @@ def change_table(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> str:
                     if lo in g and g[lo].notna().all():
                         cell += f" [{g[lo].min():+.1f}, {g[hi].max():+.1f}]"
                     cells.append(cell)
-                lines.append(f"| {name} | {WHERE[where]} | {stat.replace('std', 'STD')} | "
-                             + " | ".join(cells) + " |")  # fmt: skip
+                lines.append(
+                    f"| {name} | {WHERE[where]} | {stat.replace('std', 'STD')} | "
+                    + " | ".join(cells)
+                    + " |"
+                )
     return "\n".join(lines)
 
 
@@ -665,7 +788,7 @@ def build(root: Path) -> Report:
     groups = group_table(runs)
     improvement = {w: t for w in ("pnn", "plant") if not (t := improvement_table(runs, w)).empty}
     gap = reality_gap(runs)
-    first = json.loads((runs_dirs[0] / "summary.json").read_text())
+    first = runs_dirs[0].summary()
     signals, _ = run_signals(first)
     rep = Report(runs, groups, improvement, gap, [], None, signals=signals)
     rep.figures["learning_curves"] = fig_learning_curves(runs)
@@ -683,8 +806,9 @@ def build(root: Path) -> Report:
         rep.notes["traces"] = "the traced run stored no eval_traces.npz"
     rep.figures["reality_gap"] = fig_reality_gap(runs, gap)
     if not gap["available"]:
-        rep.notes["reality_gap"] = ("not drawn: this data has no true plant (a mill's own "
-                                    "log), so the PNN is all there is")  # fmt: skip
+        rep.notes["reality_gap"] = (
+            "not drawn: this data has no true plant (a mill's own log), so the PNN is all there is"
+        )
     rep.figures["disagreement"], rep.warnings = fig_disagreement(runs)
     if rep.figures["disagreement"] is None:
         rep.notes["disagreement"] = "the runs stored no PNN disagreement"
@@ -714,9 +838,8 @@ def report(root: Path, out: Path | None = None) -> Path:
     rep = build(root)
     out = out or root / "report"
     out.mkdir(parents=True, exist_ok=True)
-    runs, groups = rep.runs, rep.groups
-    runs.to_csv(out / "runs.csv", index=False)
-    groups.to_csv(out / "groups.csv", index=False)
+    rep.runs.to_csv(out / "runs.csv", index=False)
+    rep.groups.to_csv(out / "groups.csv", index=False)
     if rep.improvement:
         pd.concat(rep.improvement, names=["where"]).to_csv(out / "improvement.csv")
     for name, fig in rep.figures.items():
@@ -725,77 +848,106 @@ def report(root: Path, out: Path | None = None) -> Path:
         else:  # no stale figure of an earlier report beside this one
             for ext in ("png", "pdf"):
                 (out / f"{name}.{ext}").unlink(missing_ok=True)
+    md = _scores_md(rep, root) + _improvement_md(rep) + _figures_md(rep) + _gap_md(rep.gap)
+    md += ["", "## Model uncertainty", ""]
+    calm = "No policy drives the PNN beyond the disagreement seen at logged actions."
+    md += [f"- WARNING {w}" for w in rep.warnings] or [calm]
+    (out / "report.md").write_text("\n".join(md) + "\n")
+    (out / "reality_gap.json").write_text(json.dumps(rep.gap, indent=1, default=str))
+    rep.close()
+    return out
 
-    md = [f"# flatness report: {root}", "",
-          f"{len(runs)} run(s) in {len(groups)} group(s). {_setting_text(runs)} Returns are "
-          "−Σ mean |flatness| over an episode [I]; higher is better.", "",
-          "## Scores (IQM over seeds, percentile bootstrap 95 % interval)", "",
-          markdown_table(groups, ["group", "seeds", "pnn_return_iqm", "pnn_ci_low", "pnn_ci_high",
-                                  "pnn_pi_return", "pnn_p_beats_pi", "plant_return_iqm",
-                                  "plant_ci_low", "plant_ci_high", "plant_pi_return",
-                                  "plant_p_beats_pi"]), "",
-          "## Change of mean / STD of |flatness| against PI, per reference point [%]", "",
-          "Mean over seeds [95 % interval: paired bootstrap over episodes; with several "
-          "seeds the outermost bounds of theirs]; negative: flatter than PI.", "",
-          change_table(runs, rep.signals), ""]  # fmt: skip
-    if rep.improvement:
-        md += ["## Probability of improvement", "",
-               "P(row beats column) over pairs of seeds, between configurations when there are "
-               "two or more; against the factory PI: the share of seeds whose policy beats the "
-               "PI on the same episodes (ties count half).", ""]  # fmt: skip
+
+SCORE_COLUMNS = ["group", "seeds"] + [
+    f"{where}_{c}"
+    for where in ("pnn", "plant")
+    for c in ("return_iqm", "ci_low", "ci_high", "pi_return", "p_beats_pi")
+]
+
+
+def _scores_md(rep: Report, root: Path) -> list[str]:
+    runs, groups = rep.runs, rep.groups
+    return [
+        f"# flatness report: {root}",
+        "",
+        f"{len(runs)} run(s) in {len(groups)} group(s). {_setting_text(runs)} Returns are "
+        "−Σ mean |flatness| over an episode [I]; higher is better.",
+        "",
+        "## Scores (IQM over seeds, percentile bootstrap 95 % interval)",
+        "",
+        markdown_table(groups, SCORE_COLUMNS),
+        "",
+        "## Change of mean / STD of |flatness| against PI, per reference point [%]",
+        "",
+        "Mean over seeds [95 % interval: paired bootstrap over episodes; with several "
+        "seeds the outermost bounds of theirs]; negative: flatter than PI.",
+        "",
+        change_table(runs, rep.signals),
+        "",
+    ]
+
+
+def _improvement_md(rep: Report) -> list[str]:
+    if not rep.improvement:
+        return []
+    md = [
+        "## Probability of improvement",
+        "",
+        "P(row beats column) over pairs of seeds, between configurations when there are "
+        "two or more; against the factory PI: the share of seeds whose policy beats the "
+        "PI on the same episodes (ties count half).",
+        "",
+    ]
     for where, table in rep.improvement.items():
-        md += [f"Return {WHERE[where]}:", "",
-               markdown_table(table.reset_index(), ["group", *table.columns]), ""]  # fmt: skip
-    md += ["## Figures", ""]
-    captions = {"learning_curves": "learning curves",
-                "traces": f"traces (best group by PNN IQM: {rep.traced})",
-                "mean_std": "mean and STD", "reality_gap": "reality gap",
-                "disagreement": "disagreement"}  # fmt: skip
+        md += [
+            f"Return {WHERE[where]}:",
+            "",
+            markdown_table(table.reset_index(), ["group", *table.columns]),
+            "",
+        ]
+    return md
+
+
+def _figures_md(rep: Report) -> list[str]:
+    md = ["## Figures", ""]
+    captions = {
+        "learning_curves": "learning curves",
+        "traces": f"traces (best group by PNN IQM: {rep.traced})",
+        "mean_std": "mean and STD",
+        "reality_gap": "reality gap",
+        "disagreement": "disagreement",
+    }
     for name in FIGURES:
         if rep.figures.get(name) is not None:
             md += [f"![{captions[name]}]({name}.png)", ""]
         elif name in rep.notes:
             md += [f"- {name}: {rep.notes[name]}.", ""]
-    md += ["## Reality gap", ""]
-    gap = rep.gap
-    if gap["available"]:
-        verdict = "would have picked the policy that is best on the true plant" if gap[
-            "picked_right"] else (f"would NOT have picked the best policy: its pick scores "
-                                  f"{gap['picked_plant_return']:.1f} on the true plant, the best "
-                                  f"{gap['best_plant_return']:.1f}")  # fmt: skip
-        if gap["n"] >= 3 and math.isfinite(gap["spearman"]):
-            rank = (f"Across {gap['n']} policies the PNN's ranking agrees with the true plant's "
-                    f"with Spearman ρ = {gap['spearman']:.2f}; the PNN {verdict}.")  # fmt: skip
-        elif gap["n"] >= 2:
-            rank = f"{_rho_text(gap)}; the PNN {verdict}."
-        else:
-            rank = f"{_rho_text(gap)}; one policy: no ranking to compare."
-        md.append(f"{rank} Mean gap (plant − PNN return): {gap['mean_gap']:+.1f}.")
+    return md
+
+
+def _gap_md(gap: dict[str, Any]) -> list[str]:
+    md = ["## Reality gap", ""]
+    if not gap["available"]:
+        return md + [
+            "No true plant for this data (a mill's own log): the PNN is all there is, so "
+            "no reality-gap figure is drawn."
+        ]
+    verdict = (
+        "would have picked the policy that is best on the true plant"
+        if gap["picked_right"]
+        else (
+            f"would NOT have picked the best policy: its pick scores "
+            f"{gap['picked_plant_return']:.1f} on the true plant, the best "
+            f"{gap['best_plant_return']:.1f}"
+        )
+    )
+    if gap["n"] >= 3 and math.isfinite(gap["spearman"]):
+        rank = (
+            f"Across {gap['n']} policies the PNN's ranking agrees with the true plant's "
+            f"with Spearman ρ = {gap['spearman']:.2f}; the PNN {verdict}."
+        )
+    elif gap["n"] >= 2:
+        rank = f"{_rho_text(gap)}; the PNN {verdict}."
     else:
-        md.append("No true plant for this data (a mill's own log): the PNN is all there is, so "
-                  "no reality-gap figure is drawn.")  # fmt: skip
-    md += ["", "## Model uncertainty", ""]
-    calm = "No policy drives the PNN beyond the disagreement seen at logged actions."
-    md += [f"- WARNING {w}" for w in rep.warnings] or [calm]
-    (out / "report.md").write_text("\n".join(md) + "\n")
-    (out / "reality_gap.json").write_text(json.dumps(gap, indent=1, default=str))
-    rep.close()
-    return out
-
-
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="flatness-report", description=__doc__.splitlines()[0])
-    ap.add_argument("dir", type=Path, help="a run directory or a multirun (sweep) directory")
-    ap.add_argument("--out", type=Path, default=None, help="default: DIR/report")
-    args = ap.parse_args(argv)
-    try:
-        out = report(args.dir, args.out)
-    except FileNotFoundError as err:
-        print(f"flatness-report: {err}", file=sys.stderr)
-        sys.exit(2)
-    drawn = [n for n in FIGURES if (out / f"{n}.png").is_file()]
-    print(f"flatness-report: {out}/report.md and figures {', '.join(drawn)} (PNG, PDF)")
-
-
-if __name__ == "__main__":
-    main()
+        rank = f"{_rho_text(gap)}; one policy: no ranking to compare."
+    return md + [f"{rank} Mean gap (plant − PNN return): {gap['mean_gap']:+.1f}."]

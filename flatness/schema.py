@@ -66,7 +66,7 @@ ACTION_NAMES: tuple[str, ...] = tuple(s.name for s in ACTUATORS)
 N_FLATNESS = len(FLATNESS)
 N_ACTIONS = len(ACTUATORS)
 
-# Columns of the per-step log (historian format, DESIGN.md). Other columns may follow.
+# Columns of the per-step log (historian format, docs/architecture.md). Other columns may follow.
 ID_COLUMNS: tuple[str, ...] = ("coil_id", "step", "time_s")
 LOG_COLUMNS: tuple[str, ...] = ID_COLUMNS + FLATNESS_NAMES + ACTION_NAMES
 # Optional columns: the actual actuator positions beside the setpoints (needed by the
@@ -127,14 +127,6 @@ def action_bounds(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Low and high actuator bounds as tensors of shape ``[4]`` in physical units."""
     return _bounds(ACTION_NAMES, bounds, dtype)
-
-
-def flatness_bounds(
-    bounds: Mapping[str, tuple[float, float]] | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Low and high flatness bounds (Table 1 ranges) as tensors of shape ``[4]``."""
-    return _bounds(FLATNESS_NAMES, bounds, dtype)
 
 
 def scale_action(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:

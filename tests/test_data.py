@@ -6,14 +6,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import build
 from hydra import compose, initialize_config_dir
 
 from flatness import schema
-from flatness.config import CONF_DIR as CONF
+from flatness.cache import TMP_PREFIX
+from flatness.cli.config import CONF_DIR as CONF
 from flatness.data.dataset import load_dataset, split_coils
 from flatness.data.mdp import build_transitions
-from flatness.data.store import TMP_PREFIX
-from flatness.make_dataset import build
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 
@@ -154,10 +154,18 @@ def test_cli_reports_config_errors_without_traceback(tmp_path):
     import sys
 
     out = subprocess.run(
-        [sys.executable, "-m", "flatness.make_dataset", "data.num_coils=0",
-         f"paths.cache_dir={tmp_path}", f"hydra.run.dir={tmp_path}/run"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "flatness.cli.data",
+            "data.num_coils=0",
+            f"paths.cache_dir={tmp_path}",
+            f"hydra.run.dir={tmp_path}/run",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 2
     assert "flatness-data: config error: data.num_coils must be >= 1" in out.stderr
     assert "Traceback" not in out.stderr
@@ -170,15 +178,18 @@ def test_synthetic_report_names_the_final_log(tmp_path):
     assert all(Path(f).is_file() for f in report["files"])
 
 
-def test_a_run_keeps_the_validation_report_and_links_its_dataset(tmp_path, capsys):
-    from flatness.make_dataset import dataset_for_run
+def test_a_run_keeps_the_validation_report_and_links_its_dataset(tmp_path):
+    from flatness.cli.config import dataset_request_of
+    from flatness.data.build import dataset_for_run
+    from flatness.data.validate import report_lines
 
     cfg = compose_cfg(tmp_path, "data.num_coils=3", "data.coil_length=30")
     first, second = tmp_path / "run1", tmp_path / "run2"
-    path, meta, cached = dataset_for_run(cfg, first)
-    fresh = capsys.readouterr().out
-    again, _, cached_again = dataset_for_run(cfg, second)
-    reused = capsys.readouterr().out
+    request = dataset_request_of(cfg)
+    path, meta, cached = dataset_for_run(request, cfg.paths.cache_dir, first)
+    fresh = "\n".join(report_lines(meta["validation"], cached=cached))
+    again, meta2, cached_again = dataset_for_run(request, cfg.paths.cache_dir, second)
+    reused = "\n".join(report_lines(meta2["validation"], cached=cached_again))
     assert not cached and cached_again and again == path
     assert fresh.startswith("validation: ") and reused.startswith("validation (cached")
     assert reused.split(": ", 1)[1] == fresh.split(": ", 1)[1]  # the same summary
@@ -193,7 +204,7 @@ def test_build_lock_is_a_filelock_that_excludes(tmp_path):
     import threading
     import time
 
-    import flatness.data.store as store
+    import flatness.cache as store
 
     assert "fcntl" not in vars(store)  # portable: filelock, also on Windows
     final = tmp_path / "cache" / "dataset" / "abc"

@@ -7,10 +7,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flatness.envs import PNNEnv
+from flatness.envs import MillEnv, PNNEnv
 from flatness.evaluate import compare_with_pi, flatness_stats, paired_bootstrap, percent_change
 from flatness.models.pnn import PNNEnsemble, PNNParams
-from flatness.plant import MillEnv, PIController
+from flatness.plant import PIController
 from flatness.report import iqm, iqm_interval, probability_of_improvement
 
 
@@ -63,7 +63,8 @@ def test_common_random_numbers_pi_against_itself_is_exactly_zero():
     model = PNNEnsemble(4, 4, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
     low, high = torch.tensor([7056.0, 65, 77, -0.01]), torch.tensor([7448.0, 104, 180, 0.18])
     pool = torch.randn(50, 4)
-    result, _ = _pi_vs_pi(lambda s: PNNEnv(model, pool, (low, high), batch_size=8, horizon=40,
-                                           seed=s))  # fmt: skip
+    result, _ = _pi_vs_pi(
+        lambda s: PNNEnv(model, pool, (low, high), batch_size=8, horizon=40, seed=s)
+    )
     assert result["mean_abs_change_pct"] == [0.0] * 4
     assert "disagreement_mean" in result["policy"]

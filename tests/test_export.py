@@ -70,8 +70,12 @@ def observations(n: int = 256) -> torch.Tensor:
 
 
 def export_cli(policy_file, *args):
-    return subprocess.run([sys.executable, "-m", "flatness.export", str(policy_file), *args],
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "flatness.cli.export", str(policy_file), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_the_logged_limits_are_the_logs_own_rates_and_presets(limits):
@@ -79,8 +83,7 @@ def test_the_logged_limits_are_the_logs_own_rates_and_presets(limits):
     log = log[log.step < log.step.max()]  # the last sample of a coil starts no transition
     steps = log.sort_values(["coil_id", "step"]).groupby("coil_id")
     change = steps[list(schema.ACTION_NAMES)].diff().abs().dropna().to_numpy()
-    np.testing.assert_allclose(limits["max_rate"], np.percentile(change, 99.9, axis=0),
-                               rtol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(limits["max_rate"], np.percentile(change, 99.9, axis=0), rtol=1e-5)
     first = steps[list(schema.ACTION_NAMES)].first().to_numpy()
     np.testing.assert_allclose(limits["preset"], np.median(first, axis=0), rtol=1e-6)
     assert limits["observation"]["low"] == [-LIMIT] * 4 and limits["rate_samples"] == 6 * 198
@@ -121,24 +124,51 @@ def adversarial_pairs(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     low, high, span = LOW.numpy(), HIGH.numpy(), SPAN.numpy()
     obs = rng.normal(0.0, 8.0, (n, 4))
-    special = np.array([np.nan, np.inf, -np.inf, 1e30, -1e30, 3.4e38, -3.4e38, 1000.0,
-                        LIMIT, -LIMIT, LIMIT * 1.0001, -LIMIT * 1.0001, 1e-45, 0.0])  # fmt: skip
+    special = np.array(
+        [
+            np.nan,
+            np.inf,
+            -np.inf,
+            1e30,
+            -1e30,
+            3.4e38,
+            -3.4e38,
+            1000.0,
+            LIMIT,
+            -LIMIT,
+            LIMIT * 1.0001,
+            -LIMIT * 1.0001,
+            1e-45,
+            0.0,
+        ]
+    )
     mask = rng.random((n, 4)) < 0.08
     obs[mask] = rng.choice(special, mask.sum())
     prev = low + rng.random((n, 4)) * span
     kinds = rng.integers(0, 8, (n, 4))
     bad = rng.random((n, 4)) < 0.08
-    outside = np.where(kinds % 2 == 0, low - span * rng.random((n, 4)),
-                       high + span * rng.random((n, 4)))  # fmt: skip
+    outside = np.where(
+        kinds % 2 == 0, low - span * rng.random((n, 4)), high + span * rng.random((n, 4))
+    )
     prev_special = np.select(
         [kinds == 0, kinds == 1, kinds == 2, kinds == 3, kinds == 4, kinds == 5],
-        [np.full((n, 4), np.nan), np.full((n, 4), np.inf), np.full((n, 4), -1e30),
-         np.full((n, 4), 1e30), low - 1e-3 * span, high + 1e-3 * span], outside,
-    )  # fmt: skip
+        [
+            np.full((n, 4), np.nan),
+            np.full((n, 4), np.inf),
+            np.full((n, 4), -1e30),
+            np.full((n, 4), 1e30),
+            low - 1e-3 * span,
+            high + 1e-3 * span,
+        ],
+        outside,
+    )
     prev[bad] = prev_special[bad]
     edge = rng.random((n, 4)) < 0.03  # exactly at the bounds
-    prev[edge] = np.where(rng.random(edge.sum()) < 0.5, np.broadcast_to(low, (n, 4))[edge],
-                          np.broadcast_to(high, (n, 4))[edge])  # fmt: skip
+    prev[edge] = np.where(
+        rng.random(edge.sum()) < 0.5,
+        np.broadcast_to(low, (n, 4))[edge],
+        np.broadcast_to(high, (n, 4))[edge],
+    )
     with np.errstate(over="ignore"):
         return obs.astype(np.float32), prev.astype(np.float32)
 
@@ -173,8 +203,9 @@ def test_any_input_gives_a_finite_bounded_rate_limited_action_and_flags_the_impl
 @pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
 def test_export_files_match_torch_and_carry_their_sidecar(policy_file, fmt, tmp_path):
     out = tmp_path / f"exported.{fmt}"
-    res = export_cli(policy_file, "--format", fmt, "--output", str(out), "--max-rate",
-                     "20", "2", "5", "0.01")  # fmt: skip
+    res = export_cli(
+        policy_file, "--format", fmt, "--output", str(out), "--max-rate", "20", "2", "5", "0.01"
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     side = json.loads((tmp_path / f"exported.{fmt}.json").read_text())
     assert side["inputs"]["observation"]["signals"] == list(schema.FLATNESS_NAMES)
@@ -197,8 +228,9 @@ def test_export_files_match_torch_and_carry_their_sidecar(policy_file, fmt, tmp_
     assert (np.abs(got - previous.numpy()) <= np.array([20, 2, 5, 0.01]) + 1e-4).all()
 
 
-def test_the_default_rate_limit_is_the_logged_one_and_none_turns_it_off(policy_file, limits,
-                                                                        tmp_path):  # fmt: skip
+def test_the_default_rate_limit_is_the_logged_one_and_none_turns_it_off(
+    policy_file, limits, tmp_path
+):
     res = export_cli(policy_file, "--output", str(tmp_path / "a.onnx"))
     assert res.returncode == 0, res.stderr[-2000:]
     side = json.loads((tmp_path / "a.onnx.json").read_text())
@@ -269,8 +301,15 @@ def test_export_errors_name_what_to_change(policy_file, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     torch.manual_seed(0)
     path = tmp_path / "cql.pt"
-    save_policy(path, make_tanh_normal_actor(STATS, 4, **NETWORKS), "tanh_normal", NETWORKS,
-                STATS, LOW, HIGH)  # fmt: skip
+    save_policy(
+        path,
+        make_tanh_normal_actor(STATS, 4, **NETWORKS),
+        "tanh_normal",
+        NETWORKS,
+        STATS,
+        LOW,
+        HIGH,
+    )
     res = export_cli(path)
     assert res.returncode == 2 and "export takes deterministic actors" in res.stderr
     increments = write_policy(tmp_path / "inc.pt")

@@ -1,4 +1,4 @@
-"""The fast training step: batched critics, fused optimiser and target update, index sampling.
+"""The fast training step: batched critics, fused optimiser and target update, replay buffer.
 
 Each piece is checked against the reference it replaces (TorchRL's vmap over the critic
 module, torch's default Adam, TorchRL's SoftUpdate, TorchRL's replay buffer): same losses,
@@ -15,10 +15,19 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
+from torchrl.data import (
+    PrioritizedSampler,
+    RandomSampler,
+    SamplerWithoutReplacement,
+    SliceSampler,
+    TensorDictReplayBuffer,
+    TensorStorage,
+)
+from torchrl.envs.transforms import ActionScaling
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import SoftUpdate
 
-from flatness.data.replay import IndexSampler, make_replay_buffer
+from flatness.data.replay import GatherStorage, action_scaling, make_replay_buffer
 from flatness.models import make_actor, make_critics, plan_of, run_plan
 from flatness.models.networks import Normalize, QValueNet
 from flatness.objectives import NonFiniteError, SQLLoss, make_loss, make_updater
@@ -60,7 +69,7 @@ def pair(n: int, **kwargs) -> tuple[SQLLoss, SQLLoss]:
                     p + 0.05 * torch.randn(p.shape, generator=g)
                     if p.is_floating_point() and p.ndim > 1
                     else p
-                )  # fmt: skip
+                )
             )
             getattr(ref, name).data.update_(getattr(fast, name).data)
     for loss in (fast, ref):
@@ -96,8 +105,7 @@ def test_batched_path_gives_the_losses_and_gradients_of_the_vmap_path(n, aggrega
         assert g_fast.keys() == g_ref.keys()
         for k in g_ref:
             assert g_ref[k] is not None and g_ref[k].abs().sum() > 0, (name, k)
-            torch.testing.assert_close(g_fast[k], g_ref[k], msg=f"{name}.{k}",
-                                       rtol=1e-4, atol=1e-6)  # fmt: skip
+            torch.testing.assert_close(g_fast[k], g_ref[k], msg=f"{name}.{k}", rtol=1e-4, atol=1e-6)
 
 
 def test_plans_evaluate_the_networks_exactly():
@@ -139,12 +147,14 @@ def test_foreach_soft_update_equals_torchrl_soft_update():
 
 
 def test_fused_updates_track_the_default_ones():
-    algo = {"name": "sql", "networks": {"hidden_sizes": [32, 32]},
-            "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 3}}  # fmt: skip
+    algo = {
+        "name": "sql",
+        "networks": {"hidden_sizes": [32, 32]},
+        "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 3},
+    }
     runs = []
     for fused, impl in ((True, "batched"), (False, "vmap")):
-        cfg = {**algo, "optim": {"fused": fused},
-               "loss": {**algo["loss"], "impl": impl}}  # fmt: skip
+        cfg = {**algo, "optim": {"fused": fused}, "loss": {**algo["loss"], "impl": impl}}
         torch.manual_seed(0)
         updater = make_updater(make_loss(cfg, STATS), cfg)
         assert updater.optimizers["critic"].defaults["fused"] is fused
@@ -152,30 +162,188 @@ def test_fused_updates_track_the_default_ones():
         for i in range(6):
             updater.update(batch(64, seed=i))
         runs.append(updater.loss)
-    for name in ("actor_network_params", "qvalue_network_params",
-                 "target_actor_network_params", "target_qvalue_network_params"):  # fmt: skip
+    for name in (
+        "actor_network_params",
+        "qvalue_network_params",
+        "target_actor_network_params",
+        "target_qvalue_network_params",
+    ):
         for k, v in getattr(runs[1], name).items(True, True):
-            torch.testing.assert_close(getattr(runs[0], name).get(k), v, msg=f"{name}.{k}",
-                                       rtol=1e-4, atol=1e-6)  # fmt: skip
+            torch.testing.assert_close(
+                getattr(runs[0], name).get(k), v, msg=f"{name}.{k}", rtol=1e-4, atol=1e-6
+            )
 
 
-def test_index_sampler_draws_the_replay_buffers_batches():
+def replay_data(tmp_path, n: int = 3000, coil: int = 100):
+    """``bench_replay``'s synthetic dataset (coils of ``coil`` steps), memory-mapped."""
     sys.path.insert(0, str(BENCH))
-    from bench_losses import dataset
+    from bench_replay import dataset
 
-    data = dataset(500)
-    rb = make_replay_buffer(data, "train", 32, seed=4, scale_actions=True)
-    sampler = IndexSampler(data, "train", 32, seed=4, scale_actions=True, in_memory=True)
-    unpacked = IndexSampler(data, "train", 32, seed=4, scale_actions=True)
-    assert len(sampler) == 500 and sampler._packed and not unpacked._packed
+    td, meta = dataset(n, coil=coil)
+    td.memmap(tmp_path / "td")
+    return TensorDict.load_memmap(tmp_path / "td"), meta
+
+
+def plain_buffer(data, split: str, batch_size: int, generator, sampler=None, scale=True):
+    """TorchRL's buffer as documented: TensorStorage, a sampler and ActionScaling."""
+    td, meta = data
+    start, stop = meta["split_ranges"][split]
+    low, high = (torch.tensor(meta["normalisation"]["action"][k]) for k in ("low", "high"))
+    transform = None
+    if scale:
+        transform = ActionScaling(
+            in_keys_inv=[], in_keys=["action"], loc=(high + low) / 2, scale=(high - low) / 2
+        )
+    return TensorDictReplayBuffer(
+        storage=TensorStorage(td[start:stop]),
+        sampler=RandomSampler() if sampler is None else sampler,
+        batch_size=batch_size,
+        generator=generator,
+        transform=transform,
+    )
+
+
+def assert_same_batches(a: TensorDict, b: TensorDict) -> None:
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize(
+    ("in_memory", "split", "scale"),
+    [(True, "train", True), (False, "train", True), (True, "val", True), (False, "test", False)],
+)
+def test_the_buffer_draws_the_batches_of_torchrls_plain_buffer(tmp_path, in_memory, split, scale):
+    data = replay_data(tmp_path)
+    g, g_ref = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+    rb = make_replay_buffer(data, split, 32, generator=g, in_memory=in_memory, scale_actions=scale)
+    ref = plain_buffer(data, split, 32, g_ref, scale=scale)
+    assert isinstance(rb.storage, GatherStorage) and isinstance(rb.storage, TensorStorage)
+    assert rb.storage.packed is in_memory and isinstance(rb.sampler, RandomSampler)
+    start, stop = data[1]["split_ranges"][split]
+    assert len(rb) == len(ref) == stop - start > 0
     for _ in range(3):
-        a, b, c = rb.sample(), sampler.sample(), unpacked.sample()
+        a, b = rb.sample(), ref.sample()
+        assert_same_batches(a, b)
+        assert torch.equal(g.get_state(), g_ref.get_state())
+    stored = ref.storage[b["index"]]["action"]  # physical units, untouched
+    assert stored[:, 0].min() > 7000
+    if scale:
+        assert a["action"].abs().max() <= 1 and not torch.equal(a["action"], stored)
+
+
+def test_the_buffer_gives_the_old_index_samplers_batches_bit_for_bit(tmp_path):
+    sys.path.insert(0, str(BENCH))
+    from bench_replay import OldIndexSampler
+
+    data = replay_data(tmp_path)
+    g, g_old = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    rb = make_replay_buffer(data, "train", 64, generator=g, in_memory=True, scale_actions=True)
+    old = OldIndexSampler(data, "train", 64, g_old, in_memory=True, scale_actions=True)
+    for _ in range(3):
+        a, b = rb.sample(), old.sample()
         assert set(a.keys(True, True)) - set(b.keys(True, True)) == {"index"}
-        assert set(b.keys(True, True)) == set(c.keys(True, True))
-        for k in b.keys(True, True):
-            torch.testing.assert_close(b[k], a[k], msg=str(k))
-            torch.testing.assert_close(c[k], a[k], msg=str(k))
-    assert b["action"].abs().max() <= 1
+        assert_same_batches(a.exclude("index"), b)
+        assert torch.equal(g.get_state(), g_old.get_state())
+    # a checkpoint saves the generator's state; restoring it replays the same batches
+    state = g.get_state()
+    after = [rb.sample() for _ in range(2)]
+    g.set_state(state)
+    for batch in after:
+        assert_same_batches(rb.sample(), batch)
+
+
+@pytest.mark.parametrize("in_memory", [True, False])
+def test_a_slice_sampler_over_coils_can_be_swapped_in(tmp_path, in_memory):
+    data = replay_data(tmp_path)
+    meta = data[1]
+
+    def sampler():
+        return SliceSampler(slice_len=10, traj_key="coil_id", cache_values=True)
+
+    g, g_ref = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    rb = make_replay_buffer(
+        data, "val", 40, generator=g, in_memory=in_memory, scale_actions=True, sampler=sampler()
+    )
+    ref = plain_buffer(data, "val", 40, g_ref, sampler=sampler())
+    start, stop = meta["split_ranges"]["val"]
+    val_coils = data[0]["coil_id"][start:stop].unique()
+    for _ in range(3):
+        a, b = rb.sample(), ref.sample()
+        assert_same_batches(a, b)
+        slices = a.reshape(4, 10)  # 4 slices of 10 consecutive steps of one coil each
+        assert (slices["coil_id"] == slices["coil_id"][:, :1]).all()
+        assert (slices["step"].diff(dim=1) == 1).all()
+        assert torch.isin(slices["coil_id"], val_coils).all()
+        assert a["action"].abs().max() <= 1
+
+
+def test_other_samplers_can_be_swapped_in(tmp_path):
+    data = replay_data(tmp_path)
+    n = data[1]["split_ranges"]["train"][1]
+    rb = make_replay_buffer(
+        data, "train", 100, seed=0, in_memory=True, sampler=SamplerWithoutReplacement()
+    )
+    seen = torch.cat([rb.sample()["index"] for _ in range(n // 100)])
+    assert torch.equal(seen.sort().values, torch.arange(n))  # each transition once an epoch
+    try:
+        prioritized = PrioritizedSampler(max_capacity=n, alpha=1.0, beta=1.0)
+    except RuntimeError as err:  # torchrl's C++ sum trees could not be loaded
+        pytest.skip(f"PrioritizedSampler is not available in this install: {err}")
+    rb = make_replay_buffer(
+        data,
+        "train",
+        64,
+        seed=0,
+        in_memory=True,
+        scale_actions=True,
+        sampler=prioritized,
+        priority_key="td_error",
+    )
+    batch = rb.sample()
+    assert "priority_weight" in batch.keys() and batch["action"].abs().max() <= 1
+    priority = torch.full((n,), 1e-8)
+    priority[:10] = 1.0
+    rb.update_priority(torch.arange(n), priority)
+    batch = rb.sample()
+    assert (batch["index"] < 10).float().mean() > 0.9
+    batch["td_error"] = torch.rand(64)
+    rb.update_tensordict_priority(batch)
+
+
+def test_the_storage_reads_and_writes_like_a_tensor_storage(tmp_path):
+    data = replay_data(tmp_path, n=400)
+    td, meta = data
+    rb = make_replay_buffer(data, "train", 8, seed=0, in_memory=True, scale_actions=True)
+    storage, view = rb.storage, td[: meta["split_ranges"]["train"][1]]
+    scale = action_scaling(meta)
+    for index in (5, slice(10, 20), torch.tensor([3, 1, 4]), (torch.tensor([3, 1, 4]),)):
+        got, want = storage[index], view[index]
+        assert torch.equal(got["action"], (want["action"] - scale.loc) / scale.scale)
+        assert torch.equal(got["observation"], want["observation"])
+    # writes take the scaled actions back to the stored units, into the packed blocks
+    batch = rb.sample()
+    batch["observation"] += 1.0
+    storage.set(batch["index"], batch.exclude("index"), set_cursor=False)
+    again = storage[batch["index"]]
+    assert torch.equal(again["observation"], batch["observation"])
+    torch.testing.assert_close(again["action"], batch["action"])
+    assert view["action"][:, 0].min() > 7000  # the dataset itself was copied, not written
+    # a state dict loaded into a fresh storage reads back the same rows
+    fresh = GatherStorage(
+        view.clone().zero_(), pack=True, action_loc=scale.loc, action_scale=scale.scale
+    )
+    fresh.load_state_dict(storage.state_dict())
+    assert_same_batches(fresh[batch["index"]], again)
+
+
+def test_the_replay_benchmark_runs(capsys):
+    sys.path.insert(0, str(BENCH))
+    import bench_replay
+
+    medians = bench_replay.main(["--tiny"])
+    out = capsys.readouterr().out
+    assert "(b) - (a)" in out and len(medians) == 5 and all(us > 0 for us in medians.values())
 
 
 def test_the_speed_benchmark_runs(capsys):
@@ -190,8 +358,15 @@ def test_the_speed_benchmark_runs(capsys):
 
 # ------------------------------------------------------------------ numerical failure
 def _sql_updater(on_nonfinite: str):
-    algo = {"name": "sql", "networks": {"hidden_sizes": [16, 16]},
-            "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 2}}  # fmt: skip
+    algo = {
+        "name": "sql",
+        "networks": {"hidden_sizes": [16, 16]},
+        "loss": {
+            "_target_": "flatness.objectives.SQLLoss",
+            "num_qvalue_nets": 2,
+            "loss_function": "l2",
+        },
+    }
     torch.manual_seed(0)
     return make_updater(make_loss(algo, STATS), algo, on_nonfinite=on_nonfinite)
 
@@ -215,7 +390,7 @@ def test_a_non_finite_batch_can_be_skipped_and_is_counted():
     bad["observation"][0] = 1e38  # finite inputs whose squared error overflows to inf
     before = updater.loss.state_dict()
     out = updater.update(bad)
-    assert "skipped" in out and updater.skipped == 1 and updater.steps == 1
+    assert out is None and updater.skipped == 1 and updater.steps == 1
     after = updater.loss.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     out = updater.update(batch())  # the next good batch trains as usual

@@ -11,16 +11,20 @@ import sys
 import time
 from pathlib import Path
 
+from helpers import build, evaluation_model
 from hydra import compose, initialize_config_dir
 
-from flatness.config import CONF_DIR
+from flatness.cache import TMP_PREFIX
+from flatness.cli.config import CONF_DIR
 from flatness.data.dataset import is_complete, verify_dataset
-from flatness.data.store import TMP_PREFIX
-from flatness.fit_model import evaluation_model
-from flatness.make_dataset import build
 
-SMALL = ["data.num_coils=12", "data.coil_length=120", "model.pnn.max_epochs=3",
-         "model.quality.horizons=[1]", "model.quality.max_windows=100"]  # fmt: skip
+SMALL = [
+    "data.num_coils=12",
+    "data.coil_length=120",
+    "model.pnn.max_epochs=3",
+    "model.quality.horizons=[1]",
+    "model.quality.max_windows=100",
+]
 
 
 def cfg_for(cache: Path, *extra):
@@ -48,7 +52,7 @@ def test_killed_dataset_and_pnn_writes_leave_nothing_a_later_run_reads(tmp_path)
     writes the PNN) until 5 hit a running job; after each, every final cache entry is
     complete and intact."""
     cache = tmp_path / "cache"
-    cmd = [sys.executable, "-m", "flatness.fit_model", f"paths.cache_dir={cache}", *SMALL]
+    cmd = [sys.executable, "-m", "flatness.cli.model", f"paths.cache_dir={cache}", *SMALL]
     rng = random.Random(9)
     kills = attempts = 0
     while kills < 5 and attempts < 12:

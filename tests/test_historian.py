@@ -8,15 +8,15 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from helpers import build
 from hydra import compose, initialize_config_dir
 
 from flatness import schema
-from flatness.config import CONF_DIR
+from flatness.cli.config import CONF_DIR
 from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import build_transitions
 from flatness.data.replay import make_replay_buffer
-from flatness.make_dataset import build
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 
@@ -30,14 +30,17 @@ def compose_cfg(tmp_path, *overrides):
 
 def historian(tmp_path, path, *overrides):
     return compose_cfg(
-        tmp_path, "data=historian", f"data.path={path}", "data.validation.min_coil_length=10",
+        tmp_path,
+        "data=historian",
+        f"data.path={path}",
+        "data.validation.min_coil_length=10",
         *overrides,
-    )  # fmt: skip
+    )
 
 
 @pytest.fixture(scope="module")
 def log():
-    """A clean historian-format log: 4 coils x 60 samples, columns as DESIGN.md names them."""
+    """A clean historian-format log: 4 coils x 60 samples, columns as the schema names them."""
     return simulate_log(num_coils=4, coil_length=60, seed=11)[list(schema.LOG_COLUMNS)]
 
 
@@ -92,9 +95,12 @@ def test_csv_and_parquet_directory_and_units(tmp_path, log):
     msg = assert_fails(tmp_path, d, "data.columns.coil_id")
     assert "data.columns.rolling_force_kN" in msg
     _, meta, report = report_of(
-        tmp_path, d, "data.columns.coil_id=Coil", "data.columns.rolling_force_kN=RF_MN",
+        tmp_path,
+        d,
+        "data.columns.coil_id=Coil",
+        "data.columns.rolling_force_kN=RF_MN",
         "data.units.rolling_force_kN=1000",
-    )  # fmt: skip
+    )
     assert meta["n_coils"] == 4 and report["rows_kept"] == len(log)
     ref, _ = build_transitions(log)
     td, _ = load_dataset(tmp_path / "cache" / "dataset" / meta["source"]["config_key"])
@@ -301,10 +307,19 @@ def test_cli_exit_code_and_report_file(tmp_path, log):
     path = write(_broken(log, "flatness_1", [3], np.nan), tmp_path / "nan.parquet")
     run = tmp_path / "run"
     out = subprocess.run(
-        [sys.executable, "-m", "flatness.make_dataset", "data=historian", f"data.path={path}",
-         f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={run}"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "flatness.cli.data",
+            "data=historian",
+            f"data.path={path}",
+            f"paths.cache_dir={tmp_path}/cache",
+            f"hydra.run.dir={run}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 3, out.stderr
     assert "the data failed validation" in out.stderr and "Traceback" not in out.stderr
     report = json.loads((run / "validation_report.json").read_text())
@@ -364,11 +379,17 @@ def test_few_coils_still_fill_every_split(tmp_path, log):
 # ------------------------------------------------- a mill's own export, as a mill writes it
 # Its tag names, ISO timestamps, force in MN, tilt in µm, extra columns, `;` and `,`.
 MILL_TAGS = {
-    "coil_id": "COIL_NO", "time_s": "TIMESTAMP",
-    "flatness_1": "FLT_DS_EDGE", "flatness_2": "FLT_DS_QTR", "flatness_3": "FLT_OS_QTR",
-    "flatness_4": "FLT_OS_EDGE", "rolling_force_kN": "RF_MN", "wr_bending_kN": "WRB_KN",
-    "ir_bending_kN": "IRB_KN", "roll_tilt_mm": "TILT_UM",
-}  # fmt: skip
+    "coil_id": "COIL_NO",
+    "time_s": "TIMESTAMP",
+    "flatness_1": "FLT_DS_EDGE",
+    "flatness_2": "FLT_DS_QTR",
+    "flatness_3": "FLT_OS_QTR",
+    "flatness_4": "FLT_OS_EDGE",
+    "rolling_force_kN": "RF_MN",
+    "wr_bending_kN": "WRB_KN",
+    "ir_bending_kN": "IRB_KN",
+    "roll_tilt_mm": "TILT_UM",
+}
 MILL_COLUMNS = [f"data.columns.{k}={v}" for k, v in MILL_TAGS.items()]
 MILL_UNITS = ["data.units.rolling_force_kN=1000", "data.units.roll_tilt_mm=0.001"]
 MILL = ["data.csv_sep=';'", "data.csv_decimal=','", *MILL_COLUMNS, *MILL_UNITS]

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import copy
+import inspect
 
 import pytest
 import torch
+from helpers import build
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -15,11 +17,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import TD3BCLoss
 
-from flatness.config import CONF_DIR
+from flatness.cli.config import CONF_DIR
+from flatness.cli.config import shipped_algo as algo_defaults
 from flatness.data.replay import make_replay_buffer
-from flatness.make_dataset import build
 from flatness.models import make_actor, make_critics, physical_policy
-from flatness.objectives import RECIPES, SQLLoss, algo_defaults, make_loss, make_updater
+from flatness.objectives import RECIPES, SQLLoss, make_loss, make_updater
 from flatness.schema import ConfigError
 
 STATS = {"mean": [0.0] * 4, "std": [1.0] * 4}
@@ -61,20 +63,44 @@ def grads(params) -> dict:
 
 
 # ------------------------------------------------------------------ TD3+BC special case
-@pytest.mark.parametrize("impl", ["batched", "vmap"])
-def test_first_critic_with_two_equals_torchrl_td3bc(impl):
+def test_defaults_are_td3bcloss_s_where_the_paper_fixes_nothing():
+    ours = inspect.signature(SQLLoss).parameters
+    theirs = inspect.signature(TD3BCLoss).parameters
+    differ = {k for k in ours.keys() & theirs.keys() if ours[k].default != theirs[k].default}
+    # SQL's own, fixed by the paper (Table 2): N = 4, alpha = 20; reduction: None in
+    # TD3BCLoss means "mean", which SQLLoss names
+    assert differ == {"num_qvalue_nets", "alpha", "reduction"}, differ
+    assert ours["alpha"].default == 20.0 and ours["loss_function"].default == "smooth_l1"
+    assert theirs["reduction"].default is None and ours["reduction"].default == "mean"
+
+
+@pytest.mark.parametrize(
+    "impl, loss_function", [("batched", None), ("vmap", None), ("batched", "l2"), ("vmap", "l2")]
+)
+def test_first_critic_with_two_equals_torchrl_td3bc(impl, loss_function):
+    # with its own defaults (smooth L1) and with the paper's squared error, both ways
     torch.manual_seed(0)
     actor = make_actor(STATS, 4, **SMALL)
     critic = make_critics(1, STATS, 4, **SMALL)[0]
     spec = actor.spec["action"]
-    kw = {"alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, "loss_function": "l2"}
-    ref = TD3BCLoss(copy.deepcopy(actor), copy.deepcopy(critic), action_spec=spec,
-                    num_qvalue_nets=2, **kw)  # fmt: skip
-    ours = SQLLoss(copy.deepcopy(actor), copy.deepcopy(critic), num_qvalue_nets=2,
-                   actor_q_aggregation="first", impl=impl, **kw)  # fmt: skip
+    kw = {} if loss_function is None else {"loss_function": loss_function}
+    ref = TD3BCLoss(copy.deepcopy(actor), copy.deepcopy(critic), action_spec=spec, **kw)
+    ours = SQLLoss(
+        copy.deepcopy(actor),
+        copy.deepcopy(critic),
+        num_qvalue_nets=2,
+        alpha=2.5,
+        actor_q_aggregation="first",
+        impl=impl,
+        **kw,
+    )
     assert ours.impl == impl
-    for name in ("actor_network_params", "qvalue_network_params",
-                 "target_actor_network_params", "target_qvalue_network_params"):  # fmt: skip
+    for name in (
+        "actor_network_params",
+        "qvalue_network_params",
+        "target_actor_network_params",
+        "target_qvalue_network_params",
+    ):
         getattr(ours, name).data.update_(getattr(ref, name).data)
     for loss in (ref, ours):
         loss.make_value_estimator(gamma=0.99)
@@ -191,8 +217,11 @@ def test_actor_loss_is_eq_8_by_hand(impl, aggregation):
     params = hand.actor_network_params
     with params.to_module(hand.actor_network):
         pi = hand.actor_network(data.select("observation").clone())["action"]
-    q = by_hand_q(hand, hand.qvalue_network_params.detach(),
-                  data.select("observation").clone().set("action", pi))  # fmt: skip
+    q = by_hand_q(
+        hand,
+        hand.qvalue_network_params.detach(),
+        data.select("observation").clone().set("action", pi),
+    )
     agg = {"mean": q.mean(0), "min": q.min(0).values, "first": q[0]}[aggregation]
     assert not torch.allclose(q.mean(0), q.min(0).values)
     lmbd = 20.0 / agg.abs().mean().detach()
@@ -311,8 +340,9 @@ def test_bad_options_are_rejected_at_construction(kwargs, match):
 
 def test_critic_must_read_observation_and_action():
     actor = make_actor(STATS, 4, **SMALL)
-    obs_only = ValueOperator(nn.Linear(4, 1), in_keys=["observation"],
-                             out_keys=["state_action_value"])  # fmt: skip
+    obs_only = ValueOperator(
+        nn.Linear(4, 1), in_keys=["observation"], out_keys=["state_action_value"]
+    )
     with pytest.raises(ValueError, match="must read \\(observation, action\\)"):
         SQLLoss(actor, obs_only)
     wrong_out = make_critics(1, STATS, 4, **SMALL)[0]
@@ -410,8 +440,9 @@ def test_every_loss_term_trains_only_its_own_group():
                 out = loss(data.clone())
                 out[term].backward()
                 for other in updater.groups:
-                    touched = any(p.grad is not None and p.grad.any()
-                                  for p in updater._params[other.name])  # fmt: skip
+                    touched = any(
+                        p.grad is not None and p.grad.any() for p in updater._params[other.name]
+                    )
                     assert touched == (other is group), (name, term, other.name)
 
 
@@ -469,10 +500,17 @@ def test_bad_algo_config_names_the_key(change, match):
 # ------------------------------------------------------------ on the simulated mill
 def test_updates_on_the_mill_dataset_and_the_policy_stays_in_the_mills_range(tmp_path):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=[
-            f"paths.cache_dir={tmp_path}/cache", "data.num_coils=6", "data.coil_length=80",
-            "algo=sql", "algo.networks.hidden_sizes=[32,32]", "algo.batch_size=64",
-        ])  # fmt: skip
+        cfg = compose(
+            "config",
+            overrides=[
+                f"paths.cache_dir={tmp_path}/cache",
+                "data.num_coils=6",
+                "data.coil_length=80",
+                "algo=sql",
+                "algo.networks.hidden_sizes=[32,32]",
+                "algo.batch_size=64",
+            ],
+        )
     path, meta, _ = build(cfg)
     torch.manual_seed(0)
     rb = make_replay_buffer(path, "train", cfg.algo.batch_size, seed=0, scale_actions=True)
@@ -495,7 +533,9 @@ def test_updates_on_the_mill_dataset_and_the_policy_stays_in_the_mills_range(tmp
 
 def test_unknown_algo_name():
     with pytest.raises(ConfigError, match="algo 'sqll' is not shipped; choose one of"):
-        make_loss("sqll", STATS)
+        algo_defaults("sqll")
+    with pytest.raises(ConfigError, match="algo must be a mapping as in conf/algo/"):
+        make_loss("sql", STATS)  # no YAML is read below the commands
 
 
 def test_loop_instead_of_vmap_and_keyword_call_give_the_same_losses():

@@ -8,7 +8,8 @@ from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
-from flatness.plant import MillEnv, MillParams, MillPlant, PIController, PIParams
+from flatness.envs import MillEnv
+from flatness.plant import MillParams, MillPlant, PIController, PIParams
 from flatness.plant.mill import INFLUENCE_SIGNS
 from flatness.plant.reference import OneStepMPC
 from flatness.plant.simulate import simulate_log
@@ -100,11 +101,19 @@ def test_pi_beats_open_loop():
 def _quiet_mill() -> MillParams:
     zero4 = [0.0] * 4
     return MillParams(
-        incoming_mean=zero4, incoming_coil_sd=zero4, incoming_drift_sd=zero4,
-        thermal_crown=zero4, vibration_sd=zero4, broadband_sd=zero4, head_mean=zero4,
-        head_sd=zero4, step_rate_per_s=0.0, sensor_noise_sd=0.0, hardness_sd=0.0,
+        incoming_mean=zero4,
+        incoming_coil_sd=zero4,
+        incoming_drift_sd=zero4,
+        thermal_crown=zero4,
+        vibration_sd=zero4,
+        broadband_sd=zero4,
+        head_mean=zero4,
+        head_sd=zero4,
+        step_rate_per_s=0.0,
+        sensor_noise_sd=0.0,
+        hardness_sd=0.0,
         initial_actuator_sd_frac=0.0,
-    )  # fmt: skip
+    )
 
 
 @pytest.mark.parametrize("actuator", schema.ACTION_NAMES)

@@ -7,22 +7,21 @@ import sys
 
 import pytest
 import torch
+from helpers import build, model_settings
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
-from flatness.config import CONF_DIR
+from flatness.cli.config import CONF_DIR
 from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
-from flatness.envs import PNNEnv, initial_states
+from flatness.envs import MillEnv, PNNEnv, initial_states
 from flatness.evaluate import closed_loop, flatness_stats
-from flatness.fit_model import model_settings
-from flatness.make_dataset import build
-from flatness.models.cache import load_or_fit
+from flatness.models.evaluation import load_or_fit
 from flatness.models.pnn import PNNEnsemble, PNNParams
 from flatness.models.quality import beats_baselines, windows
-from flatness.plant import MillEnv, PIController
+from flatness.plant import PIController
 from flatness.schema import ConfigError
 
 
@@ -41,8 +40,15 @@ def mill(tmp_path_factory):
     model, metrics, entry, cached = load_or_fit(path, params, quality, cfg.paths.cache_dir)
     assert not cached
     td, _ = load_dataset(path)
-    return {"cfg": cfg, "path": path, "meta": meta, "td": td, "model": model,
-            "metrics": metrics, "entry": entry}  # fmt: skip
+    return {
+        "cfg": cfg,
+        "path": path,
+        "meta": meta,
+        "td": td,
+        "model": model,
+        "metrics": metrics,
+        "entry": entry,
+    }
 
 
 def bounds(meta):
@@ -54,8 +60,13 @@ def bounds(meta):
 def test_pnn_beats_both_baselines_one_step_and_is_calibrated(mill):
     report = mill["metrics"]["quality"]
     one = report["horizons"]["1"]
-    for name, p, lin, per in zip(report["names"], one["pnn"]["rmse"], one["linear"]["rmse"],
-                                 one["persistence"]["rmse"], strict=True):  # fmt: skip
+    for name, p, lin, per in zip(
+        report["names"],
+        one["pnn"]["rmse"],
+        one["linear"]["rmse"],
+        one["persistence"]["rmse"],
+        strict=True,
+    ):
         assert p < lin and p < per, (name, p, lin, per)
     assert beats_baselines(report, 1)
     for k, entry in report["horizons"].items():
@@ -89,13 +100,16 @@ def test_cache_and_save_load_round_trip(mill, tmp_path):
 
 def test_windows_never_cross_a_coil():
     n = 30
-    td = TensorDict({
-        "observation": torch.arange(n).float().unsqueeze(-1),
-        "action": torch.zeros(n, 1),
-        ("next", "observation"): torch.arange(1, n + 1).float().unsqueeze(-1),
-        "coil_id": torch.tensor([0] * 10 + [1] * 10 + [2] * 10),
-        "step": torch.tensor([*range(10), *range(10), *range(5), *range(6, 11)]),
-    }, [n])  # fmt: skip
+    td = TensorDict(
+        {
+            "observation": torch.arange(n).float().unsqueeze(-1),
+            "action": torch.zeros(n, 1),
+            ("next", "observation"): torch.arange(1, n + 1).float().unsqueeze(-1),
+            "coil_id": torch.tensor([0] * 10 + [1] * 10 + [2] * 10),
+            "step": torch.tensor([*range(10), *range(10), *range(5), *range(6, 11)]),
+        },
+        [n],
+    )
     obs, act, target = windows(td, 5)
     # coil 0 and 1: 6 windows each; coil 2 has a gap after step 4: 1 + 1 windows
     assert len(obs) == 14 and act.shape == (14, 5, 1)
@@ -111,16 +125,20 @@ def test_pnn_env_specs_seed_and_clipping(mill):
     assert len(any_step) == mill["meta"]["split_transitions"]["val"]
     env = PNNEnv(mill["model"], pool, (low, high), batch_size=16, horizon=50, seed=3)
     check_env_specs(env)
-    mid = TensorDictModule(lambda o: ((low + high) / 2).expand(o.shape[0], 4),
-                           in_keys=["observation"], out_keys=["action"])  # fmt: skip
+    mid = TensorDictModule(
+        lambda o: ((low + high) / 2).expand(o.shape[0], 4),
+        in_keys=["observation"],
+        out_keys=["action"],
+    )
     runs = []
     for _ in range(2):
         env.set_seed(3)
         runs.append(env.rollout(50, mid, break_when_any_done=False))
     assert (runs[0] == runs[1]).all()
     env.set_seed(4)
-    assert not torch.equal(env.rollout(50, mid)["next", "observation"],
-                           runs[0]["next", "observation"])  # fmt: skip
+    assert not torch.equal(
+        env.rollout(50, mid)["next", "observation"], runs[0]["next", "observation"]
+    )
     assert runs[0]["next", "truncated"][:, -1].all() and not runs[0]["next", "terminated"].any()
     reward = runs[0]["next", "reward"]
     torch.testing.assert_close(reward, -runs[0]["next", "observation"].abs().mean(-1, keepdim=True))
@@ -168,8 +186,9 @@ def test_pnn_under_pi_matches_the_true_plant(mill):
     plant = MillEnv(b, coil_length=1000, seed=11)
     true = closed_loop(plant, PIController(batch_size=b, seed=5), steps)
     start = true["observation"][:, 0]
-    model_env = PNNEnv(mill["model"], start, (low, high), batch_size=b, horizon=steps,
-                       draw="in_order", seed=2)  # fmt: skip
+    model_env = PNNEnv(
+        mill["model"], start, (low, high), batch_size=b, horizon=steps, draw="in_order", seed=2
+    )
     learned = closed_loop(model_env, PIController(batch_size=b, seed=5), steps)
     torch.testing.assert_close(learned["observation"][:, 0], start)
     t, m = flatness_stats(true)["mean_abs_all"], flatness_stats(learned)["mean_abs_all"]
@@ -196,20 +215,40 @@ def test_markov_mdp_and_cli(tmp_path):
     """8-dim observations (flatness + actuator positions); the CLI end to end."""
     run = tmp_path / "run"
     out = subprocess.run(
-        [sys.executable, "-m", "flatness.fit_model", "mdp=markov", "data.num_coils=8",
-         "data.coil_length=120", "model.pnn.max_epochs=2", "model.pnn.ensemble_size=3",
-         "model.pnn.num_elites=2", "model.quality.horizons=[1,5]",
-         f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={run}"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "flatness.cli.model",
+            "mdp=markov",
+            "data.num_coils=8",
+            "data.coil_length=120",
+            "model.pnn.max_epochs=2",
+            "model.pnn.ensemble_size=3",
+            "model.pnn.num_elites=2",
+            "model.quality.horizons=[1,5]",
+            f"paths.cache_dir={tmp_path}/cache",
+            f"hydra.run.dir={run}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     assert "PNN (fitted)" in out.stdout and "5-step open loop" in out.stdout
     assert "wr_bending_k" in out.stdout  # the actuator positions are reported too
     bad = subprocess.run(
-        [sys.executable, "-m", "flatness.fit_model", "model.pnn.num_elites=0",
-         f"paths.cache_dir={tmp_path}/cache", f"hydra.run.dir={run}"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "flatness.cli.model",
+            "model.pnn.num_elites=0",
+            f"paths.cache_dir={tmp_path}/cache",
+            f"hydra.run.dir={run}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "model.pnn.num_elites" in bad.stderr
     assert "Traceback" not in bad.stderr
 

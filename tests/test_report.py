@@ -11,27 +11,47 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from helpers import train
 from hydra import compose, initialize_config_dir
 from matplotlib.container import ErrorbarContainer
 from matplotlib.figure import Figure
 
 from flatness import schema
-from flatness.config import CONF_DIR
+from flatness.cli.config import CONF_DIR
+from flatness.cli.report import main
+from flatness.envs import MillEnv
 from flatness.evaluate import compare_with_pi, trace_start
-from flatness.plant import MillEnv, PIController
+from flatness.pipeline import summary_lines
+from flatness.plant import PIController
 from flatness.plant.simulate import simulate_log
-from flatness.report import FIGURES, build, improvement_table, main
-from flatness.train import summary_lines, train
+from flatness.report import FIGURES, build, improvement_table
 
-SMOKE = ["logger=csv", "model.pnn.max_epochs=5", "model.quality.horizons=[1,10]",
-         "model.quality.max_windows=500", "algo.networks.hidden_sizes=[64,64]",
-         "train.steps=300", "train.eval_every=100", "train.checkpoint_every=300",
-         "train.log_every=50", "eval.episodes=16", "eval.final_episodes=32"]  # fmt: skip
+SMOKE = [
+    "logger=csv",
+    "model.pnn.max_epochs=5",
+    "model.quality.horizons=[1,10]",
+    "model.quality.max_windows=500",
+    "algo.networks.hidden_sizes=[64,64]",
+    "train.steps=300",
+    "train.eval_every=100",
+    "train.checkpoint_every=300",
+    "train.log_every=50",
+    "eval.episodes=16",
+    "eval.final_episodes=32",
+]
 # a historian export whose columns carry the mill's own tag names
-TAGS = {"coil_id": "COIL", "time_s": "TS", "flatness_1": "FLT_DS_EDGE",
-        "flatness_2": "FLT_DS_QTR", "flatness_3": "FLT_OS_QTR", "flatness_4": "FLT_OS_EDGE",
-        "rolling_force_kN": "S5_RF", "wr_bending_kN": "S5_WRB", "ir_bending_kN": "S5_IRB",
-        "roll_tilt_mm": "S5_TILT"}  # fmt: skip
+TAGS = {
+    "coil_id": "COIL",
+    "time_s": "TS",
+    "flatness_1": "FLT_DS_EDGE",
+    "flatness_2": "FLT_DS_QTR",
+    "flatness_3": "FLT_OS_QTR",
+    "flatness_4": "FLT_OS_EDGE",
+    "rolling_force_kN": "S5_RF",
+    "wr_bending_kN": "S5_WRB",
+    "ir_bending_kN": "S5_IRB",
+    "roll_tilt_mm": "S5_TILT",
+}
 
 
 def compose_cfg(tmp, *overrides):
@@ -56,8 +76,13 @@ def runs(tmp_path_factory):
     columns = [f"data.columns.{k}={v}" for k, v in TAGS.items()]
     cfg = compose_cfg(tmp, "data=historian", f"data.path={tmp / 'mill.csv'}", *columns, *SMOKE)
     summaries["historian"] = train(cfg, tmp / "historian", progress=False)
-    return {"tmp": tmp, "run": sweep / "0", "sweep": sweep, "historian": tmp / "historian",
-            "summaries": summaries}  # fmt: skip
+    return {
+        "tmp": tmp,
+        "run": sweep / "0",
+        "sweep": sweep,
+        "historian": tmp / "historian",
+        "summaries": summaries,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -138,10 +163,12 @@ def test_traces_show_flatness_beside_the_four_actuators_with_bounds_in_seconds(r
         lines = {ln.get_label(): ln for ln in ax.get_lines()}
         policy = next(ln for lab, ln in lines.items() if lab.startswith("policy"))
         np.testing.assert_allclose(policy.get_ydata()[:-1], tr[f"{where}_policy_action"][0, :, j])
-        np.testing.assert_allclose(lines["factory PI"].get_ydata()[:-1],
-                                   tr[f"{where}_pi_action"][0, :, j])  # fmt: skip
-        bounds = sorted(ln.get_ydata()[0] for ln in ax.get_lines()
-                        if ln.get_label() == "actuator bound")  # fmt: skip
+        np.testing.assert_allclose(
+            lines["factory PI"].get_ydata()[:-1], tr[f"{where}_pi_action"][0, :, j]
+        )
+        bounds = sorted(
+            ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label() == "actuator bound"
+        )
         assert bounds == pytest.approx([signals[name]["low"], signals[name]["high"]])
     for i, name in enumerate(schema.FLATNESS_NAMES):
         assert axes[i, 0].get_title().startswith(name) and "[I]" in axes[i, 0].get_ylabel()
@@ -209,8 +236,13 @@ def test_sweep_of_two_seeds_reports_without_nan_and_without_a_self_comparison(ru
 
 
 def test_improvement_table_compares_groups_only_when_there_are_two():
-    runs = pd.DataFrame({"group": ["a", "a", "b", "b"], "pnn_return": [1.0, 2.0, 3.0, 0.0],
-                         "pnn_pi_return": [1.5, 1.5, 1.5, 1.5]})  # fmt: skip
+    runs = pd.DataFrame(
+        {
+            "group": ["a", "a", "b", "b"],
+            "pnn_return": [1.0, 2.0, 3.0, 0.0],
+            "pnn_pi_return": [1.5, 1.5, 1.5, 1.5],
+        }
+    )
     table = improvement_table(runs)
     assert list(table.columns) == ["a", "b", "factory PI"]
     assert np.isnan(table.loc["a", "a"]) and table.loc["a", "b"] == 0.5
@@ -223,8 +255,9 @@ def test_improvement_table_compares_groups_only_when_there_are_two():
 # --------------------------------------------------------------------------- evaluation
 def test_compare_with_pi_stores_the_actions_and_start_of_the_traced_episodes():
     pi = PIController(batch_size=4, seed=7)
-    _, traces = compare_with_pi(lambda s: MillEnv(4, coil_length=100, seed=s), pi, 30,
-                                pi_seed=7, env_seed=3)  # fmt: skip
+    _, traces = compare_with_pi(
+        lambda s: MillEnv(4, coil_length=100, seed=s), pi, 30, pi_seed=7, env_seed=3
+    )
     low, high = schema.action_bounds()
     for who in ("policy", "pi"):
         a = traces[f"{who}_action"]
@@ -235,8 +268,11 @@ def test_compare_with_pi_stores_the_actions_and_start_of_the_traced_episodes():
 
 
 def test_trace_start_finds_the_logged_coil_of_an_initial_state():
-    view = {"observation": torch.tensor([[0.0, 1], [2, 3], [2, 3]]),
-            "coil_id": torch.tensor([0, 1, 2]), "step": torch.tensor([0, 0, 5])}  # fmt: skip
+    view = {
+        "observation": torch.tensor([[0.0, 1], [2, 3], [2, 3]]),
+        "coil_id": torch.tensor([0, 1, 2]),
+        "step": torch.tensor([0, 0, 5]),
+    }
     meta = {"coil_ids": ["A7", "B2", "C9"]}
     assert trace_start(view, meta, torch.tensor([2.0, 3])) == {"coil_id": "B2", "step": 0}
     assert trace_start(view, meta, torch.tensor([9.0, 9])) is None

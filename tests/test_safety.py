@@ -116,8 +116,9 @@ def test_a_non_finite_actor_output_is_refused_too():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.lists(st.one_of(finite, extreme), min_size=4, max_size=4), min_size=1,
-                max_size=16))  # fmt: skip
+@given(
+    st.lists(st.lists(st.one_of(finite, extreme), min_size=4, max_size=4), min_size=1, max_size=16)
+)
 def test_the_guard_alone_clamps_any_finite_action_to_the_bounds(values):
     """The last gate before the mill, on its own: whatever finite action reaches it (from an
     actor not followed by Unscale's clamp, say) leaves it inside the bounds."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import random
@@ -15,29 +16,40 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
+from helpers import check_config, train
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf.errors import ConfigKeyError
 from tensordict import TensorDict
 
-from flatness.config import CONF_DIR
+from flatness.cli.config import CONF_DIR
 from flatness.policy import load_policy
 from flatness.report import FIGURES as REPORT_FIGURES
+from flatness.runs import read_checkpoint
 from flatness.schema import ConfigError
-from flatness.train import HALT_ENV, check_config, read_checkpoint, train
+from flatness.training import HALT_ENV
 
 FILES = ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints/last.pt")
 
 
 def compose_cfg(tmp, *overrides, hydra_cfg: bool = False):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("config", overrides=[f"paths.cache_dir={tmp}/cache", *overrides],
-                       return_hydra_config=hydra_cfg)  # fmt: skip
+        return compose(
+            "config",
+            overrides=[f"paths.cache_dir={tmp}/cache", *overrides],
+            return_hydra_config=hydra_cfg,
+        )
 
 
 def cli(*args, cwd=None, env=None, timeout=300):
-    return subprocess.run([sys.executable, "-m", "flatness.train", *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd, env=env)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "flatness.cli.train", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+        env=env,
+    )
 
 
 def entries(cache: Path, kind: str) -> list[Path]:
@@ -155,8 +167,11 @@ def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_result(smo
     """SIGKILL the CLI at seeded random moments until 5 kills hit a running job (one run,
     killed again after each resume; checkpoints every 50 updates), resume each time, and
     compare with the uninterrupted run."""
-    common = ["experiment=smoke", f"paths.cache_dir={smoke['tmp'] / 'cache'}",
-              "train.checkpoint_every=50"]  # fmt: skip
+    common = [
+        "experiment=smoke",
+        f"paths.cache_dir={smoke['tmp'] / 'cache'}",
+        "train.checkpoint_every=50",
+    ]
     reference = tmp_path / "reference"
     assert cli(*common, f"hydra.run.dir={reference}").returncode == 0
     run = tmp_path / "killed"
@@ -169,9 +184,10 @@ def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_result(smo
 
     while kills < 5 and attempts < 12:
         attempts += 1
-        args = [sys.executable, "-m", "flatness.train", *common, f"hydra.run.dir={run}"]
-        proc = subprocess.Popen([*args, *resume()], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)  # fmt: skip
+        args = [sys.executable, "-m", "flatness.cli.train", *common, f"hydra.run.dir={run}"]
+        proc = subprocess.Popen(
+            [*args, *resume()], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         time.sleep(rng.uniform(2.0, 6.0))  # start-up ~3 s, training ~4 s, final ~2 s
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
@@ -188,6 +204,24 @@ def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_result(smo
     pd.testing.assert_frame_equal(a, b)
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (reference, run))
     assert sa["final"] == sb["final"]
+
+
+def test_the_checkpoint_hash_catches_a_payload_that_torch_would_load(tmp_path):
+    # a payload swapped for another well-formed one: torch.load reads it without complaint,
+    # so only the recorded SHA-256 can tell (this fails if the hash check is removed)
+    from flatness.runs import save_checkpoint
+
+    path = tmp_path / "last.pt"
+    save_checkpoint(path, {"step": 300, "weights": torch.ones(3)})
+    assert read_checkpoint(path)["step"] == 300
+    blob = torch.load(path, weights_only=True)
+    other = io.BytesIO()
+    torch.save({"step": 300, "weights": torch.full((3,), 1e30)}, other)
+    blob["payload"] = torch.frombuffer(bytearray(other.getvalue()), dtype=torch.uint8)
+    torch.save(blob, path)
+    assert torch.load(io.BytesIO(blob["payload"].numpy().tobytes()), weights_only=True)["step"]
+    with pytest.raises(ValueError, match="does not match its SHA-256"):
+        read_checkpoint(path)
 
 
 def test_a_damaged_last_checkpoint_resumes_from_the_previous_one(smoke, tmp_path):
@@ -212,7 +246,7 @@ def test_a_damaged_last_checkpoint_resumes_from_the_previous_one(smoke, tmp_path
     blob = bytearray(last.read_bytes())
     blob[len(blob) // 2] ^= 0xFF
     last.write_bytes(bytes(blob))
-    with pytest.raises(Exception, match="SHA-256|zip|archive|corrupt|invalid|load"):
+    with pytest.raises(ValueError, match="does not match its SHA-256"):
         read_checkpoint(last)
     previous.unlink()
     cfg = compose_cfg(smoke["tmp"], *common[:1], "resume=true", "train.checkpoint_every=100")
@@ -233,9 +267,17 @@ def test_resume_refuses_a_changed_config(smoke):
 def test_two_job_sweep_shares_dataset_and_model(tmp_path, launcher):
     sweep = tmp_path / "sweep"
     cache = tmp_path / "cache"
-    out = cli("-m", "experiment=smoke", "seed=0,1", "train.steps=100", "train.eval_every=50",
-              f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}",
-              f"paths.cache_dir={cache}", timeout=600)  # fmt: skip
+    out = cli(
+        "-m",
+        "experiment=smoke",
+        "seed=0,1",
+        "train.steps=100",
+        "train.eval_every=50",
+        f"hydra/launcher={launcher}",
+        f"hydra.sweep.dir={sweep}",
+        f"paths.cache_dir={cache}",
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     for job in ("0", "1"):
         for name in FILES:
@@ -247,8 +289,12 @@ def test_two_job_sweep_shares_dataset_and_model(tmp_path, launcher):
     s1 = json.loads((sweep / "1" / "summary.json").read_text())
     assert s0["pnn"]["entry"] == s1["pnn"]["entry"] and s0["seed"] != s1["seed"]
     if launcher == "local":  # flatness-report on the sweep: every figure and the report
-        out = subprocess.run([sys.executable, "-m", "flatness.report", str(sweep)],
-                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        out = subprocess.run(
+            [sys.executable, "-m", "flatness.cli.report", str(sweep)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert out.returncode == 0, out.stderr
         for name in REPORT_FIGURES:
             for ext in ("png", "pdf"):
@@ -261,9 +307,16 @@ def test_two_job_sweep_shares_dataset_and_model(tmp_path, launcher):
 
 def test_a_failing_job_does_not_lose_the_others(tmp_path):
     sweep = tmp_path / "sweep"
-    out = cli("-m", "experiment=smoke", "train.steps=50", "algo.batch_size=64,999999",
-              "hydra/launcher=local", f"hydra.sweep.dir={sweep}",
-              f"paths.cache_dir={tmp_path}/cache", timeout=600)  # fmt: skip
+    out = cli(
+        "-m",
+        "experiment=smoke",
+        "train.steps=50",
+        "algo.batch_size=64,999999",
+        "hydra/launcher=local",
+        f"hydra.sweep.dir={sweep}",
+        f"paths.cache_dir={tmp_path}/cache",
+        timeout=600,
+    )
     status = json.loads((sweep / "sweep_status.json").read_text())
     assert status["complete"] == 1 and status["failed"] == 1, status
     failed = next(j for j in status["jobs"] if j["status"] == "failed")
@@ -315,9 +368,13 @@ def test_batch_larger_than_the_dataset_and_missing_path(tmp_path):
 
 def test_a_numerical_failure_stops_naming_term_and_update_and_keeps_the_checkpoint(smoke, tmp_path):
     run = tmp_path / "run"
-    out = cli("experiment=smoke", f"paths.cache_dir={smoke['tmp'] / 'cache'}",
-              f"hydra.run.dir={run}", "algo.optim.critic_lr=1e30",
-              "train.checkpoint_every=1")  # fmt: skip
+    out = cli(
+        "experiment=smoke",
+        f"paths.cache_dir={smoke['tmp'] / 'cache'}",
+        f"hydra.run.dir={run}",
+        "algo.optim.critic_lr=1e30",
+        "train.checkpoint_every=1",
+    )
     assert out.returncode == 4, out.stderr[-2000:]
     assert "Traceback" not in out.stderr
     message = next(line for line in out.stderr.splitlines() if "numerical failure" in line)
@@ -331,8 +388,11 @@ def test_a_numerical_failure_stops_naming_term_and_update_and_keeps_the_checkpoi
 
 
 def test_cli_config_error_exit_code(tmp_path):
-    out = cli("algo.loss.num_qvalue_nets=0", f"paths.cache_dir={tmp_path}/cache",
-              f"hydra.run.dir={tmp_path}/run")  # fmt: skip
+    out = cli(
+        "algo.loss.num_qvalue_nets=0",
+        f"paths.cache_dir={tmp_path}/cache",
+        f"hydra.run.dir={tmp_path}/run",
+    )
     assert out.returncode == 2 and "num_qvalue_nets" in out.stderr
     assert "Traceback" not in out.stderr
     status = json.loads((tmp_path / "run" / "status.json").read_text())
@@ -341,30 +401,34 @@ def test_cli_config_error_exit_code(tmp_path):
 
 @pytest.mark.parametrize("backend", ["tensorboard", "wandb", "mlflow"])
 def test_optional_logger_without_its_package_says_what_to_install(tmp_path, backend):
-    from flatness.train import make_logger
+    from flatness.runs import make_logger
 
-    cfg = compose_cfg(tmp_path, f"logger={backend}")
     try:
-        logger = make_logger(cfg, tmp_path)
+        logger = make_logger(backend, "flatness", {}, tmp_path)
     except ConfigError as err:
         assert f"pip install -e '.[{backend}]'" in str(err)
     else:  # the package is installed here
         assert logger is not None
 
 
-@pytest.mark.parametrize("command", ["flatness.train", "flatness.make_dataset",
-                                     "flatness.fit_model"])  # fmt: skip
+@pytest.mark.parametrize(
+    "command", ["flatness.cli.train", "flatness.cli.data", "flatness.cli.model"]
+)
 def test_an_override_hydra_cannot_compose_exits_2_like_any_config_error(tmp_path, command):
     run = tmp_path / "run"
     cases = [("traim.steps=3", "Key 'traim' not in")]
-    if command == "flatness.train":
+    if command == "flatness.cli.train":
         cases.append(("algo=sql2", "Could not find 'algo/sql2'"))
     for override, message in cases:
-        out = subprocess.run([sys.executable, "-m", command, override, f"hydra.run.dir={run}"],
-                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        out = subprocess.run(
+            [sys.executable, "-m", command, override, f"hydra.run.dir={run}"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert out.returncode == 2, (override, out.stderr[-2000:])
         assert message in out.stderr
-    if command != "flatness.train":
+    if command != "flatness.cli.train":
         return
     options = out.stderr.split("Available options in 'algo':")[1].split("Config search")[0]
     assert options.split() == ["bc", "cql", "iql", "sql", "td3bc"]  # no internal schema

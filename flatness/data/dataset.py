@@ -1,6 +1,7 @@
-"""The dataset store: transitions memory-mapped on disk with a ``meta.json``.
+"""The dataset: transitions memory-mapped on disk with a ``meta.json`` (its layout, split,
+loading and integrity check; the caches that hold datasets are :mod:`flatness.cache`).
 
-Layout of a dataset directory (DESIGN.md)::
+Layout of a dataset directory (docs/architecture.md)::
 
     <dir>/td/          TensorDict.memmap of the transitions (TorchRL offline layout),
                        train coils first, then val, then test (``meta["split_ranges"]``)
@@ -26,7 +27,7 @@ import numpy as np
 from tensordict import TensorDict
 
 from flatness import schema
-from flatness.data.store import files_sha256
+from flatness.cache import files_sha256
 from flatness.schema import ConfigError
 
 FORMAT_VERSION = 1

@@ -15,7 +15,8 @@ export come through here, so they give the same transitions for the same log.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ import torch
 from tensordict import TensorDict
 
 from flatness import schema
+from flatness.cache import files_sha256, write_json_atomic
 from flatness.data.dataset import FORMAT_VERSION, SPLITS, describe_schema, split_coils
 from flatness.data.historian import DataError, HistorianSpec, iter_chunks
 from flatness.data.mdp import (
@@ -34,8 +36,7 @@ from flatness.data.mdp import (
     transition_arrays,
     transition_rows,
 )
-from flatness.data.store import files_sha256, write_json_atomic
-from flatness.data.validate import Cleaner, Report, ValidationParams
+from flatness.data.validate import CleanBatch, Cleaner, Report, ValidationParams
 
 
 def _sort_key(coil: Any) -> tuple[str, Any]:
@@ -129,6 +130,42 @@ def _arrays(batch, names: Sequence[str]) -> np.ndarray:
     return np.stack([batch.values[n] for n in names], axis=-1).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class _Inputs:
+    """The files and how both passes read and check them."""
+
+    files: list[Path]
+    spec: HistorianSpec
+    bounds: dict[str, tuple[float, float]]
+    names: list[str]  # what the report calls the files
+    columns: dict[str, str]  # schema name -> file column
+
+    def cleaner(self, validation: ValidationParams, need_values: bool = True) -> Cleaner:
+        return Cleaner(
+            validation,
+            self.bounds,
+            self.names,
+            self.columns,
+            need_values=need_values,
+            units=self.spec.units,
+        )
+
+    def batches(self, cleaner: Cleaner) -> Iterator[CleanBatch]:
+        return cleaner.run(iter_chunks(self.files, self.spec))
+
+
+@dataclass
+class _Layout:
+    """Where every coil's transitions go: the train coils first, then val, then test."""
+
+    coil_ids: list[Any]  # sorted; a coil's code is its index here
+    split: dict[str, list[Any]]
+    cursor: dict[int, int]  # coil code -> row of its next transition (advanced by pass 2)
+    ranges: dict[str, list[int]]  # split -> [first row, end row)
+    n: int  # transitions in all
+    train_codes: np.ndarray  # codes of the train coils, sorted
+
+
 def ingest(
     files: list[Path],
     spec: HistorianSpec,
@@ -147,7 +184,7 @@ def ingest(
     """Validate ``files`` and write the dataset's ``td/`` under ``out_dir``.
 
     Returns ``(meta, report)``; the caller writes ``meta.json`` (last, see
-    :func:`flatness.data.store.atomic_directory`). Raises :class:`DataError` with the
+    :func:`flatness.cache.atomic_directory`). Raises :class:`DataError` with the
     report's summary when a finding's policy is ``error`` or a fix touches too much of a
     signal (``data.validation.max_fix_fraction``); the report is then saved to
     ``report_path`` if given. ``names``: what the report calls the files (default: their
@@ -156,31 +193,67 @@ def ingest(
     check_mdp(mdp, action)
     bounds = dict(bounds) if bounds is not None else schema.resolve_bounds()
     obs_names = observation_names(mdp)
+    columns = _mapped_columns(spec, mdp, obs_names)
+    names = [str(f) for f in files] if names is None else list(names)
+    inputs = _Inputs(files, spec, bounds, names, columns)
+    per_coil, report = _count_transitions(inputs, validation, action)
+    _stop_if_failed(report, report_path)
+    coil_ids = _coils_with_transitions(per_coil, report, len(files))
+    layout = _layout(coil_ids, per_coil, split_fractions, seed)
+    moments, content_hash = _write_transitions(
+        inputs, validation, report, Path(out_dir) / "td", layout, obs_names, action
+    )
+    meta = _meta(layout, moments, content_hash, report, mdp, obs_names, action, bounds, source)
+    return meta, report
+
+
+def _mapped_columns(spec: HistorianSpec, mdp: str, obs_names: Sequence[str]) -> dict[str, str]:
+    """The file columns of ``spec``; raises if the observation of ``mdp`` needs one unmapped."""
     columns = spec.file_columns()
     missing = [n for n in obs_names if n not in columns]
     if missing:
         raise DataError(
             f"mdp {mdp!r} needs {missing}: map them with data.columns.<name>=<file column>"
         )
-    # pass 1: validate and count
-    names = [str(f) for f in files] if names is None else list(names)
-    cleaner = Cleaner(validation, bounds, names, columns, need_values=False, units=spec.units)
+    return columns
+
+
+def _count_transitions(
+    inputs: _Inputs, validation: ValidationParams, action: str
+) -> tuple[dict[Any, int], Report]:
+    """Pass 1: validate and count the transitions of every coil; returns them and the report."""
+    cleaner = inputs.cleaner(validation, need_values=False)
     per_coil: dict[Any, int] = {}
-    for batch in cleaner.run(iter_chunks(files, spec)):
+    for batch in inputs.batches(cleaner):
         counts = _transitions_per_coil(batch, action)
         for coil, k in counts.items():
             per_coil[coil] = per_coil.get(coil, 0) + k
-    report = cleaner.report
+    return per_coil, cleaner.report
+
+
+def _stop_if_failed(report: Report, report_path: Path | None) -> None:
+    """Raise the report's summary (saved to ``report_path`` first) if the run must stop."""
     if report.failed:
         if report_path is not None:
             write_json_atomic(report_path, report.to_dict())
         raise DataError(report.error_message(str(report_path) if report_path else None))
+
+
+def _coils_with_transitions(per_coil: Mapping[Any, int], report: Report, n_files: int) -> list:
+    """The coils that give transitions, sorted; raises if there are none."""
     coil_ids = sorted((c for c, k in per_coil.items() if k > 0), key=_sort_key)
     if not coil_ids:
         raise DataError(
-            f"no transitions left after validation of {len(files)} file(s) "
+            f"no transitions left after validation of {n_files} file(s) "
             f"({report.rows_read} rows read, {report.rows_kept} kept); see the report"
         )
+    return coil_ids
+
+
+def _layout(
+    coil_ids: list, per_coil: Mapping[Any, int], split_fractions: Mapping[str, float], seed: int
+) -> _Layout:
+    """Split the coils and give each split one contiguous slice, each coil its first row."""
     split = split_coils(coil_ids, split_fractions, seed)
     code_of = {c: i for i, c in enumerate(coil_ids)}
     cursor, ranges, start = {}, {}, 0
@@ -190,11 +263,22 @@ def ingest(
             cursor[code_of[c]] = start
             start += per_coil[c]
         ranges[name] = [first, start]
-    n = start
     train_codes = np.array(sorted(code_of[c] for c in split["train"]), dtype=np.int64)
+    return _Layout(coil_ids, split, cursor, ranges, start, train_codes)
 
-    # pass 2: write every coil's transitions at its place
-    writer = TransitionWriter(Path(out_dir) / "td", n, len(obs_names))
+
+def _write_transitions(
+    inputs: _Inputs,
+    validation: ValidationParams,
+    report: Report,
+    prefix: Path,
+    layout: _Layout,
+    obs_names: Sequence[str],
+    action: str,
+) -> tuple[dict[str, Moments], str]:
+    """Pass 2: read the files again at pass 1's sample period and write every coil's
+    transitions at its place; returns the train moments and the content hash."""
+    writer = TransitionWriter(prefix, layout.n, len(obs_names))
     moments = {
         "observation": Moments(len(obs_names)),
         "action": Moments(schema.N_ACTIONS),
@@ -202,39 +286,77 @@ def ingest(
     }
     fixed = ValidationParams(**{**validation.__dict__, "sample_period_s": report.sample_period_s})
     try:
-        cleaner = Cleaner(fixed, bounds, names, columns, units=spec.units)
-        for batch in cleaner.run(iter_chunks(files, spec)):
-            codes = pd.Index(coil_ids).get_indexer(batch.coil).astype(np.int64)
-            arrays = transition_arrays(
-                _arrays(batch, obs_names), _arrays(batch, schema.ACTION_NAMES),
-                batch.piece, codes, batch.step, action,
-            )  # fmt: skip
-            c = arrays[("coil_id",)]
-            if not len(c):
-                continue
-            # destination of every transition: its coil's cursor + its rank in the coil
-            starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
-            lengths = np.diff(np.r_[starts, len(c)])
-            first = np.array([cursor[int(g)] for g in c[starts]], dtype=np.int64)
-            for g, k in zip(c[starts].tolist(), lengths.tolist(), strict=True):
-                cursor[g] += k
-            dest = np.repeat(first - starts, lengths) + np.arange(len(c))
-            order = np.argsort(dest, kind="stable")
-            dest = dest[order]
-            if not (order == np.arange(len(c))).all():
-                arrays = {k: v[order] for k, v in arrays.items()}
-            runs = np.r_[np.flatnonzero(np.r_[True, np.diff(dest) != 1]), len(dest)]
-            for a, b in zip(runs[:-1], runs[1:], strict=True):
-                writer.write(int(dest[a]), {k: v[a:b] for k, v in arrays.items()})
-            train = np.isin(arrays[("coil_id",)], train_codes)
-            if train.any():
-                moments["observation"].update(arrays[("observation",)][train])
-                moments["action"].update(arrays[("action",)][train])
-                moments["reward"].update(arrays[("next", "reward")][train])
+        cleaner = inputs.cleaner(fixed)
+        for batch in inputs.batches(cleaner):
+            _write_batch(writer, moments, batch, layout, obs_names, action)
     finally:
         writer.close()
+    return moments, writer.content_hash()
+
+
+def _write_batch(
+    writer: TransitionWriter,
+    moments: dict[str, Moments],
+    batch: CleanBatch,
+    layout: _Layout,
+    obs_names: Sequence[str],
+    action: str,
+) -> None:
+    """Write the transitions of one batch at their places; the train ones go into ``moments``."""
+    codes = pd.Index(layout.coil_ids).get_indexer(batch.coil).astype(np.int64)
+    arrays = transition_arrays(
+        _arrays(batch, obs_names),
+        _arrays(batch, schema.ACTION_NAMES),
+        batch.piece,
+        codes,
+        batch.step,
+        action,
+    )
+    c = arrays[("coil_id",)]
+    if not len(c):
+        return
+    dest, order = _destinations(c, layout.cursor)
+    if not (order == np.arange(len(c))).all():
+        arrays = {k: v[order] for k, v in arrays.items()}
+    runs = np.r_[np.flatnonzero(np.r_[True, np.diff(dest) != 1]), len(dest)]
+    for a, b in zip(runs[:-1], runs[1:], strict=True):
+        writer.write(int(dest[a]), {k: v[a:b] for k, v in arrays.items()})
+    train = np.isin(arrays[("coil_id",)], layout.train_codes)
+    if train.any():
+        moments["observation"].update(arrays[("observation",)][train])
+        moments["action"].update(arrays[("action",)][train])
+        moments["reward"].update(arrays[("next", "reward")][train])
+
+
+def _destinations(c: np.ndarray, cursor: dict[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The row of every transition (coil codes ``c``, each coil's in one run): its coil's
+    cursor + its rank in the coil; advances the cursors. Returns the rows sorted and the
+    order that sorts them."""
+    starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+    lengths = np.diff(np.r_[starts, len(c)])
+    first = np.array([cursor[int(g)] for g in c[starts]], dtype=np.int64)
+    for g, k in zip(c[starts].tolist(), lengths.tolist(), strict=True):
+        cursor[g] += k
+    dest = np.repeat(first - starts, lengths) + np.arange(len(c))
+    order = np.argsort(dest, kind="stable")
+    return dest[order], order
+
+
+def _meta(
+    layout: _Layout,
+    moments: Mapping[str, Moments],
+    content_hash: str,
+    report: Report,
+    mdp: str,
+    obs_names: Sequence[str],
+    action: str,
+    bounds: Mapping[str, tuple[float, float]],
+    source: Mapping[str, Any] | None,
+) -> dict[str, Any]:
+    """The dataset's ``meta.json`` content (without what the caller adds)."""
     low, high = action_bounds(action, bounds)
-    meta = {
+    ranges = layout.ranges
+    return {
         "format_version": FORMAT_VERSION,
         "source": dict(source or {}),
         "schema": describe_schema(bounds),
@@ -246,10 +368,10 @@ def ingest(
             "reward": "-mean_i |flatness_i| of the next observation (paper Eq. 9)",
         },
         "sample_period_s": report.sample_period_s,
-        "n_transitions": n,
-        "n_coils": len(coil_ids),
-        "coil_ids": [_plain(c) for c in coil_ids],
-        "split": {k: [_plain(c) for c in v] for k, v in split.items()},
+        "n_transitions": layout.n,
+        "n_coils": len(layout.coil_ids),
+        "coil_ids": [_plain(c) for c in layout.coil_ids],
+        "split": {k: [_plain(c) for c in v] for k, v in layout.split.items()},
         "split_ranges": ranges,
         "split_transitions": {k: b - a for k, (a, b) in ranges.items()},
         "normalisation": {
@@ -257,9 +379,8 @@ def ingest(
             "action": {**moments["action"].result(), "low": low.tolist(), "high": high.tolist()},
             "reward": moments["reward"].result(),
         },
-        "content_hash": writer.content_hash(),
+        "content_hash": content_hash,
     }
-    return meta, report
 
 
 def _transitions_per_coil(batch, action: str) -> dict[Any, int]:

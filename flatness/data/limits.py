@@ -107,7 +107,7 @@ def operating_limits(
             "low": obs_low,
             "high": obs_high,
             "flatness_limit": float(flatness_limit),
-        },  # fmt: skip
+        },
         "max_rate": [float(r) for r in rate],
         "rate_percentile": float(rate_percentile),
         "rate_samples": int(consecutive.sum()),

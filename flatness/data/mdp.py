@@ -135,7 +135,7 @@ def build_transitions(
     the same :func:`transitions`; this one trusts the log (each coil one piece).
 
     Args:
-        log: per-step log (DESIGN.md historian format), any row order.
+        log: per-step log (the historian format of docs/architecture.md), any row order.
         mdp: ``"paper"`` or ``"markov"``.
         action: ``"absolute"`` or ``"increment"``.
 

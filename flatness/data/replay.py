@@ -1,8 +1,45 @@
-"""Replay buffers over a stored dataset, one split at a time, for the trainer.
+"""The replay buffer over a stored dataset, one split at a time: what the trainer samples.
 
 Each split is one contiguous slice of the memory-mapped transitions (train coils first,
-then val, then test), so a split's buffer is a view of the file: nothing is copied unless
-``in_memory=True`` asks for it (faster sampling, RAM for the split).
+then val, then test). :func:`make_replay_buffer` wraps it in a plain TorchRL
+``TensorDictReplayBuffer`` whose storage is a :class:`GatherStorage`: a ``TensorStorage``
+whose reads by an index tensor are a lean gather, because at a few milliseconds per update
+the generic ``TensorDict`` indexing is a visible share of training. With ``in_memory=True``
+(or a device other than the CPU) the split is copied once into one ``[n, width]`` block per
+dtype, so a batch is one row gather per block; otherwise the buffer is a view of the file
+(nothing copied) gathered key by key. Actions can be read mapped to ``[-1, 1]`` by the
+dataset's bounds (``scale_actions=True``), inside the storage, which costs less than a
+transform.
+
+The sampler is TorchRL's: ``RandomSampler`` by default (uniform, with replacement; the same
+indices, from the same generator, as ``torch.randint(0, n, (batch_size,))``), or any other
+passed as ``sampler=``: a ``PrioritizedSampler`` (the losses write ``"td_error"``; it needs
+TorchRL's compiled extension, its sum trees) or a ``SliceSampler`` of consecutive steps of
+one coil (``traj_key="coil_id"``), e.g. for a history MDP; where a coil's log has gaps (a
+coil of several pieces), ``traj_key=None, end_key=("next", "done")`` cuts at the pieces.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import SliceSampler
+    >>> td = TensorDict({"observation": torch.randn(8, 4), "action": torch.full((8, 1), 150.0),
+    ...                  "coil_id": torch.arange(8) // 4, "step": torch.arange(8) % 4}, [8])
+    >>> meta = {"split_ranges": {"train": [0, 8], "val": [8, 8], "test": [8, 8]},
+    ...         "normalisation": {"action": {"low": [100.0], "high": [200.0]}}}
+    >>> rb = make_replay_buffer((td, meta), batch_size=4, seed=0, in_memory=True,
+    ...                         scale_actions=True)
+    >>> batch = rb.sample()
+    >>> batch["action"].flatten()  # 150 is the middle of [100, 200]
+    tensor([0., 0., 0., 0.])
+    >>> sorted(batch.keys())
+    ['action', 'coil_id', 'index', 'observation', 'step']
+    >>> slices = make_replay_buffer((td, meta), batch_size=4, seed=0, in_memory=True,
+    ...     sampler=SliceSampler(slice_len=2, traj_key="coil_id", cache_values=True))
+    >>> batch = slices.sample().reshape(2, 2)  # 2 slices of 2 consecutive steps of one coil
+    >>> bool((batch["coil_id"][:, 0] == batch["coil_id"][:, 1]).all())
+    True
+    >>> bool((batch["step"][:, 1] == batch["step"][:, 0] + 1).all())
+    True
 """
 
 from __future__ import annotations
@@ -11,12 +48,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.transforms import ActionScaling
 
 from flatness.data.dataset import SPLITS, load_dataset
 from flatness.schema import ConfigError
+
+_INDEX_DTYPES = (torch.int64, torch.int32)
 
 
 def split_view(td: TensorDictBase, meta: dict[str, Any], split: str) -> TensorDictBase:
@@ -44,6 +83,190 @@ def action_scaling(meta: dict[str, Any], replay: bool = True) -> ActionScaling:
     return ActionScaling(loc=loc, scale=scale)
 
 
+class GatherStorage(TensorStorage):
+    """A ``TensorStorage`` over a ``[n]`` TensorDict whose index-tensor reads are lean.
+
+    It is a ``TensorStorage`` in every other respect (``storage[:]``, ``storage[i]``,
+    slices, ``set``, ``len``, ``ndim == 1``, ``_storage`` holding the whole TensorDict), so
+    TorchRL's samplers and buffers use it as they use a ``TensorStorage``: what it changes is
+    only how a 1-D integer index tensor, which every sampler of a 1-D storage returns
+    (``RandomSampler``, ``PrioritizedSampler``, ``SliceSampler``), is read:
+
+    * ``pack=True`` (forced on a device other than the CPU): the data is copied once, to
+      ``device``, into one ``[n, width]`` block per dtype (the leaves side by side), and
+      ``_storage`` holds views into those blocks (so writes and ``storage[:]`` see the same
+      memory, with no second copy). A read is then one row gather per block, one cache line
+      per row instead of one per key, about 2x faster than indexing the TensorDict.
+    * ``pack=False``: ``data`` is kept as given (e.g. a view of a memory-mapped file,
+      nothing copied) and a read gathers key by key, skipping ``TensorDict`` indexing.
+
+    ``action_loc`` and ``action_scale``: every read (of any index) returns
+    ``(action - action_loc) / action_scale`` at ``action_key`` instead of the stored action
+    (and every write maps back, ``action * action_scale + action_loc``), so that a policy
+    in ``[-1, 1]`` trains on the physical data; this is the arithmetic of TorchRL's
+    ``ActionScaling`` (bit for bit) at a fraction of a transform's per-call cost.
+
+    Indices are drawn where the buffer's generator lives (the CPU unless it is a device
+    generator) and moved to ``device``, so a CPU generator's state (saved and restored by a
+    checkpoint) gives the same batches on any device.
+
+    With a ``SliceSampler``, pass ``cache_values=True``: the data does not change, and
+    otherwise the sampler reads the trajectory key of the whole storage (``storage[:]``,
+    actions scaled) at every sample.
+
+    Args:
+        data: a TensorDict of batch size ``[n]`` (the leaves ``[n, ...]``).
+        pack: copy into per-dtype blocks (see above).
+        device: where the blocks and the sampled batches are.
+        action_loc, action_scale: the affine map of the actions (both or neither).
+        action_key: where the action is.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import RandomSampler, TensorDictReplayBuffer
+        >>> data = TensorDict({"observation": torch.randn(10, 4), "action": torch.ones(10, 2),
+        ...                    ("next", "done"): torch.zeros(10, 1, dtype=torch.bool)}, [10])
+        >>> storage = GatherStorage(data, pack=True, action_loc=torch.tensor([0.0, 1.0]),
+        ...                         action_scale=torch.tensor([2.0, 2.0]))
+        >>> rb = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=3)
+        >>> rb.sample()["action"]
+        tensor([[0.5000, 0.0000],
+                [0.5000, 0.0000],
+                [0.5000, 0.0000]])
+        >>> storage[2]["action"], data[2]["action"]  # read scaled; stored as given
+        (tensor([0.5000, 0.0000]), tensor([1., 1.]))
+    """
+
+    def __init__(
+        self,
+        data: TensorDictBase,
+        *,
+        pack: bool = False,
+        device: str | torch.device = "cpu",
+        action_loc: torch.Tensor | None = None,
+        action_scale: torch.Tensor | None = None,
+        action_key: NestedKey = "action",
+    ) -> None:
+        if data.batch_dims != 1:
+            raise ValueError(f"GatherStorage takes a TensorDict of batch [n], got {data.shape}")
+        if (action_loc is None) != (action_scale is None):
+            raise ValueError("action_loc and action_scale go together")
+        device = torch.device(device)
+        self._packed = pack or device.type != "cpu"
+        self._blocks: list[torch.Tensor] | None = None
+        if self._packed:
+            data = self._pack(data, device)
+        super().__init__(data, device=device)
+        self._leaves = None if self._packed else list(data.items(True, True))
+        self._action_key = action_key
+        self._scaling = None
+        if action_loc is not None:
+            self._scaling = (
+                torch.as_tensor(action_loc).to(device),
+                torch.as_tensor(action_scale).to(device),
+            )
+
+    @property
+    def packed(self) -> bool:
+        """Whether the data lies in per-dtype blocks (else it is read key by key)."""
+        return self._packed
+
+    def _pack(self, data: TensorDictBase, device: torch.device) -> TensorDictBase:
+        """Copies ``data`` into the blocks; returns it as views into them."""
+        blocks, self._layout = _pack(data)
+        self._blocks = [block.to(device) for block in blocks]
+        n, views = data.batch_size[0], {}
+        for block, (keys, widths, shapes) in zip(self._blocks, self._layout, strict=True):
+            for key, part, shape in zip(
+                keys, block.split_with_sizes(widths, 1), shapes, strict=True
+            ):
+                views[key] = part if shape is None else part.view(n, *shape)
+        return TensorDict(views, [n])
+
+    def get(self, index: Any) -> TensorDictBase:
+        """The rows at ``index`` (actions scaled when asked): a gather for a 1-D index."""
+        if isinstance(index, tuple) and len(index) == 1:  # a 1-D storage's coordinates
+            index = index[0]
+        if isinstance(index, torch.Tensor) and index.ndim == 1 and index.dtype in _INDEX_DTYPES:
+            batch = self._gather(index)
+        else:
+            batch = super().get(index)
+            if self._scaling is not None:
+                batch = batch.copy()  # a new TensorDict: the stored leaves stay
+        if self._scaling is not None:
+            loc, scale = self._scaling
+            batch.set(self._action_key, (batch.get(self._action_key) - loc) / scale)
+        return batch
+
+    def _gather(self, index: torch.Tensor) -> TensorDict:
+        out = {}
+        if self._blocks is not None:
+            for block, (keys, widths, shapes) in zip(self._blocks, self._layout, strict=True):
+                parts = block.index_select(0, index).split_with_sizes(widths, 1)
+                for key, part, shape in zip(keys, parts, shapes, strict=True):
+                    out[key] = part if shape is None else part.view(-1, *shape)
+        else:
+            for key, leaf in self._leaves:
+                out[key] = leaf[index]
+        return TensorDict(out, index.shape)
+
+    def set(self, cursor: Any, data: Any, *, set_cursor: bool = True) -> None:
+        """Writes ``data`` at ``cursor``, its actions mapped back to the stored units."""
+        if self._scaling is not None and isinstance(data, TensorDictBase):
+            action = data.get(self._action_key, None)
+            if action is not None:
+                loc, scale = self._scaling
+                data = data.copy().set(self._action_key, action * scale + loc)
+        return super().set(cursor, data, set_cursor=set_cursor)
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        super().load_state_dict(state_dict)
+        self._repack()
+
+    def loads(self, path: Any) -> None:
+        super().loads(path)
+        self._repack()
+
+    def _repack(self) -> None:
+        """After a load replaced the stored leaves: the blocks or leaves read them again."""
+        if self._packed:
+            self._storage = self._pack(self._storage, self.device)
+        else:
+            self._leaves = list(self._storage.items(True, True))
+
+    def _rand_given_ndim(self, batch_size: int) -> torch.Tensor:
+        # RandomSampler's draw, torch.randint(0, len(storage), (batch_size,)), but on the
+        # generator's device (TensorStorage draws on the storage's, which a CPU generator
+        # cannot); the buffer moves the index to the storage's device
+        device = self._rng.device if self._rng is not None else None
+        return torch.randint(0, len(self), (batch_size,), generator=self._rng, device=device)
+
+
+def _pack(view: TensorDictBase) -> tuple[list[torch.Tensor], list[tuple[list, list, list]]]:
+    """The leaves of ``view`` as one ``[n, width]`` block per dtype, and what each holds.
+
+    The layout has one ``(keys, widths, shapes)`` per block: the leaves in column order,
+    their widths, and their row shapes where a column slice is not already that shape.
+    """
+    n = view.batch_size[0]
+    groups: dict[torch.dtype, list] = {}
+    for key in view.keys(True, True):
+        groups.setdefault(view.get(key).dtype, []).append(key)
+    blocks, layout = [], []
+    for keys in groups.values():
+        leaves = [view.get(key) for key in keys]
+        columns = [leaf.reshape(n, -1) for leaf in leaves]
+        widths = [column.shape[1] for column in columns]
+        shapes = [
+            None if tuple(leaf.shape[1:]) == (width,) else tuple(leaf.shape[1:])
+            for leaf, width in zip(leaves, widths, strict=True)
+        ]
+        blocks.append(torch.cat(columns, 1))
+        layout.append((keys, widths, shapes))
+    return blocks, layout
+
+
 def _sampling_view(dataset, split: str, batch_size: int) -> tuple[TensorDictBase, dict]:
     """The split to sample from and the dataset's meta, with the arguments checked."""
     td, meta = load_dataset(dataset) if isinstance(dataset, str | Path) else dataset
@@ -66,7 +289,14 @@ def make_replay_buffer(
     generator: torch.Generator | None = None,
     **kwargs: Any,
 ) -> TensorDictReplayBuffer:
-    """A ``TensorDictReplayBuffer`` sampling uniformly (with replacement) from one split.
+    """The replay buffer of one split: a ``TensorDictReplayBuffer`` over a :class:`GatherStorage`.
+
+    By default it samples uniformly with replacement (TorchRL's ``RandomSampler``): a batch
+    is the rows ``torch.randint(0, n, (batch_size,), generator=generator)`` of the split,
+    with the sampled indices (into the split) at ``"index"``. Pass ``sampler=`` for another
+    TorchRL sampler (``PrioritizedSampler(max_capacity=len(split), ...)``;
+    ``SliceSampler(traj_key="coil_id", slice_len=..., cache_values=True)`` for slices of
+    consecutive steps of one coil).
 
     Args:
         dataset: a dataset directory, or ``(td, meta)`` as :func:`load_dataset` returns.
@@ -74,122 +304,32 @@ def make_replay_buffer(
         batch_size: transitions per sample.
         seed: seeds the buffer's own generator: the same seed gives the same batches.
         generator: use this generator instead (its state can then be saved and restored,
-            e.g. by a checkpoint); ``seed`` is then ignored.
-        in_memory: copy the split into RAM first (faster sampling) instead of a view.
-        device: where sampled batches go.
+            e.g. by a checkpoint); ``seed`` is then ignored. Neither: torch's global one.
+        in_memory: copy the split into RAM first, packed into one block per dtype (faster
+            sampling, RAM for the split) instead of a view of the memory-mapped file.
+        device: where sampled batches go; other than the CPU, the split is copied there
+            (packed) once, and batches are gathered there.
         scale_actions: sample ``"action"`` mapped to ``[-1, 1]`` by the dataset's action
-            bounds (:func:`action_scaling`), as the losses of :mod:`flatness.objectives` take it.
-        **kwargs: passed to ``TensorDictReplayBuffer`` (``transform``, ``prefetch``, ...).
+            bounds (the ``loc``/``scale`` of :func:`action_scaling`), as the losses of
+            :mod:`flatness.objectives` take it; the stored actions stay physical.
+        **kwargs: passed to ``TensorDictReplayBuffer`` (``sampler``, ``transform``,
+            ``prefetch``, ``priority_key``, ...).
 
     Example:
-        >>> from flatness.data.replay import make_replay_buffer
-        >>> rb = make_replay_buffer(path, "train", batch_size=256, seed=0)  # doctest: +SKIP
+        >>> rb = make_replay_buffer(path, "train", batch_size=256, seed=0,  # doctest: +SKIP
+        ...                         in_memory=True, scale_actions=True)
         >>> rb.sample()["action"].shape  # doctest: +SKIP
         torch.Size([256, 4])
     """
     view, meta = _sampling_view(dataset, split, batch_size)
-    if in_memory:
-        view = view.clone()
+    loc = scale = None
+    if scale_actions:
+        scaling = action_scaling(meta)
+        loc, scale = scaling.loc, scaling.scale
+    storage = GatherStorage(view, pack=in_memory, device=device, action_loc=loc, action_scale=scale)
     if generator is None and seed is not None:
         generator = torch.Generator().manual_seed(int(seed))
-    rb = TensorDictReplayBuffer(
-        storage=TensorStorage(view, device=device),
-        sampler=RandomSampler(),
-        batch_size=batch_size,
-        generator=generator,
-        **kwargs,
+    kwargs.setdefault("sampler", RandomSampler())
+    return TensorDictReplayBuffer(
+        storage=storage, batch_size=batch_size, generator=generator, **kwargs
     )
-    if scale_actions:
-        rb.append_transform(action_scaling(meta))
-    return rb
-
-
-class IndexSampler:
-    """Uniform batches of one split by index: the trainer's fast path to the replay buffer.
-
-    Draws exactly the indices that :func:`make_replay_buffer`'s ``RandomSampler`` draws from
-    the same generator (``torch.randint(0, n, (batch_size,))``) and gathers each stored
-    tensor once, so it returns the same batches (with ``scale_actions``, the same scaled
-    actions) without the buffer's per-call machinery: about 2x faster sampling, which
-    matters once an update takes a few milliseconds. No ``"index"`` key is added and no
-    transforms run; use :func:`make_replay_buffer` for those.
-
-    Args: as :func:`make_replay_buffer`. On a device other than the CPU, the split is copied
-    there once, so batches are gathered on the device.
-
-    Example:
-        >>> sampler = IndexSampler(path, "train", 256, seed=0, scale_actions=True)  # doctest: +SKIP
-        >>> sampler.sample()["action"].abs().max() <= 1  # doctest: +SKIP
-        tensor(True)
-    """
-
-    def __init__(
-        self,
-        dataset: str | Path | tuple[TensorDictBase, dict[str, Any]],
-        split: str = "train",
-        batch_size: int = 256,
-        seed: int | None = None,
-        in_memory: bool = False,
-        device: str | torch.device = "cpu",
-        scale_actions: bool = False,
-        generator: torch.Generator | None = None,
-    ) -> None:
-        view, meta = _sampling_view(dataset, split, batch_size)
-        self.device = torch.device(device)
-        if generator is None and seed is not None:
-            generator = torch.Generator().manual_seed(int(seed))
-        self.generator = generator  # None: torch's global generator, as the buffer
-        self.batch_size = batch_size
-        self._n = view.batch_size[0]
-        self._packed = in_memory or self.device.type != "cpu"
-        if self._packed:
-            # the split's copy, as one [n, width] block per dtype on the device: a batch is
-            # then one row gather per dtype (one cache line per row), not one per key
-            blocks, self._layout = _pack(view)
-            self._blocks = [block.to(self.device) for block in blocks]
-        else:  # a view of the memory-mapped file: gather key by key
-            self._leaves = {key: view.get(key) for key in view.keys(True, True)}
-        self._scaling = None
-        if scale_actions:
-            scaling = action_scaling(meta)
-            self._scaling = (scaling.loc.to(self.device), scaling.scale.to(self.device))
-
-    def __len__(self) -> int:
-        return self._n
-
-    def sample(self) -> TensorDict:
-        """One batch ``[batch_size]`` drawn uniformly with replacement."""
-        index = torch.randint(0, self._n, (self.batch_size,), generator=self.generator)
-        if self.device.type != "cpu":
-            index = index.to(self.device, non_blocking=True)
-        if self._packed:
-            rows = [block[index] for block in self._blocks]
-            batch = TensorDict(
-                {key: rows[b][:, lo:hi].view(-1, *shape) for key, b, lo, hi, shape in self._layout},
-                [self.batch_size],
-            )
-        else:
-            batch = TensorDict({k: v[index] for k, v in self._leaves.items()}, [self.batch_size])
-        if self._scaling is not None:
-            loc, scale = self._scaling
-            batch.set("action", (batch.get("action") - loc) / scale)
-        return batch
-
-
-def _pack(view: TensorDictBase) -> tuple[list[torch.Tensor], list[tuple]]:
-    """The leaves of ``view`` as one ``[n, width]`` block per dtype, and where each lies."""
-    n = view.batch_size[0]
-    groups: dict[torch.dtype, list] = {}
-    for key in view.keys(True, True):
-        groups.setdefault(view.get(key).dtype, []).append(key)
-    blocks, layout = [], []
-    for b, keys in enumerate(groups.values()):
-        columns, lo = [], 0
-        for key in keys:
-            leaf = view.get(key)
-            columns.append(leaf.reshape(n, -1))
-            width = columns[-1].shape[1]
-            layout.append((key, b, lo, lo + width, tuple(leaf.shape[1:])))
-            lo += width
-        blocks.append(torch.cat(columns, 1))
-    return blocks, layout

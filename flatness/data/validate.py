@@ -207,9 +207,6 @@ class Report:
             "flatness_outside_table1": self.flatness_outside_table1,
         }
 
-    def lines(self) -> list[str]:
-        return report_lines(self.to_dict())
-
     def error_message(self, report_path: str | None = None) -> str:
         parts = []
         for f in self.fatal:
@@ -572,34 +569,64 @@ class Cleaner:
         yield from self.finish()
 
     def _coil_level(self, cols: dict[str, np.ndarray]) -> Iterator[CleanBatch]:
-        p = self.p
+        """The checks that need whole coils, in order; yields the kept rows as one batch.
+
+        ``keep`` (the rows kept so far) and ``brk`` (the rows that start a new piece) are
+        updated in place by each check.
+        """
         n = len(cols["_row"])
         codes, uniques = pd.factorize(cols["_coil"])
         new_coil = np.ones(n, dtype=bool)
         new_coil[1:] = codes[1:] != codes[:-1]
-        # interleaving: a coil id seen in an earlier block
         block_codes = codes[new_coil]
-        seen_before = np.array([u in self._done_coils for u in uniques[block_codes]], dtype=bool)
-        repeated = pd.Series(block_codes).duplicated().to_numpy() | seen_before
-        if repeated.any():
-            mask = np.zeros(n, dtype=bool)
-            mask[np.flatnonzero(new_coil)[repeated]] = True
-            self._flag("interleaved_coil", mask, cols, "coil_id", values=cols["_coil"])
-        self._done_coils.update(uniques.tolist())
+        self._check_interleaving(cols, block_codes, uniques, new_coil)
         block = np.cumsum(new_coil) - 1  # block index per row
         t = cols[TIME]
         keep = np.ones(n, dtype=bool)
         brk = cols["_hole"].copy() | new_coil
-        # duplicates and time going back
+        soft = self._check_time_order(cols, t, block, new_coil, keep, brk)
+        self._check_sample_period(cols, t, block, new_coil, keep, soft, len(block_codes))
+        self._check_gaps(cols, t, new_coil, keep, soft, brk)
+        self._check_stuck_sensors(cols, new_coil, keep, soft, brk)
+        piece_start = self._check_short_pieces(cols, new_coil, keep, soft, brk)
+        batch = self._kept_batch(cols, t, block, codes, keep, piece_start)
+        if batch is not None:
+            yield batch
+
+    def _check_interleaving(
+        self,
+        cols: dict[str, np.ndarray],
+        block_codes: np.ndarray,
+        uniques: Any,
+        new_coil: np.ndarray,
+    ) -> None:
+        """``interleaved_coil``: a coil id seen in an earlier block (of this call or before)."""
+        seen_before = np.array([u in self._done_coils for u in uniques[block_codes]], dtype=bool)
+        repeated = pd.Series(block_codes).duplicated().to_numpy() | seen_before
+        if repeated.any():
+            mask = np.zeros(len(new_coil), dtype=bool)
+            mask[np.flatnonzero(new_coil)[repeated]] = True
+            self._flag("interleaved_coil", mask, cols, "coil_id", values=cols["_coil"])
+        self._done_coils.update(uniques.tolist())
+
+    def _check_time_order(
+        self,
+        cols: dict[str, np.ndarray],
+        t: np.ndarray,
+        block: np.ndarray,
+        new_coil: np.ndarray,
+        keep: np.ndarray,
+        brk: np.ndarray,
+    ) -> np.ndarray:
+        """``duplicate_time`` and ``non_monotonic_time``; returns the duplicates: removed
+        rows that leave their neighbours consecutive (a duplicate's timestamp is the
+        previous sample's, so the samples before and after it are one step apart)."""
         same = ~new_coil
         prev_t = np.concatenate(([np.nan], t[:-1]))
         dup = same & (t == prev_t)
         self._flag("duplicate_time", dup, cols, TIME, drops=True)
         self._exact_copies += _exact_copies(cols, dup)
         keep &= ~dup  # error or drop_rows: go on without them
-        # removed rows that leave their neighbours consecutive: a duplicate's timestamp is
-        # the previous sample's, so the samples before and after it are one step apart
-        soft = dup
         running_max = pd.Series(np.where(keep, t, -np.inf)).groupby(block).cummax().to_numpy()
         prev_max = np.concatenate(([-np.inf], running_max[:-1]))
         back = same & keep & (t < prev_max)
@@ -610,20 +637,54 @@ class Cleaner:
             self.report.findings["non_monotonic_time"].coils_split += int(back_split.sum())
         else:
             keep &= ~back
-        # sample period (between consecutive kept rows of a coil)
+        return dup
+
+    def _check_sample_period(
+        self,
+        cols: dict[str, np.ndarray],
+        t: np.ndarray,
+        block: np.ndarray,
+        new_coil: np.ndarray,
+        keep: np.ndarray,
+        soft: np.ndarray,
+        n_coils: int,
+    ) -> None:
+        """``sample_period`` between consecutive kept rows of a coil; infers the dataset's
+        period from the first ``n_coils`` coils if it is not known yet."""
         idx, dt, contiguous = self._steps(t, keep, soft, new_coil, cols["_hole"])
         if self.period is None:
-            self._infer_period(dt[contiguous & (dt > 0)], len(block_codes), cols["_file"][0])
+            self._infer_period(dt[contiguous & (dt > 0)], n_coils, cols["_file"][0])
         self._check_period(cols, keep, block, new_coil, idx, dt, contiguous)
-        # gaps
+
+    def _check_gaps(
+        self,
+        cols: dict[str, np.ndarray],
+        t: np.ndarray,
+        new_coil: np.ndarray,
+        keep: np.ndarray,
+        soft: np.ndarray,
+        brk: np.ndarray,
+    ) -> None:
+        """``gap``: more than ``max_gap_periods`` periods after the previous kept sample."""
         idx, dt, contiguous = self._steps(t, keep, soft, new_coil, cols["_hole"])
-        gap = np.zeros(n, dtype=bool)
-        gap[idx[1:]] = contiguous & (dt > p.max_gap_periods * self.period)
+        gap = np.zeros(len(keep), dtype=bool)
+        gap[idx[1:]] = contiguous & (dt > self.p.max_gap_periods * self.period)
         self._flag("gap", gap, cols, TIME)
         brk |= gap
         if self.p.policy_of("gap") == "split_coil":
             self.report.findings["gap"].coils_split += int(gap.sum())
-        # stuck sensors: runs of one value within a piece of consecutive kept rows
+
+    def _check_stuck_sensors(
+        self,
+        cols: dict[str, np.ndarray],
+        new_coil: np.ndarray,
+        keep: np.ndarray,
+        soft: np.ndarray,
+        brk: np.ndarray,
+    ) -> None:
+        """``stuck_sensor``: runs of one value within a piece of consecutive kept rows."""
+        p = self.p
+        n = len(keep)
         piece_start = self._piece_starts(keep, brk, new_coil, soft)
         for name in p.stuck_signals:
             if name not in cols:
@@ -648,13 +709,24 @@ class Cleaner:
                 if self.p.policy_of("stuck_sensor") == "drop_rows":
                     self.report.findings["stuck_sensor"].rows_dropped += int(mask.sum())
                 keep &= ~mask
-        # pieces and their lengths (dropping whole pieces below leaves the other starts as is)
+
+    def _check_short_pieces(
+        self,
+        cols: dict[str, np.ndarray],
+        new_coil: np.ndarray,
+        keep: np.ndarray,
+        soft: np.ndarray,
+        brk: np.ndarray,
+    ) -> np.ndarray:
+        """``short_coil``: pieces of fewer than ``min_coil_length`` kept rows. Returns where
+        the pieces start (dropping whole pieces leaves the other starts as is)."""
+        n = len(keep)
         piece_start = self._piece_starts(keep, brk, new_coil, soft)
         idx = np.flatnonzero(keep)
         piece_local = np.cumsum(piece_start[idx]) - 1
         if len(idx):
             lengths = np.bincount(piece_local)
-            short = lengths < p.min_coil_length
+            short = lengths < self.p.min_coil_length
             if short.any():
                 first = np.zeros(n, dtype=bool)
                 starts = idx[piece_start[idx]]
@@ -671,10 +743,23 @@ class Cleaner:
                 if self.p.policy_of("short_coil") == "drop_rows":
                     self.report.findings["short_coil"].rows_dropped += len(rows)
                 keep[rows] = False
-        # output
+        return piece_start
+
+    def _kept_batch(
+        self,
+        cols: dict[str, np.ndarray],
+        t: np.ndarray,
+        block: np.ndarray,
+        codes: np.ndarray,
+        keep: np.ndarray,
+        piece_start: np.ndarray,
+    ) -> CleanBatch | None:
+        """The kept rows as a batch, numbered into pieces, counted in the report; None if
+        no row is kept."""
+        n = len(keep)
         idx = np.flatnonzero(keep)
         if not len(idx):
-            return
+            return None
         starts = piece_start[idx]
         piece = self._pieces + np.cumsum(starts) - 1
         self._pieces += int(starts.sum())
@@ -693,7 +778,7 @@ class Cleaner:
             for k, v in cols.items()
             if self.need_values and not k.startswith("_") and k not in (TIME, "step")
         }
-        yield CleanBatch(
+        return CleanBatch(
             coil=cols["_coil"] if everything else cols["_coil"][idx],
             piece=piece,
             step=step,

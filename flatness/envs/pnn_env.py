@@ -44,8 +44,8 @@ from torchrl.envs import EnvBase
 
 from flatness import schema
 from flatness.data.dataset import SPLITS
+from flatness.envs.specs import flatness_output, set_flatness_specs
 from flatness.models.pnn import PNNEnsemble
-from flatness.plant.env import flatness_output, set_flatness_specs
 from flatness.schema import ConfigError
 
 MODES = ("ts1", "mean")
@@ -145,8 +145,9 @@ class PNNEnv(EnvBase):
             idx[rows] = (self._cursor + torch.arange(k, device=self.device)) % len(self.pool)
             self._cursor = (self._cursor + k) % len(self.pool)
         else:
-            idx = torch.randint(len(self.pool), self.batch_size, generator=self.generator,
-                                device=self.device)  # fmt: skip
+            idx = torch.randint(
+                len(self.pool), self.batch_size, generator=self.generator, device=self.device
+            )
         start = self.pool[idx]
         self.obs = torch.where(rows.unsqueeze(-1), start, self.obs)
         self.step_count = torch.where(rows, 0, self.step_count)
@@ -167,8 +168,9 @@ class PNNEnv(EnvBase):
         if self.mode == "mean":
             nxt = ensemble_mean
         else:  # TS1: one elite per row, its Gaussian sampled (variance only where needed)
-            k = torch.randint(self.n_elites, self.batch_size, generator=self.generator,
-                              device=self.device)  # fmt: skip
+            k = torch.randint(
+                self.n_elites, self.batch_size, generator=self.generator, device=self.device
+            )
             logvar = model.bound_logvar(raw[k, self._rows], k)
             noise = torch.randn(obs.shape, generator=self.generator, device=self.device)
             nxt = mean[k, self._rows] + model.delta_std * (0.5 * logvar).exp() * noise
@@ -176,8 +178,9 @@ class PNNEnv(EnvBase):
         self.clip_count += clipped
         self.obs = nxt
         self.step_count += 1
-        return flatness_output(self, nxt.clone(), self.step_count >= self.horizon,
-                               model_disagreement=disagreement)  # fmt: skip
+        return flatness_output(
+            self, nxt.clone(), self.step_count >= self.horizon, model_disagreement=disagreement
+        )
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(0 if seed is None else int(seed))

@@ -1,9 +1,9 @@
 """Actor, critic and value networks shared by every algorithm (SQL and its baselines).
 
-All of them work in the *scaled* action space ``[-1, 1]^4`` (DESIGN.md, Actions): the
-losses' target-policy noise, behaviour-cloning error and CQL's random actions are then
-measured on the same scale for every actuator, whatever its unit (kN of force and mm of
-tilt differ by four orders of magnitude). The dataset's physical actions are mapped to
+All of them work in the *scaled* action space ``[-1, 1]^4`` (docs/architecture.md,
+Actions): the losses' target-policy noise, behaviour-cloning error and CQL's random actions
+are then measured on the same scale for every actuator, whatever its unit (kN of force and
+mm of tilt differ by four orders of magnitude). The dataset's physical actions are mapped to
 ``[-1, 1]`` on sampling (:func:`flatness.data.replay.action_scaling`), and
 :func:`physical_policy` maps a trained actor's output back to physical units, so the
 policy that leaves training takes and returns physical units.
@@ -144,9 +144,7 @@ def make_actor(
 ) -> Actor:
     """Deterministic actor: normalise → MLP → tanh, writing ``"action"`` in ``[-1, 1]``."""
     norm = _normalize(obs_stats)
-    net = nn.Sequential(
-        norm, _mlp(len(norm.mean), action_dim, hidden_sizes, activation), nn.Tanh()
-    )  # fmt: skip
+    net = nn.Sequential(norm, _mlp(len(norm.mean), action_dim, hidden_sizes, activation), nn.Tanh())
     return Actor(net, in_keys=["observation"], spec=scaled_action_spec(action_dim))
 
 
@@ -264,8 +262,9 @@ class ActionGuard(nn.Module):
                 raise ValueError(f"{what}: the policy gives no action for them{hold}")
             action = torch.where(bad.unsqueeze(-1), last, action)
         if self.max_rate is not None and last is not None:
-            action = torch.minimum(torch.maximum(action, last - self.max_rate),
-                                   last + self.max_rate)  # fmt: skip
+            action = torch.minimum(
+                torch.maximum(action, last - self.max_rate), last + self.max_rate
+            )
         action = torch.minimum(torch.maximum(action, self.low), self.high)
         self.last = action.detach().clone()
         return action
@@ -286,6 +285,9 @@ def physical_policy(
     optionally limits the rate of change per actuator.
     """
     unscale = TensorDictModule(Unscale(low, high), in_keys=["action"], out_keys=["action"])
-    guard = TensorDictModule(ActionGuard(low, high, on_nonfinite, max_rate),
-                             in_keys=["observation", "action"], out_keys=["action"])  # fmt: skip
+    guard = TensorDictModule(
+        ActionGuard(low, high, on_nonfinite, max_rate),
+        in_keys=["observation", "action"],
+        out_keys=["action"],
+    )
     return TensorDictSequential(actor, unscale, guard)

@@ -56,6 +56,7 @@ from flatness.models.networks import ACTIVATIONS
 from flatness.params import Params
 
 LOG_2PI = math.log(2 * math.pi)
+_PER_MEMBER = ("weights", "biases", "max_logvar", "min_logvar")  # state keys with a member dim
 
 
 @dataclass
@@ -214,12 +215,13 @@ class PNNEnsemble(nn.Module):
     def select(self, members: torch.Tensor) -> PNNEnsemble:
         """A copy holding only ``members`` (in that order), all of them its elites."""
         members = torch.as_tensor(members, dtype=torch.long)
-        params = PNNParams(**{**asdict(self.params), "ensemble_size": len(members),
-                              "num_elites": len(members)})  # fmt: skip
+        params = PNNParams(
+            **{**asdict(self.params), "ensemble_size": len(members), "num_elites": len(members)}
+        )
         out = PNNEnsemble(self.obs_dim, self.action_dim, params)
         state = self.state_dict()
         for k, v in state.items():
-            if k.startswith(("weights", "biases", "max_logvar", "min_logvar")):
+            if k.startswith(_PER_MEMBER):
                 state[k] = v[members].clone()
         state["elites"] = torch.arange(len(members))
         out.load_state_dict(state)
@@ -293,75 +295,24 @@ def fit_pnn(
     ``progress`` is called with each epoch's record. Returns the model and the fit log.
     """
     gen = torch.Generator().manual_seed(params.seed)
-    obs, action, nxt = (t.float() for t in train)
-    if params.max_train_transitions and len(obs) > params.max_train_transitions:
-        keep = torch.randperm(len(obs), generator=gen)[: params.max_train_transitions]
-        obs, action, nxt = obs[keep], action[keep], nxt[keep]
+    obs, action, nxt = _train_subset(train, params, gen)
     n = len(obs)
     if n < 2 or len(val[0]) < 1:
         raise ValueError(
             f"the PNN needs >= 2 train and >= 1 val transitions, got {n}, {len(val[0])}"
         )
-    delta = nxt - obs
-    obs_stats = obs_stats or (obs.mean(0), obs.std(0))
-    action_stats = action_stats or (action.mean(0), action.std(0))
-    model = PNNEnsemble(obs.shape[1], action.shape[1], params, obs_stats, action_stats,
-                        (delta.mean(0), delta.std(0)))  # fmt: skip
-    if obs_range is not None:
-        model.obs_low.copy_(torch.as_tensor(obs_range[0]))
-        model.obs_high.copy_(torch.as_tensor(obs_range[1]))
+    model = _new_model((obs, action, nxt), params, obs_range, obs_stats, action_stats)
     x, y = _normalized(model, (obs, action, nxt))
     xv, yv = _normalized(model, tuple(t.float() for t in val))
-    e, bs = params.ensemble_size, params.batch_size
-    if params.bootstrap:
-        resample = torch.randint(0, n, (e, n), generator=gen)
-    else:
-        resample = torch.arange(n).expand(e, n)
-    others = [*model.biases, model.max_logvar, model.min_logvar]
-    groups = [{"params": list(model.weights), "weight_decay": params.weight_decay},
-              {"params": others, "weight_decay": 0.0}]  # fmt: skip
-    optim = torch.optim.Adam(groups, lr=params.lr)
-    best = member_nll(model, xv, yv)
-    best_state = copy.deepcopy(model.state_dict())
-    epochs, stale, t0 = [], 0, time.perf_counter()
-    for epoch in range(params.max_epochs):
-        model.train()
-        order = resample.gather(1, torch.argsort(torch.rand(e, n, generator=gen), dim=1))
-        total, batches = 0.0, 0
-        for start in range(0, n, bs):
-            idx = order[:, start : start + bs]  # [E, b]
-            mean, logvar = model.forward_normalized(x[idx])
-            loss = gaussian_nll(mean, logvar, y[idx]).mean((1, 2)).sum()
-            loss = loss + params.logvar_bound_coef * (model.max_logvar - model.min_logvar).sum()
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            optim.step()
-            total += float(loss.detach())
-            batches += 1
-        model.eval()
-        nll = member_nll(model, xv, yv)
-        gain = (best - nll) / best.abs().clamp_min(1e-8)
-        improved = nll < best
-        if improved.any():
-            state = model.state_dict()
-            for k in best_state:  # keep each member's best epoch
-                if k.startswith(("weights", "biases", "max_logvar", "min_logvar")):
-                    best_state[k][improved] = state[k][improved]
-            best = torch.where(improved, nll, best)
-        stale = 0 if (gain > params.improvement).any() else stale + 1
-        record = {"epoch": epoch + 1, "train_loss": total / max(batches, 1) / e,
-                  "val_nll": nll.tolist(), "seconds": time.perf_counter() - t0}  # fmt: skip
-        epochs.append(record)
-        if progress is not None:
-            progress(record)
-        if stale >= params.patience:
-            break
-    model.load_state_dict(best_state)
+    resample = _member_samples(n, params, gen)
+    best, epochs, stopped_early, t0 = _fit_members(
+        model, (x, y), (xv, yv), resample, gen, params, progress
+    )
     elites = torch.argsort(best)[: params.num_elites].sort().values
     model.elites.copy_(elites)
     log = {
         "epochs": len(epochs),
-        "stopped_early": stale >= params.patience,
+        "stopped_early": stopped_early,
         "seconds": time.perf_counter() - t0,
         "train_transitions": n,
         "val_transitions": len(xv),
@@ -372,11 +323,152 @@ def fit_pnn(
     return model.eval(), log
 
 
+def _train_subset(train: Arrays, params: PNNParams, gen: torch.Generator) -> Arrays:
+    """``train`` as float32, or its seeded random subset of ``max_train_transitions``."""
+    obs, action, nxt = (t.float() for t in train)
+    if params.max_train_transitions and len(obs) > params.max_train_transitions:
+        keep = torch.randperm(len(obs), generator=gen)[: params.max_train_transitions]
+        obs, action, nxt = obs[keep], action[keep], nxt[keep]
+    return obs, action, nxt
+
+
+def _new_model(
+    train: Arrays,
+    params: PNNParams,
+    obs_range: tuple[torch.Tensor, torch.Tensor] | None,
+    obs_stats: tuple[torch.Tensor, torch.Tensor] | None,
+    action_stats: tuple[torch.Tensor, torch.Tensor] | None,
+) -> PNNEnsemble:
+    """A fresh ensemble normalised by the given statistics (default: those of ``train``),
+    the target Δ by its own train statistics, with the clip range ``obs_range``."""
+    obs, action, nxt = train
+    delta = nxt - obs
+    obs_stats = obs_stats or (obs.mean(0), obs.std(0))
+    action_stats = action_stats or (action.mean(0), action.std(0))
+    model = PNNEnsemble(
+        obs.shape[1],
+        action.shape[1],
+        params,
+        obs_stats,
+        action_stats,
+        (delta.mean(0), delta.std(0)),
+    )
+    if obs_range is not None:
+        model.obs_low.copy_(torch.as_tensor(obs_range[0]))
+        model.obs_high.copy_(torch.as_tensor(obs_range[1]))
+    return model
+
+
+def _member_samples(n: int, params: PNNParams, gen: torch.Generator) -> torch.Tensor:
+    """Per member, the indices of its train transitions ``[E, n]``: a bootstrap resample,
+    or all of them."""
+    e = params.ensemble_size
+    if params.bootstrap:
+        return torch.randint(0, n, (e, n), generator=gen)
+    return torch.arange(n).expand(e, n)
+
+
+def _optimizer(model: PNNEnsemble, params: PNNParams) -> torch.optim.Optimizer:
+    """Adam, with the L2 weight decay on the weights only."""
+    others = [*model.biases, model.max_logvar, model.min_logvar]
+    groups = [
+        {"params": list(model.weights), "weight_decay": params.weight_decay},
+        {"params": others, "weight_decay": 0.0},
+    ]
+    return torch.optim.Adam(groups, lr=params.lr)
+
+
+def _fit_members(
+    model: PNNEnsemble,
+    train: tuple[torch.Tensor, torch.Tensor],
+    val: tuple[torch.Tensor, torch.Tensor],
+    resample: torch.Tensor,
+    gen: torch.Generator,
+    params: PNNParams,
+    progress: Callable[[dict[str, Any]], None] | None,
+) -> tuple[torch.Tensor, list[dict[str, Any]], bool, float]:
+    """The epochs until early stopping, on normalised ``(x, y)`` pairs; leaves each member
+    at its best validation epoch. Returns the best validation NLL per member, the epoch
+    records, whether it stopped early and when the epochs started (``perf_counter``)."""
+    x, y = train
+    xv, yv = val
+    e, n = params.ensemble_size, len(x)
+    optim = _optimizer(model, params)
+    best = member_nll(model, xv, yv)
+    best_state = copy.deepcopy(model.state_dict())
+    epochs, stale, t0 = [], 0, time.perf_counter()
+    for epoch in range(params.max_epochs):
+        model.train()
+        order = resample.gather(1, torch.argsort(torch.rand(e, n, generator=gen), dim=1))
+        train_loss = _train_epoch(model, optim, x, y, order, params)
+        model.eval()
+        nll = member_nll(model, xv, yv)
+        gain = (best - nll) / best.abs().clamp_min(1e-8)
+        best = _keep_improved(model, nll, best, best_state)
+        stale = 0 if (gain > params.improvement).any() else stale + 1
+        record = {
+            "epoch": epoch + 1,
+            "train_loss": train_loss,
+            "val_nll": nll.tolist(),
+            "seconds": time.perf_counter() - t0,
+        }
+        epochs.append(record)
+        if progress is not None:
+            progress(record)
+        if stale >= params.patience:
+            break
+    model.load_state_dict(best_state)
+    return best, epochs, stale >= params.patience, t0
+
+
+def _train_epoch(
+    model: PNNEnsemble,
+    optim: torch.optim.Optimizer,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    order: torch.Tensor,
+    params: PNNParams,
+) -> float:
+    """One pass over the members' transitions in ``order`` ``[E, n]``; the mean loss per
+    batch and member."""
+    e, bs = params.ensemble_size, params.batch_size
+    total, batches = 0.0, 0
+    for start in range(0, order.shape[1], bs):
+        idx = order[:, start : start + bs]  # [E, b]
+        mean, logvar = model.forward_normalized(x[idx])
+        loss = gaussian_nll(mean, logvar, y[idx]).mean((1, 2)).sum()
+        loss = loss + params.logvar_bound_coef * (model.max_logvar - model.min_logvar).sum()
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        total += float(loss.detach())
+        batches += 1
+    return total / max(batches, 1) / e
+
+
+def _keep_improved(
+    model: PNNEnsemble, nll: torch.Tensor, best: torch.Tensor, best_state: dict[str, Any]
+) -> torch.Tensor:
+    """Copy the parameters of the members whose validation NLL improved into
+    ``best_state``; returns the best NLL per member."""
+    improved = nll < best
+    if improved.any():
+        state = model.state_dict()
+        for k in best_state:  # keep each member's best epoch
+            if k.startswith(_PER_MEMBER):
+                best_state[k][improved] = state[k][improved]
+        best = torch.where(improved, nll, best)
+    return best
+
+
 def arrays(td, start: int | None = None, stop: int | None = None) -> Arrays:
     """``(observation, action, next observation)`` of a dataset slice, float32, in memory."""
     part = td[start:stop]
-    return (part["observation"].float().clone(), part["action"].float().clone(),
-            part["next", "observation"].float().clone())  # fmt: skip
+    return (
+        part["observation"].float().clone(),
+        part["action"].float().clone(),
+        part["next", "observation"].float().clone(),
+    )
 
 
 def observation_range(

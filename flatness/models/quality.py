@@ -120,8 +120,9 @@ def model_quality(
     ``train`` / ``test`` are dataset slices (``observation``, ``action``, ``next``,
     ``coil_id``, ``step``); ``names`` label the observation dimensions.
     """
-    w = fit_linear(*(t.float() for t in (train["observation"], train["action"],
-                                         train["next", "observation"])))  # fmt: skip
+    w = fit_linear(
+        *(t.float() for t in (train["observation"], train["action"], train["next", "observation"]))
+    )
     out: dict[str, Any] = {"names": list(names), "horizons": {}}
     for k in horizons:
         obs_tr, act_tr, y_tr = windows(train, k, max_windows)
@@ -150,15 +151,16 @@ def model_quality(
 
 
 def quality_lines(report: dict[str, Any]) -> list[str]:
-    """The report as a printable table, one block per horizon."""
+    """The report as a printable table, one block per horizon, each ending with whether the
+    PNN beats both baselines there (:func:`beats_baselines`)."""
     names = report["names"]
     lines = []
     for k, entry in report["horizons"].items():
         if not entry.get("windows"):
             lines.append(f"  {k}-step: no window of {k} consecutive test transitions")
             continue
-        lines.append(f"  {k}-step open loop ({entry['windows']} windows)     " + "".join(
-            f"{n[:12]:>13s}" for n in names))  # fmt: skip
+        header = f"  {k}-step open loop ({entry['windows']} windows)     "
+        lines.append(header + "".join(f"{n[:12]:>13s}" for n in names))
         for model in ("pnn", "linear", "persistence"):
             for metric in ("rmse", "nll"):
                 values = "".join(f"{v:13.3f}" for v in entry[model][metric])
@@ -167,6 +169,10 @@ def quality_lines(report: dict[str, Any]) -> list[str]:
             values = "".join(f"{v:13.3f}" for v in entry["pnn"][c])
             label = "within ±1σ" if c.endswith("1sigma") else "within ±2σ"
             lines.append(f"    pnn          {label}             {values}")
+        verdict = "yes" if beats_baselines(report, int(k)) else "no"
+        lines.append(
+            f"    pnn beats both baselines (lower RMSE in every dimension, finite NLL): {verdict}"
+        )
     return lines
 
 
@@ -177,5 +183,5 @@ def beats_baselines(report: dict[str, Any], k: int = 1) -> bool:
         p < min(lin, per)
         for p, lin, per in zip(
             e["pnn"]["rmse"], e["linear"]["rmse"], e["persistence"]["rmse"], strict=True
-        )  # fmt: skip
+        )
     ) and all(math.isfinite(v) for v in e["pnn"]["nll"])

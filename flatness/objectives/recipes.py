@@ -32,7 +32,9 @@ An algorithm is described by a mapping (``conf/algo/<name>.yaml``)::
 
 :func:`make_loss` builds the networks the loss class needs and the loss itself from
 ``loss._target_`` (any subclass of a class in the table works, e.g. your own variant of
-``SQLLoss``); :func:`make_updater` builds the optimisers and the target-network updater.
+``SQLLoss``); :func:`make_updater` builds the optimisers and the target-network updater;
+:func:`build_algorithm` does both from one reading of the config (:func:`read_algo`, which
+returns the checked :class:`AlgoSpec`).
 """
 
 from __future__ import annotations
@@ -96,26 +98,66 @@ _TD3_GROUPS = (
 _TD3_METHODS = {"loss_qvalue": "qvalue_loss", "loss_actor": "actor_loss"}
 
 RECIPES: dict[str, Recipe] = {
-    "sql": Recipe(SQLLoss, "deterministic", "num_qvalue_nets", False, "action_spec",
-                  _TD3_GROUPS, _TD3_METHODS, targets_delayed=True),
-    "td3bc": Recipe(TD3BCLoss, "deterministic", "num_qvalue_nets", False, "action_spec",
-                    _TD3_GROUPS, _TD3_METHODS, targets_delayed=True),
-    "cql": Recipe(CQLLoss, "tanh_normal", 2, False, "action_spec", (
-        Group("critic", ("loss_qvalue", "loss_cql"), ("qvalue_network_params",), "critic_lr"),
-        Group("actor", ("loss_actor",), ("actor_network_params",), "actor_lr"),
-        Group("alpha", ("loss_alpha",), ("log_alpha",), "alpha_lr", optional=True),
-        Group("alpha_prime", ("loss_alpha_prime",), ("log_alpha_prime",), "alpha_lr",
-              optional=True),
-    )),
-    "iql": Recipe(IQLLoss, "tanh_normal", "num_qvalue_nets", True, None, (
-        Group("critic", ("loss_qvalue",), ("qvalue_network_params",), "critic_lr"),
-        Group("value", ("loss_value",), ("value_network_params",), "value_lr"),
-        Group("actor", ("loss_actor",), ("actor_network_params",), "actor_lr"),
-    )),
-    "bc": Recipe(BCLoss, "deterministic", 0, False, None, (
-        Group("actor", ("loss_bc",), ("actor_network_params",), "actor_lr"),
-    )),
-}  # fmt: skip
+    "sql": Recipe(
+        SQLLoss,
+        "deterministic",
+        "num_qvalue_nets",
+        False,
+        "action_spec",
+        _TD3_GROUPS,
+        _TD3_METHODS,
+        targets_delayed=True,
+    ),
+    "td3bc": Recipe(
+        TD3BCLoss,
+        "deterministic",
+        "num_qvalue_nets",
+        False,
+        "action_spec",
+        _TD3_GROUPS,
+        _TD3_METHODS,
+        targets_delayed=True,
+    ),
+    "cql": Recipe(
+        CQLLoss,
+        "tanh_normal",
+        2,
+        False,
+        "action_spec",
+        (
+            Group("critic", ("loss_qvalue", "loss_cql"), ("qvalue_network_params",), "critic_lr"),
+            Group("actor", ("loss_actor",), ("actor_network_params",), "actor_lr"),
+            Group("alpha", ("loss_alpha",), ("log_alpha",), "alpha_lr", optional=True),
+            Group(
+                "alpha_prime",
+                ("loss_alpha_prime",),
+                ("log_alpha_prime",),
+                "alpha_lr",
+                optional=True,
+            ),
+        ),
+    ),
+    "iql": Recipe(
+        IQLLoss,
+        "tanh_normal",
+        "num_qvalue_nets",
+        True,
+        None,
+        (
+            Group("critic", ("loss_qvalue",), ("qvalue_network_params",), "critic_lr"),
+            Group("value", ("loss_value",), ("value_network_params",), "value_lr"),
+            Group("actor", ("loss_actor",), ("actor_network_params",), "actor_lr"),
+        ),
+    ),
+    "bc": Recipe(
+        BCLoss,
+        "deterministic",
+        0,
+        False,
+        None,
+        (Group("actor", ("loss_bc",), ("actor_network_params",), "actor_lr"),),
+    ),
+}
 
 
 @dataclass
@@ -140,8 +182,9 @@ class OptimSettings(Params):
 
 
 @dataclass
-class TrainSettings(Params):
-    """The scalar options of an algorithm config (``algo.*``)."""
+class UpdateParams(Params):
+    """The scalar options of an algorithm config (``algo.gamma``, ``algo.tau``,
+    ``algo.policy_delay``, ``algo.batch_size``): how each update is made."""
 
     gamma: float = 0.99
     tau: float = 0.005
@@ -160,6 +203,26 @@ class TrainSettings(Params):
 
 
 SETTING_KEYS = ("name", "loss", "networks", "optim", "gamma", "tau", "policy_delay", "batch_size")
+NETWORK_DEFAULTS = {"hidden_sizes": [256, 256], "activation": "relu"}
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """An algorithm config, checked once (:func:`read_algo`): everything the loss, its
+    networks and its updater are built from."""
+
+    name: str
+    loss: dict[str, Any]  # ``_target_`` and the loss's options
+    recipe: Recipe
+    networks: dict[str, Any]  # hidden_sizes, activation (defaults filled in)
+    optim: OptimSettings
+    update: UpdateParams
+    config: dict[str, Any]  # the plain mapping it was read from
+
+    @property
+    def actor_kind(self) -> str:
+        """``"deterministic"`` or ``"tanh_normal"``: the actor the loss trains."""
+        return self.recipe.actor
 
 
 def _plain(cfg: Mapping | DictConfig) -> dict[str, Any]:
@@ -183,24 +246,17 @@ def recipe_for(loss_class: type) -> Recipe:
     )
 
 
-def algo_defaults(name: str) -> dict[str, Any]:
-    """The shipped ``conf/algo/<name>.yaml`` as a plain mapping (no Hydra composition)."""
-    from flatness.config import CONF_DIR  # the config schemas import this module
-
-    path = f"{CONF_DIR}/algo/{name}.yaml"
-    if name not in RECIPES:
-        raise ConfigError(f"algo {name!r} is not shipped; choose one of {sorted(RECIPES)}")
-    cfg = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
-    cfg.pop("defaults", None)
-    return cfg
-
-
-def read_algo(algo: str | Mapping | DictConfig) -> tuple[dict[str, Any], Recipe, TrainSettings]:
-    """Check an algorithm config; return its plain form, its recipe and its settings.
-
-    ``algo`` is a mapping as in ``conf/algo/`` or the name of a shipped one (``"sql"``).
-    """
-    cfg = algo_defaults(algo) if isinstance(algo, str) else _plain(algo)
+def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
+    """Check an algorithm config (a mapping as in ``conf/algo/``) once; an
+    :class:`AlgoSpec` passes through unchanged."""
+    if isinstance(algo, AlgoSpec):
+        return algo
+    if not isinstance(algo, Mapping | DictConfig):
+        raise ConfigError(
+            f"algo must be a mapping as in conf/algo/ (got {type(algo).__name__} {algo!r}); "
+            "a shipped one by name: flatness.cli.config.shipped_algo(name)"
+        )
+    cfg = _plain(algo)
     unknown = sorted(set(cfg) - set(SETTING_KEYS))
     if unknown:
         raise ConfigError(f"algo: unknown key(s) {unknown}; known: {list(SETTING_KEYS)}")
@@ -212,30 +268,53 @@ def read_algo(algo: str | Mapping | DictConfig) -> tuple[dict[str, Any], Recipe,
     except Exception as err:  # hydra wraps import errors in several types
         raise ConfigError(f"algo.loss._target_: cannot import {loss['_target_']!r}: {err}") from err
     recipe = recipe_for(loss_class)
-    networks = dict(cfg.get("networks") or {})
-    unknown = sorted(set(networks) - {"hidden_sizes", "activation"})
+    networks = {**NETWORK_DEFAULTS, **(cfg.get("networks") or {})}
+    unknown = sorted(set(networks) - set(NETWORK_DEFAULTS))
     if unknown:
         raise ConfigError(
             f"algo.networks: unknown key(s) {unknown}; known: hidden_sizes, activation"
         )
-    check_network_args(networks.get("hidden_sizes", [256, 256]), networks.get("activation", "relu"))
-    OptimSettings.from_dict(cfg.get("optim"), "algo.optim")
-    settings = TrainSettings.from_dict({k: cfg[k] for k in TrainSettings.__dataclass_fields__
-                                        if k in cfg}, "algo")  # fmt: skip
-    return cfg, recipe, settings
+    check_network_args(networks["hidden_sizes"], networks["activation"])
+    fields = UpdateParams.__dataclass_fields__
+    return AlgoSpec(
+        name=str(cfg.get("name", "")),
+        loss=dict(loss),
+        recipe=recipe,
+        networks=networks,
+        optim=OptimSettings.from_dict(cfg.get("optim"), "algo.optim"),
+        update=UpdateParams.from_dict({k: cfg[k] for k in fields if k in cfg}, "algo"),
+        config=cfg,
+    )
 
 
-def network_settings(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """``algo.networks`` with its defaults filled in: the layers every network is built with."""
-    return {"hidden_sizes": [256, 256], "activation": "relu", **(cfg.get("networks") or {})}
+def build_algorithm(
+    algo: AlgoSpec | Mapping | DictConfig,
+    obs_stats: Mapping[str, Sequence[float]],
+    action_dim: int = 4,
+    on_nonfinite: str = "stop",
+    device: str | torch.device = "cpu",
+) -> tuple[LossModule, Updater]:
+    """The loss (with its networks, on ``device``) and its updater, from one reading of the
+    config.
+
+    Example:
+        >>> algo = {"name": "sql", "networks": {"hidden_sizes": [32, 32]},
+        ...         "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 4}}
+        >>> loss, updater = build_algorithm(algo, {"mean": [0.0] * 4, "std": [1.0] * 4})
+        >>> type(loss).__name__, loss.num_qvalue_nets, [g.name for g in updater.groups]
+        ('SQLLoss', 4, ['critic', 'actor'])
+    """
+    spec = read_algo(algo)
+    loss = make_loss(spec, obs_stats, action_dim).to(device)
+    return loss, make_updater(loss, spec, on_nonfinite)
 
 
 def make_loss(
-    algo: str | Mapping | DictConfig,
+    algo: AlgoSpec | Mapping | DictConfig,
     obs_stats: Mapping[str, Sequence[float]],
     action_dim: int = 4,
 ) -> LossModule:
-    """Build the networks and the loss of an algorithm config (or shipped name), with γ set.
+    """Build the networks and the loss of an algorithm config, with γ set.
 
     ``obs_stats`` (``{"mean": [...], "std": [...]}``, the train split's) sizes and feeds the
     networks' input normalisation. Actions are in ``[-1, 1]`` (see :mod:`flatness.models`).
@@ -247,12 +326,13 @@ def make_loss(
         >>> loss = make_loss(algo, stats)
         >>> type(loss).__name__, loss.num_qvalue_nets
         ('SQLLoss', 4)
-        >>> type(make_loss("iql", stats)).__name__   # conf/algo/iql.yaml as shipped
+        >>> iql = {"name": "iql", "loss": {"_target_": "torchrl.objectives.IQLLoss"}}
+        >>> type(make_loss(iql, stats)).__name__
         'IQLLoss'
     """
-    cfg, recipe, settings = read_algo(algo)
-    net = network_settings(cfg)
-    loss_kwargs = {k: v for k, v in cfg["loss"].items() if k != "_target_"}
+    spec = read_algo(algo)
+    recipe, net = spec.recipe, spec.networks
+    loss_kwargs = {k: v for k, v in spec.loss.items() if k != "_target_"}
     build_actor = make_actor if recipe.actor == "deterministic" else make_tanh_normal_actor
     networks: dict[str, Any] = {"actor_network": build_actor(obs_stats, action_dim, **net)}
     n = recipe.critics
@@ -268,14 +348,14 @@ def make_loss(
         networks[recipe.action_spec] = scaled_action_spec(action_dim)
     try:
         # networks cannot pass through Hydra's config merge: instantiate a partial, then call
-        loss = hydra.utils.instantiate(cfg["loss"], _partial_=True, _convert_="all")(**networks)
+        loss = hydra.utils.instantiate(spec.loss, _partial_=True, _convert_="all")(**networks)
     except Exception as err:
         cause = err.__cause__ or err
         raise ConfigError(
-            f"algo.loss ({cfg['loss']['_target_']}): {type(cause).__name__}: {cause}"
+            f"algo.loss ({spec.loss['_target_']}): {type(cause).__name__}: {cause}"
         ) from err
     if recipe.loss_class is not BCLoss:
-        loss.make_value_estimator(gamma=settings.gamma)
+        loss.make_value_estimator(gamma=spec.update.gamma)
     return loss
 
 
@@ -316,8 +396,9 @@ class ForeachSoftUpdate(SoftUpdate):
 class NonFiniteError(FloatingPointError):
     """A loss term, a gradient or (``stepped``) a parameter after its step is NaN or inf."""
 
-    def __init__(self, update: int, terms: Mapping[str, float], groups: Sequence[str],
-                 stepped: bool = False):  # fmt: skip
+    def __init__(
+        self, update: int, terms: Mapping[str, float], groups: Sequence[str], stepped: bool = False
+    ):
         self.update, self.terms, self.groups = update, dict(terms), list(groups)
         names = "/".join(groups)
         if stepped:
@@ -368,7 +449,7 @@ class Updater:
         loss: LossModule,
         recipe: Recipe,
         optim: OptimSettings,
-        settings: TrainSettings,
+        settings: UpdateParams,
         on_nonfinite: str = "stop",
     ) -> None:
         if on_nonfinite not in ("stop", "skip"):
@@ -429,13 +510,18 @@ class Updater:
                 value, metadata = getattr(self.loss, self.recipe.methods[term])(batch)
                 out[term] = value
                 # diagnostics as batch means (TD3BCLoss returns per-sample values)
-                out.update({k: v.detach() if v.ndim == 0 else v.detach().float().mean()
-                            for k, v in metadata.items()
-                            if k != "td_error" and torch.is_tensor(v)})  # fmt: skip
+                out.update(
+                    {
+                        k: v.detach() if v.ndim == 0 else v.detach().float().mean()
+                        for k, v in metadata.items()
+                        if k != "td_error" and torch.is_tensor(v)
+                    }
+                )
         return out
 
-    def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-        """One update on ``batch``; returns the detached scalar loss terms and diagnostics.
+    def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor] | None:
+        """One update on ``batch``; returns the detached scalar loss terms and diagnostics
+        (every 0-d tensor the loss gives), or None for a batch skipped as non-finite.
 
         A non-finite loss term or gradient changes no parameter: with ``on_nonfinite =
         "stop"`` it raises :class:`NonFiniteError` naming the term (or the parameter group)
@@ -452,8 +538,12 @@ class Updater:
             self.optimizers[g.name].zero_grad(set_to_none=True)
         bad_terms = {}
         if not torch.isfinite(total):
-            bad_terms = {t: float(terms[t].detach()) for g in groups for t in g.terms
-                         if not torch.isfinite(terms[t])}  # fmt: skip
+            bad_terms = {
+                t: float(terms[t].detach())
+                for g in groups
+                for t in g.terms
+                if not torch.isfinite(terms[t])
+            }
             bad_groups = [g.name for g in groups]
         else:
             total.backward()
@@ -467,7 +557,7 @@ class Updater:
                 self.optimizers[g.name].zero_grad(set_to_none=True)
             self.skipped += 1
             self.steps += 1
-            return {"skipped": torch.ones(())}
+            return None
         for g in groups:
             if self.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(self._params[g.name], self.max_grad_norm)
@@ -485,8 +575,11 @@ class Updater:
         return {k: v.detach() for k, v in terms.items() if v.ndim == 0}
 
     def state_dict(self) -> dict[str, Any]:
-        return {"steps": self.steps, "skipped": self.skipped,
-                **{k: o.state_dict() for k, o in self.optimizers.items()}}  # fmt: skip
+        return {
+            "steps": self.steps,
+            "skipped": self.skipped,
+            **{k: o.state_dict() for k, o in self.optimizers.items()},
+        }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.steps = int(state["steps"])
@@ -513,18 +606,16 @@ def _finite_grads(params: list[torch.Tensor]) -> bool:
 
 
 def make_updater(
-    loss: LossModule, algo: str | Mapping | DictConfig, on_nonfinite: str = "stop"
+    loss: LossModule, algo: AlgoSpec | Mapping | DictConfig, on_nonfinite: str = "stop"
 ) -> Updater:
     """Optimisers and target updates for ``loss`` as the algorithm config asks.
 
     ``on_nonfinite``: ``"stop"`` or ``"skip"`` a batch whose loss or gradient is not
     finite (:meth:`Updater.update`).
     """
-    cfg, recipe, settings = read_algo(algo)
-    if not isinstance(loss, recipe.loss_class):
+    spec = read_algo(algo)
+    if not isinstance(loss, spec.recipe.loss_class):
         raise ConfigError(
-            f"the loss is a {type(loss).__name__} but algo.loss._target_ is "
-            f"{cfg['loss']['_target_']}"
+            f"the loss is a {type(loss).__name__} but algo.loss._target_ is {spec.loss['_target_']}"
         )
-    optim = OptimSettings.from_dict(cfg.get("optim"), "algo.optim")
-    return Updater(loss, recipe, optim, settings, on_nonfinite)
+    return Updater(loss, spec.recipe, spec.optim, spec.update, on_nonfinite)

@@ -9,7 +9,7 @@ The whole algorithm is this file, read top to bottom:
       ε ~ N(0, σ²),  σ = policy_noise,  c = noise_clip
 
   ``loss_qvalue = Σ_i mean_batch ℓ(Q_i(s, a) − y)`` with ℓ = ``loss_function``. A coil end
-  is *truncated*, not terminated, so it bootstraps (DESIGN.md: rolling goes on).
+  is *truncated*, not terminated, so it bootstraps (rolling goes on).
 
 * **Policy improvement** (paper Eqs. 7–8). The actor maximises the *mean* of the N critics
   (TD3 and TD3+BC use the first critic only), normalised by its mean magnitude, while a
@@ -24,6 +24,13 @@ The whole algorithm is this file, read top to bottom:
   |Q_i(s, π(s))| over the N critics and the batch. ``actor_q_aggregation="min"`` uses the
   ensemble minimum instead, ``"first"`` uses critic 0 only — with N = 2 that is TorchRL's
   ``TD3BCLoss`` exactly, so TD3+BC is a special case of this loss.
+
+* **Defaults.** Where the paper fixes an option, the default is SQL's: N = 4 critics, α = 20
+  (Table 2) and the mean over the critics for the actor. Everywhere else it is
+  ``TD3BCLoss``'s (policy noise 0.2, noise clip 0.5, the smooth-L1 critic loss, target
+  networks for actor and critics), so ``SQLLoss(actor, critic, num_qvalue_nets=2,
+  alpha=2.5, actor_q_aggregation="first")`` is ``TD3BCLoss(actor, critic)`` with its own
+  defaults. The paper's squared-error critic loss is set in ``conf/algo/sql.yaml``.
 
 The critics are held as stacked functional parameters (leading dim N). For the networks of
 :mod:`flatness.models.networks` they are evaluated straight from those parameters with one
@@ -81,8 +88,9 @@ class SQLLoss(LossModule):
             0 is pure behaviour cloning. Default 20 (paper Table 2).
         policy_noise (float): std of the target-policy smoothing noise. Default 0.2.
         noise_clip (float): the noise is clipped to ``[-noise_clip, noise_clip]``. Default 0.5.
-        loss_function (str): critic regression loss, ``"l2"`` (the paper's squared error,
-            default), ``"smooth_l1"`` or ``"l1"``.
+        loss_function (str): critic regression loss, ``"smooth_l1"`` (default, as
+            ``TD3BCLoss``), ``"l2"`` (the paper's squared error, which
+            ``conf/algo/sql.yaml`` sets) or ``"l1"``.
         actor_q_aggregation (str): what the actor maximises: ``"mean"`` over the critics
             (SQL, default), ``"min"`` over them, or ``"first"`` critic only (TD3+BC).
         delay_actor, delay_qvalue (bool): keep target copies of the actor / critics
@@ -194,7 +202,7 @@ class SQLLoss(LossModule):
         alpha: float = 20.0,
         policy_noise: float = 0.2,
         noise_clip: float = 0.5,
-        loss_function: str = "l2",
+        loss_function: str = "smooth_l1",
         actor_q_aggregation: str = "mean",
         delay_actor: bool = True,
         delay_qvalue: bool = True,
@@ -206,8 +214,17 @@ class SQLLoss(LossModule):
         critics = list(qvalue_network) if isinstance(qvalue_network, list | tuple) else None
         if num_qvalue_nets is None:
             num_qvalue_nets = len(critics) if critics is not None else 4
-        self._check_args(num_qvalue_nets, alpha, policy_noise, noise_clip, loss_function,
-                         actor_q_aggregation, reduction, critics, impl)  # fmt: skip
+        self._check_args(
+            num_qvalue_nets,
+            alpha,
+            policy_noise,
+            noise_clip,
+            loss_function,
+            actor_q_aggregation,
+            reduction,
+            critics,
+            impl,
+        )
         super().__init__()
         self.use_prioritized_weights = use_prioritized_weights
         self._in_keys = None
@@ -230,9 +247,7 @@ class SQLLoss(LossModule):
         )
         self.impl = "batched" if self._critic_plan is not None else "vmap"
 
-        self.convert_to_functional(
-            actor_network, "actor_network", create_target_params=delay_actor
-        )  # fmt: skip
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
         self.convert_to_functional(
             critics if critics is not None else qvalue_network,
             "qvalue_network",
@@ -256,8 +271,18 @@ class SQLLoss(LossModule):
 
     # ---------------------------------------------------------------- construction checks
     @classmethod
-    def _check_args(cls, n, alpha, policy_noise, noise_clip, loss_function, aggregation,
-                    reduction, critics, impl) -> None:  # fmt: skip
+    def _check_args(
+        cls,
+        n,
+        alpha,
+        policy_noise,
+        noise_clip,
+        loss_function,
+        aggregation,
+        reduction,
+        critics,
+        impl,
+    ) -> None:
         if impl not in cls.IMPLS:
             raise ValueError(f"impl must be one of {cls.IMPLS}, got {impl!r}")
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
@@ -267,8 +292,11 @@ class SQLLoss(LossModule):
                 f"num_qvalue_nets={n} but {len(critics)} critics were given; pass one network "
                 "or a list of num_qvalue_nets networks"
             )
-        for name, value in (("alpha", alpha), ("policy_noise", policy_noise),
-                            ("noise_clip", noise_clip)):  # fmt: skip
+        for name, value in (
+            ("alpha", alpha),
+            ("policy_noise", policy_noise),
+            ("noise_clip", noise_clip),
+        ):
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
             if not math.isfinite(value) or value < 0:

@@ -1,7 +1,7 @@
-"""The embedded default plant: simulated stand, factory PI controller, TorchRL env."""
+"""The embedded default plant: the simulated stand and the factory PI controller (its
+TorchRL environment is :class:`flatness.envs.MillEnv`)."""
 
-from flatness.plant.env import MillEnv
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.plant.pi import PIController, PIParams
 
-__all__ = ["MillEnv", "MillParams", "MillPlant", "PIController", "PIParams"]
+__all__ = ["MillParams", "MillPlant", "PIController", "PIParams"]

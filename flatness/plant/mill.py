@@ -96,7 +96,6 @@ from flatness import schema
 from flatness.params import Params
 from flatness.schema import ConfigError
 
-N_COMPONENTS = 4
 COMPONENT_NAMES = ("tilt", "quadratic", "cubic", "quartic")
 
 # The documented direction of each actuator at the sensors, checked by the tests:

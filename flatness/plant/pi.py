@@ -44,7 +44,8 @@ transform writes; wrap the environment with it.
 
 Example:
     >>> from torchrl.envs import InitTracker, TransformedEnv
-    >>> from flatness.plant import MillEnv, PIController
+    >>> from flatness.envs import MillEnv
+    >>> from flatness.plant import PIController
     >>> env = TransformedEnv(MillEnv(batch_size=4, coil_length=20, seed=0), InitTracker())
     >>> pi = PIController(batch_size=4, sample_period_s=env.base_env.plant.dt, seed=1)
     >>> rollout = env.rollout(20, pi, break_when_any_done=False)
@@ -268,7 +269,28 @@ class PIController(TensorDictModuleBase):
 
     def control(self, flatness: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
         """One PI sample: measured flatness ``[B, 4]`` -> actuator setpoints ``[B, 4]``."""
-        p, b, dt = self.params, self.batch_size, self.dt
+        is_init = self._coil_starts(flatness, is_init)
+        e_force, op_start, op_act, op_offset, op_len, e_dither = self._draws()
+        if is_init.any():
+            self.reset_rows(is_init)
+        err_loop = self._loop_error(flatness)
+        d_int, prop = self._pi_terms(err_loop)
+        force, ff = self._rolling_force(e_force)
+        active = self.op_remaining > 0
+        auto = self._automatic_setpoints(d_int, prop, ff, force, active)
+        start = op_start & ~active & ~is_init.reshape(self.batch_size)
+        if start.any():
+            self._start_interventions(start, op_act, op_offset, op_len)
+        setpoint = self._operator_setpoints(auto, prop, ff)
+        setpoint = setpoint + self.params.dither_frac * self.span * e_dither
+        setpoint = torch.minimum(torch.maximum(setpoint, self.low), self.high)
+        self.setpoint = setpoint
+        return setpoint.clone()
+
+    def _coil_starts(self, flatness: torch.Tensor, is_init: torch.Tensor | None) -> torch.Tensor:
+        """Check the input's shape; the rows where a coil starts (all of them on the first
+        sample when the input has no ``is_init``)."""
+        b = self.batch_size
         if flatness.shape != (b, 4):
             raise ValueError(
                 f"PIController was built for batch_size={b}; got flatness of shape "
@@ -282,41 +304,65 @@ class PIController(TensorDictModuleBase):
                 )
             is_init = torch.ones(b, dtype=torch.bool)
         self.initialised = True
-        # random draws first, in a fixed order
+        return is_init
+
+    def _draws(self) -> tuple[torch.Tensor, ...]:
+        """The sample's random draws, all of them every sample and in a fixed order: force
+        wander, operator start / actuator / offset / duration, dither."""
+        b = self.batch_size
         e_force = self._randn(b)
-        op_start = self._rand(b) < p.operator_rate_per_s * dt
+        op_start = self._rand(b) < self.params.operator_rate_per_s * self.dt
         op_act = torch.randint(4, (b,), generator=self.generator)
         op_offset = self._randn(b)
         op_len = self._rand(b)
         e_dither = self._randn(b, 4)
-        if is_init.any():
-            self.reset_rows(is_init)
+        return e_force, op_start, op_act, op_offset, op_len, e_dither
 
-        # 1-2. decomposition, error and deadband
+    def _loop_error(self, flatness: torch.Tensor) -> torch.Tensor:
+        """Steps 1-2 and 7: decomposition, error and deadband; the error each actuator's loop
+        sees ``[B, 4]``, zero while the loops are on hold after the coil head."""
         c_hat = flatness.float() @ self.sensor_inverse.T
         err = c_hat - self.target
         err = torch.sign(err) * torch.clamp(err.abs() - self.deadband, min=0.0)
         err_loop = err[:, self.loop_component]  # [B, 4] error seen by each actuator's loop
-        holding = self.steps_in_coil < round(p.start_delay_s / dt)  # head end: loops on hold
+        holding = self.steps_in_coil < round(self.params.start_delay_s / self.dt)
         err_loop = torch.where(holding.unsqueeze(-1), torch.zeros(()), err_loop)
         self.steps_in_coil += 1
-        # 3. lambda-tuned positional PI in actuator units
+        return err_loop
+
+    def _pi_terms(self, err_loop: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step 3: lambda-tuned positional PI in actuator units; returns the integrator's
+        increment and the proportional term (zero where an actuator has no loop)."""
         kp = self.tau / (self.lambda_ + self.theta)
         ki = kp / self.tau
         gain = torch.where(self.looped, self.loop_gain, torch.ones(4))
-        d_int = torch.where(self.looped, -(ki * dt * err_loop) / gain, torch.zeros(()))
+        d_int = torch.where(self.looped, -(ki * self.dt * err_loop) / gain, torch.zeros(()))
         prop = torch.where(self.looped, -(kp * err_loop) / gain, torch.zeros(()))
-        # 5. rolling force from the pass schedule + wander; force-bending feedforward
+        return d_int, prop
+
+    def _rolling_force(self, e_force: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step 5: the rolling force from the pass schedule + wander ``[B]``, and the
+        force-bending feedforward ``[B, 4]``."""
         self.force_wander = (
             self.force_phi * self.force_wander
-            + math.sqrt(1 - self.force_phi**2) * p.force_wander_sd_kN * e_force
+            + math.sqrt(1 - self.force_phi**2) * self.params.force_wander_sd_kN * e_force
         )
         force = self.force_level + self.force_wander
-        ff = torch.zeros(b, 4)
+        ff = torch.zeros(self.batch_size, 4)
         ff[:, 1] = self.ff_gain * (force - self.force_preset)
-        # 4. anti-windup: integrate only up to the limit, never beyond it
-        manual = torch.zeros(b, 4, dtype=torch.bool)
-        active = self.op_remaining > 0
+        return force, ff
+
+    def _automatic_setpoints(
+        self,
+        d_int: torch.Tensor,
+        prop: torch.Tensor,
+        ff: torch.Tensor,
+        force: torch.Tensor,
+        active: torch.Tensor,
+    ) -> torch.Tensor:
+        """Step 4: integrate with anti-windup (not the loops in manual, ``active`` rows;
+        only up to the limit, never beyond it); the automatic setpoints ``[B, 4]``."""
+        manual = torch.zeros(self.batch_size, 4, dtype=torch.bool)
         manual[active, self.op_actuator[active]] = True
         d_int = torch.where(manual, torch.zeros(()), d_int)
         integ = self.integrator + d_int
@@ -328,19 +374,33 @@ class PIController(TensorDictModuleBase):
         self.integrator = torch.minimum(torch.maximum(integ, self.low), self.high)
         auto = self.integrator + prop + ff
         auto[:, 0] = torch.where(self.looped[0], auto[:, 0], force)
-        # 6. operator interventions: the chosen loop goes to manual for a while
-        start = op_start & ~active & ~is_init.reshape(b)
-        if start.any():
-            lo, hi = p.operator_duration_s
-            steps = torch.round((lo + (hi - lo) * op_len) / dt).long().clamp(min=1)
-            rows = start.nonzero().squeeze(-1)
-            acts = op_act[rows]
-            self.op_remaining[rows] = steps[rows]
-            self.op_actuator[rows] = acts
-            self.op_setpoint[rows] = (
-                self.setpoint[rows, acts]
-                + self.operator_offset[acts] * self.span[acts] * op_offset[rows]
-            )
+        return auto
+
+    def _start_interventions(
+        self,
+        start: torch.Tensor,
+        op_act: torch.Tensor,
+        op_offset: torch.Tensor,
+        op_len: torch.Tensor,
+    ) -> None:
+        """Step 6: in the rows of ``start`` an operator takes the drawn loop to manual, for
+        the drawn duration, at the drawn offset from its last setpoint."""
+        lo, hi = self.params.operator_duration_s
+        steps = torch.round((lo + (hi - lo) * op_len) / self.dt).long().clamp(min=1)
+        rows = start.nonzero().squeeze(-1)
+        acts = op_act[rows]
+        self.op_remaining[rows] = steps[rows]
+        self.op_actuator[rows] = acts
+        self.op_setpoint[rows] = (
+            self.setpoint[rows, acts]
+            + self.operator_offset[acts] * self.span[acts] * op_offset[rows]
+        )
+
+    def _operator_setpoints(
+        self, auto: torch.Tensor, prop: torch.Tensor, ff: torch.Tensor
+    ) -> torch.Tensor:
+        """Step 6: ``auto`` with the loops in manual at the operator's setpoint (in place);
+        counts the interventions down and returns the ended ones to automatic."""
         active = self.op_remaining > 0
         setpoint = auto
         if active.any():
@@ -349,21 +409,23 @@ class PIController(TensorDictModuleBase):
             setpoint[rows, acts] = self.op_setpoint[rows]
             self.op_remaining[rows] -= 1
             ended = rows[self.op_remaining[rows] == 0]
-            if ended.numel():  # bumpless return to automatic: integrator takes the setpoint
-                a = self.op_actuator[ended]
-                self.integrator[ended, a] = (
-                    self.op_setpoint[ended].clamp(self.low[a], self.high[a]) - (prop + ff)[ended, a]
-                )
-                if not self.looped[0]:
-                    force_rows = ended[a == 0]
-                    self.force_level[force_rows] = (
-                        self.op_setpoint[force_rows] - self.force_wander[force_rows]
-                    )
-        setpoint = setpoint + p.dither_frac * self.span * e_dither
-        setpoint = torch.minimum(torch.maximum(setpoint, self.low), self.high)
-        self.setpoint = setpoint
+            if ended.numel():
+                self._bumpless_return(ended, prop, ff)
         self.manual = active
-        return setpoint.clone()
+        return setpoint
+
+    def _bumpless_return(self, ended: torch.Tensor, prop: torch.Tensor, ff: torch.Tensor) -> None:
+        """Back to automatic in the rows ``ended``: the integrator (or, for an unlooped
+        rolling force, the force level) takes the operator's setpoint."""
+        a = self.op_actuator[ended]
+        self.integrator[ended, a] = (
+            self.op_setpoint[ended].clamp(self.low[a], self.high[a]) - (prop + ff)[ended, a]
+        )
+        if not self.looped[0]:
+            force_rows = ended[a == 0]
+            self.force_level[force_rows] = (
+                self.op_setpoint[force_rows] - self.force_wander[force_rows]
+            )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key)

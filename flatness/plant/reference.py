@@ -1,7 +1,7 @@
 """Reference controllers that know the true plant: how much room PI leaves.
 
 :class:`OneStepMPC` is a one-step model-predictive controller on the *true* model of a
-:class:`~flatness.plant.env.MillEnv`. At every sample it reads the plant's true state
+:class:`~flatness.envs.mill_env.MillEnv`. At every sample it reads the plant's true state
 (actuator positions, operating point, disturbance states) and picks the setpoints whose
 roll-bite profile one sample ahead is closest, at the four sensors, to the same target
 curve the factory PI regulates to, with a small move penalty:
@@ -19,7 +19,7 @@ above what a controller on measured flatness can reach. It is used by the headro
 (``tests/test_plant.py``) and by nothing a user deploys.
 
 Example:
-    >>> from flatness.plant import MillEnv
+    >>> from flatness.envs import MillEnv
     >>> from flatness.plant.reference import OneStepMPC
     >>> env = MillEnv(batch_size=2, coil_length=10, seed=0)
     >>> td = env.rollout(10, OneStepMPC(env), break_when_any_done=False)
@@ -33,7 +33,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from flatness.plant.env import MillEnv
+from flatness.envs.mill_env import MillEnv
 from flatness.plant.pi import PIParams
 
 

@@ -1,6 +1,6 @@
 """Roll the PI-controlled simulated mill over many coils and log it like a historian.
 
-The output is the per-step log of DESIGN.md (one row per sample: ``coil_id, step,
+The output is the per-step log of docs/architecture.md (one row per sample: ``coil_id, step,
 time_s``, the four flatness values, the four actuator setpoints) plus the actual actuator
 positions (``<actuator>_actual``) and the strip width (``width_mm``), which a historian
 export may or may not carry.
@@ -20,7 +20,7 @@ import torch
 from torchrl.envs import InitTracker, TransformedEnv
 
 from flatness import schema
-from flatness.plant.env import MillEnv
+from flatness.envs.mill_env import MillEnv
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIController, PIParams
 from flatness.schema import ConfigError

@@ -1,38 +1,40 @@
-"""Structured-config schemas registered with Hydra's ConfigStore.
+"""The configuration, at the edge: Hydra's schemas, the shipped configs, and the
+translation of a composed config into the checked settings the stages take.
 
-Hydra composes ``conf/`` on top of these dataclasses, so an unknown key or a value of
-the wrong type is rejected with the key's name before any work starts; the parameter
-dataclasses (:class:`~flatness.plant.MillParams`, :class:`~flatness.plant.PIParams`)
-then check the values themselves. Every default lives in the code, once.
+Hydra composes ``conf/`` on top of the dataclasses registered here, so an unknown key or a
+value of the wrong type is rejected with the key's name before any work starts; the
+parameter dataclasses (:class:`~flatness.plant.MillParams`, :class:`~flatness.plant.PIParams`,
+...) then check the values themselves. Every default lives in the code, once. Below this
+package nothing reads YAML or sees Hydra: :func:`run_settings`, :func:`dataset_request_of`
+and :func:`model_settings_of` hand plain, checked objects down.
 """
 
 from __future__ import annotations
 
-import functools
-import sys
-from collections.abc import Callable
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
 from typing import Any
 
-import hydra
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from flatness import schema
+from flatness.data.build import DatasetRequest, dataset_request
 from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
 from flatness.evaluate import EvalParams
-from flatness.models.cache import QualitySettings
+from flatness.models.evaluation import ModelSettings, QualitySettings, read_model_config
 from flatness.models.pnn import PNNParams
-from flatness.objectives.recipes import OptimSettings, TrainSettings
-from flatness.params import Params
+from flatness.objectives import RECIPES, OptimSettings, UpdateParams
+from flatness.pipeline import LoggerSettings, RunSettings, read_settings
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
+from flatness.schema import ConfigError
+from flatness.training import ScheduleParams
 
-# The Hydra configs beside the package (DESIGN.md layout); an absolute path, so that the
+# The Hydra configs beside the package (docs/architecture.md); an absolute path, so that the
 # console scripts find them whatever the working directory and the kind of install.
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
 
 
 @dataclass
@@ -93,14 +95,14 @@ class NetworksConfig:
     activation: str = "relu"
 
 
-_TRAIN = TrainSettings()
+_UPDATE = UpdateParams()
 
 
 @dataclass
 class AlgoConfig:
     """``conf/algo/*.yaml``: a loss (``loss._target_`` + its options) and how to train it.
 
-    :mod:`flatness.objectives.recipes` checks the values and knows, per loss class, which
+    :func:`flatness.objectives.read_algo` checks the values and knows, per loss class, which
     networks to build and which terms train what.
     """
 
@@ -108,51 +110,20 @@ class AlgoConfig:
     loss: dict[str, Any] = MISSING
     networks: NetworksConfig = field(default_factory=NetworksConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
-    gamma: float = _TRAIN.gamma
-    tau: float = _TRAIN.tau
-    policy_delay: int = _TRAIN.policy_delay
-    batch_size: int = _TRAIN.batch_size
+    gamma: float = _UPDATE.gamma
+    tau: float = _UPDATE.tau
+    policy_delay: int = _UPDATE.policy_delay
+    batch_size: int = _UPDATE.batch_size
 
 
 @dataclass
 class ModelConfig:
     """``conf/model/pnn.yaml``: the PNN ensemble (:class:`~flatness.models.pnn.PNNParams`)
-    and its quality report (:class:`~flatness.models.cache.QualitySettings`)."""
+    and its quality report (:class:`~flatness.models.evaluation.QualitySettings`)."""
 
     name: str = "pnn"
     pnn: PNNParams = field(default_factory=PNNParams)
     quality: QualitySettings = field(default_factory=QualitySettings)
-
-
-@dataclass
-class TrainParams(Params):
-    """``train.*``: the training budget and how often to log, evaluate and checkpoint."""
-
-    steps: int = 30_000  # gradient updates (critic steps)
-    eval_every: int = 1_000  # updates between evaluations in PNNEnv (the reward curve)
-    checkpoint_every: int = 5_000  # updates between checkpoints (atomic; resume=true)
-    log_every: int = 100  # updates between loss rows in metrics.csv
-    in_memory: bool = True  # replay buffer over a RAM copy of the train split
-    # a non-finite loss or gradient: "stop" (name the term and update, keep the last good
-    # checkpoint) or "skip" (leave the parameters as they are, count the batch, go on)
-    on_nonfinite: str = "stop"
-
-    def check_values(self, key: str) -> None:
-        for name in ("steps", "eval_every", "checkpoint_every", "log_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise self.error(key, name, "must be an integer >= 1")
-        if self.on_nonfinite not in ("stop", "skip"):
-            raise self.error(key, "on_nonfinite", "must be 'stop' or 'skip'")
-
-
-@dataclass
-class LoggerConfig:
-    """``conf/logger/*.yaml``: the TorchRL logger beside metrics.csv."""
-
-    backend: str = "csv"  # csv | tensorboard | wandb | mlflow | none
-    project: str = "flatness"  # experiment name (W&B project, MLflow experiment)
-    kwargs: dict[str, Any] = field(default_factory=dict)  # passed to the backend
 
 
 # ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are
@@ -175,7 +146,7 @@ class RootConfig:
     resume: bool = False
     bounds: Any = field(default_factory=BoundsConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
-    train: TrainParams = field(default_factory=TrainParams)
+    train: ScheduleParams = field(default_factory=ScheduleParams)
     data: Any = None
     mdp: Any = None
     model: Any = None
@@ -199,33 +170,34 @@ def register_configs() -> None:
     cs.store(group="schema", name="model", node=ModelConfig)
     cs.store(group="schema", name="algo", node=AlgoConfig)
     cs.store(group="schema", name="eval", node=EvalParams)
-    cs.store(group="schema", name="logger", node=LoggerConfig)
+    cs.store(group="schema", name="logger", node=LoggerSettings)
 
 
-def hydra_command(task: Callable[[DictConfig], None]) -> Callable[[], None]:
-    """``task`` as a Hydra command on ``conf/config.yaml``, for a console script.
+def shipped_algo(name: str) -> dict[str, Any]:
+    """The shipped ``conf/algo/<name>.yaml`` as a plain mapping (no Hydra composition), e.g.
+    for :func:`flatness.objectives.build_algorithm` in a notebook."""
+    if name not in RECIPES:
+        raise ConfigError(f"algo {name!r} is not shipped; choose one of {sorted(RECIPES)}")
+    cfg = OmegaConf.to_container(OmegaConf.load(f"{CONF_DIR}/algo/{name}.yaml"), resolve=True)
+    cfg.pop("defaults", None)
+    return cfg
 
-    A config Hydra cannot compose (a typo in an override, an unknown key or group option)
-    ends the command with exit code 2, as every other config error does, instead of
-    Hydra's 1; a failure inside ``task`` keeps its own code.
-    """
-    started = False
 
-    @functools.wraps(task)
-    def run(cfg: DictConfig) -> None:
-        nonlocal started
-        started = True
-        task(cfg)
+def plain(cfg: DictConfig) -> dict[str, Any]:
+    """A composed config as plain, resolved containers."""
+    return OmegaConf.to_container(cfg, resolve=True)
 
-    hydra_main = hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(run)
 
-    @functools.wraps(task)
-    def command() -> None:
-        try:
-            hydra_main()
-        except SystemExit as end:
-            if end.code == 1 and not started:
-                sys.exit(2)
-            raise
+def run_settings(cfg: DictConfig) -> RunSettings:
+    """The composed config of ``flatness-train``, checked once."""
+    return read_settings(plain(cfg))
 
-    return command
+
+def dataset_request_of(cfg: DictConfig) -> DatasetRequest:
+    """The dataset that a composed config asks for, checked."""
+    return dataset_request(plain(cfg.data), plain(cfg.mdp), plain(cfg.bounds))
+
+
+def model_settings_of(cfg: DictConfig) -> ModelSettings:
+    """``model.*`` of a composed config, checked."""
+    return read_model_config(plain(cfg.model))

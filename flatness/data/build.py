@@ -1,18 +1,16 @@
-"""``flatness-data``: build a dataset (Hydra entry point).
-
-    flatness-data                                   # embedded default: the simulated mill
-    flatness-data data.num_coils=20 data.seed=3     # smaller, another seed
-    flatness-data data=historian data.path=FILE     # a mill's CSV / Parquet export
+"""Build (or find) a dataset: the stage driver behind ``flatness-data`` and the main job.
 
 The embedded default rolls the PI-controlled plant and writes its per-step log as Parquet;
 a historian export is read where it lies. Either way the log goes through the same
 validation and MDP builder (:func:`flatness.data.ingest.ingest`), and the dataset lands in
-``<paths.cache_dir>/dataset/<hash>``, ``<hash>`` being a hash of the configs (and, for
-files, their size and modification time). A second run with the same inputs finds it and
-only prints the summary (and the validation report of when it was built). Writes are
-atomic: an interrupted run leaves no entry. :func:`dataset_for_run` is the same for a job
-of another tool (``flatness-train``): it also leaves ``validation_report.json`` and
-``dataset.json`` (the entry's path and content hash) in the job's run directory.
+``<cache_dir>/dataset/<hash>``, ``<hash>`` being a hash of the configs (and, for files,
+their size and modification time). A second run with the same inputs finds it. Writes are
+atomic: an interrupted run leaves no entry.
+
+:func:`dataset_request` checks the configs (plain mappings) once, before any work;
+:func:`build_dataset` builds or finds the entry; :func:`dataset_for_run` also leaves
+``validation_report.json`` and ``dataset.json`` (the entry's path and content hash) in a
+job's run directory.
 """
 
 from __future__ import annotations
@@ -20,23 +18,17 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from flatness import schema
-from flatness.config import hydra_command, register_configs
-from flatness.data.dataset import check_split_fractions, is_complete, verify_dataset
-from flatness.data.historian import DataError, HistorianSpec, list_files
-from flatness.data.ingest import ingest
-from flatness.data.mdp import check_mdp
-from flatness.data.store import (
+from flatness.cache import (
     atomic_directory,
     cache_entry,
     config_hash,
@@ -44,7 +36,11 @@ from flatness.data.store import (
     set_aside,
     write_json_atomic,
 )
-from flatness.data.validate import ValidationParams, report_lines
+from flatness.data.dataset import check_split_fractions, is_complete, verify_dataset
+from flatness.data.historian import HistorianSpec, list_files
+from flatness.data.ingest import ingest
+from flatness.data.mdp import check_mdp
+from flatness.data.validate import ValidationParams
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 from flatness.plant.simulate import simulate_log
@@ -97,16 +93,17 @@ def signal_summary(td: TensorDictBase, meta: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def print_summary(meta: dict[str, Any], path: Path, cached: bool) -> None:
+def summary_lines(meta: dict[str, Any], path: Path, cached: bool) -> list[str]:
+    """What ``flatness-data`` prints: the entry, the split and each signal's range."""
     s = meta["summary"]
     split = meta["split_transitions"]
-    print(f"dataset {'(cached) ' if cached else ''}{path}")
-    print(
+    lines = [
+        f"dataset {'(cached) ' if cached else ''}{path}",
         f"  {meta['n_coils']} coils, {meta['n_transitions']} transitions "
         f"(train {split['train']}, val {split['val']}, test {split['test']}), "
-        f"mdp {meta['mdp']['name']}, action {meta['mdp']['action_kind']}"
-    )
-    print(f"  {'signal':18s} {'min':>9s} {'p0.5':>9s} {'p99.5':>9s} {'max':>9s}   bounds")
+        f"mdp {meta['mdp']['name']}, action {meta['mdp']['action_kind']}",
+        f"  {'signal':18s} {'min':>9s} {'p0.5':>9s} {'p99.5':>9s} {'max':>9s}   bounds",
+    ]
     bounds = {
         e["name"]: (e["low"], e["high"])
         for e in meta["schema"]["flatness"] + meta["schema"]["actions"]
@@ -114,13 +111,50 @@ def print_summary(meta: dict[str, Any], path: Path, cached: bool) -> None:
     for name, r in s["ranges"].items():
         b = bounds.get(name)
         shown = f"[{b[0]:g}, {b[1]:g}]" if b else ""
-        print(
+        lines.append(
             f"  {name:18s} {r['min']:9.3f} {r['p0.5']:9.3f} {r['p99.5']:9.3f} {r['max']:9.3f}"
             f"   {shown}"
         )
     per_state = ", ".join(f"{v:.3f}" for v in s["mean_abs_flatness"].values())
     overall = np.mean(list(s["mean_abs_flatness"].values()))
-    print(f"  mean |flatness| per state [I]: {per_state} (mean {overall:.3f})")
+    lines.append(f"  mean |flatness| per state [I]: {per_state} (mean {overall:.3f})")
+    return lines
+
+
+@dataclass(frozen=True)
+class DatasetRequest:
+    """A dataset to build or find, checked (:func:`dataset_request`) before any work."""
+
+    data: dict[str, Any]  # the plain ``data.*`` config (hashed into the cache key)
+    mdp: str
+    action: str
+    bounds: dict[str, tuple[float, float]]
+    validation: ValidationParams
+    spec: HistorianSpec
+    mill: MillParams | None = None  # the simulated mill's physics (synthetic only)
+    controller: PIParams | None = None  # its factory PI (synthetic only)
+
+    @property
+    def synthetic(self) -> bool:
+        return self.data["source"] == "synthetic"
+
+    def files(self) -> list[Path] | None:
+        """The historian files as they are now (None: simulate the embedded mill)."""
+        return None if self.synthetic else list_files(self.data["path"], self.spec.format)
+
+    def identity(self, files: list[Path] | None) -> dict[str, Any]:
+        """What the cache key covers: the configs and, for files, their size and time."""
+        ident: dict[str, Any] = {
+            "version": CACHE_VERSION,
+            "mdp": [self.mdp, self.action],
+            "bounds": self.bounds,
+        }
+        if files is not None:
+            ident["files"] = [
+                [str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns] for f in files
+            ]
+        ident["data"] = self.data
+        return ident
 
 
 def _check_synthetic(data: dict[str, Any]) -> tuple[MillParams, PIParams]:
@@ -135,40 +169,53 @@ def _check_synthetic(data: dict[str, Any]) -> tuple[MillParams, PIParams]:
     return mill, PIParams.from_dict(data["controller"], "data.controller")
 
 
-def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[str, Any], bool]:
-    """Validate the config, then build (or find) the dataset; returns (path, meta, cached).
+def dataset_request(
+    data: Mapping[str, Any], mdp: Mapping[str, Any], bounds: Mapping[str, Any] | None = None
+) -> DatasetRequest:
+    """Check the ``data.*``, ``mdp.*`` and ``bounds.*`` configs (plain mappings).
 
-    Raises :class:`ConfigError` for a bad config (before any work) and
-    :class:`~flatness.data.historian.DataError` for bad data (before anything is written;
-    the validation report is then saved under ``report_dir``).
+    Raises :class:`ConfigError` naming the key. (A historian's files are listed when the
+    dataset is built: a missing file is a :class:`DataError` then.)
     """
-    bounds = schema.resolve_bounds(OmegaConf.to_container(cfg.bounds, resolve=True))
-    if cfg.data.get("source") == "historian" and OmegaConf.is_missing(cfg.data, "path"):
+    resolved = schema.resolve_bounds(dict(bounds or {}))
+    # "???": a mandatory value Hydra was not given (``data.path`` of conf/data/historian.yaml)
+    data = dict(data)
+    if data.get("source") == "historian" and data.get("path") in (None, "", "???"):
         raise ConfigError(
             "data.path is required with data=historian: flatness-data data=historian "
             "data.path=<CSV or Parquet file, or a directory of them>"
         )
-    data = OmegaConf.to_container(cfg.data, resolve=True)
-    mdp, action = cfg.mdp.name, cfg.mdp.action
-    check_mdp(mdp, action)
+    name, action = mdp["name"], mdp["action"]
+    check_mdp(name, action)
     check_split_fractions(data["split"])
     validation = ValidationParams.from_dict(data["validation"], "data.validation")
-    identity: dict[str, Any] = {"version": CACHE_VERSION, "mdp": [mdp, action], "bounds": bounds}
-    mill = controller = None
+    common = {
+        "data": data,
+        "mdp": name,
+        "action": action,
+        "bounds": resolved,
+        "validation": validation,
+    }
     if data["source"] == "synthetic":
         mill, controller = _check_synthetic(data)
-        spec, files = synthetic_spec(), None
-    elif data["source"] == "historian":
+        return DatasetRequest(**common, spec=synthetic_spec(), mill=mill, controller=controller)
+    if data["source"] == "historian":
         spec = HistorianSpec.from_dict({k: data[k] for k in SPEC_KEYS}, "data")
-        files = list_files(data["path"], spec.format)
-        identity["files"] = [
-            [str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns] for f in files
-        ]
-    else:
-        raise ConfigError(f"data.source must be synthetic or historian, got {data['source']!r}")
-    identity["data"] = data
-    key = config_hash(identity)
-    final = cache_entry(cfg.paths.cache_dir, "dataset", key)
+        return DatasetRequest(**common, spec=spec)
+    raise ConfigError(f"data.source must be synthetic or historian, got {data['source']!r}")
+
+
+def build_dataset(
+    request: DatasetRequest, cache_dir: str | Path, report_dir: Path | None = None
+) -> tuple[Path, dict[str, Any], bool]:
+    """Build (or find) the dataset of ``request``; returns ``(path, meta, cached)``.
+
+    Raises :class:`~flatness.data.historian.DataError` for bad data (before anything is
+    written; the validation report is then saved under ``report_dir``).
+    """
+    files = request.files()
+    key = config_hash(request.identity(files))
+    final = cache_entry(cache_dir, "dataset", key)
     if is_complete(final) and intact(final):
         return final, json.loads((final / "meta.json").read_text()), True
 
@@ -177,8 +224,7 @@ def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[s
             if intact(final, warn=False):
                 return final, json.loads((final / "meta.json").read_text()), True
             set_aside(final)  # damaged since it was written: rebuilt below
-        return _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
-                            mill, controller, report_dir)  # fmt: skip
+        return _build_entry(final, key, request, files, report_dir)
 
 
 def intact(entry: Path, warn: bool = True) -> bool:
@@ -186,13 +232,21 @@ def intact(entry: Path, warn: bool = True) -> bool:
     reported on stderr (and rebuilt by the caller), never read."""
     problem = verify_dataset(entry)
     if problem and warn:
-        print(f"flatness: warning: dataset cache entry {entry} is damaged ({problem}); "
-              "rebuilding it", file=sys.stderr)  # fmt: skip
+        print(
+            f"flatness: warning: dataset cache entry {entry} is damaged ({problem}); rebuilding it",
+            file=sys.stderr,
+        )
     return problem is None
 
 
-def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds, mill,
-                 controller, report_dir) -> tuple[Path, dict[str, Any], bool]:  # fmt: skip
+def _build_entry(
+    final: Path,
+    key: str,
+    request: DatasetRequest,
+    files: list[Path] | None,
+    report_dir: Path | None,
+) -> tuple[Path, dict[str, Any], bool]:
+    data = request.data
     source: dict[str, Any] = {"kind": data["source"], "config": data, "config_key": key}
     with atomic_directory(final) as tmp:
         if files is None:
@@ -205,9 +259,9 @@ def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
                     num_coils=data["num_coils"],
                     coil_length=data["coil_length"],
                     seed=data["seed"],
-                    mill=mill,
-                    controller=controller,
-                    bounds=bounds,
+                    mill=request.mill,
+                    controller=request.controller,
+                    bounds=request.bounds,
                     batch_coils=data["batch_coils"],
                     coil_gap_s=data["coil_gap_s"],
                     on_step=bar.update,
@@ -222,14 +276,14 @@ def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
         report_path = Path(report_dir) / "validation_report.json" if report_dir else None
         meta, report = ingest(
             files,
-            spec,
-            validation,
+            request.spec,
+            request.validation,
             tmp,
-            mdp=mdp,
-            action=action,
+            mdp=request.mdp,
+            action=request.action,
             split_fractions=data["split"],
             seed=data["seed"],
-            bounds=bounds,
+            bounds=request.bounds,
             source=source,
             report_path=report_path,
             names=names,
@@ -243,18 +297,19 @@ def _build_entry(final, key, data, files, spec, validation, mdp, action, bounds,
 
 
 def dataset_for_run(
-    cfg: DictConfig, run_dir: Path, verbose: bool = True
+    request: DatasetRequest, cache_dir: str | Path, run_dir: str | Path
 ) -> tuple[Path, dict[str, Any], bool]:
-    """:func:`build` for a job whose outputs go to ``run_dir``; returns (path, meta, cached).
+    """:func:`build_dataset` for a job whose outputs go to ``run_dir``; returns
+    ``(path, meta, cached)``.
 
-    Prints the validation summary (marked as cached when the entry was built before, so a
-    reused dataset says what validation found as a fresh one does), keeps a copy of the
-    report as ``run_dir/validation_report.json`` (also when validation stops the run) and
-    records the dataset in ``run_dir/dataset.json``: its path, content hash and config key.
+    Keeps a copy of the validation report as ``run_dir/validation_report.json`` (also when
+    validation stops the run) and records the dataset in ``run_dir/dataset.json``: its
+    path, content hash and config key. (Print ``report_lines(meta["validation"], cached)``
+    to show what validation found, also for a reused entry.)
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    path, meta, cached = build(cfg, report_dir=run_dir)
+    path, meta, cached = build_dataset(request, cache_dir, report_dir=run_dir)
     write_json_atomic(run_dir / "validation_report.json", meta["validation"])
     write_json_atomic(
         run_dir / "dataset.json",
@@ -267,37 +322,4 @@ def dataset_for_run(
             "n_coils": meta["n_coils"],
         },
     )
-    if verbose:
-        for line in report_lines(meta["validation"], cached=cached):
-            print(line)
     return path, meta, cached
-
-
-@contextmanager
-def user_errors(prog: str) -> Iterator[None]:
-    """A CLI's handling of errors the user can cause: the message without a traceback and
-    exit code 2 for a bad config, 3 for bad data."""
-    try:
-        yield
-    except ConfigError as err:
-        print(f"{prog}: config error: {err}", file=sys.stderr)
-        sys.exit(2)
-    except DataError as err:
-        print(f"{prog}: {err}", file=sys.stderr)
-        sys.exit(3)
-
-
-@hydra_command
-def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
-    with user_errors("flatness-data"):
-        path, meta, cached = dataset_for_run(cfg, run_dir)
-    print_summary(meta, path, cached)
-
-
-register_configs()
-
-if __name__ == "__main__":
-    main()

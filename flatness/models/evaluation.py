@@ -1,8 +1,9 @@
-"""Fit the PNN on a stored dataset, measure it, and cache it for every later run.
+"""The evaluation model: fit the PNN on a stored dataset, measure it, cache it for every
+later run (:func:`evaluation_model`, the stage driver of ``flatness-model`` and the main job).
 
 The fitted model lives under ``<cache_dir>/pnn/<hash>``, ``<hash>`` covering the dataset's
 content hash and the model and quality settings, written atomically
-(:func:`flatness.data.store.atomic_directory`): the jobs of a sweep that share a dataset
+(:func:`flatness.cache.atomic_directory`): the jobs of a sweep that share a dataset
 share one evaluation model, and none reads a half-written one. The entry holds
 ``model.pt`` (parameters, normalisation, elites, metrics), ``quality.json``
 (:func:`flatness.models.quality.model_quality`) and ``fit.json`` (the fit log).
@@ -12,18 +13,17 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tqdm import tqdm
 
 from flatness import schema
-from flatness.data.dataset import load_dataset
-from flatness.data.replay import split_view
-from flatness.data.store import (
+from flatness.cache import (
     atomic_directory,
     cache_entry,
     config_hash,
@@ -32,8 +32,10 @@ from flatness.data.store import (
     set_aside,
     write_json_atomic,
 )
+from flatness.data.dataset import load_dataset
+from flatness.data.replay import split_view
 from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
-from flatness.models.quality import model_quality
+from flatness.models.quality import model_quality, quality_lines
 from flatness.params import Params
 from flatness.schema import ConfigError
 
@@ -93,8 +95,15 @@ def fit_on_dataset(
     )
     action_stats = (torch.tensor(norm["action"]["mean"]), torch.tensor(norm["action"]["std"]))
     low, high = schema_observation_range(meta)
-    return fit_pnn(train, val, params, observation_range(train[0], low, high), obs_stats,
-                   action_stats, progress)  # fmt: skip
+    return fit_pnn(
+        train,
+        val,
+        params,
+        observation_range(train[0], low, high),
+        obs_stats,
+        action_stats,
+        progress,
+    )
 
 
 def load_or_fit(
@@ -103,15 +112,23 @@ def load_or_fit(
     quality: QualitySettings,
     cache_dir: str | Path,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    loaded: tuple[TensorDictBase, dict[str, Any]] | None = None,
 ) -> tuple[PNNEnsemble, dict[str, Any], Path, bool]:
     """The cached model of ``dataset`` with ``params``, fitting and measuring it if needed.
 
+    ``loaded``: ``(td, meta)`` of ``dataset`` when the caller has opened it already.
     Returns ``(model, metrics, entry directory, cached)``; ``metrics`` holds ``"quality"``
     and ``"fit"``.
     """
-    td, meta = load_dataset(dataset)
-    key = config_hash({"version": CACHE_VERSION, "dataset": meta["content_hash"],
-                       "model": asdict(params), "quality": asdict(quality)})  # fmt: skip
+    td, meta = load_dataset(dataset) if loaded is None else loaded
+    key = config_hash(
+        {
+            "version": CACHE_VERSION,
+            "dataset": meta["content_hash"],
+            "model": asdict(params),
+            "quality": asdict(quality),
+        }
+    )
     entry = cache_entry(cache_dir, "pnn", key)
     if entry.is_dir() and (cached := _load_entry(entry)) is not None:
         return (*cached, entry, True)
@@ -134,8 +151,10 @@ def _load_entry(entry: Path, warn: bool = True) -> tuple[PNNEnsemble, dict] | No
     except Exception as err:  # missing files, unreadable model
         problem = f"{type(err).__name__}: {err}"
     if warn:
-        print(f"flatness: warning: pnn cache entry {entry} is damaged ({problem}); refitting",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"flatness: warning: pnn cache entry {entry} is damaged ({problem}); refitting",
+            file=sys.stderr,
+        )
     return None
 
 
@@ -144,9 +163,16 @@ def _fit_entry(entry, dataset, td, meta, params, quality, progress):
     test = split_view(td, meta, "test")
     if not test.batch_size[0]:
         raise ConfigError("the dataset's test split is empty: set data.split.test > 0")
-    report = model_quality(model, split_view(td, meta, "train"), test,
-                           meta["mdp"]["observation"], quality.horizons, quality.particles,
-                           quality.max_windows, params.seed)  # fmt: skip
+    report = model_quality(
+        model,
+        split_view(td, meta, "train"),
+        test,
+        meta["mdp"]["observation"],
+        quality.horizons,
+        quality.particles,
+        quality.max_windows,
+        params.seed,
+    )
     metrics = {"quality": report, "fit": {k: v for k, v in log.items() if k != "history"}}
     with atomic_directory(entry) as tmp:
         model.save(tmp / "model.pt", metrics)
@@ -155,3 +181,74 @@ def _fit_entry(entry, dataset, td, meta, params, quality, progress):
         write_json_atomic(tmp / "fit.json", log)
         (tmp / "source.json").write_text(json.dumps({"dataset": str(dataset)}, indent=1))
     return model, metrics, entry, False
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """``model.*`` checked: the PNN's parameters and its quality report's settings."""
+
+    pnn: PNNParams
+    quality: QualitySettings
+
+
+def read_model_config(model: Mapping[str, Any] | None) -> ModelSettings:
+    """Check ``model.*`` (a plain mapping as in ``conf/model/pnn.yaml``)."""
+    model = dict(model or {})
+    return ModelSettings(
+        PNNParams.from_dict(model.get("pnn"), "model.pnn"),
+        QualitySettings.from_dict(model.get("quality"), "model.quality"),
+    )
+
+
+def evaluation_model(
+    dataset: str | Path,
+    settings: ModelSettings,
+    cache_dir: str | Path,
+    verbose: bool = True,
+    loaded: tuple[TensorDictBase, dict[str, Any]] | None = None,
+) -> tuple[PNNEnsemble, dict[str, Any], dict[str, Any]]:
+    """The PNN evaluation model of a stored dataset (fitted, or found in the cache), with a
+    progress bar on stderr; returns ``(model, metrics, info)``.
+
+    ``info``: the dataset, the cache entry, whether it was cached and the parameters.
+    ``loaded``: ``(td, meta)`` of ``dataset`` when the caller has opened it already.
+    """
+    bar = tqdm(
+        total=settings.pnn.max_epochs,
+        desc="fitting PNN",
+        unit="epoch",
+        file=sys.stderr,
+        disable=not verbose,
+    )
+
+    def progress(record: dict[str, Any]) -> None:
+        bar.update(1)
+        bar.set_postfix(val_nll=f"{min(record['val_nll']):.3f}")
+
+    try:
+        model, metrics, entry, cached = load_or_fit(
+            dataset, settings.pnn, settings.quality, cache_dir, progress, loaded
+        )
+    finally:
+        bar.close()
+    info = {
+        "dataset": Path(dataset),
+        "entry": entry,
+        "cached": cached,
+        "params": asdict(settings.pnn),
+    }
+    return model, metrics, info
+
+
+def model_lines(model: PNNEnsemble, metrics: dict[str, Any], info: dict[str, Any]) -> list[str]:
+    """What ``flatness-model`` prints: the entry, the fit and the quality on the test coils."""
+    fit = metrics["fit"]
+    state = "cached" if info["cached"] else "fitted"
+    lines = [
+        f"PNN ({state}) {info['entry']}",
+        f"  dataset {info['dataset']}",
+        f"  {model.params.ensemble_size} members, elites {fit['elites']}, {fit['epochs']} "
+        f"epochs in {fit['seconds']:.1f} s on {fit['train_transitions']} train transitions",
+        "quality on the test coils (physical units; NLL per value):",
+    ]
+    return lines + quality_lines(metrics["quality"])

@@ -8,7 +8,7 @@ after ``coil_length`` steps as *truncated*; it is never *terminated* (rolling go
 
 Example:
     >>> from torchrl.envs.utils import check_env_specs
-    >>> from flatness.plant import MillEnv
+    >>> from flatness.envs import MillEnv
     >>> env = MillEnv(batch_size=8, coil_length=50, seed=0)
     >>> check_env_specs(env)
     >>> td = env.rollout(5)
@@ -19,52 +19,15 @@ Example:
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from flatness import schema
+from flatness.envs.specs import flatness_output, set_flatness_specs
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
 
 MDPS = ("paper", "markov")
-
-
-def set_flatness_specs(
-    env: EnvBase, obs_dim: int, low: torch.Tensor, high: torch.Tensor, *extra: str
-) -> None:
-    """The specs every flatness environment shares (MillEnv, PNNEnv): ``observation``
-    ``[B, obs_dim]`` (plus ``[B, 1]`` entries named in ``extra``), the bounded physical
-    action, a ``[B, 1]`` reward and the done / terminated / truncated flags."""
-    b, dev = int(env.batch_size[0]), env.device
-    entries = {"observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev)}
-    entries.update({k: Unbounded(shape=(b, 1), dtype=torch.float32, device=dev) for k in extra})
-    env.observation_spec = Composite(**entries, shape=(b,))
-    env.action_spec = Bounded(
-        low=low.to(dev).expand(b, -1).clone(), high=high.to(dev).expand(b, -1).clone(),
-        shape=(b, len(low)), dtype=torch.float32, device=dev,
-    )  # fmt: skip
-    env.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=dev)
-    flag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool, device=dev)  # noqa: E731
-    env.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
-
-
-def flatness_output(
-    env: EnvBase, observation: torch.Tensor, truncated: torch.Tensor | None = None, **extra
-) -> TensorDict:
-    """A reset output (``truncated=None``) or a step output with the Eq. 9 reward,
-    ``-mean_i |flatness_i|`` of the observation's first four entries; never terminated."""
-    dev = env.device
-    false = torch.zeros(*env.batch_size, 1, dtype=torch.bool, device=dev)
-    out = {"observation": observation.to(dev), **{k: v.to(dev) for k, v in extra.items()}}
-    if truncated is None:
-        out.update(done=false, terminated=false.clone(), truncated=false.clone())
-    else:
-        truncated = truncated.reshape(*env.batch_size, 1).to(dev)
-        flat = observation[..., : schema.N_FLATNESS]
-        out.update(reward=-flat.abs().mean(-1, keepdim=True).to(dev), done=truncated.clone(),
-                   terminated=torch.zeros_like(truncated), truncated=truncated)  # fmt: skip
-    return TensorDict(out, batch_size=env.batch_size, device=dev)
 
 
 class MillEnv(EnvBase):
@@ -122,8 +85,9 @@ class MillEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").cpu()
         measured = self.plant.step(action)
-        return flatness_output(self, self._observation(measured),
-                               self.plant.step_count >= self.coil_length)  # fmt: skip
+        return flatness_output(
+            self, self._observation(measured), self.plant.step_count >= self.coil_length
+        )
 
     def _set_seed(self, seed: int | None) -> None:
         self.plant.generator.manual_seed(0 if seed is None else int(seed))

@@ -1,0 +1,34 @@
+"""``flatness-model``: fit (or find) the PNN evaluation model of a dataset and report it.
+
+    flatness-model                                   # the embedded default dataset
+    flatness-model model.pnn.hidden_sizes=[128,128]  # another architecture
+    flatness-model data=historian data.path=FILE     # your mill's data
+
+Builds or finds the dataset exactly as ``flatness-data`` does, then fits the PNN ensemble
+(:mod:`flatness.models.pnn`) or finds it in ``<paths.cache_dir>/pnn/<hash>``, and prints
+its quality on the test coils against the persistence and linear baselines
+(:mod:`flatness.models.quality`). ``flatness-train`` uses the same cached model.
+"""
+
+from __future__ import annotations
+
+from omegaconf import DictConfig
+
+from flatness.cli.common import hydra_command, user_errors
+from flatness.cli.config import dataset_request_of, model_settings_of
+from flatness.data.build import build_dataset
+from flatness.models.evaluation import evaluation_model, model_lines
+
+
+@hydra_command
+def main(cfg: DictConfig) -> None:
+    with user_errors("flatness-model"):
+        settings = model_settings_of(cfg)  # checked before any work
+        path, _, _ = build_dataset(dataset_request_of(cfg), cfg.paths.cache_dir)
+        model, metrics, info = evaluation_model(path, settings, cfg.paths.cache_dir)
+    for line in model_lines(model, metrics, info):
+        print(line)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+"""What every flatness environment shares (:class:`~flatness.envs.MillEnv`,
+:class:`~flatness.envs.PNNEnv`): the specs and the step output with the Eq. 9 reward, so that
+evaluation code cannot tell the environments apart."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from flatness import schema
+
+
+def set_flatness_specs(
+    env: EnvBase, obs_dim: int, low: torch.Tensor, high: torch.Tensor, *extra: str
+) -> None:
+    """The specs every flatness environment shares (MillEnv, PNNEnv): ``observation``
+    ``[B, obs_dim]`` (plus ``[B, 1]`` entries named in ``extra``), the bounded physical
+    action, a ``[B, 1]`` reward and the done / terminated / truncated flags."""
+    b, dev = int(env.batch_size[0]), env.device
+    entries = {"observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev)}
+    entries.update({k: Unbounded(shape=(b, 1), dtype=torch.float32, device=dev) for k in extra})
+    env.observation_spec = Composite(**entries, shape=(b,))
+    env.action_spec = Bounded(
+        low=low.to(dev).expand(b, -1).clone(),
+        high=high.to(dev).expand(b, -1).clone(),
+        shape=(b, len(low)),
+        dtype=torch.float32,
+        device=dev,
+    )
+    env.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=dev)
+    flag = lambda: Categorical(2, shape=(b, 1), dtype=torch.bool, device=dev)  # noqa: E731
+    env.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
+
+
+def flatness_output(
+    env: EnvBase, observation: torch.Tensor, truncated: torch.Tensor | None = None, **extra
+) -> TensorDict:
+    """A reset output (``truncated=None``) or a step output with the Eq. 9 reward,
+    ``-mean_i |flatness_i|`` of the observation's first four entries; never terminated."""
+    dev = env.device
+    false = torch.zeros(*env.batch_size, 1, dtype=torch.bool, device=dev)
+    out = {"observation": observation.to(dev), **{k: v.to(dev) for k, v in extra.items()}}
+    if truncated is None:
+        out.update(done=false, terminated=false.clone(), truncated=false.clone())
+    else:
+        truncated = truncated.reshape(*env.batch_size, 1).to(dev)
+        flat = observation[..., : schema.N_FLATNESS]
+        out.update(
+            reward=-flat.abs().mean(-1, keepdim=True).to(dev),
+            done=truncated.clone(),
+            terminated=torch.zeros_like(truncated),
+            truncated=truncated,
+        )
+    return TensorDict(out, batch_size=env.batch_size, device=dev)

@@ -1,0 +1,442 @@
+"""The main job: dataset → evaluation model → algorithm → training → comparison with PI.
+
+:func:`read_settings` checks a whole run's config (a plain, resolved mapping, as the
+``flatness-train`` command composes it with Hydra) once, before any work, into one
+:class:`RunSettings`; :func:`train` then runs the stages, each a plain function of its own
+module:
+
+1. the dataset, built or found (:func:`flatness.data.build.dataset_for_run`);
+2. the PNN evaluation model, fitted or found (:func:`flatness.models.evaluation.evaluation_model`);
+3. the loss and its updater (:func:`flatness.objectives.build_algorithm`) and the replay
+   buffer of the train split (:func:`flatness.data.replay.make_replay_buffer`);
+4. the training loop (:class:`flatness.training.Loop`) with an evaluation in PNNEnv every
+   ``train.eval_every`` updates (the same initial states and noise each time: the paper's
+   reward curve) and checkpoints (``resume=true`` reproduces the uninterrupted run);
+5. the final comparison with the factory PI in PNNEnv and, when the data is the simulated
+   mill, on MillEnv, the ground truth (:class:`flatness.evaluate.Evaluator`);
+6. ``policy.pt`` and ``summary.json`` in the run directory (:mod:`flatness.runs`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from flatness.data.build import DatasetRequest, dataset_for_run, dataset_request
+from flatness.data.dataset import load_dataset
+from flatness.data.limits import operating_limits
+from flatness.data.mdp import observation_names
+from flatness.data.replay import make_replay_buffer
+from flatness.data.validate import report_lines
+from flatness.evaluate import EvalParams, Evaluator, disagreement_reference
+from flatness.models import physical_policy
+from flatness.models.evaluation import ModelSettings, evaluation_model, read_model_config
+from flatness.objectives import AlgoSpec, build_algorithm, make_loss, read_algo
+from flatness.policy import save_policy
+from flatness.runs import (
+    LOGGERS,
+    METRICS,
+    POLICY,
+    SUMMARY,
+    Metrics,
+    RunDir,
+    close_logger,
+    load_checkpoint,
+    make_logger,
+    rng_state,
+    set_rng_state,
+)
+from flatness.schema import ConfigError
+from flatness.training import Loop, ScheduleParams
+
+# keys a resumed run may change: the flag itself
+RESUMABLE_CHANGES = ("resume",)
+
+
+@dataclass
+class LoggerSettings:
+    """``logger.*``: the TorchRL logger beside metrics.csv."""
+
+    backend: str = "csv"  # csv | tensorboard | wandb | mlflow | none
+    project: str = "flatness"  # experiment name (W&B project, MLflow experiment)
+    kwargs: dict[str, Any] = field(default_factory=dict)  # passed to the backend
+
+
+@dataclass
+class RunSettings:
+    """A training run's whole config, checked once (:func:`read_settings`)."""
+
+    seed: int
+    device: torch.device
+    resume: bool
+    dataset: DatasetRequest
+    model: ModelSettings
+    algo: AlgoSpec
+    schedule: ScheduleParams
+    eval: EvalParams
+    logger: LoggerSettings
+    cache_dir: str
+    config: dict[str, Any]  # the resolved config: config.yaml, and what a resume must match
+
+
+def resolve_device(name: str) -> torch.device:
+    """``device``: auto (CUDA where available), cpu, cuda or cuda:<i>."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ConfigError(f"device must be auto, cpu, cuda or cuda:<i>, got {name!r}") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={name}: CUDA is not available here; use device=cpu or auto")
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be auto, cpu, cuda or cuda:<i>, got {name!r}")
+    return device
+
+
+def read_settings(config: dict[str, Any]) -> RunSettings:
+    """Check a run's resolved config (``seed``, ``device``, ``resume``, ``bounds``,
+    ``paths``, ``data``, ``mdp``, ``model``, ``algo``, ``train``, ``eval``, ``logger``);
+    every error names its key. The loss is built once on placeholder statistics, so that
+    its options are checked too before the dataset is built."""
+    algo = read_algo(config["algo"])
+    request = dataset_request(config["data"], config["mdp"], config.get("bounds"))
+    logger = LoggerSettings(**(config.get("logger") or {}))
+    if logger.backend not in LOGGERS:
+        raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {logger.backend!r}")
+    settings = RunSettings(
+        seed=int(config["seed"]),
+        device=resolve_device(config.get("device", "auto")),
+        resume=bool(config.get("resume", False)),
+        dataset=request,
+        model=read_model_config(config.get("model")),
+        algo=algo,
+        schedule=ScheduleParams.from_dict(config.get("train"), "train"),
+        eval=EvalParams.from_dict(config.get("eval"), "eval"),
+        logger=logger,
+        cache_dir=str(config["paths"]["cache_dir"]),
+        config=config,
+    )
+    dim = len(observation_names(request.mdp))
+    make_loss(algo, {"mean": [0.0] * dim, "std": [1.0] * dim})
+    return settings
+
+
+def flat_config(obj: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(obj, dict):
+        out: dict[str, Any] = {}
+        for k, v in obj.items():
+            out.update(flat_config(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: obj}
+
+
+def check_resume(saved: dict[str, Any], current: dict[str, Any]) -> None:
+    """A resumed run must have the config of the run it continues."""
+    a, b = flat_config(saved), flat_config(current)
+    changed = sorted(
+        k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES
+    )
+    if changed:
+        shown = ", ".join(f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in changed[:8])
+        raise ConfigError(
+            f"resume=true: the config differs from the run's checkpoint in {shown}; resume "
+            "with the run's own overrides (see its config.yaml) or start a new run"
+        )
+
+
+def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> dict[str, Any]:
+    """The whole job; returns the summary (also written to ``summary.json``)."""
+    t_start = time.perf_counter()
+    run = RunDir(run_dir)
+    checkpoint = None
+    if settings.resume:
+        checkpoint = load_checkpoint(run.checkpoint)
+        check_resume(checkpoint["config"], settings.config)
+    run.write_config(yaml.safe_dump(settings.config, sort_keys=False))
+    path, td, meta = open_dataset(settings, run, progress)
+    model, model_metrics, model_info = evaluation_model(
+        path, settings.model, settings.cache_dir, progress, loaded=(td, meta)
+    )
+    agent = Agent.build(settings, td, meta)
+    request = settings.dataset
+    coil_length = request.data.get("coil_length", 0)
+    evaluator = Evaluator(
+        model, td, meta, settings.eval, request.controller, request.mill, coil_length
+    )
+    log = settings.logger
+    logger = make_logger(log.backend, log.project, log.kwargs or {}, run.path)
+    metrics, start = Metrics(run / METRICS), 0
+    if checkpoint is not None:
+        agent.restore(checkpoint)
+        metrics, start = Metrics(run / METRICS, checkpoint["metrics"]), checkpoint["step"]
+    else:
+        metrics.add(evaluator.curve_row(agent.policy(), 0))
+    loop = Loop(
+        agent.updater,
+        agent.buffer.sample,
+        settings.schedule,
+        lambda step: evaluator.curve_row(agent.policy(), step),
+        run,
+        lambda: {"config": settings.config, **agent.state()},
+        logger,
+        desc=f"{settings.algo.name} seed {settings.seed}",
+        progress=progress,
+    )
+    train_seconds = loop.run(start, metrics)
+    final, traces, curve_pi = evaluator.final(agent.policy())
+    if traces:
+        run.write_traces(traces)
+    agent.save_policy(run / POLICY, policy_info(settings, run, meta, td), meta)
+    trace_info = evaluator.trace_info(traces) if traces else None
+    summary = make_summary(
+        settings,
+        run,
+        path,
+        (model_metrics, model_info),
+        metrics,
+        agent.updater,
+        (final, curve_pi, trace_info),
+    )
+    summary["seconds"] = {"total": time.perf_counter() - t_start, "training": train_seconds}
+    run.write_json(SUMMARY, summary)
+    close_logger(logger)
+    return summary
+
+
+@dataclass
+class Agent:
+    """What training changes: the loss (the networks), its updater, and the replay buffer
+    with its generator; and the actor as a policy in physical units."""
+
+    settings: RunSettings
+    loss: Any
+    updater: Any
+    buffer: Any
+    generator: torch.Generator
+    obs_stats: dict[str, Any]
+    low: torch.Tensor
+    high: torch.Tensor
+
+    @classmethod
+    def build(cls, settings: RunSettings, td, meta: dict[str, Any]) -> Agent:
+        """The algorithm on the dataset's statistics (seeded by ``settings.seed``) and the
+        replay buffer of the train split (its own generator, also seeded)."""
+        obs_stats = meta["normalisation"]["observation"]
+        torch.manual_seed(settings.seed)
+        loss, updater = build_algorithm(
+            settings.algo,
+            obs_stats,
+            on_nonfinite=settings.schedule.on_nonfinite,
+            device=settings.device,
+        )
+        generator = torch.Generator().manual_seed(settings.seed)
+        buffer = make_replay_buffer(
+            (td, meta),
+            "train",
+            settings.algo.update.batch_size,
+            in_memory=settings.schedule.in_memory,
+            device=settings.device,
+            scale_actions=True,
+            generator=generator,
+        )
+        action = meta["normalisation"]["action"]
+        low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
+        return cls(settings, loss, updater, buffer, generator, obs_stats, low, high)
+
+    def actor(self):
+        return self.loss.get_stateful_net("actor_network").to("cpu").eval()
+
+    def policy(self):
+        """The actor in physical units (on the CPU, in eval mode)."""
+        return physical_policy(self.actor(), self.low, self.high)
+
+    def state(self) -> dict[str, Any]:
+        """What a checkpoint holds of it."""
+        return {
+            "loss": self.loss.state_dict(),
+            "updater": self.updater.state_dict(),
+            "rng": rng_state(self.generator),
+        }
+
+    def restore(self, checkpoint: dict[str, Any]) -> None:
+        self.loss.load_state_dict(checkpoint["loss"])
+        self.updater.load_state_dict(checkpoint["updater"])
+        set_rng_state(checkpoint["rng"], self.generator)
+
+    def save_policy(self, path: Path, info: dict[str, Any], meta: dict[str, Any]) -> None:
+        algo = self.settings.algo
+        save_policy(
+            path,
+            self.actor(),
+            algo.actor_kind,
+            algo.networks,
+            self.obs_stats,
+            self.low,
+            self.high,
+            info,
+            observation_names=meta["mdp"]["observation"],
+        )
+
+
+def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
+    """The run's dataset, built or found, opened once: ``(path, td, meta)``. Prints what
+    validation found (also for a reused entry) when ``progress``."""
+    path, _, cached = dataset_for_run(settings.dataset, settings.cache_dir, run.path)
+    td, meta = load_dataset(path)
+    if progress:
+        for line in report_lines(meta["validation"], cached=cached):
+            print(line)
+    n_train, batch_size = meta["split_transitions"]["train"], settings.algo.update.batch_size
+    if batch_size > n_train:
+        raise ConfigError(
+            f"algo.batch_size={batch_size} is larger than the {n_train} train transitions of "
+            "the dataset; lower algo.batch_size or use more data (data.num_coils)"
+        )
+    return path, td, meta
+
+
+def policy_info(settings: RunSettings, run: RunDir, meta: dict[str, Any], td) -> dict[str, Any]:
+    """The provenance stored in ``policy.pt``, with the log's operating limits (absolute
+    setpoints only): the rate limit, preset and observation ranges an export starts from."""
+    limits = None
+    if meta["mdp"]["action_kind"] == "absolute":
+        limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
+    return {
+        "algo": settings.algo.name,
+        "seed": settings.seed,
+        "steps": settings.schedule.steps,
+        "run_dir": str(run.path),
+        "mdp": meta["mdp"],
+        "dataset_hash": meta.get("content_hash"),
+        "limits": limits,
+    }
+
+
+def make_summary(
+    settings: RunSettings,
+    run: RunDir,
+    path: Path,
+    model: tuple[dict[str, Any], dict[str, Any]],
+    metrics: Metrics,
+    updater: Any,
+    results: tuple[dict[str, Any], float | None, dict[str, Any] | None],
+) -> dict[str, Any]:
+    """``summary.json``: what the run measured (the seconds are added by the caller).
+
+    ``model``: the evaluation model's metrics and info; ``results``: the final comparison,
+    the PI's return on the learning curve's episodes and the traces' labels."""
+    (model_metrics, model_info), (final, curve_pi, trace_info) = model, results
+    ep = settings.eval
+    quality = model_metrics["quality"]["horizons"].get("1", {})
+    return {
+        "algo": settings.algo.name,
+        "seed": settings.seed,
+        "steps": settings.schedule.steps,
+        "skipped_batches": updater.skipped,
+        "device": str(settings.device),
+        "seconds": None,
+        "run_dir": str(run.path),
+        "dataset": str(path),
+        "pnn": {
+            "entry": str(model_info["entry"]),
+            "fit": model_metrics["fit"],
+            "one_step_rmse": quality.get("pnn"),
+        },
+        "eval_curve": [
+            {"step": r["step"], "return": r["eval_return"]} for r in metrics.evaluations()
+        ],
+        "final": final,
+        "eval_setting": {
+            "curve_episodes": ep.episodes,
+            "final_episodes": ep.final_episodes,
+            "steps": ep.horizon,
+            "mode": ep.mode,
+            "split": ep.split,
+            "start": ep.start,
+            "curve_pi_return": curve_pi,
+        },
+        "traces": trace_info,
+        "files": run.files(),
+    }
+
+
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """The one-screen summary printed at the end."""
+    lines = [
+        f"flatness-train: {summary['algo']} seed {summary['seed']}, {summary['steps']} "
+        f"updates in {summary['seconds']['total']:.0f} s on {summary['device']}"
+    ]
+    curve, setting = summary["eval_curve"], summary.get("eval_setting") or {}
+    if curve:
+        size = (
+            f", {setting['curve_episodes']} episodes × {setting['steps']} steps, the same "
+            "starts each time"
+            if setting
+            else ""
+        )
+        pi = setting.get("curve_pi_return")
+        lines.append(
+            f"  learning curve (return in the PNN{size}): {curve[0]['return']:.1f} at update "
+            f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at update {curve[-1]['step']}"
+            + (f"; factory PI on these episodes {pi:.1f}" if pi is not None else "")
+        )
+    for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
+        res = summary["final"].get(where)
+        if not res:
+            continue
+        other = (
+            f", not the curve's {setting['curve_episodes']}"
+            if where == "pnn" and setting and res["episodes"] != setting["curve_episodes"]
+            else ""
+        )
+        lines.append(
+            f"  final comparison {label} ({res['episodes']} episodes × {res['steps']} steps"
+            f"{other}): return {res['policy']['return']:.1f} vs factory PI "
+            f"{res['pi']['return']:.1f}"
+        )
+        lines.append(
+            "    mean |flatness| per state  policy "
+            + " ".join(f"{v:6.3f}" for v in res["policy"]["mean_abs"])
+            + "   PI "
+            + " ".join(f"{v:6.3f}" for v in res["pi"]["mean_abs"])
+        )
+        lines.append(
+            "    change vs PI, mean / STD [%]     "
+            + " ".join(f"{v:+6.1f}" for v in res["mean_abs_change_pct"])
+            + "   /  "
+            + " ".join(f"{v:+6.1f}" for v in res["std_abs_change_pct"])
+        )
+        lines.append(
+            "    95 % interval of the mean change "
+            + " ".join(f"[{a:+.1f},{b:+.1f}]" for a, b in res["ci95"]["mean_abs_change_pct"])
+        )
+        for phase, label in (("head", "head end (PI on presets)"), ("rest", "after")):
+            if phase in res["phases"]:
+                ph = res["phases"][phase]
+                lines.append(
+                    f"    {label}, steps {ph['steps'][0]}-{ph['steps'][1]}: mean "
+                    "change [%] " + " ".join(f"{v:+6.1f}" for v in ph["mean_abs_change_pct"])
+                )
+    if "note" in summary["final"]:
+        lines.append(f"  {summary['final']['note']}")
+    pnn = summary["final"].get("pnn", {})
+    if pnn.get("disagreement_logged") and "disagreement_mean" in pnn.get("policy", {}):
+        ref, got = disagreement_reference(pnn), pnn["policy"]["disagreement_mean"]
+        if got > ref:
+            lines.append(
+                f"  WARNING: the policy drives the PNN beyond the data: mean "
+                f"disagreement {got:.3f} I > {ref:.3f} I (95th percentile at logged "
+                "actions and along the PI's rollouts); trust its PNN scores less"
+            )
+    lines.append(
+        f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
+        "summary.json, eval_traces.npz, dataset.json, validation_report.json, "
+        "checkpoints/"
+    )
+    return lines
