@@ -12,7 +12,6 @@ from contextlib import contextmanager
 import hydra
 from omegaconf import DictConfig
 
-from flatness.cli.config import CONF_DIR, register_configs
 from flatness.data.historian import DataError
 from flatness.schema import ConfigError
 
@@ -53,6 +52,9 @@ def hydra_command(task: Callable[[DictConfig], None]) -> Callable[[], None]:
     ends the command with exit code 2, as every other config error does, instead of
     Hydra's 1; a failure inside ``task`` keeps its own code.
     """
+    # here, not at the top: flatness-report and flatness-export need no config schemas
+    from flatness.cli.config import CONF_DIR, register_configs
+
     register_configs()
     started = False
 
