@@ -77,9 +77,13 @@ def closed_loop(env: EnvBase, policy: Any, steps: int) -> TensorDictBase:
     )
 
 
-def flatness_stats(rollout: TensorDictBase) -> dict[str, Any]:
-    """Mean and std of |flatness| per state over all rows and steps, and the mean return."""
-    flat = rollout["next", "observation"][..., : schema.N_FLATNESS].abs()
+def flatness_stats(rollout: TensorDictBase, target: torch.Tensor | None = None) -> dict[str, Any]:
+    """Mean and std of |flatness - target| per state over all rows and steps (``target``:
+    ``mdp.target``, default :data:`flatness.schema.DEFAULT_TARGET`; what the reward
+    measures), and the mean return."""
+    flat = rollout["next", "observation"][..., : schema.N_FLATNESS]
+    target = torch.tensor(schema.DEFAULT_TARGET) if target is None else target
+    flat = (flat - target.to(flat)).abs()
     flat = flat.reshape(-1, schema.N_FLATNESS)
     ret = rollout["next", "reward"].sum(-2).mean()
     return {
@@ -155,21 +159,23 @@ def compare_with_pi(
     rollouts = {}
     for name in ("policy", "pi"):
         env = make_env(env_seed)
+        target = env_target(env)
         actor = (
             policy
             if name == "policy"
             else factory_pi(env, pi_seed, params, sample_period_s, bounds)
         )
         rollouts[name] = closed_loop(env, actor, steps)
-    stats = {k: flatness_stats(v) for k, v in rollouts.items()}
+    stats = {k: flatness_stats(v, target) for k, v in rollouts.items()}
     flat = {k: v["next", "observation"][..., : schema.N_FLATNESS] for k, v in rollouts.items()}
+    err = {k: v - target for k, v in flat.items()}  # what the reward measures
     head = min(steps, int(round(params.start_delay_s / sample_period_s)))
     phases = {}
     for phase, sl in (("head", slice(0, head)), ("rest", slice(head, steps))):
         if sl.start == sl.stop:
             continue
-        mp = flat["policy"][:, sl].abs().mean((0, 1)).tolist()
-        mq = flat["pi"][:, sl].abs().mean((0, 1)).tolist()
+        mp = err["policy"][:, sl].abs().mean((0, 1)).tolist()
+        mq = err["pi"][:, sl].abs().mean((0, 1)).tolist()
         phases[phase] = {
             "steps": [sl.start, sl.stop],
             "policy_mean_abs": mp,
@@ -181,7 +187,7 @@ def compare_with_pi(
         "pi": stats["pi"],
         "mean_abs_change_pct": percent_change(stats["policy"]["mean_abs"], stats["pi"]["mean_abs"]),
         "std_abs_change_pct": percent_change(stats["policy"]["std_abs"], stats["pi"]["std_abs"]),
-        "ci95": paired_bootstrap(flat["policy"].abs(), flat["pi"].abs(), n_boot, env_seed),
+        "ci95": paired_bootstrap(err["policy"].abs(), err["pi"].abs(), n_boot, env_seed),
         "return_gain": stats["policy"]["return"] - stats["pi"]["return"],
         "phases": phases,
         "episodes": int(flat["policy"].shape[0]),
@@ -212,7 +218,7 @@ def pi_return(
     """The factory PI's mean return on ``env``: the baseline of the learning curve when
     ``env`` is built like the curve's evaluation env (same episodes, same random numbers)."""
     pi = factory_pi(env, pi_seed, pi_params, sample_period_s, bounds)
-    return flatness_stats(closed_loop(env, pi, steps))["return"]
+    return flatness_stats(closed_loop(env, pi, steps), env_target(env))["return"]
 
 
 def factory_pi(
@@ -222,14 +228,23 @@ def factory_pi(
     sample_period_s: float = 0.2,
     bounds: dict[str, tuple[float, float]] | None = None,
 ) -> PIController:
-    """The factory PI (``pi_params``, default :class:`PIParams`) for every row of ``env``."""
+    """The factory PI (``pi_params``, default :class:`PIParams`) for every row of ``env``,
+    regulating to the env's own target (``mdp.target``): one target for reward and PI."""
     return PIController(
         pi_params if pi_params is not None else PIParams(),
         batch_size=int(env.batch_size[0]),
         sample_period_s=sample_period_s,
         bounds=bounds,
         seed=pi_seed,
+        target=env_target(env).tolist(),
     )
+
+
+def env_target(env: EnvBase) -> torch.Tensor:
+    """The flatness target an environment's reward measures against (``mdp.target``)."""
+    base = getattr(env, "base_env", env)
+    target = getattr(base, "target", None)
+    return torch.tensor(schema.DEFAULT_TARGET) if target is None else target.detach().cpu()
 
 
 def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
@@ -315,6 +330,7 @@ class Evaluator:
         action = meta["normalisation"]["action"]
         self.low, self.high = torch.tensor(action["low"]), torch.tensor(action["high"])
         bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+        self.target = meta["mdp"].get("target")  # mdp.target; None: a dataset from before it
         self.pi_kwargs = {
             "pi_params": pi_params,
             "sample_period_s": meta["sample_period_s"],
@@ -331,14 +347,14 @@ class Evaluator:
             horizon=p.horizon,
             mode=p.mode,
             seed=seed,
+            target=self.target,
         )
 
     def curve_row(self, policy: Any, step: int) -> dict[str, Any]:
         """One point of the learning curve, as a ``metrics.csv`` row (``kind="eval"``)."""
-        rollout = closed_loop(
-            self.pnn_env(self.params.episodes, self.params.seed), policy, self.params.horizon
-        )
-        stats = flatness_stats(rollout)
+        env = self.pnn_env(self.params.episodes, self.params.seed)
+        rollout = closed_loop(env, policy, self.params.horizon)
+        stats = flatness_stats(rollout, env_target(env))
         row = {
             "step": step,
             "kind": "eval",
@@ -384,6 +400,7 @@ class Evaluator:
                     coil_length=max(p.horizon, self.coil_length),
                     mdp=self.meta["mdp"]["name"],
                     seed=s,
+                    target=self.target,
                 ),
                 policy,
                 p.horizon,

@@ -359,6 +359,7 @@ def make_summary(
             "mode": ep.mode,
             "split": ep.split,
             "start": ep.start,
+            "target": list(settings.dataset.target),
             "curve_pi_return": curve_pi,
         },
         "traces": trace_info,
@@ -385,6 +386,12 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
             f"  learning curve (return in the PNN{size}): {curve[0]['return']:.1f} at update "
             f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at update {curve[-1]['step']}"
             + (f"; factory PI on these episodes {pi:.1f}" if pi is not None else "")
+        )
+    if setting.get("target") is not None:
+        shown = ", ".join(f"{t:g}" for t in setting["target"])
+        lines.append(
+            f"  reward and PI aim at one flatness target [{shown}] I (mdp.target); "
+            "|flatness| below is |flatness - target|"
         )
     for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
         res = summary["final"].get(where)

@@ -64,6 +64,14 @@ SIGNALS: dict[str, Signal] = {s.name: s for s in FLATNESS + ACTUATORS}
 FLATNESS_NAMES: tuple[str, ...] = tuple(s.name for s in FLATNESS)
 ACTION_NAMES: tuple[str, ...] = tuple(s.name for s in ACTUATORS)
 N_FLATNESS = len(FLATNESS)
+
+# The default flatness target at the 4 sensors [I] (``mdp.target``): the one target of the
+# reward, the observation and the simulated factory PI. For now the target curve the
+# embedded mill's PI has always run (tight edges, loose quarters: shape components
+# (0, -1.7, 0, -1.4) I at the sensors), so that the mill stays calibrated to Table 1 (its
+# flatness_4 range -20..0.5 is that of a mill running tight edges). The paper's zero target
+# is ``mdp.target=[0,0,0,0]``; it makes PI and reward aim at zero alike.
+DEFAULT_TARGET: tuple[float, ...] = (-1.506612, 0.5032, 0.5032, -1.506612)
 N_ACTIONS = len(ACTUATORS)
 
 # Columns of the per-step log (historian format, docs/architecture.md). Other columns may follow.

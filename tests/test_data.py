@@ -54,12 +54,41 @@ def test_transition_layout(small_log, mdp):
     inner = ~last
     assert torch.equal(td["next", "observation"][inner], td["observation"][1:][inner[:-1]])
     assert (td["coil_id"][1:][inner[:-1]] == td["coil_id"][:-1][inner[:-1]]).all()
-    # reward: paper Eq. 9 on the next observation, physical units
-    flat_next = td["next", "observation"][:, :4]
-    assert torch.allclose(td["next", "reward"].squeeze(-1), -flat_next.abs().mean(-1))
+    # reward: paper Eq. 9 on the next observation against mdp.target, physical units
+    err_next = td["next", "observation"][:, :4] - torch.tensor(schema.DEFAULT_TARGET)
+    assert torch.allclose(td["next", "reward"].squeeze(-1), -err_next.abs().mean(-1))
     # physical units, straight from the log
     first = small_log[(small_log.coil_id == 1) & (small_log.step == 0)]
     assert np.allclose(td["action"][0].numpy(), first[list(schema.ACTION_NAMES)].to_numpy()[0])
+
+
+def test_the_reward_measures_against_mdp_target(small_log):
+    from flatness import schema
+
+    target = [1.0, -0.5, 0.25, -2.0]
+    td, _ = build_transitions(small_log, "paper", target=target)
+    y = td["next", "observation"][:, :4]
+    expected = -(y - torch.tensor(target)).abs().mean(-1, keepdim=True)
+    assert torch.allclose(td["next", "reward"], expected)
+    default, _ = build_transitions(small_log, "paper")
+    y_target = y - torch.tensor(schema.DEFAULT_TARGET)
+    assert torch.allclose(default["next", "reward"], -y_target.abs().mean(-1, keepdim=True))
+
+
+@pytest.mark.parametrize(
+    "target, message",
+    [
+        ([0.0, 0.0, 0.0], "mdp.target must be 4 finite numbers"),
+        ([0.0, 0.0, 0.0, float("nan")], "mdp.target must be 4 finite numbers"),
+        (["a", 0, 0, 0], "mdp.target must be 4 numbers"),
+        ([0.0, 0.0, 0.0, 5.0], "mdp.target: 5.0 I for flatness_4 is outside its plausible range"),
+    ],
+)
+def test_a_bad_target_is_refused_naming_the_key(target, message):
+    from flatness.data.mdp import check_mdp
+
+    with pytest.raises(ConfigError, match=message):
+        check_mdp("paper", "absolute", target)
 
 
 def test_markov_needs_actual_positions(small_log):

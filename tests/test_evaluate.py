@@ -18,8 +18,11 @@ def test_flatness_stats_on_a_hand_made_rollout():
     obs = torch.tensor([[[1.0, -2.0, 3.0, -4.0], [-3.0, 2.0, -1.0, 0.0]]])  # [1, 2 steps, 4]
     reward = -obs.abs().mean(-1, keepdim=True)
     rollout = TensorDict({("next", "observation"): obs, ("next", "reward"): reward}, [1, 2])
-    s = flatness_stats(rollout)
+    s = flatness_stats(rollout, torch.zeros(4))
     assert s["mean_abs"] == [2.0, 2.0, 2.0, 2.0]
+    # against a target: |flatness - target|, what the reward measures
+    shifted = flatness_stats(rollout, torch.tensor([1.0, -2.0, 3.0, -4.0]))
+    assert shifted["mean_abs"] == [2.0] * 4 and shifted["std_abs"] == pytest.approx([8**0.5] * 4)
     assert s["std_abs"] == pytest.approx([2**0.5, 0.0, 2**0.5, 8**0.5])
     assert s["return"] == pytest.approx(-(2.5 + 1.5))
     assert percent_change([0.9, 1.5], [1.0, 1.0]) == pytest.approx([-10.0, 50.0])
@@ -68,3 +71,26 @@ def test_common_random_numbers_pi_against_itself_is_exactly_zero():
     )
     assert result["mean_abs_change_pct"] == [0.0] * 4
     assert "disagreement_mean" in result["policy"]
+
+
+@pytest.mark.parametrize("target", [[0.0] * 4, [-1.0, 0.5, 0.5, -1.0]])
+def test_one_target_for_reward_statistics_and_the_comparison_s_pi(target):
+    # the PI of compare_with_pi regulates to the env's own target: a PI built by hand with
+    # that target is the same controller (0 %, bit for bit), one with another target is not
+    def make_env(seed):
+        return MillEnv(8, coil_length=120, seed=seed, target=target)
+
+    pi = PIController(batch_size=8, seed=3, target=target)
+    result, traces = compare_with_pi(make_env, pi, 120, pi_seed=3, env_seed=5)
+    assert result["mean_abs_change_pct"] == [0.0] * 4
+    assert torch.equal(traces["policy_flatness"], traces["pi_flatness"])
+    other = PIController(batch_size=8, seed=3, target=[t + 1.0 for t in target])
+    moved, _ = compare_with_pi(make_env, other, 120, pi_seed=3, env_seed=5)
+    assert all(c > 0 for c in moved["mean_abs_change_pct"])  # aims elsewhere: worse
+    # the reward and the statistics measure |flatness - target|
+    flat = traces["pi_flatness"]
+    expected = (flat - torch.tensor(target)).abs().mean(-1).sum(-1).mean()
+    assert result["pi"]["return"] == pytest.approx(-float(expected), rel=1e-5)
+    assert result["pi"]["mean_abs"] == pytest.approx(
+        (flat - torch.tensor(target)).abs().mean((0, 1)).tolist(), rel=1e-5
+    )

@@ -76,7 +76,7 @@ def test_true_model_controller_beats_pi_by_15_percent():
     quiet = PIParams(operator_rate_per_s=0.0, dither_frac=0.0)
     pi_quiet = _rollout(lambda env: PIController(quiet, batch_size=50, seed=1))
     mpc = _rollout(lambda env: OneStepMPC(env))
-    mpc_zero = _rollout(lambda env: OneStepMPC(env, target_components=[0.0] * 4))
+    mpc_zero = _rollout(lambda env: OneStepMPC(env, target=[0.0] * 4))
     gain, gain_quiet = 1 - mpc / pi, 1 - mpc / pi_quiet
     print(
         f"\nmean |flatness|: PI {pi:.3f}, PI without operators/dither {pi_quiet:.3f}, "
@@ -209,7 +209,11 @@ def test_env_truncates_coils_and_never_terminates():
     # a new coil starts after each truncation and the PI sees it through is_init
     assert td["is_init"].squeeze(-1)[:, ::7].all() and td["is_init"].sum() == 9
     r = td["next", "reward"].squeeze(-1)
-    assert torch.allclose(r, -td["next", "observation"].abs().mean(-1))
+    err = td["next", "observation"] - torch.tensor(schema.DEFAULT_TARGET)
+    assert torch.allclose(r, -err.abs().mean(-1))
+    zero = MillEnv(batch_size=3, coil_length=7, seed=0, target=[0.0] * 4)
+    out = zero.step(zero.reset().set("action", zero.plant.position.clone()))
+    assert torch.allclose(out["next", "reward"], -out["next", "observation"].abs().mean(-1, True))
 
 
 def test_pi_actions_inside_bounds_and_antiwindup():

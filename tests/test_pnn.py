@@ -13,6 +13,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
+from flatness import schema
 from flatness.cli.config import CONF_DIR
 from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
@@ -141,7 +142,8 @@ def test_pnn_env_specs_seed_and_clipping(mill):
     )
     assert runs[0]["next", "truncated"][:, -1].all() and not runs[0]["next", "terminated"].any()
     reward = runs[0]["next", "reward"]
-    torch.testing.assert_close(reward, -runs[0]["next", "observation"].abs().mean(-1, keepdim=True))
+    err = runs[0]["next", "observation"] - torch.tensor(schema.DEFAULT_TARGET)  # mdp.target
+    torch.testing.assert_close(reward, -err.abs().mean(-1, keepdim=True))
     # a state far outside the data: the prediction is clipped and counted
     huge = torch.full((16, 4), 500.0)
     env = PNNEnv(mill["model"], huge, (low, high), batch_size=16, draw="in_order")

@@ -87,6 +87,10 @@ class MDPConfig:
 
     name: str = "paper"
     action: str = "absolute"  # or "increment": setpoint minus the previous setpoint
+    # [I] the flatness target at the 4 sensors: the one target of the reward, the
+    # simulated factory PI and every comparison (flatness.schema.DEFAULT_TARGET; zero is
+    # the paper's goal, Eq. 9)
+    target: list[float] = field(default_factory=lambda: list(schema.DEFAULT_TARGET))
 
 
 @dataclass

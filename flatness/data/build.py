@@ -46,7 +46,7 @@ from flatness.plant.pi import PIParams
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 
-CACHE_VERSION = 2  # bump when the simulator or the builder changes what a config produces
+CACHE_VERSION = 3  # bump when the simulator or the builder changes what a config produces
 SUMMARY_SAMPLE = 2_000_000  # rows for the percentiles of the summary (min / max are exact)
 SPEC_KEYS = ("columns", "units", "format", "csv_sep", "csv_decimal", "csv_encoding", "chunk_rows")
 
@@ -128,6 +128,7 @@ class DatasetRequest:
     data: dict[str, Any]  # the plain ``data.*`` config (hashed into the cache key)
     mdp: str
     action: str
+    target: tuple[float, ...]  # mdp.target: the flatness target at the 4 sensors [I]
     bounds: dict[str, tuple[float, float]]
     validation: ValidationParams
     spec: HistorianSpec
@@ -146,7 +147,7 @@ class DatasetRequest:
         """What the cache key covers: the configs and, for files, their size and time."""
         ident: dict[str, Any] = {
             "version": CACHE_VERSION,
-            "mdp": [self.mdp, self.action],
+            "mdp": [self.mdp, self.action, list(self.target)],
             "bounds": self.bounds,
         }
         if files is not None:
@@ -186,13 +187,14 @@ def dataset_request(
             "data.path=<CSV or Parquet file, or a directory of them>"
         )
     name, action = mdp["name"], mdp["action"]
-    check_mdp(name, action)
+    target = check_mdp(name, action, mdp.get("target"), resolved)
     check_split_fractions(data["split"])
     validation = ValidationParams.from_dict(data["validation"], "data.validation")
     common = {
         "data": data,
         "mdp": name,
         "action": action,
+        "target": target,
         "bounds": resolved,
         "validation": validation,
     }
@@ -265,6 +267,7 @@ def _build_entry(
                     batch_coils=data["batch_coils"],
                     coil_gap_s=data["coil_gap_s"],
                     on_step=bar.update,
+                    target=request.target,
                 )
             source["simulate_seconds"] = round(time.perf_counter() - t0, 3)
             files = [tmp / "log.parquet"]
@@ -281,6 +284,7 @@ def _build_entry(
             tmp,
             mdp=request.mdp,
             action=request.action,
+            target=request.target,
             split_fractions=data["split"],
             seed=data["seed"],
             bounds=request.bounds,

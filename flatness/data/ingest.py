@@ -174,6 +174,7 @@ def ingest(
     *,
     mdp: str = "paper",
     action: str = "absolute",
+    target: Sequence[float] | None = None,
     split_fractions: Mapping[str, float],
     seed: int = 0,
     bounds: Mapping[str, tuple[float, float]] | None = None,
@@ -190,8 +191,8 @@ def ingest(
     ``report_path`` if given. ``names``: what the report calls the files (default: their
     paths), e.g. the final path of a file written in a temporary directory.
     """
-    check_mdp(mdp, action)
     bounds = dict(bounds) if bounds is not None else schema.resolve_bounds()
+    target = check_mdp(mdp, action, target, bounds)
     obs_names = observation_names(mdp)
     columns = _mapped_columns(spec, mdp, obs_names)
     names = [str(f) for f in files] if names is None else list(names)
@@ -201,9 +202,10 @@ def ingest(
     coil_ids = _coils_with_transitions(per_coil, report, len(files))
     layout = _layout(coil_ids, per_coil, split_fractions, seed)
     moments, content_hash = _write_transitions(
-        inputs, validation, report, Path(out_dir) / "td", layout, obs_names, action
+        inputs, validation, report, Path(out_dir) / "td", layout, obs_names, (action, target)
     )
     meta = _meta(layout, moments, content_hash, report, mdp, obs_names, action, bounds, source)
+    meta["mdp"]["target"] = list(target)
     return meta, report
 
 
@@ -274,7 +276,7 @@ def _write_transitions(
     prefix: Path,
     layout: _Layout,
     obs_names: Sequence[str],
-    action: str,
+    mdp_kind: tuple[str, Sequence[float]],
 ) -> tuple[dict[str, Moments], str]:
     """Pass 2: read the files again at pass 1's sample period and write every coil's
     transitions at its place; returns the train moments and the content hash."""
@@ -288,7 +290,7 @@ def _write_transitions(
     try:
         cleaner = inputs.cleaner(fixed)
         for batch in inputs.batches(cleaner):
-            _write_batch(writer, moments, batch, layout, obs_names, action)
+            _write_batch(writer, moments, batch, layout, obs_names, mdp_kind)
     finally:
         writer.close()
     return moments, writer.content_hash()
@@ -300,9 +302,11 @@ def _write_batch(
     batch: CleanBatch,
     layout: _Layout,
     obs_names: Sequence[str],
-    action: str,
+    mdp_kind: tuple[str, Sequence[float]],
 ) -> None:
-    """Write the transitions of one batch at their places; the train ones go into ``moments``."""
+    """Write the transitions of one batch at their places; the train ones go into ``moments``.
+    ``mdp_kind``: the action kind and the reward's target."""
+    action, target = mdp_kind
     codes = pd.Index(layout.coil_ids).get_indexer(batch.coil).astype(np.int64)
     arrays = transition_arrays(
         _arrays(batch, obs_names),
@@ -311,6 +315,7 @@ def _write_batch(
         codes,
         batch.step,
         action,
+        target,
     )
     c = arrays[("coil_id",)]
     if not len(c):
@@ -365,7 +370,8 @@ def _meta(
             "observation": list(obs_names),
             "action": list(schema.ACTION_NAMES),
             "action_kind": action,
-            "reward": "-mean_i |flatness_i| of the next observation (paper Eq. 9)",
+            "reward": "-mean_i |flatness_i - target_i| of the next observation (paper Eq. 9 "
+            "at zero target)",
         },
         "sample_period_s": report.sample_period_s,
         "n_transitions": layout.n,

@@ -1,15 +1,22 @@
 """The MDP builder: from a per-step log to transitions in TorchRL's offline layout.
 
 ``paper`` (Deng et al. 2023): observation = the four flatness values, action = the four
-actuator setpoints, reward (Eq. 9) = ``-mean_i |flatness_i|`` of the next observation.
-``markov``: the observation also holds the four actual actuator positions (columns
-``<actuator>_actual``), which makes the state Markov under actuator lag.
+actuator setpoints, reward = ``-mean_i |flatness_i - target_i|`` of the next observation,
+``target`` being ``mdp.target`` (the flatness target at the four sensors, in I; default
+:data:`flatness.schema.DEFAULT_TARGET`; the paper's zero gives its Eq. 9). ``markov``: the
+observation also holds the four actual actuator positions (columns ``<actuator>_actual``),
+which makes the state Markov under actuator lag. Both observe the measured flatness itself,
+as the paper does; the one target sets the reward and the factory PI of the simulated mill
+alike (:class:`flatness.plant.PIController`).
 
 Transitions never cross a coil boundary; the last transition of a coil is *truncated*
 (rolling goes on), never *terminated*.
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -34,11 +41,42 @@ def observation_names(mdp: str) -> tuple[str, ...]:
 ACTIONS = ("absolute", "increment")
 
 
-def check_mdp(mdp: str, action: str = "absolute") -> None:
-    """Reject an unknown mdp or action kind, naming the config key."""
+def check_mdp(
+    mdp: str,
+    action: str = "absolute",
+    target: Sequence[float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+) -> tuple[float, ...]:
+    """Reject an unknown mdp or action kind, or a target that is not four finite values
+    inside the flatness ranges (Table 1, or ``bounds``), naming the config key; returns
+    the target (default :data:`flatness.schema.DEFAULT_TARGET`)."""
     observation_names(mdp)
     if action not in ACTIONS:
         raise ConfigError(f"mdp.action must be one of {ACTIONS}, got {action!r}")
+    target = schema.DEFAULT_TARGET if target is None else target
+    try:
+        values = tuple(float(v) for v in target)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"mdp.target must be 4 numbers [I], got {target!r}") from err
+    if len(values) != schema.N_FLATNESS or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"mdp.target must be 4 finite numbers [I], got {list(target)!r}")
+    ranges = schema.resolve_bounds(dict(bounds or {}))
+    for name, v in zip(schema.FLATNESS_NAMES, values, strict=True):
+        low, high = ranges[name]
+        if not low <= v <= high:
+            raise ConfigError(
+                f"mdp.target: {v} I for {name} is outside its plausible range [{low}, {high}] "
+                "(Table 1 or bounds.<signal>); give the flatness target at the 4 sensors in I"
+            )
+    return values
+
+
+def reward(
+    next_flatness: np.ndarray, target: Sequence[float] = schema.DEFAULT_TARGET
+) -> np.ndarray:
+    """``-mean_i |flatness_i - target_i|`` per row (paper Eq. 9 at zero target), ``[n, 1]``."""
+    err = next_flatness[:, : schema.N_FLATNESS] - np.asarray(target, np.float32)
+    return -np.abs(err).mean(-1, keepdims=True).astype(np.float32)
 
 
 def action_bounds(
@@ -69,6 +107,7 @@ def transition_arrays(
     coil: np.ndarray,
     step: np.ndarray,
     action: str = "absolute",
+    target: Sequence[float] = schema.DEFAULT_TARGET,
 ) -> dict[tuple[str, ...], np.ndarray]:
     """:func:`transitions` as numpy arrays keyed like the TensorDict (tuples of names)."""
     i = transition_rows(piece, action)
@@ -89,9 +128,7 @@ def transition_arrays(
         ("terminated",): false(),
         ("truncated",): false(),
         ("next", "observation"): np.ascontiguousarray(obs[i + 1], np.float32),
-        ("next", "reward"): -np.abs(obs[i + 1, : schema.N_FLATNESS])
-        .mean(-1, keepdims=True)
-        .astype(np.float32),
+        ("next", "reward"): reward(obs[i + 1], target),
         ("next", "done"): truncated.copy(),
         ("next", "terminated"): false(),
         ("next", "truncated"): truncated,
@@ -107,6 +144,7 @@ def transitions(
     coil: np.ndarray,
     step: np.ndarray,
     action: str = "absolute",
+    target: Sequence[float] = schema.DEFAULT_TARGET,
 ) -> TensorDict:
     """Transitions between consecutive rows of the same piece (episode) of a coil.
 
@@ -118,8 +156,9 @@ def transitions(
         step: ``[N]`` sample index within the coil.
         action: ``"absolute"`` (the setpoint) or ``"increment"`` (setpoint minus the
             previous setpoint; the first row of a piece then has no transition).
+        target: the flatness target at the 4 sensors [I] the reward measures against.
     """
-    arrays = transition_arrays(obs, setpoint, piece, coil, step, action)
+    arrays = transition_arrays(obs, setpoint, piece, coil, step, action, target)
     td = TensorDict(batch_size=[len(arrays[("step",)])])
     for key, value in arrays.items():
         td.set(key, torch.from_numpy(value))
@@ -127,7 +166,10 @@ def transitions(
 
 
 def build_transitions(
-    log: pd.DataFrame, mdp: str = "paper", action: str = "absolute"
+    log: pd.DataFrame,
+    mdp: str = "paper",
+    action: str = "absolute",
+    target: Sequence[float] | None = None,
 ) -> tuple[TensorDict, list]:
     """Turn a clean per-step log held in memory into a transition TensorDict.
 
@@ -138,6 +180,8 @@ def build_transitions(
         log: per-step log (the historian format of docs/architecture.md), any row order.
         mdp: ``"paper"`` or ``"markov"``.
         action: ``"absolute"`` or ``"increment"``.
+        target: ``mdp.target``, the flatness target of the reward [I] (default
+            :data:`flatness.schema.DEFAULT_TARGET`).
 
     Returns:
         ``(td, coil_ids)``: ``td`` has batch ``[n]`` and keys ``observation``, ``action``,
@@ -151,7 +195,7 @@ def build_transitions(
         >>> td.batch_size, int(td["next", "truncated"].sum()), coils
         (torch.Size([6]), 2, [1, 2])
     """
-    check_mdp(mdp, action)
+    target = check_mdp(mdp, action, target)
     obs_names = observation_names(mdp)
     missing = [c for c in ("coil_id", "step", *obs_names, *schema.ACTION_NAMES) if c not in log]
     if missing:
@@ -165,5 +209,6 @@ def build_transitions(
         codes,
         log["step"].to_numpy(np.int64),
         action,
+        target,
     )
     return td, [v.item() if hasattr(v, "item") else v for v in coil_ids]

@@ -3,7 +3,8 @@
 Observation: the four measured flatness values (``mdp="paper"``), or those followed by the
 four actual actuator positions (``mdp="markov"``, Markov under actuator lag). Action: the
 four actuator setpoints in physical units, bounded by the schema (the plant saturates
-there). Reward: paper Eq. 9, ``-mean_i |flatness_i|`` of the next measurement. A coil ends
+there). Reward: ``-mean_i |flatness_i - target_i|`` of the next measurement (paper Eq. 9
+at zero target; ``mdp.target``). A coil ends
 after ``coil_length`` steps as *truncated*; it is never *terminated* (rolling goes on).
 
 Example:
@@ -23,7 +24,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from flatness import schema
-from flatness.envs.specs import flatness_output, set_flatness_specs
+from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
 
@@ -40,6 +41,8 @@ class MillEnv(EnvBase):
         mdp: ``"paper"`` (observation = 4 flatness) or ``"markov"`` (+ 4 actuator positions).
         bounds: signal bounds ``{name: (low, high)}``; default the schema's Table 1.
         seed: seed of the plant's generator.
+        target: the flatness target at the 4 sensors [I] the reward measures against
+            (``mdp.target``; default :data:`flatness.schema.DEFAULT_TARGET`).
 
     ``self.plant`` holds the true state, for reference controllers and checks.
     """
@@ -55,6 +58,7 @@ class MillEnv(EnvBase):
         bounds: dict[str, tuple[float, float]] | None = None,
         seed: int | None = None,
         device: str | torch.device = "cpu",
+        target: list[float] | tuple[float, ...] | None = None,
     ) -> None:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
@@ -65,6 +69,7 @@ class MillEnv(EnvBase):
         super().__init__(batch_size=torch.Size([batch_size]), device=device)
         self.coil_length = coil_length
         self.mdp = mdp
+        self.target = target_tensor(target)
         self.plant = MillPlant(params, batch_size=batch_size, bounds=bounds, seed=seed)
         obs_dim = schema.N_FLATNESS + (schema.N_ACTIONS if mdp == "markov" else 0)
         set_flatness_specs(self, obs_dim, self.plant.low, self.plant.high)

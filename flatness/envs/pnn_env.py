@@ -1,10 +1,11 @@
 """``PNNEnv``: the learned PNN ensemble as a TorchRL environment (paper Sect. 4.4).
 
-It has the specs and keys of :class:`flatness.plant.MillEnv` — ``observation``, ``action``
-(physical units, the dataset's bounds), ``reward`` (paper Eq. 9, ``-mean_i |flatness_i|``
-of the next observation), ``done`` / ``terminated`` / ``truncated`` — so the evaluation
-code cannot tell them apart, plus ``model_disagreement``: the spread (std across the elites,
-averaged over the four flatness values, I-units) of the elites' predicted means at that
+It has the specs and keys of :class:`flatness.envs.MillEnv` — ``observation``, ``action``
+(physical units, the dataset's bounds), ``reward`` (``-mean_i |flatness_i - target_i|`` of
+the next observation, ``target`` = ``mdp.target``; paper Eq. 9 at zero target), ``done`` /
+``terminated`` / ``truncated`` — so the evaluation code cannot tell them apart, plus
+``model_disagreement``: the spread (std across the elites, averaged over the four flatness
+values, I-units) of the elites' predicted means at that
 step. A large disagreement says the policy has driven the model where the data is thin.
 
 * **Reset** draws initial observations from a pool (:func:`initial_states`: the test coils
@@ -44,7 +45,7 @@ from torchrl.envs import EnvBase
 
 from flatness import schema
 from flatness.data.dataset import SPLITS
-from flatness.envs.specs import flatness_output, set_flatness_specs
+from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.pnn import PNNEnsemble
 from flatness.schema import ConfigError
 
@@ -90,6 +91,7 @@ class PNNEnv(EnvBase):
         mode: ``"ts1"`` (random elite per row and step, sampled) or ``"mean"``.
         draw: how resets take initial states from the pool, ``"random"`` or ``"in_order"``.
         seed: seed of the env's generator (initial states, elites, noise).
+        target: the flatness target at the 4 sensors [I] of the reward (``mdp.target``).
     """
 
     batch_locked = True
@@ -105,6 +107,7 @@ class PNNEnv(EnvBase):
         draw: str = "random",
         seed: int | None = None,
         device: str | torch.device = "cpu",
+        target: Sequence[float] | None = None,
     ) -> None:
         for name, value in (("batch_size", batch_size), ("horizon", horizon)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -123,6 +126,7 @@ class PNNEnv(EnvBase):
         self.n_elites = len(model.elites)
         self.pool = pool.to(device)
         self.horizon, self.mode, self.draw = horizon, mode, draw
+        self.target = target_tensor(target).to(device)
         self._cursor = 0  # next pool entry for draw="in_order"
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
         self.low, self.high = low, high

@@ -1,6 +1,7 @@
 """What every flatness environment shares (:class:`~flatness.envs.MillEnv`,
-:class:`~flatness.envs.PNNEnv`): the specs and the step output with the Eq. 9 reward, so that
-evaluation code cannot tell the environments apart."""
+:class:`~flatness.envs.PNNEnv`): the specs and the step output with the reward against
+``mdp.target`` (paper Eq. 9 at zero target), so that evaluation code cannot tell the
+environments apart."""
 
 from __future__ import annotations
 
@@ -37,8 +38,9 @@ def set_flatness_specs(
 def flatness_output(
     env: EnvBase, observation: torch.Tensor, truncated: torch.Tensor | None = None, **extra
 ) -> TensorDict:
-    """A reset output (``truncated=None``) or a step output with the Eq. 9 reward,
-    ``-mean_i |flatness_i|`` of the observation's first four entries; never terminated."""
+    """A reset output (``truncated=None``) or a step output with the reward
+    ``-mean_i |flatness_i - target_i|`` of the observation's first four entries (paper Eq. 9
+    at zero target; ``env.target``, ``mdp.target``); never terminated."""
     dev = env.device
     false = torch.zeros(*env.batch_size, 1, dtype=torch.bool, device=dev)
     out = {"observation": observation.to(dev), **{k: v.to(dev) for k, v in extra.items()}}
@@ -46,11 +48,21 @@ def flatness_output(
         out.update(done=false, terminated=false.clone(), truncated=false.clone())
     else:
         truncated = truncated.reshape(*env.batch_size, 1).to(dev)
-        flat = observation[..., : schema.N_FLATNESS]
+        err = observation[..., : schema.N_FLATNESS] - env.target.to(observation)
         out.update(
-            reward=-flat.abs().mean(-1, keepdim=True).to(dev),
+            reward=-err.abs().mean(-1, keepdim=True).to(dev),
             done=truncated.clone(),
             terminated=torch.zeros_like(truncated),
             truncated=truncated,
         )
     return TensorDict(out, batch_size=env.batch_size, device=dev)
+
+
+def target_tensor(target) -> torch.Tensor:
+    """``mdp.target`` as the ``[4]`` tensor an environment holds (default
+    :data:`flatness.schema.DEFAULT_TARGET`)."""
+    target = schema.DEFAULT_TARGET if target is None else target
+    t = torch.as_tensor(list(target), dtype=torch.float32).reshape(-1)
+    if t.shape != (schema.N_FLATNESS,) or not torch.isfinite(t).all():
+        raise ValueError(f"target must be {schema.N_FLATNESS} finite values [I], got {target!r}")
+    return t

@@ -8,9 +8,11 @@ How it works, per sample:
 1. **Decomposition.** The four measured flatness values are split into the four shape
    components (tilt, quadratic, cubic, quartic) with the *nominal* sensor model
    ``c_hat = S^-1 y`` (same Legendre basis as the plant, see :mod:`flatness.plant.mill`).
-2. **Error.** ``e = c_hat - target_components`` (the product's target flatness curve;
-   mills usually run slightly tight edges), passed through a per-component deadband
-   ``deadband`` so that the loops do not chase noise.
+2. **Error.** ``e = c_hat - S^-1 target``, ``target`` being the flatness target at the
+   four sensors (``mdp.target``: the one target of the reward, the observation and this
+   controller; default :data:`flatness.schema.DEFAULT_TARGET`, a target curve with
+   slightly tight edges; ``[0, 0, 0, 0]`` is the paper's goal), passed through a
+   per-component deadband ``deadband`` so that the loops do not chase noise.
 3. **Decoupled loops.** Each shape component is assigned to one actuator (``loops``:
    actuator name -> component name; default tilt -> roll tilting, quadratic -> work-roll
    bending, quartic -> intermediate-roll bending; the cubic has no actuator). Each loop is
@@ -79,8 +81,6 @@ class PIParams(Params):
     shape components (tilt, quadratic, cubic, quartic) when per component.
     """
 
-    # [I] per component: the target flatness curve (tight edges, loose quarters)
-    target_components: list[float] = _vec(0.0, -1.7, 0.0, -1.4)
     deadband: list[float] = _vec(0.6, 0.4, 0.3, 2.0)  # [I] per component; wide on the quartic
     # actuator -> shape component it regulates; actuators not named follow their schedule
     loops: dict[str, str] = field(
@@ -173,6 +173,8 @@ class PIController(TensorDictModuleBase):
         bounds: actuator bounds ``{name: (low, high)}``; default Table 1.
         seed: seed of the controller's own generator (shifts, operators, dither, force).
         observation_key: where the four flatness values are (first four entries).
+        target: the flatness target at the four sensors [I] (``mdp.target``); default
+            :data:`flatness.schema.DEFAULT_TARGET`.
 
     The controller keeps per-coil state (integrators, force schedule, operator
     interventions) and resets a row when the input's ``"is_init"`` is True.
@@ -186,6 +188,7 @@ class PIController(TensorDictModuleBase):
         bounds: dict[str, tuple[float, float]] | None = None,
         seed: int | None = None,
         observation_key: str = "observation",
+        target: list[float] | tuple[float, ...] | None = None,
     ) -> None:
         super().__init__()
         self.params = p = params if params is not None else PIParams()
@@ -200,7 +203,9 @@ class PIController(TensorDictModuleBase):
         self.span = self.high - self.low
         f32 = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
         self.sensor_inverse = torch.linalg.inv(legendre_basis(f32(p.sensor_positions)))
-        self.target = f32(p.target_components)
+        # the target curve in shape components, by the PI's own (nominal) sensor model
+        self.target_flatness = f32(list(schema.DEFAULT_TARGET if target is None else target))
+        self.target = self.sensor_inverse @ self.target_flatness
         self.deadband = f32(p.deadband)
         eff = p.nominal_efficiency()
         # loop table: per actuator, the component index and nominal efficiency (0: no loop)
@@ -237,6 +242,7 @@ class PIController(TensorDictModuleBase):
         self.steps_in_coil = torch.zeros(b, dtype=torch.int64)
         self.setpoint = self.reference.expand(b, 4).clone()
         self.initialised = False
+        self._bumpless = False  # warm_start(): set the integrators at the next sample
 
     def _randn(self, *shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=self.generator)
@@ -267,6 +273,31 @@ class PIController(TensorDictModuleBase):
         self.op_remaining[idx] = 0
         self.steps_in_coil[idx] = 0
 
+    def warm_start(self, setpoints: torch.Tensor) -> None:
+        """Take over mid-coil, in automatic and bumplessly, from the setpoints in force
+        (``[B, 4]``, physical units), e.g. the logged setpoints where a steady-rolling
+        evaluation starts.
+
+        Every row gets a coil's shift and tuning as at a coil start (from this controller's
+        generator), its loops past the head-end hold, no operator intervention running, the
+        rolling force's schedule level at the given force, and, at the next sample, its
+        integrators set so that the output continues from ``setpoints`` (that sample's
+        proportional term taken out): the first action differs from ``setpoints`` only by
+        one integration step and the dither. The next call must not mark a coil start
+        (``is_init`` false), or the coil's presets replace all this.
+        """
+        b = self.batch_size
+        sp = torch.as_tensor(setpoints, dtype=torch.float32).reshape(b, 4)
+        sp = torch.minimum(torch.maximum(sp, self.low), self.high)
+        self.reset_rows(torch.ones(b, dtype=torch.bool))
+        self.force_level, self.force_preset = sp[:, 0].clone(), sp[:, 0].clone()
+        self.force_wander = torch.zeros(b)
+        self.integrator, self.setpoint = sp.clone(), sp.clone()
+        self.steps_in_coil = torch.full((b,), round(self.params.start_delay_s / self.dt))
+        self.op_remaining = torch.zeros(b, dtype=torch.int64)
+        self.initialised = True
+        self._bumpless = True
+
     def control(self, flatness: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
         """One PI sample: measured flatness ``[B, 4]`` -> actuator setpoints ``[B, 4]``."""
         is_init = self._coil_starts(flatness, is_init)
@@ -276,6 +307,9 @@ class PIController(TensorDictModuleBase):
         err_loop = self._loop_error(flatness)
         d_int, prop = self._pi_terms(err_loop)
         force, ff = self._rolling_force(e_force)
+        if self._bumpless:  # warm start: the output continues from the setpoints in force
+            self.integrator = torch.where(self.looped, self.setpoint - prop - ff, self.integrator)
+            self._bumpless = False
         active = self.op_remaining > 0
         auto = self._automatic_setpoints(d_int, prop, ff, force, active)
         start = op_start & ~active & ~is_init.reshape(self.batch_size)

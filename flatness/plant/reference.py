@@ -3,10 +3,10 @@
 :class:`OneStepMPC` is a one-step model-predictive controller on the *true* model of a
 :class:`~flatness.envs.mill_env.MillEnv`. At every sample it reads the plant's true state
 (actuator positions, operating point, disturbance states) and picks the setpoints whose
-roll-bite profile one sample ahead is closest, at the four sensors, to the same target
-curve the factory PI regulates to, with a small move penalty:
+roll-bite profile one sample ahead is closest, at the four sensors, to the flatness target
+(``mdp.target``, the one the factory PI and the reward use), with a small move penalty:
 
-    min_a'  || S (d_hat + E(a) (a' - a_ref) - c_target) ||^2 + rho || (a' - a) / span ||^2
+    min_a'  || S (d_hat + E(a) (a' - a_ref)) - target ||^2 + rho || (a' - a) / span ||^2
 
 where ``d_hat`` is the one-step prediction of the disturbance profile (no future
 innovations), ``E(a)`` the true efficiency matrix linearised at the current operating
@@ -33,8 +33,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from flatness import schema
 from flatness.envs.mill_env import MillEnv
-from flatness.plant.pi import PIParams
 
 
 class OneStepMPC(TensorDictModuleBase):
@@ -42,24 +42,23 @@ class OneStepMPC(TensorDictModuleBase):
 
     Args:
         env: the :class:`MillEnv` whose true state is read at each call.
-        target_components: target curve (I, per shape component); default the PI's.
+        target: the flatness target at the four sensors [I]; default
+            :data:`flatness.schema.DEFAULT_TARGET` (the factory PI's).
         move_penalty: ``rho``, weight of the move per full actuator range.
     """
 
     def __init__(
         self,
         env: MillEnv,
-        target_components: list[float] | None = None,
+        target: list[float] | None = None,
         move_penalty: float = 1.0,
     ) -> None:
         super().__init__()
         self.in_keys = ["observation"]
         self.out_keys = ["action"]
         self.plant = env.plant
-        target = (
-            target_components if target_components is not None else PIParams().target_components
-        )
-        self.target = torch.tensor(target, dtype=self.plant.dtype)
+        target = schema.DEFAULT_TARGET if target is None else target
+        self.target = torch.tensor(list(target), dtype=self.plant.dtype)
         span = self.plant.high - self.plant.low
         self.penalty = move_penalty * torch.diag(1.0 / span**2)
 
@@ -69,7 +68,7 @@ class OneStepMPC(TensorDictModuleBase):
         s = plant.sensor_matrix
         a = plant.position
         m = s @ plant.efficiency(a)  # [B, sensors, actuators]
-        r = (plant.expected_disturbance_next() - self.target) @ s.T  # [B, sensors]
+        r = plant.expected_disturbance_next() @ s.T - self.target  # [B, sensors]
         z0 = a - plant.a_ref
         lhs = m.transpose(-1, -2) @ m + self.penalty
         rhs = -(m.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1) + z0 @ self.penalty

@@ -42,6 +42,7 @@ def simulate_log(
     batch_coils: int | None = None,
     coil_gap_s: float = 60.0,
     on_step: Callable[[int], None] | None = None,
+    target: list[float] | tuple[float, ...] | None = None,
 ) -> pd.DataFrame:
     """Simulate ``num_coils`` coils of ``coil_length`` samples under PI control.
 
@@ -54,6 +55,8 @@ def simulate_log(
         batch_coils: coils simulated in parallel (default: all at once).
         coil_gap_s: idle time between coils on the log's clock.
         on_step: called with the number of coil-samples done after each step (progress).
+        target: the flatness target at the 4 sensors [I] the PI regulates to (``mdp.target``;
+            default :data:`flatness.schema.DEFAULT_TARGET`).
 
     Returns:
         The per-step log as a DataFrame, sorted by coil then step.
@@ -77,7 +80,7 @@ def simulate_log(
         plant_seed, ctrl_seed = chunk_seeds(seed, chunk)
         base = MillEnv(n, mill, coil_length, mdp="markov", bounds=bounds, seed=plant_seed)
         env = TransformedEnv(base, InitTracker())
-        pi = PIController(controller, n, dt, bounds=bounds, seed=ctrl_seed)
+        pi = PIController(controller, n, dt, bounds=bounds, seed=ctrl_seed, target=target)
         callback = None if on_step is None else (lambda _env, _td, n=n: on_step(n))
         with torch.no_grad():
             td = env.rollout(coil_length, pi, break_when_any_done=False, callback=callback)
