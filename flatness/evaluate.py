@@ -25,14 +25,19 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from flatness import schema
 from flatness.data.replay import split_view
-from flatness.envs import MillEnv, PNNEnv, initial_states
+from flatness.envs import MillEnv, PNNEnv, initial_states, steady_states
 from flatness.envs.pnn_env import MODES, STARTS
 from flatness.params import Params
 from flatness.plant.pi import PIController, PIParams
+from flatness.plant.reference import OneStepMPC
+from flatness.schema import ConfigError
+
+PROTOCOLS = ("steady", "paper")
 
 
 @dataclass
@@ -47,12 +52,23 @@ class EvalParams(Params):
     start: str = "coil_start"  # ... at coil starts or at "any" step
     plant: bool = True  # also on MillEnv (ground truth) when the data is the simulated mill
     seed: int = 1000  # fixed: every evaluation sees the same initial states and noise
+    # the headline protocol: "steady" (mid-coil starts after the head end, every controller
+    # warm-started from the setpoints in force) or "paper" (``horizon`` steps from coil
+    # starts, the paper's); both are reported, the headline first
+    protocol: str = "steady"
+    steady_start: int = 50  # [samples] where steady episodes start: after the head end
+    steady_horizon: int = 250  # [samples] length of a steady episode
 
     def check_values(self, key: str) -> None:
-        for name in ("episodes", "horizon", "final_episodes"):
+        for name in ("episodes", "horizon", "final_episodes", "steady_horizon"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise self.error(key, name, "must be an integer >= 1")
+        if self.protocol not in PROTOCOLS:
+            raise self.error(key, "protocol", f"must be one of {PROTOCOLS}")
+        start = self.steady_start
+        if isinstance(start, bool) or not isinstance(start, int) or start < 0:
+            raise self.error(key, "steady_start", "must be an integer >= 0")
         for name, allowed in (
             ("mode", MODES),
             ("start", STARTS),
@@ -295,6 +311,208 @@ def logged_disagreement(env_factory: Any, observation: torch.Tensor, action: tor
     return {"mean": float(d.mean()), "p95": float(torch.quantile(d, 0.95))}
 
 
+class Handover(TensorDictModuleBase):
+    """``warmup`` for the first ``start`` samples of an episode, then ``controller``, taking
+    over bumplessly: a controller with a ``warm_start(setpoints)`` method (the PI) gets the
+    setpoints in force at the handover; one without (a learned policy, the oracle, holding)
+    just acts. The steady-rolling protocol runs every controller through the same head end
+    with the factory PI, so that all of them take over from the same state.
+
+    ``controller=None`` keeps ``warmup`` (the factory PI as it ran). ``start=0`` hands over
+    at once (``warmup`` may be None), from ``setpoints`` (a tensor, or a callable giving
+    one at the handover: e.g. the logged setpoints where a PNNEnv episode started).
+    """
+
+    def __init__(self, warmup: Any, controller: Any, start: int, setpoints=None) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation", "is_init"], ["action"]
+        self.warmup, self.controller, self.start = warmup, controller, int(start)
+        self.setpoints = setpoints
+        self.t = 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        t, self.t = self.t, self.t + 1
+        if self.controller is None or t < self.start:
+            return self.warmup(tensordict)
+        if t == self.start and hasattr(self.controller, "warm_start"):
+            setpoints = self.setpoints
+            if setpoints is None:
+                setpoints = self.warmup.setpoint
+            elif callable(setpoints):
+                setpoints = setpoints()
+            self.controller.warm_start(setpoints)
+        if "is_init" in tensordict.keys():  # the controller takes over mid-coil
+            tensordict.set("is_init", torch.zeros_like(tensordict.get("is_init")))
+        return self.controller(tensordict)
+
+
+class HoldSetpoints(TensorDictModuleBase):
+    """The lower bound: hold the setpoints in force at the handover (``warm_start``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+        self.held = None
+
+    def warm_start(self, setpoints: torch.Tensor) -> None:
+        self.held = torch.as_tensor(setpoints, dtype=torch.float32).clone()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", self.held.to(tensordict.get("observation")).clone())
+        return tensordict
+
+
+def retuned_pi_params(pi: PIParams, mill: Any) -> PIParams:
+    """What a control engineer does with the factory PI in an afternoon, knowing the plant:
+    the nominal efficiencies replaced by the true ones at the reference point (``mill``'s
+    ``eff_*``: the setup model's mismatch gone, couplings still ignored), every shift tuned
+    alike (no slow shift, no jitter), the closed-loop time constants at 1 s, the deadbands
+    halved, no operator interventions and no dither."""
+    return PIParams(
+        **{
+            **pi.__dict__,
+            "nominal_eff_force": list(mill.eff_force),
+            "nominal_eff_wr": list(mill.eff_wr),
+            "nominal_eff_ir": list(mill.eff_ir),
+            "nominal_eff_tilt": list(mill.eff_tilt),
+            "nominal_time_constant_s": list(mill.actuator_time_constant_s),
+            "shift_lambda_factors": [1.0, 1.0, 1.0],
+            "tuning_jitter_sd": 0.0,
+            "closed_loop_time_s": [1.0, 1.0, 1.0, 1.0],
+            "deadband": [d / 2 for d in pi.deadband],
+            "operator_rate_per_s": 0.0,
+            "dither_frac": 0.0,
+        }
+    )
+
+
+def quiet_pi_params(pi: PIParams) -> PIParams:
+    """The factory PI without operator interventions and dither."""
+    return PIParams(**{**pi.__dict__, "operator_rate_per_s": 0.0, "dither_frac": 0.0})
+
+
+def steady_window(rollout: TensorDictBase, start: int) -> TensorDictBase:
+    """The samples of a rollout from the handover on (``[B, T - start]``)."""
+    return rollout[:, start:]
+
+
+def gap_closed(policy: list[float], pi: list[float], oracle: list[float]) -> list[float]:
+    """Per state, the fraction of the PI -> oracle gap of mean |flatness - target| that a
+    policy closes: 1 at the oracle, 0 at the PI, < 0 worse than the PI."""
+    return [
+        (q - p) / (q - o) if q != o else float("nan")
+        for p, q, o in zip(policy, pi, oracle, strict=True)
+    ]
+
+
+@torch.no_grad()
+def steady_comparison(
+    make_env: Any,
+    policy: Any,
+    start: int,
+    horizon: int,
+    pi_seed: int,
+    env_seed: int,
+    pi_params: PIParams | None = None,
+    sample_period_s: float = 0.2,
+    bounds: dict[str, tuple[float, float]] | None = None,
+    baselines: dict[str, Any] | None = None,
+    n_boot: int = 2000,
+    setpoints: Any = None,
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Steady rolling on a simulated mill: every controller takes over at sample ``start``
+    (after the head end) from the factory PI that rolled the head end, on the same coils
+    with the same random numbers, and is scored over the next ``horizon`` samples.
+
+    ``baselines``: name -> ``factory(env)`` of a controller (``None``: the factory PI as it
+    ran); the result holds each one's statistics, the policy against the PI as in
+    :func:`compare_with_pi` (mean / STD change with paired bootstrap intervals) and, when
+    there is an ``oracle`` baseline, the fraction of the PI -> oracle gap the policy closes.
+
+    ``start=0`` (a learned model's episodes, which start mid-coil from logged states): no
+    head end is rolled; the PI warm-starts from ``setpoints(env)`` (the logged setpoints of
+    the states the env drew).
+    """
+    params = pi_params if pi_params is not None else PIParams()
+    kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
+    windows, actions, target = {}, {}, None
+    for name, factory in kinds.items():
+        env = make_env(env_seed)
+        target = env_target(env)
+        warm = factory_pi(env, pi_seed, params, sample_period_s, bounds)
+        ctrl = None if factory is None else factory(env)
+        given = None if setpoints is None else (lambda env=env: setpoints(env))
+        if start == 0:  # no head end: the PI itself takes over from the given setpoints
+            warm, ctrl = None, warm if ctrl is None else ctrl
+        rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
+        windows[name] = steady_window(rollout, start)
+        actions[name] = windows[name]["action"]
+    err = {
+        k: v["next", "observation"][..., : schema.N_FLATNESS] - target for k, v in windows.items()
+    }
+    stats = {k: flatness_stats(v, target) for k, v in windows.items()}
+    result = {
+        "steps": [start, start + horizon],
+        "horizon": horizon,
+        "episodes": int(err["pi"].shape[0]),
+        "policy": stats["policy"],
+        "pi": stats["pi"],
+        "mean_abs_change_pct": percent_change(stats["policy"]["mean_abs"], stats["pi"]["mean_abs"]),
+        "std_abs_change_pct": percent_change(stats["policy"]["std_abs"], stats["pi"]["std_abs"]),
+        "ci95": paired_bootstrap(err["policy"].abs(), err["pi"].abs(), n_boot, env_seed),
+        "baselines": {
+            k: {
+                **stats[k],
+                "mean_abs_change_pct": percent_change(
+                    stats[k]["mean_abs"], stats["pi"]["mean_abs"]
+                ),
+            }
+            for k in kinds
+            if k not in ("pi", "policy")
+        },
+    }
+    if "oracle" in stats:
+        result["gap_closed"] = gap_closed(
+            stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], stats["oracle"]["mean_abs"]
+        )
+    traces = {
+        f"{k}_flatness": v["next", "observation"][..., : schema.N_FLATNESS].clone()
+        for k, v in windows.items()
+        if k in ("policy", "pi")
+    }
+    traces.update({f"{k}_action": actions[k].clone() for k in ("policy", "pi")})
+    return result, traces
+
+
+def plant_baselines(
+    pi_params: PIParams,
+    mill: Any,
+    seed: int,
+    sample_period_s: float,
+    bounds: dict[str, tuple[float, float]] | None,
+) -> dict[str, Any]:
+    """The yardsticks of the steady protocol on the true plant, as controller factories:
+    the PI without operators and dither, the re-tuned PI, the oracle one-step MPC (the upper
+    bound; it reads the plant's true state) and holding the setpoints (the lower bound)."""
+
+    def pi(params):
+        return lambda env: PIController(
+            params,
+            int(env.batch_size[0]),
+            sample_period_s,
+            bounds=bounds,
+            seed=seed,
+            target=env_target(env).tolist(),
+        )
+
+    return {
+        "pi_quiet": pi(quiet_pi_params(pi_params)),
+        "pi_retuned": pi(retuned_pi_params(pi_params, mill)),
+        "oracle": lambda env: OneStepMPC(env, target=env_target(env).tolist()),
+        "hold": lambda env: HoldSetpoints(),
+    }
+
+
 class Evaluator:
     """The evaluations of one training run, with the same episodes and noise every time.
 
@@ -327,6 +545,17 @@ class Evaluator:
         self.pi_params, self.mill, self.coil_length = pi_params, mill, coil_length
         self.pool = initial_states(td, meta, params.split, params.start)
         self.test = split_view(td, meta, params.split)
+        self.absolute = meta["mdp"]["action_kind"] == "absolute"
+        self.steady_pool = None  # mid-coil states and the setpoints logged there
+        if self.absolute:
+            try:
+                self.steady_pool, self.steady_setpoints = steady_states(
+                    td, meta, params.split, params.steady_start, params.steady_horizon
+                )
+            except ConfigError:
+                if params.protocol == "steady":
+                    raise
+                # eval.protocol=paper: the steady protocol is left out where the data is short
         action = meta["normalisation"]["action"]
         self.low, self.high = torch.tensor(action["low"]), torch.tensor(action["high"])
         bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
@@ -350,6 +579,24 @@ class Evaluator:
             target=self.target,
         )
 
+    def pnn_steady_env(self, batch_size: int, seed: int):
+        """PNNEnv episodes of ``steady_horizon`` steps from logged mid-coil states."""
+        p = self.params
+        return PNNEnv(
+            self.model,
+            self.steady_pool,
+            (self.low, self.high),
+            batch_size=batch_size,
+            horizon=p.steady_horizon,
+            mode=p.mode,
+            seed=seed,
+            target=self.target,
+        )
+
+    def logged_setpoints(self, env) -> torch.Tensor:
+        """The setpoints logged at the states a steady PNNEnv drew at its last reset."""
+        return self.steady_setpoints[env.drawn.cpu()]
+
     def curve_row(self, policy: Any, step: int) -> dict[str, Any]:
         """One point of the learning curve, as a ``metrics.csv`` row (``kind="eval"``)."""
         env = self.pnn_env(self.params.episodes, self.params.seed)
@@ -372,16 +619,18 @@ class Evaluator:
 
     def final(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor], float | None]:
         """The final comparison: ``(results, traces, the PI's return on the curve's
-        episodes)``; results per env (``pnn``, ``plant``) as :func:`compare_with_pi`."""
+        episodes)``. Results per env (``pnn``, ``plant``) and protocol (``steady``: the
+        headline, :func:`steady_comparison`, with the yardsticks on the plant; ``paper``:
+        :func:`compare_with_pi`); ``results["protocol"]`` names the headline."""
         p = self.params
-        if self.meta["mdp"]["action_kind"] == "increment":
+        if not self.absolute:
             note = (
                 "actions are increments: the PI (absolute setpoints) cannot run in this "
                 "env; no comparison with PI"
             )
             return {"note": note}, {}, None
-        final: dict[str, Any] = {}
-        final["pnn"], tr = compare_with_pi(
+        final: dict[str, Any] = {"protocol": p.protocol}
+        paper, tr = compare_with_pi(
             lambda s: self.pnn_env(p.final_episodes, s),
             policy,
             p.horizon,
@@ -391,27 +640,80 @@ class Evaluator:
         )
         traces = {f"pnn_{k}": v for k, v in tr.items()}
         curve_pi = self.curve_pi_return()
-        final["pnn"]["disagreement_logged"] = self.logged_disagreement()
-        if self.mill is not None and p.plant:
-            final["plant"], tr = compare_with_pi(
-                lambda s: MillEnv(
-                    p.final_episodes,
-                    self.mill,
-                    coil_length=max(p.horizon, self.coil_length),
-                    mdp=self.meta["mdp"]["name"],
-                    seed=s,
-                    target=self.target,
-                ),
-                policy,
-                p.horizon,
-                pi_seed=p.seed,
-                env_seed=p.seed,
-                **self.pi_kwargs,
+        final["pnn"] = {"paper": paper, "disagreement_logged": self.logged_disagreement()}
+        if self.steady_pool is None:
+            final["note"] = (
+                "no steady-rolling comparison: the test coils are shorter than "
+                "eval.steady_start + eval.steady_horizon"
             )
-            traces.update({f"plant_{k}": v for k, v in tr.items()})
+        else:
+            final["pnn"]["steady"], tr = self.pnn_steady(policy)
+            traces.update({f"pnn_steady_{k}": v for k, v in tr.items()})
+        if self.mill is not None and p.plant:
+            final["plant"], tr = self.plant_comparison(policy)
+            traces.update(tr)
         if self.pi_params is None:
             final["pi"] = "the tool's generic factory PI (flatness.plant.pi defaults)"
         return final, traces, curve_pi
+
+    def pnn_steady(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        """Steady rolling in the PNN: episodes from logged mid-coil states, the PI
+        warm-started from the setpoints logged there."""
+        p = self.params
+        steady, tr = steady_comparison(
+            lambda s: self.pnn_steady_env(p.final_episodes, s),
+            policy,
+            0,
+            p.steady_horizon,
+            pi_seed=p.seed,
+            env_seed=p.seed,
+            setpoints=self.logged_setpoints,
+            **self.pi_kwargs,
+        )
+        steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
+        steady["origin"] = "logged states"  # from logged states at sample >= steady_start
+        return steady, tr
+
+    def plant_comparison(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        """Both protocols on the true plant (MillEnv, the same coils and random numbers
+        for every controller), the steady one with the yardsticks."""
+        p = self.params
+
+        def mill_env(seed: int, length: int) -> MillEnv:
+            return MillEnv(
+                p.final_episodes,
+                self.mill,
+                coil_length=max(length, self.coil_length),
+                mdp=self.meta["mdp"]["name"],
+                seed=seed,
+                target=self.target,
+            )
+
+        paper, tr = compare_with_pi(
+            lambda s: mill_env(s, p.horizon),
+            policy,
+            p.horizon,
+            pi_seed=p.seed,
+            env_seed=p.seed,
+            **self.pi_kwargs,
+        )
+        traces = {f"plant_{k}": v for k, v in tr.items()}
+        params = self.pi_params if self.pi_params is not None else PIParams()
+        baselines = plant_baselines(
+            params, self.mill, p.seed, self.pi_kwargs["sample_period_s"], self.pi_kwargs["bounds"]
+        )
+        steady, tr = steady_comparison(
+            lambda s: mill_env(s, p.steady_start + p.steady_horizon),
+            policy,
+            p.steady_start,
+            p.steady_horizon,
+            pi_seed=p.seed,
+            env_seed=p.seed,
+            baselines=baselines,
+            **self.pi_kwargs,
+        )
+        traces.update({f"plant_steady_{k}": v for k, v in tr.items()})
+        return {"steady": steady, "paper": paper}, traces
 
     def logged_disagreement(self) -> dict[str, float]:
         """The PNN's disagreement at (at most ~2000) logged pairs of the evaluation split."""
@@ -446,5 +748,7 @@ class Evaluator:
 
 def disagreement_reference(pnn: dict[str, Any]) -> float:
     """The disagreement the data itself shows: the larger 95th percentile of the PNN's
-    disagreement at logged (observation, action) pairs and along the PI's rollouts."""
-    return max(pnn["disagreement_logged"]["p95"], pnn["pi"].get("disagreement_p95", 0.0))
+    disagreement at logged (observation, action) pairs and along the PI's rollouts (of the
+    paper protocol, ``pnn["paper"]``, where the PNN results are split by protocol)."""
+    pi = pnn.get("paper", pnn)["pi"]
+    return max(pnn["disagreement_logged"]["p95"], pi.get("disagreement_p95", 0.0))

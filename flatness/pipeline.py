@@ -33,6 +33,7 @@ from flatness.data.limits import operating_limits
 from flatness.data.mdp import observation_names
 from flatness.data.replay import make_replay_buffer
 from flatness.data.validate import report_lines
+from flatness.envs import steady_states
 from flatness.evaluate import EvalParams, Evaluator, disagreement_reference
 from flatness.models import physical_policy
 from flatness.models.evaluation import ModelSettings, evaluation_model, read_model_config
@@ -122,9 +123,31 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
         cache_dir=str(config["paths"]["cache_dir"]),
         config=config,
     )
+    check_protocol(settings)
     dim = len(observation_names(request.mdp))
     make_loss(algo, {"mean": [0.0] * dim, "std": [1.0] * dim})
     return settings
+
+
+def check_protocol(settings: RunSettings) -> None:
+    """Steady rolling must start after the head end and fit in the simulated coils (a mill's
+    own coils are checked when its dataset is opened)."""
+    request, ep = settings.dataset, settings.eval
+    if not request.synthetic or ep.protocol != "steady":
+        return
+    hold = round(request.controller.start_delay_s / request.mill.sample_period_s)
+    if ep.steady_start < hold:
+        raise ConfigError(
+            f"eval.steady_start={ep.steady_start} is inside the head end: the factory PI holds "
+            f"its presets for the first {hold} samples of a coil; start at {hold} or later"
+        )
+    length = request.data["coil_length"]
+    if ep.steady_start + ep.steady_horizon > length:
+        raise ConfigError(
+            f"eval.steady_start + eval.steady_horizon = {ep.steady_start} + {ep.steady_horizon} "
+            f"is longer than the coils (data.coil_length={length}); shorten eval.steady_horizon "
+            "or roll longer coils"
+        )
 
 
 def flat_config(obj: Any, prefix: str = "") -> dict[str, Any]:
@@ -292,6 +315,10 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
     if progress:
         for line in report_lines(meta["validation"], cached=cached):
             print(line)
+    ep = settings.eval
+    if ep.protocol == "steady" and meta["mdp"]["action_kind"] == "absolute":
+        # the data must support the headline protocol: checked before the model is fitted
+        steady_states(td, meta, ep.split, ep.steady_start, ep.steady_horizon)
     n_train, batch_size = meta["split_transitions"]["train"], settings.algo.update.batch_size
     if batch_size > n_train:
         raise ConfigError(
@@ -367,8 +394,63 @@ def make_summary(
     }
 
 
+def _row(label: str, values: list[float], fmt: str = "6.3f") -> str:
+    return f"    {label:34s}" + " ".join(f"{v:{fmt}}" for v in values)
+
+
+def _protocol_lines(res: dict[str, Any], protocol: str, label: str, extra: str) -> list[str]:
+    """One protocol's block of the final comparison (policy vs PI, yardsticks, gap)."""
+    if protocol == "steady" and res.get("origin") == "logged states":
+        what = (
+            f"steady rolling {label} ({res['episodes']} episodes × {res['horizon']} steps "
+            f"from logged test-coil states at sample >= {res['steps'][0]}{extra}, every "
+            "controller warm-started from the logged setpoints)"
+        )
+    elif protocol == "steady":
+        a, b = res["steps"]
+        what = (
+            f"steady rolling {label} ({res['episodes']} episodes, samples {a}-{b} of the "
+            f"coil{extra}, every controller taking over from the same factory-PI head end)"
+        )
+    else:
+        what = (
+            f"paper protocol {label} ({res['episodes']} episodes × {res['steps']} steps "
+            f"from coil starts{extra})"
+        )
+    lines = [
+        f"  {what}: return {res['policy']['return']:.1f} vs factory PI {res['pi']['return']:.1f}",
+        _row("mean |flatness - target|  policy", res["policy"]["mean_abs"]),
+        _row("                          PI", res["pi"]["mean_abs"]),
+        _row("change vs PI, mean [%]", res["mean_abs_change_pct"], "+6.1f"),
+        _row("change vs PI, STD [%]", res["std_abs_change_pct"], "+6.1f"),
+        "    95 % interval of the mean change  "
+        + " ".join(f"[{x:+.1f},{y:+.1f}]" for x, y in res["ci95"]["mean_abs_change_pct"]),
+    ]
+    names = {
+        "pi_quiet": "PI without operators/dither",
+        "pi_retuned": "re-tuned PI",
+        "oracle": "oracle (true-model MPC)",
+        "hold": "holding the setpoints",
+    }
+    for name, base in res.get("baselines", {}).items():
+        lines.append(_row(f"{names.get(name, name)}", base["mean_abs"]))
+    if "gap_closed" in res:
+        lines.append(_row("share of the PI->oracle gap closed", res["gap_closed"], "+6.2f"))
+    for phase, text in (("head", "head end (PI on presets)"), ("rest", "after")):
+        if phase in res.get("phases", {}):
+            ph = res["phases"][phase]
+            lines.append(
+                _row(
+                    f"{text}, steps {ph['steps'][0]}-{ph['steps'][1]} [%]",
+                    ph["mean_abs_change_pct"],
+                    "+6.1f",
+                )
+            )
+    return lines
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
-    """The one-screen summary printed at the end."""
+    """The one-screen summary printed at the end: the headline protocol first."""
     lines = [
         f"flatness-train: {summary['algo']} seed {summary['seed']}, {summary['steps']} "
         f"updates in {summary['seconds']['total']:.0f} s on {summary['device']}"
@@ -391,50 +473,33 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         shown = ", ".join(f"{t:g}" for t in setting["target"])
         lines.append(
             f"  reward and PI aim at one flatness target [{shown}] I (mdp.target); "
-            "|flatness| below is |flatness - target|"
+            "|flatness - target| is what the reward measures"
         )
+    final = summary["final"]
+    headline = final.get("protocol", "paper")
+    order = (headline, "paper" if headline == "steady" else "steady")
     for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
-        res = summary["final"].get(where)
+        res = final.get(where)
         if not res:
             continue
-        other = (
-            f", not the curve's {setting['curve_episodes']}"
-            if where == "pnn" and setting and res["episodes"] != setting["curve_episodes"]
-            else ""
-        )
-        lines.append(
-            f"  final comparison {label} ({res['episodes']} episodes × {res['steps']} steps"
-            f"{other}): return {res['policy']['return']:.1f} vs factory PI "
-            f"{res['pi']['return']:.1f}"
-        )
-        lines.append(
-            "    mean |flatness| per state  policy "
-            + " ".join(f"{v:6.3f}" for v in res["policy"]["mean_abs"])
-            + "   PI "
-            + " ".join(f"{v:6.3f}" for v in res["pi"]["mean_abs"])
-        )
-        lines.append(
-            "    change vs PI, mean / STD [%]     "
-            + " ".join(f"{v:+6.1f}" for v in res["mean_abs_change_pct"])
-            + "   /  "
-            + " ".join(f"{v:+6.1f}" for v in res["std_abs_change_pct"])
-        )
-        lines.append(
-            "    95 % interval of the mean change "
-            + " ".join(f"[{a:+.1f},{b:+.1f}]" for a, b in res["ci95"]["mean_abs_change_pct"])
-        )
-        for phase, label in (("head", "head end (PI on presets)"), ("rest", "after")):
-            if phase in res["phases"]:
-                ph = res["phases"][phase]
-                lines.append(
-                    f"    {label}, steps {ph['steps'][0]}-{ph['steps'][1]}: mean "
-                    "change [%] " + " ".join(f"{v:+6.1f}" for v in ph["mean_abs_change_pct"])
-                )
-    if "note" in summary["final"]:
-        lines.append(f"  {summary['final']['note']}")
-    pnn = summary["final"].get("pnn", {})
-    if pnn.get("disagreement_logged") and "disagreement_mean" in pnn.get("policy", {}):
-        ref, got = disagreement_reference(pnn), pnn["policy"]["disagreement_mean"]
+        for protocol in order:
+            r = res.get(protocol)
+            if r:
+                extra = ""
+                if (
+                    where == "pnn"
+                    and protocol == "paper"
+                    and setting
+                    and r["episodes"] != setting.get("curve_episodes")
+                ):
+                    extra = f", not the curve's {setting['curve_episodes']}"
+                lines += _protocol_lines(r, protocol, label, extra)
+    if "note" in final:
+        lines.append(f"  {final['note']}")
+    pnn = final.get("pnn", {})
+    paper = pnn.get("paper", {})
+    if pnn.get("disagreement_logged") and "disagreement_mean" in paper.get("policy", {}):
+        ref, got = disagreement_reference(pnn), paper["policy"]["disagreement_mean"]
         if got > ref:
             lines.append(
                 f"  WARNING: the policy drives the PNN beyond the data: mean "

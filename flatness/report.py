@@ -105,6 +105,7 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
     for run, label in zip(runs, group_labels(runs), strict=True):
         s = run.summary()
         final = s["final"]
+        headline = final.get("protocol")  # None: a run from before the protocols
         row: dict[str, Any] = {
             "run": str(run.path),
             "group": label,
@@ -115,12 +116,22 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
         setting = s.get("eval_setting") or {}
         row["curve_episodes"] = setting.get("curve_episodes")
         row["curve_pi_return"] = setting.get("curve_pi_return")
-        row["horizon"] = setting.get("steps")
+        row["horizon"] = row["curve_horizon"] = setting.get("steps")
         row["sample_period_s"] = run_signals(s)[1]
+        row["protocol"] = headline or "paper"
         for where in ("pnn", "plant"):
             res = final.get(where)
             if not res:
                 continue
+            res = res.get(headline, res) if headline else res
+            if "horizon" in res:
+                row["horizon"] = res["horizon"]
+                row["window"] = f"{res['steps'][0]}-{res['steps'][1]}"
+            for i, g in enumerate(res.get("gap_closed", [])):
+                row[f"{where}_gap_closed_{i + 1}"] = g
+            for name, base in res.get("baselines", {}).items():
+                for i, v in enumerate(base["mean_abs"]):
+                    row[f"{where}_{name}_mean_{i + 1}"] = v
             row[f"{where}_return"] = res["policy"]["return"]
             row[f"{where}_pi_return"] = res["pi"]["return"]
             row[f"{where}_episodes"] = res.get("episodes")
@@ -141,10 +152,11 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
         if "plant_return" in row:
             row["reality_gap"] = row["plant_return"] - row["pnn_return"]  # plant − PNN
         pnn = final.get("pnn", {})
+        pnn = {**pnn.get("paper", pnn), "disagreement_logged": pnn.get("disagreement_logged")}
         if "disagreement_mean" in pnn.get("policy", {}):
             row["disagreement"] = pnn["policy"]["disagreement_mean"]
             row["disagreement_pi"] = pnn["pi"].get("disagreement_mean")
-            row["disagreement_logged_p95"] = pnn.get("disagreement_logged", {}).get("p95")
+            row["disagreement_logged_p95"] = (pnn.get("disagreement_logged") or {}).get("p95")
             row["disagreement_reference"] = max(
                 row["disagreement_logged_p95"] or 0.0, pnn["pi"].get("disagreement_p95", 0.0)
             )
@@ -314,7 +326,7 @@ def fig_learning_curves(runs: pd.DataFrame) -> Figure:
     evaluation episodes as a horizontal baseline."""
     colors = group_colors(runs)
     episodes = _unique(_column(runs, "curve_episodes"))
-    horizon = _unique(_column(runs, "horizon"))
+    horizon = _unique(_column(runs, "curve_horizon")) or _unique(_column(runs, "horizon"))
     dt = _unique(_column(runs, "sample_period_s"))
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(8.5, 4.8), layout="constrained")
@@ -400,7 +412,9 @@ def fig_traces(run: Path, label: str) -> Figure | None:
         if f"{where}_policy_action" in tr
         else None
     )
-    head = summary["final"].get(where, {}).get("phases", {}).get("head", {}).get("steps")
+    res = summary["final"].get(where, {})
+    res = res.get("paper", res)  # the traced episodes are the paper protocol's
+    head = res.get("phases", {}).get("head", {}).get("steps")
     style = {
         "pi": {"color": PI_COLOR, "label": "factory PI", "lw": 1.6},
         "policy": {"color": PALETTE[0], "label": f"policy: {label}", "lw": 1.6},
@@ -820,16 +834,33 @@ def _setting_text(runs: pd.DataFrame) -> str:
     h = _unique(_column(runs, "horizon"))
     f = _unique(_column(runs, "pnn_episodes"))
     dt = _unique(_column(runs, "sample_period_s"))
+    protocol = _unique(_column(runs, "protocol"))
+    window = _unique(_column(runs, "window"))
     if not h:
         return "Returns are of evaluation episodes (`eval.horizon`) from coil starts."
     ep = f"{int(h)} samples{_seconds(h, dt)}"
-    curve = f"learning curves: {int(e)} episodes × {ep} in the PNN, " if e else ""
-    final = (
-        f"final comparison with PI: {int(f)} episodes × {ep}, other episodes than the "
-        "curves' (so its returns differ from the curves' last points)"
-        if f
+    ch = _unique(_column(runs, "curve_horizon")) or h
+    curve = (
+        f"learning curves: {int(e)} episodes × {int(ch)} samples{_seconds(ch, dt)} from coil "
+        "starts in the PNN; "
+        if e
         else ""
     )
+    if protocol == "steady":
+        final = (
+            f"final comparison with PI in steady rolling (the headline): {int(f) if f else '?'} "
+            f"episodes × {ep} (samples {window} of the coil, every controller warm-started "
+            "from the setpoints in force; on the true plant all take over from the same "
+            f"factory-PI head end); the paper protocol ({int(ch)} samples from coil starts) is "
+            "in summary.json beside it"
+        )
+    else:
+        final = (
+            f"final comparison with PI: {int(f)} episodes × {ep}, other episodes than the "
+            "curves' (so its returns differ from the curves' last points)"
+            if f
+            else ""
+        )
     return f"Evaluation: {curve}{final}."
 
 
@@ -848,7 +879,8 @@ def report(root: Path, out: Path | None = None) -> Path:
         else:  # no stale figure of an earlier report beside this one
             for ext in ("png", "pdf"):
                 (out / f"{name}.{ext}").unlink(missing_ok=True)
-    md = _scores_md(rep, root) + _improvement_md(rep) + _figures_md(rep) + _gap_md(rep.gap)
+    md = _scores_md(rep, root) + _yardsticks_md(rep.runs) + _improvement_md(rep)
+    md += _figures_md(rep) + _gap_md(rep.gap)
     md += ["", "## Model uncertainty", ""]
     calm = "No policy drives the PNN beyond the disagreement seen at logged actions."
     md += [f"- WARNING {w}" for w in rep.warnings] or [calm]
@@ -885,6 +917,54 @@ def _scores_md(rep: Report, root: Path) -> list[str]:
         change_table(runs, rep.signals),
         "",
     ]
+
+
+YARDSTICKS = {
+    "pi": "factory PI (as it ran)",
+    "pi_quiet": "PI without operators and dither",
+    "pi_retuned": "re-tuned PI",
+    "oracle": "oracle: one-step MPC on the true plant (upper bound)",
+    "hold": "holding the setpoints (lower bound)",
+}
+
+
+def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
+    """The headline protocol on the true plant: each group's policy beside the yardsticks
+    (mean |flatness - target| per reference point, means over seeds) and the share of the
+    PI -> oracle gap it closes."""
+    if "plant_oracle_mean_1" not in runs:
+        return []
+    n = schema.N_FLATNESS
+    head = "| | " + " | ".join(f"flatness_{i + 1}" for i in range(n)) + " |"
+    md = [
+        "## Yardsticks on the true plant (steady rolling)",
+        "",
+        "Mean |flatness − target| [I] per reference point over the same coils and random "
+        "numbers; the policies' rows are means over seeds. Gap closed: the share of the "
+        "factory PI → oracle gap a policy closes (1: as good as the oracle, 0: as the PI, "
+        "< 0: worse than the PI).",
+        "",
+        head,
+        "|---" * (n + 1) + "|",
+    ]
+
+    def row(label: str, values) -> str:
+        return f"| {label} | " + " | ".join(_fmt(v) for v in values) + " |"
+
+    first = runs.iloc[0]
+    md.append(row(YARDSTICKS["pi"], [first[f"plant_pi_mean_{i + 1}"] for i in range(n)]))
+    for name in ("pi_quiet", "pi_retuned", "oracle", "hold"):
+        if f"plant_{name}_mean_1" in runs:
+            md.append(
+                row(YARDSTICKS[name], [first[f"plant_{name}_mean_{i + 1}"] for i in range(n)])
+            )
+    for name in ordered_groups(runs):
+        g = runs[runs.group == name]
+        md.append(row(f"**{name}**", [g[f"plant_policy_mean_{i + 1}"].mean() for i in range(n)]))
+        if "plant_gap_closed_1" in g:
+            gap = [g[f"plant_gap_closed_{i + 1}"].mean() for i in range(n)]
+            md.append(row(f"{name}: gap closed", gap))
+    return md + [""]
 
 
 def _improvement_md(rep: Report) -> list[str]:

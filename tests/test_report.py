@@ -38,6 +38,7 @@ SMOKE = [
     "train.log_every=50",
     "eval.episodes=16",
     "eval.final_episodes=32",
+    "eval.steady_horizon=100",
 ]
 # a historian export whose columns carry the mill's own tag names
 TAGS = {
@@ -125,9 +126,21 @@ def test_summary_lines_give_the_real_episode_counts_of_curve_and_final(runs):
     curve = next(line for line in text.splitlines() if "learning curve" in line)
     assert "16 episodes × 50 steps" in curve and "factory PI on these episodes" in curve
     assert f"{summary['eval_setting']['curve_pi_return']:.1f}" in curve
-    final = [line for line in text.splitlines() if "final comparison" in line]
-    assert len(final) == 2 and all("32 episodes × 50 steps" in line for line in final)
-    assert "not the curve's 16" in final[0]
+    steady = [line for line in text.splitlines() if line.startswith("  steady rolling")]
+    paper = [line for line in text.splitlines() if line.startswith("  paper protocol")]
+    assert len(steady) == 2 and len(paper) == 2
+    assert text.index(steady[0]) < text.index(paper[0])  # the headline first
+    assert "32 episodes × 100 steps from logged test-coil states at sample >= 50" in steady[0]
+    assert "32 episodes, samples 50-150 of the coil" in steady[1]
+    assert all("32 episodes × 50 steps from coil starts" in line for line in paper)
+    assert "not the curve's 16" in paper[0]
+    for name in (
+        "re-tuned PI",
+        "oracle (true-model MPC)",
+        "holding the setpoints",
+        "share of the PI->oracle gap closed",
+    ):
+        assert name in text
 
 
 # ------------------------------------------------------------------------------ figures
@@ -209,7 +222,7 @@ def test_learning_curves_have_the_pi_baseline_on_the_same_episodes(runs, reports
 
 def test_mean_std_change_bars_carry_the_bootstrap_intervals(runs, reports):
     fig = reports["run"].figures["mean_std"]
-    ci = runs["summaries"][0]["final"]["plant"]["ci95"]
+    ci = runs["summaries"][0]["final"]["plant"]["steady"]["ci95"]  # the headline's
     for ax, stat in zip(fig.axes[2:], ("mean", "std"), strict=True):
         (whiskers,) = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
         segments = whiskers.lines[2][0].get_segments()  # one vertical line per bar

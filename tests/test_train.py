@@ -127,8 +127,16 @@ def test_smoke_writes_the_documented_files_and_sql_improves(smoke):
     assert {"loss_actor", "loss_qvalue", "eval_return", "eval_disagreement"} <= set(metrics)
     assert evals["eval_return"].iloc[-1] > evals["eval_return"].iloc[0]
     saved = json.loads((run / "summary.json").read_text())
-    assert saved["final"]["pnn"]["policy"]["mean_abs"] and saved["final"]["plant"]["pi"]
-    assert len(saved["final"]["plant"]["mean_abs_change_pct"]) == 4
+    final = saved["final"]
+    assert final["protocol"] == "steady"
+    for where in ("pnn", "plant"):
+        for protocol in ("steady", "paper"):
+            res = final[where][protocol]
+            assert len(res["policy"]["mean_abs"]) == len(res["pi"]["mean_abs"]) == 4
+            assert len(res["mean_abs_change_pct"]) == len(res["ci95"]["mean_abs_change_pct"]) == 4
+    steady = final["plant"]["steady"]
+    assert set(steady["baselines"]) == {"pi_quiet", "pi_retuned", "oracle", "hold"}
+    assert len(steady["gap_closed"]) == 4 and steady["steps"] == [50, 200]
     assert summary["eval_curve"][0]["step"] == 0
     assert (run / "logs").is_dir()  # TorchRL's CSVLogger
 

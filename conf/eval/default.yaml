@@ -1,8 +1,14 @@
 # How policies are evaluated (flatness.evaluate.EvalParams). During training: `episodes`
-# PNNEnv episodes of `horizon` steps every train.eval_every updates, always from the same
-# initial states and noise (seed fixed). At the end: `final_episodes` episodes of the policy
-# and of the factory PI from the same states, in PNNEnv and, for the simulated mill, on the
-# true plant (MillEnv).
+# PNNEnv episodes of `horizon` steps from coil starts every train.eval_every updates, always
+# from the same initial states and noise (seed fixed). At the end, with the same random
+# numbers for every controller, in PNNEnv and, for the simulated mill, on the true plant
+# (MillEnv), two protocols:
+# - steady (the headline, `protocol`): episodes of `steady_horizon` samples from sample
+#   `steady_start` of a coil, after the head end, every controller warm-started from the
+#   setpoints in force (PNNEnv: logged test-coil states and their setpoints; MillEnv: all
+#   controllers take over from the same factory-PI head end), with the yardsticks on the
+#   plant (PI without operators, re-tuned PI, oracle, holding the setpoints);
+# - paper: `final_episodes` episodes of `horizon` steps from coil starts (the paper's).
 defaults:
   - /schema/eval@_here_
   - _self_
@@ -15,3 +21,6 @@ split: test
 start: coil_start    # or any
 plant: true
 seed: 1000
+protocol: steady     # the headline of the summary and the report: steady or paper
+steady_start: 50     # [samples] after the head end (the PI holds its presets for 20)
+steady_horizon: 250  # [samples] steady rolling scored over this many samples

@@ -22,3 +22,4 @@ train:
 eval:
   episodes: 16
   final_episodes: 32
+  steady_horizon: 150  # the smoke mill's coils are 200 samples: 50 + 150

@@ -79,6 +79,35 @@ def initial_states(
     return obs[first]
 
 
+def steady_states(
+    td: TensorDictBase,
+    meta: dict[str, Any],
+    split: str = "test",
+    start_step: int = 50,
+    horizon: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mid-coil starts for steady rolling: the observations of ``split``'s transitions at
+    step ``start_step`` or later (after the head end), and the setpoints logged there
+    (the ``action`` of an absolute-action dataset), ``([N, obs_dim], [N, 4])``.
+
+    Raises ConfigError when no coil of ``split`` has ``start_step + horizon`` samples: the
+    data cannot support the protocol."""
+    if split not in SPLITS:
+        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
+    a, b = meta["split_ranges"][split]
+    part = td[a:b]
+    step = part["step"].reshape(-1)
+    longest = int(step.max()) + 2 if b > a else 0  # samples of the longest coil
+    keep = step >= start_step
+    if longest < start_step + horizon or not keep.any():
+        raise ConfigError(
+            f"eval.steady_start + eval.steady_horizon = {start_step} + {horizon}: no {split} "
+            f"coil is that long (the longest has {longest} samples); lower them, or "
+            "evaluate with eval.protocol=paper"
+        )
+    return part["observation"][keep].float().clone(), part["action"][keep].float().clone()
+
+
 class PNNEnv(EnvBase):
     """The PNN ensemble as an environment, ``batch_size=[B]``; see the module docstring.
 
@@ -135,6 +164,7 @@ class PNNEnv(EnvBase):
         b, d = batch_size, model.obs_dim
         self.obs = torch.zeros(b, d, device=device)
         self.step_count = torch.zeros(b, dtype=torch.long, device=device)
+        self.drawn = torch.zeros(b, dtype=torch.long, device=device)  # pool rows at reset
         self.clip_count = torch.zeros(b, dtype=torch.long, device=device)  # since each reset
         self._rows = torch.arange(b, device=device)
         set_flatness_specs(self, d, low, high, "model_disagreement")
@@ -153,6 +183,7 @@ class PNNEnv(EnvBase):
                 len(self.pool), self.batch_size, generator=self.generator, device=self.device
             )
         start = self.pool[idx]
+        self.drawn = torch.where(rows, idx, self.drawn)
         self.obs = torch.where(rows.unsqueeze(-1), start, self.obs)
         self.step_count = torch.where(rows, 0, self.step_count)
         self.clip_count = torch.where(rows, 0, self.clip_count)

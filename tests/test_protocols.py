@@ -1,0 +1,167 @@
+"""The steady-rolling protocol and its yardsticks on the true plant (issue: an honest
+comparison with the PI), checked with numbers."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import check_config, compose_config
+from torchrl.envs import InitTracker, TransformedEnv
+
+from flatness.envs import MillEnv, PNNEnv, steady_states
+from flatness.evaluate import (
+    Handover,
+    plant_baselines,
+    quiet_pi_params,
+    retuned_pi_params,
+    steady_comparison,
+)
+from flatness.models.pnn import PNNEnsemble, PNNParams
+from flatness.plant import MillParams, PIController, PIParams
+from flatness.schema import ConfigError
+
+EPISODES, START, HORIZON = 64, 50, 250
+
+
+@pytest.fixture(scope="module")
+def plant_steady():
+    """Steady rolling on the true plant: the factory PI as a 'policy' (a second copy that
+    continues the head-end PI, i.e. the PI itself) and every yardstick."""
+    mill = MillParams()
+    baselines = plant_baselines(PIParams(), mill, 1000, 0.2, None)
+    baselines["pi_again"] = None  # the factory PI as it ran, a second time
+
+    def make_env(seed):
+        return MillEnv(EPISODES, mill, coil_length=START + HORIZON, seed=seed)
+
+    hold = baselines["hold"]
+    return steady_comparison(make_env, hold(None), START, HORIZON, 1000, 1000, baselines=baselines)
+
+
+def test_pi_against_itself_is_exactly_zero_in_steady_rolling(plant_steady):
+    result, _ = plant_steady
+    again = result["baselines"]["pi_again"]
+    assert again["mean_abs"] == result["pi"]["mean_abs"]
+    assert again["mean_abs_change_pct"] == [0.0] * 4
+
+
+def test_the_yardsticks_are_ordered_in_every_state(plant_steady):
+    result, _ = plant_steady
+    pi = result["pi"]["mean_abs"]
+    b = result["baselines"]
+    print("\nsteady rolling, mean |flatness - target| per state:")
+    for name in ("pi_quiet", "pi_retuned", "oracle", "hold"):
+        print(
+            f"  {name:10s}",
+            [round(v, 3) for v in b[name]["mean_abs"]],
+            [f"{c:+.1f} %" for c in b[name]["mean_abs_change_pct"]],
+        )
+    print("  PI        ", [round(v, 3) for v in pi])
+    for i in range(4):
+        assert b["hold"]["mean_abs"][i] > pi[i]  # doing nothing is worse than the PI
+        assert b["oracle"]["mean_abs_change_pct"][i] <= -15.0  # the upper bound: >= 15 %
+        assert b["oracle"]["mean_abs"][i] < b["pi_retuned"]["mean_abs"][i] < pi[i]
+    # holding the setpoints as the 'policy': it closes a negative share of the gap
+    assert all(g < 0 for g in result["gap_closed"])
+    assert result["steps"] == [START, START + HORIZON] and result["horizon"] == HORIZON
+
+
+def test_the_steady_window_has_no_head_end_sample(plant_steady):
+    _, traces = plant_steady
+    assert traces["pi_flatness"].shape == (EPISODES, HORIZON, 4)
+    hold = round(PIParams().start_delay_s / MillParams().sample_period_s)
+    assert START >= hold
+    with pytest.raises(ConfigError, match="eval.steady_start=10 is inside the head end"):
+        check_config(compose_config("/tmp/unused", "eval.steady_start=10"))
+    with pytest.raises(ConfigError, match=r"eval.steady_start \+ eval.steady_horizon = 50 \+ 990"):
+        check_config(compose_config("/tmp/unused", "eval.steady_horizon=990"))
+
+
+def test_a_warm_started_pi_takes_over_without_a_bump():
+    b = 16
+    env = TransformedEnv(MillEnv(b, coil_length=300, seed=3), InitTracker())
+    running = PIController(batch_size=b, seed=4)
+    td = env.rollout(80, running, break_when_any_done=False)
+    setpoints = td["action"][:, -1]
+    flatness = td["next", "observation"][:, -1]
+    span = running.span
+    dither = PIParams().dither_frac  # sd of the logged dither / range
+    for params, tol in ((PIParams(), 4.5), (quiet_pi_params(PIParams()), 2.0)):
+        fresh = PIController(params, batch_size=b, seed=9)
+        fresh.warm_start(setpoints)
+        first = fresh.control(flatness, torch.zeros(b, dtype=torch.bool))
+        # within the logged dither (its own, 4.5 sd; the quiet PI: one integration step
+        # and the rolling force's wander, within 2 sd of it) plus 0.2 % of the range
+        bump = (first - setpoints).abs() / span
+        assert (bump <= tol * dither + 2e-3).all(), bump.max()
+        assert not fresh.manual.any()  # in automatic
+
+
+def test_retuned_pi_is_documented_and_quiet_pi_has_no_operators():
+    retuned = retuned_pi_params(PIParams(), MillParams())
+    assert retuned.nominal_eff_wr == MillParams().eff_wr and retuned.operator_rate_per_s == 0
+    assert retuned.deadband == [d / 2 for d in PIParams().deadband]
+    quiet = quiet_pi_params(PIParams())
+    assert quiet.operator_rate_per_s == 0 and quiet.dither_frac == 0
+
+
+def test_steady_states_in_a_learned_model_start_mid_coil_and_pi_against_itself_is_zero():
+    from tensordict import TensorDict
+
+    n = 400
+    step = torch.arange(n) % 200
+    td = TensorDict(
+        {
+            "observation": torch.randn(n, 4),
+            "action": torch.tensor([7250.0, 85, 128, 0.08]).expand(n, 4).clone(),
+            "step": step,
+            "coil_id": torch.arange(n) // 200,
+        },
+        [n],
+    )
+    meta = {"split_ranges": {"train": [0, 0], "val": [0, 0], "test": [0, n]}}
+    obs, sp = steady_states(td, meta, "test", 50, 100)
+    assert len(obs) == 2 * 150 and torch.equal(obs, td["observation"][step >= 50])
+    with pytest.raises(ConfigError, match="no test coil is that long"):
+        steady_states(td, meta, "test", 50, 152)
+    model = PNNEnsemble(4, 4, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
+    low, high = torch.tensor([7056.0, 65, 77, -0.01]), torch.tensor([7448.0, 104, 180, 0.18])
+
+    def make_env(seed):
+        return PNNEnv(model, obs, (low, high), batch_size=8, horizon=40, seed=seed)
+
+    def logged(env):
+        return sp[env.drawn]
+
+    same = PIController(batch_size=8, seed=7)
+    result, traces = steady_comparison(make_env, same, 0, 40, 7, 3, setpoints=logged)
+    assert result["mean_abs_change_pct"] == [0.0] * 4
+    assert torch.equal(traces["policy_flatness"], traces["pi_flatness"])
+    # the PI took over from the logged setpoints (no bump beyond the dither)
+    first = traces["pi_action"][:, 0]
+    assert ((first - sp[0]).abs() / (high - low) <= 4.5 * PIParams().dither_frac + 2e-3).all()
+
+
+def test_handover_keeps_the_warmup_until_the_start():
+    calls = []
+
+    class Probe(torch.nn.Module):
+        def __init__(self, name):
+            super().__init__()
+            self.name, self.setpoint = name, torch.zeros(2, 4)
+
+        def forward(self, td):
+            calls.append(self.name)
+            td.set("action", torch.zeros(2, 4))
+            return td
+
+    from tensordict import TensorDict
+
+    h = Handover(Probe("warm"), Probe("ctrl"), 3)
+    for _ in range(5):
+        h(
+            TensorDict(
+                {"observation": torch.zeros(2, 4), "is_init": torch.ones(2, 1, dtype=bool)}, [2]
+            )
+        )
+    assert calls == ["warm", "warm", "warm", "ctrl", "ctrl"]
