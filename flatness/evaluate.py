@@ -30,7 +30,7 @@ from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from flatness import schema
 from flatness.data.replay import split_view
-from flatness.envs import MillEnv, PNNEnv, initial_states, steady_states
+from flatness.envs import MillEnv, PNNEnv, initial_states, steady_states, steady_windows
 from flatness.envs.pnn_env import MODES, STARTS
 from flatness.params import Params
 from flatness.plant.pi import PIController, PIParams
@@ -549,9 +549,9 @@ class Evaluator:
         self.steady_pool = None  # mid-coil states and the setpoints logged there
         if self.absolute:
             try:
-                self.steady_pool, self.steady_setpoints = steady_states(
-                    td, meta, params.split, params.steady_start, params.steady_horizon
-                )
+                args = (td, meta, params.split, params.steady_start, params.steady_horizon)
+                self.steady_rows = steady_windows(*args)
+                self.steady_pool, self.steady_setpoints = steady_states(*args)
             except ConfigError:
                 if params.protocol == "steady":
                     raise
@@ -672,7 +672,24 @@ class Evaluator:
         )
         steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
         steady["origin"] = "logged states"  # from logged states at sample >= steady_start
+        logged = self.logged_behaviour(p.final_episodes, p.seed)
+        logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
+        steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
         return steady, tr
+
+    def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
+        """Mean and STD of the logged |flatness - target| over the same windows as the
+        steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""
+        env = self.pnn_steady_env(episodes, seed)
+        env.reset()
+        rows = self.steady_rows[env.drawn.cpu()][:, None] + torch.arange(self.params.steady_horizon)
+        flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()
+        err = (flat - env_target(env)).abs().reshape(-1, schema.N_FLATNESS)
+        return {
+            "mean_abs": err.mean(0).tolist(),
+            "std_abs": err.std(0).tolist(),
+            "mean_abs_all": float(err.mean()),
+        }
 
     def plant_comparison(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         """Both protocols on the true plant (MillEnv, the same coils and random numbers

@@ -141,12 +141,12 @@ def check_protocol(settings: RunSettings) -> None:
             f"eval.steady_start={ep.steady_start} is inside the head end: the factory PI holds "
             f"its presets for the first {hold} samples of a coil; start at {hold} or later"
         )
-    length = request.data["coil_length"]
-    if ep.steady_start + ep.steady_horizon > length:
+    length = request.data["coil_length"]  # samples: length - 1 transitions
+    if ep.steady_start + ep.steady_horizon > length - 1:
         raise ConfigError(
             f"eval.steady_start + eval.steady_horizon = {ep.steady_start} + {ep.steady_horizon} "
-            f"is longer than the coils (data.coil_length={length}); shorten eval.steady_horizon "
-            "or roll longer coils"
+            f"is longer than the coils' {length - 1} transitions (data.coil_length={length}); "
+            "shorten eval.steady_horizon or roll longer coils"
         )
 
 
@@ -427,6 +427,7 @@ def _protocol_lines(res: dict[str, Any], protocol: str, label: str, extra: str) 
         + " ".join(f"[{x:+.1f},{y:+.1f}]" for x, y in res["ci95"]["mean_abs_change_pct"]),
     ]
     names = {
+        "logged": "logged behaviour (same windows)",
         "pi_quiet": "PI without operators/dither",
         "pi_retuned": "re-tuned PI",
         "oracle": "oracle (true-model MPC)",

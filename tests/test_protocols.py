@@ -8,7 +8,7 @@ import torch
 from helpers import check_config, compose_config
 from torchrl.envs import InitTracker, TransformedEnv
 
-from flatness.envs import MillEnv, PNNEnv, steady_states
+from flatness.envs import MillEnv, PNNEnv, steady_states, steady_windows
 from flatness.evaluate import (
     Handover,
     plant_baselines,
@@ -121,9 +121,16 @@ def test_steady_states_in_a_learned_model_start_mid_coil_and_pi_against_itself_i
     )
     meta = {"split_ranges": {"train": [0, 0], "val": [0, 0], "test": [0, n]}}
     obs, sp = steady_states(td, meta, "test", 50, 100)
-    assert len(obs) == 2 * 150 and torch.equal(obs, td["observation"][step >= 50])
-    with pytest.raises(ConfigError, match="no test coil is that long"):
-        steady_states(td, meta, "test", 50, 152)
+    # starts after the head end with a whole logged window of 100 transitions ahead
+    starts = (step >= 50) & (step <= 100)
+    assert len(obs) == 2 * 51 and torch.equal(obs, td["observation"][starts])
+    assert len(steady_states(td, meta, "test", 50, 150)[0]) == 2
+    with pytest.raises(ConfigError, match="no test coil has that many samples without a gap"):
+        steady_states(td, meta, "test", 50, 151)
+    gap = td.clone()
+    gap["step"][120:] += 5  # a gap inside coil 0: no window may cross it
+    rows = steady_windows(gap, meta, "test", 50, 30)
+    assert not ((rows < 120) & (rows + 29 >= 120)).any()
     model = PNNEnsemble(4, 4, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
     low, high = torch.tensor([7056.0, 65, 77, -0.01]), torch.tensor([7448.0, 104, 180, 0.18])
 
@@ -165,3 +172,52 @@ def test_handover_keeps_the_warmup_until_the_start():
             )
         )
     assert calls == ["warm", "warm", "warm", "ctrl", "ctrl"]
+
+
+def test_the_logged_behaviour_is_scored_over_the_same_windows():
+    from tensordict import TensorDict
+
+    from flatness.evaluate import EvalParams, Evaluator
+
+    n, coil_len = 600, 300
+    step = torch.arange(n) % coil_len
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(n, 4, generator=g)
+    nxt = torch.randn(n, 4, generator=g)
+    td = TensorDict(
+        {
+            "observation": obs,
+            "action": torch.tensor([7250.0, 85, 128, 0.08]).expand(n, 4).clone(),
+            ("next", "observation"): nxt,
+            "step": step,
+            "coil_id": torch.arange(n) // coil_len,
+        },
+        [n],
+    )
+    bounds = [(7056.0, 7448.0), (65.0, 104.0), (77.0, 180.0), (-0.01, 0.18)]
+    names = ["rolling_force_kN", "wr_bending_kN", "ir_bending_kN", "roll_tilt_mm"]
+    meta = {
+        "split_ranges": {"train": [0, 0], "val": [0, 0], "test": [0, n]},
+        "normalisation": {
+            "action": {"low": [b[0] for b in bounds], "high": [b[1] for b in bounds]}
+        },
+        "schema": {
+            "actions": [
+                {"name": k, "low": lo, "high": hi}
+                for k, (lo, hi) in zip(names, bounds, strict=True)
+            ]
+        },
+        "mdp": {"name": "paper", "action_kind": "absolute", "target": [0.5, 0.0, 0.0, -0.5]},
+        "sample_period_s": 0.2,
+    }
+    model = PNNEnsemble(4, 4, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
+    ev = Evaluator(model, td, meta, EvalParams(final_episodes=8, steady_horizon=40))
+    logged = ev.logged_behaviour(8, 1000)
+    env = ev.pnn_steady_env(8, 1000)
+    env.reset()
+    rows = ev.steady_rows[env.drawn][:, None] + torch.arange(40)
+    expected = (nxt[rows] - torch.tensor([0.5, 0.0, 0.0, -0.5])).abs().mean((0, 1))
+    assert logged["mean_abs"] == pytest.approx(expected.tolist(), rel=1e-6)
+    # the drawn starts are after the head end, each with its whole window in one coil
+    assert (step[ev.steady_rows[env.drawn]] >= 50).all()
+    assert (td["coil_id"][rows] == td["coil_id"][rows[:, :1]]).all()

@@ -22,4 +22,4 @@ train:
 eval:
   episodes: 16
   final_episodes: 32
-  steady_horizon: 150  # the smoke mill's coils are 200 samples: 50 + 150
+  steady_horizon: 140  # the smoke mill's coils are 200 samples (199 transitions)

@@ -2,6 +2,6 @@
 ground truth) and :class:`PNNEnv` (the learned PNN ensemble), both TorchRL ``EnvBase``."""
 
 from flatness.envs.mill_env import MDPS, MillEnv
-from flatness.envs.pnn_env import PNNEnv, initial_states, steady_states
+from flatness.envs.pnn_env import PNNEnv, initial_states, steady_states, steady_windows
 
-__all__ = ["MDPS", "MillEnv", "PNNEnv", "initial_states", "steady_states"]
+__all__ = ["MDPS", "MillEnv", "PNNEnv", "initial_states", "steady_states", "steady_windows"]

@@ -79,33 +79,52 @@ def initial_states(
     return obs[first]
 
 
+def steady_windows(
+    td: TensorDictBase,
+    meta: dict[str, Any],
+    split: str = "test",
+    start_step: int = 50,
+    horizon: int = 1,
+) -> torch.Tensor:
+    """Where logged steady-rolling windows start: the rows (of ``split``'s view) of the
+    transitions at step ``start_step`` or later whose coil goes on for ``horizon``
+    transitions without a gap, so that the logged behaviour over the same window as a
+    rollout from that state exists (rows ``r .. r + horizon - 1``).
+
+    Raises ConfigError when there is none: the data cannot support the protocol."""
+    if split not in SPLITS:
+        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
+    a, b = meta["split_ranges"][split]
+    coil = td["coil_id"][a:b].reshape(-1)
+    step = td["step"][a:b].reshape(-1)
+    horizon = max(int(horizon), 1)
+    r = torch.arange(max(len(step) - horizon + 1, 0))
+    end = r + horizon - 1
+    ok = (step[r] >= start_step) & (coil[end] == coil[r]) & (step[end] == step[r] + horizon - 1)
+    if not ok.any():
+        longest = int(step.max()) + 2 if len(step) else 0  # samples of the longest coil
+        raise ConfigError(
+            f"eval.steady_start + eval.steady_horizon = {start_step} + {horizon}: no {split} "
+            f"coil has that many samples without a gap (the longest has {longest}); lower "
+            "them, or evaluate with eval.protocol=paper"
+        )
+    return r[ok]
+
+
 def steady_states(
     td: TensorDictBase,
     meta: dict[str, Any],
     split: str = "test",
     start_step: int = 50,
-    horizon: int = 0,
+    horizon: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mid-coil starts for steady rolling: the observations of ``split``'s transitions at
-    step ``start_step`` or later (after the head end), and the setpoints logged there
-    (the ``action`` of an absolute-action dataset), ``([N, obs_dim], [N, 4])``.
-
-    Raises ConfigError when no coil of ``split`` has ``start_step + horizon`` samples: the
-    data cannot support the protocol."""
-    if split not in SPLITS:
-        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
-    a, b = meta["split_ranges"][split]
-    part = td[a:b]
-    step = part["step"].reshape(-1)
-    longest = int(step.max()) + 2 if b > a else 0  # samples of the longest coil
-    keep = step >= start_step
-    if longest < start_step + horizon or not keep.any():
-        raise ConfigError(
-            f"eval.steady_start + eval.steady_horizon = {start_step} + {horizon}: no {split} "
-            f"coil is that long (the longest has {longest} samples); lower them, or "
-            "evaluate with eval.protocol=paper"
-        )
-    return part["observation"][keep].float().clone(), part["action"][keep].float().clone()
+    """Mid-coil starts for steady rolling: the observations at the starts of
+    :func:`steady_windows` (after the head end, a whole logged window ahead) and the
+    setpoints logged there (the ``action`` of an absolute-action dataset),
+    ``([N, obs_dim], [N, 4])``."""
+    rows = steady_windows(td, meta, split, start_step, horizon)
+    a = meta["split_ranges"][split][0]
+    return td["observation"][a + rows].float().clone(), td["action"][a + rows].float().clone()
 
 
 class PNNEnv(EnvBase):
