@@ -20,6 +20,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,7 +31,7 @@ from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from flatness import schema
 from flatness.data.replay import split_view
-from flatness.envs import MillEnv, PNNEnv, initial_states, steady_states, steady_windows
+from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.pnn_env import MODES, STARTS
 from flatness.params import Params
 from flatness.plant.pi import PIController, PIParams
@@ -368,27 +369,25 @@ def retuned_pi_params(pi: PIParams, mill: Any) -> PIParams:
     ``eff_*``: the setup model's mismatch gone, couplings still ignored), every shift tuned
     alike (no slow shift, no jitter), the closed-loop time constants at 1 s, the deadbands
     halved, no operator interventions and no dither."""
-    return PIParams(
-        **{
-            **pi.__dict__,
-            "nominal_eff_force": list(mill.eff_force),
-            "nominal_eff_wr": list(mill.eff_wr),
-            "nominal_eff_ir": list(mill.eff_ir),
-            "nominal_eff_tilt": list(mill.eff_tilt),
-            "nominal_time_constant_s": list(mill.actuator_time_constant_s),
-            "shift_lambda_factors": [1.0, 1.0, 1.0],
-            "tuning_jitter_sd": 0.0,
-            "closed_loop_time_s": [1.0, 1.0, 1.0, 1.0],
-            "deadband": [d / 2 for d in pi.deadband],
-            "operator_rate_per_s": 0.0,
-            "dither_frac": 0.0,
-        }
+    return dataclasses.replace(
+        pi,
+        nominal_eff_force=list(mill.eff_force),
+        nominal_eff_wr=list(mill.eff_wr),
+        nominal_eff_ir=list(mill.eff_ir),
+        nominal_eff_tilt=list(mill.eff_tilt),
+        nominal_time_constant_s=list(mill.actuator_time_constant_s),
+        shift_lambda_factors=[1.0, 1.0, 1.0],
+        tuning_jitter_sd=0.0,
+        closed_loop_time_s=[1.0, 1.0, 1.0, 1.0],
+        deadband=[d / 2 for d in pi.deadband],
+        operator_rate_per_s=0.0,
+        dither_frac=0.0,
     )
 
 
 def quiet_pi_params(pi: PIParams) -> PIParams:
     """The factory PI without operator interventions and dither."""
-    return PIParams(**{**pi.__dict__, "operator_rate_per_s": 0.0, "dither_frac": 0.0})
+    return dataclasses.replace(pi, operator_rate_per_s=0.0, dither_frac=0.0)
 
 
 def steady_window(rollout: TensorDictBase, start: int) -> TensorDictBase:
@@ -496,14 +495,7 @@ def plant_baselines(
     bound; it reads the plant's true state) and holding the setpoints (the lower bound)."""
 
     def pi(params):
-        return lambda env: PIController(
-            params,
-            int(env.batch_size[0]),
-            sample_period_s,
-            bounds=bounds,
-            seed=seed,
-            target=env_target(env).tolist(),
-        )
+        return lambda env: factory_pi(env, seed, params, sample_period_s, bounds)
 
     return {
         "pi_quiet": pi(quiet_pi_params(pi_params)),
@@ -549,9 +541,11 @@ class Evaluator:
         self.steady_pool = None  # mid-coil states and the setpoints logged there
         if self.absolute:
             try:
-                args = (td, meta, params.split, params.steady_start, params.steady_horizon)
-                self.steady_rows = steady_windows(*args)
-                self.steady_pool, self.steady_setpoints = steady_states(*args)
+                self.steady_rows = steady_windows(
+                    td, meta, params.split, params.steady_start, params.steady_horizon
+                )
+                self.steady_pool = self.test["observation"][self.steady_rows].float()
+                self.steady_setpoints = self.test["action"][self.steady_rows].float()
             except ConfigError:
                 if params.protocol == "steady":
                     raise
@@ -566,28 +560,16 @@ class Evaluator:
             "bounds": bounds,
         }
 
-    def pnn_env(self, batch_size: int, seed: int):
+    def pnn_env(self, batch_size: int, seed: int, steady: bool = False):
+        """PNNEnv episodes of ``horizon`` steps from the evaluation pool (coil starts), or,
+        ``steady``, of ``steady_horizon`` steps from logged mid-coil states."""
         p = self.params
         return PNNEnv(
             self.model,
-            self.pool,
+            self.steady_pool if steady else self.pool,
             (self.low, self.high),
             batch_size=batch_size,
-            horizon=p.horizon,
-            mode=p.mode,
-            seed=seed,
-            target=self.target,
-        )
-
-    def pnn_steady_env(self, batch_size: int, seed: int):
-        """PNNEnv episodes of ``steady_horizon`` steps from logged mid-coil states."""
-        p = self.params
-        return PNNEnv(
-            self.model,
-            self.steady_pool,
-            (self.low, self.high),
-            batch_size=batch_size,
-            horizon=p.steady_horizon,
+            horizon=p.steady_horizon if steady else p.horizon,
             mode=p.mode,
             seed=seed,
             target=self.target,
@@ -661,7 +643,7 @@ class Evaluator:
         warm-started from the setpoints logged there."""
         p = self.params
         steady, tr = steady_comparison(
-            lambda s: self.pnn_steady_env(p.final_episodes, s),
+            lambda s: self.pnn_env(p.final_episodes, s, steady=True),
             policy,
             0,
             p.steady_horizon,
@@ -680,7 +662,7 @@ class Evaluator:
     def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
         """Mean and STD of the logged |flatness - target| over the same windows as the
         steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""
-        env = self.pnn_steady_env(episodes, seed)
+        env = self.pnn_env(episodes, seed, steady=True)
         env.reset()
         rows = self.steady_rows[env.drawn.cpu()][:, None] + torch.arange(self.params.steady_horizon)
         flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()

@@ -33,7 +33,7 @@ from flatness.data.limits import operating_limits
 from flatness.data.mdp import observation_names
 from flatness.data.replay import make_replay_buffer
 from flatness.data.validate import report_lines
-from flatness.envs import steady_states
+from flatness.envs import steady_windows
 from flatness.evaluate import EvalParams, Evaluator, disagreement_reference
 from flatness.models import physical_policy
 from flatness.models.evaluation import ModelSettings, evaluation_model, read_model_config
@@ -318,7 +318,7 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
     ep = settings.eval
     if ep.protocol == "steady" and meta["mdp"]["action_kind"] == "absolute":
         # the data must support the headline protocol: checked before the model is fitted
-        steady_states(td, meta, ep.split, ep.steady_start, ep.steady_horizon)
+        steady_windows(td, meta, ep.split, ep.steady_start, ep.steady_horizon)
     n_train, batch_size = meta["split_transitions"]["train"], settings.algo.update.batch_size
     if batch_size > n_train:
         raise ConfigError(

@@ -213,7 +213,7 @@ def test_the_logged_behaviour_is_scored_over_the_same_windows():
     model = PNNEnsemble(4, 4, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
     ev = Evaluator(model, td, meta, EvalParams(final_episodes=8, steady_horizon=40))
     logged = ev.logged_behaviour(8, 1000)
-    env = ev.pnn_steady_env(8, 1000)
+    env = ev.pnn_env(8, 1000, steady=True)
     env.reset()
     rows = ev.steady_rows[env.drawn][:, None] + torch.arange(40)
     expected = (nxt[rows] - torch.tensor([0.5, 0.0, 0.0, -0.5])).abs().mean((0, 1))

@@ -45,6 +45,7 @@ from torchrl.envs import EnvBase
 
 from flatness import schema
 from flatness.data.dataset import SPLITS
+from flatness.data.replay import split_view
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.pnn import PNNEnsemble
 from flatness.schema import ConfigError
@@ -92,11 +93,8 @@ def steady_windows(
     rollout from that state exists (rows ``r .. r + horizon - 1``).
 
     Raises ConfigError when there is none: the data cannot support the protocol."""
-    if split not in SPLITS:
-        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
-    a, b = meta["split_ranges"][split]
-    coil = td["coil_id"][a:b].reshape(-1)
-    step = td["step"][a:b].reshape(-1)
+    part = split_view(td, meta, split)
+    coil, step = part["coil_id"].reshape(-1), part["step"].reshape(-1)
     horizon = max(int(horizon), 1)
     r = torch.arange(max(len(step) - horizon + 1, 0))
     end = r + horizon - 1
@@ -123,8 +121,8 @@ def steady_states(
     setpoints logged there (the ``action`` of an absolute-action dataset),
     ``([N, obs_dim], [N, 4])``."""
     rows = steady_windows(td, meta, split, start_step, horizon)
-    a = meta["split_ranges"][split][0]
-    return td["observation"][a + rows].float().clone(), td["action"][a + rows].float().clone()
+    part = split_view(td, meta, split)
+    return part["observation"][rows].float(), part["action"][rows].float()
 
 
 class PNNEnv(EnvBase):

@@ -97,27 +97,24 @@ _TD3_GROUPS = (
 )
 _TD3_METHODS = {"loss_qvalue": "qvalue_loss", "loss_actor": "actor_loss"}
 
+
+def _td3_recipe(loss_class: type) -> Recipe:
+    """TD3-style losses (SQL, TD3+BC): N critics, a delayed actor and delayed targets."""
+    return Recipe(
+        loss_class,
+        "deterministic",
+        "num_qvalue_nets",
+        False,
+        "action_spec",
+        _TD3_GROUPS,
+        _TD3_METHODS,
+        targets_delayed=True,
+    )
+
+
 RECIPES: dict[str, Recipe] = {
-    "sql": Recipe(
-        SQLLoss,
-        "deterministic",
-        "num_qvalue_nets",
-        False,
-        "action_spec",
-        _TD3_GROUPS,
-        _TD3_METHODS,
-        targets_delayed=True,
-    ),
-    "td3bc": Recipe(
-        TD3BCLoss,
-        "deterministic",
-        "num_qvalue_nets",
-        False,
-        "action_spec",
-        _TD3_GROUPS,
-        _TD3_METHODS,
-        targets_delayed=True,
-    ),
+    "sql": _td3_recipe(SQLLoss),
+    "td3bc": _td3_recipe(TD3BCLoss),
     "cql": Recipe(
         CQLLoss,
         "tanh_normal",
