@@ -66,12 +66,15 @@ ACTION_NAMES: tuple[str, ...] = tuple(s.name for s in ACTUATORS)
 N_FLATNESS = len(FLATNESS)
 
 # The default flatness target at the 4 sensors [I] (``mdp.target``): the one target of the
-# reward, the observation and the simulated factory PI. For now the target curve the
-# embedded mill's PI has always run (tight edges, loose quarters: shape components
-# (0, -1.7, 0, -1.4) I at the sensors), so that the mill stays calibrated to Table 1 (its
-# flatness_4 range -20..0.5 is that of a mill running tight edges). The paper's zero target
-# is ``mdp.target=[0,0,0,0]``; it makes PI and reward aim at zero alike.
-DEFAULT_TARGET: tuple[float, ...] = (-1.506612, 0.5032, 0.5032, -1.506612)
+# reward, the observation and the simulated factory PI. Zero is the paper's goal (its Eq. 9).
+DEFAULT_TARGET: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+# The target curve that the paper's Table 1 implies its mill ran at (tight edges, loose
+# quarters: shape components (0, -1.7, 0, -1.4) I at the sensors). Under integral control
+# only the component without an actuator (the cubic) can keep a sensor off its target, and a
+# cubic offset is odd across the width, so flatness_4 below 0.5 I 99.5 % of the time (Table
+# 1) needs a target below zero at the edges. ``mdp.target`` set to this curve reproduces the
+# Table 1 flatness ranges (tests/test_plant.py); the calibration record is in the README.
+TABLE1_TARGET: tuple[float, ...] = (-1.506612, 0.5032, 0.5032, -1.506612)
 N_ACTIONS = len(ACTUATORS)
 
 # Columns of the per-step log (historian format, docs/architecture.md). Other columns may follow.

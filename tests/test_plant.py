@@ -17,12 +17,27 @@ from flatness.schema import ConfigError
 
 
 # ----------------------------------------------------------------------------- calibration
-@pytest.mark.parametrize("signal", schema.FLATNESS + schema.ACTUATORS, ids=lambda s: s.name)
-def test_percentile_range_inside_table1(default_log, signal):
-    x = default_log[signal.name].to_numpy()
+def _percentiles(log, signal):
+    x = log[signal.name].to_numpy()
     lo, hi = np.quantile(x, [0.005, 0.995]).astype(x.dtype)  # compare in the data's dtype
     print(f"{signal.name}: p0.5 {lo:.3f}, p99.5 {hi:.3f}, Table 1 [{signal.low}, {signal.high}]")
-    assert x.dtype.type(signal.low) <= lo and hi <= x.dtype.type(signal.high)
+    return x.dtype.type(signal.low), lo, hi, x.dtype.type(signal.high)
+
+
+@pytest.mark.parametrize("signal", schema.FLATNESS + schema.ACTUATORS, ids=lambda s: s.name)
+def test_percentile_range_inside_table1(default_log, signal):
+    """At the default zero target every signal stays inside Table 1 but flatness_4's upper
+    bound, which needs the target curve (next test; see schema.TABLE1_TARGET)."""
+    low, lo, hi, high = _percentiles(default_log, signal)
+    assert low <= lo
+    if signal.name != "flatness_4":
+        assert hi <= high
+
+
+@pytest.mark.parametrize("signal", schema.FLATNESS, ids=lambda s: s.name)
+def test_flatness_inside_table1_at_its_target_curve(table1_log, signal):
+    low, lo, hi, high = _percentiles(table1_log, signal)
+    assert low <= lo and hi <= high
 
 
 @pytest.mark.parametrize("signal", schema.ACTUATORS, ids=lambda s: s.name)
@@ -57,35 +72,35 @@ def test_actuators_rarely_sit_at_a_bound(default_log):
 
 
 # -------------------------------------------------------------------------------- headroom
-def _rollout(policy_fn, batch=50, steps=1000, seed=0):
-    env = MillEnv(batch, coil_length=steps, seed=seed)
+def _rollout(policy_fn, batch=50, steps=1000, seed=0, target=None):
+    env = MillEnv(batch, coil_length=steps, seed=seed, target=target)
     with torch.no_grad():
         td = TransformedEnv(env, InitTracker()).rollout(
             steps, policy_fn(env), break_when_any_done=False
         )
-    return td["next", "observation"].abs().mean().item()
+    return -td["next", "reward"].mean().item()
 
 
 def test_true_model_controller_beats_pi_by_15_percent():
-    """Same coils and disturbances (common random numbers): PI vs one-step MPC on the truth.
-
-    The MPC regulates to the PI's own target curve, so the gain is control quality
-    (deadbands, lags, mismatch, couplings), not a different target.
-    """
+    """Same coils and disturbances (common random numbers): PI vs one-step MPC on the truth,
+    both regulating to the same target (zero, and Table 1's curve), so the gain is control
+    quality (deadbands, lags, mismatch, couplings), not a different target."""
     pi = _rollout(lambda env: PIController(batch_size=50, seed=1))
     quiet = PIParams(operator_rate_per_s=0.0, dither_frac=0.0)
     pi_quiet = _rollout(lambda env: PIController(quiet, batch_size=50, seed=1))
     mpc = _rollout(lambda env: OneStepMPC(env))
-    mpc_zero = _rollout(lambda env: OneStepMPC(env, target=[0.0] * 4))
-    gain, gain_quiet = 1 - mpc / pi, 1 - mpc / pi_quiet
+    curve = list(schema.TABLE1_TARGET)
+    pi_curve = _rollout(lambda env: PIController(batch_size=50, seed=1, target=curve), target=curve)
+    mpc_curve = _rollout(lambda env: OneStepMPC(env, target=curve), target=curve)
+    gain, gain_quiet, gain_curve = 1 - mpc / pi, 1 - mpc / pi_quiet, 1 - mpc_curve / pi_curve
     print(
-        f"\nmean |flatness|: PI {pi:.3f}, PI without operators/dither {pi_quiet:.3f}, "
+        f"\nmean |flatness - target|: PI {pi:.3f}, PI without operators/dither {pi_quiet:.3f}, "
         f"true-model MPC {mpc:.3f} -> {gain:.1%} lower than PI, {gain_quiet:.1%} than quiet PI; "
-        f"MPC regulating to zero {mpc_zero:.3f} ({1 - mpc_zero / pi:.1%} lower than PI)"
+        f"at Table 1's target curve PI {pi_curve:.3f}, MPC {mpc_curve:.3f} ({gain_curve:.1%})"
     )
     assert gain >= 0.15
     assert gain_quiet >= 0.15
-    assert mpc_zero < mpc
+    assert gain_curve >= 0.15
 
 
 def test_pi_beats_open_loop():
@@ -211,9 +226,10 @@ def test_env_truncates_coils_and_never_terminates():
     r = td["next", "reward"].squeeze(-1)
     err = td["next", "observation"] - torch.tensor(schema.DEFAULT_TARGET)
     assert torch.allclose(r, -err.abs().mean(-1))
-    zero = MillEnv(batch_size=3, coil_length=7, seed=0, target=[0.0] * 4)
-    out = zero.step(zero.reset().set("action", zero.plant.position.clone()))
-    assert torch.allclose(out["next", "reward"], -out["next", "observation"].abs().mean(-1, True))
+    curve = MillEnv(batch_size=3, coil_length=7, seed=0, target=list(schema.TABLE1_TARGET))
+    out = curve.step(curve.reset().set("action", curve.plant.position.clone()))
+    err = out["next", "observation"] - torch.tensor(schema.TABLE1_TARGET)
+    assert torch.allclose(out["next", "reward"], -err.abs().mean(-1, True))
 
 
 def test_pi_actions_inside_bounds_and_antiwindup():

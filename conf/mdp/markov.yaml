@@ -4,4 +4,4 @@ defaults:
   - _self_
 
 name: markov
-target: [-1.506612, 0.5032, 0.5032, -1.506612]  # [I] at the 4 sensors (see paper.yaml)
+target: [0.0, 0.0, 0.0, 0.0]  # [I] at the 4 sensors (see paper.yaml)

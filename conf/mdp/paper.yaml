@@ -6,6 +6,7 @@ defaults:
 
 name: paper
 # [I] at the 4 sensors: the one target of the reward and of the simulated factory PI.
-# The default is the target curve the embedded mill's PI runs (tight edges, loose quarters;
-# flatness.schema.DEFAULT_TARGET); mdp.target=[0,0,0,0] is the paper's goal of zero flatness.
-target: [-1.506612, 0.5032, 0.5032, -1.506612]
+# Zero is the paper's goal (Eq. 9). A target curve sets reward and PI alike, e.g. the one the
+# paper's Table 1 implies (flatness.schema.TABLE1_TARGET):
+#   mdp.target=[-1.506612,0.5032,0.5032,-1.506612]
+target: [0.0, 0.0, 0.0, 0.0]

@@ -46,7 +46,7 @@ from flatness.plant.pi import PIParams
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 
-CACHE_VERSION = 3  # bump when the simulator or the builder changes what a config produces
+CACHE_VERSION = 4  # bump when the simulator or the builder changes what a config produces
 SUMMARY_SAMPLE = 2_000_000  # rows for the percentiles of the summary (min / max are exact)
 SPEC_KEYS = ("columns", "units", "format", "csv_sep", "csv_decimal", "csv_encoding", "chunk_rows")
 

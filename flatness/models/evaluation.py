@@ -39,7 +39,7 @@ from flatness.models.quality import model_quality, quality_lines
 from flatness.params import Params
 from flatness.schema import ConfigError
 
-CACHE_VERSION = 2  # bump when fitting or the quality report changes what a config produces
+CACHE_VERSION = 3  # bump when fitting or the quality report changes what a config produces
 
 
 @dataclass

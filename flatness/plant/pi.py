@@ -10,9 +10,12 @@ How it works, per sample:
    ``c_hat = S^-1 y`` (same Legendre basis as the plant, see :mod:`flatness.plant.mill`).
 2. **Error.** ``e = c_hat - S^-1 target``, ``target`` being the flatness target at the
    four sensors (``mdp.target``: the one target of the reward, the observation and this
-   controller; default :data:`flatness.schema.DEFAULT_TARGET`, a target curve with
-   slightly tight edges; ``[0, 0, 0, 0]`` is the paper's goal), passed through a
-   per-component deadband ``deadband`` so that the loops do not chase noise.
+   controller; default :data:`flatness.schema.DEFAULT_TARGET`, zero, the paper's goal;
+   a target curve such as :data:`flatness.schema.TABLE1_TARGET` works alike), passed
+   through a per-component deadband ``deadband`` so that the loops do not chase noise. The
+   deadbands are wide, as a cautious commissioning leaves them (1.5 I on the tilt, 3.5 I on
+   the slow quartic loop): inside them the loops hold still, and the flatness error that
+   stays there is the room a better controller has.
 3. **Decoupled loops.** Each shape component is assigned to one actuator (``loops``:
    actuator name -> component name; default tilt -> roll tilting, quadratic -> work-roll
    bending, quartic -> intermediate-roll bending; the cubic has no actuator). Each loop is
@@ -81,7 +84,7 @@ class PIParams(Params):
     shape components (tilt, quadratic, cubic, quartic) when per component.
     """
 
-    deadband: list[float] = _vec(0.6, 0.4, 0.3, 2.0)  # [I] per component; wide on the quartic
+    deadband: list[float] = _vec(1.5, 0.8, 0.3, 3.5)  # [I] per component; wide on the quartic
     # actuator -> shape component it regulates; actuators not named follow their schedule
     loops: dict[str, str] = field(
         default_factory=lambda: {
