@@ -5,6 +5,9 @@ defaults:
   - mdp: paper
   - model: pnn
   - algo: sql
+  # the behaviour clone of the logged controller (a mill's own data: its baseline in the
+  # learned model, beside the logged behaviour; eval.clone_steps updates)
+  - algo@clone: bc
   - eval: default
   - logger: csv
   - _self_

@@ -59,12 +59,18 @@ class EvalParams(Params):
     protocol: str = "steady"
     steady_start: int = 50  # [samples] where steady episodes start: after the head end
     steady_horizon: int = 250  # [samples] length of a steady episode
+    # updates of the behaviour clone of the logged controller: a mill's own data's baseline
+    # in the learned model (the data has no known factory PI); 0: none
+    clone_steps: int = 3000
 
     def check_values(self, key: str) -> None:
         for name in ("episodes", "horizon", "final_episodes", "steady_horizon"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise self.error(key, name, "must be an integer >= 1")
+        steps = self.clone_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise self.error(key, "clone_steps", "must be an integer >= 0 (0: no clone)")
         if self.protocol not in PROTOCOLS:
             raise self.error(key, "protocol", f"must be one of {PROTOCOLS}")
         start = self.steady_start
@@ -418,6 +424,7 @@ def steady_comparison(
     baselines: dict[str, Any] | None = None,
     n_boot: int = 2000,
     setpoints: Any = None,
+    versus: tuple[str, ...] = (),
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling on a simulated mill: every controller takes over at sample ``start``
     (after the head end) from the factory PI that rolled the head end, on the same coils
@@ -431,6 +438,10 @@ def steady_comparison(
     ``start=0`` (a learned model's episodes, which start mid-coil from logged states): no
     head end is rolled; the PI warm-starts from ``setpoints(env)`` (the logged setpoints of
     the states the env drew).
+
+    ``versus``: baselines the policy is also compared with as with the PI (``result["versus"]
+    [name]``: % change of mean and STD, paired bootstrap intervals), e.g. the behaviour clone
+    that stands for a mill's own controller.
     """
     params = pi_params if pi_params is not None else PIParams()
     kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
@@ -456,20 +467,13 @@ def steady_comparison(
         "episodes": int(err["pi"].shape[0]),
         "policy": stats["policy"],
         "pi": stats["pi"],
-        "mean_abs_change_pct": percent_change(stats["policy"]["mean_abs"], stats["pi"]["mean_abs"]),
-        "std_abs_change_pct": percent_change(stats["policy"]["std_abs"], stats["pi"]["std_abs"]),
-        "ci95": paired_bootstrap(err["policy"].abs(), err["pi"].abs(), n_boot, env_seed),
-        "baselines": {
-            k: {
-                **stats[k],
-                "mean_abs_change_pct": percent_change(
-                    stats[k]["mean_abs"], stats["pi"]["mean_abs"]
-                ),
-            }
-            for k in kinds
-            if k not in ("pi", "policy")
-        },
+        **_against(stats, err, "pi", n_boot, env_seed),
+        "baselines": {k: stats[k] for k in kinds if k not in ("pi", "policy")},
     }
+    for base in result["baselines"].values():
+        base["mean_abs_change_pct"] = percent_change(base["mean_abs"], stats["pi"]["mean_abs"])
+    if versus:
+        result["versus"] = {k: _against(stats, err, k, n_boot, env_seed) for k in versus}
     if "oracle" in stats:
         result["gap_closed"] = gap_closed(
             stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], stats["oracle"]["mean_abs"]
@@ -481,6 +485,19 @@ def steady_comparison(
     }
     traces.update({f"{k}_action": actions[k].clone() for k in ("policy", "pi")})
     return result, traces
+
+
+def _against(
+    stats: dict[str, Any], err: dict[str, torch.Tensor], name: str, n_boot: int, seed: int
+) -> dict[str, Any]:
+    """The policy against controller ``name``: % change of mean and STD of |flatness -
+    target| per state, with paired bootstrap 95 % intervals over episodes."""
+    p, q = stats["policy"], stats[name]
+    return {
+        "mean_abs_change_pct": percent_change(p["mean_abs"], q["mean_abs"]),
+        "std_abs_change_pct": percent_change(p["std_abs"], q["std_abs"]),
+        "ci95": paired_bootstrap(err["policy"].abs(), err[name].abs(), n_boot, seed),
+    }
 
 
 def plant_baselines(
@@ -599,11 +616,18 @@ class Evaluator:
         env = self.pnn_env(self.params.episodes, self.params.seed)
         return pi_return(env, self.params.horizon, pi_seed=self.params.seed, **self.pi_kwargs)
 
-    def final(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor], float | None]:
+    def final(
+        self, policy: Any, clone: Any = None
+    ) -> tuple[dict[str, Any], dict[str, torch.Tensor], float | None]:
         """The final comparison: ``(results, traces, the PI's return on the curve's
         episodes)``. Results per env (``pnn``, ``plant``) and protocol (``steady``: the
         headline, :func:`steady_comparison`, with the yardsticks on the plant; ``paper``:
-        :func:`compare_with_pi`); ``results["protocol"]`` names the headline."""
+        :func:`compare_with_pi`); ``results["protocol"]`` names the headline.
+
+        ``clone``: a behaviour clone of the logged controller (physical units), scored in
+        steady rolling in the PNN beside the logged behaviour, and the policy against it
+        (``final.pnn.steady.versus.clone``): a mill's own data's baseline, where the PI
+        here is the tool's generic one (``results["pi"]`` says so)."""
         p = self.params
         if not self.absolute:
             note = (
@@ -629,19 +653,24 @@ class Evaluator:
                 "eval.steady_start + eval.steady_horizon"
             )
         else:
-            final["pnn"]["steady"], tr = self.pnn_steady(policy)
+            final["pnn"]["steady"], tr = self.pnn_steady(policy, clone)
             traces.update({f"pnn_steady_{k}": v for k, v in tr.items()})
         if self.mill is not None and p.plant:
             final["plant"], tr = self.plant_comparison(policy)
             traces.update(tr)
-        if self.pi_params is None:
-            final["pi"] = "the tool's generic factory PI (flatness.plant.pi defaults)"
+        final["pi"] = FACTORY_PI if self.pi_params is not None else GENERIC_PI
+        if self.pi_params is None and "steady" in final["pnn"]:
+            final["reference"] = "clone" if clone is not None else "logged"
         return final, traces, curve_pi
 
-    def pnn_steady(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    def pnn_steady(
+        self, policy: Any, clone: Any = None
+    ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         """Steady rolling in the PNN: episodes from logged mid-coil states, the PI
-        warm-started from the setpoints logged there."""
+        warm-started from the setpoints logged there; the logged behaviour over the same
+        windows and, given, the behaviour clone beside it."""
         p = self.params
+        extra = {} if clone is None else {"baselines": {"clone": lambda env: clone}}
         steady, tr = steady_comparison(
             lambda s: self.pnn_env(p.final_episodes, s, steady=True),
             policy,
@@ -650,6 +679,8 @@ class Evaluator:
             pi_seed=p.seed,
             env_seed=p.seed,
             setpoints=self.logged_setpoints,
+            versus=("clone",) if clone is not None else (),
+            **extra,
             **self.pi_kwargs,
         )
         steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
@@ -743,6 +774,16 @@ class Evaluator:
                 "start": {"coil_id": None, "simulated": True, "env_seed": self.params.seed}
             }
         return info
+
+
+# What results["pi"] names in the final comparison: the controller that made the simulated
+# data, or, for a mill's own data, the tool's generic PI, which is not the mill's controller.
+FACTORY_PI = "factory PI (the controller that made the simulated data)"
+GENERIC_PI = (
+    "generic PI (flatness.plant.pi defaults), not the mill's controller: the mill's own "
+    "baselines are the logged behaviour and the behaviour clone"
+)
+CLONE = "behaviour clone of the logged controller (BC, in the learned model)"
 
 
 def disagreement_reference(pnn: dict[str, Any]) -> float:

@@ -19,6 +19,7 @@ module:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,6 +79,7 @@ class RunSettings:
     dataset: DatasetRequest
     model: ModelSettings
     algo: AlgoSpec
+    clone: AlgoSpec | None  # ``clone``: the behaviour clone of the logged controller
     schedule: ScheduleParams
     eval: EvalParams
     logger: LoggerSettings
@@ -117,6 +119,7 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
         dataset=request,
         model=read_model_config(config.get("model")),
         algo=algo,
+        clone=read_algo(config["clone"]) if config.get("clone") else None,
         schedule=ScheduleParams.from_dict(config.get("train"), "train"),
         eval=EvalParams.from_dict(config.get("eval"), "eval"),
         logger=logger,
@@ -212,7 +215,8 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
         progress=progress,
     )
     train_seconds = loop.run(start, metrics)
-    final, traces, curve_pi = evaluator.final(agent.policy())
+    clone = behaviour_clone(settings, td, meta, progress)
+    final, traces, curve_pi = evaluator.final(agent.policy(), clone)
     if traces:
         run.write_traces(traces)
     agent.save_policy(run / POLICY, policy_info(settings, run, meta, td), meta)
@@ -230,6 +234,23 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     run.write_json(SUMMARY, summary)
     close_logger(logger)
     return summary
+
+
+def behaviour_clone(settings: RunSettings, td, meta: dict[str, Any], progress: bool):
+    """A mill's own data (no known factory controller): the logged controller cloned
+    (``clone``, ``eval.clone_steps`` updates on the train split, seeded by ``seed``) as a
+    policy in physical units, the data's own baseline in the learned model; None for the
+    simulated mill, with ``eval.clone_steps=0``, or for increment actions."""
+    steps = settings.eval.clone_steps
+    known = settings.dataset.controller is not None  # the simulated mill: its factory PI
+    if known or settings.clone is None or not steps or meta["mdp"]["action_kind"] != "absolute":
+        return None
+    clone = Agent.build(dataclasses.replace(settings, algo=settings.clone), td, meta)
+    if progress:
+        print(f"behaviour clone of the logged controller ({settings.clone.name}, {steps} updates)")
+    for _ in range(steps):
+        clone.updater.update(clone.buffer.sample())
+    return clone.policy()
 
 
 @dataclass
@@ -398,8 +419,12 @@ def _row(label: str, values: list[float], fmt: str = "6.3f") -> str:
     return f"    {label:34s}" + " ".join(f"{v:{fmt}}" for v in values)
 
 
-def _protocol_lines(res: dict[str, Any], protocol: str, label: str, extra: str) -> list[str]:
-    """One protocol's block of the final comparison (policy vs PI, yardsticks, gap)."""
+def _protocol_lines(
+    res: dict[str, Any], protocol: str, label: str, extra: str, pi: str = "factory PI"
+) -> list[str]:
+    """One protocol's block of the final comparison (policy vs PI, yardsticks, gap); a mill's
+    own data leads with the policy against the behaviour clone of its logged controller, and
+    ``pi`` names the PI the block compares with."""
     if protocol == "steady" and res.get("origin") == "logged states":
         what = (
             f"steady rolling {label} ({res['episodes']} episodes × {res['horizon']} steps "
@@ -417,17 +442,26 @@ def _protocol_lines(res: dict[str, Any], protocol: str, label: str, extra: str) 
             f"paper protocol {label} ({res['episodes']} episodes × {res['steps']} steps "
             f"from coil starts{extra})"
         )
-    lines = [
-        f"  {what}: return {res['policy']['return']:.1f} vs factory PI {res['pi']['return']:.1f}",
+    lines = [f"  {what}:"]
+    clone = res.get("versus", {}).get("clone")
+    if clone is not None:
+        base = res["baselines"]["clone"]
+        lines += [
+            f"    return {res['policy']['return']:.1f} vs behaviour clone of the logged "
+            f"controller {base['return']:.1f} (the mill's controller as the model plays it)",
+            _row("mean |flatness - target|  policy", res["policy"]["mean_abs"]),
+            _row("                          clone", base["mean_abs"]),
+            *_change_rows(clone, "clone"),
+        ]
+    lines += [
+        f"    return {res['policy']['return']:.1f} vs {pi} {res['pi']['return']:.1f}",
         _row("mean |flatness - target|  policy", res["policy"]["mean_abs"]),
         _row("                          PI", res["pi"]["mean_abs"]),
-        _row("change vs PI, mean [%]", res["mean_abs_change_pct"], "+6.1f"),
-        _row("change vs PI, STD [%]", res["std_abs_change_pct"], "+6.1f"),
-        "    95 % interval of the mean change  "
-        + " ".join(f"[{x:+.1f},{y:+.1f}]" for x, y in res["ci95"]["mean_abs_change_pct"]),
+        *_change_rows(res, "PI"),
     ]
     names = {
         "logged": "logged behaviour (same windows)",
+        "clone": "behaviour clone (same episodes)",
         "pi_quiet": "PI without operators/dither",
         "pi_retuned": "re-tuned PI",
         "oracle": "oracle (true-model MPC)",
@@ -450,6 +484,16 @@ def _protocol_lines(res: dict[str, Any], protocol: str, label: str, extra: str) 
     return lines
 
 
+def _change_rows(res: dict[str, Any], name: str) -> list[str]:
+    """% change of mean and STD against ``name`` with the mean's 95 % interval."""
+    return [
+        _row(f"change vs {name}, mean [%]", res["mean_abs_change_pct"], "+6.1f"),
+        _row(f"change vs {name}, STD [%]", res["std_abs_change_pct"], "+6.1f"),
+        "    95 % interval of the mean change  "
+        + " ".join(f"[{x:+.1f},{y:+.1f}]" for x, y in res["ci95"]["mean_abs_change_pct"]),
+    ]
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
     """The one-screen summary printed at the end: the headline protocol first."""
     lines = [
@@ -457,6 +501,9 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         f"updates in {summary['seconds']['total']:.0f} s on {summary['device']}"
     ]
     curve, setting = summary["eval_curve"], summary.get("eval_setting") or {}
+    final = summary["final"]
+    generic = str(final.get("pi", "")).startswith("generic")
+    pi_name = "the generic PI (not the mill's controller)" if generic else "factory PI"
     if curve:
         size = (
             f", {setting['curve_episodes']} episodes × {setting['steps']} steps, the same "
@@ -468,7 +515,7 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         lines.append(
             f"  learning curve (return in the PNN{size}): {curve[0]['return']:.1f} at update "
             f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at update {curve[-1]['step']}"
-            + (f"; factory PI on these episodes {pi:.1f}" if pi is not None else "")
+            + (f"; {pi_name} on these episodes {pi:.1f}" if pi is not None else "")
         )
     if setting.get("target") is not None:
         shown = ", ".join(f"{t:g}" for t in setting["target"])
@@ -476,8 +523,12 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
             f"  reward and PI aim at one flatness target [{shown}] I (mdp.target); "
             "|flatness - target| is what the reward measures"
         )
-    final = summary["final"]
     headline = final.get("protocol", "paper")
+    if generic:
+        lines.append(
+            "  a mill's own data: its baselines are the logged behaviour and the behaviour "
+            "clone of its controller; the generic PI of flatness.plant.pi is not the mill's"
+        )
     order = (headline, "paper" if headline == "steady" else "steady")
     for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
         res = final.get(where)
@@ -494,7 +545,7 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
                     and r["episodes"] != setting.get("curve_episodes")
                 ):
                     extra = f", not the curve's {setting['curve_episodes']}"
-                lines += _protocol_lines(r, protocol, label, extra)
+                lines += _protocol_lines(r, protocol, label, extra, pi_name)
     if "note" in final:
         lines.append(f"  {final['note']}")
     pnn = final.get("pnn", {})

@@ -119,6 +119,7 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
         row["horizon"] = row["curve_horizon"] = setting.get("steps")
         row["sample_period_s"] = run_signals(s)[1]
         row["protocol"] = headline or "paper"
+        row["pi_generic"] = str(final.get("pi", "")).startswith("generic")  # a mill's data
         for where in ("pnn", "plant"):
             res = final.get(where)
             if not res:
@@ -132,6 +133,12 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             for name, base in res.get("baselines", {}).items():
                 for i, v in enumerate(base["mean_abs"]):
                     row[f"{where}_{name}_mean_{i + 1}"] = v
+            for name, vs in res.get("versus", {}).items():
+                for i, v in enumerate(vs["mean_abs_change_pct"]):
+                    row[f"{where}_vs_{name}_change_{i + 1}"] = v
+                    lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
+                    row[f"{where}_vs_{name}_change_lo_{i + 1}"] = lo
+                    row[f"{where}_vs_{name}_change_hi_{i + 1}"] = hi
             row[f"{where}_return"] = res["policy"]["return"]
             row[f"{where}_pi_return"] = res["pi"]["return"]
             row[f"{where}_episodes"] = res.get("episodes")
@@ -162,6 +169,13 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             )
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def pi_name(runs: pd.DataFrame) -> str:
+    """What the runs' PI is: the factory PI that made the simulated data, or, for a mill's
+    own data, the tool's generic PI, which is not the mill's controller."""
+    generic = "pi_generic" in runs and bool(runs["pi_generic"].any())
+    return "generic PI (not the mill's)" if generic else "factory PI"
 
 
 def run_signals(summary: dict[str, Any]) -> tuple[list[dict[str, Any]], float | None]:
@@ -283,7 +297,7 @@ def improvement_table(runs: pd.DataFrame, where: str = "pnn") -> pd.DataFrame:
         g = runs[runs.group == a]
         x, y = g[col].to_numpy(float), g[f"{where}_pi_return"].to_numpy(float)
         beats.append(float(((x > y) + 0.5 * (x == y)).mean()))
-    table["factory PI"] = beats
+    table[pi_name(runs)] = beats
     return table
 
 
@@ -352,7 +366,7 @@ def fig_learning_curves(runs: pd.DataFrame) -> Figure:
                 color=PI_COLOR,
                 ls="--",
                 lw=1.5,
-                label=f"factory PI, same episodes ({pis.iloc[0]:.1f})",
+                label=f"{pi_name(runs)}, same episodes ({pis.iloc[0]:.1f})",
             )
         elif len(pis):  # the groups were evaluated on different episodes or models
             for name in ordered_groups(runs):
@@ -363,7 +377,7 @@ def fig_learning_curves(runs: pd.DataFrame) -> Figure:
                         color=colors[name],
                         ls="--",
                         lw=1,
-                        label=f"factory PI, {name}'s episodes ({v.mean():.1f})",
+                        label=f"{pi_name(runs)}, {name}'s episodes ({v.mean():.1f})",
                     )
         ax.set_xlabel("training progress [gradient updates]")
         ax.set_ylabel("return = −Σ mean |flatness| [I]")
@@ -415,8 +429,10 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     res = summary["final"].get(where, {})
     res = res.get("paper", res)  # the traced episodes are the paper protocol's
     head = res.get("phases", {}).get("head", {}).get("steps")
+    generic = str(summary["final"].get("pi", "")).startswith("generic")
+    pi = "generic PI (not the mill's)" if generic else "factory PI"
     style = {
-        "pi": {"color": PI_COLOR, "label": "factory PI", "lw": 1.6},
+        "pi": {"color": PI_COLOR, "label": pi, "lw": 1.6},
         "policy": {"color": PALETTE[0], "label": f"policy: {label}", "lw": 1.6},
     }
     flat_sigs = [s for s in signals if s["kind"] == "flatness"]
@@ -458,7 +474,7 @@ def fig_traces(run: Path, label: str) -> Figure | None:
         head_line, coil = _trace_origin(where, info, dt, unit)
         missing = "" if actions is not None else " (this run stored no actuator setpoints)"
         fig.suptitle(
-            f"{head_line}\nfactory PI against the policy, same start and noise{missing}"
+            f"{head_line}\n{pi} against the policy, same start and noise{missing}"
             f"\n{coil}, episode {k + 1} of {n_episodes}{period}"
         )
     return fig
@@ -525,7 +541,7 @@ def fig_mean_std(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> Figure:
         for col, (stat, word) in enumerate((("mean", "mean"), ("std", "STD"))):
             ax = axes[0, col]
             pi = [runs[f"{where}_pi_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
-            ax.bar(x, pi, width, label="factory PI", color=PI_COLOR)
+            ax.bar(x, pi, width, label=pi_name(runs), color=PI_COLOR)
             for j, name in enumerate(names):
                 g = runs[runs.group == name]
                 v = [g[f"{where}_policy_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
@@ -708,7 +724,7 @@ def fig_disagreement(runs: pd.DataFrame) -> tuple[Figure | None, list[str]]:
         ax.set_xlim(-0.7, len(names) - 0.3)
         ax.set_ylim(0, 1.45 * max(*means, ref, pi))  # room for the legend above the bars
         ax.axhline(ref, color=LIMIT_COLOR, ls="--", label="95th percentile on the data")
-        ax.axhline(pi, color=PI_COLOR, ls=":", lw=2, label="factory PI rollouts (mean)")
+        ax.axhline(pi, color=PI_COLOR, ls=":", lw=2, label=f"{pi_name(runs)} rollouts (mean)")
         ax.set_xticks(
             range(len(names)),
             names,
@@ -847,12 +863,16 @@ def _setting_text(runs: pd.DataFrame) -> str:
         else ""
     )
     if protocol == "steady":
+        plant = (
+            "; on the true plant all take over from the same factory-PI head end"
+            if "plant_return" in runs and runs["plant_return"].notna().any()
+            else ""
+        )
         final = (
-            f"final comparison with PI in steady rolling (the headline): {int(f) if f else '?'} "
+            f"final comparison in steady rolling (the headline): {int(f) if f else '?'} "
             f"episodes × {ep} (samples {window} of the coil, every controller warm-started "
-            "from the setpoints in force; on the true plant all take over from the same "
-            f"factory-PI head end); the paper protocol ({int(ch)} samples from coil starts) is "
-            "in summary.json beside it"
+            f"from the setpoints in force{plant}); the paper protocol ({int(ch)} samples from "
+            "coil starts) is in summary.json beside it"
         )
     else:
         final = (
@@ -879,7 +899,8 @@ def report(root: Path, out: Path | None = None) -> Path:
         else:  # no stale figure of an earlier report beside this one
             for ext in ("png", "pdf"):
                 (out / f"{name}.{ext}").unlink(missing_ok=True)
-    md = _scores_md(rep, root) + _yardsticks_md(rep.runs) + _improvement_md(rep)
+    md = _scores_md(rep, root) + _own_data_md(rep.runs, rep.signals) + _yardsticks_md(rep.runs)
+    md += _improvement_md(rep)
     md += _figures_md(rep) + _gap_md(rep.gap)
     md += ["", "## Model uncertainty", ""]
     calm = "No policy drives the PNN beyond the disagreement seen at logged actions."
@@ -909,7 +930,8 @@ def _scores_md(rep: Report, root: Path) -> list[str]:
         "",
         markdown_table(groups, SCORE_COLUMNS),
         "",
-        "## Change of mean / STD of |flatness| against PI, per reference point [%]",
+        f"## Change of mean / STD of |flatness| against the {pi_name(runs)}, per reference "
+        "point [%]",
         "",
         "Mean over seeds [95 % interval: paired bootstrap over episodes; with several "
         "seeds the outermost bounds of theirs]; negative: flatter than PI.",
@@ -926,6 +948,47 @@ YARDSTICKS = {
     "oracle": "oracle: one-step MPC on the true plant (upper bound)",
     "hold": "holding the setpoints (lower bound)",
 }
+
+
+def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]:
+    """A mill's own data (no true plant, no known controller): each group's policy beside
+    the mill's logged behaviour and the behaviour clone of its controller in the learned
+    model, steady rolling, and the policy's change against the clone."""
+    if not bool(runs.get("pi_generic", pd.Series(dtype=bool)).any()):
+        return []
+    n = schema.N_FLATNESS
+    md = [
+        "## Against the mill's own controller (steady rolling in the learned model)",
+        "",
+        "The generic PI of `flatness.plant.pi` is not this mill's controller. The mill's "
+        "baselines: its logged behaviour (the logged |flatness − target| over the same "
+        "test-coil windows) and a behaviour clone of its logged controller (config `clone`, "
+        "`eval.clone_steps` updates) played in the same learned model from the same states. "
+        "Mean |flatness − target| [I]; the policies' rows are means over seeds; change "
+        "against the clone [%] with the paired bootstrap 95 % interval (outermost over seeds).",
+        "",
+        "| | " + " | ".join(s["tag"] for s in signals if s["kind"] == "flatness") + " |",
+        "|---" * (n + 1) + "|",
+    ]
+
+    def row(label: str, values) -> str:
+        return f"| {label} | " + " | ".join(_fmt(v) for v in values) + " |"
+
+    for name, label in (("logged", "logged behaviour"), ("clone", "behaviour clone")):
+        if f"pnn_{name}_mean_1" in runs:
+            md.append(row(label, [runs[f"pnn_{name}_mean_{i + 1}"].mean() for i in range(n)]))
+    for name in ordered_groups(runs):
+        g = runs[runs.group == name]
+        md.append(row(f"**{name}**", [g[f"pnn_policy_mean_{i + 1}"].mean() for i in range(n)]))
+        if "pnn_vs_clone_change_1" in g:
+            cells = [
+                f"{g[f'pnn_vs_clone_change_{i}'].mean():+.1f} "
+                f"[{g[f'pnn_vs_clone_change_lo_{i}'].min():+.1f}, "
+                f"{g[f'pnn_vs_clone_change_hi_{i}'].max():+.1f}]"
+                for i in range(1, n + 1)
+            ]
+            md.append(f"| {name}: change vs clone [%] | " + " | ".join(cells) + " |")
+    return md + [""]
 
 
 def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
@@ -974,8 +1037,8 @@ def _improvement_md(rep: Report) -> list[str]:
         "## Probability of improvement",
         "",
         "P(row beats column) over pairs of seeds, between configurations when there are "
-        "two or more; against the factory PI: the share of seeds whose policy beats the "
-        "PI on the same episodes (ties count half).",
+        f"two or more; against the {pi_name(rep.runs)}: the share of seeds whose policy "
+        "beats the PI on the same episodes (ties count half).",
         "",
     ]
     for where, table in rep.improvement.items():

@@ -8,9 +8,12 @@ import torch
 from helpers import check_config, compose_config
 from torchrl.envs import InitTracker, TransformedEnv
 
+from flatness import schema
 from flatness.envs import MillEnv, PNNEnv, steady_states, steady_windows
 from flatness.evaluate import (
     Handover,
+    compare_with_pi,
+    factory_pi,
     plant_baselines,
     quiet_pi_params,
     retuned_pi_params,
@@ -221,3 +224,23 @@ def test_the_logged_behaviour_is_scored_over_the_same_windows():
     # the drawn starts are after the head end, each with its whole window in one coil
     assert (step[ev.steady_rows[env.drawn]] >= 50).all()
     assert (td["coil_id"][rows] == td["coil_id"][rows[:, :1]]).all()
+
+
+def test_the_paper_protocol_at_the_old_curve_reproduces_the_numbers_from_before_zero():
+    """``eval.protocol=paper`` is unchanged: at the target curve and the deadbands the mill
+    ran before the default became zero (Table 1's curve, deadbands 0.6/0.4/0.3/2.0 I), the
+    50-step comparison gives the numbers the code of commit 153c355 gave (measured there:
+    the quiet PI as the policy, 16 episodes from coil starts, MillEnv seed 1000)."""
+    old = PIParams(deadband=[0.6, 0.4, 0.3, 2.0])
+    curve = list(schema.TABLE1_TARGET)
+
+    def make(seed):
+        return MillEnv(16, MillParams(), coil_length=1000, seed=seed, target=curve)
+
+    policy = factory_pi(make(1000), 7, quiet_pi_params(old), 0.2, None)
+    res, _ = compare_with_pi(make, policy, 50, pi_seed=1000, env_seed=1000, pi_params=old)
+    expected_policy = [2.867624, 1.926924, 1.70889, 3.415477]
+    expected_pi = [2.907473, 1.840673, 1.793842, 3.485165]
+    assert res["policy"]["mean_abs"] == pytest.approx(expected_policy, abs=2e-6)
+    assert res["pi"]["mean_abs"] == pytest.approx(expected_pi, abs=2e-6)
+    assert res["pi"]["return"] == pytest.approx(-125.33942, abs=1e-4)

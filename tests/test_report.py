@@ -39,6 +39,7 @@ SMOKE = [
     "eval.episodes=16",
     "eval.final_episodes=32",
     "eval.steady_horizon=100",
+    "eval.clone_steps=300",
 ]
 # a historian export whose columns carry the mill's own tag names
 TAGS = {
@@ -210,6 +211,41 @@ def test_historian_run_names_the_mills_tags_and_coil_and_has_no_reality_gap(runs
     md = (out / "report.md").read_text()
     assert "no reality-gap figure is drawn" in md and "![reality gap]" not in md
     assert not re.search(r"\bnan\b", md, re.IGNORECASE)
+
+
+def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs, reports):
+    """Historian data: the logged behaviour and the behaviour clone of the logged controller
+    are the baselines, on screen, in summary.json and in report.md; nothing there calls the
+    tool's generic PI the factory PI."""
+    summary = runs["summaries"]["historian"]
+    final = summary["final"]
+    assert final["pi"].startswith("generic PI") and final["reference"] == "clone"
+    steady = final["pnn"]["steady"]
+    clone, logged = steady["baselines"]["clone"], steady["baselines"]["logged"]
+    vs = steady["versus"]["clone"]
+    for i in range(schema.N_FLATNESS):
+        expected = 100 * (steady["policy"]["mean_abs"][i] / clone["mean_abs"][i] - 1)
+        assert vs["mean_abs_change_pct"][i] == pytest.approx(expected, rel=1e-6)
+        lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
+        assert lo <= vs["mean_abs_change_pct"][i] <= hi
+    assert clone["mean_abs"] != steady["pi"]["mean_abs"]  # the clone is not the generic PI
+    assert all(np.isfinite(logged["mean_abs"]))
+    text = "\n".join(summary_lines(summary))
+    assert "factory PI" not in text and "factory-PI" not in text
+    assert "behaviour clone of the logged controller" in text and "logged behaviour" in text
+    assert "generic PI (not the mill's controller)" in text
+    for name in FIGURES:
+        fig = reports["historian"].figures.get(name)
+        if fig is not None:
+            assert not any("factory PI" in t for t in _texts(fig)), name
+    out = runs["tmp"] / "historian-own-report"
+    main([str(runs["historian"]), "--out", str(out)])
+    md = (out / "report.md").read_text()
+    assert "## Against the mill's own controller" in md and "factory PI" not in md
+    assert "| behaviour clone |" in md and "| logged behaviour |" in md and "change vs clone" in md
+    # the simulated mill keeps its factory PI, and trains no clone
+    sim = runs["summaries"][0]["final"]
+    assert sim["pi"].startswith("factory PI") and "clone" not in sim["pnn"]["steady"]["baselines"]
 
 
 def test_learning_curves_have_the_pi_baseline_on_the_same_episodes(runs, reports):

@@ -9,6 +9,9 @@
 #   controllers take over from the same factory-PI head end), with the yardsticks on the
 #   plant (PI without operators, re-tuned PI, oracle, holding the setpoints);
 # - paper: `final_episodes` episodes of `horizon` steps from coil starts (the paper's).
+# A mill's own data has no factory PI to compare with (the tool's generic PI is not the
+# mill's controller): its steady baselines are the logged behaviour over the same windows and
+# a behaviour clone of the logged controller (config `clone`, BC) in the same learned model.
 defaults:
   - /schema/eval@_here_
   - _self_
@@ -24,3 +27,4 @@ seed: 1000
 protocol: steady     # the headline of the summary and the report: steady or paper
 steady_start: 50     # [samples] after the head end (the PI holds its presets for 20)
 steady_horizon: 250  # [samples] steady rolling scored over this many samples
+clone_steps: 3000    # updates of the behaviour clone (a mill's own data; 0: none)

@@ -155,6 +155,7 @@ class RootConfig:
     mdp: Any = None
     model: Any = None
     algo: Any = None
+    clone: Any = None
     eval: Any = None
     logger: Any = None
 
