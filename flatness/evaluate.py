@@ -484,6 +484,8 @@ def steady_comparison(
         if k in ("policy", "pi")
     }
     traces.update({f"{k}_action": actions[k].clone() for k in ("policy", "pi")})
+    # where the window starts, the same for every controller (at the handover)
+    traces["initial_observation"] = windows["policy"]["observation"][:, 0].clone()
     return result, traces
 
 
@@ -772,6 +774,16 @@ class Evaluator:
         if "plant_policy_flatness" in traces:
             info["plant"] = {
                 "start": {"coil_id": None, "simulated": True, "env_seed": self.params.seed}
+            }
+        if "pnn_steady_initial_observation" in traces:  # the steady protocol's episode 0
+            p = self.params
+            info["steady"] = {
+                "steps": [p.steady_start, p.steady_start + p.steady_horizon],
+                "pnn": {
+                    "start": trace_start(
+                        self.test, meta, traces["pnn_steady_initial_observation"][0]
+                    )
+                },
             }
         return info
 

@@ -402,9 +402,10 @@ def best_group(groups: pd.DataFrame) -> str:
 
 
 def fig_traces(run: Path, label: str) -> Figure | None:
-    """One episode of ``run``'s policy against the factory PI from the same start: signed
-    flatness per reference point (left) beside the actuator setpoints with their bounds
-    (right). None when the run stored no traces (no comparison with PI)."""
+    """One episode of ``run``'s policy against the PI from the same start: signed flatness
+    per reference point (left) beside the actuator setpoints with their bounds (right), of
+    the headline protocol (steady rolling where the run has its traces, else the paper's 50
+    steps from a coil start). None when the run stored no traces (no comparison with PI)."""
     tr = RunDir(run).traces()
     if tr is None:
         return None
@@ -412,23 +413,26 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     signals, dt = run_signals(summary)
     info = summary.get("traces") or {}
     where = "plant" if "plant_policy_flatness" in tr else "pnn"
+    steady = summary["final"].get("protocol") == "steady" and f"{where}_steady_pi_flatness" in tr
+    key = f"{where}_steady" if steady else where
     k = int(info.get("episode", 0))
     unit, scale = ("s", dt) if dt else ("samples", 1.0)
-    flat = {who: tr[f"{where}_{who}_flatness"][k] for who in ("pi", "policy")}
-    n_episodes, horizon = tr[f"{where}_policy_flatness"].shape[:2]
-    t = np.arange(1, horizon + 1) * scale  # flatness measured after each step
-    if f"{where}_initial_observation" in tr:  # the common start, at t = 0
-        start = tr[f"{where}_initial_observation"][k, : schema.N_FLATNESS]
+    flat = {who: tr[f"{key}_{who}_flatness"][k] for who in ("pi", "policy")}
+    n_episodes, horizon = tr[f"{key}_policy_flatness"].shape[:2]
+    first = (info.get("steady") or {}).get("steps", [0])[0] if steady else 0
+    t = (first + np.arange(1, horizon + 1)) * scale  # flatness measured after each step
+    if f"{key}_initial_observation" in tr:  # the common start, at t = first
+        start = tr[f"{key}_initial_observation"][k, : schema.N_FLATNESS]
         flat = {who: np.vstack([start, v]) for who, v in flat.items()}
-        t = np.arange(0, horizon + 1) * scale
+        t = (first + np.arange(0, horizon + 1)) * scale
     actions = (
-        {who: tr[f"{where}_{who}_action"][k] for who in ("pi", "policy")}
-        if f"{where}_policy_action" in tr
+        {who: tr[f"{key}_{who}_action"][k] for who in ("pi", "policy")}
+        if f"{key}_policy_action" in tr
         else None
     )
     res = summary["final"].get(where, {})
-    res = res.get("paper", res)  # the traced episodes are the paper protocol's
-    head = res.get("phases", {}).get("head", {}).get("steps")
+    res = res.get("paper", res)
+    head = None if steady else res.get("phases", {}).get("head", {}).get("steps")
     generic = str(summary["final"].get("pi", "")).startswith("generic")
     pi = "generic PI (not the mill's)" if generic else "factory PI"
     style = {
@@ -465,13 +469,13 @@ def fig_traces(run: Path, label: str) -> Figure | None:
             ax.set_title(panel_title(sig))
             ax.set_ylabel(f"flatness [{sig['unit']}]")
         if actions is not None:
-            ta = np.arange(0, horizon + 1) * scale  # setpoint k is held from t_k to t_k+1
+            ta = (first + np.arange(0, horizon + 1)) * scale  # setpoint k: from t_k to t_k+1
             _plot_setpoints(axes[:, 1], ta, actions, act_sigs, style)
         for ax in axes[-1]:
             ax.set_xlabel(f"time [{unit}]")
         _shared_legend(fig, axes)
         period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
-        head_line, coil = _trace_origin(where, info, dt, unit)
+        head_line, coil = _trace_origin(where, info, dt, unit, steady)
         missing = "" if actions is not None else " (this run stored no actuator setpoints)"
         fig.suptitle(
             f"{head_line}\n{pi} against the policy, same start and noise{missing}"
@@ -504,19 +508,27 @@ def _shared_legend(fig: Figure, axes) -> None:
     fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=len(handles))
 
 
-def _trace_origin(where: str, info: dict[str, Any], dt: float | None, unit: str):
+def _trace_origin(
+    where: str, info: dict[str, Any], dt: float | None, unit: str, steady: bool = False
+):
     """The title's first line and where the traced episode comes from."""
+    protocol = "steady rolling" if steady else "from a coil start"
     if where == "plant":
         seed = (info.get("plant") or {}).get("start", {}).get("env_seed")
         coil = "a simulated coil" + (f" (MillEnv seed {seed})" if seed is not None else "")
-        return "One episode on the true plant (the simulated mill)", coil
-    start = (info.get("pnn") or {}).get("start")
+        if steady:
+            a = info["steady"]["steps"][0]
+            coil += f", every controller taking over at sample {a} from the same PI head end"
+        return f"One episode on the true plant (the simulated mill), {protocol}", coil
+    start = ((info.get("steady") if steady else info) or {}).get("pnn", {}).get("start")
     if start:
         at = start["step"] * dt if dt else start["step"]
         coil = f"logged coil {start['coil_id']} from t = {at:.3g} {unit} into the coil"
+        if steady:
+            coil += ", every controller warm-started from the setpoints logged there"
     else:
         coil = "a logged coil start"
-    return "One episode in the PNN model of the mill (no true plant: a model rollout)", coil
+    return f"One episode in the PNN model of the mill (a model rollout), {protocol}", coil
 
 
 def _where(runs: pd.DataFrame) -> str:

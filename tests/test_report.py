@@ -170,7 +170,7 @@ def test_traces_show_flatness_beside_the_four_actuators_with_bounds_in_seconds(r
     summary = runs["summaries"][0]
     signals = {s["name"]: s for s in summary["traces"]["signals"]}
     tr = np.load(runs["run"] / "eval_traces.npz")
-    where = "plant"  # the simulated mill: the true plant is traced
+    where = "plant_steady"  # the simulated mill: the true plant, the headline protocol
     for j, name in enumerate(schema.ACTION_NAMES):
         ax = axes[j, 1]
         assert name in ax.get_title() and f"[{schema.SIGNALS[name].unit}]" in ax.get_ylabel()
@@ -188,8 +188,14 @@ def test_traces_show_flatness_beside_the_four_actuators_with_bounds_in_seconds(r
         assert axes[i, 0].get_title().startswith(name) and "[I]" in axes[i, 0].get_ylabel()
     assert axes[-1, 0].get_xlabel() == "time [s]" == axes[-1, 1].get_xlabel()
     t = axes[0, 0].get_lines()[0].get_xdata()
-    assert t[0] == 0 and t[-1] == pytest.approx(50 * 0.2)  # 50 samples of 0.2 s
-    assert "MillEnv seed 1000" in fig.get_suptitle() and "episode 1 of 32" in fig.get_suptitle()
+    # steady rolling: samples 50-150 (eval.steady_horizon=100) of 0.2 s, from the handover on
+    assert t[0] == pytest.approx(50 * 0.2) and t[-1] == pytest.approx(150 * 0.2)
+    title = fig.get_suptitle()
+    assert "MillEnv seed 1000" in title and "episode 1 of 32" in title
+    assert "steady rolling" in title and "taking over at sample 50" in title
+    np.testing.assert_allclose(  # the flatness at the handover, the same for both
+        axes[0, 0].get_lines()[0].get_ydata()[0], tr["plant_steady_initial_observation"][0, 0]
+    )
 
 
 def test_historian_run_names_the_mills_tags_and_coil_and_has_no_reality_gap(runs, reports):
@@ -200,9 +206,10 @@ def test_historian_run_names_the_mills_tags_and_coil_and_has_no_reality_gap(runs
     for name, tag in TAGS.items():
         if name in schema.SIGNALS:
             assert any(t.startswith(tag) for t in titles), (tag, titles)
-    start = runs["summaries"]["historian"]["traces"]["pnn"]["start"]
-    assert re.fullmatch(r"C\d{5}", start["coil_id"])
+    start = runs["summaries"]["historian"]["traces"]["steady"]["pnn"]["start"]  # headline
+    assert re.fullmatch(r"C\d{5}", start["coil_id"]) and start["step"] >= 50
     assert f"logged coil {start['coil_id']}" in fig.get_suptitle()
+    assert "steady rolling" in fig.get_suptitle()
     ticks = [t.get_text() for t in rep.figures["mean_std"].axes[0].get_xticklabels()]
     assert ticks[0].startswith("FLT_DS_EDGE")
     out = runs["tmp"] / "historian-report"
