@@ -419,7 +419,7 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     unit, scale = ("s", dt) if dt else ("samples", 1.0)
     flat = {who: tr[f"{key}_{who}_flatness"][k] for who in ("pi", "policy")}
     n_episodes, horizon = tr[f"{key}_policy_flatness"].shape[:2]
-    first = (info.get("steady") or {}).get("steps", [0])[0] if steady else 0
+    first = summary["final"][where]["steady"]["steps"][0] if steady else 0  # the handover
     t = (first + np.arange(1, horizon + 1)) * scale  # flatness measured after each step
     if f"{key}_initial_observation" in tr:  # the common start, at t = first
         start = tr[f"{key}_initial_observation"][k, : schema.N_FLATNESS]
@@ -475,7 +475,7 @@ def fig_traces(run: Path, label: str) -> Figure | None:
             ax.set_xlabel(f"time [{unit}]")
         _shared_legend(fig, axes)
         period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
-        head_line, coil = _trace_origin(where, info, dt, unit, steady)
+        head_line, coil = _trace_origin(where, info, dt, unit, first if steady else None)
         missing = "" if actions is not None else " (this run stored no actuator setpoints)"
         fig.suptitle(
             f"{head_line}\n{pi} against the policy, same start and noise{missing}"
@@ -509,18 +509,23 @@ def _shared_legend(fig: Figure, axes) -> None:
 
 
 def _trace_origin(
-    where: str, info: dict[str, Any], dt: float | None, unit: str, steady: bool = False
+    where: str, info: dict[str, Any], dt: float | None, unit: str, handover: int | None = None
 ):
-    """The title's first line and where the traced episode comes from."""
+    """The title's first line and where the traced episode comes from (``handover``: the
+    sample where a steady-rolling episode starts; None: the paper's, from a coil start)."""
+    steady = handover is not None
     protocol = "steady rolling" if steady else "from a coil start"
     if where == "plant":
         seed = (info.get("plant") or {}).get("start", {}).get("env_seed")
         coil = "a simulated coil" + (f" (MillEnv seed {seed})" if seed is not None else "")
         if steady:
-            a = info["steady"]["steps"][0]
-            coil += f", every controller taking over at sample {a} from the same PI head end"
+            coil += f", every controller taking over at sample {handover} from the same PI head end"
         return f"One episode on the true plant (the simulated mill), {protocol}", coil
     start = ((info.get("steady") if steady else info) or {}).get("pnn", {}).get("start")
+    if steady and not start:  # a run from before the steady episode's start was recorded
+        return f"One episode in the PNN model of the mill (a model rollout), {protocol}", (
+            f"a logged test-coil state at sample >= {handover}"
+        )
     if start:
         at = start["step"] * dt if dt else start["step"]
         coil = f"logged coil {start['coil_id']} from t = {at:.3g} {unit} into the coil"
