@@ -663,6 +663,7 @@ class Evaluator:
         final["pi"] = FACTORY_PI if self.pi_params is not None else GENERIC_PI
         if self.pi_params is None and "steady" in final["pnn"]:
             final["reference"] = "clone" if clone is not None else "logged"
+        add_flat_views(final)
         return final, traces, curve_pi
 
     def pnn_steady(
@@ -786,6 +787,24 @@ class Evaluator:
                 },
             }
         return info
+
+
+def add_flat_views(final: dict[str, Any]) -> None:
+    """The documented flat paths of ``summary.json`` beside the nested results (the same
+    numbers): ``final.<env>.<protocol>.policy_mean_abs`` / ``pi_mean_abs`` and
+    ``final.plant.baselines.<name>.steady.mean_abs``."""
+    for where in ("pnn", "plant"):
+        for protocol in PROTOCOLS:
+            res = (final.get(where) or {}).get(protocol)
+            if res:
+                res["policy_mean_abs"] = list(res["policy"]["mean_abs"])
+                res["pi_mean_abs"] = list(res["pi"]["mean_abs"])
+    steady = (final.get("plant") or {}).get("steady")
+    if steady:
+        final["plant"]["baselines"] = {
+            name: {"steady": {"mean_abs": list(b["mean_abs"])}}
+            for name, b in steady.get("baselines", {}).items()
+        }
 
 
 # What results["pi"] names in the final comparison: the controller that made the simulated

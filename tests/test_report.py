@@ -255,6 +255,22 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
     assert sim["pi"].startswith("factory PI") and "clone" not in sim["pnn"]["steady"]["baselines"]
 
 
+def test_summary_json_has_the_documented_paths(runs):
+    final = runs["summaries"][0]["final"]
+    for where in ("pnn", "plant"):
+        for protocol in ("steady", "paper"):
+            res = final[where][protocol]
+            assert res["policy_mean_abs"] == res["policy"]["mean_abs"]
+            assert res["pi_mean_abs"] == res["pi"]["mean_abs"]
+            for key in ("steps", "mean_abs_change_pct", "std_abs_change_pct", "ci95"):
+                assert key in res, (where, protocol, key)
+    steady = final["plant"]["steady"]
+    for name in ("pi_quiet", "pi_retuned", "oracle", "hold"):
+        got = final["plant"]["baselines"][name]["steady"]["mean_abs"]
+        assert got == steady["baselines"][name]["mean_abs"] and len(got) == 4
+    assert len(steady["gap_closed"]) == 4
+
+
 def test_learning_curves_have_the_pi_baseline_on_the_same_episodes(runs, reports):
     fig = reports["run"].figures["learning_curves"]
     pi = runs["summaries"][0]["eval_setting"]["curve_pi_return"]

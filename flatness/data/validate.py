@@ -272,7 +272,10 @@ def report_lines(report: Mapping[str, Any], cached: bool = False) -> list[str]:
         out.append(f"  STOP: {t['message']}")
     outside = {k: v for k, v in report["flatness_outside_table1"].items() if v}
     if outside:
-        out.append(f"  flatness outside the Table 1 ranges (kept, counted): {outside}")
+        out.append(
+            f"  flatness outside the Table 1 ranges (kept, counted): {outside} (the paper's data, "
+            "not limits; its flatness_4 <= 0.5 I is that of a mill aiming at tight edges)"
+        )
     for w in report.get("warnings", []):
         out.append(f"  warning: {w}")
     return out
