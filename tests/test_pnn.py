@@ -178,6 +178,7 @@ def test_disagreement_grows_off_the_data(mill):
         assert torch.equal(start["observation"], test["observation"])
         start["action"] = action
         out[name] = env.step(start)["next", "model_disagreement"].mean()
+    print(f"\ndisagreement {out['logged']:.3f} I at logged actions, {out['far']:.3f} at the bounds")
     assert out["far"] > 2 * out["logged"], out
 
 
@@ -194,6 +195,7 @@ def test_pnn_under_pi_matches_the_true_plant(mill):
     learned = closed_loop(model_env, PIController(batch_size=b, seed=5), steps)
     torch.testing.assert_close(learned["observation"][:, 0], start)
     t, m = flatness_stats(true)["mean_abs_all"], flatness_stats(learned)["mean_abs_all"]
+    print(f"\nunder the PI, mean |flatness - target|: PNN {m:.3f} I, true plant {t:.3f} I")
     assert abs(m - t) / t < 0.15, (t, m)
 
 
