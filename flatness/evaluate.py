@@ -440,8 +440,9 @@ def steady_comparison(
     the states the env drew).
 
     ``versus``: baselines the policy is also compared with as with the PI (``result["versus"]
-    [name]``: % change of mean and STD, paired bootstrap intervals), e.g. the behaviour clone
-    that stands for a mill's own controller.
+    [name]``: the *policy's* % change of mean and STD against that baseline, paired bootstrap
+    intervals), e.g. the behaviour clone that stands for a mill's own controller; a
+    baseline's own ``mean_abs_change_pct`` is that baseline against the PI.
     """
     params = pi_params if pi_params is not None else PIParams()
     kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
@@ -468,7 +469,7 @@ def steady_comparison(
         "policy": stats["policy"],
         "pi": stats["pi"],
         **_against(stats, err, "pi", n_boot, env_seed),
-        "baselines": {k: stats[k] for k in kinds if k not in ("pi", "policy")},
+        "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
     }
     for base in result["baselines"].values():
         base["mean_abs_change_pct"] = percent_change(base["mean_abs"], stats["pi"]["mean_abs"])
@@ -812,9 +813,15 @@ def add_flat_views(final: dict[str, Any]) -> None:
 FACTORY_PI = "factory PI (the controller that made the simulated data)"
 GENERIC_PI = (
     "generic PI (flatness.plant.pi defaults), not the mill's controller: the mill's own "
-    "baselines are the logged behaviour and the behaviour clone"
+    "baselines are the logged behaviour (and the behaviour clone, where final.reference says "
+    "so)"
 )
-CLONE = "behaviour clone of the logged controller (BC, in the learned model)"
+
+
+def generic_pi(final: dict[str, Any]) -> bool:
+    """Whether a run's final comparison is against the tool's generic PI (a mill's own data,
+    no known controller), also for runs from before the label read "generic PI"."""
+    return "generic" in str(final.get("pi", ""))
 
 
 def disagreement_reference(pnn: dict[str, Any]) -> float:

@@ -35,10 +35,10 @@ from flatness.data.mdp import observation_names
 from flatness.data.replay import make_replay_buffer
 from flatness.data.validate import report_lines
 from flatness.envs import steady_windows
-from flatness.evaluate import EvalParams, Evaluator, disagreement_reference
+from flatness.evaluate import EvalParams, Evaluator, disagreement_reference, generic_pi
 from flatness.models import physical_policy
 from flatness.models.evaluation import ModelSettings, evaluation_model, read_model_config
-from flatness.objectives import AlgoSpec, build_algorithm, make_loss, read_algo
+from flatness.objectives import AlgoSpec, NonFiniteError, build_algorithm, make_loss, read_algo
 from flatness.policy import save_policy
 from flatness.runs import (
     LOGGERS,
@@ -58,6 +58,8 @@ from flatness.training import Loop, ScheduleParams
 
 # keys a resumed run may change: the flag itself
 RESUMABLE_CHANGES = ("resume",)
+# ... and what is used only after the training loop, never checkpointed: the behaviour clone
+RESUMABLE_PREFIXES = ("clone.", "eval.clone_steps")
 
 
 @dataclass
@@ -128,7 +130,10 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
     )
     check_protocol(settings)
     dim = len(observation_names(request.mdp))
-    make_loss(algo, {"mean": [0.0] * dim, "std": [1.0] * dim})
+    placeholder = {"mean": [0.0] * dim, "std": [1.0] * dim}
+    make_loss(algo, placeholder)
+    if settings.clone is not None:  # the clone trains after the main loop: checked now
+        make_loss(settings.clone, placeholder)
     return settings
 
 
@@ -166,7 +171,11 @@ def check_resume(saved: dict[str, Any], current: dict[str, Any]) -> None:
     """A resumed run must have the config of the run it continues."""
     a, b = flat_config(saved), flat_config(current)
     changed = sorted(
-        k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES
+        k
+        for k in set(a) | set(b)
+        if a.get(k) != b.get(k)
+        and k not in RESUMABLE_CHANGES
+        and not k.startswith(RESUMABLE_PREFIXES)
     )
     if changed:
         shown = ", ".join(f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in changed[:8])
@@ -215,8 +224,10 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
         progress=progress,
     )
     train_seconds = loop.run(start, metrics)
-    clone = behaviour_clone(settings, td, meta, progress)
+    clone, clone_note = behaviour_clone(settings, td, meta, evaluator, progress)
     final, traces, curve_pi = evaluator.final(agent.policy(), clone)
+    if clone_note:
+        final["clone_note"] = clone_note
     if traces:
         run.write_traces(traces)
     agent.save_policy(run / POLICY, policy_info(settings, run, meta, td), meta)
@@ -236,21 +247,29 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     return summary
 
 
-def behaviour_clone(settings: RunSettings, td, meta: dict[str, Any], progress: bool):
+def behaviour_clone(
+    settings: RunSettings, td, meta: dict[str, Any], evaluator: Evaluator, progress: bool
+) -> tuple[Any, str | None]:
     """A mill's own data (no known factory controller): the logged controller cloned
     (``clone``, ``eval.clone_steps`` updates on the train split, seeded by ``seed``) as a
-    policy in physical units, the data's own baseline in the learned model; None for the
-    simulated mill, with ``eval.clone_steps=0``, or for increment actions."""
+    policy in physical units, the data's own baseline in steady rolling in the learned model,
+    and a note when it could not be trained. ``(None, None)`` for the simulated mill, with
+    ``eval.clone_steps=0`` or no ``clone``, for increment actions, or where the test coils
+    are too short for steady rolling."""
     steps = settings.eval.clone_steps
     known = settings.dataset.controller is not None  # the simulated mill: its factory PI
-    if known or settings.clone is None or not steps or meta["mdp"]["action_kind"] != "absolute":
-        return None
+    wanted = settings.clone is not None and steps and evaluator.steady_pool is not None
+    if known or not wanted or meta["mdp"]["action_kind"] != "absolute":
+        return None, None
     clone = Agent.build(dataclasses.replace(settings, algo=settings.clone), td, meta)
     if progress:
         print(f"behaviour clone of the logged controller ({settings.clone.name}, {steps} updates)")
-    for _ in range(steps):
-        clone.updater.update(clone.buffer.sample())
-    return clone.policy()
+    try:
+        for _ in range(steps):
+            clone.updater.update(clone.buffer.sample())
+    except NonFiniteError as err:  # the run's own training is done: keep it, drop the clone
+        return None, f"no behaviour clone: its training failed ({err}); see clone.*"
+    return clone.policy(), None
 
 
 @dataclass
@@ -340,12 +359,15 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
     if ep.protocol == "steady" and meta["mdp"]["action_kind"] == "absolute":
         # the data must support the headline protocol: checked before the model is fitted
         steady_windows(td, meta, ep.split, ep.steady_start, ep.steady_horizon)
-    n_train, batch_size = meta["split_transitions"]["train"], settings.algo.update.batch_size
-    if batch_size > n_train:
-        raise ConfigError(
-            f"algo.batch_size={batch_size} is larger than the {n_train} train transitions of "
-            "the dataset; lower algo.batch_size or use more data (data.num_coils)"
-        )
+    n_train = meta["split_transitions"]["train"]
+    clone = settings.clone if settings.dataset.controller is None else None  # used: a mill's
+    for key, algo in (("algo", settings.algo), ("clone", clone)):
+        batch_size = algo.update.batch_size if algo is not None else 0
+        if batch_size > n_train:
+            raise ConfigError(
+                f"{key}.batch_size={batch_size} is larger than the {n_train} train transitions "
+                f"of the dataset; lower {key}.batch_size or use more data (data.num_coils)"
+            )
     return path, td, meta
 
 
@@ -502,7 +524,7 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     ]
     curve, setting = summary["eval_curve"], summary.get("eval_setting") or {}
     final = summary["final"]
-    generic = str(final.get("pi", "")).startswith("generic")
+    generic = generic_pi(final)
     pi_name = "the generic PI (not the mill's controller)" if generic else "factory PI"
     if curve:
         size = (
@@ -525,10 +547,13 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         )
     headline = final.get("protocol", "paper")
     if generic:
+        clone = " and the behaviour clone of its controller" * (final.get("reference") == "clone")
         lines.append(
-            "  a mill's own data: its baselines are the logged behaviour and the behaviour "
-            "clone of its controller; the generic PI of flatness.plant.pi is not the mill's"
+            f"  a mill's own data: its baselines are the logged behaviour{clone}; the generic "
+            "PI of flatness.plant.pi is not the mill's controller"
         )
+    if final.get("clone_note"):
+        lines.append(f"  {final['clone_note']}")
     order = (headline, "paper" if headline == "steady" else "steady")
     for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
         res = final.get(where)

@@ -6,13 +6,16 @@
 Runs are grouped by their overrides without the seed (``algo=cql``, ``algo.loss.alpha=20``,
 ...), so a group is one configuration over its seeds. The figures speak the mill's language:
 signals by their tag in the mill's log (``data.columns`` of a historian export, the schema
-names for the simulator), a unit on every axis, time in seconds. Written to ``DIR/report/``:
+names for the simulator), a unit on every axis, time in seconds. "The PI" is the factory PI
+that made the simulated data, or, for a mill's own data, the tool's generic PI, labelled so
+everywhere. Written to ``DIR/report/``:
 
 * ``learning_curves.png|pdf`` — the return in the PNN model against gradient updates, mean ±
-  std over seeds per group, with the factory PI's return on the same evaluation episodes as
+  std over seeds per group, with the PI's return on the same evaluation episodes as
   a baseline and, on the right axis, the same scale as mean |flatness| per sample;
-* ``traces.png|pdf`` — one episode of the best group's first seed against the factory PI
-  from the same start, on the true plant when there is one, else in the PNN (naming the
+* ``traces.png|pdf`` — one episode of the best group's first seed against the PI from the
+  same start, of the headline protocol (steady rolling from the handover, or the paper's
+  from a coil start), on the true plant when there is one, else in the PNN (naming the
   logged coil it starts from): signed flatness per reference point beside the four actuator
   setpoints (rolling force, WR bending, IR bending, tilting) with their bounds;
 * ``mean_std.png|pdf`` — mean and STD of |flatness| per reference point, PI against each
@@ -27,7 +30,9 @@ Statistics follow the rliable recommendations (Agarwal et al. 2021), computed wi
 the interquartile mean (IQM) over seeds with a percentile bootstrap 95 % interval
 (resampling seeds within each group: one task, so stratified = per group), and the
 probability of improvement ``P(X > Y)`` between groups over pairs of seeds (and against the
-factory PI: the share of seeds whose policy beats the PI on the same episodes).
+PI: the share of seeds whose policy beats the PI on the same episodes). ``report.md`` adds
+the yardsticks on the true plant and, for a mill's own data, the policies against its logged
+behaviour and the behaviour clone of its controller.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from flatness import schema  # noqa: E402
+from flatness.evaluate import generic_pi  # noqa: E402
 from flatness.runs import RunDir, find_runs  # noqa: E402
 
 FIGURES = ("learning_curves", "traces", "mean_std", "reality_gap", "disagreement")
@@ -119,7 +125,13 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
         row["horizon"] = row["curve_horizon"] = setting.get("steps")
         row["sample_period_s"] = run_signals(s)[1]
         row["protocol"] = headline or "paper"
-        row["pi_generic"] = str(final.get("pi", "")).startswith("generic")  # a mill's data
+        row["pi_generic"] = generic_pi(final)  # a mill's own data: the tool's generic PI
+        own = (final.get("pnn") or {}).get("steady") or {}  # its own baselines: steady, PNN
+        for i, v in enumerate(own.get("policy", {}).get("mean_abs", [])):
+            row[f"own_policy_mean_{i + 1}"] = v
+        for name in ("logged", "clone"):
+            for i, v in enumerate(own.get("baselines", {}).get(name, {}).get("mean_abs", [])):
+                row[f"own_{name}_mean_{i + 1}"] = v
         for where in ("pnn", "plant"):
             res = final.get(where)
             if not res:
@@ -133,12 +145,6 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             for name, base in res.get("baselines", {}).items():
                 for i, v in enumerate(base["mean_abs"]):
                     row[f"{where}_{name}_mean_{i + 1}"] = v
-            for name, vs in res.get("versus", {}).items():
-                for i, v in enumerate(vs["mean_abs_change_pct"]):
-                    row[f"{where}_vs_{name}_change_{i + 1}"] = v
-                    lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
-                    row[f"{where}_vs_{name}_change_lo_{i + 1}"] = lo
-                    row[f"{where}_vs_{name}_change_hi_{i + 1}"] = hi
             row[f"{where}_return"] = res["policy"]["return"]
             row[f"{where}_pi_return"] = res["pi"]["return"]
             row[f"{where}_episodes"] = res.get("episodes")
@@ -167,6 +173,11 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             row["disagreement_reference"] = max(
                 row["disagreement_logged_p95"] or 0.0, pnn["pi"].get("disagreement_p95", 0.0)
             )
+        vs = own.get("versus", {}).get("clone")
+        for i, v in enumerate(vs["mean_abs_change_pct"] if vs else []):
+            lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
+            row[f"own_vs_clone_change_{i + 1}"] = v
+            row[f"own_vs_clone_change_lo_{i + 1}"], row[f"own_vs_clone_change_hi_{i + 1}"] = lo, hi
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -276,7 +287,7 @@ def group_table(runs: pd.DataFrame) -> pd.DataFrame:
 
 def improvement_table(runs: pd.DataFrame, where: str = "pnn") -> pd.DataFrame:
     """``P(row beats column)`` over seed pairs, between groups when there are at least two,
-    and against the factory PI (column ``factory PI``: each seed's policy against the PI on
+    and against the PI (column :func:`pi_name`: each seed's policy against the PI on
     the same episodes, ties counting half). Empty when ``where`` has no returns."""
     col = f"{where}_return"
     if col not in runs or runs[col].isna().all():
@@ -336,7 +347,7 @@ def _position(sig: dict[str, Any]) -> str:
 
 
 def fig_learning_curves(runs: pd.DataFrame) -> Figure:
-    """Return in the PNN against updates per group, with the factory PI's return on the same
+    """Return in the PNN against updates per group, with the PI's return on the same
     evaluation episodes as a horizontal baseline."""
     colors = group_colors(runs)
     episodes = _unique(_column(runs, "curve_episodes"))
@@ -413,13 +424,11 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     signals, dt = run_signals(summary)
     info = summary.get("traces") or {}
     where = "plant" if "plant_policy_flatness" in tr else "pnn"
-    steady = summary["final"].get("protocol") == "steady" and f"{where}_steady_pi_flatness" in tr
-    key = f"{where}_steady" if steady else where
+    key, steady, first, head = _trace_window(tr, summary, where)
     k = int(info.get("episode", 0))
     unit, scale = ("s", dt) if dt else ("samples", 1.0)
     flat = {who: tr[f"{key}_{who}_flatness"][k] for who in ("pi", "policy")}
     n_episodes, horizon = tr[f"{key}_policy_flatness"].shape[:2]
-    first = summary["final"][where]["steady"]["steps"][0] if steady else 0  # the handover
     t = (first + np.arange(1, horizon + 1)) * scale  # flatness measured after each step
     if f"{key}_initial_observation" in tr:  # the common start, at t = first
         start = tr[f"{key}_initial_observation"][k, : schema.N_FLATNESS]
@@ -430,11 +439,7 @@ def fig_traces(run: Path, label: str) -> Figure | None:
         if f"{key}_policy_action" in tr
         else None
     )
-    res = summary["final"].get(where, {})
-    res = res.get("paper", res)
-    head = None if steady else res.get("phases", {}).get("head", {}).get("steps")
-    generic = str(summary["final"].get("pi", "")).startswith("generic")
-    pi = "generic PI (not the mill's)" if generic else "factory PI"
+    pi = "generic PI (not the mill's)" if generic_pi(summary["final"]) else "factory PI"
     style = {
         "pi": {"color": PI_COLOR, "label": pi, "lw": 1.6},
         "policy": {"color": PALETTE[0], "label": f"policy: {label}", "lw": 1.6},
@@ -482,6 +487,23 @@ def fig_traces(run: Path, label: str) -> Figure | None:
             f"\n{coil}, episode {k + 1} of {n_episodes}{period}"
         )
     return fig
+
+
+def _trace_window(tr, summary: dict[str, Any], where: str):
+    """Which traced episode the figure shows: ``(traces key, steady?, the coil sample it
+    starts at, the head end's samples or None)``; steady rolling where it is the headline and
+    the run stored its traces (from the handover; in the PNN from the logged state's own
+    sample), else the paper protocol's episode from a coil start."""
+    final, info = summary["final"], summary.get("traces") or {}
+    if final.get("protocol") == "steady" and f"{where}_steady_pi_flatness" in tr:
+        first = final[where]["steady"]["steps"][0]  # the handover
+        logged = ((info.get("steady") or {}).get("pnn") or {}).get("start")
+        if where == "pnn" and logged:
+            first = int(logged["step"])
+        return f"{where}_steady", True, first, None
+    res = final.get(where, {})
+    res = res.get("paper", res)
+    return where, False, 0, res.get("phases", {}).get("head", {}).get("steps")
 
 
 def _plot_setpoints(axes, t, actions, signals, style) -> None:
@@ -973,6 +995,8 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
     model, steady rolling, and the policy's change against the clone."""
     if not bool(runs.get("pi_generic", pd.Series(dtype=bool)).any()):
         return []
+    if "own_policy_mean_1" not in runs:  # the test coils were too short for steady rolling
+        return []
     n = schema.N_FLATNESS
     md = [
         "## Against the mill's own controller (steady rolling in the learned model)",
@@ -992,16 +1016,16 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
         return f"| {label} | " + " | ".join(_fmt(v) for v in values) + " |"
 
     for name, label in (("logged", "logged behaviour"), ("clone", "behaviour clone")):
-        if f"pnn_{name}_mean_1" in runs:
-            md.append(row(label, [runs[f"pnn_{name}_mean_{i + 1}"].mean() for i in range(n)]))
+        if f"own_{name}_mean_1" in runs:
+            md.append(row(label, [runs[f"own_{name}_mean_{i + 1}"].mean() for i in range(n)]))
     for name in ordered_groups(runs):
         g = runs[runs.group == name]
-        md.append(row(f"**{name}**", [g[f"pnn_policy_mean_{i + 1}"].mean() for i in range(n)]))
-        if "pnn_vs_clone_change_1" in g:
+        md.append(row(f"**{name}**", [g[f"own_policy_mean_{i + 1}"].mean() for i in range(n)]))
+        if "own_vs_clone_change_1" in g and g["own_vs_clone_change_1"].notna().all():
             cells = [
-                f"{g[f'pnn_vs_clone_change_{i}'].mean():+.1f} "
-                f"[{g[f'pnn_vs_clone_change_lo_{i}'].min():+.1f}, "
-                f"{g[f'pnn_vs_clone_change_hi_{i}'].max():+.1f}]"
+                f"{g[f'own_vs_clone_change_{i}'].mean():+.1f} "
+                f"[{g[f'own_vs_clone_change_lo_{i}'].min():+.1f}, "
+                f"{g[f'own_vs_clone_change_hi_{i}'].max():+.1f}]"
                 for i in range(1, n + 1)
             ]
             md.append(f"| {name}: change vs clone [%] | " + " | ".join(cells) + " |")

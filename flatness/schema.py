@@ -70,10 +70,11 @@ N_FLATNESS = len(FLATNESS)
 DEFAULT_TARGET: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
 # The target curve that the paper's Table 1 implies its mill ran at (tight edges, loose
 # quarters: shape components (0, -1.7, 0, -1.4) I at the sensors). Under integral control
-# only the component without an actuator (the cubic) can keep a sensor off its target, and a
-# cubic offset is odd across the width, so flatness_4 below 0.5 I 99.5 % of the time (Table
-# 1) needs a target below zero at the edges. ``mdp.target`` set to this curve reproduces the
-# Table 1 flatness ranges (tests/test_plant.py); the calibration record is in the README.
+# the offsets that persist are the deadbands' (of either sign, coil by coil) and the one of
+# the component without an actuator (the cubic), which is odd across the width, so flatness_4
+# below 0.5 I 99.5 % of the time (Table 1) needs a target below zero at the edges.
+# ``mdp.target`` set to this curve reproduces the Table 1 flatness ranges
+# (tests/test_plant.py); the calibration record is in the README.
 TABLE1_TARGET: tuple[float, ...] = (-1.506612, 0.5032, 0.5032, -1.506612)
 N_ACTIONS = len(ACTUATORS)
 

@@ -78,11 +78,21 @@ def runs(tmp_path_factory):
     columns = [f"data.columns.{k}={v}" for k, v in TAGS.items()]
     cfg = compose_cfg(tmp, "data=historian", f"data.path={tmp / 'mill.csv'}", *columns, *SMOKE)
     summaries["historian"] = train(cfg, tmp / "historian", progress=False)
+    cfg = compose_cfg(
+        tmp,
+        "data=historian",
+        f"data.path={tmp / 'mill.csv'}",
+        *columns,
+        *SMOKE,
+        "eval.protocol=paper",
+    )
+    summaries["historian_paper"] = train(cfg, tmp / "historian_paper", progress=False)
     return {
         "tmp": tmp,
         "run": sweep / "0",
         "sweep": sweep,
         "historian": tmp / "historian",
+        "historian_paper": tmp / "historian_paper",
         "summaries": summaries,
     }
 
@@ -210,6 +220,9 @@ def test_historian_run_names_the_mills_tags_and_coil_and_has_no_reality_gap(runs
     assert re.fullmatch(r"C\d{5}", start["coil_id"]) and start["step"] >= 50
     assert f"logged coil {start['coil_id']}" in fig.get_suptitle()
     assert "steady rolling" in fig.get_suptitle()
+    t = fig.axes[0].get_lines()[0].get_xdata()  # at the logged state's own sample time
+    dt = runs["summaries"]["historian"]["traces"]["sample_period_s"]
+    assert t[0] == pytest.approx(start["step"] * dt)
     ticks = [t.get_text() for t in rep.figures["mean_std"].axes[0].get_xticklabels()]
     assert ticks[0].startswith("FLT_DS_EDGE")
     out = runs["tmp"] / "historian-report"
@@ -235,7 +248,10 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
         assert vs["mean_abs_change_pct"][i] == pytest.approx(expected, rel=1e-6)
         lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
         assert lo <= vs["mean_abs_change_pct"][i] <= hi
-    assert clone["mean_abs"] != steady["pi"]["mean_abs"]  # the clone is not the generic PI
+    # the clone's own row is against the PI; versus.clone is the policy against the clone
+    for i in range(schema.N_FLATNESS):
+        expected = 100 * (clone["mean_abs"][i] / steady["pi"]["mean_abs"][i] - 1)
+        assert clone["mean_abs_change_pct"][i] == pytest.approx(expected, rel=1e-6)
     assert all(np.isfinite(logged["mean_abs"]))
     text = "\n".join(summary_lines(summary))
     assert "factory PI" not in text and "factory-PI" not in text
@@ -250,6 +266,21 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
     md = (out / "report.md").read_text()
     assert "## Against the mill's own controller" in md and "factory PI" not in md
     assert "| behaviour clone |" in md and "| logged behaviour |" in md and "change vs clone" in md
+    # without a clone the texts do not claim one
+    no_clone = json.loads(json.dumps(summary))
+    no_clone["final"]["reference"] = "logged"
+    del no_clone["final"]["pnn"]["steady"]["versus"]
+    del no_clone["final"]["pnn"]["steady"]["baselines"]["clone"]
+    text = "\n".join(summary_lines(no_clone))
+    assert "behaviour clone" not in text and "logged behaviour" in text
+    # a historian run headlined by the paper protocol still reports its steady own baselines
+    out = runs["tmp"] / "historian-paper-report"
+    main([str(runs["historian_paper"]), "--out", str(out)])
+    md = (out / "report.md").read_text()
+    steady_paper = runs["summaries"]["historian_paper"]["final"]["pnn"]["steady"]
+    section = md.split("## Against the mill's own controller")[1].split("## ")[0]
+    assert "| behaviour clone |" in section and "change vs clone" in section
+    assert f"| **sql** | {steady_paper['policy']['mean_abs'][0]:.3g} |" in section
     # the simulated mill keeps its factory PI, and trains no clone
     sim = runs["summaries"][0]["final"]
     assert sim["pi"].startswith("factory PI") and "clone" not in sim["pnn"]["steady"]["baselines"]

@@ -173,6 +173,19 @@ def test_resume_reproduces_the_uninterrupted_run(smoke, tmp_path):
     assert status["status"] == "complete"
 
 
+def test_resume_ignores_the_clone_but_nothing_else():
+    """The behaviour clone trains after the loop and is never checkpointed: a run saved
+    before it existed (no ``clone``, no ``eval.clone_steps``) or with other clone settings
+    resumes; any other change is refused, naming the key."""
+    from flatness.pipeline import check_resume
+
+    saved = {"seed": 0, "eval": {"horizon": 50}, "algo": {"name": "sql"}}
+    now = {**saved, "eval": {"horizon": 50, "clone_steps": 3000}, "clone": {"name": "bc"}}
+    check_resume(saved, now)
+    with pytest.raises(ConfigError, match="eval.horizon"):
+        check_resume(saved, {**now, "eval": {"horizon": 60, "clone_steps": 3000}})
+
+
 def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_result(smoke, tmp_path):
     """SIGKILL the CLI at seeded random moments until 5 kills hit a running job (one run,
     killed again after each resume; checkpoints every 50 updates), resume each time, and

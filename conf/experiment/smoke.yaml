@@ -14,6 +14,9 @@ model:
 algo:
   networks:
     hidden_sizes: [64, 64]
+clone:   # the behaviour clone of a mill's own data (data=historian)
+  networks:
+    hidden_sizes: [64, 64]
 train:
   steps: 600
   eval_every: 100
@@ -23,3 +26,4 @@ eval:
   episodes: 16
   final_episodes: 32
   steady_horizon: 140  # the smoke mill's coils are 200 samples (199 transitions)
+  clone_steps: 300
