@@ -365,6 +365,11 @@ def export(
     output = Path(output) if output else policy_path.with_name(f"policy{FORMATS[fmt]}")
     if output.resolve() == policy_path.resolve():
         raise ValueError(f"--output {output} is the policy file itself; give another path")
+    if not output.parent.is_dir():
+        raise ValueError(
+            f"--output {output}: the directory {output.parent} does not exist; create it or "
+            "give a path in an existing one"
+        )
     module = exportable(policy_path, rate, preset)
     example = (torch.zeros(1, module.n_obs), torch.tensor([info["low"]]))
     if fmt == "torchscript":

@@ -282,6 +282,9 @@ def test_export_never_overwrites_the_policy_file(policy_file):
     res = export_cli(policy_file, "--format", "torchscript", "--output", str(policy_file))
     assert res.returncode == 2 and "is the policy file itself" in res.stderr
     assert policy_file.read_bytes() == before
+    missing = policy_file.parent / "no-such-dir" / "p.pt"
+    res = export_cli(policy_file, "--format", "torchscript", "--output", str(missing))
+    assert res.returncode == 2 and "no-such-dir does not exist" in res.stderr, res.stderr
 
 
 def test_export_errors_name_what_to_change(policy_file, tmp_path):
