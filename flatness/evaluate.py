@@ -33,6 +33,7 @@ from flatness import schema
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.pnn_env import MODES, STARTS
+from flatness.models.networks import ActionGuard
 from flatness.params import Params
 from flatness.plant.pi import PIController, PIParams
 from flatness.plant.reference import OneStepMPC
@@ -369,6 +370,28 @@ class HoldSetpoints(TensorDictModuleBase):
         return tensordict
 
 
+class AsExported(TensorDictModuleBase):
+    """A physical-units policy whose :class:`~flatness.models.networks.ActionGuard` takes
+    over from the setpoints in force (``warm_start``), as an exported controller does from
+    its ``previous_action``: with a rate limit, its first move after a handover is limited
+    too."""
+
+    def __init__(self, policy: Any) -> None:
+        super().__init__()
+        self.policy = policy
+        self.in_keys, self.out_keys = list(policy.in_keys), ["action"]
+        guards = [m for m in policy.modules() if isinstance(m, ActionGuard)]
+        if len(guards) != 1:
+            raise ValueError(f"expected one ActionGuard in the policy, found {len(guards)}")
+        self.guard = guards[0]
+
+    def warm_start(self, setpoints: torch.Tensor) -> None:
+        self.guard.last = torch.as_tensor(setpoints, dtype=torch.float32).clone()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.policy(tensordict)
+
+
 def retuned_pi_params(pi: PIParams, mill: Any) -> PIParams:
     """What a control engineer does with the factory PI in an afternoon, knowing the plant:
     the nominal efficiencies replaced by the true ones at the reference point (``mill``'s
@@ -620,7 +643,7 @@ class Evaluator:
         return pi_return(env, self.params.horizon, pi_seed=self.params.seed, **self.pi_kwargs)
 
     def final(
-        self, policy: Any, clone: Any = None
+        self, policy: Any, clone: Any = None, limited: Any = None
     ) -> tuple[dict[str, Any], dict[str, torch.Tensor], float | None]:
         """The final comparison: ``(results, traces, the PI's return on the curve's
         episodes)``. Results per env (``pnn``, ``plant``) and protocol (``steady``: the
@@ -630,7 +653,9 @@ class Evaluator:
         ``clone``: a behaviour clone of the logged controller (physical units), scored in
         steady rolling in the PNN beside the logged behaviour, and the policy against it
         (``final.pnn.steady.versus.clone``): a mill's own data's baseline, where the PI
-        here is the tool's generic one (``results["pi"]`` says so)."""
+        here is the tool's generic one (``results["pi"]`` says so). ``limited``: the policy
+        with the rate limit its export runs with, scored in steady rolling on the plant
+        beside it (``final.plant.steady.baselines.policy_rate_limited``)."""
         p = self.params
         if not self.absolute:
             note = (
@@ -659,7 +684,7 @@ class Evaluator:
             final["pnn"]["steady"], tr = self.pnn_steady(policy, clone)
             traces.update({f"pnn_steady_{k}": v for k, v in tr.items()})
         if self.mill is not None and p.plant:
-            final["plant"], tr = self.plant_comparison(policy)
+            final["plant"], tr = self.plant_comparison(policy, limited)
             traces.update(tr)
         final["pi"] = FACTORY_PI if self.pi_params is not None else GENERIC_PI
         if self.pi_params is None and "steady" in final["pnn"]:
@@ -708,7 +733,9 @@ class Evaluator:
             "mean_abs_all": float(err.mean()),
         }
 
-    def plant_comparison(self, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    def plant_comparison(
+        self, policy: Any, limited: Any = None
+    ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         """Both protocols on the true plant (MillEnv, the same coils and random numbers
         for every controller), the steady one with the yardsticks."""
         p = self.params
@@ -736,6 +763,8 @@ class Evaluator:
         baselines = plant_baselines(
             params, self.mill, p.seed, self.pi_kwargs["sample_period_s"], self.pi_kwargs["bounds"]
         )
+        if limited is not None:  # the policy as its export runs it, from the handover on
+            baselines["policy_rate_limited"] = lambda env: AsExported(limited)
         steady, tr = steady_comparison(
             lambda s: mill_env(s, p.steady_start + p.steady_horizon),
             policy,

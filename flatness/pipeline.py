@@ -225,12 +225,15 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     )
     train_seconds = loop.run(start, metrics)
     clone, clone_note = behaviour_clone(settings, td, meta, evaluator, progress)
-    final, traces, curve_pi = evaluator.final(agent.policy(), clone)
+    info = policy_info(settings, run, meta, td)
+    limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
+    limited = agent.policy(limits["max_rate"]) if limits else None
+    final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited)
     if clone_note:
         final["clone_note"] = clone_note
     if traces:
         run.write_traces(traces)
-    agent.save_policy(run / POLICY, policy_info(settings, run, meta, td), meta)
+    agent.save_policy(run / POLICY, info, meta)
     trace_info = evaluator.trace_info(traces) if traces else None
     summary = make_summary(
         settings,
@@ -315,9 +318,10 @@ class Agent:
     def actor(self):
         return self.loss.get_stateful_net("actor_network").to("cpu").eval()
 
-    def policy(self):
-        """The actor in physical units (on the CPU, in eval mode)."""
-        return physical_policy(self.actor(), self.low, self.high)
+    def policy(self, max_rate: list[float] | None = None):
+        """The actor in physical units (on the CPU, in eval mode); ``max_rate``: with that
+        rate limit per actuator and sample, as :func:`flatness.policy.load_policy` gives it."""
+        return physical_policy(self.actor(), self.low, self.high, max_rate=max_rate)
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint holds of it."""
@@ -484,6 +488,7 @@ def _protocol_lines(
     names = {
         "logged": "logged behaviour (same windows)",
         "clone": "behaviour clone (same episodes)",
+        "policy_rate_limited": "policy with the export's rate limit",
         "pi_quiet": "PI without operators/dither",
         "pi_retuned": "re-tuned PI",
         "oracle": "oracle (true-model MPC)",

@@ -1065,6 +1065,9 @@ def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
     for name in ordered_groups(runs):
         g = runs[runs.group == name]
         md.append(row(f"**{name}**", [g[f"plant_policy_mean_{i + 1}"].mean() for i in range(n)]))
+        if "plant_policy_rate_limited_mean_1" in g:
+            limited = [g[f"plant_policy_rate_limited_mean_{i + 1}"].mean() for i in range(n)]
+            md.append(row(f"{name}, with the export's rate limit", limited))
         if "plant_gap_closed_1" in g:
             gap = [g[f"plant_gap_closed_{i + 1}"].mean() for i in range(n)]
             md.append(row(f"{name}: gap closed", gap))

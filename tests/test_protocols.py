@@ -244,3 +244,30 @@ def test_the_paper_protocol_at_the_old_curve_reproduces_the_numbers_from_before_
     assert res["policy"]["mean_abs"] == pytest.approx(expected_policy, abs=2e-6)
     assert res["pi"]["mean_abs"] == pytest.approx(expected_pi, abs=2e-6)
     assert res["pi"]["return"] == pytest.approx(-125.33942, abs=1e-4)
+
+
+def test_the_rate_limited_policy_takes_over_from_the_setpoints_in_force():
+    """As its export does from ``previous_action``: after ``warm_start`` the first move of a
+    rate-limited policy is limited from the setpoints in force, not free."""
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+
+    from flatness import schema as sch
+    from flatness.evaluate import AsExported
+    from flatness.models import physical_policy
+
+    low, high = sch.action_bounds()
+    rate = (high - low) * 0.01
+    actor = TensorDictModule(
+        lambda obs: torch.ones(obs.shape[0], 4), in_keys=["observation"], out_keys=["action"]
+    )
+    held = (low + high) / 2
+    td = TensorDict({"observation": torch.zeros(3, 4)}, batch_size=[3])
+    free = physical_policy(actor, low, high, max_rate=rate.tolist())
+    assert torch.allclose(free(td.clone())["action"], high.expand(3, 4))  # nothing to limit from
+    exported = AsExported(physical_policy(actor, low, high, max_rate=rate.tolist()))
+    exported.warm_start(held.expand(3, 4))
+    first = exported(td.clone())["action"]
+    assert torch.allclose(first, (held + rate).expand(3, 4))
+    second = exported(td.clone())["action"]
+    assert torch.allclose(second, (held + 2 * rate).expand(3, 4))

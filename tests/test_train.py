@@ -135,7 +135,13 @@ def test_smoke_writes_the_documented_files_and_sql_improves(smoke):
             assert len(res["policy"]["mean_abs"]) == len(res["pi"]["mean_abs"]) == 4
             assert len(res["mean_abs_change_pct"]) == len(res["ci95"]["mean_abs_change_pct"]) == 4
     steady = final["plant"]["steady"]
-    assert set(steady["baselines"]) == {"pi_quiet", "pi_retuned", "oracle", "hold"}
+    assert set(steady["baselines"]) == {
+        "pi_quiet",
+        "pi_retuned",
+        "oracle",
+        "hold",
+        "policy_rate_limited",  # the policy as its export runs it
+    }
     assert len(steady["gap_closed"]) == 4 and steady["steps"] == [50, 190]
     logged = final["pnn"]["steady"]["baselines"]["logged"]  # the log's own controller
     assert len(logged["mean_abs"]) == 4 and all(v > 0 for v in logged["mean_abs"])
