@@ -488,7 +488,7 @@ def _protocol_lines(
     names = {
         "logged": "logged behaviour (same windows)",
         "clone": "behaviour clone (same episodes)",
-        "policy_rate_limited": "policy with the export's rate limit",
+        "policy_rate_limited": "policy, export's rate limit",
         "pi_quiet": "PI without operators/dither",
         "pi_retuned": "re-tuned PI",
         "oracle": "oracle (true-model MPC)",

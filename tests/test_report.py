@@ -298,7 +298,7 @@ def test_summary_json_has_the_documented_paths(runs):
     steady = final["plant"]["steady"]
     assert "policy_rate_limited" in steady["baselines"]  # the policy as its export runs it
     text = "\n".join(summary_lines(runs["summaries"][0]))
-    assert "policy with the export's rate limit" in text
+    assert "policy, export's rate limit" in text
     for name in ("pi_quiet", "pi_retuned", "oracle", "hold"):
         got = final["plant"]["baselines"][name]["steady"]["mean_abs"]
         assert got == steady["baselines"][name]["mean_abs"] and len(got) == 4
