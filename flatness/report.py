@@ -185,7 +185,11 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
 def pi_name(runs: pd.DataFrame) -> str:
     """What the runs' PI is: the factory PI that made the simulated data, or, for a mill's
     own data, the tool's generic PI, which is not the mill's controller."""
-    generic = "pi_generic" in runs and bool(runs["pi_generic"].any())
+    return pi_label("pi_generic" in runs and bool(runs["pi_generic"].any()))
+
+
+def pi_label(generic: bool) -> str:
+    """The PI's name in figures and tables (see :func:`pi_name`)."""
     return "generic PI (not the mill's)" if generic else "factory PI"
 
 
@@ -439,7 +443,7 @@ def fig_traces(run: Path, label: str) -> Figure | None:
         if f"{key}_policy_action" in tr
         else None
     )
-    pi = "generic PI (not the mill's)" if generic_pi(summary["final"]) else "factory PI"
+    pi = pi_label(generic_pi(summary["final"]))
     style = {
         "pi": {"color": PI_COLOR, "label": pi, "lw": 1.6},
         "policy": {"color": PALETTE[0], "label": f"policy: {label}", "lw": 1.6},
@@ -989,6 +993,11 @@ YARDSTICKS = {
 }
 
 
+def _md_row(label: str, values) -> str:
+    """One row of a Markdown table of per-state values."""
+    return f"| {label} | " + " | ".join(_fmt(v) for v in values) + " |"
+
+
 def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]:
     """A mill's own data (no true plant, no known controller): each group's policy beside
     the mill's logged behaviour and the behaviour clone of its controller in the learned
@@ -1012,15 +1021,12 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
         "|---" * (n + 1) + "|",
     ]
 
-    def row(label: str, values) -> str:
-        return f"| {label} | " + " | ".join(_fmt(v) for v in values) + " |"
-
     for name, label in (("logged", "logged behaviour"), ("clone", "behaviour clone")):
         if f"own_{name}_mean_1" in runs:
-            md.append(row(label, [runs[f"own_{name}_mean_{i + 1}"].mean() for i in range(n)]))
+            md.append(_md_row(label, [runs[f"own_{name}_mean_{i + 1}"].mean() for i in range(n)]))
     for name in ordered_groups(runs):
         g = runs[runs.group == name]
-        md.append(row(f"**{name}**", [g[f"own_policy_mean_{i + 1}"].mean() for i in range(n)]))
+        md.append(_md_row(f"**{name}**", [g[f"own_policy_mean_{i + 1}"].mean() for i in range(n)]))
         if "own_vs_clone_change_1" in g and g["own_vs_clone_change_1"].notna().all():
             cells = [
                 f"{g[f'own_vs_clone_change_{i}'].mean():+.1f} "
@@ -1052,25 +1058,23 @@ def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
         "|---" * (n + 1) + "|",
     ]
 
-    def row(label: str, values) -> str:
-        return f"| {label} | " + " | ".join(_fmt(v) for v in values) + " |"
-
     first = runs.iloc[0]
-    md.append(row(YARDSTICKS["pi"], [first[f"plant_pi_mean_{i + 1}"] for i in range(n)]))
+    md.append(_md_row(YARDSTICKS["pi"], [first[f"plant_pi_mean_{i + 1}"] for i in range(n)]))
     for name in ("pi_quiet", "pi_retuned", "oracle", "hold"):
         if f"plant_{name}_mean_1" in runs:
             md.append(
-                row(YARDSTICKS[name], [first[f"plant_{name}_mean_{i + 1}"] for i in range(n)])
+                _md_row(YARDSTICKS[name], [first[f"plant_{name}_mean_{i + 1}"] for i in range(n)])
             )
     for name in ordered_groups(runs):
         g = runs[runs.group == name]
-        md.append(row(f"**{name}**", [g[f"plant_policy_mean_{i + 1}"].mean() for i in range(n)]))
+        policy = [g[f"plant_policy_mean_{i + 1}"].mean() for i in range(n)]
+        md.append(_md_row(f"**{name}**", policy))
         if "plant_policy_rate_limited_mean_1" in g:
             limited = [g[f"plant_policy_rate_limited_mean_{i + 1}"].mean() for i in range(n)]
-            md.append(row(f"{name}, with the export's rate limit", limited))
+            md.append(_md_row(f"{name}, with the export's rate limit", limited))
         if "plant_gap_closed_1" in g:
             gap = [g[f"plant_gap_closed_{i + 1}"].mean() for i in range(n)]
-            md.append(row(f"{name}: gap closed", gap))
+            md.append(_md_row(f"{name}: gap closed", gap))
     return md + [""]
 
 
