@@ -27,9 +27,10 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase, InitTracker, TransformedEnv
+from torchrl.envs import CatFrames, Compose, EnvBase, InitTracker, TransformedEnv
 
 from flatness import schema
+from flatness.data.mdp import absolute_setpoints
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.pnn_env import MODES, STARTS
@@ -91,21 +92,41 @@ def closed_loop(env: EnvBase, policy: Any, steps: int) -> TensorDictBase:
     """Roll ``policy`` on ``env`` for ``steps`` from a reset, without auto-reset.
 
     The env is wrapped in TorchRL's ``InitTracker`` (the PI sees coil starts in
-    ``"is_init"``). To start a :class:`~flatness.envs.PNNEnv` where the true plant started,
+    ``"is_init"``) and, for an env of the history MDP (``env.history``), in ``CatFrames``,
+    which stacks its frames at ``"observation"`` (the policy's observation; the PI reads
+    ``"flatness"``). To start a :class:`~flatness.envs.PNNEnv` where the true plant started,
     give it those states as its pool with ``draw="in_order"``.
     """
-    tracked = TransformedEnv(env, InitTracker())
+    tracked = TransformedEnv(env, history_transform(getattr(env, "history", None)))
     start = tracked.reset()
     return tracked.rollout(
         steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
     )
 
 
+def history_transform(history: int | None) -> Compose:
+    """What :func:`closed_loop` puts on an env: ``InitTracker`` and, for a history MDP
+    (``history`` frames), ``CatFrames`` stacking ``"observation"`` in place, oldest first
+    (the stacking :func:`flatness.data.mdp.history_index` reproduces for the dataset)."""
+    parts = [InitTracker()]
+    if history is not None:
+        parts.append(CatFrames(history, -1, in_keys=["observation"], out_keys=["observation"]))
+    return Compose(*parts)
+
+
+def next_flatness(rollout: TensorDictBase) -> torch.Tensor:
+    """The measured flatness after each step: ``("next", "flatness")`` where the env gives it
+    (every flatness env), else the first four entries of the next observation."""
+    if ("next", "flatness") in rollout.keys(True):
+        return rollout["next", "flatness"]
+    return rollout["next", "observation"][..., : schema.N_FLATNESS]
+
+
 def flatness_stats(rollout: TensorDictBase, target: torch.Tensor | None = None) -> dict[str, Any]:
     """Mean and std of |flatness - target| per state over all rows and steps (``target``:
     ``mdp.target``, default :data:`flatness.schema.DEFAULT_TARGET`; what the reward
     measures), and the mean return."""
-    flat = rollout["next", "observation"][..., : schema.N_FLATNESS]
+    flat = next_flatness(rollout)
     target = torch.tensor(schema.DEFAULT_TARGET) if target is None else target
     flat = (flat - target.to(flat)).abs()
     flat = flat.reshape(-1, schema.N_FLATNESS)
@@ -191,7 +212,7 @@ def compare_with_pi(
         )
         rollouts[name] = closed_loop(env, actor, steps)
     stats = {k: flatness_stats(v, target) for k, v in rollouts.items()}
-    flat = {k: v["next", "observation"][..., : schema.N_FLATNESS] for k, v in rollouts.items()}
+    flat = {k: next_flatness(v) for k, v in rollouts.items()}
     err = {k: v - target for k, v in flat.items()}  # what the reward measures
     head = min(steps, int(round(params.start_delay_s / sample_period_s)))
     phases = {}
@@ -260,6 +281,7 @@ def factory_pi(
         sample_period_s=sample_period_s,
         bounds=bounds,
         seed=pi_seed,
+        observation_key="flatness",
         target=env_target(env).tolist(),
     )
 
@@ -301,7 +323,8 @@ def trace_start(view: TensorDictBase, meta: dict[str, Any], observation: torch.T
     """The logged coil an evaluation episode started from: ``{"coil_id", "step"}`` of the
     first transition of ``view`` (a split) whose observation is ``observation``, or None."""
     obs = view["observation"].float()
-    hit = (obs == observation.float().reshape(1, -1)).all(-1).nonzero()
+    observation = observation.float().reshape(-1)[-obs.shape[-1] :]  # a history's newest frame
+    hit = (obs == observation.reshape(1, -1)).all(-1).nonzero()
     if not len(hit):
         return None
     row = int(hit[0, 0])
@@ -481,9 +504,7 @@ def steady_comparison(
         rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
         windows[name] = steady_window(rollout, start)
         actions[name] = windows[name]["action"]
-    err = {
-        k: v["next", "observation"][..., : schema.N_FLATNESS] - target for k, v in windows.items()
-    }
+    err = {k: next_flatness(v) - target for k, v in windows.items()}
     stats = {k: flatness_stats(v, target) for k, v in windows.items()}
     result = {
         "steps": [start, start + horizon],
@@ -503,7 +524,7 @@ def steady_comparison(
             stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], stats["oracle"]["mean_abs"]
         )
     traces = {
-        f"{k}_flatness": v["next", "observation"][..., : schema.N_FLATNESS].clone()
+        f"{k}_flatness": next_flatness(v).clone()
         for k, v in windows.items()
         if k in ("policy", "pi")
     }
@@ -580,22 +601,25 @@ class Evaluator:
         self.pi_params, self.mill, self.coil_length = pi_params, mill, coil_length
         self.pool = initial_states(td, meta, params.split, params.start)
         self.test = split_view(td, meta, params.split)
-        self.absolute = meta["mdp"]["action_kind"] == "absolute"
+        mdp = meta["mdp"]
+        self.history = int(mdp["history"]) if mdp["name"] == "history" else None
+        self.increments = mdp["action_kind"] == "increment"
         self.steady_pool = None  # mid-coil states and the setpoints logged there
-        if self.absolute:
-            try:
-                self.steady_rows = steady_windows(
-                    td, meta, params.split, params.steady_start, params.steady_horizon
-                )
-                self.steady_pool = self.test["observation"][self.steady_rows].float()
-                self.steady_setpoints = self.test["action"][self.steady_rows].float()
-            except ConfigError:
-                if params.protocol == "steady":
-                    raise
-                # eval.protocol=paper: the steady protocol is left out where the data is short
-        action = meta["normalisation"]["action"]
-        self.low, self.high = torch.tensor(action["low"]), torch.tensor(action["high"])
+        try:
+            self.steady_rows = steady_windows(
+                td, meta, params.split, params.steady_start, params.steady_horizon
+            )
+            self.steady_pool = self.test["observation"][self.steady_rows].float()
+            self.steady_setpoints = absolute_setpoints(
+                self.steady_pool, self.test["action"][self.steady_rows].float(), meta
+            )
+        except ConfigError:
+            if params.protocol == "steady":
+                raise
+            # eval.protocol=paper: the steady protocol is left out where the data is short
         bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+        # what every env takes: absolute setpoints (an increment policy integrates its own)
+        self.low, self.high = schema.action_bounds(bounds)
         self.target = meta["mdp"].get("target")  # mdp.target; None: a dataset from before it
         self.pi_kwargs = {
             "pi_params": pi_params,
@@ -616,6 +640,8 @@ class Evaluator:
             mode=p.mode,
             seed=seed,
             target=self.target,
+            history=self.history,
+            increments=self.increments,
         )
 
     def logged_setpoints(self, env) -> torch.Tensor:
@@ -657,12 +683,6 @@ class Evaluator:
         with the rate limit its export runs with, scored in steady rolling on the plant
         beside it (``final.plant.steady.baselines.policy_rate_limited``)."""
         p = self.params
-        if not self.absolute:
-            note = (
-                "actions are increments: the PI (absolute setpoints) cannot run in this "
-                "env; no comparison with PI"
-            )
-            return {"note": note}, {}, None
         final: dict[str, Any] = {"protocol": p.protocol}
         paper, tr = compare_with_pi(
             lambda s: self.pnn_env(p.final_episodes, s),
@@ -748,6 +768,8 @@ class Evaluator:
                 mdp=self.meta["mdp"]["name"],
                 seed=seed,
                 target=self.target,
+                history=self.history or 1,
+                actual=schema.ACTUAL_NAMES[0] in self.meta["mdp"]["observation"],
             )
 
         paper, tr = compare_with_pi(
@@ -781,12 +803,19 @@ class Evaluator:
     def logged_disagreement(self) -> dict[str, float]:
         """The PNN's disagreement at (at most ~2000) logged pairs of the evaluation split."""
         test = self.test[:: max(1, self.test.batch_size[0] // 2000)]
+        obs = test["observation"].float()
         return logged_disagreement(
             lambda obs: PNNEnv(
-                self.model, obs, (self.low, self.high), batch_size=len(obs), draw="in_order"
+                self.model,
+                obs,
+                (self.low, self.high),
+                batch_size=len(obs),
+                draw="in_order",
+                history=self.history,
+                increments=self.increments,
             ),
-            test["observation"].float(),
-            test["action"].float(),
+            obs,
+            absolute_setpoints(obs, test["action"].float(), self.meta),
         )
 
     def trace_info(self, traces: dict[str, Any]) -> dict[str, Any]:

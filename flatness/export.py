@@ -66,7 +66,7 @@ class ExportablePolicy(nn.Module):
     call (``None``: none). See the module docstring for the behaviour.
     """
 
-    __constants__ = ["obs_names", "action_names", "n_obs", "n_act"]
+    __constants__ = ["obs_names", "action_names", "n_obs", "n_act", "increments"]
 
     def __init__(
         self,
@@ -79,10 +79,17 @@ class ExportablePolicy(nn.Module):
         max_rate=None,
         obs_names=(),
         action_names=schema.ACTION_NAMES,
+        increment=None,
     ):
         super().__init__()
         self.actor_net = actor_net
         f32 = torch.float32
+        # a policy of increments: the actor's [-1, 1] maps to [-spread, spread], added to
+        # previous_action (the setpoints in force)
+        self.increments = increment is not None
+        spread = (low, high) if increment is None else increment
+        self.register_buffer("step_low", torch.as_tensor(spread[0], dtype=f32))
+        self.register_buffer("step_high", torch.as_tensor(spread[1], dtype=f32))
         self.register_buffer("low", torch.as_tensor(low, dtype=f32))
         self.register_buffer("high", torch.as_tensor(high, dtype=f32))
         self.register_buffer("obs_low", torch.as_tensor(obs_low, dtype=f32))
@@ -144,8 +151,7 @@ class ExportablePolicy(nn.Module):
         # invalid rows are computed on zeros so that nothing non-finite enters the net
         clean = torch.where(obs_ok.unsqueeze(-1), observation, torch.zeros_like(observation))
         scaled = self.actor_net(clean).clamp(-1.0, 1.0)
-        action = self.low + 0.5 * (scaled + 1.0) * (self.high - self.low)
-        act_ok = torch.isfinite(action).all(-1)
+        action = self.step_low + 0.5 * (scaled + 1.0) * (self.step_high - self.step_low)
         # the previous setpoints: finite and inside the bounds (within rounding), per actuator
         prev_in = (previous_action >= self.low - self.tolerance) & (
             previous_action <= self.high + self.tolerance
@@ -153,6 +159,9 @@ class ExportablePolicy(nn.Module):
         prev_ok = prev_in.all(-1)
         held = torch.minimum(torch.maximum(previous_action, self.low), self.high)
         safe = torch.where(prev_in, held, self.preset.expand_as(held))
+        if self.increments:  # the setpoints in force plus the increment
+            action = safe + action
+        act_ok = torch.isfinite(action).all(-1)
         valid = obs_ok & prev_ok & act_ok
         action = torch.where(valid.unsqueeze(-1), action, safe)
         action = torch.minimum(torch.maximum(action, safe - self.max_rate), safe + self.max_rate)
@@ -166,17 +175,19 @@ def stored_limits(info: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def check_exportable(policy_path, info: dict[str, Any]) -> None:
-    """Refuse what export cannot take: stochastic actors, policies of setpoint increments."""
+    """Refuse what export cannot take: stochastic actors."""
     if info["kind"] != "deterministic":
         raise ValueError(
             f"{policy_path}: a {info['kind']} actor; export takes deterministic actors "
             "(sql, td3bc, bc)"
         )
-    if info.get("info", {}).get("mdp", {}).get("action_kind", "absolute") != "absolute":
-        raise ValueError(
-            f"{policy_path}: a policy of setpoint increments (mdp.action=increment); export "
-            "takes policies of absolute setpoints"
-        )
+
+
+def setpoint_bounds(info: dict[str, Any]) -> tuple[list[float], list[float]]:
+    """The bounds of the setpoints a policy file's policy writes (for a policy of
+    increments its ``low``/``high`` are the increments' spread)."""
+    inc = info.get("increment")
+    return (inc["low"], inc["high"]) if inc else (info["low"], info["high"])
 
 
 def exportable(
@@ -195,15 +206,14 @@ def exportable(
     check_exportable(policy_path, info)
     limits = limits or stored_limits(info) or {}
     names = list(info["observation_names"])
+    low, high = setpoint_bounds(info)
     if "observation" in limits:
         obs_low, obs_high = limits["observation"]["low"], limits["observation"]["high"]
     else:
         obs_low, obs_high = observation_limits(
             names,
             ValidationParams.flatness_limit,
-            dict(
-                zip(info["action_names"], zip(info["low"], info["high"], strict=True), strict=True)
-            ),
+            dict(zip(info["action_names"], zip(low, high, strict=True), strict=True)),
         )
     preset = limits.get("preset") if preset is None else preset
     if preset is None:
@@ -212,18 +222,41 @@ def exportable(
     return (
         ExportablePolicy(
             actor.module,
-            info["low"],
-            info["high"],
+            low,
+            high,
             obs_low,
             obs_high,
             preset,
             max_rate,
             names,
             info["action_names"],
+            None if not info.get("increment") else (info["low"], info["high"]),
         )
         .eval()
         .requires_grad_(False)
     )
+
+
+def _observation_note(info: dict[str, Any]) -> str:
+    mdp = info.get("info", {}).get("mdp", {})
+    if mdp.get("name") != "history":
+        return "the current measurements"
+    return (
+        f"the last {mdp['history']} samples' frames side by side, oldest first (<signal>[t-k]: "
+        "k samples ago); a frame holds the flatness measured at that sample, the setpoints "
+        "in force when it was measured (previous_*: the setpoints applied the sample before) "
+        "and the actual positions where the training data had them; at a coil start, repeat "
+        "the first frame"
+    )
+
+
+def _previous_note(info: dict[str, Any]) -> str:
+    if info.get("increment"):
+        return (
+            "the setpoints applied last (in force): the policy's output is these plus its "
+            "increment (at most increment_spread per actuator), clamped to the bounds"
+        )
+    return "the setpoints applied last"
 
 
 def _units(names) -> list[str]:
@@ -265,14 +298,17 @@ def sidecar(
         "file": output.name,
         "export_format": fmt,
         "inputs": {
-            "observation": signals(obs, plausible=plausible),
-            "previous_action": signals(act, note="the setpoints applied last"),
+            "observation": signals(obs, plausible=plausible, note=_observation_note(info)),
+            "previous_action": signals(act, note=_previous_note(info)),
         },
         "outputs": {
             "action": signals(act),
             "valid": {"shape": ["batch"], "dtype": "bool"},
         },
-        "bounds": {n: [lo, hi] for n, lo, hi in zip(act, info["low"], info["high"], strict=True)},
+        "bounds": {n: [lo, hi] for n, lo, hi in zip(act, *setpoint_bounds(info), strict=True)},
+        "increment_spread": (
+            dict(zip(act, info["high"], strict=True)) if info.get("increment") else None
+        ),
         "preset": dict(zip(act, module.preset.tolist(), strict=True)),
         "max_rate": dict(zip(act, map(float, rate), strict=True)) if limited else None,
         "max_rate_source": rate_source,
@@ -359,7 +395,7 @@ def export(
     rate, rate_source = resolve_rate(max_rate, info)
     if preset is not None:
         preset = _per_actuator(preset, "--preset", info, positive=False)
-        low, high = info["low"], info["high"]
+        low, high = setpoint_bounds(info)
         if not all(lo <= p <= hi for p, lo, hi in zip(preset, low, high, strict=True)):
             raise ValueError(f"--preset {preset} is outside the bounds {low} .. {high}")
     output = Path(output) if output else policy_path.with_name(f"policy{FORMATS[fmt]}")
@@ -371,7 +407,7 @@ def export(
             "give a path in an existing one"
         )
     module = exportable(policy_path, rate, preset)
-    example = (torch.zeros(1, module.n_obs), torch.tensor([info["low"]]))
+    example = (torch.zeros(1, module.n_obs), torch.tensor([setpoint_bounds(info)[0]]))
     if fmt == "torchscript":
         # the actor traced, the guard around it scripted: its input checks stay in the file
         module.actor_net = torch.jit.trace(module.actor_net, example[:1])

@@ -31,7 +31,7 @@ import yaml
 from flatness.data.build import DatasetRequest, dataset_for_run, dataset_request
 from flatness.data.dataset import load_dataset
 from flatness.data.limits import operating_limits
-from flatness.data.mdp import observation_names
+from flatness.data.mdp import increment_integration, observation_names, policy_observation
 from flatness.data.replay import make_replay_buffer
 from flatness.data.validate import report_lines
 from flatness.envs import steady_windows
@@ -129,7 +129,7 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
         config=config,
     )
     check_protocol(settings)
-    dim = len(observation_names(request.mdp))
+    dim = len(observation_names(request.mdp)) * (request.history if request.mdp == "history" else 1)
     placeholder = {"mean": [0.0] * dim, "std": [1.0] * dim}
     make_loss(algo, placeholder)
     if settings.clone is not None:  # the clone trains after the main loop: checked now
@@ -257,12 +257,12 @@ def behaviour_clone(
     (``clone``, ``eval.clone_steps`` updates on the train split, seeded by ``seed``) as a
     policy in physical units, the data's own baseline in steady rolling in the learned model,
     and a note when it could not be trained. ``(None, None)`` for the simulated mill, with
-    ``eval.clone_steps=0`` or no ``clone``, for increment actions, or where the test coils
+    ``eval.clone_steps=0`` or no ``clone``, or where the test coils
     are too short for steady rolling."""
     steps = settings.eval.clone_steps
     known = settings.dataset.controller is not None  # the simulated mill: its factory PI
     wanted = settings.clone is not None and steps and evaluator.steady_pool is not None
-    if known or not wanted or meta["mdp"]["action_kind"] != "absolute":
+    if known or not wanted:
         return None, None
     clone = Agent.build(dataclasses.replace(settings, algo=settings.clone), td, meta)
     if progress:
@@ -288,12 +288,13 @@ class Agent:
     obs_stats: dict[str, Any]
     low: torch.Tensor
     high: torch.Tensor
+    increment: dict[str, Any] | None = None  # increment_integration of the dataset
 
     @classmethod
     def build(cls, settings: RunSettings, td, meta: dict[str, Any]) -> Agent:
         """The algorithm on the dataset's statistics (seeded by ``settings.seed``) and the
         replay buffer of the train split (its own generator, also seeded)."""
-        obs_stats = meta["normalisation"]["observation"]
+        obs_stats = policy_observation(meta)[1]
         torch.manual_seed(settings.seed)
         loss, updater = build_algorithm(
             settings.algo,
@@ -313,7 +314,8 @@ class Agent:
         )
         action = meta["normalisation"]["action"]
         low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
-        return cls(settings, loss, updater, buffer, generator, obs_stats, low, high)
+        increment = increment_integration(meta)
+        return cls(settings, loss, updater, buffer, generator, obs_stats, low, high, increment)
 
     def actor(self):
         return self.loss.get_stateful_net("actor_network").to("cpu").eval()
@@ -321,7 +323,9 @@ class Agent:
     def policy(self, max_rate: list[float] | None = None):
         """The actor in physical units (on the CPU, in eval mode); ``max_rate``: with that
         rate limit per actuator and sample, as :func:`flatness.policy.load_policy` gives it."""
-        return physical_policy(self.actor(), self.low, self.high, max_rate=max_rate)
+        return physical_policy(
+            self.actor(), self.low, self.high, max_rate=max_rate, increment=self.increment
+        )
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint holds of it."""
@@ -347,7 +351,8 @@ class Agent:
             self.low,
             self.high,
             info,
-            observation_names=meta["mdp"]["observation"],
+            observation_names=policy_observation(meta)[0],
+            increment=self.increment,
         )
 
 
@@ -360,7 +365,7 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
         for line in report_lines(meta["validation"], cached=cached):
             print(line)
     ep = settings.eval
-    if ep.protocol == "steady" and meta["mdp"]["action_kind"] == "absolute":
+    if ep.protocol == "steady":
         # the data must support the headline protocol: checked before the model is fitted
         steady_windows(td, meta, ep.split, ep.steady_start, ep.steady_horizon)
     n_train = meta["split_transitions"]["train"]
@@ -377,10 +382,9 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
 
 def policy_info(settings: RunSettings, run: RunDir, meta: dict[str, Any], td) -> dict[str, Any]:
     """The provenance stored in ``policy.pt``, with the log's operating limits (absolute
-    setpoints only): the rate limit, preset and observation ranges an export starts from."""
-    limits = None
-    if meta["mdp"]["action_kind"] == "absolute":
-        limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
+    setpoints, or those an increment sets): the rate limit, preset and observation ranges an
+    export starts from."""
+    limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
     return {
         "algo": settings.algo.name,
         "seed": settings.seed,

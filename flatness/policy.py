@@ -5,6 +5,8 @@ actor kind and layers, its parameters (observation normalisation included), the 
 bounds and the names of the observation and action entries. :func:`load_policy` returns
 a TensorDict module that reads ``"observation"`` and writes ``"action"`` in physical
 units, clamped to the bounds — what a mill would run, and what ``flatness-export`` reads.
+A policy of setpoint increments (``mdp=history mdp.action=increment``) also writes
+setpoints: the setpoints in force, read from its observation, plus its increment.
 
 Example:
     >>> import torch, tempfile
@@ -49,8 +51,12 @@ def save_policy(
     high: torch.Tensor,
     info: Mapping[str, Any] | None = None,
     observation_names: Sequence[str] = schema.FLATNESS_NAMES,
+    increment: Mapping[str, Any] | None = None,
 ) -> None:
-    """Write the policy file atomically (``info``: provenance, e.g. algo and run dir)."""
+    """Write the policy file atomically (``info``: provenance, e.g. algo and run dir).
+    ``increment``: a policy of setpoint increments, how it integrates them
+    (:func:`flatness.data.mdp.increment_integration`; ``low``/``high`` are then the
+    increments' spread)."""
     path = Path(path)
     blob = {
         "format_version": FORMAT_VERSION,
@@ -60,6 +66,7 @@ def save_policy(
         "low": torch.as_tensor(low, dtype=torch.float32).tolist(),
         "high": torch.as_tensor(high, dtype=torch.float32).tolist(),
         "observation_names": list(observation_names),
+        "increment": None if increment is None else dict(increment),
         "action_names": list(schema.ACTION_NAMES),
         "state_dict": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
         "info": dict(info or {}),
@@ -83,7 +90,12 @@ def load_policy(
     actor = BUILDERS[blob["kind"]](blob["obs_stats"], len(blob["low"]), **blob["networks"])
     actor.load_state_dict(blob["state_dict"])
     policy = physical_policy(
-        actor, torch.tensor(blob["low"]), torch.tensor(blob["high"]), on_nonfinite, max_rate
+        actor,
+        torch.tensor(blob["low"]),
+        torch.tensor(blob["high"]),
+        on_nonfinite,
+        max_rate,
+        blob.get("increment"),
     )
     return policy.eval()
 

@@ -315,9 +315,3 @@ def test_export_errors_name_what_to_change(policy_file, tmp_path):
     )
     res = export_cli(path)
     assert res.returncode == 2 and "export takes deterministic actors" in res.stderr
-    increments = write_policy(tmp_path / "inc.pt")
-    blob = torch.load(increments, weights_only=True)
-    blob["info"]["mdp"] = {"name": "paper", "action_kind": "increment"}
-    torch.save(blob, increments)
-    res = export_cli(increments)
-    assert res.returncode == 2 and "a policy of setpoint increments" in res.stderr

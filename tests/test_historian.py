@@ -127,7 +127,7 @@ def test_markov_observation_holds_actual_positions_of_the_same_step(tmp_path):
 
 def test_increment_actions(tmp_path, log):
     path = write(log, tmp_path / "log.parquet")
-    out, meta, _ = report_of(tmp_path, path, "mdp.action=increment")
+    out, meta, _ = report_of(tmp_path, path, "mdp=history", "mdp.action=increment")
     td, _ = load_dataset(out)
     assert len(td) == 4 * 58 and meta["mdp"]["action_kind"] == "increment"
     rows = log.set_index(["coil_id", "step"])
@@ -135,8 +135,26 @@ def test_increment_actions(tmp_path, log):
     coil, step = meta["coil_ids"][int(td["coil_id"][k])], int(td["step"][k])
     want = rows.loc[(coil, step), SIGNALS[4:]].to_numpy() - rows.loc[(coil, step - 1), SIGNALS[4:]]
     assert np.allclose(td["action"][k].numpy(), want.to_numpy(np.float32), atol=1e-4)
-    span = (schema.action_bounds()[1] - schema.action_bounds()[0]).tolist()
-    assert meta["normalisation"]["action"]["high"] == pytest.approx(span)
+    # the frame holds the setpoints in force (the previous row's), after the flatness
+    previous = rows.loc[(coil, step - 1), SIGNALS[4:]].to_numpy(np.float32)
+    assert np.allclose(td["observation"][k, 4:8].numpy(), previous, atol=1e-4)
+    # scaled by the logged spread of the train increments, not by the actuators' range
+    a, b = meta["split_ranges"]["train"]
+    spread = np.percentile(np.abs(td["action"][a:b].numpy()), 99.0, axis=0)
+    assert meta["normalisation"]["action"]["high"] == pytest.approx(spread.tolist(), rel=1e-5)
+    assert meta["mdp"]["increment"]["spread"] == pytest.approx(spread.tolist(), rel=1e-5)
+
+
+def test_increments_need_the_history_mdp(tmp_path, log):
+    path = write(log, tmp_path / "log.parquet")
+    msg = assert_fails(
+        tmp_path,
+        path,
+        "mdp.action=increment needs mdp=history",
+        "mdp.action=increment",
+        error=ConfigError,
+    )
+    assert "setpoints in force" in msg
 
 
 # --------------------------------------------------------------------- malformed files

@@ -87,6 +87,7 @@ class MDPConfig:
 
     name: str = "paper"
     action: str = "absolute"  # or "increment": setpoint minus the previous setpoint
+    history: int = 8  # mdp=history: the frames (samples) of memory the policy observes
     # [I] the flatness target at the 4 sensors: the one target of the reward, the
     # simulated factory PI and every comparison (flatness.schema.DEFAULT_TARGET; zero is
     # the paper's goal, Eq. 9)

@@ -39,14 +39,14 @@ from flatness.cache import (
 from flatness.data.dataset import check_split_fractions, is_complete, verify_dataset
 from flatness.data.historian import HistorianSpec, list_files
 from flatness.data.ingest import ingest
-from flatness.data.mdp import check_mdp
+from flatness.data.mdp import DEFAULT_HISTORY, check_history, check_mdp
 from flatness.data.validate import ValidationParams
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 
-CACHE_VERSION = 4  # bump when the simulator or the builder changes what a config produces
+CACHE_VERSION = 5  # bump when the simulator or the builder changes what a config produces
 SUMMARY_SAMPLE = 2_000_000  # rows for the percentiles of the summary (min / max are exact)
 SPEC_KEYS = ("columns", "units", "format", "csv_sep", "csv_decimal", "csv_encoding", "chunk_rows")
 
@@ -131,6 +131,7 @@ class DatasetRequest:
     target: tuple[float, ...]  # mdp.target: the flatness target at the 4 sensors [I]
     bounds: dict[str, tuple[float, float]]
     validation: ValidationParams
+    history: int  # mdp.history: frames a policy of mdp=history observes (else unused)
     spec: HistorianSpec
     mill: MillParams | None = None  # the simulated mill's physics (synthetic only)
     controller: PIParams | None = None  # its factory PI (synthetic only)
@@ -147,7 +148,8 @@ class DatasetRequest:
         """What the cache key covers: the configs and, for files, their size and time."""
         ident: dict[str, Any] = {
             "version": CACHE_VERSION,
-            "mdp": [self.mdp, self.action, list(self.target)],
+            "mdp": [self.mdp, self.action, list(self.target)]
+            + ([self.history] if self.mdp == "history" else []),
             "bounds": self.bounds,
         }
         if files is not None:
@@ -188,6 +190,7 @@ def dataset_request(
         )
     name, action = mdp["name"], mdp["action"]
     target = check_mdp(name, action, mdp.get("target"), resolved)
+    history = check_history(mdp.get("history", DEFAULT_HISTORY))
     check_split_fractions(data["split"])
     validation = ValidationParams.from_dict(data["validation"], "data.validation")
     common = {
@@ -197,6 +200,7 @@ def dataset_request(
         "target": target,
         "bounds": resolved,
         "validation": validation,
+        "history": history,
     }
     if data["source"] == "synthetic":
         mill, controller = _check_synthetic(data)
@@ -291,6 +295,7 @@ def _build_entry(
             source=source,
             report_path=report_path,
             names=names,
+            history=request.history,
         )
         td = TensorDict.load_memmap(tmp / "td")
         meta["summary"] = signal_summary(td, meta)

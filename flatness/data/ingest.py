@@ -30,13 +30,19 @@ from flatness.cache import files_sha256, write_json_atomic
 from flatness.data.dataset import FORMAT_VERSION, SPLITS, describe_schema, split_coils
 from flatness.data.historian import DataError, HistorianSpec, iter_chunks
 from flatness.data.mdp import (
+    DEFAULT_HISTORY,
     action_bounds,
+    check_history,
     check_mdp,
+    history_names,
+    log_columns,
+    needs_previous,
     observation_names,
     transition_arrays,
     transition_rows,
 )
 from flatness.data.validate import CleanBatch, Cleaner, Report, ValidationParams
+from flatness.schema import ConfigError
 
 
 def _sort_key(coil: Any) -> tuple[str, Any]:
@@ -139,6 +145,7 @@ class _Inputs:
     bounds: dict[str, tuple[float, float]]
     names: list[str]  # what the report calls the files
     columns: dict[str, str]  # schema name -> file column
+    previous: bool = False  # transitions need the previous setpoint (increments, history)
 
     def cleaner(self, validation: ValidationParams, need_values: bool = True) -> Cleaner:
         return Cleaner(
@@ -181,6 +188,7 @@ def ingest(
     source: Mapping[str, Any] | None = None,
     report_path: Path | None = None,
     names: Sequence[str] | None = None,
+    history: int = DEFAULT_HISTORY,
 ) -> tuple[dict[str, Any], Report]:
     """Validate ``files`` and write the dataset's ``td/`` under ``out_dir``.
 
@@ -189,48 +197,117 @@ def ingest(
     report's summary when a finding's policy is ``error`` or a fix touches too much of a
     signal (``data.validation.max_fix_fraction``); the report is then saved to
     ``report_path`` if given. ``names``: what the report calls the files (default: their
-    paths), e.g. the final path of a file written in a temporary directory.
+    paths), e.g. the final path of a file written in a temporary directory. ``history``:
+    ``mdp.history``, the frames a policy of ``mdp="history"`` observes (their frames hold the
+    actual positions where the files have them mapped).
     """
     bounds = dict(bounds) if bounds is not None else schema.resolve_bounds()
     target = check_mdp(mdp, action, target, bounds)
-    obs_names = observation_names(mdp)
-    columns = _mapped_columns(spec, mdp, obs_names)
+    if mdp == "history":
+        check_history(history)
+    columns = spec.file_columns()
+    actual = all(n in columns for n in schema.ACTUAL_NAMES)
+    log_names = log_columns(mdp, actual)
+    _check_mapped(columns, mdp, log_names)
     names = [str(f) for f in files] if names is None else list(names)
-    inputs = _Inputs(files, spec, bounds, names, columns)
-    per_coil, report = _count_transitions(inputs, validation, action)
+    inputs = _Inputs(files, spec, bounds, names, columns, needs_previous(mdp, action))
+    per_coil, report, shortest = _count_transitions(inputs, validation, action)
     _stop_if_failed(report, report_path)
     coil_ids = _coils_with_transitions(per_coil, report, len(files))
+    if mdp == "history":
+        _check_history_fits(history, shortest)
     layout = _layout(coil_ids, per_coil, split_fractions, seed)
+    frame_names = observation_names(mdp, actual)
     moments, content_hash = _write_transitions(
-        inputs, validation, report, Path(out_dir) / "td", layout, obs_names, (action, target)
+        inputs,
+        validation,
+        report,
+        Path(out_dir) / "td",
+        layout,
+        (log_names, frame_names),
+        (action, target),
     )
-    meta = _meta(layout, moments, content_hash, report, mdp, obs_names, action, bounds, source)
+    meta = _meta(layout, moments, content_hash, report, mdp, frame_names, action, bounds, source)
     meta["mdp"]["target"] = list(target)
+    if mdp == "history":
+        _add_history(meta, history)
+    if action == "increment":
+        _add_increment_spread(meta, Path(out_dir) / "td", bounds)
     return meta, report
 
 
-def _mapped_columns(spec: HistorianSpec, mdp: str, obs_names: Sequence[str]) -> dict[str, str]:
-    """The file columns of ``spec``; raises if the observation of ``mdp`` needs one unmapped."""
-    columns = spec.file_columns()
+def _check_history_fits(history: int, shortest: tuple[int, Any] | None) -> None:
+    """``mdp.history`` no longer than the shortest piece of a coil (in transitions)."""
+    if shortest is not None and history > shortest[0]:
+        raise ConfigError(
+            f"mdp.history={history} is longer than the shortest coil piece, {shortest[0]} "
+            f"transitions (coil {shortest[1]!r}): lower mdp.history, or drop short pieces with "
+            f"data.validation.min_coil_length > {shortest[0] + 1}"
+        )
+
+
+def _add_history(meta: dict[str, Any], history: int) -> None:
+    """What a policy of the history MDP observes: the stored frames stacked ``history``
+    deep, oldest first (``CatFrames`` order), and their normalisation (the frames', tiled)."""
+    frames = meta["mdp"]["observation"]
+    meta["mdp"]["history"] = history
+    meta["mdp"]["frame"] = list(frames)
+    meta["mdp"]["policy_observation"] = list(history_names(frames, history))
+    stats = meta["normalisation"]["observation"]
+    meta["normalisation"]["policy_observation"] = {k: v * history for k, v in stats.items()}
+
+
+INCREMENT_PERCENTILE = 99.0
+
+
+def _add_increment_spread(meta: dict[str, Any], prefix: Path, bounds) -> None:
+    """Increments are scaled by their logged spread: the ``INCREMENT_PERCENTILE`` of
+    |setpoint change per sample| over the train split, per actuator (the action bounds of
+    the losses are then +-spread); raises when an actuator never moved."""
+    a, b = meta["split_ranges"]["train"]
+    moves = np.abs(TensorDict.load_memmap(prefix)["action"][a:b].numpy())
+    spread = np.percentile(moves, INCREMENT_PERCENTILE, axis=0) if len(moves) else np.zeros(4)
+    flat = [n for n, v in zip(schema.ACTION_NAMES, spread, strict=True) if not v > 0]
+    if flat:
+        raise DataError(
+            f"mdp.action=increment: the setpoints of {flat} do not move in the train coils "
+            f"(the {INCREMENT_PERCENTILE:g}th percentile of |change per sample| is 0), so "
+            "there is no spread to scale their increments by; use mdp.action=absolute, or "
+            "data with those actuators in use"
+        )
+    meta["normalisation"]["action"].update(low=(-spread).tolist(), high=spread.tolist())
+    meta["mdp"]["increment"] = {
+        "spread": spread.tolist(),
+        "percentile": INCREMENT_PERCENTILE,
+        "setpoint_low": list(schema.action_bounds(bounds)[0].tolist()),
+        "setpoint_high": list(schema.action_bounds(bounds)[1].tolist()),
+    }
+
+
+def _check_mapped(columns: Mapping[str, str], mdp: str, obs_names: Sequence[str]) -> None:
+    """Raise if the observation of ``mdp`` needs a column that ``columns`` does not map."""
     missing = [n for n in obs_names if n not in columns]
     if missing:
         raise DataError(
             f"mdp {mdp!r} needs {missing}: map them with data.columns.<name>=<file column>"
         )
-    return columns
 
 
 def _count_transitions(
     inputs: _Inputs, validation: ValidationParams, action: str
-) -> tuple[dict[Any, int], Report]:
-    """Pass 1: validate and count the transitions of every coil; returns them and the report."""
+) -> tuple[dict[Any, int], Report, tuple[int, Any] | None]:
+    """Pass 1: validate and count the transitions of every coil; returns them, the report
+    and the shortest piece (its transitions and coil; None if there is none)."""
     cleaner = inputs.cleaner(validation, need_values=False)
     per_coil: dict[Any, int] = {}
+    shortest = None
     for batch in inputs.batches(cleaner):
-        counts = _transitions_per_coil(batch, action)
+        counts, short = _transitions_per_coil(batch, action, inputs.previous)
         for coil, k in counts.items():
             per_coil[coil] = per_coil.get(coil, 0) + k
-    return per_coil, cleaner.report
+        if short is not None and (shortest is None or short[0] < shortest[0]):
+            shortest = short
+    return per_coil, cleaner.report, shortest
 
 
 def _stop_if_failed(report: Report, report_path: Path | None) -> None:
@@ -275,22 +352,25 @@ def _write_transitions(
     report: Report,
     prefix: Path,
     layout: _Layout,
-    obs_names: Sequence[str],
+    names: tuple[Sequence[str], Sequence[str]],
     mdp_kind: tuple[str, Sequence[float]],
 ) -> tuple[dict[str, Moments], str]:
     """Pass 2: read the files again at pass 1's sample period and write every coil's
-    transitions at its place; returns the train moments and the content hash."""
-    writer = TransitionWriter(prefix, layout.n, len(obs_names))
+    transitions at its place; returns the train moments and the content hash.
+    ``names``: the log columns of the observation and the stored observation's entries."""
+    obs_names, frame_names = names
+    writer = TransitionWriter(prefix, layout.n, len(frame_names))
     moments = {
-        "observation": Moments(len(obs_names)),
+        "observation": Moments(len(frame_names)),
         "action": Moments(schema.N_ACTIONS),
         "reward": Moments(1),
     }
     fixed = ValidationParams(**{**validation.__dict__, "sample_period_s": report.sample_period_s})
     try:
         cleaner = inputs.cleaner(fixed)
+        kind = (*mdp_kind, inputs.previous and len(frame_names) > len(obs_names))
         for batch in inputs.batches(cleaner):
-            _write_batch(writer, moments, batch, layout, obs_names, mdp_kind)
+            _write_batch(writer, moments, batch, layout, obs_names, kind)
     finally:
         writer.close()
     return moments, writer.content_hash()
@@ -302,11 +382,12 @@ def _write_batch(
     batch: CleanBatch,
     layout: _Layout,
     obs_names: Sequence[str],
-    mdp_kind: tuple[str, Sequence[float]],
+    mdp_kind: tuple[str, Sequence[float], bool],
 ) -> None:
     """Write the transitions of one batch at their places; the train ones go into ``moments``.
-    ``mdp_kind``: the action kind and the reward's target."""
-    action, target = mdp_kind
+    ``mdp_kind``: the action kind, the reward's target and whether observations are history
+    frames."""
+    action, target, frames = mdp_kind
     codes = pd.Index(layout.coil_ids).get_indexer(batch.coil).astype(np.int64)
     arrays = transition_arrays(
         _arrays(batch, obs_names),
@@ -316,6 +397,7 @@ def _write_batch(
         batch.step,
         action,
         target,
+        frames,
     )
     c = arrays[("coil_id",)]
     if not len(c):
@@ -389,10 +471,17 @@ def _meta(
     }
 
 
-def _transitions_per_coil(batch, action: str) -> dict[Any, int]:
-    """Number of transitions each coil of ``batch`` gives."""
-    coils = batch.coil[transition_rows(batch.piece, action)]
+def _transitions_per_coil(
+    batch, action: str, previous: bool = False
+) -> tuple[dict[Any, int], tuple[int, Any] | None]:
+    """Number of transitions each coil of ``batch`` gives, and its shortest piece's
+    (transitions, coil), None if none."""
+    rows = transition_rows(batch.piece, action, previous)
+    coils = batch.coil[rows]
     if not len(coils):
-        return {}
+        return {}, None
     codes, uniques = pd.factorize(coils)
-    return {_plain(u): int(k) for u, k in zip(uniques, np.bincount(codes), strict=True)}
+    counts = {_plain(u): int(k) for u, k in zip(uniques, np.bincount(codes), strict=True)}
+    pieces, first, per_piece = np.unique(batch.piece[rows], return_index=True, return_counts=True)
+    j = int(np.argmin(per_piece))
+    return counts, (int(per_piece[j]), _plain(coils[first[j]]))

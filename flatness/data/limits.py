@@ -34,9 +34,11 @@ import torch
 from tensordict import TensorDictBase
 
 from flatness import schema
+from flatness.data.mdp import absolute_setpoints, policy_observation
 from flatness.schema import ConfigError
 
 ACTUAL_MARGIN = 0.1  # of the actuator's range, beyond its bounds: an implausible position
+PREVIOUS_PREFIX = "previous_"  # a history frame's setpoints in force (flatness.data.mdp)
 
 
 def observation_limits(
@@ -47,7 +49,10 @@ def observation_limits(
     """The plausible ``[low, high]`` of each observation signal (see the module docstring)."""
     bounds = schema.resolve_bounds() if bounds is None else bounds
     low, high = [], []
-    for name in names:
+    for full in names:
+        name = full.split("[")[0]  # a history's "<signal>[t-<lag>]"
+        if name.startswith(PREVIOUS_PREFIX) and name[len(PREVIOUS_PREFIX) :] in bounds:
+            name = name[len(PREVIOUS_PREFIX) :] + schema.ACTUAL_SUFFIX  # a setpoint in force
         if name in schema.FLATNESS_NAMES:
             low.append(-float(flatness_limit))
             high.append(float(flatness_limit))
@@ -57,7 +62,7 @@ def observation_limits(
             low.append(float(lo - margin))
             high.append(float(hi + margin))
         else:
-            raise ValueError(f"no plausibility rule for the observation signal {name!r}")
+            raise ValueError(f"no plausibility rule for the observation signal {full!r}")
     return low, high
 
 
@@ -71,18 +76,20 @@ def operating_limits(
 ) -> dict[str, Any]:
     """Observation ranges, the logged setpoint rate limit and the preset, as plain lists.
 
-    ``td`` holds the dataset's transitions (absolute setpoints as actions) with ``coil_id``
-    and ``step``; ``meta`` its ``split_ranges`` and ``mdp``.
+    ``td`` holds the dataset's transitions with ``coil_id`` and ``step``; ``meta`` its
+    ``split_ranges`` and ``mdp``. Increments are read as the setpoints they set
+    (:func:`flatness.data.mdp.absolute_setpoints`); the observation ranges are those of what
+    the policy observes (a history MDP's stacked frames).
     """
     if not 0.0 < rate_percentile <= 100.0:
         raise ConfigError(f"rate_percentile must be in (0, 100], got {rate_percentile!r}")
-    if meta["mdp"].get("action_kind", "absolute") != "absolute":
-        raise ValueError("operating limits are read from absolute setpoints (mdp.action=absolute)")
     if bounds is None and "schema" in meta:
         bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
     bounds = schema.resolve_bounds() if bounds is None else bounds
     start, stop = meta["split_ranges"][split]
-    action = td["action"][start:stop].to(torch.float64).numpy()
+    part = td[start:stop]
+    action = absolute_setpoints(part["observation"], part["action"], meta)
+    action = action.to(torch.float64).numpy()
     coil = td["coil_id"][start:stop].numpy()
     step = td["step"][start:stop].numpy()
     if len(action) < 2:
@@ -100,10 +107,11 @@ def operating_limits(
     first = np.ones(len(coil), dtype=bool)
     first[1:] = coil[1:] != coil[:-1]
     preset = np.median(action[first], axis=0)
-    obs_low, obs_high = observation_limits(meta["mdp"]["observation"], flatness_limit, bounds)
+    names = policy_observation(meta)[0] if "normalisation" in meta else meta["mdp"]["observation"]
+    obs_low, obs_high = observation_limits(names, flatness_limit, bounds)
     return {
         "observation": {
-            "names": list(meta["mdp"]["observation"]),
+            "names": list(names),
             "low": obs_low,
             "high": obs_high,
             "flatness_limit": float(flatness_limit),

@@ -5,7 +5,16 @@ actuator setpoints, reward = ``-mean_i |flatness_i - target_i|`` of the next obs
 ``target`` being ``mdp.target`` (the flatness target at the four sensors, in I; default
 :data:`flatness.schema.DEFAULT_TARGET`; the paper's zero gives its Eq. 9). ``markov``: the
 observation also holds the four actual actuator positions (columns ``<actuator>_actual``),
-which makes the state Markov under actuator lag. Both observe the measured flatness itself,
+which makes the state Markov under actuator lag. ``history``: a policy with memory; each
+sample gives one *frame* (the four flatness values, the four setpoints in force when they
+were measured, i.e. the previous action, and the four actual positions where the log has
+them) and the policy observes the last ``mdp.history`` frames side by side, oldest first,
+as TorchRL's ``CatFrames`` stacks them at run time (padded at a piece's first transition
+by repeating its first frame; never across a coil, a piece or a split). The dataset stores
+the frames once (``observation`` and ``("next", "observation")`` are frames); the stacked
+observation is built where it is used (:func:`history_index`, :func:`stack_history`: the
+replay buffer on sampling, ``CatFrames`` in the environments). All of them observe the
+measured flatness itself,
 as the paper does; the one target sets the reward and the factory PI of the simulated mill
 alike (:class:`flatness.plant.PIController`).
 
@@ -17,6 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -26,16 +36,124 @@ from tensordict import TensorDict
 from flatness import schema
 from flatness.schema import ConfigError
 
-MDPS = ("paper", "markov")
+MDPS = ("paper", "markov", "history")
+PREVIOUS_NAMES = tuple(f"previous_{name}" for name in schema.ACTION_NAMES)
+DEFAULT_HISTORY = 8
 
 
-def observation_names(mdp: str) -> tuple[str, ...]:
-    """Names of the observation entries for ``mdp``."""
+def observation_names(mdp: str, actual: bool = True) -> tuple[str, ...]:
+    """Names of the stored observation entries for ``mdp`` (for ``history``: of one frame,
+    with the actual positions if ``actual``, i.e. where the log has them)."""
     if mdp == "paper":
         return schema.FLATNESS_NAMES
     if mdp == "markov":
         return schema.FLATNESS_NAMES + schema.ACTUAL_NAMES
+    if mdp == "history":
+        return schema.FLATNESS_NAMES + PREVIOUS_NAMES + (schema.ACTUAL_NAMES if actual else ())
     raise ConfigError(f"mdp.name must be one of {MDPS}, got {mdp!r}")
+
+
+def log_columns(mdp: str, actual: bool = True) -> tuple[str, ...]:
+    """The log's columns an observation of ``mdp`` is made of (for ``history``: the
+    flatness and, if ``actual``, the actual positions; the previous setpoints come from the
+    setpoint columns)."""
+    return tuple(n for n in observation_names(mdp, actual) if n not in PREVIOUS_NAMES)
+
+
+PREVIOUS = slice(schema.N_FLATNESS, schema.N_FLATNESS + schema.N_ACTIONS)  # in a frame
+
+
+def absolute_setpoints(obs: torch.Tensor, action: torch.Tensor, meta: Mapping[str, Any]):
+    """The setpoints a logged ``action`` set: itself, or for increments the setpoints in
+    force (a history frame's ``previous_*`` entries) plus the increment."""
+    if meta.get("mdp", {}).get("action_kind", "absolute") == "absolute":
+        return action
+    return obs[..., PREVIOUS] + action
+
+
+def policy_observation(meta: Mapping[str, Any]) -> tuple[list[str], dict[str, list[float]]]:
+    """What a policy of this dataset observes: the entries' names and their normalisation
+    (for a history MDP the stacked frames, else the stored observation)."""
+    mdp, norm = meta["mdp"], meta["normalisation"]
+    if mdp.get("name") == "history":
+        return list(mdp["policy_observation"]), dict(norm["policy_observation"])
+    return list(mdp["observation"]), dict(norm["observation"])
+
+
+def increment_integration(meta: Mapping[str, Any]) -> dict[str, Any] | None:
+    """For a policy of setpoint increments: where its observation holds the setpoints in
+    force (the newest frame's ``previous_*`` entries, ``[start, stop)``) and the setpoint
+    bounds the sum is clamped to; None for absolute setpoints."""
+    mdp = meta["mdp"]
+    if mdp.get("action_kind", "absolute") == "absolute":
+        return None
+    frame = len(mdp["frame"])
+    start = frame * (int(mdp["history"]) - 1) + PREVIOUS.start
+    inc = mdp["increment"]
+    return {
+        "previous": [start, start + schema.N_ACTIONS],
+        "low": list(inc["setpoint_low"]),
+        "high": list(inc["setpoint_high"]),
+    }
+
+
+def needs_previous(mdp: str, action: str) -> bool:
+    """Whether a transition needs the previous row's setpoint (increments, history frames):
+    the first row of every piece then starts none."""
+    return action == "increment" or mdp == "history"
+
+
+def check_history(history: Any, key: str = "mdp.history") -> int:
+    """``mdp.history``: the frames a policy observes, an integer >= 1."""
+    if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+        raise ConfigError(
+            f"{key} must be an integer >= 1 (the samples of memory the policy sees), "
+            f"got {history!r}"
+        )
+    return history
+
+
+def history_names(frame_names: Sequence[str], history: int) -> tuple[str, ...]:
+    """The entries of a stacked observation, in ``CatFrames`` order (oldest frame first):
+    ``<name>[t-<lag>]``, the newest frame ``<name>[t]``."""
+    lags = [f"t-{lag}" if lag else "t" for lag in range(history - 1, -1, -1)]
+    return tuple(f"{name}[{lag}]" for lag in lags for name in frame_names)
+
+
+def piece_offsets(coil: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """Per transition row, how many rows before it belong to its piece: rows of one piece
+    are consecutive rows of one coil with consecutive steps (a coil, a gap or a split starts
+    a new one)."""
+    coil, step = coil.reshape(-1), step.reshape(-1)
+    n = len(coil)
+    first = torch.ones(n, dtype=torch.bool)
+    first[1:] = (coil[1:] != coil[:-1]) | (step[1:] != step[:-1] + 1)
+    rows = torch.arange(n)
+    start = torch.cummax(torch.where(first, rows, torch.zeros_like(rows)), 0).values
+    return rows - start
+
+
+def history_index(offsets: torch.Tensor, history: int, rows: torch.Tensor | None = None):
+    """``[n, history]`` rows of the frames a stacked observation holds (oldest first), for
+    transition ``rows`` (default all): row ``r - lag``, clamped at its piece's first row
+    (``CatFrames``' ``"same"`` padding), so that no frame crosses a piece."""
+    rows = torch.arange(len(offsets)) if rows is None else rows
+    lags = torch.arange(history - 1, -1, -1)
+    return rows.unsqueeze(-1) - torch.minimum(lags, offsets[rows].unsqueeze(-1))
+
+
+def stack_history(
+    frames: torch.Tensor, next_frames: torch.Tensor, index: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stacked observations ``[n, history * F]`` of transitions whose frame rows are
+    ``index`` (:func:`history_index`) and of their next states (the history shifted by one,
+    ending in the transition's next frame) from the stored ``frames`` ``[N, F]`` and
+    ``next_frames`` (the ``("next", "observation")`` of ``index[:, -1]``'s rows)."""
+    n, k = index.shape
+    obs = frames[index].reshape(n, -1)
+    nxt = frames[index[:, 1:]] if k > 1 else frames[index[:, :0]]
+    nxt = torch.cat((nxt, next_frames.unsqueeze(1)), 1).reshape(n, -1)
+    return obs, nxt
 
 
 ACTIONS = ("absolute", "increment")
@@ -53,6 +171,12 @@ def check_mdp(
     observation_names(mdp)
     if action not in ACTIONS:
         raise ConfigError(f"mdp.action must be one of {ACTIONS}, got {action!r}")
+    if action == "increment" and mdp != "history":
+        raise ConfigError(
+            f"mdp.action=increment needs mdp=history (got mdp={mdp}): a policy of setpoint "
+            "increments must observe the setpoints in force, which only the history MDP's "
+            "frames hold"
+        )
     target = schema.DEFAULT_TARGET if target is None else target
     try:
         values = tuple(float(v) for v in target)
@@ -90,10 +214,13 @@ def action_bounds(
     return low, high
 
 
-def transition_rows(piece: np.ndarray, action: str = "absolute") -> np.ndarray:
-    """Rows ``i`` that start a transition ``i -> i + 1`` (both rows in one piece)."""
+def transition_rows(
+    piece: np.ndarray, action: str = "absolute", previous: bool = False
+) -> np.ndarray:
+    """Rows ``i`` that start a transition ``i -> i + 1`` (both rows in one piece; row
+    ``i - 1`` too for increments or ``previous``: the previous setpoint exists)."""
     same = piece[1:] == piece[:-1]  # row i and i + 1 in one piece
-    if action == "increment" and len(same):
+    if (action == "increment" or previous) and len(same):
         prev = same[:-1].copy()
         same[1:] &= prev  # row i - 1 in the piece too: the previous setpoint exists
         same[0] = False
@@ -108,9 +235,15 @@ def transition_arrays(
     step: np.ndarray,
     action: str = "absolute",
     target: Sequence[float] = schema.DEFAULT_TARGET,
+    previous: bool = False,
 ) -> dict[tuple[str, ...], np.ndarray]:
-    """:func:`transitions` as numpy arrays keyed like the TensorDict (tuples of names)."""
-    i = transition_rows(piece, action)
+    """:func:`transitions` as numpy arrays keyed like the TensorDict (tuples of names).
+    ``previous``: the observation is a history frame, the previous row's setpoints after
+    the four flatness values (``obs``: flatness, then the actual positions if any)."""
+    i = transition_rows(piece, action, previous)
+    if previous:
+        prev = np.concatenate((setpoint[:1], setpoint[:-1]))
+        obs = np.concatenate((obs[:, : schema.N_FLATNESS], prev, obs[:, schema.N_FLATNESS :]), 1)
     same = piece[1:] == piece[:-1]
     last = np.ones(len(piece), dtype=bool)
     last[:-1] = ~same  # the last row of its piece
@@ -145,6 +278,7 @@ def transitions(
     step: np.ndarray,
     action: str = "absolute",
     target: Sequence[float] = schema.DEFAULT_TARGET,
+    previous: bool = False,
 ) -> TensorDict:
     """Transitions between consecutive rows of the same piece (episode) of a coil.
 
@@ -157,8 +291,9 @@ def transitions(
         action: ``"absolute"`` (the setpoint) or ``"increment"`` (setpoint minus the
             previous setpoint; the first row of a piece then has no transition).
         target: the flatness target at the 4 sensors [I] the reward measures against.
+        previous: history frames (see :func:`transition_arrays`).
     """
-    arrays = transition_arrays(obs, setpoint, piece, coil, step, action, target)
+    arrays = transition_arrays(obs, setpoint, piece, coil, step, action, target, previous)
     td = TensorDict(batch_size=[len(arrays[("step",)])])
     for key, value in arrays.items():
         td.set(key, torch.from_numpy(value))
@@ -178,7 +313,8 @@ def build_transitions(
 
     Args:
         log: per-step log (the historian format of docs/architecture.md), any row order.
-        mdp: ``"paper"`` or ``"markov"``.
+        mdp: ``"paper"``, ``"markov"`` or ``"history"`` (frames, with the actual positions
+            where the log has them).
         action: ``"absolute"`` or ``"increment"``.
         target: ``mdp.target``, the flatness target of the reward [I] (default
             :data:`flatness.schema.DEFAULT_TARGET`).
@@ -196,7 +332,7 @@ def build_transitions(
         (torch.Size([6]), 2, [1, 2])
     """
     target = check_mdp(mdp, action, target)
-    obs_names = observation_names(mdp)
+    obs_names = log_columns(mdp, all(n in log for n in schema.ACTUAL_NAMES))
     missing = [c for c in ("coil_id", "step", *obs_names, *schema.ACTION_NAMES) if c not in log]
     if missing:
         raise ValueError(f"mdp {mdp!r} needs column(s) {missing}, which the log does not have")
@@ -210,5 +346,6 @@ def build_transitions(
         log["step"].to_numpy(np.int64),
         action,
         target,
+        mdp == "history",
     )
     return td, [v.item() if hasattr(v, "item") else v for v in coil_ids]

@@ -53,6 +53,7 @@ from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.transforms import ActionScaling
 
 from flatness.data.dataset import SPLITS, load_dataset
+from flatness.data.mdp import history_index, piece_offsets, stack_history
 from flatness.schema import ConfigError
 
 _INDEX_DTYPES = (torch.int64, torch.int32)
@@ -64,6 +65,13 @@ def split_view(td: TensorDictBase, meta: dict[str, Any], split: str) -> TensorDi
         raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
     start, stop = meta["split_ranges"][split]
     return td[start:stop]
+
+
+def policy_history(meta: dict[str, Any]) -> int | None:
+    """The frames a policy of this dataset observes stacked (``mdp.history``; None for an
+    MDP without memory, whose observation is stored as the policy sees it)."""
+    mdp = meta.get("mdp", {})
+    return int(mdp["history"]) if mdp.get("name") == "history" else None
 
 
 def action_scaling(meta: dict[str, Any], replay: bool = True) -> ActionScaling:
@@ -114,12 +122,22 @@ class GatherStorage(TensorStorage):
     otherwise the sampler reads the trajectory key of the whole storage (``storage[:]``,
     actions scaled) at every sample.
 
+    ``history`` (the history MDP's ``mdp.history``): the stored observations are frames,
+    each held once, and a read by an index tensor returns at ``"observation"`` and
+    ``("next", "observation")`` the last ``history`` frames side by side, oldest first,
+    padded at a piece's first transition (:func:`flatness.data.mdp.history_index`, the
+    stacking of TorchRL's ``CatFrames``); other reads (``storage[:]``) return the frames.
+    ``clip_actions``: scaled actions are clamped to ``[-1, 1]`` (increments scaled by a
+    spread that the largest logged moves exceed).
+
     Args:
         data: a TensorDict of batch size ``[n]`` (the leaves ``[n, ...]``).
         pack: copy into per-dtype blocks (see above).
         device: where the blocks and the sampled batches are.
         action_loc, action_scale: the affine map of the actions (both or neither).
         action_key: where the action is.
+        history: stack this many frames on reading (None: observations as stored).
+        clip_actions: clamp the scaled actions to ``[-1, 1]``.
 
     Example:
         >>> import torch
@@ -147,6 +165,8 @@ class GatherStorage(TensorStorage):
         action_loc: torch.Tensor | None = None,
         action_scale: torch.Tensor | None = None,
         action_key: NestedKey = "action",
+        history: int | None = None,
+        clip_actions: bool = False,
     ) -> None:
         if data.batch_dims != 1:
             raise ValueError(f"GatherStorage takes a TensorDict of batch [n], got {data.shape}")
@@ -160,6 +180,10 @@ class GatherStorage(TensorStorage):
         super().__init__(data, device=device)
         self._leaves = None if self._packed else list(data.items(True, True))
         self._action_key = action_key
+        self._clip = clip_actions
+        self._history = history
+        if history is not None:
+            self._offsets = piece_offsets(data.get("coil_id"), data.get("step")).to(device)
         self._scaling = None
         if action_loc is not None:
             self._scaling = (
@@ -196,7 +220,8 @@ class GatherStorage(TensorStorage):
                 batch = batch.copy()  # a new TensorDict: the stored leaves stay
         if self._scaling is not None:
             loc, scale = self._scaling
-            batch.set(self._action_key, (batch.get(self._action_key) - loc) / scale)
+            scaled = (batch.get(self._action_key) - loc) / scale
+            batch.set(self._action_key, scaled.clamp(-1, 1) if self._clip else scaled)
         return batch
 
     def _gather(self, index: torch.Tensor) -> TensorDict:
@@ -209,7 +234,14 @@ class GatherStorage(TensorStorage):
         else:
             for key, leaf in self._leaves:
                 out[key] = leaf[index]
-        return TensorDict(out, index.shape)
+        batch = TensorDict(out, index.shape)
+        if self._history is not None:
+            rows = history_index(self._offsets, self._history, index)
+            frames = self._storage.get("observation")
+            obs, nxt = stack_history(frames, batch.get(("next", "observation")), rows)
+            batch.set("observation", obs)
+            batch.set(("next", "observation"), nxt)
+        return batch
 
     def set(self, cursor: Any, data: Any, *, set_cursor: bool = True) -> None:
         """Writes ``data`` at ``cursor``, its actions mapped back to the stored units."""
@@ -311,7 +343,11 @@ def make_replay_buffer(
             (packed) once, and batches are gathered there.
         scale_actions: sample ``"action"`` mapped to ``[-1, 1]`` by the dataset's action
             bounds (the ``loc``/``scale`` of :func:`action_scaling`), as the losses of
-            :mod:`flatness.objectives` take it; the stored actions stay physical.
+            :mod:`flatness.objectives` take it; the stored actions stay physical. Increments
+            (scaled by their logged spread) are clamped to ``[-1, 1]``.
+
+    A history MDP's batches hold the stacked observations (:class:`GatherStorage`,
+    ``history``); the storage holds each frame once.
         **kwargs: passed to ``TensorDictReplayBuffer`` (``sampler``, ``transform``,
             ``prefetch``, ``priority_key``, ...).
 
@@ -326,7 +362,15 @@ def make_replay_buffer(
     if scale_actions:
         scaling = action_scaling(meta)
         loc, scale = scaling.loc, scaling.scale
-    storage = GatherStorage(view, pack=in_memory, device=device, action_loc=loc, action_scale=scale)
+    storage = GatherStorage(
+        view,
+        pack=in_memory,
+        device=device,
+        action_loc=loc,
+        action_scale=scale,
+        history=policy_history(meta),
+        clip_actions=meta.get("mdp", {}).get("action_kind") == "increment",
+    )
     if generator is None and seed is not None:
         generator = torch.Generator().manual_seed(int(seed))
     kwargs.setdefault("sampler", RandomSampler())

@@ -1,7 +1,12 @@
 """``MillEnv``: the simulated stand as a TorchRL environment (the ground truth).
 
 Observation: the four measured flatness values (``mdp="paper"``), or those followed by the
-four actual actuator positions (``mdp="markov"``, Markov under actuator lag). Action: the
+four actual actuator positions (``mdp="markov"``, Markov under actuator lag), or one frame
+of the history MDP (``mdp="history"``: the flatness, the setpoints in force when it was
+measured, i.e. the last action as the plant took it, clamped to the bounds, or the
+actuator positions at a coil start, and the actual positions if ``actual``), which
+:func:`flatness.evaluate.closed_loop` stacks ``history`` deep with TorchRL's ``CatFrames``.
+Every step also gives the measured flatness at ``flatness``. Action: the
 four actuator setpoints in physical units, bounded by the schema (the plant saturates
 there). Reward: ``-mean_i |flatness_i - target_i|`` of the next measurement (paper Eq. 9
 at zero target; ``mdp.target``). A coil ends
@@ -24,11 +29,12 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from flatness import schema
+from flatness.data.mdp import check_history
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
 
-MDPS = ("paper", "markov")
+MDPS = ("paper", "markov", "history")
 
 
 class MillEnv(EnvBase):
@@ -43,6 +49,8 @@ class MillEnv(EnvBase):
         seed: seed of the plant's generator.
         target: the flatness target at the 4 sensors [I] the reward measures against
             (``mdp.target``; default :data:`flatness.schema.DEFAULT_TARGET`).
+        history: ``mdp="history"``: the frames a policy observes stacked (``mdp.history``).
+        actual: ``mdp="history"``: the frames hold the actual positions.
 
     ``self.plant`` holds the true state, for reference controllers and checks.
     """
@@ -59,6 +67,8 @@ class MillEnv(EnvBase):
         seed: int | None = None,
         device: str | torch.device = "cpu",
         target: list[float] | tuple[float, ...] | None = None,
+        history: int = 8,
+        actual: bool = True,
     ) -> None:
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ConfigError(f"batch_size must be an integer >= 1, got {batch_size!r}")
@@ -69,26 +79,37 @@ class MillEnv(EnvBase):
         super().__init__(batch_size=torch.Size([batch_size]), device=device)
         self.coil_length = coil_length
         self.mdp = mdp
+        self.history = check_history(history) if mdp == "history" else None
+        self.actual = mdp == "markov" or (mdp == "history" and actual)
         self.target = target_tensor(target)
         self.plant = MillPlant(params, batch_size=batch_size, bounds=bounds, seed=seed)
-        obs_dim = schema.N_FLATNESS + (schema.N_ACTIONS if mdp == "markov" else 0)
+        self.setpoint = self.plant.position.clone()  # in force (history frames)
+        obs_dim = schema.N_FLATNESS + schema.N_ACTIONS * (int(self.actual) + int(mdp == "history"))
         set_flatness_specs(self, obs_dim, self.plant.low, self.plant.high)
         if seed is not None:
             self.set_seed(seed)
 
     def _observation(self, measured: torch.Tensor) -> torch.Tensor:
-        if self.mdp == "markov":
-            measured = torch.cat((measured, self.plant.position), -1)
-        return measured.to(self.device)
+        parts = [measured]
+        if self.mdp == "history":
+            parts.append(self.setpoint)
+        if self.actual:
+            parts.append(self.plant.position)
+        return torch.cat(parts, -1).to(self.device)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.batch_size).cpu()
-        return flatness_output(self, self._observation(self.plant.reset(mask)))
+        measured = self.plant.reset(mask)
+        rows = torch.ones(self.batch_size, dtype=torch.bool) if mask is None else mask
+        self.setpoint = torch.where(rows.unsqueeze(-1), self.plant.position, self.setpoint)
+        return flatness_output(self, self._observation(measured))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").cpu()
+        sp = action.to(self.plant.position.dtype)
+        self.setpoint = torch.minimum(torch.maximum(sp, self.plant.low), self.plant.high)
         measured = self.plant.step(action)
         return flatness_output(
             self, self._observation(measured), self.plant.step_count >= self.coil_length

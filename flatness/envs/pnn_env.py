@@ -45,6 +45,7 @@ from torchrl.envs import EnvBase
 
 from flatness import schema
 from flatness.data.dataset import SPLITS
+from flatness.data.mdp import PREVIOUS, absolute_setpoints
 from flatness.data.replay import split_view
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.pnn import PNNEnsemble
@@ -118,11 +119,12 @@ def steady_states(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mid-coil starts for steady rolling: the observations at the starts of
     :func:`steady_windows` (after the head end, a whole logged window ahead) and the
-    setpoints logged there (the ``action`` of an absolute-action dataset),
+    setpoints logged there (:func:`flatness.data.mdp.absolute_setpoints`),
     ``([N, obs_dim], [N, 4])``."""
     rows = steady_windows(td, meta, split, start_step, horizon)
     part = split_view(td, meta, split)
-    return part["observation"][rows].float(), part["action"][rows].float()
+    obs = part["observation"][rows].float()
+    return obs, absolute_setpoints(obs, part["action"][rows].float(), meta)
 
 
 class PNNEnv(EnvBase):
@@ -138,6 +140,13 @@ class PNNEnv(EnvBase):
         draw: how resets take initial states from the pool, ``"random"`` or ``"in_order"``.
         seed: seed of the env's generator (initial states, elites, noise).
         target: the flatness target at the 4 sensors [I] of the reward (``mdp.target``).
+        history: a history MDP's ``mdp.history``: the observation is one frame (the
+            flatness, then the setpoints in force, then the actual positions if any), whose
+            setpoints in the next state are the action as taken (clamped), not a prediction;
+            :func:`flatness.evaluate.closed_loop` stacks the frames with ``CatFrames``.
+        increments: the model was fitted on setpoint increments (a history MDP with
+            ``mdp.action=increment``): the env still takes absolute setpoints and gives the
+            model their difference from the setpoints in force.
     """
 
     batch_locked = True
@@ -154,6 +163,8 @@ class PNNEnv(EnvBase):
         seed: int | None = None,
         device: str | torch.device = "cpu",
         target: Sequence[float] | None = None,
+        history: int | None = None,
+        increments: bool = False,
     ) -> None:
         for name, value in (("batch_size", batch_size), ("horizon", horizon)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -172,6 +183,9 @@ class PNNEnv(EnvBase):
         self.n_elites = len(model.elites)
         self.pool = pool.to(device)
         self.horizon, self.mode, self.draw = horizon, mode, draw
+        self.history, self.increments = history, increments
+        if increments and history is None:
+            raise ConfigError("increments need a history MDP's frames (history=...)")
         self.target = target_tensor(target).to(device)
         self._cursor = 0  # next pool entry for draw="in_order"
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
@@ -210,8 +224,9 @@ class PNNEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
         model, obs = self.model, self.obs
+        given = action - obs[..., PREVIOUS] if self.increments else action
         with torch.no_grad():
-            x = model.normalize_inputs(obs, action).expand(self.n_elites, -1, -1)
+            x = model.normalize_inputs(obs, given).expand(self.n_elites, -1, -1)
             delta, raw = model.forward_normalized(x, bound=False)  # [K, B, D]
         mean = obs + model.delta_mean + model.delta_std * delta  # each elite's next-obs mean
         ensemble_mean = mean.mean(0)
@@ -227,6 +242,8 @@ class PNNEnv(EnvBase):
             noise = torch.randn(obs.shape, generator=self.generator, device=self.device)
             nxt = mean[k, self._rows] + model.delta_std * (0.5 * logvar).exp() * noise
         nxt, clipped = self.model.clip(nxt)
+        if self.history is not None:  # the setpoints in force: the action as taken
+            nxt = torch.cat((nxt[..., : PREVIOUS.start], action, nxt[..., PREVIOUS.stop :]), -1)
         self.clip_count += clipped
         self.obs = nxt
         self.step_count += 1

@@ -17,10 +17,15 @@ def set_flatness_specs(
     env: EnvBase, obs_dim: int, low: torch.Tensor, high: torch.Tensor, *extra: str
 ) -> None:
     """The specs every flatness environment shares (MillEnv, PNNEnv): ``observation``
-    ``[B, obs_dim]`` (plus ``[B, 1]`` entries named in ``extra``), the bounded physical
-    action, a ``[B, 1]`` reward and the done / terminated / truncated flags."""
+    ``[B, obs_dim]``, ``flatness`` ``[B, 4]`` (the measured flatness, whatever the
+    observation holds; what evaluations score), plus ``[B, 1]`` entries named in ``extra``,
+    the bounded physical action, a ``[B, 1]`` reward and the done / terminated / truncated
+    flags."""
     b, dev = int(env.batch_size[0]), env.device
-    entries = {"observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev)}
+    entries = {
+        "observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev),
+        "flatness": Unbounded(shape=(b, schema.N_FLATNESS), dtype=torch.float32, device=dev),
+    }
     entries.update({k: Unbounded(shape=(b, 1), dtype=torch.float32, device=dev) for k in extra})
     env.observation_spec = Composite(**entries, shape=(b,))
     env.action_spec = Bounded(
@@ -40,10 +45,15 @@ def flatness_output(
 ) -> TensorDict:
     """A reset output (``truncated=None``) or a step output with the reward
     ``-mean_i |flatness_i - target_i|`` of the observation's first four entries (paper Eq. 9
-    at zero target; ``env.target``, ``mdp.target``); never terminated."""
+    at zero target; ``env.target``, ``mdp.target``), and those four at ``flatness``; never
+    terminated."""
     dev = env.device
     false = torch.zeros(*env.batch_size, 1, dtype=torch.bool, device=dev)
-    out = {"observation": observation.to(dev), **{k: v.to(dev) for k, v in extra.items()}}
+    out = {
+        "observation": observation.to(dev),
+        "flatness": observation[..., : schema.N_FLATNESS].to(dev),
+        **{k: v.to(dev) for k, v in extra.items()},
+    }
     if truncated is None:
         out.update(done=false, terminated=false.clone(), truncated=false.clone())
     else:

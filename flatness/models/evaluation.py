@@ -33,6 +33,7 @@ from flatness.cache import (
     write_json_atomic,
 )
 from flatness.data.dataset import load_dataset
+from flatness.data.limits import PREVIOUS_PREFIX
 from flatness.data.replay import split_view
 from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
 from flatness.models.quality import model_quality, quality_lines
@@ -70,6 +71,7 @@ def schema_observation_range(meta: dict[str, Any]) -> tuple[list[float], list[fl
     ranges = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["flatness"]}
     for e in meta["schema"]["actions"]:
         ranges[e["name"] + schema.ACTUAL_SUFFIX] = (e["low"], e["high"])
+        ranges[PREVIOUS_PREFIX + e["name"]] = (e["low"], e["high"])  # history frames
     names = meta["mdp"]["observation"]
     return [ranges[n][0] for n in names], [ranges[n][1] for n in names]
 

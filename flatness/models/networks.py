@@ -35,6 +35,7 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
@@ -102,6 +103,23 @@ class Unscale(nn.Module):
 
     def forward(self, scaled: torch.Tensor) -> torch.Tensor:
         return self.low + 0.5 * (scaled.clamp(-1.0, 1.0) + 1.0) * (self.high - self.low)
+
+
+class Integrate(nn.Module):
+    """A setpoint increment → the setpoint: the setpoints in force (entries
+    ``previous = [start, stop)`` of the observation: a history MDP's newest frame) plus the
+    increment, clamped to the setpoint bounds ``[low, high]`` (the clamp is what the next
+    frame shows). A zero increment holds the setpoints in force exactly."""
+
+    def __init__(self, previous: Sequence[int], low, high):
+        super().__init__()
+        self.start, self.stop = (int(v) for v in previous)
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32))
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
+
+    def forward(self, observation: torch.Tensor, increment: torch.Tensor) -> torch.Tensor:
+        setpoint = observation[..., self.start : self.stop].to(increment) + increment
+        return torch.minimum(torch.maximum(setpoint, self.low), self.high)
 
 
 def check_network_args(hidden_sizes: Sequence[int], activation: str, key: str = "algo.networks"):
@@ -276,6 +294,7 @@ def physical_policy(
     high: torch.Tensor,
     on_nonfinite: str = "raise",
     max_rate: Sequence[float] | None = None,
+    increment: Mapping[str, Any] | None = None,
 ):
     """The actor followed by the map ``[-1, 1]`` → physical units: what a mill would run.
 
@@ -283,11 +302,22 @@ def physical_policy(
     The output is clamped to the bounds, so no action outside the mill's range can leave it;
     an :class:`ActionGuard` refuses non-finite observations (or holds the last action) and
     optionally limits the rate of change per actuator.
+
+    ``increment`` (:func:`flatness.data.mdp.increment_integration`: ``previous``, ``low``,
+    ``high``): the actor's actions are setpoint increments (``low``/``high`` their spread);
+    :class:`Integrate` adds them to the setpoints in force in the observation, and the
+    result, a setpoint, is clamped to the setpoint bounds: the policy still writes setpoints.
     """
-    unscale = TensorDictModule(Unscale(low, high), in_keys=["action"], out_keys=["action"])
+    modules = [actor, TensorDictModule(Unscale(low, high), in_keys=["action"], out_keys=["action"])]
+    if increment is not None:
+        low, high = increment["low"], increment["high"]
+        integrate = Integrate(increment["previous"], low, high)
+        modules.append(
+            TensorDictModule(integrate, in_keys=["observation", "action"], out_keys=["action"])
+        )
     guard = TensorDictModule(
         ActionGuard(low, high, on_nonfinite, max_rate),
         in_keys=["observation", "action"],
         out_keys=["action"],
     )
-    return TensorDictSequential(actor, unscale, guard)
+    return TensorDictSequential(*modules, guard)
