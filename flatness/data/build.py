@@ -58,6 +58,24 @@ def synthetic_spec() -> HistorianSpec:
     return spec
 
 
+def _history_line(mdp: dict[str, Any]) -> str:
+    """What a policy of the history MDP observes and, for increments, their scale."""
+    line = (
+        f"  the policy observes the last {mdp['history']} frames of {len(mdp['frame'])} "
+        f"signals ({', '.join(mdp['frame'])}), {len(mdp['policy_observation'])} entries"
+    )
+    if "increment" in mdp:
+        spread = ", ".join(
+            f"{n} {v:.4g}"
+            for n, v in zip(schema.ACTION_NAMES, mdp["increment"]["spread"], strict=True)
+        )
+        line += (
+            f"; increments scaled by their p{mdp['increment']['percentile']:g} spread "
+            f"|change per sample|: {spread}"
+        )
+    return line
+
+
 def signal_summary(td: TensorDictBase, meta: dict[str, Any]) -> dict[str, Any]:
     """Per-signal ranges and the behaviour policy's mean |flatness| per state.
 
@@ -104,6 +122,9 @@ def summary_lines(meta: dict[str, Any], path: Path, cached: bool) -> list[str]:
         f"mdp {meta['mdp']['name']}, action {meta['mdp']['action_kind']}",
         f"  {'signal':18s} {'min':>9s} {'p0.5':>9s} {'p99.5':>9s} {'max':>9s}   bounds",
     ]
+    mdp = meta["mdp"]
+    if mdp["name"] == "history":
+        lines.insert(2, _history_line(mdp))
     bounds = {
         e["name"]: (e["low"], e["high"])
         for e in meta["schema"]["flatness"] + meta["schema"]["actions"]
