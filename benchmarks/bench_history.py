@@ -50,17 +50,13 @@ def disk_bytes(path: Path) -> int:
 
 def sampling(td, meta, seconds: float = 2.0) -> tuple[float, int]:
     """Batches of 256 per second from the packed train split, and the storage's bytes."""
+    from bench_ingest import batches_per_second
+
     from flatness.data.replay import make_replay_buffer
 
     rb = make_replay_buffer((td, meta), "train", batch_size=256, seed=0, in_memory=True)
     stored = sum(block.numel() * block.element_size() for block in rb.storage._blocks)
-    for _ in range(50):
-        rb.sample()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        rb.sample()
-        n += 1
-    return n / (time.perf_counter() - t0), stored
+    return batches_per_second(rb, seconds), stored
 
 
 def main() -> None:

@@ -76,14 +76,19 @@ def sample_speed(dataset: Path, size: int = 1_000_000, seconds: float = 3.0) -> 
     result = {"train_transitions": meta["split_ranges"]["train"][1] - a}
     for in_memory in (False, True):
         rb = make_replay_buffer((td, meta), "train", batch_size=256, seed=0, in_memory=in_memory)
-        for _ in range(50):
-            rb.sample()
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            rb.sample()
-            n += 1
-        result["in_memory" if in_memory else "memmap_view"] = n / (time.perf_counter() - t0)
+        result["in_memory" if in_memory else "memmap_view"] = batches_per_second(rb, seconds)
     return result
+
+
+def batches_per_second(rb, seconds: float) -> float:
+    """``rb.sample()`` calls per second over ``seconds``, after 50 to warm up."""
+    for _ in range(50):
+        rb.sample()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        rb.sample()
+        n += 1
+    return n / (time.perf_counter() - t0)
 
 
 def main() -> None:

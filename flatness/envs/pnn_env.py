@@ -45,7 +45,7 @@ from torchrl.envs import EnvBase
 
 from flatness import schema
 from flatness.data.dataset import SPLITS
-from flatness.data.mdp import PREVIOUS, absolute_setpoints
+from flatness.data.mdp import PREVIOUS, absolute_setpoints, piece_offsets
 from flatness.data.replay import split_view
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.pnn import PNNEnsemble
@@ -75,10 +75,7 @@ def initial_states(
     obs = part["observation"].float().clone()
     if start == "any":
         return obs
-    coil, step = part["coil_id"].reshape(-1), part["step"].reshape(-1)
-    first = torch.ones(len(coil), dtype=torch.bool)
-    first[1:] = (coil[1:] != coil[:-1]) | (step[1:] != step[:-1] + 1)
-    return obs[first]
+    return obs[piece_offsets(part["coil_id"], part["step"]) == 0]
 
 
 def steady_windows(
