@@ -33,8 +33,11 @@ from flatness import schema
 from flatness.data.mdp import absolute_setpoints
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
+from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import MODES, STARTS
 from flatness.models.networks import ActionGuard
+from flatness.models.offset_free import OffsetFreeEnsemble
+from flatness.ood import ood_reference, ood_share, ood_verdict
 from flatness.params import Params
 from flatness.plant.pi import PIController, PIParams
 from flatness.plant.reference import OneStepMPC
@@ -339,7 +342,12 @@ def logged_disagreement(env_factory: Any, observation: torch.Tensor, action: tor
     start = env.reset()
     start["action"] = action
     d = env.step(start)["next", "model_disagreement"].flatten()
-    return {"mean": float(d.mean()), "p95": float(torch.quantile(d, 0.95))}
+    return {
+        "mean": float(d.mean()),
+        "p95": float(torch.quantile(d, 0.95)),
+        "p99": float(torch.quantile(d, 0.99)),
+        "values": d,
+    }
 
 
 class Handover(TensorDictModuleBase):
@@ -471,6 +479,7 @@ def steady_comparison(
     n_boot: int = 2000,
     setpoints: Any = None,
     versus: tuple[str, ...] = (),
+    ood: Any = None,
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling on a simulated mill: every controller takes over at sample ``start``
     (after the head end) from the factory PI that rolled the head end, on the same coils
@@ -489,6 +498,8 @@ def steady_comparison(
     [name]``: the *policy's* % change of mean and STD against that baseline, paired bootstrap
     intervals), e.g. the behaviour clone that stands for a mill's own controller; a
     baseline's own ``mean_abs_change_pct`` is that baseline against the PI.
+
+    ``ood``: ``window -> dict`` (:func:`flatness.ood.ood_share`), per controller at ``"ood"``.
     """
     params = pi_params if pi_params is not None else PIParams()
     kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
@@ -506,6 +517,8 @@ def steady_comparison(
         actions[name] = windows[name]["action"]
     err = {k: next_flatness(v) - target for k, v in windows.items()}
     stats = {k: flatness_stats(v, target) for k, v in windows.items()}
+    for k, v in windows.items() if ood is not None else ():
+        stats[k]["ood"] = ood(v)  # the share of its steps out of the data
     result = {
         "steps": [start, start + horizon],
         "horizon": horizon,
@@ -599,17 +612,22 @@ class Evaluator:
     ) -> None:
         self.model, self.meta, self.params = model, meta, params
         self.pi_params, self.mill, self.coil_length = pi_params, mill, coil_length
+        self.td = td
         self.pool = initial_states(td, meta, params.split, params.start)
         self.test = split_view(td, meta, params.split)
         mdp = meta["mdp"]
         self.history = int(mdp["history"]) if mdp["name"] == "history" else None
         self.increments = mdp["action_kind"] == "increment"
+        # the offset-free model starts from logged windows (its disturbance observer's past)
+        self.context = model.context if isinstance(model, OffsetFreeEnsemble) else None
+        self.env_class = OffsetFreeEnv if self.context else PNNEnv
         self.steady_pool = None  # mid-coil states and the setpoints logged there
         try:
             self.steady_rows = steady_windows(
                 td, meta, params.split, params.steady_start, params.steady_horizon
             )
             self.steady_pool = self.test["observation"][self.steady_rows].float()
+            self.steady_start_pool = self.window_pool(self.steady_rows)
             self.steady_setpoints = absolute_setpoints(
                 self.steady_pool, self.test["action"][self.steady_rows].float(), meta
             )
@@ -627,13 +645,21 @@ class Evaluator:
             "bounds": bounds,
         }
 
+    def window_pool(self, rows: torch.Tensor) -> torch.Tensor:
+        """What the model env starts from at the evaluation split's ``rows``: the states, or
+        for the offset-free model the logged windows ending there."""
+        if self.context is None:
+            return self.test["observation"][rows].float()
+        return context_windows(self.test, rows, self.context)
+
     def pnn_env(self, batch_size: int, seed: int, steady: bool = False):
-        """PNNEnv episodes of ``horizon`` steps from the evaluation pool (coil starts), or,
-        ``steady``, of ``steady_horizon`` steps from logged mid-coil states."""
+        """The learned model's env (PNNEnv, or OffsetFreeEnv for the offset-free model):
+        episodes of ``horizon`` steps from the evaluation pool (coil starts), or, ``steady``,
+        of ``steady_horizon`` steps from logged mid-coil states."""
         p = self.params
-        return PNNEnv(
+        return self.env_class(
             self.model,
-            self.steady_pool if steady else self.pool,
+            self.steady_start_pool if steady else self.pool,
             (self.low, self.high),
             batch_size=batch_size,
             horizon=p.steady_horizon if steady else p.horizon,
@@ -694,7 +720,13 @@ class Evaluator:
         )
         traces = {f"pnn_{k}": v for k, v in tr.items()}
         curve_pi = self.curve_pi_return()
-        final["pnn"] = {"paper": paper, "disagreement_logged": self.logged_disagreement()}
+        logged = self.logged_disagreement()
+        self.ood_ref = ood_reference(self.td, self.meta, logged.pop("values"))
+        final["pnn"] = {
+            "paper": paper,
+            "disagreement_logged": logged,
+            "ood_reference": self.ood_ref,
+        }
         if self.steady_pool is None:
             final["note"] = (
                 "no steady-rolling comparison: the test coils are shorter than "
@@ -719,6 +751,8 @@ class Evaluator:
         warm-started from the setpoints logged there; the logged behaviour over the same
         windows and, given, the behaviour clone beside it."""
         p = self.params
+        if getattr(self, "ood_ref", None) is None:
+            self.ood_ref = ood_reference(self.td, self.meta, self.logged_disagreement()["values"])
         extra = {} if clone is None else {"baselines": {"clone": lambda env: clone}}
         steady, tr = steady_comparison(
             lambda s: self.pnn_env(p.final_episodes, s, steady=True),
@@ -729,9 +763,14 @@ class Evaluator:
             env_seed=p.seed,
             setpoints=self.logged_setpoints,
             versus=("clone",) if clone is not None else (),
+            ood=lambda window: ood_share(window, self.ood_ref),
             **extra,
             **self.pi_kwargs,
         )
+        warning = ood_verdict(steady["policy"]["ood"], self.ood_ref)
+        if warning:  # what the same model says of the PI: is it the policy or the model?
+            warning += f" (the PI's rollouts: {100 * steady['pi']['ood']['share']:.0f} %)"
+        steady["ood_warning"] = warning
         steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
         steady["origin"] = "logged states"  # from logged states at sample >= steady_start
         logged = self.logged_behaviour(p.final_episodes, p.seed)
@@ -802,12 +841,13 @@ class Evaluator:
 
     def logged_disagreement(self) -> dict[str, float]:
         """The PNN's disagreement at (at most ~2000) logged pairs of the evaluation split."""
-        test = self.test[:: max(1, self.test.batch_size[0] // 2000)]
+        rows = torch.arange(0, self.test.batch_size[0], max(1, self.test.batch_size[0] // 2000))
+        test = self.test[rows]
         obs = test["observation"].float()
         return logged_disagreement(
-            lambda obs: PNNEnv(
+            lambda obs: self.env_class(
                 self.model,
-                obs,
+                self.window_pool(rows),
                 (self.low, self.high),
                 batch_size=len(obs),
                 draw="in_order",

@@ -411,7 +411,8 @@ def make_summary(
     the PI's return on the learning curve's episodes and the traces' labels."""
     (model_metrics, model_info), (final, curve_pi, trace_info) = model, results
     ep = settings.eval
-    quality = model_metrics["quality"]["horizons"].get("1", {})
+    report = model_metrics["quality"]
+    quality = report["horizons"].get("1", {})
     return {
         "algo": settings.algo.name,
         "seed": settings.seed,
@@ -423,8 +424,10 @@ def make_summary(
         "dataset": str(path),
         "pnn": {
             "entry": str(model_info["entry"]),
+            "model": model_info.get("name", "pnn"),
             "fit": model_metrics["fit"],
-            "one_step_rmse": quality.get("pnn"),
+            "one_step_rmse": quality.get(report.get("model", "pnn")),
+            "identifiability": report.get("identifiability"),
         },
         "eval_curve": [
             {"step": r["step"], "return": r["eval_return"]} for r in metrics.evaluations()
@@ -525,6 +528,15 @@ def _change_rows(res: dict[str, Any], name: str) -> list[str]:
     ]
 
 
+# how the screen names where the learned-model results come from
+MODEL_LABELS = {"pnn": "in the PNN model", "offset_free": "in the offset-free model"}
+
+
+def model_label(summary: dict[str, Any]) -> str:
+    """``"in the PNN model"`` or ``"in the offset-free model"``: the run's evaluation model."""
+    return MODEL_LABELS.get((summary.get("pnn") or {}).get("model", "pnn"), "in the PNN model")
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
     """The one-screen summary printed at the end: the headline protocol first."""
     lines = [
@@ -544,7 +556,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         )
         pi = setting.get("curve_pi_return")
         lines.append(
-            f"  learning curve (return in the PNN{size}): {curve[0]['return']:.1f} at update "
+            f"  learning curve (return {model_label(summary)}{size}): {curve[0]['return']:.1f} "
+            f"at update "
             f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at update {curve[-1]['step']}"
             + (f"; {pi_name} on these episodes {pi:.1f}" if pi is not None else "")
         )
@@ -564,7 +577,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     if final.get("clone_note"):
         lines.append(f"  {final['clone_note']}")
     order = (headline, "paper" if headline == "steady" else "steady")
-    for where, label in (("pnn", "in the PNN model"), ("plant", "on the true plant (MillEnv)")):
+    model = model_label(summary)
+    for where, label in (("pnn", model), ("plant", "on the true plant (MillEnv)")):
         res = final.get(where)
         if not res:
             continue
@@ -592,6 +606,9 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
                 f"disagreement {got:.3f} I > {ref:.3f} I (95th percentile at logged "
                 "actions and along the PI's rollouts); trust its PNN scores less"
             )
+    warning = (pnn.get("steady") or {}).get("ood_warning")
+    if warning:
+        lines.append(f"  WARNING (out of the data): the policy's steady rollouts: {warning}")
     lines.append(
         f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
         "summary.json, eval_traces.npz, dataset.json, validation_report.json, "

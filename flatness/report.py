@@ -173,6 +173,11 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             row["disagreement_reference"] = max(
                 row["disagreement_logged_p95"] or 0.0, pnn["pi"].get("disagreement_p95", 0.0)
             )
+        steady_model = (final.get("pnn") or {}).get("steady") or {}
+        if "ood" in steady_model.get("policy", {}):
+            row["ood_share"] = steady_model["policy"]["ood"]["share"]
+            row["ood_share_pi"] = steady_model["pi"].get("ood", {}).get("share")
+            row["ood_warning"] = steady_model.get("ood_warning")
         vs = own.get("versus", {}).get("clone")
         for i, v in enumerate(vs["mean_abs_change_pct"] if vs else []):
             lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
@@ -735,6 +740,18 @@ def fig_reality_gap(runs: pd.DataFrame, gap: dict[str, Any]) -> Figure | None:
     return fig
 
 
+def ood_warnings(runs: pd.DataFrame) -> list[str]:
+    """The out-of-data warnings of the runs' steady rollouts in the learned model
+    (:mod:`flatness.ood`), one per run that has one."""
+    if "ood_warning" not in runs:
+        return []
+    return [
+        f"{r.group} seed {r.seed}: {r.ood_warning}"
+        for r in runs.itertuples()
+        if isinstance(r.ood_warning, str) and r.ood_warning
+    ]
+
+
 def fig_disagreement(runs: pd.DataFrame) -> tuple[Figure | None, list[str]]:
     """Mean PNN disagreement along each group's rollouts against the data's own 95th
     percentile; None when the runs stored no disagreement."""
@@ -883,6 +900,7 @@ def build(root: Path) -> Report:
             "not drawn: this data has no true plant (a mill's own log), so the PNN is all there is"
         )
     rep.figures["disagreement"], rep.warnings = fig_disagreement(runs)
+    rep.warnings += ood_warnings(runs)
     if rep.figures["disagreement"] is None:
         rep.notes["disagreement"] = "the runs stored no PNN disagreement"
     return rep
@@ -946,7 +964,10 @@ def report(root: Path, out: Path | None = None) -> Path:
     md += _improvement_md(rep)
     md += _figures_md(rep) + _gap_md(rep.gap)
     md += ["", "## Model uncertainty", ""]
-    calm = "No policy drives the PNN beyond the disagreement seen at logged actions."
+    calm = (
+        "No policy drives the learned model beyond the disagreement seen at logged actions, "
+        "and no policy's steady rollouts leave what the data supports."
+    )
     md += [f"- WARNING {w}" for w in rep.warnings] or [calm]
     (out / "report.md").write_text("\n".join(md) + "\n")
     (out / "reality_gap.json").write_text(json.dumps(rep.gap, indent=1, default=str))

@@ -24,6 +24,7 @@ from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
 from flatness.evaluate import EvalParams
 from flatness.models.evaluation import ModelSettings, QualitySettings, read_model_config
+from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
 from flatness.pipeline import LoggerSettings, RunSettings, read_settings
@@ -124,11 +125,14 @@ class AlgoConfig:
 @dataclass
 class ModelConfig:
     """``conf/model/pnn.yaml``: the PNN ensemble (:class:`~flatness.models.pnn.PNNParams`)
-    and its quality report (:class:`~flatness.models.evaluation.QualitySettings`)."""
+    and its quality report (:class:`~flatness.models.evaluation.QualitySettings`);
+    ``conf/model/offset_free.yaml``: the offset-free ensemble
+    (:class:`~flatness.models.offset_free.OffsetFreeParams`)."""
 
     name: str = "pnn"
     pnn: PNNParams = field(default_factory=PNNParams)
     quality: QualitySettings = field(default_factory=QualitySettings)
+    offset_free: OffsetFreeParams = field(default_factory=OffsetFreeParams)
 
 
 # ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are

@@ -1,7 +1,13 @@
-"""The evaluation model: fit the PNN on a stored dataset, measure it, cache it for every
-later run (:func:`evaluation_model`, the stage driver of ``flatness-model`` and the main job).
+"""The evaluation model: fit it on a stored dataset, measure it, cache it for every later
+run (:func:`evaluation_model`, the stage driver of ``flatness-model`` and the main job).
 
-The fitted model lives under ``<cache_dir>/pnn/<hash>``, ``<hash>`` covering the dataset's
+``model=pnn`` (the paper's): the PNN ensemble (:mod:`flatness.models.pnn`), in
+:class:`~flatness.envs.PNNEnv`. ``model=offset_free``: the offset-free dynamics ensemble
+(:mod:`flatness.models.offset_free`, a history MDP's frames), in
+:class:`~flatness.envs.offset_free_env.OffsetFreeEnv`, its quality report with the
+identifiability figure.
+
+The fitted model lives under ``<cache_dir>/<name>/<hash>``, ``<hash>`` covering the dataset's
 content hash and the model and quality settings, written atomically
 (:func:`flatness.cache.atomic_directory`): the jobs of a sweep that share a dataset
 share one evaluation model, and none reads a half-written one. The entry holds
@@ -35,11 +41,19 @@ from flatness.cache import (
 from flatness.data.dataset import load_dataset
 from flatness.data.limits import PREVIOUS_PREFIX
 from flatness.data.replay import split_view
+from flatness.envs.offset_free_env import open_loop
+from flatness.models.offset_free import (
+    OffsetFreeEnsemble,
+    OffsetFreeParams,
+    fit_offset_free,
+    identifiability,
+)
 from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
 from flatness.models.quality import model_quality, quality_lines
 from flatness.params import Params
 from flatness.schema import ConfigError
 
+MODELS = ("pnn", "offset_free")
 CACHE_VERSION = 3  # bump when fitting or the quality report changes what a config produces
 
 
@@ -110,7 +124,7 @@ def fit_on_dataset(
 
 def load_or_fit(
     dataset: str | Path,
-    params: PNNParams,
+    params: PNNParams | OffsetFreeParams,
     quality: QualitySettings,
     cache_dir: str | Path,
     progress: Callable[[dict[str, Any]], None] | None = None,
@@ -131,50 +145,64 @@ def load_or_fit(
             "quality": asdict(quality),
         }
     )
-    entry = cache_entry(cache_dir, "pnn", key)
-    if entry.is_dir() and (cached := _load_entry(entry)) is not None:
+    kind = OffsetFreeEnsemble if isinstance(params, OffsetFreeParams) else PNNEnsemble
+    entry = cache_entry(cache_dir, "pnn" if kind is PNNEnsemble else "offset_free", key)
+    if entry.is_dir() and (cached := _load_entry(entry, kind)) is not None:
         return (*cached, entry, True)
     with exclusive(entry):  # parallel jobs of a sweep: one fits, the others wait
         if entry.is_dir():
-            if (cached := _load_entry(entry, warn=False)) is not None:
+            if (cached := _load_entry(entry, kind, warn=False)) is not None:
                 return (*cached, entry, True)
             set_aside(entry)  # damaged since it was written: refitted below
         return _fit_entry(entry, dataset, td, meta, params, quality, progress)
 
 
-def _load_entry(entry: Path, warn: bool = True) -> tuple[PNNEnsemble, dict] | None:
+def _load_entry(entry: Path, kind: type = PNNEnsemble, warn: bool = True):
     """The entry's model if ``model.pt`` matches the SHA-256 recorded beside it, else None
     (reported on stderr; the caller refits)."""
     try:
         recorded = (entry / "model.pt.sha256").read_text().strip()
         if files_sha256({"model.pt": entry / "model.pt"}) == recorded:
-            return PNNEnsemble.load(entry / "model.pt")
+            return kind.load(entry / "model.pt")
         problem = "model.pt does not match its recorded SHA-256"
     except Exception as err:  # missing files, unreadable model
         problem = f"{type(err).__name__}: {err}"
     if warn:
         print(
-            f"flatness: warning: pnn cache entry {entry} is damaged ({problem}); refitting",
+            f"flatness: warning: {entry.parent.name} cache entry {entry} is damaged "
+            f"({problem}); refitting",
             file=sys.stderr,
         )
     return None
 
 
 def _fit_entry(entry, dataset, td, meta, params, quality, progress):
-    model, log = fit_on_dataset(td, meta, params, progress)
     test = split_view(td, meta, "test")
     if not test.batch_size[0]:
         raise ConfigError("the dataset's test split is empty: set data.split.test > 0")
+    train = split_view(td, meta, "train")
+    if isinstance(params, OffsetFreeParams):
+        model, log = fit_offset_free_on_dataset(td, meta, params)
+        extra = {
+            "rollout": lambda starts, k, n, seed: open_loop(model, test, meta, starts, k, n, seed),
+            "key": "offset_free",
+        }
+    else:
+        model, log = fit_on_dataset(td, meta, params, progress)
+        extra = {}
     report = model_quality(
         model,
-        split_view(td, meta, "train"),
+        train,
         test,
         meta["mdp"]["observation"],
         quality.horizons,
         quality.particles,
         quality.max_windows,
         params.seed,
+        **extra,
     )
+    if isinstance(params, OffsetFreeParams):
+        report["identifiability"] = identifiability(model, train, meta)
     metrics = {"quality": report, "fit": {k: v for k, v in log.items() if k != "history"}}
     with atomic_directory(entry) as tmp:
         model.save(tmp / "model.pt", metrics)
@@ -185,20 +213,55 @@ def _fit_entry(entry, dataset, td, meta, params, quality, progress):
     return model, metrics, entry, False
 
 
+def fit_offset_free_on_dataset(
+    td: TensorDictBase, meta: dict[str, Any], params: OffsetFreeParams
+) -> tuple[OffsetFreeEnsemble, dict[str, Any]]:
+    """The offset-free ensemble on the train split, elites on the val split."""
+    if meta["mdp"].get("name") != "history":
+        raise ConfigError(
+            f"model=offset_free needs mdp=history (its inputs are the setpoints in force and "
+            f"the actual positions of the history frames); the dataset is mdp="
+            f"{meta['mdp'].get('name')}: set mdp=history, or model=pnn"
+        )
+    val = split_view(td, meta, "val")
+    if not val.batch_size[0]:
+        raise ConfigError(
+            "the offset-free model needs validation coils for its elites; the dataset's val "
+            "split is empty: set data.split.val > 0"
+        )
+    try:
+        return fit_offset_free(split_view(td, meta, "train"), val, meta, params)
+    except ValueError as err:
+        raise ConfigError(f"{err}; lower model.offset_free.lags, ar_order or skip_head") from None
+
+
 @dataclass(frozen=True)
 class ModelSettings:
-    """``model.*`` checked: the PNN's parameters and its quality report's settings."""
+    """``model.*`` checked: which model (``name``), its parameters and its quality report's
+    settings."""
 
     pnn: PNNParams
     quality: QualitySettings
+    name: str = "pnn"
+    offset_free: OffsetFreeParams = None  # type: ignore[assignment]
+
+    @property
+    def params(self) -> PNNParams | OffsetFreeParams:
+        """The chosen model's parameters."""
+        return self.offset_free if self.name == "offset_free" else self.pnn
 
 
 def read_model_config(model: Mapping[str, Any] | None) -> ModelSettings:
     """Check ``model.*`` (a plain mapping as in ``conf/model/pnn.yaml``)."""
     model = dict(model or {})
+    name = model.get("name", "pnn")
+    if name not in MODELS:
+        raise ConfigError(f"model.name must be one of {MODELS}, got {name!r}")
     return ModelSettings(
         PNNParams.from_dict(model.get("pnn"), "model.pnn"),
         QualitySettings.from_dict(model.get("quality"), "model.quality"),
+        name,
+        OffsetFreeParams.from_dict(model.get("offset_free"), "model.offset_free"),
     )
 
 
@@ -209,7 +272,7 @@ def evaluation_model(
     verbose: bool = True,
     loaded: tuple[TensorDictBase, dict[str, Any]] | None = None,
 ) -> tuple[PNNEnsemble, dict[str, Any], dict[str, Any]]:
-    """The PNN evaluation model of a stored dataset (fitted, or found in the cache), with a
+    """The evaluation model of a stored dataset (fitted, or found in the cache), with a
     progress bar on stderr; returns ``(model, metrics, info)``.
 
     ``info``: the dataset, the cache entry, whether it was cached and the parameters.
@@ -220,7 +283,7 @@ def evaluation_model(
         desc="fitting PNN",
         unit="epoch",
         file=sys.stderr,
-        disable=not verbose,
+        disable=not verbose or settings.name != "pnn",
     )
 
     def progress(record: dict[str, Any]) -> None:
@@ -229,7 +292,7 @@ def evaluation_model(
 
     try:
         model, metrics, entry, cached = load_or_fit(
-            dataset, settings.pnn, settings.quality, cache_dir, progress, loaded
+            dataset, settings.params, settings.quality, cache_dir, progress, loaded
         )
     finally:
         bar.close()
@@ -237,20 +300,61 @@ def evaluation_model(
         "dataset": Path(dataset),
         "entry": entry,
         "cached": cached,
-        "params": asdict(settings.pnn),
+        "name": settings.name,
+        "params": asdict(settings.params),
     }
     return model, metrics, info
 
 
-def model_lines(model: PNNEnsemble, metrics: dict[str, Any], info: dict[str, Any]) -> list[str]:
-    """What ``flatness-model`` prints: the entry, the fit and the quality on the test coils."""
+def model_lines(model, metrics: dict[str, Any], info: dict[str, Any]) -> list[str]:
+    """What ``flatness-model`` prints: the entry, the fit and the quality on the test coils
+    (for the offset-free model, also its identifiability figure)."""
     fit = metrics["fit"]
     state = "cached" if info["cached"] else "fitted"
-    lines = [
-        f"PNN ({state}) {info['entry']}",
-        f"  dataset {info['dataset']}",
-        f"  {model.params.ensemble_size} members, elites {fit['elites']}, {fit['epochs']} "
-        f"epochs in {fit['seconds']:.1f} s on {fit['train_transitions']} train transitions",
-        "quality on the test coils (physical units; NLL per value):",
-    ]
+    if isinstance(model, OffsetFreeEnsemble):
+        p = model.params
+        lines = [
+            f"offset-free dynamics ensemble ({state}) {info['entry']}",
+            f"  dataset {info['dataset']}",
+            f"  {p.ensemble_size} members, elites {fit['elites']}, input {fit['input']}, "
+            f"lags {p.delay}..{p.lags - 1}, disturbance AR({p.ar_order}), fitted in "
+            f"{fit['seconds']:.1f} s on {fit['train_transitions']} train transitions of "
+            f"{fit['train_coils']} coils",
+        ]
+        lines += identifiability_lines(metrics["quality"].get("identifiability"))
+    else:
+        lines = [
+            f"PNN ({state}) {info['entry']}",
+            f"  dataset {info['dataset']}",
+            f"  {model.params.ensemble_size} members, elites {fit['elites']}, {fit['epochs']} "
+            f"epochs in {fit['seconds']:.1f} s on {fit['train_transitions']} train transitions",
+        ]
+    lines.append("quality on the test coils (physical units; NLL per value):")
     return lines + quality_lines(metrics["quality"])
+
+
+def identifiability_lines(ident: dict[str, Any] | None) -> list[str]:
+    """The identifiability figure as a table, with a warning per poorly determined gain."""
+    if not ident:
+        return []
+    lines = [
+        "identifiability (independent excitation: the share of each actuator's moves that the "
+        "recent flatness and moves do not explain):",
+        f"  {'actuator':18s} {'indep. share':>12s} {'indep. sd':>10s} {'gain':>10s} "
+        f"{'on':>11s} {'rel. sd':>8s}",
+    ]
+    for j, name in enumerate(ident["actuators"]):
+        lines.append(
+            f"  {name:18s} {ident['independent_share'][j]:12.3f} "
+            f"{ident['independent_sd'][j]:10.4g} {ident['gain'][j]:10.4g} "
+            f"{ident['gain_sensor'][j]:>11s} {ident['gain_rel_sd'][j]:8.3f}"
+        )
+    for j, name in enumerate(ident["actuators"]):
+        if ident["gain_rel_sd"][j] > 0.25:
+            lines.append(
+                f"  WARNING: the gain of {name} is poorly determined (members spread "
+                f"{100 * ident['gain_rel_sd'][j]:.0f} % of it): the log has too little "
+                "independent excitation of it (dither, operator moves); rankings of "
+                "controllers that use it differently are guesses"
+            )
+    return lines

@@ -24,24 +24,25 @@ at consecutive steps.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 
 from flatness.models.pnn import LOG_2PI, PNNEnsemble
+from flatness.schema import FLATNESS_NAMES
 
 Windows = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # s_t [n, D], a [n, k, A], s_t+k [n, D]
 
 
-def windows(part: TensorDictBase, k: int, max_windows: int = 2000) -> Windows:
-    """All k-step windows of consecutive transitions of one coil, evenly thinned out."""
+def window_starts(part: TensorDictBase, k: int, max_windows: int = 2000) -> torch.Tensor:
+    """The first rows of all k-step windows of consecutive transitions of one coil, evenly
+    thinned out to at most ``max_windows``."""
     coil, step = part["coil_id"].reshape(-1), part["step"].reshape(-1)
     n = len(coil)
     if n < k:
-        empty = torch.zeros(0, part["observation"].shape[-1])
-        return empty, torch.zeros(0, k, part["action"].shape[-1]), empty
+        return torch.zeros(0, dtype=torch.long)
     link = (coil[1:] == coil[:-1]) & (step[1:] == step[:-1] + 1)  # i -> i+1 continues
     breaks = torch.cat((torch.zeros(1, dtype=torch.long), torch.cumsum(~link, 0)))
     starts = torch.arange(n - k + 1)
@@ -49,6 +50,12 @@ def windows(part: TensorDictBase, k: int, max_windows: int = 2000) -> Windows:
     starts = starts[valid]
     if len(starts) > max_windows:
         starts = starts[torch.linspace(0, len(starts) - 1, max_windows).long()]
+    return starts
+
+
+def windows(part: TensorDictBase, k: int, max_windows: int = 2000) -> Windows:
+    """All k-step windows of consecutive transitions of one coil, evenly thinned out."""
+    starts = window_starts(part, k, max_windows)
     offsets = starts.unsqueeze(1) + torch.arange(k)
     obs = part["observation"].float()
     return (
@@ -114,16 +121,21 @@ def model_quality(
     particles: int = 32,
     max_windows: int = 2000,
     seed: int = 0,
+    rollout: Callable[..., tuple[torch.Tensor, torch.Tensor]] | None = None,
+    key: str = "pnn",
 ) -> dict[str, Any]:
     """The quality report (JSON-ready) of ``model`` on ``test`` with baselines from ``train``.
 
     ``train`` / ``test`` are dataset slices (``observation``, ``action``, ``next``,
-    ``coil_id``, ``step``); ``names`` label the observation dimensions.
+    ``coil_id``, ``step``); ``names`` label the observation dimensions. ``rollout``:
+    ``(starts, k, particles, seed) -> (mean, var)`` of another model's k-step prediction
+    from the test rows ``starts`` (default :func:`pnn_rollout` of ``model``), reported under
+    ``key``.
     """
     w = fit_linear(
         *(t.float() for t in (train["observation"], train["action"], train["next", "observation"]))
     )
-    out: dict[str, Any] = {"names": list(names), "horizons": {}}
+    out: dict[str, Any] = {"names": list(names), "model": key, "horizons": {}}
     for k in horizons:
         obs_tr, act_tr, y_tr = windows(train, k, max_windows)
         obs, act, y = windows(test, k, max_windows)
@@ -138,9 +150,12 @@ def model_quality(
         for name, (pred, pred_tr) in baselines.items():
             var = ((pred_tr - y_tr) ** 2).mean(0).clamp_min(1e-12).expand_as(pred)
             entry[name] = {"rmse": _rmse(pred, y).tolist(), "nll": _nll(pred, var, y).tolist()}
-        mean, var = pnn_rollout(model, obs, act, particles, seed + k)
+        if rollout is None:
+            mean, var = pnn_rollout(model, obs, act, particles, seed + k)
+        else:
+            mean, var = rollout(window_starts(test, k, max_windows), k, particles, seed + k)
         z = (y - mean).abs() / var.sqrt()
-        entry["pnn"] = {
+        entry[key] = {
             "rmse": _rmse(mean, y).tolist(),
             "nll": _nll(mean, var, y).tolist(),
             "coverage_1sigma": (z <= 1).float().mean(0).tolist(),
@@ -153,7 +168,7 @@ def model_quality(
 def quality_lines(report: dict[str, Any]) -> list[str]:
     """The report as a printable table, one block per horizon, each ending with whether the
     PNN beats both baselines there (:func:`beats_baselines`)."""
-    names = report["names"]
+    names, key = report["names"], report.get("model", "pnn")
     lines = []
     for k, entry in report["horizons"].items():
         if not entry.get("windows"):
@@ -161,27 +176,30 @@ def quality_lines(report: dict[str, Any]) -> list[str]:
             continue
         header = f"  {k}-step open loop ({entry['windows']} windows)     "
         lines.append(header + "".join(f"{n[:12]:>13s}" for n in names))
-        for model in ("pnn", "linear", "persistence"):
+        for model in (key, "linear", "persistence"):
             for metric in ("rmse", "nll"):
                 values = "".join(f"{v:13.3f}" for v in entry[model][metric])
                 lines.append(f"    {model:12s} {metric:5s}                  {values}")
         for c in ("coverage_1sigma", "coverage_2sigma"):
-            values = "".join(f"{v:13.3f}" for v in entry["pnn"][c])
+            values = "".join(f"{v:13.3f}" for v in entry[key][c])
             label = "within ±1σ" if c.endswith("1sigma") else "within ±2σ"
-            lines.append(f"    pnn          {label}             {values}")
+            lines.append(f"    {key:12s} {label}             {values}")
         verdict = "yes" if beats_baselines(report, int(k)) else "no"
         lines.append(
-            f"    pnn beats both baselines (lower RMSE in every dimension, finite NLL): {verdict}"
+            f"    {key} beats both baselines (lower RMSE in every flatness value, finite NLL): "
+            f"{verdict}"
         )
     return lines
 
 
 def beats_baselines(report: dict[str, Any], k: int = 1) -> bool:
-    """True if the PNN's k-step RMSE is below both baselines' in every dimension."""
+    """True if the model's k-step RMSE is below both baselines' in every flatness
+    dimension (every dimension where the names are not flatness signals), with finite NLL
+    there. The setpoints of a history frame are the action itself, exact for every model."""
     e = report["horizons"][str(k)]
+    own = e[report.get("model", "pnn")]
+    names = report.get("names", [])
+    dims = [i for i, n in enumerate(names) if n in FLATNESS_NAMES] or range(len(own["rmse"]))
     return all(
-        p < min(lin, per)
-        for p, lin, per in zip(
-            e["pnn"]["rmse"], e["linear"]["rmse"], e["persistence"]["rmse"], strict=True
-        )
-    ) and all(math.isfinite(v) for v in e["pnn"]["nll"])
+        own["rmse"][i] < min(e["linear"]["rmse"][i], e["persistence"]["rmse"][i]) for i in dims
+    ) and all(math.isfinite(own["nll"][i]) for i in dims)

@@ -1,0 +1,260 @@
+"""``OffsetFreeEnv``: the offset-free dynamics ensemble as a TorchRL environment.
+
+It has the specs and keys of :class:`flatness.envs.MillEnv` with ``mdp="history"`` (one frame
+per step: the flatness, the setpoints in force, the actual positions where the model's log had
+them; :func:`flatness.evaluate.closed_loop` stacks the frames with ``CatFrames``), the
+``flatness`` and ``model_disagreement`` keys of :class:`~flatness.envs.PNNEnv` and its
+constructor, so that the evaluation code takes either.
+
+* **Warm starts.** ``initial_states`` is a pool of logged windows ``[N, W, frame]`` ending at
+  each start (:func:`context_windows`, oldest first, padded at a piece's start): the env
+  replays them through every member's disturbance observer, so that each starts mid-coil
+  knowing the recent disturbance changes. A pool of single frames ``[N, frame]`` starts from
+  rest (no recent changes), as at a coil start.
+* **Step.** The action (absolute setpoints, clamped to the bounds) becomes the input change:
+  the setpoints themselves, or, for a model on actual positions, its actuator model's next
+  positions. Every elite predicts the next flatness from its impulse response and its own
+  disturbance estimate; ``mode="ts1"`` follows one elite per episode (drawn at reset; a
+  disturbance state belongs to a member) and samples its Gaussian, ``mode="mean"`` takes the
+  elites' mean. Each member's observer then updates from the realised flatness.
+* ``model_disagreement``: the std across the elites of the predicted next flatness, averaged
+  over the four values (I), as the PNN's.
+* Truncated after ``horizon`` steps; never terminated.
+
+Example:
+    >>> import torch
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> from flatness.envs.offset_free_env import OffsetFreeEnv
+    >>> from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
+    >>> model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, 12)
+    >>> env = OffsetFreeEnv(model, torch.zeros(5, 12), (-torch.ones(4), torch.ones(4)),
+    ...                     batch_size=4, horizon=10, seed=0)
+    >>> check_env_specs(env)
+    >>> env.rollout(10)["next", "model_disagreement"].shape
+    torch.Size([4, 10, 1])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
+from flatness import schema
+from flatness.data.mdp import PREVIOUS, history_index, piece_offsets
+from flatness.envs.pnn_env import DRAWS, MODES
+from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
+from flatness.models.offset_free import OffsetFreeEnsemble
+from flatness.schema import ConfigError
+
+F = schema.N_FLATNESS
+
+
+def context_windows(part: TensorDictBase, rows: torch.Tensor, length: int) -> torch.Tensor:
+    """The logged frames ``[n, length, frame]`` ending at transition ``rows`` of a
+    history-MDP dataset slice, oldest first, padded with a piece's first frame where it
+    started less than ``length`` samples before (as ``CatFrames`` pads)."""
+    offsets = piece_offsets(part["coil_id"], part["step"])
+    index = history_index(offsets, length, rows)
+    return part["observation"][index].float()
+
+
+class OffsetFreeEnv(EnvBase):
+    """The offset-free ensemble as an environment, ``batch_size=[B]``; arguments as
+    :class:`~flatness.envs.PNNEnv` (``history`` and ``increments`` are accepted for the same
+    call; the frames are the history MDP's whatever they say)."""
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        model: OffsetFreeEnsemble,
+        initial_states: torch.Tensor,
+        action_bounds: tuple[Sequence[float] | torch.Tensor, Sequence[float] | torch.Tensor],
+        batch_size: int = 1,
+        horizon: int = 250,
+        mode: str = "ts1",
+        draw: str = "random",
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+        target: Sequence[float] | None = None,
+        history: int | None = None,
+        increments: bool = False,
+    ) -> None:
+        for name, value in (("batch_size", batch_size), ("horizon", horizon)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        if mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+        if draw not in DRAWS:
+            raise ConfigError(f"draw must be one of {DRAWS}, got {draw!r}")
+        pool = torch.as_tensor(initial_states, dtype=torch.float32)
+        if pool.ndim == 2:
+            pool = pool.unsqueeze(1)
+        if pool.ndim != 3 or pool.shape[-1] != model.frame or not len(pool):
+            raise ConfigError(
+                f"initial_states must be [N >= 1, {model.frame}] frames or [N, W, {model.frame}] "
+                f"windows, got {tuple(torch.as_tensor(initial_states).shape)}"
+            )
+        super().__init__(batch_size=torch.Size([batch_size]), device=device)
+        self.model = model.select(model.elites).to(device)
+        self.n_elites = len(model.elites)
+        self.pool = pool.to(device)
+        self.horizon, self.mode, self.draw = horizon, mode, draw
+        self.history, self.increments = history, increments
+        self.target = target_tensor(target).to(device)
+        self._cursor = 0
+        low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
+        self.low, self.high = low, high
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(0 if seed is None else int(seed))
+        p = self.model.params
+        b, k = batch_size, self.n_elites
+        self.n_lags = p.lags - p.delay
+        self.du = torch.zeros(b, p.lags, schema.N_ACTIONS, device=device)  # newest first
+        self.dw = torch.zeros(k, b, p.ar_order, F, device=device)  # newest first
+        self.frame = torch.zeros(b, model.frame, device=device)
+        self.member = torch.zeros(b, dtype=torch.long, device=device)
+        self.step_count = torch.zeros(b, dtype=torch.long, device=device)
+        self.drawn = torch.zeros(b, dtype=torch.long, device=device)
+        self.clip_count = torch.zeros(b, dtype=torch.long, device=device)  # PNNEnv's API
+        self._rows = torch.arange(b, device=device)
+        set_flatness_specs(self, model.frame, low, high, "model_disagreement")
+
+    # ------------------------------------------------------------------ the model
+    def _predict(self, du: torch.Tensor, dw: torch.Tensor, y: torch.Tensor):
+        """Every elite's next-flatness mean ``[K, B, 4]`` and its input response
+        ``[K, B, 4]`` for input changes ``du`` ``[B, lags, 4]`` (newest first) and the
+        members' disturbance changes ``dw`` ``[K, B, P, 4]``."""
+        m, d = self.model, self.model.params.delay
+        x = du[:, d:]  # lags delay .. lags-1
+        response = torch.einsum("bla,klas->kbs", x, m.B)
+        dist = (dw * m.phi.unsqueeze(1)).sum(2)
+        return y + response + dist, response
+
+    def _advance(self, rows, du_new, y_new, response):
+        """Shift the histories of ``rows``: the new input change and each member's observed
+        disturbance change ``Δy - response``."""
+        du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
+        self.du = torch.where(rows[:, None, None], du, self.du)
+        if self.dw.shape[2]:
+            dy = y_new - self.frame[:, :F]
+            new = (dy.unsqueeze(0) - response).unsqueeze(2)
+            dw = torch.cat((new, self.dw[:, :, :-1]), 2)
+            self.dw = torch.where(rows[None, :, None, None], dw, self.dw)
+
+    def _warm(self, rows: torch.Tensor, windows: torch.Tensor) -> None:
+        """Replay logged windows ``[B, W, frame]`` through the observers of ``rows``."""
+        self.du[rows] = 0.0
+        self.dw[:, rows] = 0.0
+        self.frame = torch.where(rows[:, None], windows[:, 0], self.frame)
+        for t in range(1, windows.shape[1]):
+            nxt = windows[:, t]
+            du_new = self.model.inputs(nxt) - self.model.inputs(self.frame)
+            du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
+            _, response = self._predict(du, self.dw, self.frame[:, :F])
+            self._advance(rows, du_new, nxt[:, :F], response)
+            self.frame = torch.where(rows[:, None], nxt, self.frame)
+
+    # ------------------------------------------------------------------ EnvBase
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        rows = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            rows = tensordict.get("_reset").reshape(self.batch_size)
+        if self.draw == "in_order":
+            idx = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
+            k = int(rows.sum())
+            idx[rows] = (self._cursor + torch.arange(k, device=self.device)) % len(self.pool)
+            self._cursor = (self._cursor + k) % len(self.pool)
+        else:
+            idx = torch.randint(
+                len(self.pool), self.batch_size, generator=self.generator, device=self.device
+            )
+        member = torch.randint(
+            self.n_elites, self.batch_size, generator=self.generator, device=self.device
+        )
+        self.member = torch.where(rows, member, self.member)
+        self.drawn = torch.where(rows, idx, self.drawn)
+        self._warm(rows, self.pool[idx])
+        self.step_count = torch.where(rows, 0, self.step_count)
+        zero = torch.zeros(*self.batch_size, 1, device=self.device)
+        return flatness_output(self, self.frame.clone(), model_disagreement=zero)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
+        m, frame = self.model, self.frame
+        if m.actual:
+            position = frame[:, PREVIOUS.stop : PREVIOUS.stop + schema.N_ACTIONS]
+            position = torch.minimum(
+                torch.maximum(m.actuate(position, action), self.low), self.high
+            )
+            du_new = position - m.inputs(frame)
+        else:
+            position = None
+            du_new = action - m.inputs(frame)
+        du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
+        mean, response = self._predict(du, self.dw, frame[:, :F])
+        centre = mean.mean(0)
+        disagreement = (mean - centre).square().mean(0).sqrt().mean(-1, keepdim=True)
+        if self.mode == "mean":
+            y = centre
+        else:
+            k = self.member
+            sd = (0.5 * m.logvar[k]).exp()
+            noise = torch.randn(centre.shape, generator=self.generator, device=self.device)
+            y = mean[k, self._rows] + sd * noise
+        everyone = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        self._advance(everyone, du_new, y, response)
+        parts = [y, action] + ([position] if position is not None else [])
+        self.frame = torch.cat(parts, -1)
+        self.step_count += 1
+        return flatness_output(
+            self,
+            self.frame.clone(),
+            self.step_count >= self.horizon,
+            model_disagreement=disagreement,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.generator.manual_seed(0 if seed is None else int(seed))
+        self._cursor = 0
+
+
+@torch.no_grad()
+def open_loop(
+    model: OffsetFreeEnsemble,
+    part: TensorDictBase,
+    meta: dict,
+    starts: torch.Tensor,
+    k: int,
+    particles: int,
+    seed: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k-step open-loop prediction of the frame logged ``k`` transitions after each of
+    the rows ``starts`` of a history-MDP slice, under the logged setpoints: mean and variance
+    over ``particles`` TS1 episodes per start, each warm-started from the logged window
+    behind it (:func:`context_windows`). ``([n, frame], [n, frame])``."""
+    from flatness.data.mdp import absolute_setpoints
+
+    n = len(starts)
+    pool = context_windows(part, starts, model.context)
+    env = OffsetFreeEnv(
+        model,
+        pool.repeat_interleave(particles, 0),
+        schema.action_bounds({e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}),
+        batch_size=n * particles,
+        horizon=k,
+        draw="in_order",
+        seed=seed,
+    )
+    td = env.reset()
+    obs, act = part["observation"].float(), part["action"].float()
+    for j in range(k):
+        rows = starts + j
+        sp = absolute_setpoints(obs[rows], act[rows], meta).repeat_interleave(particles, 0)
+        td["action"] = sp
+        td = env.step(td)["next"]
+    s = td["observation"].reshape(n, particles, -1)
+    return s.mean(1), s.var(1, correction=1).clamp_min(1e-12)

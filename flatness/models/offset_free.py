@@ -1,0 +1,416 @@
+"""The offset-free dynamics ensemble: an evaluation model that ranks controllers like the plant.
+
+Why a second model beside the PNN (:mod:`flatness.models.pnn`): the factory PI sets absolute
+setpoints to cancel hidden per-coil disturbances, so a model fitted on absolute levels of
+closed-loop data learns that the actions barely matter (README, "An evaluation model that
+ranks like the plant"). This model is identified in *differences* and carries the
+disturbance as an explicit state, estimated from the history (a disturbance observer):
+
+    Δy(t+1) = Σ_{k=delay}^{lags-1} B_k Δu(t+1-k) + Δw(t+1)              (4 sensors)
+    Δw_i(t+1) = Σ_{j=1}^{ar_order} φ_{j,i} Δw_i(t+1-j) + ε_i,  ε_i ~ N(0, σ_i²)
+
+``y`` is the measured flatness, ``u`` the input series: the actual actuator positions where
+the log has them (then an actuator model ``a' = a + clip(g (s - a), ±r)``, fitted on the log,
+turns the setpoints ``s`` into positions), else the setpoints in force. ``Δw`` is the
+disturbance change the inputs do not explain; any constant per-coil offset drops out of the
+differences, so the model is offset-free. A model env keeps, per member, the recent ``Δw``
+it has observed (``Δy - B Δu`` along the history) and predicts the next from them.
+
+**Fitting** (closed-loop data). The regression is fitted by generalised least squares
+(Clarke's GLS: alternate ``B`` given the disturbance filter ``φ``, on filtered signals, and
+``φ`` given ``B``, on the implied disturbance), which whitens the coloured disturbance (mill
+vibration, drift) that a plain least-squares fit would otherwise explain with the feedback's
+moves. Two choices remove the two biases that closed-loop data has (measured on a known
+linear plant, README): lags below ``delay`` are left out (the shapemeter sees the roll bite
+late; a contemporaneous input change is correlated with the sensor noise the PI reacted to),
+and the head end of every coil (``skip_head`` samples: the weld-seam transient, which the
+loops chase) is not fitted. All sums are quadratic forms in one Gram matrix per coil, so a
+member on a bootstrap resample of the train coils costs a weighted sum of Grams.
+
+**Ensemble.** ``ensemble_size`` members, each on a bootstrap resample of whole train coils
+(blocks: the samples of a coil are not independent), the ``num_elites`` with the lowest
+one-step NLL on the validation coils used for prediction, as the PNN.
+
+**Identifiability** (:func:`identifiability`): how much of each actuator's moves the feedback
+does not explain (the independent excitation: dither, operator moves, schedules), and how
+well each gain is determined (its spread across the members). A gain with little independent
+excitation is a guess, whatever the fit says.
+
+Example:
+    >>> import torch
+    >>> from flatness.models.offset_free import OffsetFreeParams
+    >>> OffsetFreeParams().context
+    29
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from flatness import schema
+from flatness.data.mdp import PREVIOUS, absolute_setpoints, piece_offsets
+from flatness.params import Params
+
+LOG_2PI = math.log(2 * math.pi)
+F = schema.N_FLATNESS
+A = schema.N_ACTIONS
+
+
+@dataclass
+class OffsetFreeParams(Params):
+    """``model.offset_free.*`` (``conf/model/offset_free.yaml``)."""
+
+    lags: int = 16  # input-change lags (samples) of the impulse response
+    delay: int = 1  # [samples] input changes younger than this do not reach the flatness
+    ar_order: int = 12  # lags of the disturbance change's autoregression
+    skip_head: int = 50  # [samples] after a coil start not fitted (weld-seam transient)
+    gls_iterations: int = 10
+    ridge: float = 1.0e-6  # relative Tikhonov term of the least-squares solves
+    ensemble_size: int = 7
+    num_elites: int = 5
+    bootstrap: bool = True  # each member on a resample of whole train coils
+    seed: int = 0
+
+    @property
+    def context(self) -> int:
+        """Frames a model env needs behind a start to know its disturbance state."""
+        return self.lags + self.ar_order + 1
+
+    def check_values(self, key: str) -> None:
+        for name in ("lags", "ensemble_size", "num_elites", "gls_iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise self.error(key, name, "must be an integer >= 1")
+        for name in ("delay", "ar_order", "skip_head"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise self.error(key, name, "must be an integer >= 0")
+        if self.delay >= self.lags:
+            raise self.error(key, "delay", f"must be < lags={self.lags}")
+        if self.num_elites > self.ensemble_size:
+            raise self.error(key, "num_elites", f"must be <= ensemble_size={self.ensemble_size}")
+        if self.ridge < 0:
+            raise self.error(key, "ridge", "must be >= 0")
+
+
+class OffsetFreeEnsemble(nn.Module):
+    """The fitted members (buffers only: nothing here is trained by gradients).
+
+    ``B`` ``[E, lags - delay, 4 actuators, 4 sensors]`` in I per physical input unit, ``phi``
+    ``[E, ar_order, 4]``, ``logvar`` ``[E, 4]``; the actuator model ``gain`` / ``rate``
+    ``[4]`` when ``actual`` (the input series is the actual positions).
+    """
+
+    def __init__(self, params: OffsetFreeParams, actual: bool, frame: int) -> None:
+        super().__init__()
+        self.params, self.actual, self.frame = params, bool(actual), int(frame)
+        e, nl = params.ensemble_size, params.lags - params.delay
+        self.register_buffer("B", torch.zeros(e, nl, A, F))
+        self.register_buffer("phi", torch.zeros(e, params.ar_order, F))
+        self.register_buffer("logvar", torch.zeros(e, F))
+        self.register_buffer("gain", torch.ones(A))
+        self.register_buffer("rate", torch.full((A,), math.inf))
+        self.register_buffer("elites", torch.arange(params.num_elites))
+
+    @property
+    def obs_dim(self) -> int:
+        return self.frame
+
+    @property
+    def context(self) -> int:
+        return self.params.context
+
+    def inputs(self, frames: torch.Tensor) -> torch.Tensor:
+        """The input series ``u`` of frames ``[..., frame]``: actual positions or setpoints
+        in force."""
+        if self.actual:
+            return frames[..., PREVIOUS.stop : PREVIOUS.stop + A]
+        return frames[..., PREVIOUS]
+
+    def actuate(self, position: torch.Tensor, setpoint: torch.Tensor) -> torch.Tensor:
+        """The actuator model: the positions one sample after ``setpoint`` was sent."""
+        move = self.gain * (setpoint - position)
+        return position + torch.maximum(torch.minimum(move, self.rate), -self.rate)
+
+    def steady_gains(self, members: torch.Tensor | None = None) -> torch.Tensor:
+        """The steady-state gains ``[M, 4 sensors, 4 actuators]`` (I per kN or mm)."""
+        b = self.B if members is None else self.B[members]
+        return b.sum(1).transpose(-1, -2)
+
+    def select(self, members: torch.Tensor) -> OffsetFreeEnsemble:
+        """A copy holding only ``members``, all of them its elites."""
+        members = torch.as_tensor(members, dtype=torch.long)
+        params = OffsetFreeParams(
+            **{**asdict(self.params), "ensemble_size": len(members), "num_elites": len(members)}
+        )
+        out = OffsetFreeEnsemble(params, self.actual, self.frame)
+        for name in ("B", "phi", "logvar"):
+            getattr(out, name).copy_(getattr(self, name)[members])
+        out.gain.copy_(self.gain)
+        out.rate.copy_(self.rate)
+        return out.eval()
+
+    def save(self, path: str | Path, metrics: dict[str, Any] | None = None) -> None:
+        torch.save(
+            {
+                "state_dict": self.state_dict(),
+                "params": asdict(self.params),
+                "actual": self.actual,
+                "frame": self.frame,
+                "metrics": metrics or {},
+            },
+            path,
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> tuple[OffsetFreeEnsemble, dict[str, Any]]:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        model = cls(OffsetFreeParams(**blob["params"]), blob["actual"], blob["frame"])
+        model.load_state_dict(blob["state_dict"])
+        return model.eval(), blob["metrics"]
+
+
+# --------------------------------------------------------------------------- data
+@dataclass
+class Series:
+    """Per transition row of a dataset slice: ``dy`` (next flatness − flatness), ``du``
+    (next input − input, physical units), the piece offset and the sample index."""
+
+    dy: torch.Tensor
+    du: torch.Tensor
+    offsets: torch.Tensor
+    step: torch.Tensor
+    coil: torch.Tensor
+
+
+def series(part, meta: dict[str, Any], actual: bool) -> Series:
+    """The differenced series of a history-MDP dataset slice (frames in ``observation``)."""
+    obs = part["observation"].double()
+    nxt = part["next", "observation"].double()
+    sl = slice(PREVIOUS.stop, PREVIOUS.stop + A) if actual else PREVIOUS
+    return Series(
+        dy=nxt[:, :F] - obs[:, :F],
+        du=nxt[:, sl] - obs[:, sl],
+        offsets=piece_offsets(part["coil_id"], part["step"]),
+        step=part["step"].reshape(-1),
+        coil=part["coil_id"].reshape(-1),
+    )
+
+
+def _columns(s: Series, params: OffsetFreeParams, rows: torch.Tensor) -> torch.Tensor:
+    """``Z`` of the fit rows: for shifts ``j = 0..ar_order`` the input-change lags at row
+    ``r - j`` (``(lags - delay) * 4`` columns each), then the flatness changes at ``r - j``
+    (4 each)."""
+    p = params
+    ks = torch.arange(p.delay, p.lags)
+    xs, ys = [], []
+    for j in range(p.ar_order + 1):
+        xs.append(s.du[(rows - j).unsqueeze(-1) - ks].reshape(len(rows), -1))
+        ys.append(s.dy[rows - j])
+    return torch.cat(xs + ys, -1)
+
+
+def fit_rows(s: Series, params: OffsetFreeParams) -> torch.Tensor:
+    """Rows whose lags all lie in their piece, after the head end."""
+    need = params.lags - 1 + params.ar_order
+    ok = (s.offsets >= need) & (s.step >= params.skip_head)
+    return ok.nonzero().squeeze(-1)
+
+
+def coil_grams(s: Series, params: OffsetFreeParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per coil, the Gram matrix ``Zᵀ Z`` of its fit rows ``[C, n, n]`` and the row counts."""
+    rows = fit_rows(s, params)
+    coils = s.coil[rows]
+    ids = torch.unique(coils)
+    grams, counts = [], []
+    for c in ids:
+        z = _columns(s, params, rows[coils == c])
+        grams.append(z.T @ z)
+        counts.append(len(z))
+    if not grams:
+        raise ValueError(
+            "no transitions to fit the offset-free model: every piece is shorter than "
+            f"lags - 1 + ar_order = {params.lags - 1 + params.ar_order} samples after "
+            f"skip_head = {params.skip_head}"
+        )
+    return torch.stack(grams), torch.tensor(counts, dtype=torch.float64)
+
+
+class _Layout:
+    """Where the blocks of ``Z`` lie."""
+
+    def __init__(self, params: OffsetFreeParams) -> None:
+        self.nx = (params.lags - params.delay) * A
+        self.p = params.ar_order
+        self.ny0 = self.nx * (self.p + 1)
+
+    def x(self, j: int) -> slice:
+        return slice(j * self.nx, (j + 1) * self.nx)
+
+    def y(self, j: int, i: int) -> int:
+        return self.ny0 + j * F + i
+
+
+def _residual_vector(lay: _Layout, b: torch.Tensor, phi: torch.Tensor, i: int, n: int):
+    """Coefficients over ``Z`` of sensor ``i``'s one-step residual
+    ``(1 - φ(q)) (Δy_i - X b)``."""
+    v = torch.zeros(n, dtype=torch.float64)
+    for j in range(lay.p + 1):
+        c = 1.0 if j == 0 else -float(phi[j - 1])
+        v[lay.y(j, i)] += c
+        v[lay.x(j)] -= c * b
+    return v
+
+
+def _solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tensor:
+    scale = gram.diagonal().mean().clamp_min(1e-30)
+    eye = torch.eye(len(gram), dtype=gram.dtype)
+    return torch.linalg.solve(gram + ridge * scale * eye, rhs)
+
+
+def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams):
+    """``(B [nx, 4], phi [P, 4], residual variance [4])`` from one Gram matrix."""
+    lay, n = _Layout(params), len(gram)
+    b = torch.zeros(lay.nx, F, dtype=torch.float64)
+    phi = torch.zeros(lay.p, F, dtype=torch.float64)
+    var = torch.zeros(F, dtype=torch.float64)
+    q = lay.p + 1
+    gxx_blocks = gram[: lay.ny0, : lay.ny0].reshape(q, lay.nx, q, lay.nx)
+    for i in range(F):
+        gxy_blocks = gram[: lay.ny0, [lay.y(m, i) for m in range(q)]].reshape(q, lay.nx, q)
+        for _ in range(params.gls_iterations):
+            # B given φ: filtered inputs against the filtered flatness change
+            c = torch.cat((torch.ones(1, dtype=torch.float64), -phi[:, i]))
+            gxx = torch.einsum("j,m,jamb->ab", c, c, gxx_blocks)
+            gxy = torch.einsum("j,m,jam->a", c, c, gxy_blocks)
+            b[:, i] = _solve(gxx, gxy, params.ridge)
+            if lay.p == 0:
+                break
+            # φ given B: the implied disturbance change w_j = Δy_i(r-j) - X_j b
+            w = torch.zeros(lay.p + 1, n, dtype=torch.float64)
+            for j in range(lay.p + 1):
+                w[j, lay.y(j, i)] = 1.0
+                w[j, lay.x(j)] = -b[:, i]
+            gw = w @ gram @ w.T
+            phi[:, i] = _solve(gw[1:, 1:], gw[1:, 0], params.ridge)
+        v = _residual_vector(lay, b[:, i], phi[:, i], i, n)
+        var[i] = (v @ gram @ v) / max(count, 1.0)
+    return b, phi, var.clamp_min(1e-12)
+
+
+def member_nll(gram: torch.Tensor, count: float, b, phi, var, params) -> float:
+    """Mean one-step Gaussian NLL per value of a member on rows whose Gram is ``gram``."""
+    lay, n = _Layout(params), len(gram)
+    total = 0.0
+    for i in range(F):
+        v = _residual_vector(lay, b[:, i], phi[:, i], i, n)
+        ms = float(v @ gram @ v) / max(count, 1.0)
+        total += 0.5 * (ms / float(var[i]) + math.log(float(var[i])) + LOG_2PI)
+    return total / F
+
+
+def fit_actuators(part, actual: bool, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actuator model ``(gain, rate)`` from the logged setpoints and positions: the
+    least-squares share of the gap closed per sample, and the largest logged move per sample
+    (the model never moves an actuator faster than the log shows one moving)."""
+    if not actual:
+        return torch.ones(A), torch.full((A,), math.inf)
+    obs = part["observation"].double()
+    nxt = part["next", "observation"].double()
+    pos = obs[:, PREVIOUS.stop : PREVIOUS.stop + A]
+    moved = nxt[:, PREVIOUS.stop : PREVIOUS.stop + A] - pos
+    sp = absolute_setpoints(obs, part["action"].double(), meta)
+    gap = sp - pos
+    gain = (moved * gap).sum(0) / (gap * gap).sum(0).clamp_min(1e-30)
+    return gain.clamp(0.0, 1.0).float(), moved.abs().max(0).values.float()
+
+
+def fit_offset_free(
+    train, val, meta: dict[str, Any], params: OffsetFreeParams
+) -> tuple[OffsetFreeEnsemble, dict[str, Any]]:
+    """Fit the ensemble on the ``train`` slice, elites on ``val`` (history-MDP slices)."""
+    t0 = time.perf_counter()
+    frame = len(meta["mdp"]["frame"])
+    actual = any(n.endswith(schema.ACTUAL_SUFFIX) for n in meta["mdp"]["frame"])
+    s_train, s_val = series(train, meta, actual), series(val, meta, actual)
+    scale = s_train.du.std(0).clamp_min(1e-12)  # conditioning only
+    s_train.du, s_val.du = s_train.du / scale, s_val.du / scale
+    grams, counts = coil_grams(s_train, params)
+    val_gram, val_count = coil_grams(s_val, params)
+    val_gram, val_count = val_gram.sum(0), float(val_count.sum())
+    gen = torch.Generator().manual_seed(params.seed)
+    model = OffsetFreeEnsemble(params, actual, frame)
+    nll, nl = [], params.lags - params.delay
+    for e in range(params.ensemble_size):
+        c = len(grams)
+        pick = torch.randint(0, c, (c,), generator=gen) if params.bootstrap else torch.arange(c)
+        weights = torch.bincount(pick, minlength=c).double()
+        gram = (weights[:, None, None] * grams).sum(0)
+        b, phi, var = gls(gram, float((weights * counts).sum()), params)
+        nll.append(member_nll(val_gram, val_count, b, phi, var, params))
+        unscaled = b.reshape(nl, A, F) / scale.reshape(1, A, 1)
+        model.B[e] = unscaled.float()
+        model.phi[e] = phi.float()
+        model.logvar[e] = var.log().float()
+    nll_t = torch.tensor(nll)
+    model.elites.copy_(torch.argsort(nll_t)[: params.num_elites].sort().values)
+    gain, rate = fit_actuators(train, actual, meta)
+    model.gain.copy_(gain)
+    model.rate.copy_(rate)
+    log = {
+        "seconds": time.perf_counter() - t0,
+        "train_coils": len(grams),
+        "train_transitions": int(counts.sum()),
+        "val_transitions": int(val_count),
+        "val_nll_per_member": nll,
+        "elites": model.elites.tolist(),
+        "input": "actual positions" if actual else "setpoints in force",
+    }
+    return model.eval(), log
+
+
+# --------------------------------------------------------------------------- report
+def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> dict[str, Any]:
+    """How well the log determines each actuator's effect.
+
+    * ``independent_share``: the share of the variance of each actuator's input changes that
+      the recent flatness and input changes (what a feedback controller acts on) do not
+      explain, by least squares: dither, operator moves and schedules, the excitation that
+      tells an actuator's effect apart from the disturbance it answered;
+    * ``independent_sd``: its standard deviation per sample, in the actuator's unit;
+    * ``gain``: the ensemble's steady-state gain on the sensor where it is largest, and
+      ``gain_rel_sd``: the members' spread of it relative to its size (a gain with a spread
+      near or above 1 is not identified).
+    """
+    p = model.params
+    s = series(train, meta, model.actual)
+    rows = fit_rows(s, p)
+    ks = torch.arange(1, p.lags)
+    past_u = s.du[(rows - p.delay).unsqueeze(-1) - ks].reshape(len(rows), -1)
+    past_y = s.dy[(rows - p.delay).unsqueeze(-1) - torch.arange(1, p.ar_order + 1)]
+    x = torch.cat((past_u, past_y.reshape(len(rows), -1), torch.ones(len(rows), 1)), -1)
+    target = s.du[rows - p.delay]
+    coef = torch.linalg.lstsq(x, target).solution
+    resid = target - x @ coef
+    share = resid.var(0) / target.var(0).clamp_min(1e-30)
+    gains = model.steady_gains(model.elites).double()  # [K, sensors, actuators]
+    mean = gains.mean(0)
+    main = mean.abs().argmax(0)
+    cols = torch.arange(A)
+    g = mean[main, cols]
+    spread = gains[:, main, cols].std(0) if len(gains) > 1 else torch.zeros(A)
+    return {
+        "actuators": list(schema.ACTION_NAMES),
+        "independent_share": share.tolist(),
+        "independent_sd": resid.std(0).tolist(),
+        "gain_sensor": [schema.FLATNESS_NAMES[int(i)] for i in main],
+        "gain": g.tolist(),
+        "gain_rel_sd": (spread / g.abs().clamp_min(1e-30)).tolist(),
+    }

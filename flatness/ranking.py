@@ -1,0 +1,320 @@
+"""Does an evaluation model rank controllers the way the plant does?
+
+A *zoo* of candidate controllers (:func:`default_zoo`: PI variants, fixed integral
+controllers over a range of gains, holding the setpoints; the learned policies and a user's
+own candidates are added by ``benchmarks/bench_ranking.py``) is scored with the steady
+protocol (:func:`steady_scores`) on the true plant and in every learned model, and by FQE on
+the log (:func:`fqe_scores`). Each zoo entry is a *factory*: ``env -> policy``, called anew
+for every evaluation, so that stateful controllers start fresh.
+
+A user's file of candidates (``--zoo FILE.py``) defines ``zoo(context)`` returning
+``{name: policy}`` (:func:`load_user_zoo`): each policy a TensorDict module reading the
+env's ``observation`` (the history MDP's stacked frames), ``flatness`` (the 4 measured
+values) and ``is_init``, writing ``action`` (the 4 absolute setpoints), stateful if it needs
+to be, with an optional ``warm_start(setpoints)`` called where it takes over mid-coil.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import torch
+from scipy import stats as scipy_stats
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from flatness import schema
+from flatness.data.mdp import PREVIOUS, absolute_setpoints, history_index, piece_offsets
+from flatness.data.replay import split_view
+from flatness.evaluate import (
+    Handover,
+    HoldSetpoints,
+    closed_loop,
+    env_target,
+    factory_pi,
+    next_flatness,
+    quiet_pi_params,
+    retuned_pi_params,
+)
+from flatness.objectives.fqe import FQEParams, fit_fqe
+from flatness.plant.mill import legendre_basis
+from flatness.plant.pi import PIController, PIParams
+from flatness.schema import ConfigError
+
+Factory = Callable[[Any], Any]
+
+
+@dataclass
+class Context:
+    """What a zoo builder gets: the batch, the sample period, the bounds, the target."""
+
+    batch_size: int
+    sample_period_s: float
+    bounds: dict[str, tuple[float, float]]
+    target: list[float]
+
+
+class IntegralController(TensorDictModuleBase):
+    """A fixed linear controller: pure integral action on the PI's shape-component loops with
+    the setup model's efficiencies, ``s ← s − gain · c_k / b_k`` per sample (``c = S⁻¹ (y −
+    target)``, no deadband), the rolling force held. ``gain`` is the share of the nominal
+    error cancelled per sample; with the stand's dead time large gains are unstable."""
+
+    def __init__(self, gain: float, pi: PIParams, bounds, target, batch_size: int) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["flatness", "is_init"], ["action"]
+        self.gain = float(gain)
+        s_inv = torch.linalg.inv(legendre_basis(torch.tensor(pi.sensor_positions)))
+        eff = pi.nominal_efficiency()
+        k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)  # actuators x sensors
+        for act, comp in pi.loops.items():
+            j = schema.ACTION_NAMES.index(act)
+            c = ("tilt", "quadratic", "cubic", "quartic").index(comp)
+            k[j] = s_inv[c] / eff[c, j]
+        self.k = k
+        self.low, self.high = schema.action_bounds(bounds)
+        self.target = torch.as_tensor(target, dtype=torch.float32)
+        self.setpoint = None
+        self.batch_size = batch_size
+
+    def warm_start(self, setpoints: torch.Tensor) -> None:
+        self.setpoint = torch.as_tensor(setpoints, dtype=torch.float32).clone()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.setpoint is None:
+            raise RuntimeError("IntegralController acts only after warm_start(setpoints)")
+        err = tensordict.get("flatness") - self.target
+        sp = self.setpoint - self.gain * err @ self.k.T
+        self.setpoint = torch.minimum(torch.maximum(sp, self.low), self.high)
+        tensordict.set("action", self.setpoint.clone())
+        return tensordict
+
+
+def _pi(params: PIParams, dt: float, bounds, seed: int, target=None) -> Factory:
+    def make(env):
+        if target is None:
+            return factory_pi(env, seed, params, dt, bounds)
+        return PIController(
+            params,
+            batch_size=int(env.batch_size[0]),
+            sample_period_s=dt,
+            bounds=bounds,
+            seed=seed,
+            observation_key="flatness",
+            target=list(target),
+        )
+
+    return make
+
+
+INTEGRAL_GAINS = (0.03, 0.08, 0.2, 0.5, 1.0, 1.6)
+
+
+def default_zoo(pi: PIParams, mill: Any, dt: float, bounds, seed: int) -> dict[str, Factory]:
+    """The non-learned candidates: 8 PI variants, holding, 6 integral controllers."""
+    lam = list(pi.closed_loop_time_s)
+    zoo = {
+        "pi": _pi(pi, dt, bounds, seed),
+        "pi_quiet": _pi(quiet_pi_params(pi), dt, bounds, seed),
+        "pi_retargeted": _pi(quiet_pi_params(pi), dt, bounds, seed, schema.TABLE1_TARGET),
+        "pi_deadband_half": _pi(
+            dataclasses.replace(quiet_pi_params(pi), deadband=[d / 2 for d in pi.deadband]),
+            dt,
+            bounds,
+            seed,
+        ),
+        "pi_deadband_zero": _pi(
+            dataclasses.replace(quiet_pi_params(pi), deadband=[0.0] * 4), dt, bounds, seed
+        ),
+        "pi_slow": _pi(
+            dataclasses.replace(quiet_pi_params(pi), closed_loop_time_s=[2 * v for v in lam]),
+            dt,
+            bounds,
+            seed,
+        ),
+        "pi_fast": _pi(
+            dataclasses.replace(quiet_pi_params(pi), closed_loop_time_s=[v / 4 for v in lam]),
+            dt,
+            bounds,
+            seed,
+        ),
+        "hold": lambda env: HoldSetpoints(),
+    }
+    if mill is not None:
+        zoo["pi_retuned"] = _pi(retuned_pi_params(pi, mill), dt, bounds, seed)
+    for g in INTEGRAL_GAINS:
+        zoo[f"integral_{g:g}"] = lambda env, g=g: IntegralController(
+            g, pi, bounds, env_target(env).tolist(), int(env.batch_size[0])
+        )
+    return zoo
+
+
+def load_user_zoo(path: str | Path, dt: float, bounds) -> dict[str, Factory]:
+    """The candidates of a user's file: its ``zoo(context)`` returns ``{name: policy}``;
+    each name becomes a factory that calls ``zoo`` anew (fresh state per evaluation)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"--zoo {path}: no such file")
+    spec = importlib.util.spec_from_file_location(f"user_zoo_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    build = getattr(module, "zoo", None)
+    if not callable(build):
+        raise ConfigError(
+            f"--zoo {path}: define a function zoo(context) returning {{name: policy}}"
+        )
+
+    def context(env) -> Context:
+        return Context(int(env.batch_size[0]), dt, bounds, env_target(env).tolist())
+
+    probe = build(Context(1, dt, bounds, list(schema.DEFAULT_TARGET)))
+    if not isinstance(probe, dict) or not probe:
+        raise ConfigError(f"--zoo {path}: zoo(context) must return a non-empty {{name: policy}}")
+    return {f"user:{name}": (lambda env, name=name: build(context(env))[name]) for name in probe}
+
+
+# --------------------------------------------------------------------------- scoring
+@torch.no_grad()
+def steady_scores(
+    make_env: Callable[[int], Any],
+    zoo: dict[str, Factory],
+    start: int,
+    horizon: int,
+    seed: int,
+    warmup: Factory | None = None,
+    setpoints: Callable[[Any], torch.Tensor] | None = None,
+    ood: Callable[[TensorDictBase], dict] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Each controller's mean |flatness − target| over the steady window (lower is better),
+    every one from the same env seed: on a simulated plant taking over at ``start`` from
+    ``warmup`` (the factory PI); in a learned model (``start=0``) warm-started from
+    ``setpoints(env)``. With ``ood``, the share of its steps out of the data too."""
+    out = {}
+    for name, factory in zoo.items():
+        env = make_env(seed)
+        ctrl = factory(env)
+        given = None if setpoints is None else (lambda env=env: setpoints(env))
+        warm = None if warmup is None or start == 0 else warmup(env)
+        rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
+        window = rollout[:, start:]
+        err = (next_flatness(window) - env_target(env)).abs()
+        entry = {"mean_abs": float(err.mean()), "mean_abs_per_state": err.mean((0, 1)).tolist()}
+        if ("next", "model_disagreement") in window.keys(True):
+            entry["disagreement"] = float(window["next", "model_disagreement"].mean())
+        if ood is not None:
+            entry["ood"] = ood(window)
+        out[name] = entry
+    return out
+
+
+def spearman(a: dict[str, float], b: dict[str, float]) -> float:
+    """Spearman's ρ between two scores over the names they share."""
+    names = [n for n in a if n in b]
+    return float(scipy_stats.spearmanr([a[n] for n in names], [b[n] for n in names]).statistic)
+
+
+def pick_versus_best(model: dict[str, float], plant: dict[str, float]) -> dict[str, Any]:
+    """The model's pick (its lowest score) and what the plant says of it against the plant's
+    own best: ``regret_pct`` = how much worse the pick is on the plant, in %."""
+    pick = min(model, key=model.get)
+    best = min(plant, key=plant.get)
+    return {
+        "pick": pick,
+        "pick_plant": plant[pick],
+        "best": best,
+        "best_plant": plant[best],
+        "regret_pct": 100.0 * (plant[pick] - plant[best]) / plant[best],
+    }
+
+
+# --------------------------------------------------------------------------- FQE
+def _stacked(part: TensorDictBase, history: int) -> tuple[torch.Tensor, torch.Tensor]:
+    offsets = piece_offsets(part["coil_id"], part["step"])
+    idx = history_index(offsets, history)
+    frames = part["observation"].float()
+    obs = frames[idx].reshape(len(idx), -1)
+    nxt_frames = part["next", "observation"].float()
+    nxt = torch.cat((frames[idx[:, 1:]], nxt_frames.unsqueeze(1)), 1).reshape(len(idx), -1)
+    return obs, nxt
+
+
+@torch.no_grad()
+def markov_actions(
+    factory: Factory, observation: torch.Tensor, setpoints: torch.Tensor, target, frame: int
+) -> torch.Tensor:
+    """A controller's action at each of a batch of logged (stacked) observations, a stateful
+    one warm-started from the setpoints in force there (FQE sees a policy only so)."""
+    n = len(observation)
+    env = SimpleNamespace(batch_size=torch.Size([n]), target=torch.as_tensor(target))
+    ctrl = factory(env)
+    if hasattr(ctrl, "warm_start"):
+        ctrl.warm_start(setpoints)
+    td = TensorDict(
+        {
+            "observation": observation,
+            "flatness": observation[:, -frame : -frame + schema.N_FLATNESS],
+            "is_init": torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    )
+    return ctrl(td).get("action").float()
+
+
+def fqe_scores(
+    zoo: dict[str, Factory],
+    td: TensorDictBase,
+    meta: dict[str, Any],
+    start_rows: torch.Tensor,
+    params: FQEParams | None = None,
+    split: str = "train",
+    eval_split: str = "test",
+) -> dict[str, float]:
+    """FQE of every controller on the ``split`` transitions (a history MDP's dataset), its
+    value at the logged ``start_rows`` of ``eval_split``; returned as ``-V`` per sample
+    (``-(1 − γ) V``: comparable with a mean |flatness − target|, lower is better)."""
+    params = params or FQEParams()
+    mdp = meta["mdp"]
+    if mdp.get("name") != "history":
+        raise ConfigError("FQE of the zoo needs a history MDP's dataset (mdp=history)")
+    history, frame = int(mdp["history"]), len(mdp["frame"])
+    norm = meta["normalisation"]["policy_observation"]
+    mean, std = torch.tensor(norm["mean"]), torch.tensor(norm["std"]).clamp_min(1e-6)
+    low, high = schema.action_bounds(
+        {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+    )
+    scale = lambda a: 2 * (a - low) / (high - low) - 1  # noqa: E731
+    target = mdp.get("target") or list(schema.DEFAULT_TARGET)
+    part = split_view(td, meta, split)
+    obs, nxt = _stacked(part, history)
+    logged = absolute_setpoints(part["observation"].float(), part["action"].float(), meta)
+    nxt_in_force = part["next", "observation"].float()[:, PREVIOUS]
+    base = TensorDict(
+        {
+            "observation": (obs - mean) / std,
+            "action": scale(logged),
+            ("next", "observation"): (nxt - mean) / std,
+            ("next", "reward"): part["next", "reward"].float().reshape(-1, 1),
+            ("next", "terminated"): torch.zeros(len(obs), 1, dtype=torch.bool),
+        },
+        [len(obs)],
+    )
+    ev = split_view(td, meta, eval_split)
+    ev_obs, _ = _stacked(ev, history)
+    ev_obs, ev_in_force = ev_obs[start_rows], ev["observation"].float()[start_rows][:, PREVIOUS]
+    out = {}
+    for name, factory in zoo.items():
+        data = base.clone()
+        data["next", "policy_action"] = scale(
+            markov_actions(factory, nxt, nxt_in_force, target, frame)
+        )
+        loss = fit_fqe(data, params)
+        a0 = scale(markov_actions(factory, ev_obs, ev_in_force, target, frame))
+        value = loss.value((ev_obs - mean) / std, a0).mean()
+        out[name] = float(-(1 - params.gamma) * value)
+    return out

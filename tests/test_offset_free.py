@@ -1,0 +1,241 @@
+"""The offset-free evaluation model, its env, the out-of-data warning, FQE and the ranking
+tools: the model identifies a known linear plant from closed-loop data, its env warm-starts
+from logged windows, the warning fires where the data ends, FQE matches the log."""
+
+import numpy as np
+import pytest
+import torch
+from helpers import build, compose_config
+from torchrl.envs.utils import check_env_specs
+
+from flatness import schema
+from flatness.data.dataset import load_dataset
+from flatness.data.replay import split_view
+from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
+from flatness.envs.pnn_env import steady_windows
+from flatness.evaluate import EvalParams, Evaluator
+from flatness.models.evaluation import evaluation_model, model_lines, read_model_config
+from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
+from flatness.objectives.fqe import FQEParams, discounted_returns, fit_fqe
+from flatness.ood import ood_reference, ood_share, ood_verdict
+from flatness.plant.mill import MillParams, legendre_basis
+from flatness.ranking import (
+    IntegralController,
+    default_zoo,
+    load_user_zoo,
+    pick_versus_best,
+    spearman,
+    steady_scores,
+)
+from flatness.schema import ConfigError
+
+LINEAR = [
+    "data.mill.hardness_sd=0.0",
+    "data.mill.width_range_mm=[1200.0,1200.0]",
+    "data.mill.bending_force_coeff_per_kN=0.0",
+]
+
+
+def _open(cfg):
+    path, _, _ = build(cfg)
+    return path, *load_dataset(path)
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """The embedded mill, 40 coils of 400 samples, mdp=history, and its offset-free model."""
+    cache = tmp_path_factory.mktemp("cache")
+    cfg = compose_config(
+        cache, "mdp=history", "model=offset_free", "data.num_coils=40", "data.coil_length=400"
+    )
+    path, td, meta = _open(cfg)
+    settings = read_model_config({"name": "offset_free"})
+    model, metrics, info = evaluation_model(path, settings, cache, verbose=False)
+    return cfg, td, meta, model, metrics, info
+
+
+def test_recovers_a_linear_plants_gains_from_closed_loop_data(tmp_path):
+    """A linear stand (one width, no hardness, no force-bending coupling) under the factory PI
+    with a 3 % dither: each actuator's largest steady-state gain within 10 %."""
+    cfg = compose_config(
+        tmp_path, "mdp=history", "data.controller.dither_frac=0.03", "data.num_coils=80", *LINEAR
+    )
+    _, td, meta = _open(cfg)
+    model, log = fit_offset_free(
+        split_view(td, meta, "train"), split_view(td, meta, "val"), meta, OffsetFreeParams()
+    )
+    mill = MillParams()
+    sensors = legendre_basis(torch.tensor(mill.sensor_positions))
+    eff = torch.tensor(np.stack([mill.eff_force, mill.eff_wr, mill.eff_ir, mill.eff_tilt], -1))
+    true = sensors.double() @ eff.double()  # [sensors, actuators]
+    est = model.steady_gains(model.elites).mean(0).double()
+    main = true.abs().argmax(0)
+    ratio = est[main, torch.arange(4)] / true[main, torch.arange(4)]
+    assert ((ratio - 1).abs() < 0.10).all(), ratio
+    assert log["input"] == "actual positions"
+    # the actuator model: first-order lags exp(-dt / tau) recovered
+    lag = 1 - torch.exp(-0.2 / torch.tensor(mill.actuator_time_constant_s))
+    assert torch.allclose(model.gain, lag.float(), rtol=0.02)
+
+
+def test_model_entry_identifiability_and_quality(small):
+    _, td, meta, model, metrics, info = small
+    ident = metrics["quality"]["identifiability"]
+    assert set(ident) >= {"independent_share", "independent_sd", "gain", "gain_rel_sd"}
+    assert all(0 < s <= 1 for s in ident["independent_share"])
+    one = metrics["quality"]["horizons"]["1"]
+    # one step ahead it predicts the flatness better than persistence
+    assert all(
+        m < p
+        for m, p in zip(one["offset_free"]["rmse"][:4], one["persistence"]["rmse"][:4], strict=True)
+    )
+    text = "\n".join(model_lines(model, metrics, info))
+    assert "identifiability" in text and "offset-free" in text
+    # cached: the same entry
+    again = evaluation_model(
+        info["dataset"],
+        read_model_config({"name": "offset_free"}),
+        info["entry"].parents[1],
+        verbose=False,
+    )
+    assert again[2]["cached"]
+
+
+def test_needs_the_history_mdp(tmp_path):
+    cfg = compose_config(tmp_path, "data.num_coils=6", "data.coil_length=200")
+    path, _, _ = build(cfg)
+    with pytest.raises(ConfigError, match="mdp=history"):
+        evaluation_model(path, read_model_config({"name": "offset_free"}), tmp_path, False)
+    with pytest.raises(ConfigError, match="model.name"):
+        read_model_config({"name": "gp"})
+    with pytest.raises(ConfigError, match="model.offset_free.delay"):
+        read_model_config({"name": "offset_free", "offset_free": {"delay": 16}})
+
+
+def test_env_specs_and_warm_start(small):
+    _, td, meta, model, _, _ = small
+    test = split_view(td, meta, "test")
+    rows = steady_windows(td, meta, "test", 50, 100)[:8]
+    pool = context_windows(test, rows, model.context)
+    assert pool.shape == (8, model.context, len(meta["mdp"]["frame"]))
+    lo, hi = schema.action_bounds()
+    env = OffsetFreeEnv(model, pool, (lo, hi), batch_size=8, horizon=300, draw="in_order")
+    check_env_specs(env)
+    start = env.reset()
+    # the start is the logged frame at the window's end, whatever came before it
+    assert torch.allclose(start["observation"], test["observation"][rows].float())
+    # holding the logged setpoints in mode mean: the members' observers knew the recent
+    # disturbance changes, so the first step is not a persistence forecast
+    env.mode = "mean"
+    start["action"] = start["observation"][:, 4:8]
+    out = env.step(start)["next"]
+    assert torch.isfinite(out["observation"]).all()
+    assert (out["model_disagreement"] >= 0).all()
+    with pytest.raises(ConfigError, match="initial_states"):
+        OffsetFreeEnv(model, torch.zeros(3, 5), (lo, hi))
+
+
+def test_ood_warning_fires_off_the_data_not_on_the_pi(small):
+    cfg, td, meta, model, _, _ = small
+    ep = EvalParams.from_dict({"steady_horizon": 250, "final_episodes": 32}, "eval")
+    ev = Evaluator(model, td, meta, ep, None, None)
+    ref = ood_reference(td, meta, ev.logged_disagreement()["values"])
+    pi = ev.pi_kwargs["pi_params"]
+    from flatness.plant.pi import PIParams
+
+    bounds = ev.pi_kwargs["bounds"]
+    zoo = default_zoo(PIParams(), None, 0.2, bounds, 0)
+    zoo = {k: zoo[k] for k in ("pi", "pi_quiet", "integral_1.6")}
+    assert pi is None
+    scores = steady_scores(
+        lambda s: ev.pnn_env(32, s, steady=True),
+        zoo,
+        0,
+        250,
+        0,
+        setpoints=ev.logged_setpoints,
+        ood=lambda w: ood_share(w, ref),
+    )
+    assert ood_verdict(scores["pi"]["ood"], ref) is None
+    assert ood_verdict(scores["pi_quiet"]["ood"], ref) is None
+    warning = ood_verdict(scores["integral_1.6"]["ood"], ref)
+    assert warning is not None and "leave what the data supports" in warning
+
+
+def test_fqe_of_the_logged_behaviour_matches_the_logged_returns(small):
+    """FQE with the logged next actions (the behaviour policy) against the discounted return
+    the log itself shows from each state, on rows far from the coil end (no tail)."""
+    _, td, meta, _, _, _ = small
+    part = split_view(td, meta, "train")
+    gamma = 0.9
+    obs = part["observation"].float()
+    n = len(obs)
+    mean, std = obs.mean(0), obs.std(0).clamp_min(1e-6)
+    act = part["action"].float()
+    a_mean, a_std = act.mean(0), act.std(0).clamp_min(1e-6)
+    piece = torch.cumsum(
+        torch.cat(
+            (torch.ones(1, dtype=torch.long), (part["coil_id"][1:] != part["coil_id"][:-1]).long())
+        ),
+        0,
+    )
+    same_next = torch.cat((piece[1:] == piece[:-1], torch.tensor([False])))
+    keep = same_next.nonzero().squeeze(-1)
+    from tensordict import TensorDict
+
+    data = TensorDict(
+        {
+            "observation": ((obs - mean) / std)[keep],
+            "action": ((act - a_mean) / a_std)[keep],
+            ("next", "observation"): ((obs[keep + 1] - mean) / std),
+            ("next", "policy_action"): ((act[keep + 1] - a_mean) / a_std),
+            ("next", "reward"): part["next", "reward"].float().reshape(-1, 1)[keep],
+            ("next", "terminated"): torch.zeros(len(keep), 1, dtype=torch.bool),
+        },
+        [len(keep)],
+    )
+    loss = fit_fqe(data, FQEParams(gamma=gamma))
+    returns = discounted_returns(part["next", "reward"].float(), piece, gamma)
+    ends = torch.zeros(n, dtype=torch.long)
+    for p in torch.unique(piece):
+        rows = (piece == p).nonzero().squeeze(-1)
+        ends[rows] = rows[-1]
+    far = ((ends - torch.arange(n)) >= 100).nonzero().squeeze(-1)
+    q = loss.value(((obs - mean) / std)[far], ((act - a_mean) / a_std)[far]).squeeze(-1)
+    diff = q - returns[far]
+    coils = part["coil_id"].reshape(-1)[far]
+    ids = torch.unique(coils)
+    per_coil = torch.stack([diff[coils == c].mean() for c in ids])
+    gen = torch.Generator().manual_seed(0)
+    boot = per_coil[torch.randint(len(ids), (2000, len(ids)), generator=gen)].mean(1)
+    lo, hi = torch.quantile(boot, torch.tensor([0.025, 0.975]))
+    assert lo <= 0 <= hi, (float(per_coil.mean()), float(lo), float(hi), float(returns[far].mean()))
+
+
+def test_ranking_helpers(tmp_path):
+    plant = {"a": 1.0, "b": 2.0, "c": 3.0}
+    assert spearman({"a": 0.1, "b": 0.2, "c": 0.3}, plant) == pytest.approx(1.0)
+    assert spearman({"a": 0.3, "b": 0.2, "c": 0.1}, plant) == pytest.approx(-1.0)
+    pick = pick_versus_best({"a": 5.0, "b": 0.1, "c": 9.0}, plant)
+    assert pick["pick"] == "b" and pick["regret_pct"] == pytest.approx(100.0)
+    bad = tmp_path / "none.py"
+    bad.write_text("x = 1\n")
+    with pytest.raises(ConfigError, match="zoo\\(context\\)"):
+        load_user_zoo(bad, 0.2, None)
+    with pytest.raises(ConfigError, match="no such file"):
+        load_user_zoo(tmp_path / "missing.py", 0.2, None)
+    good = tmp_path / "mine.py"
+    good.write_text(
+        "from flatness.evaluate import HoldSetpoints\n"
+        "def zoo(context):\n"
+        "    return {'hold_again': HoldSetpoints()}\n"
+    )
+    zoo = load_user_zoo(good, 0.2, None)
+    assert list(zoo) == ["user:hold_again"]
+    ctrl = IntegralController(
+        0.5, __import__("flatness.plant.pi", fromlist=["PIParams"]).PIParams(), None, [0.0] * 4, 2
+    )
+    with pytest.raises(RuntimeError, match="warm_start"):
+        from tensordict import TensorDict
+
+        ctrl(TensorDict({"flatness": torch.zeros(2, 4)}, [2]))
