@@ -37,6 +37,7 @@ from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import MODES, STARTS
 from flatness.models.networks import ActionGuard
 from flatness.models.offset_free import OffsetFreeEnsemble
+from flatness.objectives.fqe import FQEParams, fqe_scores
 from flatness.ood import ood_reference, ood_share, ood_verdict
 from flatness.params import Params
 from flatness.plant.pi import PIController, PIParams
@@ -67,6 +68,7 @@ class EvalParams(Params):
     # updates of the behaviour clone of the logged controller: a mill's own data's baseline
     # in the learned model (the data has no known factory PI); 0: none
     clone_steps: int = 3000
+    fqe: bool = True  # a history MDP: FQE of the policy and the PI on the log beside the model
 
     def check_values(self, key: str) -> None:
         for name in ("episodes", "horizon", "final_episodes", "steady_horizon"):
@@ -738,6 +740,8 @@ class Evaluator:
         if self.mill is not None and p.plant:
             final["plant"], tr = self.plant_comparison(policy, limited)
             traces.update(tr)
+        if p.fqe and self.history is not None and self.steady_pool is not None:
+            final["fqe"] = self.fqe_opinion(policy)
         final["pi"] = FACTORY_PI if self.pi_params is not None else GENERIC_PI
         if self.pi_params is None and "steady" in final["pnn"]:
             final["reference"] = "clone" if clone is not None else "logged"
@@ -777,6 +781,31 @@ class Evaluator:
         logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
         steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
         return steady, tr
+
+    def fqe_opinion(self, policy: Any) -> dict[str, Any]:
+        """A second opinion from the log alone: FQE (:mod:`flatness.objectives.fqe`) of the
+        policy and of the factory PI on the train transitions, valued at the steady
+        protocol's logged starts, as ``-(1 - γ) V`` (comparable with a mean |flatness -
+        target|, lower is better). Blind to the closed loop: it sees a controller only
+        through its actions at logged states (README, "An evaluation model that ranks like
+        the plant")."""
+        p, kw = self.params, self.pi_kwargs
+        zoo = {
+            "policy": lambda env: policy,
+            "pi": lambda env: factory_pi(
+                env, p.seed, kw["pi_params"], kw["sample_period_s"], kw["bounds"]
+            ),
+        }
+        params = FQEParams(seed=p.seed)
+        rows = self.steady_rows[: p.final_episodes]
+        values = fqe_scores(zoo, self.td, self.meta, rows, params, eval_split=p.split)
+        return {
+            "policy": values["policy"],
+            "pi": values["pi"],
+            "change_pct": 100.0 * (values["policy"] - values["pi"]) / abs(values["pi"]),
+            "gamma": params.gamma,
+            "starts": len(rows),
+        }
 
     def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
         """Mean and STD of the logged |flatness - target| over the same windows as the

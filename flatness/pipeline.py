@@ -537,6 +537,33 @@ def model_label(summary: dict[str, Any]) -> str:
     return MODEL_LABELS.get((summary.get("pnn") or {}).get("model", "pnn"), "in the PNN model")
 
 
+def _model_warnings(final: dict[str, Any], pi_name: str) -> list[str]:
+    """The screen's lines on the learned model's trust: the PNN's disagreement warning, FQE's
+    second opinion and the out-of-data warning of the steady rollouts."""
+    lines: list[str] = []
+    pnn = final.get("pnn", {})
+    paper = pnn.get("paper", {})
+    if pnn.get("disagreement_logged") and "disagreement_mean" in paper.get("policy", {}):
+        ref, got = disagreement_reference(pnn), paper["policy"]["disagreement_mean"]
+        if got > ref:
+            lines.append(
+                f"  WARNING: the policy drives the PNN beyond the data: mean "
+                f"disagreement {got:.3f} I > {ref:.3f} I (95th percentile at logged "
+                "actions and along the PI's rollouts); trust its PNN scores less"
+            )
+    fqe = final.get("fqe")
+    if fqe:
+        lines.append(
+            f"  FQE on the log (gamma {fqe['gamma']:g}; a second opinion, blind to the closed "
+            f"loop): policy {fqe['policy']:.3f} vs {pi_name} {fqe['pi']:.3f} I per sample "
+            f"({fqe['change_pct']:+.1f} %)"
+        )
+    warning = (pnn.get("steady") or {}).get("ood_warning")
+    if warning:
+        lines.append(f"  WARNING (out of the data): the policy's steady rollouts: {warning}")
+    return lines
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
     """The one-screen summary printed at the end: the headline protocol first."""
     lines = [
@@ -596,19 +623,7 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
                 lines += _protocol_lines(r, protocol, label, extra, pi_name)
     if "note" in final:
         lines.append(f"  {final['note']}")
-    pnn = final.get("pnn", {})
-    paper = pnn.get("paper", {})
-    if pnn.get("disagreement_logged") and "disagreement_mean" in paper.get("policy", {}):
-        ref, got = disagreement_reference(pnn), paper["policy"]["disagreement_mean"]
-        if got > ref:
-            lines.append(
-                f"  WARNING: the policy drives the PNN beyond the data: mean "
-                f"disagreement {got:.3f} I > {ref:.3f} I (95th percentile at logged "
-                "actions and along the PI's rollouts); trust its PNN scores less"
-            )
-    warning = (pnn.get("steady") or {}).get("ood_warning")
-    if warning:
-        lines.append(f"  WARNING (out of the data): the policy's steady rollouts: {warning}")
+    lines += _model_warnings(final, pi_name)
     lines.append(
         f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
         "summary.json, eval_traces.npz, dataset.json, validation_report.json, "

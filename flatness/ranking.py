@@ -21,17 +21,14 @@ import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import torch
 from scipy import stats as scipy_stats
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness import schema
-from flatness.data.mdp import PREVIOUS, absolute_setpoints, history_index, piece_offsets
-from flatness.data.replay import split_view
 from flatness.evaluate import (
     Handover,
     HoldSetpoints,
@@ -42,7 +39,7 @@ from flatness.evaluate import (
     quiet_pi_params,
     retuned_pi_params,
 )
-from flatness.objectives.fqe import FQEParams, fit_fqe
+from flatness.objectives.fqe import fqe_scores, markov_actions  # noqa: F401 (re-exported)
 from flatness.plant.mill import legendre_basis
 from flatness.plant.pi import PIController, PIParams
 from flatness.schema import ConfigError
@@ -231,90 +228,3 @@ def pick_versus_best(model: dict[str, float], plant: dict[str, float]) -> dict[s
         "best_plant": plant[best],
         "regret_pct": 100.0 * (plant[pick] - plant[best]) / plant[best],
     }
-
-
-# --------------------------------------------------------------------------- FQE
-def _stacked(part: TensorDictBase, history: int) -> tuple[torch.Tensor, torch.Tensor]:
-    offsets = piece_offsets(part["coil_id"], part["step"])
-    idx = history_index(offsets, history)
-    frames = part["observation"].float()
-    obs = frames[idx].reshape(len(idx), -1)
-    nxt_frames = part["next", "observation"].float()
-    nxt = torch.cat((frames[idx[:, 1:]], nxt_frames.unsqueeze(1)), 1).reshape(len(idx), -1)
-    return obs, nxt
-
-
-@torch.no_grad()
-def markov_actions(
-    factory: Factory, observation: torch.Tensor, setpoints: torch.Tensor, target, frame: int
-) -> torch.Tensor:
-    """A controller's action at each of a batch of logged (stacked) observations, a stateful
-    one warm-started from the setpoints in force there (FQE sees a policy only so)."""
-    n = len(observation)
-    env = SimpleNamespace(batch_size=torch.Size([n]), target=torch.as_tensor(target))
-    ctrl = factory(env)
-    if hasattr(ctrl, "warm_start"):
-        ctrl.warm_start(setpoints)
-    td = TensorDict(
-        {
-            "observation": observation,
-            "flatness": observation[:, -frame : -frame + schema.N_FLATNESS],
-            "is_init": torch.zeros(n, 1, dtype=torch.bool),
-        },
-        [n],
-    )
-    return ctrl(td).get("action").float()
-
-
-def fqe_scores(
-    zoo: dict[str, Factory],
-    td: TensorDictBase,
-    meta: dict[str, Any],
-    start_rows: torch.Tensor,
-    params: FQEParams | None = None,
-    split: str = "train",
-    eval_split: str = "test",
-) -> dict[str, float]:
-    """FQE of every controller on the ``split`` transitions (a history MDP's dataset), its
-    value at the logged ``start_rows`` of ``eval_split``; returned as ``-V`` per sample
-    (``-(1 − γ) V``: comparable with a mean |flatness − target|, lower is better)."""
-    params = params or FQEParams()
-    mdp = meta["mdp"]
-    if mdp.get("name") != "history":
-        raise ConfigError("FQE of the zoo needs a history MDP's dataset (mdp=history)")
-    history, frame = int(mdp["history"]), len(mdp["frame"])
-    norm = meta["normalisation"]["policy_observation"]
-    mean, std = torch.tensor(norm["mean"]), torch.tensor(norm["std"]).clamp_min(1e-6)
-    low, high = schema.action_bounds(
-        {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-    )
-    scale = lambda a: 2 * (a - low) / (high - low) - 1  # noqa: E731
-    target = mdp.get("target") or list(schema.DEFAULT_TARGET)
-    part = split_view(td, meta, split)
-    obs, nxt = _stacked(part, history)
-    logged = absolute_setpoints(part["observation"].float(), part["action"].float(), meta)
-    nxt_in_force = part["next", "observation"].float()[:, PREVIOUS]
-    base = TensorDict(
-        {
-            "observation": (obs - mean) / std,
-            "action": scale(logged),
-            ("next", "observation"): (nxt - mean) / std,
-            ("next", "reward"): part["next", "reward"].float().reshape(-1, 1),
-            ("next", "terminated"): torch.zeros(len(obs), 1, dtype=torch.bool),
-        },
-        [len(obs)],
-    )
-    ev = split_view(td, meta, eval_split)
-    ev_obs, _ = _stacked(ev, history)
-    ev_obs, ev_in_force = ev_obs[start_rows], ev["observation"].float()[start_rows][:, PREVIOUS]
-    out = {}
-    for name, factory in zoo.items():
-        data = base.clone()
-        data["next", "policy_action"] = scale(
-            markov_actions(factory, nxt, nxt_in_force, target, frame)
-        )
-        loss = fit_fqe(data, params)
-        a0 = scale(markov_actions(factory, ev_obs, ev_in_force, target, frame))
-        value = loss.value((ev_obs - mean) / std, a0).mean()
-        out[name] = float(-(1 - params.gamma) * value)
-    return out

@@ -239,3 +239,26 @@ def test_ranking_helpers(tmp_path):
         from tensordict import TensorDict
 
         ctrl(TensorDict({"flatness": torch.zeros(2, 4)}, [2]))
+
+
+def test_a_run_evaluated_in_the_offset_free_model(tmp_path):
+    """The main job with model=offset_free: its model named in the summary, the out-of-data
+    shares of the policy and the PI, FQE beside the model's verdict, and the screen lines."""
+    from helpers import train
+
+    from flatness.pipeline import summary_lines
+
+    cfg = compose_config(tmp_path / "cache", "experiment=smoke", "mdp=history", "model=offset_free")
+    summary = train(cfg, tmp_path / "run", progress=False)
+    assert summary["pnn"]["model"] == "offset_free"
+    assert summary["pnn"]["identifiability"]["actuators"] == list(schema.ACTION_NAMES)
+    steady = summary["final"]["pnn"]["steady"]
+    for who in ("policy", "pi"):
+        assert 0.0 <= steady[who]["ood"]["share"] <= 1.0
+    assert steady["pi"]["ood"]["share"] <= summary["final"]["pnn"]["ood_reference"]["max_share"]
+    fqe = summary["final"]["fqe"]
+    assert np.isfinite([fqe["policy"], fqe["pi"]]).all() and fqe["pi"] > 0
+    text = "\n".join(summary_lines(summary))
+    assert "in the offset-free model" in text and "FQE on the log" in text
+    if steady["ood_warning"]:
+        assert "WARNING (out of the data)" in text

@@ -28,3 +28,4 @@ protocol: steady     # the headline of the summary and the report: steady or pap
 steady_start: 50     # [samples] after the head end (the PI holds its presets for 20)
 steady_horizon: 250  # [samples] steady rolling scored over this many samples
 clone_steps: 3000    # updates of the behaviour clone (a mill's own data; 0: none)
+fqe: true           # mdp=history: FQE of the policy and the PI on the log (a second opinion)

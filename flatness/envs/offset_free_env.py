@@ -113,6 +113,8 @@ class OffsetFreeEnv(EnvBase):
         p = self.model.params
         b, k = batch_size, self.n_elites
         self.n_lags = p.lags - p.delay
+        # B as [K, lags * 4 actuators, 4 sensors] for one matmul per step
+        self.B_flat = self.model.B.reshape(k, -1, F).contiguous()
         self.du = torch.zeros(b, p.lags, schema.N_ACTIONS, device=device)  # newest first
         self.dw = torch.zeros(k, b, p.ar_order, F, device=device)  # newest first
         self.frame = torch.zeros(b, model.frame, device=device)
@@ -128,22 +130,22 @@ class OffsetFreeEnv(EnvBase):
         """Every elite's next-flatness mean ``[K, B, 4]`` and its input response
         ``[K, B, 4]`` for input changes ``du`` ``[B, lags, 4]`` (newest first) and the
         members' disturbance changes ``dw`` ``[K, B, P, 4]``."""
-        m, d = self.model, self.model.params.delay
-        x = du[:, d:]  # lags delay .. lags-1
-        response = torch.einsum("bla,klas->kbs", x, m.B)
-        dist = (dw * m.phi.unsqueeze(1)).sum(2)
+        d = self.model.params.delay
+        x = du[:, d:].reshape(len(du), -1)  # lags delay .. lags-1, flattened as in B_flat
+        response = torch.matmul(x, self.B_flat)  # [K, B, 4]
+        dist = torch.einsum("kbpf,kpf->kbf", dw, self.model.phi)
         return y + response + dist, response
 
     def _advance(self, rows, du_new, y_new, response):
-        """Shift the histories of ``rows``: the new input change and each member's observed
-        disturbance change ``Δy - response``."""
+        """Shift the histories of ``rows`` (None: all): the new input change and each
+        member's observed disturbance change ``Δy - response``."""
         du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
-        self.du = torch.where(rows[:, None, None], du, self.du)
+        self.du = du if rows is None else torch.where(rows[:, None, None], du, self.du)
         if self.dw.shape[2]:
             dy = y_new - self.frame[:, :F]
             new = (dy.unsqueeze(0) - response).unsqueeze(2)
             dw = torch.cat((new, self.dw[:, :, :-1]), 2)
-            self.dw = torch.where(rows[None, :, None, None], dw, self.dw)
+            self.dw = dw if rows is None else torch.where(rows[None, :, None, None], dw, self.dw)
 
     def _warm(self, rows: torch.Tensor, windows: torch.Tensor) -> None:
         """Replay logged windows ``[B, W, frame]`` through the observers of ``rows``."""
@@ -205,8 +207,7 @@ class OffsetFreeEnv(EnvBase):
             sd = (0.5 * m.logvar[k]).exp()
             noise = torch.randn(centre.shape, generator=self.generator, device=self.device)
             y = mean[k, self._rows] + sd * noise
-        everyone = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        self._advance(everyone, du_new, y, response)
+        self._advance(None, du_new, y, response)
         parts = [y, action] + ([position] if position is not None else [])
         self.frame = torch.cat(parts, -1)
         self.step_count += 1

@@ -12,7 +12,7 @@ plain regression; its value estimate is ``mean_s Q^π(s, π(s))`` over the start
 FQE sees a policy only through its actions at logged states: it cannot tell what a policy does
 far from the data (its estimates there are extrapolations of the critic), and a stateful
 controller is seen through its response at each logged state from the setpoints in force
-(:func:`flatness.ranking.markov_actions`). That is why it stands beside the dynamics model's
+(:func:`markov_actions`). That is why it stands beside the dynamics model's
 verdict, not in its place.
 
 Example:
@@ -32,6 +32,8 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
@@ -40,7 +42,11 @@ from torch import nn
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import SoftUpdate
 
+from flatness import schema
+from flatness.data.mdp import PREVIOUS, absolute_setpoints, history_index, piece_offsets
+from flatness.data.replay import split_view
 from flatness.params import Params
+from flatness.schema import ConfigError
 
 
 class _Critic(nn.Module):
@@ -172,4 +178,88 @@ def discounted_returns(reward: torch.Tensor, piece: torch.Tensor, gamma: float) 
     return out.float()
 
 
-__all__ = ["FQELoss", "FQEParams", "discounted_returns", "fit_fqe", "make_fqe_critic"]
+# ------------------------------------------------------------ FQE of controllers on a log
+def _stacked(part: TensorDictBase, history: int) -> tuple[torch.Tensor, torch.Tensor]:
+    offsets = piece_offsets(part["coil_id"], part["step"])
+    idx = history_index(offsets, history)
+    frames = part["observation"].float()
+    obs = frames[idx].reshape(len(idx), -1)
+    nxt_frames = part["next", "observation"].float()
+    nxt = torch.cat((frames[idx[:, 1:]], nxt_frames.unsqueeze(1)), 1).reshape(len(idx), -1)
+    return obs, nxt
+
+
+@torch.no_grad()
+def markov_actions(
+    factory: Any, observation: torch.Tensor, setpoints: torch.Tensor, target, frame: int
+) -> torch.Tensor:
+    """A controller's action at each of a batch of logged (stacked) observations, a stateful
+    one warm-started from the setpoints in force there (FQE sees a policy only so)."""
+    n = len(observation)
+    env = SimpleNamespace(batch_size=torch.Size([n]), target=torch.as_tensor(target))
+    ctrl = factory(env)
+    if hasattr(ctrl, "warm_start"):
+        ctrl.warm_start(setpoints)
+    td = TensorDict(
+        {
+            "observation": observation,
+            "flatness": observation[:, -frame : -frame + schema.N_FLATNESS],
+            "is_init": torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    )
+    return ctrl(td).get("action").float()
+
+
+def fqe_scores(
+    zoo: dict[str, Any],
+    td: TensorDictBase,
+    meta: dict[str, Any],
+    start_rows: torch.Tensor,
+    params: FQEParams | None = None,
+    split: str = "train",
+    eval_split: str = "test",
+) -> dict[str, float]:
+    """FQE of every controller on the ``split`` transitions (a history MDP's dataset), its
+    value at the logged ``start_rows`` of ``eval_split``; returned as ``-V`` per sample
+    (``-(1 − γ) V``: comparable with a mean |flatness − target|, lower is better)."""
+    params = params or FQEParams()
+    mdp = meta["mdp"]
+    if mdp.get("name") != "history":
+        raise ConfigError("FQE of the zoo needs a history MDP's dataset (mdp=history)")
+    history, frame = int(mdp["history"]), len(mdp["frame"])
+    norm = meta["normalisation"]["policy_observation"]
+    mean, std = torch.tensor(norm["mean"]), torch.tensor(norm["std"]).clamp_min(1e-6)
+    low, high = schema.action_bounds(
+        {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+    )
+    scale = lambda a: 2 * (a - low) / (high - low) - 1  # noqa: E731
+    target = mdp.get("target") or list(schema.DEFAULT_TARGET)
+    part = split_view(td, meta, split)
+    obs, nxt = _stacked(part, history)
+    logged = absolute_setpoints(part["observation"].float(), part["action"].float(), meta)
+    nxt_in_force = part["next", "observation"].float()[:, PREVIOUS]
+    base = TensorDict(
+        {
+            "observation": (obs - mean) / std,
+            "action": scale(logged),
+            ("next", "observation"): (nxt - mean) / std,
+            ("next", "reward"): part["next", "reward"].float().reshape(-1, 1),
+            ("next", "terminated"): torch.zeros(len(obs), 1, dtype=torch.bool),
+        },
+        [len(obs)],
+    )
+    ev = split_view(td, meta, eval_split)
+    ev_obs, _ = _stacked(ev, history)
+    ev_obs, ev_in_force = ev_obs[start_rows], ev["observation"].float()[start_rows][:, PREVIOUS]
+    out = {}
+    for name, factory in zoo.items():
+        data = base.clone()
+        data["next", "policy_action"] = scale(
+            markov_actions(factory, nxt, nxt_in_force, target, frame)
+        )
+        loss = fit_fqe(data, params)
+        a0 = scale(markov_actions(factory, ev_obs, ev_in_force, target, frame))
+        value = loss.value((ev_obs - mean) / std, a0).mean()
+        out[name] = float(-(1 - params.gamma) * value)
+    return out
