@@ -43,8 +43,8 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from flatness import schema
-from flatness.data.mdp import PREVIOUS, history_index, piece_offsets
-from flatness.envs.pnn_env import DRAWS, MODES
+from flatness.data.mdp import PREVIOUS, absolute_setpoints, history_index, piece_offsets
+from flatness.envs.pnn_env import check_model_env_args, draw_from_pool
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
@@ -83,13 +83,7 @@ class OffsetFreeEnv(EnvBase):
         history: int | None = None,
         increments: bool = False,
     ) -> None:
-        for name, value in (("batch_size", batch_size), ("horizon", horizon)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        if mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
-        if draw not in DRAWS:
-            raise ConfigError(f"draw must be one of {DRAWS}, got {draw!r}")
+        check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
         if pool.ndim == 2:
             pool = pool.unsqueeze(1)
@@ -112,7 +106,6 @@ class OffsetFreeEnv(EnvBase):
         self.generator.manual_seed(0 if seed is None else int(seed))
         p = self.model.params
         b, k = batch_size, self.n_elites
-        self.n_lags = p.lags - p.delay
         # B as [K, lags * 4 actuators, 4 sensors] for one matmul per step
         self.B_flat = self.model.B.reshape(k, -1, F).contiguous()
         self.du = torch.zeros(b, p.lags, schema.N_ACTIONS, device=device)  # newest first
@@ -162,18 +155,7 @@ class OffsetFreeEnv(EnvBase):
 
     # ------------------------------------------------------------------ EnvBase
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
-        rows = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        if tensordict is not None and "_reset" in tensordict.keys():
-            rows = tensordict.get("_reset").reshape(self.batch_size)
-        if self.draw == "in_order":
-            idx = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
-            k = int(rows.sum())
-            idx[rows] = (self._cursor + torch.arange(k, device=self.device)) % len(self.pool)
-            self._cursor = (self._cursor + k) % len(self.pool)
-        else:
-            idx = torch.randint(
-                len(self.pool), self.batch_size, generator=self.generator, device=self.device
-            )
+        rows, idx = draw_from_pool(self, tensordict)
         member = torch.randint(
             self.n_elites, self.batch_size, generator=self.generator, device=self.device
         )
@@ -237,8 +219,6 @@ def open_loop(
     the rows ``starts`` of a history-MDP slice, under the logged setpoints: mean and variance
     over ``particles`` TS1 episodes per start, each warm-started from the logged window
     behind it (:func:`context_windows`). ``([n, frame], [n, frame])``."""
-    from flatness.data.mdp import absolute_setpoints
-
     n = len(starts)
     pool = context_windows(part, starts, model.context)
     env = OffsetFreeEnv(

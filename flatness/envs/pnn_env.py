@@ -124,6 +124,36 @@ def steady_states(
     return obs, absolute_setpoints(obs, part["action"][rows].float(), meta)
 
 
+def check_model_env_args(batch_size: int, horizon: int, mode: str, draw: str) -> None:
+    """What a learned model's env checks of its arguments (PNNEnv, OffsetFreeEnv)."""
+    for name, value in (("batch_size", batch_size), ("horizon", horizon)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+    if mode not in MODES:
+        raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+    if draw not in DRAWS:
+        raise ConfigError(f"draw must be one of {DRAWS}, got {draw!r}")
+
+
+def draw_from_pool(env: EnvBase, tensordict: TensorDictBase | None):
+    """A model env's reset draw: the rows to reset (``_reset``, default all) and, per row,
+    the pool entry it starts from: at random with ``env.generator``, or ``draw="in_order"``
+    cyclically from ``env._cursor`` (advanced by the rows reset). ``(rows, idx)``."""
+    rows = torch.ones(env.batch_size, dtype=torch.bool, device=env.device)
+    if tensordict is not None and "_reset" in tensordict.keys():
+        rows = tensordict.get("_reset").reshape(env.batch_size)
+    if env.draw == "in_order":
+        idx = torch.zeros(env.batch_size, dtype=torch.long, device=env.device)
+        k = int(rows.sum())
+        idx[rows] = (env._cursor + torch.arange(k, device=env.device)) % len(env.pool)
+        env._cursor = (env._cursor + k) % len(env.pool)
+    else:
+        idx = torch.randint(
+            len(env.pool), env.batch_size, generator=env.generator, device=env.device
+        )
+    return rows, idx
+
+
 class PNNEnv(EnvBase):
     """The PNN ensemble as an environment, ``batch_size=[B]``; see the module docstring.
 
@@ -163,13 +193,7 @@ class PNNEnv(EnvBase):
         history: int | None = None,
         increments: bool = False,
     ) -> None:
-        for name, value in (("batch_size", batch_size), ("horizon", horizon)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        if mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
-        if draw not in DRAWS:
-            raise ConfigError(f"draw must be one of {DRAWS}, got {draw!r}")
+        check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
         if pool.ndim != 2 or pool.shape[1] != model.obs_dim or not len(pool):
             raise ConfigError(
@@ -198,18 +222,7 @@ class PNNEnv(EnvBase):
         set_flatness_specs(self, d, low, high, "model_disagreement")
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
-        rows = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        if tensordict is not None and "_reset" in tensordict.keys():
-            rows = tensordict.get("_reset").reshape(self.batch_size)
-        if self.draw == "in_order":
-            idx = torch.zeros(self.batch_size, dtype=torch.long, device=self.device)
-            k = int(rows.sum())
-            idx[rows] = (self._cursor + torch.arange(k, device=self.device)) % len(self.pool)
-            self._cursor = (self._cursor + k) % len(self.pool)
-        else:
-            idx = torch.randint(
-                len(self.pool), self.batch_size, generator=self.generator, device=self.device
-            )
+        rows, idx = draw_from_pool(self, tensordict)
         start = self.pool[idx]
         self.drawn = torch.where(rows, idx, self.drawn)
         self.obs = torch.where(rows.unsqueeze(-1), start, self.obs)
