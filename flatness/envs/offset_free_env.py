@@ -114,7 +114,6 @@ class OffsetFreeEnv(EnvBase):
         self.member = torch.zeros(b, dtype=torch.long, device=device)
         self.step_count = torch.zeros(b, dtype=torch.long, device=device)
         self.drawn = torch.zeros(b, dtype=torch.long, device=device)
-        self.clip_count = torch.zeros(b, dtype=torch.long, device=device)  # PNNEnv's API
         self._rows = torch.arange(b, device=device)
         set_flatness_specs(self, model.frame, low, high, "model_disagreement")
 

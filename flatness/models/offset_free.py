@@ -120,10 +120,6 @@ class OffsetFreeEnsemble(nn.Module):
         self.register_buffer("elites", torch.arange(params.num_elites))
 
     @property
-    def obs_dim(self) -> int:
-        return self.frame
-
-    @property
     def context(self) -> int:
         return self.params.context
 
