@@ -176,10 +176,10 @@ def stored_limits(info: dict[str, Any]) -> dict[str, Any] | None:
 
 def check_exportable(policy_path, info: dict[str, Any]) -> None:
     """Refuse what export cannot take: stochastic actors."""
-    if info["kind"] != "deterministic":
+    if info["kind"] not in ("deterministic", "mpc"):
         raise ValueError(
             f"{policy_path}: a {info['kind']} actor; export takes deterministic actors "
-            "(sql, td3bc, bc)"
+            "(sql, td3bc, bc) and the learned MPC (mpc)"
         )
 
 

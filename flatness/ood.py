@@ -25,6 +25,13 @@ MAX_SHARE = 0.05  # share of outside steps above which a policy is flagged (5x t
 QUANTILE = 0.99
 
 
+def logged_range(td: TensorDictBase, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The range ``(low, high)`` of the setpoints logged on the train coils, per actuator."""
+    train = split_view(td, meta, "train")
+    sp = absolute_setpoints(train["observation"].float(), train["action"].float(), meta)
+    return sp.min(0).values, sp.max(0).values
+
+
 def ood_reference(
     td: TensorDictBase, meta: dict[str, Any], logged_disagreement: torch.Tensor
 ) -> dict[str, Any]:
@@ -33,11 +40,12 @@ def ood_reference(
     train = split_view(td, meta, "train")
     obs = train["observation"].float()
     sp = absolute_setpoints(obs, train["action"].float(), meta)
+    low, high = logged_range(td, meta)
     ref = {
         "quantile": QUANTILE,
         "disagreement": float(torch.quantile(logged_disagreement.flatten(), QUANTILE)),
-        "setpoint_low": sp.min(0).values.tolist(),
-        "setpoint_high": sp.max(0).values.tolist(),
+        "setpoint_low": low.tolist(),
+        "setpoint_high": high.tolist(),
         "max_share": MAX_SHARE,
     }
     if meta["mdp"].get("name") == "history":  # the setpoints in force are in the frames

@@ -21,13 +21,15 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 import yaml
+from tensordict.nn import TensorDictModule
 
+from flatness import schema
 from flatness.data.build import DatasetRequest, dataset_for_run, dataset_request
 from flatness.data.dataset import load_dataset
 from flatness.data.limits import operating_limits
@@ -38,7 +40,9 @@ from flatness.envs import steady_windows
 from flatness.evaluate import EvalParams, Evaluator, disagreement_reference, generic_pi
 from flatness.models import physical_policy
 from flatness.models.evaluation import ModelSettings, evaluation_model, read_model_config
+from flatness.models.mpc import LearnedMPC, MPCSpec, read_mpc
 from flatness.objectives import AlgoSpec, NonFiniteError, build_algorithm, make_loss, read_algo
+from flatness.ood import logged_range
 from flatness.policy import save_policy
 from flatness.runs import (
     LOGGERS,
@@ -80,7 +84,7 @@ class RunSettings:
     resume: bool
     dataset: DatasetRequest
     model: ModelSettings
-    algo: AlgoSpec
+    algo: AlgoSpec | MPCSpec
     clone: AlgoSpec | None  # ``clone``: the behaviour clone of the logged controller
     schedule: ScheduleParams
     eval: EvalParams
@@ -109,7 +113,7 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
     ``paths``, ``data``, ``mdp``, ``model``, ``algo``, ``train``, ``eval``, ``logger``);
     every error names its key. The loss is built once on placeholder statistics, so that
     its options are checked too before the dataset is built."""
-    algo = read_algo(config["algo"])
+    algo = read_mpc(config["algo"]) or read_algo(config["algo"])
     request = dataset_request(config["data"], config["mdp"], config.get("bounds"))
     logger = LoggerSettings(**(config.get("logger") or {}))
     if logger.backend not in LOGGERS:
@@ -129,12 +133,32 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
         config=config,
     )
     check_protocol(settings)
+    if isinstance(algo, MPCSpec):
+        check_mpc(settings)
     dim = len(observation_names(request.mdp)) * (request.history if request.mdp == "history" else 1)
     placeholder = {"mean": [0.0] * dim, "std": [1.0] * dim}
-    make_loss(algo, placeholder)
+    if not isinstance(algo, MPCSpec):
+        make_loss(algo, placeholder)
     if settings.clone is not None:  # the clone trains after the main loop: checked now
         make_loss(settings.clone, placeholder)
     return settings
+
+
+def check_mpc(settings: RunSettings) -> None:
+    """``algo=mpc`` reads the disturbance off the history MDP's frames: enough of them."""
+    request, of = settings.dataset, settings.model.offset_free
+    need = of.lags + of.ar_order
+    if request.mdp != "history":
+        raise ConfigError(
+            f"algo=mpc needs mdp=history (frames of flatness, setpoints and positions), got "
+            f"mdp={request.mdp}; use experiment=recommended or add mdp=history mdp.history={need}"
+        )
+    if request.history < need:
+        raise ConfigError(
+            f"algo=mpc estimates the disturbance from the last model.offset_free.lags + "
+            f"model.offset_free.ar_order = {need} frames; mdp.history={request.history} is "
+            f"shorter: set mdp.history={need} (experiment=recommended does)"
+        )
 
 
 def check_protocol(settings: RunSettings) -> None:
@@ -198,7 +222,10 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     model, model_metrics, model_info = evaluation_model(
         path, settings.model, settings.cache_dir, progress, loaded=(td, meta)
     )
-    agent = Agent.build(settings, td, meta)
+    if isinstance(settings.algo, MPCSpec):
+        agent = MPCAgent.build(settings, path, td, meta, progress)
+    else:
+        agent = Agent.build(settings, td, meta)
     request = settings.dataset
     coil_length = request.data.get("coil_length", 0)
     evaluator = Evaluator(
@@ -206,24 +233,9 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     )
     log = settings.logger
     logger = make_logger(log.backend, log.project, log.kwargs or {}, run.path)
-    metrics, start = Metrics(run / METRICS), 0
-    if checkpoint is not None:
-        agent.restore(checkpoint)
-        metrics, start = Metrics(run / METRICS, checkpoint["metrics"]), checkpoint["step"]
-    else:
-        metrics.add(evaluator.curve_row(agent.policy(), 0))
-    loop = Loop(
-        agent.updater,
-        agent.buffer.sample,
-        settings.schedule,
-        lambda step: evaluator.curve_row(agent.policy(), step),
-        run,
-        lambda: {"config": settings.config, **agent.state()},
-        logger,
-        desc=f"{settings.algo.name} seed {settings.seed}",
-        progress=progress,
+    metrics, train_seconds = _training(
+        settings, agent, evaluator, run, checkpoint, logger, progress
     )
-    train_seconds = loop.run(start, metrics)
     clone, clone_note = behaviour_clone(settings, td, meta, evaluator, progress)
     info = policy_info(settings, run, meta, td)
     limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
@@ -248,6 +260,33 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     run.write_json(SUMMARY, summary)
     close_logger(logger)
     return summary
+
+
+def _training(
+    settings: RunSettings, agent, evaluator: Evaluator, run: RunDir, checkpoint, logger, progress
+):
+    """The training loop (resumed from ``checkpoint``), its learning curve in ``metrics.csv``;
+    an MPC, designed rather than trained, gets the curve's one point. ``(metrics, seconds)``."""
+    metrics, start = Metrics(run / METRICS), 0
+    if checkpoint is not None and agent.updater is not None:
+        agent.restore(checkpoint)
+        metrics, start = Metrics(run / METRICS, checkpoint["metrics"]), checkpoint["step"]
+    else:
+        metrics.add(evaluator.curve_row(agent.policy(), 0))
+    if agent.updater is None:
+        return metrics, agent.seconds
+    loop = Loop(
+        agent.updater,
+        agent.buffer.sample,
+        settings.schedule,
+        lambda step: evaluator.curve_row(agent.policy(), step),
+        run,
+        lambda: {"config": settings.config, **agent.state()},
+        logger,
+        desc=f"{settings.algo.name} seed {settings.seed}",
+        progress=progress,
+    )
+    return metrics, loop.run(start, metrics)
 
 
 def behaviour_clone(
@@ -356,6 +395,72 @@ class Agent:
         )
 
 
+@dataclass
+class MPCAgent:
+    """``algo=mpc``: the learned-model predictive controller designed from the offset-free
+    model of the run's train coils (:mod:`flatness.models.mpc`; bootstrap seeded by
+    ``seed``), with the Table 1 bounds and the log's rate limit. Nothing to train: no
+    updater, no replay buffer, no checkpoint."""
+
+    settings: RunSettings
+    net: LearnedMPC
+    low: torch.Tensor
+    high: torch.Tensor
+    seconds: float
+    model_entry: str
+    updater: Any = None
+
+    @classmethod
+    def build(cls, settings: RunSettings, path: Path, td, meta: dict[str, Any], progress: bool):
+        t0 = time.perf_counter()
+        of = dataclasses.replace(settings.model.offset_free, seed=settings.seed)
+        model_settings = dataclasses.replace(settings.model, name="offset_free", offset_free=of)
+        model, _, info = evaluation_model(
+            path, model_settings, settings.cache_dir, verbose=False, loaded=(td, meta)
+        )
+        bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+        low, high = schema.action_bounds(bounds)
+        limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
+        rate = torch.tensor(limits["max_rate"], dtype=torch.float32)
+        target = meta["mdp"].get("target") or list(schema.DEFAULT_TARGET)
+        window = int(meta["mdp"]["history"])
+        params = settings.algo.params
+        limits = logged_range(td, meta) if params.bounds == "logged" else None
+        net = LearnedMPC.from_model(model, params, low, high, rate, target, window, limits)
+        seconds = time.perf_counter() - t0
+        if progress:
+            print(
+                f"learned MPC: the offset-free model of the train coils (seed {settings.seed}, "
+                f"{info['entry']}), horizon {settings.algo.params.horizon}, designed in "
+                f"{seconds:.1f} s"
+            )
+        return cls(settings, net, low, high, seconds, str(info["entry"]))
+
+    @property
+    def params(self):
+        return self.settings.algo.params
+
+    def actor(self):
+        return TensorDictModule(self.net, in_keys=["observation"], out_keys=["action"]).eval()
+
+    def policy(self, max_rate: list[float] | None = None):
+        """The MPC in physical units behind the same guard as a trained actor."""
+        return physical_policy(self.actor(), self.low, self.high, max_rate=max_rate)
+
+    def save_policy(self, path: Path, info: dict[str, Any], meta: dict[str, Any]) -> None:
+        save_policy(
+            path,
+            self.actor(),
+            "mpc",
+            self.net.config,
+            {},
+            self.low,
+            self.high,
+            {**info, "controller_model": self.model_entry, "mpc": asdict(self.params)},
+            observation_names=policy_observation(meta)[0],
+        )
+
+
 def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
     """The run's dataset, built or found, opened once: ``(path, td, meta)``. Prints what
     validation found (also for a reused entry) when ``progress``."""
@@ -370,7 +475,8 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
         steady_windows(td, meta, ep.split, ep.steady_start, ep.steady_horizon)
     n_train = meta["split_transitions"]["train"]
     clone = settings.clone if settings.dataset.controller is None else None  # used: a mill's
-    for key, algo in (("algo", settings.algo), ("clone", clone)):
+    trained = None if isinstance(settings.algo, MPCSpec) else settings.algo  # nothing to sample
+    for key, algo in (("algo", trained), ("clone", clone)):
         batch_size = algo.update.batch_size if algo is not None else 0
         if batch_size > n_train:
             raise ConfigError(
@@ -416,8 +522,8 @@ def make_summary(
     return {
         "algo": settings.algo.name,
         "seed": settings.seed,
-        "steps": settings.schedule.steps,
-        "skipped_batches": updater.skipped,
+        "steps": 0 if updater is None else settings.schedule.steps,
+        "skipped_batches": 0 if updater is None else updater.skipped,
         "device": str(settings.device),
         "seconds": None,
         "run_dir": str(run.path),

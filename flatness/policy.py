@@ -35,10 +35,15 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from flatness import schema
 from flatness.cache import replace_atomically
+from flatness.models.mpc import make_mpc_actor
 from flatness.models.networks import make_actor, make_tanh_normal_actor, physical_policy
 
 FORMAT_VERSION = 1
-BUILDERS = {"deterministic": make_actor, "tanh_normal": make_tanh_normal_actor}
+BUILDERS = {
+    "deterministic": make_actor,
+    "tanh_normal": make_tanh_normal_actor,
+    "mpc": make_mpc_actor,  # a learned-model predictive controller (algo=mpc)
+}
 
 
 def save_policy(

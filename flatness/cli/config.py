@@ -24,6 +24,7 @@ from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
 from flatness.evaluate import EvalParams
 from flatness.models.evaluation import ModelSettings, QualitySettings, read_model_config
+from flatness.models.mpc import MPCParams
 from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
@@ -123,6 +124,16 @@ class AlgoConfig:
 
 
 @dataclass
+class MPCAlgoConfig:
+    """``conf/algo/mpc.yaml``: the learned-model predictive controller
+    (:class:`~flatness.models.mpc.MPCParams`), designed from the offset-free model
+    (``model.offset_free.*``), not trained."""
+
+    name: str = "mpc"
+    mpc: MPCParams = field(default_factory=MPCParams)
+
+
+@dataclass
 class ModelConfig:
     """``conf/model/pnn.yaml``: the PNN ensemble (:class:`~flatness.models.pnn.PNNParams`)
     and its quality report (:class:`~flatness.models.evaluation.QualitySettings`);
@@ -179,6 +190,7 @@ def register_configs() -> None:
     cs.store(group="schema", name="mdp", node=MDPConfig)
     cs.store(group="schema", name="model", node=ModelConfig)
     cs.store(group="schema", name="algo", node=AlgoConfig)
+    cs.store(group="schema", name="algo_mpc", node=MPCAlgoConfig)
     cs.store(group="schema", name="eval", node=EvalParams)
     cs.store(group="schema", name="logger", node=LoggerSettings)
 

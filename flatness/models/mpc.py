@@ -1,0 +1,329 @@
+"""A learned-model predictive controller: the offset-free model of the log, used to control.
+
+:class:`LearnedMPC` is a policy like any other of the history MDP: a function of the last
+``window`` frames (the flatness, the setpoints in force, the actual positions where the log
+has them) that writes the next setpoints. It holds no state between calls, so the same
+module runs in the evaluation envs, in ``policy.pt`` and in the exported file.
+
+At every sample it predicts, with each elite of the offset-free ensemble
+(:mod:`flatness.models.offset_free`), the flatness over the next ``horizon`` samples if the
+setpoints moved by ``δ`` now and were then held:
+
+    ŷ_k(t+h) = y(t) + free_k(h) + d_k(h) + G_k(h) (s(t-1) + δ - u(t))
+
+* ``free_k(h)``: what the input changes already made will still do (the impulse response's
+  tail);
+* ``d_k(h)``: the disturbance change forecast by the member's AR model from the disturbance
+  changes its observer saw in the window (``Δy - B Δu``). Starting from the measured ``y(t)``
+  makes the prediction offset-free: whatever the disturbance level is, the controller acts
+  on it, which is integral action;
+* ``G_k(h)``: the step response of a held setpoint change, through the actuator model (the
+  first-order lag fitted on the log) where the model's input is the actual positions.
+
+It picks the ``δ`` minimising the expected cost over the members (``members="ensemble"``:
+robust to what the log leaves uncertain; ``"mean"``: the elites' mean model)
+
+    J(δ) = mean_{k,h,i} (ŷ_k,i(t+h) - target_i)² + move_penalty · Σ_j (δ_j / span_j)²
+
+subject to the bounds (``low ≤ s(t-1) + δ ≤ high``) and the rate limit (``|δ_j| ≤
+max_rate_j``). ``G`` does not depend on the state, so the QP's Hessian is a constant 4 × 4
+matrix: the unconstrained solution is one matrix product, and the box constraints are met by
+a fixed number of projected coordinate-descent sweeps (exact for a diagonal Hessian, a few
+sweeps otherwise), which traces into TorchScript and ONNX as plain arithmetic.
+
+The output is the setpoint scaled to ``[-1, 1]`` between the bounds, as an actor's, so
+:func:`flatness.models.networks.physical_policy` and :mod:`flatness.export` wrap it like any
+actor (unscale, clamp, finite checks, rate limit).
+
+Example:
+    >>> import torch
+    >>> from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
+    >>> model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, 12)
+    >>> mpc = LearnedMPC.from_model(model, MPCParams(horizon=10), torch.zeros(4),
+    ...                             torch.ones(4), torch.full((4,), 0.1), [0.0] * 4, window=29)
+    >>> a = mpc(torch.randn(3, 29 * 12))
+    >>> a.shape, bool(a.abs().max() <= 1)
+    (torch.Size([3, 4]), True)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from flatness import schema
+from flatness.data.mdp import PREVIOUS
+from flatness.params import Params
+from flatness.schema import ConfigError
+
+F = schema.N_FLATNESS
+A = schema.N_ACTIONS
+MEMBERS = ("ensemble", "mean")
+BOUNDS = ("logged", "table1")
+
+
+@dataclass
+class MPCParams(Params):
+    """``algo.mpc.*`` (``conf/algo/mpc.yaml``)."""
+
+    horizon: int = 20  # [samples] prediction horizon
+    move_penalty: float = 1.0  # weight of a full-range setpoint move against 1 I² of error
+    members: str = "ensemble"  # ensemble: expected cost over the elites; mean: their mean
+    sweeps: int = 10  # projected coordinate-descent sweeps of the box-constrained QP
+    bounds: str = "logged"  # logged: within the train coils' setpoint range; table1: the bounds
+
+    def check_values(self, key: str) -> None:
+        for name in ("horizon", "sweeps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise self.error(key, name, "must be an integer >= 1")
+        if not self.move_penalty > 0:
+            raise self.error(key, "move_penalty", "must be > 0")
+        if self.members not in MEMBERS:
+            raise self.error(key, "members", f"must be one of {MEMBERS}")
+        if self.bounds not in BOUNDS:
+            raise self.error(key, "bounds", f"must be one of {BOUNDS}")
+
+
+@dataclass(frozen=True)
+class MPCSpec:
+    """An ``algo=mpc`` config, checked (:func:`read_mpc`): designed from the log's
+    offset-free model, not trained by gradients."""
+
+    name: str
+    params: MPCParams
+    config: dict[str, Any]
+    actor_kind: str = "mpc"
+
+
+MPC_KEYS = ("name", "mpc")
+
+
+def read_mpc(algo: Any) -> MPCSpec | None:
+    """The :class:`MPCSpec` of an algorithm config holding an ``mpc`` block (as
+    ``conf/algo/mpc.yaml``), else None (a loss to train: :func:`flatness.objectives.read_algo`)."""
+    if isinstance(algo, MPCSpec):
+        return algo
+    if not isinstance(algo, Mapping) or "mpc" not in algo:
+        return None
+    cfg = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in algo.items()}
+    unknown = sorted(set(cfg) - set(MPC_KEYS))
+    if unknown:
+        raise ConfigError(f"algo: unknown key(s) {unknown} for an MPC; known: {list(MPC_KEYS)}")
+    params = MPCParams.from_dict(cfg.get("mpc"), "algo.mpc")
+    return MPCSpec(str(cfg.get("name", "mpc")), params, cfg)
+
+
+def step_weights(gain: torch.Tensor, actual: bool, horizon: int) -> torch.Tensor:
+    """``c[j-1]`` ``[horizon, 4]``: the input change ``j`` samples after a held unit setpoint
+    step, through the first-order actuator lag (or at once, for a model on setpoints)."""
+    j = torch.arange(horizon, dtype=torch.float64).unsqueeze(-1)
+    if not actual:
+        return (j == 0).double().expand(horizon, A).clone()
+    g = gain.double().clamp(1e-6, 1.0)
+    return g * (1.0 - g) ** j
+
+
+def response_matrices(
+    B: torch.Tensor, delay: int, c: torch.Tensor, horizon: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The prediction's two linear maps from impulse responses ``B`` ``[K, lags - delay, 4
+    act, 4 sens]``: ``free`` ``[K, horizon, lags - 1, 4, 4]`` (the effect on ``y(t+h)`` of
+    the past input change ``Δu(t-q)``) and ``forced`` ``[K, horizon, 4, 4]`` (of a held
+    setpoint change, input changes ``c``)."""
+    k, nl = B.shape[:2]
+    lags = nl + delay
+    full = torch.zeros(k, lags + horizon + 1, A, F, dtype=torch.float64)
+    full[:, delay:lags] = B.double()
+    free = torch.zeros(k, horizon, max(lags - 1, 1), A, F, dtype=torch.float64)
+    for h in range(1, horizon + 1):
+        for q in range(lags - 1):
+            free[:, h - 1, q] = full[:, q + 1 : q + h + 1].sum(1)
+    forced = torch.zeros(k, horizon, A, F, dtype=torch.float64)
+    for h in range(1, horizon + 1):
+        for m in range(1, h + 1):
+            # input changes at t+1 .. t+m-1 reach y(t+m) through B_{m-j}
+            for j in range(1, m):
+                forced[:, h - 1] += full[:, m - j] * c[j - 1].unsqueeze(-1)
+    return free, forced
+
+
+class LearnedMPC(nn.Module):
+    """The MPC as a plain module: physical observations ``[B, window · frame]`` → setpoints
+    scaled to ``[-1, 1]`` between ``low`` and ``high`` (see the module docstring).
+
+    Build it with :meth:`from_model`; its ``config`` (the constructor's arguments) and its
+    buffers are what ``policy.pt`` stores.
+    """
+
+    def __init__(
+        self,
+        n_members: int,
+        lags: int,
+        delay: int,
+        ar_order: int,
+        frame: int,
+        window: int,
+        actual: bool,
+        horizon: int,
+        sweeps: int,
+    ) -> None:
+        super().__init__()
+        if window < lags + ar_order:
+            raise ValueError(
+                f"the MPC needs at least lags + ar_order = {lags + ar_order} frames of history "
+                f"to estimate the disturbance, got a window of {window}"
+            )
+        self.config = {
+            "n_members": n_members,
+            "lags": lags,
+            "delay": delay,
+            "ar_order": ar_order,
+            "frame": frame,
+            "window": window,
+            "actual": bool(actual),
+            "horizon": horizon,
+            "sweeps": sweeps,
+        }
+        self.lags, self.delay, self.ar_order = lags, delay, ar_order
+        self.frame, self.window, self.actual = frame, window, bool(actual)
+        self.horizon, self.sweeps = horizon, sweeps
+        k, nl = n_members, lags - delay
+        self.register_buffer("B", torch.zeros(k, nl, A, F))
+        self.register_buffer("phi", torch.zeros(k, ar_order, F))
+        self.register_buffer("free", torch.zeros(k, horizon, max(lags - 1, 1), A, F))
+        self.register_buffer("forced", torch.zeros(k, horizon, A, F))  # scaled by span
+        self.register_buffer("hessian", torch.eye(A))
+        self.register_buffer("hessian_inv", torch.eye(A))  # no linalg.solve: ONNX lacks it
+        self.register_buffer("target", torch.zeros(F))
+        self.register_buffer("low", torch.zeros(A))  # the output's scale: the bounds
+        self.register_buffer("high", torch.ones(A))
+        self.register_buffer("limit_low", torch.zeros(A))  # the setpoints it may choose
+        self.register_buffer("limit_high", torch.ones(A))
+        self.register_buffer("max_rate", torch.ones(A))
+
+    @classmethod
+    def from_model(
+        cls,
+        model,
+        params: MPCParams,
+        low: torch.Tensor,
+        high: torch.Tensor,
+        max_rate: torch.Tensor,
+        target: Sequence[float],
+        window: int,
+        limits: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> LearnedMPC:
+        """The MPC of a fitted :class:`~flatness.models.offset_free.OffsetFreeEnsemble`'s
+        elites, for setpoints within ``low``..``high`` (``limits``: a narrower range, e.g.
+        the logged one, clipped to the bounds) moving at most ``max_rate`` per sample
+        towards ``target``, reading the last ``window`` frames."""
+        p = model.params
+        elites = model.elites
+        B, phi = model.B[elites].double(), model.phi[elites].double()
+        if params.members == "mean":
+            B, phi = B.mean(0, keepdim=True), phi.mean(0, keepdim=True)
+        mpc = cls(
+            len(B), p.lags, p.delay, p.ar_order, model.frame, window, model.actual,
+            params.horizon, params.sweeps,
+        )  # fmt: skip
+        c = step_weights(model.gain, model.actual, params.horizon)
+        free, forced = response_matrices(B, p.delay, c, params.horizon)
+        span = (torch.as_tensor(high) - torch.as_tensor(low)).double()
+        forced = forced * span.view(1, 1, A, 1)  # per unit of x = δ / span
+        scale = 1.0 / (forced.shape[0] * params.horizon * F)
+        hessian = scale * torch.einsum("khaf,khbf->ab", forced, forced)
+        hessian = hessian + params.move_penalty * torch.eye(A, dtype=torch.float64)
+        for name, value in (
+            ("B", B), ("phi", phi), ("free", free), ("forced", forced), ("hessian", hessian),
+            ("hessian_inv", torch.linalg.inv(hessian)),
+            ("target", torch.as_tensor(list(target))), ("low", low), ("high", high),
+            ("max_rate", max_rate),
+        ):  # fmt: skip
+            getattr(mpc, name).copy_(torch.as_tensor(value, dtype=torch.float32))
+        lo, hi = (low, high) if limits is None else limits
+        lo = torch.maximum(torch.as_tensor(lo, dtype=torch.float32), mpc.low)
+        hi = torch.minimum(torch.as_tensor(hi, dtype=torch.float32), mpc.high)
+        mpc.limit_low.copy_(torch.minimum(lo, hi))
+        mpc.limit_high.copy_(hi)
+        return mpc.eval()
+
+    # ------------------------------------------------------------------ prediction
+    def inputs(self, frames: torch.Tensor) -> torch.Tensor:
+        if self.actual:
+            return frames[..., PREVIOUS.stop : PREVIOUS.stop + A]
+        return frames[..., PREVIOUS]
+
+    def predicted_error(self, observation: torch.Tensor) -> torch.Tensor:
+        """``ŷ_k(t+h) - target`` with the setpoints held where they are, ``[K, B, horizon,
+        4]``, and the input's offset from the setpoints in force ``s(t-1) - u(t)`` [B, 4]."""
+        frames = observation.reshape(observation.shape[0], -1, self.frame)[:, -self.window :]
+        y, u = frames[..., :F], self.inputs(frames)
+        dy, du = y[:, 1:] - y[:, :-1], u[:, 1:] - u[:, :-1]  # index i: the change into frame i+1
+        n = du.shape[1]  # the newest change is du[:, n-1] = Δu(t)
+        # input changes Δu(t-q), q = 0 .. lags-2, newest first
+        past = du.flip(1)[:, : self.lags - 1]
+        free = torch.einsum("bqa,khqaf->kbhf", past, self.free)
+        # the disturbance changes the observer saw: Δw(τ) = Δy(τ) - Σ_k B_k Δu(τ-k)
+        nl = self.lags - self.delay
+        k = self.B.shape[0]
+        dw = []
+        for p in range(self.ar_order):  # τ = t - p, newest first
+            i = n - 1 - p
+            lagged = du[:, i - self.lags + 1 : i - self.delay + 1].flip(1)  # Δu(τ-delay) ...
+            resp = torch.einsum("bla,klaf->kbf", lagged[:, :nl], self.B)
+            dw.append(dy[:, i].unsqueeze(0) - resp)
+        drift = torch.zeros(k, observation.shape[0], F, dtype=observation.dtype)
+        cum = []
+        hist = torch.stack(dw, 2) if dw else None  # [K, B, P, F], newest first
+        for _ in range(self.horizon):
+            if hist is not None:
+                new = (hist * self.phi.unsqueeze(1)).sum(2)
+                hist = torch.cat((new.unsqueeze(2), hist[:, :, :-1]), 2)
+                drift = drift + new
+            cum.append(drift)
+        forecast = torch.stack(cum, 2)  # [K, B, horizon, F]
+        error = y[:, -1].unsqueeze(0).unsqueeze(2) + free + forecast - self.target
+        offset = frames[:, -1, PREVIOUS] - u[:, -1]
+        return error, offset
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        error, offset = self.predicted_error(observation)
+        span = self.high - self.low
+        # the residual at δ = 0 includes the pending offset s(t-1) - u(t) through G
+        error = error + torch.einsum("ba,khaf->kbhf", offset / span, self.forced)
+        scale = 1.0 / (error.shape[0] * self.horizon * F)
+        grad = scale * torch.einsum("kbhf,khaf->ba", error, self.forced)
+        previous = observation.reshape(observation.shape[0], -1, self.frame)[:, -1, PREVIOUS]
+        rate = self.max_rate / span
+        # the limits' interval clamped into the rate limit's: a setpoint in force outside
+        # the limits moves back in at the rate limit
+        lo = torch.minimum(torch.maximum((self.limit_low - previous) / span, -rate), rate)
+        hi = torch.minimum(torch.maximum((self.limit_high - previous) / span, -rate), rate)
+        x = -grad @ self.hessian_inv  # symmetric
+        x = torch.minimum(torch.maximum(x, lo), hi)
+        for _ in range(self.sweeps):
+            for j in range(A):
+                g = x @ self.hessian[j] + grad[:, j]
+                xj = x[:, j] - g / self.hessian[j, j]
+                xj = torch.minimum(torch.maximum(xj, lo[:, j]), hi[:, j])
+                x = torch.cat((x[:, :j], xj.unsqueeze(1), x[:, j + 1 :]), 1)
+        setpoint = previous + x * span
+        setpoint = torch.minimum(torch.maximum(setpoint, self.low), self.high)
+        return 2.0 * (setpoint - self.low) / span - 1.0
+
+
+def make_mpc_actor(
+    obs_stats: dict[str, Any] | None, action_dim: int = A, **config: Any
+) -> nn.Module:
+    """The TensorDict module of a stored MPC (``policy.pt`` kind ``"mpc"``): ``config`` as
+    :attr:`LearnedMPC.config`; the buffers come from the file's state dict."""
+    from tensordict.nn import TensorDictModule
+
+    if action_dim != A:
+        raise ValueError(f"the MPC writes {A} setpoints, got action_dim={action_dim}")
+    return TensorDictModule(LearnedMPC(**config), in_keys=["observation"], out_keys=["action"])

@@ -1,0 +1,190 @@
+"""The learned MPC (``algo=mpc``): it never leaves the bounds or the rate limit whatever it is
+fed; with a perfect model of a known linear plant it comes within 5 % of the oracle; its
+policy file loads, exports and gives the same setpoints; its config errors name the key."""
+
+import dataclasses
+
+import pytest
+import torch
+from helpers import check_config, compose_config
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from flatness import schema
+from flatness.envs import MillEnv
+from flatness.evaluate import factory_pi
+from flatness.export import ExportedController, export
+from flatness.models.mpc import LearnedMPC, MPCParams, read_mpc, response_matrices, step_weights
+from flatness.models.networks import physical_policy
+from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
+from flatness.plant.mill import MillParams, MillPlant
+from flatness.plant.pi import PIParams
+from flatness.plant.reference import OneStepMPC
+from flatness.policy import load_policy, save_policy
+from flatness.ranking import steady_scores
+from flatness.schema import ConfigError
+
+BOUNDS = schema.resolve_bounds()
+ACT_BOUNDS = {n: BOUNDS[n] for n in schema.ACTION_NAMES}
+LOW, HIGH = schema.action_bounds(ACT_BOUNDS)
+# a linear stand: one width, no hardness, no force-bending coupling; the disturbances a
+# random-walk observer models exactly: per-coil offsets, steps, slow drift, sensor noise
+LINEAR = MillParams(
+    hardness_sd=0.0,
+    width_range_mm=[1200.0, 1200.0],
+    bending_force_coeff_per_kN=0.0,
+    vibration_sd=[0.0] * 4,
+    broadband_sd=[0.0] * 4,
+)
+
+
+def perfect_model(mill: MillParams) -> OffsetFreeEnsemble:
+    """The offset-free model of a linear stand from its own parameters: the roll-bite gains
+    ``S E`` two samples late (the measurement delay), the actuator lag, no AR term (the
+    disturbance is a random walk plus noise)."""
+    delay = mill.measurement_delay_steps
+    params = OffsetFreeParams(lags=delay + 2, delay=delay, ar_order=0, ensemble_size=1,
+                              num_elites=1)  # fmt: skip
+    model = OffsetFreeEnsemble(params, actual=True, frame=12)
+    plant = MillPlant(mill, batch_size=1, seed=0)
+    plant.reset()
+    gains = plant.sensor_matrix @ plant.efficiency()[0]  # [sensors, actuators]
+    model.B[0, 0] = gains.T.float()
+    model.gain.copy_(plant._lag.float())
+    model.rate.copy_(plant._max_rate.float())
+    return model.eval()
+
+
+def mpc_policy(model, window, rate=None, params=None, limits=None):
+    rate = (HIGH - LOW) * 0.05 if rate is None else rate
+    net = LearnedMPC.from_model(model, params or MPCParams(), LOW, HIGH, rate, [0.0] * 4, window,
+                                limits)  # fmt: skip
+    return net, physical_policy(TensorDictModule(net, ["observation"], ["action"]), LOW, HIGH)
+
+
+def test_step_response_of_a_held_move():
+    """G(h): a held unit step reaches y after the delay and settles at the steady gain."""
+    model = perfect_model(LINEAR)
+    c = step_weights(model.gain, True, 40)
+    assert torch.allclose(c.sum(0), torch.ones(4, dtype=torch.float64), atol=1e-3)
+    _, forced = response_matrices(model.B.double(), model.params.delay, c, 40)
+    assert forced[0, :2].abs().max() == 0  # the measurement delay: nothing for 2 samples
+    assert torch.allclose(forced[0, -1], model.B[0].sum(0).double(), rtol=2e-3)
+
+
+def test_never_leaves_bounds_or_rate_limit_on_adversarial_states():
+    model = perfect_model(LINEAR)
+    rate = (HIGH - LOW) * 0.02
+    narrow = (LOW + 0.2 * (HIGH - LOW), HIGH - 0.2 * (HIGH - LOW))
+    net, policy = mpc_policy(model, 4, rate, limits=narrow)
+    g = torch.Generator().manual_seed(0)
+    n = 512
+    frames = torch.empty(n, 4, 12)
+    frames[..., :4] = 60 * (2 * torch.rand(n, 4, 4, generator=g) - 1)  # |flatness| up to 60 I
+    span = HIGH - LOW
+    # setpoints in force and positions anywhere in and beyond the bounds, jumping around
+    frames[..., 4:8] = LOW + span * (1.4 * torch.rand(n, 4, 4, generator=g) - 0.2)
+    frames[..., 8:] = LOW + span * (1.4 * torch.rand(n, 4, 4, generator=g) - 0.2)
+    frames[: n // 4, -1, 4:8] = torch.where(torch.rand(n // 4, 4, generator=g) < 0.5, LOW, HIGH)
+    obs = frames.reshape(n, -1)
+    out = policy(TensorDict({"observation": obs}, [n]))["action"]
+    assert torch.isfinite(out).all()
+    assert ((out >= LOW) & (out <= HIGH)).all()
+    previous = frames[:, -1, 4:8]
+    inside = ((previous >= narrow[0]) & (previous <= narrow[1])).all(-1)
+    step = (out - previous).abs()
+    assert (step[inside] <= rate * (1 + 1e-4) + 1e-6).all()
+    # inside the narrower limits where it starts inside them
+    tol = 1e-4 * span
+    assert ((out[inside] >= narrow[0] - tol) & (out[inside] <= narrow[1] + tol)).all()
+    # outside them it moves back towards them, at most at the rate limit
+    above = (previous > narrow[1]) & (previous <= HIGH)
+    ceiling = torch.maximum(previous - rate, narrow[1])
+    assert (out[above] <= ceiling[above] + tol.expand_as(out)[above]).all()
+    assert (out[above] >= (previous - rate - tol)[above]).all()
+    # a failed sensor: no action, never a NaN
+    bad = obs.clone()
+    bad[3, 5] = float("nan")
+    with pytest.raises(ValueError, match="not finite"):
+        policy(TensorDict({"observation": bad}, [n]))
+
+
+def test_reaches_the_oracle_with_a_perfect_model_of_a_linear_plant():
+    """Steady rolling (samples 50-300, 64 coils, the same coils for both): the MPC on
+    measured flatness with a perfect model against the oracle that reads the plant's
+    disturbance states. The stand's disturbances are the ones a measured-output controller
+    can know as well as the oracle: per-coil offsets, the thermal crown, the head end. With
+    the drift, the steps and the sensor noise of ``LINEAR`` the MPC is 9 % behind the oracle
+    (0.258 against 0.236 I): the oracle sees their innovations at the roll bite, the
+    shapemeter 2 samples later, and white noise is not in a random-walk observer's model."""
+    mill = dataclasses.replace(
+        LINEAR, step_rate_per_s=0.0, incoming_drift_sd=[0.0] * 4, sensor_noise_sd=0.0
+    )
+    model = perfect_model(mill)
+    window = 8
+    _, policy = mpc_policy(model, window, rate=torch.full((4,), float("inf")))
+    pi = PIParams()
+
+    def make_env(seed):
+        return MillEnv(64, mill, coil_length=300, mdp="history", seed=seed, history=window)
+
+    zoo = {
+        "mpc": lambda env: policy,
+        "oracle": lambda env: OneStepMPC(env, target=[0.0] * 4),
+        "pi": lambda env: factory_pi(env, 1, pi, 0.2, ACT_BOUNDS),
+    }
+    scores = steady_scores(
+        make_env, zoo, 50, 250, 0, warmup=lambda env: factory_pi(env, 1, pi, 0.2, ACT_BOUNDS)
+    )
+    mpc, oracle, factory = (scores[k]["mean_abs"] for k in ("mpc", "oracle", "pi"))
+    print(f"mean |flatness|: mpc {mpc:.4f}, oracle {oracle:.4f}, factory PI {factory:.4f}")
+    assert mpc <= 1.05 * oracle
+    assert mpc < 0.7 * factory
+
+
+def test_policy_file_export_and_config(tmp_path):
+    model = perfect_model(LINEAR)
+    net, policy = mpc_policy(model, 6)
+    path = tmp_path / "policy.pt"
+    names = [f"s{i}" for i in range(6 * 12)]
+    actor = TensorDictModule(net, ["observation"], ["action"])
+    limits = {
+        "preset": ((LOW + HIGH) / 2).tolist(),
+        "max_rate": ((HIGH - LOW) * 0.05).tolist(),
+        "observation": {"low": [-1e6] * 72, "high": [1e6] * 72},
+    }
+    save_policy(path, actor, "mpc", net.config, {}, LOW, HIGH, {"limits": limits}, names)
+    loaded = load_policy(path)
+    g = torch.Generator().manual_seed(1)
+    frames = torch.zeros(16, 6, 12)
+    frames[..., :4] = torch.randn(16, 6, 4, generator=g)
+    mid, span = ((LOW + HIGH) / 2).repeat(2), (HIGH - LOW).repeat(2)
+    frames[..., 4:] = mid + 0.05 * span * torch.randn(16, 6, 8, generator=g)
+    obs = frames.reshape(16, -1)
+    a = policy(TensorDict({"observation": obs}, [16]))["action"]
+    b = loaded(TensorDict({"observation": obs}, [16]))["action"]
+    assert torch.allclose(a, b)
+    for fmt, suffix in (("torchscript", ".pt"), ("onnx", ".onnx")):
+        out = export(path, fmt, tmp_path / f"mpc{suffix}", max_rate="none")
+        got, valid = ExportedController(out)(obs.numpy(), frames[:, -1, 4:8].numpy())
+        assert valid.all(), fmt
+        assert torch.allclose(torch.as_tensor(got), a, rtol=1e-4, atol=1e-4), fmt
+
+
+def test_config_errors_name_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="algo.mpc.horizon"):
+        read_mpc({"name": "mpc", "mpc": {"horizon": 0}})
+    with pytest.raises(ConfigError, match="algo.mpc.bounds"):
+        read_mpc({"name": "mpc", "mpc": {"bounds": "wide"}})
+    with pytest.raises(ConfigError, match="unknown"):
+        read_mpc({"name": "mpc", "mpc": {}, "loss": {}})
+    cfg = compose_config(tmp_path, "algo=mpc")
+    with pytest.raises(ConfigError, match="mdp=history"):
+        check_config(cfg)
+    cfg = compose_config(tmp_path, "algo=mpc", "mdp=history", "model=offset_free")
+    with pytest.raises(ConfigError, match="mdp.history=28"):
+        check_config(cfg)
+    cfg = compose_config(tmp_path, "experiment=recommended")
+    settings = check_config(cfg)
+    assert settings.algo.name == "mpc" and settings.dataset.history == 28
+    assert dataclasses.asdict(settings.algo.params) == dataclasses.asdict(MPCParams())
