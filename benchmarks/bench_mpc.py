@@ -1,0 +1,122 @@
+"""Learned MPC speed: one control step on one core (target <= 20 ms at the 0.2 s sample period).
+
+    python benchmarks/bench_mpc.py [--coils 100] [--calls 2000] [--batch 1 128]
+
+Builds the recommended configuration's dataset (``experiment=recommended``: the embedded mill,
+``mdp=history`` with 28 frames) in a temporary cache, fits its offset-free model, designs the
+MPC (``conf/algo/mpc.yaml``) and times, with ``torch.set_num_threads(1)``, one call per
+sample on logged test-coil observations:
+
+* ``mpc``: the bare module (prediction, disturbance forecast, bounded QP);
+* ``policy``: what the evaluation runs, the TensorDict policy behind the action guard;
+* ``torchscript``: the file ``flatness-export --format torchscript`` writes, with its input
+  checks, validity flags and rate limit;
+* ``onnx``: the ONNX file run by onnxruntime (one thread), where it is installed.
+
+It prints the median and the 99th percentile per call, and the design time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+from flatness.cli.config import CONF_DIR, register_configs
+from flatness.data.limits import operating_limits
+from flatness.data.mdp import history_index, piece_offsets
+from flatness.data.replay import split_view
+from flatness.export import ExportedController, export
+from flatness.pipeline import MPCAgent, open_dataset, read_settings
+from flatness.runs import RunDir
+
+
+def timed(fn, inputs, calls: int) -> tuple[float, float]:
+    """Median and 99th percentile of one call [ms] over ``calls`` calls."""
+    for x in inputs[:20]:
+        fn(x)
+    out = []
+    for i in range(calls):
+        x = inputs[i % len(inputs)]
+        t0 = time.perf_counter()
+        fn(x)
+        out.append(time.perf_counter() - t0)
+    ms = 1000 * np.asarray(out)
+    return float(np.median(ms)), float(np.percentile(ms, 99))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--coils", type=int, default=100)
+    ap.add_argument("--calls", type=int, default=2000)
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 128])
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    register_configs()
+    with tempfile.TemporaryDirectory() as tmp:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            cfg = compose(
+                "config",
+                overrides=[
+                    f"paths.cache_dir={tmp}",
+                    "experiment=recommended",
+                    f"data.num_coils={args.coils}",
+                ],
+            )
+        settings = read_settings(OmegaConf.to_container(cfg, resolve=True))
+        run = RunDir(f"{tmp}/run")
+        path, td, meta = open_dataset(settings, run, progress=False)
+        t0 = time.perf_counter()
+        agent = MPCAgent.build(settings, path, td, meta, progress=False)
+        print(f"model fit, its quality report and the MPC design: {time.perf_counter() - t0:.1f} s")
+        t0 = time.perf_counter()
+        agent = MPCAgent.build(settings, path, td, meta, progress=False)
+        print(f"MPC design from the cached model: {time.perf_counter() - t0:.2f} s")
+        test = split_view(td, meta, "test")
+        window = int(meta["mdp"]["history"])
+        rows = torch.arange(window, len(test), 13)
+        index = history_index(piece_offsets(test["coil_id"], test["step"]), window, rows)
+        obs_all = test["observation"][index].float().reshape(len(rows), -1)
+        policy = agent.policy()
+        agent.save_policy(run / "policy.pt", {"limits": _limits(settings, td, meta)}, meta)
+        ts = export(run / "policy.pt", "torchscript", f"{tmp}/mpc.pt")
+        scripted = ExportedController(ts)
+        onnx = None
+        try:
+            onnx = ExportedController(export(run / "policy.pt", "onnx", f"{tmp}/mpc.onnx"))
+        except ImportError as err:
+            print(f"onnx: not measured ({err})")
+        print(f"one call per sample, {args.calls} calls, 1 thread: median / p99 [ms]")
+        for b in args.batch:
+            n = len(obs_all) // b * b
+            obs = [obs_all[i : i + b] for i in range(0, n, b)]
+            prev = [o.reshape(b, window, -1)[:, -1, 4:8] for o in obs]
+            rows_in = list(zip(obs, prev, strict=True))
+            with torch.no_grad():
+                cases = {
+                    "mpc": lambda x: agent.net(x[0]),
+                    "policy": lambda x: policy(TensorDict({"observation": x[0]}, [len(x[0])])),
+                    "torchscript": lambda x: scripted(x[0].numpy(), x[1].numpy()),
+                }
+                if onnx is not None:
+                    cases["onnx"] = lambda x: onnx(x[0].numpy(), x[1].numpy())
+                for name, fn in cases.items():
+                    med, p99 = timed(fn, rows_in, args.calls)
+                    print(
+                        f"  B={b:<4d} {name:12s} {med:7.3f} / {p99:7.3f}   "
+                        f"({med / b * 1000:.1f} us per coil)"
+                    )
+
+
+def _limits(settings, td, meta):
+    return operating_limits(td, meta, settings.dataset.validation.flatness_limit)
+
+
+if __name__ == "__main__":
+    main()
