@@ -42,6 +42,7 @@ from flatness.models import physical_policy
 from flatness.models.evaluation import ModelSettings, evaluation_model, read_model_config
 from flatness.models.mpc import LearnedMPC, MPCSpec, read_mpc
 from flatness.objectives import AlgoSpec, NonFiniteError, build_algorithm, make_loss, read_algo
+from flatness.objectives.model_based import ModelRollouts, model_rollouts
 from flatness.ood import logged_range
 from flatness.policy import save_policy
 from flatness.runs import (
@@ -225,7 +226,7 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     if isinstance(settings.algo, MPCSpec):
         agent = MPCAgent.build(settings, path, td, meta, progress)
     else:
-        agent = Agent.build(settings, td, meta)
+        agent = Agent.build(settings, td, meta, model)
     request = settings.dataset
     coil_length = request.data.get("coil_length", 0)
     evaluator = Evaluator(
@@ -277,7 +278,7 @@ def _training(
         return metrics, agent.seconds
     loop = Loop(
         agent.updater,
-        agent.buffer.sample,
+        agent.sample,
         settings.schedule,
         lambda step: evaluator.curve_row(agent.policy(), step),
         run,
@@ -328,11 +329,13 @@ class Agent:
     low: torch.Tensor
     high: torch.Tensor
     increment: dict[str, Any] | None = None  # increment_integration of the dataset
+    rollouts: ModelRollouts | None = None  # algo.model_based: the model's transitions
 
     @classmethod
-    def build(cls, settings: RunSettings, td, meta: dict[str, Any]) -> Agent:
+    def build(cls, settings: RunSettings, td, meta: dict[str, Any], model=None) -> Agent:
         """The algorithm on the dataset's statistics (seeded by ``settings.seed``) and the
-        replay buffer of the train split (its own generator, also seeded)."""
+        replay buffer of the train split (its own generator, also seeded); with
+        ``algo.model_based``, the rollouts of ``model`` (the run's learned model) beside it."""
         obs_stats = policy_observation(meta)[1]
         torch.manual_seed(settings.seed)
         loss, updater = build_algorithm(
@@ -354,7 +357,20 @@ class Agent:
         action = meta["normalisation"]["action"]
         low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
         increment = increment_integration(meta)
-        return cls(settings, loss, updater, buffer, generator, obs_stats, low, high, increment)
+        agent = cls(settings, loss, updater, buffer, generator, obs_stats, low, high, increment)
+        mb = settings.algo.model_based
+        if mb is not None:
+            if model is None:
+                raise ConfigError("algo.model_based needs the run's learned model")
+            batch = settings.algo.update.batch_size
+            agent.rollouts = model_rollouts(
+                mb, model, td, meta, buffer, batch, agent.actor, generator
+            )
+        return agent
+
+    def sample(self):
+        """One training batch: the log's, or the log's and the model's."""
+        return self.buffer.sample() if self.rollouts is None else self.rollouts.sample()
 
     def actor(self):
         return self.loss.get_stateful_net("actor_network").to("cpu").eval()
@@ -368,16 +384,21 @@ class Agent:
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint holds of it."""
-        return {
+        state = {
             "loss": self.loss.state_dict(),
             "updater": self.updater.state_dict(),
             "rng": rng_state(self.generator),
         }
+        if self.rollouts is not None:
+            state["rollouts"] = self.rollouts.state_dict()
+        return state
 
     def restore(self, checkpoint: dict[str, Any]) -> None:
         self.loss.load_state_dict(checkpoint["loss"])
         self.updater.load_state_dict(checkpoint["updater"])
         set_rng_state(checkpoint["rng"], self.generator)
+        if self.rollouts is not None:
+            self.rollouts.load_state_dict(checkpoint["rollouts"])
 
     def save_policy(self, path: Path, info: dict[str, Any], meta: dict[str, Any]) -> None:
         algo = self.settings.algo

@@ -4,6 +4,7 @@ policy file loads, exports and gives the same setpoints; its config errors name 
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 from helpers import check_config, compose_config
@@ -188,3 +189,120 @@ def test_config_errors_name_the_key(tmp_path):
     settings = check_config(cfg)
     assert settings.algo.name == "mpc" and settings.dataset.history == 28
     assert dataclasses.asdict(settings.algo.params) == dataclasses.asdict(MPCParams())
+
+
+# --------------------------------------------------------------------------- model-based RL
+@pytest.fixture(scope="module")
+def smoke_model(tmp_path_factory):
+    """The smoke mill (20 coils of 200 samples), mdp=history, and its offset-free model."""
+    from helpers import build
+
+    from flatness.data.dataset import load_dataset
+    from flatness.models.evaluation import evaluation_model, read_model_config
+
+    cache = tmp_path_factory.mktemp("cache")
+    cfg = compose_config(cache, "experiment=smoke", "mdp=history", "model=offset_free")
+    path, _, _ = build(cfg)
+    td, meta = load_dataset(path)
+    model, _, _ = evaluation_model(path, read_model_config({"name": "offset_free"}), cache, False)
+    return td, meta, model
+
+
+class FixedActor(torch.nn.Module):
+    """A stand-in actor: one scaled action for every state."""
+
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.value = value
+
+    def forward(self, observation):
+        return torch.full((len(observation), 4), self.value)
+
+
+def _rollouts(smoke_model, value: float, penalty: float, seed: int = 0):
+    from flatness.data.replay import make_replay_buffer
+    from flatness.objectives.model_based import ModelBasedParams, model_rollouts
+
+    td, meta, model = smoke_model
+    params = ModelBasedParams(rollout_length=4, rollout_starts=256, penalty=penalty, noise=0.0)
+    generator = torch.Generator().manual_seed(seed)
+    real = make_replay_buffer((td, meta), "train", 64, scale_actions=True, generator=generator)
+    actor = TensorDictModule(FixedActor(value), ["observation"], ["action"])
+    return model_rollouts(params, model, td, meta, real, 64, lambda: actor, generator)
+
+
+def test_model_rollouts_start_from_train_coils_with_their_logged_history(smoke_model):
+    from flatness.data.mdp import history_index, piece_offsets
+    from flatness.data.replay import split_view
+
+    td, meta, _ = smoke_model
+    rollouts = _rollouts(smoke_model, 0.0, 1.0)
+    batch = rollouts.sample()
+    assert batch.batch_size == torch.Size([64]) and rollouts.refreshes == 1
+    train, test = split_view(td, meta, "train"), split_view(td, meta, "test")
+    rows = rollouts.last_rows
+    assert (rows >= 0).all() and (rows < len(train)).all()
+    train_coils = set(train["coil_id"][rows].reshape(-1).tolist())
+    assert not train_coils & set(test["coil_id"].reshape(-1).tolist())
+    assert not train_coils & set(split_view(td, meta, "val")["coil_id"].reshape(-1).tolist())
+    # the first model transitions observe the logged stack of frames at their start
+    history = int(meta["mdp"]["history"])
+    index = history_index(piece_offsets(train["coil_id"], train["step"]), history, rows)
+    logged = train["observation"][index].reshape(len(rows), -1)
+    stored = rollouts.buffer[: len(rows)]["observation"]
+    assert torch.allclose(stored, logged)
+    # the next observation shifts the frames by one
+    frame = logged.shape[-1] // history
+    nxt = rollouts.buffer[: len(rows)]["next", "observation"]
+    assert torch.allclose(nxt[:, :-frame], logged[:, frame:])
+    # a mixed batch: half logged, half model, the losses' keys
+    assert set(batch.keys(True, True)) >= {"observation", "action", ("next", "reward")}
+    assert (batch["action"].abs() <= 1).all()
+
+
+def test_uncertainty_penalty_lowers_the_reward_where_the_ensemble_disagrees(smoke_model):
+    held = _rollouts(smoke_model, 0.0, 0.0)  # zero increments: hold the setpoints, as logged
+    far = _rollouts(smoke_model, 1.0, 0.0)  # the largest increment on every actuator, always
+    for r in (held, far):
+        r.refresh()
+    # moving every actuator as far as the log ever does, at every step, the members part more
+    assert far.stats["model_disagreement"] > 1.2 * held.stats["model_disagreement"]
+    penalised = _rollouts(smoke_model, 1.0, 5.0)
+    penalised.refresh()
+    lowered = far.buffer[:]["next", "reward"] - penalised.buffer[:]["next", "reward"]
+    # the same starts and noise: the reward is lowered by exactly penalty x disagreement >= 0
+    assert (lowered >= 0).all() and (lowered > 0).float().mean() > 0.9
+    assert lowered.mean() == pytest.approx(5.0 * far.stats["model_disagreement"], rel=1e-4)
+
+
+def test_a_model_based_run_and_its_config(tmp_path):
+    from helpers import train
+
+    cfg = compose_config(
+        tmp_path / "cache", "experiment=smoke", "mdp=history", "model=offset_free",
+        "algo=mopo_sql", "algo.model_based.refresh_every=100", "train.steps=300",
+    )  # fmt: skip
+    summary = train(cfg, tmp_path / "run", progress=False)
+    assert summary["algo"] == "mopo_sql" and summary["steps"] == 300
+    assert np.isfinite(summary["final"]["plant"]["steady"]["policy_mean_abs"]).all()
+    with pytest.raises(ConfigError, match="algo.model_based.real_ratio"):
+        check_config(compose_config(tmp_path, "algo=mopo_td3bc", "algo.model_based.real_ratio=1"))
+    assert check_config(compose_config(tmp_path, "algo=mopo_td3bc")).algo.model_based.penalty == 1
+
+
+def test_an_mpc_run(tmp_path):
+    """The recommended configuration end to end on the smoke mill: no updates, its policy file
+    of kind mpc, the comparison on the plant within the logged setpoint range."""
+    from helpers import train
+
+    from flatness.policy import policy_info
+
+    smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
+    smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
+    cfg = compose_config(tmp_path / "cache", "experiment=recommended", *smoke)
+    summary = train(cfg, tmp_path / "run", progress=False)
+    assert summary["algo"] == "mpc" and summary["steps"] == 0
+    info = policy_info(tmp_path / "run" / "policy.pt")
+    assert info["kind"] == "mpc" and info["info"]["mpc"]["bounds"] == "logged"
+    steady = summary["final"]["plant"]["steady"]
+    assert (np.asarray(steady["mean_abs_change_pct"]) < 0).all()

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -28,6 +28,7 @@ from flatness.models.mpc import MPCParams
 from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
+from flatness.objectives.model_based import ModelBasedParams
 from flatness.pipeline import LoggerSettings, RunSettings, read_settings
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
@@ -121,6 +122,7 @@ class AlgoConfig:
     tau: float = _UPDATE.tau
     policy_delay: int = _UPDATE.policy_delay
     batch_size: int = _UPDATE.batch_size
+    model_based: Optional[ModelBasedParams] = None  # noqa: UP045 (Hydra reads Optional)
 
 
 @dataclass

@@ -58,6 +58,7 @@ from flatness.models.networks import (
     make_value,
     scaled_action_spec,
 )
+from flatness.objectives.model_based import ModelBasedParams
 from flatness.objectives.sql import SQLLoss
 from flatness.params import Params
 from flatness.schema import ConfigError
@@ -199,7 +200,17 @@ class UpdateParams(Params):
                 raise self.error(key, name, "must be an integer >= 1")
 
 
-SETTING_KEYS = ("name", "loss", "networks", "optim", "gamma", "tau", "policy_delay", "batch_size")
+SETTING_KEYS = (
+    "name",
+    "loss",
+    "networks",
+    "optim",
+    "gamma",
+    "tau",
+    "policy_delay",
+    "batch_size",
+    "model_based",
+)
 NETWORK_DEFAULTS = {"hidden_sizes": [256, 256], "activation": "relu"}
 
 
@@ -215,6 +226,7 @@ class AlgoSpec:
     optim: OptimSettings
     update: UpdateParams
     config: dict[str, Any]  # the plain mapping it was read from
+    model_based: ModelBasedParams | None = None  # MOPO-style model rollouts beside the log
 
     @property
     def actor_kind(self) -> str:
@@ -281,6 +293,11 @@ def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
         optim=OptimSettings.from_dict(cfg.get("optim"), "algo.optim"),
         update=UpdateParams.from_dict({k: cfg[k] for k in fields if k in cfg}, "algo"),
         config=cfg,
+        model_based=(
+            None
+            if cfg.get("model_based") is None
+            else ModelBasedParams.from_dict(cfg["model_based"], "algo.model_based")
+        ),
     )
 
 
