@@ -6,6 +6,10 @@ defaults:
   - _self_
 
 name: mopo_td3bc
+loss:   # TD3+BC as SQLLoss computes it (2 critics, the actor on the first), whose
+        # behaviour cloning reads the "logged" flag: only the log's actions are cloned
+  _target_: flatness.objectives.SQLLoss
+  actor_q_aggregation: first
 model_based:
   rollout_length: 5     # [steps] per model rollout
   penalty: 1.0          # reward - penalty * model disagreement [I]

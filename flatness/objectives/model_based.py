@@ -12,7 +12,10 @@ reward of a model transition is Eq. 9's minus the MOPO penalty
 
 so that the actor gains nothing from leaving where the ensemble agrees (Yu et al., 2020).
 :meth:`ModelRollouts.sample` gives batches of ``real_ratio`` logged and ``1 - real_ratio``
-model transitions, with the keys the losses read. A history MDP's rollouts start from the
+model transitions, with the keys the losses read and ``"logged"`` (true for the log's):
+:class:`~flatness.objectives.SQLLoss` clones only the logged actions (its behaviour-cloning
+term over the logged rows; the Q term over all), since cloning the actor's own noisy actions
+on model states would only weaken the regulariser. A history MDP's rollouts start from the
 logged stacked observation (the frames the policy saw there) and shift their own frames in,
 so that no model transition sees an invented history.
 
@@ -188,9 +191,11 @@ class ModelRollouts:
             self.refresh()
         self.calls += 1
         model = self.buffer.sample(self.n_model).select(*KEYS)
+        model.set("logged", torch.zeros(self.n_model, 1, dtype=torch.bool))
         if self.n_real == 0:
             return model
         real = self.real.sample(self.n_real).select(*KEYS)
+        real.set("logged", torch.ones(self.n_real, 1, dtype=torch.bool, device=real.device))
         return torch.cat((real, model.to(real.device)), 0)
 
     def state_dict(self) -> dict[str, Any]:

@@ -515,6 +515,10 @@ class SQLLoss(LossModule):
         lmbd = self.alpha / q_agg.abs().mean().detach()
         bc = (policy_action - tensordict.get(self.tensor_keys.action)).pow(2)
         bc = bc.mean(-1) if bc.ndim > q_agg.ndim else bc  # mean over the action dims
+        logged = tensordict.get("logged", None)  # model-based batches: clone the log only
+        if logged is not None:
+            mask = logged.reshape(bc.shape).to(bc.dtype)
+            bc = bc * mask / mask.mean().clamp_min(1e-6)
         loss = self._reduce_loss(-lmbd * q_agg + bc, tensordict=tensordict, weights=weights)
         q_detached = q.detach()
         metadata = {

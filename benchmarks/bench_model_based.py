@@ -1,0 +1,80 @@
+"""Model-based training speed: updates/s of MOPO-style SQL against model-free SQL at the same N.
+
+    python benchmarks/bench_model_based.py [--updates 1500] [--coils 100] [--algo sql]
+
+Builds the embedded mill's history-MDP dataset (``mdp=history``, ``--coils`` coils) and its
+offset-free model in a temporary cache, then times, in one process and alternating in
+blocks of 250 updates (so that both see the same machine), ``--updates`` training steps of
+``algo=<algo>`` and of ``algo=mopo_<algo>`` (``conf/algo/mopo_<algo>.yaml``: half of each
+batch from model rollouts refreshed every 250 updates), each step a sample and an update
+as the training loop makes it, the rollouts' refreshes included. Target: model-based
+>= 50 % of the model-free updates/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from flatness.cli.config import CONF_DIR, register_configs
+from flatness.models.evaluation import evaluation_model
+from flatness.pipeline import Agent, open_dataset, read_settings
+from flatness.runs import RunDir
+
+
+def settings_of(tmp: str, overrides: list[str]):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=[f"paths.cache_dir={tmp}", *overrides])
+    return read_settings(OmegaConf.to_container(cfg, resolve=True))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--updates", type=int, default=1500)
+    ap.add_argument("--coils", type=int, default=100)
+    ap.add_argument("--algo", default="sql", choices=["sql", "td3bc"])
+    args = ap.parse_args()
+    register_configs()
+    common = ["mdp=history", "model=offset_free", f"data.num_coils={args.coils}"]
+    with tempfile.TemporaryDirectory() as tmp:
+        free = settings_of(tmp, [*common, f"algo={args.algo}"])
+        based = settings_of(tmp, [*common, f"algo=mopo_{args.algo}"])
+        path, td, meta = open_dataset(free, RunDir(f"{tmp}/run"), progress=False)
+        model, _, _ = evaluation_model(path, free.model, tmp, verbose=False, loaded=(td, meta))
+        agents = {
+            args.algo: Agent.build(free, td, meta, model),
+            f"mopo_{args.algo}": Agent.build(based, td, meta, model),
+        }
+        seconds = dict.fromkeys(agents, 0.0)
+        block, done = 250, 0
+        for agent in agents.values():  # warm-up (allocations, the first refresh)
+            for _ in range(20):
+                agent.updater.update(agent.sample())
+        while done < args.updates:
+            for name, agent in agents.items():
+                t0 = time.perf_counter()
+                for _ in range(block):
+                    agent.updater.update(agent.sample())
+                seconds[name] += time.perf_counter() - t0
+            done += block
+        rate = {name: done / s for name, s in seconds.items()}
+        threads = torch.get_num_threads()
+        print(f"{done} updates each, batch {free.algo.update.batch_size}, {threads} threads")
+        for name, r in rate.items():
+            print(f"  {name:12s} {r:7.1f} updates/s")
+        mb = based.algo.model_based
+        ratio = rate[f"mopo_{args.algo}"] / rate[args.algo]
+        print(
+            f"model-based / model-free: {ratio:.2f} (rollouts: {mb.rollout_starts} starts x "
+            f"{mb.rollout_length} steps every {mb.refresh_every} updates, real share "
+            f"{mb.real_ratio})"
+        )
+
+
+if __name__ == "__main__":
+    main()
