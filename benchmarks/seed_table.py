@@ -50,12 +50,16 @@ def row(label: str, runs: list[str]) -> str:
         half = np.zeros_like(mean)
     ci = " ".join(f"{m:+.0f} [{m - h:+.0f}, {m + h:+.0f}]" for m, h in zip(mean, half, strict=True))
     span = ", ".join(f"{a:+.0f}…{b:+.0f}" for a, b in zip(plant.min(0), plant.max(0), strict=True))
-    agree = bool((np.sign(model.mean(0)) == np.sign(mean)).all())
+    agree = np.sign(model.mean(0)) == np.sign(mean)
+    verdict = (
+        "sign agrees in every state"
+        if agree.all()
+        else "sign disagrees in state " + ", ".join(str(i + 1) for i in np.flatnonzero(~agree))
+    )
     return (
         f"| {label} | {n} | {ci} | {span} | {_fmt(np.mean(gap, 0), 2)} | "
         + " ".join(f"{v:.3f}" for v in np.mean(level, 0))
-        + f" | {_fmt(np.mean(retuned, 0))} | {_fmt(model.mean(0))} "
-        + ("(agrees) " if agree else "(DISAGREES) ")
+        + f" | {_fmt(np.mean(retuned, 0))} | {_fmt(model.mean(0))} ({verdict}) "
         + f"| {flags}/{n} |"
     )
 

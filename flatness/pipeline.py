@@ -275,6 +275,7 @@ def _training(
     else:
         metrics.add(evaluator.curve_row(agent.policy(), 0))
     if agent.updater is None:
+        metrics.write()
         return metrics, agent.seconds
     loop = Loop(
         agent.updater,
@@ -515,7 +516,7 @@ def policy_info(settings: RunSettings, run: RunDir, meta: dict[str, Any], td) ->
     return {
         "algo": settings.algo.name,
         "seed": settings.seed,
-        "steps": settings.schedule.steps,
+        "steps": 0 if isinstance(settings.algo, MPCSpec) else settings.schedule.steps,
         "run_dir": str(run.path),
         "mdp": meta["mdp"],
         "dataset_hash": meta.get("content_hash"),

@@ -302,6 +302,7 @@ def test_an_mpc_run(tmp_path):
     cfg = compose_config(tmp_path / "cache", "experiment=recommended", *smoke)
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mpc" and summary["steps"] == 0
+    assert (tmp_path / "run" / "metrics.csv").is_file()  # the curve's one point, for the report
     info = policy_info(tmp_path / "run" / "policy.pt")
     assert info["kind"] == "mpc" and info["info"]["mpc"]["bounds"] == "logged"
     steady = summary["final"]["plant"]["steady"]

@@ -53,6 +53,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flatness import schema
@@ -173,6 +174,8 @@ class LearnedMPC(nn.Module):
         sweeps: int,
     ) -> None:
         super().__init__()
+        if lags < 2:
+            raise ValueError(f"the MPC needs an impulse response of lags >= 2, got {lags}")
         if window < lags + ar_order:
             raise ValueError(
                 f"the MPC needs at least lags + ar_order = {lags + ar_order} frames of history "
@@ -258,7 +261,7 @@ class LearnedMPC(nn.Module):
             return frames[..., PREVIOUS.stop : PREVIOUS.stop + A]
         return frames[..., PREVIOUS]
 
-    def predicted_error(self, observation: torch.Tensor) -> torch.Tensor:
+    def predicted_error(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``ŷ_k(t+h) - target`` with the setpoints held where they are, ``[K, B, horizon,
         4]``, and the input's offset from the setpoints in force ``s(t-1) - u(t)`` [B, 4]."""
         frames = observation.reshape(observation.shape[0], -1, self.frame)[:, -self.window :]
@@ -322,8 +325,6 @@ def make_mpc_actor(
 ) -> nn.Module:
     """The TensorDict module of a stored MPC (``policy.pt`` kind ``"mpc"``): ``config`` as
     :attr:`LearnedMPC.config`; the buffers come from the file's state dict."""
-    from tensordict.nn import TensorDictModule
-
     if action_dim != A:
         raise ValueError(f"the MPC writes {A} setpoints, got action_dim={action_dim}")
     return TensorDictModule(LearnedMPC(**config), in_keys=["observation"], out_keys=["action"])
