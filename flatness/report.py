@@ -8,7 +8,9 @@ Runs are grouped by their overrides without the seed (``algo=cql``, ``algo.loss.
 signals by their tag in the mill's log (``data.columns`` of a historian export, the schema
 names for the simulator), a unit on every axis, time in seconds. "The PI" is the factory PI
 that made the simulated data, or, for a mill's own data, the tool's generic PI, labelled so
-everywhere. Written to ``DIR/report/``:
+everywhere. "The PNN" below is the runs' learned model: the figures and tables name the one
+the runs used (the PNN, the offset-free model, or "the learned model" for a mix). Written to
+``DIR/report/``:
 
 * ``learning_curves.png|pdf`` — the return in the PNN model against gradient updates, mean ±
   std over seeds per group, with the PI's return on the same evaluation episodes as
@@ -88,6 +90,22 @@ SHORT = {
     "roll_tilt_mm": "tilting",
 }
 WHERE = {"pnn": "in the PNN model", "plant": "on the true plant"}
+MODEL_WORDS = {"pnn": "PNN", "offset_free": "offset-free model"}
+
+
+def model_word(runs: pd.DataFrame) -> str:
+    """What the runs' learned model is called: ``PNN``, ``offset-free model``, or ``learned
+    model`` where the runs used different ones."""
+    names = set(runs["model"]) if "model" in runs else {"pnn"}
+    return MODEL_WORDS.get(names.pop(), "learned model") if len(names) == 1 else "learned model"
+
+
+def where_text(where: str, runs: pd.DataFrame) -> str:
+    """``in the PNN model`` (or the runs' own model), ``on the true plant``."""
+    if where != "pnn":
+        return WHERE[where]
+    word = model_word(runs)
+    return f"in the {word} model" if word == "PNN" else f"in the {word}"
 
 
 def _overrides(run: RunDir) -> list[str]:
@@ -118,6 +136,7 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             "algo": s["algo"],
             "seed": s["seed"],
             "steps": s["steps"],
+            "model": (s.get("pnn") or {}).get("model", "pnn"),
         }
         setting = s.get("eval_setting") or {}
         row["curve_episodes"] = setting.get("curve_episodes")
@@ -409,9 +428,11 @@ def fig_learning_curves(runs: pd.DataFrame) -> Figure:
             f"{int(episodes)} episodes × {int(horizon)} samples{_seconds(horizon, dt)}, "
             "the same starts at every evaluation"
             if episodes and horizon
-            else "evaluation episodes in the PNN model"
+            else f"evaluation episodes {where_text('pnn', runs)}"
         )
-        ax.set_title(f"Learning curves in the PNN model of the mill (higher is better)\n{what}")
+        ax.set_title(
+            f"Learning curves {where_text('pnn', runs)} of the mill (higher is better)\n{what}"
+        )
         ax.grid(alpha=0.3)
         ax.legend(loc="best")
     return fig
@@ -489,7 +510,9 @@ def fig_traces(run: Path, label: str) -> Figure | None:
             ax.set_xlabel(f"time [{unit}]")
         _shared_legend(fig, axes)
         period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
-        head_line, coil = _trace_origin(where, info, dt, unit, first if steady else None)
+        word = MODEL_WORDS.get((summary.get("pnn") or {}).get("model", "pnn"), "PNN")
+        model = f"{word} model" if word == "PNN" else word
+        head_line, coil = _trace_origin(where, info, dt, unit, first if steady else None, model)
         missing = "" if actions is not None else " (this run stored no actuator setpoints)"
         fig.suptitle(
             f"{head_line}\n{pi} against the policy, same start and noise{missing}"
@@ -540,7 +563,12 @@ def _shared_legend(fig: Figure, axes) -> None:
 
 
 def _trace_origin(
-    where: str, info: dict[str, Any], dt: float | None, unit: str, handover: int | None = None
+    where: str,
+    info: dict[str, Any],
+    dt: float | None,
+    unit: str,
+    handover: int | None = None,
+    model: str = "PNN model",
 ):
     """The title's first line and where the traced episode comes from (``handover``: the
     sample where a steady-rolling episode starts; None: the paper's, from a coil start)."""
@@ -554,7 +582,7 @@ def _trace_origin(
         return f"One episode on the true plant (the simulated mill), {protocol}", coil
     start = ((info.get("steady") if steady else info) or {}).get("pnn", {}).get("start")
     if steady and not start:  # a run from before the steady episode's start was recorded
-        return f"One episode in the PNN model of the mill (a model rollout), {protocol}", (
+        return f"One episode in the {model} of the mill (a model rollout), {protocol}", (
             f"a logged test-coil state at sample >= {handover}"
         )
     if start:
@@ -564,7 +592,7 @@ def _trace_origin(
             coil += ", every controller warm-started from the setpoints logged there"
     else:
         coil = "a logged coil start"
-    return f"One episode in the PNN model of the mill (a model rollout), {protocol}", coil
+    return f"One episode in the {model} of the mill (a model rollout), {protocol}", coil
 
 
 def _where(runs: pd.DataFrame) -> str:
@@ -596,7 +624,9 @@ def fig_mean_std(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> Figure:
                 ax.bar(x + (j + 1) * width, v, width, label=name, color=colors[name])
             ax.set_xticks(x + width * len(names) / 2, ticks)
             ax.set_ylabel(f"{word} of |flatness| [I]")
-            ax.set_title(f"{word[0].upper() + word[1:]} of |flatness| {WHERE[where]}{size}")
+            ax.set_title(
+                f"{word[0].upper() + word[1:]} of |flatness| {where_text(where, runs)}{size}"
+            )
             ax.grid(axis="y", alpha=0.3)
             ax.legend(loc="best")
             _change_panel(axes[1, col], runs, where, stat, word, ticks)
@@ -681,6 +711,7 @@ def reality_gap(runs: pd.DataFrame) -> dict[str, Any]:
         "picked_plant_return": float(best_pnn["plant_return"]),
         "best_plant_return": float(best_plant["plant_return"]),
         "mean_gap": float((r["plant_return"] - r["pnn_return"]).mean()),
+        "model": model_word(runs),
     }
 
 
@@ -698,6 +729,7 @@ def fig_reality_gap(runs: pd.DataFrame, gap: dict[str, Any]) -> Figure | None:
         return None
     r = runs.dropna(subset=["plant_return"])
     colors = group_colors(runs)
+    word = model_word(runs)
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(6.5, 5.5), layout="constrained")
         for name in ordered_groups(r):
@@ -725,15 +757,15 @@ def fig_reality_gap(runs: pd.DataFrame, gap: dict[str, Any]) -> Figure | None:
                 [max(x0, y0), min(x1, y1)],
                 "k--",
                 lw=0.8,
-                label="plant = PNN",
+                label=f"plant = {word}",
             )
         ax.set_xlim(*limits[0])
         ax.set_ylim(*limits[1])
-        ax.set_xlabel("return in the PNN model [I]")
+        ax.set_xlabel(f"return {where_text('pnn', runs)} [I]")
         ax.set_ylabel("return on the true plant [I]")
         ax.set_title(
-            f"Does the PNN rank policies as the plant does?\n{_rho_text(gap)}; mean "
-            f"gap plant − PNN {gap['mean_gap']:+.1f} I"
+            f"Does the {word} rank policies as the plant does?\n{_rho_text(gap)}; mean "
+            f"gap plant − {word} {gap['mean_gap']:+.1f} I"
         )
         ax.grid(alpha=0.3)
         ax.legend(loc="best")
@@ -768,7 +800,7 @@ def fig_disagreement(runs: pd.DataFrame) -> tuple[Figure | None, list[str]]:
             warnings.append(
                 f"{n}: mean disagreement {m:.3f} I exceeds the 95th percentile "
                 f"on the data ({ref:.3f} I, logged actions and PI rollouts): "
-                "its PNN scores are less trustworthy"
+                f"its {model_word(runs)} scores are less trustworthy"
             )
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(
@@ -791,9 +823,9 @@ def fig_disagreement(runs: pd.DataFrame) -> tuple[Figure | None, list[str]]:
             rotation=30 if len(names) > 3 else 0,
             ha="right" if len(names) > 3 else "center",
         )
-        ax.set_ylabel("PNN disagreement [I]")
+        ax.set_ylabel(f"{model_word(runs)} disagreement [I]")
         ax.set_title(
-            "Model uncertainty along the evaluation rollouts in the PNN\n"
+            f"Model uncertainty along the evaluation rollouts {where_text('pnn', runs)}\n"
             "above the red line: the policy drives the model beyond the data"
         )
         ax.grid(axis="y", alpha=0.3)
@@ -838,7 +870,7 @@ def change_table(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> str:
                         cell += f" [{g[lo].min():+.1f}, {g[hi].max():+.1f}]"
                     cells.append(cell)
                 lines.append(
-                    f"| {name} | {WHERE[where]} | {stat.replace('std', 'STD')} | "
+                    f"| {name} | {where_text(where, runs)} | {stat.replace('std', 'STD')} | "
                     + " | ".join(cells)
                     + " |"
                 )
@@ -919,7 +951,7 @@ def _setting_text(runs: pd.DataFrame) -> str:
     ch = _unique(_column(runs, "curve_horizon")) or h
     curve = (
         f"learning curves: {int(e)} episodes × {int(ch)} samples{_seconds(ch, dt)} from coil "
-        "starts in the PNN; "
+        f"starts {where_text('pnn', runs)}; "
         if e
         else ""
     )
@@ -1112,7 +1144,7 @@ def _improvement_md(rep: Report) -> list[str]:
     ]
     for where, table in rep.improvement.items():
         md += [
-            f"Return {WHERE[where]}:",
+            f"Return {where_text(where, rep.runs)}:",
             "",
             markdown_table(table.reset_index(), ["group", *table.columns]),
             "",
@@ -1124,7 +1156,7 @@ def _figures_md(rep: Report) -> list[str]:
     md = ["## Figures", ""]
     captions = {
         "learning_curves": "learning curves",
-        "traces": f"traces (best group by PNN IQM: {rep.traced})",
+        "traces": f"traces (best group by {model_word(rep.runs)} IQM: {rep.traced})",
         "mean_std": "mean and STD",
         "reality_gap": "reality gap",
         "disagreement": "disagreement",
@@ -1139,9 +1171,10 @@ def _figures_md(rep: Report) -> list[str]:
 
 def _gap_md(gap: dict[str, Any]) -> list[str]:
     md = ["## Reality gap", ""]
+    word = gap.get("model", "PNN")
     if not gap["available"]:
         return md + [
-            "No true plant for this data (a mill's own log): the PNN is all there is, so "
+            f"No true plant for this data (a mill's own log): the {word} is all there is, so "
             "no reality-gap figure is drawn."
         ]
     verdict = (
@@ -1155,11 +1188,11 @@ def _gap_md(gap: dict[str, Any]) -> list[str]:
     )
     if gap["n"] >= 3 and math.isfinite(gap["spearman"]):
         rank = (
-            f"Across {gap['n']} policies the PNN's ranking agrees with the true plant's "
-            f"with Spearman ρ = {gap['spearman']:.2f}; the PNN {verdict}."
+            f"Across {gap['n']} policies the {word}'s ranking agrees with the true plant's "
+            f"with Spearman ρ = {gap['spearman']:.2f}; the {word} {verdict}."
         )
     elif gap["n"] >= 2:
-        rank = f"{_rho_text(gap)}; the PNN {verdict}."
+        rank = f"{_rho_text(gap)}; the {word} {verdict}."
     else:
         rank = f"{_rho_text(gap)}; one policy: no ranking to compare."
-    return md + [f"{rank} Mean gap (plant − PNN return): {gap['mean_gap']:+.1f}."]
+    return md + [f"{rank} Mean gap (plant − {word} return): {gap['mean_gap']:+.1f}."]
