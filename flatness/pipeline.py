@@ -215,7 +215,7 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     t_start = time.perf_counter()
     run = RunDir(run_dir)
     checkpoint = None
-    if settings.resume:
+    if settings.resume and not isinstance(settings.algo, MPCSpec):  # an MPC is redesigned
         checkpoint = load_checkpoint(run.checkpoint)
         check_resume(checkpoint["config"], settings.config)
     run.write_config(yaml.safe_dump(settings.config, sort_keys=False))

@@ -307,3 +307,10 @@ def test_an_mpc_run(tmp_path):
     assert info["kind"] == "mpc" and info["info"]["mpc"]["bounds"] == "logged"
     steady = summary["final"]["plant"]["steady"]
     assert (np.asarray(steady["mean_abs_change_pct"]) < 0).all()
+    # nothing to resume: resume=true designs it again, with the same result
+    again = train(
+        compose_config(tmp_path / "cache", "experiment=recommended", "resume=true", *smoke),
+        tmp_path / "run",
+        progress=False,
+    )
+    assert again["final"]["plant"]["steady"]["policy_mean_abs"] == steady["policy_mean_abs"]
