@@ -74,6 +74,8 @@ def conf_options():
 @pytest.mark.parametrize("group, name", list(conf_options()))
 def test_every_conf_file_composes_and_passes_the_checks(tmp_path, group, name):
     extra = ["data.path=somewhere.csv"] if (group, name) == ("data", "historian") else []
+    if (group, name) == ("algo", "mpc"):  # it reads the history MDP's frames (test_mpc.py)
+        extra = ["mdp=history", "mdp.history=28"]
     cfg = compose_cfg(tmp_path, f"{group}={name}", *extra)
     if group != "logger" or name in ("csv", "none"):  # other loggers need their packages
         check_config(cfg)
@@ -460,7 +462,8 @@ def test_an_override_hydra_cannot_compose_exits_2_like_any_config_error(tmp_path
     if command != "flatness.cli.train":
         return
     options = out.stderr.split("Available options in 'algo':")[1].split("Config search")[0]
-    assert options.split() == ["bc", "cql", "iql", "sql", "td3bc"]  # no internal schema
+    shipped = ["bc", "cql", "iql", "mopo_sql", "mopo_td3bc", "mpc", "sql", "td3bc"]
+    assert options.split() == shipped  # no internal schema
 
 
 def test_resume_of_a_run_that_does_not_exist_leaves_nothing_behind(tmp_path):
