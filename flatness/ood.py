@@ -25,10 +25,16 @@ MAX_SHARE = 0.05  # share of outside steps above which a policy is flagged (5x t
 QUANTILE = 0.99
 
 
+def _train_setpoints(td: TensorDictBase, meta: dict[str, Any]):
+    """The train coils' observations and the setpoints logged with them."""
+    train = split_view(td, meta, "train")
+    obs = train["observation"].float()
+    return obs, absolute_setpoints(obs, train["action"].float(), meta)
+
+
 def logged_range(td: TensorDictBase, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
     """The range ``(low, high)`` of the setpoints logged on the train coils, per actuator."""
-    train = split_view(td, meta, "train")
-    sp = absolute_setpoints(train["observation"].float(), train["action"].float(), meta)
+    sp = _train_setpoints(td, meta)[1]
     return sp.min(0).values, sp.max(0).values
 
 
@@ -37,15 +43,12 @@ def ood_reference(
 ) -> dict[str, Any]:
     """The calibration: ``logged_disagreement`` (the model's one-step disagreement at logged
     pairs of the evaluation coils) and the train coils' setpoints."""
-    train = split_view(td, meta, "train")
-    obs = train["observation"].float()
-    sp = absolute_setpoints(obs, train["action"].float(), meta)
-    low, high = logged_range(td, meta)
+    obs, sp = _train_setpoints(td, meta)
     ref = {
         "quantile": QUANTILE,
         "disagreement": float(torch.quantile(logged_disagreement.flatten(), QUANTILE)),
-        "setpoint_low": low.tolist(),
-        "setpoint_high": high.tolist(),
+        "setpoint_low": sp.min(0).values.tolist(),
+        "setpoint_high": sp.max(0).values.tolist(),
         "max_share": MAX_SHARE,
     }
     if meta["mdp"].get("name") == "history":  # the setpoints in force are in the frames

@@ -58,6 +58,7 @@ from torch import nn
 
 from flatness import schema
 from flatness.data.mdp import PREVIOUS
+from flatness.models.offset_free import input_series
 from flatness.params import Params
 from flatness.schema import ConfigError
 
@@ -256,16 +257,13 @@ class LearnedMPC(nn.Module):
         return mpc.eval()
 
     # ------------------------------------------------------------------ prediction
-    def inputs(self, frames: torch.Tensor) -> torch.Tensor:
-        if self.actual:
-            return frames[..., PREVIOUS.stop : PREVIOUS.stop + A]
-        return frames[..., PREVIOUS]
-
-    def predicted_error(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def predicted_error(
+        self, observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``ŷ_k(t+h) - target`` with the setpoints held where they are, ``[K, B, horizon,
-        4]``, and the input's offset from the setpoints in force ``s(t-1) - u(t)`` [B, 4]."""
+        4]``, the setpoints in force ``s(t-1)`` and the input ``u(t)`` (``[B, 4]`` each)."""
         frames = observation.reshape(observation.shape[0], -1, self.frame)[:, -self.window :]
-        y, u = frames[..., :F], self.inputs(frames)
+        y, u = frames[..., :F], input_series(frames, self.actual)
         dy, du = y[:, 1:] - y[:, :-1], u[:, 1:] - u[:, :-1]  # index i: the change into frame i+1
         n = du.shape[1]  # the newest change is du[:, n-1] = Δu(t)
         # input changes Δu(t-q), q = 0 .. lags-2, newest first
@@ -291,17 +289,16 @@ class LearnedMPC(nn.Module):
             cum.append(drift)
         forecast = torch.stack(cum, 2)  # [K, B, horizon, F]
         error = y[:, -1].unsqueeze(0).unsqueeze(2) + free + forecast - self.target
-        offset = frames[:, -1, PREVIOUS] - u[:, -1]
-        return error, offset
+        return error, frames[:, -1, PREVIOUS], u[:, -1]
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        error, offset = self.predicted_error(observation)
+        error, previous, u_now = self.predicted_error(observation)
+        offset = previous - u_now
         span = self.high - self.low
         # the residual at δ = 0 includes the pending offset s(t-1) - u(t) through G
         error = error + torch.einsum("ba,khaf->kbhf", offset / span, self.forced)
         scale = 1.0 / (error.shape[0] * self.horizon * F)
         grad = scale * torch.einsum("kbhf,khaf->ba", error, self.forced)
-        previous = observation.reshape(observation.shape[0], -1, self.frame)[:, -1, PREVIOUS]
         rate = self.max_rate / span
         # the limits' interval clamped into the rate limit's: a setpoint in force outside
         # the limits moves back in at the rate limit

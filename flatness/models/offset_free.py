@@ -100,6 +100,14 @@ class OffsetFreeParams(Params):
             raise self.error(key, "ridge", "must be >= 0")
 
 
+def input_series(frames: torch.Tensor, actual: bool) -> torch.Tensor:
+    """The input series ``u`` of history frames ``[..., frame]``: the actual positions
+    (``actual``) or the setpoints in force."""
+    if actual:
+        return frames[..., PREVIOUS.stop : PREVIOUS.stop + A]
+    return frames[..., PREVIOUS]
+
+
 class OffsetFreeEnsemble(nn.Module):
     """The fitted members (buffers only: nothing here is trained by gradients).
 
@@ -126,9 +134,7 @@ class OffsetFreeEnsemble(nn.Module):
     def inputs(self, frames: torch.Tensor) -> torch.Tensor:
         """The input series ``u`` of frames ``[..., frame]``: actual positions or setpoints
         in force."""
-        if self.actual:
-            return frames[..., PREVIOUS.stop : PREVIOUS.stop + A]
-        return frames[..., PREVIOUS]
+        return input_series(frames, self.actual)
 
     def actuate(self, position: torch.Tensor, setpoint: torch.Tensor) -> torch.Tensor:
         """The actuator model: the positions one sample after ``setpoint`` was sent."""
@@ -190,10 +196,9 @@ def series(part, meta: dict[str, Any], actual: bool) -> Series:
     """The differenced series of a history-MDP dataset slice (frames in ``observation``)."""
     obs = part["observation"].double()
     nxt = part["next", "observation"].double()
-    sl = slice(PREVIOUS.stop, PREVIOUS.stop + A) if actual else PREVIOUS
     return Series(
         dy=nxt[:, :F] - obs[:, :F],
-        du=nxt[:, sl] - obs[:, sl],
+        du=input_series(nxt, actual) - input_series(obs, actual),
         offsets=piece_offsets(part["coil_id"], part["step"]),
         step=part["step"].reshape(-1),
         coil=part["coil_id"].reshape(-1),
