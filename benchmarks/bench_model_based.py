@@ -1,6 +1,7 @@
 """Model-based training speed: updates/s of MOPO-style SQL against model-free SQL at the same N.
 
     python benchmarks/bench_model_based.py [--updates 1500] [--coils 100] [--algo sql]
+    python benchmarks/bench_model_based.py --algo residual   # residual_sql against mopo_sql
 
 Builds the embedded mill's history-MDP dataset (``mdp=history``, ``--coils`` coils) and its
 offset-free model in a temporary cache, then times, in one process and alternating in
@@ -9,6 +10,10 @@ blocks of 250 updates (so that both see the same machine), ``--updates`` trainin
 batch from model rollouts refreshed every 250 updates), each step a sample and an update
 as the training loop makes it, the rollouts' refreshes included. Target: model-based
 >= 50 % of the model-free updates/s.
+
+``--algo residual``: ``algo=residual_sql`` (the residual on the learned MPC, whose every actor
+call runs the MPC) against ``algo=mopo_sql`` on the MDP it needs (``mdp.history=28``,
+``mdp.action=absolute``): what the base controller in the actor costs.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from omegaconf import OmegaConf
 
 from flatness.cli.config import CONF_DIR, register_configs
 from flatness.models.evaluation import evaluation_model
-from flatness.pipeline import Agent, open_dataset, read_settings
+from flatness.pipeline import Agent, design_mpc, open_dataset, read_settings
 from flatness.runs import RunDir
 
 
@@ -37,18 +42,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--updates", type=int, default=1500)
     ap.add_argument("--coils", type=int, default=100)
-    ap.add_argument("--algo", default="sql", choices=["sql", "td3bc"])
+    ap.add_argument("--algo", default="sql", choices=["sql", "td3bc", "residual"])
     args = ap.parse_args()
     register_configs()
     common = ["mdp=history", "model=offset_free", f"data.num_coils={args.coils}"]
+    names = (args.algo, f"mopo_{args.algo}")
+    if args.algo == "residual":
+        common += ["mdp.history=28", "mdp.action=absolute"]
+        names = ("mopo_sql", "residual_sql")
     with tempfile.TemporaryDirectory() as tmp:
-        free = settings_of(tmp, [*common, f"algo={args.algo}"])
-        based = settings_of(tmp, [*common, f"algo=mopo_{args.algo}"])
+        free = settings_of(tmp, [*common, f"algo={names[0]}"])
+        based = settings_of(tmp, [*common, f"algo={names[1]}"])
         path, td, meta = open_dataset(free, RunDir(f"{tmp}/run"), progress=False)
         model, _, _ = evaluation_model(path, free.model, tmp, verbose=False, loaded=(td, meta))
+        base = None
+        if based.algo.residual is not None:
+            base = design_mpc(based, based.algo.residual.mpc, path, td, meta, progress=False)
         agents = {
-            args.algo: Agent.build(free, td, meta, model),
-            f"mopo_{args.algo}": Agent.build(based, td, meta, model),
+            names[0]: Agent.build(free, td, meta, model),
+            names[1]: Agent.build(based, td, meta, model, base),
         }
         seconds = dict.fromkeys(agents, 0.0)
         block, done = 250, 0
@@ -68,9 +80,9 @@ def main() -> None:
         for name, r in rate.items():
             print(f"  {name:12s} {r:7.1f} updates/s")
         mb = based.algo.model_based
-        ratio = rate[f"mopo_{args.algo}"] / rate[args.algo]
+        ratio = rate[names[1]] / rate[names[0]]
         print(
-            f"model-based / model-free: {ratio:.2f} (rollouts: {mb.rollout_starts} starts x "
+            f"{names[1]} / {names[0]}: {ratio:.2f} (rollouts: {mb.rollout_starts} starts x "
             f"{mb.rollout_length} steps every {mb.refresh_every} updates, real share "
             f"{mb.real_ratio})"
         )

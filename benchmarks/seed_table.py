@@ -1,6 +1,6 @@
 """One README row per configuration from runs over seeds: the true plant against the model.
 
-    python benchmarks/seed_table.py LABEL=RUN_DIR[,RUN_DIR...] [LABEL=...]
+    python benchmarks/seed_table.py LABEL=RUN_DIR[,RUN_DIR...] [LABEL=...] [--paired A:B]
 
 Reads each run's ``summary.json`` (steady protocol) and prints, per configuration: the seeds,
 the change of mean |flatness - target| against the factory PI per state on the true plant
@@ -8,7 +8,9 @@ the change of mean |flatness - target| against the factory PI per state on the t
 PI -> oracle gap closed, the policy's mean |flatness - target|, the change against the
 re-tuned PI, the learned model's verdict (mean over seeds) with whether its sign agrees with
 the plant's in every state, and how many seeds the out-of-data warning flagged. A last line
-gives the yardsticks of the first run (the same coils for all).
+gives the yardsticks of the first run (the same coils for all). ``--paired A:B``: also the
+change of configuration A's mean |flatness - target| against B's on the plant per state [%],
+seed by seed (the i-th run of A against the i-th of B), mean [95 % t-interval over the pairs].
 """
 
 from __future__ import annotations
@@ -74,21 +76,45 @@ def yardsticks(run: str) -> str:
     return "yardsticks (I): " + "; ".join(parts)
 
 
+def paired(a: list[str], b: list[str]) -> str:
+    """A's mean |flatness - target| against B's, run by run [%]: mean [95 % t-interval]."""
+    if len(a) != len(b) or len(a) < 2:
+        sys.exit("--paired needs two configurations with the same number (>= 2) of runs")
+    levels = [
+        [np.asarray(_summary(r)["final"]["plant"]["steady"]["policy_mean_abs"]) for r in runs]
+        for runs in (a, b)
+    ]
+    change = 100 * (np.asarray(levels[0]) - np.asarray(levels[1])) / np.asarray(levels[1])
+    mean = change.mean(0)
+    half = stats.t.ppf(0.975, len(a) - 1) * change.std(0, ddof=1) / np.sqrt(len(a))
+    pairs = zip(mean, half, strict=True)
+    return " ".join(f"{m:+.1f} [{m - h:+.1f}, {m + h:+.1f}]" for m, h in pairs)
+
+
 def main() -> None:
     if len(sys.argv) < 2:
         sys.exit(__doc__)
+    args, pairs = sys.argv[1:], []
+    if "--paired" in args:
+        i = args.index("--paired")
+        pairs = [args[i + 1].split(":")]
+        args = args[:i] + args[i + 2 :]
+    configs = {}
     first = None
     print(
         "| configuration | seeds | vs PI, true plant [%] | range over seeds | gap closed | "
         "mean \\|flatness\\| [I] | vs re-tuned PI [%] | learned model [%] | out-of-data flag |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
-    for arg in sys.argv[1:]:
+    for arg in args:
         label, _, dirs = arg.partition("=")
         runs = dirs.split(",")
+        configs[label] = runs
         first = first or runs[0]
         print(row(label, runs))
     print(yardsticks(first))
+    for a, b in pairs:
+        print(f"{a} against {b}, seed by seed [%]: {paired(configs[a], configs[b])}")
 
 
 if __name__ == "__main__":

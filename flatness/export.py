@@ -47,6 +47,7 @@ from flatness import schema
 from flatness.cache import replace_atomically, write_json_atomic
 from flatness.data.limits import observation_limits
 from flatness.data.validate import ValidationParams
+from flatness.models.residual import ActionOf
 from flatness.policy import load_policy, policy_info
 
 FORMATS = {"torchscript": ".torchscript.pt", "onnx": ".onnx"}  # never policy.pt itself
@@ -176,10 +177,10 @@ def stored_limits(info: dict[str, Any]) -> dict[str, Any] | None:
 
 def check_exportable(policy_path, info: dict[str, Any]) -> None:
     """Refuse what export cannot take: stochastic actors."""
-    if info["kind"] not in ("deterministic", "mpc"):
+    if info["kind"] not in ("deterministic", "mpc", "residual"):
         raise ValueError(
             f"{policy_path}: a {info['kind']} actor; export takes deterministic actors "
-            "(sql, td3bc, bc) and the learned MPC (mpc)"
+            "(sql, td3bc, bc), the learned MPC (mpc) and residuals on it (algo.residual)"
         )
 
 
@@ -218,10 +219,12 @@ def exportable(
     preset = limits.get("preset") if preset is None else preset
     if preset is None:
         raise ValueError(f"{policy_path}: no preset stored with the policy; give --preset")
-    actor = policy[0]
+    actor = policy[0].module
+    if info["kind"] == "residual":  # the action alone, the base's computed inside
+        actor = ActionOf(actor)
     return (
         ExportablePolicy(
-            actor.module,
+            actor,
             low,
             high,
             obs_low,

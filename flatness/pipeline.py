@@ -136,6 +136,8 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
     check_protocol(settings)
     if isinstance(algo, MPCSpec):
         check_mpc(settings)
+    elif algo.residual is not None:
+        check_mpc(settings, "algo.residual.base=mpc")
     dim = len(observation_names(request.mdp)) * (request.history if request.mdp == "history" else 1)
     placeholder = {"mean": [0.0] * dim, "std": [1.0] * dim}
     if not isinstance(algo, MPCSpec):
@@ -145,20 +147,26 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
     return settings
 
 
-def check_mpc(settings: RunSettings) -> None:
-    """``algo=mpc`` reads the disturbance off the history MDP's frames: enough of them."""
+def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
+    """The learned MPC (``algo=mpc``, or the base of ``algo.residual``) reads the
+    disturbance off the history MDP's frames: enough of them; it writes setpoints."""
     request, of = settings.dataset, settings.model.offset_free
     need = of.lags + of.ar_order
     if request.mdp != "history":
         raise ConfigError(
-            f"algo=mpc needs mdp=history (frames of flatness, setpoints and positions), got "
+            f"{what} needs mdp=history (frames of flatness, setpoints and positions), got "
             f"mdp={request.mdp}; use experiment=recommended or add mdp=history mdp.history={need}"
         )
     if request.history < need:
         raise ConfigError(
-            f"algo=mpc estimates the disturbance from the last model.offset_free.lags + "
+            f"{what} estimates the disturbance from the last model.offset_free.lags + "
             f"model.offset_free.ar_order = {need} frames; mdp.history={request.history} is "
             f"shorter: set mdp.history={need} (experiment=recommended does)"
+        )
+    if request.action != "absolute":
+        raise ConfigError(
+            f"{what} writes setpoints, not increments: mdp.action={request.action}; use "
+            "mdp.action=absolute"
         )
 
 
@@ -226,7 +234,10 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     if isinstance(settings.algo, MPCSpec):
         agent = MPCAgent.build(settings, path, td, meta, progress)
     else:
-        agent = Agent.build(settings, td, meta, model)
+        base = None
+        if settings.algo.residual is not None:  # the learned MPC the actor corrects
+            base = design_mpc(settings, settings.algo.residual.mpc, path, td, meta, progress)
+        agent = Agent.build(settings, td, meta, model, base)
     request = settings.dataset
     coil_length = request.data.get("coil_length", 0)
     evaluator = Evaluator(
@@ -331,12 +342,16 @@ class Agent:
     high: torch.Tensor
     increment: dict[str, Any] | None = None  # increment_integration of the dataset
     rollouts: ModelRollouts | None = None  # algo.model_based: the model's transitions
+    base: DesignedMPC | None = None  # algo.residual: the base controller
 
     @classmethod
-    def build(cls, settings: RunSettings, td, meta: dict[str, Any], model=None) -> Agent:
+    def build(
+        cls, settings: RunSettings, td, meta: dict[str, Any], model=None, base: Any = None
+    ) -> Agent:
         """The algorithm on the dataset's statistics (seeded by ``settings.seed``) and the
         replay buffer of the train split (its own generator, also seeded); with
-        ``algo.model_based``, the rollouts of ``model`` (the run's learned model) beside it."""
+        ``algo.model_based``, the rollouts of ``model`` (the run's learned model) beside it;
+        with ``algo.residual``, ``base`` is the :class:`DesignedMPC` the actor corrects."""
         obs_stats = policy_observation(meta)[1]
         torch.manual_seed(settings.seed)
         loss, updater = build_algorithm(
@@ -344,6 +359,7 @@ class Agent:
             obs_stats,
             on_nonfinite=settings.schedule.on_nonfinite,
             device=settings.device,
+            base=None if base is None else base.net,
         )
         generator = torch.Generator().manual_seed(settings.seed)
         buffer = make_replay_buffer(
@@ -359,6 +375,7 @@ class Agent:
         low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
         increment = increment_integration(meta)
         agent = cls(settings, loss, updater, buffer, generator, obs_stats, low, high, increment)
+        agent.base = base
         mb = settings.algo.model_based
         if mb is not None:
             if model is None:
@@ -403,11 +420,17 @@ class Agent:
 
     def save_policy(self, path: Path, info: dict[str, Any], meta: dict[str, Any]) -> None:
         algo = self.settings.algo
+        networks = dict(algo.networks)
+        if self.base is not None:  # the residual's bound and its base, rebuilt on loading
+            networks.update(bound=algo.residual.bound, base_config=self.base.net.config)
+            info = {**info, "controller_model": self.base.model_entry}
+            info["residual"] = {"base": algo.residual.base, "bound": algo.residual.bound}
+            info["mpc"] = asdict(algo.residual.mpc)
         save_policy(
             path,
             self.actor(),
             algo.actor_kind,
-            algo.networks,
+            networks,
             self.obs_stats,
             self.low,
             self.high,
@@ -415,6 +438,47 @@ class Agent:
             observation_names=policy_observation(meta)[0],
             increment=self.increment,
         )
+
+
+@dataclass
+class DesignedMPC:
+    """The learned MPC designed from the offset-free model of a run's train coils, with
+    where that model lies and how long the design took."""
+
+    net: LearnedMPC
+    low: torch.Tensor
+    high: torch.Tensor
+    model_entry: str
+    seconds: float
+
+
+def design_mpc(
+    settings: RunSettings, params, path: Path, td, meta: dict[str, Any], progress: bool
+) -> DesignedMPC:
+    """The learned MPC of ``params`` (``algo.mpc`` or ``algo.residual.mpc``): the offset-free
+    model of the train coils (bootstrap seeded by ``seed``; fitted or found in the cache),
+    the Table 1 bounds, the log's rate limit and, with ``bounds=logged``, its setpoint range."""
+    t0 = time.perf_counter()
+    of = dataclasses.replace(settings.model.offset_free, seed=settings.seed)
+    model_settings = dataclasses.replace(settings.model, name="offset_free", offset_free=of)
+    model, _, info = evaluation_model(
+        path, model_settings, settings.cache_dir, verbose=False, loaded=(td, meta)
+    )
+    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+    low, high = schema.action_bounds(bounds)
+    limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
+    rate = torch.tensor(limits["max_rate"], dtype=torch.float32)
+    target = meta["mdp"].get("target") or list(schema.DEFAULT_TARGET)
+    window = int(meta["mdp"]["history"])
+    limits = logged_range(td, meta) if params.bounds == "logged" else None
+    net = LearnedMPC.from_model(model, params, low, high, rate, target, window, limits)
+    seconds = time.perf_counter() - t0
+    if progress:
+        print(
+            f"learned MPC: the offset-free model of the train coils (seed {settings.seed}, "
+            f"{info['entry']}), horizon {params.horizon}, designed in {seconds:.1f} s"
+        )
+    return DesignedMPC(net, low, high, str(info["entry"]), seconds)
 
 
 @dataclass
@@ -434,29 +498,8 @@ class MPCAgent:
 
     @classmethod
     def build(cls, settings: RunSettings, path: Path, td, meta: dict[str, Any], progress: bool):
-        t0 = time.perf_counter()
-        of = dataclasses.replace(settings.model.offset_free, seed=settings.seed)
-        model_settings = dataclasses.replace(settings.model, name="offset_free", offset_free=of)
-        model, _, info = evaluation_model(
-            path, model_settings, settings.cache_dir, verbose=False, loaded=(td, meta)
-        )
-        bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-        low, high = schema.action_bounds(bounds)
-        limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
-        rate = torch.tensor(limits["max_rate"], dtype=torch.float32)
-        target = meta["mdp"].get("target") or list(schema.DEFAULT_TARGET)
-        window = int(meta["mdp"]["history"])
-        params = settings.algo.params
-        limits = logged_range(td, meta) if params.bounds == "logged" else None
-        net = LearnedMPC.from_model(model, params, low, high, rate, target, window, limits)
-        seconds = time.perf_counter() - t0
-        if progress:
-            print(
-                f"learned MPC: the offset-free model of the train coils (seed {settings.seed}, "
-                f"{info['entry']}), horizon {settings.algo.params.horizon}, designed in "
-                f"{seconds:.1f} s"
-            )
-        return cls(settings, net, low, high, seconds, str(info["entry"]))
+        d = design_mpc(settings, settings.algo.params, path, td, meta, progress)
+        return cls(settings, d.net, d.low, d.high, d.seconds, d.model_entry)
 
     @property
     def params(self):

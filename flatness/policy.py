@@ -37,12 +37,14 @@ from flatness import schema
 from flatness.cache import replace_atomically
 from flatness.models.mpc import make_mpc_actor
 from flatness.models.networks import make_actor, make_tanh_normal_actor, physical_policy
+from flatness.models.residual import make_residual_actor
 
 FORMAT_VERSION = 1
 BUILDERS = {
     "deterministic": make_actor,
     "tanh_normal": make_tanh_normal_actor,
     "mpc": make_mpc_actor,  # a learned-model predictive controller (algo=mpc)
+    "residual": make_residual_actor,  # a bounded correction on the learned MPC (algo.residual)
 }
 
 

@@ -462,7 +462,7 @@ def test_an_override_hydra_cannot_compose_exits_2_like_any_config_error(tmp_path
     if command != "flatness.cli.train":
         return
     options = out.stderr.split("Available options in 'algo':")[1].split("Config search")[0]
-    shipped = ["bc", "cql", "iql", "mopo_sql", "mopo_td3bc", "mpc", "sql", "td3bc"]
+    shipped = ["bc", "cql", "iql", "mopo_sql", "mopo_td3bc", "mpc", "residual_sql", "sql", "td3bc"]
     assert options.split() == shipped  # no internal schema
 
 

@@ -107,6 +107,16 @@ _UPDATE = UpdateParams()
 
 
 @dataclass
+class ResidualConfig:
+    """``algo.residual``: a bounded correction on a base controller
+    (:class:`~flatness.models.residual.ResidualParams`)."""
+
+    base: str = "mpc"
+    bound: float = 0.05
+    mpc: MPCParams = field(default_factory=MPCParams)
+
+
+@dataclass
 class AlgoConfig:
     """``conf/algo/*.yaml``: a loss (``loss._target_`` + its options) and how to train it.
 
@@ -123,6 +133,7 @@ class AlgoConfig:
     policy_delay: int = _UPDATE.policy_delay
     batch_size: int = _UPDATE.batch_size
     model_based: Optional[ModelBasedParams] = None  # noqa: UP045 (Hydra reads Optional)
+    residual: Optional[ResidualConfig] = None  # noqa: UP045
 
 
 @dataclass

@@ -58,6 +58,7 @@ from flatness.models.networks import (
     make_value,
     scaled_action_spec,
 )
+from flatness.models.residual import ResidualParams, make_residual_actor
 from flatness.objectives.model_based import ModelBasedParams
 from flatness.objectives.sql import SQLLoss
 from flatness.params import Params
@@ -210,6 +211,7 @@ SETTING_KEYS = (
     "policy_delay",
     "batch_size",
     "model_based",
+    "residual",
 )
 NETWORK_DEFAULTS = {"hidden_sizes": [256, 256], "activation": "relu"}
 
@@ -227,11 +229,13 @@ class AlgoSpec:
     update: UpdateParams
     config: dict[str, Any]  # the plain mapping it was read from
     model_based: ModelBasedParams | None = None  # MOPO-style model rollouts beside the log
+    residual: ResidualParams | None = None  # a bounded correction on a base controller
 
     @property
     def actor_kind(self) -> str:
-        """``"deterministic"`` or ``"tanh_normal"``: the actor the loss trains."""
-        return self.recipe.actor
+        """``"deterministic"``, ``"tanh_normal"`` or ``"residual"``: the actor the loss
+        trains (as ``policy.pt`` names it)."""
+        return "residual" if self.residual is not None else self.recipe.actor
 
 
 def _plain(cfg: Mapping | DictConfig) -> dict[str, Any]:
@@ -285,6 +289,9 @@ def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
         )
     check_network_args(networks["hidden_sizes"], networks["activation"])
     fields = UpdateParams.__dataclass_fields__
+    residual = read_residual(cfg, loss_class)
+    if residual is not None:  # by default a residual stays near its base, within its room
+        loss = {"bc_anchor": "base", "bc_scale": 2.0 * residual.bound, **loss}
     return AlgoSpec(
         name=str(cfg.get("name", "")),
         loss=dict(loss),
@@ -298,7 +305,22 @@ def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
             if cfg.get("model_based") is None
             else ModelBasedParams.from_dict(cfg["model_based"], "algo.model_based")
         ),
+        residual=residual,
     )
+
+
+def read_residual(cfg: Mapping[str, Any], loss_class: type) -> ResidualParams | None:
+    """``algo.residual``: checked, for a loss that can train a residual actor (SQLLoss: SQL,
+    TD3+BC with ``actor_q_aggregation=first``, their model-based variants)."""
+    if cfg.get("residual") is None:
+        return None
+    if not issubclass(loss_class, SQLLoss):
+        raise ConfigError(
+            f"algo.residual trains a deterministic actor with flatness.objectives.SQLLoss "
+            f"(algo=sql, mopo_sql, mopo_td3bc or residual_sql), not {loss_class.__name__}; "
+            "remove algo.residual or use one of those"
+        )
+    return ResidualParams.from_dict(cfg["residual"], "algo.residual")
 
 
 def build_algorithm(
@@ -307,9 +329,10 @@ def build_algorithm(
     action_dim: int = 4,
     on_nonfinite: str = "stop",
     device: str | torch.device = "cpu",
+    base: torch.nn.Module | None = None,
 ) -> tuple[LossModule, Updater]:
     """The loss (with its networks, on ``device``) and its updater, from one reading of the
-    config.
+    config (``base``: the base controller of ``algo.residual``, see :func:`make_loss`).
 
     Example:
         >>> algo = {"name": "sql", "networks": {"hidden_sizes": [32, 32]},
@@ -319,7 +342,7 @@ def build_algorithm(
         ('SQLLoss', 4, ['critic', 'actor'])
     """
     spec = read_algo(algo)
-    loss = make_loss(spec, obs_stats, action_dim).to(device)
+    loss = make_loss(spec, obs_stats, action_dim, base).to(device)
     return loss, make_updater(loss, spec, on_nonfinite)
 
 
@@ -327,8 +350,13 @@ def make_loss(
     algo: AlgoSpec | Mapping | DictConfig,
     obs_stats: Mapping[str, Sequence[float]],
     action_dim: int = 4,
+    base: torch.nn.Module | None = None,
 ) -> LossModule:
     """Build the networks and the loss of an algorithm config, with γ set.
+
+    ``base``: with ``algo.residual``, the base controller the actor corrects (a module from
+    observations to scaled setpoints, e.g. the learned MPC); None builds a stand-in
+    (:class:`~flatness.models.residual.ZeroBase`), for checking a config.
 
     ``obs_stats`` (``{"mean": [...], "std": [...]}``, the train split's) sizes and feeds the
     networks' input normalisation. Actions are in ``[-1, 1]`` (see :mod:`flatness.models`).
@@ -348,7 +376,13 @@ def make_loss(
     recipe, net = spec.recipe, spec.networks
     loss_kwargs = {k: v for k, v in spec.loss.items() if k != "_target_"}
     build_actor = make_actor if recipe.actor == "deterministic" else make_tanh_normal_actor
-    networks: dict[str, Any] = {"actor_network": build_actor(obs_stats, action_dim, **net)}
+    if spec.residual is not None:
+        actor = make_residual_actor(
+            obs_stats, action_dim, bound=spec.residual.bound, base=base, **net
+        )
+    else:
+        actor = build_actor(obs_stats, action_dim, **net)
+    networks: dict[str, Any] = {"actor_network": actor}
     n = recipe.critics
     if isinstance(n, str):
         option, n = n, loss_kwargs.get(n, _default_option(recipe.loss_class, n))

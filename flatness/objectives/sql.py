@@ -93,6 +93,17 @@ class SQLLoss(LossModule):
             ``conf/algo/sql.yaml`` sets) or ``"l1"``.
         actor_q_aggregation (str): what the actor maximises: ``"mean"`` over the critics
             (SQL, default), ``"min"`` over them, or ``"first"`` critic only (TD3+BC).
+        bc_anchor (str): what the behaviour-cloning term pulls the actor's action towards:
+            ``"logged"`` (default), the logged action (TD3+BC; in a model-based batch the
+            logged rows only); ``"base"``, the action of the base controller that a residual
+            actor writes beside its own (``base_action``,
+            :class:`flatness.models.residual.ResidualNet`), on every row: the actor stays
+            near the controller it corrects instead of near the log.
+        bc_scale (float): the behaviour-cloning error is measured in units of ``bc_scale``
+            (``((a - anchor) / bc_scale)²``). Default 1, the scaled action's units. A
+            residual's room is its bound: with ``bc_scale`` = the bound (in scaled units) the
+            term is 1 at the bound, so that α weighs the value against the residual's room as
+            TD3+BC's α weighs it against the whole range (``algo.residual`` sets it so).
         delay_actor, delay_qvalue (bool): keep target copies of the actor / critics
             (default True; TD3's target networks).
         reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"`` over the batch.
@@ -163,6 +174,7 @@ class SQLLoss(LossModule):
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
         priority_weight: NestedKey = "priority_weight"
+        base_action: NestedKey = "base_action"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -170,6 +182,7 @@ class SQLLoss(LossModule):
     # Offline batches are independent transitions, not trajectories: one-step targets only.
     SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
     AGGREGATIONS = ("mean", "min", "first")
+    ANCHORS = ("logged", "base")
     IMPLS = ("auto", "batched", "vmap")
     LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
     out_keys = [
@@ -204,6 +217,8 @@ class SQLLoss(LossModule):
         noise_clip: float = 0.5,
         loss_function: str = "smooth_l1",
         actor_q_aggregation: str = "mean",
+        bc_anchor: str = "logged",
+        bc_scale: float = 1.0,
         delay_actor: bool = True,
         delay_qvalue: bool = True,
         reduction: str = "mean",
@@ -225,7 +240,9 @@ class SQLLoss(LossModule):
             critics,
             impl,
         )
+        self._check_bc(bc_anchor, bc_scale)
         super().__init__()
+        self.bc_anchor, self.bc_scale = bc_anchor, float(bc_scale)
         self.use_prioritized_weights = use_prioritized_weights
         self._in_keys = None
         self.num_qvalue_nets = int(num_qvalue_nets)
@@ -235,8 +252,7 @@ class SQLLoss(LossModule):
         self.loss_function = loss_function
         self.actor_q_aggregation = actor_q_aggregation
         self.reduction = reduction
-        self.delay_actor = delay_actor
-        self.delay_qvalue = delay_qvalue
+        self.delay_actor, self.delay_qvalue = delay_actor, delay_qvalue
         self.deactivate_vmap = deactivate_vmap
 
         for critic in critics if critics is not None else [qvalue_network]:
@@ -312,6 +328,17 @@ class SQLLoss(LossModule):
             )
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+
+    @classmethod
+    def _check_bc(cls, anchor, scale) -> None:
+        if anchor not in cls.ANCHORS:
+            raise ValueError(
+                f"bc_anchor must be one of {cls.ANCHORS} ('base': a residual actor's base "
+                f"controller), got {anchor!r}"
+            )
+        finite = isinstance(scale, int | float) and not isinstance(scale, bool)
+        if not (finite and math.isfinite(scale) and scale > 0):
+            raise ValueError(f"bc_scale must be a finite number > 0, got {scale!r}")
 
     def _check_critic(self, critic: TensorDictModule, actor: TensorDictModule) -> None:
         """A critic reads the action and an observation and writes the state-action value."""
@@ -446,13 +473,17 @@ class SQLLoss(LossModule):
 
     def _act(self, td: TensorDictBase, params: TensorDictBase) -> torch.Tensor:
         """The actor's action on ``td``'s observation with the given parameters."""
+        return self._act_td(td, params).get(self.tensor_keys.action)
+
+    def _act_td(self, td: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+        """What the actor writes on ``td``'s observation with the given parameters."""
         if self._actor_plan is not None:
             inputs = [td.get(k) for k in self._actor_plan.in_keys]
-            return run_plan(self._actor_plan, params, *inputs)
+            action = run_plan(self._actor_plan, params, *inputs)
+            return TensorDict({self.tensor_keys.action: action}, action.shape[:-1])
         actor_td = td.select(*self.actor_network.in_keys, strict=False)
         with params.to_module(self.actor_network, preserve_module_state=False):
-            actor_td = self.actor_network(actor_td)
-        return actor_td.get(self.tensor_keys.action)
+            return self.actor_network(actor_td)
 
     def _aggregate(self, q: torch.Tensor) -> torch.Tensor:
         """What the actor maximises, from the ``[N, *batch]`` critic values."""
@@ -506,16 +537,28 @@ class SQLLoss(LossModule):
         ``lmbd``, ``q_policy`` and ``q_policy_spread``.
         """
         weights = self._maybe_get_priority_weight(tensordict)
-        policy_action = self._act(tensordict, self.actor_network_params)
+        actor_td = self._act_td(tensordict, self.actor_network_params)
+        policy_action = actor_td.get(self.tensor_keys.action)
         # the critics' parameters are detached: this loss trains the actor only
         q = self._q_values(
             tensordict, policy_action, self._cached_detach_qvalue_network_params
         )  # [N, batch]
         q_agg = self._aggregate(q)
         lmbd = self.alpha / q_agg.abs().mean().detach()
-        bc = (policy_action - tensordict.get(self.tensor_keys.action)).pow(2)
+        if self.bc_anchor == "base":  # a residual actor: near its base controller's action
+            anchor = actor_td.get(self.tensor_keys.base_action, None)
+            if anchor is None:
+                raise ValueError(
+                    f"bc_anchor='base' needs an actor that writes "
+                    f"{self.tensor_keys.base_action!r} (a residual actor); this one writes "
+                    f"{list(actor_td.keys())}"
+                )
+        else:
+            anchor = tensordict.get(self.tensor_keys.action)
+        bc = ((policy_action - anchor.detach()) / self.bc_scale).pow(2)
         bc = bc.mean(-1) if bc.ndim > q_agg.ndim else bc  # mean over the action dims
-        logged = tensordict.get("logged", None)  # model-based batches: clone the log only
+        logged = tensordict.get("logged", None) if self.bc_anchor == "logged" else None
+        # model-based batches: clone the log only
         if logged is not None:
             mask = logged.reshape(bc.shape).to(bc.dtype)
             bc = bc * mask / mask.mean().clamp_min(1e-6)

@@ -1,0 +1,15 @@
+# @package _global_
+# A residual on the learned MPC (algo=residual_sql): the recommended controller of
+# experiment=recommended plus a bounded correction learned by model-based SQL. The residual's
+# critics score setpoints, so the MDP's action is the absolute setpoint (the MPC's own output);
+# `flatness-train experiment=residual`.
+defaults:
+  - override /mdp: history
+  - override /model: offset_free
+  - override /algo: residual_sql
+
+mdp:
+  history: 28           # model.offset_free.lags + ar_order: what the MPC's observer reads
+  action: absolute      # the residual adds to the MPC's setpoints
+train:
+  steps: 10000          # as the model-based rows of the README's table
