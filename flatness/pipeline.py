@@ -149,7 +149,9 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
 
 def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
     """The learned MPC (``algo=mpc``, or the base of ``algo.residual``) reads the
-    disturbance off the history MDP's frames: enough of them; it writes setpoints."""
+    disturbance off the history MDP's frames: enough of them. (The MPC reads the setpoints
+    in force from the frames and writes setpoints whatever ``mdp.action`` is; a residual's
+    critics score setpoints, so it needs ``mdp.action=absolute``.)"""
     request, of = settings.dataset, settings.model.offset_free
     need = of.lags + of.ar_order
     if request.mdp != "history":
@@ -163,10 +165,11 @@ def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
             f"model.offset_free.ar_order = {need} frames; mdp.history={request.history} is "
             f"shorter: set mdp.history={need} (experiment=recommended does)"
         )
-    if request.action != "absolute":
+    if what != "algo=mpc" and request.action != "absolute":  # the critics score setpoints
         raise ConfigError(
-            f"{what} writes setpoints, not increments: mdp.action={request.action}; use "
-            "mdp.action=absolute"
+            f"{what}: the residual corrects the MPC's setpoints, which its critics score, not "
+            f"increments: mdp.action={request.action}; use mdp.action=absolute "
+            "(experiment=residual sets it)"
         )
 
 
