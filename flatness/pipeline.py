@@ -154,16 +154,17 @@ def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
     critics score setpoints, so it needs ``mdp.action=absolute``.)"""
     request, of = settings.dataset, settings.model.offset_free
     need = of.lags + of.ar_order
+    experiment = "experiment=recommended" if what == "algo=mpc" else "experiment=residual"
     if request.mdp != "history":
         raise ConfigError(
             f"{what} needs mdp=history (frames of flatness, setpoints and positions), got "
-            f"mdp={request.mdp}; use experiment=recommended or add mdp=history mdp.history={need}"
+            f"mdp={request.mdp}; use {experiment} or add mdp=history mdp.history={need}"
         )
     if request.history < need:
         raise ConfigError(
             f"{what} estimates the disturbance from the last model.offset_free.lags + "
             f"model.offset_free.ar_order = {need} frames; mdp.history={request.history} is "
-            f"shorter: set mdp.history={need} (experiment=recommended does)"
+            f"shorter: set mdp.history={need} ({experiment} does)"
         )
     if what != "algo=mpc" and request.action != "absolute":  # the critics score setpoints
         raise ConfigError(

@@ -76,6 +76,8 @@ def test_every_conf_file_composes_and_passes_the_checks(tmp_path, group, name):
     extra = ["data.path=somewhere.csv"] if (group, name) == ("data", "historian") else []
     if (group, name) == ("algo", "mpc"):  # it reads the history MDP's frames (test_mpc.py)
         extra = ["mdp=history", "mdp.history=28"]
+    if (group, name) == ("algo", "residual_sql"):  # an MPC base; critics score setpoints
+        extra = ["mdp=history", "mdp.history=28", "mdp.action=absolute"]
     cfg = compose_cfg(tmp_path, f"{group}={name}", *extra)
     if group != "logger" or name in ("csv", "none"):  # other loggers need their packages
         check_config(cfg)
