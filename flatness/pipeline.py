@@ -224,6 +224,64 @@ def check_resume(saved: dict[str, Any], current: dict[str, Any]) -> None:
 
 def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> dict[str, Any]:
     """The whole job; returns the summary (also written to ``summary.json``)."""
+    return run_job(start_job(settings, run_dir, progress), progress)
+
+
+def run_job(job: Job, progress: bool = True) -> dict[str, Any]:
+    """A started run's training loop (alone) and its end; returns the summary."""
+    settings = job.settings
+    if job.agent.updater is None:  # an MPC, designed rather than trained
+        job.metrics.write()
+        return finish_job(job, job.agent.seconds, progress)
+    loop = Loop(
+        job.agent.updater,
+        job.agent.sample,
+        settings.schedule,
+        job.curve_row,
+        job.run,
+        job.snapshot,
+        job.logger,
+        desc=f"{settings.algo.name} seed {settings.seed}",
+        progress=progress,
+    )
+    return finish_job(job, loop.run(job.start, job.metrics), progress)
+
+
+@dataclass
+class Job:
+    """One run between its start (:func:`start_job`: everything up to the training loop)
+    and its end (:func:`finish_job`: the comparison, ``policy.pt``, ``summary.json``), so
+    that the loop itself can be a lone run's (:func:`train`) or a population's
+    (:mod:`flatness.population`)."""
+
+    settings: RunSettings
+    run: RunDir
+    path: Path
+    td: Any
+    meta: dict[str, Any]
+    model: Any
+    model_metrics: Any
+    model_info: Any
+    agent: Any
+    evaluator: Evaluator
+    logger: Any
+    metrics: Metrics
+    start: int  # the update the loop starts after (a resumed run's checkpoint)
+    t_start: float
+
+    def curve_row(self, step: int) -> dict[str, Any]:
+        """The learning curve's row after ``step`` updates."""
+        return self.evaluator.curve_row(self.agent.policy(), step)
+
+    def snapshot(self) -> dict[str, Any]:
+        """What a checkpoint holds besides the update count and the metrics."""
+        return {"config": self.settings.config, **self.agent.state()}
+
+
+def start_job(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> Job:
+    """A run up to its training loop: config.yaml, the dataset, the evaluation model, the
+    algorithm (restored from its checkpoint with ``resume=true``) and the learning curve's
+    first point."""
     t_start = time.perf_counter()
     run = RunDir(run_dir)
     checkpoint = None
@@ -249,11 +307,36 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
     )
     log = settings.logger
     logger = make_logger(log.backend, log.project, log.kwargs or {}, run.path)
-    metrics, train_seconds = _training(
-        settings, agent, evaluator, run, checkpoint, logger, progress
+    metrics, start = Metrics(run / METRICS), 0
+    if checkpoint is not None and agent.updater is not None:
+        agent.restore(checkpoint)
+        metrics, start = Metrics(run / METRICS, checkpoint["metrics"]), checkpoint["step"]
+    else:
+        metrics.add(evaluator.curve_row(agent.policy(), 0))
+    return Job(
+        settings,
+        run,
+        path,
+        td,
+        meta,
+        model,
+        model_metrics,
+        model_info,
+        agent,
+        evaluator,
+        logger,
+        metrics,
+        start,
+        t_start,
     )
-    clone, clone_note = behaviour_clone(settings, td, meta, evaluator, progress)
-    info = policy_info(settings, run, meta, td)
+
+
+def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[str, Any]:
+    """The end of a trained run: the behaviour clone where the data wants one, the final
+    comparison, ``policy.pt``, the traces and ``summary.json``; returns the summary."""
+    settings, run, agent, evaluator = job.settings, job.run, job.agent, job.evaluator
+    clone, clone_note = behaviour_clone(settings, job.td, job.meta, evaluator, progress)
+    info = policy_info(settings, run, job.meta, job.td)
     limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
     limited = agent.policy(limits["max_rate"]) if limits else None
     final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited)
@@ -261,49 +344,21 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
         final["clone_note"] = clone_note
     if traces:
         run.write_traces(traces)
-    agent.save_policy(run / POLICY, info, meta)
+    agent.save_policy(run / POLICY, info, job.meta)
     trace_info = evaluator.trace_info(traces) if traces else None
     summary = make_summary(
         settings,
         run,
-        path,
-        (model_metrics, model_info),
-        metrics,
+        job.path,
+        (job.model_metrics, job.model_info),
+        job.metrics,
         agent.updater,
         (final, curve_pi, trace_info),
     )
-    summary["seconds"] = {"total": time.perf_counter() - t_start, "training": train_seconds}
+    summary["seconds"] = {"total": time.perf_counter() - job.t_start, "training": train_seconds}
     run.write_json(SUMMARY, summary)
-    close_logger(logger)
+    close_logger(job.logger)
     return summary
-
-
-def _training(
-    settings: RunSettings, agent, evaluator: Evaluator, run: RunDir, checkpoint, logger, progress
-):
-    """The training loop (resumed from ``checkpoint``), its learning curve in ``metrics.csv``;
-    an MPC, designed rather than trained, gets the curve's one point. ``(metrics, seconds)``."""
-    metrics, start = Metrics(run / METRICS), 0
-    if checkpoint is not None and agent.updater is not None:
-        agent.restore(checkpoint)
-        metrics, start = Metrics(run / METRICS, checkpoint["metrics"]), checkpoint["step"]
-    else:
-        metrics.add(evaluator.curve_row(agent.policy(), 0))
-    if agent.updater is None:
-        metrics.write()
-        return metrics, agent.seconds
-    loop = Loop(
-        agent.updater,
-        agent.sample,
-        settings.schedule,
-        lambda step: evaluator.curve_row(agent.policy(), step),
-        run,
-        lambda: {"config": settings.config, **agent.state()},
-        logger,
-        desc=f"{settings.algo.name} seed {settings.seed}",
-        progress=progress,
-    )
-    return metrics, loop.run(start, metrics)
 
 
 def behaviour_clone(

@@ -63,6 +63,35 @@ def _failure(err: BaseException) -> tuple[str, int | None]:
     return f"{type(err).__name__}: {err}", None
 
 
+def resume_without_run(run: RunDir) -> None:
+    """resume=true where no run was ever started: take Hydra's fresh directory away again
+    and say what to do."""
+    # no run was ever started here (its config.yaml comes first, before any checkpoint):
+    # Hydra has just made this directory; take it away again rather than leave a stray
+    run.remove_if_fresh()
+    print(
+        f"flatness-train: config error: resume=true but {run.path} holds no run to "
+        "continue (no config.yaml, no checkpoints); point hydra.run.dir at the run "
+        "directory, or start it afresh without resume=true",
+        file=sys.stderr,
+    )
+
+
+def fail(run: RunDir, overrides: list[str], err: BaseException, tb: str) -> int | None:
+    """Record a failed job in its ``status.json`` (the traceback too where it is not a user
+    error) and say so; returns its exit code (None: not a user error)."""
+    message, code = _failure(err)
+    extra = {} if code is not None else {"traceback": tb}
+    run.write_status("failed", overrides, error=message, **extra)
+    print(
+        f"flatness-train: {message}"
+        if code is not None
+        else f"flatness-train: job {run.path} failed: {message}",
+        file=sys.stderr,
+    )
+    return code
+
+
 @hydra_command
 def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
@@ -70,15 +99,7 @@ def main(cfg: DictConfig) -> None:
     multirun = hc.mode == RunMode.MULTIRUN
     overrides = list(hc.overrides.task)
     if cfg.resume and not run.has_config():
-        # no run was ever started here (its config.yaml comes first, before any checkpoint):
-        # Hydra has just made this directory; take it away again rather than leave a stray
-        run.remove_if_fresh()
-        print(
-            f"flatness-train: config error: resume=true but {run.path} holds no run to "
-            "continue (no config.yaml, no checkpoints); point hydra.run.dir at the run "
-            "directory, or start it afresh without resume=true",
-            file=sys.stderr,
-        )
+        resume_without_run(run)
         if not multirun:
             sys.exit(2)
         return
@@ -86,17 +107,11 @@ def main(cfg: DictConfig) -> None:
     try:
         summary = train(run_settings(cfg), run.path)
     except Exception as err:
-        message, code = _failure(err)
-        extra = {} if code is not None else {"traceback": traceback.format_exc()}
-        run.write_status("failed", overrides, error=message, **extra)
-        if code is None and not multirun:
+        if not multirun and _failure(err)[1] is None:
+            message, _ = _failure(err)
+            run.write_status("failed", overrides, error=message, traceback=traceback.format_exc())
             raise
-        print(
-            f"flatness-train: {message}"
-            if code is not None
-            else f"flatness-train: job {run.path} failed: {message}",
-            file=sys.stderr,
-        )
+        code = fail(run, overrides, err, traceback.format_exc())
         if not multirun:
             sys.exit(code)
         return
