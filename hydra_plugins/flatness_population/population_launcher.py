@@ -15,7 +15,6 @@ This module stays light (Hydra imports every plugin when any Hydra app starts); 
 in :mod:`flatness.cli.population`.
 """
 
-
 from collections.abc import Sequence
 from dataclasses import dataclass
 
