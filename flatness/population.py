@@ -32,6 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
+from torchrl.data import RandomSampler
 from tqdm import tqdm
 
 from flatness.objectives.population import MemberRandom, Population, population_blocker
@@ -63,6 +65,56 @@ def _compact(obj: Any) -> Any:
     return obj
 
 
+class SharedSampler:
+    """The members' batches, ``[K, batch]``, each drawn as its lone run draws it.
+
+    Where every member samples uniformly (TorchRL's ``RandomSampler``) from the same
+    dataset split, the members share one storage (:meth:`share`: the first member's; the
+    others' copies are let go) and a step is K index draws, each from the member's own
+    generator exactly as ``RandomSampler`` draws it, and one gather for all. Otherwise each
+    member's own ``sample()`` is called and the batches are stacked.
+    """
+
+    def __init__(self, jobs: Sequence[Job]) -> None:
+        self.jobs = list(jobs)
+        agents = [j.agent for j in self.jobs]
+        first = agents[0].buffer
+        self.shared = all(
+            isinstance(a.buffer.sampler, RandomSampler)
+            and a.buffer._storage is first._storage
+            and a.buffer.batch_size == first.batch_size
+            for a in agents
+        )
+        self.storage, self.batch_size = first._storage, first.batch_size
+
+    @staticmethod
+    def share(jobs: Sequence[Job]) -> None:
+        """Let members of the same dataset, split and buffer options use one storage."""
+        by_data: dict[tuple, Any] = {}
+        for job in jobs:
+            buffer, s = job.agent.buffer, job.settings
+            if not isinstance(buffer.sampler, RandomSampler):
+                continue
+            key = (str(job.path), s.schedule.in_memory, str(s.device), buffer.batch_size)
+            storage = by_data.setdefault(key, buffer._storage)
+            if buffer._storage is not storage:
+                buffer._storage = storage
+
+    def sample(self, members: Sequence[int]) -> TensorDictBase:
+        if not self.shared:
+            return torch.stack([self.jobs[k].agent.sample() for k in members])
+        n, b = len(self.storage), self.batch_size
+        index = []
+        for k in members:
+            g = self.jobs[k].agent.generator
+            index.append(torch.randint(0, n, (b,), generator=g, device=g.device))
+        index = torch.stack(index)  # [K, batch]
+        batch = self.storage.get(index.reshape(-1).to(self.storage.device))
+        batch = batch.reshape(len(members), b)
+        batch.set("index", index)
+        return batch
+
+
 class PopulationLoop:
     """:class:`flatness.training.Loop` for the members of one population: the same
     schedule, the same rows in each member's ``metrics.csv``, the same checkpoints, with
@@ -85,6 +137,7 @@ class PopulationLoop:
         self.members = [_Member(job, last_checkpoint=job.start) for job in jobs]
         self.population, self.schedule = population, schedule
         self.desc, self.progress = desc, progress
+        self.sampler = SharedSampler(jobs)
 
     def run(self, start: int) -> float:
         """Updates ``start + 1 .. steps`` of every member; returns the seconds."""
@@ -101,7 +154,7 @@ class PopulationLoop:
         )
         t0 = time.perf_counter()
         for step in range(start + 1, s.steps + 1):
-            batch = torch.stack([self.members[k].job.agent.sample() for k in pop.active])
+            batch = self.sampler.sample(pop.active)
             out = pop.update(batch)
             for k, terms in pop.member_terms(out).items():
                 if terms is not None:
@@ -187,6 +240,7 @@ def train_population(
             alone[i] = job
             continue
         jobs[i] = job
+        SharedSampler.share(list(jobs.values()))  # one copy of the data, not K
     for group in _groups(jobs, settings):
         _train_group([jobs[i] for i in group], [states[i] for i in group], group, results, progress)
     for i, job in alone.items():  # as its lone run, from the random state it started with

@@ -454,7 +454,7 @@ class Population:
 
     def _error(self, i, terms, groups, grads) -> NonFiniteError:
         bad_terms = {
-            t: float(terms[t][i])
+            t: float(terms[t][i].detach())
             for g in groups
             for t in g.terms
             if not torch.isfinite(terms[t][i])
