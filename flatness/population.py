@@ -68,24 +68,34 @@ def _compact(obj: Any) -> Any:
 class SharedSampler:
     """The members' batches, ``[K, batch]``, each drawn as its lone run draws it.
 
-    Where every member samples uniformly (TorchRL's ``RandomSampler``) from the same
-    dataset split, the members share one storage (:meth:`share`: the first member's; the
-    others' copies are let go) and a step is K index draws, each from the member's own
-    generator exactly as ``RandomSampler`` draws it, and one gather for all. Otherwise each
-    member's own ``sample()`` is called and the batches are stacked.
+    Members that sample uniformly (TorchRL's ``RandomSampler``) from the same dataset split
+    share one storage (:meth:`share`: the first member's; the others' copies are let go):
+    a step is then K index draws, each from the member's own generator exactly as
+    ``RandomSampler`` draws it, and one gather for all (:meth:`of_jobs`; None where the
+    members' buffers are not so, and each member's own ``sample()`` is stacked instead).
+
+    Args:
+        storage: the shared storage (a :class:`~flatness.data.replay.GatherStorage`).
+        batch_size: rows per member.
+        generators: each member's generator, by member index.
     """
 
-    def __init__(self, jobs: Sequence[Job]) -> None:
-        self.jobs = list(jobs)
-        agents = [j.agent for j in self.jobs]
-        first = agents[0].buffer
-        self.shared = all(
-            isinstance(a.buffer.sampler, RandomSampler)
-            and a.buffer._storage is first._storage
-            and a.buffer.batch_size == first.batch_size
-            for a in agents
+    def __init__(self, storage, batch_size: int, generators: Sequence[torch.Generator]) -> None:
+        self.storage, self.batch_size, self.generators = storage, batch_size, list(generators)
+
+    @classmethod
+    def of_jobs(cls, jobs: Sequence[Job]) -> SharedSampler | None:
+        buffers = [j.agent.buffer for j in jobs]
+        first = buffers[0]
+        shared = all(
+            isinstance(b.sampler, RandomSampler)
+            and b._storage is first._storage
+            and b.batch_size == first.batch_size
+            for b in buffers
         )
-        self.storage, self.batch_size = first._storage, first.batch_size
+        if not shared:
+            return None
+        return cls(first._storage, first.batch_size, [j.agent.generator for j in jobs])
 
     @staticmethod
     def share(jobs: Sequence[Job]) -> None:
@@ -101,12 +111,10 @@ class SharedSampler:
                 buffer._storage = storage
 
     def sample(self, members: Sequence[int]) -> TensorDictBase:
-        if not self.shared:
-            return torch.stack([self.jobs[k].agent.sample() for k in members])
         n, b = len(self.storage), self.batch_size
         index = []
         for k in members:
-            g = self.jobs[k].agent.generator
+            g = self.generators[k]
             index.append(torch.randint(0, n, (b,), generator=g, device=g.device))
         index = torch.stack(index)  # [K, batch]
         batch = self.storage.get(index.reshape(-1).to(self.storage.device))
@@ -137,7 +145,7 @@ class PopulationLoop:
         self.members = [_Member(job, last_checkpoint=job.start) for job in jobs]
         self.population, self.schedule = population, schedule
         self.desc, self.progress = desc, progress
-        self.sampler = SharedSampler(jobs)
+        self.sampler = SharedSampler.of_jobs(jobs)
 
     def run(self, start: int) -> float:
         """Updates ``start + 1 .. steps`` of every member; returns the seconds."""
@@ -154,7 +162,7 @@ class PopulationLoop:
         )
         t0 = time.perf_counter()
         for step in range(start + 1, s.steps + 1):
-            batch = self.sampler.sample(pop.active)
+            batch = self._sample(pop.active)
             out = pop.update(batch)
             for k, terms in pop.member_terms(out).items():
                 if terms is not None:
@@ -181,6 +189,11 @@ class PopulationLoop:
         for k in pop.active:
             self.members[k].job.metrics.write()
         return time.perf_counter() - t0
+
+    def _sample(self, members: list[int]) -> TensorDictBase:
+        if self.sampler is not None:
+            return self.sampler.sample(members)
+        return torch.stack([self.members[k].job.agent.sample() for k in members])
 
     def _after_update(self, k: int, step: int) -> None:
         """A member's logging, evaluation and checkpoint after ``step``, as a lone run's."""

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -292,3 +293,14 @@ def test_a_killed_population_resumes_to_the_uninterrupted_result(sweeps):
     out = cli(*common, "resume=true", env=sweeps["env"])
     assert out.returncode == 0, out.stderr[-3000:]
     assert_same_runs(killed, sweeps["population"], jobs=["0", "1"])
+
+
+@pytest.mark.slow  # about 30 s: five processes start
+def test_the_population_benchmark_runs(capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_population
+
+    medians = bench_population.main(["--tiny", "--no-d3rlpy", "--members", "2"])
+    out = capsys.readouterr().out
+    assert "GEMM rate" in out and "population K=2, 1 process" in out
+    assert len(medians) == 3 and all(rate > 0 for rate in medians.values())
