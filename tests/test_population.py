@@ -87,12 +87,19 @@ def close(row_a: dict, row_b: dict) -> bool:
 CFGS = [algo(20.0, 0.2), algo(2.5, 0.1), algo(0.5, 0.3)]
 
 
-def test_a_population_gives_its_lone_runs_numbers():
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"num_qvalue_nets": 2, "actor_q_aggregation": "first"}, {"actor_q_aggregation": "min"}],
+    ids=["sql", "td3bc-as-sql", "min"],
+)
+def test_a_population_gives_its_lone_runs_numbers(options):
     """K = 3 members of different seeds, α and policy noise, 200 updates on their own
-    batches: every update's terms and the final weights are those of the lone runs."""
+    batches: every update's terms and the final weights are those of the lone runs (SQL;
+    TD3+BC as SQLLoss computes it; the ensemble minimum)."""
+    cfgs = [{**c, "loss": {**c["loss"], **options}} for c in CFGS]
     data = [batches(s) for s in range(3)]
-    lone_runs = [lone(s, CFGS[s], data[s]) for s in range(3)]
-    members = [member(s, CFGS[s]) for s in range(3)]
+    lone_runs = [lone(s, cfgs[s], data[s]) for s in range(3)]
+    members = [member(s, cfgs[s]) for s in range(3)]
     pop = Population([m[0] for m in members], [m[1] for m in members], [m[2] for m in members])
     for i in range(STEPS):
         step = pop.update(torch.stack([data[s][i] for s in range(3)]))
