@@ -205,6 +205,7 @@ def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
     ]
     assert groups_of(keys) == [[0, 1, 2], [3], [4]]
     assert groups_of(keys, max_members=2) == [[0, 1], [2], [3], [4]]
+    assert groups_of(keys, n_jobs=2) == [[0, 1], [2], [3], [4]]  # split to fill 2 processes
 
 
 # ----------------------------------------------------------- the launcher, end to end

@@ -52,19 +52,26 @@ def group_key(task_cfg: DictConfig) -> str:
     return repr(sorted((k, repr(v)) for k, v in flat.items() if k not in GROUPED_KEYS))
 
 
-def groups_of(keys: list[str], max_members: int = 0) -> list[list[int]]:
-    """Job indices grouped by equal keys, in order; at most ``max_members`` per group.
+def groups_of(keys: list[str], max_members: int = 0, n_jobs: int = 1) -> list[list[int]]:
+    """Job indices grouped by equal keys, in order; at most ``max_members`` per group, or,
+    with ``max_members=0`` and ``n_jobs > 1``, each group split into ``n_jobs`` nearly equal
+    parts (so that the populations side by side share the work).
 
     Example:
         >>> groups_of(["a", "b", "a", "a"], max_members=2)
         [[0, 2], [3], [1]]
+        >>> groups_of(["a"] * 5, n_jobs=2)
+        [[0, 1, 2], [3, 4]]
     """
     by_key: dict[str, list[int]] = {}
     for i, key in enumerate(keys):
         by_key.setdefault(key, []).append(i)
     out = []
     for members in by_key.values():
-        size = max_members if max_members > 0 else len(members)
+        if max_members > 0:
+            size = max_members
+        else:
+            size = -(-len(members) // max(1, n_jobs))
         out += [members[j : j + size] for j in range(0, len(members), size)]
     return out
 
@@ -107,7 +114,8 @@ def launch(launcher, job_overrides, initial_job_idx: int) -> list[JobReturn]:
             jobs.append(_job(launcher, list(overrides), initial_job_idx + i))
     finally:
         HydraConfig.instance().cfg = saved
-    groups = groups_of([group_key(task) for task, _, _ in jobs], launcher.max_members)
+    keys = [group_key(task) for task, _, _ in jobs]
+    groups = groups_of(keys, launcher.max_members, launcher.n_jobs)
     log.info(f"Launching {len(jobs)} jobs as {len(groups)} population(s)")
     work = []
     for group in groups:

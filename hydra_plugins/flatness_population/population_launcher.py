@@ -3,13 +3,15 @@ trained together, one process per group (:mod:`flatness.population`).
 
     flatness-train -m experiment=paper_fig3b hydra/launcher=population
 
-The jobs of the sweep are grouped by their config with the keys of :data:`GROUPED_KEYS`
-taken out (a seed, α, the policy noise and its clip): each group trains as one population,
+The jobs of the sweep are grouped by their config with the grouped keys
+taken out (the seed, α, the policy noise and its clip): each group trains as one population,
 every job's run directory written as its lone run writes it. ``max_members`` splits a large
-group into populations of at most that many; ``n_jobs`` runs that many populations side by
-side in worker processes (``threads`` torch threads each), as ``hydra/launcher=local`` runs
-lone jobs. Jobs that cannot share an update (another algorithm, model rollouts, ...) train
-alone inside their group's process.
+group into populations of at most that many (by default a group is split into ``n_jobs``
+parts); ``n_jobs`` runs that many populations side by side in worker processes (``threads``
+torch threads each), as ``hydra/launcher=local`` runs lone jobs; on 2 cores
+``hydra.launcher.n_jobs=2 hydra.launcher.threads=1`` is the faster arrangement. Jobs that
+cannot share an update (another algorithm, model rollouts, ...) train alone inside their
+group's process. The keys that group are ``flatness.cli.population.GROUPED_KEYS``.
 
 This module stays light (Hydra imports every plugin when any Hydra app starts); the work is
 in :mod:`flatness.cli.population`.
@@ -25,7 +27,7 @@ from hydra.plugins.launcher import Launcher
 @dataclass
 class PopulationLauncherConf:
     _target_: str = "hydra_plugins.flatness_population.population_launcher.PopulationLauncher"
-    max_members: int = 0  # members per population at most (0: the whole group)
+    max_members: int = 0  # members per population at most (0: a group, split in n_jobs parts)
     n_jobs: int = 1  # populations side by side, each in its own process (1: in this one)
     threads: int = 0  # torch threads per population (0: torch's default; n_jobs > 1: 1)
 
