@@ -24,7 +24,6 @@ error) fails alone.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,12 +33,11 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import RandomSampler
-from tqdm import tqdm
 
 from flatness.objectives.population import MemberRandom, Population, population_blocker
 from flatness.pipeline import Job, RunSettings, finish_job, run_job, start_job
 from flatness.runs import save_checkpoint
-from flatness.training import HALT_ENV, ScheduleParams
+from flatness.training import HALT_ENV, ScheduleParams, log_row, progress_bar, train_row
 
 
 @dataclass
@@ -98,17 +96,14 @@ class SharedSampler:
         return cls(first._storage, first.batch_size, [j.agent.generator for j in jobs])
 
     @staticmethod
-    def share(jobs: Sequence[Job]) -> None:
-        """Let members of the same dataset, split and buffer options use one storage."""
-        by_data: dict[tuple, Any] = {}
-        for job in jobs:
-            buffer, s = job.agent.buffer, job.settings
-            if not isinstance(buffer.sampler, RandomSampler):
-                continue
-            key = (str(job.path), s.schedule.in_memory, str(s.device), buffer.batch_size)
-            storage = by_data.setdefault(key, buffer._storage)
-            if buffer._storage is not storage:
-                buffer._storage = storage
+    def share(job: Job, storages: dict[tuple, Any]) -> None:
+        """Let ``job``'s buffer use the storage of an earlier member of the same dataset,
+        split and buffer options (``storages``, filled as members come), its own copy let go."""
+        buffer, s = job.agent.buffer, job.settings
+        if not isinstance(buffer.sampler, RandomSampler):
+            return
+        key = (str(job.path), s.schedule.in_memory, str(s.device), buffer.batch_size)
+        buffer._storage = storages.setdefault(key, buffer._storage)
 
     def sample(self, members: Sequence[int]) -> TensorDictBase:
         n, b = len(self.storage), self.batch_size
@@ -151,15 +146,7 @@ class PopulationLoop:
         """Updates ``start + 1 .. steps`` of every member; returns the seconds."""
         s, pop = self.schedule, self.population
         halt = int(os.environ.get(HALT_ENV, "0") or 0)
-        bar = tqdm(
-            total=s.steps,
-            initial=start,
-            desc=self.desc,
-            unit="upd",
-            file=sys.stderr,
-            disable=not self.progress,
-            mininterval=1.0,
-        )
+        bar = progress_bar(s, start, self.desc, self.progress)
         t0 = time.perf_counter()
         for step in range(start + 1, s.steps + 1):
             batch = self._sample(pop.active)
@@ -175,6 +162,8 @@ class PopulationLoop:
                 err.checkpoint = (m.job.run.checkpoint, m.last_checkpoint)
                 m.error = err
                 m.job.metrics.write()
+            if step % s.checkpoint_every == 0 or step == s.steps:
+                pop.sync()  # the members' own optimisers hold their state for the checkpoints
             for k in pop.active:
                 self._after_update(k, step)
             bar.update(1)
@@ -200,31 +189,19 @@ class PopulationLoop:
         s, m = self.schedule, self.members[k]
         metrics = m.job.metrics
         if step % s.log_every == 0:
-            row = {"step": step, "kind": "train"}
-            row.update({n: float(v) / m.count for n, v in m.sums.items()})
-            if m.job.agent.updater.skipped:
-                row["skipped_batches"] = m.job.agent.updater.skipped
-            self._log(m, row)
+            row = train_row(step, m.sums, m.count, m.job.agent.updater.skipped)
+            log_row(metrics, m.job.logger, row)
             m.sums, m.count = {}, 0
         if step % s.eval_every == 0 or step == s.steps:
             with self.population.random.use(k):
-                self._log(m, m.job.curve_row(step))
+                log_row(metrics, m.job.logger, m.job.curve_row(step))
         if step % s.log_every == 0 or step % s.eval_every == 0:
             metrics.write()
-        if step % s.checkpoint_every == 0 or step == s.steps:
-            self.population.sync()
+        if step % s.checkpoint_every == 0 or step == s.steps:  # synced by run()
             with self.population.random.use(k):
                 state = {"step": step, **m.job.snapshot(), "metrics": metrics.rows}
             save_checkpoint(m.job.run.checkpoint, _compact(state))
             m.last_checkpoint = step
-
-    @staticmethod
-    def _log(m: _Member, row: dict[str, Any]) -> None:
-        m.job.metrics.add(row)
-        if m.job.logger is not None:
-            for name, v in row.items():
-                if name not in ("step", "kind") and isinstance(v, int | float):
-                    m.job.logger.log_scalar(name, v, step=row["step"])
 
 
 def train_population(
@@ -236,6 +213,7 @@ def train_population(
     jobs: dict[int, Job] = {}
     states: dict[int, dict[str, torch.Tensor]] = {}
     alone: dict[int, Job] = {}
+    storages: dict[tuple, Any] = {}  # one copy of each dataset split, not K
     for i, (s, run_dir) in enumerate(zip(settings, run_dirs, strict=True)):
         try:
             job = start_job(s, run_dir, progress)
@@ -253,7 +231,7 @@ def train_population(
             alone[i] = job
             continue
         jobs[i] = job
-        SharedSampler.share(list(jobs.values()))  # one copy of the data, not K
+        SharedSampler.share(job, storages)
     for group in _groups(jobs, settings):
         _train_group([jobs[i] for i in group], [states[i] for i in group], group, results, progress)
     for i, job in alone.items():  # as its lone run, from the random state it started with

@@ -97,15 +97,7 @@ class Loop:
         """Updates ``start + 1 .. steps``, appending to ``metrics``; returns the seconds."""
         s = self.schedule
         halt = int(os.environ.get(HALT_ENV, "0") or 0)
-        bar = tqdm(
-            total=s.steps,
-            initial=start,
-            desc=self.desc,
-            unit="upd",
-            file=sys.stderr,
-            disable=not self.progress,
-            mininterval=1.0,
-        )
+        bar = progress_bar(s, start, self.desc, self.progress)
         last_eval = next(
             (r["eval_return"] for r in reversed(metrics.rows) if "eval_return" in r), None
         )
@@ -123,8 +115,8 @@ class Loop:
                 for k, v in out.items():  # summed as tensors: no device sync per update
                     sums[k] = sums[k] + v if k in sums else v
             if step % s.log_every == 0:
-                row = self._train_row(step, sums, count)
-                self._log(metrics, row)
+                row = train_row(step, sums, count, self.updater.skipped)
+                log_row(metrics, self.logger, row)
                 sums, count = {}, 0
                 shown = {k: f"{v:.3g}" for k, v in row.items() if k.startswith("loss_")}
                 if last_eval is not None:
@@ -133,7 +125,7 @@ class Loop:
             if step % s.eval_every == 0 or step == s.steps:
                 row = self.evaluate(step)
                 last_eval = row.get("eval_return")
-                self._log(metrics, row)
+                log_row(metrics, self.logger, row)
             if step % s.log_every == 0 or step % s.eval_every == 0:
                 metrics.write()
             if step % s.checkpoint_every == 0 or step == s.steps:
@@ -149,16 +141,34 @@ class Loop:
         metrics.write()
         return time.perf_counter() - t0
 
-    def _train_row(self, step: int, sums: dict[str, torch.Tensor], count: int) -> dict:
-        row = {"step": step, "kind": "train"}
-        row.update({k: float(v) / count for k, v in sums.items()})
-        if self.updater.skipped:
-            row["skipped_batches"] = self.updater.skipped
-        return row
 
-    def _log(self, metrics: Metrics, row: dict[str, Any]) -> None:
-        metrics.add(row)
-        if self.logger is not None:
-            for k, v in row.items():
-                if k not in ("step", "kind") and isinstance(v, int | float):
-                    self.logger.log_scalar(k, v, step=row["step"])
+def progress_bar(schedule: ScheduleParams, start: int, desc: str, progress: bool) -> tqdm:
+    """The training's progress bar (updates ``start`` .. ``schedule.steps``, on stderr)."""
+    return tqdm(
+        total=schedule.steps,
+        initial=start,
+        desc=desc,
+        unit="upd",
+        file=sys.stderr,
+        disable=not progress,
+        mininterval=1.0,
+    )
+
+
+def train_row(step: int, sums: dict[str, torch.Tensor], count: int, skipped: int) -> dict:
+    """A ``kind=train`` row of ``metrics.csv``: the scalars summed over ``count`` updates,
+    averaged, and the skipped batches so far."""
+    row: dict[str, Any] = {"step": step, "kind": "train"}
+    row.update({k: float(v) / count for k, v in sums.items()})
+    if skipped:
+        row["skipped_batches"] = skipped
+    return row
+
+
+def log_row(metrics: Metrics, logger: Any, row: dict[str, Any]) -> None:
+    """Add ``row`` to ``metrics`` and send its scalars to the TorchRL logger (if any)."""
+    metrics.add(row)
+    if logger is not None:
+        for k, v in row.items():
+            if k not in ("step", "kind") and isinstance(v, int | float):
+                logger.log_scalar(k, v, step=row["step"])

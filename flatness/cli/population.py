@@ -17,7 +17,6 @@ import os
 import sys
 import traceback
 from pathlib import Path
-from typing import Any
 
 from hydra.core.hydra_config import HydraConfig
 from hydra.core.utils import (
@@ -30,25 +29,18 @@ from hydra.core.utils import (
 )
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
+from flatness.pipeline import flat_config
+
 log = logging.getLogger(__name__)
 
 # the keys in which the jobs of one population may differ (the rest must be equal)
 GROUPED_KEYS = ("seed", "algo.loss.alpha", "algo.loss.policy_noise", "algo.loss.noise_clip")
 
 
-def _flat(obj: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(obj, dict):
-        out: dict[str, Any] = {}
-        for k, v in obj.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: obj}
-
-
 def group_key(task_cfg: DictConfig) -> str:
     """What the jobs of one population share: the resolved config without
     :data:`GROUPED_KEYS`."""
-    flat = _flat(OmegaConf.to_container(task_cfg, resolve=True))
+    flat = flat_config(OmegaConf.to_container(task_cfg, resolve=True))
     return repr(sorted((k, repr(v)) for k, v in flat.items() if k not in GROUPED_KEYS))
 
 
@@ -172,7 +164,7 @@ def run_population(members: list[tuple[DictConfig, str, list[str]]], threads: in
         try:
             settings.append(run_settings(cfg))
         except Exception as err:
-            fail(run, overrides, err, traceback.format_exc())
+            fail(run, overrides, err, traceback.format_exc(), multirun=True)
             continue
         dirs.append(out)
         started.append((run, overrides))
@@ -180,7 +172,7 @@ def run_population(members: list[tuple[DictConfig, str, list[str]]], threads: in
     for (run, overrides), result in zip(started, results, strict=True):
         if isinstance(result, BaseException):
             tb = "".join(traceback.format_exception(result))
-            fail(run, overrides, result, tb)
+            fail(run, overrides, result, tb, multirun=True)
             continue
         run.write_status("complete", overrides)
         print(f"{run.path}:")

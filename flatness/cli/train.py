@@ -77,18 +77,22 @@ def resume_without_run(run: RunDir) -> None:
     )
 
 
-def fail(run: RunDir, overrides: list[str], err: BaseException, tb: str) -> int | None:
+def fail(
+    run: RunDir, overrides: list[str], err: BaseException, tb: str, multirun: bool
+) -> int | None:
     """Record a failed job in its ``status.json`` (the traceback too where it is not a user
-    error) and say so; returns its exit code (None: not a user error)."""
+    error) and say so, except for a lone run's own bug, which the caller re-raises; returns
+    its exit code (None: not a user error)."""
     message, code = _failure(err)
     extra = {} if code is not None else {"traceback": tb}
     run.write_status("failed", overrides, error=message, **extra)
-    print(
-        f"flatness-train: {message}"
-        if code is not None
-        else f"flatness-train: job {run.path} failed: {message}",
-        file=sys.stderr,
-    )
+    if code is not None or multirun:
+        print(
+            f"flatness-train: {message}"
+            if code is not None
+            else f"flatness-train: job {run.path} failed: {message}",
+            file=sys.stderr,
+        )
     return code
 
 
@@ -107,11 +111,9 @@ def main(cfg: DictConfig) -> None:
     try:
         summary = train(run_settings(cfg), run.path)
     except Exception as err:
-        if not multirun and _failure(err)[1] is None:
-            message, _ = _failure(err)
-            run.write_status("failed", overrides, error=message, traceback=traceback.format_exc())
+        code = fail(run, overrides, err, traceback.format_exc(), multirun)
+        if code is None and not multirun:
             raise
-        code = fail(run, overrides, err, traceback.format_exc())
         if not multirun:
             sys.exit(code)
         return

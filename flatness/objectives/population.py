@@ -362,12 +362,7 @@ class Population:
         obs = batch.get("observation")
         policy_action = self._actor(obs, self.params["actor_network_params"])
         q = self._critics(obs, policy_action, self.params_detached)  # [K, N, B]
-        if self.aggregation == "mean":
-            q_agg = q.mean(1)
-        elif self.aggregation == "min":
-            q_agg = q.min(1).values
-        else:
-            q_agg = q[:, 0]
+        q_agg = self.losses[0]._aggregate(q.transpose(0, 1))  # SQLLoss's, over the critics
         lmbd = self.alpha / q_agg.abs().mean(-1).detach()  # [K]
         anchor = batch.get(self.action_key)
         bc = ((policy_action - anchor) / self.bc_scale).pow(2).mean(-1)  # [K, B]
@@ -383,10 +378,6 @@ class Population:
     @property
     def loss_function(self) -> str:
         return self.losses[0].loss_function
-
-    @property
-    def aggregation(self) -> str:
-        return self.losses[0].actor_q_aggregation
 
     @property
     def bc_scale(self) -> float:
