@@ -3,6 +3,8 @@ commands run them (parse once, hand plain settings down)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
@@ -53,3 +55,15 @@ def model_settings(cfg):
     """``(PNNParams, QualitySettings)`` of a composed config."""
     s = model_settings_of(cfg)
     return s.pnn, s.quality
+
+
+def cli(*args, cwd=None, env=None, timeout=300):
+    """``flatness-train`` with ``args`` in a fresh interpreter; the completed process."""
+    return subprocess.run(
+        [sys.executable, "-m", "flatness.cli.train", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+        env=env,
+    )

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
 import torch
-from helpers import compose_config
+from helpers import cli, compose_config
 from tensordict import TensorDict
 
 from flatness.cli.population import group_key, groups_of
@@ -209,16 +208,6 @@ def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
 
 
 # ----------------------------------------------------------- the launcher, end to end
-def cli(*args, env=None, timeout=600):
-    return subprocess.run(
-        [sys.executable, "-m", "flatness.cli.train", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
-
-
 @pytest.fixture(scope="module")
 def sweeps(tmp_path_factory):
     """The same 3-job sweep (2 of them a population; td3bc alone) by the population
@@ -238,7 +227,7 @@ def sweeps(tmp_path_factory):
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
     out = {}
     for name, extra in (("lone", []), ("population", ["hydra/launcher=population"])):
-        done = cli(*common, *extra, f"hydra.sweep.dir={tmp / name}", env=env)
+        done = cli(*common, *extra, f"hydra.sweep.dir={tmp / name}", env=env, timeout=600)
         assert done.returncode == 0, done.stderr[-3000:]
         out[name] = tmp / name
     return {"tmp": tmp, "common": common, "env": env, **out}
@@ -294,11 +283,11 @@ def test_a_killed_population_resumes_to_the_uninterrupted_result(sweeps):
     common = [a for a in sweeps["common"] if a != "algo=sql,td3bc"]
     common += ["algo=sql", "hydra/launcher=population", f"hydra.sweep.dir={killed}"]
     env = {**sweeps["env"], HALT_ENV: "150"}
-    out = cli(*common, env=env)
+    out = cli(*common, env=env, timeout=600)
     assert out.returncode == 75, out.stderr[-3000:]
     assert not (killed / "0" / "summary.json").exists()
     assert (killed / "0" / "checkpoints" / "last.pt").is_file()
-    out = cli(*common, "resume=true", env=sweeps["env"])
+    out = cli(*common, "resume=true", env=sweeps["env"], timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert_same_runs(killed, sweeps["population"], jobs=["0", "1"])
 

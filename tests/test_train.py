@@ -16,7 +16,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
-from helpers import check_config, train
+from helpers import check_config, cli, train
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf.errors import ConfigKeyError
@@ -39,17 +39,6 @@ def compose_cfg(tmp, *overrides, hydra_cfg: bool = False):
             overrides=[f"paths.cache_dir={tmp}/cache", *overrides],
             return_hydra_config=hydra_cfg,
         )
-
-
-def cli(*args, cwd=None, env=None, timeout=300):
-    return subprocess.run(
-        [sys.executable, "-m", "flatness.cli.train", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=cwd,
-        env=env,
-    )
 
 
 def entries(cache: Path, kind: str) -> list[Path]:
