@@ -1,9 +1,10 @@
 """The runs of a sweep group trained together in one process: one batched update for all.
 
 :func:`train_population` takes the settings and run directories of K runs (a group of a
-multirun that differ only in ``seed`` and the scalars of
-:data:`~flatness.objectives.population.PER_MEMBER`, which ``hydra/launcher=population``
-forms) and runs each as :func:`flatness.pipeline.train` would: every member is started
+multirun that differ only in ``seed``, the scalars of
+:data:`~flatness.objectives.population.PER_MEMBER` and the actor's and critics' learning
+rates, which ``hydra/launcher=population`` forms) and runs each as
+:func:`flatness.pipeline.train` would: every member is started
 (:func:`~flatness.pipeline.start_job`: its dataset, its evaluation model, its networks seeded
 by its own seed, its replay buffer with its own generator, its checkpoint restored with
 ``resume=true``) and finished (:func:`~flatness.pipeline.finish_job`: its comparison,
@@ -26,7 +27,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -257,7 +258,7 @@ def _groups(jobs: dict[int, Job], settings: Sequence[RunSettings]) -> list[list[
             str(s.device),
             repr(s.schedule),
             repr(s.algo.update),
-            repr(s.algo.optim),
+            repr(replace(s.algo.optim, actor_lr=0.0, critic_lr=0.0)),  # lr: per member
             shapes,
             loss.loss_function,
             loss.actor_q_aggregation,

@@ -23,10 +23,11 @@ STATS = {"mean": [0.0] * 4, "std": [1.0] * 4}
 STEPS, BATCH = 200, 64
 
 
-def algo(alpha=20.0, policy_noise=0.2, on=None, **extra):
+def algo(alpha=20.0, policy_noise=0.2, on=None, lr=3e-4, **extra):
     loss = {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 4, "alpha": alpha}
     loss.update(policy_noise=policy_noise, loss_function="l2", **extra)
-    return {"name": "sql", "networks": {"hidden_sizes": [32, 32]}, "loss": loss}
+    optim = {"actor_lr": lr, "critic_lr": lr}
+    return {"name": "sql", "networks": {"hidden_sizes": [32, 32]}, "loss": loss, "optim": optim}
 
 
 def batches(seed: int, nan_at: int | None = None) -> list[TensorDict]:
@@ -84,18 +85,30 @@ def close(row_a: dict, row_b: dict) -> bool:
 
 
 CFGS = [algo(20.0, 0.2), algo(2.5, 0.1), algo(0.5, 0.3)]
+LRS = [1e-3, 3e-4, 5e-5]
 
 
 @pytest.mark.parametrize(
     "options",
-    [{}, {"num_qvalue_nets": 2, "actor_q_aggregation": "first"}, {"actor_q_aggregation": "min"}],
-    ids=["sql", "td3bc-as-sql", "min"],
+    [
+        {},
+        {"num_qvalue_nets": 2, "actor_q_aggregation": "first"},
+        {"actor_q_aggregation": "min"},
+        {"lr": True},
+    ],
+    ids=["sql", "td3bc-as-sql", "min", "own-lr"],
 )
 def test_a_population_gives_its_lone_runs_numbers(options):
     """K = 3 members of different seeds, α and policy noise, 200 updates on their own
     batches: every update's terms and the final weights are those of the lone runs (SQL;
-    TD3+BC as SQLLoss computes it; the ensemble minimum)."""
-    cfgs = [{**c, "loss": {**c["loss"], **options}} for c in CFGS]
+    TD3+BC as SQLLoss computes it; the ensemble minimum; each member with its own learning
+    rates)."""
+    options = dict(options)
+    lrs = LRS if options.pop("lr", False) else [3e-4] * 3
+    cfgs = [
+        {**c, "loss": {**c["loss"], **options}, "optim": {"actor_lr": lr, "critic_lr": lr}}
+        for c, lr in zip(CFGS, lrs, strict=True)
+    ]
     data = [batches(s) for s in range(3)]
     lone_runs = [lone(s, cfgs[s], data[s]) for s in range(3)]
     members = [member(s, cfgs[s]) for s in range(3)]
@@ -188,6 +201,10 @@ def test_what_cannot_join_a_population_says_why():
     a, b = member(0, algo()), member(1, {**algo(), "networks": {"hidden_sizes": [16, 16]}})
     with pytest.raises(ValueError, match="shapes"):
         Population([a[0], b[0]], [a[1], b[1]])
+    decayed = {**algo(), "optim": {"weight_decay": 1e-4}}
+    a, b = member(0, algo(lr=1e-3)), member(1, decayed)
+    with pytest.raises(ValueError, match=r"critic optimisers differ in \['weight_decay'\]"):
+        Population([a[0], b[0]], [a[1], b[1]])
 
 
 def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
@@ -198,13 +215,15 @@ def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
             ["seed=0"],
             ["seed=3", "algo.loss.alpha=2.5"],
             ["seed=1", "algo.loss.policy_noise=0.1"],
+            ["seed=2", "algo.optim.critic_lr=1e-3"],
             ["seed=0", "algo.loss.num_qvalue_nets=2"],
             ["seed=0", "algo=td3bc"],
+            ["seed=0", "algo.optim.weight_decay=1e-4"],
         )
     ]
-    assert groups_of(keys) == [[0, 1, 2], [3], [4]]
-    assert groups_of(keys, max_members=2) == [[0, 1], [2], [3], [4]]
-    assert groups_of(keys, n_jobs=2) == [[0, 1], [2], [3], [4]]  # split to fill 2 processes
+    assert groups_of(keys) == [[0, 1, 2, 3], [4], [5], [6]]
+    assert groups_of(keys, max_members=3) == [[0, 1, 2], [3], [4], [5], [6]]
+    assert groups_of(keys, n_jobs=2) == [[0, 1], [2, 3], [4], [5], [6]]  # to fill 2 processes
 
 
 # ----------------------------------------------------------- the launcher, end to end

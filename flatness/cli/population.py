@@ -34,7 +34,14 @@ from flatness.pipeline import flat_config
 log = logging.getLogger(__name__)
 
 # the keys in which the jobs of one population may differ (the rest must be equal)
-GROUPED_KEYS = ("seed", "algo.loss.alpha", "algo.loss.policy_noise", "algo.loss.noise_clip")
+GROUPED_KEYS = (
+    "seed",
+    "algo.loss.alpha",
+    "algo.loss.policy_noise",
+    "algo.loss.noise_clip",
+    "algo.optim.actor_lr",
+    "algo.optim.critic_lr",
+)
 
 
 def group_key(task_cfg: DictConfig) -> str:

@@ -12,7 +12,9 @@ members instead of K times. Nothing is shared between members but the arithmetic
   target-smoothing noise, drawn from its own random state exactly as its lone run draws it
   from torch's global generator (:class:`MemberRandom`);
 * its own α, policy noise and noise clip (the population-able scalars,
-  :data:`PER_MEMBER`): λ of Eq. 8 is normalised by the member's own mean |Q|;
+  :data:`PER_MEMBER`): λ of Eq. 8 is normalised by the member's own mean |Q|; and its own
+  learning rates (Adam's step is linear in the rate: one step at the largest, each member's
+  slice scaled to its own);
 * its own Adam state (Adam is elementwise: a stacked parameter's moments are the members'
   moments side by side) and its own non-finite checks: a member whose loss or gradient is
   not finite is stopped or skipped alone (``on_nonfinite``), the others go on.
@@ -239,11 +241,20 @@ class Population:
         self.params_detached = self.params["qvalue_network_params"].detach()
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self._group_params: dict[str, list[torch.Tensor]] = {}
+        self._lr_scales: dict[str, list[torch.Tensor]] = {}  # groups whose members' lr differ
         for group in ups[0].groups:
             attr = group.params[0]
             stacked = [p for p in self.params[attr].values(True, True) if p.requires_grad]
             member_opts = [u.optimizers[group.name] for u in ups]
-            settings = {k: v for k, v in member_opts[0].param_groups[0].items() if k != "params"}
+            settings = self._adam_settings(group.name, member_opts)
+            lrs = [mo.param_groups[0]["lr"] for mo in member_opts]
+            if len(set(lrs)) > 1:  # one step at the largest, each member's slice rescaled
+                settings["lr"] = max(lrs)
+                scale = torch.tensor([lr / max(lrs) for lr in lrs], device=self.device)
+                self._lr_scales[group.name] = [
+                    scale.repeat_interleave(p.shape[0] // len(lrs)).view(-1, *[1] * (p.ndim - 1))
+                    for p in stacked
+                ]
             opt = torch.optim.Adam(stacked, **settings)
             self._load_state(opt, stacked, [u._params[group.name] for u in ups], member_opts)
             self.optimizers[group.name] = opt
@@ -256,6 +267,33 @@ class Population:
             (self.params[f"target_{n}_params"], self.params[f"{n}_params"]) for n in _NETWORKS
         ]
         self._scalars()
+
+    @staticmethod
+    def _adam_settings(name: str, member_opts: Sequence[torch.optim.Optimizer]) -> dict:
+        """The members' Adam settings of group ``name``: alike but for the learning rate."""
+        settings = [
+            {k: v for k, v in mo.param_groups[0].items() if k != "params"} for mo in member_opts
+        ]
+        for other in settings[1:]:
+            differ = sorted(k for k in other if k != "lr" and other[k] != settings[0][k])
+            if differ:
+                raise ValueError(f"population members' {name} optimisers differ in {differ}")
+        return dict(settings[0])
+
+    def _step(self, groups) -> None:
+        """Adam on every group; a member's step scaled to its own learning rate where the
+        members' differ (Adam's step is linear in lr)."""
+        for g in groups:
+            scales = self._lr_scales.get(g.name)
+            if scales is None:
+                self.optimizers[g.name].step()
+                continue
+            data = [p.data for p in self._group_params[g.name]]
+            before = [d.clone() for d in data]
+            self.optimizers[g.name].step()
+            torch._foreach_sub_(data, before)
+            torch._foreach_mul_(data, scales)
+            torch._foreach_add_(data, before)
 
     def _stack_td(self, tds: list[TensorDictBase], critic: bool) -> TensorDict:
         """Leaves stacked into ``[K·N, ...]`` (critics, ``[N, ...]`` each) or ``[K, ...]``
@@ -414,10 +452,9 @@ class Population:
         if bad:
             if self.on_nonfinite == "stop":
                 for i in bad:
-                    failed[self.active[i]] = self._error(i, terms, groups, grads)
+                    failed[self.active[i]] = self._error(i, terms, groups)
             keep = self._save_slices(bad, groups)
-        for g in groups:
-            self.optimizers[g.name].step()
+        self._step(groups)
         if bad:
             self._restore_slices(bad, keep, groups)
         stepped_ok = torch.isfinite(self._per_member_sums(params)).all(0).cpu()
@@ -443,7 +480,7 @@ class Population:
             self.drop(list(failed))
         return out
 
-    def _error(self, i, terms, groups, grads) -> NonFiniteError:
+    def _error(self, i, terms, groups) -> NonFiniteError:
         bad_terms = {
             t: float(terms[t][i].detach())
             for g in groups
