@@ -69,12 +69,16 @@ class EvalParams(Params):
     # in the learned model (the data has no known factory PI); 0: none
     clone_steps: int = 3000
     fqe: bool = True  # a history MDP: FQE of the policy and the PI on the log beside the model
+    fqe_steps: int = 1000  # Adam updates of each FQE critic (the policy's and the PI's)
 
     def check_values(self, key: str) -> None:
         for name in ("episodes", "horizon", "final_episodes", "steady_horizon"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise self.error(key, name, "must be an integer >= 1")
+        steps = self.fqe_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise self.error(key, "fqe_steps", "must be an integer >= 1 (eval.fqe=false: none)")
         steps = self.clone_steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
             raise self.error(key, "clone_steps", "must be an integer >= 0 (0: no clone)")
@@ -165,11 +169,21 @@ def paired_bootstrap(
     for both (the pairing), and the percentile interval at ``level`` is returned per state.
     """
     g = torch.Generator().manual_seed(seed)
-    b = policy_abs.shape[0]
+    b, t = policy_abs.shape[:2]
     idx = torch.randint(0, b, (n_boot, b), generator=g)
-    p, q = policy_abs[idx].flatten(1, 2), pi_abs[idx].flatten(1, 2)  # [n_boot, b*T, S]
-    mean_change = 100 * (p.mean(1) / q.mean(1) - 1)
-    std_change = 100 * (p.std(1) / q.std(1) - 1)
+    n = b * t  # samples in a resample, per state
+
+    def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # a resample's mean and (unbiased) STD from its episodes' sums and sums of squares,
+        # in float64: [n_boot, S] without forming the [n_boot, b*T, S] resamples
+        x = x.double()
+        s1, s2 = x.sum(1)[idx].sum(1), x.square().sum(1)[idx].sum(1)
+        var = ((s2 - s1.square() / n) / max(n - 1, 1)).clamp_min(0)
+        return s1 / n, var.sqrt()
+
+    (p_mean, p_std), (q_mean, q_std) = mean_std(policy_abs), mean_std(pi_abs)
+    mean_change = 100 * (p_mean / q_mean - 1)
+    std_change = 100 * (p_std / q_std - 1)
     lo, hi = (1 - level) / 2, 1 - (1 - level) / 2
 
     def interval(x: torch.Tensor) -> list[list[float]]:
@@ -796,7 +810,7 @@ class Evaluator:
                 env, p.seed, kw["pi_params"], kw["sample_period_s"], kw["bounds"]
             ),
         }
-        params = FQEParams(seed=p.seed)
+        params = FQEParams(seed=p.seed, steps=p.fqe_steps)
         rows = self.steady_rows[: p.final_episodes]
         values = fqe_scores(zoo, self.td, self.meta, rows, params, eval_split=p.split)
         return {

@@ -64,7 +64,8 @@ from flatness.training import Loop, ScheduleParams
 # keys a resumed run may change: the flag itself
 RESUMABLE_CHANGES = ("resume",)
 # ... and what is used only after the training loop, never checkpointed: the behaviour clone
-RESUMABLE_PREFIXES = ("clone.", "eval.clone_steps")
+# and FQE's second opinion
+RESUMABLE_PREFIXES = ("clone.", "eval.clone_steps", "eval.fqe")
 
 
 @dataclass

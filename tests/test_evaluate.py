@@ -40,6 +40,23 @@ def test_paired_bootstrap_covers_the_true_change_at_the_nominal_rate():
     assert 0.91 <= hits / reps <= 0.99, hits / reps
 
 
+def test_paired_bootstrap_is_the_statistic_of_the_resampled_samples():
+    """Its sums-of-episodes form gives the mean and STD of each resample's samples, the
+    same episodes drawn for the policy and the PI."""
+    g = torch.Generator().manual_seed(1)
+    policy, pi = torch.rand(9, 7, 4, generator=g), 0.5 + torch.rand(9, 7, 4, generator=g)
+    got = paired_bootstrap(policy, pi, n_boot=50, seed=3)
+    idx = torch.randint(0, 9, (50, 9), generator=torch.Generator().manual_seed(3))
+    p, q = policy.double()[idx].flatten(1, 2), pi.double()[idx].flatten(1, 2)
+    levels = torch.tensor([0.025, 0.975], dtype=torch.float64)
+    for key, change in (
+        ("mean_abs_change_pct", 100 * (p.mean(1) / q.mean(1) - 1)),
+        ("std_abs_change_pct", 100 * (p.std(1) / q.std(1) - 1)),
+    ):
+        want = torch.quantile(change, levels, dim=0).T
+        assert torch.allclose(torch.tensor(got[key], dtype=torch.float64), want, atol=1e-9)
+
+
 def test_robust_aggregates():
     assert iqm(np.array([0.0, 1, 2, 3, 4, 5, 6, 100])) == pytest.approx(3.5)
     lo, hi = iqm_interval(np.array([1.0, 2, 3, 4, 5]))

@@ -299,6 +299,7 @@ def test_an_mpc_run(tmp_path):
 
     smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
     smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
+    smoke += ["eval.fqe_steps=200"]  # as experiment=smoke
     cfg = compose_config(tmp_path / "cache", "experiment=recommended", *smoke)
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mpc" and summary["steps"] == 0

@@ -228,6 +228,7 @@ def test_a_residual_run_starts_at_the_mpc(tmp_path):
 
     smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
     smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
+    smoke += ["eval.fqe_steps=200"]  # as experiment=smoke
     smoke += ["mdp.action=absolute"]
     mpc = train(compose_config(tmp_path / "cache", "experiment=recommended", *smoke),
                 tmp_path / "mpc", progress=False)  # fmt: skip

@@ -173,16 +173,18 @@ def test_resume_reproduces_the_uninterrupted_run(smoke, tmp_path):
 
 
 def test_resume_ignores_the_clone_but_nothing_else():
-    """The behaviour clone trains after the loop and is never checkpointed: a run saved
-    before it existed (no ``clone``, no ``eval.clone_steps``) or with other clone settings
-    resumes; any other change is refused, naming the key."""
+    """The behaviour clone and FQE run after the loop and are never checkpointed: a run
+    saved before they existed (no ``clone``, no ``eval.clone_steps``, no ``eval.fqe_steps``)
+    or with other clone or FQE settings resumes; any other change is refused, naming the
+    key."""
     from flatness.pipeline import check_resume
 
     saved = {"seed": 0, "eval": {"horizon": 50}, "algo": {"name": "sql"}}
-    now = {**saved, "eval": {"horizon": 50, "clone_steps": 3000}, "clone": {"name": "bc"}}
+    later = {"clone_steps": 3000, "fqe": True, "fqe_steps": 1000}
+    now = {**saved, "eval": {"horizon": 50, **later}, "clone": {"name": "bc"}}
     check_resume(saved, now)
     with pytest.raises(ConfigError, match="eval.horizon"):
-        check_resume(saved, {**now, "eval": {"horizon": 60, "clone_steps": 3000}})
+        check_resume(saved, {**now, "eval": {"horizon": 60, **later}})
 
 
 def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_result(smoke, tmp_path):

@@ -27,3 +27,4 @@ eval:
   final_episodes: 32
   steady_horizon: 140  # the smoke mill's coils are 200 samples (199 transitions)
   clone_steps: 300
+  fqe_steps: 200       # mdp=history runs: FQE's second opinion, coarser

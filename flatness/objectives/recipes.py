@@ -40,6 +40,7 @@ returns the checked :class:`AlgoSpec`).
 from __future__ import annotations
 
 import inspect
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -396,7 +397,10 @@ def make_loss(
         networks[recipe.action_spec] = scaled_action_spec(action_dim)
     try:
         # networks cannot pass through Hydra's config merge: instantiate a partial, then call
-        loss = hydra.utils.instantiate(spec.loss, _partial_=True, _convert_="all")(**networks)
+        with warnings.catch_warnings():
+            # TorchRL's BCLoss does not annotate the target parameters it never makes
+            warnings.filterwarnings("ignore", "The name target_actor_network_params wasn't")
+            loss = hydra.utils.instantiate(spec.loss, _partial_=True, _convert_="all")(**networks)
     except Exception as err:
         cause = err.__cause__ or err
         raise ConfigError(
