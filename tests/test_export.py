@@ -4,6 +4,8 @@ checks, the logged rate limit and the safe action inside, checked against the po
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -14,6 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from flatness import schema
+from flatness.cli.export import main as export_main
 from flatness.data.limits import operating_limits
 from flatness.data.mdp import build_transitions
 from flatness.export import ExportedController, export, exportable
@@ -69,13 +72,24 @@ def observations(n: int = 256) -> torch.Tensor:
     return obs
 
 
-def export_cli(policy_file, *args):
-    return subprocess.run(
-        [sys.executable, "-m", "flatness.cli.export", str(policy_file), *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+def export_cli(policy_file, *args, process=False):
+    """flatness-export on these arguments: its exit code, stdout and stderr. In this process
+    (its ``main``, as the console script calls it), or with ``process`` as a command."""
+    argv = [str(policy_file), *args]
+    if process:
+        return subprocess.run(
+            [sys.executable, "-m", "flatness.cli.export", *argv],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            export_main(argv)
+        except SystemExit as exit_:
+            code = exit_.code if isinstance(exit_.code, int) else 1
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 
 def test_the_logged_limits_are_the_logs_own_rates_and_presets(limits):
@@ -203,8 +217,10 @@ def test_any_input_gives_a_finite_bounded_rate_limited_action_and_flags_the_impl
 @pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
 def test_export_files_match_torch_and_carry_their_sidecar(policy_file, fmt, tmp_path):
     out = tmp_path / f"exported.{fmt}"
-    res = export_cli(
-        policy_file, "--format", fmt, "--output", str(out), "--max-rate", "20", "2", "5", "0.01"
+    res = export_cli(  # as a command
+        policy_file,
+        *("--format", fmt, "--output", str(out), "--max-rate", "20", "2", "5", "0.01"),
+        process=True,
     )
     assert res.returncode == 0, res.stderr[-2000:]
     side = json.loads((tmp_path / f"exported.{fmt}.json").read_text())
