@@ -243,7 +243,7 @@ def sweeps(tmp_path_factory):
         "eval.final_episodes=16",
         f"paths.cache_dir={tmp / 'cache'}",
     ]
-    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+    env = {"OMP_NUM_THREADS": "2", **os.environ}  # a worker of pytest -n: its threads
     out = {}
     for name, extra in (("lone", []), ("population", ["hydra/launcher=population"])):
         done = cli(*common, *extra, f"hydra.sweep.dir={tmp / name}", env=env, timeout=600)
