@@ -243,7 +243,7 @@ def sweeps(tmp_path_factory):
         "eval.final_episodes=16",
         f"paths.cache_dir={tmp / 'cache'}",
     ]
-    env = {"OMP_NUM_THREADS": "2", **os.environ}  # a worker of pytest -n: its threads
+    env = {"OMP_NUM_THREADS": "2", **os.environ}  # unless set (a pytest -n worker sets its share)
     out = {}
     for name, extra in (("lone", []), ("population", ["hydra/launcher=population"])):
         done = cli(*common, *extra, f"hydra.sweep.dir={tmp / name}", env=env, timeout=600)
