@@ -12,7 +12,7 @@ from flatness.envs import MillEnv
 from flatness.plant import MillParams, MillPlant, PIController, PIParams
 from flatness.plant.mill import INFLUENCE_SIGNS
 from flatness.plant.reference import OneStepMPC
-from flatness.plant.simulate import simulate_log
+from flatness.plant.simulate import roll_coils, simulate_log
 from flatness.schema import ConfigError
 
 
@@ -178,6 +178,19 @@ def test_measurement_delay():
     for y in seen[:-1]:  # nothing reaches the sensors before the delay has passed
         assert torch.allclose(y, base)
     assert not torch.allclose(seen[-1], base)
+
+
+@pytest.mark.parametrize("seed", [0, 11])
+def test_the_log_rolls_the_plant_exactly_as_mill_env_does(seed):
+    # simulate_log rolls MillPlant directly (the plant's floor needs no environment): the
+    # same observations and setpoints as MillEnv under InitTracker, to the bit
+    n, steps = 3, 150
+    env = TransformedEnv(MillEnv(n, MillParams(), steps, mdp="markov", seed=seed), InitTracker())
+    td = env.rollout(steps, PIController(None, n, 0.2, seed=seed + 1), break_when_any_done=False)
+    plant = MillPlant(MillParams(), batch_size=n, seed=seed)
+    obs, act = roll_coils(plant, PIController(None, n, 0.2, seed=seed + 1), steps)
+    assert torch.equal(td["observation"], obs)
+    assert torch.equal(td["action"], act)
 
 
 def test_same_seed_same_log_other_seed_other_log():

@@ -1,7 +1,8 @@
 """Reference controllers that know the true plant: how much room PI leaves.
 
 :class:`OneStepMPC` is a one-step model-predictive controller on the *true* model of a
-:class:`~flatness.envs.mill_env.MillEnv`. At every sample it reads the plant's true state
+:class:`~flatness.envs.MillEnv` (any object whose ``plant`` is a
+:class:`~flatness.plant.mill.MillPlant`). At every sample it reads the plant's true state
 (actuator positions, operating point, disturbance states) and picks the setpoints whose
 roll-bite profile one sample ahead is closest, at the four sensors, to the flatness target
 (``mdp.target``, the one the factory PI and the reward use), with a small move penalty:
@@ -29,19 +30,22 @@ Example:
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness import schema
-from flatness.envs.mill_env import MillEnv
+from flatness.plant.mill import MillPlant
 
 
 class OneStepMPC(TensorDictModuleBase):
     """One-step MPC on the true plant of ``env`` (an oracle; see the module docstring).
 
     Args:
-        env: the :class:`MillEnv` whose true state is read at each call.
+        env: the :class:`~flatness.envs.MillEnv` (or any object with a ``plant``, a
+            :class:`MillPlant`) whose true state is read at each call.
         target: the flatness target at the four sensors [I]; default
             :data:`flatness.schema.DEFAULT_TARGET` (the factory PI's).
         move_penalty: ``rho``, weight of the move per full actuator range.
@@ -49,14 +53,14 @@ class OneStepMPC(TensorDictModuleBase):
 
     def __init__(
         self,
-        env: MillEnv,
+        env: Any,
         target: list[float] | None = None,
         move_penalty: float = 1.0,
     ) -> None:
         super().__init__()
         self.in_keys = ["observation"]
         self.out_keys = ["action"]
-        self.plant = env.plant
+        self.plant: MillPlant = env.plant
         target = schema.DEFAULT_TARGET if target is None else target
         self.target = torch.tensor(list(target), dtype=self.plant.dtype)
         span = self.plant.high - self.plant.low

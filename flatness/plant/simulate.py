@@ -8,6 +8,10 @@ export may or may not carry.
 Row ``t`` of a coil holds the flatness measured at sample ``t``, the setpoints the
 controller sent after seeing it, and the actuator positions at the time of the
 measurement.
+
+The plant is rolled directly (:func:`roll_coils`), as :class:`~flatness.envs.MillEnv` under
+TorchRL's ``InitTracker`` rolls it (the same random numbers; tested), so that the plant's
+floor needs no environment.
 """
 
 from __future__ import annotations
@@ -17,11 +21,10 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 import torch
-from torchrl.envs import InitTracker, TransformedEnv
+from tensordict import TensorDict
 
 from flatness import schema
-from flatness.envs.mill_env import MillEnv
-from flatness.plant.mill import MillParams
+from flatness.plant.mill import MillParams, MillPlant
 from flatness.plant.pi import PIController, PIParams
 from flatness.schema import ConfigError
 
@@ -78,14 +81,11 @@ def simulate_log(
     for chunk, start in enumerate(range(0, num_coils, batch)):
         n = min(batch, num_coils - start)
         plant_seed, ctrl_seed = chunk_seeds(seed, chunk)
-        base = MillEnv(n, mill, coil_length, mdp="markov", bounds=bounds, seed=plant_seed)
-        env = TransformedEnv(base, InitTracker())
+        plant = MillPlant(mill, batch_size=n, bounds=bounds, seed=plant_seed)
         pi = PIController(controller, n, dt, bounds=bounds, seed=ctrl_seed, target=target)
-        callback = None if on_step is None else (lambda _env, _td, n=n: on_step(n))
-        with torch.no_grad():
-            td = env.rollout(coil_length, pi, break_when_any_done=False, callback=callback)
-        obs = td["observation"].numpy()  # [n, T, 8]
-        act = td["action"].numpy()  # [n, T, 4]
+        callback = None if on_step is None else (lambda n=n: on_step(n))
+        obs, act = roll_coils(plant, pi, coil_length, callback)
+        obs, act = obs.numpy(), act.numpy()  # [n, T, 8], [n, T, 4]
         coil = np.arange(start, start + n)
         step = np.arange(coil_length)
         cols: dict[str, np.ndarray] = {
@@ -99,6 +99,41 @@ def simulate_log(
             cols[name] = act[..., j].ravel()
         for j, name in enumerate(schema.ACTUAL_NAMES):
             cols[name] = obs[..., schema.N_FLATNESS + j].ravel()
-        cols["width_mm"] = np.repeat(base.plant.width_mm.numpy(), coil_length)
+        cols["width_mm"] = np.repeat(plant.width_mm.numpy(), coil_length)
         frames.append(pd.DataFrame(cols))
     return pd.concat(frames, ignore_index=True)
+
+
+@torch.no_grad()
+def roll_coils(
+    plant: MillPlant,
+    controller,
+    steps: int,
+    on_step: Callable[[], None] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start a coil in every row of ``plant`` and roll ``steps`` samples under
+    ``controller`` (a TensorDict module reading ``observation`` and ``is_init``, writing
+    ``action``): ``(observations [B, T, 8], setpoints [B, T, 4])``, each observation the
+    measured flatness and the actual positions before the setpoints that follow it.
+
+    Example:
+        >>> plant = MillPlant(batch_size=2, seed=0)
+        >>> obs, act = roll_coils(plant, PIController(batch_size=2, seed=1), 5)
+        >>> tuple(obs.shape), tuple(act.shape)
+        ((2, 5, 8), (2, 5, 4))
+    """
+    b = plant.batch_size
+    measured = plant.reset()
+    is_init = torch.ones(b, 1, dtype=torch.bool)
+    observations, actions = [], []
+    for _ in range(steps):
+        observation = torch.cat((measured, plant.position), -1)
+        td = TensorDict({"observation": observation, "is_init": is_init}, batch_size=[b])
+        action = controller(td).get("action")
+        observations.append(observation)
+        actions.append(action)
+        measured = plant.step(action.cpu())
+        is_init = torch.zeros_like(is_init)
+        if on_step is not None:
+            on_step()
+    return torch.stack(observations, 1), torch.stack(actions, 1)
