@@ -1,0 +1,107 @@
+"""Row-level checks, one chunk at a time: non-numeric text, NaN/Inf, out of bounds (with
+clipping), and the holes that dropped rows leave."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from flatness import schema
+from flatness.data.historian import TIME, RawChunk
+from flatness.data.validate.arrays import _take
+from flatness.data.validate.units import unit_hint
+
+SAMPLE = 10_000  # first values of each actuator kept to suggest a unit factor
+
+
+class RowChecks:
+    """The checks of single rows (``non_numeric``, ``nan``, ``out_of_bounds``); uses
+    the state set by :class:`~flatness.data.validate.cleaner.Cleaner`."""
+
+    def _row_level(self, raw: RawChunk) -> dict[str, np.ndarray]:
+        cols: dict[str, np.ndarray] = {"_coil": raw.coil, "_file": raw.file, "_row": raw.row}
+        cols.update(raw.numeric)
+        if raw.time_raw is not None:
+            cols["_time_raw"] = raw.time_raw
+        n = len(raw)
+        fi = int(raw.file[0]) if n else 0  # a chunk lies in one file
+        self._file_rows[fi] += n
+        self._file_datetime[fi] = raw.time_is_datetime
+        self._file_decimal[fi] = raw.decimal
+        t = raw.numeric.get(TIME)
+        if t is not None and n and np.isfinite(t).any():
+            self._file_tmin[fi] = min(self._file_tmin[fi], float(np.nanmin(t)))
+            self._file_tmax[fi] = max(self._file_tmax[fi], float(np.nanmax(t)))
+        drop = np.zeros(n, dtype=bool)
+        # non-numeric text
+        for name, bad in raw.bad_text.items():
+            if bad.any():
+                text = raw.text.get(name)
+                self._flag("non_numeric", bad, cols, name, values=text, drops=True)
+                self._count_fix("non_numeric", name, fi, bad)
+                f = self.report.findings["non_numeric"]
+                # a decimal-comma hint only where the file was read with a decimal point
+                if not f.hint and text is not None and raw.decimal == ".":
+                    sample = pd.Series(text[bad][:20]).astype(str)
+                    if sample.str.fullmatch(r"\s*-?\d+,\d*\s*").any():
+                        f.hint = (
+                            "Values like '1,5' look like a decimal comma: set data.csv_decimal "
+                            """to ',' (on the command line: "data.csv_decimal=','")."""
+                        )
+                drop |= bad  # error or drop_rows; after an error, go on as if dropped
+        # missing / NaN / Inf
+        coil_missing = pd.isna(raw.coil)
+        self._flag("nan", coil_missing & ~drop, cols, "coil_id", values=raw.coil, drops=True)
+        self._count_fix("nan", "coil_id", fi, coil_missing & ~drop)
+        drop |= coil_missing
+        for name, v in raw.numeric.items():
+            bad = ~np.isfinite(v) & ~drop
+            if bad.any():
+                self._flag("nan", bad, cols, name, drops=True)
+                self._count_fix("nan", name, fi, bad)
+                drop |= bad
+        # bounds
+        clip = self.p.policy_of("out_of_bounds") == "clip"
+        for name, v in raw.numeric.items():
+            base = (
+                name[: -len(schema.ACTUAL_SUFFIX)] if name.endswith(schema.ACTUAL_SUFFIX) else name
+            )
+            if base in schema.ACTION_NAMES:
+                lo, hi = self.bounds[base]
+                tol = 1e-6 * (hi - lo)  # float32 rounding of a value at its bound
+                lo, hi = lo - tol, hi + tol
+            elif base in schema.FLATNESS_NAMES:
+                lo, hi = -self.p.flatness_limit, self.p.flatness_limit
+            else:
+                continue
+            self._observe(name, v[~drop])
+            bad = ((v < lo) | (v > hi)) & ~drop
+            if bad.any():
+                f = self.report.findings["out_of_bounds"]
+                self._flag("out_of_bounds", bad, cols, name, drops=True)
+                self._count_fix("out_of_bounds", name, fi, bad)
+                if not f.hint and base in schema.ACTION_NAMES:
+                    f.hint = unit_hint(base, v[bad], self.bounds[base], self.units.get(base, 1))
+                if clip:
+                    cols[name] = np.clip(v, lo, hi)
+                    f.values_clipped += int(bad.sum())
+                elif f.policy == "drop_rows":
+                    drop |= bad
+                # error: keep the rows, so that the checks below still see them
+        # holes: a kept row right after a dropped one starts a new piece
+        prev_dropped = np.concatenate(([self._prev_dropped], drop[:-1]))
+        self._prev_dropped = bool(drop[-1]) if n else self._prev_dropped
+        cols["_hole"] = prev_dropped
+        return _take(cols, ~drop)
+
+    def _observe(self, name: str, v: np.ndarray) -> None:
+        """The range of a signal's finite values, and its first values (for a unit hint)."""
+        v = v[np.isfinite(v)]
+        if not len(v):
+            return
+        r = self._range.setdefault(name, [np.inf, -np.inf])
+        r[0], r[1] = min(r[0], float(v.min())), max(r[1], float(v.max()))
+        sample = self._sample.setdefault(name, [])
+        have = sum(len(a) for a in sample)
+        if have < SAMPLE:
+            sample.append(v[: SAMPLE - have].astype(np.float64))
