@@ -28,8 +28,9 @@ from omegaconf import OmegaConf
 
 from flatness.cli.config import CONF_DIR, register_configs
 from flatness.models.evaluation import evaluation_model
-from flatness.pipeline import Agent, design_mpc, open_dataset, read_settings
 from flatness.runs import RunDir
+from flatness.training import Agent, design_mpc, read_settings
+from flatness.training.job import open_dataset
 
 
 def settings_of(tmp: str, overrides: list[str]):

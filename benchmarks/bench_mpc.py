@@ -33,8 +33,9 @@ from flatness.data.limits import operating_limits
 from flatness.data.mdp import history_index, piece_offsets
 from flatness.data.replay import split_view
 from flatness.export import ExportedController, export
-from flatness.pipeline import MPCAgent, open_dataset, read_settings
 from flatness.runs import RunDir
+from flatness.training import MPCAgent, read_settings
+from flatness.training.job import open_dataset
 
 
 def timed(fn, inputs, calls: int) -> tuple[float, float]:

@@ -12,9 +12,9 @@ update, actor and targets every 2nd, 1,000,000 stored transitions, actions scale
 * ``lone, 2 jobs x 1 thread``: what ``hydra/launcher=local`` runs: two processes side by
   side, each one lone SQL run (``SQLLoss`` batched, fused Adam, the trainer's replay
   buffer) with one thread; the two rates summed.
-* ``population K, 1 process x T threads``: :class:`flatness.objectives.population.Population`
+* ``population K, 1 process x T threads``: :class:`flatness.training.population.Population`
   of K members (seeds 0..K-1, α cycling over Fig. 3(b)'s 1.5 … 30, each with its own
-  generator over one shared storage: :class:`flatness.population.SharedSampler`), in one
+  generator over one shared storage: :class:`flatness.training.population.SharedSampler`), in one
   process with all the cores (``hydra/launcher=population``).
 * ``population K, 2 jobs x 1 thread``: two such processes of K/2 members each, side by side
   (``hydra/launcher=population hydra.launcher.n_jobs=2 hydra.launcher.max_members=K/2``).
@@ -66,8 +66,7 @@ def _step(kind: str, members: int, hidden: int, transitions: int):
         updater = make_updater(make_loss(cfg, _stats()), cfg)
         buffer = make_replay_buffer(data, "train", 256, seed=0, scale_actions=True, in_memory=True)
         return lambda: (updater.update(buffer.sample()), 1)[1]
-    from flatness.objectives.population import MemberRandom, Population
-    from flatness.population import SharedSampler
+    from flatness.training.population import MemberRandom, Population, SharedSampler
 
     losses, updaters, states, generators = [], [], [], []
     for k in range(members):

@@ -6,9 +6,10 @@
 Builds the default dataset with ``mdp=history`` (the embedded mill, 100 coils, as
 ``flatness-data mdp=history``), fits the evaluation models on it (the PNN, ``model=pnn``,
 and the offset-free ensemble, ``model=offset_free``, both cached like the main job's) and a
-zoo of controllers (:mod:`flatness.ranking`): 9 PI variants (factory, quiet, retargeted to the
-Table 1 curve, half and no deadband, slower and faster, re-tuned), holding the setpoints, 6
-integral controllers over gains up to ones the dead time makes unstable, and 4 learned
+zoo of controllers (:mod:`flatness.evaluation.ranking`): 9 PI variants (factory, quiet,
+retargeted to the Table 1 curve, half and no deadband, slower and faster, re-tuned), holding
+the setpoints, 6 integral controllers over gains up to ones the dead time makes unstable, and
+4 learned
 policies trained ``--steps`` updates on the dataset (BC, TD3+BC and SQL at alpha 2.5, SQL at
 the paper's alpha 20); ``--zoo FILE.py`` adds a user's own (``zoo(context)`` returns
 ``{name: policy}``, README "Ranking your own candidate controllers").
@@ -44,7 +45,7 @@ def compose_config(overrides: list[str]) -> dict:
 
 def learned(config: dict, td, meta, steps: int, seed: int) -> dict:
     """The learned candidates: short runs of BC, TD3+BC, SQL (alpha 2.5 and 20)."""
-    from flatness.pipeline import Agent, read_settings
+    from flatness.training import Agent, read_settings
 
     runs = {
         "bc": ["algo=bc"],
@@ -80,11 +81,9 @@ def main() -> None:
     from flatness.data.build import build_dataset
     from flatness.data.dataset import load_dataset
     from flatness.envs import MillEnv
-    from flatness.evaluate import EvalParams, Evaluator, factory_pi
-    from flatness.models.evaluation import evaluation_model, read_model_config
-    from flatness.ood import ood_share
-    from flatness.pipeline import read_settings
-    from flatness.ranking import (
+    from flatness.evaluation import EvalParams, Evaluator, factory_pi
+    from flatness.evaluation.ood import ood_share
+    from flatness.evaluation.ranking import (
         default_zoo,
         fqe_scores,
         load_user_zoo,
@@ -92,6 +91,8 @@ def main() -> None:
         spearman,
         steady_scores,
     )
+    from flatness.models.evaluation import evaluation_model, read_model_config
+    from flatness.training import read_settings
 
     t_start = time.perf_counter()
     config = compose_config(args.overrides)
@@ -148,7 +149,7 @@ def main() -> None:
         fit_s = time.perf_counter() - t0
         ev = Evaluator(model, td, meta, ep, pi_params, mill, request.data.get("coil_length", 0))
         ref_logged = ev.logged_disagreement()
-        from flatness.ood import ood_reference
+        from flatness.evaluation.ood import ood_reference
 
         ref = ood_reference(td, meta, ref_logged["values"])
         t0 = time.perf_counter()

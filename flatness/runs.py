@@ -7,8 +7,8 @@ A training run (``flatness-train``; Hydra picks the directory) holds:
 ``status.json``             ``running`` / ``complete`` / ``failed`` (+ error), the overrides
 ``metrics.csv``             one row per loss log (``kind=train``) or evaluation (``eval``)
 ``checkpoints/last.pt``     the newest checkpoint (atomic, SHA-256 checked); ``previous.pt``
-``policy.pt``               the policy (:mod:`flatness.policy`)
-``summary.json``            what the run measured (:func:`flatness.pipeline.train`)
+``policy.pt``               the policy (:mod:`flatness.training.policy`)
+``summary.json``            what the run measured (:func:`flatness.training.train`)
 ``eval_traces.npz``         the traced episodes of the final comparison
 ``dataset.json``            the dataset used: path, content hash, config key
 ``validation_report.json``  what validation found in the log

@@ -18,7 +18,7 @@ from flatness.cli.config import (
 )
 from flatness.data.build import build_dataset
 from flatness.models.evaluation import evaluation_model as _evaluation_model
-from flatness.pipeline import train as _train
+from flatness.training import train as _train
 
 register_configs()
 

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from flatness.envs import MillEnv, PNNEnv
-from flatness.evaluate import compare_with_pi, flatness_stats, paired_bootstrap, percent_change
+from flatness.evaluation import compare_with_pi, flatness_stats, paired_bootstrap, percent_change
 from flatness.models.pnn import PNNEnsemble, PNNParams
 from flatness.plant import PIController
 from flatness.report import iqm, iqm_interval, probability_of_improvement

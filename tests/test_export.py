@@ -22,7 +22,7 @@ from flatness.data.mdp import build_transitions
 from flatness.export import ExportedController, export, exportable
 from flatness.models import make_actor, make_tanh_normal_actor
 from flatness.plant.simulate import simulate_log
-from flatness.policy import load_policy, save_policy
+from flatness.training.policy import load_policy, save_policy
 
 LOW = torch.tensor([s.low for s in schema.ACTUATORS])
 HIGH = torch.tensor([s.high for s in schema.ACTUATORS])

@@ -24,7 +24,7 @@ from flatness.data.mdp import (
 from flatness.data.replay import make_replay_buffer
 from flatness.envs import MillEnv
 from flatness.envs.specs import flatness_output, set_flatness_specs
-from flatness.evaluate import (
+from flatness.evaluation import (
     HoldSetpoints,
     closed_loop,
     factory_pi,
@@ -240,7 +240,7 @@ def test_a_policy_of_increments_trains_compares_and_exports(tmp_path):
     from helpers import train
 
     from flatness.export import ExportedController, export
-    from flatness.policy import load_policy, policy_info
+    from flatness.training.policy import load_policy, policy_info
 
     cfg = compose_config(
         tmp_path / "cache",

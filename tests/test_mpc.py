@@ -13,7 +13,8 @@ from tensordict.nn import TensorDictModule
 
 from flatness import schema
 from flatness.envs import MillEnv
-from flatness.evaluate import factory_pi
+from flatness.evaluation import factory_pi
+from flatness.evaluation.ranking import steady_scores
 from flatness.export import ExportedController, export
 from flatness.models.mpc import LearnedMPC, MPCParams, read_mpc, response_matrices, step_weights
 from flatness.models.networks import physical_policy
@@ -21,9 +22,8 @@ from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.plant.pi import PIParams
 from flatness.plant.reference import OneStepMPC
-from flatness.policy import load_policy, save_policy
-from flatness.ranking import steady_scores
 from flatness.schema import ConfigError
+from flatness.training.policy import load_policy, save_policy
 
 BOUNDS = schema.resolve_bounds()
 ACT_BOUNDS = {n: BOUNDS[n] for n in schema.ACTION_NAMES}
@@ -295,7 +295,7 @@ def test_an_mpc_run(tmp_path):
     of kind mpc, the comparison on the plant within the logged setpoint range."""
     from helpers import train
 
-    from flatness.policy import policy_info
+    from flatness.training.policy import policy_info
 
     smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
     smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]

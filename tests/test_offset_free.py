@@ -13,13 +13,9 @@ from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import steady_windows
-from flatness.evaluate import EvalParams, Evaluator
-from flatness.models.evaluation import evaluation_model, model_lines, read_model_config
-from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
-from flatness.objectives.fqe import FQEParams, discounted_returns, fit_fqe
-from flatness.ood import ood_reference, ood_share, ood_verdict
-from flatness.plant.mill import MillParams, legendre_basis
-from flatness.ranking import (
+from flatness.evaluation import EvalParams, Evaluator
+from flatness.evaluation.ood import ood_reference, ood_share, ood_verdict
+from flatness.evaluation.ranking import (
     IntegralController,
     default_zoo,
     load_user_zoo,
@@ -27,6 +23,10 @@ from flatness.ranking import (
     spearman,
     steady_scores,
 )
+from flatness.models.evaluation import evaluation_model, model_lines, read_model_config
+from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
+from flatness.objectives.fqe import FQEParams, discounted_returns, fit_fqe
+from flatness.plant.mill import MillParams, legendre_basis
 from flatness.schema import ConfigError
 
 LINEAR = [
@@ -226,7 +226,7 @@ def test_ranking_helpers(tmp_path):
         load_user_zoo(tmp_path / "missing.py", 0.2, None)
     good = tmp_path / "mine.py"
     good.write_text(
-        "from flatness.evaluate import HoldSetpoints\n"
+        "from flatness.evaluation import HoldSetpoints\n"
         "def zoo(context):\n"
         "    return {'hold_again': HoldSetpoints()}\n"
     )
@@ -246,7 +246,7 @@ def test_a_run_evaluated_in_the_offset_free_model(tmp_path):
     shares of the policy and the PI, FQE beside the model's verdict, and the screen lines."""
     from helpers import train
 
-    from flatness.pipeline import summary_lines
+    from flatness.training import summary_lines
 
     cfg = compose_config(tmp_path / "cache", "experiment=smoke", "mdp=history", "model=offset_free")
     summary = train(cfg, tmp_path / "run", progress=False)

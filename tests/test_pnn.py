@@ -18,7 +18,7 @@ from flatness.cli.config import CONF_DIR
 from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states
-from flatness.evaluate import closed_loop, flatness_stats
+from flatness.evaluation import closed_loop, flatness_stats
 from flatness.models.evaluation import load_or_fit
 from flatness.models.pnn import PNNEnsemble, PNNParams
 from flatness.models.quality import beats_baselines, windows

@@ -1,5 +1,5 @@
-"""A sweep group trained as one population (flatness/objectives/population.py,
-flatness/population.py, hydra/launcher=population): the same numbers as its lone runs."""
+"""A sweep group trained as one population (flatness/training/population/,
+hydra/launcher=population): the same numbers as its lone runs."""
 
 from __future__ import annotations
 
@@ -12,12 +12,18 @@ import pandas as pd
 import pytest
 import torch
 from helpers import cli, compose_config
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from flatness.cli.population import group_key, groups_of
 from flatness.objectives import NonFiniteError, build_algorithm
-from flatness.objectives.population import MemberRandom, Population, population_blocker
 from flatness.training import HALT_ENV
+from flatness.training.population import (
+    MemberRandom,
+    Population,
+    group_key,
+    groups_of,
+    population_blocker,
+)
 
 STATS = {"mean": [0.0] * 4, "std": [1.0] * 4}
 STEPS, BATCH = 200, 64
@@ -210,7 +216,7 @@ def test_what_cannot_join_a_population_says_why():
 def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
     base = ["experiment=smoke"]
     keys = [
-        group_key(compose_config(tmp_path, *base, *extra))
+        group_key(OmegaConf.to_container(compose_config(tmp_path, *base, *extra), resolve=True))
         for extra in (
             ["seed=0"],
             ["seed=3", "algo.loss.alpha=2.5"],

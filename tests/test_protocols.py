@@ -10,7 +10,7 @@ from torchrl.envs import InitTracker, TransformedEnv
 
 from flatness import schema
 from flatness.envs import MillEnv, PNNEnv, steady_states, steady_windows
-from flatness.evaluate import (
+from flatness.evaluation import (
     Handover,
     compare_with_pi,
     factory_pi,
@@ -180,7 +180,7 @@ def test_handover_keeps_the_warmup_until_the_start():
 def test_the_logged_behaviour_is_scored_over_the_same_windows():
     from tensordict import TensorDict
 
-    from flatness.evaluate import EvalParams, Evaluator
+    from flatness.evaluation import EvalParams, Evaluator
 
     n, coil_len = 600, 300
     step = torch.arange(n) % coil_len
@@ -253,7 +253,7 @@ def test_the_rate_limited_policy_takes_over_from_the_setpoints_in_force():
     from tensordict.nn import TensorDictModule
 
     from flatness import schema as sch
-    from flatness.evaluate import AsExported
+    from flatness.evaluation import AsExported
     from flatness.models import physical_policy
 
     low, high = sch.action_bounds()

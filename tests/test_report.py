@@ -20,11 +20,11 @@ from flatness import schema
 from flatness.cli.config import CONF_DIR
 from flatness.cli.report import main
 from flatness.envs import MillEnv
-from flatness.evaluate import compare_with_pi, trace_start
-from flatness.pipeline import summary_lines
+from flatness.evaluation import compare_with_pi, trace_start
 from flatness.plant import PIController
 from flatness.plant.simulate import simulate_log
 from flatness.report import FIGURES, build, improvement_table
+from flatness.training import summary_lines
 
 SMOKE = [
     "logger=csv",

@@ -18,8 +18,8 @@ from flatness.models.networks import physical_policy
 from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
 from flatness.models.residual import ResidualParams, make_residual_actor
 from flatness.objectives import SQLLoss, read_algo
-from flatness.policy import load_policy, policy_info, save_policy
 from flatness.schema import ConfigError
+from flatness.training.policy import load_policy, policy_info, save_policy
 
 BOUNDS = schema.resolve_bounds()
 LOW, HIGH = schema.action_bounds({n: BOUNDS[n] for n in schema.ACTION_NAMES})

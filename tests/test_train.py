@@ -23,11 +23,11 @@ from omegaconf.errors import ConfigKeyError
 from tensordict import TensorDict
 
 from flatness.cli.config import CONF_DIR
-from flatness.policy import load_policy
 from flatness.report import FIGURES as REPORT_FIGURES
 from flatness.runs import read_checkpoint
 from flatness.schema import ConfigError
 from flatness.training import HALT_ENV
+from flatness.training.policy import load_policy
 
 FILES = ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints/last.pt")
 
@@ -177,7 +177,7 @@ def test_resume_ignores_the_clone_but_nothing_else():
     saved before they existed (no ``clone``, no ``eval.clone_steps``, no ``eval.fqe_steps``)
     or with other clone or FQE settings resumes; any other change is refused, naming the
     key."""
-    from flatness.pipeline import check_resume
+    from flatness.training import check_resume
 
     saved = {"seed": 0, "eval": {"horizon": 50}, "algo": {"name": "sql"}}
     later = {"clone_steps": 3000, "fqe": True, "fqe_steps": 1000}

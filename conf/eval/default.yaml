@@ -1,4 +1,4 @@
-# How policies are evaluated (flatness.evaluate.EvalParams). During training: `episodes`
+# How policies are evaluated (flatness.evaluation.EvalParams). During training: `episodes`
 # PNNEnv episodes of `horizon` steps from coil starts every train.eval_every updates, always
 # from the same initial states and noise (seed fixed). At the end, with the same random
 # numbers for every controller, in PNNEnv and, for the simulated mill, on the true plant

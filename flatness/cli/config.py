@@ -22,18 +22,17 @@ from flatness import schema
 from flatness.data.build import DatasetRequest, dataset_request
 from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
-from flatness.evaluate import EvalParams
+from flatness.evaluation import EvalParams
 from flatness.models.evaluation import ModelSettings, QualitySettings, read_model_config
 from flatness.models.mpc import MPCParams
 from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
 from flatness.objectives.model_based import ModelBasedParams
-from flatness.pipeline import LoggerSettings, RunSettings, read_settings
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 from flatness.schema import ConfigError
-from flatness.training import ScheduleParams
+from flatness.training import LoggerSettings, RunSettings, ScheduleParams, read_settings
 
 # The Hydra configs beside the package (docs/architecture.md); an absolute path, so that the
 # console scripts find them whatever the working directory and the kind of install.

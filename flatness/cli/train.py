@@ -6,7 +6,7 @@
     flatness-train -m experiment=paper_fig3b hydra/launcher=local   # a sweep, in parallel
     flatness-train resume=true hydra.run.dir=outputs/2026-12-13/10-00-00   # continue a run
 
-What the job does is :func:`flatness.pipeline.train`; what it leaves in the run directory
+What the job does is :func:`flatness.training.train`; what it leaves in the run directory
 is :mod:`flatness.runs`. In a sweep a failing job records its error in its
 ``status.json`` and the others go on; the sweep directory's ``sweep_status.json`` says
 which jobs failed (:class:`SweepStatus`).
@@ -28,9 +28,9 @@ from flatness.cli.common import EXIT_NUMERICAL, error_kind, hydra_command
 from flatness.cli.config import run_settings
 from flatness.data.historian import DataError
 from flatness.objectives import NonFiniteError
-from flatness.pipeline import summary_lines, train
 from flatness.runs import RunDir, write_sweep_status
 from flatness.schema import ConfigError
+from flatness.training import summary_lines, train
 
 
 class SweepStatus(Callback):

@@ -5,7 +5,7 @@ four actual actuator positions (``mdp="markov"``, Markov under actuator lag), or
 of the history MDP (``mdp="history"``: the flatness, the setpoints in force when it was
 measured, i.e. the last action as the plant took it, clamped to the bounds, or the
 actuator positions at a coil start, and the actual positions if ``actual``), which
-:func:`flatness.evaluate.closed_loop` stacks ``history`` deep with TorchRL's ``CatFrames``.
+:func:`flatness.evaluation.closed_loop` stacks ``history`` deep with TorchRL's ``CatFrames``.
 Every step also gives the measured flatness at ``flatness``. Action: the
 four actuator setpoints in physical units, bounded by the schema (the plant saturates
 there). Reward: ``-mean_i |flatness_i - target_i|`` of the next measurement (paper Eq. 9

@@ -2,7 +2,7 @@
 
 It has the specs and keys of :class:`flatness.envs.MillEnv` with ``mdp="history"`` (one frame
 per step: the flatness, the setpoints in force, the actual positions where the model's log had
-them; :func:`flatness.evaluate.closed_loop` stacks the frames with ``CatFrames``), the
+them; :func:`flatness.evaluation.closed_loop` stacks the frames with ``CatFrames``), the
 ``flatness`` and ``model_disagreement`` keys of :class:`~flatness.envs.PNNEnv` and its
 constructor, so that the evaluation code takes either.
 

@@ -170,7 +170,7 @@ class PNNEnv(EnvBase):
         history: a history MDP's ``mdp.history``: the observation is one frame (the
             flatness, then the setpoints in force, then the actual positions if any), whose
             setpoints in the next state are the action as taken (clamped), not a prediction;
-            :func:`flatness.evaluate.closed_loop` stacks the frames with ``CatFrames``.
+            :func:`flatness.evaluation.closed_loop` stacks the frames with ``CatFrames``.
         increments: the model was fitted on setpoint increments (a history MDP with
             ``mdp.action=increment``): the env still takes absolute setpoints and gives the
             model their difference from the setpoints in force.

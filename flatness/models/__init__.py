@@ -1,4 +1,12 @@
-"""Networks: actor / critic / value builders (and, later, the PNN dynamics ensemble)."""
+"""Models: the networks (actor, critics, value; :mod:`.networks`, :mod:`.stacked`), the
+learned evaluation models — the PNN ensemble (:mod:`.pnn`) and the offset-free dynamics
+ensemble (:mod:`.offset_free`) with their quality report (:mod:`.quality`) and their stage
+(:mod:`.evaluation`: fit or find in the cache) — and the controllers built on them: the
+learned MPC (:mod:`.mpc`) and the residual on it (:mod:`.residual`).
+
+May import: the ground floor, ``plant``, ``data`` and ``envs`` (the same floor: the model
+stage measures a model through its env); never ``objectives`` or above.
+"""
 
 from flatness.models.networks import (
     ActionGuard,

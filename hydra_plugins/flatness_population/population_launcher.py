@@ -1,5 +1,5 @@
 """``hydra/launcher=population``: a multirun's jobs that differ only in population-able keys
-trained together, one process per group (:mod:`flatness.population`).
+trained together, one process per group (:mod:`flatness.training.population`).
 
     flatness-train -m experiment=paper_fig3b hydra/launcher=population
 
@@ -11,10 +11,11 @@ parts); ``n_jobs`` runs that many populations side by side in worker processes (
 torch threads each), as ``hydra/launcher=local`` runs lone jobs; on 2 cores
 ``hydra.launcher.n_jobs=2 hydra.launcher.threads=1`` is the faster arrangement. Jobs that
 cannot share an update (another algorithm, model rollouts, ...) train alone inside their
-group's process. The keys that group are ``flatness.cli.population.GROUPED_KEYS``.
+group's process. The keys that group are ``flatness.training.population.GROUPED_KEYS``.
 
-This module stays light (Hydra imports every plugin when any Hydra app starts); the work is
-in :mod:`flatness.cli.population`.
+This module stays light (Hydra imports every module of ``hydra_plugins`` when any Hydra app
+starts); setting the jobs up is :mod:`hydra_plugins.flatness_population.jobs` (Hydra and
+OmegaConf only at import), the training :mod:`flatness.training.population`.
 """
 
 from collections.abc import Sequence
@@ -46,6 +47,6 @@ class PopulationLauncher(Launcher):
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int):
-        from flatness.cli.population import launch
+        from hydra_plugins.flatness_population.jobs import launch
 
         return launch(self, job_overrides, initial_job_idx)

@@ -29,16 +29,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness import schema
-from flatness.evaluate import (
-    Handover,
-    HoldSetpoints,
-    closed_loop,
-    env_target,
-    factory_pi,
-    next_flatness,
-    quiet_pi_params,
-    retuned_pi_params,
-)
+from flatness.evaluation.handover import Handover, HoldSetpoints
+from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
+from flatness.evaluation.yardsticks import quiet_pi_params, retuned_pi_params
 from flatness.objectives.fqe import fqe_scores, markov_actions  # noqa: F401 (re-exported)
 from flatness.plant.mill import legendre_basis
 from flatness.plant.pi import PIController, PIParams

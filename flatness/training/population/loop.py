@@ -2,20 +2,20 @@
 
 :func:`train_population` takes the settings and run directories of K runs (a group of a
 multirun that differ only in ``seed``, the scalars of
-:data:`~flatness.objectives.population.PER_MEMBER` and the actor's and critics' learning
+:data:`~flatness.training.population.PER_MEMBER` and the actor's and critics' learning
 rates, which ``hydra/launcher=population`` forms) and runs each as
-:func:`flatness.pipeline.train` would: every member is started
-(:func:`~flatness.pipeline.start_job`: its dataset, its evaluation model, its networks seeded
+:func:`flatness.training.train` would: every member is started
+(:func:`~flatness.training.start_job`: its dataset, its evaluation model, its networks seeded
 by its own seed, its replay buffer with its own generator, its checkpoint restored with
-``resume=true``) and finished (:func:`~flatness.pipeline.finish_job`: its comparison,
+``resume=true``) and finished (:func:`~flatness.training.finish_job`: its comparison,
 ``policy.pt``, ``summary.json``) alone; only the training loop is shared
-(:class:`PopulationLoop`, one :class:`~flatness.objectives.population.Population` update per
+(:class:`PopulationLoop`, one :class:`~flatness.training.population.Population` update per
 step). Each member's run directory then holds exactly what its lone run would hold, its
 checkpoints in the lone run's format, so ``flatness-report`` reads it and ``resume=true``
 continues it, in a population or alone.
 
 A member that cannot share the update (not SQL, model rollouts, a residual, gradient
-clipping, ...: :func:`~flatness.objectives.population.population_blocker`) trains alone,
+clipping, ...: :func:`~flatness.training.population.population_blocker`) trains alone,
 after the population; members resumed from different updates form separate populations. A
 member whose training fails (a non-finite loss) is stopped alone, with its last good
 checkpoint kept, as in a sweep of lone runs; a member that fails to start (a config or data
@@ -35,10 +35,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import RandomSampler
 
-from flatness.objectives.population import MemberRandom, Population, population_blocker
-from flatness.pipeline import Job, RunSettings, finish_job, run_job, start_job
 from flatness.runs import save_checkpoint
-from flatness.training import HALT_ENV, ScheduleParams, log_row, progress_bar, train_row
+from flatness.training.job import Job, RunSettings, finish_job, run_job, start_job
+from flatness.training.loop import HALT_ENV, ScheduleParams, log_row, progress_bar, train_row
+from flatness.training.population.stacked import MemberRandom, Population, population_blocker
 
 
 @dataclass
@@ -126,7 +126,7 @@ class PopulationLoop:
 
     Args:
         jobs: the started members (their agents' losses already in ``population``).
-        population: their :class:`~flatness.objectives.population.Population`.
+        population: their :class:`~flatness.training.population.Population`.
         schedule: the members' shared ``train.*``.
     """
 

@@ -100,3 +100,27 @@ def ood_verdict(share: dict[str, float], ref: dict[str, Any]) -> str | None:
         f"(> {100 * ref['max_share']:.0f} %): " + ", ".join(reasons) + "; its scores in the "
         "learned model are extrapolations"
     )
+
+
+@torch.no_grad()
+def logged_disagreement(env_factory: Any, observation: torch.Tensor, action: torch.Tensor):
+    """The PNN's disagreement at logged (observation, action) pairs: the reference that
+    tells whether a policy drives the model beyond the data (mean and 95th percentile)."""
+    env = env_factory(observation)
+    start = env.reset()
+    start["action"] = action
+    d = env.step(start)["next", "model_disagreement"].flatten()
+    return {
+        "mean": float(d.mean()),
+        "p95": float(torch.quantile(d, 0.95)),
+        "p99": float(torch.quantile(d, 0.99)),
+        "values": d,
+    }
+
+
+def disagreement_reference(pnn: dict[str, Any]) -> float:
+    """The disagreement the data itself shows: the larger 95th percentile of the PNN's
+    disagreement at logged (observation, action) pairs and along the PI's rollouts (of the
+    paper protocol, ``pnn["paper"]``, where the PNN results are split by protocol)."""
+    pi = pnn.get("paper", pnn)["pi"]
+    return max(pnn["disagreement_logged"]["p95"], pi.get("disagreement_p95", 0.0))

@@ -1,10 +1,12 @@
-"""The work of ``hydra/launcher=population`` (the plugin in ``hydra_plugins/``).
+"""The Hydra side of ``hydra/launcher=population``: a thin adapter over
+:mod:`flatness.training.population`.
 
 :func:`launch` sets up every job of the multirun as Hydra's own launchers do (its run
 directory, ``.hydra/config.yaml``, ``hydra.yaml``, ``overrides.yaml``), groups the jobs whose
-configs differ only in :data:`GROUPED_KEYS`, and trains each group with
-:func:`run_population` (:func:`flatness.population.train_population`) in this process or,
-with ``n_jobs > 1``, in worker processes side by side. Every job's run directory then
+configs differ only in :data:`flatness.training.population.GROUPED_KEYS`
+(:func:`~flatness.training.population.groups_of`), and trains each group with
+:func:`run_population` (:func:`flatness.training.population.train_population`) in this
+process or, with ``n_jobs > 1``, in worker processes side by side. Every job's run directory then
 holds what ``flatness-train`` leaves in it (``status.json`` included), so the sweep's
 ``sweep_status.json``, ``flatness-report`` and ``resume=true`` need no change.
 """
@@ -29,50 +31,7 @@ from hydra.core.utils import (
 )
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from flatness.pipeline import flat_config
-
 log = logging.getLogger(__name__)
-
-# the keys in which the jobs of one population may differ (the rest must be equal)
-GROUPED_KEYS = (
-    "seed",
-    "algo.loss.alpha",
-    "algo.loss.policy_noise",
-    "algo.loss.noise_clip",
-    "algo.optim.actor_lr",
-    "algo.optim.critic_lr",
-)
-
-
-def group_key(task_cfg: DictConfig) -> str:
-    """What the jobs of one population share: the resolved config without
-    :data:`GROUPED_KEYS`."""
-    flat = flat_config(OmegaConf.to_container(task_cfg, resolve=True))
-    return repr(sorted((k, repr(v)) for k, v in flat.items() if k not in GROUPED_KEYS))
-
-
-def groups_of(keys: list[str], max_members: int = 0, n_jobs: int = 1) -> list[list[int]]:
-    """Job indices grouped by equal keys, in order; at most ``max_members`` per group, or,
-    with ``max_members=0`` and ``n_jobs > 1``, each group split into ``n_jobs`` nearly equal
-    parts (so that the populations side by side share the work).
-
-    Example:
-        >>> groups_of(["a", "b", "a", "a"], max_members=2)
-        [[0, 2], [3], [1]]
-        >>> groups_of(["a"] * 5, n_jobs=2)
-        [[0, 1, 2], [3, 4]]
-    """
-    by_key: dict[str, list[int]] = {}
-    for i, key in enumerate(keys):
-        by_key.setdefault(key, []).append(i)
-    out = []
-    for members in by_key.values():
-        if max_members > 0:
-            size = max_members
-        else:
-            size = -(-len(members) // max(1, n_jobs))
-        out += [members[j : j + size] for j in range(0, len(members), size)]
-    return out
 
 
 def _job(launcher, overrides: list[str], idx: int) -> tuple[DictConfig, DictConfig, str]:
@@ -113,7 +72,9 @@ def launch(launcher, job_overrides, initial_job_idx: int) -> list[JobReturn]:
             jobs.append(_job(launcher, list(overrides), initial_job_idx + i))
     finally:
         HydraConfig.instance().cfg = saved
-    keys = [group_key(task) for task, _, _ in jobs]
+    from flatness.training.population import group_key, groups_of
+
+    keys = [group_key(OmegaConf.to_container(task, resolve=True)) for task, _, _ in jobs]
     groups = groups_of(keys, launcher.max_members, launcher.n_jobs)
     log.info(f"Launching {len(jobs)} jobs as {len(groups)} population(s)")
     work = []
@@ -154,9 +115,9 @@ def run_population(members: list[tuple[DictConfig, str, list[str]]], threads: in
 
     from flatness.cli.config import register_configs, run_settings
     from flatness.cli.train import fail, resume_without_run
-    from flatness.pipeline import summary_lines
-    from flatness.population import train_population
     from flatness.runs import RunDir
+    from flatness.training import summary_lines
+    from flatness.training.population import train_population
 
     register_configs()
     if threads > 0:

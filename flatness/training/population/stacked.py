@@ -31,6 +31,12 @@ What groups: :func:`population_blocker` says why a loss cannot join a population
 or actor that is not a plain layer chain, prioritised weights, a base controller, gradient
 clipping, which is per member a norm over its own parameters); such runs train alone.
 
+This module holds :class:`Population` (the stacking, the stacked optimiser state, the update
+and the per-member failure handling), :class:`MemberRandom`, :class:`PopulationStep` and
+:func:`population_blocker`; the batched losses are
+:class:`~flatness.training.population.losses.PopulationLosses`, which :class:`Population`
+inherits.
+
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -63,14 +69,13 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.objectives.utils import distance_loss
 
-from flatness.models.stacked import run_plan
 from flatness.objectives.recipes import NonFiniteError, Updater
 from flatness.objectives.sql import SQLLoss
+from flatness.training.population.losses import PER_MEMBER, PopulationLosses
 
-# the scalars members of one population may differ in (loss option -> SQLLoss attribute)
-PER_MEMBER = ("alpha", "policy_noise", "noise_clip")
+__all__ = ["PER_MEMBER", "MemberRandom", "Population", "PopulationStep", "population_blocker"]
+
 _NETWORKS = ("actor_network", "qvalue_network")
 
 
@@ -167,7 +172,7 @@ def _leaves(td: TensorDictBase) -> list[tuple[Any, torch.Tensor]]:
     return list(td.items(True, True))
 
 
-class Population:
+class Population(PopulationLosses):
     """K SQL members updated as one (see the module docstring).
 
     Args:
@@ -326,100 +331,6 @@ class Population:
                 join = torch.cat if values[0].ndim == p.ndim else torch.stack
                 state[name] = join(values).contiguous()
             opt.state[p] = state
-
-    def _scalars(self) -> None:
-        members = [self.losses[k] for k in self.active]
-        for name in PER_MEMBER:
-            values = torch.tensor([getattr(m, name) for m in members], device=self.device)
-            setattr(self, name, values)
-        first = members[0]
-        self.min_action, self.max_action = first.min_action, first.max_action
-        self.gamma = first.value_estimator.gamma
-        self.critic_plan, self.actor_plan = first._critic_plan, first._actor_plan
-        self.action_key = first.tensor_keys.action
-
-    # ------------------------------------------------------------------ the losses
-    def _critics(self, obs: torch.Tensor, action: torch.Tensor, params: TensorDictBase):
-        """All members' N critics: ``obs [K, B, d]``, ``action [K, B, a]`` -> ``[K, N, B]``."""
-        k, b = obs.shape[:2]
-        inputs = {}
-        for key, value in (("observation", obs), (self.action_key, action)):
-            inputs[key] = (
-                value.unsqueeze(1)
-                .expand(k, self.n, *value.shape[1:])
-                .reshape(k * self.n, *value.shape[1:])
-            )
-        args = [
-            inputs[self.action_key] if key == self.action_key else inputs["observation"]
-            for key in self.critic_plan.in_keys
-        ]
-        return run_plan(self.critic_plan, params, *args).view(k, self.n, b)
-
-    def _actor(self, obs: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
-        return run_plan(self.actor_plan, params, obs)
-
-    def _noise(self, shape: torch.Size) -> torch.Tensor:
-        draws = [self.random.noise(k, shape[1:]) for k in self.active]
-        noise = torch.stack(draws) * self.policy_noise.view(-1, 1, 1)
-        clip = self.noise_clip.view(-1, 1, 1)
-        return noise.clamp(-clip, clip)
-
-    def qvalue_losses(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-        """Eq. 5 per member: ``loss_qvalue`` and its diagnostics, each ``[K]``."""
-        obs, action = batch.get("observation"), batch.get(self.action_key)
-        noise = self._noise(action.shape)
-        with torch.no_grad():
-            nxt = batch.get("next")
-            next_action = self._actor(
-                nxt.get("observation"), self.params["target_actor_network_params"]
-            )
-            next_action = (next_action + noise).clamp(self.min_action, self.max_action)
-            next_q = (
-                self._critics(
-                    nxt.get("observation"), next_action, self.params["target_qvalue_network_params"]
-                )
-                .min(1)
-                .values
-            )
-            reward = nxt.get("reward").squeeze(-1)
-            not_terminated = (~nxt.get("terminated").squeeze(-1)).int()
-            target = reward + self.gamma * not_terminated * next_q  # [K, B]
-        q = self._critics(obs, action, self.params["qvalue_network_params"])  # [K, N, B]
-        loss = distance_loss(q, target.unsqueeze(1).expand_as(q), loss_function=self.loss_function)
-        q_detached = q.detach()
-        return {
-            "loss_qvalue": loss.sum(1).mean(-1),
-            "q_data": q_detached.mean((1, 2)),
-            "q_data_spread": q_detached.std(1, correction=0).mean(-1),
-            "target_value": target.mean(-1),
-        }
-
-    def actor_losses(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-        """Eq. 8 with the aggregation of Eq. 7 per member: ``loss_actor`` and its
-        diagnostics, each ``[K]``."""
-        obs = batch.get("observation")
-        policy_action = self._actor(obs, self.params["actor_network_params"])
-        q = self._critics(obs, policy_action, self.params_detached)  # [K, N, B]
-        q_agg = self.losses[0]._aggregate(q.transpose(0, 1))  # SQLLoss's, over the critics
-        lmbd = self.alpha / q_agg.abs().mean(-1).detach()  # [K]
-        anchor = batch.get(self.action_key)
-        bc = ((policy_action - anchor) / self.bc_scale).pow(2).mean(-1)  # [K, B]
-        loss = (-lmbd.unsqueeze(-1) * q_agg + bc).mean(-1)
-        return {
-            "loss_actor": loss,
-            "bc_loss": bc.detach().mean(-1),
-            "lmbd": lmbd,
-            "q_policy": q_agg.detach().mean(-1),
-            "q_policy_spread": q.detach().std(1, correction=0).mean(-1),
-        }
-
-    @property
-    def loss_function(self) -> str:
-        return self.losses[0].loss_function
-
-    @property
-    def bc_scale(self) -> float:
-        return self.losses[0].bc_scale
 
     # ------------------------------------------------------------------ the update
     def due(self) -> list[str]:

@@ -1,0 +1,168 @@
+"""What every evaluation of a run draws from: :class:`ModelBench` holds the learned model
+and the evaluation split of the dataset, and builds the episodes of both protocols — the
+learned model's env from the split's coil starts (the paper) or from logged mid-coil
+states (steady rolling), and the true plant's env where the data is the simulated mill —
+with the same starts and random numbers at every call."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from flatness import schema
+from flatness.data.mdp import absolute_setpoints
+from flatness.data.replay import split_view
+from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
+from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
+from flatness.evaluation.ood import logged_disagreement, ood_reference
+from flatness.evaluation.params import EvalParams
+from flatness.evaluation.rollout import env_target
+from flatness.models.offset_free import OffsetFreeEnsemble
+from flatness.plant.pi import PIParams
+from flatness.schema import ConfigError
+
+
+class ModelBench:
+    """The learned model, the evaluation split and the envs of one run's evaluations.
+
+    Args:
+        model: the evaluation model (the PNN or the offset-free ensemble).
+        td, meta: the stored dataset.
+        params: ``eval.*``.
+        pi_params: the factory PI's parameters (the controller that made the simulated
+            data), or None for the tool's generic PI (a mill's own data).
+        mill: the simulated mill's parameters, or None when there is no true plant.
+        coil_length: the simulated coils' length (MillEnv episodes are at least this long).
+    """
+
+    def __init__(
+        self,
+        model,
+        td: TensorDictBase,
+        meta: dict[str, Any],
+        params: EvalParams,
+        pi_params: PIParams | None = None,
+        mill=None,
+        coil_length: int = 0,
+    ) -> None:
+        self.model, self.meta, self.params = model, meta, params
+        self.pi_params, self.mill, self.coil_length = pi_params, mill, coil_length
+        self.td = td
+        self.pool = initial_states(td, meta, params.split, params.start)
+        self.test = split_view(td, meta, params.split)
+        mdp = meta["mdp"]
+        self.history = int(mdp["history"]) if mdp["name"] == "history" else None
+        self.increments = mdp["action_kind"] == "increment"
+        # the offset-free model starts from logged windows (its disturbance observer's past)
+        self.context = model.context if isinstance(model, OffsetFreeEnsemble) else None
+        self.env_class = OffsetFreeEnv if self.context else PNNEnv
+        self.steady_pool = None  # mid-coil states and the setpoints logged there
+        try:
+            self.steady_rows = steady_windows(
+                td, meta, params.split, params.steady_start, params.steady_horizon
+            )
+            self.steady_pool = self.test["observation"][self.steady_rows].float()
+            self.steady_start_pool = self.window_pool(self.steady_rows)
+            self.steady_setpoints = absolute_setpoints(
+                self.steady_pool, self.test["action"][self.steady_rows].float(), meta
+            )
+        except ConfigError:
+            if params.protocol == "steady":
+                raise
+            # eval.protocol=paper: the steady protocol is left out where the data is short
+        bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+        # what every env takes: absolute setpoints (an increment policy integrates its own)
+        self.low, self.high = schema.action_bounds(bounds)
+        self.target = meta["mdp"].get("target")  # mdp.target; None: a dataset from before it
+        self.pi_kwargs = {
+            "pi_params": pi_params,
+            "sample_period_s": meta["sample_period_s"],
+            "bounds": bounds,
+        }
+        self.ood_ref = None  # the out-of-data reference, calibrated at the first use
+
+    def window_pool(self, rows: torch.Tensor) -> torch.Tensor:
+        """What the model env starts from at the evaluation split's ``rows``: the states, or
+        for the offset-free model the logged windows ending there."""
+        if self.context is None:
+            return self.test["observation"][rows].float()
+        return context_windows(self.test, rows, self.context)
+
+    def pnn_env(self, batch_size: int, seed: int, steady: bool = False):
+        """The learned model's env (PNNEnv, or OffsetFreeEnv for the offset-free model):
+        episodes of ``horizon`` steps from the evaluation pool (coil starts), or, ``steady``,
+        of ``steady_horizon`` steps from logged mid-coil states."""
+        p = self.params
+        return self.env_class(
+            self.model,
+            self.steady_start_pool if steady else self.pool,
+            (self.low, self.high),
+            batch_size=batch_size,
+            horizon=p.steady_horizon if steady else p.horizon,
+            mode=p.mode,
+            seed=seed,
+            target=self.target,
+            history=self.history,
+            increments=self.increments,
+        )
+
+    def logged_setpoints(self, env) -> torch.Tensor:
+        """The setpoints logged at the states a steady PNNEnv drew at its last reset."""
+        return self.steady_setpoints[env.drawn.cpu()]
+
+    def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
+        """Mean and STD of the logged |flatness - target| over the same windows as the
+        steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""
+        env = self.pnn_env(episodes, seed, steady=True)
+        env.reset()
+        rows = self.steady_rows[env.drawn.cpu()][:, None] + torch.arange(self.params.steady_horizon)
+        flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()
+        err = (flat - env_target(env)).abs().reshape(-1, schema.N_FLATNESS)
+        return {
+            "mean_abs": err.mean(0).tolist(),
+            "std_abs": err.std(0).tolist(),
+            "mean_abs_all": float(err.mean()),
+        }
+
+    def logged_disagreement(self) -> dict[str, float]:
+        """The PNN's disagreement at (at most ~2000) logged pairs of the evaluation split."""
+        rows = torch.arange(0, self.test.batch_size[0], max(1, self.test.batch_size[0] // 2000))
+        test = self.test[rows]
+        obs = test["observation"].float()
+        return logged_disagreement(
+            lambda obs: self.env_class(
+                self.model,
+                self.window_pool(rows),
+                (self.low, self.high),
+                batch_size=len(obs),
+                draw="in_order",
+                history=self.history,
+                increments=self.increments,
+            ),
+            obs,
+            absolute_setpoints(obs, test["action"].float(), self.meta),
+        )
+
+    def mill_env(self, seed: int, length: int) -> MillEnv:
+        """The true plant (the simulated mill that made the data): ``final_episodes`` coils of
+        at least ``length`` samples, observed as the dataset's MDP observes it."""
+        p = self.params
+        return MillEnv(
+            p.final_episodes,
+            self.mill,
+            coil_length=max(length, self.coil_length),
+            mdp=self.meta["mdp"]["name"],
+            seed=seed,
+            target=self.target,
+            history=self.history or 1,
+            actual=schema.ACTUAL_NAMES[0] in self.meta["mdp"]["observation"],
+        )
+
+    def out_of_data_reference(self) -> dict[str, Any]:
+        """The out-of-data reference (:func:`flatness.evaluation.ood.ood_reference`),
+        calibrated on the logged pairs at the first call."""
+        if self.ood_ref is None:
+            self.ood_ref = ood_reference(self.td, self.meta, self.logged_disagreement()["values"])
+        return self.ood_ref

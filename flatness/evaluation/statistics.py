@@ -1,0 +1,70 @@
+"""The statistics of a comparison: % change per state, paired bootstrap intervals over
+episodes, and the share of the PI → oracle gap a policy closes.
+
+Example:
+    >>> percent_change([0.5, 2.0], [1.0, 1.0])
+    [-50.0, 100.0]
+    >>> gap_closed([0.6], [1.0], [0.2])
+    [0.5]
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def percent_change(value: list[float], reference: list[float]) -> list[float]:
+    """``100 (value − reference) / reference`` per entry (negative: a reduction)."""
+    return [
+        100.0 * (v - r) / r if r else float("nan") for v, r in zip(value, reference, strict=True)
+    ]
+
+
+def paired_bootstrap(
+    policy_abs: torch.Tensor,
+    pi_abs: torch.Tensor,
+    n_boot: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, list[list[float]]]:
+    """Paired bootstrap intervals of the % change of mean and STD of |flatness| per state.
+
+    ``policy_abs`` and ``pi_abs`` are ``[episodes, steps, states]`` from the same initial
+    states and random numbers; episodes are resampled with replacement, the *same* indices
+    for both (the pairing), and the percentile interval at ``level`` is returned per state.
+    """
+    g = torch.Generator().manual_seed(seed)
+    b, t = policy_abs.shape[:2]
+    idx = torch.randint(0, b, (n_boot, b), generator=g)
+    n = b * t  # samples in a resample, per state
+
+    def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # a resample's mean and (unbiased) STD from its episodes' sums and sums of squares,
+        # in float64: [n_boot, S] without forming the [n_boot, b*T, S] resamples
+        x = x.double()
+        s1, s2 = x.sum(1)[idx].sum(1), x.square().sum(1)[idx].sum(1)
+        var = ((s2 - s1.square() / n) / max(n - 1, 1)).clamp_min(0)
+        return s1 / n, var.sqrt()
+
+    (p_mean, p_std), (q_mean, q_std) = mean_std(policy_abs), mean_std(pi_abs)
+    mean_change = 100 * (p_mean / q_mean - 1)
+    std_change = 100 * (p_std / q_std - 1)
+    lo, hi = (1 - level) / 2, 1 - (1 - level) / 2
+
+    def interval(x: torch.Tensor) -> list[list[float]]:
+        qs = torch.quantile(x.double(), torch.tensor([lo, hi], dtype=torch.float64), dim=0)
+        return qs.T.tolist()
+
+    return {
+        "mean_abs_change_pct": interval(mean_change),
+        "std_abs_change_pct": interval(std_change),
+    }
+
+
+def gap_closed(policy: list[float], pi: list[float], oracle: list[float]) -> list[float]:
+    """Per state, the fraction of the PI -> oracle gap of mean |flatness - target| that a
+    policy closes: 1 at the oracle, 0 at the PI, < 0 worse than the PI."""
+    return [
+        (q - p) / (q - o) if q != o else float("nan")
+        for p, q, o in zip(policy, pi, oracle, strict=True)
+    ]

@@ -1,0 +1,212 @@
+"""The steady-rolling protocol, the headline: every controller takes over mid-coil, after
+the head end, from the same state, and is scored over ``eval.steady_horizon`` samples
+(:func:`steady_comparison`); in the learned model from logged mid-coil states beside the
+logged behaviour (and a behaviour clone), on the true plant beside the yardsticks; and
+FQE's second opinion on the log (:func:`fqe_opinion`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from flatness.evaluation.bench import ModelBench
+from flatness.evaluation.handover import AsExported, Handover
+from flatness.evaluation.ood import ood_share, ood_verdict
+from flatness.evaluation.rollout import (
+    closed_loop,
+    env_target,
+    factory_pi,
+    flatness_stats,
+    next_flatness,
+)
+from flatness.evaluation.statistics import gap_closed, paired_bootstrap, percent_change
+from flatness.evaluation.yardsticks import plant_baselines
+from flatness.objectives.fqe import FQEParams, fqe_scores
+from flatness.plant.pi import PIParams
+
+
+def steady_window(rollout: TensorDictBase, start: int) -> TensorDictBase:
+    """The samples of a rollout from the handover on (``[B, T - start]``)."""
+    return rollout[:, start:]
+
+
+@torch.no_grad()
+def steady_comparison(
+    make_env: Any,
+    policy: Any,
+    start: int,
+    horizon: int,
+    pi_seed: int,
+    env_seed: int,
+    pi_params: PIParams | None = None,
+    sample_period_s: float = 0.2,
+    bounds: dict[str, tuple[float, float]] | None = None,
+    baselines: dict[str, Any] | None = None,
+    n_boot: int = 2000,
+    setpoints: Any = None,
+    versus: tuple[str, ...] = (),
+    ood: Any = None,
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Steady rolling on a simulated mill: every controller takes over at sample ``start``
+    (after the head end) from the factory PI that rolled the head end, on the same coils
+    with the same random numbers, and is scored over the next ``horizon`` samples.
+
+    ``baselines``: name -> ``factory(env)`` of a controller (``None``: the factory PI as it
+    ran); the result holds each one's statistics, the policy against the PI as in
+    :func:`compare_with_pi` (mean / STD change with paired bootstrap intervals) and, when
+    there is an ``oracle`` baseline, the fraction of the PI -> oracle gap the policy closes.
+
+    ``start=0`` (a learned model's episodes, which start mid-coil from logged states): no
+    head end is rolled; the PI warm-starts from ``setpoints(env)`` (the logged setpoints of
+    the states the env drew).
+
+    ``versus``: baselines the policy is also compared with as with the PI (``result["versus"]
+    [name]``: the *policy's* % change of mean and STD against that baseline, paired bootstrap
+    intervals), e.g. the behaviour clone that stands for a mill's own controller; a
+    baseline's own ``mean_abs_change_pct`` is that baseline against the PI.
+
+    ``ood``: ``window -> dict`` (:func:`~flatness.evaluation.ood.ood_share`), at ``"ood"``.
+    """
+    params = pi_params if pi_params is not None else PIParams()
+    kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
+    windows, actions, target = {}, {}, None
+    for name, factory in kinds.items():
+        env = make_env(env_seed)
+        target = env_target(env)
+        warm = factory_pi(env, pi_seed, params, sample_period_s, bounds)
+        ctrl = None if factory is None else factory(env)
+        given = None if setpoints is None else (lambda env=env: setpoints(env))
+        if start == 0:  # no head end: the PI itself takes over from the given setpoints
+            warm, ctrl = None, warm if ctrl is None else ctrl
+        rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
+        windows[name] = steady_window(rollout, start)
+        actions[name] = windows[name]["action"]
+    err = {k: next_flatness(v) - target for k, v in windows.items()}
+    stats = {k: flatness_stats(v, target) for k, v in windows.items()}
+    for k, v in windows.items() if ood is not None else ():
+        stats[k]["ood"] = ood(v)  # the share of its steps out of the data
+    result = {
+        "steps": [start, start + horizon],
+        "horizon": horizon,
+        "episodes": int(err["pi"].shape[0]),
+        "policy": stats["policy"],
+        "pi": stats["pi"],
+        **_against(stats, err, "pi", n_boot, env_seed),
+        "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
+    }
+    for base in result["baselines"].values():
+        base["mean_abs_change_pct"] = percent_change(base["mean_abs"], stats["pi"]["mean_abs"])
+    if versus:
+        result["versus"] = {k: _against(stats, err, k, n_boot, env_seed) for k in versus}
+    if "oracle" in stats:
+        result["gap_closed"] = gap_closed(
+            stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], stats["oracle"]["mean_abs"]
+        )
+    traces = {
+        f"{k}_flatness": next_flatness(v).clone()
+        for k, v in windows.items()
+        if k in ("policy", "pi")
+    }
+    traces.update({f"{k}_action": actions[k].clone() for k in ("policy", "pi")})
+    # where the window starts, the same for every controller (at the handover)
+    traces["initial_observation"] = windows["policy"]["observation"][:, 0].clone()
+    return result, traces
+
+
+def _against(
+    stats: dict[str, Any], err: dict[str, torch.Tensor], name: str, n_boot: int, seed: int
+) -> dict[str, Any]:
+    """The policy against controller ``name``: % change of mean and STD of |flatness -
+    target| per state, with paired bootstrap 95 % intervals over episodes."""
+    p, q = stats["policy"], stats[name]
+    return {
+        "mean_abs_change_pct": percent_change(p["mean_abs"], q["mean_abs"]),
+        "std_abs_change_pct": percent_change(p["std_abs"], q["std_abs"]),
+        "ci95": paired_bootstrap(err["policy"].abs(), err[name].abs(), n_boot, seed),
+    }
+
+
+def in_model(
+    bench: ModelBench, policy: Any, clone: Any = None
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Steady rolling in the learned model: episodes from logged mid-coil states, the PI
+    warm-started from the setpoints logged there; the logged behaviour over the same
+    windows and, given, the behaviour clone beside it; the out-of-data warning."""
+    p = bench.params
+    ref = bench.out_of_data_reference()
+    extra = {} if clone is None else {"baselines": {"clone": lambda env: clone}}
+    steady, tr = steady_comparison(
+        lambda s: bench.pnn_env(p.final_episodes, s, steady=True),
+        policy,
+        0,
+        p.steady_horizon,
+        pi_seed=p.seed,
+        env_seed=p.seed,
+        setpoints=bench.logged_setpoints,
+        versus=("clone",) if clone is not None else (),
+        ood=lambda window: ood_share(window, ref),
+        **extra,
+        **bench.pi_kwargs,
+    )
+    warning = ood_verdict(steady["policy"]["ood"], ref)
+    if warning:  # what the same model says of the PI: is it the policy or the model?
+        warning += f" (the PI's rollouts: {100 * steady['pi']['ood']['share']:.0f} %)"
+    steady["ood_warning"] = warning
+    steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
+    steady["origin"] = "logged states"  # from logged states at sample >= steady_start
+    logged = bench.logged_behaviour(p.final_episodes, p.seed)
+    logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
+    steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
+    return steady, tr
+
+
+def on_plant(
+    bench: ModelBench, policy: Any, limited: Any = None
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Steady rolling on the true plant: every controller takes over from the factory PI's
+    head end on the same coils with the same random numbers, beside the yardsticks
+    (:func:`flatness.evaluation.yardsticks.plant_baselines`) and, given ``limited``, the
+    policy as its export runs it (with its rate limit, from the handover on)."""
+    p = bench.params
+    params = bench.pi_params if bench.pi_params is not None else PIParams()
+    kw = bench.pi_kwargs
+    baselines = plant_baselines(params, bench.mill, p.seed, kw["sample_period_s"], kw["bounds"])
+    if limited is not None:  # the policy as its export runs it, from the handover on
+        baselines["policy_rate_limited"] = lambda env: AsExported(limited)
+    return steady_comparison(
+        lambda s: bench.mill_env(s, p.steady_start + p.steady_horizon),
+        policy,
+        p.steady_start,
+        p.steady_horizon,
+        pi_seed=p.seed,
+        env_seed=p.seed,
+        baselines=baselines,
+        **kw,
+    )
+
+
+def fqe_opinion(bench: ModelBench, policy: Any) -> dict[str, Any]:
+    """A second opinion from the log alone: FQE (:mod:`flatness.objectives.fqe`) of the
+    policy and of the factory PI on the train transitions, valued at the steady
+    protocol's logged starts, as ``-(1 - γ) V`` (comparable with a mean |flatness -
+    target|, lower is better). Blind to the closed loop: it sees a controller only
+    through its actions at logged states (the manual's evaluation page)."""
+    p, kw = bench.params, bench.pi_kwargs
+    zoo = {
+        "policy": lambda env: policy,
+        "pi": lambda env: factory_pi(
+            env, p.seed, kw["pi_params"], kw["sample_period_s"], kw["bounds"]
+        ),
+    }
+    params = FQEParams(seed=p.seed, steps=p.fqe_steps)
+    rows = bench.steady_rows[: p.final_episodes]
+    values = fqe_scores(zoo, bench.td, bench.meta, rows, params, eval_split=p.split)
+    return {
+        "policy": values["policy"],
+        "pi": values["pi"],
+        "change_pct": 100.0 * (values["policy"] - values["pi"]) / abs(values["pi"]),
+        "gamma": params.gamma,
+        "starts": len(rows),
+    }
