@@ -1,0 +1,180 @@
+"""The traces: one episode of a policy against the PI from the same start, signed flatness
+per reference point beside the actuator setpoints with their bounds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+
+from flatness import schema
+from flatness.evaluation.results import generic_pi
+from flatness.report.frame import run_signals
+from flatness.report.style import (
+    LIMIT_COLOR,
+    MODEL_WORDS,
+    PALETTE,
+    PI_COLOR,
+    SHORT,
+    STYLE,
+    panel_title,
+    pi_label,
+)
+from flatness.runs import RunDir
+
+
+def fig_traces(run: Path, label: str) -> Figure | None:
+    """One episode of ``run``'s policy against the PI from the same start: signed flatness
+    per reference point (left) beside the actuator setpoints with their bounds (right), of
+    the headline protocol (steady rolling where the run has its traces, else the paper's 50
+    steps from a coil start). None when the run stored no traces (no comparison with PI)."""
+    tr = RunDir(run).traces()
+    if tr is None:
+        return None
+    summary = RunDir(run).summary()
+    signals, dt = run_signals(summary)
+    info = summary.get("traces") or {}
+    where = "plant" if "plant_policy_flatness" in tr else "pnn"
+    key, steady, first, head = _trace_window(tr, summary, where)
+    k = int(info.get("episode", 0))
+    unit, scale = ("s", dt) if dt else ("samples", 1.0)
+    flat = {who: tr[f"{key}_{who}_flatness"][k] for who in ("pi", "policy")}
+    n_episodes, horizon = tr[f"{key}_policy_flatness"].shape[:2]
+    t = (first + np.arange(1, horizon + 1)) * scale  # flatness measured after each step
+    if f"{key}_initial_observation" in tr:  # the common start, at t = first
+        start = tr[f"{key}_initial_observation"][k, : schema.N_FLATNESS]
+        flat = {who: np.vstack([start, v]) for who, v in flat.items()}
+        t = (first + np.arange(0, horizon + 1)) * scale
+    actions = (
+        {who: tr[f"{key}_{who}_action"][k] for who in ("pi", "policy")}
+        if f"{key}_policy_action" in tr
+        else None
+    )
+    pi = pi_label(generic_pi(summary["final"]))
+    style = {
+        "pi": {"color": PI_COLOR, "label": pi, "lw": 1.6},
+        "policy": {"color": PALETTE[0], "label": f"policy: {label}", "lw": 1.6},
+    }
+    flat_sigs = [s for s in signals if s["kind"] == "flatness"]
+    act_sigs = [s for s in signals if s["kind"] == "action"]
+    with plt.rc_context(STYLE):
+        ncols = 2 if actions is not None else 1
+        fig, axes = plt.subplots(
+            4,
+            ncols,
+            figsize=(6.2 * ncols + 1, 10),
+            sharex=True,
+            squeeze=False,
+            layout="constrained",
+        )
+        for ax in axes.flat:
+            if head and head[1] > head[0]:
+                ax.axvspan(
+                    head[0] * scale,
+                    head[1] * scale,
+                    color="0.92",
+                    lw=0,
+                    label="head end: PI holds its presets",
+                )
+            ax.grid(alpha=0.3)
+        for i, sig in enumerate(flat_sigs):
+            ax = axes[i, 0]
+            for who in ("pi", "policy"):
+                ax.plot(t, flat[who][:, i], **style[who])
+            ax.axhline(0, color="k", lw=0.6)
+            ax.set_title(panel_title(sig))
+            ax.set_ylabel(f"flatness [{sig['unit']}]")
+        if actions is not None:
+            ta = (first + np.arange(0, horizon + 1)) * scale  # setpoint k: from t_k to t_k+1
+            _plot_setpoints(axes[:, 1], ta, actions, act_sigs, style)
+        for ax in axes[-1]:
+            ax.set_xlabel(f"time [{unit}]")
+        _shared_legend(fig, axes)
+        period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
+        word = MODEL_WORDS.get((summary.get("pnn") or {}).get("model", "pnn"), "PNN")
+        model = f"{word} model" if word == "PNN" else word
+        head_line, coil = _trace_origin(where, info, dt, unit, first if steady else None, model)
+        missing = "" if actions is not None else " (this run stored no actuator setpoints)"
+        fig.suptitle(
+            f"{head_line}\n{pi} against the policy, same start and noise{missing}"
+            f"\n{coil}, episode {k + 1} of {n_episodes}{period}"
+        )
+    return fig
+
+
+def _trace_window(tr, summary: dict[str, Any], where: str):
+    """Which traced episode the figure shows: ``(traces key, steady?, the coil sample it
+    starts at, the head end's samples or None)``; steady rolling where it is the headline and
+    the run stored its traces (from the handover; in the PNN from the logged state's own
+    sample), else the paper protocol's episode from a coil start."""
+    final, info = summary["final"], summary.get("traces") or {}
+    if final.get("protocol") == "steady" and f"{where}_steady_pi_flatness" in tr:
+        first = final[where]["steady"]["steps"][0]  # the handover
+        logged = ((info.get("steady") or {}).get("pnn") or {}).get("start")
+        if where == "pnn" and logged:
+            first = int(logged["step"])
+        return f"{where}_steady", True, first, None
+    res = final.get(where, {})
+    res = res.get("paper", res)
+    return where, False, 0, res.get("phases", {}).get("head", {}).get("steps")
+
+
+def _plot_setpoints(axes, t, actions, signals, style) -> None:
+    """Each actuator's setpoint of PI and policy as a step trace, with its bounds."""
+    for j, (ax, sig) in enumerate(zip(axes, signals, strict=True)):
+        for who in ("pi", "policy"):
+            a = actions[who][:, j]
+            ax.step(t, np.append(a, a[-1]), where="post", **style[who])
+        for b in (sig["low"], sig["high"]):
+            ax.axhline(b, color=LIMIT_COLOR, ls="--", lw=1, label="actuator bound")
+        both = np.concatenate([actions["pi"][:, j], actions["policy"][:, j]])
+        lo, hi = min(both.min(), sig["low"]), max(both.max(), sig["high"])
+        ax.set_ylim(lo - 0.06 * (hi - lo), hi + 0.06 * (hi - lo))
+        ax.set_title(f"{panel_title(sig)}, setpoint")
+        ax.set_ylabel(f"{SHORT.get(sig['name'], sig['name'])} [{sig['unit']}]")
+
+
+def _shared_legend(fig: Figure, axes) -> None:
+    """One legend below the figure with every label of its panels, once each."""
+    handles: dict[str, Any] = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=len(handles))
+
+
+def _trace_origin(
+    where: str,
+    info: dict[str, Any],
+    dt: float | None,
+    unit: str,
+    handover: int | None = None,
+    model: str = "PNN model",
+):
+    """The title's first line and where the traced episode comes from (``handover``: the
+    sample where a steady-rolling episode starts; None: the paper's, from a coil start)."""
+    steady = handover is not None
+    protocol = "steady rolling" if steady else "from a coil start"
+    if where == "plant":
+        seed = (info.get("plant") or {}).get("start", {}).get("env_seed")
+        coil = "a simulated coil" + (f" (MillEnv seed {seed})" if seed is not None else "")
+        if steady:
+            coil += f", every controller taking over at sample {handover} from the same PI head end"
+        return f"One episode on the true plant (the simulated mill), {protocol}", coil
+    start = ((info.get("steady") if steady else info) or {}).get("pnn", {}).get("start")
+    if steady and not start:  # a run from before the steady episode's start was recorded
+        return f"One episode in the {model} of the mill (a model rollout), {protocol}", (
+            f"a logged test-coil state at sample >= {handover}"
+        )
+    if start:
+        at = start["step"] * dt if dt else start["step"]
+        coil = f"logged coil {start['coil_id']} from t = {at:.3g} {unit} into the coil"
+        if steady:
+            coil += ", every controller warm-started from the setpoints logged there"
+    else:
+        coil = "a logged coil start"
+    return f"One episode in the {model} of the mill (a model rollout), {protocol}", coil
