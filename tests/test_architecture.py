@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import ast
+import importlib
+import io
+import subprocess
+import sys
+import tokenize
+import warnings
 from pathlib import Path
 
 import pytest
@@ -11,6 +17,33 @@ PACKAGE = Path(__file__).resolve().parents[1] / "flatness"
 MAX_LINES = 80
 # functions allowed to be longer than MAX_LINES, with the reason (none today)
 LONG_FUNCTIONS: dict[str, str] = {}
+MAX_MODULE_LINES = 600
+MAX_CLASS_CODE = 300  # lines of code: docstrings, comments and blank lines not counted
+# classes allowed more, with the reason
+LONG_CLASSES = {
+    "flatness.objectives.sql.SQLLoss": "a TorchRL loss in TorchRL's own layout (its docstring "
+    "with examples, _AcceptedKeys, the value estimator, the two loss methods), every method "
+    "short",
+}
+# The floors, from the ground up (docs/architecture.md, "Floors"): a module may import its
+# own floor and those below, never one above.
+FLOORS = {
+    "flatness.schema": 0,
+    "flatness.params": 0,
+    "flatness.cache": 0,
+    "flatness.runs": 0,
+    "flatness.plant": 1,
+    "flatness.data": 2,
+    "flatness.models": 3,
+    "flatness.envs": 3,
+    "flatness.objectives": 4,
+    "flatness.evaluation": 5,
+    "flatness.training": 6,
+    "flatness.report": 7,
+    "flatness.export": 7,
+    "flatness.cli": 8,
+}
+GROUND = {"schema", "params", "cache", "runs"}  # the only modules loose at the top
 
 
 def modules() -> dict[str, Path]:
@@ -55,8 +88,9 @@ def graph() -> dict[str, set[str]]:
 def test_the_import_graph_sees_the_imports_it_should():
     g = graph()  # the checks below mean nothing if the graph missed the edges
     assert "flatness.objectives.sql" in g["flatness.objectives"]
-    assert "flatness.runs" in g["flatness.training"]
-    assert "flatness.pipeline" in g["flatness.cli.train"]
+    assert "flatness.runs" in g["flatness.training.loop"]
+    assert "flatness.training" in g["flatness.cli.train"]
+    assert "flatness.envs.mill_env" in g["flatness.envs"]
 
 
 def test_no_import_cycle():
@@ -130,3 +164,128 @@ def test_no_function_is_longer_than_80_lines():
                 if length > MAX_LINES and where not in LONG_FUNCTIONS:
                     too_long.append(f"{where} ({length} lines)")
     assert not too_long, too_long
+
+
+def floor_of(name: str) -> int:
+    """The floor of a module: that of the longest prefix in :data:`FLOORS`."""
+    parts = name.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in FLOORS:
+            return FLOORS[".".join(parts[:n])]
+    raise KeyError(f"{name}: on no floor; add its package to FLOORS (and docs/architecture.md)")
+
+
+def upward_imports(g: dict[str, set[str]]) -> list[str]:
+    return sorted(
+        f"{name} (floor {floor_of(name)}) imports {target} (floor {floor_of(target)})"
+        for name, targets in g.items()
+        if name != "flatness"
+        for target in targets
+        if target != "flatness" and floor_of(target) > floor_of(name)
+    )
+
+
+def test_no_floor_imports_a_higher_one():
+    assert not upward_imports(graph()), upward_imports(graph())
+
+
+def test_the_floor_check_catches_an_upward_import(tmp_path):
+    # a data module that imports the training code: the check must see it
+    planted = tmp_path / "planted.py"
+    planted.write_text("def f():\n    from flatness.training import train\n")
+    known = set(modules())
+    g = {"flatness.data.planted": imports_of("flatness.data.planted", planted, known)}
+    assert upward_imports(g) == [
+        "flatness.data.planted (floor 2) imports flatness.training (floor 6)"
+    ]
+
+
+def test_only_the_ground_floor_lies_loose_at_the_top():
+    loose = {p.stem for p in PACKAGE.glob("*.py")} - {"__init__"}
+    assert loose == GROUND, loose
+
+
+def test_every_package_says_what_it_holds():
+    for init in sorted(PACKAGE.rglob("__init__.py")):
+        doc = ast.get_docstring(ast.parse(init.read_text()))
+        assert doc and len(doc.split()) > 8, f"{init}: no docstring saying what it holds"
+
+
+def _code_lines(source: str, tree: ast.AST) -> set[int]:
+    """Lines holding code: a token other than a comment, outside every docstring."""
+    docs: set[int] = set()
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+            first = body[0] if body else None
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                if isinstance(first.value.value, str):
+                    docs.update(range(first.lineno, first.end_lineno + 1))
+    skip = {tokenize.COMMENT, tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT}
+    lines: set[int] = set()
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type not in skip and tok.type != tokenize.ENDMARKER:
+            lines.update(range(tok.start[0], tok.end[0] + 1))
+    return lines - docs
+
+
+def test_no_module_over_600_lines_and_no_class_over_300_lines_of_code():
+    too_big = []
+    for name, path in modules().items():
+        source = path.read_text()
+        if len(source.splitlines()) > MAX_MODULE_LINES:
+            too_big.append(f"{name}: {len(source.splitlines())} lines")
+        tree = ast.parse(source)
+        code = _code_lines(source, tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef) and f"{name}.{node.name}" not in LONG_CLASSES:
+                n = sum(node.lineno <= line <= node.end_lineno for line in code)
+                if n > MAX_CLASS_CODE:
+                    too_big.append(f"{name}.{node.name}: {n} lines of code")
+    assert not too_big, too_big
+
+
+def test_the_class_size_counts_code_not_docstrings():
+    source = 'class A:\n    """Doc.\n\n    More.\n    """\n\n    # a comment\n    x = 1\n'
+    code = _code_lines(source, ast.parse(source))
+    assert code == {1, 8}
+
+
+@pytest.mark.parametrize(
+    "old, new, name",
+    [
+        ("flatness.evaluate", "flatness.evaluation", "steady_comparison"),
+        ("flatness.pipeline", "flatness.training", "read_settings"),
+        ("flatness.pipeline", "flatness.training.job", "open_dataset"),
+        ("flatness.population", "flatness.training.population", "train_population"),
+        ("flatness.objectives.population", "flatness.training.population", "Population"),
+        ("flatness.policy", "flatness.training.policy", "load_policy"),
+        ("flatness.ood", "flatness.evaluation.ood", "ood_verdict"),
+        ("flatness.ranking", "flatness.evaluation.ranking", "default_zoo"),
+        ("flatness.cli.population", "flatness.training.population", "groups_of"),
+    ],
+)
+def test_a_moved_module_still_imports_with_a_warning_naming_where_it_went(
+    monkeypatch, old, new, name
+):
+    monkeypatch.delitem(sys.modules, old, raising=False)
+    with pytest.warns(FutureWarning, match=f"{old} has moved to "):
+        module = importlib.import_module(old)
+    assert getattr(module, name) is getattr(importlib.import_module(new), name)
+    with pytest.raises(AttributeError, match="no attribute"):
+        module.no_such_name  # noqa: B018
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        importlib.import_module(old)  # once imported, no second warning
+
+
+def test_the_launcher_plugin_stays_light_to_import():
+    # Hydra imports every module of hydra_plugins when any Hydra app starts: neither the
+    # launcher nor its job set-up may pull in torch or the package at import
+    code = (
+        "import sys, hydra_plugins.flatness_population.population_launcher, "
+        "hydra_plugins.flatness_population.jobs; "
+        "print('torch' in sys.modules, 'flatness' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
