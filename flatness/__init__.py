@@ -53,25 +53,37 @@ MOVED: dict[str, tuple[str, ...]] = {
 }
 
 
+# names that moved under another name: (old module, old name) -> (new module, new name)
+RENAMED: dict[tuple[str, str], tuple[str, str]] = {
+    ("flatness.pipeline", "policy_info"): ("flatness.training.job", "policy_provenance"),
+}
+
+
 class _MovedModule(types.ModuleType):
     """An old module path: every attribute is looked up in the modules it moved to."""
 
     def __getattr__(self, name: str):
+        if name == "__all__":  # ``from <old> import *``: the public names of the new modules
+            return sorted({n for n in self.__dir__() if not n.startswith("_")})
         if name.startswith("__"):  # the import system's own attributes: never forwarded
             raise AttributeError(name)
+        if (self.__name__, name) in RENAMED:
+            module, new = RENAMED[self.__name__, name]
+            return getattr(importlib.import_module(module), new)
         for source in MOVED[self.__name__]:
             module = importlib.import_module(source)
             if hasattr(module, name):
                 return getattr(module, name)
         raise AttributeError(
-            f"module {self.__name__!r} (moved to {MOVED[self.__name__][0]}) has no "
+            f"module {self.__name__!r} (moved to {', '.join(MOVED[self.__name__])}) has no "
             f"attribute {name!r}"
         )
 
     def __dir__(self) -> list[str]:
         names = set()
         for source in MOVED[self.__name__]:
-            names.update(dir(importlib.import_module(source)))
+            module = importlib.import_module(source)
+            names.update(getattr(module, "__all__", None) or dir(module))
         return sorted(names)
 
 
@@ -88,9 +100,10 @@ class _MovedFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         return _MovedModule(spec.name)
 
     def exec_module(self, module) -> None:
-        new = MOVED[module.__name__][0]
+        old, new = module.__name__, MOVED[module.__name__]
+        where = new[0] if len(new) == 1 else ", ".join(new[:-1]) + " and " + new[-1]
         warnings.warn(
-            f"{module.__name__} has moved to {new}: import from there ({module.__name__} "
+            f"{old} has moved: its names are now in {where}; import them from there ({old} "
             "is removed after flatness 0.2)",
             FutureWarning,
             stacklevel=2,

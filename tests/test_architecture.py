@@ -269,9 +269,11 @@ def test_a_moved_module_still_imports_with_a_warning_naming_where_it_went(
     monkeypatch, old, new, name
 ):
     monkeypatch.delitem(sys.modules, old, raising=False)
-    with pytest.warns(FutureWarning, match=f"{old} has moved to "):
+    with pytest.warns(FutureWarning, match=f"{old} has moved: ") as caught:
         module = importlib.import_module(old)
+    assert new in str(caught[0].message)  # the warning says where to import from
     assert getattr(module, name) is getattr(importlib.import_module(new), name)
+    assert name in module.__all__ or name.startswith("_")  # ``from old import *`` has it
     with pytest.raises(AttributeError, match="no attribute"):
         module.no_such_name  # noqa: B018
     with warnings.catch_warnings():

@@ -215,8 +215,8 @@ def test_what_cannot_join_a_population_says_why():
 
 def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
     base = ["experiment=smoke"]
-    keys = [
-        group_key(OmegaConf.to_container(compose_config(tmp_path, *base, *extra), resolve=True))
+    configs = [
+        compose_config(tmp_path, *base, *extra)
         for extra in (
             ["seed=0"],
             ["seed=3", "algo.loss.alpha=2.5"],
@@ -227,6 +227,8 @@ def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
             ["seed=0", "algo.optim.weight_decay=1e-4"],
         )
     ]
+    keys = [group_key(OmegaConf.to_container(cfg, resolve=True)) for cfg in configs]
+    assert [group_key(cfg) for cfg in configs] == keys  # a DictConfig groups alike
     assert groups_of(keys) == [[0, 1, 2, 3], [4], [5], [6]]
     assert groups_of(keys, max_members=3) == [[0, 1, 2], [3], [4], [5], [6]]
     assert groups_of(keys, n_jobs=2) == [[0, 1], [2, 3], [4], [5], [6]]  # to fill 2 processes

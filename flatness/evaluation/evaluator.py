@@ -75,6 +75,8 @@ class Evaluator(ModelBench):
         in_model, tr = paper.in_model(self, policy)
         traces = {f"pnn_{k}": v for k, v in tr.items()}
         curve_pi = self.curve_pi_return()
+        # the reference from the disagreement the summary reports: one rollout of the logged
+        # pairs, here, in the order the random numbers of every run have always been drawn
         logged = self.logged_disagreement()
         self.ood_ref = ood_reference(self.td, self.meta, logged.pop("values"))
         final["pnn"] = {

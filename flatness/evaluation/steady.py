@@ -54,9 +54,9 @@ def steady_comparison(
     with the same random numbers, and is scored over the next ``horizon`` samples.
 
     ``baselines``: name -> ``factory(env)`` of a controller (``None``: the factory PI as it
-    ran); the result holds each one's statistics, the policy against the PI as in
-    :func:`compare_with_pi` (mean / STD change with paired bootstrap intervals) and, when
-    there is an ``oracle`` baseline, the fraction of the PI -> oracle gap the policy closes.
+    ran); the result holds each one's statistics, the policy against the PI as in the paper's
+    protocol (mean / STD change, paired bootstrap intervals) and, with an ``oracle``
+    baseline, the fraction of the PI -> oracle gap the policy closes.
 
     ``start=0`` (a learned model's episodes, which start mid-coil from logged states): no
     head end is rolled; the PI warm-starts from ``setpoints(env)`` (the logged setpoints of
@@ -192,7 +192,8 @@ def fqe_opinion(bench: ModelBench, policy: Any) -> dict[str, Any]:
     policy and of the factory PI on the train transitions, valued at the steady
     protocol's logged starts, as ``-(1 - γ) V`` (comparable with a mean |flatness -
     target|, lower is better). Blind to the closed loop: it sees a controller only
-    through its actions at logged states (the manual's evaluation page)."""
+    through its actions at logged states (README, "An evaluation model that ranks like the
+    plant")."""
     p, kw = bench.params, bench.pi_kwargs
     zoo = {
         "policy": lambda env: policy,

@@ -30,6 +30,18 @@ onnxruntime or torch) does, with a message naming the expected signals.
 Beside the file, ``<output>.json`` records the signal names, units, dtypes, plausible
 ranges, bounds, preset, rate limit and its source, the training data's content hash, the
 policy's provenance and the run's config.
+
+The package, one module per part:
+
+==============  ==========================================================================
+``graph``       :class:`ExportablePolicy` and :func:`exportable`: the graph from a ``policy.pt``
+``sidecar``     the JSON sidecar and the rate limit an export runs with
+``writer``      :func:`export`: the file and its sidecar, written atomically
+``controller``  :class:`ExportedController`: an exported file run with its inputs checked
+==============  ==========================================================================
+
+May import: the ground floor, ``data``, ``models`` and :mod:`flatness.training.policy` (the
+policy file); never ``report`` or ``cli``.
 """
 
 from flatness.export.controller import ExportedController

@@ -50,7 +50,8 @@ def sidecar(
     rate_source: str,
     output: Path,
 ) -> dict[str, Any]:
-    """The JSON beside an exported file; ``info`` is the policy file's :func:`policy_info`."""
+    """The JSON beside an exported file; ``info`` is the policy file's
+    :func:`~flatness.training.policy.policy_info`."""
     obs, act = info["observation_names"], info["action_names"]
     run_dir = Path(info.get("info", {}).get("run_dir", policy_path.parent))
     config = None

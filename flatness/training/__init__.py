@@ -1,69 +1,99 @@
 """Training: from a checked config to a trained (or designed) controller in its run directory.
 
-============  ===============================================================================
-``settings``  a run's whole config checked once (:func:`read_settings` → :class:`RunSettings`)
-``loop``      the training loop (:class:`Loop`, ``train.*`` = :class:`ScheduleParams`)
-``agent``     what a run trains or designs (:class:`Agent`, :class:`MPCAgent`) and the
-              behaviour clone of a mill's logged controller
-``job``       the main job: :func:`train` = :func:`start_job` → loop → :func:`finish_job`
-``summary``   ``summary.json`` and the lines ``flatness-train`` prints of it
-``policy``    the saved policy, ``policy.pt`` (:func:`save_policy`, :func:`load_policy`)
-``population``  a sweep group trained as one population (:func:`train_population`)
-============  ===============================================================================
+==============  ===========================================================================
+``settings``    a run's whole config checked once (:func:`read_settings` → :class:`RunSettings`)
+``loop``        the training loop (:class:`Loop`, ``train.*`` = :class:`ScheduleParams`)
+``agent``       what a run trains or designs (:class:`Agent`, :class:`MPCAgent`) and the
+                behaviour clone of a mill's logged controller
+``job``         the main job: :func:`train` = :func:`start_job` → loop → :func:`finish_job`
+``summary``     ``summary.json`` and the lines ``flatness-train`` prints of it
+``policy``      the saved policy, ``policy.pt`` (:func:`save_policy`, :func:`load_policy`)
+``population``  a sweep group trained as one population
+                (:func:`~flatness.training.population.train_population`)
+==============  ===========================================================================
 
 May import: the ground floor, ``plant``, ``data``, ``models``, ``envs``, ``objectives`` and
 ``evaluation``; never ``report``, ``export`` or ``cli`` (checked by
 ``tests/test_architecture.py``). Hydra never: the commands in ``flatness/cli`` compose the
 config and hand a plain mapping to :func:`read_settings`.
+
+The names below are imported on first use, so that ``flatness.training.policy`` (what an
+export reads) loads without the main job's stages.
 """
 
-from flatness.training.agent import Agent, DesignedMPC, MPCAgent, behaviour_clone, design_mpc
-from flatness.training.job import Job, finish_job, run_job, start_job, train
-from flatness.training.loop import (
-    HALT_ENV,
-    Loop,
-    ScheduleParams,
-    log_row,
-    progress_bar,
-    train_row,
-)
-from flatness.training.policy import load_policy, policy_info, save_policy
-from flatness.training.settings import (
-    LoggerSettings,
-    RunSettings,
-    check_resume,
-    flat_config,
-    read_settings,
-    resolve_device,
-)
-from flatness.training.summary import make_summary, summary_lines
+from __future__ import annotations
 
-__all__ = [
-    "HALT_ENV",
-    "Agent",
-    "DesignedMPC",
-    "Job",
-    "LoggerSettings",
-    "Loop",
-    "MPCAgent",
-    "RunSettings",
-    "ScheduleParams",
-    "behaviour_clone",
-    "check_resume",
-    "design_mpc",
-    "finish_job",
-    "flat_config",
-    "load_policy",
-    "log_row",
-    "make_summary",
-    "policy_info",
-    "progress_bar",
-    "read_settings",
-    "resolve_device",
-    "run_job",
-    "save_policy",
-    "start_job",
-    "summary_lines",
-    "train",
-    "train_row",
-]
+import importlib
+from typing import TYPE_CHECKING
+
+# name -> the module of this package that defines it
+_NAMES = {
+    "Agent": "agent",
+    "DesignedMPC": "agent",
+    "MPCAgent": "agent",
+    "behaviour_clone": "agent",
+    "design_mpc": "agent",
+    "Job": "job",
+    "finish_job": "job",
+    "run_job": "job",
+    "start_job": "job",
+    "train": "job",
+    "HALT_ENV": "loop",
+    "Loop": "loop",
+    "ScheduleParams": "loop",
+    "log_row": "loop",
+    "progress_bar": "loop",
+    "train_row": "loop",
+    "load_policy": "policy",
+    "policy_info": "policy",
+    "save_policy": "policy",
+    "LoggerSettings": "settings",
+    "RunSettings": "settings",
+    "check_resume": "settings",
+    "flat_config": "settings",
+    "read_settings": "settings",
+    "resolve_device": "settings",
+    "make_summary": "summary",
+    "summary_lines": "summary",
+}
+__all__ = sorted(_NAMES)
+
+if TYPE_CHECKING:  # what a type checker and an IDE see; at run time, __getattr__
+    from flatness.training.agent import (  # noqa: F401
+        Agent,
+        DesignedMPC,
+        MPCAgent,
+        behaviour_clone,
+        design_mpc,
+    )
+    from flatness.training.job import Job, finish_job, run_job, start_job, train  # noqa: F401
+    from flatness.training.loop import (  # noqa: F401
+        HALT_ENV,
+        Loop,
+        ScheduleParams,
+        log_row,
+        progress_bar,
+        train_row,
+    )
+    from flatness.training.policy import load_policy, policy_info, save_policy  # noqa: F401
+    from flatness.training.settings import (  # noqa: F401
+        LoggerSettings,
+        RunSettings,
+        check_resume,
+        flat_config,
+        read_settings,
+        resolve_device,
+    )
+    from flatness.training.summary import make_summary, summary_lines  # noqa: F401
+
+
+def __getattr__(name: str):
+    if name in _NAMES:
+        value = getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_NAMES))

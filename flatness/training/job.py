@@ -169,7 +169,7 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
     comparison, ``policy.pt``, the traces and ``summary.json``; returns the summary."""
     settings, run, agent, evaluator = job.settings, job.run, job.agent, job.evaluator
     clone, clone_note = behaviour_clone(settings, job.td, job.meta, evaluator, progress)
-    info = policy_info(settings, run, job.meta, job.td)
+    info = policy_provenance(settings, run, job.meta, job.td)
     limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
     limited = agent.policy(limits["max_rate"]) if limits else None
     final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited)
@@ -219,7 +219,9 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
     return path, td, meta
 
 
-def policy_info(settings: RunSettings, run: RunDir, meta: dict[str, Any], td) -> dict[str, Any]:
+def policy_provenance(
+    settings: RunSettings, run: RunDir, meta: dict[str, Any], td
+) -> dict[str, Any]:
     """The provenance stored in ``policy.pt``, with the log's operating limits (absolute
     setpoints, or those an increment sets): the rate limit, preset and observation ranges an
     export starts from."""

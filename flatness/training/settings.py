@@ -4,6 +4,7 @@ a resumed run may change (:func:`check_resume`)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -159,7 +160,14 @@ def check_protocol(settings: RunSettings) -> None:
 
 
 def flat_config(obj: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(obj, dict):
+    """A nested config (any mapping: a dict, an OmegaConf ``DictConfig``) as
+    ``{"a.b.c": value}``.
+
+    Example:
+        >>> flat_config({"algo": {"loss": {"alpha": 2.5}}, "seed": 0})
+        {'algo.loss.alpha': 2.5, 'seed': 0}
+    """
+    if isinstance(obj, Mapping):
         out: dict[str, Any] = {}
         for k, v in obj.items():
             out.update(flat_config(v, f"{prefix}{k}."))

@@ -36,9 +36,10 @@ from tensordict import TensorDictBase
 from torchrl.data import RandomSampler
 
 from flatness.runs import save_checkpoint
-from flatness.training.job import Job, RunSettings, finish_job, run_job, start_job
+from flatness.training.job import Job, finish_job, run_job, start_job
 from flatness.training.loop import HALT_ENV, ScheduleParams, log_row, progress_bar, train_row
 from flatness.training.population.stacked import MemberRandom, Population, population_blocker
+from flatness.training.settings import RunSettings
 
 
 @dataclass
