@@ -20,7 +20,7 @@ from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states
 from flatness.evaluation import closed_loop, flatness_stats
 from flatness.models.evaluation import load_or_fit
-from flatness.models.pnn import PNNEnsemble, PNNParams
+from flatness.models.pnn import PNNEnsemble, PNNParams, fit_pnn
 from flatness.models.quality import beats_baselines, windows
 from flatness.plant import PIController
 from flatness.schema import ConfigError
@@ -83,6 +83,26 @@ def test_fit_stops_early_and_keeps_elites(mill):
     assert len(fit["elites"]) == params.num_elites
     nll = torch.tensor(fit["val_nll_per_member"])
     assert set(fit["elites"]) == set(torch.argsort(nll)[: params.num_elites].tolist())
+
+
+def test_the_fit_reaches_the_noise_floor_of_a_learnable_system():
+    # a system whose one-step change is mostly predictable (a known map plus noise of known
+    # size): the fit must keep improving past its first epoch and end near the NLL the noise
+    # alone allows, far below N(0, 1). (On the embedded mill's paper MDP the change is ~93 %
+    # unpredictable and the fit stops after its first epochs: benchmarks/bench_pnn_fit.py.)
+    g = torch.Generator().manual_seed(0)
+    n, sigma = 6000, 0.1
+    obs, act = torch.randn(n, 4, generator=g), torch.randn(n, 4, generator=g)
+    w = torch.randn(8, 4, generator=g) / 8**0.5
+    nxt = obs + torch.tanh(torch.cat((obs, act), 1) @ w) + sigma * torch.randn(n, 4, generator=g)
+    train, val = (obs[:5000], act[:5000], nxt[:5000]), (obs[5000:], act[5000:], nxt[5000:])
+    model, log = fit_pnn(train, val, PNNParams(max_epochs=60, seed=0))
+    std = (nxt[:5000] - obs[:5000]).std(0)  # the standardisation of the change
+    floor = float((0.5 * torch.log(2 * torch.pi * (sigma / std) ** 2) + 0.5).mean())
+    best = min(log["val_nll_per_member"])
+    assert log["epochs"] > 5
+    assert best < floor + 0.15, (best, floor)
+    assert best < 1.4189 - 1.0  # N(0, 1) in the same units: 0.5 log(2 pi) + 0.5
 
 
 def test_cache_and_save_load_round_trip(mill, tmp_path):
