@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import random
@@ -107,6 +108,20 @@ def test_paper_sweeps_are_in_the_experiment_files(tmp_path):
         assert dict(cfg.hydra.sweeper.params) == params, name
     assert compose_cfg(tmp_path, "experiment=paper_fig3a").algo.loss.alpha == 2.5
     assert compose_cfg(tmp_path, "experiment=paper_fig3b").algo.loss.num_qvalue_nets == 4
+
+
+@pytest.mark.parametrize("name", ["history_sql_n", "history_sql_alpha", "history_fig4"])
+def test_the_history_sweeps_compose_in_every_combination(tmp_path, name):
+    # every run a sweep launches composes and passes the checks (a renamed key or a value a
+    # loss refuses fails here, not hours into the sweep)
+    sweep = compose_cfg(tmp_path, f"experiment={name}", hydra_cfg=True).hydra.sweeper.params
+    axes = {k: str(v).split(",") for k, v in sweep.items() if k != "seed"}
+    assert sweep["seed"] == "0,1,2,3,4"  # 5 seeds each
+    for values in itertools.product(*axes.values()):
+        overrides = [f"{k}={v}" for k, v in zip(axes, values, strict=True)]
+        cfg = compose_cfg(tmp_path, f"experiment={name}", *overrides)
+        check_config(cfg)
+        assert cfg.mdp.name == "history", overrides
 
 
 # ------------------------------------------------------------------------- end to end
