@@ -291,3 +291,13 @@ def test_the_launcher_plugin_stays_light_to_import():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_every_name_of_the_lazy_training_package_resolves_to_its_module():
+    import flatness.training as training
+
+    for name in training.__all__:
+        value = getattr(training, name)
+        module = getattr(value, "__module__", None)
+        if module is not None and module.startswith("flatness.training"):  # a class or function
+            assert module == f"flatness.training.{training._NAMES[name]}", name

@@ -24,7 +24,6 @@ export reads) loads without the main job's stages.
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING
 
 # name -> the module of this package that defines it
 _NAMES = {
@@ -57,34 +56,6 @@ _NAMES = {
     "summary_lines": "summary",
 }
 __all__ = sorted(_NAMES)
-
-if TYPE_CHECKING:  # what a type checker and an IDE see; at run time, __getattr__
-    from flatness.training.agent import (  # noqa: F401
-        Agent,
-        DesignedMPC,
-        MPCAgent,
-        behaviour_clone,
-        design_mpc,
-    )
-    from flatness.training.job import Job, finish_job, run_job, start_job, train  # noqa: F401
-    from flatness.training.loop import (  # noqa: F401
-        HALT_ENV,
-        Loop,
-        ScheduleParams,
-        log_row,
-        progress_bar,
-        train_row,
-    )
-    from flatness.training.policy import load_policy, policy_info, save_policy  # noqa: F401
-    from flatness.training.settings import (  # noqa: F401
-        LoggerSettings,
-        RunSettings,
-        check_resume,
-        flat_config,
-        read_settings,
-        resolve_device,
-    )
-    from flatness.training.summary import make_summary, summary_lines  # noqa: F401
 
 
 def __getattr__(name: str):

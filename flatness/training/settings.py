@@ -16,9 +16,7 @@ from flatness.evaluation import EvalParams
 from flatness.models.evaluation import ModelSettings, read_model_config
 from flatness.models.mpc import MPCSpec, read_mpc
 from flatness.objectives import AlgoSpec, make_loss, read_algo
-from flatness.runs import (
-    LOGGERS,
-)
+from flatness.runs import LOGGERS
 from flatness.schema import ConfigError
 from flatness.training.loop import ScheduleParams
 
