@@ -1,6 +1,7 @@
 """Learned MPC speed: one control step on one core (target <= 20 ms at the 0.2 s sample period).
 
     python benchmarks/bench_mpc.py [--coils 100] [--calls 2000] [--batch 1 128]
+        [--distilled outputs/<a run of experiment=recommended_sql>/policy.pt]
 
 Builds the recommended configuration's dataset (``experiment=recommended``: the embedded mill,
 ``mdp=history`` with 28 frames) in a temporary cache, fits its offset-free model, designs the
@@ -12,6 +13,11 @@ sample on logged test-coil observations:
 * ``torchscript``: the file ``flatness-export --format torchscript`` writes, with its input
   checks, validity flags and rate limit;
 * ``onnx``: the ONNX file run by onnxruntime (one thread), where it is installed.
+
+Beside it, in the same run on the same observations, the MPC distilled into SQL's actor
+(``experiment=recommended_sql``): its policy file given by ``--distilled``, or else a network of
+the shape ``conf/algo/mpc_sql.yaml`` trains (its weights untrained: they do not change the
+time of a call), exported the same two ways (``distilled torchscript``, ``distilled onnx``).
 
 It prints the median and the 99th percentile per call, and the design time.
 """
@@ -57,6 +63,7 @@ def main() -> None:
     ap.add_argument("--coils", type=int, default=100)
     ap.add_argument("--calls", type=int, default=2000)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 128])
+    ap.add_argument("--distilled", help="policy.pt of an experiment=recommended_sql run")
     args = ap.parse_args()
     torch.set_num_threads(1)
     register_configs()
@@ -93,6 +100,12 @@ def main() -> None:
             onnx = ExportedController(export(run / "policy.pt", "onnx", f"{tmp}/mpc.onnx"))
         except ImportError as err:
             print(f"onnx: not measured ({err})")
+        distilled = args.distilled or _distilled_shape(settings, run, meta, td, agent)
+        print(f"distilled actor: {args.distilled or 'a network of algo=mpc_sql shape'}")
+        files = {"distilled torchscript": export(distilled, "torchscript", f"{tmp}/d.pt")}
+        if onnx is not None:
+            files["distilled onnx"] = export(distilled, "onnx", f"{tmp}/d.onnx")
+        exported = {name: ExportedController(f) for name, f in files.items()}
         print(f"one call per sample, {args.calls} calls, 1 thread: median / p99 [ms]")
         for b in args.batch:
             n = len(obs_all) // b * b
@@ -107,12 +120,33 @@ def main() -> None:
                 }
                 if onnx is not None:
                     cases["onnx"] = lambda x: onnx(x[0].numpy(), x[1].numpy())
+                for name, ctrl in exported.items():
+                    cases[name] = lambda x, c=ctrl: c(x[0].numpy(), x[1].numpy())
                 for name, fn in cases.items():
                     med, p99 = timed(fn, rows_in, args.calls)
                     print(
-                        f"  B={b:<4d} {name:12s} {med:7.3f} / {p99:7.3f}   "
+                        f"  B={b:<4d} {name:22s} {med:7.3f} / {p99:7.3f}   "
                         f"({med / b * 1000:.1f} us per coil)"
                     )
+
+
+def _distilled_shape(settings, run, meta, td, agent):
+    """A policy file of the actor ``algo=mpc_sql`` trains (its shape, untrained weights)."""
+    from flatness.cli.config import shipped_algo
+    from flatness.data.mdp import policy_observation
+    from flatness.models import make_actor
+    from flatness.training.policy import save_policy
+
+    names, stats = policy_observation(meta)
+    hidden = shipped_algo("mpc_sql")["networks"]["hidden_sizes"]
+    torch.manual_seed(0)
+    actor = make_actor(stats, hidden_sizes=hidden)
+    path = run / "distilled.pt"
+    info = {"limits": _limits(settings, td, meta)}
+    networks = {"hidden_sizes": hidden}
+    bounds = agent.low, agent.high
+    save_policy(path, actor, "deterministic", networks, stats, *bounds, info, names)
+    return path
 
 
 def _limits(settings, td, meta):

@@ -11,6 +11,9 @@ the plant's in every state, and how many seeds the out-of-data warning flagged. 
 gives the yardsticks of the first run (the same coils for all). ``--paired A:B``: also the
 change of configuration A's mean |flatness - target| against B's on the plant per state [%],
 seed by seed (the i-th run of A against the i-th of B), mean [95 % t-interval over the pairs].
+A configuration whose runs scored their teacher beside them (``algo.teacher``,
+``experiment=recommended_sql``) also gets its change against the teacher of the same seed, on
+the same coils, per state: mean over seeds [95 % t-interval], and the worst seed.
 """
 
 from __future__ import annotations
@@ -91,6 +94,22 @@ def paired(a: list[str], b: list[str]) -> str:
     return " ".join(f"{m:+.1f} [{m - h:+.1f}, {m + h:+.1f}]" for m, h in pairs)
 
 
+def against_teacher(runs: list[str]) -> str | None:
+    """The policy against its teacher per state [%], seed by seed (the run's own paired
+    comparison on the plant): mean [95 % t-interval over seeds] and the worst seed; None when
+    a run has no teacher."""
+    versus = [_summary(r)["final"]["plant"]["steady"].get("versus", {}) for r in runs]
+    if not all("teacher" in v for v in versus):
+        return None
+    change = np.asarray([v["teacher"]["mean_abs_change_pct"] for v in versus])
+    mean, n = change.mean(0), len(runs)
+    half = stats.t.ppf(0.975, n - 1) * change.std(0, ddof=1) / np.sqrt(n) if n > 1 else 0 * mean
+    cells = " ".join(
+        f"{m:+.1f} [{m - h:+.1f}, {m + h:+.1f}]" for m, h in zip(mean, half, strict=True)
+    )
+    return f"{cells}; worst seed {_fmt(change.max(0), 1)}"
+
+
 def main() -> None:
     if len(sys.argv) < 2:
         sys.exit(__doc__)
@@ -113,6 +132,10 @@ def main() -> None:
         first = first or runs[0]
         print(row(label, runs))
     print(yardsticks(first))
+    for label, runs in configs.items():
+        teacher = against_teacher(runs)
+        if teacher:
+            print(f"{label} against its teacher (the learned MPC of the same seed) [%]: {teacher}")
     for a, b in pairs:
         print(f"{a} against {b}, seed by seed [%]: {paired(configs[a], configs[b])}")
 

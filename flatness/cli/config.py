@@ -116,6 +116,16 @@ class ResidualConfig:
 
 
 @dataclass
+class TeacherConfig:
+    """``algo.teacher``: the controller an actor is distilled from
+    (:class:`~flatness.models.teacher.TeacherParams`)."""
+
+    base: str = "mpc"
+    rollouts: str = "actor"
+    mpc: MPCParams = field(default_factory=MPCParams)
+
+
+@dataclass
 class AlgoConfig:
     """``conf/algo/*.yaml``: a loss (``loss._target_`` + its options) and how to train it.
 
@@ -133,6 +143,7 @@ class AlgoConfig:
     batch_size: int = _UPDATE.batch_size
     model_based: Optional[ModelBasedParams] = None  # noqa: UP045 (Hydra reads Optional)
     residual: Optional[ResidualConfig] = None  # noqa: UP045
+    teacher: Optional[TeacherConfig] = None  # noqa: UP045
 
 
 @dataclass

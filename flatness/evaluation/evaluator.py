@@ -56,7 +56,7 @@ class Evaluator(ModelBench):
         return pi_return(env, self.params.horizon, pi_seed=self.params.seed, **self.pi_kwargs)
 
     def final(
-        self, policy: Any, clone: Any = None, limited: Any = None
+        self, policy: Any, clone: Any = None, limited: Any = None, teacher: Any = None
     ) -> tuple[dict[str, Any], dict[str, torch.Tensor], float | None]:
         """The final comparison: ``(results, traces, the PI's return on the curve's
         episodes)``. Results per env (``pnn``, ``plant``) and protocol (``steady``: the
@@ -69,7 +69,9 @@ class Evaluator(ModelBench):
         (``final.pnn.steady.versus.clone``): a mill's own data's baseline, where the PI
         here is the tool's generic one (``results["pi"]`` says so). ``limited``: the policy
         with the rate limit its export runs with, scored in steady rolling on the plant
-        beside it (``final.plant.steady.baselines.policy_rate_limited``)."""
+        beside it (``final.plant.steady.baselines.policy_rate_limited``). ``teacher``: the
+        controller a distilled policy learned from (``algo.teacher``), scored there too, and
+        the policy against it (``final.plant.steady.versus.teacher``)."""
         p = self.params
         final: dict[str, Any] = {"protocol": p.protocol}
         in_model, tr = paper.in_model(self, policy)
@@ -95,7 +97,7 @@ class Evaluator(ModelBench):
         if self.mill is not None and p.plant:
             plant_paper, tr = paper.on_plant(self, policy)
             traces.update({f"plant_{k}": v for k, v in tr.items()})
-            plant_steady, tr = steady.on_plant(self, policy, limited)
+            plant_steady, tr = steady.on_plant(self, policy, limited, teacher)
             traces.update({f"plant_steady_{k}": v for k, v in tr.items()})
             final["plant"] = {"steady": plant_steady, "paper": plant_paper}
         if p.fqe and self.history is not None and self.steady_pool is not None:

@@ -163,18 +163,22 @@ def in_model(
 
 
 def on_plant(
-    bench: ModelBench, policy: Any, limited: Any = None
+    bench: ModelBench, policy: Any, limited: Any = None, teacher: Any = None
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling on the true plant: every controller takes over from the factory PI's
     head end on the same coils with the same random numbers, beside the yardsticks
     (:func:`flatness.evaluation.yardsticks.plant_baselines`) and, given ``limited``, the
-    policy as its export runs it (with its rate limit, from the handover on)."""
+    policy as its export runs it (with its rate limit, from the handover on); given
+    ``teacher`` (the controller a distilled policy learned from, physical units), the
+    teacher beside them and the policy against it (``versus.teacher``)."""
     p = bench.params
     params = bench.pi_params if bench.pi_params is not None else PIParams()
     kw = bench.pi_kwargs
     baselines = plant_baselines(params, bench.mill, p.seed, kw["sample_period_s"], kw["bounds"])
     if limited is not None:  # the policy as its export runs it, from the handover on
         baselines["policy_rate_limited"] = lambda env: AsExported(limited)
+    if teacher is not None:
+        baselines["teacher"] = lambda env: teacher
     return steady_comparison(
         lambda s: bench.mill_env(s, p.steady_start + p.steady_horizon),
         policy,
@@ -183,6 +187,7 @@ def on_plant(
         pi_seed=p.seed,
         env_seed=p.seed,
         baselines=baselines,
+        versus=("teacher",) if teacher is not None else (),
         **kw,
     )
 

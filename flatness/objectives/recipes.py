@@ -63,6 +63,7 @@ from flatness.models.networks import (
     scaled_action_spec,
 )
 from flatness.models.residual import ResidualParams, make_residual_actor
+from flatness.models.teacher import TeacherParams
 from flatness.objectives.model_based import ModelBasedParams
 from flatness.objectives.sql import SQLLoss
 from flatness.objectives.updater import (  # the update machinery, importable from here too
@@ -96,6 +97,7 @@ __all__ = [
     "make_updater",
     "read_algo",
     "read_residual",
+    "read_teacher",
     "recipe_for",
 ]
 
@@ -177,6 +179,7 @@ SETTING_KEYS = (
     "batch_size",
     "model_based",
     "residual",
+    "teacher",
 )
 NETWORK_DEFAULTS = {"hidden_sizes": [256, 256], "activation": "relu"}
 
@@ -195,6 +198,7 @@ class AlgoSpec:
     config: dict[str, Any]  # the plain mapping it was read from
     model_based: ModelBasedParams | None = None  # MOPO-style model rollouts beside the log
     residual: ResidualParams | None = None  # a bounded correction on a base controller
+    teacher: TeacherParams | None = None  # a controller the actor is distilled from
 
     @property
     def actor_kind(self) -> str:
@@ -257,6 +261,9 @@ def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
     residual = read_residual(cfg, loss_class)
     if residual is not None:  # by default a residual stays near its base, within its room
         loss = {"bc_anchor": "base", "bc_scale": 2.0 * residual.bound, **loss}
+    teacher = read_teacher(cfg, loss_class, residual)
+    if teacher is not None:  # by default the actor clones the teacher, not the log
+        loss = {"bc_anchor": "teacher", **loss}
     return AlgoSpec(
         name=str(cfg.get("name", "")),
         loss=dict(loss),
@@ -271,6 +278,7 @@ def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
             else ModelBasedParams.from_dict(cfg["model_based"], "algo.model_based")
         ),
         residual=residual,
+        teacher=teacher,
     )
 
 
@@ -286,6 +294,28 @@ def read_residual(cfg: Mapping[str, Any], loss_class: type) -> ResidualParams | 
             "remove algo.residual or use one of those"
         )
     return ResidualParams.from_dict(cfg["residual"], "algo.residual")
+
+
+def read_teacher(
+    cfg: Mapping[str, Any], loss_class: type, residual: ResidualParams | None
+) -> TeacherParams | None:
+    """``algo.teacher``: checked, for SQLLoss (its ``bc_anchor="teacher"`` clones the
+    teacher's action) and not beside ``algo.residual`` (a residual keeps its base at run
+    time; a distilled actor replaces it)."""
+    if cfg.get("teacher") is None:
+        return None
+    if not issubclass(loss_class, SQLLoss):
+        raise ConfigError(
+            f"algo.teacher distils a controller into a deterministic actor with "
+            f"flatness.objectives.SQLLoss (algo=mpc_sql), not {loss_class.__name__}; "
+            "remove algo.teacher or use algo=mpc_sql"
+        )
+    if residual is not None:
+        raise ConfigError(
+            "algo.teacher and algo.residual exclude each other: a residual corrects its base "
+            "at every step, a distilled actor replaces its teacher; remove one of them"
+        )
+    return TeacherParams.from_dict(cfg["teacher"], "algo.teacher")
 
 
 def build_algorithm(

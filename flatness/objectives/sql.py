@@ -98,7 +98,11 @@ class SQLLoss(LossModule):
             logged rows only); ``"base"``, the action of the base controller that a residual
             actor writes beside its own (``base_action``,
             :class:`flatness.models.residual.ResidualNet`), on every row: the actor stays
-            near the controller it corrects instead of near the log.
+            near the controller it corrects instead of near the log; ``"teacher"``, the
+            action of a teacher controller at the batch's observation, which the batch
+            carries (``teacher_action``: :mod:`flatness.models.teacher` labels every row,
+            logged or model, with the learned MPC's action), on every row: the actor is
+            distilled from the teacher, and the value term improves on it.
         bc_scale (float): the behaviour-cloning error is measured in units of ``bc_scale``
             (``((a - anchor) / bc_scale)²``). Default 1, the scaled action's units. A
             residual's room is its bound: with ``bc_scale`` = the bound (in scaled units) the
@@ -165,6 +169,8 @@ class SQLLoss(LossModule):
             priority: where the per-sample TD error is written. Default ``"td_error"``.
             reward, done, terminated: read under ``"next"``.
             priority_weight: importance weights of prioritised replay.
+            base_action: a residual actor's base action (``bc_anchor="base"``).
+            teacher_action: the teacher's action in the batch (``bc_anchor="teacher"``).
         """
 
         action: NestedKey = "action"
@@ -175,6 +181,7 @@ class SQLLoss(LossModule):
         terminated: NestedKey = "terminated"
         priority_weight: NestedKey = "priority_weight"
         base_action: NestedKey = "base_action"
+        teacher_action: NestedKey = "teacher_action"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -182,7 +189,7 @@ class SQLLoss(LossModule):
     # Offline batches are independent transitions, not trajectories: one-step targets only.
     SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
     AGGREGATIONS = ("mean", "min", "first")
-    ANCHORS = ("logged", "base")
+    ANCHORS = ("logged", "base", "teacher")
     IMPLS = ("auto", "batched", "vmap")
     LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
     out_keys = [
@@ -334,7 +341,7 @@ class SQLLoss(LossModule):
         if anchor not in cls.ANCHORS:
             raise ValueError(
                 f"bc_anchor must be one of {cls.ANCHORS} ('base': a residual actor's base "
-                f"controller), got {anchor!r}"
+                f"controller; 'teacher': the batch's teacher_action), got {anchor!r}"
             )
         finite = isinstance(scale, int | float) and not isinstance(scale, bool)
         if not (finite and math.isfinite(scale) and scale > 0):
@@ -552,6 +559,14 @@ class SQLLoss(LossModule):
                     f"bc_anchor='base' needs an actor that writes "
                     f"{self.tensor_keys.base_action!r} (a residual actor); this one writes "
                     f"{list(actor_td.keys())}"
+                )
+        elif self.bc_anchor == "teacher":  # distillation: the teacher's action, every row
+            anchor = tensordict.get(self.tensor_keys.teacher_action, None)
+            if anchor is None:
+                raise ValueError(
+                    f"bc_anchor='teacher' needs batches that carry the teacher's action at "
+                    f"{self.tensor_keys.teacher_action!r} (algo.teacher labels them); this "
+                    f"batch holds {list(tensordict.keys())}"
                 )
         else:
             anchor = tensordict.get(self.tensor_keys.action)

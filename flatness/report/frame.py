@@ -90,6 +90,13 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
                         lo, hi = ci[f"{stat}_abs_change_pct"][i]
                         row[f"{where}_{stat}_change_lo_{i + 1}"] = lo
                         row[f"{where}_{stat}_change_hi_{i + 1}"] = hi
+        teacher = ((final.get("plant") or {}).get("steady") or {}).get("versus", {})
+        teacher = teacher.get("teacher")  # a distilled policy against its teacher
+        for i, v in enumerate(teacher["mean_abs_change_pct"] if teacher else []):
+            lo, hi = teacher["ci95"]["mean_abs_change_pct"][i]
+            row[f"plant_vs_teacher_change_{i + 1}"] = v
+            row[f"plant_vs_teacher_change_lo_{i + 1}"] = lo
+            row[f"plant_vs_teacher_change_hi_{i + 1}"] = hi
         if "plant_return" in row:
             row["reality_gap"] = row["plant_return"] - row["pnn_return"]  # plant − PNN
         pnn = final.get("pnn", {})

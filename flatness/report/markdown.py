@@ -285,6 +285,16 @@ def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
         if "plant_gap_closed_1" in g:
             gap = [g[f"plant_gap_closed_{i + 1}"].mean() for i in range(n)]
             md.append(_md_row(f"{name}: gap closed", gap))
+        if "plant_teacher_mean_1" in g and g["plant_teacher_mean_1"].notna().all():
+            teacher = [g[f"plant_teacher_mean_{i + 1}"].mean() for i in range(n)]
+            md.append(_md_row(f"{name}: its teacher, the learned MPC (same seeds)", teacher))
+            cells = [
+                f"{g[f'plant_vs_teacher_change_{i}'].mean():+.1f} "
+                f"[{g[f'plant_vs_teacher_change_lo_{i}'].min():+.1f}, "
+                f"{g[f'plant_vs_teacher_change_hi_{i}'].max():+.1f}]"
+                for i in range(1, n + 1)
+            ]
+            md.append(f"| {name}: change vs its teacher [%] | " + " | ".join(cells) + " |")
     return md + [""]
 
 

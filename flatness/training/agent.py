@@ -24,6 +24,7 @@ from flatness.evaluation.ood import logged_range
 from flatness.models import physical_policy
 from flatness.models.evaluation import evaluation_model
 from flatness.models.mpc import LearnedMPC
+from flatness.models.teacher import Teacher
 from flatness.objectives import NonFiniteError, build_algorithm
 from flatness.objectives.model_based import ModelRollouts, model_rollouts
 from flatness.runs import (
@@ -76,15 +77,25 @@ class Agent:
     increment: dict[str, Any] | None = None  # increment_integration of the dataset
     rollouts: ModelRollouts | None = None  # algo.model_based: the model's transitions
     base: DesignedMPC | None = None  # algo.residual: the base controller
+    teacher: Teacher | None = None  # algo.teacher: the controller the actor is distilled from
+    teacher_design: DesignedMPC | None = None  # its design
 
     @classmethod
     def build(
-        cls, settings: RunSettings, td, meta: dict[str, Any], model=None, base: Any = None
+        cls,
+        settings: RunSettings,
+        td,
+        meta: dict[str, Any],
+        model=None,
+        base: Any = None,
+        teacher: Any = None,
     ) -> Agent:
         """The algorithm on the dataset's statistics (seeded by ``settings.seed``) and the
         replay buffer of the train split (its own generator, also seeded); with
         ``algo.model_based``, the rollouts of ``model`` (the run's learned model) beside it;
-        with ``algo.residual``, ``base`` is the :class:`DesignedMPC` the actor corrects."""
+        with ``algo.residual``, ``base`` is the :class:`DesignedMPC` the actor corrects; with
+        ``algo.teacher``, ``teacher`` is the :class:`DesignedMPC` it is distilled from (every
+        batch labelled with its action; the model's rollouts by the actor or by it)."""
         obs_stats = policy_observation(meta)[1]
         torch.manual_seed(settings.seed)
         loss, updater = build_algorithm(
@@ -109,19 +120,31 @@ class Agent:
         increment = increment_integration(meta)
         agent = cls(settings, loss, updater, buffer, generator, obs_stats, low, high, increment)
         agent.base = base
+        rollout_actor = agent.actor
+        if teacher is not None:
+            if not (torch.equal(teacher.low, low) and torch.equal(teacher.high, high)):
+                raise ConfigError(  # the teacher's scaled action must be the actor's
+                    "algo.teacher: the teacher's setpoint bounds differ from the dataset's "
+                    "action normalisation; algo.teacher needs mdp.action=absolute"
+                )
+            agent.teacher, agent.teacher_design = Teacher(teacher.net), teacher
+            if settings.algo.teacher.rollouts == "teacher":
+                rollout_actor = agent.teacher.actor
         mb = settings.algo.model_based
         if mb is not None:
             if model is None:
                 raise ConfigError("algo.model_based needs the run's learned model")
             batch = settings.algo.update.batch_size
             agent.rollouts = model_rollouts(
-                mb, model, td, meta, buffer, batch, agent.actor, generator
+                mb, model, td, meta, buffer, batch, rollout_actor, generator
             )
         return agent
 
     def sample(self):
-        """One training batch: the log's, or the log's and the model's."""
-        return self.buffer.sample() if self.rollouts is None else self.rollouts.sample()
+        """One training batch: the log's, or the log's and the model's; with a teacher,
+        labelled with its action."""
+        batch = self.buffer.sample() if self.rollouts is None else self.rollouts.sample()
+        return batch if self.teacher is None else self.teacher.label(batch)
 
     def actor(self):
         return self.loss.get_stateful_net("actor_network").to("cpu").eval()
@@ -133,6 +156,13 @@ class Agent:
         return physical_policy(
             self.actor(), self.low, self.high, max_rate=max_rate, increment=self.increment
         )
+
+    def teacher_policy(self):
+        """The teacher of ``algo.teacher`` in physical units behind the same guard as the
+        actor; None without one."""
+        if self.teacher is None:
+            return None
+        return physical_policy(self.teacher.actor(), self.low, self.high)
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint holds of it."""
@@ -160,6 +190,9 @@ class Agent:
             info = {**info, "controller_model": self.base.model_entry}
             info["residual"] = {"base": algo.residual.base, "bound": algo.residual.bound}
             info["mpc"] = asdict(algo.residual.mpc)
+        if self.teacher_design is not None:  # where the teacher came from (not needed to run)
+            info = {**info, "teacher_model": self.teacher_design.model_entry}
+            info["teacher"] = asdict(algo.teacher)
         save_policy(
             path,
             self.actor(),
@@ -245,6 +278,10 @@ class MPCAgent:
     def policy(self, max_rate: list[float] | None = None):
         """The MPC in physical units behind the same guard as a trained actor."""
         return physical_policy(self.actor(), self.low, self.high, max_rate=max_rate)
+
+    def teacher_policy(self) -> None:
+        """No teacher: the MPC is the controller."""
+        return None
 
     def save_policy(self, path: Path, info: dict[str, Any], meta: dict[str, Any]) -> None:
         save_policy(

@@ -132,7 +132,10 @@ def start_job(settings: RunSettings, run_dir: str | Path, progress: bool = True)
         base = None
         if settings.algo.residual is not None:  # the learned MPC the actor corrects
             base = design_mpc(settings, settings.algo.residual.mpc, path, td, meta, progress)
-        agent = Agent.build(settings, td, meta, model, base)
+        teacher = None
+        if settings.algo.teacher is not None:  # the learned MPC the actor is distilled from
+            teacher = design_mpc(settings, settings.algo.teacher.mpc, path, td, meta, progress)
+        agent = Agent.build(settings, td, meta, model, base, teacher)
     request = settings.dataset
     coil_length = request.data.get("coil_length", 0)
     evaluator = Evaluator(
@@ -172,7 +175,8 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
     info = policy_provenance(settings, run, job.meta, job.td)
     limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
     limited = agent.policy(limits["max_rate"]) if limits else None
-    final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited)
+    teacher = agent.teacher_policy()  # algo.teacher: the MPC beside its distilled actor
+    final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited, teacher)
     if clone_note:
         final["clone_note"] = clone_note
     if traces:

@@ -100,6 +100,8 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
         check_mpc(settings)
     elif algo.residual is not None:
         check_mpc(settings, "algo.residual.base=mpc")
+    elif algo.teacher is not None:
+        check_mpc(settings, "algo.teacher.base=mpc")
     dim = len(observation_names(request.mdp)) * (request.history if request.mdp == "history" else 1)
     placeholder = {"mean": [0.0] * dim, "std": [1.0] * dim}
     if not isinstance(algo, MPCSpec):
@@ -110,13 +112,17 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
 
 
 def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
-    """The learned MPC (``algo=mpc``, or the base of ``algo.residual``) reads the
-    disturbance off the history MDP's frames: enough of them. (The MPC reads the setpoints
-    in force from the frames and writes setpoints whatever ``mdp.action`` is; a residual's
-    critics score setpoints, so it needs ``mdp.action=absolute``.)"""
+    """The learned MPC (``algo=mpc``, the base of ``algo.residual`` or the teacher of
+    ``algo.teacher``) reads the disturbance off the history MDP's frames: enough of them.
+    (The MPC reads the setpoints in force from the frames and writes setpoints whatever
+    ``mdp.action`` is; a residual's critics, or an actor cloning the MPC, score setpoints,
+    so they need ``mdp.action=absolute``.)"""
     request, of = settings.dataset, settings.model.offset_free
     need = of.lags + of.ar_order
-    experiment = "experiment=recommended" if what == "algo=mpc" else "experiment=residual"
+    experiment = {
+        "algo=mpc": "experiment=recommended",
+        "algo.teacher.base=mpc": "experiment=recommended_sql",
+    }.get(what, "experiment=residual")
     if request.mdp != "history":
         raise ConfigError(
             f"{what} needs mdp=history (frames of flatness, setpoints and positions), got "
@@ -129,10 +135,11 @@ def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
             f"shorter: set mdp.history={need} ({experiment} does)"
         )
     if what != "algo=mpc" and request.action != "absolute":  # the critics score setpoints
+        role = "the residual corrects" if "residual" in what else "the actor clones"
         raise ConfigError(
-            f"{what}: the residual corrects the MPC's setpoints, which its critics score, not "
+            f"{what}: {role} the MPC's setpoints, which its critics score, not "
             f"increments: mdp.action={request.action}; use mdp.action=absolute "
-            "(experiment=residual sets it)"
+            f"({experiment} sets it)"
         )
 
 

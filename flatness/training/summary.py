@@ -118,11 +118,16 @@ def _protocol_lines(
         "pi_retuned": "re-tuned PI",
         "oracle": "oracle (true-model MPC)",
         "hold": "holding the setpoints",
+        "teacher": "its teacher (the learned MPC)",
     }
     for name, base in res.get("baselines", {}).items():
         lines.append(_row(f"{names.get(name, name)}", base["mean_abs"]))
     if "gap_closed" in res:
         lines.append(_row("share of the PI->oracle gap closed", res["gap_closed"], "+6.2f"))
+    teacher = res.get("versus", {}).get("teacher")
+    if teacher is not None:  # a distilled policy against its teacher, same coils
+        lines.append("    against its teacher (the learned MPC), same coils:")
+        lines += _change_rows(teacher, "teacher")
     for phase, text in (("head", "head end (PI on presets)"), ("rest", "after")):
         if phase in res.get("phases", {}):
             ph = res["phases"][phase]

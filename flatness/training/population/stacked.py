@@ -88,7 +88,12 @@ def population_blocker(loss: Any, updater: Updater) -> str | None:
     if loss.reduction != "mean":
         return f"reduction={loss.reduction!r} (the population computes the mean)"
     if loss.bc_anchor != "logged":
-        return "it clones a base controller (algo.residual)"
+        what = (
+            "a base controller (algo.residual)"
+            if loss.bc_anchor == "base"
+            else ("a teacher's actions (algo.teacher)")
+        )
+        return f"it clones {what}"
     if loss.use_prioritized_weights is True:
         return "prioritised replay weights"
     if updater.max_grad_norm > 0:

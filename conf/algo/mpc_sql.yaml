@@ -1,0 +1,34 @@
+# SQL distilling the learned MPC (flatness/models/teacher.py): the actor network of SQL,
+# trained on the log and on short rollouts of the run's offset-free model (as mopo_sql),
+# with every batch labelled by the learned MPC of the same train coils. The behaviour-
+# cloning term pulls the actor towards the MPC's action (loss.bc_anchor: teacher), on the
+# logged rows and on the model's, instead of towards the logged PI's; the value term
+# (α, the N critics' mean) may improve on it. The deployed policy is the network alone.
+# α is 0 by default: every α > 0 measured so far moves the actor off the MPC where the
+# model says it gains and the plant says it loses (docs/results.md, "An offline-RL
+# controller that reaches the learned MPC").
+# Needs mdp=history with mdp.history >= 28, mdp.action=absolute and model=offset_free, as
+# `flatness-train experiment=recommended_sql` sets them.
+defaults:
+  - mopo_sql
+  - _self_
+
+name: mpc_sql
+loss:
+  alpha: 0.0            # the value term against the pull towards the MPC (0: cloning alone)
+  bc_anchor: teacher
+model_based:
+  rollout_length: 20    # [steps]: long enough to leave the PI's states for the actor's own
+  rollout_starts: 256   # logged train states per refresh
+  refresh_every: 250    # [updates]: each refresh rolls the current actor (DAgger)
+  retain: 20            # refreshes the model buffer holds (102,400 model transitions)
+  noise: 0.05           # exploration noise on the scaled action in the rollouts
+teacher:
+  base: mpc             # the learned MPC of the train coils, as algo=mpc designs it
+  rollouts: actor       # actor: the model's rollouts follow the actor (DAgger); teacher: the MPC
+  mpc:                  # as conf/algo/mpc.yaml
+    horizon: 20
+    move_penalty: 1.0
+    members: ensemble
+    sweeps: 10
+    bounds: logged

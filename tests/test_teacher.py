@@ -1,0 +1,191 @@
+"""Distilling the learned MPC into SQL's actor (``algo.teacher``): every batch carries the
+teacher's action at its own observation (never a stale one); SQLLoss's ``bc_anchor="teacher"``
+clones it on every row, logged or model; cloning recovers a known teacher that the log's
+actions do not show; the config errors name the key; a run on the smoke mill saves a plain
+network that exports."""
+
+import pytest
+import torch
+from helpers import check_config, compose_config
+from tensordict import TensorDict
+
+from flatness.cli.config import shipped_algo
+from flatness.models import make_actor, make_critics
+from flatness.models.teacher import Teacher, TeacherParams
+from flatness.objectives import SQLLoss, read_algo
+from flatness.schema import ConfigError
+
+DIM = 6
+
+
+class LinearTeacher(torch.nn.Module):
+    """A known controller: ``tanh(W s)``."""
+
+    def __init__(self):
+        super().__init__()
+        g = torch.Generator().manual_seed(3)
+        self.register_buffer("w", torch.randn(4, DIM, generator=g) * 0.4)
+
+    def forward(self, observation):
+        return torch.tanh(observation @ self.w.T)
+
+
+def batch(n: int, seed: int, logged_share: float = 1.0) -> TensorDict:
+    """Transitions whose logged action has nothing to do with the teacher."""
+    g = torch.Generator().manual_seed(seed)
+    logged = torch.rand(n, 1, generator=g) < logged_share
+    return TensorDict(
+        {
+            "observation": torch.randn(n, DIM, generator=g),
+            "action": torch.rand(n, 4, generator=g) * 2 - 1,
+            "logged": logged,
+            ("next", "observation"): torch.randn(n, DIM, generator=g),
+            ("next", "reward"): -torch.rand(n, 1, generator=g),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    )
+
+
+def stats():
+    return {"mean": [0.0] * DIM, "std": [1.0] * DIM}
+
+
+def loss_of(actor, anchor: str, alpha: float = 0.0) -> SQLLoss:
+    critics = make_critics(2, stats(), hidden_sizes=[16])
+    loss = SQLLoss(actor, critics, alpha=alpha, bc_anchor=anchor)
+    loss.make_value_estimator(gamma=0.9)
+    return loss
+
+
+def test_the_teacher_labels_every_batch_afresh():
+    teacher = Teacher(LinearTeacher())
+    b = batch(16, 0)
+    b.set("teacher_action", torch.full((16, 4), 5.0))  # a stale label from somewhere
+    out = teacher.label(b)
+    assert torch.allclose(out["teacher_action"], LinearTeacher()(b["observation"]))
+    assert out["teacher_action"].abs().max() <= 1
+    module = teacher.actor()  # the teacher acting in rollouts
+    td = module(TensorDict({"observation": b["observation"]}, [16]))
+    assert torch.equal(td["action"], out["teacher_action"])
+
+
+def test_the_cloning_term_is_the_teachers_on_every_row():
+    torch.manual_seed(0)
+    actor = make_actor(stats(), hidden_sizes=[16])
+    teacher = Teacher(LinearTeacher())
+    b = teacher.label(batch(64, 1, logged_share=0.5))  # half of it model rows
+    out = loss_of(actor, "teacher")(b)
+    with torch.no_grad():
+        a = actor(b.select("observation"))["action"]
+    expected = (a - b["teacher_action"]).pow(2).mean()  # model rows count as logged ones
+    assert out["bc_loss"] == pytest.approx(float(expected), rel=1e-5)
+    # TD3+BC's anchor (the logged action, logged rows only) is another number
+    assert loss_of(actor, "logged")(b)["bc_loss"] != pytest.approx(float(expected), rel=1e-2)
+    with pytest.raises(ValueError, match="teacher_action"):
+        loss_of(actor, "teacher")(batch(8, 2))  # a batch nobody labelled
+
+
+def test_cloning_the_teacher_recovers_it_where_the_log_does_not():
+    """α = 0: the actor trained on labelled batches converges to the known teacher, though
+    the logged actions are noise; cloning the log instead does not get near it."""
+    teacher = Teacher(LinearTeacher())
+    test = batch(512, 99)
+    want = LinearTeacher()(test["observation"])
+    errors = {}
+    for anchor in ("teacher", "logged"):
+        torch.manual_seed(0)
+        actor = make_actor(stats(), hidden_sizes=[64, 64])
+        loss = loss_of(actor, anchor)
+        opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-3)
+        for step in range(400):
+            opt.zero_grad()
+            loss.actor_loss(teacher.label(batch(256, step)))[0].backward()
+            opt.step()
+        with torch.no_grad():
+            got = actor(test.select("observation"))["action"]
+        errors[anchor] = float((got - want).abs().mean())
+    assert errors["teacher"] < 0.05, errors  # the teacher's range is [-1, 1]
+    assert errors["logged"] > 0.25, errors
+
+
+def test_config_and_its_errors(tmp_path):
+    settings = check_config(compose_config(tmp_path, "experiment=recommended_sql"))
+    algo = settings.algo
+    assert algo.name == "mpc_sql" and algo.actor_kind == "deterministic"
+    assert algo.teacher.base == "mpc" and algo.teacher.rollouts == "actor"
+    assert algo.loss["bc_anchor"] == "teacher" and algo.model_based is not None
+    assert algo.residual is None
+    assert settings.dataset.history == 28 and settings.dataset.action == "absolute"
+    cases = [
+        (["experiment=recommended_sql", "algo.teacher.base=pi"], "algo.teacher.base"),
+        (["experiment=recommended_sql", "algo.teacher.rollouts=pi"], "algo.teacher.rollouts"),
+        (["experiment=recommended_sql", "algo.teacher.mpc.horizon=0"], "algo.teacher.mpc"),
+        (["experiment=recommended_sql", "mdp.action=increment"], "mdp.action=absolute"),
+        (["experiment=recommended_sql", "mdp.history=8"], "mdp.history=28"),
+        (["algo=mpc_sql"], "mdp=history"),
+    ]
+    for overrides, key in cases:
+        with pytest.raises(ConfigError, match=key):
+            check_config(compose_config(tmp_path, *overrides))
+    with pytest.raises(ConfigError, match="algo.teacher distils"):
+        read_algo({**shipped_algo("cql"), "teacher": {"base": "mpc"}})
+    with pytest.raises(ConfigError, match="exclude each other"):
+        read_algo({**shipped_algo("sql"), "residual": {"base": "mpc"}, "teacher": {}})
+    # on a plain SQL config, the anchor becomes the teacher unless the loss says otherwise
+    spec = read_algo({**shipped_algo("sql"), "teacher": {"mpc": {"horizon": 5}}})
+    assert spec.loss["bc_anchor"] == "teacher" and spec.teacher.mpc.horizon == 5
+    assert TeacherParams.from_dict(None, "t").rollouts == "actor"
+
+
+def test_a_distilled_run_saves_a_plain_network(tmp_path):
+    """On the smoke mill: the run trains on labelled batches, its policy file is a plain
+    actor (the teacher is not needed to run it) that names its teacher, and it exports."""
+    import numpy as np
+    from helpers import train
+
+    from flatness.export import ExportedController, export
+    from flatness.training.policy import policy_info
+
+    smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
+    smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
+    smoke += ["eval.fqe_steps=200", "algo.networks.hidden_sizes=[64,64]"]
+    cfg = compose_config(
+        tmp_path / "cache", "experiment=recommended_sql", *smoke, "train.steps=100",
+        "train.eval_every=100", "algo.model_based.refresh_every=50",
+    )  # fmt: skip
+    summary = train(cfg, tmp_path / "run", progress=False)
+    assert summary["algo"] == "mpc_sql" and summary["steps"] == 100
+    # the teacher is scored beside its actor on the plant, as algo=mpc scores it alone
+    mpc = train(
+        compose_config(tmp_path / "cache", "experiment=recommended", *smoke[:-1],
+                       "mdp.action=absolute"),
+        tmp_path / "mpc", progress=False,
+    )  # fmt: skip
+    steady = summary["final"]["plant"]["steady"]
+    teacher = steady["baselines"]["teacher"]["mean_abs"]
+    alone = mpc["final"]["plant"]["steady"]["policy"]["mean_abs"]
+    assert teacher == pytest.approx(alone, rel=1e-4)
+    versus = steady["versus"]["teacher"]["mean_abs_change_pct"]
+    own = steady["policy"]["mean_abs"]
+    assert versus == pytest.approx([100 * (a / b - 1) for a, b in zip(own, alone)], rel=1e-4)
+    # the report shows the teacher beside the policy, and the change against it
+    from flatness.report.frame import load_runs
+    from flatness.report.markdown import _yardsticks_md
+    from flatness.runs import RunDir
+
+    md = "\n".join(_yardsticks_md(load_runs([RunDir(tmp_path / "run")])))
+    assert "its teacher, the learned MPC" in md and f"{versus[0]:+.1f} [" in md
+    info = policy_info(tmp_path / "run" / "policy.pt")
+    assert info["kind"] == "deterministic"
+    assert info["info"]["teacher"]["base"] == "mpc" and info["info"]["teacher_model"]
+    out = export(tmp_path / "run" / "policy.pt", "onnx", tmp_path / "p.onnx", max_rate="none")
+    limits = info["info"]["limits"]
+    mid = (np.array(limits["observation"]["low"]) + limits["observation"]["high"]) / 2
+    obs = np.tile(mid.astype(np.float32), (3, 1))
+    obs[1, 0] = np.nan  # a broken sample
+    previous = np.tile(np.array(limits["preset"], np.float32), (3, 1))
+    got, valid = ExportedController(out)(obs, previous)
+    assert np.isfinite(got).all() and not valid[1] and valid[[0, 2]].all()
+    assert np.allclose(got[1], previous[1])  # the setpoints held
