@@ -4,8 +4,8 @@
 # cloning term pulls the actor towards the MPC's action (loss.bc_anchor: teacher), on the
 # logged rows and on the model's, instead of towards the logged PI's; the value term
 # (α, the N critics' mean) may improve on it. The deployed policy is the network alone.
-# α is 0 by default: every α > 0 measured so far moves the actor off the MPC where the
-# model says it gains and the plant says it loses (docs/results.md, "An offline-RL
+# α is 0 by default: at α = 1 the actor gains in the middle of the strip and loses more at
+# the edges on the plant, 8-11 % behind the MPC there (docs/results.md, "An offline-RL
 # controller that reaches the learned MPC").
 # Needs mdp=history with mdp.history >= 28, mdp.action=absolute and model=offset_free, as
 # `flatness-train experiment=recommended_sql` sets them.
