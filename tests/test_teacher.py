@@ -169,7 +169,9 @@ def test_a_distilled_run_saves_a_plain_network(tmp_path):
     assert teacher == pytest.approx(alone, rel=1e-4)
     versus = steady["versus"]["teacher"]["mean_abs_change_pct"]
     own = steady["policy"]["mean_abs"]
-    assert versus == pytest.approx([100 * (a / b - 1) for a, b in zip(own, alone)], rel=1e-4)
+    assert versus == pytest.approx(
+        [100 * (a / b - 1) for a, b in zip(own, alone, strict=True)], rel=1e-4
+    )
     # the report shows the teacher beside the policy, and the change against it
     from flatness.report.frame import load_runs
     from flatness.report.markdown import _yardsticks_md

@@ -66,7 +66,8 @@ def test_every_conf_file_composes_and_passes_the_checks(tmp_path, group, name):
     extra = ["data.path=somewhere.csv"] if (group, name) == ("data", "historian") else []
     if (group, name) == ("algo", "mpc"):  # it reads the history MDP's frames (test_mpc.py)
         extra = ["mdp=history", "mdp.history=28"]
-    if (group, name) == ("algo", "residual_sql"):  # an MPC base; critics score setpoints
+    if (group, name) in (("algo", "residual_sql"), ("algo", "mpc_sql")):  # an MPC base or
+        # teacher; the critics score setpoints
         extra = ["mdp=history", "mdp.history=28", "mdp.action=absolute"]
     cfg = compose_cfg(tmp_path, f"{group}={name}", *extra)
     if group != "logger" or name in ("csv", "none"):  # other loggers need their packages
@@ -470,7 +471,8 @@ def test_an_override_hydra_cannot_compose_exits_2_like_any_config_error(tmp_path
     if command != "flatness.cli.train":
         return
     options = out.stderr.split("Available options in 'algo':")[1].split("Config search")[0]
-    shipped = ["bc", "cql", "iql", "mopo_sql", "mopo_td3bc", "mpc", "residual_sql", "sql", "td3bc"]
+    shipped = ["bc", "cql", "iql", "mopo_sql", "mopo_td3bc", "mpc", "mpc_sql", "residual_sql"]
+    shipped += ["sql", "td3bc"]
     assert options.split() == shipped  # no internal schema
 
 

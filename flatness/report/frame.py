@@ -90,13 +90,8 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
                         lo, hi = ci[f"{stat}_abs_change_pct"][i]
                         row[f"{where}_{stat}_change_lo_{i + 1}"] = lo
                         row[f"{where}_{stat}_change_hi_{i + 1}"] = hi
-        teacher = ((final.get("plant") or {}).get("steady") or {}).get("versus", {})
-        teacher = teacher.get("teacher")  # a distilled policy against its teacher
-        for i, v in enumerate(teacher["mean_abs_change_pct"] if teacher else []):
-            lo, hi = teacher["ci95"]["mean_abs_change_pct"][i]
-            row[f"plant_vs_teacher_change_{i + 1}"] = v
-            row[f"plant_vs_teacher_change_lo_{i + 1}"] = lo
-            row[f"plant_vs_teacher_change_hi_{i + 1}"] = hi
+        plant_steady = (final.get("plant") or {}).get("steady")
+        row.update(_versus_columns(plant_steady, "teacher", "plant"))  # a distilled policy
         if "plant_return" in row:
             row["reality_gap"] = row["plant_return"] - row["pnn_return"]  # plant − PNN
         pnn = final.get("pnn", {})
@@ -113,13 +108,23 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             row["ood_share"] = steady_model["policy"]["ood"]["share"]
             row["ood_share_pi"] = steady_model["pi"].get("ood", {}).get("share")
             row["ood_warning"] = steady_model.get("ood_warning")
-        vs = own.get("versus", {}).get("clone")
-        for i, v in enumerate(vs["mean_abs_change_pct"] if vs else []):
-            lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
-            row[f"own_vs_clone_change_{i + 1}"] = v
-            row[f"own_vs_clone_change_lo_{i + 1}"], row[f"own_vs_clone_change_hi_{i + 1}"] = lo, hi
+        row.update(_versus_columns(own, "clone", "own"))  # a mill's own data: its clone
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _versus_columns(res: dict[str, Any] | None, name: str, where: str) -> dict[str, float]:
+    """The policy against baseline ``name`` (``res["versus"][name]``: the behaviour clone of
+    a mill's own data, the teacher of a distilled policy): the change per state with its
+    paired bootstrap interval, as ``<where>_vs_<name>_change[_lo|_hi]_<i>``; nothing when
+    the run has no such comparison."""
+    vs = (res or {}).get("versus", {}).get(name)
+    out: dict[str, float] = {}
+    for i, v in enumerate(vs["mean_abs_change_pct"] if vs else []):
+        lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
+        key = f"{where}_vs_{name}_change"
+        out[f"{key}_{i + 1}"], out[f"{key}_lo_{i + 1}"], out[f"{key}_hi_{i + 1}"] = v, lo, hi
+    return out
 
 
 def run_signals(summary: dict[str, Any]) -> tuple[list[dict[str, Any]], float | None]:
