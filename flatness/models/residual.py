@@ -44,7 +44,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Self
+from typing import Any
 
 import torch
 from torch import nn
@@ -52,9 +52,8 @@ from torchrl.data import Composite
 from torchrl.modules import MLP, Actor
 
 from flatness import schema
-from flatness.models.mpc import LearnedMPC, MPCParams
+from flatness.models.mpc import LearnedMPC, MPCParams, WithMPCDesign
 from flatness.models.networks import ACTIVATIONS, Normalize, check_network_args, scaled_action_spec
-from flatness.params import Params
 from flatness.schema import ConfigError
 
 BASES = ("mpc",)
@@ -62,20 +61,12 @@ A = schema.N_ACTIONS
 
 
 @dataclass
-class ResidualParams(Params):
+class ResidualParams(WithMPCDesign):
     """``algo.residual.*``: the base controller and how far the policy may move off it."""
 
     base: str = "mpc"  # mpc: the learned MPC of the train coils (algo.mpc.* designs it)
     bound: float = 0.05  # [-] the largest correction per actuator, a share of its range
     mpc: MPCParams = field(default_factory=MPCParams)  # the base's design (algo.residual.mpc)
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any] | None, key: str) -> Self:
-        values = dict(values or {})
-        mpc = MPCParams.from_dict(values.pop("mpc", None), f"{key}.mpc")
-        params = super().from_dict(values, key)
-        params.mpc = mpc
-        return params
 
     def check_values(self, key: str) -> None:
         if self.base not in BASES:

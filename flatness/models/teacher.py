@@ -30,17 +30,14 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Self
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from flatness.models.mpc import MPCParams
-from flatness.params import Params
+from flatness.models.mpc import MPCParams, WithMPCDesign
 from flatness.schema import ConfigError
 
 TEACHERS = ("mpc",)
@@ -48,20 +45,12 @@ ROLLOUTS = ("actor", "teacher")
 
 
 @dataclass
-class TeacherParams(Params):
+class TeacherParams(WithMPCDesign):
     """``algo.teacher.*`` (``conf/algo/mpc_sql.yaml``)."""
 
     base: str = "mpc"  # mpc: the learned MPC of the train coils, as algo=mpc designs it
     rollouts: str = "actor"  # who acts in the model's rollouts: the actor (DAgger) or teacher
     mpc: MPCParams = field(default_factory=MPCParams)  # the teacher's design
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any] | None, key: str) -> Self:
-        values = dict(values or {})
-        mpc = MPCParams.from_dict(values.pop("mpc", None), f"{key}.mpc")
-        params = super().from_dict(values, key)
-        params.mpc = mpc
-        return params
 
     def check_values(self, key: str) -> None:
         if self.base not in TEACHERS:

@@ -238,14 +238,20 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
         g = runs[runs.group == name]
         md.append(_md_row(f"**{name}**", [g[f"own_policy_mean_{i + 1}"].mean() for i in range(n)]))
         if "own_vs_clone_change_1" in g and g["own_vs_clone_change_1"].notna().all():
-            cells = [
-                f"{g[f'own_vs_clone_change_{i}'].mean():+.1f} "
-                f"[{g[f'own_vs_clone_change_lo_{i}'].min():+.1f}, "
-                f"{g[f'own_vs_clone_change_hi_{i}'].max():+.1f}]"
-                for i in range(1, n + 1)
-            ]
-            md.append(f"| {name}: change vs clone [%] | " + " | ".join(cells) + " |")
+            md.append(_change_row(f"{name}: change vs clone [%]", g, "own_vs_clone_change", n))
     return md + [""]
+
+
+def _change_row(label: str, g: pd.DataFrame, key: str, n: int) -> str:
+    """A group's change against a baseline per state (``<key>[_lo|_hi]_<i>`` columns of
+    :func:`flatness.report.frame.load_runs`): the mean over seeds [the outermost bounds of
+    the seeds' paired bootstrap intervals]."""
+    cells = [
+        f"{g[f'{key}_{i}'].mean():+.1f} [{g[f'{key}_lo_{i}'].min():+.1f}, "
+        f"{g[f'{key}_hi_{i}'].max():+.1f}]"
+        for i in range(1, n + 1)
+    ]
+    return f"| {label} | " + " | ".join(cells) + " |"
 
 
 def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
@@ -288,13 +294,8 @@ def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
         if "plant_teacher_mean_1" in g and g["plant_teacher_mean_1"].notna().all():
             teacher = [g[f"plant_teacher_mean_{i + 1}"].mean() for i in range(n)]
             md.append(_md_row(f"{name}: its teacher, the learned MPC (same seeds)", teacher))
-            cells = [
-                f"{g[f'plant_vs_teacher_change_{i}'].mean():+.1f} "
-                f"[{g[f'plant_vs_teacher_change_lo_{i}'].min():+.1f}, "
-                f"{g[f'plant_vs_teacher_change_hi_{i}'].max():+.1f}]"
-                for i in range(1, n + 1)
-            ]
-            md.append(f"| {name}: change vs its teacher [%] | " + " | ".join(cells) + " |")
+            label = f"{name}: change vs its teacher [%]"
+            md.append(_change_row(label, g, "plant_vs_teacher_change", n))
     return md + [""]
 
 
