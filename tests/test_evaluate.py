@@ -8,7 +8,13 @@ import torch
 from tensordict import TensorDict
 
 from flatness.envs import MillEnv, PNNEnv
-from flatness.evaluation import compare_with_pi, flatness_stats, paired_bootstrap, percent_change
+from flatness.evaluation import (
+    compare_with_pi,
+    flatness_stats,
+    gap_closed,
+    paired_bootstrap,
+    percent_change,
+)
 from flatness.models.pnn import PNNEnsemble, PNNParams
 from flatness.plant import PIController
 from flatness.report import iqm, iqm_interval, probability_of_improvement
@@ -26,6 +32,22 @@ def test_flatness_stats_on_a_hand_made_rollout():
     assert s["std_abs"] == pytest.approx([2**0.5, 0.0, 2**0.5, 8**0.5])
     assert s["return"] == pytest.approx(-(2.5 + 1.5))
     assert percent_change([0.9, 1.5], [1.0, 1.0]) == pytest.approx([-10.0, 50.0])
+
+
+def test_the_gap_closed_is_measured_from_the_pi_towards_the_oracle():
+    """Known answers: 0 at the PI, 1 at the oracle, 0.5 halfway, -1 a whole gap worse than
+    the PI, per state and whatever the levels; an oracle no better than the PI has no gap."""
+    pi, oracle = [1.0, 2.0, 0.8, 0.5], [0.2, 1.5, 0.3, 0.5]
+    halfway = [(p + o) / 2 for p, o in zip(pi, oracle, strict=True)]
+    worse = [2 * p - o for p, o in zip(pi, oracle, strict=True)]
+    assert gap_closed(pi, pi, oracle)[:3] == pytest.approx([0.0] * 3)
+    assert gap_closed(oracle, pi, oracle)[:3] == pytest.approx([1.0] * 3)
+    assert gap_closed(halfway, pi, oracle)[:3] == pytest.approx([0.5] * 3)
+    assert gap_closed(worse, pi, oracle)[:3] == pytest.approx([-1.0] * 3)
+    assert np.isnan(gap_closed(halfway, pi, oracle)[3])
+    # a change of units changes nothing
+    scaled = gap_closed([3 * h for h in halfway], [3 * p for p in pi], [3 * o for o in oracle])
+    assert scaled[:3] == pytest.approx([0.5] * 3)
 
 
 def test_paired_bootstrap_covers_the_true_change_at_the_nominal_rate():

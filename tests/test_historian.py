@@ -495,6 +495,26 @@ def test_a_file_at_another_sample_period_is_found(tmp_path):
     assert all(not c.startswith("C03") for c in meta["coil_ids"])
 
 
+@pytest.mark.parametrize("stretch, found", [(1.15, True), (1.02, False)])
+def test_the_sample_period_tolerance_is_a_share_of_the_period(tmp_path, stretch, found):
+    """A file logged 15 % slower (0.23 s: 0.03 s off, less than the 5 % tolerance read as
+    seconds would allow) is found; one 2 % off is not."""
+    d = tmp_path / "export"
+    d.mkdir()
+    for day in range(1, 4):
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        if day == 2:
+            log = log.assign(time_s=log.time_s * stretch)
+        write_mill_csv(mill_frame(log, day), d / f"mill_2026-12-{day:02d}.csv")
+    if found:
+        msg = assert_fails(tmp_path, d, "2 coil.s. .or a coil.s rows in one file. logged", *MILL)
+        assert "mill_2026-12-02.csv row 0 (line 2) column TIMESTAMP" in msg
+        assert f"(value sample period {0.2 * stretch:.6g} s, expected 0.2 s)" in msg
+    else:
+        _, meta, report = report_of(tmp_path, d, *MILL)
+        assert report["findings"]["sample_period"]["count"] == 0 and meta["n_coils"] == 6
+
+
 def test_a_coil_that_runs_on_into_a_file_at_another_period_is_found(tmp_path):
     """Coil 2 has its first 60 samples in one file at 0.2 s and its next 60 in the next file
     at 0.4 s (every other sample), where coil 3 follows at 0.4 s: coil 2's median step is
@@ -553,6 +573,30 @@ def test_clipping_a_whole_signal_stops_as_a_unit_error(tmp_path, log):
     assert (
         report["findings"]["out_of_bounds"]["values_clipped"] == 1 and not report["too_many_fixes"]
     )
+
+
+def test_the_fix_limit_is_a_share_of_the_files_own_rows(tmp_path):
+    """One file of four with 10 % of a signal clipped stops the run (2.5 % of all the rows
+    would not), naming that file; the same fixes spread evenly over the files do not."""
+    d = tmp_path / "export"
+    d.mkdir()
+    for day in range(1, 5):
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        if day == 3:  # 12 of its 120 values out of bounds
+            log = _broken(log.reset_index(drop=True), "ir_bending_kN", list(range(5, 65, 5)), 900.0)
+        write_mill_csv(mill_frame(log, day), d / f"mill_2026-12-{day:02d}.csv")
+    clip = [*MILL, "data.validation.policy.out_of_bounds=clip"]
+    msg = assert_fails(tmp_path, d, "would clip 12 of the 120 values .10.0%.", *clip)
+    assert "mill_2026-12-03.csv" in msg and "max_fix_fraction (now 0.05)" in msg
+    spread = tmp_path / "spread"
+    spread.mkdir()
+    for day in range(1, 5):  # 3 of each file's 120 values (2.5 %): no stop
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        log = _broken(log.reset_index(drop=True), "ir_bending_kN", [7, 37, 97], 900.0)
+        write_mill_csv(mill_frame(log, day), spread / f"mill_2026-12-{day:02d}.csv")
+    _, _, report = report_of(tmp_path / "b", spread, *clip)
+    assert report["findings"]["out_of_bounds"]["values_clipped"] == 12
+    assert not report["too_many_fixes"]
 
 
 def test_dropped_duplicate_rows_do_not_split_the_coil(tmp_path, log):

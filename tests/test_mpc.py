@@ -73,6 +73,103 @@ def test_step_response_of_a_held_move():
     assert torch.allclose(forced[0, -1], model.B[0].sum(0).double(), rtol=2e-3)
 
 
+def random_model(lags=6, delay=1, members=2, seed=0) -> OffsetFreeEnsemble:
+    """An ensemble of random impulse responses (no AR term), inputs the actual positions."""
+    params = OffsetFreeParams(lags=lags, delay=delay, ar_order=0, ensemble_size=members,
+                              num_elites=members)  # fmt: skip
+    model = OffsetFreeEnsemble(params, actual=True, frame=12)
+    g = torch.Generator().manual_seed(seed)
+    span = (HIGH - LOW).view(1, 1, 4, 1)
+    model.B.copy_(torch.randn(model.B.shape, generator=g) * 20 / span)  # ~20 I over the range
+    model.gain.fill_(0.5)
+    return model.eval()
+
+
+def held_states(n: int, window: int, seed: int = 1) -> torch.Tensor:
+    """Observations whose inputs moved in the past and now sit at the setpoints in force
+    (nothing pending), mid-range."""
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.empty(n, window, 12)
+    size = torch.logspace(-2, 1, n).view(n, 1, 1)  # from flat to 10 I: moves in and on the box
+    frames[..., :4] = size * torch.randn(n, window, 4, generator=g)
+    walk = 0.01 * torch.randn(n, window, 4, generator=g).cumsum(1)
+    frames[..., 8:] = LOW + (HIGH - LOW) * (0.5 + walk)
+    frames[..., 4:8] = frames[..., 8:]
+    return frames.reshape(n, -1)
+
+
+def test_the_free_response_is_the_past_moves_carried_forward():
+    """With the setpoints held, the prediction at every horizon step h is y(t) plus what the
+    input changes already made reach y by t + h through the impulse response, summed by
+    hand; the last step of the horizon as well as the first."""
+    model, window, horizon = random_model(), 8, 7
+    net, _ = mpc_policy(model, window, params=MPCParams(horizon=horizon, members="ensemble"))
+    obs = held_states(16, window)
+    error, _, _ = net.predicted_error(obs)
+    frames = obs.reshape(16, window, 12)
+    u, y = frames[..., 8:].double(), frames[:, -1, :4].double()
+    du = u[:, 1:] - u[:, :-1]  # du[:, -1 - q] = Δu(t - q)
+    lags, delay = model.params.lags, model.params.delay
+    B = model.B.double()
+    want = torch.zeros(2, 16, horizon, 4, dtype=torch.float64)
+    for k in range(2):
+        for h in range(1, horizon + 1):
+            total = y.clone()
+            for tau in range(1, h + 1):  # Δy(t + tau) = Σ_l B_l Δu(t + tau - delay - l)
+                for ell in range(lags - delay):
+                    q = ell + delay - tau  # the change Δu(t - q): one already made
+                    if q >= 0:
+                        total += du[:, -1 - q] @ B[k, ell]
+            want[k, :, h - 1] = total
+    torch.testing.assert_close(error.double(), want, rtol=1e-4, atol=1e-3)
+
+
+def test_the_move_is_the_minimum_of_its_own_quadratic():
+    """The MPC's move against a brute-force solve of the cost it states: the mean squared
+    predicted error over members, horizon and sensors (its scale), plus move_penalty times
+    the squared move, within the rate box; some moves sit on the box, some inside it."""
+    from scipy.optimize import minimize
+
+    model, window, horizon = random_model(seed=2), 8, 10
+    params = MPCParams(horizon=horizon, members="ensemble", move_penalty=0.0, sweeps=200)
+    rate = (HIGH - LOW) * 0.01
+    fit = mpc_policy(model, window, rate, params)[0].hessian.diag().mean()
+    # a move penalty as large as the fit's curvature: it shapes the move as much as the fit
+    params = dataclasses.replace(params, move_penalty=float(fit))
+    net, _ = mpc_policy(model, window, rate, params)
+    obs = held_states(24, window, seed=3)
+    with torch.no_grad():
+        scaled = net(obs).double()
+        error = net.predicted_error(obs)[0].double()
+    span = (HIGH - LOW).double()
+    setpoint = LOW.double() + 0.5 * (scaled + 1) * span
+    previous = obs.reshape(24, window, 12)[:, -1, 4:8].double()
+    x_mpc = ((setpoint - previous) / span).numpy()
+    forced = net.forced.double()
+    box = float(rate[0] / span[0])
+    on_box = 0
+    for b in range(24):
+        e = error[:, b]
+
+        def cost(x, e=e):
+            x = torch.as_tensor(x, dtype=torch.float64)
+            r = e + torch.einsum("a,khaf->khf", x, forced)
+            return float(0.5 * r.pow(2).mean() + 0.5 * params.move_penalty * x.pow(2).sum())
+
+        rb = (rate.double() / span).numpy()
+        tight = {"ftol": 1e-15, "gtol": 1e-12}
+        bounds = list(zip(-rb, rb, strict=True))
+        starts = (np.zeros(4), rb / 2, -rb / 2)
+        solves = [
+            minimize(cost, x0, method="L-BFGS-B", bounds=bounds, options=tight) for x0 in starts
+        ]
+        best = min(solves, key=lambda r: r.fun)
+        assert cost(x_mpc[b]) <= best.fun * (1 + 1e-5) + 1e-9, b  # float32 setpoints
+        np.testing.assert_allclose(x_mpc[b], best.x, atol=1e-3 * box)
+        on_box += int((np.abs(best.x) > rb * 0.999).any())
+    assert 0 < on_box < 24  # both kinds of state were tried
+
+
 def test_never_leaves_bounds_or_rate_limit_on_adversarial_states():
     model = perfect_model(LINEAR)
     rate = (HIGH - LOW) * 0.02
@@ -255,8 +352,12 @@ def test_model_rollouts_start_from_train_coils_with_their_logged_history(smoke_m
     frame = logged.shape[-1] // history
     nxt = rollouts.buffer[: len(rows)]["next", "observation"]
     assert torch.allclose(nxt[:, :-frame], logged[:, frame:])
-    # a mixed batch: half logged, half model, the losses' keys
+    # a mixed batch: half logged, half model, the losses' keys; only the log's rows are
+    # marked logged (model-based SQL clones those alone)
     assert set(batch.keys(True, True)) >= {"observation", "action", ("next", "reward")}
+    flags = batch["logged"].reshape(-1)
+    assert flags[: rollouts.n_real].all() and not flags[rollouts.n_real :].any()
+    assert 0 < rollouts.n_real < len(flags)
     assert (batch["action"].abs() <= 1).all()
 
 

@@ -237,6 +237,33 @@ def test_actor_loss_is_eq_8_by_hand(impl, aggregation):
         torch.testing.assert_close(g, got_grads[k], msg=k)
 
 
+def test_a_model_based_batch_clones_the_logged_rows_only():
+    """Model-based SQL (``"logged"`` in the batch): the behaviour-cloning term is the mean
+    over the log's rows; the model rows' actions (the rollout actor's own, noisy) do not
+    enter it, so changing them changes neither the term nor the actor's gradient through
+    it, and the term equals cloning the logged half alone."""
+    loss = sql(4, alpha=0.0)  # α = 0: the actor's loss is the cloning term alone
+    data = batch(64, seed=3)
+    data.set("logged", (torch.arange(64) < 24).unsqueeze(-1))  # 24 logged, 40 model rows
+    value, meta = loss.actor_loss(data.clone())
+    value.backward()
+    want = grads(loss.actor_network_params)
+    params = loss.actor_network_params
+    with params.to_module(loss.actor_network):
+        pi = loss.actor_network(data.select("observation").clone())["action"].detach()
+    logged = data[:24]
+    torch.testing.assert_close(value, (pi[:24] - logged["action"]).pow(2).mean())
+    other = data.clone()
+    other["action"][24:] = -other["action"][24:]  # other model actions
+    for leaf in params.values(True, True):
+        leaf.grad = None
+    again, _ = loss.actor_loss(other)
+    again.backward()
+    torch.testing.assert_close(again, value)
+    for k, g in grads(params).items():
+        torch.testing.assert_close(g, want[k], msg=k)
+
+
 # ------------------------------------------------------------------- gradient routing
 def test_critic_loss_trains_every_critic_slice_and_not_the_actor():
     loss = sql(4)

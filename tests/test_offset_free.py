@@ -78,6 +78,36 @@ def test_recovers_a_linear_plants_gains_from_closed_loop_data(tmp_path):
     assert torch.allclose(model.gain, lag.float(), rtol=0.02)
 
 
+def test_the_elites_are_the_members_most_likely_on_the_validation_coils(small):
+    """Each member's one-step likelihood recomputed from its stored coefficients on the
+    validation coils alone: the elites are the ``num_elites`` best of them (a member's
+    likelihood on its own bootstrap sample of the train coils would flatter the members
+    that fit it closest)."""
+    from flatness.models.offset_free import coil_grams, member_nll, series
+
+    _, td, meta, _, _, _ = small
+    params = OffsetFreeParams(ensemble_size=8, num_elites=3)
+    train, val = split_view(td, meta, "train"), split_view(td, meta, "val")
+    model, log = fit_offset_free(train, val, meta, params)
+    s_train, s_val = series(train, meta, model.actual), series(val, meta, model.actual)
+    scale = s_train.du.std(0).clamp_min(1e-12)
+    s_val.du = s_val.du / scale
+
+    def nll_on(s):
+        gram, count = coil_grams(s, params)
+        gram, count = gram.sum(0), float(count.sum())
+        out = []
+        for e in range(params.ensemble_size):
+            b = (model.B[e].double() * scale.reshape(1, -1, 1)).reshape(-1, 4)
+            var = model.logvar[e].double().exp()
+            out.append(member_nll(gram, count, b, model.phi[e].double(), var, params))
+        return torch.tensor(out)
+
+    best = set(torch.argsort(nll_on(s_val))[: params.num_elites].tolist())
+    assert set(model.elites.tolist()) == best == set(log["elites"])
+    assert log["val_nll_per_member"] == pytest.approx(nll_on(s_val).tolist(), rel=1e-4)
+
+
 def test_model_entry_identifiability_and_quality(small):
     _, td, meta, model, metrics, info = small
     ident = metrics["quality"]["identifiability"]
@@ -162,6 +192,30 @@ def test_ood_warning_fires_off_the_data_not_on_the_pi(small):
     assert warning is not None and "leave what the data supports" in warning
 
 
+def test_a_step_is_outside_when_any_one_setpoint_leaves_the_logged_range():
+    """Known counts on a hand-made window (2 rollouts x 5 steps): one setpoint of four out
+    of its range, one actuator moving faster than the log did, one step of high
+    disagreement; each is outside on its own, and the share is their union."""
+    from tensordict import TensorDict
+
+    low, high = [0.0, 10.0, -1.0, 5.0], [1.0, 20.0, 1.0, 6.0]
+    action = torch.tensor([0.5, 15.0, 0.0, 5.5]).expand(2, 5, 4).clone()
+    action[0, 1, 2] = 1.2  # one actuator of four above its logged range
+    action[1, 3, 0] = -0.1  # one below
+    action[1, 1, 1] = 15.0 + 3.0  # a jump in one actuator: steps 1 (up) and 2 (back down)
+    disagreement = torch.zeros(2, 5, 1)
+    disagreement[0, 4] = 2.0
+    window = TensorDict({"action": action, ("next", "model_disagreement"): disagreement}, [2, 5])
+    ref = {"disagreement": 1.0, "setpoint_low": low, "setpoint_high": high,
+           "max_change": [0.6, 2.0, 2.5, 1.0]}  # fmt: skip
+    share = ood_share(window, ref)
+    assert share["setpoint_range"] == pytest.approx(2 / 10)
+    assert share["setpoint_change"] == pytest.approx(2 / 10)
+    # the out-of-range steps are moves within the rate limit (1.2 < 2.5; 0.6, not above 0.6)
+    assert share["disagreement"] == pytest.approx(1 / 10)
+    assert share["share"] == pytest.approx(5 / 10)
+
+
 def test_fqe_of_the_logged_behaviour_matches_the_logged_returns(small):
     """FQE with the logged next actions (the behaviour policy) against the discounted return
     the log itself shows from each state, on rows far from the coil end (no tail)."""
@@ -216,6 +270,12 @@ def test_ranking_helpers(tmp_path):
     plant = {"a": 1.0, "b": 2.0, "c": 3.0}
     assert spearman({"a": 0.1, "b": 0.2, "c": 0.3}, plant) == pytest.approx(1.0)
     assert spearman({"a": 0.3, "b": 0.2, "c": 0.1}, plant) == pytest.approx(-1.0)
+    # the pairs are matched by name, not by position: the same ranking in another order,
+    # with names only one side has
+    shuffled = {"z": 9.0, "c": 30.0, "a": 10.0, "b": 20.0}
+    assert spearman(shuffled, plant) == pytest.approx(1.0)
+    assert spearman(plant, shuffled) == pytest.approx(1.0)
+    assert spearman({"c": 0.1, "b": 0.2, "a": 0.3, "q": 1.0}, plant) == pytest.approx(-1.0)
     pick = pick_versus_best({"a": 5.0, "b": 0.1, "c": 9.0}, plant)
     assert pick["pick"] == "b" and pick["regret_pct"] == pytest.approx(100.0)
     bad = tmp_path / "none.py"
