@@ -11,7 +11,8 @@ from tensordict import TensorDict
 
 from flatness.cli.config import shipped_algo
 from flatness.models import make_actor, make_critics
-from flatness.models.teacher import Teacher, TeacherParams
+from flatness.models.networks import Integrate, Unscale
+from flatness.models.teacher import Teacher, TeacherParams, ToIncrement
 from flatness.objectives import SQLLoss, read_algo
 from flatness.schema import ConfigError
 
@@ -71,6 +72,47 @@ def test_the_teacher_labels_every_batch_afresh():
     assert torch.equal(td["action"], out["teacher_action"])
 
 
+def test_an_increment_label_is_the_move_the_policy_integrates_back():
+    """On an MDP of increments the label, put through the policy's own maps (``Unscale`` by
+    the spread, ``Integrate`` onto the setpoints in force), gives the teacher's setpoint
+    back wherever its move fits the spread; a larger move is clamped to the spread, in the
+    move's direction; a held setpoint is a zero label."""
+    g = torch.Generator().manual_seed(5)
+    low, high = torch.tensor([0.0, -1.0, 10.0, 5.0]), torch.tensor([100.0, 1.0, 20.0, 6.0])
+    spread = (high - low) * 0.05
+    previous = (2, 6)  # the setpoints in force, in the observation
+    in_force = low + torch.rand(256, 4, generator=g) * (high - low)
+    observation = torch.cat((torch.randn(256, 2, generator=g), in_force), 1)
+    move = (torch.rand(256, 4, generator=g) * 2 - 1) * spread * 1.5  # a third past the spread
+    setpoint = (in_force + move).clamp(low, high)
+    scaled = 2 * (setpoint - low) / (high - low) - 1
+
+    label = ToIncrement(previous, low, high, -spread, spread)(observation, scaled)
+    assert label.abs().max() <= 1
+    back = Integrate(previous, low, high)(observation, Unscale(-spread, spread)(label))
+    fits = (setpoint - in_force).abs() < spread * 0.999
+    assert fits.float().mean() > 0.5 and (~fits).any()
+    assert torch.allclose(back[fits], setpoint[fits], atol=1e-4 * float(spread.max()))
+    over = ~fits
+    assert torch.equal(label[over].sign(), (setpoint - in_force)[over].sign())
+    assert torch.allclose(label[over].abs(), torch.ones(int(over.sum())))
+    held = 2 * (in_force - low) / (high - low) - 1
+    zero = ToIncrement(previous, low, high, -spread, spread)(observation, held)
+    assert zero.abs().max() < 1e-4
+    # the labeller and the rollout actor act in these increments alike
+    teacher = Teacher(Newest(), ToIncrement(previous, low, high, -spread, spread))
+    td = TensorDict({"observation": torch.cat((observation, scaled), 1)}, [256])
+    assert torch.allclose(teacher.label(td)["teacher_action"], label)
+    assert torch.allclose(teacher.actor()(td.clone())["action"], label)
+
+
+class Newest(torch.nn.Module):
+    """A "teacher" whose scaled setpoint is the observation's last 4 entries."""
+
+    def forward(self, observation):
+        return observation[:, -4:]
+
+
 def test_the_cloning_term_is_the_teachers_on_every_row():
     torch.manual_seed(0)
     actor = make_actor(stats(), hidden_sizes=[16])
@@ -122,7 +164,6 @@ def test_config_and_its_errors(tmp_path):
         (["experiment=recommended_sql", "algo.teacher.base=pi"], "algo.teacher.base"),
         (["experiment=recommended_sql", "algo.teacher.rollouts=pi"], "algo.teacher.rollouts"),
         (["experiment=recommended_sql", "algo.teacher.mpc.horizon=0"], "algo.teacher.mpc"),
-        (["experiment=recommended_sql", "mdp.action=increment"], "mdp.action=absolute"),
         (["experiment=recommended_sql", "mdp.history=8"], "mdp.history=28"),
         (["algo=mpc_sql"], "mdp=history"),
     ]
@@ -191,3 +232,46 @@ def test_a_distilled_run_saves_a_plain_network(tmp_path):
     got, valid = ExportedController(out)(obs, previous)
     assert np.isfinite(got).all() and not valid[1] and valid[[0, 2]].all()
     assert np.allclose(got[1], previous[1])  # the setpoints held
+
+
+def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
+    """mdp.action=increment: the actor learns the MPC's moves; its policy integrates them
+    within the setpoint range the MPC may choose (bounds=logged: the train coils' logged
+    range, narrower than the Table 1 bounds), in the file, on the plant and in the export."""
+    import json
+    from pathlib import Path
+
+    import numpy as np
+    from helpers import train
+
+    from flatness import schema
+    from flatness.data.dataset import load_dataset
+    from flatness.evaluation.ood import logged_range
+    from flatness.export import export
+    from flatness.training.policy import policy_info
+
+    smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
+    smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
+    smoke += ["eval.fqe_steps=200", "algo.networks.hidden_sizes=[64,64]"]
+    cfg = compose_config(
+        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=increment", *smoke,
+        "train.steps=60", "train.eval_every=60", "algo.model_based.refresh_every=30",
+    )  # fmt: skip
+    run = tmp_path / "run"
+    summary = train(cfg, run, progress=False)
+    assert summary["final"]["plant"]["steady"]["baselines"]["teacher"]["mean_abs"]
+    td, meta = load_dataset(json.loads((run / "dataset.json").read_text())["path"])
+    low, high = logged_range(td, meta)
+    info = policy_info(run / "policy.pt")
+    inc = info["increment"]
+    assert inc["low"] == pytest.approx(low.tolist()) and inc["high"] == pytest.approx(high.tolist())
+    bounds = schema.action_bounds(schema.resolve_bounds())
+    assert (torch.tensor(inc["high"]) - torch.tensor(inc["low"]) < bounds[1] - bounds[0]).all()
+    traces = np.load(run / "eval_traces.npz")
+    written = traces["plant_steady_policy_action"].reshape(-1, 4)
+    tol = 1e-4 * (high - low).numpy()
+    assert (written >= low.numpy() - tol).all() and (written <= high.numpy() + tol).all()
+    out = export(run / "policy.pt", "onnx", tmp_path / "p.onnx")
+    sidecar = json.loads(Path(f"{out}.json").read_text())
+    written_bounds = np.array([sidecar["bounds"][n] for n in schema.ACTION_NAMES])
+    assert np.allclose(written_bounds, np.stack((low.numpy(), high.numpy()), 1))

@@ -15,7 +15,11 @@ visits):
   Eq. 8, may improve on it;
 * the model's rollouts (``algo.model_based``) visit the states the distilled controller
   reaches under its own control, which the PI's log never shows (``rollouts="actor"``, as
-  DAgger) or the teacher's own closed loop (``rollouts="teacher"``).
+  DAgger) or the teacher's own closed loop (``rollouts="teacher"``);
+* on an MDP of setpoint increments (``mdp.action=increment``) the label is the teacher's
+  move, ``setpoint - setpoints in force``, scaled by the increments' logged spread
+  (:class:`ToIncrement`): the actor then learns the small move the MPC makes rather than
+  the setpoint itself, whose scale (the whole setpoint range) is a dozen times coarser.
 
 The deployed policy is the actor alone: the teacher is needed only in training.
 
@@ -62,24 +66,69 @@ class TeacherParams(WithMPCDesign):
             )
 
 
+class ToIncrement(nn.Module):
+    """A setpoint scaled to ``[-1, 1]`` between ``low`` and ``high`` → the increment from the
+    setpoints in force (entries ``previous = [start, stop)`` of the observation, as
+    :class:`flatness.models.networks.Integrate` reads them), scaled to ``[-1, 1]`` between
+    ``step_low`` and ``step_high`` (the increments' logged spread) and clamped there: the
+    inverse of the increment policy's ``Unscale`` then ``Integrate`` wherever the move fits
+    the spread.
+
+    Example:
+        >>> import torch
+        >>> to = ToIncrement([0, 1], [0.0], [10.0], [-1.0], [1.0])
+        >>> to(torch.tensor([[4.0]]), torch.tensor([[0.0]]))  # setpoint 5 from 4: +1 = +1 spread
+        tensor([[1.]])
+    """
+
+    def __init__(self, previous, low, high, step_low, step_high):
+        super().__init__()
+        self.start, self.stop = (int(v) for v in previous)
+        for name, value in (
+            ("low", low), ("high", high), ("step_low", step_low), ("step_high", step_high),
+        ):  # fmt: skip
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+
+    def forward(self, observation: torch.Tensor, scaled: torch.Tensor) -> torch.Tensor:
+        setpoint = self.low + 0.5 * (scaled + 1.0) * (self.high - self.low)
+        move = setpoint - observation[..., self.start : self.stop].to(setpoint)
+        step = 2.0 * (move - self.step_low) / (self.step_high - self.step_low) - 1.0
+        return step.clamp(-1.0, 1.0)
+
+
+class _Acting(nn.Module):
+    """``observation -> action`` of the MDP: the teacher's scaled setpoint, or its increment."""
+
+    def __init__(self, net: nn.Module, to_action: ToIncrement | None):
+        super().__init__()
+        self.net, self.to_action = net, to_action
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        action = self.net(observation).clamp(-1.0, 1.0)
+        return action if self.to_action is None else self.to_action(observation, action)
+
+
 class Teacher:
-    """Labels batches with ``net``'s action (``observation -> action`` scaled to [-1, 1], as
-    an actor's) at ``"teacher_action"``."""
+    """Labels batches with ``net``'s action (``observation -> setpoint`` scaled to [-1, 1],
+    as an actor's) at ``"teacher_action"``; with ``to_action`` (a :class:`ToIncrement`), in
+    the MDP's increments instead."""
 
     key = "teacher_action"
 
-    def __init__(self, net: nn.Module):
+    def __init__(self, net: nn.Module, to_action: ToIncrement | None = None):
         self.net = net.eval()
+        self.acting = _Acting(self.net, to_action).eval()
 
     @torch.no_grad()
     def label(self, batch: TensorDictBase) -> TensorDictBase:
         """``batch`` with the teacher's action at its observations (computed on the CPU,
         moved to the batch's device)."""
         observation = batch.get("observation")
-        action = self.net(observation.to("cpu").float()).clamp(-1.0, 1.0)
+        action = self.acting(observation.to("cpu").float())
         batch.set(self.key, action.to(observation.device))
         return batch
 
     def actor(self) -> TensorDictModule:
-        """The teacher as an actor module (``observation -> action``), for model rollouts."""
-        return TensorDictModule(self.net, in_keys=["observation"], out_keys=["action"]).eval()
+        """The teacher as an actor module (``observation -> action`` of the MDP), for model
+        rollouts."""
+        return TensorDictModule(self.acting, in_keys=["observation"], out_keys=["action"]).eval()

@@ -24,7 +24,7 @@ from flatness.evaluation.ood import logged_range
 from flatness.models import physical_policy
 from flatness.models.evaluation import evaluation_model
 from flatness.models.mpc import LearnedMPC
-from flatness.models.teacher import Teacher
+from flatness.models.teacher import Teacher, ToIncrement
 from flatness.objectives import NonFiniteError, build_algorithm
 from flatness.objectives.model_based import ModelRollouts, model_rollouts
 from flatness.runs import (
@@ -118,16 +118,13 @@ class Agent:
         action = meta["normalisation"]["action"]
         low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
         increment = increment_integration(meta)
+        if teacher is not None and increment is not None:  # the teacher's setpoint range
+            increment = {**increment, **_teacher_range(teacher)}
         agent = cls(settings, loss, updater, buffer, generator, obs_stats, low, high, increment)
         agent.base = base
         rollout_actor = agent.actor
         if teacher is not None:
-            if not (torch.equal(teacher.low, low) and torch.equal(teacher.high, high)):
-                raise ConfigError(  # the teacher's scaled action must be the actor's
-                    "algo.teacher: the teacher's setpoint bounds differ from the dataset's "
-                    "action normalisation; algo.teacher needs mdp.action=absolute"
-                )
-            agent.teacher, agent.teacher_design = Teacher(teacher.net), teacher
+            agent.teacher, agent.teacher_design = _teacher(teacher, low, high, increment), teacher
             if settings.algo.teacher.rollouts == "teacher":
                 rollout_actor = agent.teacher.actor
         mb = settings.algo.model_based
@@ -136,7 +133,7 @@ class Agent:
                 raise ConfigError("algo.model_based needs the run's learned model")
             batch = settings.algo.update.batch_size
             agent.rollouts = model_rollouts(
-                mb, model, td, meta, buffer, batch, rollout_actor, generator
+                mb, model, td, meta, buffer, batch, rollout_actor, generator, increment
             )
         return agent
 
@@ -162,7 +159,8 @@ class Agent:
         actor; None without one."""
         if self.teacher is None:
             return None
-        return physical_policy(self.teacher.actor(), self.low, self.high)
+        mpc = TensorDictModule(self.teacher.net, in_keys=["observation"], out_keys=["action"])
+        return physical_policy(mpc.eval(), self.teacher_design.low, self.teacher_design.high)
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint holds of it."""
@@ -217,6 +215,29 @@ class DesignedMPC:
     high: torch.Tensor
     model_entry: str
     seconds: float
+
+
+def _teacher_range(teacher: DesignedMPC) -> dict[str, list[float]]:
+    """The setpoints the teacher may choose (with ``bounds=logged`` the logged range): a
+    distilled policy of increments integrates its moves within them, as the MPC does, so
+    that it stays where the log and its teacher's model are."""
+    net = teacher.net
+    return {"low": net.limit_low.tolist(), "high": net.limit_high.tolist()}
+
+
+def _teacher(teacher: DesignedMPC, low, high, increment: dict | None) -> Teacher:
+    """The labeller of ``teacher`` for an actor of scaled setpoints between ``low`` and
+    ``high`` or, with ``increment`` (:func:`flatness.data.mdp.increment_integration`), of
+    increments whose spread ``low``/``high`` are."""
+    if increment is None:
+        if not (torch.equal(teacher.low, low) and torch.equal(teacher.high, high)):
+            raise ConfigError(  # the teacher's scaled action must be the actor's
+                "algo.teacher: the teacher's setpoint bounds differ from the dataset's action "
+                "normalisation (Table 1 bounds); check the dataset's meta.json"
+            )
+        return Teacher(teacher.net)
+    to_action = ToIncrement(increment["previous"], teacher.low, teacher.high, low, high)
+    return Teacher(teacher.net, to_action)
 
 
 def design_mpc(

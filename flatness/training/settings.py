@@ -115,8 +115,9 @@ def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
     """The learned MPC (``algo=mpc``, the base of ``algo.residual`` or the teacher of
     ``algo.teacher``) reads the disturbance off the history MDP's frames: enough of them.
     (The MPC reads the setpoints in force from the frames and writes setpoints whatever
-    ``mdp.action`` is; a residual's critics, or an actor cloning the MPC, score setpoints,
-    so they need ``mdp.action=absolute``.)"""
+    ``mdp.action`` is; a residual's critics score setpoints, so a residual needs
+    ``mdp.action=absolute``; an actor cloning the MPC clones its setpoints or, on an MDP of
+    increments, its moves.)"""
     request, of = settings.dataset, settings.model.offset_free
     need = of.lags + of.ar_order
     experiment = {
@@ -134,10 +135,9 @@ def check_mpc(settings: RunSettings, what: str = "algo=mpc") -> None:
             f"model.offset_free.ar_order = {need} frames; mdp.history={request.history} is "
             f"shorter: set mdp.history={need} ({experiment} does)"
         )
-    if what != "algo=mpc" and request.action != "absolute":  # the critics score setpoints
-        role = "the residual corrects" if "residual" in what else "the actor clones"
+    if "residual" in what and request.action != "absolute":  # the critics score setpoints
         raise ConfigError(
-            f"{what}: {role} the MPC's setpoints, which its critics score, not "
+            f"{what}: the residual corrects the MPC's setpoints, which its critics score, not "
             f"increments: mdp.action={request.action}; use mdp.action=absolute "
             f"({experiment} sets it)"
         )
