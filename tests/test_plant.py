@@ -337,3 +337,71 @@ def test_bad_pi_params_name_the_key(values, message):
 def test_bad_simulation_sizes(kwargs, message):
     with pytest.raises(ConfigError, match=message):
         simulate_log(**{"num_coils": 2, "coil_length": 5, **kwargs})
+
+
+# ------------------------------------------------------------------------- family of mills
+def test_a_family_mill_is_drawn_inside_its_ranges_around_the_nominal_one():
+    """Over 200 seeds: every efficiency entry keeps its sign and its zeros and moves by a
+    factor inside [0.6, 1.6] (both ends reached), dead times 1-4 all occur, the dither and
+    the time constants stay in range, the PI keeps its nominal tuning; a seed is one mill."""
+    from flatness.plant.family import EFFICIENCIES, FamilyParams, draw_mill
+
+    nominal, pi = MillParams(), PIParams()
+    factors, delays, dithers = [], set(), []
+    for seed in range(200):
+        mill, drawn_pi, drawn = draw_mill(nominal, pi, FamilyParams(seed=seed))
+        for name in EFFICIENCIES:
+            new, old = np.array(getattr(mill, name)), np.array(getattr(nominal, name))
+            assert (new[old == 0] == 0).all() and (np.sign(new) == np.sign(old)).all()
+            factors += (new[old != 0] / old[old != 0]).tolist()
+        tau = np.array(mill.actuator_time_constant_s) / nominal.actuator_time_constant_s
+        assert ((tau >= 0.5 - 1e-9) & (tau <= 2.0 + 1e-9)).all()
+        delays.add(mill.measurement_delay_steps)
+        dithers.append(drawn_pi.dither_frac)
+        lo, hi = mill.width_range_mm
+        assert 800 <= lo <= 1100 and 1250 <= hi <= 1700
+        assert drawn_pi.nominal_eff_wr == pi.nominal_eff_wr  # tuned on its nominal model
+        assert drawn["seed"] == seed and drawn["delay_steps"] == mill.measurement_delay_steps
+    factors = np.array(factors)
+    assert factors.min() >= 0.6 - 1e-9 and factors.max() <= 1.6 + 1e-9
+    assert factors.min() < 0.65 and factors.max() > 1.5  # the range is used, not a corner
+    assert delays == {1, 2, 3, 4}
+    assert 0.001 <= min(dithers) and max(dithers) <= 0.01 and max(dithers) / min(dithers) > 5
+    again = draw_mill(nominal, pi, FamilyParams(seed=7))
+    assert again[0] == draw_mill(nominal, pi, FamilyParams(seed=7))[0]
+    assert again[0] != draw_mill(nominal, pi, FamilyParams(seed=8))[0]
+    # no seed: the nominal mill and PI, untouched
+    assert draw_mill(nominal, pi, FamilyParams()) == (nominal, pi, None)
+
+
+def test_a_family_mill_builds_its_own_dataset_and_the_nominal_key_is_unchanged(tmp_path):
+    """data.family.seed simulates the drawn mill (its draws in meta.json); without a seed
+    the dataset's cache key is the one it had before the family existed."""
+    from helpers import build, compose_config
+    from omegaconf import OmegaConf
+
+    from flatness.data.build import dataset_request
+    from flatness.plant.family import FamilyParams
+
+    def request_of(cfg):
+        plain = OmegaConf.to_container(cfg, resolve=True)
+        return dataset_request(plain["data"], plain["mdp"])
+
+    small = ["data.num_coils=4", "data.coil_length=60"]
+    cfg = compose_config(tmp_path, *small)
+    request = request_of(cfg)
+    before = {k: v for k, v in request.data.items() if k != "family"}
+    assert request.identity(None)["data"] == before and request.family is None
+    nominal = build(cfg)[1]
+    drawn = build(compose_config(tmp_path, *small, "data.family.seed=1001"))[1]
+    assert drawn["source"]["family"]["seed"] == 1001 and "family" not in nominal["source"]
+    assert drawn["source"]["config_key"] != nominal["source"]["config_key"]
+    assert drawn["summary"] != nominal["summary"]
+    for override, key in (
+        ("data.family.seed=-1", "data.family.seed"),
+        ("data.family.efficiency=[1.6,0.6]", "data.family.efficiency"),
+        ("data.family.width_low_mm=[800.0,1300.0]", "data.family.width_low_mm"),
+    ):
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            request_of(compose_config(tmp_path, *small, override))
+    assert FamilyParams.from_dict({"seed": 3}, "data.family").seed == 3

@@ -29,6 +29,7 @@ from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
 from flatness.objectives.model_based import ModelBasedParams
+from flatness.plant.family import FamilyParams
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 from flatness.schema import ConfigError
@@ -60,6 +61,7 @@ class SyntheticDataConfig:
     validation: ValidationParams = field(default_factory=ValidationParams)
     mill: MillParams = field(default_factory=MillParams)
     controller: PIParams = field(default_factory=PIParams)
+    family: FamilyParams = field(default_factory=FamilyParams)  # seed null: the mill above
 
 
 _SPEC = HistorianSpec()

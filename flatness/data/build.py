@@ -41,6 +41,7 @@ from flatness.data.historian import HistorianSpec, list_files
 from flatness.data.ingest import ingest
 from flatness.data.mdp import DEFAULT_HISTORY, check_history, check_mdp
 from flatness.data.validate import ValidationParams
+from flatness.plant.family import FamilyParams, draw_mill
 from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 from flatness.plant.simulate import simulate_log
@@ -156,6 +157,7 @@ class DatasetRequest:
     spec: HistorianSpec
     mill: MillParams | None = None  # the simulated mill's physics (synthetic only)
     controller: PIParams | None = None  # its factory PI (synthetic only)
+    family: dict[str, Any] | None = None  # data.family's draws of this mill (None: nominal)
 
     @property
     def synthetic(self) -> bool:
@@ -177,11 +179,14 @@ class DatasetRequest:
             ident["files"] = [
                 [str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns] for f in files
             ]
-        ident["data"] = self.data
+        data = dict(self.data)
+        if (data.get("family") or {}).get("seed") is None:  # the nominal mill: as before
+            data.pop("family", None)
+        ident["data"] = data
         return ident
 
 
-def _check_synthetic(data: dict[str, Any]) -> tuple[MillParams, PIParams]:
+def _check_synthetic(data: dict[str, Any]) -> tuple[MillParams, PIParams, dict | None]:
     for key, least in (("num_coils", 1), ("coil_length", 2)):
         if data[key] < least:
             raise ConfigError(f"data.{key} must be >= {least}, got {data[key]}")
@@ -190,7 +195,9 @@ def _check_synthetic(data: dict[str, Any]) -> tuple[MillParams, PIParams]:
     if data["coil_gap_s"] < 0:
         raise ConfigError(f"data.coil_gap_s must be >= 0, got {data['coil_gap_s']}")
     mill = MillParams.from_dict(data["mill"], "data.mill")
-    return mill, PIParams.from_dict(data["controller"], "data.controller")
+    controller = PIParams.from_dict(data["controller"], "data.controller")
+    family = FamilyParams.from_dict(data.get("family"), "data.family")
+    return draw_mill(mill, controller, family)  # the mill of data.family.seed, or as given
 
 
 def dataset_request(
@@ -224,8 +231,10 @@ def dataset_request(
         "history": history,
     }
     if data["source"] == "synthetic":
-        mill, controller = _check_synthetic(data)
-        return DatasetRequest(**common, spec=synthetic_spec(), mill=mill, controller=controller)
+        mill, controller, family = _check_synthetic(data)
+        return DatasetRequest(
+            **common, spec=synthetic_spec(), mill=mill, controller=controller, family=family
+        )
     if data["source"] == "historian":
         spec = HistorianSpec.from_dict({k: data[k] for k in SPEC_KEYS}, "data")
         return DatasetRequest(**common, spec=spec)
@@ -275,6 +284,8 @@ def _build_entry(
 ) -> tuple[Path, dict[str, Any], bool]:
     data = request.data
     source: dict[str, Any] = {"kind": data["source"], "config": data, "config_key": key}
+    if request.family is not None:  # the drawn mill: what it is, beside the seed
+        source["family"] = request.family
     with atomic_directory(final) as tmp:
         if files is None:
             total = data["num_coils"] * data["coil_length"]
