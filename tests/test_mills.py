@@ -1,0 +1,63 @@
+"""benchmarks/bench_mills.py: its counts on hand-made summaries with known answers (a
+recommended controller the plant finds worse in one state is a false go; an out-of-data
+warning withholds the recommendation), and a run on two small mills of the family."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_mills  # noqa: E402
+
+
+def summary(plant, gap, model, ood=None):
+    return {
+        "final": {
+            "plant": {"steady": {"mean_abs_change_pct": plant, "gap_closed": gap}},
+            "pnn": {"steady": {"mean_abs_change_pct": model, "ood_warning": ood}},
+        }
+    }
+
+
+def test_the_counts_on_known_cases():
+    rows = [
+        # a win in every state, half the gap everywhere, recommended: the good case
+        bench_mills.mill_row(summary([-30, -40, -10, -50], [0.6, 0.7, 0.5, 0.8], [-20] * 4)),
+        # recommended, yet the plant finds it worse in one state: a false go
+        bench_mills.mill_row(summary([-30, -40, +0.5, -50], [0.6, 0.7, -0.1, 0.8], [-5] * 4)),
+        # the model sees a loss in one state: not recommended, so no false go
+        bench_mills.mill_row(summary([+5, -40, -30, -50], [-0.1, 0.7, 0.5, 0.8], [1, -5, -5, -5])),
+        # better everywhere in the model, but its rollouts leave the data: withheld
+        bench_mills.mill_row(
+            summary([+20, +1, -30, -50], [-0.3, -0.1, 0.5, 0.8], [-9] * 4, ood="WARNING ...")
+        ),
+        # a win just short of 10 % in one state; a gap just short of half in one
+        bench_mills.mill_row(summary([-9.9, -40, -30, -50], [0.6, 0.49, 0.5, 0.8], [-20] * 4)),
+    ]
+    assert [r["recommendation"] for r in rows] == (
+        ["recommend", "recommend", "do not deploy", "do not deploy", "recommend"]
+    )
+    assert [r["false_go"] for r in rows] == [False, True, False, False, False]
+    assert bench_mills.tally(rows) == {
+        "mills": 5, "win_every_state": 1, "gap_half": 1, "false_go": 1,
+    }  # fmt: skip
+
+
+@pytest.mark.slow  # about a minute: two small mills, each a recommended run
+def test_the_benchmark_runs_on_two_small_mills(tmp_path, capsys):
+    smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
+    smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
+    argv = ["--mills", "2", "--first-seed", "1000", "--out", str(tmp_path), "--", *smoke]
+    counts = bench_mills.main(argv)
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-1] == " ".join(f"{k}={v}" for k, v in counts.items())
+    assert counts["mills"] == 2
+    for seed in (1000, 1001):
+        drawn = bench_mills._drawn(tmp_path / f"mill_{seed}")
+        assert drawn["seed"] == seed
+        summary = json.loads((tmp_path / f"mill_{seed}" / "summary.json").read_text())
+        assert summary["algo"] == "mpc"
+    # a second call reads the runs instead of training them again
+    assert bench_mills.main(argv) == counts
