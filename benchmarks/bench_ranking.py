@@ -1,7 +1,7 @@
 """Do the evaluation models rank controllers the way the plant does?
 
     python benchmarks/bench_ranking.py [--episodes 64] [--steps 2000] [--zoo FILE.py]
-                                       [--skip-fqe] [--overrides data.num_coils=100 ...]
+                                       [--fqe] [--overrides data.num_coils=100 ...]
 
 Builds the default dataset with ``mdp=history`` (the embedded mill, 100 coils, as
 ``flatness-data mdp=history``), fits the evaluation models on it (the PNN, ``model=pnn``,
@@ -17,7 +17,8 @@ the paper's alpha 20); ``--zoo FILE.py`` adds a user's own (``zoo(context)`` ret
 Every controller is scored with the steady protocol: ``--episodes`` episodes of 250 samples
 from sample 50 of a coil, the same coils and random numbers for all; on the true plant
 (taking over from the factory PI's head end) and in each model (warm-started from logged
-test-coil states); and by FQE on the train coils (value at the same logged starts). It
+test-coil states); and, with ``--fqe``, by FQE on the train coils (value at the same logged
+starts: it ranked the zoo backwards, rho -0.09, and took two thirds of the time). It
 prints each controller's scores, then per model Spearman's rho against the plant, the
 plant score of the model's pick against the plant's best, how many controllers the
 out-of-data warning flags, and as its last line ``rho <model>=<value> ...``.
@@ -73,7 +74,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000, help="updates of each learned policy")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--zoo", default=None, help="a file defining zoo(context) -> {name: policy}")
-    ap.add_argument("--skip-fqe", action="store_true")
+    ap.add_argument(
+        "--fqe", action="store_true", help="FQE's ranking too (slow; ranks unlike the plant)"
+    )
     ap.add_argument("--overrides", nargs="*", default=[], help="config overrides")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
@@ -164,7 +167,7 @@ def main() -> None:
         )
         flags[name] = [n for n, v in scores[name].items() if v["ood"]["share"] > ref["max_share"]]
         print(f"{name}: model {fit_s:.0f} s, rollouts {time.perf_counter() - t0:.0f} s", flush=True)
-    if not args.skip_fqe:
+    if args.fqe:
         ev_rows = ev.steady_rows[: args.episodes]
         t0 = time.perf_counter()
         fqe = fqe_scores(zoo, td, meta, ev_rows)

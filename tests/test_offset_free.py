@@ -303,12 +303,15 @@ def test_ranking_helpers(tmp_path):
 
 def test_a_run_evaluated_in_the_offset_free_model(tmp_path):
     """The main job with model=offset_free: its model named in the summary, the out-of-data
-    shares of the policy and the PI, FQE beside the model's verdict, and the screen lines."""
+    shares of the policy and the PI, FQE beside the model's verdict when asked for
+    (eval.fqe=true; off by default), and the screen lines."""
     from helpers import train
 
     from flatness.training import summary_lines
 
-    cfg = compose_config(tmp_path / "cache", "experiment=smoke", "mdp=history", "model=offset_free")
+    cfg = compose_config(
+        tmp_path / "cache", "experiment=smoke", "mdp=history", "model=offset_free", "eval.fqe=true"
+    )
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["pnn"]["model"] == "offset_free"
     assert summary["pnn"]["identifiability"]["actuators"] == list(schema.ACTION_NAMES)

@@ -28,5 +28,6 @@ protocol: steady     # the headline of the summary and the report: steady or pap
 steady_start: 50     # [samples] after the head end (the PI holds its presets for 20)
 steady_horizon: 250  # [samples] steady rolling scored over this many samples
 clone_steps: 3000    # updates of the behaviour clone (a mill's own data; 0: none)
-fqe: true           # mdp=history: FQE of the policy and the PI on the log (a second opinion)
+fqe: false          # mdp=history: FQE of the policy and the PI on the log; off: it ranks the
+                    # ranking zoo's controllers backwards (rho -0.09, docs/evaluation.md)
 fqe_steps: 1000     # Adam updates of each FQE critic (batch 2048)

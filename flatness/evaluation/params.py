@@ -31,7 +31,9 @@ class EvalParams(Params):
     # updates of the behaviour clone of the logged controller: a mill's own data's baseline
     # in the learned model (the data has no known factory PI); 0: none
     clone_steps: int = 3000
-    fqe: bool = True  # a history MDP: FQE of the policy and the PI on the log beside the model
+    # a history MDP: FQE of the policy and the PI on the log beside the model; off by default,
+    # since it ranks controllers unlike the plant (docs/evaluation.md, "FQE")
+    fqe: bool = False
     fqe_steps: int = 1000  # Adam updates of each FQE critic (the policy's and the PI's)
 
     def check_values(self, key: str) -> None:
