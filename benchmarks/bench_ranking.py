@@ -12,7 +12,7 @@ the setpoints, 6 integral controllers over gains up to ones the dead time makes 
 4 learned
 policies trained ``--steps`` updates on the dataset (BC, TD3+BC and SQL at alpha 2.5, SQL at
 the paper's alpha 20); ``--zoo FILE.py`` adds a user's own (``zoo(context)`` returns
-``{name: policy}``, README "Ranking your own candidate controllers").
+``{name: policy}``, docs/evaluation.md, "Your own candidates").
 
 Every controller is scored with the steady protocol: ``--episodes`` episodes of 250 samples
 from sample 50 of a coil, the same coils and random numbers for all; on the true plant

@@ -1,4 +1,4 @@
-"""One README row per configuration from runs over seeds: the true plant against the model.
+"""One results-table row per configuration from runs over seeds: the true plant against the model.
 
     python benchmarks/seed_table.py LABEL=RUN_DIR[,RUN_DIR...] [LABEL=...] [--paired A:B]
 

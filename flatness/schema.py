@@ -74,7 +74,7 @@ DEFAULT_TARGET: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
 # the component without an actuator (the cubic), which is odd across the width, so flatness_4
 # below 0.5 I 99.5 % of the time (Table 1) needs a target below zero at the edges.
 # ``mdp.target`` set to this curve reproduces the Table 1 flatness ranges
-# (tests/test_plant.py); the calibration record is in the README.
+# (tests/test_plant.py); the calibration record is in docs/simulator.md.
 TABLE1_TARGET: tuple[float, ...] = (-1.506612, 0.5032, 0.5032, -1.506612)
 N_ACTIONS = len(ACTUATORS)
 

@@ -2,7 +2,7 @@
 # the offset-free model of the train coils (model.offset_free.*, its bootstrap seeded by
 # `seed`). Needs mdp=history with mdp.history >= model.offset_free.lags + ar_order (28):
 # experiment=recommended sets both. Its move penalty and horizon were chosen in the learned
-# model, not on the plant (README, "A controller learned from the log").
+# model, not on the plant (docs/algorithms.md and docs/results-archive.md, "A controller learned from the log").
 defaults:
   - /schema/algo_mpc@_here_
   - _self_

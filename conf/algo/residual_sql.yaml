@@ -16,7 +16,7 @@ loss:
   bc_anchor: base
 residual:
   base: mpc             # the learned MPC of the same log, as algo=mpc designs it
-  bound: 0.05           # [-] the largest correction per actuator: 5 % of its range (README)
+  bound: 0.05           # [-] the largest correction per actuator: 5 % of its range (docs/results-archive.md)
   mpc:
     horizon: 20
     move_penalty: 1.0

@@ -12,4 +12,4 @@ mdp:
   history: 28           # model.offset_free.lags + ar_order: what the MPC's observer reads
   action: absolute      # the residual adds to the MPC's setpoints
 train:
-  steps: 10000          # as the model-based rows of the README's table
+  steps: 10000          # as the model-based rows of docs/results-archive.md

@@ -1,5 +1,5 @@
 # The offset-free dynamics ensemble (flatness.models.offset_free): identified in differences
-# with a disturbance observer, ranks controllers like the plant (README, "An evaluation
+# with a disturbance observer, ranks controllers like the plant (docs/evaluation.md, "An evaluation
 # model that ranks like the plant"). Needs mdp=history. Meaning of every entry:
 # flatness.models.offset_free.OffsetFreeParams.
 defaults:

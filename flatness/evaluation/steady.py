@@ -197,8 +197,8 @@ def fqe_opinion(bench: ModelBench, policy: Any) -> dict[str, Any]:
     policy and of the factory PI on the train transitions, valued at the steady
     protocol's logged starts, as ``-(1 - γ) V`` (comparable with a mean |flatness -
     target|, lower is better). Blind to the closed loop: it sees a controller only
-    through its actions at logged states (README, "An evaluation model that ranks like the
-    plant")."""
+    through its actions at logged states (docs/evaluation.md, "FQE: why it is not a second
+    opinion")."""
     p, kw = bench.params, bench.pi_kwargs
     zoo = {
         "policy": lambda env: policy,

@@ -2,8 +2,8 @@
 
 Why a second model beside the PNN (:mod:`flatness.models.pnn`): the factory PI sets absolute
 setpoints to cancel hidden per-coil disturbances, so a model fitted on absolute levels of
-closed-loop data learns that the actions barely matter (README, "An evaluation model that
-ranks like the plant"). This model is identified in *differences* and carries the
+closed-loop data learns that the actions barely matter (docs/evaluation.md, "An evaluation
+model that ranks like the plant"). This model is identified in *differences* and carries the
 disturbance as an explicit state, estimated from the history (a disturbance observer):
 
     Δy(t+1) = Σ_{k=delay}^{lags-1} B_k Δu(t+1-k) + Δw(t+1)              (4 sensors)
@@ -21,10 +21,10 @@ it has observed (``Δy - B Δu`` along the history) and predicts the next from t
 ``φ`` given ``B``, on the implied disturbance), which whitens the coloured disturbance (mill
 vibration, drift) that a plain least-squares fit would otherwise explain with the feedback's
 moves. Two choices remove the two biases that closed-loop data has (measured on a known
-linear plant, README): lags below ``delay`` are left out (the shapemeter sees the roll bite
-late; a contemporaneous input change is correlated with the sensor noise the PI reacted to),
-and the head end of every coil (``skip_head`` samples: the weld-seam transient, which the
-loops chase) is not fitted. All sums are quadratic forms in one Gram matrix per coil, so a
+linear plant, docs/results-archive.md): lags below ``delay`` are left out (the shapemeter sees
+the roll bite late; a contemporaneous input change is correlated with the sensor noise the PI
+reacted to), and the head end of every coil (``skip_head`` samples: the weld-seam transient,
+which the loops chase) is not fitted. All sums are quadratic forms in one Gram matrix per coil, so a
 member on a bootstrap resample of the train coils costs a weighted sum of Grams.
 
 **Ensemble.** ``ensemble_size`` members, each on a bootstrap resample of whole train coils

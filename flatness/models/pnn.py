@@ -65,9 +65,9 @@ class PNNParams(Params):
 
     ensemble_size: int = 7  # E members
     num_elites: int = 5  # K members used for prediction, best validation NLL
-    # Measured on the embedded mill (README, "The evaluation model"): 2 x 64 with ReLU and a
-    # strong L2 predicts the test coils better than PETS's 200-wide swish layers, which fit
-    # the train coils' peculiarities, and costs a fraction per evaluation step
+    # Measured on the embedded mill (docs/results-archive.md, "The evaluation model"): 2 x 64
+    # with ReLU and a strong L2 predicts the test coils better than PETS's 200-wide swish
+    # layers, which fit the train coils' peculiarities, and costs a fraction per evaluation step
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     activation: str = "relu"
     lr: float = 1e-3  # Adam
