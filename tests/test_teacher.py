@@ -159,7 +159,7 @@ def test_config_and_its_errors(tmp_path):
     assert algo.teacher.base == "mpc" and algo.teacher.rollouts == "actor"
     assert algo.loss["bc_anchor"] == "teacher" and algo.model_based is not None
     assert algo.residual is None
-    assert settings.dataset.history == 28 and settings.dataset.action == "absolute"
+    assert settings.dataset.history == 28 and settings.dataset.action == "increment"
     cases = [
         (["experiment=recommended_sql", "algo.teacher.base=pi"], "algo.teacher.base"),
         (["experiment=recommended_sql", "algo.teacher.rollouts=pi"], "algo.teacher.rollouts"),
@@ -193,8 +193,8 @@ def test_a_distilled_run_saves_a_plain_network(tmp_path):
     smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
     smoke += ["eval.fqe_steps=200", "algo.networks.hidden_sizes=[64,64]"]
     cfg = compose_config(
-        tmp_path / "cache", "experiment=recommended_sql", *smoke, "train.steps=100",
-        "train.eval_every=100", "algo.model_based.refresh_every=50",
+        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=absolute", *smoke,
+        "train.steps=100", "train.eval_every=100", "algo.model_based.refresh_every=50",
     )  # fmt: skip
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mpc_sql" and summary["steps"] == 100
@@ -235,7 +235,8 @@ def test_a_distilled_run_saves_a_plain_network(tmp_path):
 
 
 def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
-    """mdp.action=increment: the actor learns the MPC's moves; its policy integrates them
+    """mdp.action=increment (experiment=recommended_sql's): the actor learns the MPC's moves;
+    its policy integrates them
     within the setpoint range the MPC may choose (bounds=logged: the train coils' logged
     range, narrower than the Table 1 bounds), in the file, on the plant and in the export."""
     import json

@@ -7,8 +7,9 @@
 # α is 0 by default: at α = 1 the actor gains in the middle of the strip and loses more at
 # the edges on the plant, 8-11 % behind the MPC there (docs/results.md, "An offline-RL
 # controller that reaches the learned MPC").
-# Needs mdp=history with mdp.history >= 28, mdp.action=absolute and model=offset_free, as
-# `flatness-train experiment=recommended_sql` sets them.
+# Needs mdp=history with mdp.history >= 28 and model=offset_free, as
+# `flatness-train experiment=recommended_sql` sets them (with mdp.action=increment: the
+# actor learns the MPC's moves; absolute: its setpoints).
 defaults:
   - mopo_sql
   - _self_

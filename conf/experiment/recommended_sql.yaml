@@ -2,8 +2,11 @@
 # The recommended pipeline with a controller trained by SQLLoss (algo=mpc_sql): the learned
 # MPC of experiment=recommended distilled into SQL's actor network on the log and on the
 # offset-free model's rollouts, every state labelled with the MPC's action, the N critics'
-# value term on top. The MDP's action is the absolute setpoint (the MPC's own output);
-# `flatness-train experiment=recommended_sql`.
+# value term on top. The MDP's action is the setpoint increment: the actor learns the MPC's
+# move from the setpoints in force (scaled by its logged spread) and integrates it within the
+# MPC's own setpoint range (docs/results.md: within 5 % of the MPC in every state over 5
+# seeds, where cloning the absolute setpoint stays 3-5 % behind);
+# `flatness-train experiment=recommended_sql` (mdp.action=absolute clones the setpoints).
 defaults:
   - override /mdp: history
   - override /model: offset_free
@@ -11,6 +14,6 @@ defaults:
 
 mdp:
   history: 28           # model.offset_free.lags + ar_order: what the MPC's observer reads
-  action: absolute      # the actor clones the MPC's setpoints
+  action: increment     # the actor clones the MPC's moves
 train:
   steps: 10000
