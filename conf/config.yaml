@@ -20,6 +20,7 @@ defaults:
 seed: 0
 device: auto       # auto (cuda if available), cpu, cuda, cuda:<i>
 resume: false      # continue the run in hydra.run.dir from its last checkpoint
+report: true       # a run's report/report.md and figures at its end (a sweep: flatness-report)
 train:
   steps: 30000           # gradient updates
   eval_every: 1000       # PNNEnv evaluation (the reward curve)

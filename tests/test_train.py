@@ -178,6 +178,13 @@ def test_resume_reproduces_the_uninterrupted_run(smoke, tmp_path):
     assert not (killed / "summary.json").exists()
     out = cli(*common, "resume=true", f"hydra.run.dir={killed}")
     assert out.returncode == 0, out.stderr
+    # the run explains itself: its report and figures, its last line naming them, and what
+    # it printed in Hydra's job log
+    report = killed / "report" / "report.md"
+    assert out.stdout.strip().splitlines()[-1].startswith(f"report: {report}")
+    assert report.is_file() and len(list(report.parent.glob("*.png"))) >= 3
+    log = (killed / "train.log").read_text()
+    assert "flatness-train: sql seed 0" in log and "steady rolling" in log
     a = pd.read_csv(smoke["run"] / "metrics.csv")
     b = pd.read_csv(killed / "metrics.csv")
     pd.testing.assert_frame_equal(a, b)
@@ -274,8 +281,9 @@ def test_a_damaged_last_checkpoint_resumes_from_the_previous_one(smoke, tmp_path
     assert read_checkpoint(last)["step"] == 300 and read_checkpoint(previous)["step"] == 200
     data = last.read_bytes()
     last.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk
-    out = cli(*common, f"hydra.run.dir={run}", "resume=true")
+    out = cli(*common, f"hydra.run.dir={run}", "resume=true", "report=false")
     assert out.returncode == 0, out.stderr[-2000:]
+    assert not (run / "report").exists()  # report=false: no report, the run complete
     assert f"warning: {last}: " in out.stderr and f"resuming from {previous} (update 200)" in (
         out.stderr
     )
@@ -324,6 +332,7 @@ def test_two_job_sweep_shares_dataset_and_model(tmp_path, launcher):
             assert (sweep / job / name).is_file(), (job, name)
     status = json.loads((sweep / "sweep_status.json").read_text())
     assert status["complete"] == 2 and status["failed"] == 0
+    assert not (sweep / "0" / "report").exists()  # a sweep's report: flatness-report on it
     assert len(entries(cache, "dataset")) == 1 and len(entries(cache, "pnn")) == 1
     s0 = json.loads((sweep / "0" / "summary.json").read_text())
     s1 = json.loads((sweep / "1" / "summary.json").read_text())

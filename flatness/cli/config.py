@@ -189,6 +189,7 @@ class RootConfig:
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:<i>
     resume: bool = False
+    report: bool = True  # flatness-train: the run's report/report.md and figures at its end
     bounds: Any = field(default_factory=BoundsConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
     train: ScheduleParams = field(default_factory=ScheduleParams)

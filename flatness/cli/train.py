@@ -10,10 +10,20 @@ What the job does is :func:`flatness.training.train`; what it leaves in the run 
 is :mod:`flatness.runs`. In a sweep a failing job records its error in its
 ``status.json`` and the others go on; the sweep directory's ``sweep_status.json`` says
 which jobs failed (:class:`SweepStatus`).
+
+A run explains itself: at its end it writes ``report/report.md`` and its figures into the
+run directory (:func:`flatness.report.report`, what ``flatness-report DIR`` makes;
+``report=false`` skips it; a sweep's report is ``flatness-report`` on the sweep directory),
+and its last line names the report. What it prints also goes to Hydra's job log
+(``train.log`` in the run directory, through Python ``logging``); the progress bars stay on
+the terminal.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import sys
 import traceback
 from pathlib import Path
@@ -96,8 +106,70 @@ def fail(
     return code
 
 
+class _Tee(io.TextIOBase):
+    """The terminal's stdout, each complete line also logged to ``log`` (the job's log)."""
+
+    def __init__(self, out, log: logging.Logger):
+        self.out, self.log, self.pending = out, log, ""
+
+    def write(self, text: str) -> int:
+        self.out.write(text)
+        lines = (self.pending + text).split("\n")
+        self.pending = lines.pop()
+        for line in lines:
+            self.log.info(line)
+        return len(text)
+
+    def flush(self) -> None:
+        self.out.flush()
+
+    def close_pending(self) -> None:
+        if self.pending:
+            self.log.info(self.pending)
+            self.pending = ""
+
+
+def _job_log() -> logging.Logger:
+    """A logger writing to Hydra's job log file only (``<run dir>/train.log``): the lines
+    are on the terminal already."""
+    log = logging.getLogger("flatness.train")
+    log.setLevel(logging.INFO)
+    log.propagate = False
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler) and handler not in log.handlers:
+            log.addHandler(handler)
+    return log
+
+
+def _write_report(run: RunDir) -> None:
+    """The run's report and figures; a failure leaves the run complete and says how to
+    make the report again."""
+    from flatness.report import FIGURES, report
+
+    try:
+        out = report(run.path)
+    except Exception as err:  # the run is complete; its report is not the run
+        print(
+            f"flatness-train: warning: the report could not be written ({type(err).__name__}: "
+            f"{err}); make it with flatness-report {run.path}",
+            file=sys.stderr,
+        )
+        return
+    drawn = [n for n in FIGURES if (out / f"{n}.png").is_file()]
+    print(f"report: {out / 'report.md'} ({len(drawn)} figures: {', '.join(drawn)})")
+
+
 @hydra_command
 def main(cfg: DictConfig) -> None:
+    tee = _Tee(sys.stdout, _job_log())
+    with contextlib.redirect_stdout(tee):
+        try:
+            _main(cfg)
+        finally:
+            tee.close_pending()
+
+
+def _main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     run = RunDir(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
@@ -120,6 +192,8 @@ def main(cfg: DictConfig) -> None:
     run.write_status("complete", overrides)
     for line in summary_lines(summary):
         print(line)
+    if cfg.get("report", True) and not multirun:
+        _write_report(run)
 
 
 if __name__ == "__main__":

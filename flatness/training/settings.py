@@ -20,8 +20,8 @@ from flatness.runs import LOGGERS
 from flatness.schema import ConfigError
 from flatness.training.loop import ScheduleParams
 
-# keys a resumed run may change: the flag itself
-RESUMABLE_CHANGES = ("resume",)
+# keys a resumed run may change: the flag itself, and whether the report is written at the end
+RESUMABLE_CHANGES = ("resume", "report")  # report: written after the run, never checkpointed
 
 
 # ... and what is used only after the training loop, never checkpointed: the behaviour clone
