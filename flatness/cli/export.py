@@ -16,7 +16,8 @@ from flatness.cli.common import user_errors
 from flatness.export import FORMATS, export
 
 
-def main(argv: list[str] | None = None) -> None:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``flatness-export``."""
     ap = argparse.ArgumentParser(
         prog="flatness-export",
         description="A trained policy as one self-contained TorchScript or ONNX file.",
@@ -39,7 +40,11 @@ def main(argv: list[str] | None = None) -> None:
         help="the safe setpoints when no valid previous one is known "
         "(default: the logged preset stored with the policy)",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
     with user_errors("flatness-export", files=True):
         out = export(args.policy, args.format, args.output, args.max_rate, args.preset)
     side = json.loads(out.with_name(out.name + ".json").read_text())

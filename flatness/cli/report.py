@@ -14,13 +14,18 @@ from flatness.cli.common import user_errors
 from flatness.report import FIGURES, report
 
 
-def main(argv: list[str] | None = None) -> None:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``flatness-report``."""
     ap = argparse.ArgumentParser(
         prog="flatness-report", description="Figures, tables and a report of a run or a sweep."
     )
     ap.add_argument("dir", type=Path, help="a run directory or a multirun (sweep) directory")
     ap.add_argument("--out", type=Path, default=None, help="default: DIR/report")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
     with user_errors("flatness-report", files=True):
         out = report(args.dir, args.out)
     drawn = [n for n in FIGURES if (out / f"{n}.png").is_file()]
