@@ -11,7 +11,7 @@ defaults:
   - eval: default
   - logger: csv
   - _self_
-  - optional experiment: null   # conf/experiment/<name>.yaml, e.g. experiment=paper_fig3b
+  - experiment: null   # conf/experiment/<name>.yaml, e.g. experiment=paper_fig3b (a name not there: an error)
   # an experiment's settings for one data source: conf/experiment_data/<experiment>_<data>.yaml
   - optional experiment_data: ${experiment}_${data}
 

@@ -112,3 +112,14 @@ def test_a_documented_command_line_composes(page, number, command, args, tmp_pat
         parser().parse_args(args)
     except SystemExit:
         pytest.fail(f"{where}: the command's flags do not parse")
+
+
+def test_an_experiment_that_is_not_there_is_an_error(tmp_path):
+    """A misspelt experiment stops the run, listing the experiments, instead of running the
+    default configuration."""
+    from hydra.errors import MissingConfigException
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        with pytest.raises(MissingConfigException, match="recommended_sql"):
+            compose("config", overrides=[f"paths.cache_dir={tmp_path}", "experiment=recomended"])
