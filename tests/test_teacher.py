@@ -17,6 +17,10 @@ from flatness.objectives import SQLLoss, read_algo
 from flatness.schema import ConfigError
 
 DIM = 6
+# the smoke mill and small networks, for the runs of distillation end to end
+SMOKE = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
+SMOKE += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
+SMOKE += ["eval.fqe_steps=200", "algo.networks.hidden_sizes=[64,64]"]
 
 
 class LinearTeacher(torch.nn.Module):
@@ -189,18 +193,15 @@ def test_a_distilled_run_saves_a_plain_network(tmp_path):
     from flatness.export import ExportedController, export
     from flatness.training.policy import policy_info
 
-    smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
-    smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
-    smoke += ["eval.fqe_steps=200", "algo.networks.hidden_sizes=[64,64]"]
     cfg = compose_config(
-        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=absolute", *smoke,
+        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=absolute", *SMOKE,
         "train.steps=100", "train.eval_every=100", "algo.model_based.refresh_every=50",
     )  # fmt: skip
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mpc_sql" and summary["steps"] == 100
     # the teacher is scored beside its actor on the plant, as algo=mpc scores it alone
     mpc = train(
-        compose_config(tmp_path / "cache", "experiment=recommended", *smoke[:-1],
+        compose_config(tmp_path / "cache", "experiment=recommended", *SMOKE[:-1],
                        "mdp.action=absolute"),
         tmp_path / "mpc", progress=False,
     )  # fmt: skip
@@ -251,11 +252,8 @@ def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
     from flatness.export import export
     from flatness.training.policy import policy_info
 
-    smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
-    smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
-    smoke += ["eval.fqe_steps=200", "algo.networks.hidden_sizes=[64,64]"]
     cfg = compose_config(
-        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=increment", *smoke,
+        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=increment", *SMOKE,
         "train.steps=60", "train.eval_every=60", "algo.model_based.refresh_every=30",
     )  # fmt: skip
     run = tmp_path / "run"

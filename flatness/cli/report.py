@@ -11,7 +11,7 @@ import argparse
 from pathlib import Path
 
 from flatness.cli.common import user_errors
-from flatness.report import FIGURES, report
+from flatness.report import drawn, report
 
 
 def parser() -> argparse.ArgumentParser:
@@ -28,8 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     with user_errors("flatness-report", files=True):
         out = report(args.dir, args.out)
-    drawn = [n for n in FIGURES if (out / f"{n}.png").is_file()]
-    print(f"flatness-report: {out}/report.md and figures {', '.join(drawn)} (PNG, PDF)")
+    print(f"flatness-report: {out}/report.md and figures {', '.join(drawn(out))} (PNG, PDF)")
 
 
 if __name__ == "__main__":

@@ -144,7 +144,7 @@ def _job_log() -> logging.Logger:
 def _write_report(run: RunDir) -> None:
     """The run's report and figures; a failure leaves the run complete and says how to
     make the report again."""
-    from flatness.report import FIGURES, report
+    from flatness.report import drawn, report
 
     try:
         out = report(run.path)
@@ -155,8 +155,8 @@ def _write_report(run: RunDir) -> None:
             file=sys.stderr,
         )
         return
-    drawn = [n for n in FIGURES if (out / f"{n}.png").is_file()]
-    print(f"report: {out / 'report.md'} ({len(drawn)} figures: {', '.join(drawn)})")
+    figures = drawn(out)
+    print(f"report: {out / 'report.md'} ({len(figures)} figures: {', '.join(figures)})")
 
 
 @hydra_command

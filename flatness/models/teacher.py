@@ -42,6 +42,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flatness.models.mpc import MPCParams, WithMPCDesign
+from flatness.models.networks import Unscale
 from flatness.schema import ConfigError
 
 TEACHERS = ("mpc",)
@@ -84,13 +85,12 @@ class ToIncrement(nn.Module):
     def __init__(self, previous, low, high, step_low, step_high):
         super().__init__()
         self.start, self.stop = (int(v) for v in previous)
-        for name, value in (
-            ("low", low), ("high", high), ("step_low", step_low), ("step_high", step_high),
-        ):  # fmt: skip
+        self.unscale = Unscale(low, high)  # the setpoint, as the policy's own map
+        for name, value in (("step_low", step_low), ("step_high", step_high)):
             self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
 
     def forward(self, observation: torch.Tensor, scaled: torch.Tensor) -> torch.Tensor:
-        setpoint = self.low + 0.5 * (scaled + 1.0) * (self.high - self.low)
+        setpoint = self.unscale(scaled)
         move = setpoint - observation[..., self.start : self.stop].to(setpoint)
         step = 2.0 * (move - self.step_low) / (self.step_high - self.step_low) - 1.0
         return step.clamp(-1.0, 1.0)

@@ -224,9 +224,8 @@ def model_rollouts(
     """The :class:`ModelRollouts` of a run: ``model`` (a PNN or an offset-free ensemble)
     rolled from the train coils of the dataset ``(td, meta)``, the actor's scaled actions
     mapped to setpoints as the dataset scales them (increments integrated from the setpoints
-    in force and clamped to the dataset's bounds, or to ``increment``'s ``low``/``high``: the
-    policy's own :func:`~flatness.data.mdp.increment_integration`), the reward aimed at
-    ``mdp.target``."""
+    in force and clamped to the dataset's bounds, or as ``increment`` says: the policy's own
+    :func:`~flatness.data.mdp.increment_integration`), the reward aimed at ``mdp.target``."""
     train = split_view(td, meta, "train")
     history = policy_history(meta)
     offsets = piece_offsets(train["coil_id"], train["step"])
@@ -235,9 +234,7 @@ def model_rollouts(
     low, high = schema.action_bounds(bounds)
     norm = meta["normalisation"]["action"]
     unscale = Unscale(torch.tensor(norm["low"]), torch.tensor(norm["high"]))
-    inc = increment_integration(meta)
-    if inc is not None and increment is not None:
-        inc = {**inc, "low": increment["low"], "high": increment["high"]}
+    inc = increment_integration(meta) if increment is None else increment
     integrate = None if inc is None else Integrate(inc["previous"], inc["low"], inc["high"])
     offset_free = isinstance(model, OffsetFreeEnsemble)
     mdp = meta["mdp"]

@@ -61,6 +61,7 @@ matplotlib.use("Agg")  # before any pyplot import of the package's modules
 
 from flatness.report.figures import (
     FIGURES,
+    drawn,
     fig_disagreement,
     fig_learning_curves,
     fig_mean_std,
@@ -98,6 +99,7 @@ from flatness.report.tables import change_table, markdown_table
 
 __all__ = [
     "FIGURES",
+    "drawn",
     "LIMIT_COLOR",
     "MODEL_WORDS",
     "PALETTE",

@@ -23,6 +23,7 @@ from flatness.report.figures.traces import fig_traces
 
 __all__ = [
     "FIGURES",
+    "drawn",
     "fig_disagreement",
     "fig_learning_curves",
     "fig_mean_std",
@@ -31,6 +32,11 @@ __all__ = [
 ]
 
 FIGURES = ("learning_curves", "traces", "mean_std", "reality_gap", "disagreement")
+
+
+def drawn(out: Path) -> list[str]:
+    """The figures of :data:`FIGURES` that a report written to ``out`` drew."""
+    return [n for n in FIGURES if (out / f"{n}.png").is_file()]
 
 
 def _save(fig: Figure, out: Path, name: str) -> None:
