@@ -14,13 +14,13 @@ it again). Anything after ``--`` is passed to every run (``-- train.steps=...``)
 Per mill it prints: the drawn dead time and dither, the plant's change of mean
 |flatness - target| against the factory PI per state [%], the share of the PI -> oracle gap
 closed per state, the learned model's verdict (its change against the PI per state), and
-the tool's recommendation: ``recommend`` when the learned model finds the controller better
-than the PI in every state and its rollouts stay where the data supports the model (no
-out-of-data warning), else ``do not deploy``. At the end: the share of mills where the
-controller is at least 10 % better than the PI in every state, the share where it closes at
-least half of the gap in every state, and the false-go count: mills where the tool
-recommends the controller and the plant finds it worse than the PI in any state. The last
-line, for scripts: ``mills=<K> win_every_state=<n> gap_half=<n> false_go=<n>``.
+the tool's verdict from the log (:mod:`flatness.evaluation.verdict`: ``recommend``,
+``recommend with detuning``, or ``do not deploy`` with the reason and a logging plan). At the
+end: the share of mills where the controller is at least 10 % better than the PI in every
+state, the share where it closes at least half of the gap in every state, and the false-go
+count: mills where the tool recommends the controller (detuned or not) and the plant finds
+it worse than the PI in any state. The last line, for scripts:
+``mills=<K> win_every_state=<n> gap_half=<n> false_go=<n>``.
 
 Seeds below 1000 are for tuning the pipeline, 1000 and up for scoring it
 (``flatness.plant.family.SCORED_FROM``): report figures of seeds >= 1000 only.
@@ -38,17 +38,25 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from flatness.evaluation.verdict import VerdictParams, verdict
+
 WIN = -10.0  # [%] a win: at least 10 % better than the PI in every state
 GAP = 0.5  # a good controller closes at least half of the PI -> oracle gap in every state
 
 
 def recommendation(summary: dict[str, Any]) -> str:
-    """What the tool recommends from a run's summary, before the plant is asked: the
-    learned model's steady verdict better than the PI in every state, and no out-of-data
-    warning on the controller's rollouts in it."""
-    model = summary["final"]["pnn"]["steady"]
-    better = all(c < 0 for c in model["mean_abs_change_pct"])
-    return "recommend" if better and not model.get("ood_warning") else "do not deploy"
+    """What the tool says from a run's summary, before the plant is asked: the run's verdict
+    (``summary["verdict"]``, :mod:`flatness.evaluation.verdict`: ``recommend``,
+    ``recommend with detuning`` or ``do not deploy``), worked out again from the stored
+    figures with this version's thresholds for a summary written before the verdict was."""
+    v = summary.get("verdict")
+    if v is None:
+        v = verdict(
+            summary["pnn"].get("identifiability"),
+            summary["final"]["pnn"]["steady"],
+            VerdictParams(),
+        )
+    return v["verdict"]
 
 
 def mill_row(summary: dict[str, Any], drawn: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -63,9 +71,10 @@ def mill_row(summary: dict[str, Any], drawn: dict[str, Any] | None = None) -> di
         "gap": gap,
         "model": model,
         "recommendation": rec,
+        "text": (summary.get("verdict") or {}).get("text", rec),
         "win": all(c <= WIN for c in change),
         "gap_half": all(g >= GAP for g in gap),
-        "false_go": rec == "recommend" and any(c > 0 for c in change),
+        "false_go": rec.startswith("recommend") and any(c > 0 for c in change),
         "drawn": drawn or {},
     }
 
@@ -147,14 +156,14 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
         print(
             f"{seed:5d} {d.get('delay_steps', '-'):>5} {100 * d.get('dither_frac', 0):5.2f}%  "
             f"{_fmt(row['change'], '+6.1f')}   {_fmt(row['gap'], '+5.2f')}   "
-            f"{_fmt(row['model'], '+6.1f')}   {row['recommendation']}{flag}"
+            f"{_fmt(row['model'], '+6.1f')}   {row['text']}{flag}"
         )
     counts = tally(rows)
     k = counts["mills"]
     print(
         f"controller >= 10 % better than the PI in every state: {counts['win_every_state']}/{k}; "
         f"closes >= half the gap in every state: {counts['gap_half']}/{k}; "
-        f"recommended: {sum(r['recommendation'] == 'recommend' for r in rows)}/{k}; "
+        f"recommended: {sum(r['recommendation'].startswith('recommend') for r in rows)}/{k}; "
         f"false go (recommended, worse than the PI in a state on the plant): {counts['false_go']}"
     )
     print(" ".join(f"{name}={value}" for name, value in counts.items()))

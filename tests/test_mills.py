@@ -11,13 +11,31 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_mills  # noqa: E402
 
+IDENT = {
+    "actuators": ["rolling_force_kN", "wr_bending_kN", "ir_bending_kN", "roll_tilt_mm"],
+    "gain_sensor": ["flatness_1"] * 4,
+    "gain_rel_sd": [0.05] * 4,
+    "independent_sd": [1.0] * 4,
+    "range": [100.0] * 4,
+    "coils": 80,
+}
 
-def summary(plant, gap, model, ood=None):
+
+def summary(plant, gap, model, ood=None, spread=None):
+    ident = IDENT if spread is None else {**IDENT, "gain_rel_sd": spread}
+    ci = [[c - 3, c + 3] for c in model]
     return {
+        "pnn": {"identifiability": ident},
         "final": {
             "plant": {"steady": {"mean_abs_change_pct": plant, "gap_closed": gap}},
-            "pnn": {"steady": {"mean_abs_change_pct": model, "ood_warning": ood}},
-        }
+            "pnn": {
+                "steady": {
+                    "mean_abs_change_pct": model,
+                    "ci95": {"mean_abs_change_pct": ci},
+                    "ood_warning": ood,
+                }
+            },
+        },
     }
 
 
@@ -35,14 +53,27 @@ def test_the_counts_on_known_cases():
         ),
         # a win just short of 10 % in one state; a gap just short of half in one
         bench_mills.mill_row(summary([-9.9, -40, -30, -50], [0.6, 0.49, 0.5, 0.8], [-20] * 4)),
+        # a loosely determined gain: recommended with detuning, and worse on the plant in a
+        # state: a false go all the same
+        bench_mills.mill_row(
+            summary([-30, +2, -30, -50], [0.6, -0.1, 0.5, 0.8], [-20] * 4, spread=[0.3] * 4)
+        ),
+        # a gain the log does not identify: withheld, however good the model finds it
+        bench_mills.mill_row(
+            summary([+9, -40, -30, -50], [-0.2, 0.7, 0.5, 0.8], [-20] * 4, spread=[0.9] * 4)
+        ),
     ]
     assert [r["recommendation"] for r in rows] == (
         ["recommend", "recommend", "do not deploy", "do not deploy", "recommend"]
+        + ["recommend with detuning", "do not deploy"]
     )
-    assert [r["false_go"] for r in rows] == [False, True, False, False, False]
+    assert [r["false_go"] for r in rows] == [False, True, False, False, False, True, False]
     assert bench_mills.tally(rows) == {
-        "mills": 5, "win_every_state": 1, "gap_half": 1, "false_go": 1,
+        "mills": 7, "win_every_state": 1, "gap_half": 1, "false_go": 2,
     }  # fmt: skip
+    # a summary that holds its verdict is read as it is
+    kept = {**summary([-30] * 4, [0.6] * 4, [-20] * 4), "verdict": {"verdict": "do not deploy"}}
+    assert bench_mills.recommendation(kept) == "do not deploy"
 
 
 @pytest.mark.slow  # about a minute: two small mills, each a recommended run

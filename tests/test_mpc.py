@@ -170,6 +170,31 @@ def test_the_move_is_the_minimum_of_its_own_quadratic():
     assert 0 < on_box < 24  # both kinds of state were tried
 
 
+def test_the_ensemble_design_pays_for_what_its_members_disagree_on():
+    """members=ensemble designs against the elites' spread, not their mean alone: its
+    Hessian is the mean model's plus the members' covariance of the forced response (PSD,
+    non-zero where they disagree), so it moves less along what they disagree on; members
+    that agree give the mean model's design exactly."""
+    model, window = random_model(members=4, seed=5), 8
+    params = MPCParams(horizon=10, members="ensemble")
+    ens = mpc_policy(model, window, params=params)[0]
+    mean = mpc_policy(model, window, params=dataclasses.replace(params, members="mean"))[0]
+    f = ens.forced.double()
+    d = f - f.mean(0, keepdim=True)
+    k, h = f.shape[:2]
+    cov = torch.einsum("khaf,khbf->ab", d, d) / (k * h * 4)
+    extra = ens.hessian.double() - mean.hessian.double()
+    torch.testing.assert_close(extra, cov, rtol=1e-4, atol=1e-6 * float(cov.abs().max()))
+    eig = torch.linalg.eigvalsh(cov)
+    assert eig.min() > -1e-9 * eig.max() and eig.max() > 0
+    same = random_model(members=1, seed=5)
+    agree = random_model(members=4, seed=5)
+    agree.B.copy_(same.B.expand_as(agree.B))
+    h_agree = mpc_policy(agree, window, params=params)[0].hessian
+    h_one = mpc_policy(same, window, params=dataclasses.replace(params, members="mean"))[0].hessian
+    torch.testing.assert_close(h_agree, h_one)
+
+
 def test_never_leaves_bounds_or_rate_limit_on_adversarial_states():
     model = perfect_model(LINEAR)
     rate = (HIGH - LOW) * 0.02

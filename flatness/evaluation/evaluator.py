@@ -75,6 +75,7 @@ class Evaluator(ModelBench):
         p = self.params
         final: dict[str, Any] = {"protocol": p.protocol}
         in_model, tr = paper.in_model(self, policy)
+        log_tuned = None
         traces = {f"pnn_{k}": v for k, v in tr.items()}
         curve_pi = self.curve_pi_return()
         # the reference from the disagreement the summary reports: one rollout of the logged
@@ -92,12 +93,14 @@ class Evaluator(ModelBench):
                 "eval.steady_start + eval.steady_horizon"
             )
         else:
-            final["pnn"]["steady"], tr = steady.in_model(self, policy, clone)
+            if self.pi_params is not None:  # the simple yardstick, on the PI's setup model
+                log_tuned, final["log_tuned_integral"] = steady.log_tuned_integral(self)
+            final["pnn"]["steady"], tr = steady.in_model(self, policy, clone, log_tuned)
             traces.update({f"pnn_steady_{k}": v for k, v in tr.items()})
         if self.mill is not None and p.plant:
             plant_paper, tr = paper.on_plant(self, policy)
             traces.update({f"plant_{k}": v for k, v in tr.items()})
-            plant_steady, tr = steady.on_plant(self, policy, limited, teacher)
+            plant_steady, tr = steady.on_plant(self, policy, limited, teacher, log_tuned)
             traces.update({f"plant_steady_{k}": v for k, v in tr.items()})
             final["plant"] = {"steady": plant_steady, "paper": plant_paper}
         if p.fqe and self.history is not None and self.steady_pool is not None:

@@ -26,14 +26,17 @@ from typing import Any
 import torch
 from scipy import stats as scipy_stats
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
 from flatness import schema
 from flatness.evaluation.handover import Handover, HoldSetpoints
 from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
-from flatness.evaluation.yardsticks import quiet_pi_params, retuned_pi_params
+from flatness.evaluation.yardsticks import (  # noqa: F401 (IntegralController re-exported)
+    INTEGRAL_GAINS,
+    IntegralController,
+    quiet_pi_params,
+    retuned_pi_params,
+)
 from flatness.objectives.fqe import fqe_scores, markov_actions  # noqa: F401 (re-exported)
-from flatness.plant.mill import legendre_basis
 from flatness.plant.pi import PIController, PIParams
 from flatness.schema import ConfigError
 
@@ -48,42 +51,6 @@ class Context:
     sample_period_s: float
     bounds: dict[str, tuple[float, float]]
     target: list[float]
-
-
-class IntegralController(TensorDictModuleBase):
-    """A fixed linear controller: pure integral action on the PI's shape-component loops with
-    the setup model's efficiencies, ``s ← s − gain · c_k / b_k`` per sample (``c = S⁻¹ (y −
-    target)``, no deadband), the rolling force held. ``gain`` is the share of the nominal
-    error cancelled per sample; with the stand's dead time large gains are unstable."""
-
-    def __init__(self, gain: float, pi: PIParams, bounds, target, batch_size: int) -> None:
-        super().__init__()
-        self.in_keys, self.out_keys = ["flatness", "is_init"], ["action"]
-        self.gain = float(gain)
-        s_inv = torch.linalg.inv(legendre_basis(torch.tensor(pi.sensor_positions)))
-        eff = pi.nominal_efficiency()
-        k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)  # actuators x sensors
-        for act, comp in pi.loops.items():
-            j = schema.ACTION_NAMES.index(act)
-            c = ("tilt", "quadratic", "cubic", "quartic").index(comp)
-            k[j] = s_inv[c] / eff[c, j]
-        self.k = k
-        self.low, self.high = schema.action_bounds(bounds)
-        self.target = torch.as_tensor(target, dtype=torch.float32)
-        self.setpoint = None
-        self.batch_size = batch_size
-
-    def warm_start(self, setpoints: torch.Tensor) -> None:
-        self.setpoint = torch.as_tensor(setpoints, dtype=torch.float32).clone()
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.setpoint is None:
-            raise RuntimeError("IntegralController acts only after warm_start(setpoints)")
-        err = tensordict.get("flatness") - self.target
-        sp = self.setpoint - self.gain * err @ self.k.T
-        self.setpoint = torch.minimum(torch.maximum(sp, self.low), self.high)
-        tensordict.set("action", self.setpoint.clone())
-        return tensordict
 
 
 def _pi(params: PIParams, dt: float, bounds, seed: int, target=None) -> Factory:
@@ -101,9 +68,6 @@ def _pi(params: PIParams, dt: float, bounds, seed: int, target=None) -> Factory:
         )
 
     return make
-
-
-INTEGRAL_GAINS = (0.03, 0.08, 0.2, 0.5, 1.0, 1.6)
 
 
 def default_zoo(pi: PIParams, mill: Any, dt: float, bounds, seed: int) -> dict[str, Factory]:

@@ -22,7 +22,7 @@ from flatness.evaluation.rollout import (
     next_flatness,
 )
 from flatness.evaluation.statistics import gap_closed, paired_bootstrap, percent_change
-from flatness.evaluation.yardsticks import plant_baselines
+from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral, plant_baselines
 from flatness.objectives.fqe import FQEParams, fqe_scores
 from flatness.plant.pi import PIParams
 
@@ -128,15 +128,42 @@ def _against(
     }
 
 
+@torch.no_grad()
+def log_tuned_integral(
+    bench: ModelBench, grid: tuple[float, ...] = INTEGRAL_GAINS
+) -> tuple[float, dict[str, Any]]:
+    """The simple yardstick tuned from the log alone: the :class:`IntegralController` (integral
+    action on the factory PI's loops with the setup model's efficiencies, no deadband) whose
+    gain of ``grid`` gives the lowest mean |flatness - target| in steady rolling in the
+    learned model, on a quarter of the final episodes (at least 8) drawn with other random
+    numbers than the final comparison's (``eval.seed + 1``). Its gain and the grid's scores."""
+    p, kw = bench.params, bench.pi_kwargs
+    episodes, seed = max(8, p.final_episodes // 4), p.seed + 1
+    scores = []
+    for gain in grid:
+        env = bench.pnn_env(episodes, seed, steady=True)
+        ctrl = integral(gain, bench.pi_params, kw["bounds"])(env)
+        handover = Handover(None, ctrl, 0, lambda env=env: bench.logged_setpoints(env))
+        rollout = closed_loop(env, handover, p.steady_horizon)
+        scores.append(flatness_stats(rollout, env_target(env))["mean_abs_all"])
+    best = min(range(len(grid)), key=scores.__getitem__)
+    tuning = {"gain": grid[best], "grid": list(grid), "mean_abs": scores, "episodes": episodes}
+    return grid[best], tuning
+
+
 def in_model(
-    bench: ModelBench, policy: Any, clone: Any = None
+    bench: ModelBench, policy: Any, clone: Any = None, log_tuned: float | None = None
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling in the learned model: episodes from logged mid-coil states, the PI
     warm-started from the setpoints logged there; the logged behaviour over the same
-    windows and, given, the behaviour clone beside it; the out-of-data warning."""
-    p = bench.params
+    windows and, given, the behaviour clone and the integral controller of gain ``log_tuned``
+    (:func:`log_tuned_integral`) beside it; the out-of-data warning."""
+    p, kw = bench.params, bench.pi_kwargs
     ref = bench.out_of_data_reference()
-    extra = {} if clone is None else {"baselines": {"clone": lambda env: clone}}
+    baselines = {} if clone is None else {"clone": lambda env: clone}
+    if log_tuned is not None:
+        baselines["integral_log_tuned"] = integral(log_tuned, bench.pi_params, kw["bounds"])
+    extra = {"baselines": baselines} if baselines else {}
     steady, tr = steady_comparison(
         lambda s: bench.pnn_env(p.final_episodes, s, steady=True),
         policy,
@@ -163,18 +190,25 @@ def in_model(
 
 
 def on_plant(
-    bench: ModelBench, policy: Any, limited: Any = None, teacher: Any = None
+    bench: ModelBench,
+    policy: Any,
+    limited: Any = None,
+    teacher: Any = None,
+    log_tuned: float | None = None,
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling on the true plant: every controller takes over from the factory PI's
     head end on the same coils with the same random numbers, beside the yardsticks
     (:func:`flatness.evaluation.yardsticks.plant_baselines`) and, given ``limited``, the
     policy as its export runs it (with its rate limit, from the handover on); given
     ``teacher`` (the controller a distilled policy learned from, physical units), the
-    teacher beside them and the policy against it (``versus.teacher``)."""
+    teacher beside them and the policy against it (``versus.teacher``); given ``log_tuned``,
+    the integral controller of that gain (:func:`log_tuned_integral`)."""
     p = bench.params
     params = bench.pi_params if bench.pi_params is not None else PIParams()
     kw = bench.pi_kwargs
-    baselines = plant_baselines(params, bench.mill, p.seed, kw["sample_period_s"], kw["bounds"])
+    baselines = plant_baselines(
+        params, bench.mill, p.seed, kw["sample_period_s"], kw["bounds"], log_tuned
+    )
     if limited is not None:  # the policy as its export runs it, from the handover on
         baselines["policy_rate_limited"] = lambda env: AsExported(limited)
     if teacher is not None:

@@ -1,15 +1,22 @@
 """The yardsticks beside every "% vs PI" on the true plant: the factory PI without
 operators and dither, the re-tuned PI, the oracle one-step MPC
-(:class:`flatness.plant.reference.OneStepMPC`, the upper bound) and holding the setpoints
-(the lower bound)."""
+(:class:`flatness.plant.reference.OneStepMPC`, the upper bound), holding the setpoints
+(the lower bound) and the simple controller tuned from the log (:class:`IntegralController`:
+integral action on the setup model's efficiencies, its gain chosen in the learned model)."""
 
 from __future__ import annotations
 
 import dataclasses
 from typing import Any
 
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from flatness import schema
 from flatness.evaluation.handover import HoldSetpoints
 from flatness.evaluation.rollout import env_target, factory_pi
+from flatness.plant.mill import legendre_basis
 from flatness.plant.pi import PIParams
 from flatness.plant.reference import OneStepMPC
 
@@ -47,17 +54,70 @@ def plant_baselines(
     seed: int,
     sample_period_s: float,
     bounds: dict[str, tuple[float, float]] | None,
+    log_tuned: float | None = None,
 ) -> dict[str, Any]:
     """The yardsticks of the steady protocol on the true plant, as controller factories:
     the PI without operators and dither, the re-tuned PI, the oracle one-step MPC (the upper
-    bound; it reads the plant's true state) and holding the setpoints (the lower bound)."""
+    bound; it reads the plant's true state) and holding the setpoints (the lower bound);
+    given ``log_tuned``, the integral controller of that gain (:class:`IntegralController`,
+    its gain tuned from the log: :func:`flatness.evaluation.steady.log_tuned_integral`)."""
 
     def pi(params):
         return lambda env: factory_pi(env, seed, params, sample_period_s, bounds)
 
-    return {
+    out = {
         "pi_quiet": pi(quiet_pi_params(pi_params)),
         "pi_retuned": pi(retuned_pi_params(pi_params, mill)),
         "oracle": lambda env: OneStepMPC(env, target=env_target(env).tolist()),
         "hold": lambda env: HoldSetpoints(),
     }
+    if log_tuned is not None:
+        out["integral_log_tuned"] = integral(log_tuned, pi_params, bounds)
+    return out
+
+
+def integral(gain: float, pi: PIParams, bounds) -> Any:
+    """A factory of the :class:`IntegralController` of ``gain`` for an env, aimed at its
+    target."""
+    return lambda env: IntegralController(
+        gain, pi, bounds, env_target(env).tolist(), int(env.batch_size[0])
+    )
+
+
+INTEGRAL_GAINS = (0.03, 0.08, 0.2, 0.5, 1.0, 1.6)  # the ranking zoo's and the tuning's grid
+
+
+class IntegralController(TensorDictModuleBase):
+    """A fixed linear controller: pure integral action on the PI's shape-component loops with
+    the setup model's efficiencies, ``s ← s − gain · c_k / b_k`` per sample (``c = S⁻¹ (y −
+    target)``, no deadband), the rolling force held. ``gain`` is the share of the nominal
+    error cancelled per sample; with the stand's dead time large gains are unstable."""
+
+    def __init__(self, gain: float, pi: PIParams, bounds, target, batch_size: int) -> None:
+        super().__init__()
+        self.in_keys, self.out_keys = ["flatness", "is_init"], ["action"]
+        self.gain = float(gain)
+        s_inv = torch.linalg.inv(legendre_basis(torch.tensor(pi.sensor_positions)))
+        eff = pi.nominal_efficiency()
+        k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)  # actuators x sensors
+        for act, comp in pi.loops.items():
+            j = schema.ACTION_NAMES.index(act)
+            c = ("tilt", "quadratic", "cubic", "quartic").index(comp)
+            k[j] = s_inv[c] / eff[c, j]
+        self.k = k
+        self.low, self.high = schema.action_bounds(bounds)
+        self.target = torch.as_tensor(target, dtype=torch.float32)
+        self.setpoint = None
+        self.batch_size = batch_size
+
+    def warm_start(self, setpoints: torch.Tensor) -> None:
+        self.setpoint = torch.as_tensor(setpoints, dtype=torch.float32).clone()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.setpoint is None:
+            raise RuntimeError("IntegralController acts only after warm_start(setpoints)")
+        err = tensordict.get("flatness") - self.target
+        sp = self.setpoint - self.gain * err @ self.k.T
+        self.setpoint = torch.minimum(torch.maximum(sp, self.low), self.high)
+        tensordict.set("action", self.setpoint.clone())
+        return tensordict

@@ -18,6 +18,7 @@ share one evaluation model, and none reads a half-written one. The entry holds
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
@@ -148,13 +149,24 @@ def load_or_fit(
     kind = OffsetFreeEnsemble if isinstance(params, OffsetFreeParams) else PNNEnsemble
     entry = cache_entry(cache_dir, "pnn" if kind is PNNEnsemble else "offset_free", key)
     if entry.is_dir() and (cached := _load_entry(entry, kind)) is not None:
-        return (*cached, entry, True)
+        return (*_current(cached, td, meta), entry, True)
     with exclusive(entry):  # parallel jobs of a sweep: one fits, the others wait
         if entry.is_dir():
             if (cached := _load_entry(entry, kind, warn=False)) is not None:
-                return (*cached, entry, True)
+                return (*_current(cached, td, meta), entry, True)
             set_aside(entry)  # damaged since it was written: refitted below
         return _fit_entry(entry, dataset, td, meta, params, quality, progress)
+
+
+def _current(cached: tuple[Any, dict[str, Any]], td, meta: dict[str, Any]):
+    """A cached entry's ``(model, metrics)`` with the offset-free model's identifiability
+    measured again (a least-squares fit, cheap): the figure the verdict reads is always the
+    one this version of the code defines, whenever the entry was written."""
+    model, metrics = cached
+    if isinstance(model, OffsetFreeEnsemble):
+        ident = identifiability(model, split_view(td, meta, "train"), meta)
+        metrics = {**metrics, "quality": {**metrics["quality"], "identifiability": ident}}
+    return model, metrics
 
 
 def _load_entry(entry: Path, kind: type = PNNEnsemble, warn: bool = True):
@@ -339,21 +351,32 @@ def identifiability_lines(ident: dict[str, Any] | None) -> list[str]:
         return []
     lines = [
         "identifiability (independent excitation: the share of each actuator's moves that the "
-        "recent flatness and moves do not explain):",
+        "recent flatness and moves do not explain; the gain's spread over the bootstrap over "
+        "coils; the excitation's flatness against the disturbance's, per sample):",
         f"  {'actuator':18s} {'indep. share':>12s} {'indep. sd':>10s} {'gain':>10s} "
-        f"{'on':>11s} {'rel. sd':>8s}",
+        f"{'on':>11s} {'rel. sd':>8s} {'exc./dist.':>10s}",
     ]
+    snr = ident.get("excitation_snr") or [math.nan] * len(ident["actuators"])
     for j, name in enumerate(ident["actuators"]):
+        rel = ident["gain_rel_sd"][j]
         lines.append(
             f"  {name:18s} {ident['independent_share'][j]:12.3f} "
             f"{ident['independent_sd'][j]:10.4g} {ident['gain'][j]:10.4g} "
-            f"{ident['gain_sensor'][j]:>11s} {ident['gain_rel_sd'][j]:8.3f}"
+            f"{ident['gain_sensor'][j]:>11s} "
+            + (f"{rel:8.3f}" if rel is not None else f"{'-':>8s}")
+            + f" {snr[j]:10.3g}"
         )
     for j, name in enumerate(ident["actuators"]):
-        if ident["gain_rel_sd"][j] > 0.25:
+        rel = ident["gain_rel_sd"][j]
+        if rel is None:
+            lines.append(
+                f"  WARNING: {name} never moves in the train coils: the log says nothing of "
+                "its effect"
+            )
+        elif rel > 0.25:
             lines.append(
                 f"  WARNING: the gain of {name} is poorly determined (members spread "
-                f"{100 * ident['gain_rel_sd'][j]:.0f} % of it): the log has too little "
+                f"{100 * rel:.0f} % of it): the log has too little "
                 "independent excitation of it (dither, operator moves); rankings of "
                 "controllers that use it differently are guesses"
             )

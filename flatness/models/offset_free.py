@@ -379,16 +379,25 @@ def fit_offset_free(
 
 # --------------------------------------------------------------------------- report
 def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> dict[str, Any]:
-    """How well the log determines each actuator's effect.
+    """How well the log determines each actuator's effect (what the verdict of
+    :mod:`flatness.evaluation.verdict` rests on), per actuator:
 
-    * ``independent_share``: the share of the variance of each actuator's input changes that
-      the recent flatness and input changes (what a feedback controller acts on) do not
-      explain, by least squares: dither, operator moves and schedules, the excitation that
-      tells an actuator's effect apart from the disturbance it answered;
-    * ``independent_sd``: its standard deviation per sample, in the actuator's unit;
-    * ``gain``: the ensemble's steady-state gain on the sensor where it is largest, and
-      ``gain_rel_sd``: the members' spread of it relative to its size (a gain with a spread
-      near or above 1 is not identified).
+    * ``independent_share``: the share of the variance of its input changes that the recent
+      flatness and input changes (what a feedback controller acts on) do not explain, by
+      least squares: dither, operator moves and schedules, the excitation that tells an
+      actuator's effect apart from the disturbance it answered;
+    * ``independent_sd``: that excitation's standard deviation per sample, in the actuator's
+      unit, and ``independent_frac``: the same as a share of the actuator's range
+      (``range``: its bounds' span); ``move_sd``: all its moves' standard deviation;
+    * ``gain``: the elites' mean steady-state gain on the sensor where it is largest
+      (``gain_sensor``), and ``gain_rel_sd``: the elites' spread of it (members fitted on
+      bootstrap resamples of the train coils) relative to its size; None (and the sensor
+      ``"any sensor"``) where the actuator never moves in the log: nothing determines it;
+    * ``excitation_snr``: the flatness the independent excitation moves on that sensor
+      (``|gain| · independent_sd``) against the disturbance's one-step standard deviation
+      there (``disturbance_sd``, per sensor: the model's innovation, the elites' mean).
+
+    ``coils``: the train coils the spread was resampled from.
     """
     p = model.params
     s = series(train, meta, model.actual)
@@ -400,18 +409,34 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
     target = s.du[rows - p.delay]
     coef = torch.linalg.lstsq(x, target).solution
     resid = target - x @ coef
-    share = resid.var(0) / target.var(0).clamp_min(1e-30)
+    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+    span = torch.tensor([bounds[n][1] - bounds[n][0] for n in schema.ACTION_NAMES]).double()
+    moving = target.std(0) > 1e-9 * span  # an actuator that never moves determines nothing
+    share = torch.where(moving, resid.var(0) / target.var(0).clamp_min(1e-30), 0.0)
+    indep = torch.where(moving, resid.std(0), 0.0)
     gains = model.steady_gains(model.elites).double()  # [K, sensors, actuators]
     mean = gains.mean(0)
     main = mean.abs().argmax(0)
     cols = torch.arange(A)
     g = mean[main, cols]
     spread = gains[:, main, cols].std(0) if len(gains) > 1 else torch.zeros(A)
+    rel = spread / g.abs().clamp_min(1e-30)
+    noise = (model.logvar[model.elites].double() / 2).exp().mean(0)  # [sensors]
+    snr = g.abs() * indep / noise[main].clamp_min(1e-30)
     return {
         "actuators": list(schema.ACTION_NAMES),
         "independent_share": share.tolist(),
-        "independent_sd": resid.std(0).tolist(),
-        "gain_sensor": [schema.FLATNESS_NAMES[int(i)] for i in main],
+        "independent_sd": indep.tolist(),
+        "independent_frac": (indep / span).tolist(),
+        "move_sd": target.std(0).tolist(),
+        "range": span.tolist(),
+        "gain_sensor": [
+            schema.FLATNESS_NAMES[int(i)] if m else "any sensor"
+            for i, m in zip(main, moving, strict=True)
+        ],
         "gain": g.tolist(),
-        "gain_rel_sd": (spread / g.abs().clamp_min(1e-30)).tolist(),
+        "gain_rel_sd": [float(r) if m else None for r, m in zip(rel, moving, strict=True)],
+        "disturbance_sd": noise.tolist(),
+        "excitation_snr": snr.tolist(),
+        "coils": int(torch.unique(s.coil[rows]).numel()),
     }

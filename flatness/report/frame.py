@@ -14,6 +14,7 @@ import pandas as pd
 
 from flatness import schema
 from flatness.evaluation.results import generic_pi
+from flatness.evaluation.verdict import verdict_lines
 from flatness.runs import RunDir
 
 
@@ -103,14 +104,27 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             row["disagreement_reference"] = max(
                 row["disagreement_logged_p95"] or 0.0, pnn["pi"].get("disagreement_p95", 0.0)
             )
-        steady_model = (final.get("pnn") or {}).get("steady") or {}
-        if "ood" in steady_model.get("policy", {}):
-            row["ood_share"] = steady_model["policy"]["ood"]["share"]
-            row["ood_share_pi"] = steady_model["pi"].get("ood", {}).get("share")
-            row["ood_warning"] = steady_model.get("ood_warning")
+        row.update(_trust_columns(s))
         row.update(_versus_columns(own, "clone", "own"))  # a mill's own data: its clone
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _trust_columns(summary: dict[str, Any]) -> dict[str, Any]:
+    """What tells how far to trust the run's model scores: the out-of-data share and warning
+    of its steady rollouts, and the verdict from the log (:mod:`flatness.evaluation.verdict`)
+    with its plan's lines."""
+    out: dict[str, Any] = {}
+    steady_model = (summary["final"].get("pnn") or {}).get("steady") or {}
+    if "ood" in steady_model.get("policy", {}):
+        out["ood_share"] = steady_model["policy"]["ood"]["share"]
+        out["ood_share_pi"] = steady_model["pi"].get("ood", {}).get("share")
+        out["ood_warning"] = steady_model.get("ood_warning")
+    v = summary.get("verdict")
+    if v is not None:
+        out["verdict"] = v["text"]
+        out["verdict_lines"] = verdict_lines(v)[1:]
+    return out
 
 
 def _versus_columns(res: dict[str, Any] | None, name: str, where: str) -> dict[str, float]:

@@ -155,6 +155,7 @@ def report(root: Path, out: Path | None = None) -> Path:
             for ext in ("png", "pdf"):
                 (out / f"{name}.{ext}").unlink(missing_ok=True)
     md = _scores_md(rep, root) + _own_data_md(rep.runs, rep.signals) + _yardsticks_md(rep.runs)
+    md += _verdict_md(rep.runs)
     md += _improvement_md(rep)
     md += _figures_md(rep) + _gap_md(rep.gap)
     md += ["", "## Model uncertainty", ""]
@@ -205,6 +206,7 @@ YARDSTICKS = {
     "pi_retuned": "re-tuned PI",
     "oracle": "oracle: one-step MPC on the true plant (upper bound)",
     "hold": "holding the setpoints (lower bound)",
+    "integral_log_tuned": "integral control, its gain tuned in the learned model (from the log)",
 }
 
 
@@ -254,6 +256,26 @@ def _change_row(label: str, g: pd.DataFrame, key: str, n: int) -> str:
     return f"| {label} | " + " | ".join(cells) + " |"
 
 
+def _verdict_md(runs: pd.DataFrame) -> list[str]:
+    """Each run's verdict from the log (``recommend``, ``recommend with detuning``, ``do not
+    deploy``: docs/evaluation.md, "The verdict"), its logging plan and how much of its gain
+    the integral controller tuned from the log already gets."""
+    if "verdict" not in runs or runs["verdict"].isna().all():
+        return []
+    md = [
+        "## Verdict from the log",
+        "",
+        "From the log alone, before the plant is asked: the identifiability of the offset-free "
+        'model and its steady-rolling verdict (docs/evaluation.md, "The verdict").',
+        "",
+    ]
+    for r in runs.itertuples():
+        if isinstance(r.verdict, str):
+            md.append(f"- **{r.group}, seed {r.seed}**: {r.verdict}")
+            md += [f"    - {line.strip()}" for line in r.verdict_lines]
+    return md + [""]
+
+
 def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
     """The headline protocol on the true plant: each group's policy beside the yardsticks
     (mean |flatness - target| per reference point, means over seeds) and the share of the
@@ -276,7 +298,7 @@ def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
 
     first = runs.iloc[0]
     md.append(_md_row(YARDSTICKS["pi"], [first[f"plant_pi_mean_{i + 1}"] for i in range(n)]))
-    for name in ("pi_quiet", "pi_retuned", "oracle", "hold"):
+    for name in ("pi_quiet", "pi_retuned", "integral_log_tuned", "oracle", "hold"):
         if f"plant_{name}_mean_1" in runs:
             md.append(
                 _md_row(YARDSTICKS[name], [first[f"plant_{name}_mean_{i + 1}"] for i in range(n)])

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from flatness.evaluation import disagreement_reference, generic_pi
+from flatness.evaluation.verdict import simple_share, verdict, verdict_lines
 from flatness.runs import (
     Metrics,
     RunDir,
@@ -51,6 +52,7 @@ def make_summary(
             {"step": r["step"], "return": r["eval_return"]} for r in metrics.evaluations()
         ],
         "final": final,
+        "verdict": run_verdict(report.get("identifiability"), final, settings),
         "eval_setting": {
             "curve_episodes": ep.episodes,
             "final_episodes": ep.final_episodes,
@@ -64,6 +66,25 @@ def make_summary(
         "traces": trace_info,
         "files": run.files(),
     }
+
+
+def run_verdict(
+    ident: dict[str, Any] | None, final: dict[str, Any], settings: RunSettings
+) -> dict[str, Any] | None:
+    """The verdict from the log (:func:`flatness.evaluation.verdict.verdict`) on the run's
+    steady rolling in the offset-free model, with how much of the controller's gain the PI
+    tuned from the log already gets (``simple_share``: in the model, and on the plant where
+    the data is the simulated mill); None where the run has no steady result in the
+    offset-free model (the PNN ranks controllers unlike the plant: no verdict rests on it)."""
+    steady = (final.get("pnn") or {}).get("steady")
+    if steady is None or ident is None:
+        return None
+    out = verdict(ident, steady, settings.eval.verdict)
+    out["simple_share"] = {"model": simple_share(steady)}
+    plant = (final.get("plant") or {}).get("steady")
+    if plant is not None:
+        out["simple_share"]["plant"] = simple_share(plant)
+    return out
 
 
 def _row(label: str, values: list[float], fmt: str = "6.3f") -> str:
@@ -116,6 +137,7 @@ def _protocol_lines(
         "policy_rate_limited": "policy, export's rate limit",
         "pi_quiet": "PI without operators/dither",
         "pi_retuned": "re-tuned PI",
+        "integral_log_tuned": "integral, tuned from the log",
         "oracle": "oracle (true-model MPC)",
         "hold": "holding the setpoints",
         "teacher": "its teacher (the learned MPC)",
@@ -247,6 +269,13 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     if "note" in final:
         lines.append(f"  {final['note']}")
     lines += _model_warnings(final, pi_name)
+    v = summary.get("verdict")
+    if v is not None:
+        shares = {
+            {"model": model, "plant": "on the true plant"}[k]: share
+            for k, share in v.get("simple_share", {}).items()
+        }
+        lines += verdict_lines(v, shares)
     lines.append(
         f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
         "summary.json, eval_traces.npz, dataset.json, validation_report.json, "

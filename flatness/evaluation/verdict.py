@@ -1,0 +1,211 @@
+"""The tool's verdict on a controller, from the log alone, before anything touches the mill.
+
+:func:`verdict` reads two things the log gives: the identifiability of the offset-free model
+(:func:`flatness.models.offset_free.identifiability`: per actuator, the spread of its gain
+over the ensemble's bootstrap over coils, and the excitation the log holds) and the learned
+model's steady-rolling verdict on the controller (its change of mean |flatness - target|
+against the PI per state, its 95 % interval and the out-of-data warning). It answers one of
+
+* ``recommend``: every gain determined, the controller better than the PI in every state in
+  the model, with intervals clear of zero, and its rollouts where the data is;
+* ``recommend with detuning``: the same, but a gain only loosely determined (its spread
+  above ``eval.detune_gain_spread``) or an interval of the model's change reaching zero:
+  start with the moves suppressed (:data:`DETUNE_FACTOR` × ``algo.mpc.move_penalty``, a
+  network policy's export rate limit halved) until the logging plan's coils are in;
+* ``do not deploy``: the log does not identify an actuator's effect (its spread above
+  ``eval.verdict_gain_spread``, or the actuator never moved), or the model finds the
+  controller no better than the PI in some state, or its rollouts leave the data.
+
+Every verdict but a plain ``recommend`` comes with a logging plan (:func:`logging_plan`):
+which actuator to excite, with what amplitude, over how many coils, for its gain's spread
+to fall to ``eval.plan_gain_spread``. The plan scales the log's own figures by the law of a
+least-squares estimate (its spread falls with the excitation's amplitude and with the
+square root of the number of coils); it is a first plan, to be checked by fitting again.
+
+FQE takes no part: it ranks controllers unlike the plant (docs/evaluation.md, "FQE").
+
+Example:
+    >>> ident = {"actuators": ["a", "b"], "gain_sensor": ["flatness_1", "flatness_4"],
+    ...          "gain_rel_sd": [0.05, 0.9], "independent_sd": [1.0, 0.01],
+    ...          "range": [100.0, 1.0], "coils": 60}
+    >>> steady = {"mean_abs_change_pct": [-40.0] * 4,
+    ...           "ci95": {"mean_abs_change_pct": [[-45.0, -35.0]] * 4}}
+    >>> v = verdict(ident, steady, VerdictParams())
+    >>> v["verdict"], v["unidentified"]
+    ('do not deploy', ['b -> flatness_4'])
+    >>> v["plan"][0]["actuator"], round(v["plan"][0]["sd"], 3), v["plan"][0]["coils"]
+    ('b', 0.01, 4860)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from flatness.params import Params
+
+VERDICTS = ("recommend", "recommend with detuning", "do not deploy")
+DETUNE_FACTOR = 4.0  # the move penalty's factor a detuned start uses
+
+
+@dataclass
+class VerdictParams(Params):
+    """The verdict's thresholds (``eval.verdict_gain_spread`` etc.; :class:`EvalParams`)."""
+
+    verdict_gain_spread: float = 0.5  # a gain spread above this: not identified
+    detune_gain_spread: float = 0.25  # above this: identified loosely, start detuned
+    plan_gain_spread: float = 0.1  # what the logging plan aims the spread at
+    plan_dither_frac: float = 0.01  # the largest dither the plan proposes / the range
+
+    def check_values(self, key: str) -> None:
+        names = ("plan_gain_spread", "detune_gain_spread", "verdict_gain_spread")
+        values = [getattr(self, n) for n in names]
+        if not 0 < values[0] <= values[1] <= values[2]:
+            raise self.error(
+                key, "verdict_gain_spread", f"{names} must be > 0 and in increasing order"
+            )
+        if not 0 < self.plan_dither_frac < 1:
+            raise self.error(key, "plan_dither_frac", "is a share of the range: in (0, 1)")
+
+
+def _spread(ident: dict[str, Any], j: int) -> float:
+    rel = ident["gain_rel_sd"][j]
+    return math.inf if rel is None or not math.isfinite(rel) else float(rel)
+
+
+def logging_plan(
+    ident: dict[str, Any], actuators: list[int], params: VerdictParams
+) -> list[dict[str, Any]]:
+    """What to log so that the gains of ``actuators`` (indices) are determined to
+    ``plan_gain_spread``: per actuator a white (or PRBS) dither of standard deviation ``sd``
+    (its unit; ``frac`` of its range) on ``coils`` coils. The spread of a least-squares gain
+    scales as 1 / (excitation sd · √coils): the log's own independent excitation scaled up
+    on as many coils as the log has, or, where that would take more than
+    ``plan_dither_frac`` of the range, that much on proportionally more coils. An actuator
+    the log never moved gets ``plan_dither_frac`` of its range on the log's coils, to be
+    checked by fitting again."""
+    plan = []
+    for j in actuators:
+        name, span = ident["actuators"][j], float(ident["range"][j])
+        coils = int(ident["coils"])
+        rel, have = _spread(ident, j), float(ident["independent_sd"][j])
+        cap = params.plan_dither_frac * span
+        if math.isinf(rel) or have <= 0:
+            sd, n, why = cap, coils, "the log never moves it independently of the feedback"
+        else:
+            need = have * rel / params.plan_gain_spread
+            sd = min(need, cap)
+            n = max(coils, math.ceil(coils * (need / sd) ** 2 - 1e-9))
+            why = f"its gain's spread {100 * rel:.1f} % -> {100 * params.plan_gain_spread:.0f} %"
+        plan.append(
+            {
+                "actuator": name,
+                "sensor": ident["gain_sensor"][j],
+                "sd": sd,
+                "frac": sd / span,
+                "coils": n,
+                "why": why,
+            }
+        )
+    return plan
+
+
+def verdict(
+    ident: dict[str, Any] | None, steady: dict[str, Any], params: VerdictParams
+) -> dict[str, Any]:
+    """The verdict (module docstring) from the identifiability ``ident`` and the learned
+    model's steady-rolling result ``steady`` (``final.pnn.steady``)."""
+    change = [float(c) for c in steady["mean_abs_change_pct"]]
+    upper = [float(hi) for _, hi in steady["ci95"]["mean_abs_change_pct"]]
+    worse = [i for i, c in enumerate(change) if not c < 0]
+    unsure = [i for i, hi in enumerate(upper) if hi >= 0 and i not in worse]
+    n = len(ident["actuators"]) if ident else 0
+    spread = [_spread(ident, j) for j in range(n)]
+    bad = [j for j in range(n) if spread[j] > params.verdict_gain_spread]
+    loose = [
+        j for j in range(n) if params.detune_gain_spread < spread[j] <= params.verdict_gain_spread
+    ]
+    pairs = [f"{ident['actuators'][j]} -> {ident['gain_sensor'][j]}" for j in bad]
+    ood = steady.get("ood_warning")
+    states = lambda idx: ", ".join(str(i + 1) for i in idx)  # noqa: E731
+    if ident is None:
+        kind, reason = "do not deploy", "no identifiability figure (model=offset_free gives it)"
+    elif bad:
+        kind, reason = "do not deploy", f"the log does not identify {', '.join(pairs)}"
+    elif worse:
+        kind = "do not deploy"
+        reason = (
+            f"the learned model finds the controller no better than the PI in state {states(worse)}"
+        )
+    elif ood:
+        kind, reason = "do not deploy", "its rollouts in the learned model leave the data"
+    elif loose or unsure:
+        kind = "recommend with detuning"
+        parts = [
+            f"the gain of {ident['actuators'][j]} is loosely determined ({100 * spread[j]:.0f} %)"
+            for j in loose
+        ]
+        parts += [f"the model's interval reaches zero in state {states(unsure)}"] if unsure else []
+        reason = "; ".join(parts)
+    else:
+        kind, reason = "recommend", "every gain determined, better than the PI in every state"
+    aim = [j for j in range(n) if spread[j] > params.plan_gain_spread]
+    if kind == "recommend" or not ident:
+        plan = []
+    else:
+        plan = logging_plan(ident, bad or loose or aim, params)
+    text = kind if kind == "recommend" else f"{kind}: {reason}"
+    return {
+        "verdict": kind,
+        "text": text,
+        "reason": reason,
+        "unidentified": pairs,
+        "plan": plan,
+        "model_change_pct": change,
+        "detune_factor": DETUNE_FACTOR if kind == "recommend with detuning" else None,
+    }
+
+
+def simple_share(steady: dict[str, Any], name: str = "integral_log_tuned") -> list[float] | None:
+    """How much of the controller's gain over the PI the simple controller ``name`` (a
+    baseline of ``steady``) already gets, per state: ``(PI - simple) / (PI - controller)``;
+    None without that baseline or where the controller does not beat the PI."""
+    base = (steady.get("baselines") or {}).get(name)
+    if base is None:
+        return None
+    out = []
+    for pi, simple, policy in zip(
+        steady["pi"]["mean_abs"], base["mean_abs"], steady["policy"]["mean_abs"], strict=True
+    ):
+        gain = pi - policy
+        out.append((pi - simple) / gain if gain > 0 else math.nan)
+    return out
+
+
+def verdict_lines(
+    v: dict[str, Any], shares: dict[str, list[float] | None] | None = None
+) -> list[str]:
+    """The verdict as the summary prints it: the verdict, the logging plan and how much of
+    the gain the simple controller tuned from the log already gets (``shares``: where ->
+    per-state shares)."""
+    lines = [f"  VERDICT (from the log alone): {v['text']}"]
+    if v["verdict"] == "recommend with detuning":
+        lines.append(
+            f"    start detuned: algo.mpc.move_penalty x{DETUNE_FACTOR:g} for a learned MPC, "
+            "the export's rate limit halved for a network policy, until the plan's coils are in"
+        )
+    for step in v["plan"]:
+        lines.append(
+            f"    log: dither {step['actuator']} by sd {step['sd']:.4g} "
+            f"({100 * step['frac']:.2f} % of its range) on {step['coils']} coils "
+            f"({step['why']}; its effect on {step['sensor']})"
+        )
+    for where, share in (shares or {}).items():
+        if share is not None:
+            shown = " ".join(f"{100 * s:4.0f}%" if math.isfinite(s) else "   -" for s in share)
+            lines.append(
+                f"    integral control tuned from the log gets {shown} of the controller's "
+                f"gain per state {where}"
+            )
+    return lines

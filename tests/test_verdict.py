@@ -1,0 +1,206 @@
+"""The verdict from the log (flatness.evaluation.verdict) and what it rests on: its rules on
+cases with known answers, the logging plan's scaling law, the identifiability of a log that
+never moves one actuator (the one case where the log truly cannot identify a gain), and the
+simple yardstick's tuning in the learned model."""
+
+import math
+
+import pytest
+import torch
+from helpers import build, compose_config
+
+from flatness.data.dataset import load_dataset
+from flatness.data.replay import split_view
+from flatness.evaluation import EvalParams, Evaluator
+from flatness.evaluation.steady import log_tuned_integral
+from flatness.evaluation.verdict import (
+    VerdictParams,
+    logging_plan,
+    simple_share,
+    verdict,
+    verdict_lines,
+)
+from flatness.models.evaluation import evaluation_model, read_model_config
+from flatness.plant.pi import PIParams
+from flatness.schema import ConfigError
+
+NAMES = ["rolling_force_kN", "wr_bending_kN", "ir_bending_kN", "roll_tilt_mm"]
+
+
+def ident(spread, sd=(1.0, 0.1, 0.5, 0.001), coils=80):
+    return {
+        "actuators": NAMES,
+        "gain_sensor": ["flatness_1", "flatness_1", "flatness_4", "flatness_1"],
+        "gain_rel_sd": list(spread),
+        "independent_sd": list(sd),
+        "range": [400.0, 40.0, 1000.0, 0.2],
+        "coils": coils,
+    }
+
+
+def steady(change=(-40.0, -50.0, -45.0, -30.0), upper=None, ood=None):
+    upper = [c + 5 for c in change] if upper is None else upper
+    return {
+        "mean_abs_change_pct": list(change),
+        "ci95": {"mean_abs_change_pct": [[c - 5, u] for c, u in zip(change, upper, strict=True)]},
+        "ood_warning": ood,
+    }
+
+
+P = VerdictParams()
+
+
+def test_a_determined_log_and_a_clear_win_is_recommended_without_a_plan():
+    v = verdict(ident([0.05, 0.04, 0.08, 0.06]), steady(), P)
+    assert v["verdict"] == "recommend" and v["text"] == "recommend"
+    assert v["plan"] == [] and v["unidentified"] == []
+
+
+def test_a_gain_the_log_does_not_identify_means_do_not_deploy_naming_it():
+    # a clear win in the model does not outweigh an unidentified gain
+    v = verdict(ident([0.05, 0.04, 0.51, 0.06]), steady(), P)
+    assert v["verdict"] == "do not deploy"
+    assert v["unidentified"] == ["ir_bending_kN -> flatness_4"]
+    assert "the log does not identify ir_bending_kN -> flatness_4" in v["text"]
+    assert [step["actuator"] for step in v["plan"]] == ["ir_bending_kN"]
+    # an actuator that never moved (no spread at all) is not identified either
+    v = verdict(ident([0.05, 0.04, None, 0.06]), steady(), P)
+    assert v["verdict"] == "do not deploy" and v["unidentified"] == ["ir_bending_kN -> flatness_4"]
+
+
+def test_a_loosely_determined_gain_or_an_interval_at_zero_means_detuning():
+    # at the threshold the gain still counts as identified (loosely)
+    v = verdict(ident([0.05, 0.04, 0.5, 0.06]), steady(), P)
+    assert v["verdict"] == "recommend with detuning" and v["detune_factor"] == 4.0
+    assert "ir_bending_kN is loosely determined (50 %)" in v["reason"]
+    assert [step["actuator"] for step in v["plan"]] == ["ir_bending_kN"]
+    assert verdict(ident([0.05, 0.04, 0.25, 0.06]), steady(), P)["verdict"] == "recommend"
+    # all gains determined, but the model's interval of state 2 reaches zero
+    v = verdict(ident([0.05] * 4), steady(upper=[-30, 0.0, -40, -20]), P)
+    assert v["verdict"] == "recommend with detuning"
+    assert "interval reaches zero in state 2" in v["reason"]
+    assert any("move_penalty x4" in line for line in verdict_lines(v))
+
+
+def test_the_model_finding_no_gain_in_one_state_or_leaving_the_data_means_do_not_deploy():
+    v = verdict(ident([0.05] * 4), steady(change=(-40, -50, 0.0, -30)), P)
+    assert v["verdict"] == "do not deploy"
+    assert "no better than the PI in state 3" in v["reason"]
+    assert v["plan"] == []  # every gain determined to the plan's aim: no logging helps
+    v = verdict(ident([0.05, 0.2, 0.05, 0.05]), steady(ood="WARNING: 9 % of its steps"), P)
+    assert v["verdict"] == "do not deploy" and "leave the data" in v["reason"]
+    assert [step["actuator"] for step in v["plan"]] == ["wr_bending_kN"]  # spread above 0.1
+
+
+def test_the_logging_plan_scales_the_excitation_by_the_law_of_least_squares():
+    # spread 0.3 with independent sd 0.5 kN: three times the excitation on the same coils
+    (step,) = logging_plan(ident([0.05, 0.05, 0.3, 0.05]), [2], P)
+    assert step["sd"] == pytest.approx(1.5) and step["coils"] == 80
+    assert step["frac"] == pytest.approx(1.5 / 1000)
+    # twice the spread: twice the amplitude
+    (twice,) = logging_plan(ident([0.05, 0.05, 0.6, 0.05]), [2], P)
+    assert twice["sd"] == pytest.approx(3.0) and twice["coils"] == 80
+    # beyond the largest dither (1 % of 40 kN = 0.4 kN) the rest comes from more coils:
+    # 0.1 kN x 0.8 / 0.1 = 0.8 kN needed, 0.4 given -> (0.8 / 0.4)^2 = 4 x the coils
+    (capped,) = logging_plan(ident([0.05, 0.8, 0.05, 0.05]), [1], P)
+    assert capped["sd"] == pytest.approx(0.4) and capped["coils"] == 320
+    # an actuator the log never moved: the largest dither on the log's coils, to check
+    (never,) = logging_plan(ident([0.05, 0.05, None, 0.05], sd=(1, 0.1, 0.0, 0.001)), [2], P)
+    assert never["sd"] == pytest.approx(10.0) and never["coils"] == 80
+
+
+def test_the_share_of_the_gain_the_simple_controller_gets():
+    res = {
+        "pi": {"mean_abs": [1.0, 1.0, 1.0, 1.0]},
+        "policy": {"mean_abs": [0.5, 0.5, 1.2, 0.8]},
+        "baselines": {"integral_log_tuned": {"mean_abs": [0.6, 0.4, 0.9, 1.0]}},
+    }
+    share = simple_share(res)
+    assert share[:2] == pytest.approx([0.8, 1.2])
+    assert math.isnan(share[2])  # the controller loses to the PI there: no gain to share
+    assert share[3] == pytest.approx(0.0)
+    assert simple_share({"pi": {}, "policy": {}, "baselines": {}}) is None
+
+
+def test_the_thresholds_are_checked_in_order():
+    with pytest.raises(ConfigError, match="eval.verdict_gain_spread"):
+        EvalParams.from_dict({"detune_gain_spread": 0.6}, "eval")
+    with pytest.raises(ConfigError, match="eval.plan_dither_frac"):
+        EvalParams.from_dict({"plan_dither_frac": 1.5}, "eval")
+    assert EvalParams().verdict == VerdictParams()
+
+
+@pytest.fixture(scope="module")
+def frozen(tmp_path_factory):
+    """The embedded mill logged without dither or operators and with the intermediate-roll
+    bending loop off (the actuator held at its preset in every coil: it never moves), and the
+    offset-free model of that log."""
+    cache = tmp_path_factory.mktemp("cache")
+    cfg = compose_config(
+        cache,
+        "mdp=history",
+        "mdp.action=absolute",
+        "model=offset_free",
+        "data.num_coils=30",
+        "data.coil_length=300",
+        "data.controller.dither_frac=0",
+        "data.controller.operator_rate_per_s=0",
+        "~data.controller.loops.ir_bending_kN",
+    )
+    path, _, _ = build(cfg)
+    td, meta = load_dataset(path)
+    model, metrics, _ = evaluation_model(path, read_model_config({"name": "offset_free"}), cache)
+    return td, meta, model, metrics, path, cache
+
+
+def test_a_log_that_never_moves_an_actuator_does_not_identify_it(frozen):
+    td, meta, model, metrics, _, _ = frozen
+    ident = metrics["quality"]["identifiability"]
+    j = NAMES.index("ir_bending_kN")
+    assert ident["gain_rel_sd"][j] is None and ident["gain_sensor"][j] == "any sensor"
+    assert ident["independent_sd"][j] == 0.0 and ident["independent_share"][j] == 0.0
+    # the actuators the log does move are determined; their spread is the elites' own
+    gains = model.steady_gains(model.elites).double()
+    for k in (0, 1, 3):
+        rel = ident["gain_rel_sd"][k]
+        assert rel is not None and rel < P.verdict_gain_spread
+        i = ["flatness_1", "flatness_2", "flatness_3", "flatness_4"].index(ident["gain_sensor"][k])
+        col = gains[:, i, k]
+        assert rel == pytest.approx(float(col.std() / col.mean().abs()), rel=1e-6)
+    v = verdict(ident, steady(), P)  # however good the model finds the controller
+    assert v["verdict"] == "do not deploy"
+    assert v["unidentified"] == ["ir_bending_kN -> any sensor"]
+    assert v["plan"][0]["actuator"] == "ir_bending_kN" and v["plan"][0]["frac"] == pytest.approx(
+        0.01
+    )
+
+
+def test_a_cached_model_s_identifiability_is_measured_again(frozen, monkeypatch):
+    """The verdict never reads a figure a cache entry kept from an older definition."""
+    td, meta, _, _, path, cache = frozen
+    import flatness.models.evaluation as stage
+
+    calls = []
+
+    def measured(model, train, meta):
+        calls.append(int(train.batch_size[0]))
+        return {"measured": True}
+
+    monkeypatch.setattr(stage, "identifiability", measured)
+    _, metrics, info = stage.evaluation_model(
+        path, read_model_config({"name": "offset_free"}), cache
+    )
+    assert info["cached"] and metrics["quality"]["identifiability"] == {"measured": True}
+    assert calls == [int(split_view(td, meta, "train").batch_size[0])]
+
+
+def test_the_simple_yardstick_takes_the_gain_the_model_scores_best(frozen):
+    td, meta, model, _, _, _ = frozen
+    ep = EvalParams.from_dict({"steady_horizon": 120, "final_episodes": 32}, "eval")
+    ev = Evaluator(model, td, meta, ep, PIParams(), None)
+    grid = (0.03, 0.5, 1.6)
+    gain, tuning = log_tuned_integral(ev, grid)
+    assert tuning["grid"] == list(grid) and len(tuning["mean_abs"]) == 3
+    assert gain == grid[int(torch.tensor(tuning["mean_abs"]).argmin())]
+    assert len(set(tuning["mean_abs"])) == 3  # each gain rolled: the scores differ
+    assert tuning["episodes"] == 8
