@@ -2,6 +2,7 @@
 are the ones CI runs."""
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,3 +44,63 @@ def test_readme_commands_are_the_ones_ci_runs():
     assert commands[1] == ci
     install = ci.rsplit(" && ", 1)[0]  # venv and pip install, before the tests
     assert commands[0].startswith(install + " && .venv/bin/flatness-train experiment=recommended")
+
+
+def _config_keys():
+    """Every key ``conf/`` sets, as ``(file, dotted key)``: a group's options under the
+    group's name, ``conf/config.yaml``'s at the top; experiments (which only set keys that
+    exist elsewhere) and Hydra's launcher options left out."""
+    import yaml
+
+    for path in sorted((ROOT / "conf").rglob("*.yaml")):
+        rel = path.relative_to(ROOT / "conf")
+        if rel.parts[0] in ("hydra", "experiment", "experiment_data"):
+            continue
+        group = rel.parts[0] if len(rel.parts) > 1 else ""
+        stack = [(group, yaml.safe_load(path.read_text()) or {})]
+        while stack:
+            prefix, node = stack.pop()
+            for key, value in node.items():
+                if key == "defaults":
+                    continue
+                name = f"{prefix}.{key}" if prefix else str(key)
+                if isinstance(value, dict) and value:
+                    stack.append((name, value))
+                else:
+                    yield rel, name
+
+
+def _documented(key: str, page: str) -> bool:
+    """A key has an entry on the configuration page: its dotted name, a wildcard over one
+    of its parents (``data.mill.*``, ``data.columns.<signal>``), or its own name in
+    backticks in the section of its group (``## `algo```; keys of groups without one in
+    the top-level section)."""
+    parts = key.split(".")
+    if key in page:
+        return True
+    for i in range(1, len(parts)):
+        parent = ".".join(parts[:i])
+        if f"{parent}.*" in page or f"{parent}.<" in page:
+            return True
+    sections = dict(re.findall(r"^## `?([^`\n]+)`?\n(.*?)(?=^## |\Z)", page, re.M | re.S))
+    section = sections.get(parts[0], sections.get("Top-level keys", ""))
+    return f"`{parts[-1]}`" in section
+
+
+def test_every_config_key_has_an_entry_on_the_configuration_page():
+    page = (ROOT / "docs" / "configuration.md").read_text()
+    missing = sorted(
+        f"{key} ({file})"
+        for file, key in _config_keys()
+        if not key.startswith("hydra.") and not _documented(key, page)
+    )
+    assert not missing, f"docs/configuration.md has no entry for: {missing}"
+
+
+def test_the_configuration_check_names_a_renamed_key(tmp_path):
+    """A key renamed in conf/ (here on a copy of the page's check) is reported by name."""
+    page = (ROOT / "docs" / "configuration.md").read_text()
+    assert _documented("eval.steady_horizon", page)
+    assert not _documented("eval.steady_horizon_samples", page)
+    assert not _documented("algo.loss.min_q_weights", page)
+    assert _documented("data.mill.sensor_noise_sd", page)  # under data.mill.*
