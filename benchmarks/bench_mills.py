@@ -19,7 +19,8 @@ the tool's verdict from the log (:mod:`flatness.evaluation.verdict`: ``recommend
 end: the share of mills where the controller is at least 10 % better than the PI in every
 state, the share where it closes at least half of the gap in every state, and the false-go
 count: mills where the tool recommends the controller (detuned or not) and the plant finds
-it worse than the PI in any state. The last line, for scripts:
+it worse than the PI in any state; and how much of the controller's gain the integral
+controller tuned from the log already gets on the plant. The last line, for scripts:
 ``mills=<K> win_every_state=<n> gap_half=<n> false_go=<n>``.
 
 Seeds below 1000 are for tuning the pipeline, 1000 and up for scoring it
@@ -31,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -72,6 +74,9 @@ def mill_row(summary: dict[str, Any], drawn: dict[str, Any] | None = None) -> di
         "model": model,
         "recommendation": rec,
         "text": (summary.get("verdict") or {}).get("text", rec),
+        # the share of the controller's gain over the PI the integral controller tuned from
+        # the log already gets on the plant, per state (None before the yardstick existed)
+        "simple": ((summary.get("verdict") or {}).get("simple_share") or {}).get("plant"),
         "win": all(c <= WIN for c in change),
         "gap_half": all(g >= GAP for g in gap),
         "false_go": rec.startswith("recommend") and any(c > 0 for c in change),
@@ -166,6 +171,14 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
         f"recommended: {sum(r['recommendation'].startswith('recommend') for r in rows)}/{k}; "
         f"false go (recommended, worse than the PI in a state on the plant): {counts['false_go']}"
     )
+    simple = [r["simple"] for r in rows if r["simple"] is not None]
+    if simple:
+        med = [statistics.median(s[i] for s in simple) for i in range(len(simple[0]))]
+        print(
+            "integral control tuned from the log gets (median over mills, per state) "
+            + " ".join(f"{100 * m:.0f}%" for m in med)
+            + " of the controller's gain over the PI on the plant"
+        )
     print(" ".join(f"{name}={value}" for name, value in counts.items()))
     return counts
 

@@ -3,11 +3,12 @@
 One module per kind of thing, in the order they build on each other:
 
 ==============  ============================================================================
+``verdict``     the verdict from the log: recommend, with detuning, or do not deploy
 ``params``      ``eval.*`` (:class:`EvalParams`), the protocols' names
 ``rollout``     closed-loop rollouts, their statistics, the factory PI of a comparison
 ``statistics``  % change per state, paired bootstrap intervals, gap closed
 ``handover``    the head end and the handover of steady rolling; holding; as exported
-``yardsticks``  quiet and re-tuned PI, the oracle, holding: the plant's yardsticks
+``yardsticks``  quiet and re-tuned PI, the oracle, holding, integral control: yardsticks
 ``ood``         the out-of-data warning and the model's disagreement on the log
 ``results``     the flat views of ``summary.json``, which PI, the traced episode's labels
 ``bench``       :class:`ModelBench`: a run's model, evaluation split and envs
