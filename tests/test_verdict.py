@@ -204,3 +204,24 @@ def test_the_simple_yardstick_takes_the_gain_the_model_scores_best(frozen):
     assert gain == grid[int(torch.tensor(tuning["mean_abs"]).argmin())]
     assert len(set(tuning["mean_abs"])) == 3  # each gain rolled: the scores differ
     assert tuning["episodes"] == 8
+
+
+def test_a_mill_s_own_data_is_judged_against_its_own_controller():
+    """On a mill's own log the comparison that counts is with the behaviour clone of its
+    controller, not with the tool's generic PI, which the controller may beat easily."""
+    from types import SimpleNamespace
+
+    from flatness.evaluation.results import FACTORY_PI, GENERIC_PI
+    from flatness.training.summary import run_verdict
+
+    model_steady = steady()  # far better than the generic PI in every state
+    model_steady["versus"] = {"clone": steady(change=(-20.0, +3.0, -10.0, -5.0))}
+    final = {"pi": GENERIC_PI, "pnn": {"steady": model_steady}}
+    settings = SimpleNamespace(eval=EvalParams())
+    v = run_verdict(ident([0.05] * 4), final, settings)
+    assert v["verdict"] == "do not deploy"
+    assert "no better than the mill's controller (its clone) in state 2" in v["reason"]
+    # the simulated mill's runs compare with its factory PI
+    v = run_verdict(ident([0.05] * 4), {**final, "pi": FACTORY_PI}, settings)
+    assert v["verdict"] == "recommend"
+    assert run_verdict(None, final, settings) is None  # no offset-free model: no verdict

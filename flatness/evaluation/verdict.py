@@ -112,10 +112,15 @@ def logging_plan(
 
 
 def verdict(
-    ident: dict[str, Any] | None, steady: dict[str, Any], params: VerdictParams
+    ident: dict[str, Any] | None,
+    steady: dict[str, Any],
+    params: VerdictParams,
+    against: str = "the PI",
 ) -> dict[str, Any]:
     """The verdict (module docstring) from the identifiability ``ident`` and the learned
-    model's steady-rolling result ``steady`` (``final.pnn.steady``)."""
+    model's steady-rolling result ``steady`` (``final.pnn.steady``: the change against the
+    PI, or for a mill's own data the change against ``against``, the behaviour clone of its
+    controller, with its interval and the out-of-data warning)."""
     change = [float(c) for c in steady["mean_abs_change_pct"]]
     upper = [float(hi) for _, hi in steady["ci95"]["mean_abs_change_pct"]]
     worse = [i for i, c in enumerate(change) if not c < 0]
@@ -136,7 +141,8 @@ def verdict(
     elif worse:
         kind = "do not deploy"
         reason = (
-            f"the learned model finds the controller no better than the PI in state {states(worse)}"
+            f"the learned model finds the controller no better than {against} in state "
+            f"{states(worse)}"
         )
     elif ood:
         kind, reason = "do not deploy", "its rollouts in the learned model leave the data"
@@ -149,7 +155,8 @@ def verdict(
         parts += [f"the model's interval reaches zero in state {states(unsure)}"] if unsure else []
         reason = "; ".join(parts)
     else:
-        kind, reason = "recommend", "every gain determined, better than the PI in every state"
+        kind = "recommend"
+        reason = f"every gain determined, better than {against} in every state"
     aim = [j for j in range(n) if spread[j] > params.plan_gain_spread]
     if kind == "recommend" or not ident:
         plan = []

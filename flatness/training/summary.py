@@ -74,12 +74,19 @@ def run_verdict(
     """The verdict from the log (:func:`flatness.evaluation.verdict.verdict`) on the run's
     steady rolling in the offset-free model, with how much of the controller's gain the PI
     tuned from the log already gets (``simple_share``: in the model, and on the plant where
-    the data is the simulated mill); None where the run has no steady result in the
-    offset-free model (the PNN ranks controllers unlike the plant: no verdict rests on it)."""
+    the data is the simulated mill); for a mill's own data, the controller against the
+    behaviour clone of the mill's controller instead of the tool's generic PI; None where the
+    run has no steady result in the offset-free model (the PNN ranks controllers unlike the
+    plant: no verdict rests on it)."""
     steady = (final.get("pnn") or {}).get("steady")
     if steady is None or ident is None:
         return None
-    out = verdict(ident, steady, settings.eval.verdict)
+    clone = (steady.get("versus") or {}).get("clone")
+    if generic_pi(final) and clone is not None:  # a mill's own data: against its controller
+        versus = {**clone, "ood_warning": steady.get("ood_warning")}
+        out = verdict(ident, versus, settings.eval.verdict, "the mill's controller (its clone)")
+    else:
+        out = verdict(ident, steady, settings.eval.verdict)
     out["simple_share"] = {"model": simple_share(steady)}
     plant = (final.get("plant") or {}).get("steady")
     if plant is not None:
