@@ -71,7 +71,7 @@ def test_a_gain_the_log_does_not_identify_means_do_not_deploy_naming_it():
 def test_a_loosely_determined_gain_or_an_interval_at_zero_means_detuning():
     # at the threshold the gain still counts as identified (loosely)
     v = verdict(ident([0.05, 0.04, 0.5, 0.06]), steady(), P)
-    assert v["verdict"] == "recommend with detuning" and v["detune_factor"] == 4.0
+    assert v["verdict"] == "recommend with detuning" and v["detune_rate"] == 0.5
     assert "ir_bending_kN is loosely determined (50 %)" in v["reason"]
     assert [step["actuator"] for step in v["plan"]] == ["ir_bending_kN"]
     assert verdict(ident([0.05, 0.04, 0.25, 0.06]), steady(), P)["verdict"] == "recommend"
@@ -79,7 +79,9 @@ def test_a_loosely_determined_gain_or_an_interval_at_zero_means_detuning():
     v = verdict(ident([0.05] * 4), steady(upper=[-30, 0.0, -40, -20]), P)
     assert v["verdict"] == "recommend with detuning"
     assert "interval reaches zero in state 2" in v["reason"]
-    assert any("move_penalty x4" in line for line in verdict_lines(v))
+    assert any("--max-rate <half the logged rates>" in line for line in verdict_lines(v))
+    v["detune_max_rate"] = [10.0, 1.175, 2.575, 0.00505]
+    assert any("--max-rate 10 1.175 2.575 0.00505" in line for line in verdict_lines(v))
 
 
 def test_the_model_finding_no_gain_in_one_state_or_leaving_the_data_means_do_not_deploy():

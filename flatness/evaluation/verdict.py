@@ -10,8 +10,10 @@ against the PI per state, its 95 % interval and the out-of-data warning). It ans
   the model, with intervals clear of zero, and its rollouts where the data is;
 * ``recommend with detuning``: the same, but a gain only loosely determined (its spread
   above ``eval.detune_gain_spread``) or an interval of the model's change reaching zero:
-  start with the moves suppressed (:data:`DETUNE_FACTOR` × ``algo.mpc.move_penalty``, a
-  network policy's export rate limit halved) until the logging plan's coils are in;
+  start with the exported controller's rate limit at :data:`DETUNE_RATE` of the logged one
+  (``flatness-export --max-rate``; ``detune_max_rate``) until the logging plan's coils are
+  in. The learned MPC's move penalty is no such knob: its moves are rate-limited, and 40
+  times the penalty moved its plant scores by at most 1.1 points (docs/results.md);
 * ``do not deploy``: the log does not identify an actuator's effect (its spread above
   ``eval.verdict_gain_spread``, or the actuator never moved), or the model finds the
   controller no better than the PI in some state, or its rollouts leave the data.
@@ -46,7 +48,7 @@ from typing import Any
 from flatness.params import Params
 
 VERDICTS = ("recommend", "recommend with detuning", "do not deploy")
-DETUNE_FACTOR = 4.0  # the move penalty's factor a detuned start uses
+DETUNE_RATE = 0.5  # a detuned start's rate limit, a share of the logged one
 
 
 @dataclass
@@ -170,7 +172,7 @@ def verdict(
         "unidentified": pairs,
         "plan": plan,
         "model_change_pct": change,
-        "detune_factor": DETUNE_FACTOR if kind == "recommend with detuning" else None,
+        "detune_rate": DETUNE_RATE if kind == "recommend with detuning" else None,
     }
 
 
@@ -198,9 +200,11 @@ def verdict_lines(
     per-state shares)."""
     lines = [f"  VERDICT (from the log alone): {v['text']}"]
     if v["verdict"] == "recommend with detuning":
+        rate = v.get("detune_max_rate")
+        given = " ".join(f"{r:.4g}" for r in rate) if rate else "<half the logged rates>"
         lines.append(
-            f"    start detuned: algo.mpc.move_penalty x{DETUNE_FACTOR:g} for a learned MPC, "
-            "the export's rate limit halved for a network policy, until the plan's coils are in"
+            f"    start detuned: flatness-export <run> --max-rate {given} (the rate limit at "
+            f"{100 * DETUNE_RATE:.0f} % of the logged one) until the plan's coils are in"
         )
     for step in v["plan"]:
         lines.append(

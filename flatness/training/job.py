@@ -192,6 +192,9 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
         agent.updater,
         (final, curve_pi, trace_info),
     )
+    if (summary.get("verdict") or {}).get("detune_rate") and limits:
+        rate = [r * summary["verdict"]["detune_rate"] for r in limits["max_rate"]]
+        summary["verdict"]["detune_max_rate"] = rate  # the detuned export's rate limit
     summary["seconds"] = {"total": time.perf_counter() - job.t_start, "training": train_seconds}
     run.write_json(SUMMARY, summary)
     close_logger(job.logger)
