@@ -56,7 +56,12 @@ class Evaluator(ModelBench):
         return pi_return(env, self.params.horizon, pi_seed=self.params.seed, **self.pi_kwargs)
 
     def final(
-        self, policy: Any, clone: Any = None, limited: Any = None, teacher: Any = None
+        self,
+        policy: Any,
+        clone: Any = None,
+        limited: Any = None,
+        teacher: Any = None,
+        detuned: Any = None,
     ) -> tuple[dict[str, Any], dict[str, torch.Tensor], float | None]:
         """The final comparison: ``(results, traces, the PI's return on the curve's
         episodes)``. Results per env (``pnn``, ``plant``) and protocol (``steady``: the
@@ -71,7 +76,9 @@ class Evaluator(ModelBench):
         with the rate limit its export runs with, scored in steady rolling on the plant
         beside it (``final.plant.steady.baselines.policy_rate_limited``). ``teacher``: the
         controller a distilled policy learned from (``algo.teacher``), scored there too, and
-        the policy against it (``final.plant.steady.versus.teacher``)."""
+        the policy against it (``final.plant.steady.versus.teacher``). ``detuned``: the
+        policy with the detuned start's rate limit (:data:`flatness.evaluation.verdict.
+        DETUNE_RATE` of the export's), on the plant beside it (``policy_detuned``)."""
         p = self.params
         final: dict[str, Any] = {"protocol": p.protocol}
         in_model, tr = paper.in_model(self, policy)
@@ -100,7 +107,7 @@ class Evaluator(ModelBench):
         if self.mill is not None and p.plant:
             plant_paper, tr = paper.on_plant(self, policy)
             traces.update({f"plant_{k}": v for k, v in tr.items()})
-            plant_steady, tr = steady.on_plant(self, policy, limited, teacher, log_tuned)
+            plant_steady, tr = steady.on_plant(self, policy, limited, teacher, log_tuned, detuned)
             traces.update({f"plant_steady_{k}": v for k, v in tr.items()})
             final["plant"] = {"steady": plant_steady, "paper": plant_paper}
         if p.fqe and self.history is not None and self.steady_pool is not None:

@@ -195,6 +195,7 @@ def on_plant(
     limited: Any = None,
     teacher: Any = None,
     log_tuned: float | None = None,
+    detuned: Any = None,
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling on the true plant: every controller takes over from the factory PI's
     head end on the same coils with the same random numbers, beside the yardsticks
@@ -202,7 +203,8 @@ def on_plant(
     policy as its export runs it (with its rate limit, from the handover on); given
     ``teacher`` (the controller a distilled policy learned from, physical units), the
     teacher beside them and the policy against it (``versus.teacher``); given ``log_tuned``,
-    the integral controller of that gain (:func:`log_tuned_integral`)."""
+    the integral controller of that gain (:func:`log_tuned_integral`); given ``detuned``, the
+    policy as a detuned start exports it (half the rate limit), from the handover on."""
     p = bench.params
     params = bench.pi_params if bench.pi_params is not None else PIParams()
     kw = bench.pi_kwargs
@@ -211,6 +213,8 @@ def on_plant(
     )
     if limited is not None:  # the policy as its export runs it, from the handover on
         baselines["policy_rate_limited"] = lambda env: AsExported(limited)
+    if detuned is not None:
+        baselines["policy_detuned"] = lambda env: AsExported(detuned)
     if teacher is not None:
         baselines["teacher"] = lambda env: teacher
     return steady_comparison(

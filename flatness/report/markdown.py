@@ -310,6 +310,9 @@ def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
         if "plant_policy_rate_limited_mean_1" in g:
             limited = [g[f"plant_policy_rate_limited_mean_{i + 1}"].mean() for i in range(n)]
             md.append(_md_row(f"{name}, with the export's rate limit", limited))
+        if "plant_policy_detuned_mean_1" in g:
+            detuned = [g[f"plant_policy_detuned_mean_{i + 1}"].mean() for i in range(n)]
+            md.append(_md_row(f"{name}, detuned (half that rate limit)", detuned))
         if "plant_gap_closed_1" in g:
             gap = [g[f"plant_gap_closed_{i + 1}"].mean() for i in range(n)]
             md.append(_md_row(f"{name}: gap closed", gap))

@@ -36,6 +36,7 @@ from flatness.data.limits import operating_limits
 from flatness.data.validate import report_lines
 from flatness.envs import steady_windows
 from flatness.evaluation import Evaluator
+from flatness.evaluation.verdict import DETUNE_RATE
 from flatness.models.evaluation import evaluation_model
 from flatness.models.mpc import MPCSpec
 from flatness.runs import (
@@ -175,8 +176,10 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
     info = policy_provenance(settings, run, job.meta, job.td)
     limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
     limited = agent.policy(limits["max_rate"]) if limits else None
+    # a detuned start, as the verdict may advise it: the export's rate limit halved
+    detuned = agent.policy([r * DETUNE_RATE for r in limits["max_rate"]]) if limits else None
     teacher = agent.teacher_policy()  # algo.teacher: the MPC beside its distilled actor
-    final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited, teacher)
+    final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited, teacher, detuned)
     if clone_note:
         final["clone_note"] = clone_note
     if traces:
@@ -193,7 +196,7 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
         (final, curve_pi, trace_info),
     )
     if (summary.get("verdict") or {}).get("detune_rate") and limits:
-        rate = [r * summary["verdict"]["detune_rate"] for r in limits["max_rate"]]
+        rate = [r * DETUNE_RATE for r in limits["max_rate"]]
         summary["verdict"]["detune_max_rate"] = rate  # the detuned export's rate limit
     summary["seconds"] = {"total": time.perf_counter() - job.t_start, "training": train_seconds}
     run.write_json(SUMMARY, summary)

@@ -142,6 +142,7 @@ def _protocol_lines(
         "logged": "logged behaviour (same windows)",
         "clone": "behaviour clone (same episodes)",
         "policy_rate_limited": "policy, export's rate limit",
+        "policy_detuned": "policy, half that rate limit",
         "pi_quiet": "PI without operators/dither",
         "pi_retuned": "re-tuned PI",
         "integral_log_tuned": "integral, tuned from the log",
