@@ -149,7 +149,9 @@ def test_smoke_writes_the_documented_files_and_sql_improves(smoke):
         "pi_retuned",
         "oracle",
         "hold",
+        "integral_log_tuned",  # the simple controller, its gain chosen in the learned model
         "policy_rate_limited",  # the policy as its export runs it
+        "policy_detuned",  # ... at half that rate limit: a detuned start
     }
     assert len(steady["gap_closed"]) == 4 and steady["steps"] == [50, 190]
     logged = final["pnn"]["steady"]["baselines"]["logged"]  # the log's own controller
