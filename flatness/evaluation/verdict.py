@@ -160,8 +160,8 @@ def verdict(
         kind = "recommend"
         reason = f"every gain determined, better than {against} in every state"
     aim = [j for j in range(n) if spread[j] > params.plan_gain_spread]
-    if kind == "recommend" or not ident:
-        plan = []
+    if kind == "recommend" or not ident or not {"range", "coils"} <= set(ident):
+        plan = []  # (a figure from before the plan's inputs were measured: no plan)
     else:
         plan = logging_plan(ident, bad or loose or aim, params)
     text = kind if kind == "recommend" else f"{kind}: {reason}"
