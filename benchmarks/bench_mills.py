@@ -173,10 +173,12 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     )
     simple = [r["simple"] for r in rows if r["simple"] is not None]
     if simple:
-        med = [statistics.median(s[i] for s in simple) for i in range(len(simple[0]))]
+        # a state where the controller loses to the PI has no gain to share: left out
+        per_state = [[s[i] for s in simple if s[i] is not None] for i in range(len(simple[0]))]
+        med = [statistics.median(v) if v else None for v in per_state]
         print(
             "integral control tuned from the log gets (median over mills, per state) "
-            + " ".join(f"{100 * m:.0f}%" for m in med)
+            + " ".join("-" if m is None else f"{100 * m:.0f}%" for m in med)
             + " of the controller's gain over the PI on the plant"
         )
     print(" ".join(f"{name}={value}" for name, value in counts.items()))

@@ -76,7 +76,7 @@ def _documented(key: str, page: str) -> bool:
     backticks in the section of its group (``## `algo```; keys of groups without one in
     the top-level section)."""
     parts = key.split(".")
-    if key in page:
+    if re.search(rf"(?<![\w.]){re.escape(key)}(?![\w])", page):  # the whole name
         return True
     for i in range(1, len(parts)):
         parent = ".".join(parts[:i])
@@ -103,4 +103,5 @@ def test_the_configuration_check_names_a_renamed_key(tmp_path):
     assert _documented("eval.steady_horizon", page)
     assert not _documented("eval.steady_horizon_samples", page)
     assert not _documented("algo.loss.min_q_weights", page)
+    assert not _documented("eval.fqe_step", page)  # a prefix of eval.fqe_steps is not it
     assert _documented("data.mill.sensor_noise_sd", page)  # under data.mill.*

@@ -187,6 +187,25 @@ def test_the_ensemble_design_pays_for_what_its_members_disagree_on():
     torch.testing.assert_close(extra, cov, rtol=1e-4, atol=1e-6 * float(cov.abs().max()))
     eig = torch.linalg.eigvalsh(cov)
     assert eig.min() > -1e-9 * eig.max() and eig.max() > 0
+    # ... and so it moves less: from states with nothing pending (every member predicts the
+    # same error), the first-order gain -g·x = gᵀH⁻¹g of its move is smaller
+    n = 16
+    g_ = torch.Generator().manual_seed(7)
+    frames = torch.empty(n, window, 12)
+    frames[..., :4] = 0.3 * torch.randn(n, window, 4, generator=g_)
+    frames[..., 4:8] = frames[..., 8:] = LOW + 0.5 * (HIGH - LOW)
+    obs = frames.reshape(n, -1)
+    gains = []
+    for net in (ens, mean):
+        net.max_rate.copy_(HIGH - LOW)  # no rate box: the unconstrained move
+        with torch.no_grad():
+            err = net.predicted_error(obs)[0].double()
+            grad = torch.einsum("kbhf,khaf->ba", err, net.forced.double()) / (
+                err.shape[0] * err.shape[2] * 4
+            )
+            x = (net(obs).double() + 1) / 2 - 0.5  # the move, per unit of the range
+        gains.append(-(grad * x).sum(1))
+    assert (gains[0] <= gains[1] * (1 + 1e-4)).all() and (gains[0] < 0.99 * gains[1]).sum() > n // 2
     same = random_model(members=1, seed=5)
     agree = random_model(members=4, seed=5)
     agree.B.copy_(same.B.expand_as(agree.B))

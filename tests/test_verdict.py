@@ -3,8 +3,6 @@ cases with known answers, the logging plan's scaling law, the identifiability of
 never moves one actuator (the one case where the log truly cannot identify a gain), and the
 simple yardstick's tuning in the learned model."""
 
-import math
-
 import pytest
 import torch
 from helpers import build, compose_config
@@ -95,20 +93,42 @@ def test_the_model_finding_no_gain_in_one_state_or_leaving_the_data_means_do_not
 
 
 def test_the_logging_plan_scales_the_excitation_by_the_law_of_least_squares():
-    # spread 0.3 with independent sd 0.5 kN: three times the excitation on the same coils
+    root2 = 2**0.5  # a dither of level sd σ moves the setpoint by √2 σ per sample
+    # spread 0.3 with independent moves of sd 0.5 kN: three times the moves on the same coils
     (step,) = logging_plan(ident([0.05, 0.05, 0.3, 0.05]), [2], P)
-    assert step["sd"] == pytest.approx(1.5) and step["coils"] == 80
-    assert step["frac"] == pytest.approx(1.5 / 1000)
+    assert step["sd"] == pytest.approx(1.5 / root2) and step["coils"] == 80
+    assert step["frac"] == pytest.approx(1.5 / root2 / 1000)
     # twice the spread: twice the amplitude
     (twice,) = logging_plan(ident([0.05, 0.05, 0.6, 0.05]), [2], P)
-    assert twice["sd"] == pytest.approx(3.0) and twice["coils"] == 80
+    assert twice["sd"] == pytest.approx(2 * step["sd"]) and twice["coils"] == 80
     # beyond the largest dither (1 % of 40 kN = 0.4 kN) the rest comes from more coils:
-    # 0.1 kN x 0.8 / 0.1 = 0.8 kN needed, 0.4 given -> (0.8 / 0.4)^2 = 4 x the coils
+    # 0.1 kN x 0.8 / 0.1 / √2 = 0.566 kN needed, 0.4 given -> (0.566 / 0.4)^2 = 2 x the coils
     (capped,) = logging_plan(ident([0.05, 0.8, 0.05, 0.05]), [1], P)
-    assert capped["sd"] == pytest.approx(0.4) and capped["coils"] == 320
+    assert capped["sd"] == pytest.approx(0.4) and capped["coils"] == 160
     # an actuator the log never moved: the largest dither on the log's coils, to check
     (never,) = logging_plan(ident([0.05, 0.05, None, 0.05], sd=(1, 0.1, 0.0, 0.001)), [2], P)
     assert never["sd"] == pytest.approx(10.0) and never["coils"] == 80
+
+
+def test_the_plan_covers_every_gain_not_determined_and_says_when_none_needs_dither():
+    v = verdict(ident([0.05, 0.3, 0.6, 0.15]), steady(), P)
+    assert v["verdict"] == "do not deploy" and v["unidentified"] == ["ir_bending_kN -> flatness_4"]
+    names = ["wr_bending_kN", "ir_bending_kN", "roll_tilt_mm"]
+    assert [step["actuator"] for step in v["plan"]] == names
+    v = verdict(ident([0.05] * 4), steady(upper=[-30, 0.0, -40, -20]), P)
+    assert v["verdict"] == "recommend with detuning" and v["plan"] == []
+    assert "no dither needed" in v["plan_note"]
+    assert any("no dither needed" in line for line in verdict_lines(v))
+
+
+def test_no_spread_or_no_interval_is_no_evidence():
+    # one elite, or members without bootstrap: no spread, whatever the gains read
+    v = verdict({**ident([0.0] * 4), "spread_measured": False}, steady(), P)
+    assert v["verdict"] == "do not deploy" and "spread is not measured" in v["reason"]
+    # no interval of the model's change: at best detuned
+    plain = {"mean_abs_change_pct": [-40.0, -50.0, -45.0, -30.0], "ood_warning": None}
+    v = verdict(ident([0.05] * 4), plain, P, "the mill's logged behaviour")
+    assert v["verdict"] == "recommend with detuning" and "not known" in v["reason"]
 
 
 def test_the_share_of_the_gain_the_simple_controller_gets():
@@ -119,7 +139,7 @@ def test_the_share_of_the_gain_the_simple_controller_gets():
     }
     share = simple_share(res)
     assert share[:2] == pytest.approx([0.8, 1.2])
-    assert math.isnan(share[2])  # the controller loses to the PI there: no gain to share
+    assert share[2] is None  # the controller loses to the PI there: no gain to share
     assert share[3] == pytest.approx(0.0)
     assert simple_share({"pi": {}, "policy": {}, "baselines": {}}) is None
 
@@ -172,9 +192,8 @@ def test_a_log_that_never_moves_an_actuator_does_not_identify_it(frozen):
     v = verdict(ident, steady(), P)  # however good the model finds the controller
     assert v["verdict"] == "do not deploy"
     assert v["unidentified"] == ["ir_bending_kN -> any sensor"]
-    assert v["plan"][0]["actuator"] == "ir_bending_kN" and v["plan"][0]["frac"] == pytest.approx(
-        0.01
-    )
+    (ir,) = [step for step in v["plan"] if step["actuator"] == "ir_bending_kN"]
+    assert ir["frac"] == pytest.approx(0.01) and "never moves" in ir["why"]
 
 
 def test_a_cached_model_s_identifiability_is_measured_again(frozen, monkeypatch):
@@ -197,15 +216,29 @@ def test_a_cached_model_s_identifiability_is_measured_again(frozen, monkeypatch)
 
 
 def test_the_simple_yardstick_takes_the_gain_the_model_scores_best(frozen):
+    """Each gain of the grid scored again by hand, the integral controller rolled in the
+    learned model from the same states with the same random numbers: the tuning's scores
+    are those, and it keeps the gain of the lowest."""
+    from flatness.evaluation.handover import Handover
+    from flatness.evaluation.rollout import closed_loop, env_target, flatness_stats
+    from flatness.evaluation.yardsticks import IntegralController
+
     td, meta, model, _, _, _ = frozen
     ep = EvalParams.from_dict({"steady_horizon": 120, "final_episodes": 32}, "eval")
     ev = Evaluator(model, td, meta, ep, PIParams(), None)
     grid = (0.03, 0.5, 1.6)
     gain, tuning = log_tuned_integral(ev, grid)
-    assert tuning["grid"] == list(grid) and len(tuning["mean_abs"]) == 3
-    assert gain == grid[int(torch.tensor(tuning["mean_abs"]).argmin())]
-    assert len(set(tuning["mean_abs"])) == 3  # each gain rolled: the scores differ
-    assert tuning["episodes"] == 8
+    by_hand = []
+    for g in grid:
+        env = ev.pnn_env(8, ep.seed + 1, steady=True)
+        ctrl = IntegralController(g, PIParams(), ev.pi_kwargs["bounds"], [0.0] * 4, 8)
+        rollout = closed_loop(
+            env, Handover(None, ctrl, 0, lambda e=env: ev.logged_setpoints(e)), 120
+        )
+        by_hand.append(flatness_stats(rollout, env_target(env))["mean_abs_all"])
+    assert tuning["mean_abs"] == pytest.approx(by_hand, rel=1e-5)
+    assert gain == grid[int(torch.tensor(by_hand).argmin())]
+    assert len(set(tuning["mean_abs"])) == 3 and tuning["episodes"] == 8
 
 
 def test_a_mill_s_own_data_is_judged_against_its_own_controller():
@@ -227,3 +260,11 @@ def test_a_mill_s_own_data_is_judged_against_its_own_controller():
     v = run_verdict(ident([0.05] * 4), {**final, "pi": FACTORY_PI}, settings)
     assert v["verdict"] == "recommend"
     assert run_verdict(None, final, settings) is None  # no offset-free model: no verdict
+    # no clone (eval.clone_steps=0): the logged behaviour, which has no interval
+    no_clone = steady()
+    no_clone.update(
+        policy={"mean_abs": [0.5] * 4}, baselines={"logged": {"mean_abs": [1.0, 1.0, 0.4, 1.0]}}
+    )
+    v = run_verdict(ident([0.05] * 4), {"pi": GENERIC_PI, "pnn": {"steady": no_clone}}, settings)
+    assert v["verdict"] == "do not deploy"
+    assert "no better than the mill's logged behaviour in state 3" in v["reason"]

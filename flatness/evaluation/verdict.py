@@ -36,7 +36,7 @@ Example:
     >>> v["verdict"], v["unidentified"]
     ('do not deploy', ['b -> flatness_4'])
     >>> v["plan"][0]["actuator"], round(v["plan"][0]["sd"], 3), v["plan"][0]["coils"]
-    ('b', 0.01, 4860)
+    ('b', 0.01, 2430)
 """
 
 from __future__ import annotations
@@ -81,12 +81,14 @@ def logging_plan(
 ) -> list[dict[str, Any]]:
     """What to log so that the gains of ``actuators`` (indices) are determined to
     ``plan_gain_spread``: per actuator a white (or PRBS) dither of standard deviation ``sd``
-    (its unit; ``frac`` of its range) on ``coils`` coils. The spread of a least-squares gain
-    scales as 1 / (excitation sd · √coils): the log's own independent excitation scaled up
-    on as many coils as the log has, or, where that would take more than
-    ``plan_dither_frac`` of the range, that much on proportionally more coils. An actuator
-    the log never moved gets ``plan_dither_frac`` of its range on the log's coils, to be
-    checked by fitting again."""
+    on its setpoint (its unit; ``frac`` of its range) on ``coils`` coils. The spread of a
+    least-squares gain scales as 1 / (excitation · √coils): the log's own independent
+    excitation (``independent_sd``, of the moves per sample) scaled up on as many coils as
+    the log has, or, where that would take a dither above ``plan_dither_frac`` of the range,
+    that much on proportionally more coils. A white dither of level sd σ moves the setpoint
+    by √2 σ per sample, so the level is the needed move / √2. An actuator the log never
+    moved gets ``plan_dither_frac`` of its range on the log's coils, to be checked by
+    fitting again."""
     plan = []
     for j in actuators:
         name, span = ident["actuators"][j], float(ident["range"][j])
@@ -96,7 +98,7 @@ def logging_plan(
         if math.isinf(rel) or have <= 0:
             sd, n, why = cap, coils, "the log never moves it independently of the feedback"
         else:
-            need = have * rel / params.plan_gain_spread
+            need = have * rel / params.plan_gain_spread / math.sqrt(2.0)  # a dither's level
             sd = min(need, cap)
             n = max(coils, math.ceil(coils * (need / sd) ** 2 - 1e-9))
             why = f"its gain's spread {100 * rel:.1f} % -> {100 * params.plan_gain_spread:.0f} %"
@@ -113,6 +115,54 @@ def logging_plan(
     return plan
 
 
+def _kind(
+    ident: dict[str, Any] | None, steady: dict[str, Any], params: VerdictParams, against: str
+) -> tuple[str, str, list[str]]:
+    """``(verdict, reason, the unidentified pairs)`` by the rules of the module docstring."""
+    change = [float(c) for c in steady["mean_abs_change_pct"]]
+    worse = [i for i, c in enumerate(change) if not c < 0]
+    ci = (steady.get("ci95") or {}).get("mean_abs_change_pct")
+    # no interval (a mill's own data without its behaviour clone): no state is sure
+    upper = [float(hi) for _, hi in ci] if ci else [math.inf] * len(change)
+    unsure = [i for i, hi in enumerate(upper) if hi >= 0 and i not in worse]
+    states = lambda idx: ", ".join(str(i + 1) for i in idx)  # noqa: E731
+    if ident is None:
+        return "do not deploy", "no identifiability figure (model=offset_free gives it)", []
+    if ident.get("spread_measured") is False:
+        return (
+            "do not deploy",
+            "the gains' spread is not measured (model.offset_free: one elite, or "
+            "bootstrap=false): nothing tells how well the log determines them",
+            [],
+        )
+    n = len(ident["actuators"])
+    spread = [_spread(ident, j) for j in range(n)]
+    bad = [j for j in range(n) if spread[j] > params.verdict_gain_spread]
+    pairs = [f"{ident['actuators'][j]} -> {ident['gain_sensor'][j]}" for j in bad]
+    if bad:
+        return "do not deploy", f"the log does not identify {', '.join(pairs)}", pairs
+    if worse:
+        return (
+            "do not deploy",
+            f"the learned model finds the controller no better than {against} in state "
+            f"{states(worse)}",
+            [],
+        )
+    if steady.get("ood_warning"):
+        return "do not deploy", "its rollouts in the learned model leave the data", []
+    loose = [j for j in range(n) if spread[j] > params.detune_gain_spread]
+    parts = [
+        f"the gain of {ident['actuators'][j]} is loosely determined ({100 * spread[j]:.0f} %)"
+        for j in loose
+    ]
+    if unsure:
+        what = "reaches zero" if ci else "is not known (no behaviour clone)"
+        parts.append(f"the model's interval {what} in state {states(unsure)}")
+    if parts:
+        return "recommend with detuning", "; ".join(parts), []
+    return "recommend", f"every gain determined, better than {against} in every state", []
+
+
 def verdict(
     ident: dict[str, Any] | None,
     steady: dict[str, Any],
@@ -122,64 +172,39 @@ def verdict(
     """The verdict (module docstring) from the identifiability ``ident`` and the learned
     model's steady-rolling result ``steady`` (``final.pnn.steady``: the change against the
     PI, or for a mill's own data the change against ``against``, the behaviour clone of its
-    controller, with its interval and the out-of-data warning)."""
-    change = [float(c) for c in steady["mean_abs_change_pct"]]
-    upper = [float(hi) for _, hi in steady["ci95"]["mean_abs_change_pct"]]
-    worse = [i for i, c in enumerate(change) if not c < 0]
-    unsure = [i for i, hi in enumerate(upper) if hi >= 0 and i not in worse]
-    n = len(ident["actuators"]) if ident else 0
-    spread = [_spread(ident, j) for j in range(n)]
-    bad = [j for j in range(n) if spread[j] > params.verdict_gain_spread]
-    loose = [
-        j for j in range(n) if params.detune_gain_spread < spread[j] <= params.verdict_gain_spread
-    ]
-    pairs = [f"{ident['actuators'][j]} -> {ident['gain_sensor'][j]}" for j in bad]
-    ood = steady.get("ood_warning")
-    states = lambda idx: ", ".join(str(i + 1) for i in idx)  # noqa: E731
-    if ident is None:
-        kind, reason = "do not deploy", "no identifiability figure (model=offset_free gives it)"
-    elif bad:
-        kind, reason = "do not deploy", f"the log does not identify {', '.join(pairs)}"
-    elif worse:
-        kind = "do not deploy"
-        reason = (
-            f"the learned model finds the controller no better than {against} in state "
-            f"{states(worse)}"
-        )
-    elif ood:
-        kind, reason = "do not deploy", "its rollouts in the learned model leave the data"
-    elif loose or unsure:
-        kind = "recommend with detuning"
-        parts = [
-            f"the gain of {ident['actuators'][j]} is loosely determined ({100 * spread[j]:.0f} %)"
-            for j in loose
-        ]
-        parts += [f"the model's interval reaches zero in state {states(unsure)}"] if unsure else []
-        reason = "; ".join(parts)
-    else:
-        kind = "recommend"
-        reason = f"every gain determined, better than {against} in every state"
-    aim = [j for j in range(n) if spread[j] > params.plan_gain_spread]
-    if kind == "recommend" or not ident or not {"range", "coils"} <= set(ident):
-        plan = []  # (a figure from before the plan's inputs were measured: no plan)
-    else:
-        plan = logging_plan(ident, bad or loose or aim, params)
-    text = kind if kind == "recommend" else f"{kind}: {reason}"
+    controller, with its interval and the out-of-data warning). Every verdict but
+    ``recommend`` carries the logging plan of each actuator whose gain's spread is above
+    ``plan_gain_spread`` (none where every gain is determined that well: ``plan_note``)."""
+    kind, reason, pairs = _kind(ident, steady, params, against)
+    plan, note = [], None
+    if kind != "recommend" and ident and {"range", "coils"} <= set(ident):
+        n = len(ident["actuators"])
+        aim = [j for j in range(n) if _spread(ident, j) > params.plan_gain_spread]
+        plan = logging_plan(ident, aim, params)
+        if not plan:
+            note = (
+                f"every gain is determined to {100 * params.plan_gain_spread:.0f} %: no dither "
+                "needed; more coils of the same log narrow the model's intervals"
+            )
     return {
         "verdict": kind,
-        "text": text,
+        "text": kind if kind == "recommend" else f"{kind}: {reason}",
         "reason": reason,
         "unidentified": pairs,
         "plan": plan,
-        "model_change_pct": change,
+        "plan_note": note,
+        "model_change_pct": [float(c) for c in steady["mean_abs_change_pct"]],
         "detune_rate": DETUNE_RATE if kind == "recommend with detuning" else None,
     }
 
 
-def simple_share(steady: dict[str, Any], name: str = "integral_log_tuned") -> list[float] | None:
+def simple_share(
+    steady: dict[str, Any], name: str = "integral_log_tuned"
+) -> list[float | None] | None:
     """How much of the controller's gain over the PI the simple controller ``name`` (a
     baseline of ``steady``) already gets, per state: ``(PI - simple) / (PI - controller)``;
-    None without that baseline or where the controller does not beat the PI."""
+    None without that baseline, and None in a state where the controller does not beat the
+    PI (no gain to share; JSON has no NaN)."""
     base = (steady.get("baselines") or {}).get(name)
     if base is None:
         return None
@@ -188,7 +213,7 @@ def simple_share(steady: dict[str, Any], name: str = "integral_log_tuned") -> li
         steady["pi"]["mean_abs"], base["mean_abs"], steady["policy"]["mean_abs"], strict=True
     ):
         gain = pi - policy
-        out.append((pi - simple) / gain if gain > 0 else math.nan)
+        out.append((pi - simple) / gain if gain > 0 else None)
     return out
 
 
@@ -204,8 +229,10 @@ def verdict_lines(
         given = " ".join(f"{r:.4g}" for r in rate) if rate else "<half the logged rates>"
         lines.append(
             f"    start detuned: flatness-export <run> --max-rate {given} (the rate limit at "
-            f"{100 * DETUNE_RATE:.0f} % of the logged one) until the plan's coils are in"
+            f"{100 * DETUNE_RATE:.0f} % of the logged one) until a fit on more coils confirms it"
         )
+    if v.get("plan_note"):
+        lines.append(f"    log: {v['plan_note']}")
     for step in v["plan"]:
         lines.append(
             f"    log: dither {step['actuator']} by sd {step['sd']:.4g} "
@@ -214,7 +241,7 @@ def verdict_lines(
         )
     for where, share in (shares or {}).items():
         if share is not None:
-            shown = " ".join(f"{100 * s:4.0f}%" if math.isfinite(s) else "   -" for s in share)
+            shown = " ".join("   -" if s is None else f"{100 * s:4.0f}%" for s in share)
             lines.append(
                 f"    integral control tuned from the log gets {shown} of the controller's "
                 f"gain per state {where}"

@@ -397,7 +397,8 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
       (``|gain| · independent_sd``) against the disturbance's one-step standard deviation
       there (``disturbance_sd``, per sensor: the model's innovation, the elites' mean).
 
-    ``coils``: the train coils the spread was resampled from.
+    ``coils``: the train coils the spread was resampled from; ``spread_measured``: whether
+    there is a spread at all (more than one elite, each on its own bootstrap resample).
     """
     p = model.params
     s = series(train, meta, model.actual)
@@ -439,4 +440,5 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
         "disturbance_sd": noise.tolist(),
         "excitation_snr": snr.tolist(),
         "coils": int(torch.unique(s.coil[rows]).numel()),
+        "spread_measured": bool(len(gains) > 1 and p.bootstrap),
     }

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from flatness.evaluation import disagreement_reference, generic_pi
+from flatness.evaluation.statistics import percent_change
 from flatness.evaluation.verdict import simple_share, verdict, verdict_lines
 from flatness.runs import (
     Metrics,
@@ -85,6 +86,13 @@ def run_verdict(
     if generic_pi(final) and clone is not None:  # a mill's own data: against its controller
         versus = {**clone, "ood_warning": steady.get("ood_warning")}
         out = verdict(ident, versus, settings.eval.verdict, "the mill's controller (its clone)")
+    elif generic_pi(final):  # no clone: the logged behaviour, without an interval
+        logged = steady["baselines"]["logged"]["mean_abs"]
+        versus = {
+            "mean_abs_change_pct": percent_change(steady["policy"]["mean_abs"], logged),
+            "ood_warning": steady.get("ood_warning"),
+        }
+        out = verdict(ident, versus, settings.eval.verdict, "the mill's logged behaviour")
     else:
         out = verdict(ident, steady, settings.eval.verdict)
     out["simple_share"] = {"model": simple_share(steady)}
