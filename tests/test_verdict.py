@@ -142,6 +142,12 @@ def test_the_share_of_the_gain_the_simple_controller_gets():
     assert share[2] is None  # the controller loses to the PI there: no gain to share
     assert share[3] == pytest.approx(0.0)
     assert simple_share({"pi": {}, "policy": {}, "baselines": {}}) is None
+    # the verdict's lines show the shares it holds, where they were measured
+    v = verdict(ident([0.05] * 4), steady(), P)
+    v["simple_share"] = {"model": share, "plant": [0.5, 1.0, 0.9, 0.7]}
+    lines = verdict_lines(v, "in the offset-free model")
+    assert any("80%  120%    -    0%" in x and "in the offset-free model" in x for x in lines)
+    assert any("50%  100%   90%   70%" in x and "on the true plant" in x for x in lines)
 
 
 def test_the_thresholds_are_checked_in_order():

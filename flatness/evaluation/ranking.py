@@ -33,6 +33,7 @@ from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, nex
 from flatness.evaluation.yardsticks import (  # noqa: F401 (IntegralController re-exported)
     INTEGRAL_GAINS,
     IntegralController,
+    integral,
     quiet_pi_params,
     retuned_pi_params,
 )
@@ -103,9 +104,7 @@ def default_zoo(pi: PIParams, mill: Any, dt: float, bounds, seed: int) -> dict[s
     if mill is not None:
         zoo["pi_retuned"] = _pi(retuned_pi_params(pi, mill), dt, bounds, seed)
     for g in INTEGRAL_GAINS:
-        zoo[f"integral_{g:g}"] = lambda env, g=g: IntegralController(
-            g, pi, bounds, env_target(env).tolist(), int(env.batch_size[0])
-        )
+        zoo[f"integral_{g:g}"] = integral(g, pi, bounds)
     return zoo
 
 

@@ -217,12 +217,10 @@ def simple_share(
     return out
 
 
-def verdict_lines(
-    v: dict[str, Any], shares: dict[str, list[float] | None] | None = None
-) -> list[str]:
+def verdict_lines(v: dict[str, Any], model: str = "in the learned model") -> list[str]:
     """The verdict as the summary prints it: the verdict, the logging plan and how much of
-    the gain the simple controller tuned from the log already gets (``shares``: where ->
-    per-state shares)."""
+    the gain the simple controller tuned from the log already gets (``v["simple_share"]``,
+    in the learned model, named ``model``, and on the true plant)."""
     lines = [f"  VERDICT (from the log alone): {v['text']}"]
     if v["verdict"] == "recommend with detuning":
         rate = v.get("detune_max_rate")
@@ -239,11 +237,12 @@ def verdict_lines(
             f"({100 * step['frac']:.2f} % of its range) on {step['coils']} coils "
             f"({step['why']}; its effect on {step['sensor']})"
         )
-    for where, share in (shares or {}).items():
+    names = {"model": model, "plant": "on the true plant"}
+    for where, share in (v.get("simple_share") or {}).items():
         if share is not None:
             shown = " ".join("   -" if s is None else f"{100 * s:4.0f}%" for s in share)
             lines.append(
                 f"    integral control tuned from the log gets {shown} of the controller's "
-                f"gain per state {where}"
+                f"gain per state {names[where]}"
             )
     return lines

@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from flatness import schema
 from flatness.evaluation.handover import HoldSetpoints
 from flatness.evaluation.rollout import env_target, factory_pi
-from flatness.plant.mill import legendre_basis
+from flatness.plant.mill import COMPONENT_NAMES, legendre_basis
 from flatness.plant.pi import PIParams
 from flatness.plant.reference import OneStepMPC
 
@@ -102,7 +102,7 @@ class IntegralController(TensorDictModuleBase):
         k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)  # actuators x sensors
         for act, comp in pi.loops.items():
             j = schema.ACTION_NAMES.index(act)
-            c = ("tilt", "quadratic", "cubic", "quartic").index(comp)
+            c = COMPONENT_NAMES.index(comp)
             k[j] = s_inv[c] / eff[c, j]
         self.k = k
         self.low, self.high = schema.action_bounds(bounds)

@@ -412,7 +412,8 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
     resid = target - x @ coef
     bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
     span = torch.tensor([bounds[n][1] - bounds[n][0] for n in schema.ACTION_NAMES]).double()
-    moving = target.std(0) > 1e-9 * span  # an actuator that never moves determines nothing
+    move_sd = target.std(0)
+    moving = move_sd > 1e-9 * span  # an actuator that never moves determines nothing
     share = torch.where(moving, resid.var(0) / target.var(0).clamp_min(1e-30), 0.0)
     indep = torch.where(moving, resid.std(0), 0.0)
     gains = model.steady_gains(model.elites).double()  # [K, sensors, actuators]
@@ -429,7 +430,7 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
         "independent_share": share.tolist(),
         "independent_sd": indep.tolist(),
         "independent_frac": (indep / span).tolist(),
-        "move_sd": target.std(0).tolist(),
+        "move_sd": move_sd.tolist(),
         "range": span.tolist(),
         "gain_sensor": [
             schema.FLATNESS_NAMES[int(i)] if m else "any sensor"

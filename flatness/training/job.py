@@ -177,7 +177,8 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
     limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
     limited = agent.policy(limits["max_rate"]) if limits else None
     # a detuned start, as the verdict may advise it: the export's rate limit halved
-    detuned = agent.policy([r * DETUNE_RATE for r in limits["max_rate"]]) if limits else None
+    detuned_rate = [r * DETUNE_RATE for r in limits["max_rate"]] if limits else None
+    detuned = agent.policy(detuned_rate) if limits else None
     teacher = agent.teacher_policy()  # algo.teacher: the MPC beside its distilled actor
     final, traces, curve_pi = evaluator.final(agent.policy(), clone, limited, teacher, detuned)
     if clone_note:
@@ -196,8 +197,7 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
         (final, curve_pi, trace_info),
     )
     if (summary.get("verdict") or {}).get("detune_rate") and limits:
-        rate = [r * DETUNE_RATE for r in limits["max_rate"]]
-        summary["verdict"]["detune_max_rate"] = rate  # the detuned export's rate limit
+        summary["verdict"]["detune_max_rate"] = detuned_rate  # the detuned export's limit
     summary["seconds"] = {"total": time.perf_counter() - job.t_start, "training": train_seconds}
     run.write_json(SUMMARY, summary)
     close_logger(job.logger)

@@ -73,8 +73,8 @@ def run_verdict(
     ident: dict[str, Any] | None, final: dict[str, Any], settings: RunSettings
 ) -> dict[str, Any] | None:
     """The verdict from the log (:func:`flatness.evaluation.verdict.verdict`) on the run's
-    steady rolling in the offset-free model, with how much of the controller's gain the PI
-    tuned from the log already gets (``simple_share``: in the model, and on the plant where
+    steady rolling in the offset-free model, with how much of the controller's gain integral
+    control tuned from the log already gets (``simple_share``: in the model, and on the plant where
     the data is the simulated mill); for a mill's own data, the controller against the
     behaviour clone of the mill's controller instead of the tool's generic PI; None where the
     run has no steady result in the offset-free model (the PNN ranks controllers unlike the
@@ -285,13 +285,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     if "note" in final:
         lines.append(f"  {final['note']}")
     lines += _model_warnings(final, pi_name)
-    v = summary.get("verdict")
-    if v is not None:
-        shares = {
-            {"model": model, "plant": "on the true plant"}[k]: share
-            for k, share in v.get("simple_share", {}).items()
-        }
-        lines += verdict_lines(v, shares)
+    if summary.get("verdict") is not None:
+        lines += verdict_lines(summary["verdict"], model)
     lines.append(
         f"  run dir {summary['run_dir']}: config.yaml, metrics.csv, policy.pt, "
         "summary.json, eval_traces.npz, dataset.json, validation_report.json, "
