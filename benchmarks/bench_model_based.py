@@ -6,7 +6,7 @@
 Builds the embedded mill's history-MDP dataset (``mdp=history``, ``--coils`` coils) and its
 offset-free model in a temporary cache, then times, in one process and alternating in
 blocks of 250 updates (so that both see the same machine), ``--updates`` training steps of
-``algo=<algo>`` and of ``algo=mopo_<algo>`` (``conf/algo/mopo_<algo>.yaml``: half of each
+``algo=<algo>`` and of ``algo=mopo_<algo>`` (``flatness/conf/algo/mopo_<algo>.yaml``: half of each
 batch from model rollouts refreshed every 250 updates), each step a sample and an update
 as the training loop makes it, the rollouts' refreshes included. Target: model-based
 >= 50 % of the model-free updates/s.

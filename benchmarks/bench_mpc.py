@@ -5,7 +5,7 @@
 
 Builds the recommended configuration's dataset (``experiment=recommended``: the embedded mill,
 ``mdp=history`` with 28 frames) in a temporary cache, fits its offset-free model, designs the
-MPC (``conf/algo/mpc.yaml``) and times, with ``torch.set_num_threads(1)``, one call per
+MPC (``flatness/conf/algo/mpc.yaml``) and times, with ``torch.set_num_threads(1)``, one call per
 sample on logged test-coil observations:
 
 * ``mpc``: the bare module (prediction, disturbance forecast, bounded QP);
@@ -16,7 +16,7 @@ sample on logged test-coil observations:
 
 Beside it, in the same run on the same observations, the MPC distilled into SQL's actor
 (``experiment=recommended_sql``): its policy file given by ``--distilled``, or else a network of
-the shape ``conf/algo/mpc_sql.yaml`` trains (its weights untrained: they do not change the
+the shape ``flatness/conf/algo/mpc_sql.yaml`` trains (its weights untrained: they do not change the
 time of a call), exported the same two ways (``distilled torchscript``, ``distilled onnx``).
 
 It prints the median and the 99th percentile per call, and the design time.

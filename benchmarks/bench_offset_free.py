@@ -4,7 +4,7 @@
     python benchmarks/bench_offset_free.py [--coils 100] [--batch 1024] [--steps 250] [--repeat 3]
 
 The dataset is the embedded mill with ``--coils`` coils of 1000 samples and ``mdp=history``,
-built in a temporary cache; the fit uses ``conf/model/offset_free.yaml``. Rollouts:
+built in a temporary cache; the fit uses ``flatness/conf/model/offset_free.yaml``. Rollouts:
 ``env.rollout`` of ``--steps`` steps from logged mid-coil windows, TS1, holding a mid-range
 setpoint (the env alone); best of ``--repeat``.
 """

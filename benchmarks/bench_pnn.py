@@ -5,7 +5,7 @@ with a deterministic policy (target >= 5 * 10^5 env steps/s).
 
 The dataset is the embedded mill with ``--coils`` coils of 1000 steps (125 coils: 10^5
 train transitions), built in a temporary cache. The fit uses the defaults of
-``conf/model/pnn.yaml`` (early stopping included). Rollouts: ``env.rollout`` of ``--steps``
+``flatness/conf/model/pnn.yaml`` (early stopping included). Rollouts: ``env.rollout`` of ``--steps``
 steps, TS1 sampling, (a) a constant mid-range action (the env alone), (b) the 256x256 SQL
 actor in physical units (what evaluation runs); best of ``--repeat``.
 """

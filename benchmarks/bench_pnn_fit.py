@@ -8,7 +8,7 @@ The dataset is the embedded mill (``--coils`` coils, ``mdp=--mdp``), built in a 
 cache. Three references on the val coils, each a Gaussian with one variance per signal:
 ``N(0, 1)`` (the change's own train mean and STD: nothing learned), the least-squares linear
 predictor of the change from the PNN's inputs (fitted on the train coils) and the PNN of
-``conf/model/pnn.yaml`` fitted with ``--epochs`` epochs and no early stopping. The share of
+``flatness/conf/model/pnn.yaml`` fitted with ``--epochs`` epochs and no early stopping. The share of
 the change's variance each one explains is ``1 - exp(2 (NLL - NLL_N(0,1)))``.
 """
 

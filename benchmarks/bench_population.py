@@ -42,7 +42,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-ALPHAS = (1.5, 2.5, 3.5, 5.0, 10.0, 20.0, 30.0)  # Fig. 3(b), conf/experiment/paper_fig3b.yaml
+ALPHAS = (1.5, 2.5, 3.5, 5.0, 10.0, 20.0, 30.0)  # Fig. 3(b): experiment=paper_fig3b
 
 
 def _step(kind: str, members: int, hidden: int, transitions: int):

@@ -12,7 +12,7 @@ A training run (``flatness-train``; Hydra picks the directory) holds:
 ``eval_traces.npz``         the traced episodes of the final comparison
 ``dataset.json``            the dataset used: path, content hash, config key
 ``validation_report.json``  what validation found in the log
-``logs/``                   the TorchRL logger's files (``conf/logger``)
+``logs/``                   the TorchRL logger's files (``flatness/conf/logger``)
 ==========================  =============================================================
 
 A sweep directory holds one run directory per job and ``sweep_status.json``. Training

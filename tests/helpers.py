@@ -24,7 +24,7 @@ register_configs()
 
 
 def compose_config(cache_dir: str | Path, *overrides: str):
-    """``conf/config.yaml`` with ``overrides``, caching under ``cache_dir``."""
+    """``flatness/conf/config.yaml`` with ``overrides``, caching under ``cache_dir``."""
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose("config", overrides=[f"paths.cache_dir={cache_dir}", *overrides])
 

@@ -42,6 +42,7 @@ FLOORS = {
     "flatness.report": 7,
     "flatness.export": 7,
     "flatness.cli": 8,
+    "flatness.conf": 8,  # no code: the YAML the commands compose
 }
 GROUND = {"schema", "params", "cache", "runs"}  # the only modules loose at the top
 

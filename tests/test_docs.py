@@ -47,13 +47,15 @@ def test_readme_commands_are_the_ones_ci_runs():
 
 
 def _config_keys():
-    """Every key ``conf/`` sets, as ``(file, dotted key)``: a group's options under the
-    group's name, ``conf/config.yaml``'s at the top; experiments (which only set keys that
+    """Every key ``flatness/conf/`` sets, as ``(file, dotted key)``: a group's options under the
+    group's name, ``flatness/conf/config.yaml``'s at the top; experiments (which only set keys that
     exist elsewhere) and Hydra's launcher options left out."""
     import yaml
 
-    for path in sorted((ROOT / "conf").rglob("*.yaml")):
-        rel = path.relative_to(ROOT / "conf")
+    conf = ROOT / "flatness" / "conf"
+    assert (conf / "config.yaml").is_file(), conf  # an empty walk would check nothing
+    for path in sorted(conf.rglob("*.yaml")):
+        rel = path.relative_to(conf)
         if rel.parts[0] in ("hydra", "experiment", "experiment_data"):
             continue
         group = rel.parts[0] if len(rel.parts) > 1 else ""
@@ -98,7 +100,7 @@ def test_every_config_key_has_an_entry_on_the_configuration_page():
 
 
 def test_the_configuration_check_names_a_renamed_key(tmp_path):
-    """A key renamed in conf/ (here on a copy of the page's check) is reported by name."""
+    """A key renamed in flatness/conf/ (here on a copy of the page's check) is reported by name."""
     page = (ROOT / "docs" / "configuration.md").read_text()
     assert _documented("eval.steady_horizon", page)
     assert not _documented("eval.steady_horizon_samples", page)

@@ -1,7 +1,7 @@
 """Examples that cannot rot: every ``flatness-train``, ``flatness-data`` and
 ``flatness-model`` command line shown in the README and the manual composes against
-``conf/`` (a renamed key, group or option fails, naming the page, the line and the key), and
-``flatness-train``'s are checked as a run would check them; ``flatness-export`` and
+``flatness/conf/`` (a renamed key, group or option fails, naming the page, the line and the
+key), and ``flatness-train``'s are checked as a run would check them; ``flatness-export`` and
 ``flatness-report`` lines use only their commands' flags. The short ones run end to end: the
 ingestion lines on a generated log, the export lines on a short run, the ``--zoo`` example
 file through the ranking benchmark."""
@@ -56,10 +56,29 @@ def command_lines(page: Path) -> list[tuple[int, str, list[str]]]:
     return out
 
 
+def _user_config_dir(page: Path, args: list[str], tmp_path: Path) -> list[str]:
+    """``--config-dir DIR``: the page's YAML files of ``DIR`` (a ```yaml block whose first line
+    is ``# DIR/<file>.yaml``) written under ``tmp_path``, as the search-path override that
+    ``--config-dir`` makes; none without the flag."""
+    if "--config-dir" not in args:
+        return []
+    name = args[args.index("--config-dir") + 1]
+    blocks = re.findall(r"```yaml\n# (\S+\.yaml)\n(.*?)```", page.read_text(), re.S)
+    own = [(rel, text) for rel, text in blocks if rel.startswith(name.rstrip("/") + "/")]
+    assert own, f"{page.name}: --config-dir {name} but no ```yaml block of a file under it"
+    for rel, text in own:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    return [f"hydra.searchpath=[file://{tmp_path / name}]"]
+
+
 def _overrides(args: list[str]) -> list[str]:
     """A command line's Hydra overrides as one job of it: ``-m`` dropped, the first value of a
     sweep, placeholders (``seed=S``, ``data.path=FILE``, ``<a run dir>``) given a value."""
     out = []
+    args = list(args)
+    if "--config-dir" in args:  # a flag with a value (see _user_config_dir)
+        del args[args.index("--config-dir") : args.index("--config-dir") + 2]
     for arg in args:
         if arg in ("-m", "--multirun") or arg.startswith("--"):
             continue
@@ -90,7 +109,7 @@ def test_a_documented_command_line_composes(page, number, command, args, tmp_pat
     if command in HYDRA_APPS:
         if "--cfg" in args or "--help" in args:
             return
-        overrides = _overrides(args)
+        overrides = [*_user_config_dir(page, args, tmp_path), *_overrides(args)]
         register_configs()
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
             try:

@@ -561,7 +561,7 @@ def test_updates_on_the_mill_dataset_and_the_policy_stays_in_the_mills_range(tmp
 def test_unknown_algo_name():
     with pytest.raises(ConfigError, match="algo 'sqll' is not shipped; choose one of"):
         algo_defaults("sqll")
-    with pytest.raises(ConfigError, match="algo must be a mapping as in conf/algo/"):
+    with pytest.raises(ConfigError, match="algo must be a mapping as in flatness/conf/algo/"):
         make_loss("sql", STATS)  # no YAML is read below the commands
 
 

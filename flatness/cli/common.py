@@ -1,4 +1,4 @@
-"""What every command shares: Hydra's entry point on ``conf/config.yaml`` and one handler
+"""What every command shares: Hydra's entry point on ``flatness/conf/config.yaml`` and one handler
 of the errors a user can cause, with the exit codes of the README (2 a bad config or
 arguments, 3 bad data, 4 a numerical failure)."""
 
@@ -46,14 +46,14 @@ def user_errors(prog: str, files: bool = False) -> Iterator[None]:
 
 
 def hydra_command(task: Callable[[DictConfig], None]) -> Callable[[], None]:
-    """``task`` as a Hydra command on ``conf/config.yaml``, for a console script.
+    """``task`` as a Hydra command on ``flatness/conf/config.yaml``, for a console script.
 
     A config Hydra cannot compose (a typo in an override, an unknown key or group option)
     ends the command with exit code 2, as every other config error does, instead of
     Hydra's 1; a failure inside ``task`` keeps its own code.
     """
     # here, not at the top: flatness-report and flatness-export need no config schemas
-    from flatness.cli.config import CONF_DIR, register_configs
+    from flatness.cli.config import CONF_PACKAGE, register_configs
 
     register_configs()
     started = False
@@ -64,7 +64,7 @@ def hydra_command(task: Callable[[DictConfig], None]) -> Callable[[], None]:
         started = True
         task(cfg)
 
-    hydra_main = hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(run)
+    hydra_main = hydra.main(version_base="1.3", config_path=CONF_PACKAGE, config_name="config")(run)
 
     @functools.wraps(task)
     def command() -> None:

@@ -1,7 +1,7 @@
 """The configuration, at the edge: Hydra's schemas, the shipped configs, and the
 translation of a composed config into the checked settings the stages take.
 
-Hydra composes ``conf/`` on top of the dataclasses registered here, so an unknown key or a
+Hydra composes ``flatness/conf/`` on top of the dataclasses registered here, so an unknown key or a
 value of the wrong type is rejected with the key's name before any work starts; the
 parameter dataclasses (:class:`~flatness.plant.MillParams`, :class:`~flatness.plant.PIParams`,
 ...) then check the values themselves. Every default lives in the code, once. Below this
@@ -11,8 +11,8 @@ and :func:`model_settings_of` hand plain, checked objects down.
 
 from __future__ import annotations
 
+import importlib.resources
 from dataclasses import dataclass, field, make_dataclass
-from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -35,9 +35,11 @@ from flatness.plant.pi import PIParams
 from flatness.schema import ConfigError
 from flatness.training import LoggerSettings, RunSettings, ScheduleParams, read_settings
 
-# The Hydra configs beside the package (docs/architecture.md); an absolute path, so that the
-# console scripts find them whatever the working directory and the kind of install.
-CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+# The shipped Hydra configs, package data of flatness.conf: Hydra finds them as
+# ``CONF_PACKAGE`` whatever the working directory and the kind of install (a wheel, an
+# editable checkout); ``CONF_DIR`` is the same directory on disk, for reading one file.
+CONF_PACKAGE = "pkg://flatness.conf"
+CONF_DIR = str(importlib.resources.files("flatness.conf"))
 
 
 @dataclass
@@ -49,7 +51,7 @@ class SplitConfig:
 
 @dataclass
 class SyntheticDataConfig:
-    """``conf/data/synthetic.yaml``: the simulated mill under PI control."""
+    """``flatness/conf/data/synthetic.yaml``: the simulated mill under PI control."""
 
     source: str = "synthetic"
     num_coils: int = 100
@@ -69,7 +71,8 @@ _SPEC = HistorianSpec()
 
 @dataclass
 class HistorianDataConfig:
-    """``conf/data/historian.yaml``: a mill's own log files (see flatness.data.historian)."""
+    """``flatness/conf/data/historian.yaml``: a mill's own log files
+    (:mod:`flatness.data.historian`)."""
 
     source: str = "historian"
     path: str = MISSING
@@ -87,7 +90,7 @@ class HistorianDataConfig:
 
 @dataclass
 class MDPConfig:
-    """``conf/mdp/*.yaml``: how transitions are built from the log."""
+    """``flatness/conf/mdp/*.yaml``: how transitions are built from the log."""
 
     name: str = "paper"
     action: str = "absolute"  # or "increment": setpoint minus the previous setpoint
@@ -129,7 +132,7 @@ class TeacherConfig:
 
 @dataclass
 class AlgoConfig:
-    """``conf/algo/*.yaml``: a loss (``loss._target_`` + its options) and how to train it.
+    """``flatness/conf/algo/*.yaml``: a loss (``loss._target_`` + its options) and how to train it.
 
     :func:`flatness.objectives.read_algo` checks the values and knows, per loss class, which
     networks to build and which terms train what.
@@ -150,7 +153,7 @@ class AlgoConfig:
 
 @dataclass
 class MPCAlgoConfig:
-    """``conf/algo/mpc.yaml``: the learned-model predictive controller
+    """``flatness/conf/algo/mpc.yaml``: the learned-model predictive controller
     (:class:`~flatness.models.mpc.MPCParams`), designed from the offset-free model
     (``model.offset_free.*``), not trained."""
 
@@ -160,9 +163,9 @@ class MPCAlgoConfig:
 
 @dataclass
 class ModelConfig:
-    """``conf/model/pnn.yaml``: the PNN ensemble (:class:`~flatness.models.pnn.PNNParams`)
+    """``flatness/conf/model/pnn.yaml``: the PNN ensemble (:class:`~flatness.models.pnn.PNNParams`)
     and its quality report (:class:`~flatness.models.evaluation.QualitySettings`);
-    ``conf/model/offset_free.yaml``: the offset-free ensemble
+    ``flatness/conf/model/offset_free.yaml``: the offset-free ensemble
     (:class:`~flatness.models.offset_free.OffsetFreeParams`)."""
 
     name: str = "pnn"
@@ -222,8 +225,8 @@ def register_configs() -> None:
 
 
 def shipped_algo(name: str) -> dict[str, Any]:
-    """The shipped ``conf/algo/<name>.yaml`` as a plain mapping (no Hydra composition), e.g.
-    for :func:`flatness.objectives.build_algorithm` in a notebook."""
+    """The shipped ``flatness/conf/algo/<name>.yaml`` as a plain mapping (no Hydra
+    composition), e.g. for :func:`flatness.objectives.build_algorithm` in a notebook."""
     if name not in RECIPES:
         raise ConfigError(f"algo {name!r} is not shipped; choose one of {sorted(RECIPES)}")
     cfg = OmegaConf.to_container(OmegaConf.load(f"{CONF_DIR}/algo/{name}.yaml"), resolve=True)

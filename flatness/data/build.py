@@ -209,7 +209,7 @@ def dataset_request(
     dataset is built: a missing file is a :class:`DataError` then.)
     """
     resolved = schema.resolve_bounds(dict(bounds or {}))
-    # "???": a mandatory value Hydra was not given (``data.path`` of conf/data/historian.yaml)
+    # "???": a mandatory value Hydra was not given (``data.path`` of data=historian)
     data = dict(data)
     if data.get("source") == "historian" and data.get("path") in (None, "", "???"):
         raise ConfigError(

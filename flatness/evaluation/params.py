@@ -13,7 +13,7 @@ PROTOCOLS = ("steady", "paper")
 
 @dataclass
 class EvalParams(Params):
-    """``eval.*`` (``conf/eval/default.yaml``): how policies are evaluated."""
+    """``eval.*`` (``flatness/conf/eval/default.yaml``): how policies are evaluated."""
 
     episodes: int = 32  # E PNNEnv episodes per evaluation during training
     horizon: int = 50  # H steps per episode (the paper's evaluation episodes)

@@ -264,7 +264,7 @@ class ModelSettings:
 
 
 def read_model_config(model: Mapping[str, Any] | None) -> ModelSettings:
-    """Check ``model.*`` (a plain mapping as in ``conf/model/pnn.yaml``)."""
+    """Check ``model.*`` (a plain mapping as in ``flatness/conf/model/pnn.yaml``)."""
     model = dict(model or {})
     name = model.get("name", "pnn")
     if name not in MODELS:

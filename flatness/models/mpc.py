@@ -70,7 +70,7 @@ BOUNDS = ("logged", "table1")
 
 @dataclass
 class MPCParams(Params):
-    """``algo.mpc.*`` (``conf/algo/mpc.yaml``)."""
+    """``algo.mpc.*`` (``flatness/conf/algo/mpc.yaml``)."""
 
     horizon: int = 20  # [samples] prediction horizon
     move_penalty: float = 1.0  # weight of a full-range setpoint move against 1 I² of error
@@ -121,7 +121,8 @@ MPC_KEYS = ("name", "mpc")
 
 def read_mpc(algo: Any) -> MPCSpec | None:
     """The :class:`MPCSpec` of an algorithm config holding an ``mpc`` block (as
-    ``conf/algo/mpc.yaml``), else None (a loss to train: :func:`flatness.objectives.read_algo`)."""
+    ``flatness/conf/algo/mpc.yaml``), else None (a loss to train:
+    :func:`flatness.objectives.read_algo`)."""
     if isinstance(algo, MPCSpec):
         return algo
     if not isinstance(algo, Mapping) or "mpc" not in algo:

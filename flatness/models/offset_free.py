@@ -65,7 +65,7 @@ A = schema.N_ACTIONS
 
 @dataclass
 class OffsetFreeParams(Params):
-    """``model.offset_free.*`` (``conf/model/offset_free.yaml``)."""
+    """``model.offset_free.*`` (``flatness/conf/model/offset_free.yaml``)."""
 
     lags: int = 16  # input-change lags (samples) of the impulse response
     delay: int = 1  # [samples] input changes younger than this do not reach the flatness

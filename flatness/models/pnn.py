@@ -61,7 +61,7 @@ _PER_MEMBER = ("weights", "biases", "max_logvar", "min_logvar")  # state keys wi
 
 @dataclass
 class PNNParams(Params):
-    """``model.*`` (``conf/model/pnn.yaml``): the ensemble and how it is fitted."""
+    """``model.*`` (``flatness/conf/model/pnn.yaml``): the ensemble and how it is fitted."""
 
     ensemble_size: int = 7  # E members
     num_elites: int = 5  # K members used for prediction, best validation NLL

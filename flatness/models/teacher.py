@@ -51,7 +51,7 @@ ROLLOUTS = ("actor", "teacher")
 
 @dataclass
 class TeacherParams(WithMPCDesign):
-    """``algo.teacher.*`` (``conf/algo/mpc_sql.yaml``)."""
+    """``algo.teacher.*`` (``flatness/conf/algo/mpc_sql.yaml``)."""
 
     base: str = "mpc"  # mpc: the learned MPC of the train coils, as algo=mpc designs it
     rollouts: str = "actor"  # who acts in the model's rollouts: the actor (DAgger) or teacher

@@ -1,6 +1,6 @@
 """Losses: :class:`SQLLoss` and the baselines built on the same networks.
 
-``build_algorithm`` builds any of sql, td3bc, cql, iql, bc from its ``conf/algo`` mapping:
+``build_algorithm`` builds any of sql, td3bc, cql, iql, bc from its ``flatness/conf/algo`` mapping:
 the loss (``make_loss``) and the ``Updater`` that holds the optimisers and the policy delay
 (``make_updater``), see :mod:`.recipes` (the recipes, the config) and :mod:`.updater` (the
 update itself). FQE (:mod:`.fqe`) values a fixed policy on the log; model-based offline RL

@@ -59,7 +59,7 @@ KEYS = (
 
 @dataclass
 class ModelBasedParams(Params):
-    """``algo.model_based.*`` (``conf/algo/mopo_sql.yaml``)."""
+    """``algo.model_based.*`` (``flatness/conf/algo/mopo_sql.yaml``)."""
 
     rollout_length: int = 5  # [steps] of each model rollout
     penalty: float = 1.0  # λ of r − λ·u, u the model's disagreement [I]

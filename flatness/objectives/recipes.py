@@ -23,7 +23,7 @@ iql        torchrl IQLLoss         critic: loss_qvalue; value: loss_value;  none
 bc         torchrl BCLoss          actor: loss_bc                          none
 =========  ======================  ======================================  ==============
 
-An algorithm is described by a mapping (``conf/algo/<name>.yaml``)::
+An algorithm is described by a mapping (``flatness/conf/algo/<name>.yaml``)::
 
     name: sql
     loss: {_target_: flatness.objectives.SQLLoss, num_qvalue_nets: 4, alpha: 20.0, ...}
@@ -229,13 +229,14 @@ def recipe_for(loss_class: type) -> Recipe:
 
 
 def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
-    """Check an algorithm config (a mapping as in ``conf/algo/``) once; an
+    """Check an algorithm config (a mapping as in ``flatness/conf/algo/``) once; an
     :class:`AlgoSpec` passes through unchanged."""
     if isinstance(algo, AlgoSpec):
         return algo
     if not isinstance(algo, Mapping | DictConfig):
         raise ConfigError(
-            f"algo must be a mapping as in conf/algo/ (got {type(algo).__name__} {algo!r}); "
+            f"algo must be a mapping as in flatness/conf/algo/ "
+            f"(got {type(algo).__name__} {algo!r}); "
             "a shipped one by name: flatness.cli.config.shipped_algo(name)"
         )
     cfg = _plain(algo)

@@ -30,7 +30,7 @@ The whole algorithm is this file, read top to bottom:
   ``TD3BCLoss``'s (policy noise 0.2, noise clip 0.5, the smooth-L1 critic loss, target
   networks for actor and critics), so ``SQLLoss(actor, critic, num_qvalue_nets=2,
   alpha=2.5, actor_q_aggregation="first")`` is ``TD3BCLoss(actor, critic)`` with its own
-  defaults. The paper's squared-error critic loss is set in ``conf/algo/sql.yaml``.
+  defaults. The paper's squared-error critic loss is set in ``flatness/conf/algo/sql.yaml``.
 
 The critics are held as stacked functional parameters (leading dim N). For the networks of
 :mod:`flatness.models.networks` they are evaluated straight from those parameters with one
@@ -90,7 +90,7 @@ class SQLLoss(LossModule):
         noise_clip (float): the noise is clipped to ``[-noise_clip, noise_clip]``. Default 0.5.
         loss_function (str): critic regression loss, ``"smooth_l1"`` (default, as
             ``TD3BCLoss``), ``"l2"`` (the paper's squared error, which
-            ``conf/algo/sql.yaml`` sets) or ``"l1"``.
+            ``flatness/conf/algo/sql.yaml`` sets) or ``"l1"``.
         actor_q_aggregation (str): what the actor maximises: ``"mean"`` over the critics
             (SQL, default), ``"min"`` over them, or ``"first"`` critic only (TD3+BC).
         bc_anchor (str): what the behaviour-cloning term pulls the actor's action towards:

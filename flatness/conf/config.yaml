@@ -11,8 +11,8 @@ defaults:
   - eval: default
   - logger: csv
   - _self_
-  - experiment: null   # conf/experiment/<name>.yaml, e.g. experiment=paper_fig3b (a name not there: an error)
-  # an experiment's settings for one data source: conf/experiment_data/<experiment>_<data>.yaml
+  - experiment: null   # flatness/conf/experiment/<name>.yaml, e.g. experiment=paper_fig3b (a name not there: an error)
+  # an experiment's settings for one data source: flatness/conf/experiment_data/<experiment>_<data>.yaml
   - optional experiment_data: ${experiment}_${data}
 
 # Seeds training and evaluation. The dataset (data.seed) and the evaluation model

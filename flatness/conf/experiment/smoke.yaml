@@ -4,7 +4,7 @@
 defaults:
   - override /logger: csv
 
-# the small simulated mill: conf/experiment_data/smoke_synthetic.yaml (data=synthetic only)
+# the small simulated mill: flatness/conf/experiment_data/smoke_synthetic.yaml (data=synthetic only)
 model:
   pnn:
     max_epochs: 5

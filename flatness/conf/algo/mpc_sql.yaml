@@ -27,7 +27,7 @@ model_based:
 teacher:
   base: mpc             # the learned MPC of the train coils, as algo=mpc designs it
   rollouts: actor       # actor: the model's rollouts follow the actor (DAgger); teacher: the MPC
-  mpc:                  # as conf/algo/mpc.yaml
+  mpc:                  # as flatness/conf/algo/mpc.yaml
     horizon: 20
     move_penalty: 1.0
     members: ensemble
