@@ -8,7 +8,6 @@ import io
 import subprocess
 import sys
 import tokenize
-import warnings
 from pathlib import Path
 
 import pytest
@@ -252,34 +251,12 @@ def test_the_class_size_counts_code_not_docstrings():
     assert code == {1, 8}
 
 
-@pytest.mark.parametrize(
-    "old, new, name",
-    [
-        ("flatness.evaluate", "flatness.evaluation", "steady_comparison"),
-        ("flatness.pipeline", "flatness.training", "read_settings"),
-        ("flatness.pipeline", "flatness.training.job", "open_dataset"),
-        ("flatness.population", "flatness.training.population", "train_population"),
-        ("flatness.objectives.population", "flatness.training.population", "Population"),
-        ("flatness.policy", "flatness.training.policy", "load_policy"),
-        ("flatness.ood", "flatness.evaluation.ood", "ood_verdict"),
-        ("flatness.ranking", "flatness.evaluation.ranking", "default_zoo"),
-        ("flatness.cli.population", "flatness.training.population", "groups_of"),
-    ],
-)
-def test_a_moved_module_still_imports_with_a_warning_naming_where_it_went(
-    monkeypatch, old, new, name
-):
-    monkeypatch.delitem(sys.modules, old, raising=False)
-    with pytest.warns(FutureWarning, match=f"{old} has moved: ") as caught:
-        module = importlib.import_module(old)
-    assert new in str(caught[0].message)  # the warning says where to import from
-    assert getattr(module, name) is getattr(importlib.import_module(new), name)
-    assert name in module.__all__ or name.startswith("_")  # ``from old import *`` has it
-    with pytest.raises(AttributeError, match="no attribute"):
-        module.no_such_name  # noqa: B018
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        importlib.import_module(old)  # once imported, no second warning
+def test_an_old_module_path_does_not_import():
+    # no import hook keeps old paths alive: docs/architecture.md lists where things live
+    for old in ("flatness.pipeline", "flatness.evaluate", "flatness.policy"):
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(old)
+    assert not hasattr(importlib.import_module("flatness"), "MOVED")
 
 
 def test_the_launcher_plugin_stays_light_to_import():

@@ -31,7 +31,7 @@ from flatness.data.replay import GatherStorage, action_scaling, make_replay_buff
 from flatness.models import make_actor, make_critics, plan_of, run_plan
 from flatness.models.networks import Normalize, QValueNet
 from flatness.objectives import NonFiniteError, SQLLoss, make_loss, make_updater
-from flatness.objectives.recipes import ForeachSoftUpdate
+from flatness.objectives.updater import ForeachSoftUpdate
 
 STATS = {"mean": [0.5, -1.0, 2.0, 0.0], "std": [1.5, 0.5, 2.0, 1.0]}
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"

@@ -6,8 +6,7 @@ the policy delay (``RECIPES``); the trainer is then the same for every algorithm
 batch, call :meth:`Updater.update`. This module reads the algorithm config and builds the
 loss and its updater; the update machinery itself (:class:`Updater`, :class:`NonFiniteError`,
 :class:`ForeachSoftUpdate`, the :class:`Group` and :class:`Recipe` records, the settings
-:class:`OptimSettings` and :class:`UpdateParams`) is in :mod:`flatness.objectives.updater`,
-and importable from here too.
+:class:`OptimSettings` and :class:`UpdateParams`) is in :mod:`flatness.objectives.updater`.
 
 =========  ======================  ======================================  ==============
 algorithm  loss class              optimiser groups (terms → parameters)   delayed
@@ -66,18 +65,7 @@ from flatness.models.residual import ResidualParams, make_residual_actor
 from flatness.models.teacher import TeacherParams
 from flatness.objectives.model_based import ModelBasedParams
 from flatness.objectives.sql import SQLLoss
-from flatness.objectives.updater import (  # the update machinery, importable from here too
-    ForeachSoftUpdate,
-    Group,
-    NonFiniteError,
-    OptimSettings,
-    Recipe,
-    UpdateParams,
-    Updater,
-)
-from flatness.objectives.updater import _all_finite as _all_finite  # re-exported, as before
-from flatness.objectives.updater import _finite_grads as _finite_grads
-from flatness.objectives.updater import _fusable as _fusable
+from flatness.objectives.updater import Group, OptimSettings, Recipe, UpdateParams, Updater
 from flatness.schema import ConfigError
 
 __all__ = [
@@ -85,13 +73,6 @@ __all__ = [
     "RECIPES",
     "SETTING_KEYS",
     "AlgoSpec",
-    "ForeachSoftUpdate",
-    "Group",
-    "NonFiniteError",
-    "OptimSettings",
-    "Recipe",
-    "UpdateParams",
-    "Updater",
     "build_algorithm",
     "make_loss",
     "make_updater",

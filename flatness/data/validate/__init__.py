@@ -20,19 +20,10 @@ and the package's own modules (nothing above the data floor).
 
 from __future__ import annotations
 
-from flatness.data.validate.arrays import _as_object as _as_object
-from flatness.data.validate.arrays import _cat as _cat
-from flatness.data.validate.arrays import _concat as _concat
-from flatness.data.validate.arrays import _exact_copies as _exact_copies
-from flatness.data.validate.arrays import _removed_between as _removed_between
-from flatness.data.validate.arrays import _take as _take
 from flatness.data.validate.batch import CleanBatch
 from flatness.data.validate.cleaner import Cleaner
-from flatness.data.validate.formatting import _iso as _iso
-from flatness.data.validate.formatting import _shown as _shown
 from flatness.data.validate.formatting import format_time
 from flatness.data.validate.params import DESCRIPTION, POLICIES, ValidationParams
-from flatness.data.validate.params import _default_policy as _default_policy
 from flatness.data.validate.report import HINTS, Finding, Report, report_lines
 from flatness.data.validate.row_checks import SAMPLE
 from flatness.data.validate.units import unit_factor, unit_hint

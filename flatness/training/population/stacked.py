@@ -70,8 +70,8 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from flatness.objectives.recipes import NonFiniteError, Updater
 from flatness.objectives.sql import SQLLoss
+from flatness.objectives.updater import NonFiniteError, Updater
 from flatness.training.population.losses import PER_MEMBER, PopulationLosses
 
 __all__ = ["PER_MEMBER", "MemberRandom", "Population", "PopulationStep", "population_blocker"]
