@@ -29,7 +29,7 @@ from omegaconf import OmegaConf
 from flatness.cli.config import CONF_DIR, register_configs
 from flatness.models.evaluation import evaluation_model
 from flatness.runs import RunDir
-from flatness.training import Agent, design_mpc, read_settings
+from flatness.training import Agent, design_for_run, read_settings
 from flatness.training.job import open_dataset
 
 
@@ -58,7 +58,7 @@ def main() -> None:
         model, _, _ = evaluation_model(path, free.model, tmp, verbose=False, loaded=(td, meta))
         base = None
         if based.algo.residual is not None:
-            base = design_mpc(based, based.algo.residual.mpc, path, td, meta, progress=False)
+            base = design_for_run(based, based.algo.residual.mpc, path, td, meta, progress=False)
         agents = {
             names[0]: Agent.build(free, td, meta, model),
             names[1]: Agent.build(based, td, meta, model, base),

@@ -81,10 +81,10 @@ def main() -> None:
         run = RunDir(f"{tmp}/run")
         path, td, meta = open_dataset(settings, run, progress=False)
         t0 = time.perf_counter()
-        agent = MPCAgent.build(settings, path, td, meta, progress=False)
+        agent = MPCAgent.build(settings, path, td, meta, None, progress=False)
         print(f"model fit, its quality report and the MPC design: {time.perf_counter() - t0:.1f} s")
         t0 = time.perf_counter()
-        agent = MPCAgent.build(settings, path, td, meta, progress=False)
+        agent = MPCAgent.build(settings, path, td, meta, None, progress=False)
         print(f"MPC design from the cached model: {time.perf_counter() - t0:.2f} s")
         test = split_view(td, meta, "test")
         window = int(meta["mdp"]["history"])
@@ -114,7 +114,7 @@ def main() -> None:
             rows_in = list(zip(obs, prev, strict=True))
             with torch.no_grad():
                 cases = {
-                    "mpc": lambda x: agent.net(x[0]),
+                    "mpc": lambda x: agent.design.net(x[0]),
                     "policy": lambda x: policy(TensorDict({"observation": x[0]}, [len(x[0])])),
                     "torchscript": lambda x: scripted(x[0].numpy(), x[1].numpy()),
                 }
@@ -144,7 +144,7 @@ def _distilled_shape(settings, run, meta, td, agent):
     path = run / "distilled.pt"
     info = {"limits": _limits(settings, td, meta)}
     networks = {"hidden_sizes": hidden}
-    bounds = agent.low, agent.high
+    bounds = agent.design.low, agent.design.high
     save_policy(path, actor, "deterministic", networks, stats, *bounds, info, names)
     return path
 

@@ -15,8 +15,9 @@ import time
 import torch
 from torchrl.envs import InitTracker, TransformedEnv
 
+from flatness.controllers.pi import PIController
 from flatness.envs import MillEnv
-from flatness.plant import MillPlant, PIController
+from flatness.plant import MillPlant
 from flatness.plant.simulate import simulate_log
 
 

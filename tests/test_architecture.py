@@ -32,6 +32,12 @@ FLOORS = {
     "flatness.cache": 0,
     "flatness.runs": 0,
     "flatness.plant": 1,
+    # the controllers' room stands on two floors: those the plant's log needs on the plant's
+    "flatness.controllers.pi": 1,
+    "flatness.controllers.integral": 1,
+    "flatness.controllers.oracle": 1,
+    "flatness.controllers.protocol": 1,
+    "flatness.controllers": 3,  # the rest: built on the dynamics models and networks
     "flatness.data": 2,
     "flatness.models": 3,
     "flatness.envs": 3,

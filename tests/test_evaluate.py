@@ -7,6 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from flatness.controllers.pi import PIController
 from flatness.envs import MillEnv, PNNEnv
 from flatness.evaluation import (
     compare_with_pi,
@@ -16,7 +17,6 @@ from flatness.evaluation import (
     percent_change,
 )
 from flatness.models.pnn import PNNEnsemble, PNNParams
-from flatness.plant import PIController
 from flatness.report import iqm, iqm_interval, probability_of_improvement
 
 

@@ -276,8 +276,8 @@ def test_the_zoo_example_file_loads_and_acts(tmp_path):
     """The page's ``mine.py`` loads as ``--zoo`` loads it, and its candidate acts within
     the bounds on the plant from a handover (the quick half of the check above)."""
     from flatness import schema
+    from flatness.controllers.handover import Handover
     from flatness.envs import MillEnv
-    from flatness.evaluation.handover import Handover
     from flatness.evaluation.ranking import load_user_zoo
     from flatness.evaluation.rollout import closed_loop, factory_pi
 

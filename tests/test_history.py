@@ -12,6 +12,7 @@ from torch import nn
 from torchrl.envs import EnvBase
 
 from flatness import schema
+from flatness.controllers.handover import HoldSetpoints
 from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import (
@@ -25,7 +26,6 @@ from flatness.data.replay import make_replay_buffer
 from flatness.envs import MillEnv
 from flatness.envs.specs import flatness_output, set_flatness_specs
 from flatness.evaluation import (
-    HoldSetpoints,
     closed_loop,
     factory_pi,
     steady_comparison,

@@ -12,16 +12,22 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from flatness import schema
+from flatness.controllers.mpc import (
+    LearnedMPC,
+    MPCParams,
+    read_mpc,
+    response_matrices,
+    step_weights,
+)
+from flatness.controllers.oracle import OneStepMPC
+from flatness.controllers.pi import PIParams
 from flatness.envs import MillEnv
 from flatness.evaluation import factory_pi
 from flatness.evaluation.ranking import steady_scores
 from flatness.export import ExportedController, export
-from flatness.models.mpc import LearnedMPC, MPCParams, read_mpc, response_matrices, step_weights
 from flatness.models.networks import physical_policy
 from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
 from flatness.plant.mill import MillParams, MillPlant
-from flatness.plant.pi import PIParams
-from flatness.plant.reference import OneStepMPC
 from flatness.schema import ConfigError
 from flatness.training.policy import load_policy, save_policy
 

@@ -9,6 +9,8 @@ from helpers import build, compose_config
 from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
+from flatness.controllers.integral import IntegralController
+from flatness.controllers.pi import PIParams
 from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
@@ -16,7 +18,6 @@ from flatness.envs.pnn_env import steady_windows
 from flatness.evaluation import EvalParams, Evaluator
 from flatness.evaluation.ood import ood_reference, ood_share, ood_verdict
 from flatness.evaluation.ranking import (
-    IntegralController,
     default_zoo,
     load_user_zoo,
     pick_versus_best,
@@ -171,7 +172,6 @@ def test_ood_warning_fires_off_the_data_not_on_the_pi(small):
     ev = Evaluator(model, td, meta, ep, None, None)
     ref = ood_reference(td, meta, ev.logged_disagreement()["values"])
     pi = ev.pi_kwargs["pi_params"]
-    from flatness.plant.pi import PIParams
 
     bounds = ev.pi_kwargs["bounds"]
     zoo = default_zoo(PIParams(), None, 0.2, bounds, 0)
@@ -286,15 +286,13 @@ def test_ranking_helpers(tmp_path):
         load_user_zoo(tmp_path / "missing.py", 0.2, None)
     good = tmp_path / "mine.py"
     good.write_text(
-        "from flatness.evaluation import HoldSetpoints\n"
+        "from flatness.controllers.handover import HoldSetpoints\n"
         "def zoo(context):\n"
         "    return {'hold_again': HoldSetpoints()}\n"
     )
     zoo = load_user_zoo(good, 0.2, None)
     assert list(zoo) == ["user:hold_again"]
-    ctrl = IntegralController(
-        0.5, __import__("flatness.plant.pi", fromlist=["PIParams"]).PIParams(), None, [0.0] * 4, 2
-    )
+    ctrl = IntegralController(0.5, PIParams(), None, [0.0] * 4, 2)
     with pytest.raises(RuntimeError, match="warm_start"):
         from tensordict import TensorDict
 

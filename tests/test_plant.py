@@ -8,10 +8,11 @@ from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
+from flatness.controllers.oracle import OneStepMPC
+from flatness.controllers.pi import PIController, PIParams
 from flatness.envs import MillEnv
-from flatness.plant import MillParams, MillPlant, PIController, PIParams
+from flatness.plant import MillParams, MillPlant
 from flatness.plant.mill import INFLUENCE_SIGNS
-from flatness.plant.reference import OneStepMPC
 from flatness.plant.simulate import roll_coils, simulate_log
 from flatness.schema import ConfigError
 

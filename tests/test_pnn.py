@@ -15,6 +15,7 @@ from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
 from flatness.cli.config import CONF_DIR
+from flatness.controllers.pi import PIController
 from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states
@@ -22,7 +23,6 @@ from flatness.evaluation import closed_loop, flatness_stats
 from flatness.models.evaluation import load_or_fit
 from flatness.models.pnn import PNNEnsemble, PNNParams, fit_pnn
 from flatness.models.quality import beats_baselines, windows
-from flatness.plant import PIController
 from flatness.schema import ConfigError
 
 
@@ -174,14 +174,26 @@ def test_pnn_env_specs_seed_and_clipping(mill):
 
 
 def test_mean_mode_is_deterministic(mill):
+    """From the same starts (drawn in order, whatever the seed), mean mode's step agrees
+    across two seeds; ts1's, which samples an elite and its Gaussian, does not."""
     low, high = bounds(mill["meta"])
     pool = initial_states(mill["td"], mill["meta"])
-    a = PNNEnv(mill["model"], pool, (low, high), batch_size=4, mode="mean", seed=0)
-    b = PNNEnv(mill["model"], pool, (low, high), batch_size=4, mode="mean", seed=0)
     action = ((low + high) / 2).expand(4, 4)
-    ta, tb = a.reset(), b.reset()
-    ta["action"], tb["action"] = action, action
-    torch.testing.assert_close(a.step(ta)["next", "observation"], b.step(tb)["next", "observation"])
+
+    def step(mode, seed):
+        env = PNNEnv(
+            mill["model"], pool, (low, high), batch_size=4, mode=mode, seed=seed, draw="in_order"
+        )
+        td = env.reset()
+        start = td["observation"].clone()
+        td["action"] = action
+        return start, env.step(td)["next", "observation"]
+
+    (start_0, mean_0), (start_1, mean_1) = step("mean", 0), step("mean", 1)
+    torch.testing.assert_close(start_0, start_1)  # the same starts: the comparison is fair
+    torch.testing.assert_close(mean_0, mean_1)
+    (_, ts1_0), (_, ts1_1) = step("ts1", 0), step("ts1", 1)
+    assert not torch.allclose(ts1_0, ts1_1)  # sampling shows: the check can fail
 
 
 def test_disagreement_grows_off_the_data(mill):

@@ -9,18 +9,17 @@ from helpers import check_config, compose_config
 from torchrl.envs import InitTracker, TransformedEnv
 
 from flatness import schema
+from flatness.controllers.handover import Handover
+from flatness.controllers.pi import PIController, PIParams, quiet_pi_params, retuned_pi_params
 from flatness.envs import MillEnv, PNNEnv, steady_states, steady_windows
 from flatness.evaluation import (
-    Handover,
     compare_with_pi,
     factory_pi,
     plant_baselines,
-    quiet_pi_params,
-    retuned_pi_params,
     steady_comparison,
 )
 from flatness.models.pnn import PNNEnsemble, PNNParams
-from flatness.plant import MillParams, PIController, PIParams
+from flatness.plant import MillParams
 from flatness.schema import ConfigError
 
 EPISODES, START, HORIZON = 64, 50, 250
@@ -253,7 +252,7 @@ def test_the_rate_limited_policy_takes_over_from_the_setpoints_in_force():
     from tensordict.nn import TensorDictModule
 
     from flatness import schema as sch
-    from flatness.evaluation import AsExported
+    from flatness.controllers.handover import AsExported
     from flatness.models import physical_policy
 
     low, high = sch.action_bounds()

@@ -19,9 +19,9 @@ from matplotlib.figure import Figure
 from flatness import schema
 from flatness.cli.config import CONF_DIR
 from flatness.cli.report import main
+from flatness.controllers.pi import PIController
 from flatness.envs import MillEnv
 from flatness.evaluation import compare_with_pi, trace_start
-from flatness.plant import PIController
 from flatness.plant.simulate import simulate_log
 from flatness.report import FIGURES, build, improvement_table
 from flatness.training import summary_lines

@@ -11,12 +11,12 @@ from tensordict import TensorDict
 
 from flatness import schema
 from flatness.cli.config import shipped_algo
+from flatness.controllers.mpc import LearnedMPC, MPCParams
+from flatness.controllers.residual import ResidualParams, make_residual_actor
 from flatness.export import ExportedController, export
 from flatness.models import make_critics
-from flatness.models.mpc import LearnedMPC, MPCParams
 from flatness.models.networks import physical_policy
 from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
-from flatness.models.residual import ResidualParams, make_residual_actor
 from flatness.objectives import SQLLoss, read_algo
 from flatness.schema import ConfigError
 from flatness.training.policy import load_policy, policy_info, save_policy

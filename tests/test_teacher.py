@@ -10,9 +10,9 @@ from helpers import check_config, compose_config
 from tensordict import TensorDict
 
 from flatness.cli.config import shipped_algo
+from flatness.controllers.teacher import Teacher, TeacherParams, ToIncrement
 from flatness.models import make_actor, make_critics
 from flatness.models.networks import Integrate, Unscale
-from flatness.models.teacher import Teacher, TeacherParams, ToIncrement
 from flatness.objectives import SQLLoss, read_algo
 from flatness.schema import ConfigError
 
@@ -248,7 +248,7 @@ def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
 
     from flatness import schema
     from flatness.data.dataset import load_dataset
-    from flatness.evaluation.ood import logged_range
+    from flatness.data.limits import logged_range
     from flatness.export import export
     from flatness.training.policy import policy_info
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 from helpers import build, compose_config
 
+from flatness.controllers.pi import PIParams
 from flatness.data.dataset import load_dataset
 from flatness.data.replay import split_view
 from flatness.evaluation import EvalParams, Evaluator
@@ -19,7 +20,6 @@ from flatness.evaluation.verdict import (
     verdict_lines,
 )
 from flatness.models.evaluation import evaluation_model, read_model_config
-from flatness.plant.pi import PIParams
 from flatness.schema import ConfigError
 
 NAMES = ["rolling_force_kN", "wr_bending_kN", "ir_bending_kN", "roll_tilt_mm"]
@@ -225,9 +225,9 @@ def test_the_simple_yardstick_takes_the_gain_the_model_scores_best(frozen):
     """Each gain of the grid scored again by hand, the integral controller rolled in the
     learned model from the same states with the same random numbers: the tuning's scores
     are those, and it keeps the gain of the lowest."""
-    from flatness.evaluation.handover import Handover
+    from flatness.controllers.handover import Handover
+    from flatness.controllers.integral import IntegralController
     from flatness.evaluation.rollout import closed_loop, env_target, flatness_stats
-    from flatness.evaluation.yardsticks import IntegralController
 
     td, meta, model, _, _, _ = frozen
     ep = EvalParams.from_dict({"steady_horizon": 120, "final_episodes": 32}, "eval")

@@ -1,12 +1,13 @@
 """The configuration, at the edge: Hydra's schemas, the shipped configs, and the
 translation of a composed config into the checked settings the stages take.
 
-Hydra composes ``flatness/conf/`` on top of the dataclasses registered here, so an unknown key or a
-value of the wrong type is rejected with the key's name before any work starts; the
-parameter dataclasses (:class:`~flatness.plant.MillParams`, :class:`~flatness.plant.PIParams`,
-...) then check the values themselves. Every default lives in the code, once. Below this
-package nothing reads YAML or sees Hydra: :func:`run_settings`, :func:`dataset_request_of`
-and :func:`model_settings_of` hand plain, checked objects down.
+Hydra composes ``flatness/conf/`` on top of the dataclasses registered here, so an unknown
+key or a value of the wrong type is rejected with the key's name before any work starts;
+the parameter dataclasses (:class:`~flatness.plant.MillParams`,
+:class:`~flatness.controllers.pi.PIParams`, ...) then check the values themselves. Every
+default lives in the code, once. Below this package nothing reads YAML or sees Hydra:
+:func:`run_settings`, :func:`dataset_request_of` and :func:`model_settings_of` hand plain,
+checked objects down.
 """
 
 from __future__ import annotations
@@ -19,19 +20,19 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from flatness import schema
+from flatness.controllers.mpc import MPCParams
+from flatness.controllers.pi import PIParams
 from flatness.data.build import DatasetRequest, dataset_request
 from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
 from flatness.evaluation import EvalParams
 from flatness.models.evaluation import ModelSettings, QualitySettings, read_model_config
-from flatness.models.mpc import MPCParams
 from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
 from flatness.objectives.model_based import ModelBasedParams
 from flatness.plant.family import FamilyParams
 from flatness.plant.mill import MillParams
-from flatness.plant.pi import PIParams
 from flatness.schema import ConfigError
 from flatness.training import LoggerSettings, RunSettings, ScheduleParams, read_settings
 
@@ -113,7 +114,7 @@ _UPDATE = UpdateParams()
 @dataclass
 class ResidualConfig:
     """``algo.residual``: a bounded correction on a base controller
-    (:class:`~flatness.models.residual.ResidualParams`)."""
+    (:class:`~flatness.controllers.residual.ResidualParams`)."""
 
     base: str = "mpc"
     bound: float = 0.05
@@ -123,7 +124,7 @@ class ResidualConfig:
 @dataclass
 class TeacherConfig:
     """``algo.teacher``: the controller an actor is distilled from
-    (:class:`~flatness.models.teacher.TeacherParams`)."""
+    (:class:`~flatness.controllers.teacher.TeacherParams`)."""
 
     base: str = "mpc"
     rollouts: str = "actor"
@@ -154,7 +155,7 @@ class AlgoConfig:
 @dataclass
 class MPCAlgoConfig:
     """``flatness/conf/algo/mpc.yaml``: the learned-model predictive controller
-    (:class:`~flatness.models.mpc.MPCParams`), designed from the offset-free model
+    (:class:`~flatness.controllers.mpc.MPCParams`), designed from the offset-free model
     (``model.offset_free.*``), not trained."""
 
     name: str = "mpc"

@@ -36,6 +36,7 @@ from flatness.cache import (
     set_aside,
     write_json_atomic,
 )
+from flatness.controllers.pi import PIParams
 from flatness.data.dataset import check_split_fractions, is_complete, verify_dataset
 from flatness.data.historian import HistorianSpec, list_files
 from flatness.data.ingest import ingest
@@ -43,7 +44,6 @@ from flatness.data.mdp import DEFAULT_HISTORY, check_history, check_mdp
 from flatness.data.validate import ValidationParams
 from flatness.plant.family import FamilyParams, draw_mill
 from flatness.plant.mill import MillParams
-from flatness.plant.pi import PIParams
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 

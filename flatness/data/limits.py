@@ -13,6 +13,9 @@ itself does not know, and the mill's own log tells them:
 * ``preset``: the median setpoint at the first sample of each train coil: the setup the mill
   starts a coil with, the safe action when no valid previous setpoint is known.
 
+:func:`logged_range` is the range of the setpoints logged on the train coils (the learned
+MPC's ``bounds=logged``, the out-of-data check's setpoint range).
+
 Example:
     >>> from flatness.data.mdp import build_transitions
     >>> from flatness.plant.simulate import simulate_log
@@ -35,6 +38,7 @@ from tensordict import TensorDictBase
 
 from flatness import schema
 from flatness.data.mdp import absolute_setpoints, policy_observation
+from flatness.data.replay import split_view
 from flatness.schema import ConfigError
 
 ACTUAL_MARGIN = 0.1  # of the actuator's range, beyond its bounds: an implausible position
@@ -123,3 +127,16 @@ def operating_limits(
         "preset_coils": int(first.sum()),
         "source": f"{split} split of the dataset",
     }
+
+
+def train_setpoints(td: TensorDictBase, meta: dict[str, Any]):
+    """The train coils' observations and the setpoints logged with them."""
+    train = split_view(td, meta, "train")
+    obs = train["observation"].float()
+    return obs, absolute_setpoints(obs, train["action"].float(), meta)
+
+
+def logged_range(td: TensorDictBase, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The range ``(low, high)`` of the setpoints logged on the train coils, per actuator."""
+    sp = train_setpoints(td, meta)[1]
+    return sp.min(0).values, sp.max(0).values

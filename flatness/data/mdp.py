@@ -16,7 +16,7 @@ observation is built where it is used (:func:`history_index`, :func:`stack_histo
 replay buffer on sampling, ``CatFrames`` in the environments). All of them observe the
 measured flatness itself,
 as the paper does; the one target sets the reward and the factory PI of the simulated mill
-alike (:class:`flatness.plant.PIController`).
+alike (:class:`flatness.controllers.pi.PIController`).
 
 Transitions never cross a coil boundary; the last transition of a coil is *truncated*
 (rolling goes on), never *terminated*.

@@ -7,8 +7,7 @@ One module per kind of thing, in the order they build on each other:
 ``params``      ``eval.*`` (:class:`EvalParams`), the protocols' names
 ``rollout``     closed-loop rollouts, their statistics, the factory PI of a comparison
 ``statistics``  % change per state, paired bootstrap intervals, gap closed
-``handover``    the head end and the handover of steady rolling; holding; as exported
-``yardsticks``  quiet and re-tuned PI, the oracle, holding, integral control: yardsticks
+``yardsticks``  the controllers of :mod:`flatness.controllers` as the yardsticks' factories
 ``ood``         the out-of-data warning and the model's disagreement on the log
 ``results``     the flat views of ``summary.json``, which PI, the traced episode's labels
 ``bench``       :class:`ModelBench`: a run's model, evaluation split and envs
@@ -19,13 +18,13 @@ One module per kind of thing, in the order they build on each other:
 ==============  ============================================================================
 
 May import: the ground floor (``schema``, ``params``, ``cache``, ``runs``), ``plant``,
-``data``, ``models``, ``envs`` and ``objectives`` (FQE); never ``training``, ``report``,
-``export`` or ``cli`` (checked by ``tests/test_architecture.py``).
+``data``, ``models``, ``envs``, ``controllers`` and ``objectives`` (FQE); never ``training``,
+``report``, ``export`` or ``cli`` (checked by ``tests/test_architecture.py``).
 
 Example:
     >>> from flatness.envs import MillEnv
     >>> from flatness.evaluation import closed_loop, flatness_stats
-    >>> from flatness.plant import PIController
+    >>> from flatness.controllers.pi import PIController
     >>> rollout = closed_loop(MillEnv(batch_size=2, seed=0), PIController(batch_size=2), 10)
     >>> len(flatness_stats(rollout)["mean_abs"])
     4
@@ -33,7 +32,6 @@ Example:
 
 from flatness.evaluation.bench import ModelBench
 from flatness.evaluation.evaluator import Evaluator
-from flatness.evaluation.handover import AsExported, Handover, HoldSetpoints
 from flatness.evaluation.ood import disagreement_reference, logged_disagreement
 from flatness.evaluation.paper import compare_with_pi
 from flatness.evaluation.params import PROTOCOLS, EvalParams
@@ -56,17 +54,14 @@ from flatness.evaluation.rollout import (
 )
 from flatness.evaluation.statistics import gap_closed, paired_bootstrap, percent_change
 from flatness.evaluation.steady import steady_comparison, steady_window
-from flatness.evaluation.yardsticks import plant_baselines, quiet_pi_params, retuned_pi_params
+from flatness.evaluation.yardsticks import plant_baselines
 
 __all__ = [
     "FACTORY_PI",
     "GENERIC_PI",
     "PROTOCOLS",
-    "AsExported",
     "EvalParams",
     "Evaluator",
-    "Handover",
-    "HoldSetpoints",
     "ModelBench",
     "add_flat_views",
     "closed_loop",
@@ -84,8 +79,6 @@ __all__ = [
     "percent_change",
     "pi_return",
     "plant_baselines",
-    "quiet_pi_params",
-    "retuned_pi_params",
     "steady_comparison",
     "steady_window",
     "trace_signals",

@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDictBase
 
 from flatness import schema
+from flatness.controllers.pi import PIParams
 from flatness.data.mdp import absolute_setpoints
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
@@ -20,7 +21,6 @@ from flatness.evaluation.ood import logged_disagreement, ood_reference
 from flatness.evaluation.params import EvalParams
 from flatness.evaluation.rollout import env_target
 from flatness.models.offset_free import OffsetFreeEnsemble
-from flatness.plant.pi import PIParams
 from flatness.schema import ConfigError
 
 

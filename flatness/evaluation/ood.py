@@ -18,24 +18,11 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from flatness.data.mdp import PREVIOUS, absolute_setpoints
-from flatness.data.replay import split_view
+from flatness.data.limits import train_setpoints
+from flatness.data.mdp import PREVIOUS
 
 MAX_SHARE = 0.05  # share of outside steps above which a policy is flagged (5x the log's 1 %)
 QUANTILE = 0.99
-
-
-def _train_setpoints(td: TensorDictBase, meta: dict[str, Any]):
-    """The train coils' observations and the setpoints logged with them."""
-    train = split_view(td, meta, "train")
-    obs = train["observation"].float()
-    return obs, absolute_setpoints(obs, train["action"].float(), meta)
-
-
-def logged_range(td: TensorDictBase, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The range ``(low, high)`` of the setpoints logged on the train coils, per actuator."""
-    sp = _train_setpoints(td, meta)[1]
-    return sp.min(0).values, sp.max(0).values
 
 
 def ood_reference(
@@ -43,7 +30,7 @@ def ood_reference(
 ) -> dict[str, Any]:
     """The calibration: ``logged_disagreement`` (the model's one-step disagreement at logged
     pairs of the evaluation coils) and the train coils' setpoints."""
-    obs, sp = _train_setpoints(td, meta)
+    obs, sp = train_setpoints(td, meta)
     ref = {
         "quantile": QUANTILE,
         "disagreement": float(torch.quantile(logged_disagreement.flatten(), QUANTILE)),

@@ -8,6 +8,7 @@ from typing import Any
 
 import torch
 
+from flatness.controllers.pi import PIParams
 from flatness.evaluation.bench import ModelBench
 from flatness.evaluation.rollout import (
     closed_loop,
@@ -17,7 +18,6 @@ from flatness.evaluation.rollout import (
     next_flatness,
 )
 from flatness.evaluation.statistics import paired_bootstrap, percent_change
-from flatness.plant.pi import PIParams
 
 
 def compare_with_pi(

@@ -28,17 +28,11 @@ from scipy import stats as scipy_stats
 from tensordict import TensorDictBase
 
 from flatness import schema
-from flatness.evaluation.handover import Handover, HoldSetpoints
+from flatness.controllers.handover import Handover, HoldSetpoints
+from flatness.controllers.pi import PIController, PIParams, quiet_pi_params, retuned_pi_params
 from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
-from flatness.evaluation.yardsticks import (  # noqa: F401 (IntegralController re-exported)
-    INTEGRAL_GAINS,
-    IntegralController,
-    integral,
-    quiet_pi_params,
-    retuned_pi_params,
-)
+from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral
 from flatness.objectives.fqe import fqe_scores, markov_actions  # noqa: F401 (re-exported)
-from flatness.plant.pi import PIController, PIParams
 from flatness.schema import ConfigError
 
 Factory = Callable[[Any], Any]

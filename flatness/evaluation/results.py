@@ -75,7 +75,7 @@ FACTORY_PI = "factory PI (the controller that made the simulated data)"
 
 
 GENERIC_PI = (
-    "generic PI (flatness.plant.pi defaults), not the mill's controller: the mill's own "
+    "generic PI (flatness.controllers.pi defaults), not the mill's controller: the mill's own "
     "baselines are the logged behaviour (and the behaviour clone, where final.reference says "
     "so)"
 )

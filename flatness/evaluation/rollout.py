@@ -8,7 +8,7 @@ paper's figures: mean and std of |flatness| per state (Figs. 6–7) and the retu
 
 Example:
     >>> from flatness.envs import MillEnv
-    >>> from flatness.plant import PIController
+    >>> from flatness.controllers.pi import PIController
     >>> env = MillEnv(batch_size=4, coil_length=100, seed=0)
     >>> rollout = closed_loop(env, PIController(batch_size=4, seed=1), steps=20)
     >>> stats = flatness_stats(rollout)
@@ -25,7 +25,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import CatFrames, Compose, EnvBase, InitTracker, TransformedEnv
 
 from flatness import schema
-from flatness.plant.pi import PIController, PIParams
+from flatness.controllers.pi import PIController, PIParams
 
 
 @torch.no_grad()

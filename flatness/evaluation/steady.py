@@ -11,8 +11,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from flatness.controllers.handover import AsExported, Handover
+from flatness.controllers.pi import PIParams
 from flatness.evaluation.bench import ModelBench
-from flatness.evaluation.handover import AsExported, Handover
 from flatness.evaluation.ood import ood_share, ood_verdict
 from flatness.evaluation.rollout import (
     closed_loop,
@@ -24,7 +25,6 @@ from flatness.evaluation.rollout import (
 from flatness.evaluation.statistics import gap_closed, paired_bootstrap, percent_change
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral, plant_baselines
 from flatness.objectives.fqe import FQEParams, fqe_scores
-from flatness.plant.pi import PIParams
 
 
 def steady_window(rollout: TensorDictBase, start: int) -> TensorDictBase:

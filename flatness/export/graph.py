@@ -12,9 +12,9 @@ import torch
 from torch import nn
 
 from flatness import schema
+from flatness.controllers.residual import ActionOf
 from flatness.data.limits import observation_limits
 from flatness.data.validate import ValidationParams
-from flatness.models.residual import ActionOf
 from flatness.training.policy import load_policy, policy_info
 
 FORMATS = {"torchscript": ".torchscript.pt", "onnx": ".onnx"}  # never policy.pt itself

@@ -1,11 +1,11 @@
-"""Models: the networks (actor, critics, value; :mod:`.networks`, :mod:`.stacked`), the
-learned evaluation models — the PNN ensemble (:mod:`.pnn`) and the offset-free dynamics
+"""Models: the networks (actor, critics, value; :mod:`.networks`, :mod:`.stacked`) and the
+learned dynamics models — the PNN ensemble (:mod:`.pnn`) and the offset-free dynamics
 ensemble (:mod:`.offset_free`) with their quality report (:mod:`.quality`) and their stage
-(:mod:`.evaluation`: fit or find in the cache) — and the controllers built on them: the
-learned MPC (:mod:`.mpc`) and the residual on it (:mod:`.residual`).
+(:mod:`.evaluation`: fit or find in the cache). The controllers built on them (the learned
+MPC, the residual, the teacher) are in :mod:`flatness.controllers`, on this floor.
 
 May import: the ground floor, ``plant``, ``data`` and ``envs`` (the same floor: the model
-stage measures a model through its env); never ``objectives`` or above.
+stage measures a model through its env); never ``controllers``, ``objectives`` or above.
 """
 
 from flatness.models.networks import (

@@ -53,6 +53,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.objectives import BCLoss, CQLLoss, IQLLoss, LossModule, TD3BCLoss
 
+from flatness.controllers.residual import ResidualParams, make_residual_actor
+from flatness.controllers.teacher import TeacherParams
 from flatness.models.networks import (
     check_network_args,
     make_actor,
@@ -61,8 +63,6 @@ from flatness.models.networks import (
     make_value,
     scaled_action_spec,
 )
-from flatness.models.residual import ResidualParams, make_residual_actor
-from flatness.models.teacher import TeacherParams
 from flatness.objectives.model_based import ModelBasedParams
 from flatness.objectives.sql import SQLLoss
 from flatness.objectives.updater import Group, OptimSettings, Recipe, UpdateParams, Updater
@@ -181,11 +181,28 @@ class AlgoSpec:
     residual: ResidualParams | None = None  # a bounded correction on a base controller
     teacher: TeacherParams | None = None  # a controller the actor is distilled from
 
+    trained = True  # by gradient updates, on batches of ``update.batch_size``
+
     @property
     def actor_kind(self) -> str:
         """``"deterministic"``, ``"tanh_normal"`` or ``"residual"``: the actor the loss
         trains (as ``policy.pt`` names it)."""
         return "residual" if self.residual is not None else self.recipe.actor
+
+    @property
+    def batch_size(self) -> int:
+        return self.update.batch_size
+
+    @property
+    def mpc_designs(self) -> tuple[tuple[str, Any], ...]:
+        """The learned MPCs a run designs for it (the base of ``algo.residual``, the teacher
+        of ``algo.teacher``), each with the setting that asks for it."""
+        out = []
+        if self.residual is not None:
+            out.append(("algo.residual.base=mpc", self.residual.mpc))
+        if self.teacher is not None:
+            out.append(("algo.teacher.base=mpc", self.teacher.mpc))
+        return tuple(out)
 
 
 def _plain(cfg: Mapping | DictConfig) -> dict[str, Any]:
@@ -333,7 +350,7 @@ def make_loss(
 
     ``base``: with ``algo.residual``, the base controller the actor corrects (a module from
     observations to scaled setpoints, e.g. the learned MPC); None builds a stand-in
-    (:class:`~flatness.models.residual.ZeroBase`), for checking a config.
+    (:class:`~flatness.controllers.residual.ZeroBase`), for checking a config.
 
     ``obs_stats`` (``{"mean": [...], "std": [...]}``, the train split's) sizes and feeds the
     networks' input normalisation. Actions are in ``[-1, 1]`` (see :mod:`flatness.models`).

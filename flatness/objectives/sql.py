@@ -97,10 +97,10 @@ class SQLLoss(LossModule):
             ``"logged"`` (default), the logged action (TD3+BC; in a model-based batch the
             logged rows only); ``"base"``, the action of the base controller that a residual
             actor writes beside its own (``base_action``,
-            :class:`flatness.models.residual.ResidualNet`), on every row: the actor stays
+            :class:`flatness.controllers.residual.ResidualNet`), on every row: the actor stays
             near the controller it corrects instead of near the log; ``"teacher"``, the
             action of a teacher controller at the batch's observation, which the batch
-            carries (``teacher_action``: :mod:`flatness.models.teacher` labels every row,
+            carries (``teacher_action``: :mod:`flatness.controllers.teacher` labels every row,
             logged or model, with the learned MPC's action), on every row: the actor is
             distilled from the teacher, and the value term improves on it.
         bc_scale (float): the behaviour-cloning error is measured in units of ``bc_scale``

@@ -1,12 +1,12 @@
-"""The embedded default plant: the simulated stand (:mod:`.mill`), the factory PI controller
-(:mod:`.pi`), the oracle that reads the true state (:mod:`.reference`) and the PI-controlled
-mill's per-step log (:mod:`.simulate`). Its TorchRL environment is
-:class:`flatness.envs.MillEnv`, one floor up.
+"""The embedded default plant: the simulated stand (:mod:`.mill`), the family of mills
+the benchmarks score (:mod:`.family`) and the PI-controlled mill's per-step log
+(:mod:`.simulate`). The controllers that run it — the factory PI that writes the log, the
+oracle that reads the true state — are in :mod:`flatness.controllers`, on this floor; its
+TorchRL environment is :class:`flatness.envs.MillEnv`, one floor up.
 
-May import: the ground floor only (``schema``, ``params``, ``cache``, ``runs``).
+May import: the ground floor and the plant's controllers (:mod:`flatness.controllers.pi`).
 """
 
 from flatness.plant.mill import MillParams, MillPlant
-from flatness.plant.pi import PIController, PIParams
 
-__all__ = ["MillParams", "MillPlant", "PIController", "PIParams"]
+__all__ = ["MillParams", "MillPlant"]

@@ -1,9 +1,10 @@
 """A family of simulated mills: a mill drawn from stated ranges around the nominal one.
 
-The embedded mill (:class:`~flatness.plant.mill.MillParams`, :class:`~flatness.plant.pi.PIParams`)
-is the one every setting of the project was developed on. A real mill differs from it in
-every number the simulator has, and above all in how much its logged PI and operators moved
-the actuators. ``data.family.seed`` draws one mill of that variety: each physical and logging
+The embedded mill (:class:`~flatness.plant.mill.MillParams`,
+:class:`~flatness.controllers.pi.PIParams`) is the one every setting of the project was
+developed on. A real mill differs from it in every number the simulator has, and above all
+in how much its logged PI and operators moved the actuators. ``data.family.seed`` draws one
+mill of that variety: each physical and logging
 parameter named below is the nominal value (``data.mill.*``, ``data.controller.*``, as given)
 times a factor drawn from its range, or a value drawn from its range. The factory PI keeps
 its tuning on its own nominal model (``data.controller.nominal_*``), so that its mismatch
@@ -30,7 +31,7 @@ recorded in the dataset's ``meta.json`` (``source.family``).
 
 Example:
     >>> from flatness.plant.mill import MillParams
-    >>> from flatness.plant.pi import PIParams
+    >>> from flatness.controllers.pi import PIParams
     >>> mill, pi, drawn = draw_mill(MillParams(), PIParams(), FamilyParams(seed=1000))
     >>> 1 <= mill.measurement_delay_steps <= 4, pi.dither_frac <= 0.01
     (True, True)
@@ -47,9 +48,9 @@ from typing import Any
 
 import numpy as np
 
+from flatness.controllers.pi import PIParams
 from flatness.params import Params
 from flatness.plant.mill import MillParams
-from flatness.plant.pi import PIParams
 
 EFFICIENCIES = ("eff_force", "eff_wr", "eff_ir", "eff_tilt")
 SCORED_FROM = 1000  # family seeds >= this are scored by benchmarks/bench_mills.py, never tuned on

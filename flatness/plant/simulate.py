@@ -24,8 +24,8 @@ import torch
 from tensordict import TensorDict
 
 from flatness import schema
+from flatness.controllers.pi import PIController, PIParams
 from flatness.plant.mill import MillParams, MillPlant
-from flatness.plant.pi import PIController, PIParams
 from flatness.schema import ConfigError
 
 

@@ -204,8 +204,8 @@ YARDSTICKS = {
     "pi": "factory PI (as it ran)",
     "pi_quiet": "PI without operators and dither",
     "pi_retuned": "re-tuned PI",
-    "oracle": "oracle: one-step MPC on the true plant (upper bound)",
-    "hold": "holding the setpoints (lower bound)",
+    "oracle": "oracle: a one-step MPC on the plant's true state",
+    "hold": "holding the setpoints",
     "integral_log_tuned": "integral control, its gain tuned in the learned model (from the log)",
 }
 
@@ -222,7 +222,7 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
     md = [
         "## Against the mill's own controller (steady rolling in the learned model)",
         "",
-        "The generic PI of `flatness.plant.pi` is not this mill's controller. The mill's "
+        "The generic PI of `flatness.controllers.pi` is not this mill's controller. The mill's "
         "baselines: its logged behaviour (the logged |flatness − target| over the same "
         "test-coil windows) and a behaviour clone of its logged controller (config `clone`, "
         "`eval.clone_steps` updates) played in the same learned model from the same states. "

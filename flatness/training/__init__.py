@@ -3,8 +3,8 @@
 ==============  ===========================================================================
 ``settings``    a run's whole config checked once (:func:`read_settings` → :class:`RunSettings`)
 ``loop``        the training loop (:class:`Loop`, ``train.*`` = :class:`ScheduleParams`)
-``agent``       what a run trains or designs (:class:`Agent`, :class:`MPCAgent`) and the
-                behaviour clone of a mill's logged controller
+``agent``       what a run trains or designs (:class:`Agent`, :class:`MPCAgent`, built by
+                :func:`build_agent`) and the behaviour clone of a mill's logged controller
 ``job``         the main job: :func:`train` = :func:`start_job` → loop → :func:`finish_job`
 ``summary``     ``summary.json`` and the lines ``flatness-train`` prints of it
 ``policy``      the saved policy, ``policy.pt`` (:func:`save_policy`, :func:`load_policy`)
@@ -12,8 +12,8 @@
                 (:func:`~flatness.training.population.train_population`)
 ==============  ===========================================================================
 
-May import: the ground floor, ``plant``, ``data``, ``models``, ``envs``, ``objectives`` and
-``evaluation``; never ``report``, ``export`` or ``cli`` (checked by
+May import: the ground floor, ``plant``, ``data``, ``models``, ``envs``, ``controllers``,
+``objectives`` and ``evaluation``; never ``report``, ``export`` or ``cli`` (checked by
 ``tests/test_architecture.py``). Hydra never: the commands in ``flatness/cli`` compose the
 config and hand a plain mapping to :func:`read_settings`.
 
@@ -28,10 +28,10 @@ import importlib
 # name -> the module of this package that defines it
 _NAMES = {
     "Agent": "agent",
-    "DesignedMPC": "agent",
     "MPCAgent": "agent",
     "behaviour_clone": "agent",
-    "design_mpc": "agent",
+    "build_agent": "agent",
+    "design_for_run": "agent",
     "Job": "job",
     "finish_job": "job",
     "run_job": "job",

@@ -1,39 +1,36 @@
-"""What a run trains or designs: :class:`Agent` (a loss, its updater and the replay buffer;
-the actor as a policy in physical units), :class:`MPCAgent` (``algo=mpc``, the learned MPC
-designed from the offset-free model, nothing to train; :func:`design_mpc`, shared with the
-base of ``algo.residual``) and :func:`behaviour_clone` (a mill's own data: its logged
-controller cloned as its baseline)."""
+"""What a run trains or designs, as the main job uses it: :class:`Agent` (a loss, its updater
+and the replay buffer; the actor as a policy in physical units) and :class:`MPCAgent`
+(``algo=mpc``: the learned MPC of :mod:`flatness.controllers.mpc`, designed from the log,
+nothing to train), both behind the same methods — ``build``, ``fit`` (train, or nothing
+left to do), ``policy``, ``teacher_policy``, ``save_policy``, ``made`` (what the summary
+says of how it was made) — so that the job never asks which kind it holds
+(:func:`build_agent`, :func:`resume_checkpoint`); :func:`design_for_run` (a learned MPC of
+the run's log, for ``algo=mpc``, the base of ``algo.residual`` and the teacher of
+``algo.teacher``) and :func:`behaviour_clone` (a mill's own data: its logged controller
+cloned as its baseline)."""
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModule
 
-from flatness import schema
-from flatness.data.limits import operating_limits
+from flatness.controllers.mpc import DesignedMPC, design_mpc
+from flatness.controllers.teacher import Teacher, teacher_of, teacher_range
 from flatness.data.mdp import increment_integration, policy_observation
 from flatness.data.replay import make_replay_buffer
 from flatness.evaluation import Evaluator
-from flatness.evaluation.ood import logged_range
 from flatness.models import physical_policy
-from flatness.models.evaluation import evaluation_model
-from flatness.models.mpc import LearnedMPC
-from flatness.models.teacher import Teacher, ToIncrement
 from flatness.objectives import NonFiniteError, build_algorithm
 from flatness.objectives.model_based import ModelRollouts, model_rollouts
-from flatness.runs import (
-    rng_state,
-    set_rng_state,
-)
+from flatness.runs import RunDir, load_checkpoint, rng_state, set_rng_state
 from flatness.schema import ConfigError
+from flatness.training.loop import Loop
 from flatness.training.policy import save_policy
-from flatness.training.settings import RunSettings
+from flatness.training.settings import RunSettings, check_resume
 
 
 def behaviour_clone(
@@ -119,12 +116,12 @@ class Agent:
         low, high = torch.tensor(action["low"]), torch.tensor(action["high"])
         increment = increment_integration(meta)
         if teacher is not None and increment is not None:  # the teacher's setpoint range
-            increment = {**increment, **_teacher_range(teacher)}
+            increment = {**increment, **teacher_range(teacher)}
         agent = cls(settings, loss, updater, buffer, generator, obs_stats, low, high, increment)
         agent.base = base
         rollout_actor = agent.actor
         if teacher is not None:
-            agent.teacher, agent.teacher_design = _teacher(teacher, low, high, increment), teacher
+            agent.teacher, agent.teacher_design = teacher_of(teacher, low, high, increment), teacher
             if settings.algo.teacher.rollouts == "teacher":
                 rollout_actor = agent.teacher.actor
         mb = settings.algo.model_based
@@ -136,6 +133,33 @@ class Agent:
                 mb, model, td, meta, buffer, batch, rollout_actor, generator, increment
             )
         return agent
+
+    def fit(self, job, progress: bool = True) -> dict[str, float]:
+        """The training loop of ``train.*`` from the job's start (a resumed run's
+        checkpoint), with the job's learning curve, checkpoints and logger; returns its
+        seconds (``{"training": ...}``)."""
+        settings = self.settings
+        loop = Loop(
+            self.updater,
+            self.sample,
+            settings.schedule,
+            job.curve_row,
+            job.run,
+            job.snapshot,
+            job.logger,
+            desc=f"{settings.algo.name} seed {settings.seed}",
+            progress=progress,
+        )
+        return {"training": loop.run(job.start, job.metrics)}
+
+    @property
+    def steps(self) -> int:
+        """The updates the policy is made of (``train.steps``)."""
+        return self.settings.schedule.steps
+
+    def made(self) -> dict[str, Any]:
+        """What ``summary.json`` says of how the policy was made."""
+        return {"steps": self.steps, "skipped_batches": self.updater.skipped}
 
     def sample(self):
         """One training batch: the log's, or the log's and the model's; with a teacher,
@@ -157,10 +181,7 @@ class Agent:
     def teacher_policy(self):
         """The teacher of ``algo.teacher`` in physical units behind the same guard as the
         actor; None without one."""
-        if self.teacher is None:
-            return None
-        mpc = TensorDictModule(self.teacher.net, in_keys=["observation"], out_keys=["action"])
-        return physical_policy(mpc.eval(), self.teacher_design.low, self.teacher_design.high)
+        return None if self.teacher_design is None else self.teacher_design.policy()
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint holds of it."""
@@ -205,114 +226,104 @@ class Agent:
         )
 
 
-@dataclass
-class DesignedMPC:
-    """The learned MPC designed from the offset-free model of a run's train coils, with
-    where that model lies and how long the design took."""
-
-    net: LearnedMPC
-    low: torch.Tensor
-    high: torch.Tensor
-    model_entry: str
-    seconds: float
-
-
-def _teacher_range(teacher: DesignedMPC) -> dict[str, list[float]]:
-    """The setpoints the teacher may choose (with ``bounds=logged`` the logged range): a
-    distilled policy of increments integrates its moves within them, as the MPC does, so
-    that it stays where the log and its teacher's model are."""
-    net = teacher.net
-    return {"low": net.limit_low.tolist(), "high": net.limit_high.tolist()}
-
-
-def _teacher(teacher: DesignedMPC, low, high, increment: dict | None) -> Teacher:
-    """The labeller of ``teacher`` for an actor of scaled setpoints between ``low`` and
-    ``high`` or, with ``increment`` (:func:`flatness.data.mdp.increment_integration`), of
-    increments whose spread ``low``/``high`` are."""
-    if increment is None:
-        if not (torch.equal(teacher.low, low) and torch.equal(teacher.high, high)):
-            raise ConfigError(  # the teacher's scaled action must be the actor's
-                "algo.teacher: the teacher's setpoint bounds differ from the dataset's action "
-                "normalisation (Table 1 bounds); check the dataset's meta.json"
-            )
-        return Teacher(teacher.net)
-    to_action = ToIncrement(increment["previous"], teacher.low, teacher.high, low, high)
-    return Teacher(teacher.net, to_action)
-
-
-def design_mpc(
+def design_for_run(
     settings: RunSettings, params, path: Path, td, meta: dict[str, Any], progress: bool
 ) -> DesignedMPC:
-    """The learned MPC of ``params`` (``algo.mpc`` or ``algo.residual.mpc``): the offset-free
-    model of the train coils (bootstrap seeded by ``seed``; fitted or found in the cache),
-    the Table 1 bounds, the log's rate limit and, with ``bounds=logged``, its setpoint range."""
-    t0 = time.perf_counter()
-    of = dataclasses.replace(settings.model.offset_free, seed=settings.seed)
-    model_settings = dataclasses.replace(settings.model, name="offset_free", offset_free=of)
-    model, _, info = evaluation_model(
-        path, model_settings, settings.cache_dir, verbose=False, loaded=(td, meta)
+    """The learned MPC of ``params`` (``algo.mpc``, ``algo.residual.mpc`` or
+    ``algo.teacher.mpc``) designed from the run's log (:func:`flatness.controllers.mpc.
+    design_mpc`): the run's offset-free model settings, seed, cache and flatness limit."""
+    return design_mpc(
+        params,
+        settings.model,
+        path,
+        td,
+        meta,
+        seed=settings.seed,
+        cache_dir=settings.cache_dir,
+        flatness_limit=settings.dataset.validation.flatness_limit,
+        progress=progress,
     )
-    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-    low, high = schema.action_bounds(bounds)
-    limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
-    rate = torch.tensor(limits["max_rate"], dtype=torch.float32)
-    target = meta["mdp"].get("target") or list(schema.DEFAULT_TARGET)
-    window = int(meta["mdp"]["history"])
-    limits = logged_range(td, meta) if params.bounds == "logged" else None
-    net = LearnedMPC.from_model(model, params, low, high, rate, target, window, limits)
-    seconds = time.perf_counter() - t0
-    if progress:
-        print(
-            f"learned MPC: the offset-free model of the train coils (seed {settings.seed}, "
-            f"{info['entry']}), horizon {params.horizon}, designed in {seconds:.1f} s"
-        )
-    return DesignedMPC(net, low, high, str(info["entry"]), seconds)
 
 
 @dataclass
 class MPCAgent:
     """``algo=mpc``: the learned-model predictive controller designed from the offset-free
-    model of the run's train coils (:mod:`flatness.models.mpc`; bootstrap seeded by
+    model of the run's train coils (:mod:`flatness.controllers.mpc`; bootstrap seeded by
     ``seed``), with the Table 1 bounds and the log's rate limit. Nothing to train: no
-    updater, no replay buffer, no checkpoint."""
+    updater, no replay buffer, no checkpoint; ``fit`` has nothing left to do."""
 
     settings: RunSettings
-    net: LearnedMPC
-    low: torch.Tensor
-    high: torch.Tensor
-    seconds: float
-    model_entry: str
-    updater: Any = None
+    design: DesignedMPC
+    steps = 0  # no updates: designed
 
     @classmethod
-    def build(cls, settings: RunSettings, path: Path, td, meta: dict[str, Any], progress: bool):
-        d = design_mpc(settings, settings.algo.params, path, td, meta, progress)
-        return cls(settings, d.net, d.low, d.high, d.seconds, d.model_entry)
+    def build(cls, settings: RunSettings, path: Path, td, meta, model, progress: bool):
+        design = design_for_run(settings, settings.algo.params, path, td, meta, progress)
+        return cls(settings, design)
 
-    @property
-    def params(self):
-        return self.settings.algo.params
+    def fit(self, job, progress: bool = True) -> dict[str, float]:
+        """Nothing to train: the learning curve's one point is written; returns the
+        design's seconds (``{"design": ...}``)."""
+        job.metrics.write()
+        return {"design": self.design.seconds}
+
+    def made(self) -> dict[str, Any]:
+        return {"steps": 0, "skipped_batches": 0}
 
     def actor(self):
-        return TensorDictModule(self.net, in_keys=["observation"], out_keys=["action"]).eval()
+        return self.design.actor()
 
     def policy(self, max_rate: list[float] | None = None):
         """The MPC in physical units behind the same guard as a trained actor."""
-        return physical_policy(self.actor(), self.low, self.high, max_rate=max_rate)
+        return self.design.policy(max_rate)
 
     def teacher_policy(self) -> None:
         """No teacher: the MPC is the controller."""
         return None
+
+    def state(self) -> dict[str, Any]:
+        return {}
+
+    def restore(self, checkpoint: dict[str, Any]) -> None:
+        """Nothing to restore: a resumed run designs the MPC again."""
 
     def save_policy(self, path: Path, info: dict[str, Any], meta: dict[str, Any]) -> None:
         save_policy(
             path,
             self.actor(),
             "mpc",
-            self.net.config,
+            self.design.net.config,
             {},
-            self.low,
-            self.high,
-            {**info, "controller_model": self.model_entry, "mpc": asdict(self.params)},
+            self.design.low,
+            self.design.high,
+            {
+                **info,
+                "controller_model": self.design.model_entry,
+                "mpc": asdict(self.settings.algo.params),
+            },
             observation_names=policy_observation(meta)[0],
         )
+
+
+def resume_checkpoint(settings: RunSettings, run: RunDir) -> dict[str, Any] | None:
+    """With ``resume=true``, the run's last checkpoint, checked against its config; None
+    otherwise and for a designed controller (designed again: it has no checkpoint)."""
+    if not (settings.resume and settings.algo.trained):
+        return None
+    checkpoint = load_checkpoint(run.checkpoint)
+    check_resume(checkpoint["config"], settings.config)
+    return checkpoint
+
+
+def build_agent(settings: RunSettings, path: Path, td, meta, model, progress: bool):
+    """The run's agent, built: a designed MPC, or the algorithm with the learned MPCs it
+    needs designed first (the base of ``algo.residual``, the teacher of ``algo.teacher``)."""
+    if not settings.algo.trained:
+        return MPCAgent.build(settings, path, td, meta, model, progress)
+    designed = {
+        what: design_for_run(settings, params, path, td, meta, progress)
+        for what, params in settings.algo.mpc_designs
+    }
+    base = designed.get("algo.residual.base=mpc")
+    teacher = designed.get("algo.teacher.base=mpc")
+    return Agent.build(settings, td, meta, model, base, teacher)

@@ -38,7 +38,6 @@ from flatness.envs import steady_windows
 from flatness.evaluation import Evaluator
 from flatness.evaluation.verdict import DETUNE_RATE
 from flatness.models.evaluation import evaluation_model
-from flatness.models.mpc import MPCSpec
 from flatness.runs import (
     METRICS,
     POLICY,
@@ -46,13 +45,11 @@ from flatness.runs import (
     Metrics,
     RunDir,
     close_logger,
-    load_checkpoint,
     make_logger,
 )
 from flatness.schema import ConfigError
-from flatness.training.agent import Agent, MPCAgent, behaviour_clone, design_mpc
-from flatness.training.loop import Loop
-from flatness.training.settings import RunSettings, check_resume
+from flatness.training.agent import behaviour_clone, build_agent, resume_checkpoint
+from flatness.training.settings import RunSettings
 from flatness.training.summary import make_summary
 
 
@@ -62,23 +59,9 @@ def train(settings: RunSettings, run_dir: str | Path, progress: bool = True) -> 
 
 
 def run_job(job: Job, progress: bool = True) -> dict[str, Any]:
-    """A started run's training loop (alone) and its end; returns the summary."""
-    settings = job.settings
-    if job.agent.updater is None:  # an MPC, designed rather than trained
-        job.metrics.write()
-        return finish_job(job, job.agent.seconds, progress)
-    loop = Loop(
-        job.agent.updater,
-        job.agent.sample,
-        settings.schedule,
-        job.curve_row,
-        job.run,
-        job.snapshot,
-        job.logger,
-        desc=f"{settings.algo.name} seed {settings.seed}",
-        progress=progress,
-    )
-    return finish_job(job, loop.run(job.start, job.metrics), progress)
+    """A started run's training (alone; a designed controller has none) and its end;
+    returns the summary."""
+    return finish_job(job, job.agent.fit(job, progress), progress)
 
 
 @dataclass
@@ -118,25 +101,13 @@ def start_job(settings: RunSettings, run_dir: str | Path, progress: bool = True)
     first point."""
     t_start = time.perf_counter()
     run = RunDir(run_dir)
-    checkpoint = None
-    if settings.resume and not isinstance(settings.algo, MPCSpec):  # an MPC is redesigned
-        checkpoint = load_checkpoint(run.checkpoint)
-        check_resume(checkpoint["config"], settings.config)
+    checkpoint = resume_checkpoint(settings, run)
     run.write_config(yaml.safe_dump(settings.config, sort_keys=False))
     path, td, meta = open_dataset(settings, run, progress)
     model, model_metrics, model_info = evaluation_model(
         path, settings.model, settings.cache_dir, progress, loaded=(td, meta)
     )
-    if isinstance(settings.algo, MPCSpec):
-        agent = MPCAgent.build(settings, path, td, meta, progress)
-    else:
-        base = None
-        if settings.algo.residual is not None:  # the learned MPC the actor corrects
-            base = design_mpc(settings, settings.algo.residual.mpc, path, td, meta, progress)
-        teacher = None
-        if settings.algo.teacher is not None:  # the learned MPC the actor is distilled from
-            teacher = design_mpc(settings, settings.algo.teacher.mpc, path, td, meta, progress)
-        agent = Agent.build(settings, td, meta, model, base, teacher)
+    agent = build_agent(settings, path, td, meta, model, progress)
     request = settings.dataset
     coil_length = request.data.get("coil_length", 0)
     evaluator = Evaluator(
@@ -145,7 +116,7 @@ def start_job(settings: RunSettings, run_dir: str | Path, progress: bool = True)
     log = settings.logger
     logger = make_logger(log.backend, log.project, log.kwargs or {}, run.path)
     metrics, start = Metrics(run / METRICS), 0
-    if checkpoint is not None and agent.updater is not None:
+    if checkpoint is not None:
         agent.restore(checkpoint)
         metrics, start = Metrics(run / METRICS, checkpoint["metrics"]), checkpoint["step"]
     else:
@@ -168,12 +139,13 @@ def start_job(settings: RunSettings, run_dir: str | Path, progress: bool = True)
     )
 
 
-def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[str, Any]:
-    """The end of a trained run: the behaviour clone where the data wants one, the final
-    comparison, ``policy.pt``, the traces and ``summary.json``; returns the summary."""
+def finish_job(job: Job, seconds: dict[str, float], progress: bool = True) -> dict[str, Any]:
+    """The end of a run: the behaviour clone where the data wants one, the final
+    comparison, ``policy.pt``, the traces and ``summary.json`` (``seconds``: what the agent's
+    ``fit`` spent, ``{"training": ...}`` or ``{"design": ...}``); returns the summary."""
     settings, run, agent, evaluator = job.settings, job.run, job.agent, job.evaluator
     clone, clone_note = behaviour_clone(settings, job.td, job.meta, evaluator, progress)
-    info = policy_provenance(settings, run, job.meta, job.td)
+    info = policy_provenance(settings, run, job.meta, job.td, agent.steps)
     limits = info["limits"]  # the export's rate limit: the policy as a mill would run it
     limited = agent.policy(limits["max_rate"]) if limits else None
     # a detuned start, as the verdict may advise it: the export's rate limit halved
@@ -193,12 +165,12 @@ def finish_job(job: Job, train_seconds: float, progress: bool = True) -> dict[st
         job.path,
         (job.model_metrics, job.model_info),
         job.metrics,
-        agent.updater,
+        agent.made(),
         (final, curve_pi, trace_info),
     )
     if (summary.get("verdict") or {}).get("detune_rate") and limits:
         summary["verdict"]["detune_max_rate"] = detuned_rate  # the detuned export's limit
-    summary["seconds"] = {"total": time.perf_counter() - job.t_start, "training": train_seconds}
+    summary["seconds"] = {"total": time.perf_counter() - job.t_start, **seconds}
     run.write_json(SUMMARY, summary)
     close_logger(job.logger)
     return summary
@@ -218,9 +190,8 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
         steady_windows(td, meta, ep.split, ep.steady_start, ep.steady_horizon)
     n_train = meta["split_transitions"]["train"]
     clone = settings.clone if settings.dataset.controller is None else None  # used: a mill's
-    trained = None if isinstance(settings.algo, MPCSpec) else settings.algo  # nothing to sample
-    for key, algo in (("algo", trained), ("clone", clone)):
-        batch_size = algo.update.batch_size if algo is not None else 0
+    for key, algo in (("algo", settings.algo), ("clone", clone)):
+        batch_size = algo.batch_size if algo is not None else 0  # a designed one samples none
         if batch_size > n_train:
             raise ConfigError(
                 f"{key}.batch_size={batch_size} is larger than the {n_train} train transitions "
@@ -230,16 +201,16 @@ def open_dataset(settings: RunSettings, run: RunDir, progress: bool):
 
 
 def policy_provenance(
-    settings: RunSettings, run: RunDir, meta: dict[str, Any], td
+    settings: RunSettings, run: RunDir, meta: dict[str, Any], td, steps: int
 ) -> dict[str, Any]:
-    """The provenance stored in ``policy.pt``, with the log's operating limits (absolute
-    setpoints, or those an increment sets): the rate limit, preset and observation ranges an
-    export starts from."""
+    """The provenance stored in ``policy.pt`` (``steps``: the updates the policy is made of,
+    0 for a designed one), with the log's operating limits (absolute setpoints, or those an
+    increment sets): the rate limit, preset and observation ranges an export starts from."""
     limits = operating_limits(td, meta, settings.dataset.validation.flatness_limit)
     return {
         "algo": settings.algo.name,
         "seed": settings.seed,
-        "steps": 0 if isinstance(settings.algo, MPCSpec) else settings.schedule.steps,
+        "steps": steps,
         "run_dir": str(run.path),
         "mdp": meta["mdp"],
         "dataset_hash": meta.get("content_hash"),

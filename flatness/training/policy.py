@@ -35,9 +35,9 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from flatness import schema
 from flatness.cache import replace_atomically
-from flatness.models.mpc import make_mpc_actor
+from flatness.controllers.mpc import make_mpc_actor
+from flatness.controllers.residual import make_residual_actor
 from flatness.models.networks import make_actor, make_tanh_normal_actor, physical_policy
-from flatness.models.residual import make_residual_actor
 
 FORMAT_VERSION = 1
 BUILDERS = {

@@ -10,11 +10,11 @@ from typing import Any
 
 import torch
 
+from flatness.controllers.mpc import MPCSpec, read_mpc
 from flatness.data.build import DatasetRequest, dataset_request
 from flatness.data.mdp import observation_names
 from flatness.evaluation import EvalParams
 from flatness.models.evaluation import ModelSettings, read_model_config
-from flatness.models.mpc import MPCSpec, read_mpc
 from flatness.objectives import AlgoSpec, make_loss, read_algo
 from flatness.runs import LOGGERS
 from flatness.schema import ConfigError
@@ -96,15 +96,11 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
         config=config,
     )
     check_protocol(settings)
-    if isinstance(algo, MPCSpec):
-        check_mpc(settings)
-    elif algo.residual is not None:
-        check_mpc(settings, "algo.residual.base=mpc")
-    elif algo.teacher is not None:
-        check_mpc(settings, "algo.teacher.base=mpc")
+    for what, _ in algo.mpc_designs:  # a learned MPC designed for the run: its frames
+        check_mpc(settings, what)
     dim = len(observation_names(request.mdp)) * (request.history if request.mdp == "history" else 1)
     placeholder = {"mean": [0.0] * dim, "std": [1.0] * dim}
-    if not isinstance(algo, MPCSpec):
+    if algo.trained:  # a designed controller has no loss
         make_loss(algo, placeholder)
     if settings.clone is not None:  # the clone trains after the main loop: checked now
         make_loss(settings.clone, placeholder)

@@ -22,13 +22,14 @@ def make_summary(
     path: Path,
     model: tuple[dict[str, Any], dict[str, Any]],
     metrics: Metrics,
-    updater: Any,
+    made: dict[str, Any],
     results: tuple[dict[str, Any], float | None, dict[str, Any] | None],
 ) -> dict[str, Any]:
     """``summary.json``: what the run measured (the seconds are added by the caller).
 
-    ``model``: the evaluation model's metrics and info; ``results``: the final comparison,
-    the PI's return on the learning curve's episodes and the traces' labels."""
+    ``model``: the evaluation model's metrics and info; ``made``: the agent's ``steps`` and
+    ``skipped_batches``; ``results``: the final comparison, the PI's return on the learning
+    curve's episodes and the traces' labels."""
     (model_metrics, model_info), (final, curve_pi, trace_info) = model, results
     ep = settings.eval
     report = model_metrics["quality"]
@@ -36,8 +37,8 @@ def make_summary(
     return {
         "algo": settings.algo.name,
         "seed": settings.seed,
-        "steps": 0 if updater is None else settings.schedule.steps,
-        "skipped_batches": 0 if updater is None else updater.skipped,
+        "steps": made["steps"],
+        "skipped_batches": made["skipped_batches"],
         "device": str(settings.device),
         "seconds": None,
         "run_dir": str(run.path),
@@ -154,7 +155,7 @@ def _protocol_lines(
         "pi_quiet": "PI without operators/dither",
         "pi_retuned": "re-tuned PI",
         "integral_log_tuned": "integral, tuned from the log",
-        "oracle": "oracle (true-model MPC)",
+        "oracle": "oracle (one-step MPC, true state)",
         "hold": "holding the setpoints",
         "teacher": "its teacher (the learned MPC)",
     }
@@ -227,9 +228,16 @@ def _model_warnings(final: dict[str, Any], pi_name: str) -> list[str]:
 
 def summary_lines(summary: dict[str, Any]) -> list[str]:
     """The one-screen summary printed at the end: the headline protocol first."""
+    seconds = summary["seconds"]
+    designed = "design" in seconds  # designed from the log (algo=mpc), not trained
+    if designed:
+        made = (
+            f"designed from the log in {seconds['design']:.1f} s, {seconds['total']:.0f} s in all"
+        )
+    else:
+        made = f"{summary['steps']} updates in {seconds['total']:.0f} s"
     lines = [
-        f"flatness-train: {summary['algo']} seed {summary['seed']}, {summary['steps']} "
-        f"updates in {summary['seconds']['total']:.0f} s on {summary['device']}"
+        f"flatness-train: {summary['algo']} seed {summary['seed']}, {made} on {summary['device']}"
     ]
     curve, setting = summary["eval_curve"], summary.get("eval_setting") or {}
     final = summary["final"]
@@ -243,12 +251,15 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
             else ""
         )
         pi = setting.get("curve_pi_return")
-        lines.append(
-            f"  learning curve (return {model_label(summary)}{size}): {curve[0]['return']:.1f} "
-            f"at update "
-            f"{curve[0]['step']} -> {curve[-1]['return']:.1f} at update {curve[-1]['step']}"
-            + (f"; {pi_name} on these episodes {pi:.1f}" if pi is not None else "")
-        )
+        if designed:  # one point: nothing was learned between evaluations
+            shown = f"  return {model_label(summary)}{size}: {curve[-1]['return']:.1f}"
+        else:
+            shown = (
+                f"  learning curve (return {model_label(summary)}{size}): "
+                f"{curve[0]['return']:.1f} at update {curve[0]['step']} -> "
+                f"{curve[-1]['return']:.1f} at update {curve[-1]['step']}"
+            )
+        lines.append(shown + (f"; {pi_name} on these episodes {pi:.1f}" if pi is not None else ""))
     if setting.get("target") is not None:
         shown = ", ".join(f"{t:g}" for t in setting["target"])
         lines.append(
@@ -260,7 +271,7 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         clone = " and the behaviour clone of its controller" * (final.get("reference") == "clone")
         lines.append(
             f"  a mill's own data: its baselines are the logged behaviour{clone}; the generic "
-            "PI of flatness.plant.pi is not the mill's controller"
+            "PI of flatness.controllers.pi is not the mill's controller"
         )
     if final.get("clone_note"):
         lines.append(f"  {final['clone_note']}")

@@ -1,4 +1,4 @@
-# The learned-model predictive controller (flatness.models.mpc): designed, not trained, from
+# The learned-model predictive controller (flatness.controllers.mpc): designed, not trained, from
 # the offset-free model of the train coils (model.offset_free.*, its bootstrap seeded by
 # `seed`). Needs mdp=history with mdp.history >= model.offset_free.lags + ar_order (28):
 # experiment=recommended sets both. Its move penalty and horizon were chosen in the learned

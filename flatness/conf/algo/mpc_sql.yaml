@@ -1,4 +1,4 @@
-# SQL distilling the learned MPC (flatness/models/teacher.py): the actor network of SQL,
+# SQL distilling the learned MPC (flatness/controllers/teacher.py): the actor network of SQL,
 # trained on the log and on short rollouts of the run's offset-free model (as mopo_sql),
 # with every batch labelled by the learned MPC of the same train coils. The behaviour-
 # cloning term pulls the actor towards the MPC's action (loss.bc_anchor: teacher), on the

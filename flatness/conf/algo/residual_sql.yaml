@@ -1,4 +1,4 @@
-# A residual on the learned MPC (flatness/models/residual.py): the MPC of algo.residual.mpc,
+# A residual on the learned MPC (flatness/controllers/residual.py): the MPC of algo.residual.mpc,
 # designed from the offset-free model of the train coils, plus a correction of at most
 # algo.residual.bound of each setpoint's range, learned by SQL on the log and on short
 # rollouts of the run's learned model (as mopo_sql). The behaviour-cloning term pulls the

@@ -2,7 +2,7 @@
 # control (flatness/plant). Every physics and controller parameter can be overridden,
 # e.g. data.mill.sensor_noise_sd=0.3 or data.controller.deadband=[0.3,0.4,0.3,1.0];
 # `flatness-data --cfg job` prints them all, their meaning is in the docstrings of
-# flatness.plant.mill and flatness.plant.pi.
+# flatness.plant.mill and flatness.controllers.pi.
 defaults:
   - /schema/synthetic@_here_
   - _self_

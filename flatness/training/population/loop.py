@@ -223,7 +223,7 @@ def train_population(
             results[i] = err
             continue
         agent = job.agent
-        blocker = "not trained" if agent.updater is None else None
+        blocker = None if job.settings.algo.trained else "not trained"
         if blocker is None and agent.rollouts is not None:
             blocker = "model rollouts"
         if blocker is None:
@@ -290,6 +290,6 @@ def _train_group(jobs: list[Job], states, indices: list[int], results: list, pro
             continue
         try:
             with population.random.use(k):
-                results[i] = finish_job(job, seconds, progress)
+                results[i] = finish_job(job, {"training": seconds}, progress)
         except Exception as err:
             results[i] = err

@@ -21,7 +21,7 @@ above what a controller on measured flatness can reach. It is used by the headro
 
 Example:
     >>> from flatness.envs import MillEnv
-    >>> from flatness.plant.reference import OneStepMPC
+    >>> from flatness.controllers.oracle import OneStepMPC
     >>> env = MillEnv(batch_size=2, coil_length=10, seed=0)
     >>> td = env.rollout(10, OneStepMPC(env), break_when_any_done=False)
     >>> bool((td["action"] >= env.plant.low).all() and (td["action"] <= env.plant.high).all())

@@ -13,7 +13,7 @@ under ``algo.residual.mpc.bounds=logged``) wherever the base is inside them (whe
 is outside, moving back in, the correction cannot push further out); with the network at
 zero it *is* the base.
 
-The base is the learned MPC of the same log (:class:`flatness.models.mpc.LearnedMPC`, a
+The base is the learned MPC of the same log (:class:`flatness.controllers.mpc.LearnedMPC`, a
 stateless function of the history MDP's frames, with no parameters to train: its buffers
 travel in the residual's state dict). It also writes the base's own action at
 ``"base_action"``, which :class:`flatness.objectives.SQLLoss` with ``bc_anchor="base"``
@@ -52,7 +52,7 @@ from torchrl.data import Composite
 from torchrl.modules import MLP, Actor
 
 from flatness import schema
-from flatness.models.mpc import LearnedMPC, MPCParams, WithMPCDesign
+from flatness.controllers.mpc import LearnedMPC, MPCParams, WithMPCDesign
 from flatness.models.networks import ACTIVATIONS, Normalize, check_network_args, scaled_action_spec
 from flatness.schema import ConfigError
 

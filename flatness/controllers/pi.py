@@ -50,7 +50,7 @@ transform writes; wrap the environment with it.
 Example:
     >>> from torchrl.envs import InitTracker, TransformedEnv
     >>> from flatness.envs import MillEnv
-    >>> from flatness.plant import PIController
+    >>> from flatness.controllers.pi import PIController
     >>> env = TransformedEnv(MillEnv(batch_size=4, coil_length=20, seed=0), InitTracker())
     >>> pi = PIController(batch_size=4, sample_period_s=env.base_env.plant.dt, seed=1)
     >>> rollout = env.rollout(20, pi, break_when_any_done=False)
@@ -60,8 +60,10 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -472,3 +474,30 @@ class PIController(TensorDictModuleBase):
         action = self.control(obs[..., : schema.N_FLATNESS], is_init)
         tensordict.set("action", action.to(obs.dtype))
         return tensordict
+
+
+def retuned_pi_params(pi: PIParams, mill: Any) -> PIParams:
+    """What a control engineer does with the factory PI in an afternoon, knowing the plant:
+    the nominal efficiencies replaced by the true ones at the reference point (``mill``'s
+    ``eff_*``: the setup model's mismatch gone, couplings still ignored), every shift tuned
+    alike (no slow shift, no jitter), the closed-loop time constants at 1 s, the deadbands
+    halved, no operator interventions and no dither."""
+    return dataclasses.replace(
+        pi,
+        nominal_eff_force=list(mill.eff_force),
+        nominal_eff_wr=list(mill.eff_wr),
+        nominal_eff_ir=list(mill.eff_ir),
+        nominal_eff_tilt=list(mill.eff_tilt),
+        nominal_time_constant_s=list(mill.actuator_time_constant_s),
+        shift_lambda_factors=[1.0, 1.0, 1.0],
+        tuning_jitter_sd=0.0,
+        closed_loop_time_s=[1.0, 1.0, 1.0, 1.0],
+        deadband=[d / 2 for d in pi.deadband],
+        operator_rate_per_s=0.0,
+        dither_frac=0.0,
+    )
+
+
+def quiet_pi_params(pi: PIParams) -> PIParams:
+    """The factory PI without operator interventions and dither."""
+    return dataclasses.replace(pi, operator_rate_per_s=0.0, dither_frac=0.0)

@@ -1,7 +1,7 @@
 """A teacher for a network policy: the learned MPC's action at every state it trains on.
 
 ``algo.teacher`` distils a controller the project can design but not cheaply run everywhere
-(the learned MPC of :mod:`flatness.models.mpc`: a bounded QP over the elites of the
+(the learned MPC of :mod:`flatness.controllers.mpc`: a bounded QP over the elites of the
 offset-free ensemble at every sample) into the plain actor network of SQL, which exports to
 a few matrix products. It is imagined-planning distillation (the filtered simulated data of
 MORE and DeepThermal; guided policy search, where a planner labels the states a network
@@ -41,7 +41,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from flatness.models.mpc import MPCParams, WithMPCDesign
+from flatness.controllers.mpc import DesignedMPC, MPCParams, WithMPCDesign
 from flatness.models.networks import Unscale
 from flatness.schema import ConfigError
 
@@ -132,3 +132,26 @@ class Teacher:
         """The teacher as an actor module (``observation -> action`` of the MDP), for model
         rollouts."""
         return TensorDictModule(self.acting, in_keys=["observation"], out_keys=["action"]).eval()
+
+
+def teacher_range(teacher: DesignedMPC) -> dict[str, list[float]]:
+    """The setpoints the teacher may choose (with ``bounds=logged`` the logged range): a
+    distilled policy of increments integrates its moves within them, as the MPC does, so
+    that it stays where the log and its teacher's model are."""
+    net = teacher.net
+    return {"low": net.limit_low.tolist(), "high": net.limit_high.tolist()}
+
+
+def teacher_of(teacher: DesignedMPC, low, high, increment: dict | None) -> Teacher:
+    """The labeller of ``teacher`` for an actor of scaled setpoints between ``low`` and
+    ``high`` or, with ``increment`` (:func:`flatness.data.mdp.increment_integration`), of
+    increments whose spread ``low``/``high`` are."""
+    if increment is None:
+        if not (torch.equal(teacher.low, low) and torch.equal(teacher.high, high)):
+            raise ConfigError(  # the teacher's scaled action must be the actor's
+                "algo.teacher: the teacher's setpoint bounds differ from the dataset's action "
+                "normalisation (Table 1 bounds); check the dataset's meta.json"
+            )
+        return Teacher(teacher.net)
+    to_action = ToIncrement(increment["previous"], teacher.low, teacher.high, low, high)
+    return Teacher(teacher.net, to_action)

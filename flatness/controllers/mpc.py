@@ -35,6 +35,12 @@ The output is the setpoint scaled to ``[-1, 1]`` between the bounds, as an actor
 :func:`flatness.models.networks.physical_policy` and :mod:`flatness.export` wrap it like any
 actor (unscale, clamp, finite checks, rate limit).
 
+:func:`design_mpc` designs it from a run's log: the offset-free model of the train coils
+(fitted or found in the cache), the Table 1 bounds, the log's rate limit and, with
+``bounds=logged``, the logged setpoint range; the :class:`DesignedMPC` it returns is the
+controller as a run uses it (``algo=mpc``, the base of ``algo.residual``, the teacher of
+``algo.teacher``).
+
 Example:
     >>> import torch
     >>> from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
@@ -48,8 +54,11 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -57,7 +66,10 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flatness import schema
+from flatness.data.limits import logged_range, operating_limits
 from flatness.data.mdp import PREVIOUS
+from flatness.models.evaluation import ModelSettings, evaluation_model
+from flatness.models.networks import physical_policy
 from flatness.models.offset_free import input_series
 from flatness.params import Params
 from flatness.schema import ConfigError
@@ -108,12 +120,19 @@ class WithMPCDesign(Params):
 @dataclass(frozen=True)
 class MPCSpec:
     """An ``algo=mpc`` config, checked (:func:`read_mpc`): designed from the log's
-    offset-free model, not trained by gradients."""
+    offset-free model, not trained by gradients (nothing to sample: no batch size)."""
 
     name: str
     params: MPCParams
     config: dict[str, Any]
     actor_kind: str = "mpc"
+    trained = False  # designed: no updates, no checkpoint to resume from
+    batch_size = 0
+
+    @property
+    def mpc_designs(self) -> tuple[tuple[str, MPCParams], ...]:
+        """The learned MPCs a run designs for it, each with the setting that asks for it."""
+        return (("algo=mpc", self.params),)
 
 
 MPC_KEYS = ("name", "mpc")
@@ -340,3 +359,60 @@ def make_mpc_actor(
     if action_dim != A:
         raise ValueError(f"the MPC writes {A} setpoints, got action_dim={action_dim}")
     return TensorDictModule(LearnedMPC(**config), in_keys=["observation"], out_keys=["action"])
+
+
+@dataclass
+class DesignedMPC:
+    """The learned MPC designed from the offset-free model of a run's train coils, with
+    where that model lies and how long the design took."""
+
+    net: LearnedMPC
+    low: torch.Tensor
+    high: torch.Tensor
+    model_entry: str
+    seconds: float
+
+    def actor(self) -> TensorDictModule:
+        return TensorDictModule(self.net, in_keys=["observation"], out_keys=["action"]).eval()
+
+    def policy(self, max_rate: list[float] | None = None):
+        """The MPC in physical units behind the same guard as a trained actor."""
+        return physical_policy(self.actor(), self.low, self.high, max_rate=max_rate)
+
+
+def design_mpc(
+    params: MPCParams,
+    model: ModelSettings,
+    path: Path,
+    td,
+    meta: dict[str, Any],
+    *,
+    seed: int,
+    cache_dir: str,
+    flatness_limit: float,
+    progress: bool = False,
+) -> DesignedMPC:
+    """The learned MPC of ``params`` designed from the log at ``path`` (``td``, ``meta``
+    loaded): the offset-free model of ``model.offset_free`` on the train coils (bootstrap
+    seeded by ``seed``; fitted or found under ``cache_dir``), the Table 1 bounds, the log's
+    rate limit (operating limits at ``flatness_limit``) and, with ``bounds=logged``, its
+    setpoint range."""
+    t0 = time.perf_counter()
+    of = dataclasses.replace(model.offset_free, seed=seed)
+    settings = dataclasses.replace(model, name="offset_free", offset_free=of)
+    fitted, _, info = evaluation_model(path, settings, cache_dir, verbose=False, loaded=(td, meta))
+    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+    low, high = schema.action_bounds(bounds)
+    limits = operating_limits(td, meta, flatness_limit)
+    rate = torch.tensor(limits["max_rate"], dtype=torch.float32)
+    target = meta["mdp"].get("target") or list(schema.DEFAULT_TARGET)
+    window = int(meta["mdp"]["history"])
+    logged = logged_range(td, meta) if params.bounds == "logged" else None
+    net = LearnedMPC.from_model(fitted, params, low, high, rate, target, window, logged)
+    seconds = time.perf_counter() - t0
+    if progress:
+        print(
+            f"learned MPC: the offset-free model of the train coils (seed {seed}, "
+            f"{info['entry']}), horizon {params.horizon}, designed in {seconds:.1f} s"
+        )
+    return DesignedMPC(net, low, high, str(info["entry"]), seconds)
