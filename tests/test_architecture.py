@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import ast
 import importlib
+import inspect
 import io
+import re
 import subprocess
 import sys
 import tokenize
@@ -263,6 +265,23 @@ def test_an_old_module_path_does_not_import():
         with pytest.raises(ModuleNotFoundError):
             importlib.import_module(old)
     assert not hasattr(importlib.import_module("flatness"), "MOVED")
+
+
+def test_a_designed_and_a_trained_agent_offer_the_job_the_same_methods():
+    # the main job never asks which kind it holds: whatever it calls, both kinds have
+    from flatness.controllers.mpc import DesignedMPC
+    from flatness.controllers.protocol import Controller
+    from flatness.training.agent import Agent, MPCAgent
+
+    job = (PACKAGE / "training" / "job.py").read_text()
+    called = set(re.findall(r"(?<!training\.)\bagent\.(\w+)", job))
+    assert {"fit", "policy", "save_policy", "made", "steps"} <= called, called
+    for name in called:
+        assert hasattr(Agent, name) or name in Agent.__dataclass_fields__, name
+        assert hasattr(MPCAgent, name) or name in MPCAgent.__dataclass_fields__, name
+    for cls in (Agent, MPCAgent, DesignedMPC):  # the controllers' protocol, on the class
+        assert "max_rate" in inspect.signature(cls.policy).parameters, cls
+    assert issubclass(DesignedMPC, Controller)
 
 
 def test_the_launcher_plugin_stays_light_to_import():

@@ -446,6 +446,7 @@ def test_an_mpc_run(tmp_path):
     of kind mpc, the comparison on the plant within the logged setpoint range."""
     from helpers import train
 
+    from flatness.training import summary_lines
     from flatness.training.policy import policy_info
 
     smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
@@ -455,6 +456,11 @@ def test_an_mpc_run(tmp_path):
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mpc" and summary["steps"] == 0
     assert (tmp_path / "run" / "metrics.csv").is_file()  # the curve's one point, for the report
+    # the screen says how it was made: designed, in how long; no updates, no learning curve
+    assert set(summary["seconds"]) == {"total", "design"}
+    head, curve = summary_lines(summary)[:2]
+    assert "designed from the log in" in head and "updates" not in head, head
+    assert "learning curve" not in curve and "at update" not in curve, curve
     info = policy_info(tmp_path / "run" / "policy.pt")
     assert info["kind"] == "mpc" and info["info"]["mpc"]["bounds"] == "logged"
     steady = summary["final"]["plant"]["steady"]
