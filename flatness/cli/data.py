@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 
 from flatness.cli.common import hydra_command, user_errors
 from flatness.cli.config import dataset_request_of
-from flatness.data.build import dataset_for_run, summary_lines
+from flatness.data.build import dataset_for_run, dataset_lines
 from flatness.data.validate import report_lines
 
 
@@ -28,7 +28,7 @@ def main(cfg: DictConfig) -> None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     with user_errors("flatness-data"):
         path, meta, cached = dataset_for_run(dataset_request_of(cfg), cfg.paths.cache_dir, run_dir)
-    for line in report_lines(meta["validation"], cached=cached) + summary_lines(meta, path, cached):
+    for line in report_lines(meta["validation"], cached=cached) + dataset_lines(meta, path, cached):
         print(line)
 
 

@@ -112,7 +112,7 @@ def signal_summary(td: TensorDictBase, meta: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def summary_lines(meta: dict[str, Any], path: Path, cached: bool) -> list[str]:
+def dataset_lines(meta: dict[str, Any], path: Path, cached: bool) -> list[str]:
     """What ``flatness-data`` prints: the entry, the split and each signal's range."""
     s = meta["summary"]
     split = meta["split_transitions"]

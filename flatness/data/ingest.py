@@ -41,7 +41,7 @@ from flatness.data.mdp import (
     transition_arrays,
     transition_rows,
 )
-from flatness.data.validate import CleanBatch, Cleaner, Report, ValidationParams
+from flatness.data.validate import CleanBatch, Cleaner, ValidationParams, ValidationReport
 from flatness.schema import ConfigError
 
 
@@ -189,7 +189,7 @@ def ingest(
     report_path: Path | None = None,
     names: Sequence[str] | None = None,
     history: int = DEFAULT_HISTORY,
-) -> tuple[dict[str, Any], Report]:
+) -> tuple[dict[str, Any], ValidationReport]:
     """Validate ``files`` and write the dataset's ``td/`` under ``out_dir``.
 
     Returns ``(meta, report)``; the caller writes ``meta.json`` (last, see
@@ -295,7 +295,7 @@ def _check_mapped(columns: Mapping[str, str], mdp: str, obs_names: Sequence[str]
 
 def _count_transitions(
     inputs: _Inputs, validation: ValidationParams, action: str
-) -> tuple[dict[Any, int], Report, tuple[int, Any] | None]:
+) -> tuple[dict[Any, int], ValidationReport, tuple[int, Any] | None]:
     """Pass 1: validate and count the transitions of every coil; returns them, the report
     and the shortest piece (its transitions and coil; None if there is none)."""
     cleaner = inputs.cleaner(validation, need_values=False)
@@ -310,7 +310,7 @@ def _count_transitions(
     return per_coil, cleaner.report, shortest
 
 
-def _stop_if_failed(report: Report, report_path: Path | None) -> None:
+def _stop_if_failed(report: ValidationReport, report_path: Path | None) -> None:
     """Raise the report's summary (saved to ``report_path`` first) if the run must stop."""
     if report.failed:
         if report_path is not None:
@@ -318,7 +318,9 @@ def _stop_if_failed(report: Report, report_path: Path | None) -> None:
         raise DataError(report.error_message(str(report_path) if report_path else None))
 
 
-def _coils_with_transitions(per_coil: Mapping[Any, int], report: Report, n_files: int) -> list:
+def _coils_with_transitions(
+    per_coil: Mapping[Any, int], report: ValidationReport, n_files: int
+) -> list:
     """The coils that give transitions, sorted; raises if there are none."""
     coil_ids = sorted((c for c, k in per_coil.items() if k > 0), key=_sort_key)
     if not coil_ids:
@@ -349,7 +351,7 @@ def _layout(
 def _write_transitions(
     inputs: _Inputs,
     validation: ValidationParams,
-    report: Report,
+    report: ValidationReport,
     prefix: Path,
     layout: _Layout,
     names: tuple[Sequence[str], Sequence[str]],
@@ -433,7 +435,7 @@ def _meta(
     layout: _Layout,
     moments: Mapping[str, Moments],
     content_hash: str,
-    report: Report,
+    report: ValidationReport,
     mdp: str,
     obs_names: Sequence[str],
     action: str,

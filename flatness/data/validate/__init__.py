@@ -1,9 +1,9 @@
 """Validation of a per-step log, streamed, with one policy per kind of finding.
 
-The finding kinds and their policies are described in :mod:`.params`. Modules:
+The finding kinds and their policies are described in :mod:`.policies`. Modules:
 
-* :mod:`.params`: the finding kinds (POLICIES, DESCRIPTION) and :class:`ValidationParams`.
-* :mod:`.report`: :class:`Finding`, :class:`Report`, HINTS and :func:`report_lines`.
+* :mod:`.policies`: the finding kinds (POLICIES, DESCRIPTION) and :class:`ValidationParams`.
+* :mod:`.report`: :class:`Finding`, :class:`ValidationReport`, HINTS and :func:`report_lines`.
 * :mod:`.batch`: :class:`CleanBatch`, the whole coils the cleaner emits.
 * :mod:`.cleaner`: :class:`Cleaner`, the streaming driver combining the check mixins.
 * :mod:`.row_checks`: RowChecks, non-numeric text, NaN/Inf and out-of-bounds values.
@@ -23,8 +23,8 @@ from __future__ import annotations
 from flatness.data.validate.batch import CleanBatch
 from flatness.data.validate.cleaner import Cleaner
 from flatness.data.validate.formatting import format_time
-from flatness.data.validate.params import DESCRIPTION, POLICIES, ValidationParams
-from flatness.data.validate.report import HINTS, Finding, Report, report_lines
+from flatness.data.validate.policies import DESCRIPTION, POLICIES, ValidationParams
+from flatness.data.validate.report import HINTS, Finding, ValidationReport, report_lines
 from flatness.data.validate.row_checks import SAMPLE
 from flatness.data.validate.units import unit_factor, unit_hint
 
@@ -36,7 +36,7 @@ __all__ = [
     "CleanBatch",
     "Cleaner",
     "Finding",
-    "Report",
+    "ValidationReport",
     "ValidationParams",
     "format_time",
     "report_lines",

@@ -22,8 +22,8 @@ from flatness.data.validate.arrays import _concat, _take
 from flatness.data.validate.batch import CleanBatch
 from flatness.data.validate.bookkeeping import Bookkeeping
 from flatness.data.validate.coil_checks import CoilChecks
-from flatness.data.validate.params import POLICIES, ValidationParams
-from flatness.data.validate.report import Finding, Report
+from flatness.data.validate.policies import POLICIES, ValidationParams
+from flatness.data.validate.report import Finding, ValidationReport
 from flatness.data.validate.row_checks import RowChecks
 from flatness.data.validate.time_checks import TimeChecks
 
@@ -55,7 +55,7 @@ class Cleaner(RowChecks, TimeChecks, CoilChecks, Bookkeeping):
         self.units = dict(units or {})
         self.file_names = [str(f) for f in files]
         self.colname = dict(file_columns)
-        self.report = Report(
+        self.report = ValidationReport(
             files=self.file_names,
             findings={k: Finding(k, params.policy_of(k)) for k in POLICIES},
             sample_period_s=params.sample_period_s,

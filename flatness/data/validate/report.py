@@ -1,5 +1,5 @@
-"""What validation found and did: :class:`Finding` per kind, the :class:`Report`, its hints
-and :func:`report_lines` for the terminal."""
+"""What validation found and did: :class:`Finding` per kind, the :class:`ValidationReport`,
+its hints and :func:`report_lines` for the terminal."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from flatness import schema
-from flatness.data.validate.params import DESCRIPTION, POLICIES
+from flatness.data.validate.policies import DESCRIPTION, POLICIES
 
 
 @dataclass
@@ -38,7 +38,7 @@ class Finding:
 
 
 @dataclass
-class Report:
+class ValidationReport:
     """What validation found and did; printed, and saved as JSON beside the dataset."""
 
     files: list[str]
@@ -123,7 +123,7 @@ HINTS = {
 
 
 def report_lines(report: Mapping[str, Any], cached: bool = False) -> list[str]:
-    """The report (:meth:`Report.to_dict` form) as lines for the terminal; ``cached``: the
+    """The report (:meth:`ValidationReport.to_dict` form) as lines for the terminal; ``cached``: the
     report of a dataset built earlier and reused (said so in the first line)."""
     out = [
         f"validation{' (cached, from when the dataset was built)' if cached else ''}: "

@@ -28,7 +28,7 @@ Rows are counted from 0 in each file, the header not included (in a CSV file, ro
 is on line ``r + 2``). ``drop_rows`` removes the flagged rows (no transition crosses a
 removed row, except a duplicated timestamp), ``clip`` moves the value to the bound,
 ``split_coil`` starts a new coil piece at the row. Every row dropped, value clipped or coil
-split is counted in the :class:`Report`; nothing is altered silently. A fix (``drop_rows``
+split is counted in the :class:`ValidationReport`; nothing is altered silently. A fix (``drop_rows``
 or ``clip`` of ``non_numeric``, ``nan`` or ``out_of_bounds``) that would touch more than
 ``max_fix_fraction`` of a signal's values in a file stops the run instead: that many is a
 unit, column or format error, not a few bad samples. The Table 1 flatness ranges describe
