@@ -18,17 +18,14 @@ from __future__ import annotations
 from omegaconf import DictConfig
 
 from flatness.cli.common import hydra_command, user_errors
-from flatness.cli.config import dataset_request_of, model_settings_of
-from flatness.data.build import build_dataset
-from flatness.models.evaluation import evaluation_model, model_lines
+from flatness.cli.compose import evaluation_model_of
+from flatness.models.evaluation import model_lines
 
 
 @hydra_command
 def main(cfg: DictConfig) -> None:
     with user_errors("flatness-model"):
-        settings = model_settings_of(cfg)  # checked before any work
-        path, _, _ = build_dataset(dataset_request_of(cfg), cfg.paths.cache_dir)
-        model, metrics, info = evaluation_model(path, settings, cfg.paths.cache_dir)
+        model, metrics, info = evaluation_model_of(cfg)  # model.* checked before any work
     for line in model_lines(model, metrics, info):
         print(line)
 
