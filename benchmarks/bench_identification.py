@@ -19,11 +19,8 @@ import tempfile
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
 
-from flatness.cli.config import CONF_DIR, dataset_request_of, register_configs
-from flatness.data.build import build_dataset
-from flatness.data.dataset import load_dataset
+from flatness.cli.compose import build_and_load, compose_config
 from flatness.data.replay import split_view
 from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
 from flatness.plant.mill import MillParams, legendre_basis
@@ -47,7 +44,6 @@ def main() -> None:
     ap.add_argument("--coils", type=int, default=80)
     ap.add_argument("--dither", type=float, nargs="+", default=[0.01, 0.03])
     args = ap.parse_args()
-    register_configs()
     mill = MillParams()
     sensors = legendre_basis(torch.tensor(mill.sensor_positions)).double()
     eff = np.stack([mill.eff_force, mill.eff_wr, mill.eff_ir, mill.eff_tilt], -1)
@@ -56,19 +52,14 @@ def main() -> None:
     print("gain ratio estimated / true, per actuator (force, WR, IR, tilt); member spread")
     with tempfile.TemporaryDirectory() as tmp:
         for dither in args.dither:
-            with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-                cfg = compose(
-                    "config",
-                    overrides=[
-                        f"paths.cache_dir={tmp}",
-                        "mdp=history",
-                        f"data.num_coils={args.coils}",
-                        f"data.controller.dither_frac={dither}",
-                        *LINEAR,
-                    ],
-                )
-            path, _, _ = build_dataset(dataset_request_of(cfg), cfg.paths.cache_dir)
-            td, meta = load_dataset(path)
+            cfg = compose_config(
+                "mdp=history",
+                f"data.num_coils={args.coils}",
+                f"data.controller.dither_frac={dither}",
+                *LINEAR,
+                cache_dir=tmp,
+            )
+            _, td, meta = build_and_load(cfg)
             train, val = split_view(td, meta, "train"), split_view(td, meta, "val")
             for name, kw in FITS.items():
                 model, _ = fit_offset_free(train, val, meta, OffsetFreeParams(**kw))

@@ -23,20 +23,10 @@ import tempfile
 import time
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
-from flatness.cli.config import CONF_DIR, register_configs
-from flatness.models.evaluation import evaluation_model
-from flatness.runs import RunDir
-from flatness.training import Agent, design_mpc, read_settings
-from flatness.training.job import open_dataset
-
-
-def settings_of(tmp: str, overrides: list[str]):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=[f"paths.cache_dir={tmp}", *overrides])
-    return read_settings(OmegaConf.to_container(cfg, resolve=True))
+from flatness.cli.compose import build_and_load, compose_config, evaluation_model_of
+from flatness.cli.config import run_settings
+from flatness.training import Agent, design_mpc
 
 
 def main() -> None:
@@ -45,17 +35,17 @@ def main() -> None:
     ap.add_argument("--coils", type=int, default=100)
     ap.add_argument("--algo", default="sql", choices=["sql", "td3bc", "residual"])
     args = ap.parse_args()
-    register_configs()
     common = ["mdp=history", "model=offset_free", f"data.num_coils={args.coils}"]
     names = (args.algo, f"mopo_{args.algo}")
     if args.algo == "residual":
         common += ["mdp.history=28", "mdp.action=absolute"]
         names = ("mopo_sql", "residual_sql")
     with tempfile.TemporaryDirectory() as tmp:
-        free = settings_of(tmp, [*common, f"algo={names[0]}"])
-        based = settings_of(tmp, [*common, f"algo={names[1]}"])
-        path, td, meta = open_dataset(free, RunDir(f"{tmp}/run"), progress=False)
-        model, _, _ = evaluation_model(path, free.model, tmp, verbose=False, loaded=(td, meta))
+        cfg = compose_config(*common, f"algo={names[0]}", cache_dir=tmp)
+        free = run_settings(cfg)
+        based = run_settings(compose_config(*common, f"algo={names[1]}", cache_dir=tmp))
+        path, td, meta = dataset = build_and_load(cfg)
+        model, _, _ = evaluation_model_of(cfg, dataset, verbose=False)
         base = None
         if based.algo.residual is not None:
             base = design_mpc(based, based.algo.residual.mpc, path, td, meta, progress=False)

@@ -30,18 +30,16 @@ import time
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from flatness.cli.config import CONF_DIR, register_configs
+from flatness.cli.compose import build_and_load, compose_config
+from flatness.cli.config import run_settings
 from flatness.data.limits import operating_limits
 from flatness.data.mdp import history_index, piece_offsets
 from flatness.data.replay import split_view
 from flatness.export import ExportedController, export
 from flatness.runs import RunDir
-from flatness.training import MPCAgent, read_settings
-from flatness.training.job import open_dataset
+from flatness.training import MPCAgent
 
 
 def timed(fn, inputs, calls: int) -> tuple[float, float]:
@@ -66,20 +64,13 @@ def main() -> None:
     ap.add_argument("--distilled", help="policy.pt of an experiment=recommended_sql run")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    register_configs()
     with tempfile.TemporaryDirectory() as tmp:
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            cfg = compose(
-                "config",
-                overrides=[
-                    f"paths.cache_dir={tmp}",
-                    "experiment=recommended",
-                    f"data.num_coils={args.coils}",
-                ],
-            )
-        settings = read_settings(OmegaConf.to_container(cfg, resolve=True))
-        run = RunDir(f"{tmp}/run")
-        path, td, meta = open_dataset(settings, run, progress=False)
+        cfg = compose_config(
+            "experiment=recommended", f"data.num_coils={args.coils}", cache_dir=tmp
+        )
+        settings = run_settings(cfg)
+        run = RunDir(tmp)  # the policy files
+        path, td, meta = build_and_load(cfg)
         t0 = time.perf_counter()
         agent = MPCAgent.build(settings, path, td, meta, progress=False)
         print(f"model fit, its quality report and the MPC design: {time.perf_counter() - t0:.1f} s")

@@ -16,13 +16,11 @@ import tempfile
 import time
 
 import torch
-from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictModule
 
 from flatness import schema
-from flatness.cli.config import CONF_DIR, dataset_request_of, model_settings_of, register_configs
-from flatness.data.build import build_dataset
-from flatness.data.dataset import load_dataset
+from flatness.cli.compose import build_and_load, compose_config
+from flatness.cli.config import model_settings_of
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import steady_windows
@@ -36,20 +34,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=250)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    register_configs()
     with tempfile.TemporaryDirectory() as tmp:
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            cfg = compose(
-                "config",
-                overrides=[
-                    f"paths.cache_dir={tmp}",
-                    f"data.num_coils={args.coils}",
-                    "mdp=history",
-                    "model=offset_free",
-                ],
-            )
-        path, _, _ = build_dataset(dataset_request_of(cfg), cfg.paths.cache_dir)
-        td, meta = load_dataset(path)
+        overrides = [f"data.num_coils={args.coils}", "mdp=history", "model=offset_free"]
+        cfg = compose_config(*overrides, cache_dir=tmp)
+        _, td, meta = build_and_load(cfg)
         params = model_settings_of(cfg).offset_free
         t0 = time.perf_counter()
         model, log = fit_offset_free_on_dataset(td, meta, params)

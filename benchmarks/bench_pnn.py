@@ -17,12 +17,10 @@ import tempfile
 import time
 
 import torch
-from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictModule
 
-from flatness.cli.config import CONF_DIR, dataset_request_of, model_settings_of, register_configs
-from flatness.data.build import build_dataset
-from flatness.data.dataset import load_dataset
+from flatness.cli.compose import build_and_load, compose_config
+from flatness.cli.config import model_settings_of
 from flatness.envs import PNNEnv, initial_states
 from flatness.models import make_actor, physical_policy
 from flatness.models.evaluation import fit_on_dataset
@@ -35,14 +33,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
-    register_configs()
     with tempfile.TemporaryDirectory() as tmp:
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            cfg = compose(
-                "config", overrides=[f"paths.cache_dir={tmp}", f"data.num_coils={args.coils}"]
-            )
-        path, meta, _ = build_dataset(dataset_request_of(cfg), cfg.paths.cache_dir)
-        td, meta = load_dataset(path)
+        cfg = compose_config(f"data.num_coils={args.coils}", cache_dir=tmp)
+        _, td, meta = build_and_load(cfg)
         params = model_settings_of(cfg).pnn
         t0 = time.perf_counter()
         model, log = fit_on_dataset(td, meta, params)

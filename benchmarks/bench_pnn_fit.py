@@ -20,11 +20,9 @@ import math
 import tempfile
 
 import torch
-from hydra import compose, initialize_config_dir
 
-from flatness.cli.config import CONF_DIR, dataset_request_of, model_settings_of, register_configs
-from flatness.data.build import build_dataset
-from flatness.data.dataset import load_dataset
+from flatness.cli.compose import build_and_load, compose_config
+from flatness.cli.config import model_settings_of
 from flatness.data.replay import split_view
 from flatness.models.evaluation import fit_on_dataset
 from flatness.models.pnn import _normalized, arrays
@@ -45,19 +43,9 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--mdp", default="paper")
     args = ap.parse_args()
-    register_configs()
     with tempfile.TemporaryDirectory() as tmp:
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            cfg = compose(
-                "config",
-                overrides=[
-                    f"paths.cache_dir={tmp}",
-                    f"data.num_coils={args.coils}",
-                    f"mdp={args.mdp}",
-                ],
-            )
-        path, _, _ = build_dataset(dataset_request_of(cfg), cfg.paths.cache_dir)
-        td, meta = load_dataset(path)
+        cfg = compose_config(f"data.num_coils={args.coils}", f"mdp={args.mdp}", cache_dir=tmp)
+        _, td, meta = build_and_load(cfg)
     params = dataclasses.replace(
         model_settings_of(cfg).pnn, max_epochs=args.epochs, patience=args.epochs
     )

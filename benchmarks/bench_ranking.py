@@ -31,22 +31,14 @@ import sys
 import time
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+
+from flatness.cli.compose import build_and_load, compose_config
+from flatness.cli.config import run_settings
 
 
-def compose_config(overrides: list[str]) -> dict:
-    from flatness.cli.config import CONF_DIR, register_configs
-
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=["mdp=history", *overrides])
-    return OmegaConf.to_container(cfg, resolve=True)
-
-
-def learned(config: dict, td, meta, steps: int, seed: int) -> dict:
+def learned(overrides: list[str], td, meta, steps: int, seed: int) -> dict:
     """The learned candidates: short runs of BC, TD3+BC, SQL (alpha 2.5 and 20)."""
-    from flatness.training import Agent, read_settings
+    from flatness.training import Agent
 
     runs = {
         "bc": ["algo=bc"],
@@ -56,8 +48,7 @@ def learned(config: dict, td, meta, steps: int, seed: int) -> dict:
     }
     out = {}
     for name, extra in runs.items():
-        cfg = compose_config([*config["_overrides"], *extra, f"seed={seed}"])
-        settings = read_settings(cfg)
+        settings = run_settings(compose_config(*overrides, *extra, f"seed={seed}"))
         agent = Agent.build(settings, td, meta)
         t0 = time.perf_counter()
         for _ in range(steps):
@@ -81,8 +72,6 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(args.seed)
 
-    from flatness.data.build import build_dataset
-    from flatness.data.dataset import load_dataset
     from flatness.envs import MillEnv
     from flatness.evaluation import EvalParams, Evaluator, factory_pi
     from flatness.evaluation.ood import ood_share
@@ -95,15 +84,13 @@ def main() -> None:
         steady_scores,
     )
     from flatness.models.evaluation import evaluation_model, read_model_config
-    from flatness.training import read_settings
 
     t_start = time.perf_counter()
-    config = compose_config(args.overrides)
-    config["_overrides"] = list(args.overrides)
-    settings = read_settings({k: v for k, v in config.items() if k != "_overrides"})
-    request = settings.dataset
-    path, _, _ = build_dataset(request, settings.cache_dir)
-    td, meta = load_dataset(path)
+    overrides = ["mdp=history", *args.overrides]
+    cfg = compose_config(*overrides)
+    settings = run_settings(cfg)
+    config, request = settings.config, settings.dataset
+    path, td, meta = build_and_load(cfg)
     dt = meta["sample_period_s"]
     bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
     pi_params, mill = request.controller, request.mill
@@ -113,7 +100,7 @@ def main() -> None:
     zoo = default_zoo(pi_params, mill, dt, bounds, seed)
     if args.zoo:
         zoo.update(load_user_zoo(args.zoo, dt, bounds))
-    zoo.update(learned(config, td, meta, args.steps, args.seed))
+    zoo.update(learned(overrides, td, meta, args.steps, args.seed))
     print(f"zoo: {len(zoo)} controllers", flush=True)
 
     history = int(meta["mdp"]["history"])
