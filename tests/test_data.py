@@ -6,21 +6,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import build
-from hydra import compose, initialize_config_dir
 
 from flatness import schema
 from flatness.cache import TMP_PREFIX
-from flatness.cli.config import CONF_DIR as CONF
+from flatness.cli.compose import build, compose_config
 from flatness.data.dataset import load_dataset, split_coils
 from flatness.data.mdp import build_transitions
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
-
-
-def compose_cfg(tmp_path, *overrides):
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        return compose("config", overrides=[f"paths.cache_dir={tmp_path}/cache", *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +102,9 @@ def test_split_is_by_coil_deterministic_and_disjoint():
 
 
 def test_flatness_data_writes_dataset_and_reuses_it(tmp_path):
-    cfg = compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "data.seed=4")
+    cfg = compose_config(
+        "data.num_coils=10", "data.coil_length=40", "data.seed=4", cache_dir=tmp_path / "cache"
+    )
     path, meta, cached = build(cfg)
     assert not cached and (path / "log.parquet").is_file() and (path / "report.json").is_file()
     td, meta2 = load_dataset(path)
@@ -134,9 +129,17 @@ def test_flatness_data_writes_dataset_and_reuses_it(tmp_path):
     assert meta["normalisation"]["action"]["low"] == low.tolist()
     assert meta["mdp"]["name"] == "paper" and meta["content_hash"].startswith("sha256:")
     # same configs: the cached entry is found, nothing rebuilt
-    again = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "data.seed=4"))
+    again = build(
+        compose_config(
+            "data.num_coils=10", "data.coil_length=40", "data.seed=4", cache_dir=tmp_path / "cache"
+        )
+    )
     assert again[0] == path and again[2]
-    other = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40", "data.seed=5"))
+    other = build(
+        compose_config(
+            "data.num_coils=10", "data.coil_length=40", "data.seed=5", cache_dir=tmp_path / "cache"
+        )
+    )
     assert other[0] != path and other[1]["content_hash"] != meta["content_hash"]
 
 
@@ -147,7 +150,7 @@ def test_interrupted_write_leaves_nothing_to_read(tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ingest.TransitionWriter, "write", interrupted)
-    cfg = compose_cfg(tmp_path, "data.num_coils=2", "data.coil_length=30")
+    cfg = compose_config("data.num_coils=2", "data.coil_length=30", cache_dir=tmp_path / "cache")
     with pytest.raises(KeyboardInterrupt):
         build(cfg)
     entries = list((tmp_path / "cache" / "dataset").iterdir())
@@ -174,7 +177,7 @@ def test_interrupted_write_leaves_nothing_to_read(tmp_path, monkeypatch):
 )
 def test_bad_config_stops_before_any_work(tmp_path, override, message):
     with pytest.raises(ConfigError, match=message):
-        build(compose_cfg(tmp_path, override))
+        build(compose_config(override, cache_dir=tmp_path / "cache"))
     assert not (tmp_path / "cache").exists()
 
 
@@ -201,7 +204,9 @@ def test_cli_reports_config_errors_without_traceback(tmp_path):
 
 
 def test_synthetic_report_names_the_final_log(tmp_path):
-    path, meta, _ = build(compose_cfg(tmp_path, "data.num_coils=2", "data.coil_length=30"))
+    path, meta, _ = build(
+        compose_config("data.num_coils=2", "data.coil_length=30", cache_dir=tmp_path / "cache")
+    )
     report = json.loads((path / "report.json").read_text())
     assert report["files"] == [str(path / "log.parquet")] == meta["validation"]["files"]
     assert all(Path(f).is_file() for f in report["files"])
@@ -212,7 +217,7 @@ def test_a_run_keeps_the_validation_report_and_links_its_dataset(tmp_path):
     from flatness.data.build import dataset_for_run
     from flatness.data.validate import report_lines
 
-    cfg = compose_cfg(tmp_path, "data.num_coils=3", "data.coil_length=30")
+    cfg = compose_config("data.num_coils=3", "data.coil_length=30", cache_dir=tmp_path / "cache")
     first, second = tmp_path / "run1", tmp_path / "run2"
     request = dataset_request_of(cfg)
     path, meta, cached = dataset_for_run(request, cfg.paths.cache_dir, first)

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
-from flatness.cli.config import CONF_DIR, register_configs, run_settings
+from flatness.cli.compose import compose_config
+from flatness.cli.config import run_settings
 
 ROOT = Path(__file__).parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -110,16 +110,10 @@ def test_a_documented_command_line_composes(page, number, command, args, tmp_pat
         if "--cfg" in args or "--help" in args:
             return
         overrides = [*_user_config_dir(page, args, tmp_path), *_overrides(args)]
-        register_configs()
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            try:
-                cfg = compose(
-                    "config",
-                    overrides=[f"paths.cache_dir={tmp_path}", *overrides],
-                    return_hydra_config=True,
-                )
-            except Exception as err:
-                pytest.fail(f"{where}: does not compose: {err}")
+        try:
+            cfg = compose_config(*overrides, cache_dir=tmp_path, hydra_config=True)
+        except Exception as err:
+            pytest.fail(f"{where}: does not compose: {err}")
         if command == "flatness-train":
             with open_dict(cfg):
                 del cfg["hydra"]  # the launcher's own; composed above, resolved at run time
@@ -144,10 +138,8 @@ def test_an_experiment_that_is_not_there_is_an_error(tmp_path):
     default configuration."""
     from hydra.errors import MissingConfigException
 
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        with pytest.raises(MissingConfigException, match="recommended_sql"):
-            compose("config", overrides=[f"paths.cache_dir={tmp_path}", "experiment=recomended"])
+    with pytest.raises(MissingConfigException, match="recommended_sql"):
+        compose_config("experiment=recomended", cache_dir=tmp_path)
 
 
 # ----------------------------------------------------------------- the short ones, run

@@ -11,11 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-from helpers import build, evaluation_model
-from hydra import compose, initialize_config_dir
-
 from flatness.cache import TMP_PREFIX
-from flatness.cli.config import CONF_DIR
+from flatness.cli.compose import build, compose_config, evaluation_model_of
 from flatness.data.dataset import is_complete, verify_dataset
 
 SMALL = [
@@ -28,8 +25,7 @@ SMALL = [
 
 
 def cfg_for(cache: Path, *extra):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("config", overrides=[f"paths.cache_dir={cache}", *SMALL, *extra])
+    return compose_config(*SMALL, *extra, cache_dir=cache)
 
 
 def final_entries(cache: Path, kind: str) -> list[Path]:
@@ -66,7 +62,7 @@ def test_killed_dataset_and_pnn_writes_leave_nothing_a_later_run_reads(tmp_path)
             shutil.rmtree(cache)
     print(f"flatness-model: {kills} SIGKILLs hit a running job in {attempts} attempts")
     assert kills == 5, (kills, attempts)
-    model, metrics, info = evaluation_model(cfg_for(cache), verbose=False)
+    model, metrics, info = evaluation_model_of(cfg_for(cache), verbose=False)
     assert verify_dataset(info["dataset"]) is None and metrics["quality"]
 
 
@@ -86,11 +82,11 @@ def test_a_damaged_dataset_entry_is_rebuilt_not_read(tmp_path, capsys):
 
 def test_a_damaged_pnn_entry_is_refitted_not_read(tmp_path, capsys):
     cfg = cfg_for(tmp_path / "cache")
-    _, _, info = evaluation_model(cfg, verbose=False)
+    _, _, info = evaluation_model_of(cfg, verbose=False)
     model_file = Path(info["entry"]) / "model.pt"
     model_file.write_bytes(model_file.read_bytes()[:-100])  # cut short
-    _, _, info2 = evaluation_model(cfg, verbose=False)
+    _, _, info2 = evaluation_model_of(cfg, verbose=False)
     assert not info2["cached"] and Path(info2["entry"]) == Path(info["entry"])
     assert "pnn cache entry" in capsys.readouterr().err
-    _, _, info3 = evaluation_model(cfg, verbose=False)
+    _, _, info3 = evaluation_model_of(cfg, verbose=False)
     assert info3["cached"]

@@ -8,11 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from helpers import build
-from hydra import compose, initialize_config_dir
 
 from flatness import schema
-from flatness.cli.config import CONF_DIR
+from flatness.cli.compose import build, compose_config
 from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import build_transitions
@@ -23,18 +21,13 @@ from flatness.schema import ConfigError
 SIGNALS = list(schema.FLATNESS_NAMES + schema.ACTION_NAMES)
 
 
-def compose_cfg(tmp_path, *overrides):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("config", overrides=[f"paths.cache_dir={tmp_path}/cache", *overrides])
-
-
 def historian(tmp_path, path, *overrides):
-    return compose_cfg(
-        tmp_path,
+    return compose_config(
         "data=historian",
         f"data.path={path}",
         "data.validation.min_coil_length=10",
         *overrides,
+        cache_dir=tmp_path / "cache",
     )
 
 
@@ -69,9 +62,13 @@ def report_of(tmp_path, path, *overrides):
 
 # ------------------------------------------------------------------------- round trip
 def test_synthetic_log_through_historian_gives_identical_dataset(tmp_path):
-    synth, meta_s, _ = build(compose_cfg(tmp_path, "data.num_coils=6", "data.coil_length=50"))
+    synth, meta_s, _ = build(
+        compose_config("data.num_coils=6", "data.coil_length=50", cache_dir=tmp_path / "cache")
+    )
     path = synth / "log.parquet"
-    hist, meta_h, _ = build(compose_cfg(tmp_path, "data=historian", f"data.path={path}"))
+    hist, meta_h, _ = build(
+        compose_config("data=historian", f"data.path={path}", cache_dir=tmp_path / "cache")
+    )
     assert hist != synth
     a, _ = load_dataset(synth)
     b, _ = load_dataset(hist)
@@ -347,7 +344,9 @@ def test_cli_exit_code_and_report_file(tmp_path, log):
 
 # ----------------------------------------------------------------------- replay buffer
 def test_replay_buffer_split_and_seed(tmp_path):
-    path, meta, _ = build(compose_cfg(tmp_path, "data.num_coils=10", "data.coil_length=40"))
+    path, meta, _ = build(
+        compose_config("data.num_coils=10", "data.coil_length=40", cache_dir=tmp_path / "cache")
+    )
     code_of = {c: i for i, c in enumerate(meta["coil_ids"])}
     for split in ("train", "val", "test"):
         rb = make_replay_buffer(path, split, batch_size=64, seed=3)
@@ -385,7 +384,7 @@ def test_all_findings_reported_together(tmp_path, log):
 
 def test_historian_needs_a_path(tmp_path):
     with pytest.raises(ConfigError, match="data.path is required"):
-        build(compose_cfg(tmp_path, "data=historian"))
+        build(compose_config("data=historian", cache_dir=tmp_path / "cache"))
 
 
 def test_few_coils_still_fill_every_split(tmp_path, log):

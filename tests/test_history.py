@@ -5,13 +5,13 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from helpers import build, compose_config
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import EnvBase
 
 from flatness import schema
+from flatness.cli.compose import build, build_and_load, compose_config
 from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import (
@@ -118,9 +118,10 @@ def test_mill_env_frames_are_the_logged_frames():
 
 
 def test_no_frame_crosses_a_coil_or_a_split(tmp_path):
-    cfg = compose_config(tmp_path / "cache", "experiment=smoke", "mdp=history", f"mdp.history={K}")
-    path, meta, _ = build(cfg)
-    td, meta = load_dataset(path)
+    cfg = compose_config(
+        "experiment=smoke", "mdp=history", f"mdp.history={K}", cache_dir=tmp_path / "cache"
+    )
+    _, td, meta = build_and_load(cfg)
     assert meta["mdp"]["frame"] == meta["mdp"]["observation"]
     assert len(meta["mdp"]["policy_observation"]) == K * len(meta["mdp"]["frame"])
     for split in ("train", "val", "test"):
@@ -145,10 +146,9 @@ def test_no_frame_crosses_a_coil_or_a_split(tmp_path):
 
 def test_increment_scaling_round_trips_and_stays_in_bounds(tmp_path):
     cfg = compose_config(
-        tmp_path / "cache", "experiment=smoke", "mdp=history", "mdp.action=increment"
+        "experiment=smoke", "mdp=history", "mdp.action=increment", cache_dir=tmp_path / "cache"
     )
-    path, meta, _ = build(cfg)
-    td, meta = load_dataset(path)
+    _, td, meta = build_and_load(cfg)
     spread = torch.tensor(meta["mdp"]["increment"]["spread"])
     rb = make_replay_buffer((td, meta), batch_size=512, seed=0, scale_actions=True)
     batch = rb.sample()
@@ -211,22 +211,23 @@ def test_zero_increments_hold_the_warm_start_setpoints_exactly():
 
 
 def test_history_bad_input(tmp_path):
+    smoke = ["experiment=smoke", "mdp=history"]
     with pytest.raises(ConfigError, match="mdp.history must be an integer >= 1"):
-        build(compose_config(tmp_path / "c1", "experiment=smoke", "mdp=history", "mdp.history=0"))
+        build(compose_config(*smoke, "mdp.history=0", cache_dir=tmp_path / "c1"))
     with pytest.raises(ConfigError, match="mdp.history=500 is longer than the shortest coil piece"):
-        build(compose_config(tmp_path / "c2", "experiment=smoke", "mdp=history", "mdp.history=500"))
+        build(compose_config(*smoke, "mdp.history=500", cache_dir=tmp_path / "c2"))
     # an actuator that never moves: no spread to scale its increments by
     log = simulate_log(num_coils=4, coil_length=60, seed=2)[list(schema.LOG_COLUMNS)]
     log["roll_tilt_mm"] = 0.05
     path = tmp_path / "log.parquet"
     log.to_parquet(path, index=False)
     cfg = compose_config(
-        tmp_path / "c3",
         "data=historian",
         f"data.path={path}",
         "mdp=history",
         "mdp.action=increment",
         "data.validation.min_coil_length=10",
+        cache_dir=tmp_path / "c3",
     )
     with pytest.raises(DataError, match=r"roll_tilt_mm.*do not move"):
         build(cfg)
@@ -243,12 +244,12 @@ def test_a_policy_of_increments_trains_compares_and_exports(tmp_path):
     from flatness.training.policy import load_policy, policy_info
 
     cfg = compose_config(
-        tmp_path / "cache",
         "experiment=smoke",
         "mdp=history",
         "algo=bc",
         "train.steps=200",
         "eval.plant=false",
+        cache_dir=tmp_path / "cache",
     )
     summary = train(cfg, tmp_path / "run", progress=False)
     final = summary["final"]

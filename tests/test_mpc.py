@@ -7,11 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from helpers import check_config, compose_config
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from flatness import schema
+from flatness.cli.compose import compose_config
+from flatness.cli.config import run_settings
 from flatness.envs import MillEnv
 from flatness.evaluation import factory_pi
 from flatness.evaluation.ranking import steady_scores
@@ -320,14 +321,14 @@ def test_config_errors_name_the_key(tmp_path):
         read_mpc({"name": "mpc", "mpc": {"bounds": "wide"}})
     with pytest.raises(ConfigError, match="unknown"):
         read_mpc({"name": "mpc", "mpc": {}, "loss": {}})
-    cfg = compose_config(tmp_path, "algo=mpc")
+    cfg = compose_config("algo=mpc", cache_dir=tmp_path)
     with pytest.raises(ConfigError, match="mdp=history"):
-        check_config(cfg)
-    cfg = compose_config(tmp_path, "algo=mpc", "mdp=history", "model=offset_free")
+        run_settings(cfg)
+    cfg = compose_config("algo=mpc", "mdp=history", "model=offset_free", cache_dir=tmp_path)
     with pytest.raises(ConfigError, match="mdp.history=28"):
-        check_config(cfg)
-    cfg = compose_config(tmp_path, "experiment=recommended")
-    settings = check_config(cfg)
+        run_settings(cfg)
+    cfg = compose_config("experiment=recommended", cache_dir=tmp_path)
+    settings = run_settings(cfg)
     assert settings.algo.name == "mpc" and settings.dataset.history == 28
     assert dataclasses.asdict(settings.algo.params) == dataclasses.asdict(MPCParams())
 
@@ -336,16 +337,12 @@ def test_config_errors_name_the_key(tmp_path):
 @pytest.fixture(scope="module")
 def smoke_model(tmp_path_factory):
     """The smoke mill (20 coils of 200 samples), mdp=history, and its offset-free model."""
-    from helpers import build
-
-    from flatness.data.dataset import load_dataset
-    from flatness.models.evaluation import evaluation_model, read_model_config
+    from flatness.cli.compose import build_and_load, evaluation_model_of
 
     cache = tmp_path_factory.mktemp("cache")
-    cfg = compose_config(cache, "experiment=smoke", "mdp=history", "model=offset_free")
-    path, _, _ = build(cfg)
-    td, meta = load_dataset(path)
-    model, _, _ = evaluation_model(path, read_model_config({"name": "offset_free"}), cache, False)
+    cfg = compose_config("experiment=smoke", "mdp=history", "model=offset_free", cache_dir=cache)
+    _, td, meta = dataset = build_and_load(cfg)
+    model, _, _ = evaluation_model_of(cfg, dataset, verbose=False)
     return td, meta, model
 
 
@@ -424,15 +421,20 @@ def test_a_model_based_run_and_its_config(tmp_path):
     from helpers import train
 
     cfg = compose_config(
-        tmp_path / "cache", "experiment=smoke", "mdp=history", "model=offset_free",
-        "algo=mopo_sql", "algo.model_based.refresh_every=100", "train.steps=300",
+        "experiment=smoke", "mdp=history", "model=offset_free", "algo=mopo_sql",
+        "algo.model_based.refresh_every=100", "train.steps=300", cache_dir=tmp_path / "cache",
     )  # fmt: skip
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mopo_sql" and summary["steps"] == 300
     assert np.isfinite(summary["final"]["plant"]["steady"]["policy_mean_abs"]).all()
     with pytest.raises(ConfigError, match="algo.model_based.real_ratio"):
-        check_config(compose_config(tmp_path, "algo=mopo_td3bc", "algo.model_based.real_ratio=1"))
-    assert check_config(compose_config(tmp_path, "algo=mopo_td3bc")).algo.model_based.penalty == 1
+        run_settings(
+            compose_config("algo=mopo_td3bc", "algo.model_based.real_ratio=1", cache_dir=tmp_path)
+        )
+    assert (
+        run_settings(compose_config("algo=mopo_td3bc", cache_dir=tmp_path)).algo.model_based.penalty
+        == 1
+    )
 
 
 def test_an_mpc_run(tmp_path):
@@ -445,7 +447,7 @@ def test_an_mpc_run(tmp_path):
     smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
     smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
     smoke += ["eval.fqe_steps=200"]  # as experiment=smoke
-    cfg = compose_config(tmp_path / "cache", "experiment=recommended", *smoke)
+    cfg = compose_config("experiment=recommended", *smoke, cache_dir=tmp_path / "cache")
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mpc" and summary["steps"] == 0
     assert (tmp_path / "run" / "metrics.csv").is_file()  # the curve's one point, for the report
@@ -455,7 +457,9 @@ def test_an_mpc_run(tmp_path):
     assert (np.asarray(steady["mean_abs_change_pct"]) < 0).all()
     # nothing to resume: resume=true designs it again, with the same result
     again = train(
-        compose_config(tmp_path / "cache", "experiment=recommended", "resume=true", *smoke),
+        compose_config(
+            "experiment=recommended", "resume=true", *smoke, cache_dir=tmp_path / "cache"
+        ),
         tmp_path / "run",
         progress=False,
     )

@@ -7,8 +7,6 @@ import inspect
 
 import pytest
 import torch
-from helpers import build
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch import nn
@@ -17,6 +15,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import TD3BCLoss
 
+from flatness.cli.compose import build, compose_config
 from flatness.cli.config import CONF_DIR
 from flatness.cli.config import shipped_algo as algo_defaults
 from flatness.data.replay import make_replay_buffer
@@ -526,18 +525,14 @@ def test_bad_algo_config_names_the_key(change, match):
 
 # ------------------------------------------------------------ on the simulated mill
 def test_updates_on_the_mill_dataset_and_the_policy_stays_in_the_mills_range(tmp_path):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                f"paths.cache_dir={tmp_path}/cache",
-                "data.num_coils=6",
-                "data.coil_length=80",
-                "algo=sql",
-                "algo.networks.hidden_sizes=[32,32]",
-                "algo.batch_size=64",
-            ],
-        )
+    cfg = compose_config(
+        "data.num_coils=6",
+        "data.coil_length=80",
+        "algo=sql",
+        "algo.networks.hidden_sizes=[32,32]",
+        "algo.batch_size=64",
+        cache_dir=tmp_path / "cache",
+    )
     path, meta, _ = build(cfg)
     torch.manual_seed(0)
     rb = make_replay_buffer(path, "train", cfg.algo.batch_size, seed=0, scale_actions=True)

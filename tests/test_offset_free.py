@@ -5,11 +5,10 @@ from logged windows, the warning fires where the data ends, FQE matches the log.
 import numpy as np
 import pytest
 import torch
-from helpers import build, compose_config
 from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
-from flatness.data.dataset import load_dataset
+from flatness.cli.compose import build, build_and_load, compose_config, evaluation_model_of
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import steady_windows
@@ -36,21 +35,19 @@ LINEAR = [
 ]
 
 
-def _open(cfg):
-    path, _, _ = build(cfg)
-    return path, *load_dataset(path)
-
-
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     """The embedded mill, 40 coils of 400 samples, mdp=history, and its offset-free model."""
     cache = tmp_path_factory.mktemp("cache")
     cfg = compose_config(
-        cache, "mdp=history", "model=offset_free", "data.num_coils=40", "data.coil_length=400"
+        "mdp=history",
+        "model=offset_free",
+        "data.num_coils=40",
+        "data.coil_length=400",
+        cache_dir=cache,
     )
-    path, td, meta = _open(cfg)
-    settings = read_model_config({"name": "offset_free"})
-    model, metrics, info = evaluation_model(path, settings, cache, verbose=False)
+    path, td, meta = dataset = build_and_load(cfg)
+    model, metrics, info = evaluation_model_of(cfg, dataset, verbose=False)
     return cfg, td, meta, model, metrics, info
 
 
@@ -58,9 +55,13 @@ def test_recovers_a_linear_plants_gains_from_closed_loop_data(tmp_path):
     """A linear stand (one width, no hardness, no force-bending coupling) under the factory PI
     with a 3 % dither: each actuator's largest steady-state gain within 10 %."""
     cfg = compose_config(
-        tmp_path, "mdp=history", "data.controller.dither_frac=0.03", "data.num_coils=80", *LINEAR
+        "mdp=history",
+        "data.controller.dither_frac=0.03",
+        "data.num_coils=80",
+        *LINEAR,
+        cache_dir=tmp_path,
     )
-    _, td, meta = _open(cfg)
+    _, td, meta = build_and_load(cfg)
     model, log = fit_offset_free(
         split_view(td, meta, "train"), split_view(td, meta, "val"), meta, OffsetFreeParams()
     )
@@ -132,7 +133,7 @@ def test_model_entry_identifiability_and_quality(small):
 
 
 def test_needs_the_history_mdp(tmp_path):
-    cfg = compose_config(tmp_path, "data.num_coils=6", "data.coil_length=200")
+    cfg = compose_config("data.num_coils=6", "data.coil_length=200", cache_dir=tmp_path)
     path, _, _ = build(cfg)
     with pytest.raises(ConfigError, match="mdp=history"):
         evaluation_model(path, read_model_config({"name": "offset_free"}), tmp_path, False)
@@ -310,7 +311,11 @@ def test_a_run_evaluated_in_the_offset_free_model(tmp_path):
     from flatness.training import summary_lines
 
     cfg = compose_config(
-        tmp_path / "cache", "experiment=smoke", "mdp=history", "model=offset_free", "eval.fqe=true"
+        "experiment=smoke",
+        "mdp=history",
+        "model=offset_free",
+        "eval.fqe=true",
+        cache_dir=tmp_path / "cache",
     )
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["pnn"]["model"] == "offset_free"

@@ -377,9 +377,9 @@ def test_a_family_mill_is_drawn_inside_its_ranges_around_the_nominal_one():
 def test_a_family_mill_builds_its_own_dataset_and_the_nominal_key_is_unchanged(tmp_path):
     """data.family.seed simulates the drawn mill (its draws in meta.json); without a seed
     the dataset's cache key is the one it had before the family existed."""
-    from helpers import build, compose_config
     from omegaconf import OmegaConf
 
+    from flatness.cli.compose import build, compose_config
     from flatness.data.build import dataset_request
     from flatness.plant.family import FamilyParams
 
@@ -388,12 +388,12 @@ def test_a_family_mill_builds_its_own_dataset_and_the_nominal_key_is_unchanged(t
         return dataset_request(plain["data"], plain["mdp"])
 
     small = ["data.num_coils=4", "data.coil_length=60"]
-    cfg = compose_config(tmp_path, *small)
+    cfg = compose_config(*small, cache_dir=tmp_path)
     request = request_of(cfg)
     before = {k: v for k, v in request.data.items() if k != "family"}
     assert request.identity(None)["data"] == before and request.family is None
     nominal = build(cfg)[1]
-    drawn = build(compose_config(tmp_path, *small, "data.family.seed=1001"))[1]
+    drawn = build(compose_config(*small, "data.family.seed=1001", cache_dir=tmp_path))[1]
     assert drawn["source"]["family"]["seed"] == 1001 and "family" not in nominal["source"]
     assert drawn["source"]["config_key"] != nominal["source"]["config_key"]
     assert drawn["summary"] != nominal["summary"]
@@ -403,5 +403,5 @@ def test_a_family_mill_builds_its_own_dataset_and_the_nominal_key_is_unchanged(t
         ("data.family.width_low_mm=[800.0,1300.0]", "data.family.width_low_mm"),
     ):
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-            request_of(compose_config(tmp_path, *small, override))
+            request_of(compose_config(*small, override, cache_dir=tmp_path))
     assert FamilyParams.from_dict({"seed": 3}, "data.family").seed == 3

@@ -7,15 +7,13 @@ import sys
 
 import pytest
 import torch
-from helpers import build, model_settings
-from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
-from flatness.cli.config import CONF_DIR
-from flatness.data.dataset import load_dataset
+from flatness.cli.compose import build_and_load, compose_config
+from flatness.cli.config import model_settings_of
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states
 from flatness.evaluation import closed_loop, flatness_stats
@@ -26,21 +24,15 @@ from flatness.plant import PIController
 from flatness.schema import ConfigError
 
 
-def compose_cfg(tmp_path, *overrides):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("config", overrides=[f"paths.cache_dir={tmp_path}/cache", *overrides])
-
-
 @pytest.fixture(scope="module")
 def mill(tmp_path_factory):
     """The embedded default dataset (100 coils x 1000 steps) and its fitted PNN."""
     tmp = tmp_path_factory.mktemp("pnn")
-    cfg = compose_cfg(tmp)
-    path, meta, _ = build(cfg)
-    params, quality = model_settings(cfg)
-    model, metrics, entry, cached = load_or_fit(path, params, quality, cfg.paths.cache_dir)
+    cfg = compose_config(cache_dir=tmp / "cache")
+    path, td, meta = build_and_load(cfg)
+    s = model_settings_of(cfg)
+    model, metrics, entry, cached = load_or_fit(path, s.pnn, s.quality, cfg.paths.cache_dir)
     assert not cached
-    td, _ = load_dataset(path)
     return {
         "cfg": cfg,
         "path": path,
@@ -107,8 +99,8 @@ def test_the_fit_reaches_the_noise_floor_of_a_learnable_system():
 
 def test_cache_and_save_load_round_trip(mill, tmp_path):
     cfg = mill["cfg"]
-    params, quality = model_settings(cfg)
-    model, metrics, entry, cached = load_or_fit(mill["path"], params, quality, cfg.paths.cache_dir)
+    s = model_settings_of(cfg)
+    model, metrics, entry, cached = load_or_fit(mill["path"], s.pnn, s.quality, cfg.paths.cache_dir)
     assert cached and entry == mill["entry"] and metrics == mill["metrics"]
     obs, act = torch.randn(16, 4), torch.randn(16, 4) * 10 + 7000
     for a, b in zip(model.predict(obs, act), mill["model"].predict(obs, act), strict=True):
@@ -232,7 +224,7 @@ def test_pnn_under_pi_matches_the_true_plant(mill):
 )
 def test_bad_model_config_names_the_key(tmp_path, override, match):
     with pytest.raises(ConfigError, match=match.replace("[", "\\[")):
-        model_settings(compose_cfg(tmp_path, override))
+        model_settings_of(compose_config(override, cache_dir=tmp_path / "cache"))
 
 
 def test_markov_mdp_and_cli(tmp_path):

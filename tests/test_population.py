@@ -11,10 +11,11 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
-from helpers import cli, compose_config
+from helpers import cli
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from flatness.cli.compose import compose_config
 from flatness.objectives import NonFiniteError, build_algorithm
 from flatness.training import HALT_ENV
 from flatness.training.population import (
@@ -216,7 +217,7 @@ def test_what_cannot_join_a_population_says_why():
 def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
     base = ["experiment=smoke"]
     configs = [
-        compose_config(tmp_path, *base, *extra)
+        compose_config(*base, *extra, cache_dir=tmp_path)
         for extra in (
             ["seed=0"],
             ["seed=3", "algo.loss.alpha=2.5"],

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import check_config, compose_config
 from torchrl.envs import InitTracker, TransformedEnv
 
 from flatness import schema
+from flatness.cli.compose import compose_config
+from flatness.cli.config import run_settings
 from flatness.envs import MillEnv, PNNEnv, steady_states, steady_windows
 from flatness.evaluation import (
     Handover,
@@ -75,9 +76,9 @@ def test_the_steady_window_has_no_head_end_sample(plant_steady):
     hold = round(PIParams().start_delay_s / MillParams().sample_period_s)
     assert START >= hold
     with pytest.raises(ConfigError, match="eval.steady_start=10 is inside the head end"):
-        check_config(compose_config("/tmp/unused", "eval.steady_start=10"))
+        run_settings(compose_config("eval.steady_start=10"))
     with pytest.raises(ConfigError, match=r"eval.steady_start \+ eval.steady_horizon = 50 \+ 990"):
-        check_config(compose_config("/tmp/unused", "eval.steady_horizon=990"))
+        run_settings(compose_config("eval.steady_horizon=990"))
 
 
 def test_a_warm_started_pi_takes_over_without_a_bump():

@@ -12,12 +12,11 @@ import pandas as pd
 import pytest
 import torch
 from helpers import train
-from hydra import compose, initialize_config_dir
 from matplotlib.container import ErrorbarContainer
 from matplotlib.figure import Figure
 
 from flatness import schema
-from flatness.cli.config import CONF_DIR
+from flatness.cli.compose import compose_config
 from flatness.cli.report import main
 from flatness.envs import MillEnv
 from flatness.evaluation import compare_with_pi, trace_start
@@ -56,11 +55,6 @@ TAGS = {
 }
 
 
-def compose_cfg(tmp, *overrides):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("config", overrides=[f"paths.cache_dir={tmp}/cache", *overrides])
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """A two-seed sweep on the simulated mill (``sweep/0`` doubles as the single run) and a
@@ -69,22 +63,30 @@ def runs(tmp_path_factory):
     sweep = tmp / "sweep"
     summaries = {}
     for seed in (0, 1):
-        cfg = compose_cfg(tmp, "data.num_coils=20", "data.coil_length=200", f"seed={seed}", *SMOKE)
+        cfg = compose_config(
+            "data.num_coils=20",
+            "data.coil_length=200",
+            f"seed={seed}",
+            *SMOKE,
+            cache_dir=tmp / "cache",
+        )
         summaries[seed] = train(cfg, sweep / str(seed), progress=False)
     log = simulate_log(num_coils=20, coil_length=200, seed=5)[list(schema.LOG_COLUMNS)]
     log = log.drop(columns=["step"]).rename(columns=TAGS)
     log["COIL"] = "C" + log["COIL"].astype(str).str.zfill(5)
     log.to_csv(tmp / "mill.csv", index=False)
     columns = [f"data.columns.{k}={v}" for k, v in TAGS.items()]
-    cfg = compose_cfg(tmp, "data=historian", f"data.path={tmp / 'mill.csv'}", *columns, *SMOKE)
+    cfg = compose_config(
+        "data=historian", f"data.path={tmp / 'mill.csv'}", *columns, *SMOKE, cache_dir=tmp / "cache"
+    )
     summaries["historian"] = train(cfg, tmp / "historian", progress=False)
-    cfg = compose_cfg(
-        tmp,
+    cfg = compose_config(
         "data=historian",
         f"data.path={tmp / 'mill.csv'}",
         *columns,
         *SMOKE,
         "eval.protocol=paper",
+        cache_dir=tmp / "cache",
     )
     summaries["historian_paper"] = train(cfg, tmp / "historian_paper", progress=False)
     return {

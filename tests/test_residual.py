@@ -6,11 +6,11 @@ config errors name the key; a run on the smoke mill starts where the MPC is."""
 import numpy as np
 import pytest
 import torch
-from helpers import check_config, compose_config
 from tensordict import TensorDict
 
 from flatness import schema
-from flatness.cli.config import shipped_algo
+from flatness.cli.compose import compose_config
+from flatness.cli.config import run_settings, shipped_algo
 from flatness.export import ExportedController, export
 from flatness.models import make_critics
 from flatness.models.mpc import LearnedMPC, MPCParams
@@ -193,7 +193,7 @@ def test_policy_file_and_export(tmp_path):
 
 
 def test_config_and_its_errors(tmp_path):
-    settings = check_config(compose_config(tmp_path, "experiment=residual"))
+    settings = run_settings(compose_config("experiment=residual", cache_dir=tmp_path))
     algo = settings.algo
     assert algo.name == "residual_sql" and algo.actor_kind == "residual"
     assert algo.residual.base == "mpc" and algo.residual.bound == 0.05
@@ -210,7 +210,7 @@ def test_config_and_its_errors(tmp_path):
     ]
     for overrides, key in cases:
         with pytest.raises(ConfigError, match=key):
-            check_config(compose_config(tmp_path, *overrides))
+            run_settings(compose_config(*overrides, cache_dir=tmp_path))
     # a residual needs SQLLoss's deterministic actor and its anchor
     with pytest.raises(ConfigError, match="algo.residual trains"):
         read_algo({**shipped_algo("cql"), "residual": {"base": "mpc"}})
@@ -230,11 +230,11 @@ def test_a_residual_run_starts_at_the_mpc(tmp_path):
     smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
     smoke += ["eval.fqe_steps=200"]  # as experiment=smoke
     smoke += ["mdp.action=absolute"]
-    mpc = train(compose_config(tmp_path / "cache", "experiment=recommended", *smoke),
+    mpc = train(compose_config("experiment=recommended", *smoke, cache_dir=tmp_path / "cache"),
                 tmp_path / "mpc", progress=False)  # fmt: skip
     cfg = compose_config(
-        tmp_path / "cache", "experiment=residual", *smoke, "train.steps=100",
-        "train.eval_every=100", "algo.model_based.refresh_every=50",
+        "experiment=residual", *smoke, "train.steps=100", "train.eval_every=100",
+        "algo.model_based.refresh_every=50", cache_dir=tmp_path / "cache",
     )  # fmt: skip
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "residual_sql" and summary["steps"] == 100

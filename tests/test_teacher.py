@@ -6,10 +6,10 @@ network that exports."""
 
 import pytest
 import torch
-from helpers import check_config, compose_config
 from tensordict import TensorDict
 
-from flatness.cli.config import shipped_algo
+from flatness.cli.compose import compose_config
+from flatness.cli.config import run_settings, shipped_algo
 from flatness.models import make_actor, make_critics
 from flatness.models.networks import Integrate, Unscale
 from flatness.models.teacher import Teacher, TeacherParams, ToIncrement
@@ -157,7 +157,7 @@ def test_cloning_the_teacher_recovers_it_where_the_log_does_not():
 
 
 def test_config_and_its_errors(tmp_path):
-    settings = check_config(compose_config(tmp_path, "experiment=recommended_sql"))
+    settings = run_settings(compose_config("experiment=recommended_sql", cache_dir=tmp_path))
     algo = settings.algo
     assert algo.name == "mpc_sql" and algo.actor_kind == "deterministic"
     assert algo.teacher.base == "mpc" and algo.teacher.rollouts == "actor"
@@ -173,7 +173,7 @@ def test_config_and_its_errors(tmp_path):
     ]
     for overrides, key in cases:
         with pytest.raises(ConfigError, match=key):
-            check_config(compose_config(tmp_path, *overrides))
+            run_settings(compose_config(*overrides, cache_dir=tmp_path))
     with pytest.raises(ConfigError, match="algo.teacher distils"):
         read_algo({**shipped_algo("cql"), "teacher": {"base": "mpc"}})
     with pytest.raises(ConfigError, match="exclude each other"):
@@ -194,15 +194,15 @@ def test_a_distilled_run_saves_a_plain_network(tmp_path):
     from flatness.training.policy import policy_info
 
     cfg = compose_config(
-        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=absolute", *SMOKE,
-        "train.steps=100", "train.eval_every=100", "algo.model_based.refresh_every=50",
+        "experiment=recommended_sql", "mdp.action=absolute", *SMOKE, "train.steps=100",
+        "train.eval_every=100", "algo.model_based.refresh_every=50", cache_dir=tmp_path / "cache",
     )  # fmt: skip
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["algo"] == "mpc_sql" and summary["steps"] == 100
     # the teacher is scored beside its actor on the plant, as algo=mpc scores it alone
     mpc = train(
-        compose_config(tmp_path / "cache", "experiment=recommended", *SMOKE[:-1],
-                       "mdp.action=absolute"),
+        compose_config("experiment=recommended", *SMOKE[:-1], "mdp.action=absolute",
+                       cache_dir=tmp_path / "cache"),
         tmp_path / "mpc", progress=False,
     )  # fmt: skip
     steady = summary["final"]["plant"]["steady"]
@@ -253,8 +253,8 @@ def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
     from flatness.training.policy import policy_info
 
     cfg = compose_config(
-        tmp_path / "cache", "experiment=recommended_sql", "mdp.action=increment", *SMOKE,
-        "train.steps=60", "train.eval_every=60", "algo.model_based.refresh_every=30",
+        "experiment=recommended_sql", "mdp.action=increment", *SMOKE, "train.steps=60",
+        "train.eval_every=60", "algo.model_based.refresh_every=30", cache_dir=tmp_path / "cache",
     )  # fmt: skip
     run = tmp_path / "run"
     summary = train(cfg, run, progress=False)

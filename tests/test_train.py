@@ -17,13 +17,13 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
-from helpers import check_config, cli, train
-from hydra import compose, initialize_config_dir
+from helpers import cli, train
 from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf.errors import ConfigKeyError
 from tensordict import TensorDict
 
-from flatness.cli.config import CONF_DIR
+from flatness.cli.compose import compose_config
+from flatness.cli.config import CONF_DIR, run_settings
 from flatness.report import FIGURES as REPORT_FIGURES
 from flatness.runs import read_checkpoint
 from flatness.schema import ConfigError
@@ -31,15 +31,6 @@ from flatness.training import HALT_ENV
 from flatness.training.policy import load_policy
 
 FILES = ("config.yaml", "metrics.csv", "policy.pt", "summary.json", "checkpoints/last.pt")
-
-
-def compose_cfg(tmp, *overrides, hydra_cfg: bool = False):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(
-            "config",
-            overrides=[f"paths.cache_dir={tmp}/cache", *overrides],
-            return_hydra_config=hydra_cfg,
-        )
 
 
 def entries(cache: Path, kind: str) -> list[Path]:
@@ -50,7 +41,9 @@ def entries(cache: Path, kind: str) -> list[Path]:
 def smoke(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("smoke")
     run = tmp / "run"
-    summary = train(compose_cfg(tmp, "experiment=smoke"), run, progress=False)
+    summary = train(
+        compose_config("experiment=smoke", cache_dir=tmp / "cache"), run, progress=False
+    )
     return {"tmp": tmp, "run": run, "summary": summary}
 
 
@@ -69,9 +62,9 @@ def test_every_conf_file_composes_and_passes_the_checks(tmp_path, group, name):
     if (group, name) in (("algo", "residual_sql"), ("algo", "mpc_sql")):  # an MPC base or
         # teacher; the critics score setpoints
         extra = ["mdp=history", "mdp.history=28", "mdp.action=absolute"]
-    cfg = compose_cfg(tmp_path, f"{group}={name}", *extra)
+    cfg = compose_config(f"{group}={name}", *extra, cache_dir=tmp_path / "cache")
     if group != "logger" or name in ("csv", "none"):  # other loggers need their packages
-        check_config(cfg)
+        run_settings(cfg)
 
 
 @pytest.mark.parametrize("data", ["synthetic", "historian"])
@@ -80,10 +73,12 @@ def test_every_experiment_composes_with_either_data_source(tmp_path, data):
     is no key of a mill's log): experiment=smoke runs on a mill's own data too."""
     extra = ["data.path=somewhere.csv"] if data == "historian" else []
     for f in sorted((Path(CONF_DIR) / "experiment").glob("*.yaml")):
-        cfg = compose_cfg(tmp_path, f"experiment={f.stem}", f"data={data}", *extra)
-        check_config(cfg)
+        cfg = compose_config(
+            f"experiment={f.stem}", f"data={data}", *extra, cache_dir=tmp_path / "cache"
+        )
+        run_settings(cfg)
         assert cfg.data.source == data
-    smoke = compose_cfg(tmp_path, "experiment=smoke", f"data={data}", *extra)
+    smoke = compose_config("experiment=smoke", f"data={data}", *extra, cache_dir=tmp_path / "cache")
     assert smoke.train.steps == 600
     if data == "synthetic":
         assert (smoke.data.num_coils, smoke.data.coil_length) == (20, 200)
@@ -92,12 +87,12 @@ def test_every_experiment_composes_with_either_data_source(tmp_path, data):
 
 
 @pytest.mark.parametrize("launcher", ["local", "slurm", "joblib", "submitit_local"])
-def test_launcher_presets_compose(tmp_path, launcher):
-    cfg = compose_cfg(tmp_path, f"hydra/launcher={launcher}", hydra_cfg=True)
+def test_launcher_presets_compose(launcher):
+    cfg = compose_config(f"hydra/launcher={launcher}", hydra_config=True)
     assert "_target_" in cfg.hydra.launcher
 
 
-def test_paper_sweeps_are_in_the_experiment_files(tmp_path):
+def test_paper_sweeps_are_in_the_experiment_files():
     sweeps = {
         "paper_fig3a": {"algo.loss.num_qvalue_nets": "2,4,6,8,10", "seed": "0,1,2,3,4"},
         "paper_fig3b": {"algo.loss.alpha": "1.5,2.5,3.5,5,10,20,30", "seed": "0,1,2,3,4"},
@@ -105,23 +100,23 @@ def test_paper_sweeps_are_in_the_experiment_files(tmp_path):
         "paper_table2": {"seed": "0,1,2,3,4"},
     }
     for name, params in sweeps.items():
-        cfg = compose_cfg(tmp_path, f"experiment={name}", hydra_cfg=True)
+        cfg = compose_config(f"experiment={name}", hydra_config=True)
         assert dict(cfg.hydra.sweeper.params) == params, name
-    assert compose_cfg(tmp_path, "experiment=paper_fig3a").algo.loss.alpha == 2.5
-    assert compose_cfg(tmp_path, "experiment=paper_fig3b").algo.loss.num_qvalue_nets == 4
+    assert compose_config("experiment=paper_fig3a").algo.loss.alpha == 2.5
+    assert compose_config("experiment=paper_fig3b").algo.loss.num_qvalue_nets == 4
 
 
 @pytest.mark.parametrize("name", ["history_sql_n", "history_sql_alpha", "history_fig4"])
-def test_the_history_sweeps_compose_in_every_combination(tmp_path, name):
+def test_the_history_sweeps_compose_in_every_combination(name):
     # every run a sweep launches composes and passes the checks (a renamed key or a value a
     # loss refuses fails here, not hours into the sweep)
-    sweep = compose_cfg(tmp_path, f"experiment={name}", hydra_cfg=True).hydra.sweeper.params
+    sweep = compose_config(f"experiment={name}", hydra_config=True).hydra.sweeper.params
     axes = {k: str(v).split(",") for k, v in sweep.items() if k != "seed"}
     assert sweep["seed"] == "0,1,2,3,4"  # 5 seeds each
     for values in itertools.product(*axes.values()):
         overrides = [f"{k}={v}" for k, v in zip(axes, values, strict=True)]
-        cfg = compose_cfg(tmp_path, f"experiment={name}", *overrides)
-        check_config(cfg)
+        cfg = compose_config(f"experiment={name}", *overrides)
+        run_settings(cfg)
         assert cfg.mdp.name == "history", overrides
 
 
@@ -299,16 +294,20 @@ def test_a_damaged_last_checkpoint_resumes_from_the_previous_one(smoke, tmp_path
     with pytest.raises(ValueError, match="does not match its SHA-256"):
         read_checkpoint(last)
     previous.unlink()
-    cfg = compose_cfg(smoke["tmp"], *common[:1], "resume=true", "train.checkpoint_every=100")
+    cfg = compose_config(
+        *common[:1], "resume=true", "train.checkpoint_every=100", cache_dir=smoke["tmp"] / "cache"
+    )
     with pytest.raises(ConfigError, match=f"{last}: .*; {previous}: missing"):
         train(cfg, run, progress=False)
 
 
 def test_resume_refuses_a_changed_config(smoke):
-    cfg = compose_cfg(smoke["tmp"], "experiment=smoke", "resume=true", "algo.loss.alpha=2.5")
+    cfg = compose_config(
+        "experiment=smoke", "resume=true", "algo.loss.alpha=2.5", cache_dir=smoke["tmp"] / "cache"
+    )
     with pytest.raises(ConfigError, match=r"resume=true: .*algo\.loss\.alpha \(20\.0 -> 2\.5\)"):
         train(cfg, smoke["run"], progress=False)
-    cfg = compose_cfg(smoke["tmp"], "experiment=smoke", "resume=true")
+    cfg = compose_config("experiment=smoke", "resume=true", cache_dir=smoke["tmp"] / "cache")
     with pytest.raises(ConfigError, match="no checkpoint of this run can be read .*missing"):
         train(cfg, smoke["tmp"] / "never-ran", progress=False)
 
@@ -390,29 +389,31 @@ def test_a_failing_job_does_not_lose_the_others(tmp_path):
 )
 def test_bad_values_are_named_before_any_work(tmp_path, overrides, match):
     with pytest.raises(ConfigError, match=match):
-        check_config(compose_cfg(tmp_path, *overrides))
+        run_settings(compose_config(*overrides, cache_dir=tmp_path / "cache"))
     assert not (tmp_path / "cache").exists()  # nothing was built
 
 
-def test_unknown_algo_and_unknown_key_are_rejected_by_the_schema(tmp_path):
+def test_unknown_algo_and_unknown_key_are_rejected_by_the_schema():
     with pytest.raises(MissingConfigException, match="algo/sqll"):
-        compose_cfg(tmp_path, "algo=sqll")
+        compose_config("algo=sqll")
     with pytest.raises((ConfigCompositionException, ConfigKeyError), match="trian"):
-        compose_cfg(tmp_path, "trian.steps=5")
+        compose_config("trian.steps=5")
     with pytest.raises((ConfigCompositionException, ConfigKeyError), match="algo.alpah"):
-        compose_cfg(tmp_path, "algo.alpah=5")
+        compose_config("algo.alpah=5")
     # forced in with Hydra's "+": the checks before any work still name it
     with pytest.raises(ConfigError, match=r"algo: unknown key\(s\) \['alpah'\]"):
-        check_config(compose_cfg(tmp_path, "+algo.alpah=5"))
+        run_settings(compose_config("+algo.alpah=5"))
     with pytest.raises(ConfigError, match="algo.loss .*alpah"):
-        check_config(compose_cfg(tmp_path, "+algo.loss.alpah=5"))
+        run_settings(compose_config("+algo.loss.alpah=5"))
 
 
 def test_batch_larger_than_the_dataset_and_missing_path(tmp_path):
-    cfg = compose_cfg(tmp_path, "experiment=smoke", "algo.batch_size=1000000")
+    cfg = compose_config(
+        "experiment=smoke", "algo.batch_size=1000000", cache_dir=tmp_path / "cache"
+    )
     with pytest.raises(ConfigError, match="algo.batch_size=1000000 is larger than the"):
         train(cfg, tmp_path / "run", progress=False)
-    cfg = compose_cfg(tmp_path, "data=historian")
+    cfg = compose_config("data=historian", cache_dir=tmp_path / "cache")
     with pytest.raises(ConfigError, match="data.path is required"):
         train(cfg, tmp_path / "run2", progress=False)
 

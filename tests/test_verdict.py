@@ -5,9 +5,8 @@ simple yardstick's tuning in the learned model."""
 
 import pytest
 import torch
-from helpers import build, compose_config
 
-from flatness.data.dataset import load_dataset
+from flatness.cli.compose import build_and_load, compose_config, evaluation_model_of
 from flatness.data.replay import split_view
 from flatness.evaluation import EvalParams, Evaluator
 from flatness.evaluation.steady import log_tuned_integral
@@ -18,7 +17,7 @@ from flatness.evaluation.verdict import (
     verdict,
     verdict_lines,
 )
-from flatness.models.evaluation import evaluation_model, read_model_config
+from flatness.models.evaluation import read_model_config
 from flatness.plant.pi import PIParams
 from flatness.schema import ConfigError
 
@@ -165,7 +164,6 @@ def frozen(tmp_path_factory):
     offset-free model of that log."""
     cache = tmp_path_factory.mktemp("cache")
     cfg = compose_config(
-        cache,
         "mdp=history",
         "mdp.action=absolute",
         "model=offset_free",
@@ -174,10 +172,10 @@ def frozen(tmp_path_factory):
         "data.controller.dither_frac=0",
         "data.controller.operator_rate_per_s=0",
         "~data.controller.loops.ir_bending_kN",
+        cache_dir=cache,
     )
-    path, _, _ = build(cfg)
-    td, meta = load_dataset(path)
-    model, metrics, _ = evaluation_model(path, read_model_config({"name": "offset_free"}), cache)
+    path, td, meta = dataset = build_and_load(cfg)
+    model, metrics, _ = evaluation_model_of(cfg, dataset)
     return td, meta, model, metrics, path, cache
 
 
