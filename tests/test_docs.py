@@ -1,5 +1,5 @@
-"""The manual builds without a warning, and the README stays a front page whose commands
-are the ones CI runs."""
+"""The manual builds without a warning, the README stays a front page whose commands are
+the ones CI runs, and the benchmarks the pages name are there."""
 
 import os
 import re
@@ -44,6 +44,43 @@ def test_readme_commands_are_the_ones_ci_runs():
     assert commands[1] == ci
     install = ci.rsplit(" && ", 1)[0]  # venv and pip install, before the tests
     assert commands[0].startswith(install + " && .venv/bin/flatness-train experiment=recommended")
+
+
+def _is_module(dotted: str) -> bool:
+    """Whether ``benchmarks.<...>`` names a module or package of the repository (an attribute
+    after the module allowed: ``benchmarks.speed.bench_losses.algo``)."""
+    parts = dotted.split(".")
+    if (ROOT.joinpath(*parts) / "__init__.py").is_file():
+        return True
+    return any(
+        ROOT.joinpath(*parts[:n]).with_suffix(".py").is_file() for n in range(2, len(parts) + 1)
+    )
+
+
+def test_every_benchmark_a_page_names_is_there_and_every_one_is_listed():
+    """A benchmark that the README, the manual, a docstring or a test names
+    (``python -m benchmarks.<kind>.<script>``, ``benchmarks/<kind>/<script>.py``) exists, so
+    a moved script leaves no dead command behind; and every script is in a table of
+    docs/benchmarks.md and in its kind's list (``benchmarks/<kind>/__init__.py``)."""
+    pages = [README, *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "tests").glob("*.py"))]
+    pages += sorted((ROOT / "flatness").rglob("*.py")) + sorted((ROOT / "benchmarks").rglob("*.py"))
+    dead = []
+    for page in pages:
+        text = page.read_text()
+        for dotted in re.findall(r"\bbenchmarks(?:\.\w+)+", text):
+            if not dotted.endswith(".md") and not _is_module(dotted):
+                dead.append(f"{page.relative_to(ROOT)}: {dotted}")
+        for path in re.findall(r"\bbenchmarks/[\w/]+\.py\b", text):
+            if not (ROOT / path).is_file():
+                dead.append(f"{page.relative_to(ROOT)}: {path}")
+    assert not dead, dead
+    table = (ROOT / "docs" / "benchmarks.md").read_text()
+    scripts = sorted((ROOT / "benchmarks").glob("*/bench_*.py"))
+    assert {p.parent.name for p in scripts} == {"speed", "studies"}, scripts
+    for script in scripts:
+        kind = script.parent.name
+        assert f"| `{kind}/{script.name}` |" in table, script
+        assert f"``{script.stem}``" in (script.parent / "__init__.py").read_text(), script
 
 
 def _config_keys():

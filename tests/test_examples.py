@@ -258,7 +258,8 @@ def test_the_zoo_example_file_is_ranked(tmp_path):
     (tmp_path / "mine.py").write_text(_zoo_file())
     args = ["--zoo", "mine.py", "--episodes", "4", "--steps", "20", "--overrides"]
     args += ["data.num_coils=20", "data.coil_length=400", "model.pnn.max_epochs=2"]
-    done = _run(f"{ROOT / 'benchmarks' / 'bench_ranking.py'}", args, tmp_path, timeout=900)
+    script = ROOT / "benchmarks" / "studies" / "bench_ranking.py"  # its outputs/ in tmp_path
+    done = _run(str(script), args, tmp_path, timeout=900)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "user:integral_0.1" in done.stdout
     assert done.stdout.strip().splitlines()[-1].startswith("rho ")

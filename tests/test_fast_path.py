@@ -8,8 +8,6 @@ same gradients, same parameters, same batches.
 from __future__ import annotations
 
 import copy
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -34,7 +32,6 @@ from flatness.objectives import NonFiniteError, SQLLoss, make_loss, make_updater
 from flatness.objectives.recipes import ForeachSoftUpdate
 
 STATS = {"mean": [0.5, -1.0, 2.0, 0.0], "std": [1.5, 0.5, 2.0, 1.0]}
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def batch(n: int = 96, seed: int = 0) -> TensorDict:
@@ -176,8 +173,7 @@ def test_fused_updates_track_the_default_ones():
 
 def replay_data(tmp_path, n: int = 3000, coil: int = 100):
     """``bench_replay``'s synthetic dataset (coils of ``coil`` steps), memory-mapped."""
-    sys.path.insert(0, str(BENCH))
-    from bench_replay import dataset
+    from benchmarks.speed.bench_replay import dataset
 
     td, meta = dataset(n, coil=coil)
     td.memmap(tmp_path / "td")
@@ -233,8 +229,7 @@ def test_the_buffer_draws_the_batches_of_torchrls_plain_buffer(tmp_path, in_memo
 
 
 def test_the_buffer_gives_the_old_index_samplers_batches_bit_for_bit(tmp_path):
-    sys.path.insert(0, str(BENCH))
-    from bench_replay import OldIndexSampler
+    from benchmarks.speed.bench_replay import OldIndexSampler
 
     data = replay_data(tmp_path)
     g, g_old = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
@@ -338,8 +333,7 @@ def test_the_storage_reads_and_writes_like_a_tensor_storage(tmp_path):
 
 
 def test_the_replay_benchmark_runs(capsys):
-    sys.path.insert(0, str(BENCH))
-    import bench_replay
+    from benchmarks.speed import bench_replay
 
     medians = bench_replay.main(["--tiny"])
     out = capsys.readouterr().out
@@ -347,8 +341,7 @@ def test_the_replay_benchmark_runs(capsys):
 
 
 def test_the_speed_benchmark_runs(capsys):
-    sys.path.insert(0, str(BENCH))
-    import bench_losses
+    from benchmarks.speed import bench_losses
 
     medians = bench_losses.main(["--tiny", "--no-d3rlpy"])
     out = capsys.readouterr().out

@@ -1,15 +1,12 @@
-"""benchmarks/bench_mills.py: its counts on hand-made summaries with known answers (a
+"""benchmarks/studies/bench_mills.py: its counts on hand-made summaries with known answers (a
 recommended controller the plant finds worse in one state is a false go; an out-of-data
 warning withholds the recommendation), and a run on two small mills of the family."""
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import bench_mills  # noqa: E402
+from benchmarks.studies import bench_mills
 
 IDENT = {
     "actuators": ["rolling_force_kN", "wr_bending_kN", "ir_bending_kN", "roll_tilt_mm"],

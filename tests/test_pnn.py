@@ -81,7 +81,7 @@ def test_the_fit_reaches_the_noise_floor_of_a_learnable_system():
     # a system whose one-step change is mostly predictable (a known map plus noise of known
     # size): the fit must keep improving past its first epoch and end near the NLL the noise
     # alone allows, far below N(0, 1). (On the embedded mill's paper MDP the change is ~93 %
-    # unpredictable and the fit stops after its first epochs: benchmarks/bench_pnn_fit.py.)
+    # unpredictable and the fit stops after its first epochs: benchmarks/studies/bench_pnn_fit.py.)
     g = torch.Generator().manual_seed(0)
     n, sigma = 6000, 0.1
     obs, act = torch.randn(n, 4, generator=g), torch.randn(n, 4, generator=g)

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
-from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -322,8 +320,7 @@ def test_a_killed_population_resumes_to_the_uninterrupted_result(sweeps):
 
 @pytest.mark.slow  # about 30 s: five processes start
 def test_the_population_benchmark_runs(capsys):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    import bench_population
+    from benchmarks.speed import bench_population
 
     medians = bench_population.main(["--tiny", "--no-d3rlpy", "--members", "2"])
     out = capsys.readouterr().out

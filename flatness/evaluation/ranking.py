@@ -2,7 +2,7 @@
 
 A *zoo* of candidate controllers (:func:`default_zoo`: PI variants, fixed integral
 controllers over a range of gains, holding the setpoints; the learned policies and a user's
-own candidates are added by ``benchmarks/bench_ranking.py``) is scored with the steady
+own candidates are added by ``benchmarks/studies/bench_ranking.py``) is scored with the steady
 protocol (:func:`steady_scores`) on the true plant and in every learned model, and by FQE on
 the log (:func:`fqe_scores`). Each zoo entry is a *factory*: ``env -> policy``, called anew
 for every evaluation, so that stateful controllers start fresh.

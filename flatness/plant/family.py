@@ -52,7 +52,8 @@ from flatness.plant.mill import MillParams
 from flatness.plant.pi import PIParams
 
 EFFICIENCIES = ("eff_force", "eff_wr", "eff_ir", "eff_tilt")
-SCORED_FROM = 1000  # family seeds >= this are scored by benchmarks/bench_mills.py, never tuned on
+# family seeds >= this are scored by benchmarks/studies/bench_mills.py, never tuned on
+SCORED_FROM = 1000
 
 
 def _pair(lo: float, hi: float):

@@ -1,7 +1,7 @@
 """Do the evaluation models rank controllers the way the plant does?
 
-    python benchmarks/bench_ranking.py [--episodes 64] [--steps 2000] [--zoo FILE.py]
-                                       [--fqe] [--overrides data.num_coils=100 ...]
+    python -m benchmarks.studies.bench_ranking [--episodes 64] [--steps 2000] [--zoo FILE.py]
+        [--fqe] [--overrides data.num_coils=100 ...]
 
 Builds the default dataset with ``mdp=history`` (the embedded mill, 100 coils, as
 ``flatness-data mdp=history``), fits the evaluation models on it (the PNN, ``model=pnn``,

@@ -1,6 +1,6 @@
 """Learned MPC speed: one control step on one core (target <= 20 ms at the 0.2 s sample period).
 
-    python benchmarks/bench_mpc.py [--coils 100] [--calls 2000] [--batch 1 128]
+    python -m benchmarks.speed.bench_mpc [--coils 100] [--calls 2000] [--batch 1 128]
         [--distilled outputs/<a run of experiment=recommended_sql>/policy.pt]
 
 Builds the recommended configuration's dataset (``experiment=recommended``: the embedded mill,

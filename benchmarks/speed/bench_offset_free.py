@@ -1,7 +1,8 @@
 """Offset-free model speed: the fit on the default dataset (target <= 2 min) and
 ``OffsetFreeEnv`` rollouts at B = 1024 (target >= 2 * 10^5 env steps/s).
 
-    python benchmarks/bench_offset_free.py [--coils 100] [--batch 1024] [--steps 250] [--repeat 3]
+    python -m benchmarks.speed.bench_offset_free [--coils 100] [--batch 1024] [--steps 250]
+        [--repeat 3]
 
 The dataset is the embedded mill with ``--coils`` coils of 1000 samples and ``mdp=history``,
 built in a temporary cache; the fit uses ``flatness/conf/model/offset_free.yaml``. Rollouts:

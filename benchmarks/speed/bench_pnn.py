@@ -1,7 +1,7 @@
 """PNN speed: the fit on 10^5 transitions (target <= 2 min) and PNNEnv rollouts at B = 1024
 with a deterministic policy (target >= 5 * 10^5 env steps/s).
 
-    python benchmarks/bench_pnn.py [--coils 125] [--batch 1024] [--steps 50] [--repeat 5]
+    python -m benchmarks.speed.bench_pnn [--coils 125] [--batch 1024] [--steps 50] [--repeat 5]
 
 The dataset is the embedded mill with ``--coils`` coils of 1000 steps (125 coils: 10^5
 train transitions), built in a temporary cache. The fit uses the defaults of

@@ -2,7 +2,7 @@
 allows, in the same units (the standardised one-step change of each observation, the
 constant of the Gaussian included).
 
-    python benchmarks/bench_pnn_fit.py [--coils 100] [--epochs 30] [--mdp paper]
+    python -m benchmarks.studies.bench_pnn_fit [--coils 100] [--epochs 30] [--mdp paper]
 
 The dataset is the embedded mill (``--coils`` coils, ``mdp=--mdp``), built in a temporary
 cache. Three references on the val coils, each a Gaussian with one variance per signal:

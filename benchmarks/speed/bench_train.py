@@ -1,7 +1,7 @@
 """Wall time and peak memory of the main job, ``flatness-train`` on the embedded default
 (targets: <= 10 min on 2 cores, peak RSS <= 2 GB).
 
-    python benchmarks/bench_train.py [extra overrides ...]
+    python -m benchmarks.speed.bench_train [extra overrides ...]
 
 Runs ``flatness-train`` as a child process with a fresh cache in a temporary directory (so
 the dataset is simulated and the PNN fitted, as on a first run) and prints the wall time,

@@ -1,6 +1,6 @@
 """Speed of the simulated mill: 100 coils x 1000 steps under PI control (target <= 10 s).
 
-    python benchmarks/bench_simulate.py [--coils 100] [--steps 1000] [--repeat 3]
+    python -m benchmarks.speed.bench_simulate [--coils 100] [--steps 1000] [--repeat 3]
 
 Prints the best of ``--repeat`` runs for: the bare plant physics with the PI (no TorchRL),
 the same through ``MillEnv.rollout`` (TorchRL env overhead included), and the whole

@@ -1,7 +1,7 @@
 """Model-based training speed: updates/s of MOPO-style SQL against model-free SQL at the same N.
 
-    python benchmarks/bench_model_based.py [--updates 1500] [--coils 100] [--algo sql]
-    python benchmarks/bench_model_based.py --algo residual   # residual_sql against mopo_sql
+    python -m benchmarks.speed.bench_model_based [--updates 1500] [--coils 100] [--algo sql]
+    python -m benchmarks.speed.bench_model_based --algo residual   # residual_sql against mopo_sql
 
 Builds the embedded mill's history-MDP dataset (``mdp=history``, ``--coils`` coils) and its
 offset-free model in a temporary cache, then times, in one process and alternating in

@@ -1,8 +1,8 @@
 """Training-step speed of SQL against TorchRL and d3rlpy, with the machine's GEMM roofline.
 
-    python benchmarks/bench_losses.py [--updates 300] [--rounds 5] [--transitions 1000000]
-    python benchmarks/bench_losses.py --threads 1   # as one job of a 2-job local sweep
-    python benchmarks/bench_losses.py --tiny        # a few updates of small nets (the tests)
+    python -m benchmarks.speed.bench_losses [--updates 300] [--rounds 5] [--transitions 1000000]
+    python -m benchmarks.speed.bench_losses --threads 1   # as one job of a 2-job local sweep
+    python -m benchmarks.speed.bench_losses --tiny        # a few updates of small nets (the tests)
 
 One update as a trainer runs it: sample a batch of 256 from ``--transitions`` stored
 transitions (actions scaled to [-1, 1]), a critic step every update, an actor step and a

@@ -1,7 +1,7 @@
 """Replay sampling speed: the TorchRL buffer against the index sampler it replaced.
 
-    python benchmarks/bench_replay.py [--transitions 100000] [--rounds 7] [--threads 0]
-    python benchmarks/bench_replay.py --tiny   # a smoke run (the tests)
+    python -m benchmarks.speed.bench_replay [--transitions 100000] [--rounds 7] [--threads 0]
+    python -m benchmarks.speed.bench_replay --tiny   # a smoke run (the tests)
 
 Prints, from one process, microseconds per call (the median of interleaved rounds, so that
 the noise of a shared machine hits all alike) of:
@@ -14,7 +14,7 @@ the noise of a shared machine hits all alike) of:
   ``TensorDictReplayBuffer`` with ``RandomSampler`` over a packed ``GatherStorage``;
 * (c) the same buffer over the memory-mapped view (``in_memory=False``);
 * (d) one SQL update (N = 4 critics, batch 256, 256x256 networks, built as
-  ``benchmarks/bench_losses.py`` builds its ``fast`` configuration), on a fixed batch;
+  ``benchmarks/speed/bench_losses.py`` builds its ``fast`` configuration), on a fixed batch;
 
 and the cost the buffer adds per update, (b) - (a), as a share of (d). The batches of (a)
 and (b) are checked to be bitwise equal first.
@@ -136,7 +136,7 @@ def _old_pack(view: TensorDictBase) -> tuple[list[torch.Tensor], list[tuple]]:
 
 def sql_update(hidden: int, batch: TensorDict) -> Callable[[], object]:
     """One update of ``bench_losses``'s ``fast SQLLoss N=4`` on a fixed batch."""
-    from bench_losses import algo
+    from benchmarks.speed.bench_losses import algo
 
     cfg = algo("flatness.objectives.SQLLoss", 4, hidden, True, alpha=20.0, impl="batched")
     updater = make_updater(make_loss(cfg, STATS), cfg)

@@ -1,6 +1,6 @@
 """Does the verdict hold on mills it has never seen? The recommended pipeline on a family.
 
-    python benchmarks/bench_mills.py [--mills 12] [--first-seed 1000] [--jobs 1]
+    python -m benchmarks.studies.bench_mills [--mills 12] [--first-seed 1000] [--jobs 1]
         [--out outputs/bench_mills] [--experiment recommended] [-- OVERRIDE ...]
 
 For each of ``--mills`` mills of the family (``data.family.seed`` = ``--first-seed``,

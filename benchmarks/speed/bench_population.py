@@ -1,12 +1,12 @@
 """Member-updates/s of a population (one process, one batched update for K runs) against the
 best arrangement of lone runs on the same machine and against d3rlpy.
 
-    python benchmarks/bench_population.py                 # K = 5 and 35, N = 4, 2 cores
-    python benchmarks/bench_population.py --members 5,35 --rounds 5 --seconds 5
-    python benchmarks/bench_population.py --tiny          # a smoke run (the tests)
+    python -m benchmarks.speed.bench_population                 # K = 5 and 35, N = 4, 2 cores
+    python -m benchmarks.speed.bench_population --members 5,35 --rounds 5 --seconds 5
+    python -m benchmarks.speed.bench_population --tiny          # a smoke run (the tests)
 
 Every arrangement runs the trainer's own step on the machine's cores (the update of
-:mod:`benchmarks.bench_losses`: batch 256, 256x256 networks, N = 4 critics, critic every
+:mod:`benchmarks.speed.bench_losses`: batch 256, 256x256 networks, N = 4 critics, critic every
 update, actor and targets every 2nd, 1,000,000 stored transitions, actions scaled):
 
 * ``lone, 2 jobs x 1 thread``: what ``hydra/launcher=local`` runs: two processes side by
@@ -39,8 +39,8 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+# the workers run this module from the repository root, as it is run itself
+MODULE, ROOT = "benchmarks.speed.bench_population", Path(__file__).resolve().parents[2]
 
 ALPHAS = (1.5, 2.5, 3.5, 5.0, 10.0, 20.0, 30.0)  # Fig. 3(b): experiment=paper_fig3b
 
@@ -48,7 +48,8 @@ ALPHAS = (1.5, 2.5, 3.5, 5.0, 10.0, 20.0, 30.0)  # Fig. 3(b): experiment=paper_f
 def _step(kind: str, members: int, hidden: int, transitions: int):
     """A callable that makes one update of the arrangement; returns member-updates."""
     import torch
-    from bench_losses import algo, d3rlpy_step, dataset
+
+    from benchmarks.speed.bench_losses import algo, d3rlpy_step, dataset
 
     data = dataset(transitions)
     sql = "flatness.objectives.SQLLoss"
@@ -119,7 +120,8 @@ class Arrangement:
         self.name, self.kind, self.members = name, kind, members
         cmd = [
             sys.executable,
-            __file__,
+            "-m",
+            MODULE,
             "--worker",
             kind,
             "--threads",
@@ -137,7 +139,9 @@ class Arrangement:
             cmd.append("--tiny")
         env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
         self.procs = [
-            subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+            subprocess.Popen(
+                cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT
+            )
             for _ in range(processes)
         ]
         self.ready = all(self._read(p)["ready"] for p in self.procs)
@@ -221,7 +225,8 @@ def main(argv=None) -> dict[str, float]:
 
 def report(arrangements, args) -> dict[str, float]:
     import torch
-    from bench_losses import flops_per_update, gemm_rate
+
+    from benchmarks.speed.bench_losses import flops_per_update, gemm_rate
 
     torch.set_num_threads(args.cores)
     gemm = gemm_rate(4, args.hidden, 0.05 if args.tiny else 1.0)

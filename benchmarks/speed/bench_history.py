@@ -1,6 +1,6 @@
 """The history MDP's cost: building its dataset, its size, and sampling stacked batches.
 
-    python benchmarks/bench_history.py [--coils 100] [--history 8]
+    python -m benchmarks.speed.bench_history [--coils 100] [--history 8]
 
 Simulates the default log once (``--coils`` coils of 1000 samples, the embedded mill under
 its PI, as ``flatness-data`` does), writes it as Parquet and ingests it with the paper's MDP,
@@ -50,8 +50,7 @@ def disk_bytes(path: Path) -> int:
 
 def sampling(td, meta, seconds: float = 2.0) -> tuple[float, int]:
     """Batches of 256 per second from the packed train split, and the storage's bytes."""
-    from bench_ingest import batches_per_second
-
+    from benchmarks.speed.bench_ingest import batches_per_second
     from flatness.data.replay import make_replay_buffer
 
     rb = make_replay_buffer((td, meta), "train", batch_size=256, seed=0, in_memory=True)

@@ -1,6 +1,6 @@
 """Closed-loop identification: does the offset-free model recover a known plant's gains?
 
-    python benchmarks/bench_identification.py [--coils 80] [--dither 0.01 0.03]
+    python -m benchmarks.studies.bench_identification [--coils 80] [--dither 0.01 0.03]
 
 A linear stand (one strip width, no hardness, no force-bending coupling: the efficiency
 matrix is the same for every coil) is rolled under the factory PI with each ``--dither``

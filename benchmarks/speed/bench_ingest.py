@@ -1,6 +1,6 @@
 """Historian ingestion speed and memory, and replay sampling speed.
 
-    python benchmarks/bench_ingest.py [--rows 1000000 10000000] [--dir /tmp/flatness-bench]
+    python -m benchmarks.speed.bench_ingest [--rows 1000000 10000000] [--dir /tmp/flatness-bench]
 
 For each size it writes a historian-format Parquet log (coils of 1000 samples, valid
 values), then ingests it in a fresh process (validation pass + writing pass, default
