@@ -385,3 +385,93 @@ def test_trace_start_finds_the_logged_coil_of_an_initial_state():
     assert trace_start(view, meta, torch.tensor([2.0, 3])) == {"coil_id": "B2", "step": 0}
     assert trace_start(view, meta, torch.tensor([9.0, 9])) is None
     assert json.dumps(trace_start(view, meta, torch.tensor([0.0, 1])))  # JSON for the summary
+
+
+# ------------------------------------------------------------- runs over seeds: --seeds
+def _seed_run(root, name, plant, model, level, ood=False, teacher=None):
+    """A run directory whose summary holds the steady comparison the seed table reads: the
+    change against the PI on the plant and in the model per state [%], the policy's mean
+    |flatness - target| (the yardsticks: the PI at 1.0, the re-tuned PI at 0.5, the oracle at
+    0.25), and, when given, the change against its teacher."""
+    steady = {
+        "mean_abs_change_pct": plant,
+        "gap_closed": [0.5] * 4,
+        "policy_mean_abs": level,
+        "pi_mean_abs": [1.0] * 4,
+        "baselines": {"pi_retuned": {"mean_abs": [0.5] * 4}, "oracle": {"mean_abs": [0.25] * 4}},
+    }
+    if teacher is not None:
+        steady["versus"] = {"teacher": {"mean_abs_change_pct": teacher}}
+    final = {"plant": {"steady": steady}, "pnn": {"steady": {"mean_abs_change_pct": model}}}
+    final["pnn"]["steady"]["ood_warning"] = "out of the data" if ood else None
+    run = root / name
+    run.mkdir()
+    (run / "summary.json").write_text(json.dumps({"final": final}))
+    return str(run)
+
+
+def test_the_seed_table_of_a_small_sweep(tmp_path, capsys):
+    """Two configurations of two seeds: the rows' means, 95 % t-intervals (t(0.975, 1) =
+    12.706: a spread of +-1 gives +-13), ranges, sign checks and flags; the yardsticks; the
+    teacher line of the one that has a teacher; the pairing, seed by seed."""
+    model = [-5, -5, +5, -5]  # the sign of state 3 against the plant's
+    a = [
+        _seed_run(tmp_path, "a0", [-21, -40, -10, -50], model, [0.5] * 4, True, [1, 2, 3, 4]),
+        _seed_run(tmp_path, "a1", [-19, -40, -10, -50], model, [0.5] * 4, False, [3, 2, 3, 6]),
+    ]
+    b = [
+        _seed_run(tmp_path, "b0", [+10, -20, -20, -20], [+5, -5, -5, -5], [1.0] * 4),
+        _seed_run(tmp_path, "b1", [+10, -20, -20, -20], [+5, -5, -5, -5], [1.0] * 4),
+    ]
+    main(["--seeds", f"A={','.join(a)}", f"B={','.join(b)}", "--paired", "A:B"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("| configuration | seeds | vs PI, true plant [%] |")
+    assert lines[2] == (
+        "| A | 2 | -20 [-33, -7] -40 [-40, -40] -10 [-10, -10] -50 [-50, -50] | "
+        "-21…-19, -40…-40, -10…-10, -50…-50 | +0.50 +0.50 +0.50 +0.50 | "
+        "0.500 0.500 0.500 0.500 | +0 +0 +0 +0 | -5 -5 +5 -5 (sign disagrees in state 3) | 1/2 |"
+    )
+    assert lines[3] == (
+        "| B | 2 | +10 [+10, +10] -20 [-20, -20] -20 [-20, -20] -20 [-20, -20] | "
+        "+10…+10, -20…-20, -20…-20, -20…-20 | +0.50 +0.50 +0.50 +0.50 | "
+        "1.000 1.000 1.000 1.000 | +100 +100 +100 +100 | +5 -5 -5 -5 (sign agrees in every "
+        "state) | 0/2 |"
+    )
+    assert lines[4] == (
+        "yardsticks (I): factory PI 1.000 / 1.000 / 1.000 / 1.000; "
+        "re-tuned PI 0.500 / 0.500 / 0.500 / 0.500; oracle 0.250 / 0.250 / 0.250 / 0.250"
+    )
+    assert lines[5] == (
+        "A against its teacher (the learned MPC of the same seed) [%]: +2.0 [-10.7, +14.7] "
+        "+2.0 [+2.0, +2.0] +3.0 [+3.0, +3.0] +5.0 [-7.7, +17.7]; worst seed +3.0 +2.0 +3.0 +6.0"
+    )
+    assert lines[6] == (
+        "A against B, seed by seed [%]: -50.0 [-50.0, -50.0] -50.0 [-50.0, -50.0] "
+        "-50.0 [-50.0, -50.0] -50.0 [-50.0, -50.0]"
+    )
+    assert len(lines) == 7
+
+
+def test_the_seed_table_names_what_it_cannot_read(tmp_path, capsys):
+    """A directory without a summary and a pairing of unequal configurations stop with exit
+    code 2 and a message naming the file or the labels; a summary without the steady
+    comparison names the key."""
+    run = _seed_run(tmp_path, "r0", [-10] * 4, [-10] * 4, [0.5] * 4)
+    cases = [
+        (["--seeds", f"A={run},{tmp_path / 'nothing'}"], "nothing/summary.json"),
+        (["--seeds", f"A={run}", f"B={run}", "--paired", "A:B"], "A has 1, B has 1"),
+        (["--seeds", f"A={run}", "--paired", "A:C"], "no configuration 'C'"),
+    ]
+    (tmp_path / "paper").mkdir()
+    (tmp_path / "paper" / "summary.json").write_text(json.dumps({"final": {"plant": {}}}))
+    cases.append((["--seeds", f"A={tmp_path / 'paper'}"], "no final.plant.steady"))
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as end:
+            main(argv)
+        assert end.value.code == 2, argv
+        assert message in capsys.readouterr().err, argv
+    bad = [["--seeds", "A"], ["--seeds", f"A={run}", f"A={run}"], [run, "--paired", "A:B"], []]
+    for argv in bad:  # not LABEL=RUN, a label twice, --paired without --seeds, nothing
+        with pytest.raises(SystemExit) as end:
+            main(argv)
+        assert end.value.code == 2, argv

@@ -7,4 +7,6 @@
   closed-loop data;
 * ``bench_pnn_fit`` — is the PNN's early stop a fit or a bug: its validation NLL beside what
   the data allows.
+
+The tables of runs over seeds behind ``docs/results.md`` are ``flatness-report --seeds``.
 """

@@ -42,12 +42,14 @@ The package, one kind of thing per module:
   ``ordered_groups``);
 * :mod:`.style` — the figures' style and colours, and the words for the model, the PI and
   where a score comes from;
-* :mod:`.statistics` — IQM and its interval, probability of improvement, the group and
-  improvement tables, the reality gap, the out-of-data warnings;
+* :mod:`.statistics` — IQM and its interval, the t-interval over seeds, probability of
+  improvement, the group and improvement tables, the reality gap, the out-of-data warnings;
 * :mod:`.tables` — the Markdown tables;
 * :mod:`.figures` — one module per family of figures (learning curves, traces, mean / STD,
   reality gap, disagreement) and ``FIGURES``;
-* :mod:`.markdown` — ``Report``, ``build``, ``report`` and the sections of ``report.md``.
+* :mod:`.markdown` — ``Report``, ``build``, ``report`` and the sections of ``report.md``;
+* :mod:`.seeds` — ``seed_table``: one results-table row per configuration from its runs over
+  seeds (``flatness-report --seeds``).
 
 What it may import: :mod:`flatness.schema`, :mod:`flatness.runs` and the evaluation results
 (:mod:`flatness.evaluation`); never the training code or :mod:`flatness.cli`.

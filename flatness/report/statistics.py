@@ -32,6 +32,21 @@ def iqm_interval(x: np.ndarray, seed: int = 0) -> tuple[float, float]:
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+def t_interval(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over seeds (axis 0) and the half-width of its 95 % Student-t interval (zero for
+    one seed).
+
+    >>> mean, half = t_interval([[1.0, 10.0], [3.0, 10.0]])
+    >>> mean.tolist(), [round(h, 2) for h in half]
+    ([2.0, 10.0], [12.71, 0.0])
+    """
+    x = np.asarray(x, dtype=float)
+    n, mean = len(x), x.mean(0)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    return mean, stats.t.ppf(0.975, n - 1) * x.std(0, ddof=1) / math.sqrt(n)
+
+
 def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
     """``P(X > Y)`` over all pairs of seeds, ties counting half (Mann-Whitney)."""
     x, y = np.asarray(x, float)[:, None], np.asarray(y, float)[None, :]
