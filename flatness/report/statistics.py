@@ -37,7 +37,7 @@ def t_interval(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     one seed).
 
     >>> mean, half = t_interval([[1.0, 10.0], [3.0, 10.0]])
-    >>> mean.tolist(), [round(h, 2) for h in half]
+    >>> mean.tolist(), half.round(2).tolist()
     ([2.0, 10.0], [12.71, 0.0])
     """
     x = np.asarray(x, dtype=float)
