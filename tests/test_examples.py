@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
-from flatness.cli.config import CONF_DIR, register_configs, run_settings
+from flatness.cli.compose import compose_config
+from flatness.cli.config import run_settings
 
 ROOT = Path(__file__).parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -110,16 +110,10 @@ def test_a_documented_command_line_composes(page, number, command, args, tmp_pat
         if "--cfg" in args or "--help" in args:
             return
         overrides = [*_user_config_dir(page, args, tmp_path), *_overrides(args)]
-        register_configs()
-        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-            try:
-                cfg = compose(
-                    "config",
-                    overrides=[f"paths.cache_dir={tmp_path}", *overrides],
-                    return_hydra_config=True,
-                )
-            except Exception as err:
-                pytest.fail(f"{where}: does not compose: {err}")
+        try:
+            cfg = compose_config(*overrides, cache_dir=tmp_path, hydra_config=True)
+        except Exception as err:
+            pytest.fail(f"{where}: does not compose: {err}")
         if command == "flatness-train":
             with open_dict(cfg):
                 del cfg["hydra"]  # the launcher's own; composed above, resolved at run time
@@ -144,10 +138,8 @@ def test_an_experiment_that_is_not_there_is_an_error(tmp_path):
     default configuration."""
     from hydra.errors import MissingConfigException
 
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        with pytest.raises(MissingConfigException, match="recommended_sql"):
-            compose("config", overrides=[f"paths.cache_dir={tmp_path}", "experiment=recomended"])
+    with pytest.raises(MissingConfigException, match="recommended_sql"):
+        compose_config("experiment=recomended", cache_dir=tmp_path)
 
 
 # ----------------------------------------------------------------- the short ones, run
@@ -266,7 +258,8 @@ def test_the_zoo_example_file_is_ranked(tmp_path):
     (tmp_path / "mine.py").write_text(_zoo_file())
     args = ["--zoo", "mine.py", "--episodes", "4", "--steps", "20", "--overrides"]
     args += ["data.num_coils=20", "data.coil_length=400", "model.pnn.max_epochs=2"]
-    done = _run(f"{ROOT / 'benchmarks' / 'bench_ranking.py'}", args, tmp_path, timeout=900)
+    script = ROOT / "benchmarks" / "studies" / "bench_ranking.py"  # its outputs/ in tmp_path
+    done = _run(str(script), args, tmp_path, timeout=900)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "user:integral_0.1" in done.stdout
     assert done.stdout.strip().splitlines()[-1].startswith("rho ")

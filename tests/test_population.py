@@ -5,16 +5,15 @@ from __future__ import annotations
 
 import json
 import os
-import sys
-from pathlib import Path
 
 import pandas as pd
 import pytest
 import torch
-from helpers import cli, compose_config
+from helpers import cli
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from flatness.cli.compose import compose_config
 from flatness.objectives import NonFiniteError, build_algorithm
 from flatness.training import HALT_ENV
 from flatness.training.population import (
@@ -216,7 +215,7 @@ def test_what_cannot_join_a_population_says_why():
 def test_jobs_group_by_everything_but_the_seed_and_the_loss_scalars(tmp_path):
     base = ["experiment=smoke"]
     configs = [
-        compose_config(tmp_path, *base, *extra)
+        compose_config(*base, *extra, cache_dir=tmp_path)
         for extra in (
             ["seed=0"],
             ["seed=3", "algo.loss.alpha=2.5"],
@@ -321,8 +320,7 @@ def test_a_killed_population_resumes_to_the_uninterrupted_result(sweeps):
 
 @pytest.mark.slow  # about 30 s: five processes start
 def test_the_population_benchmark_runs(capsys):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    import bench_population
+    from benchmarks.speed import bench_population
 
     medians = bench_population.main(["--tiny", "--no-d3rlpy", "--members", "2"])
     out = capsys.readouterr().out

@@ -53,7 +53,8 @@ from flatness.params import Params
 from flatness.plant.mill import MillParams
 
 EFFICIENCIES = ("eff_force", "eff_wr", "eff_ir", "eff_tilt")
-SCORED_FROM = 1000  # family seeds >= this are scored by benchmarks/bench_mills.py, never tuned on
+# family seeds >= this are scored by benchmarks/studies/bench_mills.py, never tuned on
+SCORED_FROM = 1000
 
 
 def _pair(lo: float, hi: float):
