@@ -77,13 +77,13 @@ def main() -> None:
     from flatness.evaluation.ood import ood_share
     from flatness.evaluation.ranking import (
         default_zoo,
-        fqe_scores,
         load_user_zoo,
         pick_versus_best,
         spearman,
         steady_scores,
     )
     from flatness.models.evaluation import evaluation_model, read_model_config
+    from flatness.objectives.fqe import fqe_scores
 
     t_start = time.perf_counter()
     overrides = ["mdp=history", *args.overrides]

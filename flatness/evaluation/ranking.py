@@ -4,8 +4,8 @@ A *zoo* of candidate controllers (:func:`default_zoo`: PI variants, fixed integr
 controllers over a range of gains, holding the setpoints; the learned policies and a user's
 own candidates are added by ``benchmarks/studies/bench_ranking.py``) is scored with the steady
 protocol (:func:`steady_scores`) on the true plant and in every learned model, and by FQE on
-the log (:func:`fqe_scores`). Each zoo entry is a *factory*: ``env -> policy``, called anew
-for every evaluation, so that stateful controllers start fresh.
+the log (:func:`flatness.objectives.fqe.fqe_scores`). Each zoo entry is a *factory*: ``env ->
+policy``, called anew for every evaluation, so that stateful controllers start fresh.
 
 A user's file of candidates (``--zoo FILE.py``) defines ``zoo(context)`` returning
 ``{name: policy}`` (:func:`load_user_zoo`): each policy a TensorDict module reading the
@@ -32,7 +32,6 @@ from flatness.controllers.handover import Handover, HoldSetpoints
 from flatness.controllers.pi import PIController, PIParams, quiet_pi_params, retuned_pi_params
 from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral
-from flatness.objectives.fqe import fqe_scores, markov_actions  # noqa: F401 (re-exported)
 from flatness.schema import ConfigError
 
 Factory = Callable[[Any], Any]
