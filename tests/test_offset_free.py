@@ -23,7 +23,7 @@ from flatness.evaluation.ranking import (
     spearman,
     steady_scores,
 )
-from flatness.models.evaluation import evaluation_model, model_lines, read_model_config
+from flatness.models.dynamics import evaluation_model, model_lines, read_model_config
 from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
 from flatness.objectives.fqe import FQEParams, discounted_returns, fit_fqe
 from flatness.plant.mill import MillParams, legendre_basis

@@ -18,7 +18,7 @@ from flatness.controllers.pi import PIController
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states
 from flatness.evaluation import closed_loop, flatness_stats
-from flatness.models.evaluation import load_or_fit
+from flatness.models.dynamics import load_or_fit
 from flatness.models.pnn import PNNEnsemble, PNNParams, fit_pnn
 from flatness.models.quality import beats_baselines, windows
 from flatness.schema import ConfigError

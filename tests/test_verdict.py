@@ -18,7 +18,7 @@ from flatness.evaluation.verdict import (
     verdict,
     verdict_lines,
 )
-from flatness.models.evaluation import read_model_config
+from flatness.models.dynamics import read_model_config
 from flatness.schema import ConfigError
 
 NAMES = ["rolling_force_kN", "wr_bending_kN", "ir_bending_kN", "roll_tilt_mm"]
@@ -203,7 +203,7 @@ def test_a_log_that_never_moves_an_actuator_does_not_identify_it(frozen):
 def test_a_cached_model_s_identifiability_is_measured_again(frozen, monkeypatch):
     """The verdict never reads a figure a cache entry kept from an older definition."""
     td, meta, _, _, path, cache = frozen
-    import flatness.models.evaluation as stage
+    import flatness.models.dynamics as stage
 
     calls = []
 

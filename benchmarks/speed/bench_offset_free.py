@@ -25,7 +25,7 @@ from flatness.cli.config import model_settings_of
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import steady_windows
-from flatness.models.evaluation import fit_offset_free_on_dataset
+from flatness.models.dynamics import fit_offset_free_on_dataset
 
 
 def main() -> None:

@@ -23,7 +23,7 @@ from flatness.cli.compose import build_and_load, compose_config
 from flatness.cli.config import model_settings_of
 from flatness.envs import PNNEnv, initial_states
 from flatness.models import make_actor, physical_policy
-from flatness.models.evaluation import fit_on_dataset
+from flatness.models.dynamics import fit_on_dataset
 
 
 def main() -> None:

@@ -24,7 +24,7 @@ import torch
 from flatness.cli.compose import build_and_load, compose_config
 from flatness.cli.config import model_settings_of
 from flatness.data.replay import split_view
-from flatness.models.evaluation import fit_on_dataset
+from flatness.models.dynamics import fit_on_dataset
 from flatness.models.pnn import _normalized, arrays
 
 

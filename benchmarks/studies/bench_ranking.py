@@ -82,7 +82,7 @@ def main() -> None:
         spearman,
         steady_scores,
     )
-    from flatness.models.evaluation import evaluation_model, read_model_config
+    from flatness.models.dynamics import evaluation_model, read_model_config
     from flatness.objectives.fqe import fqe_scores
 
     t_start = time.perf_counter()

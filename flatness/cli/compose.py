@@ -9,7 +9,7 @@ does between its command line and its stage, for the benchmarks, the tests and a
 
 The config is composed and checked as the commands compose and check it (the schemas and
 the translations of :mod:`flatness.cli.config`), and the work is the stages' own
-(:func:`flatness.data.build.build_dataset`, :func:`flatness.models.evaluation.evaluation_model`),
+(:func:`flatness.data.build.build_dataset`, :func:`flatness.models.dynamics.evaluation_model`),
 so what is built here is what a command builds, and lands in (or is found in) the same cache
 entries. A run's checked settings are :func:`flatness.cli.config.run_settings` of the
 composed config.
@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from flatness.cli.config import CONF_DIR, dataset_request_of, model_settings_of, register_configs
 from flatness.data.build import build_dataset
 from flatness.data.dataset import load_dataset
-from flatness.models.evaluation import evaluation_model
+from flatness.models.dynamics import evaluation_model
 
 
 def compose_config(

@@ -26,7 +26,7 @@ from flatness.data.build import DatasetRequest, dataset_request
 from flatness.data.historian import HistorianSpec
 from flatness.data.validate import ValidationParams
 from flatness.evaluation import EvalParams
-from flatness.models.evaluation import ModelSettings, QualitySettings, read_model_config
+from flatness.models.dynamics import ModelSettings, QualitySettings, read_model_config
 from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
@@ -165,7 +165,7 @@ class MPCAlgoConfig:
 @dataclass
 class ModelConfig:
     """``flatness/conf/model/pnn.yaml``: the PNN ensemble (:class:`~flatness.models.pnn.PNNParams`)
-    and its quality report (:class:`~flatness.models.evaluation.QualitySettings`);
+    and its quality report (:class:`~flatness.models.dynamics.QualitySettings`);
     ``flatness/conf/model/offset_free.yaml``: the offset-free ensemble
     (:class:`~flatness.models.offset_free.OffsetFreeParams`)."""
 

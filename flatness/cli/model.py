@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 
 from flatness.cli.common import hydra_command, user_errors
 from flatness.cli.compose import evaluation_model_of
-from flatness.models.evaluation import model_lines
+from flatness.models.dynamics import model_lines
 
 
 @hydra_command

@@ -68,7 +68,7 @@ from torch import nn
 from flatness import schema
 from flatness.data.limits import logged_range, operating_limits
 from flatness.data.mdp import PREVIOUS
-from flatness.models.evaluation import ModelSettings, evaluation_model
+from flatness.models.dynamics import ModelSettings, evaluation_model
 from flatness.models.networks import physical_policy
 from flatness.models.offset_free import input_series
 from flatness.params import Params

@@ -4,13 +4,13 @@ One module per kind of thing, in the order they build on each other:
 
 ==============  ============================================================================
 ``verdict``     the verdict from the log: recommend, with detuning, or do not deploy
-``params``      ``eval.*`` (:class:`EvalParams`), the protocols' names
+``protocols``   ``eval.*`` (:class:`EvalParams`), the protocols' names
 ``rollout``     closed-loop rollouts, their statistics, the factory PI of a comparison
 ``statistics``  % change per state, paired bootstrap intervals, gap closed
 ``yardsticks``  the controllers of :mod:`flatness.controllers` as the yardsticks' factories
 ``ood``         the out-of-data warning and the model's disagreement on the log
 ``results``     the flat views of ``summary.json``, which PI, the traced episode's labels
-``bench``       :class:`ModelBench`: a run's model, evaluation split and envs
+``testbed``     :class:`Testbed`: a run's model, evaluation split and envs
 ``paper``       the paper's protocol (from coil starts): :func:`compare_with_pi`
 ``steady``      the steady protocol (the headline): :func:`steady_comparison`, FQE's opinion
 ``evaluator``   :class:`Evaluator`: a run's learning curve and final comparison
@@ -30,11 +30,10 @@ Example:
     4
 """
 
-from flatness.evaluation.bench import ModelBench
 from flatness.evaluation.evaluator import Evaluator
 from flatness.evaluation.ood import disagreement_reference, logged_disagreement
 from flatness.evaluation.paper import compare_with_pi
-from flatness.evaluation.params import PROTOCOLS, EvalParams
+from flatness.evaluation.protocols import PROTOCOLS, EvalParams
 from flatness.evaluation.results import (
     FACTORY_PI,
     GENERIC_PI,
@@ -54,6 +53,7 @@ from flatness.evaluation.rollout import (
 )
 from flatness.evaluation.statistics import gap_closed, paired_bootstrap, percent_change
 from flatness.evaluation.steady import steady_comparison, steady_window
+from flatness.evaluation.testbed import Testbed
 from flatness.evaluation.yardsticks import plant_baselines
 
 __all__ = [
@@ -62,7 +62,7 @@ __all__ = [
     "PROTOCOLS",
     "EvalParams",
     "Evaluator",
-    "ModelBench",
+    "Testbed",
     "add_flat_views",
     "closed_loop",
     "compare_with_pi",

@@ -1,4 +1,4 @@
-"""The evaluations of one training run: :class:`Evaluator`, a :class:`ModelBench` that
+"""The evaluations of one training run: :class:`Evaluator`, a :class:`Testbed` that
 draws the learning curve and runs the final comparison — each protocol (the steady one,
 :mod:`flatness.evaluation.steady`; the paper's, :mod:`flatness.evaluation.paper`) in the
 learned model and, where the data is the simulated mill, on the true plant."""
@@ -10,7 +10,6 @@ from typing import Any
 import torch
 
 from flatness.evaluation import paper, steady
-from flatness.evaluation.bench import ModelBench
 from flatness.evaluation.ood import ood_reference
 from flatness.evaluation.results import (
     FACTORY_PI,
@@ -20,9 +19,10 @@ from flatness.evaluation.results import (
     trace_start,
 )
 from flatness.evaluation.rollout import closed_loop, env_target, flatness_stats, pi_return
+from flatness.evaluation.testbed import Testbed
 
 
-class Evaluator(ModelBench):
+class Evaluator(Testbed):
     """The evaluations of one training run, with the same episodes and noise every time.
 
     * :meth:`curve_row`: the learning curve — ``params.episodes`` episodes in the learned
@@ -32,7 +32,7 @@ class Evaluator(ModelBench):
       (``final_episodes``) and, when ``mill`` is given (the data is the simulated mill), on
       the true plant (MillEnv), in both protocols.
 
-    The arguments are :class:`ModelBench`'s.
+    The arguments are :class:`Testbed`'s.
     """
 
     def curve_row(self, policy: Any, step: int) -> dict[str, Any]:

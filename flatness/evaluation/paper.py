@@ -9,7 +9,6 @@ from typing import Any
 import torch
 
 from flatness.controllers.pi import PIParams
-from flatness.evaluation.bench import ModelBench
 from flatness.evaluation.rollout import (
     closed_loop,
     env_target,
@@ -18,6 +17,7 @@ from flatness.evaluation.rollout import (
     next_flatness,
 )
 from flatness.evaluation.statistics import paired_bootstrap, percent_change
+from flatness.evaluation.testbed import Testbed
 
 
 def compare_with_pi(
@@ -95,7 +95,7 @@ def compare_with_pi(
     return result, traces
 
 
-def in_model(bench: ModelBench, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+def in_model(bench: Testbed, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """The paper's protocol in the learned model: ``final_episodes`` episodes of ``horizon``
     steps from the evaluation split's coil starts, the policy against the factory PI."""
     p = bench.params
@@ -109,7 +109,7 @@ def in_model(bench: ModelBench, policy: Any) -> tuple[dict[str, Any], dict[str, 
     )
 
 
-def on_plant(bench: ModelBench, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+def on_plant(bench: Testbed, policy: Any) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """The paper's protocol on the true plant: the same coils and random numbers for the
     policy and the factory PI, from the coil starts."""
     p = bench.params

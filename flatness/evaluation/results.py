@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDictBase
 
 from flatness import schema
-from flatness.evaluation.params import PROTOCOLS
+from flatness.evaluation.protocols import PROTOCOLS
 
 
 def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:

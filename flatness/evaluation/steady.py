@@ -13,7 +13,6 @@ from tensordict import TensorDictBase
 
 from flatness.controllers.handover import AsExported, Handover
 from flatness.controllers.pi import PIParams
-from flatness.evaluation.bench import ModelBench
 from flatness.evaluation.ood import ood_share, ood_verdict
 from flatness.evaluation.rollout import (
     closed_loop,
@@ -23,6 +22,7 @@ from flatness.evaluation.rollout import (
     next_flatness,
 )
 from flatness.evaluation.statistics import gap_closed, paired_bootstrap, percent_change
+from flatness.evaluation.testbed import Testbed
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral, plant_baselines
 from flatness.objectives.fqe import FQEParams, fqe_scores
 
@@ -130,7 +130,7 @@ def _against(
 
 @torch.no_grad()
 def log_tuned_integral(
-    bench: ModelBench, grid: tuple[float, ...] = INTEGRAL_GAINS
+    bench: Testbed, grid: tuple[float, ...] = INTEGRAL_GAINS
 ) -> tuple[float, dict[str, Any]]:
     """The simple yardstick tuned from the log alone: the :class:`IntegralController` (integral
     action on the factory PI's loops with the setup model's efficiencies, no deadband) whose
@@ -152,7 +152,7 @@ def log_tuned_integral(
 
 
 def in_model(
-    bench: ModelBench, policy: Any, clone: Any = None, log_tuned: float | None = None
+    bench: Testbed, policy: Any, clone: Any = None, log_tuned: float | None = None
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling in the learned model: episodes from logged mid-coil states, the PI
     warm-started from the setpoints logged there; the logged behaviour over the same
@@ -190,7 +190,7 @@ def in_model(
 
 
 def on_plant(
-    bench: ModelBench,
+    bench: Testbed,
     policy: Any,
     limited: Any = None,
     teacher: Any = None,
@@ -230,7 +230,7 @@ def on_plant(
     )
 
 
-def fqe_opinion(bench: ModelBench, policy: Any) -> dict[str, Any]:
+def fqe_opinion(bench: Testbed, policy: Any) -> dict[str, Any]:
     """A second opinion from the log alone: FQE (:mod:`flatness.objectives.fqe`) of the
     policy and of the factory PI on the train transitions, valued at the steady
     protocol's logged starts, as ``-(1 - γ) V`` (comparable with a mean |flatness -

@@ -34,7 +34,7 @@ The whole algorithm is this file, read top to bottom:
 
 The critics are held as stacked functional parameters (leading dim N). For the networks of
 :mod:`flatness.models.networks` they are evaluated straight from those parameters with one
-batched matrix product per layer (``impl="batched"``, :mod:`flatness.models.stacked`; with
+batched matrix product per layer (``impl="batched"``, :mod:`flatness.models.functional`; with
 the trainer's fused optimiser steps about 1.4x the training speed of vmap on a CPU), any
 other critic with TorchRL's ``vmap`` (``impl="vmap"``, the reference; both give the same
 losses and gradients). Gradients of ``loss_qvalue`` reach only the critics, those of
@@ -63,7 +63,7 @@ from torchrl.objectives.utils import (
 )
 from torchrl.objectives.value import ValueEstimatorBase
 
-from flatness.models.stacked import plan_of, run_plan
+from flatness.models.functional import plan_of, run_plan
 
 
 class SQLLoss(LossModule):

@@ -42,7 +42,7 @@ The package, one kind of thing per module:
   ``ordered_groups``);
 * :mod:`.style` — the figures' style and colours, and the words for the model, the PI and
   where a score comes from;
-* :mod:`.statistics` — IQM and its interval, the t-interval over seeds, probability of
+* :mod:`.aggregate` — IQM and its interval, the t-interval over seeds, probability of
   improvement, the group and improvement tables, the reality gap, the out-of-data warnings;
 * :mod:`.tables` — the Markdown tables;
 * :mod:`.figures` — one module per family of figures (learning curves, traces, mean / STD,
@@ -61,6 +61,16 @@ import matplotlib
 
 matplotlib.use("Agg")  # before any pyplot import of the package's modules
 
+from flatness.report.aggregate import (
+    best_group,
+    group_table,
+    improvement_table,
+    iqm,
+    iqm_interval,
+    ood_warnings,
+    probability_of_improvement,
+    reality_gap,
+)
 from flatness.report.figures import (
     FIGURES,
     drawn,
@@ -72,16 +82,6 @@ from flatness.report.figures import (
 )
 from flatness.report.frame import group_labels, load_runs, natural_key, ordered_groups, run_signals
 from flatness.report.markdown import SCORE_COLUMNS, YARDSTICKS, Report, build, report
-from flatness.report.statistics import (
-    best_group,
-    group_table,
-    improvement_table,
-    iqm,
-    iqm_interval,
-    ood_warnings,
-    probability_of_improvement,
-    reality_gap,
-)
 from flatness.report.style import (
     LIMIT_COLOR,
     MODEL_WORDS,

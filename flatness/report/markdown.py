@@ -16,6 +16,14 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from flatness import schema
+from flatness.report.aggregate import (
+    _rho_text,
+    best_group,
+    group_table,
+    improvement_table,
+    ood_warnings,
+    reality_gap,
+)
 from flatness.report.figures import (
     FIGURES,
     _save,
@@ -26,14 +34,6 @@ from flatness.report.figures import (
     fig_traces,
 )
 from flatness.report.frame import _column, _unique, load_runs, ordered_groups, run_signals
-from flatness.report.statistics import (
-    _rho_text,
-    best_group,
-    group_table,
-    improvement_table,
-    ood_warnings,
-    reality_gap,
-)
 from flatness.report.style import _seconds, model_word, pi_name, where_text
 from flatness.report.tables import _md_row, change_table, markdown_table
 from flatness.runs import find_runs

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from flatness.report.statistics import t_interval
+from flatness.report.aggregate import t_interval
 from flatness.runs import SUMMARY, RunDir
 
 HEADER = (

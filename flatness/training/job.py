@@ -4,7 +4,7 @@
 each a plain function of its own module:
 
 1. the dataset, built or found (:func:`flatness.data.build.dataset_for_run`);
-2. the evaluation model, fitted or found (:func:`flatness.models.evaluation.evaluation_model`);
+2. the evaluation model, fitted or found (:func:`flatness.models.dynamics.evaluation_model`);
 3. the loss and its updater (:func:`flatness.objectives.build_algorithm`) and the replay
    buffer of the train split (:func:`flatness.data.replay.make_replay_buffer`), in an
    :class:`~flatness.training.agent.Agent`;
@@ -37,7 +37,7 @@ from flatness.data.validate import report_lines
 from flatness.envs import steady_windows
 from flatness.evaluation import Evaluator
 from flatness.evaluation.verdict import DETUNE_RATE
-from flatness.models.evaluation import evaluation_model
+from flatness.models.dynamics import evaluation_model
 from flatness.runs import (
     METRICS,
     POLICY,

@@ -14,7 +14,7 @@ from flatness.controllers.mpc import MPCSpec, read_mpc
 from flatness.data.build import DatasetRequest, dataset_request
 from flatness.data.mdp import observation_names
 from flatness.evaluation import EvalParams
-from flatness.models.evaluation import ModelSettings, read_model_config
+from flatness.models.dynamics import ModelSettings, read_model_config
 from flatness.objectives import AlgoSpec, make_loss, read_algo
 from flatness.runs import LOGGERS
 from flatness.schema import ConfigError

@@ -1,5 +1,5 @@
 # The PNN dynamics ensemble, the learned evaluation environment (paper Eq. 10; PETS style).
-# Meaning of every entry: flatness.models.pnn.PNNParams and flatness.models.evaluation.
+# Meaning of every entry: flatness.models.pnn.PNNParams and flatness.models.dynamics.
 defaults:
   - /schema/model@_here_
   - _self_

@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from flatness.report.aggregate import _rho_text
 from flatness.report.frame import ordered_groups
-from flatness.report.statistics import _rho_text
 from flatness.report.style import PI_COLOR, STYLE, group_colors, model_word, where_text
 
 

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.objectives.utils import distance_loss
 
-from flatness.models.stacked import run_plan
+from flatness.models.functional import run_plan
 
 # the scalars members of one population may differ in (loss option -> SQLLoss attribute)
 PER_MEMBER = ("alpha", "policy_noise", "noise_clip")

@@ -5,7 +5,7 @@ A sweep's runs that differ only in their seed or in a scalar such as α share ev
 built and seeded as a lone run builds it (with its own :class:`~flatness.objectives.Updater`),
 and stacks their parameters: the actors member-major (``[K, ...]``), the critics member ×
 critic (``[K·N, ...]``). Every layer of every member is then one batched matrix product
-(:mod:`flatness.models.stacked`), and the fixed cost of each operation is paid once for K
+(:mod:`flatness.models.functional`), and the fixed cost of each operation is paid once for K
 members instead of K times. Nothing is shared between members but the arithmetic:
 
 * each member has its own batch (``[K, batch]``, drawn from its own generator) and its own

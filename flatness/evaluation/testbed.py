@@ -1,4 +1,4 @@
-"""What every evaluation of a run draws from: :class:`ModelBench` holds the learned model
+"""What every evaluation of a run draws from: :class:`Testbed` holds the learned model
 and the evaluation split of the dataset, and builds the episodes of both protocols — the
 learned model's env from the split's coil starts (the paper) or from logged mid-coil
 states (steady rolling), and the true plant's env where the data is the simulated mill —
@@ -18,13 +18,13 @@ from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.evaluation.ood import logged_disagreement, ood_reference
-from flatness.evaluation.params import EvalParams
+from flatness.evaluation.protocols import EvalParams
 from flatness.evaluation.rollout import env_target
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
 
 
-class ModelBench:
+class Testbed:
     """The learned model, the evaluation split and the envs of one run's evaluations.
 
     Args:
