@@ -2,12 +2,15 @@
 
 Hydra stays at the edges: a CLI hands ``cfg.data.mill`` (a plain dict) to
 :meth:`Params.from_dict`, which rejects unknown names and impossible values before any
-work starts, naming the full config key (``data.mill.sensor_noise_sd ...``).
+work starts, naming the full config key (``data.mill.sensor_noise_sd ...``). A field whose
+default is itself a :class:`Params` (``eval.verdict``) is a nested block, read and checked
+under its own key (``eval.verdict.plan_dither_frac ...``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar, Self
 
@@ -19,8 +22,9 @@ class Params:
     """Base of the parameter dataclasses: generic checks plus :meth:`check_values`.
 
     Generic rules: lists have the length of their default (unless named in
-    ``VARIABLE_LENGTH``, then they must be non-empty), every number is finite, and a field
-    whose name ends in ``_sd`` or ``_frac`` (a noise level or a share) is ``>= 0``.
+    ``VARIABLE_LENGTH``, then they must be non-empty), every number is finite, a field
+    whose name ends in ``_sd`` or ``_frac`` (a noise level or a share) is ``>= 0``, and a
+    nested block (a field whose default is a :class:`Params`) passes its own checks.
     """
 
     VARIABLE_LENGTH: ClassVar[tuple[str, ...]] = ()
@@ -31,6 +35,11 @@ class Params:
         for f in fields(self):
             value = getattr(self, f.name)
             default = getattr(template, f.name)
+            if isinstance(default, Params):
+                if not isinstance(value, type(default)):
+                    raise self.error(key, f.name, "must be a mapping of its parameters")
+                value.check(f"{key}.{f.name}")
+                continue
             if isinstance(default, list):
                 if f.name in self.VARIABLE_LENGTH:
                     if not isinstance(value, list) or not value:
@@ -74,6 +83,13 @@ class Params:
         unknown = sorted(set(values) - set(known))
         if unknown:
             raise ConfigError(f"{key}: unknown parameter(s) {unknown}; known: {known}")
-        obj = cls(**{k: list(v) if isinstance(v, list | tuple) else v for k, v in values.items()})
+        template = cls()
+        for name, value in values.items():
+            default = getattr(template, name)
+            if isinstance(default, Params) and (value is None or isinstance(value, Mapping)):
+                values[name] = type(default).from_dict(value, f"{key}.{name}")
+            elif isinstance(value, list | tuple):
+                values[name] = list(value)
+        obj = cls(**values)
         obj.check(key)
         return obj

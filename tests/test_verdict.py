@@ -150,11 +150,19 @@ def test_the_share_of_the_gain_the_simple_controller_gets():
 
 
 def test_the_thresholds_are_checked_in_order():
-    with pytest.raises(ConfigError, match="eval.verdict_gain_spread"):
-        EvalParams.from_dict({"detune_gain_spread": 0.6}, "eval")
-    with pytest.raises(ConfigError, match="eval.plan_dither_frac"):
-        EvalParams.from_dict({"plan_dither_frac": 1.5}, "eval")
+    with pytest.raises(ConfigError, match="eval.verdict.verdict_gain_spread"):
+        EvalParams.from_dict({"verdict": {"detune_gain_spread": 0.6}}, "eval")
+    with pytest.raises(ConfigError, match="eval.verdict.plan_dither_frac"):
+        EvalParams.from_dict({"verdict": {"plan_dither_frac": 1.5}}, "eval")
+    with pytest.raises(
+        ConfigError, match=r"eval.verdict: unknown parameter\(s\) \['plan_dither'\]"
+    ):
+        EvalParams.from_dict({"verdict": {"plan_dither": 0.1}}, "eval")
+    with pytest.raises(ConfigError, match="eval.verdict.plan_dither_frac"):  # built directly
+        EvalParams(verdict=VerdictParams(plan_dither_frac=0.0)).check("eval")
     assert EvalParams().verdict == VerdictParams()
+    given = EvalParams.from_dict({"verdict": {"plan_gain_spread": 0.2}}, "eval").verdict
+    assert given == VerdictParams(plan_gain_spread=0.2)  # the others at their defaults
 
 
 @pytest.fixture(scope="module")

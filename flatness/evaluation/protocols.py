@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from flatness.envs.pnn_env import MODES, STARTS
 from flatness.evaluation.verdict import VerdictParams
@@ -36,27 +36,10 @@ class EvalParams(Params):
     # since it ranks controllers unlike the plant (docs/evaluation.md, "FQE")
     fqe: bool = False
     fqe_steps: int = 1000  # Adam updates of each FQE critic (the policy's and the PI's)
-    # the verdict from the log (flatness.evaluation.verdict): a gain whose spread over the
-    # ensemble's bootstrap over coils is above verdict_gain_spread is not identified (do not
-    # deploy), above detune_gain_spread loosely (recommend with detuning); the logging plan
-    # aims the spread at plan_gain_spread with a dither of at most plan_dither_frac x range
-    verdict_gain_spread: float = 0.5
-    detune_gain_spread: float = 0.25
-    plan_gain_spread: float = 0.1
-    plan_dither_frac: float = 0.01
-
-    @property
-    def verdict(self) -> VerdictParams:
-        """The verdict's thresholds, checked."""
-        return VerdictParams(
-            self.verdict_gain_spread,
-            self.detune_gain_spread,
-            self.plan_gain_spread,
-            self.plan_dither_frac,
-        )
+    # the verdict from the log and its logging plan: ``eval.verdict.*``
+    verdict: VerdictParams = field(default_factory=VerdictParams)
 
     def check_values(self, key: str) -> None:
-        self.verdict.check_values(key)
         for name in ("episodes", "horizon", "final_episodes", "steady_horizon"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

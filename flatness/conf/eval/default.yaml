@@ -31,11 +31,5 @@ clone_steps: 3000    # updates of the behaviour clone (a mill's own data; 0: non
 fqe: false          # mdp=history: FQE of the policy and the PI on the log; off: it ranks the
                     # ranking zoo's controllers backwards (rho -0.09, docs/evaluation.md)
 fqe_steps: 1000     # Adam updates of each FQE critic (batch 2048)
-# the verdict from the log (docs/evaluation.md, "The verdict"): a gain whose spread over the
-# offset-free ensemble's bootstrap over coils exceeds verdict_gain_spread is not identified
-# (do not deploy), one above detune_gain_spread loosely (recommend with detuning); the
-# logging plan aims the spread at plan_gain_spread, dithering at most plan_dither_frac x range
-verdict_gain_spread: 0.5
-detune_gain_spread: 0.25
-plan_gain_spread: 0.1
-plan_dither_frac: 0.01
+# eval.verdict.*: the verdict from the log and its logging plan (docs/evaluation.md, "The
+# verdict"); its thresholds are flatness.evaluation.verdict.VerdictParams's
