@@ -5,14 +5,19 @@ Hydra composes ``flatness/conf/`` on top of the dataclasses registered here, so 
 key or a value of the wrong type is rejected with the key's name before any work starts;
 the parameter dataclasses (:class:`~flatness.plant.MillParams`,
 :class:`~flatness.controllers.pi.PIParams`, ...) then check the values themselves. Every
-default lives in the code, once. Below this package nothing reads YAML or sees Hydra:
-:func:`run_settings`, :func:`dataset_request_of` and :func:`model_settings_of` hand plain,
-checked objects down.
+default lives in the code, once: a block with a parameter dataclass is that dataclass in the
+schema (``algo.residual`` is :class:`~flatness.controllers.residual.ResidualParams`), and
+the few schemas written here take their defaults from the code they configure
+(``data.num_coils`` from :func:`~flatness.plant.simulate.simulate_log`, ``algo.networks``
+from :data:`~flatness.objectives.recipes.NETWORK_DEFAULTS`). Below this package nothing
+reads YAML or sees Hydra: :func:`run_settings`, :func:`dataset_request_of` and
+:func:`model_settings_of` hand plain, checked objects down.
 """
 
 from __future__ import annotations
 
 import importlib.resources
+import inspect
 from dataclasses import dataclass, field, make_dataclass
 from typing import Any, Optional
 
@@ -22,8 +27,11 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from flatness import schema
 from flatness.controllers.mpc import MPCParams
 from flatness.controllers.pi import PIParams
+from flatness.controllers.residual import ResidualParams
+from flatness.controllers.teacher import TeacherParams
 from flatness.data.build import DatasetRequest, dataset_request
 from flatness.data.historian import HistorianSpec
+from flatness.data.mdp import DEFAULT_HISTORY
 from flatness.data.validate import ValidationParams
 from flatness.evaluation import EvalParams
 from flatness.models.dynamics import ModelSettings, QualitySettings, read_model_config
@@ -31,8 +39,10 @@ from flatness.models.offset_free import OffsetFreeParams
 from flatness.models.pnn import PNNParams
 from flatness.objectives import RECIPES, OptimSettings, UpdateParams
 from flatness.objectives.model_based import ModelBasedParams
+from flatness.objectives.recipes import NETWORK_DEFAULTS
 from flatness.plant.family import FamilyParams
 from flatness.plant.mill import MillParams
+from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 from flatness.training import LoggerSettings, RunSettings, ScheduleParams, read_settings
 
@@ -50,16 +60,20 @@ class SplitConfig:
     test: float = 0.1
 
 
+# the simulator's own defaults (flatness.plant.simulate.simulate_log) are data=synthetic's
+_SIMULATE = inspect.signature(simulate_log).parameters
+
+
 @dataclass
 class SyntheticDataConfig:
     """``flatness/conf/data/synthetic.yaml``: the simulated mill under PI control."""
 
     source: str = "synthetic"
-    num_coils: int = 100
-    coil_length: int = 1000
-    batch_coils: int | None = None
-    seed: int = 0
-    coil_gap_s: float = 60.0
+    num_coils: int = _SIMULATE["num_coils"].default  # C: coils rolled
+    coil_length: int = _SIMULATE["coil_length"].default  # T: samples per coil
+    batch_coils: int | None = _SIMULATE["batch_coils"].default  # simulated together; null: all
+    seed: int = _SIMULATE["seed"].default  # the coil split and the simulation
+    coil_gap_s: float = _SIMULATE["coil_gap_s"].default
     split: SplitConfig = field(default_factory=SplitConfig)
     validation: ValidationParams = field(default_factory=ValidationParams)
     mill: MillParams = field(default_factory=MillParams)
@@ -95,7 +109,7 @@ class MDPConfig:
 
     name: str = "paper"
     action: str = "absolute"  # or "increment": setpoint minus the previous setpoint
-    history: int = 8  # mdp=history: the frames (samples) of memory the policy observes
+    history: int = DEFAULT_HISTORY  # mdp=history: the frames of memory the policy observes
     # [I] the flatness target at the 4 sensors: the one target of the reward, the
     # simulated factory PI and every comparison (flatness.schema.DEFAULT_TARGET; zero is
     # the paper's goal, Eq. 9)
@@ -104,31 +118,14 @@ class MDPConfig:
 
 @dataclass
 class NetworksConfig:
-    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
-    activation: str = "relu"
+    """``algo.networks``: the actor's and the critics' layers
+    (:data:`~flatness.objectives.recipes.NETWORK_DEFAULTS`)."""
+
+    hidden_sizes: list[int] = field(default_factory=lambda: list(NETWORK_DEFAULTS["hidden_sizes"]))
+    activation: str = NETWORK_DEFAULTS["activation"]
 
 
 _UPDATE = UpdateParams()
-
-
-@dataclass
-class ResidualConfig:
-    """``algo.residual``: a bounded correction on a base controller
-    (:class:`~flatness.controllers.residual.ResidualParams`)."""
-
-    base: str = "mpc"
-    bound: float = 0.05
-    mpc: MPCParams = field(default_factory=MPCParams)
-
-
-@dataclass
-class TeacherConfig:
-    """``algo.teacher``: the controller an actor is distilled from
-    (:class:`~flatness.controllers.teacher.TeacherParams`)."""
-
-    base: str = "mpc"
-    rollouts: str = "actor"
-    mpc: MPCParams = field(default_factory=MPCParams)
 
 
 @dataclass
@@ -148,8 +145,8 @@ class AlgoConfig:
     policy_delay: int = _UPDATE.policy_delay
     batch_size: int = _UPDATE.batch_size
     model_based: Optional[ModelBasedParams] = None  # noqa: UP045 (Hydra reads Optional)
-    residual: Optional[ResidualConfig] = None  # noqa: UP045
-    teacher: Optional[TeacherConfig] = None  # noqa: UP045
+    residual: Optional[ResidualParams] = None  # noqa: UP045
+    teacher: Optional[TeacherParams] = None  # noqa: UP045
 
 
 @dataclass
