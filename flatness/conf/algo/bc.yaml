@@ -8,10 +8,4 @@ name: bc
 loss:
   _target_: torchrl.objectives.BCLoss
   loss_function: l2
-networks:
-  hidden_sizes: [256, 256]
-  activation: relu
-optim:
-  actor_lr: 3.0e-4
-policy_delay: 1
-batch_size: 256
+policy_delay: 1   # BC has no delayed group (flatness.objectives.recipes): every update trains all

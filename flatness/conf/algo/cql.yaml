@@ -15,14 +15,6 @@ loss:
   deterministic_backup: true
   max_q_backup: false
   loss_function: l2
-networks:
-  hidden_sizes: [256, 256]
-  activation: relu
 optim:
-  actor_lr: 1.0e-4
-  critic_lr: 3.0e-4
-  alpha_lr: 3.0e-4
-gamma: 0.99
-tau: 0.005
+  actor_lr: 1.0e-4            # the CQL paper's actor rate (the critics' is the default)
 policy_delay: 1
-batch_size: 256

@@ -11,14 +11,4 @@ loss:
   expectile: 0.7
   temperature: 3.0            # β of the advantage weights exp(β A)
   loss_function: l2
-networks:
-  hidden_sizes: [256, 256]
-  activation: relu
-optim:
-  actor_lr: 3.0e-4
-  critic_lr: 3.0e-4
-  value_lr: 3.0e-4
-gamma: 0.99
-tau: 0.005
 policy_delay: 1
-batch_size: 256

@@ -8,8 +8,6 @@ defaults:
   - _self_
 
 name: mpc
-mpc:
-  horizon: 20           # [samples] prediction horizon (4 s)
-  move_penalty: 1.0     # a full-range setpoint move weighs as 1 I² of mean squared error
-  members: ensemble     # ensemble: expected cost over the elites (robust); mean: their mean model
-  sweeps: 10            # projected coordinate-descent sweeps of the bounded QP
+# algo.mpc.*: the design (horizon, move penalty, members, sweeps, bounds), its defaults and
+# their meaning in flatness.controllers.mpc.MPCParams; the residual's base (algo=residual_sql)
+# and the teacher (algo=mpc_sql) are designed from the same defaults

@@ -21,15 +21,10 @@ loss:
 model_based:
   rollout_length: 20    # [steps]: long enough to leave the PI's states for the actor's own
   rollout_starts: 256   # logged train states per refresh
-  refresh_every: 250    # [updates]: each refresh rolls the current actor (DAgger)
   retain: 20            # refreshes the model buffer holds (102,400 model transitions)
   noise: 0.05           # exploration noise on the scaled action in the rollouts
-teacher:
-  base: mpc             # the learned MPC of the train coils, as algo=mpc designs it
-  rollouts: actor       # actor: the model's rollouts follow the actor (DAgger); teacher: the MPC
-  mpc:                  # as flatness/conf/algo/mpc.yaml
-    horizon: 20
-    move_penalty: 1.0
-    members: ensemble
-    sweeps: 10
-    bounds: logged
+# algo.teacher.*: the learned MPC of the train coils (algo.teacher.mpc.* as algo=mpc designs
+# it), the model's rollouts following the actor, refreshed with the current actor every
+# algo.model_based.refresh_every updates (as DAgger; rollouts=teacher: the MPC's own closed
+# loop): the defaults of flatness.controllers.teacher.TeacherParams
+teacher: {}

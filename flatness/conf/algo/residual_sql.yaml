@@ -14,12 +14,8 @@ name: residual_sql
 loss:
   alpha: 2.5            # the value term against the pull towards the MPC
   bc_anchor: base
-residual:
-  base: mpc             # the learned MPC of the same log, as algo=mpc designs it
-  bound: 0.05           # [-] the largest correction per actuator: 5 % of its range (docs/results-archive.md)
-  mpc:
-    horizon: 20
-    move_penalty: 1.0
-    members: ensemble
-    sweeps: 10
-    bounds: logged
+# algo.residual.*: its base (the learned MPC of the same log, algo.residual.mpc.* as
+# algo=mpc designs it) and its bound, the largest correction per actuator (a share of its
+# range, docs/results-archive.md, "A residual on the learned MPC"): the defaults of
+# flatness.controllers.residual.ResidualParams
+residual: {}

@@ -1,6 +1,10 @@
 # SQL, "stable Q-learning" (Deng et al. 2023): TD3+BC with N critics, the actor maximising
-# their mean. Defaults = the paper's Table 2. Table 2's "exploration noise 0.1" is for
-# online data collection and has no role offline. Options: flatness.objectives.SQLLoss.
+# their mean, with the paper's Table 2: the loss's settings below; the rest of Table 2 is the
+# code's defaults, which every algo shares (the layers algo.networks, Adam's rates
+# algo.optim.*, algo.gamma, algo.tau, algo.policy_delay, algo.batch_size: NETWORK_DEFAULTS,
+# OptimSettings and UpdateParams of flatness.objectives; `flatness-train --cfg job` prints them).
+# Table 2's "exploration noise 0.1" is for online data collection and has no role offline.
+# Options: flatness.objectives.SQLLoss.
 defaults:
   - /schema/algo@_here_
   - _self_
@@ -14,13 +18,3 @@ loss:
   noise_clip: 0.5
   loss_function: l2
   actor_q_aggregation: mean   # mean = SQL; min; first = TD3+BC
-networks:
-  hidden_sizes: [256, 256]
-  activation: relu
-optim:                        # Adam
-  actor_lr: 3.0e-4
-  critic_lr: 3.0e-4
-gamma: 0.99
-tau: 0.005                    # soft target update rate
-policy_delay: 2               # actor and targets update every 2nd critic update (TD3)
-batch_size: 256

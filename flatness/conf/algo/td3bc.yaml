@@ -12,13 +12,3 @@ loss:
   policy_noise: 0.2
   noise_clip: 0.5
   loss_function: l2
-networks:
-  hidden_sizes: [256, 256]
-  activation: relu
-optim:
-  actor_lr: 3.0e-4
-  critic_lr: 3.0e-4
-gamma: 0.99
-tau: 0.005
-policy_delay: 2
-batch_size: 256

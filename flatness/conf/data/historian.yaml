@@ -36,10 +36,7 @@ csv_sep: ","          # e.g. "data.csv_sep=';'"
 csv_decimal: "."      # "data.csv_decimal=','" for a decimal comma
 csv_encoding: utf-8   # e.g. cp1252 for a Windows export
 # A directory's files are read in name order (name them so that it is time order).
+# data.seed (the coil split; independent of the training seed) and data.split.* (train /
+# val / test by coil): the defaults of flatness.cli.config.HistorianDataConfig.
 # data.validation.* (thresholds, max_fix_fraction, sample_period_s, policy.<kind>): the
 # defaults are in flatness/data/validate/policies.py (ValidationParams), listed in docs/data.md.
-seed: 0             # coil split (and the simulation); independent of the training seed
-split:
-  train: 0.8
-  val: 0.1
-  test: 0.1

@@ -8,12 +8,11 @@
 # seeds, where cloning the absolute setpoint stays 3-5 % behind);
 # `flatness-train experiment=recommended_sql` (mdp.action=absolute clones the setpoints).
 defaults:
-  - override /mdp: history
-  - override /model: offset_free
+  - recommended         # the history MDP with the MPC's frames, the offset-free model
   - override /algo: mpc_sql
+  - _self_
 
 mdp:
-  history: 28           # model.offset_free.lags + ar_order: what the MPC's observer reads
   action: increment     # the actor clones the MPC's moves
 train:
   steps: 10000

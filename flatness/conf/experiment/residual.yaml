@@ -4,12 +4,11 @@
 # critics score setpoints, so the MDP's action is the absolute setpoint (the MPC's own output);
 # `flatness-train experiment=residual`.
 defaults:
-  - override /mdp: history
-  - override /model: offset_free
+  - recommended         # the history MDP with the MPC's frames, the offset-free model
   - override /algo: residual_sql
+  - _self_
 
 mdp:
-  history: 28           # model.offset_free.lags + ar_order: what the MPC's observer reads
   action: absolute      # the residual adds to the MPC's setpoints
 train:
   steps: 10000          # as the model-based rows of docs/results-archive.md

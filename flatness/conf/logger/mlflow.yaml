@@ -4,4 +4,3 @@ defaults:
   - /schema/logger@_here_
   - _self_
 backend: mlflow
-project: flatness

@@ -3,6 +3,5 @@ defaults:
   - /schema/logger@_here_
   - _self_
 backend: wandb
-project: flatness
 kwargs:
   mode: offline

@@ -11,4 +11,3 @@ defaults:
 name: history
 history: 8  # frames of memory; 8 measured against 4 and 16 (docs/results-archive.md, "A policy with memory")
 action: increment
-target: [0.0, 0.0, 0.0, 0.0]  # [I] at the 4 sensors (see paper.yaml)

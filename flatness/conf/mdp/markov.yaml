@@ -4,4 +4,3 @@ defaults:
   - _self_
 
 name: markov
-target: [0.0, 0.0, 0.0, 0.0]  # [I] at the 4 sensors (see paper.yaml)

@@ -5,8 +5,8 @@ defaults:
   - _self_
 
 name: paper
-# [I] at the 4 sensors: the one target of the reward and of the simulated factory PI.
-# Zero is the paper's goal (Eq. 9). A target curve sets reward and PI alike, e.g. the one the
-# paper's Table 1 implies (flatness.schema.TABLE1_TARGET):
+# mdp.target (every mdp): [I] at the 4 sensors, the one target of the reward and of the
+# simulated factory PI; zero by default (flatness.schema.DEFAULT_TARGET), the paper's goal
+# (Eq. 9). A target curve sets reward and PI alike, e.g. the one the paper's Table 1 implies
+# (flatness.schema.TABLE1_TARGET):
 #   mdp.target=[-1.506612,0.5032,0.5032,-1.506612]
-target: [0.0, 0.0, 0.0, 0.0]

@@ -18,7 +18,3 @@ offset_free:
   num_elites: 5
   bootstrap: true
   seed: 0
-quality:
-  horizons: [1, 10, 50]
-  particles: 32
-  max_windows: 2000

@@ -1,5 +1,7 @@
 # The PNN dynamics ensemble, the learned evaluation environment (paper Eq. 10; PETS style).
 # Meaning of every entry: flatness.models.pnn.PNNParams and flatness.models.dynamics.
+# model.quality.* (either model): the open-loop predictions on the test coils against
+# persistence and a linear model, flatness.models.dynamics.QualitySettings.
 defaults:
   - /schema/model@_here_
   - _self_
@@ -16,7 +18,3 @@ pnn:
   max_epochs: 100
   patience: 5             # early stopping on the validation NLL
   seed: 0                # independent of the training seed: one model per dataset
-quality:                  # open-loop predictions on the test coils vs persistence and linear
-  horizons: [1, 10, 50]
-  particles: 32
-  max_windows: 2000
