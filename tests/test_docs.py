@@ -84,29 +84,36 @@ def test_every_benchmark_a_page_names_is_there_and_every_one_is_listed():
 
 
 def _config_keys():
-    """Every key ``flatness/conf/`` sets, as ``(file, dotted key)``: a group's options under the
-    group's name, ``flatness/conf/config.yaml``'s at the top; experiments (which only set keys that
-    exist elsewhere) and Hydra's launcher options left out."""
-    import yaml
+    """Every key of the config each option of a group composes, as ``(option, dotted key)``:
+    the keys its file sets and those its schema supplies with the code's defaults (a file
+    holds only what differs), under the group's name; ``flatness/conf/config.yaml``'s own at
+    the top. Experiments (which only set keys that exist elsewhere), the ``clone`` (an
+    ``algo`` option) and Hydra's own keys are left out."""
+    from omegaconf import OmegaConf
 
-    conf = ROOT / "flatness" / "conf"
+    from flatness.cli.compose import compose_config
+    from flatness.cli.config import CONF_DIR
+
+    conf = Path(CONF_DIR)
     assert (conf / "config.yaml").is_file(), conf  # an empty walk would check nothing
-    for path in sorted(conf.rglob("*.yaml")):
-        rel = path.relative_to(conf)
-        if rel.parts[0] in ("hydra", "experiment", "experiment_data"):
-            continue
-        group = rel.parts[0] if len(rel.parts) > 1 else ""
-        stack = [(group, yaml.safe_load(path.read_text()) or {})]
-        while stack:
-            prefix, node = stack.pop()
-            for key, value in node.items():
-                if key == "defaults":
-                    continue
-                name = f"{prefix}.{key}" if prefix else str(key)
-                if isinstance(value, dict) and value:
-                    stack.append((name, value))
-                else:
-                    yield rel, name
+    groups = ("data", "mdp", "model", "algo", "eval", "logger")
+    root = OmegaConf.to_container(compose_config())
+    stack = [("config.yaml", "", {k: v for k, v in root.items() if k not in (*groups, "clone")})]
+    for group in groups:
+        options = sorted((conf / group).glob("*.yaml"))
+        assert options, group
+        for path in options:
+            extra = ["data.path=x.csv"] if path.stem == "historian" else []
+            cfg = OmegaConf.to_container(compose_config(f"{group}={path.stem}", *extra))
+            stack.append((f"{group}={path.stem}", group, cfg[group]))
+    while stack:
+        option, prefix, node = stack.pop()
+        for key, value in node.items():
+            name = f"{prefix}.{key}" if prefix else str(key)
+            if isinstance(value, dict) and value:
+                stack.append((option, name, value))
+            else:
+                yield option, name
 
 
 def _documented(key: str, page: str) -> bool:
@@ -128,11 +135,10 @@ def _documented(key: str, page: str) -> bool:
 
 def test_every_config_key_has_an_entry_on_the_configuration_page():
     page = (ROOT / "docs" / "configuration.md").read_text()
-    missing = sorted(
-        f"{key} ({file})"
-        for file, key in _config_keys()
-        if not key.startswith("hydra.") and not _documented(key, page)
-    )
+    keys = set(_config_keys())
+    # the walk sees the keys a schema supplies, which no file sets
+    assert {("eval=default", "eval.verdict.plan_dither_frac"), ("algo=sql", "algo.tau")} <= keys
+    missing = sorted(f"{key} ({option})" for option, key in keys if not _documented(key, page))
     assert not missing, f"docs/configuration.md has no entry for: {missing}"
 
 
@@ -144,3 +150,5 @@ def test_the_configuration_check_names_a_renamed_key(tmp_path):
     assert not _documented("algo.loss.min_q_weights", page)
     assert not _documented("eval.fqe_step", page)  # a prefix of eval.fqe_steps is not it
     assert _documented("data.mill.sensor_noise_sd", page)  # under data.mill.*
+    assert _documented("eval.verdict.plan_dither_frac", page)  # a nested block
+    assert not _documented("eval.plan_dither_frac", page)  # its name before it moved there
