@@ -18,7 +18,8 @@ Every controller is scored with the steady protocol: ``--episodes`` episodes of 
 from sample 50 of a coil, the same coils and random numbers for all; on the true plant
 (taking over from the factory PI's head end) and in each model (warm-started from logged
 test-coil states); and, with ``--fqe``, by FQE on the train coils (value at the same logged
-starts: it ranked the zoo backwards, rho -0.09, and took two thirds of the time). It
+starts: it ranks the zoo unlike the plant and takes most of the benchmark's time,
+docs/evaluation.md, "FQE: why it is not a second opinion"). It
 prints each controller's scores, then per model Spearman's rho against the plant, the
 plant score of the model's pick against the plant's best, how many controllers the
 out-of-data warning flags, and as its last line ``rho <model>=<value> ...``.

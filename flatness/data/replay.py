@@ -104,7 +104,8 @@ class GatherStorage(TensorStorage):
       ``device``, into one ``[n, width]`` block per dtype (the leaves side by side), and
       ``_storage`` holds views into those blocks (so writes and ``storage[:]`` see the same
       memory, with no second copy). A read is then one row gather per block, one cache line
-      per row instead of one per key, about 2x faster than indexing the TensorDict.
+      per row instead of one per key, faster than indexing the TensorDict (docs/results.md,
+      "Costs stated in the code").
     * ``pack=False``: ``data`` is kept as given (e.g. a view of a memory-mapped file,
       nothing copied) and a read gathers key by key, skipping ``TensorDict`` indexing.
 

@@ -9,19 +9,20 @@ against the PI per state, its 95 % interval and the out-of-data warning). It ans
 * ``recommend``: every gain determined, the controller better than the PI in every state in
   the model, with intervals clear of zero, and its rollouts where the data is;
 * ``recommend with detuning``: the same, but a gain only loosely determined (its spread
-  above ``eval.verdict.detune_gain_spread``) or an interval of the model's change reaching zero:
-  start with the exported controller's rate limit at :data:`DETUNE_RATE` of the logged one
-  (``flatness-export --max-rate``; ``detune_max_rate``) until the logging plan's coils are
-  in. The learned MPC's move penalty is no such knob: its moves are rate-limited, and 40
-  times the penalty moved its plant scores by at most 1.1 points (docs/results.md);
+  above ``eval.verdict.detune_gain_spread``) or an interval of the model's change reaching
+  zero: start with the exported controller's rate limit at :data:`DETUNE_RATE` of the logged
+  one (``flatness-export --max-rate``; ``detune_max_rate``) until the logging plan's coils
+  are in. The learned MPC's move penalty is no such knob: its moves are rate-limited, and
+  within a wide range of penalties its plant scores hardly move (docs/results.md, "The
+  verdict on the family");
 * ``do not deploy``: the log does not identify an actuator's effect (its spread above
-  ``eval.verdict.verdict_gain_spread``, or the actuator never moved), or the model finds the
-  controller no better than the PI in some state, or its rollouts leave the data.
+  ``eval.verdict.verdict_gain_spread``, or the actuator never moved), or the model finds
+  the controller no better than the PI in some state, or its rollouts leave the data.
 
 Every verdict but a plain ``recommend`` comes with a logging plan (:func:`logging_plan`):
 which actuator to excite, with what amplitude, over how many coils, for its gain's spread
-to fall to ``eval.verdict.plan_gain_spread``. The plan scales the log's own figures by the law of a
-least-squares estimate (its spread falls with the excitation's amplitude and with the
+to fall to ``eval.verdict.plan_gain_spread``. The plan scales the log's own figures by the law
+of a least-squares estimate (its spread falls with the excitation's amplitude and with the
 square root of the number of coils); it is a first plan, to be checked by fitting again.
 
 FQE takes no part: it ranks controllers unlike the plant (docs/evaluation.md, "FQE").

@@ -65,9 +65,10 @@ class PNNParams(Params):
 
     ensemble_size: int = 7  # E members
     num_elites: int = 5  # K members used for prediction, best validation NLL
-    # Measured on the embedded mill (docs/results-archive.md, "The evaluation model"): 2 x 64
-    # with ReLU and a strong L2 predicts the test coils better than PETS's 200-wide swish
-    # layers, which fit the train coils' peculiarities, and costs a fraction per evaluation step
+    # a small ReLU network with a strong L2 rather than PETS's wider swish layers with a weak
+    # one, which fit the train coils' peculiarities: it predicts the embedded mill's test
+    # coils better and costs less per evaluation step (docs/results-archive.md, "The
+    # evaluation model")
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     activation: str = "relu"
     lr: float = 1e-3  # Adam

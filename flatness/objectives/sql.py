@@ -34,13 +34,14 @@ The whole algorithm is this file, read top to bottom:
 
 The critics are held as stacked functional parameters (leading dim N). For the networks of
 :mod:`flatness.models.networks` they are evaluated straight from those parameters with one
-batched matrix product per layer (``impl="batched"``, :mod:`flatness.models.functional`; with
-the trainer's fused optimiser steps about 1.4x the training speed of vmap on a CPU), any
-other critic with TorchRL's ``vmap`` (``impl="vmap"``, the reference; both give the same
-losses and gradients). Gradients of ``loss_qvalue`` reach only the critics, those of
-``loss_actor`` only the actor (the critics enter it with detached parameters). The target
-networks follow by ``SoftUpdate``/``HardUpdate``, and how often the actor and the targets
-update (the policy delay) is up to the training loop: see :mod:`flatness.objectives.recipes`.
+batched matrix product per layer (``impl="batched"``, :mod:`flatness.models.functional`;
+with the trainer's fused optimiser it trains faster than vmap on a CPU: docs/benchmarks.md,
+"Training speed"), any other critic with TorchRL's ``vmap`` (``impl="vmap"``, the
+reference; both give the same losses and gradients). Gradients of ``loss_qvalue`` reach
+only the critics, those of ``loss_actor`` only the actor (the critics enter it with
+detached parameters). The target networks follow by ``SoftUpdate``/``HardUpdate``, and how
+often the actor and the targets update (the policy delay) is up to the training loop: see
+:mod:`flatness.objectives.recipes`.
 """
 
 from __future__ import annotations

@@ -324,7 +324,8 @@ def _all_finite(tensors: list[torch.Tensor]) -> bool:
 
     A NaN or inf anywhere makes its sum non-finite; only finite values so large that a sum
     overflows (beyond ~1e33 per element) would also count, and such weights are no better.
-    Sums are ten times cheaper than a max-abs on this CPU (50 vs 550 µs per update).
+    Sums, because they cost far less than a max-abs over the same tensors (docs/results.md,
+    "Costs stated in the code").
     """
     if not tensors:
         return True

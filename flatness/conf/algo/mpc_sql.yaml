@@ -4,9 +4,9 @@
 # cloning term pulls the actor towards the MPC's action (loss.bc_anchor: teacher), on the
 # logged rows and on the model's, instead of towards the logged PI's; the value term
 # (α, the N critics' mean) may improve on it. The deployed policy is the network alone.
-# α is 0 by default: at α = 1 the actor gains in the middle of the strip and loses more at
-# the edges on the plant, 8-11 % behind the MPC there (docs/results.md, "An offline-RL
-# controller that reaches the learned MPC").
+# α is 0 by default: with the value term on, the actor gains in the middle of the strip and
+# loses more at the edges on the plant, falling behind the MPC there (docs/results.md, "An
+# offline-RL controller that reaches the learned MPC").
 # Needs mdp=history with mdp.history >= 28 and model=offset_free, as
 # `flatness-train experiment=recommended_sql` sets them (with mdp.action=increment: the
 # actor learns the MPC's moves; absolute: its setpoints).

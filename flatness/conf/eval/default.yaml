@@ -17,7 +17,7 @@ defaults:
   - _self_
 
 episodes: 32
-horizon: 50          # the paper's evaluation episodes (its final rewards -60 ... -92)
+horizon: 50          # the paper's evaluation episodes
 final_episodes: 128
 mode: ts1            # PNNEnv: ts1 (a random elite per step, sampled) or mean
 split: test
@@ -29,7 +29,8 @@ steady_start: 50     # [samples] after the head end (the PI holds its presets fo
 steady_horizon: 250  # [samples] steady rolling scored over this many samples
 clone_steps: 3000    # updates of the behaviour clone (a mill's own data; 0: none)
 fqe: false          # mdp=history: FQE of the policy and the PI on the log; off: it ranks the
-                    # ranking zoo's controllers backwards (rho -0.09, docs/evaluation.md)
+                    # ranking zoo's controllers unlike the plant (docs/evaluation.md, "FQE:
+                    # why it is not a second opinion")
 fqe_steps: 1000     # Adam updates of each FQE critic (batch 2048)
 # eval.verdict.*: the verdict from the log and its logging plan (docs/evaluation.md, "The
 # verdict"); its thresholds are flatness.evaluation.verdict.VerdictParams's

@@ -4,8 +4,8 @@
 # offset-free model's rollouts, every state labelled with the MPC's action, the N critics'
 # value term on top. The MDP's action is the setpoint increment: the actor learns the MPC's
 # move from the setpoints in force (scaled by its logged spread) and integrates it within the
-# MPC's own setpoint range (docs/results.md: within 5 % of the MPC in every state over 5
-# seeds, where cloning the absolute setpoint stays 3-5 % behind);
+# MPC's own setpoint range: it comes closer to the MPC than cloning the absolute setpoint
+# (docs/results.md, "An offline-RL controller that reaches the learned MPC");
 # `flatness-train experiment=recommended_sql` (mdp.action=absolute clones the setpoints).
 defaults:
   - recommended         # the history MDP with the MPC's frames, the offset-free model

@@ -9,5 +9,6 @@ defaults:
   - _self_
 
 name: history
-history: 8  # frames of memory; 8 measured against 4 and 16 (docs/results-archive.md, "A policy with memory")
+# mdp.history: the frames of memory; its default was chosen against shorter and longer
+# memories (docs/results-archive.md, "A policy with memory")
 action: increment
