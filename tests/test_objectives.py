@@ -16,7 +16,6 @@ from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import TD3BCLoss
 
 from flatness.cli.compose import build, compose_config
-from flatness.cli.config import CONF_DIR
 from flatness.cli.config import shipped_algo as algo_defaults
 from flatness.data.replay import make_replay_buffer
 from flatness.models import make_actor, make_critics, physical_policy
@@ -490,8 +489,9 @@ def test_policy_delay_runs_actor_and_targets_every_second_update():
 
 
 def test_sql_config_is_the_papers_table_2():
+    # algo=sql as it composes: the loss's settings from sql.yaml, the rest the code's defaults
     cfg = algo_config("sql")
-    raw = OmegaConf.load(f"{CONF_DIR}/algo/sql.yaml")
+    raw = OmegaConf.create(algo_defaults("sql"))
     assert raw.networks.hidden_sizes == [256, 256]
     assert raw.optim.actor_lr == raw.optim.critic_lr == 3e-4
     assert (raw.gamma, raw.batch_size, raw.tau) == (0.99, 256, 0.005)
