@@ -200,3 +200,34 @@ def test_a_schema_block_is_the_parameter_dataclass_itself():
     assert typing.get_args(algo["teacher"]) == (TeacherParams, type(None))
     assert ConfigStore.instance().load("schema/eval.yaml").node._metadata.object_type is EvalParams
     assert typing.get_type_hints(EvalParams)["verdict"] is VerdictParams
+
+
+def test_a_librarys_info_lines_stay_out_of_a_runs_output():
+    """The job's logging as Hydra configures it: matplotlib's font-cache INFO line (written
+    the first time a report draws) is not printed; a warning of it, and the package's own
+    INFO lines, still are."""
+    import io
+    import logging
+    import logging.config
+
+    cfg = compose_config(hydra_config=True)
+    logging_cfg = OmegaConf.to_container(cfg.hydra.job_logging, resolve=False)
+    logging_cfg["handlers"] = {
+        "capture": {"class": "logging.StreamHandler", "stream": "ext://sys.stderr"}
+    }
+    logging_cfg["root"]["handlers"] = ["capture"]
+    before = {name: logging.getLogger(name).level for name in ("matplotlib", "flatness")}
+    try:
+        logging.config.dictConfig(logging_cfg)
+        out = io.StringIO()
+        logging.getLogger().handlers[0].setStream(out)
+        logging.getLogger("matplotlib.font_manager").info("generated new fontManager")
+        logging.getLogger("matplotlib.font_manager").warning("a font is missing")
+        logging.getLogger("flatness.cli").info("the run's own line")
+        text = out.getvalue()
+    finally:
+        logging.config.dictConfig({"version": 1, "disable_existing_loggers": False})
+        for name, level in before.items():
+            logging.getLogger(name).setLevel(level)
+    assert "fontManager" not in text and "a font is missing" in text, text
+    assert "the run's own line" in text, text

@@ -40,6 +40,10 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  job_logging:
+    loggers:
+      matplotlib:   # its font cache's INFO lines say nothing about the run
+        level: WARNING
   callbacks:
     sweep_status:
       _target_: flatness.cli.train.SweepStatus
