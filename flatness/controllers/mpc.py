@@ -103,20 +103,6 @@ class MPCParams(Params):
             raise self.error(key, "bounds", f"must be one of {BOUNDS}")
 
 
-class WithMPCDesign(Params):
-    """Params that hold an MPC's design as a nested ``mpc`` block (a field ``mpc:
-    MPCParams`` of the subclass: ``algo.residual.mpc``, ``algo.teacher.mpc``), read and
-    checked under ``<key>.mpc``."""
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any] | None, key: str):
-        values = dict(values or {})
-        mpc = MPCParams.from_dict(values.pop("mpc", None), f"{key}.mpc")
-        params = super().from_dict(values, key)
-        params.mpc = mpc
-        return params
-
-
 @dataclass(frozen=True)
 class MPCSpec:
     """An ``algo=mpc`` config, checked (:func:`read_mpc`): designed from the log's
@@ -139,8 +125,8 @@ MPC_KEYS = ("name", "mpc")
 
 
 def read_mpc(algo: Any) -> MPCSpec | None:
-    """The :class:`MPCSpec` of an algorithm config holding an ``mpc`` block (as
-    ``flatness/conf/algo/mpc.yaml``), else None (a loss to train:
+    """The :class:`MPCSpec` of an algorithm config holding an ``mpc`` block (as ``algo=mpc``
+    composes it, the block from the schema), else None (a loss to train:
     :func:`flatness.objectives.read_algo`)."""
     if isinstance(algo, MPCSpec):
         return algo

@@ -52,8 +52,9 @@ from torchrl.data import Composite
 from torchrl.modules import MLP, Actor
 
 from flatness import schema
-from flatness.controllers.mpc import LearnedMPC, MPCParams, WithMPCDesign
+from flatness.controllers.mpc import LearnedMPC, MPCParams
 from flatness.models.networks import ACTIVATIONS, Normalize, check_network_args, scaled_action_spec
+from flatness.params import Params
 from flatness.schema import ConfigError
 
 BASES = ("mpc",)
@@ -61,7 +62,7 @@ A = schema.N_ACTIONS
 
 
 @dataclass
-class ResidualParams(WithMPCDesign):
+class ResidualParams(Params):
     """``algo.residual.*``: the base controller and how far the policy may move off it."""
 
     base: str = "mpc"  # mpc: the learned MPC of the train coils (algo.mpc.* designs it)

@@ -41,8 +41,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from flatness.controllers.mpc import DesignedMPC, MPCParams, WithMPCDesign
+from flatness.controllers.mpc import DesignedMPC, MPCParams
 from flatness.models.networks import Unscale
+from flatness.params import Params
 from flatness.schema import ConfigError
 
 TEACHERS = ("mpc",)
@@ -50,7 +51,7 @@ ROLLOUTS = ("actor", "teacher")
 
 
 @dataclass
-class TeacherParams(WithMPCDesign):
+class TeacherParams(Params):
     """``algo.teacher.*`` (``flatness/conf/algo/mpc_sql.yaml``)."""
 
     base: str = "mpc"  # mpc: the learned MPC of the train coils, as algo=mpc designs it
