@@ -15,9 +15,11 @@ point and ``a'`` the actuator positions after one sample. The solution is clippe
 the actuators can reach in one sample (lag, rate limit, bounds) and turned into a
 setpoint by inverting the first-order lag.
 
-It is an oracle: it sees disturbance states that no sensor measures, so it bounds from
-above what a controller on measured flatness can reach. It is used by the headroom check
-(``tests/test_plant.py``) and by nothing a user deploys.
+It is an oracle: it sees disturbance states that no sensor measures. It is no bound on what
+a controller can reach: it looks one sample ahead, so a multi-step controller on measured
+flatness beats it where the dead time is long (``docs/results.md``). It is a yardstick of
+the steady protocol, is used by the headroom check (``tests/test_plant.py``) and by nothing
+a user deploys.
 
 Example:
     >>> from flatness.envs import MillEnv
