@@ -96,7 +96,7 @@ def test_true_model_controller_beats_pi_by_15_percent():
     gain, gain_quiet, gain_curve = 1 - mpc / pi, 1 - mpc / pi_quiet, 1 - mpc_curve / pi_curve
     print(
         f"\nmean |flatness - target|: PI {pi:.3f}, PI without operators/dither {pi_quiet:.3f}, "
-        f"true-model MPC {mpc:.3f} -> {gain:.1%} lower than PI, {gain_quiet:.1%} than quiet PI; "
+        f"oracle {mpc:.3f} -> {gain:.1%} lower than PI, {gain_quiet:.1%} than quiet PI; "
         f"at Table 1's target curve PI {pi_curve:.3f}, MPC {mpc_curve:.3f} ({gain_curve:.1%})"
     )
     assert gain >= 0.15

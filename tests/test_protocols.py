@@ -62,7 +62,7 @@ def test_the_yardsticks_are_ordered_in_every_state(plant_steady):
     print("  PI        ", [round(v, 3) for v in pi])
     for i in range(4):
         assert b["hold"]["mean_abs"][i] > pi[i]  # doing nothing is worse than the PI
-        assert b["oracle"]["mean_abs_change_pct"][i] <= -15.0  # the upper bound: >= 15 %
+        assert b["oracle"]["mean_abs_change_pct"][i] <= -15.0  # nominal mill: >= 15 %
         assert b["oracle"]["mean_abs"][i] < b["pi_retuned"]["mean_abs"][i] < pi[i]
     # holding the setpoints as the 'policy': it closes a negative share of the gap
     assert all(g < 0 for g in result["gap_closed"])

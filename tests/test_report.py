@@ -149,7 +149,7 @@ def test_summary_lines_give_the_real_episode_counts_of_curve_and_final(runs):
     assert "not the curve's 16" in paper[0]
     for name in (
         "re-tuned PI",
-        "oracle (true-model MPC)",
+        "oracle (one-step MPC, true state)",
         "holding the setpoints",
         "share of the PI->oracle gap closed",
     ):

@@ -50,7 +50,8 @@ class Handover(TensorDictModuleBase):
 
 
 class HoldSetpoints(TensorDictModuleBase):
-    """The lower bound: hold the setpoints in force at the handover (``warm_start``)."""
+    """Holding the setpoints in force at the handover (``warm_start``): the yardstick of doing
+    nothing."""
 
     def __init__(self) -> None:
         super().__init__()
