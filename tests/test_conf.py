@@ -15,8 +15,8 @@ import yaml
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from flatness.cli.compose import compose_config
-from flatness.cli.config import CONF_DIR, plain, register_configs, shipped_algo
+from flatness.cli.compose import compose_config, shipped_algo
+from flatness.cli.config import CONF_DIR, plain, register_configs
 
 register_configs()
 CONF = Path(CONF_DIR)

@@ -16,7 +16,7 @@ from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import TD3BCLoss
 
 from flatness.cli.compose import build, compose_config
-from flatness.cli.config import shipped_algo as algo_defaults
+from flatness.cli.compose import shipped_algo as algo_defaults
 from flatness.data.replay import make_replay_buffer
 from flatness.models import make_actor, make_critics, physical_policy
 from flatness.objectives import RECIPES, SQLLoss, make_loss, make_updater

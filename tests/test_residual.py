@@ -9,8 +9,8 @@ import torch
 from tensordict import TensorDict
 
 from flatness import schema
-from flatness.cli.compose import compose_config
-from flatness.cli.config import run_settings, shipped_algo
+from flatness.cli.compose import compose_config, shipped_algo
+from flatness.cli.config import run_settings
 from flatness.controllers.mpc import LearnedMPC, MPCParams
 from flatness.controllers.residual import ResidualParams, make_residual_actor
 from flatness.export import ExportedController, export

@@ -8,8 +8,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flatness.cli.compose import compose_config
-from flatness.cli.config import run_settings, shipped_algo
+from flatness.cli.compose import compose_config, shipped_algo
+from flatness.cli.config import run_settings
 from flatness.controllers.teacher import Teacher, TeacherParams, ToIncrement
 from flatness.models import make_actor, make_critics
 from flatness.models.networks import Integrate, Unscale

@@ -123,7 +123,7 @@ def main() -> None:
 
 def _distilled_shape(settings, run, meta, td, agent):
     """A policy file of the actor ``algo=mpc_sql`` trains (its shape, untrained weights)."""
-    from flatness.cli.config import shipped_algo
+    from flatness.cli.compose import shipped_algo
     from flatness.data.mdp import policy_observation
     from flatness.models import make_actor
     from flatness.training.policy import save_policy

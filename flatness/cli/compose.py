@@ -24,10 +24,17 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
-from flatness.cli.config import CONF_DIR, dataset_request_of, model_settings_of, register_configs
+from flatness.cli.config import (
+    CONF_DIR,
+    dataset_request_of,
+    model_settings_of,
+    plain,
+    register_configs,
+)
 from flatness.data.build import build_dataset
 from flatness.data.dataset import load_dataset
 from flatness.models.dynamics import evaluation_model
+from flatness.schema import ConfigError
 
 
 def compose_config(
@@ -44,6 +51,16 @@ def compose_config(
     where = [] if cache_dir is None else [f"paths.cache_dir={cache_dir}"]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose("config", overrides=[*where, *overrides], return_hydra_config=hydra_config)
+
+
+def shipped_algo(name: str) -> dict[str, Any]:
+    """The shipped ``flatness/conf/algo/<name>.yaml`` as ``algo=<name>`` composes it (the
+    schema with the code's defaults, the shipped file it builds on, its own keys), as a plain
+    mapping, e.g. for :func:`flatness.objectives.build_algorithm` in a notebook."""
+    shipped = sorted(p.stem for p in Path(CONF_DIR, "algo").glob("*.yaml"))
+    if name not in shipped:
+        raise ConfigError(f"algo {name!r} is not shipped; choose one of {shipped}")
+    return plain(compose_config(f"algo={name}").algo)
 
 
 def build(cfg: DictConfig, report_dir: Path | None = None) -> tuple[Path, dict[str, Any], bool]:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import importlib.resources
 import inspect
 from dataclasses import dataclass, field, make_dataclass
-from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -44,7 +43,6 @@ from flatness.objectives.recipes import NETWORK_DEFAULTS
 from flatness.plant.family import FamilyParams
 from flatness.plant.mill import MillParams
 from flatness.plant.simulate import simulate_log
-from flatness.schema import ConfigError
 from flatness.training import LoggerSettings, RunSettings, ScheduleParams, read_settings
 
 # The shipped Hydra configs, package data of flatness.conf: Hydra finds them as
@@ -221,33 +219,6 @@ def register_configs() -> None:
     cs.store(group="schema", name="algo_mpc", node=MPCAlgoConfig)
     cs.store(group="schema", name="eval", node=EvalParams)
     cs.store(group="schema", name="logger", node=LoggerSettings)
-
-
-ALGO_SCHEMAS = {"algo": AlgoConfig, "algo_mpc": MPCAlgoConfig}  # ``/schema/<name>@_here_``
-
-
-def shipped_algo(name: str) -> dict[str, Any]:
-    """The shipped ``flatness/conf/algo/<name>.yaml`` as ``algo=<name>`` composes it (its
-    defaults list followed: the schema with the code's defaults, the shipped file it builds
-    on, its own keys), as a plain mapping, e.g. for
-    :func:`flatness.objectives.build_algorithm` in a notebook."""
-    shipped = sorted(p.stem for p in Path(CONF_DIR, "algo").glob("*.yaml"))
-    if name not in shipped:
-        raise ConfigError(f"algo {name!r} is not shipped; choose one of {shipped}")
-    return OmegaConf.to_container(_composed_algo(name), resolve=True)
-
-
-def _composed_algo(name: str) -> DictConfig:
-    own = OmegaConf.load(Path(CONF_DIR, "algo", f"{name}.yaml"))
-    parts = []
-    for entry in own.pop("defaults", ["_self_"]):
-        if entry == "_self_":
-            parts.append(own)
-        elif entry.startswith("/schema/"):
-            parts.append(OmegaConf.structured(ALGO_SCHEMAS[entry[8:].split("@")[0]]))
-        else:  # another shipped algo this one builds on
-            parts.append(_composed_algo(entry))
-    return OmegaConf.merge(*parts)
 
 
 def plain(cfg: DictConfig) -> dict[str, Any]:

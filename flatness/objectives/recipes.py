@@ -235,7 +235,7 @@ def read_algo(algo: AlgoSpec | Mapping | DictConfig) -> AlgoSpec:
         raise ConfigError(
             f"algo must be a mapping as in flatness/conf/algo/ "
             f"(got {type(algo).__name__} {algo!r}); "
-            "a shipped one by name: flatness.cli.config.shipped_algo(name)"
+            "a shipped one by name: flatness.cli.compose.shipped_algo(name)"
         )
     cfg = _plain(algo)
     unknown = sorted(set(cfg) - set(SETTING_KEYS))
