@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from flatness.evaluation.statistics import percent_change
 from flatness.report.aggregate import t_interval
 from flatness.runs import SUMMARY, RunDir
 
@@ -106,8 +107,8 @@ def row(label: str, finals: list[dict[str, Any]]) -> str:
         model.append(final["pnn"]["steady"]["mean_abs_change_pct"])
         gap.append(p["gap_closed"])
         level.append(p["policy_mean_abs"])
-        base = np.asarray(p["baselines"]["pi_retuned"]["mean_abs"])
-        retuned.append(100 * (np.asarray(p["policy_mean_abs"]) - base) / base)
+        base = p["baselines"]["pi_retuned"]["mean_abs"]
+        retuned.append(percent_change(p["policy_mean_abs"], base))
         flags += bool(final["pnn"]["steady"].get("ood_warning"))
     plant, model = np.asarray(plant), np.asarray(model)
     n = len(finals)
@@ -140,11 +141,8 @@ def yardsticks(final: dict[str, Any]) -> str:
 
 def paired(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> str:
     """A's mean |flatness - target| against B's, run by run [%]: mean [95 % t-interval]."""
-    levels = [
-        np.asarray([final["plant"]["steady"]["policy_mean_abs"] for final in finals])
-        for finals in (a, b)
-    ]
-    change = 100 * (levels[0] - levels[1]) / levels[1]
+    level = [[final["plant"]["steady"]["policy_mean_abs"] for final in finals] for finals in (a, b)]
+    change = np.asarray([percent_change(x, y) for x, y in zip(*level, strict=True)])
     return _cells(*t_interval(change), 1)
 
 

@@ -268,7 +268,7 @@ class MPCAgent:
         return {"design": self.design.seconds}
 
     def made(self) -> dict[str, Any]:
-        return {"steps": 0, "skipped_batches": 0}
+        return {"steps": self.steps, "skipped_batches": 0}
 
     def actor(self):
         return self.design.actor()
