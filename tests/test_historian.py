@@ -15,6 +15,7 @@ from flatness.data.dataset import load_dataset
 from flatness.data.historian import DataError
 from flatness.data.mdp import build_transitions
 from flatness.data.replay import make_replay_buffer
+from flatness.data.validate import report_lines
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
 
@@ -61,25 +62,62 @@ def report_of(tmp_path, path, *overrides):
 
 
 # ------------------------------------------------------------------------- round trip
-def test_synthetic_log_through_historian_gives_identical_dataset(tmp_path):
+@pytest.mark.parametrize("mdp", ["paper", "history"])
+def test_synthetic_log_through_historian_gives_identical_dataset(tmp_path, mdp):
+    """One log, one dataset: the simulator's path and data=historian on its log.parquet, with
+    nothing mapped by hand; on the history MDP the frames hold the actual positions the
+    file has (a run reading 8 signals of a 12-signal frame would differ)."""
+    common = [f"mdp={mdp}", "data.validation.min_coil_length=2"]
+    if mdp == "history":
+        common.append("mdp.history=4")
     synth, meta_s, _ = build(
-        compose_config("data.num_coils=6", "data.coil_length=50", cache_dir=tmp_path / "cache")
+        compose_config(
+            "data.num_coils=6", "data.coil_length=50", *common, cache_dir=tmp_path / "cache"
+        )
     )
     path = synth / "log.parquet"
     hist, meta_h, _ = build(
-        compose_config("data=historian", f"data.path={path}", cache_dir=tmp_path / "cache")
+        compose_config(
+            "data=historian", f"data.path={path}", *common, cache_dir=tmp_path / "cache"
+        )
     )
     assert hist != synth
     a, _ = load_dataset(synth)
     b, _ = load_dataset(hist)
     assert (a == b).all()
-    for key in ("split", "split_ranges", "normalisation", "content_hash", "coil_ids"):
+    for key in ("split", "split_ranges", "normalisation", "content_hash", "coil_ids", "mdp"):
         assert meta_s[key] == meta_h[key], key
+    assert meta_s["validation"]["columns"]["read"] == meta_h["validation"]["columns"]["read"]
+    if mdp == "history":
+        assert meta_h["mdp"]["frame"][-4:] == list(schema.ACTUAL_NAMES)
+        return
     # and the same transitions as the in-memory builder, up to the split order
     ref, coils = build_transitions(pd.read_parquet(path))
     order = torch.argsort(a["coil_id"] * 10_000 + a["step"])
     assert coils == meta_s["coil_ids"]
     assert (a[order] == ref).all()
+
+
+def test_the_report_names_the_columns_not_read_and_not_used(tmp_path):
+    """Nothing the file holds is left out without a word: a column no signal is read from,
+    and signals the MDP does not observe, are in the report and on the screen."""
+    log = simulate_log(num_coils=3, coil_length=40, seed=2)
+    path = write(log.assign(SPEED_MPM=1.0), tmp_path / "log.parquet")
+    _, meta, report = report_of(tmp_path, path)
+    cols = report["columns"]
+    assert cols["not_read"] == ["width_mm", "SPEED_MPM"]
+    assert cols["not_used"] == list(schema.ACTUAL_NAMES) and cols["not_used_by"] == "paper"
+    assert cols["read"]["step"] == "step"
+    assert not any(n in cols["read"] for n in schema.ACTUAL_NAMES)
+    text = "\n".join(report_lines(report))
+    assert "not read: width_mm, SPEED_MPM" in text and "not observed by mdp=paper" in text
+    # read by the MDPs that observe them
+    _, _, report = report_of(tmp_path, path, "mdp=markov")
+    assert report["columns"]["not_used"] == []
+    assert report["columns"]["read"]["roll_tilt_mm_actual"] == "roll_tilt_mm_actual"
+    # left unread on request
+    _, _, report = report_of(tmp_path, path, "data.columns.step=null")
+    assert "step" in report["columns"]["not_read"] and "step" not in report["columns"]["read"]
 
 
 def test_csv_and_parquet_directory_and_units(tmp_path, log):
@@ -106,11 +144,16 @@ def test_csv_and_parquet_directory_and_units(tmp_path, log):
 
 def test_markov_observation_holds_actual_positions_of_the_same_step(tmp_path):
     log = simulate_log(num_coils=3, coil_length=40, seed=2)
-    path = write(log, tmp_path / "log.parquet")
-    actual = [f"data.columns.{n}={n}" for n in schema.ACTUAL_NAMES]
-    msg = assert_fails(tmp_path, path, "needs", "mdp=markov", error=DataError)
+    bare = write(log.drop(columns=list(schema.ACTUAL_NAMES)), tmp_path / "bare.parquet")
+    msg = assert_fails(tmp_path, bare, "needs", "mdp=markov", error=DataError)
     assert "rolling_force_kN_actual" in msg
-    out, meta, _ = report_of(tmp_path, path, "mdp=markov", *actual)
+    # mapped to a column the file lacks: named, not silently dropped
+    msg = assert_fails(
+        tmp_path, bare, "data.columns.roll_tilt_mm_actual", "data.columns.roll_tilt_mm_actual=T"
+    )
+    assert "'T'" in msg
+    path = write(log, tmp_path / "log.parquet")
+    out, meta, _ = report_of(tmp_path, path, "mdp=markov")  # read under their own names
     td, _ = load_dataset(out)
     assert td["observation"].shape[-1] == 8
     assert meta["mdp"]["observation"][4:] == list(schema.ACTUAL_NAMES)

@@ -52,13 +52,6 @@ SUMMARY_SAMPLE = 2_000_000  # rows for the percentiles of the summary (min / max
 SPEC_KEYS = ("columns", "units", "format", "csv_sep", "csv_decimal", "csv_encoding", "chunk_rows")
 
 
-def synthetic_spec() -> HistorianSpec:
-    """How ``flatness-data`` reads back the simulator's own Parquet log."""
-    spec = HistorianSpec()
-    spec.columns.update({"step": "step", **{n: n for n in schema.ACTUAL_NAMES}})
-    return spec
-
-
 def _history_line(mdp: dict[str, Any]) -> str:
     """What a policy of the history MDP observes and, for increments, their scale."""
     line = (
@@ -232,8 +225,9 @@ def dataset_request(
     }
     if data["source"] == "synthetic":
         mill, controller, family = _check_synthetic(data)
+        # its log is read back as data=historian reads it: one log, one dataset
         return DatasetRequest(
-            **common, spec=synthetic_spec(), mill=mill, controller=controller, family=family
+            **common, spec=HistorianSpec(), mill=mill, controller=controller, family=family
         )
     if data["source"] == "historian":
         spec = HistorianSpec.from_dict({k: data[k] for k in SPEC_KEYS}, "data")

@@ -14,6 +14,7 @@ key to change.
 from __future__ import annotations
 
 from collections.abc import Iterator
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,9 +40,9 @@ class DataError(ValueError):
 
 
 def _identity_columns() -> dict[str, str | None]:
-    cols: dict[str, str | None] = {name: name for name in REQUIRED}
-    cols.update({"step": None, **{name: None for name in schema.ACTUAL_NAMES}})
-    return cols
+    """Every signal under its schema name: the optional ones are read where the file has a
+    column of that name (:meth:`HistorianSpec.resolve`)."""
+    return {name: name for name in (*REQUIRED, *OPTIONAL)}
 
 
 def _unit_ones() -> dict[str, float]:
@@ -54,7 +55,9 @@ class HistorianSpec(Params):
 
     ``columns`` maps each schema name (``coil_id``, ``time_s``, ``step``, the 4 flatness,
     the 4 actuators, optionally the 4 ``<actuator>_actual`` positions) to the file's column
-    name, ``None`` for an optional one that is absent. ``units`` maps a schema name to the
+    name. An optional signal left under its own name (the default) is read where the file
+    has that column and is absent where it has not; one mapped to another name must be
+    there; ``None`` leaves it unread. ``units`` maps a schema name to the
     factor that turns the file's value into schema units (``time_s``: seconds per file
     unit; a datetime column needs none). Actual positions use their actuator's factor.
     """
@@ -93,6 +96,17 @@ class HistorianSpec(Params):
     def file_columns(self) -> dict[str, str]:
         """Schema name -> file column for every mapped signal."""
         return {k: v for k, v in self.columns.items() if v}
+
+    def resolve(self, present: list[str], wanted: tuple[str, ...] = OPTIONAL) -> HistorianSpec:
+        """This spec for a file whose header is ``present``: an optional signal under its
+        own name is kept where the file has the column, else unread; one the run does not
+        use (not in ``wanted``) is unread. Explicit mappings are kept as given (a missing
+        column is then an error when the file is read)."""
+        columns = dict(self.columns)
+        for name in OPTIONAL:
+            if name not in wanted or (columns.get(name) == name and name not in present):
+                columns[name] = None
+        return dataclasses.replace(self, columns=columns)
 
     def factor(self, name: str) -> float:
         if name == "step":
@@ -135,7 +149,31 @@ def file_format(path: Path, fmt: str) -> str:
     raise DataError(f"{path}: cannot tell CSV from Parquet by the name; set data.format")
 
 
-def _check_header(path: Path, present: list[str], spec: HistorianSpec, is_csv: bool) -> None:
+def file_header(path: Path, spec: HistorianSpec) -> list[str]:
+    """The column names of one file (its header, or its Parquet schema)."""
+    if file_format(path, spec.format) == "parquet":
+        try:
+            return list(pq.read_schema(path).names)
+        except (pa.ArrowException, OSError) as err:
+            raise DataError(
+                f"{path}: cannot read as Parquet ({err}); is the file complete?"
+            ) from None
+    return [str(c) for c in _csv_header(path, spec)]
+
+
+def _csv_header(path: Path, spec: HistorianSpec) -> pd.Index:
+    opts = {"sep": spec.csv_sep, "decimal": spec.csv_decimal, "encoding": spec.csv_encoding}
+    try:
+        return pd.read_csv(path, nrows=0, **opts).columns
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: the file is empty (no header, no rows)") from None
+    except (UnicodeDecodeError, pd.errors.ParserError, OSError) as err:
+        raise DataError(f"{path}: cannot read as CSV ({err}); check data.csv_*") from None
+
+
+def check_header(path: Path, present: list[str], spec: HistorianSpec) -> None:
+    """Raise :class:`DataError` naming the config keys whose columns ``present`` lacks."""
+    is_csv = file_format(path, spec.format) != "parquet"
     missing = {k: v for k, v in spec.file_columns().items() if v not in present}
     if not missing:
         return
@@ -163,7 +201,7 @@ def _read_parquet(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
         names = pf.schema_arrow.names
     except (pa.ArrowException, OSError) as err:
         raise DataError(f"{path}: cannot read as Parquet ({err}); is the file complete?") from None
-    _check_header(path, names, spec, is_csv=False)
+    check_header(path, names, spec)
     wanted = list(dict.fromkeys(spec.file_columns().values()))
     try:
         for batch in pf.iter_batches(batch_size=spec.chunk_rows, columns=wanted):
@@ -185,13 +223,7 @@ def _batch_frame(batch: pa.RecordBatch) -> pd.DataFrame:
 
 def _read_csv(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
     opts = {"sep": spec.csv_sep, "decimal": spec.csv_decimal, "encoding": spec.csv_encoding}
-    try:
-        header = pd.read_csv(path, nrows=0, **opts)
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{path}: the file is empty (no header, no rows)") from None
-    except (UnicodeDecodeError, pd.errors.ParserError, OSError) as err:
-        raise DataError(f"{path}: cannot read as CSV ({err}); check data.csv_*") from None
-    _check_header(path, [str(c) for c in header.columns], spec, is_csv=True)
+    check_header(path, [str(c) for c in _csv_header(path, spec)], spec)
     wanted = list(dict.fromkeys(spec.file_columns().values()))
     try:
         yield from pd.read_csv(path, usecols=wanted, chunksize=spec.chunk_rows, **opts)

@@ -28,7 +28,13 @@ from tensordict import TensorDict
 from flatness import schema
 from flatness.cache import files_sha256, write_json_atomic
 from flatness.data.dataset import FORMAT_VERSION, SPLITS, describe_schema, split_coils
-from flatness.data.historian import DataError, HistorianSpec, iter_chunks
+from flatness.data.historian import (
+    DataError,
+    HistorianSpec,
+    check_header,
+    file_header,
+    iter_chunks,
+)
 from flatness.data.mdp import (
     DEFAULT_HISTORY,
     action_bounds,
@@ -205,13 +211,15 @@ def ingest(
     target = check_mdp(mdp, action, target, bounds)
     if mdp == "history":
         check_history(history)
+    names = [str(f) for f in files] if names is None else list(names)
+    spec, column_use = resolve_columns(files, spec, mdp, names[0] if names else None)
     columns = spec.file_columns()
     actual = all(n in columns for n in schema.ACTUAL_NAMES)
     log_names = log_columns(mdp, actual)
     _check_mapped(columns, mdp, log_names)
-    names = [str(f) for f in files] if names is None else list(names)
     inputs = _Inputs(files, spec, bounds, names, columns, needs_previous(mdp, action))
     per_coil, report, shortest = _count_transitions(inputs, validation, action)
+    report.columns = column_use
     _stop_if_failed(report, report_path)
     coil_ids = _coils_with_transitions(per_coil, report, len(files))
     if mdp == "history":
@@ -234,6 +242,35 @@ def ingest(
     if action == "increment":
         _add_increment_spread(meta, Path(out_dir) / "td", bounds)
     return meta, report
+
+
+def resolve_columns(
+    files: Sequence[Path], spec: HistorianSpec, mdp: str, name: str | None = None
+) -> tuple[HistorianSpec, dict[str, Any]]:
+    """``spec`` for these files and this MDP, and what the report says about the columns.
+
+    The first file's header decides which optional signals under their own names (``step``,
+    the actual positions) are read (:meth:`HistorianSpec.resolve`): the ones ``mdp``
+    observes, where the file has them. Returned beside: ``read`` (signal -> column),
+    ``not_read`` (the file's columns no signal is read from) and ``not_used`` (signals the
+    file has that ``mdp`` does not observe, with the MDPs that would), so that nothing the
+    file holds is left out without a word. ``name``: what the report calls the first file.
+    """
+    present = file_header(files[0], spec)
+    everything = spec.resolve(present)  # every signal the file has, or is said to have
+    check_header(files[0], present, everything)  # a column mapped by hand must be there
+    wanted = ("step", *(n for n in schema.ACTUAL_NAMES if n in log_columns(mdp, True)))
+    resolved = spec.resolve(present, wanted)
+    read = resolved.file_columns()
+    has = everything.file_columns()
+    unused = [n for n in has if n not in read and has[n] in present]
+    return resolved, {
+        "file": name or str(files[0]),
+        "read": read,
+        "not_read": [c for c in present if c not in has.values()],
+        "not_used": unused,
+        "not_used_by": mdp,
+    }
 
 
 def _check_history_fits(history: int, shortest: tuple[int, Any] | None) -> None:

@@ -18,7 +18,6 @@ format: auto          # auto (by the file name) | csv | parquet
 columns:
   coil_id: coil_id
   time_s: time_s
-  step: null          # optional: the sample index within the coil (else from time_s)
   flatness_1: flatness_1
   flatness_2: flatness_2
   flatness_3: flatness_3
@@ -27,11 +26,13 @@ columns:
   wr_bending_kN: wr_bending_kN
   ir_bending_kN: ir_bending_kN
   roll_tilt_mm: roll_tilt_mm
-  # actual actuator positions, needed by mdp=markov
-  rolling_force_kN_actual: null
-  wr_bending_kN_actual: null
-  ir_bending_kN_actual: null
-  roll_tilt_mm_actual: null
+  # optional: read where the file has a column of this name (or map it to another name, or
+  # null to leave it unread); the report lists the file's columns that are not read
+  step: step          # the sample index within the coil (else from time_s)
+  rolling_force_kN_actual: rolling_force_kN_actual  # actual positions: mdp=markov, history
+  wr_bending_kN_actual: wr_bending_kN_actual
+  ir_bending_kN_actual: ir_bending_kN_actual
+  roll_tilt_mm_actual: roll_tilt_mm_actual
 csv_sep: ","          # e.g. "data.csv_sep=';'"
 csv_decimal: "."      # "data.csv_decimal=','" for a decimal comma
 csv_encoding: utf-8   # e.g. cp1252 for a Windows export

@@ -56,6 +56,9 @@ class ValidationReport:
     # fixes above data.validation.max_fix_fraction: each stops the run
     too_many_fixes: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    # the first file's columns: read (signal -> column), not read, and signals not used by
+    # the MDP (:func:`flatness.data.ingest.resolve_columns`)
+    columns: dict[str, Any] = field(default_factory=dict)
 
     @property
     def fatal(self) -> list[Finding]:
@@ -88,6 +91,7 @@ class ValidationReport:
             "too_many_fixes": self.too_many_fixes,
             "warnings": self.warnings,
             "flatness_outside_table1": self.flatness_outside_table1,
+            "columns": self.columns,
         }
 
     def error_message(self, report_path: str | None = None) -> str:
@@ -159,6 +163,29 @@ def report_lines(report: Mapping[str, Any], cached: bool = False) -> list[str]:
             f"  flatness outside the Table 1 ranges (kept, counted): {outside} (the paper's data, "
             "not limits; its flatness_4 <= 0.5 I is that of a mill aiming at tight edges)"
         )
+    out.extend(column_lines(report.get("columns") or {}))
     for w in report.get("warnings", []):
         out.append(f"  warning: {w}")
+    return out
+
+
+def column_lines(columns: Mapping[str, Any]) -> list[str]:
+    """What of the file's columns the run reads, leaves unread and reads but does not use."""
+    if not columns:
+        return []
+    optional = [n for n in columns["read"] if n == "step" or n.endswith(schema.ACTUAL_SUFFIX)]
+    out = [
+        f"  columns: {len(columns['read'])} signals read"
+        + (f", the optional {', '.join(optional)} among them" if optional else "")
+    ]
+    if columns["not_read"]:
+        out.append(
+            f"  the file's columns not read: {', '.join(columns['not_read'])} (no schema signal "
+            "is mapped to them; map one with data.columns.<signal>=<column>)"
+        )
+    if columns["not_used"]:
+        out.append(
+            f"  in the file but not observed by mdp={columns['not_used_by']}: "
+            f"{', '.join(columns['not_used'])} (mdp=markov and mdp=history observe them)"
+        )
     return out
