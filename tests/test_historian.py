@@ -77,9 +77,7 @@ def test_synthetic_log_through_historian_gives_identical_dataset(tmp_path, mdp):
     )
     path = synth / "log.parquet"
     hist, meta_h, _ = build(
-        compose_config(
-            "data=historian", f"data.path={path}", *common, cache_dir=tmp_path / "cache"
-        )
+        compose_config("data=historian", f"data.path={path}", *common, cache_dir=tmp_path / "cache")
     )
     assert hist != synth
     a, _ = load_dataset(synth)
