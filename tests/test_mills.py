@@ -65,9 +65,29 @@ def test_the_counts_on_known_cases():
         + ["recommend with detuning", "do not deploy"]
     )
     assert [r["false_go"] for r in rows] == [False, True, False, False, False, True, False]
+    assert [r["false_no_go"] for r in rows] == [False] * 7
+    # intervals of +-3 around the model's change: none holds the plant's change
+    assert bench_mills.coverage(rows) == (0, 28)
     assert bench_mills.tally(rows) == {
-        "mills": 7, "win_every_state": 1, "gap_half": 1, "false_go": 2,
+        "mills": 7, "path": "simulator", "win_every_state": 1, "gap_half": 1, "false_go": 2,
+        "false_no_go": 0, "coverage": "0.00",
     }  # fmt: skip
+    # the plant finds it >= 10 % better in every state, the tool says do not deploy: a false
+    # no-go; just short of 10 % in a state it is none
+    for plant, expected in (([-30, -40, -10, -50], True), ([-30, -40, -9.9, -50], False)):
+        no = {**summary(plant, [0.6] * 4, [-20] * 4), "verdict": {"verdict": "do not deploy"}}
+        row = bench_mills.mill_row(no)
+        assert row["false_no_go"] is expected and not row["false_go"]
+    # the user's path: the plant's answer given beside the summary, the interval the verdict
+    # judged (against the clone), not the steady result's against the generic PI
+    user = summary([+50] * 4, [-1] * 4, [+40] * 4)
+    user["verdict"] = {
+        "verdict": "recommend", "model_change_pct": [-20] * 4, "model_ci95": [[-25, -15]] * 4,
+    }  # fmt: skip
+    answer = {"mean_abs_change_pct": [-18, -30, -16, -24], "gap_closed": [0.6] * 4}
+    row = bench_mills.mill_row(user, plant=answer)
+    assert row["change"] == [-18, -30, -16, -24] and row["model"] == [-20] * 4
+    assert bench_mills.coverage([row]) == (3, 4) and row["win"] and not row["false_go"]
     # a summary that holds its verdict is read as it is
     kept = {**summary([-30] * 4, [0.6] * 4, [-20] * 4), "verdict": {"verdict": "do not deploy"}}
     assert bench_mills.recommendation(kept) == "do not deploy"

@@ -196,6 +196,8 @@ def verdict(
         "plan": plan,
         "plan_note": note,
         "model_change_pct": [float(c) for c in steady["mean_abs_change_pct"]],
+        # the 95 % interval of that change the verdict judged (None: none; see _kind)
+        "model_ci95": (steady.get("ci95") or {}).get("mean_abs_change_pct"),
         "detune_rate": DETUNE_RATE if kind == "recommend with detuning" else None,
     }
 
