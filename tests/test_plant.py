@@ -377,9 +377,11 @@ def test_a_family_mill_is_drawn_inside_its_ranges_around_the_nominal_one():
 
 def test_a_family_mill_builds_its_own_dataset_and_the_nominal_key_is_unchanged(tmp_path):
     """data.family.seed simulates the drawn mill (its draws in meta.json); without a seed
-    the dataset's cache key is the one it had before the family existed."""
+    the dataset's cache key is the one it had before the family existed, and the factory
+    part's the one it had before the commissioned part existed."""
     from omegaconf import OmegaConf
 
+    from flatness.cache import config_hash
     from flatness.cli.compose import build, compose_config
     from flatness.data.build import dataset_request
     from flatness.plant.family import FamilyParams
@@ -398,11 +400,120 @@ def test_a_family_mill_builds_its_own_dataset_and_the_nominal_key_is_unchanged(t
     assert drawn["source"]["family"]["seed"] == 1001 and "family" not in nominal["source"]
     assert drawn["source"]["config_key"] != nominal["source"]["config_key"]
     assert drawn["summary"] != nominal["summary"]
+    # the commissioned part: its own key and draws; the factory part's key ignores its ranges
+    mill = [*small, "data.family.seed=5"]
+    well = build(compose_config(*mill, "data.family.controller=commissioned", cache_dir=tmp_path))
+    factory = compose_config(*mill, cache_dir=tmp_path)
+    key = config_hash(request_of(factory).identity(None))
+    kept = request_of(factory).identity(None)["data"]["family"]
+    assert "controller" not in kept and not any(k.startswith("commissioned_") for k in kept)
+    assert well[1]["source"]["family"]["controller"] == "commissioned"
+    assert well[1]["source"]["config_key"] != key
+    ignored = compose_config(
+        *mill, "data.family.commissioned_deadband=[0.3,0.4]", cache_dir=tmp_path
+    )
+    assert config_hash(request_of(ignored).identity(None)) == key
     for override, key in (
         ("data.family.seed=-1", "data.family.seed"),
         ("data.family.efficiency=[1.6,0.6]", "data.family.efficiency"),
         ("data.family.width_low_mm=[800.0,1300.0]", "data.family.width_low_mm"),
+        ("data.family.controller=retuned", "data.family.controller"),
+        ("data.family.commissioned_deadband=[0.5,1.5]", "data.family.commissioned_deadband"),
+        ("data.family.commissioned_closed_loop=[0.5,2.0]", "data.family.commissioned_closed_loop"),
+        ("data.family.commissioned_efficiency=[1.2,1.5]", "data.family.commissioned_efficiency"),
     ):
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             request_of(compose_config(*small, override, cache_dir=tmp_path))
     assert FamilyParams.from_dict({"seed": 3}, "data.family").seed == 3
+
+
+# the PIParams fields the factory part draws: the logging, never the tuning
+_LOGGING = ("dither_frac", "operator_rate_per_s")
+
+
+def test_the_key_leaves_the_factory_draws_as_they_were():
+    """``controller=factory`` is the default; ``commissioned`` draws the same mill and
+    logging, from a stream of its own: the factory stream ends in the same state."""
+    from flatness.plant import family as fam
+
+    made = []
+
+    def recording(*args, **kwargs):
+        made.append(np.random.Generator(np.random.PCG64(*args, **kwargs)))
+        return made[-1]
+
+    nominal, pi = MillParams(), PIParams()
+    for seed in (0, 5, 999, 1000, 1003):
+        plain = fam.draw_mill(nominal, pi, fam.FamilyParams(seed=seed))
+        factory = fam.draw_mill(nominal, pi, fam.FamilyParams(seed=seed, controller="factory"))
+        assert plain == factory and factory[2]["controller"] == "factory"
+        made.clear()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(fam.np.random, "default_rng", recording)
+            fam.draw_mill(nominal, pi, fam.FamilyParams(seed=seed))
+            well = fam.draw_mill(
+                nominal, pi, fam.FamilyParams(seed=seed, controller="commissioned")
+            )
+        assert len(made) == 3  # one stream for the factory part, two for the commissioned
+        assert made[0].bit_generator.state == made[1].bit_generator.state
+        assert well[0] == factory[0]
+        for name in _LOGGING:
+            assert getattr(well[1], name) == getattr(factory[1], name)
+        assert {k: well[2][k] for k in factory[2] if k != "controller"} == {
+            k: v for k, v in factory[2].items() if k != "controller"
+        }
+        assert well[2]["controller"] == "commissioned"
+
+
+def test_the_commissioned_pi_is_tuned_near_the_drawn_mill():
+    """Over 100 seeds: the setup model is the drawn mill's truth within the stated ranges
+    (each efficiency entry, zeros kept, and each time constant within x0.9 - x1.1; the dead
+    time itself), the deadbands x0.25 - x0.5 and the loops' lambdas x0.4 - x0.7 of the
+    given controller's; the draws name the part and the factors."""
+    from flatness.plant.family import EFFICIENCIES, FamilyParams, draw_mill
+
+    nominal, pi = MillParams(), PIParams()
+    ratios, deadbands, lambdas = [], [], []
+    for seed in range(100):
+        mill, well, drawn = draw_mill(
+            nominal, pi, FamilyParams(seed=seed, controller="commissioned")
+        )
+        for name in EFFICIENCIES:
+            true, model = np.array(getattr(mill, name)), np.array(getattr(well, f"nominal_{name}"))
+            assert (model[true == 0] == 0).all()
+            ratios += (model[true != 0] / true[true != 0]).tolist()
+        ratios += (np.array(well.nominal_time_constant_s) / mill.actuator_time_constant_s).tolist()
+        assert well.nominal_delay_steps == mill.measurement_delay_steps
+        assert well.sensor_positions == mill.sensor_positions
+        deadbands.append(np.array(well.deadband) / pi.deadband)
+        lambdas.append(np.array(well.closed_loop_time_s) / pi.closed_loop_time_s)
+        assert drawn["controller"] == "commissioned"
+        assert drawn["commissioned_deadband_factor"] == pytest.approx(deadbands[-1][0], abs=1e-4)
+    ratios, deadbands, lambdas = np.array(ratios), np.array(deadbands), np.array(lambdas)
+    assert 0.9 - 1e-9 <= ratios.min() < 0.92 and 1.08 < ratios.max() <= 1.1 + 1e-9
+    assert np.allclose(deadbands, deadbands[:, :1]) and np.allclose(lambdas, lambdas[:, :1])
+    assert 0.25 - 1e-9 <= deadbands.min() and deadbands.max() <= 0.5 + 1e-9
+    assert 0.4 - 1e-9 <= lambdas.min() and lambdas.max() <= 0.7 + 1e-9
+
+
+@pytest.mark.parametrize("seed", [0, 1])  # tuning seeds (< SCORED_FROM)
+def test_a_commissioned_pi_rolls_its_mill_flatter_than_the_factory_pi(seed):
+    """On the same drawn mill, the commissioned PI's setpoints are finite, inside the
+    bounds and move no more than a few % of their range per sample, and its mean
+    |flatness| past the head end is below the factory PI's at every sensor."""
+    from flatness.plant.family import SCORED_FROM, FamilyParams, draw_mill
+
+    assert seed < SCORED_FROM
+    low, high = (b.numpy() for b in schema.action_bounds(None))
+    mean = {}
+    for part in ("factory", "commissioned"):
+        mill, pi, _ = draw_mill(MillParams(), PIParams(), FamilyParams(seed=seed, controller=part))
+        log = simulate_log(num_coils=4, coil_length=300, seed=seed, mill=mill, controller=pi)
+        setpoints = log[list(schema.ACTION_NAMES)].to_numpy()
+        assert np.isfinite(setpoints).all()
+        assert ((setpoints >= low - 1e-4) & (setpoints <= high + 1e-4)).all()
+        moves = np.abs(np.diff(setpoints.reshape(4, 300, 4), axis=1)) / (high - low)
+        assert moves.mean() < 0.03
+        steady = log[log["step"] >= 50]
+        mean[part] = steady[list(schema.FLATNESS_NAMES)].abs().mean().to_numpy()
+    assert (mean["commissioned"] < mean["factory"]).all(), mean

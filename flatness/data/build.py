@@ -42,7 +42,7 @@ from flatness.data.historian import HistorianSpec, list_files
 from flatness.data.ingest import ingest
 from flatness.data.mdp import DEFAULT_HISTORY, check_history, check_mdp
 from flatness.data.validate import ValidationParams
-from flatness.plant.family import FamilyParams, draw_mill
+from flatness.plant.family import FamilyParams, draw_mill, family_key
 from flatness.plant.mill import MillParams
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
@@ -179,9 +179,10 @@ class DatasetRequest:
             ident["files"] = [
                 [str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns] for f in files
             ]
-        data = dict(self.data)
-        if (data.get("family") or {}).get("seed") is None:  # the nominal mill: as before
-            data.pop("family", None)
+        data = {k: v for k, v in self.data.items() if k != "family"}
+        family = family_key(self.data.get("family"))
+        if family is not None:  # the nominal mill and the factory part keep their keys
+            data["family"] = family
         ident["data"] = data
         return ident
 

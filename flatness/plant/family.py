@@ -25,9 +25,22 @@ mill, are in ``docs/mills.md``):
 * the logging: the PI's dither in ``dither_frac`` (a share of each setpoint's range) and
   the operators' intervention rate times a factor in ``operator_rate``.
 
+Which PI runs the mill is the family's part, ``controller``:
+
+* ``factory`` (the default): the PI above, tuned on its own nominal model;
+* ``commissioned``: the same mill, its PI commissioned well on it (drawn from a stream of
+  its own, so the mill and the logging are the factory part's draws of the same seed): the
+  setup model near the truth (each of the drawn mill's efficiency entries times a factor in
+  ``commissioned_efficiency``, each actuator's time constant times a factor in
+  ``commissioned_time_constant``, the drawn dead time itself, the mill's sensor positions),
+  the deadbands times a factor in ``commissioned_deadband`` and the closed-loop time
+  constants times a factor in ``commissioned_closed_loop`` (both below 1: narrower, faster).
+  These are the mills on which a learned controller has little room, where "do not deploy"
+  can be the right answer.
+
 Factors are drawn log-uniformly (×0.5 and ×2 equally likely), the dead time and the widths
 uniformly. The same ``seed`` gives the same mill whatever else is configured; the draws are
-recorded in the dataset's ``meta.json`` (``source.family``).
+recorded in the dataset's ``meta.json`` (``source.family``, ``controller`` naming the part).
 
 Example:
     >>> from flatness.plant.mill import MillParams
@@ -37,12 +50,18 @@ Example:
     (True, True)
     >>> draw_mill(MillParams(), PIParams(), FamilyParams())[0] == MillParams()  # the nominal
     True
+    >>> well = draw_mill(MillParams(), PIParams(), FamilyParams(seed=3, controller="commissioned"))
+    >>> well[0] == draw_mill(MillParams(), PIParams(), FamilyParams(seed=3))[0]  # the same mill
+    True
+    >>> well[1].nominal_delay_steps == well[0].measurement_delay_steps, well[2]["controller"]
+    (True, 'commissioned')
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,6 +74,8 @@ from flatness.plant.mill import MillParams
 EFFICIENCIES = ("eff_force", "eff_wr", "eff_ir", "eff_tilt")
 # family seeds >= this are scored by benchmarks/studies/bench_mills.py, never tuned on
 SCORED_FROM = 1000
+# data.family.controller: which PI runs the drawn mill (see the module doc)
+CONTROLLERS = ("factory", "commissioned")
 
 
 def _pair(lo: float, hi: float):
@@ -80,13 +101,21 @@ class FamilyParams(Params):
     incoming: list[float] = _pair(0.5, 2.0)  # factor on the incoming profile's variability
     dither_frac: list[float] = _pair(0.001, 0.01)  # [-] the PI's dither / setpoint range
     operator_rate: list[float] = _pair(0.25, 2.0)  # factor on the operators' rate
+    controller: str = "factory"  # the PI's part: "factory" (nominal model) or "commissioned"
+    # controller=commissioned only: the PI's setup model around the drawn mill's true one
+    commissioned_efficiency: list[float] = _pair(0.9, 1.1)  # factor on each true efficiency
+    commissioned_time_constant: list[float] = _pair(0.9, 1.1)  # factor on each true tau
+    commissioned_deadband: list[float] = _pair(0.25, 0.5)  # factor on data.controller.deadband
+    commissioned_closed_loop: list[float] = _pair(0.4, 0.7)  # factor on closed_loop_time_s
 
     def check_values(self, key: str) -> None:
         s = self.seed
         if s is not None and (isinstance(s, bool) or not isinstance(s, int) or s < 0):
             raise self.error(key, "seed", "must be an integer >= 0 or null (the nominal mill)")
+        if self.controller not in CONTROLLERS:
+            raise self.error(key, "controller", f"must be one of {list(CONTROLLERS)}")
         for f in dataclasses.fields(self):
-            if f.name == "seed":
+            if f.name in ("seed", "controller"):
                 continue
             lo, hi = getattr(self, f.name)
             if not 0 < lo <= hi:
@@ -100,6 +129,30 @@ class FamilyParams(Params):
             )
         if self.dither_frac[1] >= 1:
             raise self.error(key, "dither_frac", "is a share of the range and must be < 1")
+        for name, why in (
+            ("commissioned_deadband", "narrower than the factory's"),
+            ("commissioned_closed_loop", "faster than the factory's"),
+        ):
+            if getattr(self, name)[1] > 1:
+                raise self.error(key, name, f"must end at or below 1 ({why})")
+        for name in ("commissioned_efficiency", "commissioned_time_constant"):
+            lo, hi = getattr(self, name)
+            if not 0.5 <= lo <= 1 <= hi <= 2:
+                raise self.error(key, name, "must hold 1 inside [0.5, 2] (near the truth)")
+
+
+def family_key(family: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """What of the ``data.family.*`` config decides the mill, for the dataset's cache key:
+    None for the nominal mill (``seed`` null), the ``factory`` part without the
+    commissioning's keys (the key it had before that part existed), else all of it."""
+    if (family or {}).get("seed") is None:
+        return None
+    family = dict(family)
+    if family.get("controller", "factory") == "factory":
+        family.pop("controller", None)
+        for name in [k for k in family if k.startswith("commissioned_")]:
+            family.pop(name)
+    return family
 
 
 def draw_mill(
@@ -156,8 +209,45 @@ def draw_mill(
         delay_steps=changes["measurement_delay_steps"],
         width_range_mm=[round(v, 1) for v in changes["width_range_mm"]],
     )
+    drawn["controller"] = family.controller
     new_mill = dataclasses.replace(mill, **changes)
     new_mill.check("data.mill (drawn by data.family)")
+    if family.controller == "commissioned":
+        pi_changes.update(_commissioned(new_mill, controller, family, drawn))
     new_pi = dataclasses.replace(controller, **pi_changes)
     new_pi.check("data.controller (drawn by data.family)")
     return new_mill, new_pi, drawn
+
+
+def _commissioned(
+    mill: MillParams, controller: PIParams, family: FamilyParams, drawn: dict[str, Any]
+) -> dict[str, Any]:
+    """The PI's changes for ``controller=commissioned`` on the drawn ``mill`` (its true
+    values), from a stream of its own: the mill's draws, which come first, do not move."""
+    rng = np.random.default_rng([family.seed, 0x636F6D6D])  # "comm": the commissioning's
+
+    def factor(name: str, size: int | None = None):
+        lo, hi = getattr(family, name)
+        return np.exp(rng.uniform(math.log(lo), math.log(hi), size))
+
+    changes: dict[str, Any] = {}
+    for name in EFFICIENCIES:  # the whole true matrix, couplings too (the loops use theirs)
+        f = factor("commissioned_efficiency", 4)
+        changes[f"nominal_{name}"] = [
+            float(v * k) for v, k in zip(getattr(mill, name), f, strict=True)
+        ]
+        drawn[f"commissioned_{name}_factor"] = f.round(4).tolist()
+    f = factor("commissioned_time_constant", 4)
+    changes["nominal_time_constant_s"] = [
+        float(v * k) for v, k in zip(mill.actuator_time_constant_s, f, strict=True)
+    ]
+    drawn["commissioned_time_constant_factor"] = f.round(4).tolist()
+    changes["nominal_delay_steps"] = mill.measurement_delay_steps  # a bump test shows it
+    changes["sensor_positions"] = list(mill.sensor_positions)
+    k = float(factor("commissioned_deadband"))
+    changes["deadband"] = [d * k for d in controller.deadband]
+    drawn["commissioned_deadband_factor"] = round(k, 4)
+    k = float(factor("commissioned_closed_loop"))
+    changes["closed_loop_time_s"] = [v * k for v in controller.closed_loop_time_s]
+    drawn["commissioned_closed_loop_factor"] = round(k, 4)
+    return changes
