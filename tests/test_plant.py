@@ -431,6 +431,28 @@ def test_a_family_mill_builds_its_own_dataset_and_the_nominal_key_is_unchanged(t
 _LOGGING = ("dither_frac", "operator_rate_per_s")
 
 
+def test_the_factory_pi_is_tuned_on_its_nominal_model_not_on_the_drawn_mill():
+    """In the factory part the drawn PI is the given one but for its logging: its setup
+    model (efficiencies, time constants, dead time), deadbands and loop speeds stay the
+    given controller's, while the mills' true values move away from them."""
+    import dataclasses
+
+    from flatness.plant.family import FamilyParams, draw_mill
+
+    nominal, pi = MillParams(), PIParams()
+    delay_differs = eff_differs = tau_differs = 0
+    for seed in range(40):
+        mill, drawn_pi, _ = draw_mill(nominal, pi, FamilyParams(seed=seed))
+        for f in dataclasses.fields(PIParams):
+            if f.name not in _LOGGING:
+                assert getattr(drawn_pi, f.name) == getattr(pi, f.name), (seed, f.name)
+        delay_differs += mill.measurement_delay_steps != drawn_pi.nominal_delay_steps
+        eff_differs += mill.eff_wr[1] != pi.nominal_eff_wr[1]
+        tau_differs += mill.actuator_time_constant_s != drawn_pi.nominal_time_constant_s
+    # the check above could fail: the mills' true values are not the PI's nominal ones
+    assert delay_differs > 20 and eff_differs == tau_differs == 40
+
+
 def test_the_key_leaves_the_factory_draws_as_they_were():
     """``controller=factory`` is the default; ``commissioned`` draws the same mill and
     logging, from a stream of its own: the factory stream ends in the same state."""
