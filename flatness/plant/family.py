@@ -35,8 +35,8 @@ Which PI runs the mill is the family's part, ``controller``:
   ``commissioned_time_constant``, the drawn dead time itself, the mill's sensor positions),
   the deadbands times a factor in ``commissioned_deadband`` and the closed-loop time
   constants times a factor in ``commissioned_closed_loop`` (both below 1: narrower, faster).
-  These are the mills on which a learned controller has little room, where "do not deploy"
-  can be the right answer.
+  These are the mills on which a learned controller may have little room, where "do not
+  deploy" may be the right answer.
 
 Factors are drawn log-uniformly (×0.5 and ×2 equally likely), the dead time and the widths
 uniformly. The same ``seed`` gives the same mill whatever else is configured; the draws are
