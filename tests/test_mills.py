@@ -93,19 +93,31 @@ def test_the_counts_on_known_cases():
     assert bench_mills.recommendation(kept) == "do not deploy"
 
 
-@pytest.mark.slow  # about a minute: two small mills, each a recommended run
-def test_the_benchmark_runs_on_two_small_mills(tmp_path, capsys):
+@pytest.mark.slow  # about three minutes: two small mills, each run on both paths
+def test_the_benchmark_runs_on_two_small_mills_on_both_paths(tmp_path, capsys):
     smoke = ["data.num_coils=20", "data.coil_length=200", "eval.steady_horizon=140"]
     smoke += ["eval.episodes=16", "eval.final_episodes=32", "model.quality.horizons=[1,10]"]
-    argv = ["--mills", "2", "--first-seed", "1000", "--out", str(tmp_path), "--", *smoke]
-    counts = bench_mills.main(argv)
+    argv = ["--mills", "2", "--first-seed", "1000", "--out", str(tmp_path), "--path", "both"]
+    counts = bench_mills.main([*argv, "--", *smoke])
     out = capsys.readouterr().out.strip().splitlines()
-    assert out[-1] == " ".join(f"{k}={v}" for k, v in counts.items())
-    assert counts["mills"] == 2
+    last = [line for line in out if line.startswith("mills=")]
+    assert last == [" ".join(f"{k}={v}" for k, v in counts[p].items()) for p in bench_mills.PATHS]
+    assert out[-1].startswith("mills=2 path=historian ")
+    assert {counts[p]["mills"] for p in bench_mills.PATHS} == {2}
     for seed in (1000, 1001):
-        drawn = bench_mills._drawn(tmp_path / f"mill_{seed}")
-        assert drawn["seed"] == seed
-        summary = json.loads((tmp_path / f"mill_{seed}" / "summary.json").read_text())
+        sim = tmp_path / f"mill_{seed}"
+        assert bench_mills._drawn(sim)["seed"] == seed
+        summary = json.loads((sim / "summary.json").read_text())
         assert summary["algo"] == "mpc"
+        user = json.loads((sim / "historian" / "summary.json").read_text())
+        # the user's path knows only the file: no plant, the generic PI, the clone
+        assert "plant" not in user["final"] and user["final"]["reference"] == "clone"
+        assert user["dataset"] != summary["dataset"]
+        # one log, one dataset, hence one controller: the plant's answer is the same
+        assert bench_mills._same_dataset(sim, sim / "historian")
+        plant = json.loads((sim / "historian" / "plant.json").read_text())
+        assert plant["mean_abs_change_pct"] == pytest.approx(
+            summary["final"]["plant"]["steady"]["mean_abs_change_pct"], abs=1e-6
+        )
     # a second call reads the runs instead of training them again
-    assert bench_mills.main(argv) == counts
+    assert bench_mills.main([*argv, "--", *smoke]) == counts
