@@ -15,7 +15,15 @@ from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import steady_windows
 from flatness.evaluation import EvalParams, Evaluator
-from flatness.evaluation.ood import ood_reference, ood_share, ood_verdict
+from flatness.evaluation.ood import (
+    MARGIN,
+    RATIO,
+    ood_flagged,
+    ood_limit,
+    ood_reference,
+    ood_share,
+    ood_verdict,
+)
 from flatness.evaluation.ranking import (
     default_zoo,
     load_user_zoo,
@@ -187,10 +195,73 @@ def test_ood_warning_fires_off_the_data_not_on_the_pi(small):
         setpoints=ev.logged_setpoints,
         ood=lambda w: ood_share(w, ref),
     )
-    assert ood_verdict(scores["pi"]["ood"], ref) is None
-    assert ood_verdict(scores["pi_quiet"]["ood"], ref) is None
-    warning = ood_verdict(scores["integral_1.6"]["ood"], ref)
+    pi_share = scores["pi"]["ood"]
+    assert ood_verdict(pi_share, pi_share, "the factory PI", ref) is None
+    assert ood_verdict(scores["pi_quiet"]["ood"], pi_share, "the factory PI", ref) is None
+    warning = ood_verdict(scores["integral_1.6"]["ood"], pi_share, "the factory PI", ref)
     assert warning is not None and "leave what the data supports" in warning
+    # the text names both shares: the policy's and its baseline's
+    assert f"{100 * scores['integral_1.6']['ood']['share']:.1f} %" in warning
+    assert f"{100 * pi_share['share']:.1f} % of the factory PI's" in warning
+
+
+def test_the_out_of_data_line_is_drawn_from_the_baselines_share():
+    """The rule of flatness.evaluation.ood on known shares: the same share as the baseline's
+    is never flagged, however high; a share beyond both the margin and the ratio is."""
+    for share in (0.0, 0.01, 0.05, 0.068, 0.3, 0.9, 1.0):
+        assert not ood_flagged(share, share)
+    assert ood_limit(0.01) == pytest.approx(0.01 + MARGIN)  # a baseline as close as the log
+    assert ood_limit(0.3) == pytest.approx(RATIO * 0.3)  # a model far from the data already
+    assert ood_flagged(0.01 + MARGIN + 1e-6, 0.01) and not ood_flagged(0.01 + MARGIN, 0.01)
+    assert ood_flagged(0.61, 0.3) and not ood_flagged(0.59, 0.3)
+    assert ood_flagged(0.45, 0.01) and not ood_flagged(0.06, 0.052)
+
+
+class Constant(torch.nn.Module):
+    """A controller that sets the same setpoints whatever it sees."""
+
+    def __init__(self, setpoints):
+        super().__init__()
+        self.setpoints = torch.as_tensor(setpoints, dtype=torch.float32)
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+
+    def forward(self, td):
+        td.set("action", self.setpoints.expand(*td.batch_size, -1).clone())
+        return td
+
+
+def test_the_out_of_data_warning_holds_the_policy_against_its_baseline(small):
+    """In steady rolling in the learned model (a mill's own data: no known PI): a policy
+    that is its own baseline (the behaviour clone) is not flagged though the model leaves the
+    data on most of their steps (the fixed 5 % line flagged it); the unstable integral
+    controller against a stable clone is, and the summary keeps both shares; without a clone
+    the baseline is the logged behaviour's one-step share on the same windows."""
+    from flatness.evaluation.steady import in_model
+
+    cfg, td, meta, model, _, _ = small
+    ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 16}, "eval")
+    bench = Evaluator(model, td, meta, ep, None, None)
+    bounds = bench.pi_kwargs["bounds"]
+
+    def integral(gain):
+        return IntegralController(gain, PIParams(), bounds, [0.0] * 4, 16)
+
+    same = integral(0.3)  # stateless between rollouts: its warm start resets it
+    steady, _ = in_model(bench, same, clone=same)
+    check = steady["ood_check"]
+    assert check["baseline"] == "clone" and check["name"] == "the behaviour clone"
+    assert check["policy_share"] == check["baseline_share"] >= 0.3, check
+    assert steady["ood_warning"] is None and not check["flagged"]
+    steady, _ = in_model(bench, integral(1.6), clone=integral(0.03))
+    check = steady["ood_check"]
+    assert check["policy_share"] == steady["policy"]["ood"]["share"]
+    assert check["baseline_share"] == steady["baselines"]["clone"]["ood"]["share"]
+    assert check["flagged"] and check["policy_share"] > check["limit"] > check["baseline_share"]
+    assert "of the behaviour clone's" in steady["ood_warning"]
+    steady, _ = in_model(bench, integral(0.03))
+    logged = steady["baselines"]["logged"]["ood"]
+    assert steady["ood_check"]["baseline"] == "logged"
+    assert steady["ood_check"]["baseline_share"] == logged["share"] < 0.1, logged
 
 
 def test_a_step_is_outside_when_any_one_setpoint_leaves_the_logged_range():
@@ -321,7 +392,10 @@ def test_a_run_evaluated_in_the_offset_free_model(tmp_path):
     steady = summary["final"]["pnn"]["steady"]
     for who in ("policy", "pi"):
         assert 0.0 <= steady[who]["ood"]["share"] <= 1.0
-    assert steady["pi"]["ood"]["share"] <= summary["final"]["pnn"]["ood_reference"]["max_share"]
+    check = steady["ood_check"]  # the simulated mill: the policy against the factory PI
+    assert check["baseline"] == "pi" and check["baseline_share"] == steady["pi"]["ood"]["share"]
+    assert check["policy_share"] == steady["policy"]["ood"]["share"]
+    assert check["flagged"] == bool(steady["ood_warning"])
     fqe = summary["final"]["fqe"]
     assert np.isfinite([fqe["policy"], fqe["pi"]]).all() and fqe["pi"] > 0
     text = "\n".join(summary_lines(summary))

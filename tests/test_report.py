@@ -273,6 +273,7 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
     no_clone["final"]["reference"] = "logged"
     del no_clone["final"]["pnn"]["steady"]["versus"]
     del no_clone["final"]["pnn"]["steady"]["baselines"]["clone"]
+    no_clone["final"]["pnn"]["steady"]["ood_warning"] = None  # it named the clone's share
     text = "\n".join(summary_lines(no_clone))
     assert "behaviour clone" not in text and "logged behaviour" in text
     # a historian run headlined by the paper protocol still reports its steady own baselines

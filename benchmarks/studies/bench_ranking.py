@@ -22,7 +22,9 @@ starts: it ranks the zoo unlike the plant and takes most of the benchmark's time
 docs/evaluation.md, "FQE: why it is not a second opinion"). It
 prints each controller's scores, then per model Spearman's rho against the plant, the
 plant score of the model's pick against the plant's best, how many controllers the
-out-of-data warning flags, and as its last line ``rho <model>=<value> ...``.
+out-of-data warning flags (each against the factory PI's share of outside steps in that
+model, the baseline a run's warning uses: :func:`flatness.evaluation.ood.ood_flagged`), and as
+its last line ``rho <model>=<value> ...``.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ def main() -> None:
 
     from flatness.envs import MillEnv
     from flatness.evaluation import EvalParams, Evaluator, factory_pi
-    from flatness.evaluation.ood import ood_share
+    from flatness.evaluation.ood import ood_flagged, ood_reference, ood_share
     from flatness.evaluation.ranking import (
         default_zoo,
         load_user_zoo,
@@ -139,10 +141,7 @@ def main() -> None:
         model, _, _ = evaluation_model(path, model_settings, settings.cache_dir, verbose=False)
         fit_s = time.perf_counter() - t0
         ev = Evaluator(model, td, meta, ep, pi_params, mill, request.data.get("coil_length", 0))
-        ref_logged = ev.logged_disagreement()
-        from flatness.evaluation.ood import ood_reference
-
-        ref = ood_reference(td, meta, ref_logged["values"])
+        ref = ood_reference(td, meta, ev.logged_disagreement()["values"])
         t0 = time.perf_counter()
         scores[name] = steady_scores(
             lambda s, ev=ev: ev.pnn_env(args.episodes, s, steady=True),
@@ -153,7 +152,10 @@ def main() -> None:
             setpoints=ev.logged_setpoints,
             ood=lambda w, ref=ref: ood_share(w, ref),
         )
-        flags[name] = [n for n, v in scores[name].items() if v["ood"]["share"] > ref["max_share"]]
+        pi_share = scores[name]["pi"]["ood"]["share"]  # the baseline: the factory PI
+        flags[name] = [
+            n for n, v in scores[name].items() if ood_flagged(v["ood"]["share"], pi_share)
+        ]
         print(f"{name}: model {fit_s:.0f} s, rollouts {time.perf_counter() - t0:.0f} s", flush=True)
     if args.fqe:
         ev_rows = ev.steady_rows[: args.episodes]

@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 
 from flatness.controllers.handover import AsExported, Handover
 from flatness.controllers.pi import PIParams
-from flatness.evaluation.ood import ood_share, ood_verdict
+from flatness.evaluation.ood import ood_check, ood_share, ood_verdict
 from flatness.evaluation.rollout import (
     closed_loop,
     env_target,
@@ -151,13 +151,38 @@ def log_tuned_integral(
     return grid[best], tuning
 
 
+# the baseline of the out-of-data check, as its text names it
+OOD_BASELINES = {
+    "pi": "the factory PI",
+    "clone": "the behaviour clone",
+    "logged": "the logged behaviour",
+}
+
+
+def out_of_data(
+    steady: dict[str, Any], known_pi: bool, ref: dict[str, Any]
+) -> tuple[dict[str, Any], str | None]:
+    """The out-of-data check of the policy's steady rollouts against its baseline's on the
+    same windows (:func:`flatness.evaluation.ood.ood_check`): the factory PI where it is
+    known (``known_pi``), else the behaviour clone (the mill's controller as the model plays
+    it) and, without a clone, the logged behaviour's one-step share. ``(the check, the
+    warning or None)``."""
+    name = "pi" if known_pi else "clone" if "clone" in steady["baselines"] else "logged"
+    base = steady["pi"] if name == "pi" else steady["baselines"][name]
+    label = OOD_BASELINES[name]
+    policy = steady["policy"]["ood"]
+    check = {"baseline": name, **ood_check(policy, base["ood"], label)}
+    return check, ood_verdict(policy, base["ood"], label, ref)
+
+
 def in_model(
     bench: Testbed, policy: Any, clone: Any = None, log_tuned: float | None = None
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling in the learned model: episodes from logged mid-coil states, the PI
     warm-started from the setpoints logged there; the logged behaviour over the same
     windows and, given, the behaviour clone and the integral controller of gain ``log_tuned``
-    (:func:`log_tuned_integral`) beside it; the out-of-data warning."""
+    (:func:`log_tuned_integral`) beside it; the out-of-data check against the policy's
+    baseline (:func:`out_of_data`)."""
     p, kw = bench.params, bench.pi_kwargs
     ref = bench.out_of_data_reference()
     baselines = {} if clone is None else {"clone": lambda env: clone}
@@ -177,15 +202,15 @@ def in_model(
         **extra,
         **bench.pi_kwargs,
     )
-    warning = ood_verdict(steady["policy"]["ood"], ref)
-    if warning:  # what the same model says of the PI: is it the policy or the model?
-        warning += f" (the PI's rollouts: {100 * steady['pi']['ood']['share']:.0f} %)"
-    steady["ood_warning"] = warning
     steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
     steady["origin"] = "logged states"  # from logged states at sample >= steady_start
     logged = bench.logged_behaviour(p.final_episodes, p.seed)
     logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
+    logged["ood"] = bench.logged_ood(p.final_episodes, p.seed)
     steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
+    steady["ood_check"], steady["ood_warning"] = out_of_data(
+        steady, bench.pi_params is not None, ref
+    )
     return steady, tr
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from flatness import schema
 from flatness.controllers.pi import PIParams
@@ -17,7 +17,7 @@ from flatness.data.mdp import absolute_setpoints
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
-from flatness.evaluation.ood import logged_disagreement, ood_reference
+from flatness.evaluation.ood import logged_disagreement, ood_reference, ood_share
 from flatness.evaluation.protocols import EvalParams
 from flatness.evaluation.rollout import env_target
 from flatness.models.offset_free import OffsetFreeEnsemble
@@ -112,23 +112,55 @@ class Testbed:
         """The setpoints logged at the states a steady PNNEnv drew at its last reset."""
         return self.steady_setpoints[env.drawn.cpu()]
 
-    def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
-        """Mean and STD of the logged |flatness - target| over the same windows as the
-        steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""
+    def logged_rows(self, episodes: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rows of the evaluation split that the steady PNNEnv episodes of ``seed`` cover
+        (``[episodes, steady_horizon]``: each drawn start and the logged window after it) and
+        the episodes' flatness target."""
         env = self.pnn_env(episodes, seed, steady=True)
         env.reset()
         rows = self.steady_rows[env.drawn.cpu()][:, None] + torch.arange(self.params.steady_horizon)
+        return rows, env_target(env)
+
+    def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
+        """Mean and STD of the logged |flatness - target| over the same windows as the
+        steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""
+        rows, target = self.logged_rows(episodes, seed)
         flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()
-        err = (flat - env_target(env)).abs().reshape(-1, schema.N_FLATNESS)
+        err = (flat - target).abs().reshape(-1, schema.N_FLATNESS)
         return {
             "mean_abs": err.mean(0).tolist(),
             "std_abs": err.std(0).tolist(),
             "mean_abs_all": float(err.mean()),
         }
 
+    def logged_ood(self, episodes: int, seed: int) -> dict[str, float]:
+        """The logged behaviour's share of steps outside the data over the same windows as
+        the steady PNNEnv episodes of ``seed`` (:func:`flatness.evaluation.ood.ood_share`):
+        one step of the model from each logged state with the setpoint logged there, the
+        logged setpoints' range and moves."""
+        rows, _ = self.logged_rows(episodes, seed)
+        flat_rows = rows.reshape(-1)
+        d = self.disagreement_at(flat_rows)["values"]
+        obs = self.test["observation"][flat_rows].float()
+        setpoints = absolute_setpoints(obs, self.test["action"][flat_rows].float(), self.meta)
+        window = TensorDict(
+            {
+                "action": setpoints.reshape(*rows.shape, -1),
+                ("next", "model_disagreement"): d.reshape(*rows.shape, 1),
+            },
+            list(rows.shape),
+        )
+        return ood_share(window, self.out_of_data_reference())
+
     def logged_disagreement(self) -> dict[str, float]:
         """The PNN's disagreement at (at most ~2000) logged pairs of the evaluation split."""
-        rows = torch.arange(0, self.test.batch_size[0], max(1, self.test.batch_size[0] // 2000))
+        return self.disagreement_at(
+            torch.arange(0, self.test.batch_size[0], max(1, self.test.batch_size[0] // 2000))
+        )
+
+    def disagreement_at(self, rows: torch.Tensor) -> dict[str, Any]:
+        """The model's one-step disagreement at the logged pairs of the evaluation split's
+        ``rows`` (:func:`flatness.evaluation.ood.logged_disagreement`)."""
         test = self.test[rows]
         obs = test["observation"].float()
         return logged_disagreement(

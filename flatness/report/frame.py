@@ -119,6 +119,9 @@ def _trust_columns(summary: dict[str, Any]) -> dict[str, Any]:
     if "ood" in steady_model.get("policy", {}):
         out["ood_share"] = steady_model["policy"]["ood"]["share"]
         out["ood_share_pi"] = steady_model["pi"].get("ood", {}).get("share")
+        check = steady_model.get("ood_check") or {}  # the baseline the share is held against
+        out["ood_baseline"] = check.get("baseline")
+        out["ood_share_baseline"] = check.get("baseline_share")
         out["ood_warning"] = steady_model.get("ood_warning")
     v = summary.get("verdict")
     if v is not None:
