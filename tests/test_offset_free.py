@@ -264,6 +264,53 @@ def test_the_out_of_data_warning_holds_the_policy_against_its_baseline(small):
     assert steady["ood_check"]["baseline_share"] == logged["share"] < 0.1, logged
 
 
+def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_behaviour(small):
+    """The behaviour clone's fidelity: its mean |flatness - target| in the model against the
+    logged behaviour's on the same windows, per state. A constant controller as the clone is
+    far worse than the log: the verdict is against the logged behaviour and says why; a
+    clone that plays as the log (the logged behaviour's own figures) is faithful, and the
+    verdict is against it."""
+    from types import SimpleNamespace
+
+    from flatness.evaluation.results import GENERIC_PI
+    from flatness.evaluation.statistics import percent_change
+    from flatness.evaluation.steady import (
+        CLONE_TOLERANCE_PCT,
+        clone_fidelity,
+        in_model,
+        own_reference,
+    )
+    from flatness.training.summary import run_verdict
+
+    cfg, td, meta, model, metrics, _ = small
+    ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 16}, "eval")
+    bench = Evaluator(model, td, meta, ep, None, None)
+    policy = IntegralController(0.3, PIParams(), bench.pi_kwargs["bounds"], [0.0] * 4, 16)
+    bad = Constant(bench.out_of_data_reference()["setpoint_low"])
+    steady, _ = in_model(bench, policy, clone=bad)
+    clone, logged = steady["baselines"]["clone"], steady["baselines"]["logged"]
+    fidelity = steady["clone_fidelity"]
+    assert fidelity["mean_abs_change_pct"] == percent_change(clone["mean_abs"], logged["mean_abs"])
+    assert not fidelity["faithful"] and fidelity["worse_states"]
+    assert all(fidelity["mean_abs_change_pct"][i - 1] > 2 * CLONE_TOLERANCE_PCT
+               for i in fidelity["worse_states"])  # fmt: skip
+    ident = metrics["quality"]["identifiability"]
+    settings = SimpleNamespace(eval=EvalParams())
+    final = {"pi": GENERIC_PI, "pnn": {"steady": steady}, "reference": own_reference(steady)}
+    assert final["reference"] == "logged"
+    v = run_verdict(ident, final, settings)
+    assert "judged against the logged behaviour instead" in v["reference_note"]
+    assert v["reference_note"] in v["text"]
+    assert "mill's controller (its clone)" not in v["text"]
+    # a clone that plays exactly as the log did: fidelity 0, the verdict against the clone
+    faithful = {**steady, "clone_fidelity": clone_fidelity(logged, logged)}
+    assert faithful["clone_fidelity"]["mean_abs_change_pct"] == [0.0] * 4
+    assert faithful["clone_fidelity"]["faithful"] and own_reference(faithful) == "clone"
+    final = {"pi": GENERIC_PI, "pnn": {"steady": faithful}, "reference": "clone"}
+    v = run_verdict(ident, final, settings)
+    assert v["reference_note"] is None and "judged against the logged behaviour" not in v["text"]
+
+
 def test_a_step_is_outside_when_any_one_setpoint_leaves_the_logged_range():
     """Known counts on a hand-made window (2 rollouts x 5 steps): one setpoint of four out
     of its range, one actuator moving faster than the log did, one step of high

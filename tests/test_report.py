@@ -20,7 +20,8 @@ from flatness.cli.compose import compose_config
 from flatness.cli.report import main
 from flatness.controllers.pi import PIController
 from flatness.envs import MillEnv
-from flatness.evaluation import compare_with_pi, trace_start
+from flatness.evaluation import compare_with_pi, percent_change, trace_start
+from flatness.evaluation.steady import CLONE_TOLERANCE_PCT, clone_fidelity, own_reference
 from flatness.plant.simulate import simulate_log
 from flatness.report import FIGURES, build, improvement_table
 from flatness.training import summary_lines
@@ -241,9 +242,21 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
     tool's generic PI the factory PI."""
     summary = runs["summaries"]["historian"]
     final = summary["final"]
-    assert final["pi"].startswith("generic PI") and final["reference"] == "clone"
+    assert final["pi"].startswith("generic PI")
     steady = final["pnn"]["steady"]
+    # the job keeps the behaviour clone of a mill's own data: its comparison, its fidelity
+    # to the logged behaviour on the same windows, the reference that follows, and the
+    # out-of-data check against it
+    assert "clone" in steady["baselines"] and "clone" in steady.get("versus", {})
     clone, logged = steady["baselines"]["clone"], steady["baselines"]["logged"]
+    fidelity = steady["clone_fidelity"]
+    assert fidelity["mean_abs_change_pct"] == percent_change(clone["mean_abs"], logged["mean_abs"])
+    assert fidelity["faithful"] == all(
+        c <= CLONE_TOLERANCE_PCT for c in fidelity["mean_abs_change_pct"]
+    )
+    assert final["reference"] == ("clone" if fidelity["faithful"] else "logged")
+    check = steady["ood_check"]
+    assert check["baseline"] == "clone" and check["baseline_share"] == clone["ood"]["share"]
     vs = steady["versus"]["clone"]
     for i in range(schema.N_FLATNESS):
         expected = 100 * (steady["policy"]["mean_abs"][i] / clone["mean_abs"][i] - 1)
@@ -258,6 +271,7 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
     text = "\n".join(summary_lines(summary))
     assert "factory PI" not in text and "factory-PI" not in text
     assert "behaviour clone of the logged controller" in text and "logged behaviour" in text
+    assert "clone vs logged behaviour [%]" in text
     assert "generic PI (not the mill's controller)" in text
     for name in FIGURES:
         fig = reports["historian"].figures.get(name)
@@ -268,11 +282,23 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
     md = (out / "report.md").read_text()
     assert "## Against the mill's own controller" in md and "factory PI" not in md
     assert "| behaviour clone |" in md and "| logged behaviour |" in md and "change vs clone" in md
+    cells = " | ".join(f"{v:+.1f}" for v in fidelity["mean_abs_change_pct"])
+    assert f"| behaviour clone vs logged behaviour [%] (worst seed) | {cells} |" in md
+    # a clone that plays worse than the log: the verdict against the logged behaviour, why
+    poor = json.loads(json.dumps(summary))
+    poor_steady = poor["final"]["pnn"]["steady"]
+    poor_steady["baselines"]["clone"]["mean_abs"] = [1.2 * v for v in logged["mean_abs"]]
+    poor_steady["clone_fidelity"] = clone_fidelity(poor_steady["baselines"]["clone"], logged)
+    poor["final"]["reference"] = own_reference(poor_steady)
+    assert poor["final"]["reference"] == "logged"
+    text = "\n".join(summary_lines(poor))
+    assert "the behaviour clone plays the mill's controller worse than the log" in text
     # without a clone the texts do not claim one
     no_clone = json.loads(json.dumps(summary))
     no_clone["final"]["reference"] = "logged"
     del no_clone["final"]["pnn"]["steady"]["versus"]
     del no_clone["final"]["pnn"]["steady"]["baselines"]["clone"]
+    del no_clone["final"]["pnn"]["steady"]["clone_fidelity"]
     no_clone["final"]["pnn"]["steady"]["ood_warning"] = None  # it named the clone's share
     text = "\n".join(summary_lines(no_clone))
     assert "behaviour clone" not in text and "logged behaviour" in text

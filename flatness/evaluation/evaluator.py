@@ -72,13 +72,16 @@ class Evaluator(Testbed):
         ``clone``: a behaviour clone of the logged controller (physical units), scored in
         steady rolling in the PNN beside the logged behaviour, and the policy against it
         (``final.pnn.steady.versus.clone``): a mill's own data's baseline, where the PI
-        here is the tool's generic one (``results["pi"]`` says so). ``limited``: the policy
-        with the rate limit its export runs with, scored in steady rolling on the plant
-        beside it (``final.plant.steady.baselines.policy_rate_limited``). ``teacher``: the
-        controller a distilled policy learned from (``algo.teacher``), scored there too, and
-        the policy against it (``final.plant.steady.versus.teacher``). ``detuned``: the
-        policy with the detuned start's rate limit (:data:`flatness.evaluation.verdict.
-        DETUNE_RATE` of the export's), on the plant beside it (``policy_detuned``)."""
+        here is the tool's generic one (``results["pi"]`` says so), while it plays the mill's
+        controller as well as the log shows it (``final.pnn.steady.clone_fidelity``;
+        ``results["reference"]``: ``"clone"``, or ``"logged"`` for the logged behaviour).
+        ``limited``: the policy with the rate limit its export runs with, scored in steady
+        rolling on the plant beside it (``final.plant.steady.baselines.policy_rate_limited``).
+        ``teacher``: the controller a distilled policy learned from (``algo.teacher``), scored
+        there too, and the policy against it (``final.plant.steady.versus.teacher``).
+        ``detuned``: the policy with the detuned start's rate limit (:data:`flatness.
+        evaluation.verdict.DETUNE_RATE` of the export's), on the plant beside it
+        (``policy_detuned``)."""
         p = self.params
         final: dict[str, Any] = {"protocol": p.protocol}
         in_model, tr = paper.in_model(self, policy)
@@ -113,8 +116,8 @@ class Evaluator(Testbed):
         if p.fqe and self.history is not None and self.steady_pool is not None:
             final["fqe"] = steady.fqe_opinion(self, policy)
         final["pi"] = FACTORY_PI if self.pi_params is not None else GENERIC_PI
-        if self.pi_params is None and "steady" in final["pnn"]:
-            final["reference"] = "clone" if clone is not None else "logged"
+        if self.pi_params is None and "steady" in final["pnn"]:  # a faithful clone, or the log
+            final["reference"] = steady.own_reference(final["pnn"]["steady"])
         add_flat_views(final)
         return final, traces, curve_pi
 

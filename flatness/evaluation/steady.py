@@ -151,6 +151,49 @@ def log_tuned_integral(
     return grid[best], tuning
 
 
+CLONE_TOLERANCE_PCT = 5.0  # [%] a clone worse than the logged behaviour by more: no stand-in
+
+
+def clone_fidelity(clone: dict[str, Any], logged: dict[str, Any]) -> dict[str, Any]:
+    """How well the behaviour clone stands for the mill's controller: its mean |flatness -
+    target| per state in the learned model against the logged behaviour's over the same
+    windows of the same test coils, as a % change (positive: the clone worse), and whether it
+    is within :data:`CLONE_TOLERANCE_PCT` in every state (``faithful``; ``worse_states``,
+    counted from 1, where it is not)."""
+    change = percent_change(clone["mean_abs"], logged["mean_abs"])
+    worse = [i + 1 for i, c in enumerate(change) if not c <= CLONE_TOLERANCE_PCT]
+    return {
+        "mean_abs_change_pct": change,
+        "tolerance_pct": CLONE_TOLERANCE_PCT,
+        "worse_states": worse,
+        "faithful": not worse,
+    }
+
+
+def fidelity_note(fidelity: dict[str, Any] | None) -> str | None:
+    """Why a mill's own data is judged against its logged behaviour though it has a clone:
+    the states where the clone plays worse than the log beyond the tolerance; None where the
+    clone is faithful (or there is none)."""
+    if not fidelity or fidelity["faithful"]:
+        return None
+    worse = fidelity["worse_states"]
+    shown = ", ".join(f"{fidelity['mean_abs_change_pct'][i - 1]:+.0f} %" for i in worse)
+    return (
+        f"the behaviour clone plays the mill's controller worse than the log in state "
+        f"{', '.join(map(str, worse))} ({shown} mean |flatness - target| against the logged "
+        f"behaviour on the same windows, more than {fidelity['tolerance_pct']:g} %): judged "
+        "against the logged behaviour instead"
+    )
+
+
+def own_reference(steady: dict[str, Any]) -> str:
+    """What a mill's own data's policy is judged against (``final["reference"]``):
+    ``"clone"``, the behaviour clone of its controller, where it is faithful to the logged
+    behaviour (:func:`clone_fidelity`), else ``"logged"``, the logged behaviour itself."""
+    fidelity = steady.get("clone_fidelity")
+    return "clone" if fidelity is not None and fidelity["faithful"] else "logged"
+
+
 # the baseline of the out-of-data check, as its text names it
 OOD_BASELINES = {
     "pi": "the factory PI",
@@ -165,8 +208,8 @@ def out_of_data(
     """The out-of-data check of the policy's steady rollouts against its baseline's on the
     same windows (:func:`flatness.evaluation.ood.ood_check`): the factory PI where it is
     known (``known_pi``), else the behaviour clone (the mill's controller as the model plays
-    it) and, without a clone, the logged behaviour's one-step share. ``(the check, the
-    warning or None)``."""
+    it, also where the verdict compares with the logged behaviour instead) and, without a
+    clone, the logged behaviour's one-step share. ``(the check, the warning or None)``."""
     name = "pi" if known_pi else "clone" if "clone" in steady["baselines"] else "logged"
     base = steady["pi"] if name == "pi" else steady["baselines"][name]
     label = OOD_BASELINES[name]
@@ -180,7 +223,8 @@ def in_model(
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling in the learned model: episodes from logged mid-coil states, the PI
     warm-started from the setpoints logged there; the logged behaviour over the same
-    windows and, given, the behaviour clone and the integral controller of gain ``log_tuned``
+    windows and, given, the behaviour clone (with its fidelity to the logged behaviour,
+    :func:`clone_fidelity`) and the integral controller of gain ``log_tuned``
     (:func:`log_tuned_integral`) beside it; the out-of-data check against the policy's
     baseline (:func:`out_of_data`)."""
     p, kw = bench.params, bench.pi_kwargs
@@ -208,6 +252,8 @@ def in_model(
     logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
     logged["ood"] = bench.logged_ood(p.final_episodes, p.seed)
     steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
+    if clone is not None:
+        steady["clone_fidelity"] = clone_fidelity(steady["baselines"]["clone"], logged)
     steady["ood_check"], steady["ood_warning"] = out_of_data(
         steady, bench.pi_params is not None, ref
     )

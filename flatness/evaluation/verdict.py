@@ -158,7 +158,7 @@ def _kind(
         for j in loose
     ]
     if unsure:
-        what = "reaches zero" if ci else "is not known (no behaviour clone)"
+        what = "reaches zero" if ci else "is not known (the logged behaviour has no interval)"
         parts.append(f"the model's interval {what} in state {states(unsure)}")
     if parts:
         return "recommend with detuning", "; ".join(parts), []
@@ -170,13 +170,16 @@ def verdict(
     steady: dict[str, Any],
     params: VerdictParams,
     against: str = "the PI",
+    why: str | None = None,
 ) -> dict[str, Any]:
     """The verdict (module docstring) from the identifiability ``ident`` and the learned
     model's steady-rolling result ``steady`` (``final.pnn.steady``: the change against the
     PI, or for a mill's own data the change against ``against``, the behaviour clone of its
-    controller, with its interval and the out-of-data warning). Every verdict but
-    ``recommend`` carries the logging plan of each actuator whose gain's spread is above
-    ``plan_gain_spread`` (none where every gain is determined that well: ``plan_note``)."""
+    controller or its logged behaviour, with its interval and the out-of-data warning).
+    ``why``: why it is judged against ``against``, appended to the text (``reference_note``).
+    Every verdict but ``recommend`` carries the logging plan of each actuator whose gain's
+    spread is above ``plan_gain_spread`` (none where every gain is determined that well:
+    ``plan_note``)."""
     kind, reason, pairs = _kind(ident, steady, params, against)
     plan, note = [], None
     if kind != "recommend" and ident and {"range", "coils"} <= set(ident):
@@ -188,10 +191,12 @@ def verdict(
                 f"every gain is determined to {100 * params.plan_gain_spread:.0f} %: no dither "
                 "needed; more coils of the same log narrow the model's intervals"
             )
+    text = kind if kind == "recommend" else f"{kind}: {reason}"
     return {
         "verdict": kind,
-        "text": kind if kind == "recommend" else f"{kind}: {reason}",
+        "text": text if why is None else f"{text} ({why})",
         "reason": reason,
+        "reference_note": why,
         "unidentified": pairs,
         "plan": plan,
         "plan_note": note,

@@ -14,6 +14,7 @@ import pandas as pd
 
 from flatness import schema
 from flatness.evaluation.results import generic_pi
+from flatness.evaluation.steady import fidelity_note
 from flatness.evaluation.verdict import verdict_lines
 from flatness.runs import RunDir
 
@@ -56,11 +57,7 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
         row["protocol"] = headline or "paper"
         row["pi_generic"] = generic_pi(final)  # a mill's own data: the tool's generic PI
         own = (final.get("pnn") or {}).get("steady") or {}  # its own baselines: steady, PNN
-        for i, v in enumerate(own.get("policy", {}).get("mean_abs", [])):
-            row[f"own_policy_mean_{i + 1}"] = v
-        for name in ("logged", "clone"):
-            for i, v in enumerate(own.get("baselines", {}).get(name, {}).get("mean_abs", [])):
-                row[f"own_{name}_mean_{i + 1}"] = v
+        row.update(_own_columns(own, final.get("reference")))
         for where in ("pnn", "plant"):
             res = final.get(where)
             if not res:
@@ -108,6 +105,26 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
         row.update(_versus_columns(own, "clone", "own"))  # a mill's own data: its clone
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _own_columns(own: dict[str, Any], reference: str | None) -> dict[str, Any]:
+    """A mill's own baselines in steady rolling in the model (``own``: ``final.pnn.steady``):
+    the policy's, the logged behaviour's and the clone's mean |flatness - target| per state,
+    the clone's fidelity to the logged behaviour [%] and what the verdict is against
+    (``reference``: ``final.reference``, clone or logged)."""
+    out: dict[str, Any] = {"reference": reference}
+    for i, v in enumerate(own.get("policy", {}).get("mean_abs", [])):
+        out[f"own_policy_mean_{i + 1}"] = v
+    for name in ("logged", "clone"):
+        for i, v in enumerate(own.get("baselines", {}).get(name, {}).get("mean_abs", [])):
+            out[f"own_{name}_mean_{i + 1}"] = v
+    fidelity = own.get("clone_fidelity")  # the clone against the logged behaviour [%]
+    for i, v in enumerate((fidelity or {}).get("mean_abs_change_pct", [])):
+        out[f"own_clone_fidelity_{i + 1}"] = v
+    if fidelity is not None:
+        out["clone_faithful"] = fidelity["faithful"]
+        out["clone_note"] = fidelity_note(fidelity)
+    return out
 
 
 def _trust_columns(summary: dict[str, Any]) -> dict[str, Any]:

@@ -16,6 +16,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from flatness import schema
+from flatness.evaluation.steady import CLONE_TOLERANCE_PCT
 from flatness.report.aggregate import (
     _rho_text,
     best_group,
@@ -227,7 +228,11 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
         "test-coil windows) and a behaviour clone of its logged controller (config `clone`, "
         "`eval.clone_steps` updates) played in the same learned model from the same states. "
         "Mean |flatness − target| [I]; the policies' rows are means over seeds; change "
-        "against the clone [%] with the paired bootstrap 95 % interval (outermost over seeds).",
+        "against the clone [%] with the paired bootstrap 95 % interval (outermost over seeds). "
+        "The clone's fidelity: its mean in the model against the logged behaviour's on the "
+        "same windows [%]; a clone more than "
+        f"{CLONE_TOLERANCE_PCT:g} % worse in a state is no stand-in for the mill's controller, "
+        "and the verdict is against the logged behaviour instead.",
         "",
         "| | " + " | ".join(s["tag"] for s in signals if s["kind"] == "flatness") + " |",
         "|---" * (n + 1) + "|",
@@ -236,11 +241,18 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
     for name, label in (("logged", "logged behaviour"), ("clone", "behaviour clone")):
         if f"own_{name}_mean_1" in runs:
             md.append(_md_row(label, [runs[f"own_{name}_mean_{i + 1}"].mean() for i in range(n)]))
+    if "own_clone_fidelity_1" in runs:
+        worst = [runs[f"own_clone_fidelity_{i + 1}"].max() for i in range(n)]
+        cells = " | ".join(f"{v:+.1f}" for v in worst)
+        md.append(f"| behaviour clone vs logged behaviour [%] (worst seed) | {cells} |")
     for name in ordered_groups(runs):
         g = runs[runs.group == name]
         md.append(_md_row(f"**{name}**", [g[f"own_policy_mean_{i + 1}"].mean() for i in range(n)]))
         if "own_vs_clone_change_1" in g and g["own_vs_clone_change_1"].notna().all():
             md.append(_change_row(f"{name}: change vs clone [%]", g, "own_vs_clone_change", n))
+    notes = sorted({v for v in _column(runs, "clone_note").dropna() if isinstance(v, str) and v})
+    if notes:  # a clone no faithful stand-in: the verdict's reference is the log
+        md += [""] + [f"- {note}" for note in notes]
     return md + [""]
 
 

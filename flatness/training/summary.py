@@ -8,6 +8,7 @@ from typing import Any
 
 from flatness.evaluation import disagreement_reference, generic_pi
 from flatness.evaluation.statistics import percent_change
+from flatness.evaluation.steady import fidelity_note
 from flatness.evaluation.verdict import simple_share, verdict, verdict_lines
 from flatness.runs import (
     Metrics,
@@ -77,23 +78,26 @@ def run_verdict(
     steady rolling in the offset-free model, with how much of the controller's gain integral
     control tuned from the log already gets (``simple_share``: in the model, and on the plant where
     the data is the simulated mill); for a mill's own data, the controller against the
-    behaviour clone of the mill's controller instead of the tool's generic PI; None where the
-    run has no steady result in the offset-free model (the PNN ranks controllers unlike the
-    plant: no verdict rests on it)."""
+    behaviour clone of the mill's controller instead of the tool's generic PI, or against its
+    logged behaviour where there is no clone or ``final["reference"]`` finds it unfaithful
+    (the verdict's text says why); None where the run has no steady result in the
+    offset-free model (the PNN ranks controllers unlike the plant: no verdict rests on it)."""
     steady = (final.get("pnn") or {}).get("steady")
     if steady is None or ident is None:
         return None
     clone = (steady.get("versus") or {}).get("clone")
-    if generic_pi(final) and clone is not None:  # a mill's own data: against its controller
+    faithful = final.get("reference") != "logged"  # a clone that plays as the log shows
+    if generic_pi(final) and clone is not None and faithful:  # against the mill's controller
         versus = {**clone, "ood_warning": steady.get("ood_warning")}
         out = verdict(ident, versus, settings.eval.verdict, "the mill's controller (its clone)")
-    elif generic_pi(final):  # no clone: the logged behaviour, without an interval
+    elif generic_pi(final):  # no clone, or no faithful one: the logged behaviour, no interval
         logged = steady["baselines"]["logged"]["mean_abs"]
         versus = {
             "mean_abs_change_pct": percent_change(steady["policy"]["mean_abs"], logged),
             "ood_warning": steady.get("ood_warning"),
         }
-        out = verdict(ident, versus, settings.eval.verdict, "the mill's logged behaviour")
+        note = fidelity_note(steady.get("clone_fidelity"))
+        out = verdict(ident, versus, settings.eval.verdict, "the mill's logged behaviour", note)
     else:
         out = verdict(ident, steady, settings.eval.verdict)
     out["simple_share"] = {"model": simple_share(steady)}
@@ -141,6 +145,11 @@ def _protocol_lines(
             _row("                          clone", base["mean_abs"]),
             *_change_rows(clone, "clone"),
         ]
+        fidelity = res.get("clone_fidelity")
+        if fidelity is not None:  # the clone in the model against the log, same windows
+            lines.append(
+                _row("clone vs logged behaviour [%]", fidelity["mean_abs_change_pct"], "+6.1f")
+            )
     lines += [
         f"    return {res['policy']['return']:.1f} vs {pi} {res['pi']['return']:.1f}",
         _row("mean |flatness - target|  policy", res["policy"]["mean_abs"]),
@@ -226,6 +235,24 @@ def _model_warnings(final: dict[str, Any], pi_name: str) -> list[str]:
     return lines
 
 
+def _own_data_lines(final: dict[str, Any], generic: bool) -> list[str]:
+    """The screen's lines on a mill's own baselines (``generic``: the PI is the tool's
+    generic one): which there are, why there is no clone, and why the verdict is against the
+    logged behaviour where the clone plays worse than the log."""
+    own = (final.get("pnn") or {}).get("steady") or {}
+    lines = []
+    if generic:
+        clone = " and the behaviour clone of its controller" * ("clone" in own.get("baselines", {}))
+        lines.append(
+            f"  a mill's own data: its baselines are the logged behaviour{clone}; the generic "
+            "PI of flatness.controllers.pi is not the mill's controller"
+        )
+    for note in (final.get("clone_note"), fidelity_note(own.get("clone_fidelity"))):
+        if note:
+            lines.append(f"  {note}")
+    return lines
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
     """The one-screen summary printed at the end: the headline protocol first."""
     seconds = summary["seconds"]
@@ -267,14 +294,7 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
             "|flatness - target| is what the reward measures"
         )
     headline = final.get("protocol", "paper")
-    if generic:
-        clone = " and the behaviour clone of its controller" * (final.get("reference") == "clone")
-        lines.append(
-            f"  a mill's own data: its baselines are the logged behaviour{clone}; the generic "
-            "PI of flatness.controllers.pi is not the mill's controller"
-        )
-    if final.get("clone_note"):
-        lines.append(f"  {final['clone_note']}")
+    lines += _own_data_lines(final, generic)
     order = (headline, "paper" if headline == "steady" else "steady")
     model = model_label(summary)
     for where, label in (("pnn", model), ("plant", "on the true plant (MillEnv)")):
