@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 
 from flatness.controllers.handover import AsExported, Handover
 from flatness.controllers.pi import PIParams
-from flatness.evaluation.ood import ood_share, ood_verdict
+from flatness.evaluation.ood import ood_check, ood_share, ood_verdict
 from flatness.evaluation.rollout import (
     closed_loop,
     env_target,
@@ -151,13 +151,82 @@ def log_tuned_integral(
     return grid[best], tuning
 
 
+CLONE_TOLERANCE_PCT = 5.0  # [%] a clone worse than the logged behaviour by more: no stand-in
+
+
+def clone_fidelity(clone: dict[str, Any], logged: dict[str, Any]) -> dict[str, Any]:
+    """How well the behaviour clone stands for the mill's controller: its mean |flatness -
+    target| per state in the learned model against the logged behaviour's over the same
+    windows of the same test coils, as a % change (positive: the clone worse), and whether it
+    is within :data:`CLONE_TOLERANCE_PCT` in every state (``faithful``; ``worse_states``,
+    counted from 1, where it is not)."""
+    change = percent_change(clone["mean_abs"], logged["mean_abs"])
+    worse = [i + 1 for i, c in enumerate(change) if not c <= CLONE_TOLERANCE_PCT]
+    return {
+        "mean_abs_change_pct": change,
+        "tolerance_pct": CLONE_TOLERANCE_PCT,
+        "worse_states": worse,
+        "faithful": not worse,
+    }
+
+
+def fidelity_note(fidelity: dict[str, Any] | None) -> str | None:
+    """Why a mill's own data is judged against its logged behaviour though it has a clone:
+    the states where the clone plays worse than the log beyond the tolerance; None where the
+    clone is faithful (or there is none)."""
+    if not fidelity or fidelity["faithful"]:
+        return None
+    worse = fidelity["worse_states"]
+    shown = ", ".join(f"{fidelity['mean_abs_change_pct'][i - 1]:+.0f} %" for i in worse)
+    return (
+        f"the behaviour clone plays the mill's controller worse than the log in state "
+        f"{', '.join(map(str, worse))} ({shown} mean |flatness - target| against the logged "
+        f"behaviour on the same windows, more than {fidelity['tolerance_pct']:g} %): judged "
+        "against the logged behaviour instead"
+    )
+
+
+def own_reference(steady: dict[str, Any]) -> str:
+    """What a mill's own data's policy is judged against (``final["reference"]``):
+    ``"clone"``, the behaviour clone of its controller, where it is faithful to the logged
+    behaviour (:func:`clone_fidelity`), else ``"logged"``, the logged behaviour itself."""
+    fidelity = steady.get("clone_fidelity")
+    return "clone" if fidelity is not None and fidelity["faithful"] else "logged"
+
+
+# the baseline of the out-of-data check, as its text names it
+OOD_BASELINES = {
+    "pi": "the factory PI",
+    "clone": "the behaviour clone",
+    "logged": "the logged behaviour",
+}
+
+
+def out_of_data(
+    steady: dict[str, Any], known_pi: bool, ref: dict[str, Any]
+) -> tuple[dict[str, Any], str | None]:
+    """The out-of-data check of the policy's steady rollouts against its baseline's on the
+    same windows (:func:`flatness.evaluation.ood.ood_check`): the factory PI where it is
+    known (``known_pi``), else the behaviour clone (the mill's controller as the model plays
+    it, also where the verdict compares with the logged behaviour instead) and, without a
+    clone, the logged behaviour's one-step share. ``(the check, the warning or None)``."""
+    name = "pi" if known_pi else "clone" if "clone" in steady["baselines"] else "logged"
+    base = steady["pi"] if name == "pi" else steady["baselines"][name]
+    label = OOD_BASELINES[name]
+    policy = steady["policy"]["ood"]
+    check = {"baseline": name, **ood_check(policy, base["ood"], label)}
+    return check, ood_verdict(policy, base["ood"], label, ref)
+
+
 def in_model(
     bench: Testbed, policy: Any, clone: Any = None, log_tuned: float | None = None
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling in the learned model: episodes from logged mid-coil states, the PI
     warm-started from the setpoints logged there; the logged behaviour over the same
-    windows and, given, the behaviour clone and the integral controller of gain ``log_tuned``
-    (:func:`log_tuned_integral`) beside it; the out-of-data warning."""
+    windows and, given, the behaviour clone (with its fidelity to the logged behaviour,
+    :func:`clone_fidelity`) and the integral controller of gain ``log_tuned``
+    (:func:`log_tuned_integral`) beside it; the out-of-data check against the policy's
+    baseline (:func:`out_of_data`)."""
     p, kw = bench.params, bench.pi_kwargs
     ref = bench.out_of_data_reference()
     baselines = {} if clone is None else {"clone": lambda env: clone}
@@ -177,15 +246,17 @@ def in_model(
         **extra,
         **bench.pi_kwargs,
     )
-    warning = ood_verdict(steady["policy"]["ood"], ref)
-    if warning:  # what the same model says of the PI: is it the policy or the model?
-        warning += f" (the PI's rollouts: {100 * steady['pi']['ood']['share']:.0f} %)"
-    steady["ood_warning"] = warning
     steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
     steady["origin"] = "logged states"  # from logged states at sample >= steady_start
     logged = bench.logged_behaviour(p.final_episodes, p.seed)
     logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
+    logged["ood"] = bench.logged_ood(p.final_episodes, p.seed)
     steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
+    if clone is not None:
+        steady["clone_fidelity"] = clone_fidelity(steady["baselines"]["clone"], logged)
+    steady["ood_check"], steady["ood_warning"] = out_of_data(
+        steady, bench.pi_params is not None, ref
+    )
     return steady, tr
 
 
