@@ -111,7 +111,8 @@ def test_the_benchmark_runs_on_two_small_mills_on_both_paths(tmp_path, capsys):
         assert summary["algo"] == "mpc"
         user = json.loads((sim / "historian" / "summary.json").read_text())
         # the user's path knows only the file: no plant, the generic PI, the clone
-        assert "plant" not in user["final"] and user["final"]["reference"] == "clone"
+        assert "plant" not in user["final"] and user["final"]["pi"] != summary["final"]["pi"]
+        assert "clone" in user["final"]["pnn"]["steady"]["versus"]
         assert user["dataset"] != summary["dataset"]
         # one log, one dataset, hence one controller: the plant's answer is the same
         assert bench_mills._same_dataset(sim, sim / "historian")
