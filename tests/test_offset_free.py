@@ -9,7 +9,12 @@ from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
 from flatness.cli.compose import build, build_and_load, compose_config, evaluation_model_of
-from flatness.controllers.integral import IntegralController
+from flatness.controllers.integral import (
+    HELD,
+    IntegralController,
+    identified_law,
+    pi_loop_law,
+)
 from flatness.controllers.pi import PIParams
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
@@ -244,7 +249,7 @@ def test_the_out_of_data_warning_holds_the_policy_against_its_baseline(small):
     bounds = bench.pi_kwargs["bounds"]
 
     def integral(gain):
-        return IntegralController(gain, PIParams(), bounds, [0.0] * 4, 16)
+        return IntegralController(gain, pi_loop_law(PIParams()), bounds, [0.0] * 4, 16)
 
     same = integral(0.3)  # stateless between rollouts: its warm start resets it
     steady, _ = in_model(bench, same, clone=same)
@@ -285,7 +290,9 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
     cfg, td, meta, model, metrics, _ = small
     ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 16}, "eval")
     bench = Evaluator(model, td, meta, ep, None, None)
-    policy = IntegralController(0.3, PIParams(), bench.pi_kwargs["bounds"], [0.0] * 4, 16)
+    policy = IntegralController(
+        0.3, pi_loop_law(PIParams()), bench.pi_kwargs["bounds"], [0.0] * 4, 16
+    )
     bad = Constant(bench.out_of_data_reference()["setpoint_low"])
     steady, _ = in_model(bench, policy, clone=bad)
     clone, logged = steady["baselines"]["clone"], steady["baselines"]["logged"]
@@ -309,6 +316,40 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
     final = {"pi": GENERIC_PI, "pnn": {"steady": faithful}, "reference": "clone"}
     v = run_verdict(ident, final, settings)
     assert v["reference_note"] is None and "judged against the logged behaviour" not in v["text"]
+
+
+def test_the_identified_law_cancels_what_the_moved_actuators_can_and_holds_the_force():
+    """The simple yardstick's law from identified gains: an error the bending and tilt can
+    make is cancelled exactly by one full step; the rolling force (gauge control's) never
+    moves; an error none of them can make is left as the least-squares residual."""
+    gen = torch.Generator().manual_seed(3)
+    gains = torch.randn(4, 4, generator=gen)
+    k = identified_law(gains)
+    assert (k[schema.ACTION_NAMES.index("rolling_force_kN")] == 0).all()
+    moved = [schema.ACTION_NAMES.index(n) for n in schema.ACTION_NAMES if n not in HELD]
+    move = torch.randn(3, generator=gen)
+    err = gains[:, moved] @ move
+    assert torch.allclose(k[moved] @ err, move, atol=1e-5)
+    # a brute-force least squares over the moved actuators
+    other = torch.randn(4, generator=gen)
+    best = torch.linalg.lstsq(gains[:, moved].double(), other.double()[:, None]).solution
+    assert torch.allclose((k[moved] @ other).double(), best.squeeze(-1), atol=1e-5)
+
+
+def test_a_mill_s_own_data_gets_its_simple_yardstick_from_the_identified_gains(small):
+    """Without the PI's setup model (a mill's own data) the integral yardstick acts on the
+    gains the offset-free model identified; with it, on the PI's loops."""
+    from flatness.evaluation.steady import log_tuned_integral
+
+    cfg, td, meta, model, _, _ = small
+    ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 32}, "eval")
+    bench = Evaluator(model, td, meta, ep, None, None)
+    assert torch.equal(bench.integral_law, identified_law(model.steady_gains(model.elites).mean(0)))
+    gain, tuning = log_tuned_integral(bench)
+    assert gain in tuning["grid"] and np.isfinite(tuning["mean_abs"]).all()
+    assert torch.equal(
+        Evaluator(model, td, meta, ep, PIParams(), None).integral_law, pi_loop_law(PIParams())
+    )
 
 
 def test_a_step_is_outside_when_any_one_setpoint_leaves_the_logged_range():
@@ -411,7 +452,7 @@ def test_ranking_helpers(tmp_path):
     )
     zoo = load_user_zoo(good, 0.2, None)
     assert list(zoo) == ["user:hold_again"]
-    ctrl = IntegralController(0.5, PIParams(), None, [0.0] * 4, 2)
+    ctrl = IntegralController(0.5, pi_loop_law(PIParams()), None, [0.0] * 4, 2)
     with pytest.raises(RuntimeError, match="warm_start"):
         from tensordict import TensorDict
 

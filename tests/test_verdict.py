@@ -141,6 +141,11 @@ def test_the_share_of_the_gain_the_simple_controller_gets():
     assert share[2] is None  # the controller loses to the PI there: no gain to share
     assert share[3] == pytest.approx(0.0)
     assert simple_share({"pi": {}, "policy": {}, "baselines": {}}) is None
+    # a mill's own data: the share of the gain over the verdict's baseline (the clone), not
+    # over the tool's generic PI
+    res["baselines"]["clone"] = {"mean_abs": [0.7, 0.9, 1.5, 1.0]}
+    own = simple_share(res, reference="clone")
+    assert own[:3] == pytest.approx([0.5, 1.25, 2.0]) and own[3] == pytest.approx(0.0)
     # the verdict's lines show the shares it holds, where they were measured
     v = verdict(ident([0.05] * 4), steady(), P)
     v["simple_share"] = {"model": share, "plant": [0.5, 1.0, 0.9, 0.7]}
@@ -232,7 +237,7 @@ def test_the_simple_yardstick_takes_the_gain_the_model_scores_best(frozen):
     learned model from the same states with the same random numbers: the tuning's scores
     are those, and it keeps the gain of the lowest."""
     from flatness.controllers.handover import Handover
-    from flatness.controllers.integral import IntegralController
+    from flatness.controllers.integral import IntegralController, pi_loop_law
     from flatness.evaluation.rollout import closed_loop, env_target, flatness_stats
 
     td, meta, model, _, _, _ = frozen
@@ -243,7 +248,7 @@ def test_the_simple_yardstick_takes_the_gain_the_model_scores_best(frozen):
     by_hand = []
     for g in grid:
         env = ev.pnn_env(8, ep.seed + 1, steady=True)
-        ctrl = IntegralController(g, PIParams(), ev.pi_kwargs["bounds"], [0.0] * 4, 8)
+        ctrl = IntegralController(g, pi_loop_law(PIParams()), ev.pi_kwargs["bounds"], [0.0] * 4, 8)
         rollout = closed_loop(
             env, Handover(None, ctrl, 0, lambda e=env: ev.logged_setpoints(e)), 120
         )

@@ -1,9 +1,13 @@
-"""The simple controller a learned one must beat: integral action on the factory PI's
-shape-component loops with the setup model's efficiencies (:class:`IntegralController`); its
-gain is tuned from the log (:func:`flatness.evaluation.steady.log_tuned_integral`) or swept
-by the ranking zoo."""
+"""The simple controller a learned one must beat: integral action on a static law of the
+shape (:class:`IntegralController`), the law being the factory PI's shape-component loops with
+the setup model's efficiencies (:func:`pi_loop_law`) or, where the PI's setup model is not
+known (a mill's own data), the least-squares inverse of the steady gains identified from the
+log (:func:`identified_law`); its gain is tuned from the log
+(:func:`flatness.evaluation.steady.log_tuned_integral`) or swept by the ranking zoo."""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -13,25 +17,48 @@ from flatness import schema
 from flatness.controllers.pi import PIParams
 from flatness.plant.mill import COMPONENT_NAMES, legendre_basis
 
+# the actuator another loop owns (gauge control): the simple controller holds it
+HELD = ("rolling_force_kN",)
+
+
+def pi_loop_law(pi: PIParams) -> torch.Tensor:
+    """``[actuators, sensors]``: each looped actuator cancels its shape component
+    (``c = S^-1 y``) by the setup model's efficiency, as the factory PI's loops pair them."""
+    s_inv = torch.linalg.inv(legendre_basis(torch.tensor(pi.sensor_positions)))
+    eff = pi.nominal_efficiency()
+    k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)  # actuators x sensors
+    for act, comp in pi.loops.items():
+        j = schema.ACTION_NAMES.index(act)
+        c = COMPONENT_NAMES.index(comp)
+        k[j] = s_inv[c] / eff[c, j]
+    return k
+
+
+def identified_law(gains: torch.Tensor, held: Sequence[str] = HELD) -> torch.Tensor:
+    """``[actuators, sensors]``: the least-squares inverse of the steady gains ``gains``
+    (``[sensors, actuators]``, flatness per actuator unit, as the log identifies them) over
+    the actuators not ``held``, so that one full step cancels as much of the flatness error
+    as those actuators can; the held ones' rows are zero."""
+    moved = [j for j, n in enumerate(schema.ACTION_NAMES) if n not in held]
+    k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)
+    k[moved] = torch.linalg.pinv(gains.double()[:, moved]).float()
+    return k
+
 
 class IntegralController(TensorDictModuleBase):
-    """A fixed linear controller: pure integral action on the PI's shape-component loops with
-    the setup model's efficiencies, ``s ← s − gain · c_k / b_k`` per sample (``c = S⁻¹ (y −
-    target)``, no deadband), the rolling force held. ``gain`` is the share of the nominal
-    error cancelled per sample; with the stand's dead time large gains are unstable."""
+    """A fixed linear controller: pure integral action on a static law ``k`` (``[actuators,
+    sensors]``: :func:`pi_loop_law` or :func:`identified_law`), ``s <- s - gain * k (y -
+    target)`` per sample, no deadband, the rolling force held (its row of ``k`` is zero).
+    ``gain`` is the share of the error the law cancels per sample; with the stand's dead time
+    large gains are unstable."""
 
-    def __init__(self, gain: float, pi: PIParams, bounds, target, batch_size: int) -> None:
+    def __init__(self, gain: float, k: torch.Tensor, bounds, target, batch_size: int) -> None:
         super().__init__()
         self.in_keys, self.out_keys = ["flatness", "is_init"], ["action"]
         self.gain = float(gain)
-        s_inv = torch.linalg.inv(legendre_basis(torch.tensor(pi.sensor_positions)))
-        eff = pi.nominal_efficiency()
-        k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)  # actuators x sensors
-        for act, comp in pi.loops.items():
-            j = schema.ACTION_NAMES.index(act)
-            c = COMPONENT_NAMES.index(comp)
-            k[j] = s_inv[c] / eff[c, j]
-        self.k = k
+        self.k = torch.as_tensor(k, dtype=torch.float32)
+        if not torch.isfinite(self.k).all():
+            raise ValueError("IntegralController: the law k holds a non-finite entry")
         self.low, self.high = schema.action_bounds(bounds)
         self.target = torch.as_tensor(target, dtype=torch.float32)
         self.setpoint = None

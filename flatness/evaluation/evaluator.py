@@ -103,8 +103,10 @@ class Evaluator(Testbed):
                 "eval.steady_start + eval.steady_horizon"
             )
         else:
-            if self.pi_params is not None:  # the simple yardstick, on the PI's setup model
+            if self.integral_law is not None:  # the simple yardstick (Testbed.integral_law)
                 log_tuned, final["log_tuned_integral"] = steady.log_tuned_integral(self)
+                law = "factory PI loops" if self.pi_params is not None else "identified gains"
+                final["log_tuned_integral"]["law"] = law
             final["pnn"]["steady"], tr = steady.in_model(self, policy, clone, log_tuned)
             traces.update({f"pnn_steady_{k}": v for k, v in tr.items()})
         if self.mill is not None and p.plant:

@@ -29,6 +29,7 @@ from tensordict import TensorDictBase
 
 from flatness import schema
 from flatness.controllers.handover import Handover, HoldSetpoints
+from flatness.controllers.integral import pi_loop_law
 from flatness.controllers.pi import PIController, PIParams, quiet_pi_params, retuned_pi_params
 from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral
@@ -97,7 +98,7 @@ def default_zoo(pi: PIParams, mill: Any, dt: float, bounds, seed: int) -> dict[s
     if mill is not None:
         zoo["pi_retuned"] = _pi(retuned_pi_params(pi, mill), dt, bounds, seed)
     for g in INTEGRAL_GAINS:
-        zoo[f"integral_{g:g}"] = integral(g, pi, bounds)
+        zoo[f"integral_{g:g}"] = integral(g, pi_loop_law(pi), bounds)
     return zoo
 
 

@@ -133,7 +133,8 @@ def log_tuned_integral(
     bench: Testbed, grid: tuple[float, ...] = INTEGRAL_GAINS
 ) -> tuple[float, dict[str, Any]]:
     """The simple yardstick tuned from the log alone: the :class:`IntegralController` (integral
-    action on the factory PI's loops with the setup model's efficiencies, no deadband) whose
+    action on the Testbed's ``integral_law``: the factory PI's loops with the setup model's
+    efficiencies, or on a mill's own data the steady gains identified from the log) whose
     gain of ``grid`` gives the lowest mean |flatness - target| in steady rolling in the
     learned model, on a quarter of the final episodes (at least 8) drawn with other random
     numbers than the final comparison's (``eval.seed + 1``). Its gain and the grid's scores."""
@@ -142,7 +143,7 @@ def log_tuned_integral(
     scores = []
     for gain in grid:
         env = bench.pnn_env(episodes, seed, steady=True)
-        ctrl = integral(gain, bench.pi_params, kw["bounds"])(env)
+        ctrl = integral(gain, bench.integral_law, kw["bounds"])(env)
         handover = Handover(None, ctrl, 0, lambda env=env: bench.logged_setpoints(env))
         rollout = closed_loop(env, handover, p.steady_horizon)
         scores.append(flatness_stats(rollout, env_target(env))["mean_abs_all"])
@@ -231,7 +232,7 @@ def in_model(
     ref = bench.out_of_data_reference()
     baselines = {} if clone is None else {"clone": lambda env: clone}
     if log_tuned is not None:
-        baselines["integral_log_tuned"] = integral(log_tuned, bench.pi_params, kw["bounds"])
+        baselines["integral_log_tuned"] = integral(log_tuned, bench.integral_law, kw["bounds"])
     extra = {"baselines": baselines} if baselines else {}
     steady, tr = steady_comparison(
         lambda s: bench.pnn_env(p.final_episodes, s, steady=True),

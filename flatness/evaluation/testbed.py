@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from flatness import schema
+from flatness.controllers.integral import identified_law, pi_loop_law
 from flatness.controllers.pi import PIParams
 from flatness.data.mdp import absolute_setpoints
 from flatness.data.replay import split_view
@@ -82,6 +83,7 @@ class Testbed:
             "bounds": bounds,
         }
         self.ood_ref = None  # the out-of-data reference, calibrated at the first use
+        self.integral_law = integral_law(model, pi_params)
 
     def window_pool(self, rows: torch.Tensor) -> torch.Tensor:
         """What the model env starts from at the evaluation split's ``rows``: the states, or
@@ -198,3 +200,15 @@ class Testbed:
         if self.ood_ref is None:
             self.ood_ref = ood_reference(self.td, self.meta, self.logged_disagreement()["values"])
         return self.ood_ref
+
+
+def integral_law(model: Any, pi_params: PIParams | None) -> torch.Tensor | None:
+    """The law of the simple yardstick (:class:`flatness.controllers.integral.
+    IntegralController`): the factory PI's loops on its setup model where it is known (the
+    simulated mill), else the steady gains the offset-free model identified from the log (a
+    mill's own data; the elites' mean), else None (the PNN identifies no gains)."""
+    if pi_params is not None:
+        return pi_loop_law(pi_params)
+    if isinstance(model, OffsetFreeEnsemble):
+        return identified_law(model.steady_gains(model.elites).mean(0))
+    return None

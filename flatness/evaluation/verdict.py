@@ -208,21 +208,25 @@ def verdict(
 
 
 def simple_share(
-    steady: dict[str, Any], name: str = "integral_log_tuned"
+    steady: dict[str, Any], name: str = "integral_log_tuned", reference: str | None = None
 ) -> list[float | None] | None:
-    """How much of the controller's gain over the PI the simple controller ``name`` (a
-    baseline of ``steady``) already gets, per state: ``(PI - simple) / (PI - controller)``;
-    None without that baseline, and None in a state where the controller does not beat the
-    PI (no gain to share; JSON has no NaN)."""
-    base = (steady.get("baselines") or {}).get(name)
+    """How much of the controller's gain over its baseline the simple controller ``name`` (a
+    baseline of ``steady``) already gets, per state: ``(base - simple) / (base - controller)``,
+    ``base`` being the PI or, given ``reference``, that baseline of ``steady`` (a mill's own
+    data: ``clone`` or ``logged``, what the verdict compares with); None without the simple
+    controller, and None in a state where the controller does not beat the baseline (no gain
+    to share; JSON has no NaN)."""
+    baselines = steady.get("baselines") or {}
+    base = baselines.get(name)
     if base is None:
         return None
+    against = steady["pi"] if reference is None else baselines[reference]
     out = []
-    for pi, simple, policy in zip(
-        steady["pi"]["mean_abs"], base["mean_abs"], steady["policy"]["mean_abs"], strict=True
+    for ref, simple, policy in zip(
+        against["mean_abs"], base["mean_abs"], steady["policy"]["mean_abs"], strict=True
     ):
-        gain = pi - policy
-        out.append((pi - simple) / gain if gain > 0 else None)
+        gain = ref - policy
+        out.append((ref - simple) / gain if gain > 0 else None)
     return out
 
 

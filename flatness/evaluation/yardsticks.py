@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from flatness.controllers.handover import HoldSetpoints
-from flatness.controllers.integral import IntegralController
+from flatness.controllers.integral import IntegralController, pi_loop_law
 from flatness.controllers.oracle import OneStepMPC
 from flatness.controllers.pi import PIParams, quiet_pi_params, retuned_pi_params
 from flatness.evaluation.rollout import env_target, factory_pi
@@ -40,15 +40,15 @@ def plant_baselines(
         "hold": lambda env: HoldSetpoints(),
     }
     if log_tuned is not None:
-        out["integral_log_tuned"] = integral(log_tuned, pi_params, bounds)
+        out["integral_log_tuned"] = integral(log_tuned, pi_loop_law(pi_params), bounds)
     return out
 
 
-def integral(gain: float, pi: PIParams, bounds) -> Any:
-    """A factory of the :class:`IntegralController` of ``gain`` for an env, aimed at its
-    target."""
+def integral(gain: float, law: Any, bounds) -> Any:
+    """A factory of the :class:`IntegralController` of ``gain`` on ``law`` (``[actuators,
+    sensors]``, :mod:`flatness.controllers.integral`) for an env, aimed at its target."""
     return lambda env: IntegralController(
-        gain, pi, bounds, env_target(env).tolist(), int(env.batch_size[0])
+        gain, law, bounds, env_target(env).tolist(), int(env.batch_size[0])
     )
 
 

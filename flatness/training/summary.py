@@ -87,10 +87,13 @@ def run_verdict(
         return None
     clone = (steady.get("versus") or {}).get("clone")
     faithful = final.get("reference") != "logged"  # a clone that plays as the log shows
+    reference = None  # what the simple yardstick's share is of: the gain over the PI
     if generic_pi(final) and clone is not None and faithful:  # against the mill's controller
         versus = {**clone, "ood_warning": steady.get("ood_warning")}
         out = verdict(ident, versus, settings.eval.verdict, "the mill's controller (its clone)")
+        reference = "clone"
     elif generic_pi(final):  # no clone, or no faithful one: the logged behaviour, no interval
+        reference = "logged"
         logged = steady["baselines"]["logged"]["mean_abs"]
         versus = {
             "mean_abs_change_pct": percent_change(steady["policy"]["mean_abs"], logged),
@@ -100,7 +103,7 @@ def run_verdict(
         out = verdict(ident, versus, settings.eval.verdict, "the mill's logged behaviour", note)
     else:
         out = verdict(ident, steady, settings.eval.verdict)
-    out["simple_share"] = {"model": simple_share(steady)}
+    out["simple_share"] = {"model": simple_share(steady, reference=reference)}
     plant = (final.get("plant") or {}).get("steady")
     if plant is not None:
         out["simple_share"]["plant"] = simple_share(plant)
