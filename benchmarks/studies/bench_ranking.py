@@ -177,7 +177,7 @@ def main() -> None:
             f"{scores[m][n]['mean_abs']:13.3f}" for m in models
         )
         shares = [
-            f"{m}:{100 * scores[m][n]['ood']['share']:.0f}%"
+            f"{m}:{100 * scores[m][n]['ood']['share']:.1f}%"
             for m in models
             if "ood" in scores[m][n]
         ]
@@ -188,7 +188,10 @@ def main() -> None:
         sc = {n: v["mean_abs"] for n, v in scores[m].items()}
         rhos[m] = spearman(sc, plant)
         pick = pick_versus_best(sc, plant)
-        flagged = f", flags {len(flags[m])}: {', '.join(flags[m])}" if m in flags else ""
+        flagged = ""
+        if m in flags:  # against the factory PI's share in that model
+            pi_share = 100 * scores[m]["pi"]["ood"]["share"]
+            flagged = f", flags {len(flags[m])} (PI {pi_share:.1f} %): {', '.join(flags[m])}"
         print(
             f"{m}: Spearman rho {rhos[m]:+.2f}; its pick {pick['pick']} scores "
             f"{pick['pick_plant']:.3f} on the plant, the plant's best {pick['best']} "
