@@ -79,6 +79,45 @@ def test_paired_bootstrap_is_the_statistic_of_the_resampled_samples():
         assert torch.allclose(torch.tensor(got[key], dtype=torch.float64), want, atol=1e-9)
 
 
+def test_a_bootstrap_over_coils_covers_where_one_over_episodes_does_not():
+    """Episodes that start on the same coil share its effect: resampling them one by one
+    takes 12 episodes of a coil for 12 pieces of evidence and its interval misses the true
+    change most of the time; resampling whole coils covers it near the nominal rate."""
+    g = torch.Generator().manual_seed(0)
+    groups = torch.arange(10).repeat_interleave(12)  # 10 coils, 12 episodes each
+    hits, reps = {"episodes": 0, "coils": 0}, 200
+    for r in range(reps):
+        pi = 2.0 + 0.1 * torch.randn(120, 5, 1, generator=g)
+        coil = 0.9 + 0.15 * torch.randn(10, generator=g)  # the change differs by coil: -10 %
+        policy = pi * coil[groups][:, None, None] + 0.05 * torch.randn(120, 5, 1, generator=g)
+        for name, grp in (("episodes", None), ("coils", groups)):
+            ci = paired_bootstrap(policy, pi, n_boot=400, seed=r, groups=grp)
+            lo, hi = ci["mean_abs_change_pct"][0]
+            hits[name] += lo <= -10.0 <= hi
+    assert hits["coils"] / reps >= 0.85 and hits["episodes"] / reps <= 0.6, hits
+
+
+def test_the_coil_bootstrap_is_the_statistic_of_the_resampled_coils():
+    """Its weighted form gives the mean of each resample of whole coils; a coil per episode
+    is the episode bootstrap itself."""
+    gen = torch.Generator().manual_seed(2)
+    policy, pi = torch.rand(6, 5, 2, generator=gen), 0.5 + torch.rand(6, 5, 2, generator=gen)
+    groups = torch.tensor([7, 7, 3, 3, 3, 9])
+    got = paired_bootstrap(policy, pi, n_boot=40, seed=5, groups=groups)
+    pick = torch.randint(0, 3, (40, 3), generator=torch.Generator().manual_seed(5))
+    coils = [torch.tensor([2, 3, 4]), torch.tensor([0, 1]), torch.tensor([5])]  # sorted ids
+    change = []
+    for row in pick:
+        idx = torch.cat([coils[int(c)] for c in row])
+        p, q = policy.double()[idx].flatten(0, 1), pi.double()[idx].flatten(0, 1)
+        change.append(100 * (p.mean(0) / q.mean(0) - 1))
+    levels = torch.tensor([0.025, 0.975], dtype=torch.float64)
+    want = torch.quantile(torch.stack(change), levels, dim=0).T
+    assert torch.allclose(torch.tensor(got["mean_abs_change_pct"]).double(), want, atol=1e-9)
+    alone = paired_bootstrap(policy, pi, n_boot=40, seed=5, groups=torch.arange(6))
+    assert alone == paired_bootstrap(policy, pi, n_boot=40, seed=5)
+
+
 def test_robust_aggregates():
     assert iqm(np.array([0.0, 1, 2, 3, 4, 5, 6, 100])) == pytest.approx(3.5)
     lo, hi = iqm_interval(np.array([1.0, 2, 3, 4, 5]))

@@ -1,5 +1,6 @@
 """The statistics of a comparison: % change per state, paired bootstrap intervals over
-episodes, and the share of the PI → oracle gap a policy closes.
+episodes or over the coils they start on, and the share of the PI → oracle gap a policy
+closes.
 
 Example:
     >>> percent_change([0.5, 2.0], [1.0, 1.0])
@@ -26,24 +27,38 @@ def paired_bootstrap(
     n_boot: int = 2000,
     seed: int = 0,
     level: float = 0.95,
+    groups: torch.Tensor | None = None,
 ) -> dict[str, list[list[float]]]:
     """Paired bootstrap intervals of the % change of mean and STD of |flatness| per state.
 
     ``policy_abs`` and ``pi_abs`` are ``[episodes, steps, states]`` from the same initial
     states and random numbers; episodes are resampled with replacement, the *same* indices
     for both (the pairing), and the percentile interval at ``level`` is returned per state.
+    ``groups`` (``[episodes]``, e.g. the coil each episode starts on): whole groups are
+    resampled instead, all the episodes of a drawn group together, so that episodes of one
+    coil, which are not independent, count as the one piece of evidence they are.
     """
     g = torch.Generator().manual_seed(seed)
     b, t = policy_abs.shape[:2]
-    idx = torch.randint(0, b, (n_boot, b), generator=g)
-    n = b * t  # samples in a resample, per state
+    if groups is None:
+        member = torch.eye(b, dtype=torch.float64)  # [units, episodes]: each its own unit
+    else:
+        _, inverse = torch.unique(torch.as_tensor(groups), return_inverse=True)
+        member = torch.nn.functional.one_hot(inverse).T.double()
+    units = member.shape[0]
+    counts = torch.zeros(n_boot, units, dtype=torch.float64)
+    counts.scatter_add_(
+        1, torch.randint(0, units, (n_boot, units), generator=g), torch.ones(n_boot, units).double()
+    )
+    weight = counts @ member  # [n_boot, episodes]: how often each episode is in a resample
+    n = weight.sum(1, keepdim=True) * t  # samples in a resample, per state
 
     def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # a resample's mean and (unbiased) STD from its episodes' sums and sums of squares,
         # in float64: [n_boot, S] without forming the [n_boot, b*T, S] resamples
         x = x.double()
-        s1, s2 = x.sum(1)[idx].sum(1), x.square().sum(1)[idx].sum(1)
-        var = ((s2 - s1.square() / n) / max(n - 1, 1)).clamp_min(0)
+        s1, s2 = weight @ x.sum(1), weight @ x.square().sum(1)
+        var = ((s2 - s1.square() / n) / (n - 1).clamp_min(1)).clamp_min(0)
         return s1 / n, var.sqrt()
 
     (p_mean, p_std), (q_mean, q_std) = mean_std(policy_abs), mean_std(pi_abs)

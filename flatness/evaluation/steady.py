@@ -48,6 +48,7 @@ def steady_comparison(
     setpoints: Any = None,
     versus: tuple[str, ...] = (),
     ood: Any = None,
+    groups: Any = None,
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling on a simulated mill: every controller takes over at sample ``start``
     (after the head end) from the factory PI that rolled the head end, on the same coils
@@ -68,6 +69,11 @@ def steady_comparison(
     baseline's own ``mean_abs_change_pct`` is that baseline against the PI.
 
     ``ood``: ``window -> dict`` (:func:`~flatness.evaluation.ood.ood_share`), at ``"ood"``.
+
+    ``groups``: ``env -> [episodes]``, the coil each episode starts on (a learned model's
+    episodes, several from one logged coil): the intervals resample whole coils
+    (:func:`~flatness.evaluation.statistics.paired_bootstrap`); None: each episode is its own
+    coil (the plant's).
     """
     params = pi_params if pi_params is not None else PIParams()
     kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
@@ -81,6 +87,8 @@ def steady_comparison(
         if start == 0:  # no head end: the PI itself takes over from the given setpoints
             warm, ctrl = None, warm if ctrl is None else ctrl
         rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
+        if groups is not None and name == "pi":  # every controller's env draws the same
+            groups = torch.as_tensor(groups(env))
         windows[name] = steady_window(rollout, start)
         actions[name] = windows[name]["action"]
     err = {k: next_flatness(v) - target for k, v in windows.items()}
@@ -91,15 +99,17 @@ def steady_comparison(
         "steps": [start, start + horizon],
         "horizon": horizon,
         "episodes": int(err["pi"].shape[0]),
+        # what the intervals resample: the coils the episodes start on, or the episodes
+        "interval_over": "episodes" if groups is None else f"{len(groups.unique())} coils",
         "policy": stats["policy"],
         "pi": stats["pi"],
-        **_against(stats, err, "pi", n_boot, env_seed),
+        **_against(stats, err, "pi", n_boot, env_seed, groups),
         "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
     }
     for base in result["baselines"].values():
         base["mean_abs_change_pct"] = percent_change(base["mean_abs"], stats["pi"]["mean_abs"])
     if versus:
-        result["versus"] = {k: _against(stats, err, k, n_boot, env_seed) for k in versus}
+        result["versus"] = {k: _against(stats, err, k, n_boot, env_seed, groups) for k in versus}
     if "oracle" in stats:
         result["gap_closed"] = gap_closed(
             stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], stats["oracle"]["mean_abs"]
@@ -116,15 +126,21 @@ def steady_comparison(
 
 
 def _against(
-    stats: dict[str, Any], err: dict[str, torch.Tensor], name: str, n_boot: int, seed: int
+    stats: dict[str, Any],
+    err: dict[str, torch.Tensor],
+    name: str,
+    n_boot: int,
+    seed: int,
+    groups: torch.Tensor | None = None,
 ) -> dict[str, Any]:
     """The policy against controller ``name``: % change of mean and STD of |flatness -
-    target| per state, with paired bootstrap 95 % intervals over episodes."""
+    target| per state, with paired bootstrap 95 % intervals over episodes or, given
+    ``groups``, over the coils they start on."""
     p, q = stats["policy"], stats[name]
     return {
         "mean_abs_change_pct": percent_change(p["mean_abs"], q["mean_abs"]),
         "std_abs_change_pct": percent_change(p["std_abs"], q["std_abs"]),
-        "ci95": paired_bootstrap(err["policy"].abs(), err[name].abs(), n_boot, seed),
+        "ci95": paired_bootstrap(err["policy"].abs(), err[name].abs(), n_boot, seed, groups=groups),
     }
 
 
@@ -244,6 +260,7 @@ def in_model(
         setpoints=bench.logged_setpoints,
         versus=("clone",) if clone is not None else (),
         ood=lambda window: ood_share(window, ref),
+        groups=bench.episode_coils,
         **extra,
         **bench.pi_kwargs,
     )

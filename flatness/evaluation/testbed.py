@@ -123,6 +123,11 @@ class Testbed:
         rows = self.steady_rows[env.drawn.cpu()][:, None] + torch.arange(self.params.steady_horizon)
         return rows, env_target(env)
 
+    def episode_coils(self, env) -> torch.Tensor:
+        """The test coil each episode of a steady PNNEnv starts on (its last reset's draws):
+        what the model's intervals resample (episodes of one coil are not independent)."""
+        return self.test["coil_id"][self.steady_rows[env.drawn.cpu()]]
+
     def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
         """Mean and STD of the logged |flatness - target| over the same windows as the
         steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""

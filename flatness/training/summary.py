@@ -124,7 +124,8 @@ def _protocol_lines(
         what = (
             f"steady rolling {label} ({res['episodes']} episodes × {res['horizon']} steps "
             f"from logged test-coil states at sample >= {res['steps'][0]}{extra}, every "
-            "controller warm-started from the logged setpoints)"
+            "controller warm-started from the logged setpoints; intervals over the "
+            f"{res.get('interval_over', 'episodes')} they start on)"
         )
     elif protocol == "steady":
         a, b = res["steps"]
