@@ -309,6 +309,18 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
     assert "judged against the logged behaviour instead" in v["reference_note"]
     assert v["reference_note"] in v["text"]
     assert "mill's controller (its clone)" not in v["text"]
+    # against the logged behaviour with an interval over the coils the windows lie on: the
+    # change is the policy's against the log's own figures, the interval holds it, and the
+    # verdict judges that interval (not "not known")
+    versus = steady["versus"]["logged"]
+    policy_mean = steady["policy"]["mean_abs"]
+    assert versus["mean_abs_change_pct"] == pytest.approx(
+        percent_change(policy_mean, logged["mean_abs"]), rel=1e-5
+    )
+    change, ci = versus["mean_abs_change_pct"], versus["ci95"]["mean_abs_change_pct"]
+    assert all(lo <= c <= hi for (lo, hi), c in zip(ci, change, strict=True))
+    assert v["model_ci95"] == versus["ci95"]["mean_abs_change_pct"]
+    assert "not known" not in v["text"] and steady["interval_over"].endswith("coils")
     # a clone that plays exactly as the log did: fidelity 0, the verdict against the clone
     faithful = {**steady, "clone_fidelity": clone_fidelity(logged, logged)}
     assert faithful["clone_fidelity"]["mean_abs_change_pct"] == [0.0] * 4

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from flatness import schema
 from flatness.controllers.handover import AsExported, Handover
 from flatness.controllers.pi import PIParams
 from flatness.evaluation.ood import ood_check, ood_share, ood_verdict
@@ -268,6 +269,7 @@ def in_model(
     steady["origin"] = "logged states"  # from logged states at sample >= steady_start
     logged = bench.logged_behaviour(p.final_episodes, p.seed)
     logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
+    steady.setdefault("versus", {})["logged"] = versus_logged(bench, steady, tr)
     logged["ood"] = bench.logged_ood(p.final_episodes, p.seed)
     steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
     if clone is not None:
@@ -276,6 +278,25 @@ def in_model(
         steady, bench.pi_params is not None, ref
     )
     return steady, tr
+
+
+def versus_logged(bench: Testbed, steady: dict[str, Any], traces: dict[str, Any]) -> dict:
+    """The policy in the model against the logged behaviour over the same windows: % change
+    of mean and STD of |flatness - target| per state, with paired bootstrap 95 % intervals
+    over the coils the windows lie on (each episode paired with the log's own window from its
+    start; a mill's own data's baseline where its behaviour clone is not faithful)."""
+    p = bench.params
+    logged, coils = bench.logged_errors(p.final_episodes, p.seed)
+    target = torch.tensor(bench.target if bench.target is not None else schema.DEFAULT_TARGET)
+    policy = (traces["policy_flatness"] - target).abs()
+    stats = {"policy": flatness_stats_of(policy), "logged": flatness_stats_of(logged)}
+    return _against(stats, {"policy": policy, "logged": logged}, "logged", 2000, p.seed, coils)
+
+
+def flatness_stats_of(err: torch.Tensor) -> dict[str, list[float]]:
+    """Mean and STD per state of |flatness - target| samples ``[..., 4]``."""
+    flat = err.reshape(-1, err.shape[-1])
+    return {"mean_abs": flat.mean(0).tolist(), "std_abs": flat.std(0).tolist()}
 
 
 def on_plant(

@@ -128,12 +128,18 @@ class Testbed:
         what the model's intervals resample (episodes of one coil are not independent)."""
         return self.test["coil_id"][self.steady_rows[env.drawn.cpu()]]
 
+    def logged_errors(self, episodes: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The logged |flatness - target| over the same windows as the steady PNNEnv
+        episodes of ``seed`` (``[episodes, steady_horizon, 4]``, aligned with their
+        rollouts' next flatness) and the test coil each window lies on."""
+        rows, target = self.logged_rows(episodes, seed)
+        flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()
+        return (flat - target).abs(), self.test["coil_id"][rows[:, 0]]
+
     def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
         """Mean and STD of the logged |flatness - target| over the same windows as the
         steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""
-        rows, target = self.logged_rows(episodes, seed)
-        flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()
-        err = (flat - target).abs().reshape(-1, schema.N_FLATNESS)
+        err = self.logged_errors(episodes, seed)[0].reshape(-1, schema.N_FLATNESS)
         return {
             "mean_abs": err.mean(0).tolist(),
             "std_abs": err.std(0).tolist(),

@@ -92,13 +92,13 @@ def run_verdict(
         versus = {**clone, "ood_warning": steady.get("ood_warning")}
         out = verdict(ident, versus, settings.eval.verdict, "the mill's controller (its clone)")
         reference = "clone"
-    elif generic_pi(final):  # no clone, or no faithful one: the logged behaviour, no interval
+    elif generic_pi(final):  # no clone, or no faithful one: the logged behaviour
         reference = "logged"
-        logged = steady["baselines"]["logged"]["mean_abs"]
-        versus = {
-            "mean_abs_change_pct": percent_change(steady["policy"]["mean_abs"], logged),
-            "ood_warning": steady.get("ood_warning"),
-        }
+        against = (steady.get("versus") or {}).get("logged")  # with its interval over coils
+        if against is None:  # a summary from before the interval
+            logged = steady["baselines"]["logged"]["mean_abs"]
+            against = {"mean_abs_change_pct": percent_change(steady["policy"]["mean_abs"], logged)}
+        versus = {**against, "ood_warning": steady.get("ood_warning")}
         note = fidelity_note(steady.get("clone_fidelity"))
         out = verdict(ident, versus, settings.eval.verdict, "the mill's logged behaviour", note)
     else:
