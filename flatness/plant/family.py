@@ -141,6 +141,12 @@ class FamilyParams(Params):
                 raise self.error(key, name, "must hold 1 inside [0.5, 2] (near the truth)")
 
 
+def log_uniform(rng: np.random.Generator, bounds: list[float], size: int | None = None):
+    """A factor drawn log-uniformly from ``bounds`` (``[low, high]``: x0.5 and x2 alike)."""
+    lo, hi = bounds
+    return np.exp(rng.uniform(math.log(lo), math.log(hi), size))
+
+
 def family_key(family: Mapping[str, Any] | None) -> dict[str, Any] | None:
     """What of the ``data.family.*`` config decides the mill, for the dataset's cache key:
     None for the nominal mill (``seed`` null), the ``factory`` part without the
@@ -165,8 +171,7 @@ def draw_mill(
     rng = np.random.default_rng([family.seed, 0x6D696C6C])  # "mill": its own stream
 
     def factor(name: str, size: int | None = None):
-        lo, hi = getattr(family, name)
-        return np.exp(rng.uniform(math.log(lo), math.log(hi), size))
+        return log_uniform(rng, getattr(family, name), size)
 
     drawn: dict[str, Any] = {"seed": family.seed}
     changes: dict[str, Any] = {}
@@ -201,7 +206,7 @@ def draw_mill(
         float(rng.uniform(*family.width_high_mm)),
     ]
     lo, hi = family.dither_frac
-    dither = float(np.exp(rng.uniform(math.log(lo), math.log(hi))))
+    dither = float(log_uniform(rng, [lo, hi]))
     k = float(factor("operator_rate"))
     pi_changes = {"dither_frac": dither, "operator_rate_per_s": controller.operator_rate_per_s * k}
     drawn.update(operator_rate_factor=round(k, 4), dither_frac=round(dither, 6))
@@ -227,8 +232,7 @@ def _commissioned(
     rng = np.random.default_rng([family.seed, 0x636F6D6D])  # "comm": the commissioning's
 
     def factor(name: str, size: int | None = None):
-        lo, hi = getattr(family, name)
-        return np.exp(rng.uniform(math.log(lo), math.log(hi), size))
+        return log_uniform(rng, getattr(family, name), size)
 
     changes: dict[str, Any] = {}
     for name in EFFICIENCIES:  # the whole true matrix, couplings too (the loops use theirs)
