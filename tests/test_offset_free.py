@@ -37,7 +37,7 @@ from flatness.evaluation.ranking import (
     steady_scores,
 )
 from flatness.models.dynamics import evaluation_model, model_lines, read_model_config
-from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
+from flatness.models.offset_free import COILS, OffsetFreeParams, fit_offset_free
 from flatness.objectives.fqe import FQEParams, discounted_returns, fit_fqe
 from flatness.plant.mill import MillParams, legendre_basis
 from flatness.schema import ConfigError
@@ -121,6 +121,57 @@ def test_the_elites_are_the_members_most_likely_on_the_validation_coils(small):
     best = set(torch.argsort(nll_on(s_val))[: params.num_elites].tolist())
     assert set(model.elites.tolist()) == best == set(log["elites"])
     assert log["val_nll_per_member"] == pytest.approx(nll_on(s_val).tolist(), rel=1e-4)
+
+
+def test_a_half_of_the_train_coils_is_fitted_on_those_coils_alone(small):
+    """``coils=even`` and ``coils=odd`` fit on every other train coil: corrupting the odd
+    coils leaves the even half's model as it was and changes the odd half's; the halves
+    together are the train coils, and neither holds a coil of the other."""
+    from flatness.models.offset_free import half_of, other_half
+
+    _, td, meta, _, _, _ = small
+    train, val = split_view(td, meta, "train").clone(), split_view(td, meta, "val")
+    ids = torch.unique(train["coil_id"].reshape(-1))
+    even, odd = half_of(ids, "even"), half_of(ids, "odd")
+    assert not (even & odd).any() and (even | odd).all() and half_of(ids, "all").all()
+    assert other_half("odd") == "even" and other_half("even") == "odd"
+    assert other_half("all") == "all"
+    fits = {c: fit_offset_free(train, val, meta, OffsetFreeParams(coils=c))[0] for c in COILS}
+    bad = torch.isin(train["coil_id"].reshape(-1), ids[odd])
+    corrupted = train.clone()
+    corrupted["next", "observation"][bad] *= 1.5
+    again = {c: fit_offset_free(corrupted, val, meta, OffsetFreeParams(coils=c)) for c in COILS}
+    assert torch.equal(again["even"][0].B, fits["even"].B)
+    assert torch.equal(again["even"][0].gain, fits["even"].gain)
+    assert not torch.allclose(again["odd"][0].B, fits["odd"].B)
+    assert not torch.allclose(again["all"][0].B, fits["all"].B)
+    assert again["even"][1]["train_coils"] + again["odd"][1]["train_coils"] == len(ids)
+    with pytest.raises(ValueError, match="coils=odd leaves 1 of the 3 train coils"):
+        few = train[torch.isin(train["coil_id"].reshape(-1), ids[:3])]
+        fit_offset_free(few, val, meta, OffsetFreeParams(coils="odd"))
+
+
+def test_the_mpc_is_designed_on_the_half_its_judge_does_not_see(small):
+    """With the run's model (the judge) on the odd train coils, the learned MPC's model is
+    fitted on the even ones; with all coils both see all."""
+    from flatness.controllers.mpc import MPCParams, design_mpc
+    from flatness.models.offset_free import OffsetFreeEnsemble
+
+    from omegaconf import OmegaConf
+
+    cfg, td, meta, _, _, info = small
+    plain = OmegaConf.to_container(cfg.model, resolve=True)
+    plain["offset_free"].update(lags=4, ar_order=3)  # within the fixture's 8 frames
+    seen = {}
+    for judge in ("odd", "all"):
+        plain["offset_free"]["coils"] = judge
+        design = design_mpc(
+            MPCParams(), read_model_config(plain), info["dataset"], td, meta, seed=0,
+            cache_dir=cfg.paths.cache_dir, flatness_limit=cfg.data.validation.flatness_limit,
+        )
+        fitted, _ = OffsetFreeEnsemble.load(f"{design.model_entry}/model.pt")
+        seen[judge] = fitted.params.coils
+    assert seen == {"odd": "even", "all": "all"}
 
 
 def test_model_entry_identifiability_and_quality(small):

@@ -37,10 +37,12 @@ not, and the plant finds it worse than the PI in any state), the false no-go cou
 tool says do not deploy on a mill where the plant finds the controller at least 10 % better
 than the PI in every state), the coverage (over mills and states, the share where the
 model's 95 % interval of the change it judged holds the plant's change against the PI) and
-how much of the controller's gain the integral controller tuned from the log already gets
-on the plant. The last line per path, for scripts:
+the margin (how far above the upper end of the model's 95 % interval the plant's change lay,
+in the 95th percentile of the states: on the tuning mills, what ``eval.verdict.margin_pct``
+is set from) and how much of the controller's gain the integral controller tuned from the
+log already gets on the plant. The last line per path, for scripts:
 ``mills=<K> path=<p> win_every_state=<n> gap_half=<n> false_go=<n> false_no_go=<n>
-coverage=<x>``.
+coverage=<x> margin=<points>``.
 
 Seeds below 1000 are for tuning the pipeline, 1000 and up for scoring it
 (``flatness.plant.family.SCORED_FROM``): report figures of seeds >= 1000 only.
@@ -50,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import statistics
@@ -64,6 +67,7 @@ from flatness.evaluation.verdict import VerdictParams, verdict
 
 WIN = -10.0  # [%] a win: at least 10 % better than the PI in every state
 GAP = 0.5  # a good controller closes at least half of the PI -> oracle gap in every state
+COVER = 0.95  # the share of states the verdict's margin is to cover (margin)
 PATHS = ("simulator", "historian")
 CONTROLLERS = ("factory", "commissioned")
 # what makes the simulated log: not passed on to the user's path, which knows only the file
@@ -129,9 +133,26 @@ def coverage(rows: list[dict[str, Any]]) -> tuple[int, int]:
     return held, total
 
 
+def margin(rows: list[dict[str, Any]], share: float = COVER) -> float | None:
+    """How far the plant's change may lie above the upper end of the model's 95 % interval,
+    over the rows' states with an interval: the smallest ``m >= 0`` such that at least
+    ``share`` of them have ``plant <= upper + m`` (the verdict's ``eval.verdict.margin_pct``
+    is set from the tuning mills' figure); None without intervals."""
+    excess = sorted(
+        c - hi
+        for r in rows
+        for (_, hi), c in zip(r["interval"] or [], r["change"], strict=False)
+    )
+    if not excess:
+        return None
+    k = max(0, math.ceil(share * len(excess)) - 1)  # the share-th of them, from below
+    return max(0.0, excess[k])
+
+
 def tally(rows: list[dict[str, Any]], path: str = "simulator") -> dict[str, Any]:
     """The counts the last line reports."""
     held, total = coverage(rows)
+    m = margin(rows)
     return {
         "mills": len(rows),
         "path": path,
@@ -140,6 +161,7 @@ def tally(rows: list[dict[str, Any]], path: str = "simulator") -> dict[str, Any]
         "false_go": sum(r["false_go"] for r in rows),
         "false_no_go": sum(r["false_no_go"] for r in rows),
         "coverage": f"{held / total:.2f}" if total else "-",
+        "margin": "-" if m is None else f"{m:.1f}",
     }
 
 

@@ -70,7 +70,7 @@ from flatness.data.limits import logged_range, operating_limits
 from flatness.data.mdp import PREVIOUS
 from flatness.models.dynamics import ModelSettings, evaluation_model
 from flatness.models.networks import physical_policy
-from flatness.models.offset_free import input_series
+from flatness.models.offset_free import input_series, other_half
 from flatness.params import Params
 from flatness.schema import ConfigError
 
@@ -382,9 +382,12 @@ def design_mpc(
     loaded): the offset-free model of ``model.offset_free`` on the train coils (bootstrap
     seeded by ``seed``; fitted or found under ``cache_dir``), the Table 1 bounds, the log's
     rate limit (operating limits at ``flatness_limit``) and, with ``bounds=logged``, its
-    setpoint range."""
+    setpoint range. Where the run's model (its judge) is fitted on one half of the train
+    coils (``model.offset_free.coils``), the design's model is fitted on the other."""
     t0 = time.perf_counter()
-    of = dataclasses.replace(model.offset_free, seed=seed)
+    of = dataclasses.replace(
+        model.offset_free, seed=seed, coils=other_half(model.offset_free.coils)
+    )
     settings = dataclasses.replace(model, name="offset_free", offset_free=of)
     fitted, _, info = evaluation_model(path, settings, cache_dir, verbose=False, loaded=(td, meta))
     bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
@@ -398,7 +401,7 @@ def design_mpc(
     seconds = time.perf_counter() - t0
     if progress:
         print(
-            f"learned MPC: the offset-free model of the train coils (seed {seed}, "
+            f"learned MPC: the offset-free model of the train coils ({of.coils}; seed {seed}, "
             f"{info['entry']}), horizon {params.horizon}, designed in {seconds:.1f} s"
         )
     return DesignedMPC(net, low, high, str(info["entry"]), seconds)

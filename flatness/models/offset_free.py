@@ -31,6 +31,12 @@ member on a bootstrap resample of the train coils costs a weighted sum of Grams.
 (blocks: the samples of a coil are not independent), the ``num_elites`` with the lowest
 one-step NLL on the validation coils used for prediction, as the PNN.
 
+**Halves** (``coils``): ``even`` or ``odd`` fits on every other train coil in the log's order
+(the first, third, ... or the second, fourth, ...), so that both halves span the whole period
+the log covers. A controller designed on one half and judged by a model of the other
+(:func:`other_half`; the learned MPC's design does so, :func:`flatness.controllers.mpc.
+design_mpc`) is not judged by the model whose errors it was optimised against.
+
 **Identifiability** (:func:`identifiability`): how much of each actuator's moves the feedback
 does not explain (the independent excitation: dither, operator moves, schedules), and how
 well each gain is determined (its spread across the members). A gain with little independent
@@ -77,6 +83,7 @@ class OffsetFreeParams(Params):
     num_elites: int = 5
     bootstrap: bool = True  # each member on a resample of whole train coils
     seed: int = 0
+    coils: str = "all"  # the train coils fitted: all, or one half (even, odd; other_half)
 
     @property
     def context(self) -> int:
@@ -98,6 +105,26 @@ class OffsetFreeParams(Params):
             raise self.error(key, "num_elites", f"must be <= ensemble_size={self.ensemble_size}")
         if self.ridge < 0:
             raise self.error(key, "ridge", "must be >= 0")
+        if self.coils not in COILS:
+            raise self.error(key, "coils", f"must be one of {COILS}")
+
+
+COILS = ("all", "even", "odd")  # OffsetFreeParams.coils
+
+
+def other_half(coils: str) -> str:
+    """The train coils a controller is designed on when a model of ``coils`` judges it: the
+    other half, or all of them where the judge sees all (``OffsetFreeParams.coils``)."""
+    return {"all": "all", "even": "odd", "odd": "even"}[coils]
+
+
+def half_of(ids: torch.Tensor, coils: str) -> torch.Tensor:
+    """Which of the sorted coil ids ``ids`` the half ``coils`` holds (a bool mask)."""
+    keep = torch.ones(len(ids), dtype=torch.bool)
+    if coils != "all":
+        keep[:] = False
+        keep[(0 if coils == "even" else 1) :: 2] = True
+    return keep
 
 
 def input_series(frames: torch.Tensor, actual: bool) -> torch.Tensor:
@@ -333,11 +360,27 @@ def fit_actuators(part, actual: bool, meta: dict[str, Any]) -> tuple[torch.Tenso
     return gain.clamp(0.0, 1.0).float(), moved.abs().max(0).values.float()
 
 
+def train_half(train, coils: str):
+    """The rows of the train coils in the half ``coils`` (``OffsetFreeParams.coils``)."""
+    if coils == "all":
+        return train
+    coil = train["coil_id"].reshape(-1)
+    ids = torch.unique(coil)
+    keep = half_of(ids, coils)
+    if int(keep.sum()) < 2:
+        raise ValueError(
+            f"model.offset_free.coils={coils} leaves {int(keep.sum())} of the {len(ids)} "
+            "train coils to fit (at least 2 needed); use coils=all or more coils"
+        )
+    return train[torch.isin(coil, ids[keep])]
+
+
 def fit_offset_free(
     train, val, meta: dict[str, Any], params: OffsetFreeParams
 ) -> tuple[OffsetFreeEnsemble, dict[str, Any]]:
     """Fit the ensemble on the ``train`` slice, elites on ``val`` (history-MDP slices)."""
     t0 = time.perf_counter()
+    train = train_half(train, params.coils)
     frame = len(meta["mdp"]["frame"])
     actual = any(n.endswith(schema.ACTUAL_SUFFIX) for n in meta["mdp"]["frame"])
     s_train, s_val = series(train, meta, actual), series(val, meta, actual)
@@ -368,6 +411,7 @@ def fit_offset_free(
     log = {
         "seconds": time.perf_counter() - t0,
         "train_coils": len(grams),
+        "coils": params.coils,
         "train_transitions": int(counts.sum()),
         "val_transitions": int(val_count),
         "val_nll_per_member": nll,

@@ -9,3 +9,8 @@ defaults:
 
 mdp:
   history: 28           # model.offset_free.lags + ar_order: what the MPC's observer reads
+
+model:
+  offset_free:
+    coils: odd          # the judge: a model of every other train coil; the MPC is designed on
+                        # the others (docs/evaluation.md, "A judge that is not the designer")

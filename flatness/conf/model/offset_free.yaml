@@ -18,3 +18,5 @@ offset_free:
   num_elites: 5
   bootstrap: true
   seed: 0
+  coils: all        # the train coils fitted: all, or a half (even, odd); a designed controller
+                     # is designed on the other half (docs/evaluation.md, "A judge that is not the designer")
