@@ -40,7 +40,8 @@ def test_the_counts_on_known_cases():
     rows = [
         # a win in every state, half the gap everywhere, recommended: the good case
         bench_mills.mill_row(summary([-30, -40, -10, -50], [0.6, 0.7, 0.5, 0.8], [-20] * 4)),
-        # recommended, yet the plant finds it worse in one state: a false go
+        # recommended (detuned: its intervals end within the verdict's margin of zero), yet the
+        # plant finds it worse in one state: a false go
         bench_mills.mill_row(summary([-30, -40, +0.5, -50], [0.6, 0.7, -0.1, 0.8], [-5] * 4)),
         # the model sees a loss in one state: not recommended, so no false go
         bench_mills.mill_row(summary([+5, -40, -30, -50], [-0.1, 0.7, 0.5, 0.8], [1, -5, -5, -5])),
@@ -61,7 +62,7 @@ def test_the_counts_on_known_cases():
         ),
     ]
     assert [r["recommendation"] for r in rows] == (
-        ["recommend", "recommend", "do not deploy", "do not deploy", "recommend"]
+        ["recommend", "recommend with detuning", "do not deploy", "do not deploy", "recommend"]
         + ["recommend with detuning", "do not deploy"]
     )
     assert [r["false_go"] for r in rows] == [False, True, False, False, False, True, False]
@@ -70,8 +71,17 @@ def test_the_counts_on_known_cases():
     assert bench_mills.coverage(rows) == (0, 28)
     assert bench_mills.tally(rows) == {
         "mills": 7, "path": "simulator", "win_every_state": 1, "gap_half": 1, "false_go": 2,
-        "false_no_go": 0, "coverage": "0.00",
+        "false_no_go": 0, "coverage": "0.00", "margin": "26.0",
     }  # fmt: skip
+    # the margin: the 95th percentile of plant - upper end over the states (here the 27th of
+    # 28 from below: the second largest, 26 on the fourth and the seventh mill alike)
+    assert bench_mills.margin(rows) == 26.0
+    # on 20 states of excess 0, 1, ..., 19 the 19th from below; where every interval holds
+    # the plant's change with room to spare, none
+    known = [{"interval": [[-10.0, -5.0 - e]], "change": [-5.0]} for e in range(20)]
+    assert bench_mills.margin(known) == 18.0
+    assert bench_mills.margin([{"interval": [[-9.0, -1.0]] * 4, "change": [-5.0] * 4}]) == 0.0
+    assert bench_mills.margin([{"interval": None, "change": [-5.0] * 4}]) is None
     # the plant finds it >= 10 % better in every state, the tool says do not deploy: a false
     # no-go; just short of 10 % in a state it is none
     for plant, expected in (([-30, -40, -10, -50], True), ([-30, -40, -9.9, -50], False)):

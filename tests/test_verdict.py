@@ -44,7 +44,7 @@ def steady(change=(-40.0, -50.0, -45.0, -30.0), upper=None, ood=None):
     }
 
 
-P = VerdictParams()
+P = VerdictParams(margin_pct=0.0)  # the rules at zero margin; the margin has its own test
 
 
 def test_a_determined_log_and_a_clear_win_is_recommended_without_a_plan():
@@ -79,6 +79,23 @@ def test_a_loosely_determined_gain_or_an_interval_at_zero_means_detuning():
     assert any("--max-rate <half the logged rates>" in line for line in verdict_lines(v))
     v["detune_max_rate"] = [10.0, 1.175, 2.575, 0.00505]
     assert any("--max-rate 10 1.175 2.575 0.00505" in line for line in verdict_lines(v))
+
+
+def test_an_interval_must_end_the_margin_below_zero_for_a_sure_gain():
+    """``margin_pct``: the model's own error on the tuning mills. An interval ending 4 points
+    below zero is sure under a 3-point margin and not under a 5-point one; at exactly the
+    margin it is not sure either. The margin is a number of points, never negative."""
+    upper = [-30, -4.0, -40, -20]
+    for margin, sure in ((3.0, True), (4.0, False), (5.0, False)):
+        v = verdict(ident([0.05] * 4), steady(upper=upper), VerdictParams(margin_pct=margin))
+        assert (v["verdict"] == "recommend") is sure, (margin, v["text"])
+        if not sure:
+            assert f"less than {margin:g} points (the model's error) below zero in state 2" in (
+                v["reason"]
+            )
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="margin_pct"):
+            VerdictParams.from_dict({"margin_pct": bad}, "eval.verdict")
 
 
 def test_the_model_finding_no_gain_in_one_state_or_leaving_the_data_means_do_not_deploy():

@@ -50,6 +50,7 @@ from flatness.params import Params
 
 VERDICTS = ("recommend", "recommend with detuning", "do not deploy")
 DETUNE_RATE = 0.5  # a detuned start's rate limit, a share of the logged one
+MARGIN_PCT = 9.2  # VerdictParams.margin_pct's default: set on the tuning mills (docs/results.md)
 
 
 @dataclass
@@ -61,6 +62,10 @@ class VerdictParams(Params):
     detune_gain_spread: float = 0.25  # above this: identified loosely, start detuned
     plan_gain_spread: float = 0.1  # what the logging plan aims the spread at
     plan_dither_frac: float = 0.01  # the largest dither the plan proposes / the range
+    # [points] how far below zero a state's 95 % interval must end for a sure gain: the model's
+    # own error, how far above that end the plant's change lay in the 95th percentile of the
+    # tuning mills' states (benchmarks/studies/bench_mills.py; docs/results.md)
+    margin_pct: float = MARGIN_PCT
 
     def check_values(self, key: str) -> None:
         names = ("plan_gain_spread", "detune_gain_spread", "verdict_gain_spread")
@@ -71,6 +76,8 @@ class VerdictParams(Params):
             )
         if not 0 < self.plan_dither_frac < 1:
             raise self.error(key, "plan_dither_frac", "is a share of the range: in (0, 1)")
+        if not (math.isfinite(self.margin_pct) and self.margin_pct >= 0):
+            raise self.error(key, "margin_pct", "is a number of points >= 0")
 
 
 def _spread(ident: dict[str, Any], j: int) -> float:
@@ -126,7 +133,7 @@ def _kind(
     ci = (steady.get("ci95") or {}).get("mean_abs_change_pct")
     # no interval (a mill's own data without its behaviour clone): no state is sure
     upper = [float(hi) for _, hi in ci] if ci else [math.inf] * len(change)
-    unsure = [i for i, hi in enumerate(upper) if hi >= 0 and i not in worse]
+    unsure = [i for i, hi in enumerate(upper) if hi >= -params.margin_pct and i not in worse]
     states = lambda idx: ", ".join(str(i + 1) for i in idx)  # noqa: E731
     if ident is None:
         return "do not deploy", "no identifiability figure (model=offset_free gives it)", []
@@ -158,7 +165,12 @@ def _kind(
         for j in loose
     ]
     if unsure:
-        what = "reaches zero" if ci else "is not known (the logged behaviour has no interval)"
+        if not ci:
+            what = "is not known (the logged behaviour has no interval)"
+        elif params.margin_pct > 0:
+            what = f"ends less than {params.margin_pct:g} points (the model's error) below zero"
+        else:
+            what = "reaches zero"
         parts.append(f"the model's interval {what} in state {states(unsure)}")
     if parts:
         return "recommend with detuning", "; ".join(parts), []
