@@ -7,10 +7,12 @@ model's steady-rolling verdict on the controller (its change of mean |flatness -
 against the PI per state, its 95 % interval and the out-of-data warning). It answers one of
 
 * ``recommend``: every gain determined, the controller better than the PI in every state in
-  the model, with intervals clear of zero, and its rollouts where the data is;
+  the model, with intervals ending at least ``eval.verdict.margin_pct`` below zero (the
+  model's own error on the tuning mills: a bootstrap interval over coils does not hold it),
+  and its rollouts where the data is;
 * ``recommend with detuning``: the same, but a gain only loosely determined (its spread
-  above ``eval.verdict.detune_gain_spread``) or an interval of the model's change reaching
-  zero: start with the exported controller's rate limit at :data:`DETUNE_RATE` of the logged
+  above ``eval.verdict.detune_gain_spread``) or an interval of the model's change ending
+  less than the margin below zero: start with the exported controller's rate limit at :data:`DETUNE_RATE` of the logged
   one (``flatness-export --max-rate``; ``detune_max_rate``) until the logging plan's coils
   are in. The learned MPC's move penalty is no such knob: its moves are rate-limited, and
   within a wide range of penalties its plant scores hardly move (docs/results.md, "The
