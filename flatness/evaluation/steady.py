@@ -78,20 +78,10 @@ def steady_comparison(
     """
     params = pi_params if pi_params is not None else PIParams()
     kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
-    windows, actions, target = {}, {}, None
-    for name, factory in kinds.items():
-        env = make_env(env_seed)
-        target = env_target(env)
-        warm = factory_pi(env, pi_seed, params, sample_period_s, bounds)
-        ctrl = None if factory is None else factory(env)
-        given = None if setpoints is None else (lambda env=env: setpoints(env))
-        if start == 0:  # no head end: the PI itself takes over from the given setpoints
-            warm, ctrl = None, warm if ctrl is None else ctrl
-        rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
-        if groups is not None and name == "pi":  # every controller's env draws the same
-            groups = torch.as_tensor(groups(env))
-        windows[name] = steady_window(rollout, start)
-        actions[name] = windows[name]["action"]
+    windows, target, groups = _windows(
+        make_env, kinds, start, horizon, (pi_seed, env_seed), params, sample_period_s,
+        bounds, setpoints, groups,
+    )  # fmt: skip
     err = {k: next_flatness(v) - target for k, v in windows.items()}
     stats = {k: flatness_stats(v, target) for k, v in windows.items()}
     for k, v in windows.items() if ood is not None else ():
@@ -115,15 +105,43 @@ def steady_comparison(
         result["gap_closed"] = gap_closed(
             stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], stats["oracle"]["mean_abs"]
         )
-    traces = {
-        f"{k}_flatness": next_flatness(v).clone()
-        for k, v in windows.items()
-        if k in ("policy", "pi")
-    }
-    traces.update({f"{k}_action": actions[k].clone() for k in ("policy", "pi")})
+    traces = {f"{k}_flatness": next_flatness(windows[k]).clone() for k in ("policy", "pi")}
+    traces.update({f"{k}_action": windows[k]["action"].clone() for k in ("policy", "pi")})
     # where the window starts, the same for every controller (at the handover)
     traces["initial_observation"] = windows["policy"]["observation"][:, 0].clone()
     return result, traces
+
+
+def _windows(
+    make_env: Any,
+    kinds: dict[str, Any],
+    start: int,
+    horizon: int,
+    seeds: tuple[int, int],
+    params: PIParams,
+    sample_period_s: float,
+    bounds: dict[str, tuple[float, float]] | None,
+    setpoints: Any,
+    groups: Any,
+) -> tuple[dict[str, TensorDictBase], torch.Tensor, torch.Tensor | None]:
+    """Each controller of ``kinds`` (name -> factory, None: the factory PI) rolled on a fresh
+    env of seed ``seeds[1]`` with the PI of seed ``seeds[0]`` on the head end: the steady
+    windows, the target, and the coils the episodes start on (``groups(env)``, or None)."""
+    pi_seed, env_seed = seeds
+    windows, target = {}, None
+    for name, factory in kinds.items():
+        env = make_env(env_seed)
+        target = env_target(env)
+        warm = factory_pi(env, pi_seed, params, sample_period_s, bounds)
+        ctrl = None if factory is None else factory(env)
+        given = None if setpoints is None else (lambda env=env: setpoints(env))
+        if start == 0:  # no head end: the PI itself takes over from the given setpoints
+            warm, ctrl = None, warm if ctrl is None else ctrl
+        rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
+        if groups is not None and name == "pi":  # every controller's env draws the same
+            groups = torch.as_tensor(groups(env))
+        windows[name] = steady_window(rollout, start)
+    return windows, target, groups
 
 
 def _against(
