@@ -154,10 +154,10 @@ def test_a_half_of_the_train_coils_is_fitted_on_those_coils_alone(small):
 def test_the_mpc_is_designed_on_the_half_its_judge_does_not_see(small):
     """With the run's model (the judge) on the odd train coils, the learned MPC's model is
     fitted on the even ones; with all coils both see all."""
+    from omegaconf import OmegaConf
+
     from flatness.controllers.mpc import MPCParams, design_mpc
     from flatness.models.offset_free import OffsetFreeEnsemble
-
-    from omegaconf import OmegaConf
 
     cfg, td, meta, _, _, info = small
     plain = OmegaConf.to_container(cfg.model, resolve=True)

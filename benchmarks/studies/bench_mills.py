@@ -64,12 +64,12 @@ from pathlib import Path
 from typing import Any
 
 from flatness.evaluation.verdict import VerdictParams, verdict
+from flatness.plant.family import CONTROLLERS
 
 WIN = -10.0  # [%] a win: at least 10 % better than the PI in every state
 GAP = 0.5  # a good controller closes at least half of the PI -> oracle gap in every state
 COVER = 0.95  # the share of states the verdict's margin is to cover (margin)
 PATHS = ("simulator", "historian")
-CONTROLLERS = ("factory", "commissioned")
 # what makes the simulated log: not passed on to the user's path, which knows only the file
 SIMULATOR_ONLY = ("data.",)
 PASSED_ON = ("data.validation.", "data.split.", "data.seed=")

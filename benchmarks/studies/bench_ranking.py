@@ -77,7 +77,7 @@ def main() -> None:
 
     from flatness.envs import MillEnv
     from flatness.evaluation import EvalParams, Evaluator, factory_pi
-    from flatness.evaluation.ood import ood_flagged, ood_reference, ood_share
+    from flatness.evaluation.ood import ood_flagged, ood_share
     from flatness.evaluation.ranking import (
         default_zoo,
         load_user_zoo,
@@ -141,7 +141,7 @@ def main() -> None:
         model, _, _ = evaluation_model(path, model_settings, settings.cache_dir, verbose=False)
         fit_s = time.perf_counter() - t0
         ev = Evaluator(model, td, meta, ep, pi_params, mill, request.data.get("coil_length", 0))
-        ref = ood_reference(td, meta, ev.logged_disagreement()["values"])
+        ref = ev.out_of_data_reference()
         t0 = time.perf_counter()
         scores[name] = steady_scores(
             lambda s, ev=ev: ev.pnn_env(args.episodes, s, steady=True),

@@ -16,7 +16,7 @@ from flatness.evaluation.rollout import (
     flatness_stats,
     next_flatness,
 )
-from flatness.evaluation.statistics import paired_bootstrap, percent_change
+from flatness.evaluation.statistics import N_BOOT, paired_bootstrap, percent_change
 from flatness.evaluation.testbed import Testbed
 
 
@@ -29,7 +29,7 @@ def compare_with_pi(
     pi_params: PIParams | None = None,
     sample_period_s: float = 0.2,
     bounds: dict[str, tuple[float, float]] | None = None,
-    n_boot: int = 2000,
+    n_boot: int = N_BOOT,
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """``policy`` and the factory PI on two fresh envs from ``make_env(seed)``.
 

@@ -69,14 +69,18 @@ def flatness_stats(rollout: TensorDictBase, target: torch.Tensor | None = None) 
     measures), and the mean return."""
     flat = next_flatness(rollout)
     target = torch.tensor(schema.DEFAULT_TARGET) if target is None else target
-    flat = (flat - target.to(flat)).abs()
-    flat = flat.reshape(-1, schema.N_FLATNESS)
     ret = rollout["next", "reward"].sum(-2).mean()
+    return {**error_stats((flat - target.to(flat)).abs()), "return": float(ret)}
+
+
+def error_stats(err: torch.Tensor) -> dict[str, Any]:
+    """Mean and std per state of |flatness - target| samples ``err`` (``[..., 4]``, over
+    every row and step), and the mean over all of them."""
+    flat = err.reshape(-1, schema.N_FLATNESS)
     return {
         "mean_abs": flat.mean(0).tolist(),
         "std_abs": flat.std(0).tolist(),
         "mean_abs_all": float(flat.mean()),
-        "return": float(ret),
     }
 
 

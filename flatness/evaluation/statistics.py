@@ -21,10 +21,13 @@ def percent_change(value: list[float], reference: list[float]) -> list[float]:
     ]
 
 
+N_BOOT = 2000  # bootstrap resamples of every interval of a comparison
+
+
 def paired_bootstrap(
     policy_abs: torch.Tensor,
     pi_abs: torch.Tensor,
-    n_boot: int = 2000,
+    n_boot: int = N_BOOT,
     seed: int = 0,
     level: float = 0.95,
     groups: torch.Tensor | None = None,

@@ -11,18 +11,18 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from flatness import schema
 from flatness.controllers.handover import AsExported, Handover
 from flatness.controllers.pi import PIParams
 from flatness.evaluation.ood import ood_check, ood_share, ood_verdict
 from flatness.evaluation.rollout import (
     closed_loop,
     env_target,
+    error_stats,
     factory_pi,
     flatness_stats,
     next_flatness,
 )
-from flatness.evaluation.statistics import gap_closed, paired_bootstrap, percent_change
+from flatness.evaluation.statistics import N_BOOT, gap_closed, paired_bootstrap, percent_change
 from flatness.evaluation.testbed import Testbed
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral, plant_baselines
 from flatness.objectives.fqe import FQEParams, fqe_scores
@@ -45,7 +45,7 @@ def steady_comparison(
     sample_period_s: float = 0.2,
     bounds: dict[str, tuple[float, float]] | None = None,
     baselines: dict[str, Any] | None = None,
-    n_boot: int = 2000,
+    n_boot: int = N_BOOT,
     setpoints: Any = None,
     versus: tuple[str, ...] = (),
     ood: Any = None,
@@ -285,10 +285,14 @@ def in_model(
     )
     steady["steps"] = [p.steady_start, p.steady_start + p.steady_horizon]
     steady["origin"] = "logged states"  # from logged states at sample >= steady_start
-    logged = bench.logged_behaviour(p.final_episodes, p.seed)
+    rows, target = bench.logged_rows(p.final_episodes, p.seed)  # the windows' own log
+    logged_err, coils = bench.logged_errors(rows, target)
+    logged = error_stats(logged_err)
     logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
-    steady.setdefault("versus", {})["logged"] = versus_logged(bench, steady, tr)
-    logged["ood"] = bench.logged_ood(p.final_episodes, p.seed)
+    steady.setdefault("versus", {})["logged"] = versus_logged(
+        (tr["policy_flatness"] - target).abs(), logged_err, coils, p.seed
+    )
+    logged["ood"] = bench.logged_ood(rows)
     steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
     if clone is not None:
         steady["clone_fidelity"] = clone_fidelity(steady["baselines"]["clone"], logged)
@@ -298,23 +302,16 @@ def in_model(
     return steady, tr
 
 
-def versus_logged(bench: Testbed, steady: dict[str, Any], traces: dict[str, Any]) -> dict:
-    """The policy in the model against the logged behaviour over the same windows: % change
-    of mean and STD of |flatness - target| per state, with paired bootstrap 95 % intervals
-    over the coils the windows lie on (each episode paired with the log's own window from its
-    start; a mill's own data's baseline where its behaviour clone is not faithful)."""
-    p = bench.params
-    logged, coils = bench.logged_errors(p.final_episodes, p.seed)
-    target = torch.tensor(bench.target if bench.target is not None else schema.DEFAULT_TARGET)
-    policy = (traces["policy_flatness"] - target).abs()
-    stats = {"policy": flatness_stats_of(policy), "logged": flatness_stats_of(logged)}
-    return _against(stats, {"policy": policy, "logged": logged}, "logged", 2000, p.seed, coils)
-
-
-def flatness_stats_of(err: torch.Tensor) -> dict[str, list[float]]:
-    """Mean and STD per state of |flatness - target| samples ``[..., 4]``."""
-    flat = err.reshape(-1, err.shape[-1])
-    return {"mean_abs": flat.mean(0).tolist(), "std_abs": flat.std(0).tolist()}
+def versus_logged(
+    policy: torch.Tensor, logged: torch.Tensor, coils: torch.Tensor, seed: int
+) -> dict[str, Any]:
+    """The policy in the model against the logged behaviour over the same windows (``policy``,
+    ``logged``: their |flatness - target| ``[episodes, steps, 4]``, each episode paired with
+    the log's own window from its start): % change of mean and STD per state, with paired
+    bootstrap 95 % intervals over the ``coils`` the windows lie on (a mill's own data's
+    baseline where its behaviour clone is not faithful)."""
+    stats = {"policy": error_stats(policy), "logged": error_stats(logged)}
+    return _against(stats, {"policy": policy, "logged": logged}, "logged", N_BOOT, seed, coils)
 
 
 def on_plant(

@@ -20,7 +20,7 @@ from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.evaluation.ood import logged_disagreement, ood_reference, ood_share
 from flatness.evaluation.protocols import EvalParams
-from flatness.evaluation.rollout import env_target
+from flatness.evaluation.rollout import env_target, error_stats
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
 
@@ -128,30 +128,25 @@ class Testbed:
         what the model's intervals resample (episodes of one coil are not independent)."""
         return self.test["coil_id"][self.steady_rows[env.drawn.cpu()]]
 
-    def logged_errors(self, episodes: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The logged |flatness - target| over the same windows as the steady PNNEnv
-        episodes of ``seed`` (``[episodes, steady_horizon, 4]``, aligned with their
-        rollouts' next flatness) and the test coil each window lies on."""
-        rows, target = self.logged_rows(episodes, seed)
+    def logged_errors(
+        self, rows: torch.Tensor, target: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The logged |flatness - target| over the windows ``rows`` (:meth:`logged_rows`:
+        ``[episodes, steady_horizon, 4]``, aligned with the episodes' rollouts' next
+        flatness) and the test coil each window lies on."""
         flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()
         return (flat - target).abs(), self.test["coil_id"][rows[:, 0]]
 
     def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
         """Mean and STD of the logged |flatness - target| over the same windows as the
         steady PNNEnv episodes of ``seed`` (the log's own controller, as it ran)."""
-        err = self.logged_errors(episodes, seed)[0].reshape(-1, schema.N_FLATNESS)
-        return {
-            "mean_abs": err.mean(0).tolist(),
-            "std_abs": err.std(0).tolist(),
-            "mean_abs_all": float(err.mean()),
-        }
+        return error_stats(self.logged_errors(*self.logged_rows(episodes, seed))[0])
 
-    def logged_ood(self, episodes: int, seed: int) -> dict[str, float]:
-        """The logged behaviour's share of steps outside the data over the same windows as
-        the steady PNNEnv episodes of ``seed`` (:func:`flatness.evaluation.ood.ood_share`):
-        one step of the model from each logged state with the setpoint logged there, the
-        logged setpoints' range and moves."""
-        rows, _ = self.logged_rows(episodes, seed)
+    def logged_ood(self, rows: torch.Tensor) -> dict[str, float]:
+        """The logged behaviour's share of steps outside the data over the windows ``rows``
+        (:meth:`logged_rows`; :func:`flatness.evaluation.ood.ood_share`): one step of the
+        model from each logged state with the setpoint logged there, the logged setpoints'
+        range and moves."""
         flat_rows = rows.reshape(-1)
         d = self.disagreement_at(flat_rows)["values"]
         obs = self.test["observation"][flat_rows].float()

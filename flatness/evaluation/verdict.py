@@ -12,11 +12,11 @@ against the PI per state, its 95 % interval and the out-of-data warning). It ans
   and its rollouts where the data is;
 * ``recommend with detuning``: the same, but a gain only loosely determined (its spread
   above ``eval.verdict.detune_gain_spread``) or an interval of the model's change ending
-  less than the margin below zero: start with the exported controller's rate limit at :data:`DETUNE_RATE` of the logged
-  one (``flatness-export --max-rate``; ``detune_max_rate``) until the logging plan's coils
-  are in. The learned MPC's move penalty is no such knob: its moves are rate-limited, and
-  within a wide range of penalties its plant scores hardly move (docs/results.md, "The
-  verdict on the family");
+  less than the margin below zero: start with the exported controller's rate limit at
+  :data:`DETUNE_RATE` of the logged one (``flatness-export --max-rate``; ``detune_max_rate``)
+  until the logging plan's coils are in. The learned MPC's move penalty is no such knob: its
+  moves are rate-limited, and within a wide range of penalties its plant scores hardly move
+  (docs/results.md, "The verdict on the family");
 * ``do not deploy``: the log does not identify an actuator's effect (its spread above
   ``eval.verdict.verdict_gain_spread``, or the actuator never moved), or the model finds
   the controller no better than the PI in some state, or its rollouts leave the data.
