@@ -166,8 +166,14 @@ def test_the_mpc_is_designed_on_the_half_its_judge_does_not_see(small):
     for judge in ("odd", "all"):
         plain["offset_free"]["coils"] = judge
         design = design_mpc(
-            MPCParams(), read_model_config(plain), info["dataset"], td, meta, seed=0,
-            cache_dir=cfg.paths.cache_dir, flatness_limit=cfg.data.validation.flatness_limit,
+            MPCParams(),
+            read_model_config(plain),
+            info["dataset"],
+            td,
+            meta,
+            seed=0,
+            cache_dir=cfg.paths.cache_dir,
+            flatness_limit=cfg.data.validation.flatness_limit,
         )
         fitted, _ = OffsetFreeEnsemble.load(f"{design.model_entry}/model.pt")
         seen[judge] = fitted.params.coils

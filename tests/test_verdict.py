@@ -90,8 +90,9 @@ def test_an_interval_must_end_the_margin_below_zero_for_a_sure_gain():
         v = verdict(ident([0.05] * 4), steady(upper=upper), VerdictParams(margin_pct=margin))
         assert (v["verdict"] == "recommend") is sure, (margin, v["text"])
         if not sure:
-            assert f"less than {margin:g} points (the model's error) below zero in state 2" in (
-                v["reason"]
+            assert (
+                f"less than {margin:g} points (the model's error) below zero in state 2"
+                in (v["reason"])
             )
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ConfigError, match="margin_pct"):

@@ -139,9 +139,7 @@ def margin(rows: list[dict[str, Any]], share: float = COVER) -> float | None:
     ``share`` of them have ``plant <= upper + m`` (the verdict's ``eval.verdict.margin_pct``
     is set from the tuning mills' figure); None without intervals."""
     excess = sorted(
-        c - hi
-        for r in rows
-        for (_, hi), c in zip(r["interval"] or [], r["change"], strict=False)
+        c - hi for r in rows for (_, hi), c in zip(r["interval"] or [], r["change"], strict=False)
     )
     if not excess:
         return None
