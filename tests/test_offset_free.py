@@ -5,6 +5,7 @@ from logged windows, the warning fires where the data ends, FQE matches the log.
 import numpy as np
 import pytest
 import torch
+from torch.distributions import MultivariateNormal
 from torchrl.envs.utils import check_env_specs
 
 from flatness import schema
@@ -114,13 +115,114 @@ def test_the_elites_are_the_members_most_likely_on_the_validation_coils(small):
         out = []
         for e in range(params.ensemble_size):
             b = (model.B[e].double() * scale.reshape(1, -1, 1)).reshape(-1, 4)
-            var = model.logvar[e].double().exp()
-            out.append(member_nll(gram, count, b, model.phi[e].double(), var, params))
+            chol = model.noise_chol[e].double()
+            sigma = chol @ chol.T
+            out.append(member_nll(gram, count, b, model.phi[e].double(), sigma, params))
         return torch.tensor(out)
 
     best = set(torch.argsort(nll_on(s_val))[: params.num_elites].tolist())
     assert set(model.elites.tolist()) == best == set(log["elites"])
     assert log["val_nll_per_member"] == pytest.approx(nll_on(s_val).tolist(), rel=1e-4)
+
+
+def _var_series(coils: int, length: int, seed: int):
+    """Open-loop data of a known plant: white input changes through a two-lag response,
+    and a disturbance change from a VAR(1) whose coupling runs one way (sensor 0 drives 1,
+    sensor 3 drives 2) with correlated innovations; ``seed`` draws the inputs and the
+    disturbance, the plant is always the same. ``(series, B [2, 4, 4], Φ, Σ)``."""
+    from flatness.models.offset_free import Series
+
+    plant = torch.Generator().manual_seed(0)
+    big_b = 0.3 * torch.randn(2, 4, 4, generator=plant, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(seed)
+    phi = torch.diag(torch.tensor([0.5, 0.3, -0.2, 0.4], dtype=torch.float64))
+    phi[1, 0], phi[2, 3] = 0.4, -0.35
+    root = torch.tensor(
+        [[1.0, 0, 0, 0], [0.6, 0.8, 0, 0], [0, 0.3, 0.9, 0], [0, 0, -0.5, 0.7]],
+        dtype=torch.float64,
+    )
+    sigma = root @ root.T
+    n = coils * length
+    du = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    eps = torch.randn(n, 4, generator=gen, dtype=torch.float64) @ root.T
+    dw = torch.zeros(n, 4, dtype=torch.float64)
+    step = torch.arange(length).repeat(coils)
+    for t in range(n):
+        dw[t] = eps[t] + (phi @ dw[t - 1] if step[t] > 0 else 0.0)
+    dy = dw.clone()
+    for k in (1, 2):
+        late = step >= k
+        dy[late] += du[late.nonzero().squeeze(-1) - k] @ big_b[k - 1]
+    coil = torch.arange(coils).repeat_interleave(length)
+    return Series(dy=dy, du=du, offsets=step, step=step, coil=coil), big_b, phi, sigma
+
+
+def test_the_vector_disturbance_model_recovers_a_coupled_disturbance():
+    """On open-loop data of a known plant whose disturbance is coupled across the sensors,
+    ``disturbance=vector`` recovers the response, the coupling ``Φ`` (predicted sensor,
+    predicting sensor: a transposed fit fails) and the innovations' covariance; its
+    likelihood equals the Gaussian NLL computed from the residuals directly, and on coils it
+    was not fitted on it is the more likely of the two disturbance models."""
+    from flatness.models.offset_free import coil_grams, disturbance_model, gls, member_nll
+
+    params = OffsetFreeParams(lags=3, delay=1, ar_order=1, skip_head=0, gls_iterations=3)
+    s, big_b, phi_true, sigma_true = _var_series(8, 1500, seed=0)
+    grams, counts = coil_grams(s, params)
+    gram, count = grams.sum(0), float(counts.sum())
+    b, phi, var = gls(gram, count, params)
+    assert torch.allclose(b.reshape(2, 4, 4), big_b, atol=0.05)
+    fits = {}
+    for kind in ("vector", "diagonal"):
+        p = OffsetFreeParams(**{**params.__dict__, "disturbance": kind})
+        fits[kind] = disturbance_model(gram, count, b, phi, var, p)
+    phi_v, sigma_v = fits["vector"]
+    assert torch.allclose(phi_v[0], phi_true, atol=0.05), phi_v[0]
+    assert torch.allclose(sigma_v, sigma_true, atol=0.08), sigma_v
+    phi_d, sigma_d = fits["diagonal"]
+    assert torch.equal(phi_d[0], torch.diag(phi[0])) and torch.equal(sigma_d, torch.diag(var))
+    # the likelihood against a brute-force one on held-out coils
+    held, *_ = _var_series(4, 1500, seed=1)
+    hgram, hcount = coil_grams(held, params)
+    hgram, hcount = hgram.sum(0), float(hcount.sum())
+    rows = (held.step >= 3).nonzero().squeeze(-1)  # fit_rows: lags - 1 + ar_order
+    x = torch.cat((held.du[rows - 1], held.du[rows - 2]), -1)
+    w = held.dy[rows] - x @ b
+    w_prev = held.dy[rows - 1] - torch.cat((held.du[rows - 2], held.du[rows - 3]), -1) @ b
+    zero = torch.zeros(4, dtype=torch.float64)
+    for phi_k, sigma_k in fits.values():
+        resid = w - w_prev @ phi_k[0].T
+        brute = float(-MultivariateNormal(zero, sigma_k).log_prob(resid).mean()) / 4
+        nll = member_nll(hgram, hcount, b, phi_k, sigma_k, params)
+        assert nll == pytest.approx(brute, rel=1e-6)
+    nll = {k: member_nll(hgram, hcount, b, *fits[k], params) for k in fits}
+    assert nll["vector"] < nll["diagonal"] - 0.02, nll
+
+
+def test_the_model_env_rolls_the_disturbance_it_was_given():
+    """With no input response, the env's TS1 rollout under held setpoints is the member's
+    disturbance model alone: the flatness changes' lag-one regression recovers ``Φ`` (not its
+    transpose) and their covariance ``Σ``."""
+    from flatness.models.offset_free import OffsetFreeEnsemble
+
+    _, _, phi, sigma = _var_series(1, 10, seed=0)
+    params = OffsetFreeParams(lags=3, delay=1, ar_order=1, ensemble_size=1, num_elites=1)
+    model = OffsetFreeEnsemble(params, False, 8)
+    model.phi[0, 0] = phi.float()
+    model.noise_chol[0] = torch.linalg.cholesky(sigma).float()
+    lo, hi = -torch.full((4,), 1e6), torch.full((4,), 1e6)
+    env = OffsetFreeEnv(model, torch.zeros(4, 8), (lo, hi), batch_size=256, horizon=400, seed=0)
+    td = env.reset()
+    ys = []
+    for _ in range(400):
+        td["action"] = torch.zeros(256, 4)
+        td = env.step(td)["next"]
+        ys.append(td["observation"][:, :4].double())
+    dy = torch.diff(torch.stack(ys, 1), dim=1)[:, 50:]
+    now, prev = dy[:, 1:].reshape(-1, 4), dy[:, :-1].reshape(-1, 4)
+    coef = torch.linalg.lstsq(prev, now).solution.T
+    assert torch.allclose(coef, phi, atol=0.03), coef
+    resid = now - prev @ coef.T
+    assert torch.allclose(resid.T @ resid / len(resid), sigma, atol=0.05)
 
 
 def test_a_half_of_the_train_coils_is_fitted_on_those_coils_alone(small):

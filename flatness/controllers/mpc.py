@@ -218,7 +218,7 @@ class LearnedMPC(nn.Module):
         self.horizon, self.sweeps = horizon, sweeps
         k, nl = n_members, lags - delay
         self.register_buffer("B", torch.zeros(k, nl, A, F))
-        self.register_buffer("phi", torch.zeros(k, ar_order, F))
+        self.register_buffer("phi", torch.zeros(k, ar_order, F, F))  # the model's Φ_j
         self.register_buffer("free", torch.zeros(k, horizon, max(lags - 1, 1), A, F))
         self.register_buffer("forced", torch.zeros(k, horizon, A, F))  # scaled by span
         self.register_buffer("hessian", torch.eye(A))
@@ -303,7 +303,7 @@ class LearnedMPC(nn.Module):
         hist = torch.stack(dw, 2) if dw else None  # [K, B, P, F], newest first
         for _ in range(self.horizon):
             if hist is not None:
-                new = (hist * self.phi.unsqueeze(1)).sum(2)
+                new = torch.einsum("kbpf,kpgf->kbg", hist, self.phi)
                 hist = torch.cat((new.unsqueeze(2), hist[:, :, :-1]), 2)
                 drift = drift + new
             cum.append(drift)

@@ -125,7 +125,7 @@ class OffsetFreeEnv(EnvBase):
         d = self.model.params.delay
         x = du[:, d:].reshape(len(du), -1)  # lags delay .. lags-1, flattened as in B_flat
         response = torch.matmul(x, self.B_flat)  # [K, B, 4]
-        dist = torch.einsum("kbpf,kpf->kbf", dw, self.model.phi)
+        dist = torch.einsum("kbpf,kpgf->kbg", dw, self.model.phi)
         return y + response + dist, response
 
     def _advance(self, rows, du_new, y_new, response):
@@ -185,9 +185,8 @@ class OffsetFreeEnv(EnvBase):
             y = centre
         else:
             k = self.member
-            sd = (0.5 * m.logvar[k]).exp()
             noise = torch.randn(centre.shape, generator=self.generator, device=self.device)
-            y = mean[k, self._rows] + sd * noise
+            y = mean[k, self._rows] + torch.einsum("bgf,bf->bg", m.noise_chol[k], noise)
         self._advance(None, du_new, y, response)
         parts = [y, action] + ([position] if position is not None else [])
         self.frame = torch.cat(parts, -1)

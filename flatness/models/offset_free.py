@@ -7,7 +7,7 @@ model that ranks like the plant"). This model is identified in *differences* and
 disturbance as an explicit state, estimated from the history (a disturbance observer):
 
     Δy(t+1) = Σ_{k=delay}^{lags-1} B_k Δu(t+1-k) + Δw(t+1)              (4 sensors)
-    Δw_i(t+1) = Σ_{j=1}^{ar_order} φ_{j,i} Δw_i(t+1-j) + ε_i,  ε_i ~ N(0, σ_i²)
+    Δw(t+1) = Σ_{j=1}^{ar_order} Φ_j Δw(t+1-j) + ε,  ε ~ N(0, Σ)
 
 ``y`` is the measured flatness, ``u`` the input series: the actual actuator positions where
 the log has them (then an actuator model ``a' = a + clip(g (s - a), ±r)``, fitted on the log,
@@ -16,9 +16,21 @@ disturbance change the inputs do not explain; any constant per-coil offset drops
 differences, so the model is offset-free. A model env keeps, per member, the recent ``Δw``
 it has observed (``Δy - B Δu`` along the history) and predicts the next from them.
 
+**The disturbance across the width** (``disturbance``): ``vector`` (the default) fits the
+disturbance change as one vector autoregression, ``Φ_j`` and ``Σ`` full ``4 × 4``: a sensor's
+disturbance is predicted from every sensor's past, and the innovations are correlated. On a
+stand the slow disturbance is a profile (the incoming strip's shape, the rolls' thermal
+crown), so the sensors' slow changes are correlated across the width although their one-step
+changes, the shapemeter's noise and vibration, are not; which share of the profile the
+actuators can reach depends on that shape. ``diagonal`` fits each sensor's disturbance on its
+own (``Φ_j`` and ``Σ`` diagonal): every direction of the profile then wanders alike, the
+directions no actuator reaches among them, and the model finds every controller's floor too
+high there (docs/results.md, "The user's path and the negatives").
+
 **Fitting** (closed-loop data). The regression is fitted by generalised least squares
 (Clarke's GLS: alternate ``B`` given the disturbance filter ``φ``, on filtered signals, and
-``φ`` given ``B``, on the implied disturbance), which whitens the coloured disturbance (mill
+``φ`` given ``B``, on the implied disturbance, per sensor; the vector disturbance model is
+then fitted on the disturbance that ``B`` implies), which whitens the coloured disturbance (mill
 vibration, drift) that a plain least-squares fit would otherwise explain with the feedback's
 moves. Two choices remove the two biases that closed-loop data has (measured on a known
 linear plant, docs/results-archive.md): lags below ``delay`` are left out (the shapemeter sees
@@ -84,6 +96,7 @@ class OffsetFreeParams(Params):
     bootstrap: bool = True  # each member on a resample of whole train coils
     seed: int = 0
     coils: str = "all"  # the train coils fitted: all, or one half (even, odd; other_half)
+    disturbance: str = "vector"  # vector: coupled across the sensors; diagonal: each alone
 
     @property
     def context(self) -> int:
@@ -107,9 +120,12 @@ class OffsetFreeParams(Params):
             raise self.error(key, "ridge", "must be >= 0")
         if self.coils not in COILS:
             raise self.error(key, "coils", f"must be one of {COILS}")
+        if self.disturbance not in DISTURBANCES:
+            raise self.error(key, "disturbance", f"must be one of {DISTURBANCES}")
 
 
 COILS = ("all", "even", "odd")  # OffsetFreeParams.coils
+DISTURBANCES = ("vector", "diagonal")  # OffsetFreeParams.disturbance
 
 
 def other_half(coils: str) -> str:
@@ -139,8 +155,10 @@ class OffsetFreeEnsemble(nn.Module):
     """The fitted members (buffers only: nothing here is trained by gradients).
 
     ``B`` ``[E, lags - delay, 4 actuators, 4 sensors]`` in I per physical input unit, ``phi``
-    ``[E, ar_order, 4]``, ``logvar`` ``[E, 4]``; the actuator model ``gain`` / ``rate``
-    ``[4]`` when ``actual`` (the input series is the actual positions).
+    ``[E, ar_order, 4 sensors predicted, 4 sensors predicting]`` (the disturbance
+    autoregression ``Φ_j``), ``noise_chol`` ``[E, 4, 4]`` (the lower Cholesky factor of the
+    innovations' covariance ``Σ``); the actuator model ``gain`` / ``rate`` ``[4]`` when
+    ``actual`` (the input series is the actual positions).
     """
 
     def __init__(self, params: OffsetFreeParams, actual: bool, frame: int) -> None:
@@ -148,8 +166,8 @@ class OffsetFreeEnsemble(nn.Module):
         self.params, self.actual, self.frame = params, bool(actual), int(frame)
         e, nl = params.ensemble_size, params.lags - params.delay
         self.register_buffer("B", torch.zeros(e, nl, A, F))
-        self.register_buffer("phi", torch.zeros(e, params.ar_order, F))
-        self.register_buffer("logvar", torch.zeros(e, F))
+        self.register_buffer("phi", torch.zeros(e, params.ar_order, F, F))
+        self.register_buffer("noise_chol", torch.zeros(e, F, F))
         self.register_buffer("gain", torch.ones(A))
         self.register_buffer("rate", torch.full((A,), math.inf))
         self.register_buffer("elites", torch.arange(params.num_elites))
@@ -157,6 +175,11 @@ class OffsetFreeEnsemble(nn.Module):
     @property
     def context(self) -> int:
         return self.params.context
+
+    @property
+    def noise_sd(self) -> torch.Tensor:
+        """Each member's one-step innovation standard deviation per sensor ``[E, 4]``."""
+        return self.noise_chol.square().sum(-1).sqrt()
 
     def inputs(self, frames: torch.Tensor) -> torch.Tensor:
         """The input series ``u`` of frames ``[..., frame]``: actual positions or setpoints
@@ -180,7 +203,7 @@ class OffsetFreeEnsemble(nn.Module):
             **{**asdict(self.params), "ensemble_size": len(members), "num_elites": len(members)}
         )
         out = OffsetFreeEnsemble(params, self.actual, self.frame)
-        for name in ("B", "phi", "logvar"):
+        for name in ("B", "phi", "noise_chol"):
             getattr(out, name).copy_(getattr(self, name)[members])
         out.gain.copy_(self.gain)
         out.rate.copy_(self.rate)
@@ -333,15 +356,53 @@ def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams):
     return b, phi, var.clamp_min(1e-12)
 
 
-def member_nll(gram: torch.Tensor, count: float, b, phi, var, params) -> float:
-    """Mean one-step Gaussian NLL per value of a member on rows whose Gram is ``gram``."""
-    lay, n = _Layout(params), len(gram)
-    total = 0.0
-    for i in range(F):
-        v = _residual_vector(lay, b[:, i], phi[:, i], i, n)
-        ms = float(v @ gram @ v) / max(count, 1.0)
-        total += 0.5 * (ms / float(var[i]) + math.log(float(var[i])) + LOG_2PI)
-    return total / F
+def _disturbance_forms(lay: _Layout, b: torch.Tensor, n: int) -> torch.Tensor:
+    """Coefficients over ``Z`` of the implied disturbance changes ``Δw(r - j) = Δy(r - j) -
+    X_j b``, ``[(ar_order + 1) * 4, n]``: shift ``j`` major, sensor minor."""
+    w = torch.zeros((lay.p + 1) * F, n, dtype=torch.float64)
+    for j in range(lay.p + 1):
+        for i in range(F):
+            w[j * F + i, lay.y(j, i)] = 1.0
+            w[j * F + i, lay.x(j)] = -b[:, i]
+    return w
+
+
+def disturbance_model(
+    gram: torch.Tensor, count: float, b, phi, var, params: OffsetFreeParams
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The disturbance autoregression ``Φ`` ``[P, 4, 4]`` (predicted sensor, predicting
+    sensor) and the innovations' covariance ``Σ`` ``[4, 4]`` of a member whose input
+    response is ``b`` (``OffsetFreeParams.disturbance``): ``diagonal`` takes the per-sensor
+    ``phi`` ``[P, 4]`` and ``var`` ``[4]`` of :func:`gls`; ``vector`` fits the vector
+    autoregression of the implied disturbance change by least squares."""
+    if params.disturbance == "diagonal":
+        return torch.diag_embed(phi), torch.diag(var)
+    lay = _Layout(params)
+    w = _disturbance_forms(lay, b, len(gram))
+    gw = w @ gram @ w.T
+    now, past = slice(0, F), slice(F, None)
+    if lay.p:
+        coef = _solve(gw[past, past], gw[past, now], params.ridge)  # [P*4 predicting, 4]
+    else:
+        coef = torch.zeros(0, F, dtype=torch.float64)
+    sigma = (gw[now, now] - gw[now, past] @ coef) / max(count, 1.0)
+    sigma = 0.5 * (sigma + sigma.T)
+    floor = 1e-12 * torch.eye(F, dtype=torch.float64)
+    return coef.reshape(lay.p, F, F).transpose(1, 2).contiguous(), sigma + floor
+
+
+def member_nll(gram: torch.Tensor, count: float, b, phi, sigma, params) -> float:
+    """Mean one-step Gaussian NLL per value of a member (input response ``b``, disturbance
+    autoregression ``phi`` ``[P, 4, 4]``, innovations' covariance ``sigma`` ``[4, 4]``) on
+    rows whose Gram is ``gram``."""
+    lay = _Layout(params)
+    w = _disturbance_forms(lay, b, len(gram))
+    residual = w[:F] - torch.einsum("jio,jon->in", phi, w[F:].reshape(lay.p, F, -1))
+    moment = residual @ gram @ residual.T / max(count, 1.0)
+    chol = torch.linalg.cholesky(sigma)
+    mahal = torch.cholesky_solve(moment, chol).diagonal().sum()
+    logdet = 2 * chol.diagonal().log().sum()
+    return float(0.5 * (mahal + logdet + F * LOG_2PI)) / F
 
 
 def fit_actuators(part, actual: bool, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -397,12 +458,14 @@ def fit_offset_free(
         pick = torch.randint(0, c, (c,), generator=gen) if params.bootstrap else torch.arange(c)
         weights = torch.bincount(pick, minlength=c).double()
         gram = (weights[:, None, None] * grams).sum(0)
-        b, phi, var = gls(gram, float((weights * counts).sum()), params)
-        nll.append(member_nll(val_gram, val_count, b, phi, var, params))
+        count = float((weights * counts).sum())
+        b, phi, var = gls(gram, count, params)
+        phi, sigma = disturbance_model(gram, count, b, phi, var, params)
+        nll.append(member_nll(val_gram, val_count, b, phi, sigma, params))
         unscaled = b.reshape(nl, A, F) / scale.reshape(1, A, 1)
         model.B[e] = unscaled.float()
         model.phi[e] = phi.float()
-        model.logvar[e] = var.log().float()
+        model.noise_chol[e] = torch.linalg.cholesky(sigma).float()
     nll_t = torch.tensor(nll)
     model.elites.copy_(torch.argsort(nll_t)[: params.num_elites].sort().values)
     gain, rate = fit_actuators(train, actual, meta)
@@ -417,6 +480,7 @@ def fit_offset_free(
         "val_nll_per_member": nll,
         "elites": model.elites.tolist(),
         "input": "actual positions" if actual else "setpoints in force",
+        "disturbance": params.disturbance,
     }
     return model.eval(), log
 
@@ -467,7 +531,7 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
     g = mean[main, cols]
     spread = gains[:, main, cols].std(0) if len(gains) > 1 else torch.zeros(A)
     rel = spread / g.abs().clamp_min(1e-30)
-    noise = (model.logvar[model.elites].double() / 2).exp().mean(0)  # [sensors]
+    noise = model.noise_sd[model.elites].double().mean(0)  # [sensors]
     snr = g.abs() * indep / noise[main].clamp_min(1e-30)
     return {
         "actuators": list(schema.ACTION_NAMES),

@@ -18,5 +18,7 @@ offset_free:
   num_elites: 5
   bootstrap: true
   seed: 0
+  disturbance: vector  # the disturbance change's autoregression across the sensors: vector
+                       # (coupled, correlated innovations) or diagonal (each sensor alone)
   coils: all        # the train coils fitted: all, or a half (even, odd); a designed controller
                      # is designed on the other half (docs/evaluation.md, "A judge that is not the designer")
