@@ -52,7 +52,7 @@ from flatness.params import Params
 
 VERDICTS = ("recommend", "recommend with detuning", "do not deploy")
 DETUNE_RATE = 0.5  # a detuned start's rate limit, a share of the logged one
-MARGIN_PCT = 9.2  # VerdictParams.margin_pct's default: set on the tuning mills (docs/results.md)
+MARGIN_PCT = 5.2  # VerdictParams.margin_pct's default: set on the tuning mills (docs/results.md)
 
 
 @dataclass
