@@ -225,6 +225,85 @@ def test_the_model_env_rolls_the_disturbance_it_was_given():
     assert torch.allclose(resid.T @ resid / len(resid), sigma, atol=0.05)
 
 
+def _replay_env(seed: int = 0, **kw):
+    """An env of a two-member model on setpoints (no actuator model) with random responses,
+    replaying 3 logged windows of 30 frames: ``(env, frames, rows)``."""
+    from flatness.models.offset_free import OffsetFreeEnsemble
+
+    params = OffsetFreeParams(lags=4, delay=1, ar_order=2, ensemble_size=2, num_elites=2)
+    model = OffsetFreeEnsemble(params, False, 8)
+    gen = torch.Generator().manual_seed(seed)
+    model.B.copy_(0.2 * torch.randn(model.B.shape, generator=gen))
+    model.phi.copy_(0.3 * torch.randn(model.phi.shape, generator=gen))
+    model.noise_chol.copy_(torch.eye(4).expand(2, 4, 4))
+    frames = torch.randn(3 * 40, 8, generator=gen)
+    starts = torch.tensor([10, 50, 90])
+    pool = torch.stack([frames[r - params.context + 1 : r + 1] for r in starts])
+    lo, hi = -torch.full((4,), 1e6), torch.full((4,), 1e6)
+    env = OffsetFreeEnv(
+        model, pool, (lo, hi), batch_size=3, horizon=25, draw="in_order", seed=seed,
+        replay=(frames, starts + 1), **kw,
+    )  # fmt: skip
+    return env, frames, starts
+
+
+def test_replaying_the_log_s_disturbance_reproduces_the_log_and_adds_only_the_response():
+    """On the log's own disturbance (``replay``), a controller that sets the logged setpoints
+    gets the logged flatness exactly, in either mode, whatever the members' disturbance
+    models; one that sets them plus a constant step gets the logged flatness plus the
+    member's step response to it (superposition, by brute force from ``B``)."""
+    for mode in ("ts1", "mean"):
+        env, frames, starts = _replay_env(mode=mode)
+        td = env.reset()
+        assert torch.equal(td["observation"], frames[starts])
+        for t in range(25):
+            td["action"] = frames[starts + 1 + t, 4:8]
+            td = env.step(td)["next"]
+            assert torch.allclose(td["observation"][:, :4], frames[starts + 1 + t, :4], atol=1e-5)
+    env, frames, starts = _replay_env(mode="ts1")
+    td = env.reset()
+    step = torch.tensor([0.0, 0.5, 0.0, -0.3])
+    b = env.model.B[env.member]  # [3, lags - delay, 4 actuators, 4 sensors]
+    for t in range(25):
+        td["action"] = frames[starts + 1 + t, 4:8] + step
+        td = env.step(td)["next"]
+        # the step is in force from the first frame on; a change reaches the shapemeter
+        # ``delay`` = 1 sample later: after t + 1 steps the response sums the first t lags
+        k = min(t, b.shape[1])
+        expected = frames[starts + 1 + t, :4] + torch.einsum("a,blaf->bf", step, b[:, :k])
+        assert torch.allclose(td["observation"][:, :4], expected, atol=1e-4), t
+    with pytest.raises(ConfigError, match="fewer than horizon"):
+        model = env.model
+        OffsetFreeEnv(model, env.pool, (env.low, env.high), batch_size=3, horizon=100,
+                      replay=(frames, starts + 1))  # fmt: skip
+
+
+def test_the_testbed_replays_each_episode_on_its_own_logged_window(small):
+    """The replay env's episodes are the steady episodes of the same seed, each on the log
+    after its own start: whatever a controller sets, its moves reach the shapemeter one
+    sample later, so the first replayed flatness is the one logged after the start (an
+    off-by-one in the logged rows breaks it); the episodes' windows are the logged ones."""
+    from flatness.evaluation.steady import replayed_errors
+
+    _, td, meta, model, _, _ = small
+    ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 16}, "eval")
+    bench = Evaluator(model, td, meta, ep, None, None)
+    rows, target = bench.logged_rows(16, ep.seed)
+    env = bench.replay_env(16, ep.seed)
+    start = env.reset()
+    other = bench.pnn_env(16, ep.seed, steady=True)
+    other.reset()
+    assert torch.equal(env.drawn, other.drawn) and torch.equal(env.member, other.member)
+    logged = bench.test["observation"][rows[:, 0]].float()
+    assert torch.allclose(start["observation"], logged)
+    far = Constant(bench.out_of_data_reference()["setpoint_low"])
+    err = replayed_errors(bench, far, target)
+    logged_err, _ = bench.logged_errors(rows, target)
+    assert err.shape == logged_err.shape
+    assert torch.allclose(err[:, 0], logged_err[:, 0], atol=1e-5)
+    assert not torch.allclose(err[:, 10:], logged_err[:, 10:], atol=1e-2)  # it did move
+
+
 def test_a_half_of_the_train_coils_is_fitted_on_those_coils_alone(small):
     """``coils=even`` and ``coils=odd`` fit on every other train coil: corrupting the odd
     coils leaves the even half's model as it was and changes the odd half's; the halves
@@ -437,12 +516,15 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
     from types import SimpleNamespace
 
     from flatness.evaluation.results import GENERIC_PI
+    from flatness.evaluation.rollout import error_stats
     from flatness.evaluation.statistics import percent_change
     from flatness.evaluation.steady import (
         CLONE_TOLERANCE_PCT,
+        REPLAYED,
         clone_fidelity,
         in_model,
         own_reference,
+        replayed_errors,
     )
     from flatness.training.summary import run_verdict
 
@@ -469,13 +551,16 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
     assert v["reference_note"] in v["text"]
     assert "mill's controller (its clone)" not in v["text"]
     # against the logged behaviour with an interval over the coils the windows lie on: the
-    # change is the policy's against the log's own figures, the interval holds it, and the
-    # verdict judges that interval (not "not known")
+    # change is the policy's on the log's own disturbance against the log's own figures, the
+    # interval holds it, and the verdict judges that interval (not "not known")
     versus = steady["versus"]["logged"]
-    policy_mean = steady["policy"]["mean_abs"]
+    assert versus["policy_on"] == REPLAYED
+    rows, target = bench.logged_rows(ep.final_episodes, ep.seed)
+    replayed = error_stats(replayed_errors(bench, policy, target))["mean_abs"]
     assert versus["mean_abs_change_pct"] == pytest.approx(
-        percent_change(policy_mean, logged["mean_abs"]), rel=1e-5
+        percent_change(replayed, logged["mean_abs"]), rel=1e-5
     )
+    assert replayed != pytest.approx(steady["policy"]["mean_abs"], rel=1e-3)  # not the rollout
     change, ci = versus["mean_abs_change_pct"], versus["ci95"]["mean_abs_change_pct"]
     assert all(lo <= c <= hi for (lo, hi), c in zip(ci, change, strict=True))
     assert v["model_ci95"] == versus["ci95"]["mean_abs_change_pct"]

@@ -19,6 +19,13 @@ constructor, so that the evaluation code takes either.
   elites' mean. Each member's observer then updates from the realised flatness.
 * ``model_disagreement``: the std across the elites of the predicted next flatness, averaged
   over the four values (I), as the PNN's.
+* **Replaying the log's disturbance** (``replay``): given the logged frames after each
+  start, the disturbance is not drawn from the members' autoregression but read off the log
+  (what the log's flatness did that its own input changes do not explain, through each
+  member's response): the next flatness is the logged one plus the member's response to
+  the difference between the env's input changes and the logged ones. A controller that
+  sets what the log set reproduces the logged flatness; another is compared with the log on
+  the log's own disturbance, the model's error left in its response alone.
 * Truncated after ``horizon`` steps; never terminated.
 
 Example:
@@ -82,6 +89,7 @@ class OffsetFreeEnv(EnvBase):
         target: Sequence[float] | None = None,
         history: int | None = None,
         increments: bool = False,
+        replay: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> None:
         check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
@@ -116,6 +124,33 @@ class OffsetFreeEnv(EnvBase):
         self.drawn = torch.zeros(b, dtype=torch.long, device=device)
         self._rows = torch.arange(b, device=device)
         set_flatness_specs(self, model.frame, low, high, "model_disagreement")
+        self.replay = None
+        if replay is not None:
+            self._set_replay(*replay)
+
+    def _set_replay(self, frames: torch.Tensor, rows: torch.Tensor) -> None:
+        """``frames`` ``[R, frame]``: logged frames; ``rows`` ``[N]``: for each pool entry the
+        row of ``frames`` that follows its last frame (``frames[rows[i] + t]`` is the frame
+        ``t + 1`` samples after the start, for ``t < horizon``)."""
+        frames = torch.as_tensor(frames, dtype=torch.float32).to(self.device)
+        rows = torch.as_tensor(rows, dtype=torch.long).to(self.device)
+        if frames.ndim != 2 or frames.shape[-1] != self.model.frame:
+            raise ConfigError(
+                f"replay frames must be [R, {self.model.frame}], got {tuple(frames.shape)}"
+            )
+        if rows.shape != (len(self.pool),):
+            raise ConfigError(
+                f"replay needs one row per pool entry ({len(self.pool)}), got {tuple(rows.shape)}"
+            )
+        if len(rows) and (int(rows.min()) < 0 or int(rows.max()) + self.horizon > len(frames)):
+            raise ConfigError(
+                f"replay: the log holds fewer than horizon={self.horizon} frames after a start"
+            )
+        b = self.batch_size[0]
+        self.replay = (frames, rows)
+        self.logged = torch.zeros(b, self.model.frame, device=self.device)  # the log's frame
+        self.du_logged = torch.zeros_like(self.du)  # the log's input changes, newest first
+        self.replay_row = torch.zeros(b, dtype=torch.long, device=self.device)
 
     # ------------------------------------------------------------------ the model
     def _predict(self, du: torch.Tensor, dw: torch.Tensor, y: torch.Tensor):
@@ -161,6 +196,10 @@ class OffsetFreeEnv(EnvBase):
         self.member = torch.where(rows, member, self.member)
         self.drawn = torch.where(rows, idx, self.drawn)
         self._warm(rows, self.pool[idx])
+        if self.replay is not None:
+            self.logged = torch.where(rows[:, None], self.frame, self.logged)
+            self.du_logged = torch.where(rows[:, None, None], self.du, self.du_logged)
+            self.replay_row = torch.where(rows, self.replay[1][idx], self.replay_row)
         self.step_count = torch.where(rows, 0, self.step_count)
         zero = torch.zeros(*self.batch_size, 1, device=self.device)
         return flatness_output(self, self.frame.clone(), model_disagreement=zero)
@@ -179,10 +218,14 @@ class OffsetFreeEnv(EnvBase):
             du_new = action - m.inputs(frame)
         du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
         mean, response = self._predict(du, self.dw, frame[:, :F])
+        if self.replay is not None:
+            mean = self._replayed(response, frame[:, :F])
         centre = mean.mean(0)
         disagreement = (mean - centre).square().mean(0).sqrt().mean(-1, keepdim=True)
         if self.mode == "mean":
             y = centre
+        elif self.replay is not None:  # the log's disturbance: nothing drawn
+            y = mean[self.member, self._rows]
         else:
             k = self.member
             noise = torch.randn(centre.shape, generator=self.generator, device=self.device)
@@ -197,6 +240,20 @@ class OffsetFreeEnv(EnvBase):
             self.step_count >= self.horizon,
             model_disagreement=disagreement,
         )
+
+    def _replayed(self, response: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Every elite's next flatness ``[K, B, 4]`` on the log's disturbance: the logged
+        flatness change plus the response to the env's input changes (``response``) less the
+        response to the logged ones; advances the logged frame."""
+        frames, _ = self.replay
+        nxt = frames[self.replay_row + self.step_count]
+        du_new = self.model.inputs(nxt) - self.model.inputs(self.logged)
+        self.du_logged = torch.cat((du_new.unsqueeze(1), self.du_logged[:, :-1]), 1)
+        x = self.du_logged[:, self.model.params.delay :].reshape(len(nxt), -1)
+        logged_response = torch.matmul(x, self.B_flat)
+        change = nxt[:, :F] - self.logged[:, :F]
+        self.logged = nxt
+        return y + change + response - logged_response
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(0 if seed is None else int(seed))

@@ -259,7 +259,10 @@ def in_model(
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Steady rolling in the learned model: episodes from logged mid-coil states, the PI
     warm-started from the setpoints logged there; the logged behaviour over the same
-    windows and, given, the behaviour clone (with its fidelity to the logged behaviour,
+    windows, and the policy against it (``versus.logged``: for the offset-free model the
+    policy on the log's own disturbance, :func:`replayed_errors`, so that the log is
+    compared with the log's disturbance, not with the model's; ``policy_on`` says which)
+    and, given, the behaviour clone (with its fidelity to the logged behaviour,
     :func:`clone_fidelity`) and the integral controller of gain ``log_tuned``
     (:func:`log_tuned_integral`) beside it; the out-of-data check against the policy's
     baseline (:func:`out_of_data`)."""
@@ -289,9 +292,15 @@ def in_model(
     logged_err, coils = bench.logged_errors(rows, target)
     logged = error_stats(logged_err)
     logged["mean_abs_change_pct"] = percent_change(logged["mean_abs"], steady["pi"]["mean_abs"])
-    steady.setdefault("versus", {})["logged"] = versus_logged(
-        (tr["policy_flatness"] - target).abs(), logged_err, coils, p.seed
-    )
+    policy_err, on = (tr["policy_flatness"] - target).abs(), "the learned model's disturbance"
+    replayed = replayed_errors(bench, policy, target)
+    if replayed is not None:
+        policy_err, on = replayed, REPLAYED
+    steady.setdefault("versus", {})["logged"] = {
+        **versus_logged(policy_err, logged_err, coils, p.seed),
+        "policy_on": on,
+        "policy_mean_abs": error_stats(policy_err)["mean_abs"],
+    }
     logged["ood"] = bench.logged_ood(rows)
     steady["baselines"] = {"logged": logged, **steady.get("baselines", {})}
     if clone is not None:
@@ -300,6 +309,24 @@ def in_model(
         steady, bench.pi_params is not None, ref
     )
     return steady, tr
+
+
+REPLAYED = "the log's own disturbance"  # versus.logged.policy_on of a replayed comparison
+
+
+def replayed_errors(bench: Testbed, policy: Any, target: torch.Tensor) -> torch.Tensor | None:
+    """The policy's |flatness - target| ``[episodes, steps, 4]`` over the steady episodes of
+    the learned model, each on the log's own disturbance after its start
+    (:meth:`Testbed.replay_env`): what the verdict compares with the logged behaviour on the
+    same windows, the model's error left in its response to the policy's moves alone. None
+    where the model cannot replay the log (the PNN)."""
+    p = bench.params
+    env = bench.replay_env(p.final_episodes, p.seed)
+    if env is None:
+        return None
+    handover = Handover(None, policy, 0, lambda: bench.logged_setpoints(env))  # as in_model's
+    rollout = closed_loop(env, handover, p.steady_horizon)
+    return (next_flatness(rollout) - target).abs()
 
 
 def versus_logged(

@@ -92,11 +92,13 @@ class Testbed:
             return self.test["observation"][rows].float()
         return context_windows(self.test, rows, self.context)
 
-    def pnn_env(self, batch_size: int, seed: int, steady: bool = False):
+    def pnn_env(self, batch_size: int, seed: int, steady: bool = False, replay: bool = False):
         """The learned model's env (PNNEnv, or OffsetFreeEnv for the offset-free model):
         episodes of ``horizon`` steps from the evaluation pool (coil starts), or, ``steady``,
-        of ``steady_horizon`` steps from logged mid-coil states."""
+        of ``steady_horizon`` steps from logged mid-coil states (``replay``: on the log's
+        disturbance after each, :meth:`replay_env`)."""
         p = self.params
+        log = {"replay": (self.test["next", "observation"], self.steady_rows)} if replay else {}
         return self.env_class(
             self.model,
             self.steady_start_pool if steady else self.pool,
@@ -108,7 +110,17 @@ class Testbed:
             target=self.target,
             history=self.history,
             increments=self.increments,
+            **log,
         )
+
+    def replay_env(self, batch_size: int, seed: int) -> OffsetFreeEnv | None:
+        """The steady episodes of :meth:`pnn_env` (the same starts, members and random
+        numbers for ``seed``) on the log's own disturbance (``OffsetFreeEnv``'s ``replay``:
+        the logged windows after each start); None for a model that cannot replay it (the
+        PNN) or without steady windows."""
+        if self.context is None or self.steady_pool is None:
+            return None
+        return self.pnn_env(batch_size, seed, steady=True, replay=True)
 
     def logged_setpoints(self, env) -> torch.Tensor:
         """The setpoints logged at the states a steady PNNEnv drew at its last reset."""

@@ -8,7 +8,7 @@ from typing import Any
 
 from flatness.evaluation import disagreement_reference, generic_pi
 from flatness.evaluation.statistics import percent_change
-from flatness.evaluation.steady import fidelity_note
+from flatness.evaluation.steady import REPLAYED, fidelity_note
 from flatness.evaluation.verdict import simple_share, verdict, verdict_lines
 from flatness.runs import (
     Metrics,
@@ -100,7 +100,10 @@ def run_verdict(
             against = {"mean_abs_change_pct": percent_change(steady["policy"]["mean_abs"], logged)}
         versus = {**against, "ood_warning": steady.get("ood_warning")}
         note = fidelity_note(steady.get("clone_fidelity"))
-        out = verdict(ident, versus, settings.eval.verdict, "the mill's logged behaviour", note)
+        label = "the mill's logged behaviour"
+        if against.get("policy_on") == REPLAYED:
+            label += " (the controller on the log's own disturbance)"
+        out = verdict(ident, versus, settings.eval.verdict, label, note)
     else:
         out = verdict(ident, steady, settings.eval.verdict)
     out["simple_share"] = {"model": simple_share(steady, reference=reference)}
@@ -174,6 +177,13 @@ def _protocol_lines(
     }
     for name, base in res.get("baselines", {}).items():
         lines.append(_row(f"{names.get(name, name)}", base["mean_abs"]))
+    logged = res.get("versus", {}).get("logged") or {}
+    if logged.get("policy_on") == REPLAYED:  # the comparison the verdict makes with the log
+        lines += [
+            "    against the logged behaviour, the policy on the log's own disturbance:",
+            _row("mean |flatness - target|  policy", logged["policy_mean_abs"]),
+            *_change_rows(logged, "logged"),
+        ]
     if "gap_closed" in res:
         lines.append(_row("share of the PI->oracle gap closed", res["gap_closed"], "+6.2f"))
     teacher = res.get("versus", {}).get("teacher")
