@@ -526,7 +526,7 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
         own_reference,
         replayed_errors,
     )
-    from flatness.training.summary import run_verdict
+    from flatness.training.summary import _replayed_rows, run_verdict
 
     cfg, td, meta, model, metrics, _ = small
     ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 16}, "eval")
@@ -561,6 +561,11 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
         percent_change(replayed, logged["mean_abs"]), rel=1e-5
     )
     assert replayed != pytest.approx(steady["policy"]["mean_abs"], rel=1e-3)  # not the rollout
+    shown = "\n".join(_replayed_rows(steady))  # the summary prints the replayed comparison
+    assert "the policy on the log's own disturbance" in shown
+    assert f"{versus['mean_abs_change_pct'][0]:+6.1f}" in shown
+    other = {"versus": {"logged": {**versus, "policy_on": "the learned model's disturbance"}}}
+    assert _replayed_rows(other) == []
     change, ci = versus["mean_abs_change_pct"], versus["ci95"]["mean_abs_change_pct"]
     assert all(lo <= c <= hi for (lo, hi), c in zip(ci, change, strict=True))
     assert v["model_ci95"] == versus["ci95"]["mean_abs_change_pct"]

@@ -177,13 +177,7 @@ def _protocol_lines(
     }
     for name, base in res.get("baselines", {}).items():
         lines.append(_row(f"{names.get(name, name)}", base["mean_abs"]))
-    logged = res.get("versus", {}).get("logged") or {}
-    if logged.get("policy_on") == REPLAYED:  # the comparison the verdict makes with the log
-        lines += [
-            "    against the logged behaviour, the policy on the log's own disturbance:",
-            _row("mean |flatness - target|  policy", logged["policy_mean_abs"]),
-            *_change_rows(logged, "logged"),
-        ]
+    lines += _replayed_rows(res)
     if "gap_closed" in res:
         lines.append(_row("share of the PI->oracle gap closed", res["gap_closed"], "+6.2f"))
     teacher = res.get("versus", {}).get("teacher")
@@ -201,6 +195,19 @@ def _protocol_lines(
                 )
             )
     return lines
+
+
+def _replayed_rows(res: dict[str, Any]) -> list[str]:
+    """The policy on the log's own disturbance against the logged behaviour (the comparison
+    a mill's own data's verdict makes with its log), where the result has it."""
+    logged = res.get("versus", {}).get("logged") or {}
+    if logged.get("policy_on") != REPLAYED:
+        return []
+    return [
+        "    against the logged behaviour, the policy on the log's own disturbance:",
+        _row("mean |flatness - target|  policy", logged["policy_mean_abs"]),
+        *_change_rows(logged, "logged"),
+    ]
 
 
 def _change_rows(res: dict[str, Any], name: str) -> list[str]:
