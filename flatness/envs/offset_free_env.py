@@ -157,11 +157,15 @@ class OffsetFreeEnv(EnvBase):
         """Every elite's next-flatness mean ``[K, B, 4]`` and its input response
         ``[K, B, 4]`` for input changes ``du`` ``[B, lags, 4]`` (newest first) and the
         members' disturbance changes ``dw`` ``[K, B, P, 4]``."""
-        d = self.model.params.delay
-        x = du[:, d:].reshape(len(du), -1)  # lags delay .. lags-1, flattened as in B_flat
-        response = torch.matmul(x, self.B_flat)  # [K, B, 4]
+        response = self._response(du)
         dist = torch.einsum("kbpf,kpgf->kbg", dw, self.model.phi)
         return y + response + dist, response
+
+    def _response(self, du: torch.Tensor) -> torch.Tensor:
+        """Every elite's response ``[K, B, 4]`` to input changes ``du`` ``[B, lags, 4]``
+        (newest first)."""
+        x = du[:, self.model.params.delay :].reshape(len(du), -1)  # as flattened in B_flat
+        return torch.matmul(x, self.B_flat)
 
     def _advance(self, rows, du_new, y_new, response):
         """Shift the histories of ``rows`` (None: all): the new input change and each
@@ -217,8 +221,10 @@ class OffsetFreeEnv(EnvBase):
             position = None
             du_new = action - m.inputs(frame)
         du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
-        mean, response = self._predict(du, self.dw, frame[:, :F])
-        if self.replay is not None:
+        if self.replay is None:
+            mean, response = self._predict(du, self.dw, frame[:, :F])
+        else:  # no disturbance forecast: the log's own follows
+            response = self._response(du)
             mean = self._replayed(response, frame[:, :F])
         centre = mean.mean(0)
         disagreement = (mean - centre).square().mean(0).sqrt().mean(-1, keepdim=True)
@@ -249,11 +255,9 @@ class OffsetFreeEnv(EnvBase):
         nxt = frames[self.replay_row + self.step_count]
         du_new = self.model.inputs(nxt) - self.model.inputs(self.logged)
         self.du_logged = torch.cat((du_new.unsqueeze(1), self.du_logged[:, :-1]), 1)
-        x = self.du_logged[:, self.model.params.delay :].reshape(len(nxt), -1)
-        logged_response = torch.matmul(x, self.B_flat)
         change = nxt[:, :F] - self.logged[:, :F]
         self.logged = nxt
-        return y + change + response - logged_response
+        return y + change + response - self._response(self.du_logged)
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(0 if seed is None else int(seed))

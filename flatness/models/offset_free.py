@@ -309,15 +309,21 @@ class _Layout:
         return self.ny0 + j * F + i
 
 
+def _sensor_forms(lay: _Layout, b: torch.Tensor, i: int, n: int) -> torch.Tensor:
+    """Coefficients over ``Z`` of sensor ``i``'s implied disturbance changes ``Δw_i(r - j) =
+    Δy_i(r - j) - X_j b`` for ``j = 0 .. ar_order`` (``b``: its response), ``[P + 1, n]``."""
+    w = torch.zeros(lay.p + 1, n, dtype=torch.float64)
+    for j in range(lay.p + 1):
+        w[j, lay.y(j, i)] = 1.0
+        w[j, lay.x(j)] = -b
+    return w
+
+
 def _residual_vector(lay: _Layout, b: torch.Tensor, phi: torch.Tensor, i: int, n: int):
     """Coefficients over ``Z`` of sensor ``i``'s one-step residual
     ``(1 - φ(q)) (Δy_i - X b)``."""
-    v = torch.zeros(n, dtype=torch.float64)
-    for j in range(lay.p + 1):
-        c = 1.0 if j == 0 else -float(phi[j - 1])
-        v[lay.y(j, i)] += c
-        v[lay.x(j)] -= c * b
-    return v
+    c = torch.cat((torch.ones(1, dtype=torch.float64), -phi.double()))
+    return c @ _sensor_forms(lay, b, i, n)
 
 
 def _solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tensor:
@@ -345,10 +351,7 @@ def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams):
             if lay.p == 0:
                 break
             # φ given B: the implied disturbance change w_j = Δy_i(r-j) - X_j b
-            w = torch.zeros(lay.p + 1, n, dtype=torch.float64)
-            for j in range(lay.p + 1):
-                w[j, lay.y(j, i)] = 1.0
-                w[j, lay.x(j)] = -b[:, i]
+            w = _sensor_forms(lay, b[:, i], i, n)
             gw = w @ gram @ w.T
             phi[:, i] = _solve(gw[1:, 1:], gw[1:, 0], params.ridge)
         v = _residual_vector(lay, b[:, i], phi[:, i], i, n)
@@ -359,12 +362,8 @@ def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams):
 def _disturbance_forms(lay: _Layout, b: torch.Tensor, n: int) -> torch.Tensor:
     """Coefficients over ``Z`` of the implied disturbance changes ``Δw(r - j) = Δy(r - j) -
     X_j b``, ``[(ar_order + 1) * 4, n]``: shift ``j`` major, sensor minor."""
-    w = torch.zeros((lay.p + 1) * F, n, dtype=torch.float64)
-    for j in range(lay.p + 1):
-        for i in range(F):
-            w[j * F + i, lay.y(j, i)] = 1.0
-            w[j * F + i, lay.x(j)] = -b[:, i]
-    return w
+    w = torch.stack([_sensor_forms(lay, b[:, i], i, n) for i in range(F)], 1)
+    return w.reshape((lay.p + 1) * F, n)
 
 
 def disturbance_model(
