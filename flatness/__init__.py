@@ -12,7 +12,8 @@ rule: ``docs/architecture.md``; checked by ``tests/test_architecture.py``):
 ``models``, ``envs``    networks, evaluation models, the learned MPC; TorchRL environments
 ``data``                historian logs, validation, the MDPs, datasets, the replay buffer
 ``plant``               the simulated stand, the factory PI, the oracle
-``schema``, ``params``,  signals and bounds, checked parameters, caches, the run directory
-``cache``, ``runs``
+``stand``, ``schema``,   the stand's description (its signals and who owns them), what a
+``params``, ``cache``,   signal is, checked parameters, caches, the run directory
+``runs``
 ======================  =========================================================
 """

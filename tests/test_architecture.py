@@ -30,6 +30,7 @@ LONG_CLASSES = {
 # own floor and those below, never one above.
 FLOORS = {
     "flatness.schema": 0,
+    "flatness.stand": 0,  # reads the shipped descriptions, package data of flatness.conf
     "flatness.params": 0,
     "flatness.cache": 0,
     "flatness.runs": 0,
@@ -51,7 +52,7 @@ FLOORS = {
     "flatness.cli": 8,
     "flatness.conf": 8,  # no code: the YAML the commands compose
 }
-GROUND = {"schema", "params", "cache", "runs"}  # the only modules loose at the top
+GROUND = {"schema", "stand", "params", "cache", "runs"}  # the only modules loose at the top
 
 
 def modules() -> dict[str, Path]:

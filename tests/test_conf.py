@@ -107,7 +107,9 @@ def default_options() -> dict[str, tuple[str, str]]:
 
 def test_the_default_options_change_a_default_only_with_a_reason():
     options = default_options()
-    assert set(options) == {"data", "mdp", "model", "algo", "clone", "eval", "logger"}
+    assert set(options) == {"stand", "data", "mdp", "model", "algo", "clone", "eval", "logger"}
+    # a stand's description is data (flatness.stand.Stand.from_dict checks it), no code default
+    options.pop("stand")
     found = {
         f"{group}/{option}.yaml": changes(
             CONF / group / f"{option}.yaml", _schema_of(group, option)

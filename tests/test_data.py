@@ -7,13 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from flatness import schema
 from flatness.cache import TMP_PREFIX
 from flatness.cli.compose import build, compose_config
 from flatness.data.dataset import load_dataset, split_coils
 from flatness.data.mdp import build_transitions
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
+from flatness.stand import paper
+
+PAPER = paper()
 
 
 @pytest.fixture(scope="module")
@@ -48,15 +50,14 @@ def test_transition_layout(small_log, mdp):
     assert torch.equal(td["next", "observation"][inner], td["observation"][1:][inner[:-1]])
     assert (td["coil_id"][1:][inner[:-1]] == td["coil_id"][:-1][inner[:-1]]).all()
     # reward: paper Eq. 9 on the next observation against mdp.target, physical units
-    err_next = td["next", "observation"][:, :4] - torch.tensor(schema.DEFAULT_TARGET)
+    err_next = td["next", "observation"][:, :4] - torch.tensor(PAPER.target)
     assert torch.allclose(td["next", "reward"].squeeze(-1), -err_next.abs().mean(-1))
     # physical units, straight from the log
     first = small_log[(small_log.coil_id == 1) & (small_log.step == 0)]
-    assert np.allclose(td["action"][0].numpy(), first[list(schema.ACTION_NAMES)].to_numpy()[0])
+    assert np.allclose(td["action"][0].numpy(), first[list(PAPER.action_names)].to_numpy()[0])
 
 
 def test_the_reward_measures_against_mdp_target(small_log):
-    from flatness import schema
 
     target = [1.0, -0.5, 0.25, -2.0]
     td, _ = build_transitions(small_log, "paper", target=target)
@@ -64,15 +65,15 @@ def test_the_reward_measures_against_mdp_target(small_log):
     expected = -(y - torch.tensor(target)).abs().mean(-1, keepdim=True)
     assert torch.allclose(td["next", "reward"], expected)
     default, _ = build_transitions(small_log, "paper")
-    y_target = y - torch.tensor(schema.DEFAULT_TARGET)
+    y_target = y - torch.tensor(PAPER.target)
     assert torch.allclose(default["next", "reward"], -y_target.abs().mean(-1, keepdim=True))
 
 
 @pytest.mark.parametrize(
     "target, message",
     [
-        ([0.0, 0.0, 0.0], "mdp.target must be 4 finite numbers"),
-        ([0.0, 0.0, 0.0, float("nan")], "mdp.target must be 4 finite numbers"),
+        ([0.0, 0.0, 0.0], "mdp.target must be 4 finite values"),
+        ([0.0, 0.0, 0.0, float("nan")], "mdp.target must be 4 finite values"),
         (["a", 0, 0, 0], "mdp.target must be 4 numbers"),
         ([0.0, 0.0, 0.0, 5.0], "mdp.target: 5.0 I for flatness_4 is outside its plausible range"),
     ],
@@ -125,7 +126,7 @@ def test_flatness_data_writes_dataset_and_reuses_it(tmp_path):
     assert np.allclose(meta["normalisation"]["observation"]["std"], obs.std(0, unbiased=False))
     everything = td["observation"].double().mean(0)
     assert not np.allclose(meta["normalisation"]["observation"]["mean"], everything, atol=1e-6)
-    low, high = schema.action_bounds()
+    low, high = PAPER.action_bounds()
     assert meta["normalisation"]["action"]["low"] == low.tolist()
     assert meta["mdp"]["name"] == "paper" and meta["content_hash"].startswith("sha256:")
     # same configs: the cached entry is found, nothing rebuilt
@@ -166,7 +167,7 @@ def test_interrupted_write_leaves_nothing_to_read(tmp_path, monkeypatch):
         ("data.num_coils=0", "data.num_coils must be >= 1"),
         ("data.coil_length=1", "data.coil_length must be >= 2"),
         ("data.mill.sensor_noise_sd=-0.2", "data.mill.sensor_noise_sd is a noise level"),
-        ("data.mill.sensor_positions=[-0.9,-0.6,0.6,1.5]", "data.mill.sensor_positions must lie"),
+        ("stand.zones.flatness_4.position=1.5", "stand.zones.flatness_4.position must lie"),
         ("bounds.wr_bending_kN=[104,65]", "bounds.wr_bending_kN: low must be below high"),
         ("data.split.val=0.5", "data.split: train \\+ val \\+ test must be 1"),
         ("mdp.name=bellman", "mdp.name must be one of"),

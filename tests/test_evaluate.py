@@ -23,7 +23,7 @@ from flatness.report import iqm, iqm_interval, probability_of_improvement
 def test_flatness_stats_on_a_hand_made_rollout():
     obs = torch.tensor([[[1.0, -2.0, 3.0, -4.0], [-3.0, 2.0, -1.0, 0.0]]])  # [1, 2 steps, 4]
     reward = -obs.abs().mean(-1, keepdim=True)
-    rollout = TensorDict({("next", "observation"): obs, ("next", "reward"): reward}, [1, 2])
+    rollout = TensorDict({("next", "flatness"): obs, ("next", "reward"): reward}, [1, 2])
     s = flatness_stats(rollout, torch.zeros(4))
     assert s["mean_abs"] == [2.0, 2.0, 2.0, 2.0]
     # against a target: |flatness - target|, what the reward measures

@@ -21,6 +21,9 @@ from omegaconf import open_dict
 
 from flatness.cli.compose import compose_config
 from flatness.cli.config import run_settings
+from flatness.stand import paper
+
+PAPER = paper()
 
 ROOT = Path(__file__).parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -167,11 +170,10 @@ def mill_log(tmp_path_factory):
     """A generated historian log in the two forms the pages show: ``mill_log.parquet`` with
     the schema's column names, and ``export/`` as a plant's CSV export (';' separated, ','
     decimals, its own column names, the force in MN and the tilt in µm), two files."""
-    from flatness import schema
     from flatness.plant.simulate import simulate_log
 
     d = tmp_path_factory.mktemp("mill")
-    log = simulate_log(num_coils=12, coil_length=300, seed=5)[list(schema.LOG_COLUMNS)]
+    log = simulate_log(num_coils=12, coil_length=300, seed=5)[list(PAPER.log_columns)]
     log.to_parquet(d / "mill_log.parquet", index=False)
     names = {"coil_id": "COIL_NO", "time_s": "TIMESTAMP", "rolling_force_kN": "RF_MN"}
     export = log.rename(columns={**names, "roll_tilt_mm": "TILT_UM"})
@@ -189,10 +191,8 @@ def mill_log(tmp_path_factory):
 
 def _signal_table(stdout: str) -> list[str]:
     """The rows of the signal summary ``flatness-data`` prints (one per signal)."""
-    from flatness import schema
-
     return [
-        line for line in stdout.splitlines() if line.split()[:1] in ([n] for n in schema.SIGNALS)
+        line for line in stdout.splitlines() if line.split()[:1] in ([n] for n in PAPER.signals)
     ]
 
 
@@ -268,7 +268,6 @@ def test_the_zoo_example_file_is_ranked(tmp_path):
 def test_the_zoo_example_file_loads_and_acts(tmp_path):
     """The page's ``mine.py`` loads as ``--zoo`` loads it, and its candidate acts within
     the bounds on the plant from a handover (the quick half of the check above)."""
-    from flatness import schema
     from flatness.controllers.handover import Handover
     from flatness.envs import MillEnv
     from flatness.evaluation.ranking import load_user_zoo
@@ -280,5 +279,5 @@ def test_the_zoo_example_file_loads_and_acts(tmp_path):
     env = MillEnv(batch_size=2, coil_length=80, seed=0)
     ctrl = Handover(factory_pi(env, 0), zoo["user:integral_0.1"](env), 30)
     action = closed_loop(env, ctrl, 60)["action"]
-    low, high = schema.action_bounds(None)
+    low, high = PAPER.action_bounds()
     assert torch.isfinite(action).all() and (action >= low).all() and (action <= high).all()

@@ -15,17 +15,19 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flatness import schema
 from flatness.cli.export import main as export_main
 from flatness.data.limits import operating_limits
 from flatness.data.mdp import build_transitions
 from flatness.export import ExportedController, export, exportable
 from flatness.models import make_actor, make_tanh_normal_actor
 from flatness.plant.simulate import simulate_log
+from flatness.stand import paper
 from flatness.training.policy import load_policy, save_policy
 
-LOW = torch.tensor([s.low for s in schema.ACTUATORS])
-HIGH = torch.tensor([s.high for s in schema.ACTUATORS])
+PAPER = paper()
+
+LOW = torch.tensor([s.low for s in PAPER.actuators])
+HIGH = torch.tensor([s.high for s in PAPER.actuators])
 SPAN = HIGH - LOW
 STATS = {"mean": [1.0, -0.5, 0.3, -2.0], "std": [1.5, 1.0, 0.8, 2.5]}
 NETWORKS = {"hidden_sizes": [32, 32], "activation": "relu"}
@@ -38,7 +40,8 @@ def limits():
     td, _ = build_transitions(log)
     meta = {
         "split_ranges": {"train": [0, len(td)]},
-        "mdp": {"observation": list(schema.FLATNESS_NAMES), "action_kind": "absolute"},
+        "stand": PAPER.to_dict(),
+        "mdp": {"observation": list(PAPER.flatness_names), "action_kind": "absolute"},
     }
     return operating_limits(td, meta, flatness_limit=LIMIT)
 
@@ -52,7 +55,10 @@ def write_policy(path, limits=None, gain=3.0):
     info = {"algo": "sql", "dataset_hash": "abc123"}
     if limits is not None:
         info["limits"] = limits
-    save_policy(path, actor, "deterministic", NETWORKS, STATS, LOW, HIGH, info)
+    save_policy(
+        path, actor, "deterministic", NETWORKS, STATS, LOW, HIGH, info, PAPER.flatness_names,
+        action_names=PAPER.action_names, stand=PAPER.to_dict(),
+    )  # fmt: skip
     return path
 
 
@@ -96,9 +102,9 @@ def test_the_logged_limits_are_the_logs_own_rates_and_presets(limits):
     log = simulate_log(num_coils=6, coil_length=200, seed=3)
     log = log[log.step < log.step.max()]  # the last sample of a coil starts no transition
     steps = log.sort_values(["coil_id", "step"]).groupby("coil_id")
-    change = steps[list(schema.ACTION_NAMES)].diff().abs().dropna().to_numpy()
+    change = steps[list(PAPER.action_names)].diff().abs().dropna().to_numpy()
     np.testing.assert_allclose(limits["max_rate"], np.percentile(change, 99.9, axis=0), rtol=1e-5)
-    first = steps[list(schema.ACTION_NAMES)].first().to_numpy()
+    first = steps[list(PAPER.action_names)].first().to_numpy()
     np.testing.assert_allclose(limits["preset"], np.median(first, axis=0), rtol=1e-6)
     assert limits["observation"]["low"] == [-LIMIT] * 4 and limits["rate_samples"] == 6 * 198
 
@@ -224,7 +230,7 @@ def test_export_files_match_torch_and_carry_their_sidecar(policy_file, fmt, tmp_
     )
     assert res.returncode == 0, res.stderr[-2000:]
     side = json.loads((tmp_path / f"exported.{fmt}.json").read_text())
-    assert side["inputs"]["observation"]["signals"] == list(schema.FLATNESS_NAMES)
+    assert side["inputs"]["observation"]["signals"] == list(PAPER.flatness_names)
     assert side["inputs"]["observation"]["dtype"] == "float32"
     assert side["inputs"]["observation"]["plausible"]["flatness_1"] == [-LIMIT, LIMIT]
     assert side["outputs"]["action"]["units"] == ["kN", "kN", "kN", "mm"]

@@ -153,7 +153,7 @@ def test_fused_updates_track_the_default_ones():
     for fused, impl in ((True, "batched"), (False, "vmap")):
         cfg = {**algo, "optim": {"fused": fused}, "loss": {**algo["loss"], "impl": impl}}
         torch.manual_seed(0)
-        updater = make_updater(make_loss(cfg, STATS), cfg)
+        updater = make_updater(make_loss(cfg, STATS, 4), cfg)
         assert updater.optimizers["critic"].defaults["fused"] is fused
         torch.manual_seed(1)
         for i in range(6):
@@ -361,7 +361,7 @@ def _sql_updater(on_nonfinite: str):
         },
     }
     torch.manual_seed(0)
-    return make_updater(make_loss(algo, STATS), algo, on_nonfinite=on_nonfinite)
+    return make_updater(make_loss(algo, STATS, 4), algo, on_nonfinite=on_nonfinite)
 
 
 def test_a_non_finite_loss_stops_naming_the_term_and_update_and_changes_nothing():

@@ -18,8 +18,11 @@ from flatness.data.replay import make_replay_buffer
 from flatness.data.validate import report_lines
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
+from flatness.stand import paper
 
-SIGNALS = list(schema.FLATNESS_NAMES + schema.ACTION_NAMES)
+PAPER = paper()
+
+SIGNALS = list(PAPER.flatness_names + PAPER.action_names)
 
 
 def historian(tmp_path, path, *overrides):
@@ -35,7 +38,7 @@ def historian(tmp_path, path, *overrides):
 @pytest.fixture(scope="module")
 def log():
     """A clean historian-format log: 4 coils x 60 samples, columns as the schema names them."""
-    return simulate_log(num_coils=4, coil_length=60, seed=11)[list(schema.LOG_COLUMNS)]
+    return simulate_log(num_coils=4, coil_length=60, seed=11)[list(PAPER.log_columns)]
 
 
 def write(df, path):
@@ -87,7 +90,7 @@ def test_synthetic_log_through_historian_gives_identical_dataset(tmp_path, mdp):
         assert meta_s[key] == meta_h[key], key
     assert meta_s["validation"]["columns"]["read"] == meta_h["validation"]["columns"]["read"]
     if mdp == "history":
-        assert meta_h["mdp"]["frame"][-4:] == list(schema.ACTUAL_NAMES)
+        assert meta_h["mdp"]["frame"][-4:] == list(PAPER.actual_names)
         return
     # and the same transitions as the in-memory builder, up to the split order
     ref, coils = build_transitions(pd.read_parquet(path))
@@ -104,9 +107,9 @@ def test_the_report_names_the_columns_not_read_and_not_used(tmp_path):
     _, meta, report = report_of(tmp_path, path)
     cols = report["columns"]
     assert cols["not_read"] == ["width_mm", "SPEED_MPM"]
-    assert cols["not_used"] == list(schema.ACTUAL_NAMES) and cols["not_used_by"] == "paper"
+    assert cols["not_used"] == list(PAPER.actual_names) and cols["not_used_by"] == "paper"
     assert cols["read"]["step"] == "step"
-    assert not any(n in cols["read"] for n in schema.ACTUAL_NAMES)
+    assert not any(n in cols["read"] for n in PAPER.actual_names)
     text = "\n".join(report_lines(report))
     assert "not read: width_mm, SPEED_MPM" in text and "not observed by mdp=paper" in text
     # read by the MDPs that observe them
@@ -116,6 +119,21 @@ def test_the_report_names_the_columns_not_read_and_not_used(tmp_path):
     # left unread on request
     _, _, report = report_of(tmp_path, path, "data.columns.step=null")
     assert "step" in report["columns"]["not_read"] and "step" not in report["columns"]["read"]
+
+
+def test_a_log_is_read_against_the_stand_s_signals(tmp_path, log):
+    """The columns are the stand's: a log without one of its signals is refused naming the
+    signal and the key to map it with; a mapping or a unit of a signal the stand does not have
+    is refused with the stand's names; a stand whose range the log leaves is a finding."""
+    path = write(log.drop(columns=["ir_bending_kN"]), tmp_path / "no_ir.parquet")
+    msg = assert_fails(tmp_path, path, r"data.columns.ir_bending_kN \(looked for 'ir_bending_kN'\)")
+    assert "Map them with data.columns.<signal>=<column>" in msg
+    whole = write(log, tmp_path / "log.parquet")
+    for key in ("data.columns.strip_speed=SPEED", "data.units.strip_speed=2"):
+        with pytest.raises(ConfigError, match=r"strip_speed: not a signal of stand 'paper'"):
+            build(historian(tmp_path, whole, key), report_dir=tmp_path)
+    narrow = "stand.actuators.wr_bending_kN.high=70"  # the log's bending goes above it
+    assert_fails(tmp_path, whole, r"outside the stand's bounds.*column wr_bending_kN", narrow)
 
 
 def test_csv_and_parquet_directory_and_units(tmp_path, log):
@@ -142,7 +160,7 @@ def test_csv_and_parquet_directory_and_units(tmp_path, log):
 
 def test_markov_observation_holds_actual_positions_of_the_same_step(tmp_path):
     log = simulate_log(num_coils=3, coil_length=40, seed=2)
-    bare = write(log.drop(columns=list(schema.ACTUAL_NAMES)), tmp_path / "bare.parquet")
+    bare = write(log.drop(columns=list(PAPER.actual_names)), tmp_path / "bare.parquet")
     msg = assert_fails(tmp_path, bare, "needs", "mdp=markov", error=DataError)
     assert "rolling_force_kN_actual" in msg
     # mapped to a column the file lacks: named, not silently dropped
@@ -154,13 +172,13 @@ def test_markov_observation_holds_actual_positions_of_the_same_step(tmp_path):
     out, meta, _ = report_of(tmp_path, path, "mdp=markov")  # read under their own names
     td, _ = load_dataset(out)
     assert td["observation"].shape[-1] == 8
-    assert meta["mdp"]["observation"][4:] == list(schema.ACTUAL_NAMES)
+    assert meta["mdp"]["observation"][4:] == list(PAPER.actual_names)
     rows = log.set_index(["coil_id", "step"])
     for k in (0, 17, len(td) - 1):
         coil = meta["coil_ids"][int(td["coil_id"][k])]
         row = rows.loc[(coil, int(td["step"][k]))]
-        assert np.allclose(td["observation"][k, 4:].numpy(), row[list(schema.ACTUAL_NAMES)])
-        assert np.allclose(td["observation"][k, :4].numpy(), row[list(schema.FLATNESS_NAMES)])
+        assert np.allclose(td["observation"][k, 4:].numpy(), row[list(PAPER.actual_names)])
+        assert np.allclose(td["observation"][k, :4].numpy(), row[list(PAPER.flatness_names)])
 
 
 def test_increment_actions(tmp_path, log):
@@ -267,7 +285,7 @@ def test_non_numeric_text(tmp_path, log):
 
 def test_out_of_bounds_and_unit_hint(tmp_path, log):
     path = write(log.assign(rolling_force_kN=log.rolling_force_kN / 1000), tmp_path / "mn.csv")
-    msg = assert_fails(tmp_path, path, "outside the schema bounds")
+    msg = assert_fails(tmp_path, path, "outside the stand's bounds")
     assert (
         "data.units.rolling_force_kN=1000" in msg and "data.validation.policy.out_of_bounds" in msg
     )
@@ -346,7 +364,7 @@ def test_interleaved_coils(tmp_path, log):
 
 def test_findings_stream_across_chunks(tmp_path):
     """Coils longer than a chunk, findings near chunk edges: the same as in one chunk."""
-    log = simulate_log(num_coils=5, coil_length=700, seed=1)[list(schema.LOG_COLUMNS)]
+    log = simulate_log(num_coils=5, coil_length=700, seed=1)[list(PAPER.log_columns)]
     log.loc[[999, 1000, 1001, 2500], "flatness_1"] = np.nan  # around the first chunk edge
     path = write(log, tmp_path / "long.parquet")
     outs = []
@@ -417,7 +435,7 @@ def test_all_findings_reported_together(tmp_path, log):
     bad.loc[40, "time_s"] = bad.loc[39, "time_s"]
     path = write(bad, tmp_path / "many.csv")
     msg = assert_fails(tmp_path, path, "failed validation")
-    assert "missing, NaN or Inf" in msg and "outside the schema bounds" in msg
+    assert "missing, NaN or Inf" in msg and "outside the stand's bounds" in msg
     assert "duplicated timestamp" in msg and "row 40 (line 42) column time_s" in msg
     report = json.loads((tmp_path / "validation_report.json").read_text())
     assert report["status"] == "error" and report["findings"]["out_of_bounds"]["count"] == 239
@@ -463,7 +481,7 @@ def mill_frame(log, day=1):
             "STAND": "S5",
             "COIL_NO": [f"C{day:02d}{c:04d}" for c in log.coil_id],
             "LINE_SPEED_MPM": 612.5,
-            **{MILL_TAGS[n]: log[n].to_numpy() for n in schema.FLATNESS_NAMES},
+            **{MILL_TAGS[n]: log[n].to_numpy() for n in PAPER.flatness_names},
             "RF_MN": (log.rolling_force_kN / 1000).to_numpy(),
             "WRB_KN": log.wr_bending_kN.to_numpy(),
             "IRB_KN": log.ir_bending_kN.to_numpy(),
@@ -510,7 +528,7 @@ def daily_files(tmp_path, slow_day=None):
     d = tmp_path / "export"
     d.mkdir()
     for day in range(1, 5):
-        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(PAPER.log_columns)]
         if day == slow_day:
             log = log[log.step % 2 == 0]  # every other sample: 0.4 s
         write_mill_csv(mill_frame(log, day), d / f"mill_2026-12-{day:02d}.csv")
@@ -542,7 +560,7 @@ def test_the_sample_period_tolerance_is_a_share_of_the_period(tmp_path, stretch,
     d = tmp_path / "export"
     d.mkdir()
     for day in range(1, 4):
-        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(PAPER.log_columns)]
         if day == 2:
             log = log.assign(time_s=log.time_s * stretch)
         write_mill_csv(mill_frame(log, day), d / f"mill_2026-12-{day:02d}.csv")
@@ -561,7 +579,7 @@ def test_a_coil_that_runs_on_into_a_file_at_another_period_is_found(tmp_path):
     0.2 s and a 0.4 s step is no gap (< max_gap_periods); only a check per file finds it."""
     d = tmp_path / "export"
     d.mkdir()
-    log = simulate_log(num_coils=3, coil_length=120, seed=4)[list(schema.LOG_COLUMNS)]
+    log = simulate_log(num_coils=3, coil_length=120, seed=4)[list(PAPER.log_columns)]
     in_first = (log.coil_id == 1) | ((log.coil_id == 2) & (log.step < 60))
     first, rest = log[in_first], log[~in_first & (log.step % 2 == 0)]
     write_mill_csv(mill_frame(first), d / "mill_2026-12-01.csv")
@@ -621,7 +639,7 @@ def test_the_fix_limit_is_a_share_of_the_files_own_rows(tmp_path):
     d = tmp_path / "export"
     d.mkdir()
     for day in range(1, 5):
-        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(PAPER.log_columns)]
         if day == 3:  # 12 of its 120 values out of bounds
             log = _broken(log.reset_index(drop=True), "ir_bending_kN", list(range(5, 65, 5)), 900.0)
         write_mill_csv(mill_frame(log, day), d / f"mill_2026-12-{day:02d}.csv")
@@ -631,7 +649,7 @@ def test_the_fix_limit_is_a_share_of_the_files_own_rows(tmp_path):
     spread = tmp_path / "spread"
     spread.mkdir()
     for day in range(1, 5):  # 3 of each file's 120 values (2.5 %): no stop
-        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(schema.LOG_COLUMNS)]
+        log = simulate_log(num_coils=2, coil_length=60, seed=day)[list(PAPER.log_columns)]
         log = _broken(log.reset_index(drop=True), "ir_bending_kN", [7, 37, 97], 900.0)
         write_mill_csv(mill_frame(log, day), spread / f"mill_2026-12-{day:02d}.csv")
     _, _, report = report_of(tmp_path / "b", spread, *clip)
@@ -681,7 +699,7 @@ def test_files_are_read_in_name_order_with_a_warning_when_not_time_order(tmp_pat
     d = tmp_path / "export"
     d.mkdir()
     for day, name in ((1, "b_first_day.csv"), (2, "a_second_day.csv")):
-        log = simulate_log(num_coils=2, coil_length=40, seed=day)[list(schema.LOG_COLUMNS)]
+        log = simulate_log(num_coils=2, coil_length=40, seed=day)[list(PAPER.log_columns)]
         write_mill_csv(mill_frame(log, day), d / name)
     _, _, report = report_of(tmp_path, d, *MILL)
     assert [p.rsplit("/", 1)[-1] for p in report["files"]] == [
@@ -697,7 +715,7 @@ def test_files_out_of_time_order_are_named_when_they_interleave_a_coil(tmp_path)
     midnight: its rows are not contiguous, and the message says why (the file order)."""
     d = tmp_path / "export"
     d.mkdir()
-    log = simulate_log(num_coils=3, coil_length=60, seed=2)[list(schema.LOG_COLUMNS)]
+    log = simulate_log(num_coils=3, coil_length=60, seed=2)[list(PAPER.log_columns)]
     day_one = (log.coil_id == 1) | ((log.coil_id == 2) & (log.step < 30))
     write_mill_csv(mill_frame(log[day_one]), d / "mill_30-11-2026.csv")
     write_mill_csv(mill_frame(log[~day_one]), d / "mill_01-12-2026.csv")  # read first
@@ -722,7 +740,7 @@ def test_readme_documents_the_data_keys():
         assert f"| `{kind}` |" in section, kind
 
 
-def test_flatness_outside_table1_counts_only_the_rows_kept(tmp_path, log):
+def test_flatness_outside_range_counts_only_the_rows_kept(tmp_path, log):
     """A spike of 500 I dropped by drop_rows is not among the values 'kept, counted'."""
     clean = write_mill_csv(mill_frame(log), tmp_path / "clean.csv")
     _, _, ref = report_of(tmp_path / "a", clean, *MILL)
@@ -733,9 +751,9 @@ def test_flatness_outside_table1_counts_only_the_rows_kept(tmp_path, log):
         tmp_path / "b", path, *MILL, "data.validation.policy.out_of_bounds=drop_rows"
     )
     assert report["findings"]["out_of_bounds"]["rows_dropped"] == 1
-    outside = dict(ref["flatness_outside_table1"])
+    outside = dict(ref["flatness_outside_range"])
     outside["flatness_1"] -= int(not -4.5 <= log.flatness_1.iloc[17] <= 21.0)  # row 17 gone
-    assert report["flatness_outside_table1"] == outside
+    assert report["flatness_outside_range"] == outside
 
 
 def test_a_numeric_value_in_a_finding_reads_as_in_the_file_not_as_float32_noise(tmp_path, log):

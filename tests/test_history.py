@@ -10,7 +10,6 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import EnvBase
 
-from flatness import schema
 from flatness.cli.compose import build, build_and_load, compose_config
 from flatness.controllers.handover import HoldSetpoints
 from flatness.data.dataset import load_dataset
@@ -33,6 +32,9 @@ from flatness.evaluation import (
 from flatness.models import make_actor, physical_policy
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
+from flatness.stand import paper
+
+PAPER = paper()
 
 K = 4
 
@@ -101,9 +103,9 @@ def test_mill_env_frames_are_the_logged_frames():
                 {
                     "coil_id": b,
                     "step": t,
-                    **dict(zip(schema.FLATNESS_NAMES, frames[b, t, :4].tolist(), strict=True)),
-                    **dict(zip(schema.ACTION_NAMES, roll["action"][b, t].tolist(), strict=True)),
-                    **dict(zip(schema.ACTUAL_NAMES, frames[b, t, 8:].tolist(), strict=True)),
+                    **dict(zip(PAPER.flatness_names, frames[b, t, :4].tolist(), strict=True)),
+                    **dict(zip(PAPER.action_names, roll["action"][b, t].tolist(), strict=True)),
+                    **dict(zip(PAPER.actual_names, frames[b, t, 8:].tolist(), strict=True)),
                 }
             )
     td, _ = build_transitions(pd.DataFrame(rows), "history")
@@ -162,9 +164,9 @@ def test_increment_scaling_round_trips_and_stays_in_bounds(tmp_path):
     n_obs = len(meta["mdp"]["policy_observation"])
     stats = {"mean": [0.0] * n_obs, "std": [1.0] * n_obs}
     torch.manual_seed(0)
-    actor = make_actor(stats, hidden_sizes=[16])
+    actor = make_actor(stats, 4, hidden_sizes=[16])
     policy = physical_policy(actor, -spread, spread, increment=inc)
-    low, high = schema.action_bounds()
+    low, high = PAPER.action_bounds()
     obs = torch.randn(256, n_obs) * 1e3
     obs[:, inc["previous"][0] : inc["previous"][1]] = torch.where(
         torch.rand(256, 4) < 0.5, low, high
@@ -179,7 +181,7 @@ class Zero(nn.Module):
 
 
 def test_zero_increments_hold_the_warm_start_setpoints_exactly():
-    low, high = schema.action_bounds()
+    low, high = PAPER.action_bounds()
     spread = (high - low) * 0.02
     f = 12
     inc = {
@@ -217,7 +219,7 @@ def test_history_bad_input(tmp_path):
     with pytest.raises(ConfigError, match="mdp.history=500 is longer than the shortest coil piece"):
         build(compose_config(*smoke, "mdp.history=500", cache_dir=tmp_path / "c2"))
     # an actuator that never moves: no spread to scale its increments by
-    log = simulate_log(num_coils=4, coil_length=60, seed=2)[list(schema.LOG_COLUMNS)]
+    log = simulate_log(num_coils=4, coil_length=60, seed=2)[list(PAPER.log_columns)]
     log["roll_tilt_mm"] = 0.05
     path = tmp_path / "log.parquet"
     log.to_parquet(path, index=False)

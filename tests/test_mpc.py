@@ -10,7 +10,6 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from flatness import schema
 from flatness.cli.compose import compose_config
 from flatness.cli.config import run_settings
 from flatness.controllers.mpc import (
@@ -30,11 +29,12 @@ from flatness.models.networks import physical_policy
 from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
+from flatness.stand import paper
 from flatness.training.policy import load_policy, save_policy
 
-BOUNDS = schema.resolve_bounds()
-ACT_BOUNDS = {n: BOUNDS[n] for n in schema.ACTION_NAMES}
-LOW, HIGH = schema.action_bounds(ACT_BOUNDS)
+PAPER = paper()
+
+LOW, HIGH = PAPER.action_bounds()
 # a linear stand: one width, no hardness, no force-bending coupling; the disturbances a
 # random-walk observer models exactly: per-coil offsets, steps, slow drift, sensor noise
 LINEAR = MillParams(
@@ -53,7 +53,7 @@ def perfect_model(mill: MillParams) -> OffsetFreeEnsemble:
     delay = mill.measurement_delay_steps
     params = OffsetFreeParams(lags=delay + 2, delay=delay, ar_order=0, ensemble_size=1,
                               num_elites=1)  # fmt: skip
-    model = OffsetFreeEnsemble(params, actual=True, frame=12)
+    model = OffsetFreeEnsemble(params, actual=True, frame=12, zones=4, actuators=4)
     plant = MillPlant(mill, batch_size=1, seed=0)
     plant.reset()
     gains = plant.sensor_matrix @ plant.efficiency()[0]  # [sensors, actuators]
@@ -84,7 +84,7 @@ def random_model(lags=6, delay=1, members=2, seed=0) -> OffsetFreeEnsemble:
     """An ensemble of random impulse responses (no AR term), inputs the actual positions."""
     params = OffsetFreeParams(lags=lags, delay=delay, ar_order=0, ensemble_size=members,
                               num_elites=members)  # fmt: skip
-    model = OffsetFreeEnsemble(params, actual=True, frame=12)
+    model = OffsetFreeEnsemble(params, actual=True, frame=12, zones=4, actuators=4)
     g = torch.Generator().manual_seed(seed)
     span = (HIGH - LOW).view(1, 1, 4, 1)
     model.B.copy_(torch.randn(model.B.shape, generator=g) * 20 / span)  # ~20 I over the range
@@ -280,10 +280,10 @@ def test_reaches_the_oracle_with_a_perfect_model_of_a_linear_plant():
     zoo = {
         "mpc": lambda env: policy,
         "oracle": lambda env: OneStepMPC(env, target=[0.0] * 4),
-        "pi": lambda env: factory_pi(env, 1, pi, 0.2, ACT_BOUNDS),
+        "pi": lambda env: factory_pi(env, 1, pi, 0.2, PAPER),
     }
     scores = steady_scores(
-        make_env, zoo, 50, 250, 0, warmup=lambda env: factory_pi(env, 1, pi, 0.2, ACT_BOUNDS)
+        make_env, zoo, 50, 250, 0, warmup=lambda env: factory_pi(env, 1, pi, 0.2, PAPER)
     )
     mpc, oracle, factory = (scores[k]["mean_abs"] for k in ("mpc", "oracle", "pi"))
     print(f"mean |flatness|: mpc {mpc:.4f}, oracle {oracle:.4f}, factory PI {factory:.4f}")

@@ -432,7 +432,7 @@ def test_baseline_learns_the_known_best_action(name):
     torch.manual_seed(0)
     data, best = toy_data()
     cfg = algo_config(name)
-    loss = make_loss(cfg, STATS)
+    loss = make_loss(cfg, STATS, 4)
     updater = make_updater(loss, cfg)
     g = torch.Generator().manual_seed(1)
     # the objective of the group that does the fitting: the critics', or the actor's for BC
@@ -457,7 +457,7 @@ def test_every_loss_term_trains_only_its_own_group():
     data, _ = toy_data(256)
     for name in RECIPES:
         cfg = algo_config(name)
-        loss = make_loss(cfg, STATS)
+        loss = make_loss(cfg, STATS, 4)
         updater = make_updater(loss, cfg)
         for group in updater.groups:
             for term in group.terms:
@@ -473,7 +473,7 @@ def test_every_loss_term_trains_only_its_own_group():
 
 def test_policy_delay_runs_actor_and_targets_every_second_update():
     cfg = algo_config("sql")
-    loss = make_loss(cfg, STATS)
+    loss = make_loss(cfg, STATS, 4)
     updater = make_updater(loss, cfg)
     data, _ = toy_data(256)
     actor0 = loss.actor_network_params.clone()
@@ -520,7 +520,7 @@ def test_sql_config_is_the_papers_table_2():
 def test_bad_algo_config_names_the_key(change, match):
     cfg = {**algo_config("sql"), **change}
     with pytest.raises(ConfigError, match=match):
-        make_updater(make_loss(cfg, STATS), cfg)
+        make_updater(make_loss(cfg, STATS, 4), cfg)
 
 
 # ------------------------------------------------------------ on the simulated mill
@@ -536,7 +536,7 @@ def test_updates_on_the_mill_dataset_and_the_policy_stays_in_the_mills_range(tmp
     path, meta, _ = build(cfg)
     torch.manual_seed(0)
     rb = make_replay_buffer(path, "train", cfg.algo.batch_size, seed=0, scale_actions=True)
-    loss = make_loss(cfg.algo, meta["normalisation"]["observation"])
+    loss = make_loss(cfg.algo, meta["normalisation"]["observation"], 4)
     updater = make_updater(loss, cfg.algo)
     for _ in range(20):
         out = updater.update(rb.sample())
@@ -557,7 +557,7 @@ def test_unknown_algo_name():
     with pytest.raises(ConfigError, match="algo 'sqll' is not shipped; choose one of"):
         algo_defaults("sqll")
     with pytest.raises(ConfigError, match="algo must be a mapping as in flatness/conf/algo/"):
-        make_loss("sql", STATS)  # no YAML is read below the commands
+        make_loss("sql", STATS, 4)  # no YAML is read below the commands
 
 
 def test_loop_instead_of_vmap_and_keyword_call_give_the_same_losses():

@@ -8,7 +8,6 @@ import torch
 from torch.distributions import MultivariateNormal
 from torchrl.envs.utils import check_env_specs
 
-from flatness import schema
 from flatness.cli.compose import build, build_and_load, compose_config, evaluation_model_of
 from flatness.controllers.integral import (
     HELD,
@@ -42,6 +41,9 @@ from flatness.models.offset_free import COILS, OffsetFreeParams, fit_offset_free
 from flatness.objectives.fqe import FQEParams, discounted_returns, fit_fqe
 from flatness.plant.mill import MillParams, legendre_basis
 from flatness.schema import ConfigError
+from flatness.stand import paper
+
+PAPER = paper()
 
 LINEAR = [
     "data.mill.hardness_sd=0.0",
@@ -81,7 +83,7 @@ def test_recovers_a_linear_plants_gains_from_closed_loop_data(tmp_path):
         split_view(td, meta, "train"), split_view(td, meta, "val"), meta, OffsetFreeParams()
     )
     mill = MillParams()
-    sensors = legendre_basis(torch.tensor(mill.sensor_positions))
+    sensors = legendre_basis(torch.tensor(PAPER.positions))
     eff = torch.tensor(np.stack([mill.eff_force, mill.eff_wr, mill.eff_ir, mill.eff_tilt], -1))
     true = sensors.double() @ eff.double()  # [sensors, actuators]
     est = model.steady_gains(model.elites).mean(0).double()
@@ -169,7 +171,7 @@ def test_the_vector_disturbance_model_recovers_a_coupled_disturbance():
     s, big_b, phi_true, sigma_true = _var_series(8, 1500, seed=0)
     grams, counts = coil_grams(s, params)
     gram, count = grams.sum(0), float(counts.sum())
-    b, phi, var = gls(gram, count, params)
+    b, phi, var = gls(gram, count, params, 4)
     assert torch.allclose(b.reshape(2, 4, 4), big_b, atol=0.05)
     fits = {}
     for kind in ("vector", "diagonal"):
@@ -206,7 +208,7 @@ def test_the_model_env_rolls_the_disturbance_it_was_given():
 
     _, _, phi, sigma = _var_series(1, 10, seed=0)
     params = OffsetFreeParams(lags=3, delay=1, ar_order=1, ensemble_size=1, num_elites=1)
-    model = OffsetFreeEnsemble(params, False, 8)
+    model = OffsetFreeEnsemble(params, False, 8, 4, 4)
     model.phi[0, 0] = phi.float()
     model.noise_chol[0] = torch.linalg.cholesky(sigma).float()
     lo, hi = -torch.full((4,), 1e6), torch.full((4,), 1e6)
@@ -231,7 +233,7 @@ def _replay_env(seed: int = 0, **kw):
     from flatness.models.offset_free import OffsetFreeEnsemble
 
     params = OffsetFreeParams(lags=4, delay=1, ar_order=2, ensemble_size=2, num_elites=2)
-    model = OffsetFreeEnsemble(params, False, 8)
+    model = OffsetFreeEnsemble(params, False, 8, 4, 4)
     gen = torch.Generator().manual_seed(seed)
     model.B.copy_(0.2 * torch.randn(model.B.shape, generator=gen))
     model.phi.copy_(0.3 * torch.randn(model.phi.shape, generator=gen))
@@ -401,7 +403,7 @@ def test_env_specs_and_warm_start(small):
     rows = steady_windows(td, meta, "test", 50, 100)[:8]
     pool = context_windows(test, rows, model.context)
     assert pool.shape == (8, model.context, len(meta["mdp"]["frame"]))
-    lo, hi = schema.action_bounds()
+    lo, hi = PAPER.action_bounds()
     env = OffsetFreeEnv(model, pool, (lo, hi), batch_size=8, horizon=300, draw="in_order")
     check_env_specs(env)
     start = env.reset()
@@ -425,7 +427,7 @@ def test_ood_warning_fires_off_the_data_not_on_the_pi(small):
     ref = ood_reference(td, meta, ev.logged_disagreement()["values"])
     pi = ev.pi_kwargs["pi_params"]
 
-    bounds = ev.pi_kwargs["bounds"]
+    bounds = ev.pi_kwargs["stand"]
     zoo = default_zoo(PIParams(), None, 0.2, bounds, 0)
     zoo = {k: zoo[k] for k in ("pi", "pi_quiet", "integral_1.6")}
     assert pi is None
@@ -484,10 +486,10 @@ def test_the_out_of_data_warning_holds_the_policy_against_its_baseline(small):
     cfg, td, meta, model, _, _ = small
     ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 16}, "eval")
     bench = Evaluator(model, td, meta, ep, None, None)
-    bounds = bench.pi_kwargs["bounds"]
+    bounds = bench.pi_kwargs["stand"]
 
     def integral(gain):
-        return IntegralController(gain, pi_loop_law(PIParams()), bounds, [0.0] * 4, 16)
+        return IntegralController(gain, pi_loop_law(PIParams(), PAPER), bounds, [0.0] * 4, 16)
 
     same = integral(0.3)  # stateless between rollouts: its warm start resets it
     steady, _ = in_model(bench, same, clone=same)
@@ -532,7 +534,7 @@ def test_a_clone_that_plays_worse_than_the_log_hands_the_verdict_to_the_logged_b
     ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 16}, "eval")
     bench = Evaluator(model, td, meta, ep, None, None)
     policy = IntegralController(
-        0.3, pi_loop_law(PIParams()), bench.pi_kwargs["bounds"], [0.0] * 4, 16
+        0.3, pi_loop_law(PIParams(), PAPER), bench.pi_kwargs["stand"], [0.0] * 4, 16
     )
     bad = Constant(bench.out_of_data_reference()["setpoint_low"])
     steady, _ = in_model(bench, policy, clone=bad)
@@ -585,9 +587,9 @@ def test_the_identified_law_cancels_what_the_moved_actuators_can_and_holds_the_f
     moves; an error none of them can make is left as the least-squares residual."""
     gen = torch.Generator().manual_seed(3)
     gains = torch.randn(4, 4, generator=gen)
-    k = identified_law(gains)
-    assert (k[schema.ACTION_NAMES.index("rolling_force_kN")] == 0).all()
-    moved = [schema.ACTION_NAMES.index(n) for n in schema.ACTION_NAMES if n not in HELD]
+    k = identified_law(gains, PAPER)
+    assert (k[PAPER.action_names.index("rolling_force_kN")] == 0).all()
+    moved = [PAPER.action_names.index(n) for n in PAPER.action_names if n not in HELD]
     move = torch.randn(3, generator=gen)
     err = gains[:, moved] @ move
     assert torch.allclose(k[moved] @ err, move, atol=1e-5)
@@ -605,11 +607,14 @@ def test_a_mill_s_own_data_gets_its_simple_yardstick_from_the_identified_gains(s
     cfg, td, meta, model, _, _ = small
     ep = EvalParams.from_dict({"steady_horizon": 100, "final_episodes": 32}, "eval")
     bench = Evaluator(model, td, meta, ep, None, None)
-    assert torch.equal(bench.integral_law, identified_law(model.steady_gains(model.elites).mean(0)))
+    assert torch.equal(
+        bench.integral_law, identified_law(model.steady_gains(model.elites).mean(0), PAPER)
+    )
     gain, tuning = log_tuned_integral(bench)
     assert gain in tuning["grid"] and np.isfinite(tuning["mean_abs"]).all()
     assert torch.equal(
-        Evaluator(model, td, meta, ep, PIParams(), None).integral_law, pi_loop_law(PIParams())
+        Evaluator(model, td, meta, ep, PIParams(), None).integral_law,
+        pi_loop_law(PIParams(), PAPER),
     )
 
 
@@ -713,7 +718,7 @@ def test_ranking_helpers(tmp_path):
     )
     zoo = load_user_zoo(good, 0.2, None)
     assert list(zoo) == ["user:hold_again"]
-    ctrl = IntegralController(0.5, pi_loop_law(PIParams()), None, [0.0] * 4, 2)
+    ctrl = IntegralController(0.5, pi_loop_law(PIParams(), PAPER), PAPER, [0.0] * 4, 2)
     with pytest.raises(RuntimeError, match="warm_start"):
         from tensordict import TensorDict
 
@@ -737,7 +742,7 @@ def test_a_run_evaluated_in_the_offset_free_model(tmp_path):
     )
     summary = train(cfg, tmp_path / "run", progress=False)
     assert summary["pnn"]["model"] == "offset_free"
-    assert summary["pnn"]["identifiability"]["actuators"] == list(schema.ACTION_NAMES)
+    assert summary["pnn"]["identifiability"]["actuators"] == list(PAPER.action_names)
     steady = summary["final"]["pnn"]["steady"]
     for who in ("policy", "pi"):
         assert 0.0 <= steady[who]["ood"]["share"] <= 1.0

@@ -15,6 +15,9 @@ from flatness.plant import MillParams, MillPlant
 from flatness.plant.mill import INFLUENCE_SIGNS
 from flatness.plant.simulate import roll_coils, simulate_log
 from flatness.schema import ConfigError
+from flatness.stand import Stand, paper
+
+PAPER = paper()
 
 
 # ----------------------------------------------------------------------------- calibration
@@ -25,7 +28,7 @@ def _percentiles(log, signal):
     return x.dtype.type(signal.low), lo, hi, x.dtype.type(signal.high)
 
 
-@pytest.mark.parametrize("signal", schema.FLATNESS + schema.ACTUATORS, ids=lambda s: s.name)
+@pytest.mark.parametrize("signal", PAPER.zones + PAPER.actuators, ids=lambda s: s.name)
 def test_percentile_range_inside_table1(default_log, signal):
     """At the default zero target every signal stays inside Table 1 but flatness_4's upper
     bound, which needs the target curve (next test; see schema.TABLE1_TARGET)."""
@@ -35,20 +38,20 @@ def test_percentile_range_inside_table1(default_log, signal):
         assert hi <= high
 
 
-@pytest.mark.parametrize("signal", schema.FLATNESS, ids=lambda s: s.name)
+@pytest.mark.parametrize("signal", PAPER.zones, ids=lambda s: s.name)
 def test_flatness_inside_table1_at_its_target_curve(table1_log, signal):
     low, lo, hi, high = _percentiles(table1_log, signal)
     assert low <= lo and hi <= high
 
 
-@pytest.mark.parametrize("signal", schema.ACTUATORS, ids=lambda s: s.name)
+@pytest.mark.parametrize("signal", PAPER.actuators, ids=lambda s: s.name)
 def test_actuators_cover_half_their_range(default_log, signal):
     lo, hi = np.quantile(default_log[signal.name].to_numpy(np.float64), [0.005, 0.995])
     print(f"{signal.name}: p0.5-p99.5 covers {(hi - lo) / signal.span:.2f} of Table 1")
     assert hi - lo >= 0.5 * signal.span
 
 
-@pytest.mark.parametrize("signal", schema.FLATNESS, ids=lambda s: s.name)
+@pytest.mark.parametrize("signal", PAPER.zones, ids=lambda s: s.name)
 def test_flatness_excursions_cover_half_the_range(default_log, signal):
     x = default_log[signal.name].to_numpy(np.float64)
     print(
@@ -59,13 +62,13 @@ def test_flatness_excursions_cover_half_the_range(default_log, signal):
 
 
 def test_pi_mean_abs_flatness_per_state(default_log):
-    per_state = default_log[list(schema.FLATNESS_NAMES)].abs().mean()
+    per_state = default_log[list(PAPER.flatness_names)].abs().mean()
     print("PI mean |flatness| per state:", per_state.round(3).to_dict())
     assert ((per_state >= 0.8) & (per_state <= 2.5)).all()
 
 
 def test_actuators_rarely_sit_at_a_bound(default_log):
-    for s in schema.ACTUATORS:
+    for s in PAPER.actuators:
         x = default_log[s.name].to_numpy(np.float64)
         at_bound = np.mean((x <= s.low + 1e-4 * s.span) | (x >= s.high - 1e-4 * s.span))
         print(f"{s.name} at a bound {at_bound:.2%} of the time")
@@ -132,14 +135,14 @@ def _quiet_mill() -> MillParams:
     )
 
 
-@pytest.mark.parametrize("actuator", schema.ACTION_NAMES)
+@pytest.mark.parametrize("actuator", PAPER.action_names)
 def test_influence_signs(actuator):
     plant = MillPlant(_quiet_mill(), batch_size=1, seed=0)
     plant.reset()
     setpoint = plant.a_ref.expand(1, 4).clone()
     for _ in range(20):
         before = plant.step(setpoint)
-    j = schema.ACTION_NAMES.index(actuator)
+    j = PAPER.action_names.index(actuator)
     setpoint[0, j] += 0.1 * (plant.high[j] - plant.low[j])
     for _ in range(40):
         after = plant.step(setpoint)
@@ -156,7 +159,7 @@ def test_influence_signs(actuator):
 def test_saturation_and_rate_limit():
     plant = MillPlant(MillParams(), batch_size=4, seed=0)
     plant.reset()
-    rate = torch.tensor(plant.params.actuator_rate_limit) * plant.dt
+    rate = torch.tensor(plant.stand.rate_limits) * plant.dt
     for target in (1e9, -1e9):
         for _ in range(300):
             before = plant.position.clone()
@@ -238,7 +241,7 @@ def test_env_truncates_coils_and_never_terminates():
     # a new coil starts after each truncation and the PI sees it through is_init
     assert td["is_init"].squeeze(-1)[:, ::7].all() and td["is_init"].sum() == 9
     r = td["next", "reward"].squeeze(-1)
-    err = td["next", "observation"] - torch.tensor(schema.DEFAULT_TARGET)
+    err = td["next", "observation"] - torch.tensor(PAPER.target)
     assert torch.allclose(r, -err.abs().mean(-1))
     curve = MillEnv(batch_size=3, coil_length=7, seed=0, target=list(schema.TABLE1_TARGET))
     out = curve.step(curve.reset().set("action", curve.plant.position.clone()))
@@ -249,8 +252,8 @@ def test_env_truncates_coils_and_never_terminates():
 def test_pi_actions_inside_bounds_and_antiwindup():
     params = PIParams(operator_rate_per_s=0.0, dither_frac=0.0, start_delay_s=0.0)
     pi = PIController(params, batch_size=1, seed=0)
-    low, high = schema.action_bounds()
-    wr = schema.ACTION_NAMES.index("wr_bending_kN")
+    low, high = PAPER.action_bounds()
+    wr = PAPER.action_names.index("wr_bending_kN")
     # a huge edge wave asks for more work-roll bending than the mill has
     edge_wave = torch.tensor([[20.0, -5.0, -5.0, 20.0]])
     for t in range(200):
@@ -270,8 +273,8 @@ def test_the_integrator_stops_where_the_setpoint_reaches_the_limit():
     that once the error is gone the setpoint is the integrator's, well inside the range."""
     params = PIParams(operator_rate_per_s=0.0, dither_frac=0.0, start_delay_s=0.0)
     pi = PIController(params, batch_size=1, seed=0)
-    low, high = schema.action_bounds()
-    bending = [schema.ACTION_NAMES.index(n) for n in ("wr_bending_kN", "ir_bending_kN")]
+    low, high = PAPER.action_bounds()
+    bending = [PAPER.action_names.index(n) for n in ("wr_bending_kN", "ir_bending_kN")]
     edge_wave = torch.tensor([[20.0, -5.0, -5.0, 20.0]])
     for t in range(200):
         a = pi.control(edge_wave, torch.tensor([t == 0]))
@@ -297,8 +300,6 @@ def test_pi_needs_is_init_after_first_call():
     [
         ({"sensor_noise_sd": -0.1}, "data.mill.sensor_noise_sd is a noise level"),
         ({"vibration_sd": [0.1, -0.1, 0.1, 0.1]}, "data.mill.vibration_sd is a noise level"),
-        ({"sensor_positions": [-1.2, -0.6, 0.6, 0.9]}, "data.mill.sensor_positions must lie"),
-        ({"sensor_positions": [0.5, 0.5, 0.6, 0.9]}, "data.mill.sensor_positions cannot tell"),
         ({"actuator_time_constant_s": [0.3, 0, 0.6, 0.5]}, "actuator_time_constant_s must be > 0"),
         ({"measurement_delay_steps": -1}, "data.mill.measurement_delay_steps must be an integer"),
         ({"width_range_mm": [1400, 1000]}, "data.mill.width_range_mm must be"),
@@ -309,6 +310,19 @@ def test_pi_needs_is_init_after_first_call():
 def test_bad_mill_params_name_the_key(values, message):
     with pytest.raises(ConfigError, match=message):
         MillParams.from_dict(values, "data.mill")
+
+
+def test_the_simulator_is_a_twin_only_of_a_stand_it_can_be():
+    """The plant reads four zones that tell its four shape components apart and has the
+    four actuators by name; another stand is refused naming the key, before any rolling."""
+    d = PAPER.to_dict()
+    d["zones"]["flatness_2"]["position"] = d["zones"]["flatness_1"]["position"]
+    with pytest.raises(ConfigError, match=r"stand.zones: the positions .* cannot tell"):
+        MillPlant(stand=Stand.from_dict(d))
+    d = PAPER.to_dict()
+    d["actuators"].pop("ir_bending_kN")
+    with pytest.raises(ConfigError, match=r"stand: the simulator models the actuators"):
+        PIController(stand=Stand.from_dict(d))
 
 
 @pytest.mark.parametrize(
@@ -506,7 +520,6 @@ def test_the_commissioned_pi_is_tuned_near_the_drawn_mill():
             ratios += (model[true != 0] / true[true != 0]).tolist()
         ratios += (np.array(well.nominal_time_constant_s) / mill.actuator_time_constant_s).tolist()
         assert well.nominal_delay_steps == mill.measurement_delay_steps
-        assert well.sensor_positions == mill.sensor_positions
         deadbands.append(np.array(well.deadband) / pi.deadband)
         lambdas.append(np.array(well.closed_loop_time_s) / pi.closed_loop_time_s)
         assert drawn["controller"] == "commissioned"
@@ -526,16 +539,16 @@ def test_a_commissioned_pi_rolls_its_mill_flatter_than_the_factory_pi(seed):
     from flatness.plant.family import SCORED_FROM, FamilyParams, draw_mill
 
     assert seed < SCORED_FROM
-    low, high = (b.numpy() for b in schema.action_bounds(None))
+    low, high = (b.numpy() for b in PAPER.action_bounds())
     mean = {}
     for part in ("factory", "commissioned"):
         mill, pi, _ = draw_mill(MillParams(), PIParams(), FamilyParams(seed=seed, controller=part))
         log = simulate_log(num_coils=4, coil_length=300, seed=seed, mill=mill, controller=pi)
-        setpoints = log[list(schema.ACTION_NAMES)].to_numpy()
+        setpoints = log[list(PAPER.action_names)].to_numpy()
         assert np.isfinite(setpoints).all()
         assert ((setpoints >= low - 1e-4) & (setpoints <= high + 1e-4)).all()
         moves = np.abs(np.diff(setpoints.reshape(4, 300, 4), axis=1)) / (high - low)
         assert moves.mean() < 0.03
         steady = log[log["step"] >= 50]
-        mean[part] = steady[list(schema.FLATNESS_NAMES)].abs().mean().to_numpy()
+        mean[part] = steady[list(PAPER.flatness_names)].abs().mean().to_numpy()
     assert (mean["commissioned"] < mean["factory"]).all(), mean

@@ -11,7 +11,6 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
-from flatness import schema
 from flatness.cli.compose import build_and_load, compose_config
 from flatness.cli.config import model_settings_of
 from flatness.controllers.pi import PIController
@@ -22,6 +21,9 @@ from flatness.models.dynamics import load_or_fit
 from flatness.models.pnn import PNNEnsemble, PNNParams, fit_pnn
 from flatness.models.quality import beats_baselines, windows
 from flatness.schema import ConfigError
+from flatness.stand import paper
+
+PAPER = paper()
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +156,7 @@ def test_pnn_env_specs_seed_and_clipping(mill):
     )
     assert runs[0]["next", "truncated"][:, -1].all() and not runs[0]["next", "terminated"].any()
     reward = runs[0]["next", "reward"]
-    err = runs[0]["next", "observation"] - torch.tensor(schema.DEFAULT_TARGET)  # mdp.target
+    err = runs[0]["next", "observation"] - torch.tensor(PAPER.target)  # mdp.target
     torch.testing.assert_close(reward, -err.abs().mean(-1, keepdim=True))
     # a state far outside the data: the prediction is clipped and counted
     huge = torch.full((16, 4), 500.0)

@@ -60,7 +60,7 @@ def batches(seed: int, nan_at: int | None = None) -> list[TensorDict]:
 
 def member(seed: int, cfg: dict, on_nonfinite="stop"):
     torch.manual_seed(seed)
-    loss, updater = build_algorithm(cfg, STATS, on_nonfinite=on_nonfinite)
+    loss, updater = build_algorithm(cfg, STATS, 4, on_nonfinite=on_nonfinite)
     return loss, updater, MemberRandom.capture("cpu")
 
 
@@ -198,10 +198,10 @@ def test_what_cannot_join_a_population_says_why():
         "networks": {"hidden_sizes": [8]},
         "loss": {"_target_": "torchrl.objectives.TD3BCLoss"},
     }
-    loss, updater = build_algorithm(td3bc, STATS)
+    loss, updater = build_algorithm(td3bc, STATS, 4)
     assert "not SQLLoss" in population_blocker(loss, updater)
     clipped = {**algo(), "optim": {"max_grad_norm": 1.0}}
-    loss, updater = build_algorithm(clipped, STATS)
+    loss, updater = build_algorithm(clipped, STATS, 4)
     assert "max_grad_norm" in population_blocker(loss, updater)
     a, b = member(0, algo()), member(1, {**algo(), "networks": {"hidden_sizes": [16, 16]}})
     with pytest.raises(ValueError, match="shapes"):

@@ -22,6 +22,7 @@ from flatness.evaluation import (
 from flatness.models.pnn import PNNEnsemble, PNNParams
 from flatness.plant import MillParams
 from flatness.schema import ConfigError
+from flatness.stand import paper
 
 EPISODES, START, HORIZON = 64, 50, 250
 
@@ -204,12 +205,7 @@ def test_the_logged_behaviour_is_scored_over_the_same_windows():
         "normalisation": {
             "action": {"low": [b[0] for b in bounds], "high": [b[1] for b in bounds]}
         },
-        "schema": {
-            "actions": [
-                {"name": k, "low": lo, "high": hi}
-                for k, (lo, hi) in zip(names, bounds, strict=True)
-            ]
-        },
+        "stand": paper().with_bounds(dict(zip(names, bounds, strict=True))).to_dict(),
         "mdp": {"name": "paper", "action_kind": "absolute", "target": [0.5, 0.0, 0.0, -0.5]},
         "sample_period_s": 0.2,
     }
@@ -252,11 +248,10 @@ def test_the_rate_limited_policy_takes_over_from_the_setpoints_in_force():
     from tensordict import TensorDict
     from tensordict.nn import TensorDictModule
 
-    from flatness import schema as sch
     from flatness.controllers.handover import AsExported
     from flatness.models import physical_policy
 
-    low, high = sch.action_bounds()
+    low, high = paper().action_bounds()
     rate = (high - low) * 0.01
     actor = TensorDictModule(
         lambda obs: torch.ones(obs.shape[0], 4), in_keys=["observation"], out_keys=["action"]

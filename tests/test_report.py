@@ -15,7 +15,6 @@ from helpers import train
 from matplotlib.container import ErrorbarContainer
 from matplotlib.figure import Figure
 
-from flatness import schema
 from flatness.cli.compose import compose_config
 from flatness.cli.report import main
 from flatness.controllers.pi import PIController
@@ -24,7 +23,10 @@ from flatness.evaluation import compare_with_pi, percent_change, trace_start
 from flatness.evaluation.steady import CLONE_TOLERANCE_PCT, clone_fidelity, own_reference
 from flatness.plant.simulate import simulate_log
 from flatness.report import FIGURES, build, improvement_table
+from flatness.stand import paper
 from flatness.training import summary_lines
+
+PAPER = paper()
 
 SMOKE = [
     "logger=csv",
@@ -72,7 +74,7 @@ def runs(tmp_path_factory):
             cache_dir=tmp / "cache",
         )
         summaries[seed] = train(cfg, sweep / str(seed), progress=False)
-    log = simulate_log(num_coils=20, coil_length=200, seed=5)[list(schema.LOG_COLUMNS)]
+    log = simulate_log(num_coils=20, coil_length=200, seed=5)[list(PAPER.log_columns)]
     log = log.drop(columns=["step"]).rename(columns=TAGS)
     log["COIL"] = "C" + log["COIL"].astype(str).str.zfill(5)
     log.to_csv(tmp / "mill.csv", index=False)
@@ -184,9 +186,9 @@ def test_traces_show_flatness_beside_the_four_actuators_with_bounds_in_seconds(r
     signals = {s["name"]: s for s in summary["traces"]["signals"]}
     tr = np.load(runs["run"] / "eval_traces.npz")
     where = "plant_steady"  # the simulated mill: the true plant, the headline protocol
-    for j, name in enumerate(schema.ACTION_NAMES):
+    for j, name in enumerate(PAPER.action_names):
         ax = axes[j, 1]
-        assert name in ax.get_title() and f"[{schema.SIGNALS[name].unit}]" in ax.get_ylabel()
+        assert name in ax.get_title() and f"[{PAPER.signals[name].unit}]" in ax.get_ylabel()
         lines = {ln.get_label(): ln for ln in ax.get_lines()}
         policy = next(ln for lab, ln in lines.items() if lab.startswith("policy"))
         np.testing.assert_allclose(policy.get_ydata()[:-1], tr[f"{where}_policy_action"][0, :, j])
@@ -197,7 +199,7 @@ def test_traces_show_flatness_beside_the_four_actuators_with_bounds_in_seconds(r
             ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label() == "actuator bound"
         )
         assert bounds == pytest.approx([signals[name]["low"], signals[name]["high"]])
-    for i, name in enumerate(schema.FLATNESS_NAMES):
+    for i, name in enumerate(PAPER.flatness_names):
         assert axes[i, 0].get_title().startswith(name) and "[I]" in axes[i, 0].get_ylabel()
     assert axes[-1, 0].get_xlabel() == "time [s]" == axes[-1, 1].get_xlabel()
     t = axes[0, 0].get_lines()[0].get_xdata()
@@ -217,7 +219,7 @@ def test_historian_run_names_the_mills_tags_and_coil_and_has_no_reality_gap(runs
     fig = rep.figures["traces"]
     titles = [ax.get_title() for ax in fig.axes]
     for name, tag in TAGS.items():
-        if name in schema.SIGNALS:
+        if name in PAPER.signals:
             assert any(t.startswith(tag) for t in titles), (tag, titles)
     start = runs["summaries"]["historian"]["traces"]["steady"]["pnn"]["start"]  # headline
     assert re.fullmatch(r"C\d{5}", start["coil_id"]) and start["step"] >= 50
@@ -258,13 +260,13 @@ def test_a_mills_data_is_compared_with_its_own_controller_not_a_factory_pi(runs,
     check = steady["ood_check"]
     assert check["baseline"] == "clone" and check["baseline_share"] == clone["ood"]["share"]
     vs = steady["versus"]["clone"]
-    for i in range(schema.N_FLATNESS):
+    for i in range(PAPER.n_flatness):
         expected = 100 * (steady["policy"]["mean_abs"][i] / clone["mean_abs"][i] - 1)
         assert vs["mean_abs_change_pct"][i] == pytest.approx(expected, rel=1e-6)
         lo, hi = vs["ci95"]["mean_abs_change_pct"][i]
         assert lo <= vs["mean_abs_change_pct"][i] <= hi
     # the clone's own row is against the PI; versus.clone is the policy against the clone
-    for i in range(schema.N_FLATNESS):
+    for i in range(PAPER.n_flatness):
         expected = 100 * (clone["mean_abs"][i] / steady["pi"]["mean_abs"][i] - 1)
         assert clone["mean_abs_change_pct"][i] == pytest.approx(expected, rel=1e-6)
     assert all(np.isfinite(logged["mean_abs"]))
@@ -393,13 +395,13 @@ def test_compare_with_pi_stores_the_actions_and_start_of_the_traced_episodes():
     _, traces = compare_with_pi(
         lambda s: MillEnv(4, coil_length=100, seed=s), pi, 30, pi_seed=7, env_seed=3
     )
-    low, high = schema.action_bounds()
+    low, high = PAPER.action_bounds()
     for who in ("policy", "pi"):
         a = traces[f"{who}_action"]
-        assert a.shape == (4, 30, schema.N_ACTIONS)
+        assert a.shape == (4, 30, PAPER.n_actions)
         assert ((a >= low - 1e-4) & (a <= high + 1e-4)).all()
     assert torch.equal(traces["policy_action"], traces["pi_action"])  # PI against itself
-    assert traces["initial_observation"].shape == (4, schema.N_FLATNESS)
+    assert traces["initial_observation"].shape == (4, PAPER.n_flatness)
 
 
 def test_trace_start_finds_the_logged_coil_of_an_initial_state():

@@ -8,7 +8,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flatness import schema
 from flatness.cli.compose import compose_config, shipped_algo
 from flatness.cli.config import run_settings
 from flatness.controllers.mpc import LearnedMPC, MPCParams
@@ -19,10 +18,12 @@ from flatness.models.networks import physical_policy
 from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
 from flatness.objectives import SQLLoss, read_algo
 from flatness.schema import ConfigError
+from flatness.stand import paper
 from flatness.training.policy import load_policy, policy_info, save_policy
 
-BOUNDS = schema.resolve_bounds()
-LOW, HIGH = schema.action_bounds({n: BOUNDS[n] for n in schema.ACTION_NAMES})
+PAPER = paper()
+
+LOW, HIGH = PAPER.action_bounds()
 WINDOW, FRAME = 29, 12
 DIM = WINDOW * FRAME
 
@@ -44,7 +45,7 @@ def stats() -> dict:
 
 def base_mpc() -> LearnedMPC:
     torch.manual_seed(0)
-    model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, FRAME)
+    model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, FRAME, 4, 4)
     rate = (HIGH - LOW) * 0.02
     return LearnedMPC.from_model(model, MPCParams(horizon=10), LOW, HIGH, rate, [0.0] * 4, WINDOW)
 
@@ -53,7 +54,7 @@ def residual(bound: float = 0.05, scale: float | None = None):
     """A residual actor on the MPC; ``scale``: its last layer's weights set to this size, so
     that the correction saturates (large) or vanishes (0)."""
     torch.manual_seed(1)
-    actor = make_residual_actor(stats(), hidden_sizes=[32], bound=bound, base=base_mpc())
+    actor = make_residual_actor(stats(), 4, hidden_sizes=[32], bound=bound, base=base_mpc())
     if scale is not None:
         last = [m for m in actor.module.net.modules() if isinstance(m, torch.nn.Linear)][-1]
         with torch.no_grad():
@@ -80,7 +81,7 @@ def test_never_further_than_its_bound_from_the_mpc_nor_out_of_bounds():
 
 def test_stays_inside_the_mpcs_limits_wherever_the_mpc_is():
     torch.manual_seed(0)
-    model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, FRAME)
+    model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, FRAME, 4, 4)
     mid, span = (LOW + HIGH) / 2, HIGH - LOW
     limits = (mid - 0.1 * span, mid + 0.1 * span)  # narrower than the bounds, as the log's
     base = LearnedMPC.from_model(
@@ -88,7 +89,7 @@ def test_stays_inside_the_mpcs_limits_wherever_the_mpc_is():
     )
     for scale in (50.0, -50.0):
         torch.manual_seed(1)
-        actor = make_residual_actor(stats(), hidden_sizes=[32], bound=0.2, base=base)
+        actor = make_residual_actor(stats(), 4, hidden_sizes=[32], bound=0.2, base=base)
         last = [m for m in actor.module.net.modules() if isinstance(m, torch.nn.Linear)][-1]
         with torch.no_grad():
             last.weight.zero_()
@@ -130,7 +131,7 @@ def _batch(n: int, dim: int) -> TensorDict:
 
 def test_behaviour_cloning_pulls_towards_the_base():
     actor = residual(scale=0.01)
-    critics = make_critics(2, stats(), hidden_sizes=[16])
+    critics = make_critics(2, stats(), 4, hidden_sizes=[16])
     loss = SQLLoss(actor, critics, alpha=2.5, bc_anchor="base", actor_q_aggregation="first")
     loss.make_value_estimator(gamma=0.9)
     batch = _batch(32, DIM)
@@ -154,7 +155,7 @@ def test_behaviour_cloning_pulls_towards_the_base():
         SQLLoss(actor, critics, bc_anchor="pi")
     from flatness.models import make_actor
 
-    plain = make_actor({"mean": [0.0] * 4, "std": [1.0] * 4}, hidden_sizes=[8])
+    plain = make_actor({"mean": [0.0] * 4, "std": [1.0] * 4}, 4, hidden_sizes=[8])
     plain_loss = SQLLoss(plain, make_critics(2, {"mean": [0.0] * 4, "std": [1.0] * 4}, 4, [8]),
                          bc_anchor="base")  # fmt: skip
     plain_loss.make_value_estimator(gamma=0.9)

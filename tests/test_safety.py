@@ -12,11 +12,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensordict import TensorDict
 
-from flatness import schema
 from flatness.models import ActionGuard, make_actor, physical_policy
+from flatness.stand import paper
 
-LOW = torch.tensor([s.low for s in schema.ACTUATORS], dtype=torch.float32)
-HIGH = torch.tensor([s.high for s in schema.ACTUATORS], dtype=torch.float32)
+PAPER = paper()
+
+LOW = torch.tensor([s.low for s in PAPER.actuators], dtype=torch.float32)
+HIGH = torch.tensor([s.high for s in PAPER.actuators], dtype=torch.float32)
 STATS = {"mean": [1.0, -0.5, 0.3, -2.0], "std": [1.5, 1.0, 0.8, 2.5]}
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=32)

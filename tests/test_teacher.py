@@ -15,6 +15,9 @@ from flatness.models import make_actor, make_critics
 from flatness.models.networks import Integrate, Unscale
 from flatness.objectives import SQLLoss, read_algo
 from flatness.schema import ConfigError
+from flatness.stand import paper
+
+PAPER = paper()
 
 DIM = 6
 # the smoke mill and small networks, for the runs of distillation end to end
@@ -58,7 +61,7 @@ def stats():
 
 
 def loss_of(actor, anchor: str, alpha: float = 0.0) -> SQLLoss:
-    critics = make_critics(2, stats(), hidden_sizes=[16])
+    critics = make_critics(2, stats(), 4, hidden_sizes=[16])
     loss = SQLLoss(actor, critics, alpha=alpha, bc_anchor=anchor)
     loss.make_value_estimator(gamma=0.9)
     return loss
@@ -119,7 +122,7 @@ class Newest(torch.nn.Module):
 
 def test_the_cloning_term_is_the_teachers_on_every_row():
     torch.manual_seed(0)
-    actor = make_actor(stats(), hidden_sizes=[16])
+    actor = make_actor(stats(), 4, hidden_sizes=[16])
     teacher = Teacher(LinearTeacher())
     b = teacher.label(batch(64, 1, logged_share=0.5))  # half of it model rows
     out = loss_of(actor, "teacher")(b)
@@ -142,7 +145,7 @@ def test_cloning_the_teacher_recovers_it_where_the_log_does_not():
     errors = {}
     for anchor in ("teacher", "logged"):
         torch.manual_seed(0)
-        actor = make_actor(stats(), hidden_sizes=[64, 64])
+        actor = make_actor(stats(), 4, hidden_sizes=[64, 64])
         loss = loss_of(actor, anchor)
         opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-3)
         for step in range(400):
@@ -246,7 +249,6 @@ def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
     import numpy as np
     from helpers import train
 
-    from flatness import schema
     from flatness.data.dataset import load_dataset
     from flatness.data.limits import logged_range
     from flatness.export import export
@@ -264,7 +266,7 @@ def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
     info = policy_info(run / "policy.pt")
     inc = info["increment"]
     assert inc["low"] == pytest.approx(low.tolist()) and inc["high"] == pytest.approx(high.tolist())
-    bounds = schema.action_bounds(schema.resolve_bounds())
+    bounds = PAPER.action_bounds()
     assert (torch.tensor(inc["high"]) - torch.tensor(inc["low"]) < bounds[1] - bounds[0]).all()
     traces = np.load(run / "eval_traces.npz")
     written = traces["plant_steady_policy_action"].reshape(-1, 4)
@@ -272,5 +274,5 @@ def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
     assert (written >= low.numpy() - tol).all() and (written <= high.numpy() + tol).all()
     out = export(run / "policy.pt", "onnx", tmp_path / "p.onnx")
     sidecar = json.loads(Path(f"{out}.json").read_text())
-    written_bounds = np.array([sidecar["bounds"][n] for n in schema.ACTION_NAMES])
+    written_bounds = np.array([sidecar["bounds"][n] for n in PAPER.action_names])
     assert np.allclose(written_bounds, np.stack((low.numpy(), high.numpy()), 1))

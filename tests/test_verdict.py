@@ -266,7 +266,7 @@ def test_the_simple_yardstick_takes_the_gain_the_model_scores_best(frozen):
     by_hand = []
     for g in grid:
         env = ev.pnn_env(8, ep.seed + 1, steady=True)
-        ctrl = IntegralController(g, pi_loop_law(PIParams()), ev.pi_kwargs["bounds"], [0.0] * 4, 8)
+        ctrl = IntegralController(g, pi_loop_law(PIParams(), ev.stand), ev.stand, [0.0] * 4, 8)
         rollout = closed_loop(
             env, Handover(None, ctrl, 0, lambda e=env: ev.logged_setpoints(e)), 120
         )

@@ -65,14 +65,14 @@ def main() -> None:
     args = parser.parse_args()
     from tensordict import TensorDict
 
-    from flatness import schema
     from flatness.plant.simulate import simulate_log
+    from flatness.stand import paper
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         log = out / "log.parquet"
         frame = simulate_log(num_coils=args.coils, coil_length=1000)
-        frame[list(schema.LOG_COLUMNS)].to_parquet(log, index=False)
+        frame[list(paper().log_columns)].to_parquet(log, index=False)
         print(f"default log: {args.coils} coils x 1000 samples ({len(frame)} rows)")
         cases = [
             ("paper", "absolute", 1),

@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from flatness import schema
+from flatness.stand import paper
 
 COIL = 1000
 
@@ -31,7 +31,7 @@ COIL = 1000
 def make_log(path: Path, rows: int, seed: int = 0) -> None:
     """Write ``rows`` valid historian rows in row groups of 10^6 (bounded memory)."""
     rng = np.random.default_rng(seed)
-    low, high = (t.numpy() for t in schema.action_bounds())
+    low, high = (t.numpy() for t in paper().action_bounds())
     writer = None
     for start in range(0, rows, 1_000_000):
         n = min(1_000_000, rows - start)
@@ -41,9 +41,9 @@ def make_log(path: Path, rows: int, seed: int = 0) -> None:
             "step": (i % COIL).astype(np.int64),
             "time_s": (i // COIL) * (COIL * 0.2 + 60) + (i % COIL) * 0.2,
         }
-        for name in schema.FLATNESS_NAMES:
+        for name in paper().flatness_names:
             cols[name] = rng.normal(0.0, 1.5, n).astype(np.float32)
-        for j, name in enumerate(schema.ACTION_NAMES):
+        for j, name in enumerate(paper().action_names):
             cols[name] = rng.uniform(low[j], high[j], n).astype(np.float32)
         table = pa.table(cols)
         if writer is None:

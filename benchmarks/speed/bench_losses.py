@@ -135,7 +135,7 @@ def gemm_rate(n: int, hidden: int, seconds: float = 1.0) -> float:
 
 
 def torch_step(cfg: dict, data: tuple, fast: bool) -> Callable[[], object]:
-    updater = make_updater(make_loss(cfg, STATS), cfg)
+    updater = make_updater(make_loss(cfg, STATS, 4), cfg)
     if fast:  # as flatness-train samples (train.in_memory=true)
         sampler = make_replay_buffer(data, "train", 256, seed=0, scale_actions=True, in_memory=True)
     else:  # TorchRL's buffer as documented: TensorStorage, RandomSampler, ActionScaling

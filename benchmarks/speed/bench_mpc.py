@@ -131,7 +131,7 @@ def _distilled_shape(settings, run, meta, td, agent):
     names, stats = policy_observation(meta)
     hidden = shipped_algo("mpc_sql")["networks"]["hidden_sizes"]
     torch.manual_seed(0)
-    actor = make_actor(stats, hidden_sizes=hidden)
+    actor = make_actor(stats, 4, hidden_sizes=hidden)
     path = run / "distilled.pt"
     info = {"limits": _limits(settings, td, meta)}
     networks = {"hidden_sizes": hidden}

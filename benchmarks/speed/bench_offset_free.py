@@ -19,13 +19,13 @@ import time
 import torch
 from tensordict.nn import TensorDictModule
 
-from flatness import schema
 from flatness.cli.compose import build_and_load, compose_config
 from flatness.cli.config import model_settings_of
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import steady_windows
 from flatness.models.dynamics import fit_offset_free_on_dataset
+from flatness.stand import Stand
 
 
 def main() -> None:
@@ -52,7 +52,7 @@ def main() -> None:
         f"{params.ensemble_size} members, lags {params.lags}, AR({params.ar_order}): "
         f"{fit_s:.1f} s"
     )
-    low, high = schema.action_bounds()
+    low, high = Stand.from_meta(meta).action_bounds()
     b = args.batch
     env = OffsetFreeEnv(model, pool, (low, high), batch_size=b, horizon=args.steps, seed=0)
     mid = (low + high) / 2

@@ -57,7 +57,7 @@ def main() -> None:
             lambda o: mid.expand(o.shape[0], 4), in_keys=["observation"], out_keys=["action"]
         ),
         "256x256 actor": physical_policy(
-            make_actor(meta["normalisation"]["observation"]), low, high
+            make_actor(meta["normalisation"]["observation"], len(meta["mdp"]["action"])), low, high
         ),
     }
     for name, policy in policies.items():

@@ -64,7 +64,7 @@ def _step(kind: str, members: int, hidden: int, transitions: int):
     if kind == "lone":
         cfg = algo(sql, 4, hidden, True, alpha=20.0, impl="batched")
         torch.manual_seed(0)
-        updater = make_updater(make_loss(cfg, _stats()), cfg)
+        updater = make_updater(make_loss(cfg, _stats(), 4), cfg)
         buffer = make_replay_buffer(data, "train", 256, seed=0, scale_actions=True, in_memory=True)
         return lambda: (updater.update(buffer.sample()), 1)[1]
     from flatness.training.population import MemberRandom, Population, SharedSampler
@@ -73,7 +73,7 @@ def _step(kind: str, members: int, hidden: int, transitions: int):
     for k in range(members):
         cfg = algo(sql, 4, hidden, True, alpha=ALPHAS[k % len(ALPHAS)], impl="batched")
         torch.manual_seed(k)
-        loss = make_loss(cfg, _stats())
+        loss = make_loss(cfg, _stats(), 4)
         losses.append(loss)
         updaters.append(make_updater(loss, cfg))
         states.append(MemberRandom.capture("cpu"))

@@ -139,7 +139,7 @@ def sql_update(hidden: int, batch: TensorDict) -> Callable[[], object]:
     from benchmarks.speed.bench_losses import algo
 
     cfg = algo("flatness.objectives.SQLLoss", 4, hidden, True, alpha=20.0, impl="batched")
-    updater = make_updater(make_loss(cfg, STATS), cfg)
+    updater = make_updater(make_loss(cfg, STATS, 4), cfg)
     return lambda: updater.update(batch)
 
 

@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import importlib.resources
 import inspect
-from dataclasses import dataclass, field, make_dataclass
+from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from flatness import schema
 from flatness.controllers.mpc import MPCParams
 from flatness.controllers.pi import PIParams
 from flatness.controllers.residual import ResidualParams
@@ -109,10 +108,10 @@ class MDPConfig:
     name: str = "paper"
     action: str = "absolute"  # or "increment": setpoint minus the previous setpoint
     history: int = DEFAULT_HISTORY  # mdp=history: the frames of memory the policy observes
-    # [I] the flatness target at the 4 sensors: the one target of the reward, the
-    # simulated factory PI and every comparison (flatness.schema.DEFAULT_TARGET; zero is
+    # [I] the flatness target at the zones: the one target of the reward, the simulated
+    # factory PI and every comparison; null: the stand's (stand.target; zero on stand=paper,
     # the paper's goal, Eq. 9)
-    target: list[float] = field(default_factory=lambda: list(schema.DEFAULT_TARGET))
+    target: Optional[list[float]] = None  # noqa: UP045 (Hydra reads Optional)
 
 
 @dataclass
@@ -171,14 +170,6 @@ class ModelConfig:
     offset_free: OffsetFreeParams = field(default_factory=OffsetFreeParams)
 
 
-# ``bounds.<signal>: [low, high]`` overrides a Table 1 range; null keeps it. The fields are
-# made from flatness.schema so that the schema stays the one source of truth.
-BoundsConfig = make_dataclass(
-    "BoundsConfig",
-    [(name, list[float] | None, field(default=None)) for name in schema.SIGNALS],
-)
-
-
 @dataclass
 class PathsConfig:
     cache_dir: str = "outputs/cache"
@@ -190,7 +181,10 @@ class RootConfig:
     device: str = "auto"  # auto | cpu | cuda | cuda:<i>
     resume: bool = False
     report: bool = True  # flatness-train: the run's report/report.md and figures at its end
-    bounds: Any = field(default_factory=BoundsConfig)
+    # ``bounds.<signal>=[low, high]`` overrides a range of the stand's description by the
+    # signal's name (checked against the stand: flatness.stand.Stand.with_bounds)
+    bounds: Any = field(default_factory=dict)
+    stand: Any = None  # flatness/conf/stand/<name>.yaml (flatness.stand.Stand.from_dict)
     paths: PathsConfig = field(default_factory=PathsConfig)
     train: ScheduleParams = field(default_factory=ScheduleParams)
     data: Any = None
@@ -202,6 +196,17 @@ class RootConfig:
     logger: Any = None
 
 
+def _open(schema_class: type, *keys: str) -> DictConfig:
+    """The schema of ``schema_class`` with ``keys`` open to new entries: maps keyed by a
+    stand's signal names (``bounds.<signal>``, ``data.columns.<signal>``), which the stand
+    decides and :mod:`flatness.stand` checks, so that a name the stand does not have is
+    refused with the stand's names, not Hydra's "not in struct"."""
+    node = OmegaConf.structured(schema_class)
+    for key in keys:
+        OmegaConf.set_struct(node[key], False)
+    return node
+
+
 def register_configs() -> None:
     """Register the schemas (idempotent); called by every Hydra entry point.
 
@@ -210,9 +215,9 @@ def register_configs() -> None:
     "Available options in 'algo'") holds only the options a user can choose.
     """
     cs = ConfigStore.instance()
-    cs.store(name="root_schema", node=RootConfig)
+    cs.store(name="root_schema", node=_open(RootConfig, "bounds"))
     cs.store(group="schema", name="synthetic", node=SyntheticDataConfig)
-    cs.store(group="schema", name="historian", node=HistorianDataConfig)
+    cs.store(group="schema", name="historian", node=_open(HistorianDataConfig, "columns", "units"))
     cs.store(group="schema", name="mdp", node=MDPConfig)
     cs.store(group="schema", name="model", node=ModelConfig)
     cs.store(group="schema", name="algo", node=AlgoConfig)
@@ -233,7 +238,7 @@ def run_settings(cfg: DictConfig) -> RunSettings:
 
 def dataset_request_of(cfg: DictConfig) -> DatasetRequest:
     """The dataset that a composed config asks for, checked."""
-    return dataset_request(plain(cfg.data), plain(cfg.mdp), plain(cfg.bounds))
+    return dataset_request(plain(cfg.data), plain(cfg.mdp), plain(cfg.bounds), plain(cfg.stand))
 
 
 def model_settings_of(cfg: DictConfig) -> ModelSettings:

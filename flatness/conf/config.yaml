@@ -1,6 +1,7 @@
 # Root config of the flatness command-line tools. Groups mirror flatness/ modules.
 defaults:
   - root_schema
+  - stand: paper      # flatness/conf/stand/<name>.yaml: the stand's signals and who owns them
   - data: synthetic
   - mdp: paper
   - model: pnn
@@ -27,8 +28,9 @@ train:
   checkpoint_every: 5000
   log_every: 100
   in_memory: true
-# bounds.<signal>=[low,high] overrides a Table 1 range of flatness/schema.py, e.g.
-#   bounds.rolling_force_kN=[7000,7600]   (null: Table 1)
+# bounds.<signal>=[low,high] overrides a range of the stand's description by the signal's
+# name, e.g. bounds.rolling_force_kN=[7000,7600] (or stand.actuators.rolling_force_kN.low=7000)
+bounds: {}
 paths:
   cache_dir: outputs/cache   # datasets and fitted models, keyed by the configs that make them
 

@@ -13,34 +13,35 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from flatness import schema
 from flatness.controllers.pi import PIParams
 from flatness.plant.mill import COMPONENT_NAMES, legendre_basis
+from flatness.stand import Stand
 
 # the actuator another loop owns (gauge control): the simple controller holds it
 HELD = ("rolling_force_kN",)
 
 
-def pi_loop_law(pi: PIParams) -> torch.Tensor:
+def pi_loop_law(pi: PIParams, stand: Stand) -> torch.Tensor:
     """``[actuators, sensors]``: each looped actuator cancels its shape component
-    (``c = S^-1 y``) by the setup model's efficiency, as the factory PI's loops pair them."""
-    s_inv = torch.linalg.inv(legendre_basis(torch.tensor(pi.sensor_positions)))
+    (``c = S^-1 y``, the stand's sensor model) by the setup model's efficiency, as the
+    factory PI's loops pair them."""
+    s_inv = torch.linalg.inv(legendre_basis(torch.tensor(stand.positions)))
     eff = pi.nominal_efficiency()
-    k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)  # actuators x sensors
+    k = torch.zeros(stand.n_actions, stand.n_flatness)  # actuators x sensors
     for act, comp in pi.loops.items():
-        j = schema.ACTION_NAMES.index(act)
+        j = stand.action_names.index(act)
         c = COMPONENT_NAMES.index(comp)
         k[j] = s_inv[c] / eff[c, j]
     return k
 
 
-def identified_law(gains: torch.Tensor, held: Sequence[str] = HELD) -> torch.Tensor:
+def identified_law(gains: torch.Tensor, stand: Stand, held: Sequence[str] = HELD) -> torch.Tensor:
     """``[actuators, sensors]``: the least-squares inverse of the steady gains ``gains``
     (``[sensors, actuators]``, flatness per actuator unit, as the log identifies them) over
     the actuators not ``held``, so that one full step cancels as much of the flatness error
     as those actuators can; the held ones' rows are zero."""
-    moved = [j for j, n in enumerate(schema.ACTION_NAMES) if n not in held]
-    k = torch.zeros(schema.N_ACTIONS, schema.N_FLATNESS)
+    moved = [j for j, n in enumerate(stand.action_names) if n not in held]
+    k = torch.zeros(stand.n_actions, stand.n_flatness)
     k[moved] = torch.linalg.pinv(gains.double()[:, moved]).float()
     return k
 
@@ -52,14 +53,14 @@ class IntegralController(TensorDictModuleBase):
     ``gain`` is the share of the error the law cancels per sample; with the stand's dead time
     large gains are unstable."""
 
-    def __init__(self, gain: float, k: torch.Tensor, bounds, target, batch_size: int) -> None:
+    def __init__(self, gain: float, k: torch.Tensor, stand: Stand, target, batch_size: int) -> None:
         super().__init__()
         self.in_keys, self.out_keys = ["flatness", "is_init"], ["action"]
         self.gain = float(gain)
         self.k = torch.as_tensor(k, dtype=torch.float32)
         if not torch.isfinite(self.k).all():
             raise ValueError("IntegralController: the law k holds a non-finite entry")
-        self.low, self.high = schema.action_bounds(bounds)
+        self.low, self.high = stand.action_bounds()
         self.target = torch.as_tensor(target, dtype=torch.float32)
         self.setpoint = None
         self.batch_size = batch_size

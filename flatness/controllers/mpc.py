@@ -44,7 +44,7 @@ controller as a run uses it (``algo=mpc``, the base of ``algo.residual``, the te
 Example:
     >>> import torch
     >>> from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
-    >>> model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, 12)
+    >>> model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, 12, 4, 4)
     >>> mpc = LearnedMPC.from_model(model, MPCParams(horizon=10), torch.zeros(4),
     ...                             torch.ones(4), torch.full((4,), 0.1), [0.0] * 4, window=29)
     >>> a = mpc(torch.randn(3, 29 * 12))
@@ -65,17 +65,15 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from flatness import schema
 from flatness.data.limits import logged_range, operating_limits
-from flatness.data.mdp import PREVIOUS
+from flatness.data.mdp import previous_slice
 from flatness.models.dynamics import ModelSettings, evaluation_model
 from flatness.models.networks import physical_policy
 from flatness.models.offset_free import input_series, other_half
 from flatness.params import Params
 from flatness.schema import ConfigError
+from flatness.stand import Stand
 
-F = schema.N_FLATNESS
-A = schema.N_ACTIONS
 MEMBERS = ("ensemble", "mean")
 BOUNDS = ("logged", "table1")
 
@@ -141,11 +139,12 @@ def read_mpc(algo: Any) -> MPCSpec | None:
 
 
 def step_weights(gain: torch.Tensor, actual: bool, horizon: int) -> torch.Tensor:
-    """``c[j-1]`` ``[horizon, 4]``: the input change ``j`` samples after a held unit setpoint
-    step, through the first-order actuator lag (or at once, for a model on setpoints)."""
+    """``c[j-1]`` ``[horizon, actuators]``: the input change ``j`` samples after a held unit
+    setpoint step, through the first-order actuator lag (``gain`` ``[actuators]``; or at
+    once, for a model on setpoints)."""
     j = torch.arange(horizon, dtype=torch.float64).unsqueeze(-1)
     if not actual:
-        return (j == 0).double().expand(horizon, A).clone()
+        return (j == 0).double().expand(horizon, gain.numel()).clone()
     g = gain.double().clamp(1e-6, 1.0)
     return g * (1.0 - g) ** j
 
@@ -153,11 +152,11 @@ def step_weights(gain: torch.Tensor, actual: bool, horizon: int) -> torch.Tensor
 def response_matrices(
     B: torch.Tensor, delay: int, c: torch.Tensor, horizon: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The prediction's two linear maps from impulse responses ``B`` ``[K, lags - delay, 4
-    act, 4 sens]``: ``free`` ``[K, horizon, lags - 1, 4, 4]`` (the effect on ``y(t+h)`` of
-    the past input change ``Δu(t-q)``) and ``forced`` ``[K, horizon, 4, 4]`` (of a held
-    setpoint change, input changes ``c``)."""
-    k, nl = B.shape[:2]
+    """The prediction's two linear maps from impulse responses ``B`` ``[K, lags - delay,
+    actuators, sensors]``: ``free`` ``[K, horizon, lags - 1, actuators, sensors]`` (the effect
+    on ``y(t+h)`` of the past input change ``Δu(t-q)``) and ``forced`` ``[K, horizon,
+    actuators, sensors]`` (of a held setpoint change, input changes ``c``)."""
+    k, nl, A, F = B.shape
     lags = nl + delay
     full = torch.zeros(k, lags + horizon + 1, A, F, dtype=torch.float64)
     full[:, delay:lags] = B.double()
@@ -179,7 +178,8 @@ class LearnedMPC(nn.Module):
     scaled to ``[-1, 1]`` between ``low`` and ``high`` (see the module docstring).
 
     Build it with :meth:`from_model`; its ``config`` (the constructor's arguments) and its
-    buffers are what ``policy.pt`` stores.
+    buffers are what ``policy.pt`` stores. ``zones`` and ``actuators``: the stand's sizes
+    (a frame holds the zones' flatness first, then the setpoints in force).
     """
 
     def __init__(
@@ -193,6 +193,8 @@ class LearnedMPC(nn.Module):
         actual: bool,
         horizon: int,
         sweeps: int,
+        zones: int,
+        actuators: int,
     ) -> None:
         super().__init__()
         if lags < 2:
@@ -212,7 +214,11 @@ class LearnedMPC(nn.Module):
             "actual": bool(actual),
             "horizon": horizon,
             "sweeps": sweeps,
+            "zones": zones,
+            "actuators": actuators,
         }
+        self.zones, self.actuators = F, A = int(zones), int(actuators)
+        self.previous = previous_slice((F, A))
         self.lags, self.delay, self.ar_order = lags, delay, ar_order
         self.frame, self.window, self.actual = frame, window, bool(actual)
         self.horizon, self.sweeps = horizon, sweeps
@@ -253,8 +259,9 @@ class LearnedMPC(nn.Module):
             B, phi = B.mean(0, keepdim=True), phi.mean(0, keepdim=True)
         mpc = cls(
             len(B), p.lags, p.delay, p.ar_order, model.frame, window, model.actual,
-            params.horizon, params.sweeps,
+            params.horizon, params.sweeps, model.zones, model.actuators,
         )  # fmt: skip
+        F, A = model.zones, model.actuators
         c = step_weights(model.gain, model.actual, params.horizon)
         free, forced = response_matrices(B, p.delay, c, params.horizon)
         span = (torch.as_tensor(high) - torch.as_tensor(low)).double()
@@ -281,9 +288,11 @@ class LearnedMPC(nn.Module):
         self, observation: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``ŷ_k(t+h) - target`` with the setpoints held where they are, ``[K, B, horizon,
-        4]``, the setpoints in force ``s(t-1)`` and the input ``u(t)`` (``[B, 4]`` each)."""
+        zones]``, the setpoints in force ``s(t-1)`` and the input ``u(t)`` (``[B, actuators]``
+        each)."""
+        F = self.zones
         frames = observation.reshape(observation.shape[0], -1, self.frame)[:, -self.window :]
-        y, u = frames[..., :F], input_series(frames, self.actual)
+        y, u = frames[..., :F], input_series(frames, self.actual, (F, self.actuators))
         dy, du = y[:, 1:] - y[:, :-1], u[:, 1:] - u[:, :-1]  # index i: the change into frame i+1
         n = du.shape[1]  # the newest change is du[:, n-1] = Δu(t)
         # input changes Δu(t-q), q = 0 .. lags-2, newest first
@@ -309,7 +318,7 @@ class LearnedMPC(nn.Module):
             cum.append(drift)
         forecast = torch.stack(cum, 2)  # [K, B, horizon, F]
         error = y[:, -1].unsqueeze(0).unsqueeze(2) + free + forecast - self.target
-        return error, frames[:, -1, PREVIOUS], u[:, -1]
+        return error, frames[:, -1, self.previous], u[:, -1]
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         error, previous, u_now = self.predicted_error(observation)
@@ -317,7 +326,7 @@ class LearnedMPC(nn.Module):
         span = self.high - self.low
         # the residual at δ = 0 includes the pending offset s(t-1) - u(t) through G
         error = error + torch.einsum("ba,khaf->kbhf", offset / span, self.forced)
-        scale = 1.0 / (error.shape[0] * self.horizon * F)
+        scale = 1.0 / (error.shape[0] * self.horizon * self.zones)
         grad = scale * torch.einsum("kbhf,khaf->ba", error, self.forced)
         rate = self.max_rate / span
         # the limits' interval clamped into the rate limit's: a setpoint in force outside
@@ -327,7 +336,7 @@ class LearnedMPC(nn.Module):
         x = -grad @ self.hessian_inv  # symmetric
         x = torch.minimum(torch.maximum(x, lo), hi)
         for _ in range(self.sweeps):
-            for j in range(A):
+            for j in range(self.actuators):
                 g = x @ self.hessian[j] + grad[:, j]
                 xj = x[:, j] - g / self.hessian[j, j]
                 xj = torch.minimum(torch.maximum(xj, lo[:, j]), hi[:, j])
@@ -337,13 +346,13 @@ class LearnedMPC(nn.Module):
         return 2.0 * (setpoint - self.low) / span - 1.0
 
 
-def make_mpc_actor(
-    obs_stats: dict[str, Any] | None, action_dim: int = A, **config: Any
-) -> nn.Module:
+def make_mpc_actor(obs_stats: dict[str, Any] | None, action_dim: int, **config: Any) -> nn.Module:
     """The TensorDict module of a stored MPC (``policy.pt`` kind ``"mpc"``): ``config`` as
     :attr:`LearnedMPC.config`; the buffers come from the file's state dict."""
-    if action_dim != A:
-        raise ValueError(f"the MPC writes {A} setpoints, got action_dim={action_dim}")
+    if action_dim != config["actuators"]:
+        raise ValueError(
+            f"the MPC writes {config['actuators']} setpoints, got action_dim={action_dim}"
+        )
     return TensorDictModule(LearnedMPC(**config), in_keys=["observation"], out_keys=["action"])
 
 
@@ -390,11 +399,11 @@ def design_mpc(
     )
     settings = dataclasses.replace(model, name="offset_free", offset_free=of)
     fitted, _, info = evaluation_model(path, settings, cache_dir, verbose=False, loaded=(td, meta))
-    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-    low, high = schema.action_bounds(bounds)
-    limits = operating_limits(td, meta, flatness_limit)
+    stand = Stand.from_meta(meta)
+    low, high = stand.action_bounds()
+    limits = operating_limits(td, meta, flatness_limit, stand=stand)
     rate = torch.tensor(limits["max_rate"], dtype=torch.float32)
-    target = meta["mdp"].get("target") or list(schema.DEFAULT_TARGET)
+    target = meta["mdp"]["target"]
     window = int(meta["mdp"]["history"])
     logged = logged_range(td, meta) if params.bounds == "logged" else None
     net = LearnedMPC.from_model(fitted, params, low, high, rate, target, window, logged)

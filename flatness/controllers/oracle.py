@@ -38,7 +38,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from flatness import schema
 from flatness.plant.mill import MillPlant
 
 
@@ -49,7 +48,7 @@ class OneStepMPC(TensorDictModuleBase):
         env: the :class:`~flatness.envs.MillEnv` (or any object with a ``plant``, a
             :class:`MillPlant`) whose true state is read at each call.
         target: the flatness target at the four sensors [I]; default
-            :data:`flatness.schema.DEFAULT_TARGET` (the factory PI's).
+            the stand's (the factory PI's).
         move_penalty: ``rho``, weight of the move per full actuator range.
     """
 
@@ -63,7 +62,7 @@ class OneStepMPC(TensorDictModuleBase):
         self.in_keys = ["observation"]
         self.out_keys = ["action"]
         self.plant: MillPlant = env.plant
-        target = schema.DEFAULT_TARGET if target is None else target
+        target = self.plant.stand.target if target is None else target
         self.target = torch.tensor(list(target), dtype=self.plant.dtype)
         span = self.plant.high - self.plant.low
         self.penalty = move_penalty * torch.diag(1.0 / span**2)

@@ -10,7 +10,7 @@ How it works, per sample:
    ``c_hat = S^-1 y`` (same Legendre basis as the plant, see :mod:`flatness.plant.mill`).
 2. **Error.** ``e = c_hat - S^-1 target``, ``target`` being the flatness target at the
    four sensors (``mdp.target``: the one target of the reward, the observation and this
-   controller; default :data:`flatness.schema.DEFAULT_TARGET`, zero, the paper's goal;
+   controller; default the stand's ``target``, zero on the paper's stand, its goal;
    a target curve such as :data:`flatness.schema.TABLE1_TARGET` works alike), passed
    through a per-component deadband ``deadband`` so that the loops do not chase noise. The
    deadbands are wide, as a cautious commissioning leaves them (1.5 I on the tilt, 3.5 I on
@@ -69,9 +69,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from flatness import schema
 from flatness.params import Params
-from flatness.plant.mill import COMPONENT_NAMES, legendre_basis
+from flatness.plant.mill import ACTUATOR_NAMES, COMPONENT_NAMES, check_twin, legendre_basis
+from flatness.stand import Stand, paper
 
 
 def _vec(*values: object) -> list:
@@ -82,8 +82,10 @@ def _vec(*values: object) -> list:
 class PIParams(Params):
     """Parameters of the factory PI controller: unit and meaning beside each.
 
-    Vectors of four follow :data:`flatness.schema.ACTION_NAMES` when per actuator, the
-    shape components (tilt, quadratic, cubic, quartic) when per component.
+    Vectors of four follow :data:`flatness.plant.mill.ACTUATOR_NAMES` when per actuator,
+    the shape components (tilt, quadratic, cubic, quartic) when per component. Its sensor
+    model (the zones' positions) and the presets' centre (the actuators' ``reference``) are
+    the stand's (:class:`flatness.stand.Stand`), on which it was commissioned.
     """
 
     deadband: list[float] = _vec(1.5, 0.8, 0.3, 3.5)  # [I] per component; wide on the quartic
@@ -95,7 +97,6 @@ class PIParams(Params):
             "roll_tilt_mm": "tilt",
         }
     )
-    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)  # [-] the PI's sensor model
     # the setup model's efficiencies [I per kN or mm] per component: mismatched, no couplings
     nominal_eff_force: list[float] = _vec(0.0, 0.02, 0.0, 0.0)
     nominal_eff_wr: list[float] = _vec(0.0, -0.26, 0.0, 0.0)
@@ -111,7 +112,6 @@ class PIParams(Params):
     force_wander_sd_kN: float = 15.0  # [kN] std of the slow force wander (thickness control)
     force_wander_time_s: float = 20.0  # [s] correlation time of the force wander
     force_bending_compensation: bool = True  # feed force changes forward to WR bending
-    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)  # presets' centre
     preset_sd_frac: float = 0.08  # [-] std of the setup model's presets / range
     operator_rate_per_s: float = 0.02  # [1/s] rate of operator interventions
     operator_offset_frac: list[float] = _vec(0.06, 0.06, 0.06, 0.04)  # [-] std / range
@@ -123,9 +123,9 @@ class PIParams(Params):
         if not isinstance(self.loops, dict):
             raise self.error(key, "loops", "must map actuator names to component names")
         for act, comp in self.loops.items():
-            if act not in schema.ACTION_NAMES:
+            if act not in ACTUATOR_NAMES:
                 raise self.error(
-                    key, "loops", f"names unknown actuator {act!r}; use {schema.ACTION_NAMES}"
+                    key, "loops", f"names unknown actuator {act!r}; use {ACTUATOR_NAMES}"
                 )
             if comp not in COMPONENT_NAMES:
                 raise self.error(
@@ -135,13 +135,11 @@ class PIParams(Params):
             raise self.error(key, "loops", "assigns one component to two actuators")
         eff = self.nominal_efficiency()
         for act, comp in self.loops.items():
-            j, k = schema.ACTION_NAMES.index(act), COMPONENT_NAMES.index(comp)
+            j, k = ACTUATOR_NAMES.index(act), COMPONENT_NAMES.index(comp)
             if eff[k, j] == 0:
                 raise self.error(
                     key, "loops", f"pairs {act} with {comp}, whose nominal efficiency is 0"
                 )
-        if any(not -1.0 <= v <= 1.0 for v in self.sensor_positions):
-            raise self.error(key, "sensor_positions", "must lie in [-1, 1] (normalised width)")
         self.require_positive(
             key,
             "nominal_time_constant_s",
@@ -175,11 +173,12 @@ class PIController(TensorDictModuleBase):
         params: :class:`PIParams`.
         batch_size: number of coils controlled in parallel (the env's batch size).
         sample_period_s: controller sample period; must match the plant's.
-        bounds: actuator bounds ``{name: (low, high)}``; default Table 1.
+        stand: the stand's description (sensors, actuator bounds, presets' centre, target);
+            default the paper's.
         seed: seed of the controller's own generator (shifts, operators, dither, force).
         observation_key: where the four flatness values are (first four entries).
-        target: the flatness target at the four sensors [I] (``mdp.target``); default
-            :data:`flatness.schema.DEFAULT_TARGET`.
+        target: the flatness target at the four sensors [I] (``mdp.target``); default the
+            stand's.
 
     The controller keeps per-coil state (integrators, force schedule, operator
     interventions) and resets a row when the input's ``"is_init"`` is True.
@@ -190,7 +189,7 @@ class PIController(TensorDictModuleBase):
         params: PIParams | None = None,
         batch_size: int = 1,
         sample_period_s: float = 0.2,
-        bounds: dict[str, tuple[float, float]] | None = None,
+        stand: Stand | None = None,
         seed: int | None = None,
         observation_key: str = "observation",
         target: list[float] | tuple[float, ...] | None = None,
@@ -204,12 +203,13 @@ class PIController(TensorDictModuleBase):
         self.batch_size = batch_size
         self.dt = dt = float(sample_period_s)
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
-        self.low, self.high = schema.action_bounds(bounds)
+        self.stand = stand = check_twin(paper() if stand is None else stand)
+        self.low, self.high = stand.action_bounds()
         self.span = self.high - self.low
         f32 = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
-        self.sensor_inverse = torch.linalg.inv(legendre_basis(f32(p.sensor_positions)))
+        self.sensor_inverse = torch.linalg.inv(legendre_basis(f32(stand.positions)))
         # the target curve in shape components, by the PI's own (nominal) sensor model
-        self.target_flatness = f32(list(schema.DEFAULT_TARGET if target is None else target))
+        self.target_flatness = f32(list(stand.target if target is None else target))
         self.target = self.sensor_inverse @ self.target_flatness
         self.deadband = f32(p.deadband)
         eff = p.nominal_efficiency()
@@ -217,7 +217,7 @@ class PIController(TensorDictModuleBase):
         self.loop_component = torch.zeros(4, dtype=torch.int64)
         self.loop_gain = torch.zeros(4)
         for act, comp in p.loops.items():
-            j, k = schema.ACTION_NAMES.index(act), COMPONENT_NAMES.index(comp)
+            j, k = ACTUATOR_NAMES.index(act), COMPONENT_NAMES.index(comp)
             self.loop_component[j], self.loop_gain[j] = k, eff[k, j]
         self.looped = self.loop_gain != 0
         tau = f32(p.nominal_time_constant_s)
@@ -225,11 +225,11 @@ class PIController(TensorDictModuleBase):
         self.theta = (p.nominal_delay_steps + 1) * dt
         self.lambda_nominal = f32(p.closed_loop_time_s)
         self.ff_gain = 0.0
-        wr = schema.ACTION_NAMES.index("wr_bending_kN")
+        wr = ACTUATOR_NAMES.index("wr_bending_kN")
         if p.force_bending_compensation and eff[1, wr] != 0 and not self.looped[0]:
             self.ff_gain = float(-eff[1, 0] / eff[1, wr])
         self.force_phi = math.exp(-dt / p.force_wander_time_s)
-        self.reference = f32(p.reference_actuators)
+        self.reference = f32(stand.reference)
         self.operator_offset = f32(p.operator_offset_frac)
         self._alloc()
 
@@ -471,7 +471,7 @@ class PIController(TensorDictModuleBase):
         is_init = tensordict.get("is_init", None)
         if is_init is not None:
             is_init = is_init.reshape(self.batch_size)
-        action = self.control(obs[..., : schema.N_FLATNESS], is_init)
+        action = self.control(obs[..., : self.stand.n_flatness], is_init)
         tensordict.set("action", action.to(obs.dtype))
         return tensordict
 

@@ -33,7 +33,7 @@ Example:
     >>> from tensordict import TensorDict
     >>> stats = {"mean": [0.0] * 8, "std": [1.0] * 8}
     >>> base = torch.nn.Linear(8, 4)  # any module from observations to [-1, 1]
-    >>> actor = make_residual_actor(stats, hidden_sizes=[16], bound=0.05, base=base)
+    >>> actor = make_residual_actor(stats, 4, hidden_sizes=[16], bound=0.05, base=base)
     >>> td = actor(TensorDict({"observation": torch.randn(3, 8)}, [3]))
     >>> gap = (td["action"] - td["base_action"].clamp(-1, 1)).abs().max()
     >>> bool(gap <= 0.1 + 1e-6)  # 5 % of the range = 0.1 in scaled units
@@ -51,14 +51,12 @@ from torch import nn
 from torchrl.data import Composite
 from torchrl.modules import MLP, Actor
 
-from flatness import schema
 from flatness.controllers.mpc import LearnedMPC, MPCParams
 from flatness.models.networks import ACTIVATIONS, Normalize, check_network_args, scaled_action_spec
 from flatness.params import Params
 from flatness.schema import ConfigError
 
 BASES = ("mpc",)
-A = schema.N_ACTIONS
 
 
 @dataclass
@@ -82,8 +80,12 @@ class ResidualParams(Params):
 class ZeroBase(nn.Module):
     """A stand-in base (mid-range setpoints) for checking a config before the MPC exists."""
 
+    def __init__(self, action_dim: int) -> None:
+        super().__init__()
+        self.action_dim = action_dim
+
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return torch.zeros(observation.shape[:-1] + (A,), dtype=observation.dtype)
+        return torch.zeros(observation.shape[:-1] + (self.action_dim,), dtype=observation.dtype)
 
 
 class ResidualNet(nn.Module):
@@ -123,7 +125,7 @@ class ActionOf(nn.Module):
 
 def make_residual_actor(
     obs_stats: Mapping[str, Sequence[float]],
-    action_dim: int = 4,
+    action_dim: int,
     hidden_sizes: Sequence[int] = (256, 256),
     activation: str = "relu",
     bound: float = 0.05,
@@ -135,7 +137,7 @@ def make_residual_actor(
     :class:`ZeroBase`, for checking a config). ``bound``: a share of each range."""
     check_network_args(hidden_sizes, activation)
     if base is None:
-        base = ZeroBase() if base_config is None else LearnedMPC(**base_config)
+        base = ZeroBase(action_dim) if base_config is None else LearnedMPC(**base_config)
     norm = Normalize(obs_stats["mean"], obs_stats["std"])
     mlp = MLP(
         in_features=len(norm.mean),

@@ -27,7 +27,6 @@ import numpy as np
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
-from flatness import schema
 from flatness.cache import (
     atomic_directory,
     cache_entry,
@@ -43,16 +42,17 @@ from flatness.data.ingest import ingest
 from flatness.data.mdp import DEFAULT_HISTORY, check_history, check_mdp
 from flatness.data.validate import ValidationParams
 from flatness.plant.family import FamilyParams, draw_mill, family_key
-from flatness.plant.mill import MillParams
+from flatness.plant.mill import MillParams, check_twin
 from flatness.plant.simulate import simulate_log
 from flatness.schema import ConfigError
+from flatness.stand import Stand, paper
 
 CACHE_VERSION = 5  # bump when the simulator or the builder changes what a config produces
 SUMMARY_SAMPLE = 2_000_000  # rows for the percentiles of the summary (min / max are exact)
 SPEC_KEYS = ("columns", "units", "format", "csv_sep", "csv_decimal", "csv_encoding", "chunk_rows")
 
 
-def _history_line(mdp: dict[str, Any]) -> str:
+def _history_line(mdp: dict[str, Any], stand: Stand) -> str:
     """What a policy of the history MDP observes and, for increments, their scale."""
     line = (
         f"  the policy observes the last {mdp['history']} frames of {len(mdp['frame'])} "
@@ -61,7 +61,7 @@ def _history_line(mdp: dict[str, Any]) -> str:
     if "increment" in mdp:
         spread = ", ".join(
             f"{n} {v:.4g}"
-            for n, v in zip(schema.ACTION_NAMES, mdp["increment"]["spread"], strict=True)
+            for n, v in zip(stand.action_names, mdp["increment"]["spread"], strict=True)
         )
         line += (
             f"; increments scaled by their p{mdp['increment']['percentile']:g} spread "
@@ -80,27 +80,29 @@ def signal_summary(td: TensorDictBase, meta: dict[str, Any]) -> dict[str, Any]:
     n = td.batch_size[0]
     stride = max(1, n // SUMMARY_SAMPLE)
     obs, act = td["observation"], td["action"]
-    names = list(schema.FLATNESS_NAMES) + [
+    stand = Stand.from_meta(meta)
+    z = stand.n_flatness
+    names = list(stand.flatness_names) + [
         f"{a}{' (increment)' if meta['mdp']['action_kind'] == 'increment' else ''}"
-        for a in schema.ACTION_NAMES
+        for a in stand.action_names
     ]
-    lo = np.full(8, np.inf)
-    hi = np.full(8, -np.inf)
-    abs_sum = np.zeros(4)
+    lo = np.full(len(names), np.inf)
+    hi = np.full(len(names), -np.inf)
+    abs_sum = np.zeros(z)
     for start in range(0, n, 1 << 20):
         x = np.concatenate(
-            (obs[start : start + (1 << 20), :4].numpy(), act[start : start + (1 << 20)].numpy()), 1
+            (obs[start : start + (1 << 20), :z].numpy(), act[start : start + (1 << 20)].numpy()), 1
         ).astype(np.float64)
         lo, hi = np.minimum(lo, x.min(0)), np.maximum(hi, x.max(0))
-        abs_sum += np.abs(x[:, :4]).sum(0)
-    sample = np.concatenate((obs[::stride, :4].numpy(), act[::stride].numpy()), 1)
+        abs_sum += np.abs(x[:, :z]).sum(0)
+    sample = np.concatenate((obs[::stride, :z].numpy(), act[::stride].numpy()), 1)
     q = np.quantile(sample.astype(np.float64), [0.005, 0.995], axis=0)
     return {
         "ranges": {
             name: {"min": lo[j], "p0.5": q[0, j], "p99.5": q[1, j], "max": hi[j]}
             for j, name in enumerate(names)
         },
-        "mean_abs_flatness": dict(zip(schema.FLATNESS_NAMES, (abs_sum / n).tolist(), strict=True)),
+        "mean_abs_flatness": dict(zip(stand.flatness_names, (abs_sum / n).tolist(), strict=True)),
         "percentile_sample_stride": stride,
     }
 
@@ -117,12 +119,11 @@ def dataset_lines(meta: dict[str, Any], path: Path, cached: bool) -> list[str]:
         f"  {'signal':18s} {'min':>9s} {'p0.5':>9s} {'p99.5':>9s} {'max':>9s}   bounds",
     ]
     mdp = meta["mdp"]
+    stand = Stand.from_meta(meta)
+    lines[1] += f", stand {stand.name}"
     if mdp["name"] == "history":
-        lines.insert(2, _history_line(mdp))
-    bounds = {
-        e["name"]: (e["low"], e["high"])
-        for e in meta["schema"]["flatness"] + meta["schema"]["actions"]
-    }
+        lines.insert(2, _history_line(mdp, stand))
+    bounds = stand.bounds
     for name, r in s["ranges"].items():
         b = bounds.get(name)
         shown = f"[{b[0]:g}, {b[1]:g}]" if b else ""
@@ -143,8 +144,8 @@ class DatasetRequest:
     data: dict[str, Any]  # the plain ``data.*`` config (hashed into the cache key)
     mdp: str
     action: str
-    target: tuple[float, ...]  # mdp.target: the flatness target at the 4 sensors [I]
-    bounds: dict[str, tuple[float, float]]
+    target: tuple[float, ...]  # mdp.target: the flatness target at the zones [I]
+    stand: Stand  # the stand's description, the root bounds applied
     validation: ValidationParams
     history: int  # mdp.history: frames a policy of mdp=history observes (else unused)
     spec: HistorianSpec
@@ -166,7 +167,7 @@ class DatasetRequest:
             "version": CACHE_VERSION,
             "mdp": [self.mdp, self.action, list(self.target)]
             + ([self.history] if self.mdp == "history" else []),
-            "bounds": self.bounds,
+            "stand": self.stand.to_dict(),
         }
         if files is not None:
             ident["files"] = [
@@ -194,15 +195,38 @@ def _check_synthetic(data: dict[str, Any]) -> tuple[MillParams, PIParams, dict |
     return draw_mill(mill, controller, family)  # the mill of data.family.seed, or as given
 
 
+def read_stand(
+    stand: Stand | Mapping[str, Any] | None, bounds: Mapping[str, Any] | None = None
+) -> Stand:
+    """The ``stand.*`` config (a mapping, or a :class:`Stand`; default the paper's) with the
+    root ``bounds.*`` applied, checked."""
+    if stand is None:
+        stand = paper()
+    elif not isinstance(stand, Stand):
+        stand = Stand.from_dict(stand, "stand")
+    stand = stand.with_bounds(dict(bounds or {}))
+    if stand.disturbances:
+        raise ConfigError(
+            f"stand.disturbances: stand {stand.name!r} declares the measured disturbances "
+            f"{', '.join(stand.disturbance_names)}; this version's MDPs, models and "
+            "controllers do not feed disturbances forward yet: describe the stand without them"
+        )
+    return stand
+
+
 def dataset_request(
-    data: Mapping[str, Any], mdp: Mapping[str, Any], bounds: Mapping[str, Any] | None = None
+    data: Mapping[str, Any],
+    mdp: Mapping[str, Any],
+    bounds: Mapping[str, Any] | None = None,
+    stand: Stand | Mapping[str, Any] | None = None,
 ) -> DatasetRequest:
-    """Check the ``data.*``, ``mdp.*`` and ``bounds.*`` configs (plain mappings).
+    """Check the ``data.*``, ``mdp.*``, ``bounds.*`` and ``stand.*`` configs (plain
+    mappings; the stand may be a :class:`Stand`, default the paper's).
 
     Raises :class:`ConfigError` naming the key. (A historian's files are listed when the
     dataset is built: a missing file is a :class:`DataError` then.)
     """
-    resolved = schema.resolve_bounds(dict(bounds or {}))
+    resolved = read_stand(stand, bounds)
     # "???": a mandatory value Hydra was not given (``data.path`` of data=historian)
     data = dict(data)
     if data.get("source") == "historian" and data.get("path") in (None, "", "???"):
@@ -220,18 +244,24 @@ def dataset_request(
         "mdp": name,
         "action": action,
         "target": target,
-        "bounds": resolved,
+        "stand": resolved,
         "validation": validation,
         "history": history,
     }
     if data["source"] == "synthetic":
+        check_twin(resolved)  # the simulator is the stand's twin
         mill, controller, family = _check_synthetic(data)
         # its log is read back as data=historian reads it: one log, one dataset
         return DatasetRequest(
-            **common, spec=HistorianSpec(), mill=mill, controller=controller, family=family
+            **common,
+            spec=HistorianSpec().for_stand(resolved),
+            mill=mill,
+            controller=controller,
+            family=family,
         )
     if data["source"] == "historian":
         spec = HistorianSpec.from_dict({k: data[k] for k in SPEC_KEYS}, "data")
+        spec = spec.for_stand(resolved, "data")
         return DatasetRequest(**common, spec=spec)
     raise ConfigError(f"data.source must be synthetic or historian, got {data['source']!r}")
 
@@ -294,7 +324,7 @@ def _build_entry(
                     seed=data["seed"],
                     mill=request.mill,
                     controller=request.controller,
-                    bounds=request.bounds,
+                    stand=request.stand,
                     batch_coils=data["batch_coils"],
                     coil_gap_s=data["coil_gap_s"],
                     on_step=bar.update,
@@ -318,7 +348,7 @@ def _build_entry(
             target=request.target,
             split_fractions=data["split"],
             seed=data["seed"],
-            bounds=request.bounds,
+            stand=request.stand,
             source=source,
             report_path=report_path,
             names=names,

@@ -5,7 +5,7 @@ Layout of a dataset directory (docs/architecture.md)::
 
     <dir>/td/          TensorDict.memmap of the transitions (TorchRL offline layout),
                        train coils first, then val, then test (``meta["split_ranges"]``)
-    <dir>/meta.json    schema and bounds, mdp, split (coil ids), normalisation, hashes
+    <dir>/meta.json    stand (signals, bounds), mdp, split (coil ids), normalisation, hashes
     <dir>/report.json  what validation found and did (:mod:`flatness.data.validate`)
     <dir>/log.parquet  the simulated per-step log (embedded default only)
 
@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 from tensordict import TensorDict
 
-from flatness import schema
 from flatness.cache import files_sha256
 from flatness.schema import ConfigError
 
@@ -77,17 +76,6 @@ def split_coils(coil_ids: Sequence, fractions: Mapping[str, float], seed: int) -
     cut = {"train": order[:n_train], "val": order[n_train : n_train + n_val]}
     cut["test"] = order[n_train + n_val : n_train + n_val + n_test]
     return {k: sorted(ids[j] for j in v) for k, v in cut.items()}
-
-
-def describe_schema(bounds: Mapping[str, tuple[float, float]]) -> dict[str, Any]:
-    def entry(s: schema.Signal) -> dict[str, Any]:
-        lo, hi = bounds[s.name]
-        return {"name": s.name, "unit": s.unit, "low": lo, "high": hi}
-
-    return {
-        "flatness": [entry(s) for s in schema.FLATNESS],
-        "actions": [entry(s) for s in schema.ACTUATORS],
-    }
 
 
 def is_complete(path: Path) -> bool:

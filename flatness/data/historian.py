@@ -23,47 +23,51 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from flatness import schema
 from flatness.params import Params
-from flatness.schema import ConfigError
+from flatness.schema import ACTUAL_SUFFIX, ConfigError
+from flatness.stand import Stand, paper
 
 PARQUET_SUFFIXES = (".parquet", ".pq")
 CSV_SUFFIXES = (".csv", ".txt", ".csv.gz")
 FORMATS = ("auto", "csv", "parquet")
 TIME = "time_s"
-OPTIONAL = ("step", *schema.ACTUAL_NAMES)
-REQUIRED = ("coil_id", TIME, *schema.FLATNESS_NAMES, *schema.ACTION_NAMES)
 
 
 class DataError(ValueError):
     """The user's data cannot be read or fails validation; the message says what to change."""
 
 
-def _identity_columns() -> dict[str, str | None]:
-    """Every signal under its schema name: the optional ones are read where the file has a
-    column of that name (:meth:`HistorianSpec.resolve`)."""
-    return {name: name for name in (*REQUIRED, *OPTIONAL)}
+def required_signals(stand: Stand) -> tuple[str, ...]:
+    """What every log of ``stand`` must have: the coil, the time and the stand's signals."""
+    return ("coil_id", TIME, *stand.flatness_names, *stand.action_names, *stand.disturbance_names)
 
 
-def _unit_ones() -> dict[str, float]:
-    return {name: 1.0 for name in (TIME, *schema.FLATNESS_NAMES, *schema.ACTION_NAMES)}
+def optional_signals(stand: Stand) -> tuple[str, ...]:
+    """What a log of ``stand`` may have: the sample index and the actual positions."""
+    return ("step", *stand.actual_names)
+
+
+def is_optional(name: str) -> bool:
+    return name == "step" or name.endswith(ACTUAL_SUFFIX)
 
 
 @dataclass
 class HistorianSpec(Params):
     """Where the signals are in the user's files and in what units.
 
-    ``columns`` maps each schema name (``coil_id``, ``time_s``, ``step``, the 4 flatness,
-    the 4 actuators, optionally the 4 ``<actuator>_actual`` positions) to the file's column
-    name. An optional signal left under its own name (the default) is read where the file
-    has that column and is absent where it has not; one mapped to another name must be
-    there; ``None`` leaves it unread. ``units`` maps a schema name to the
-    factor that turns the file's value into schema units (``time_s``: seconds per file
-    unit; a datetime column needs none). Actual positions use their actuator's factor.
+    ``columns`` maps a signal's name (``coil_id``, ``time_s``, ``step``, the stand's
+    flatness zones, actuators and measured disturbances, optionally the ``<actuator>_actual``
+    positions) to the file's column name; a signal not named is looked for under its own
+    name (:meth:`for_stand` fills them in). An optional signal under its own name is read
+    where the file has that column and is absent where it has not; one mapped to another
+    name must be there; ``None`` leaves it unread. ``units`` maps a signal's name to the
+    factor that turns the file's value into the stand's unit (``time_s``: seconds per file
+    unit; a datetime column needs none; 1 where not named). Actual positions use their
+    actuator's factor.
     """
 
-    columns: dict[str, str | None] = field(default_factory=_identity_columns)
-    units: dict[str, float] = field(default_factory=_unit_ones)
+    columns: dict[str, str | None] = field(default_factory=dict)
+    units: dict[str, float] = field(default_factory=dict)
     format: str = "auto"
     csv_sep: str = ","
     csv_decimal: str = "."
@@ -71,19 +75,9 @@ class HistorianSpec(Params):
     chunk_rows: int = 250_000
 
     def check_values(self, key: str) -> None:
-        for name in self.columns:
-            if name not in REQUIRED and name not in OPTIONAL:
-                raise ConfigError(
-                    f"{key}.columns.{name}: not a schema signal; use one of {REQUIRED + OPTIONAL}"
-                )
-        for name in REQUIRED:
-            if not self.columns.get(name):
-                raise ConfigError(
-                    f"{key}.columns.{name} must name the file's column for {name} (required)"
-                )
+        if not isinstance(self.columns, dict) or not isinstance(self.units, dict):
+            raise ConfigError(f"{key}.columns and {key}.units must map signal names")
         for name, factor in self.units.items():
-            if name not in (TIME, *schema.FLATNESS_NAMES, *schema.ACTION_NAMES):
-                raise ConfigError(f"{key}.units.{name}: not a signal with a unit")
             if isinstance(factor, bool) or not isinstance(factor, int | float) or not factor > 0:
                 raise ConfigError(f"{key}.units.{name} must be a number > 0, got {factor!r}")
         if self.format not in FORMATS:
@@ -93,25 +87,55 @@ class HistorianSpec(Params):
         if self.csv_sep == self.csv_decimal:
             raise ConfigError(f"{key}.csv_sep and {key}.csv_decimal must differ")
 
+    def for_stand(self, stand: Stand | None = None, key: str = "data") -> HistorianSpec:
+        """This spec with every signal of ``stand`` (default the paper's) not named in
+        ``columns`` under its own name, checked against the stand: a name that is not one
+        of its signals, or a required signal left unread, raises :class:`ConfigError`
+        naming the key and the stand."""
+        stand = paper() if stand is None else stand
+        required, optional = required_signals(stand), optional_signals(stand)
+        for name in self.columns:
+            if name not in required and name not in optional:
+                raise ConfigError(
+                    f"{key}.columns.{name}: not a signal of stand {stand.name!r}; use one of "
+                    f"{', '.join(required + optional)}"
+                )
+        columns = {n: self.columns.get(n, n) for n in (*required, *optional)}
+        for name in required:
+            if not columns[name]:
+                raise ConfigError(
+                    f"{key}.columns.{name} must name the file's column for {name} (a signal "
+                    f"of stand {stand.name!r}, required)"
+                )
+        with_unit = (TIME, *stand.signals)
+        for name in self.units:
+            if name not in with_unit:
+                raise ConfigError(
+                    f"{key}.units.{name}: not a signal of stand {stand.name!r} with a unit; "
+                    f"use one of {', '.join(with_unit)}"
+                )
+        return dataclasses.replace(self, columns=columns)
+
     def file_columns(self) -> dict[str, str]:
-        """Schema name -> file column for every mapped signal."""
+        """Signal name -> file column for every mapped signal."""
         return {k: v for k, v in self.columns.items() if v}
 
-    def resolve(self, present: list[str], wanted: tuple[str, ...] = OPTIONAL) -> HistorianSpec:
+    def resolve(self, present: list[str], wanted: tuple[str, ...] | None = None) -> HistorianSpec:
         """This spec for a file whose header is ``present``: an optional signal under its
         own name is kept where the file has the column, else unread; one the run does not
-        use (not in ``wanted``) is unread. Explicit mappings are kept as given (a missing
-        column is then an error when the file is read)."""
+        use (not in ``wanted``, default every one) is unread. Explicit mappings are kept as
+        given (a missing column is then an error when the file is read)."""
         columns = dict(self.columns)
-        for name in OPTIONAL:
-            if name not in wanted or (columns.get(name) == name and name not in present):
+        for name in [n for n in columns if is_optional(n)]:
+            unused = wanted is not None and name not in wanted
+            if unused or (columns.get(name) == name and name not in present):
                 columns[name] = None
         return dataclasses.replace(self, columns=columns)
 
     def factor(self, name: str) -> float:
         if name == "step":
             return 1.0
-        base = name[: -len(schema.ACTUAL_SUFFIX)] if name.endswith(schema.ACTUAL_SUFFIX) else name
+        base = name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
         return float(self.units.get(base, 1.0))
 
 

@@ -25,9 +25,8 @@ import pandas as pd
 import torch
 from tensordict import TensorDict
 
-from flatness import schema
 from flatness.cache import files_sha256, write_json_atomic
-from flatness.data.dataset import FORMAT_VERSION, SPLITS, describe_schema, split_coils
+from flatness.data.dataset import FORMAT_VERSION, SPLITS, split_coils
 from flatness.data.historian import (
     DataError,
     HistorianSpec,
@@ -49,6 +48,7 @@ from flatness.data.mdp import (
 )
 from flatness.data.validate import CleanBatch, Cleaner, ValidationParams, ValidationReport
 from flatness.schema import ConfigError
+from flatness.stand import Stand, paper
 
 
 def _sort_key(coil: Any) -> tuple[str, Any]:
@@ -87,14 +87,14 @@ class TransitionWriter:
     through file handles instead of a mapping keeps the process's memory flat.
     """
 
-    def __init__(self, prefix: Path, n: int, obs_dim: int) -> None:
+    def __init__(self, prefix: Path, n: int, obs_dim: int, action_dim: int) -> None:
         f32 = torch.zeros((), dtype=torch.float32)
         flag = torch.zeros((), dtype=torch.bool)
         i64 = torch.zeros((), dtype=torch.int64)
         layout = TensorDict(
             {
                 "observation": f32.expand(n, obs_dim),
-                "action": f32.expand(n, schema.N_ACTIONS),
+                "action": f32.expand(n, action_dim),
                 "done": flag.expand(n, 1),
                 "terminated": flag.expand(n, 1),
                 "truncated": flag.expand(n, 1),
@@ -148,15 +148,15 @@ class _Inputs:
 
     files: list[Path]
     spec: HistorianSpec
-    bounds: dict[str, tuple[float, float]]
+    stand: Stand
     names: list[str]  # what the report calls the files
-    columns: dict[str, str]  # schema name -> file column
+    columns: dict[str, str]  # signal name -> file column
     previous: bool = False  # transitions need the previous setpoint (increments, history)
 
     def cleaner(self, validation: ValidationParams, need_values: bool = True) -> Cleaner:
         return Cleaner(
             validation,
-            self.bounds,
+            self.stand,
             self.names,
             self.columns,
             need_values=need_values,
@@ -190,7 +190,7 @@ def ingest(
     target: Sequence[float] | None = None,
     split_fractions: Mapping[str, float],
     seed: int = 0,
-    bounds: Mapping[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
     source: Mapping[str, Any] | None = None,
     report_path: Path | None = None,
     names: Sequence[str] | None = None,
@@ -205,19 +205,21 @@ def ingest(
     ``report_path`` if given. ``names``: what the report calls the files (default: their
     paths), e.g. the final path of a file written in a temporary directory. ``history``:
     ``mdp.history``, the frames a policy of ``mdp="history"`` observes (their frames hold the
-    actual positions where the files have them mapped).
+    actual positions where the files have them mapped). ``stand``: the stand whose signals
+    the files hold (default the paper's); ``spec`` maps them (:meth:`HistorianSpec.for_stand`).
     """
-    bounds = dict(bounds) if bounds is not None else schema.resolve_bounds()
-    target = check_mdp(mdp, action, target, bounds)
+    stand = paper() if stand is None else stand
+    target = check_mdp(mdp, action, target, stand)
     if mdp == "history":
         check_history(history)
     names = [str(f) for f in files] if names is None else list(names)
-    spec, column_use = resolve_columns(files, spec, mdp, names[0] if names else None)
+    spec = spec.for_stand(stand)
+    spec, column_use = resolve_columns(files, spec, mdp, names[0] if names else None, stand)
     columns = spec.file_columns()
-    actual = all(n in columns for n in schema.ACTUAL_NAMES)
-    log_names = log_columns(mdp, actual)
+    actual = all(n in columns for n in stand.actual_names)
+    log_names = log_columns(mdp, actual, stand)
     _check_mapped(columns, mdp, log_names)
-    inputs = _Inputs(files, spec, bounds, names, columns, needs_previous(mdp, action))
+    inputs = _Inputs(files, spec, stand, names, columns, needs_previous(mdp, action))
     per_coil, report, shortest = _count_transitions(inputs, validation, action)
     report.columns = column_use
     _stop_if_failed(report, report_path)
@@ -225,7 +227,7 @@ def ingest(
     if mdp == "history":
         _check_history_fits(history, shortest)
     layout = _layout(coil_ids, per_coil, split_fractions, seed)
-    frame_names = observation_names(mdp, actual)
+    frame_names = observation_names(mdp, actual, stand)
     moments, content_hash = _write_transitions(
         inputs,
         validation,
@@ -235,17 +237,21 @@ def ingest(
         (log_names, frame_names),
         (action, target),
     )
-    meta = _meta(layout, moments, content_hash, report, mdp, frame_names, action, bounds, source)
+    meta = _meta(layout, moments, content_hash, report, mdp, frame_names, action, stand, source)
     meta["mdp"]["target"] = list(target)
     if mdp == "history":
         _add_history(meta, history)
     if action == "increment":
-        _add_increment_spread(meta, Path(out_dir) / "td", bounds)
+        _add_increment_spread(meta, Path(out_dir) / "td", stand)
     return meta, report
 
 
 def resolve_columns(
-    files: Sequence[Path], spec: HistorianSpec, mdp: str, name: str | None = None
+    files: Sequence[Path],
+    spec: HistorianSpec,
+    mdp: str,
+    name: str | None = None,
+    stand: Stand | None = None,
 ) -> tuple[HistorianSpec, dict[str, Any]]:
     """``spec`` for these files and this MDP, and what the report says about the columns.
 
@@ -259,7 +265,9 @@ def resolve_columns(
     present = file_header(files[0], spec)
     everything = spec.resolve(present)  # every signal the file has, or is said to have
     check_header(files[0], present, everything)  # a column mapped by hand must be there
-    wanted = ("step", *(n for n in schema.ACTUAL_NAMES if n in log_columns(mdp, True)))
+    stand = paper() if stand is None else stand
+    used = log_columns(mdp, True, stand)
+    wanted = ("step", *(n for n in stand.actual_names if n in used))
     resolved = spec.resolve(present, wanted)
     read = resolved.file_columns()
     has = everything.file_columns()
@@ -297,14 +305,18 @@ def _add_history(meta: dict[str, Any], history: int) -> None:
 INCREMENT_PERCENTILE = 99.0
 
 
-def _add_increment_spread(meta: dict[str, Any], prefix: Path, bounds) -> None:
+def _add_increment_spread(meta: dict[str, Any], prefix: Path, stand: Stand) -> None:
     """Increments are scaled by their logged spread: the ``INCREMENT_PERCENTILE`` of
     |setpoint change per sample| over the train split, per actuator (the action bounds of
     the losses are then +-spread); raises when an actuator never moved."""
     a, b = meta["split_ranges"]["train"]
     moves = np.abs(TensorDict.load_memmap(prefix)["action"][a:b].numpy())
-    spread = np.percentile(moves, INCREMENT_PERCENTILE, axis=0) if len(moves) else np.zeros(4)
-    flat = [n for n, v in zip(schema.ACTION_NAMES, spread, strict=True) if not v > 0]
+    spread = (
+        np.percentile(moves, INCREMENT_PERCENTILE, axis=0)
+        if len(moves)
+        else np.zeros(stand.n_actions)
+    )
+    flat = [n for n, v in zip(stand.action_names, spread, strict=True) if not v > 0]
     if flat:
         raise DataError(
             f"mdp.action=increment: the setpoints of {flat} do not move in the train coils "
@@ -313,11 +325,12 @@ def _add_increment_spread(meta: dict[str, Any], prefix: Path, bounds) -> None:
             "data with those actuators in use"
         )
     meta["normalisation"]["action"].update(low=(-spread).tolist(), high=spread.tolist())
+    low, high = stand.action_bounds()
     meta["mdp"]["increment"] = {
         "spread": spread.tolist(),
         "percentile": INCREMENT_PERCENTILE,
-        "setpoint_low": list(schema.action_bounds(bounds)[0].tolist()),
-        "setpoint_high": list(schema.action_bounds(bounds)[1].tolist()),
+        "setpoint_low": low.tolist(),
+        "setpoint_high": high.tolist(),
     }
 
 
@@ -398,10 +411,11 @@ def _write_transitions(
     transitions at its place; returns the train moments and the content hash.
     ``names``: the log columns of the observation and the stored observation's entries."""
     obs_names, frame_names = names
-    writer = TransitionWriter(prefix, layout.n, len(frame_names))
+    actions = inputs.stand.action_names
+    writer = TransitionWriter(prefix, layout.n, len(frame_names), len(actions))
     moments = {
         "observation": Moments(len(frame_names)),
-        "action": Moments(schema.N_ACTIONS),
+        "action": Moments(len(actions)),
         "reward": Moments(1),
     }
     fixed = ValidationParams(**{**validation.__dict__, "sample_period_s": report.sample_period_s})
@@ -409,7 +423,7 @@ def _write_transitions(
         cleaner = inputs.cleaner(fixed)
         kind = (*mdp_kind, inputs.previous and len(frame_names) > len(obs_names))
         for batch in inputs.batches(cleaner):
-            _write_batch(writer, moments, batch, layout, obs_names, kind)
+            _write_batch(writer, moments, batch, layout, (obs_names, actions), kind)
     finally:
         writer.close()
     return moments, writer.content_hash()
@@ -420,17 +434,18 @@ def _write_batch(
     moments: dict[str, Moments],
     batch: CleanBatch,
     layout: _Layout,
-    obs_names: Sequence[str],
+    names: tuple[Sequence[str], Sequence[str]],
     mdp_kind: tuple[str, Sequence[float], bool],
 ) -> None:
     """Write the transitions of one batch at their places; the train ones go into ``moments``.
-    ``mdp_kind``: the action kind, the reward's target and whether observations are history
-    frames."""
+    ``names``: the log columns of the observation and of the setpoints; ``mdp_kind``: the
+    action kind, the reward's target and whether observations are history frames."""
     action, target, frames = mdp_kind
+    obs_names, action_names = names
     codes = pd.Index(layout.coil_ids).get_indexer(batch.coil).astype(np.int64)
     arrays = transition_arrays(
         _arrays(batch, obs_names),
-        _arrays(batch, schema.ACTION_NAMES),
+        _arrays(batch, action_names),
         batch.piece,
         codes,
         batch.step,
@@ -476,20 +491,20 @@ def _meta(
     mdp: str,
     obs_names: Sequence[str],
     action: str,
-    bounds: Mapping[str, tuple[float, float]],
+    stand: Stand,
     source: Mapping[str, Any] | None,
 ) -> dict[str, Any]:
     """The dataset's ``meta.json`` content (without what the caller adds)."""
-    low, high = action_bounds(action, bounds)
+    low, high = action_bounds(action, stand)
     ranges = layout.ranges
     return {
         "format_version": FORMAT_VERSION,
         "source": dict(source or {}),
-        "schema": describe_schema(bounds),
+        "stand": stand.to_dict(),
         "mdp": {
             "name": mdp,
             "observation": list(obs_names),
-            "action": list(schema.ACTION_NAMES),
+            "action": list(stand.action_names),
             "action_kind": action,
             "reward": "-mean_i |flatness_i - target_i| of the next observation (paper Eq. 9 "
             "at zero target)",

@@ -20,8 +20,9 @@ Example:
     >>> from flatness.data.mdp import build_transitions
     >>> from flatness.plant.simulate import simulate_log
     >>> td, _ = build_transitions(simulate_log(num_coils=4, coil_length=50))
-    >>> meta = {"split_ranges": {"train": [0, len(td)]}, "mdp": {"observation":
-    ...         ["flatness_1", "flatness_2", "flatness_3", "flatness_4"]}}
+    >>> from flatness.stand import paper
+    >>> meta = {"split_ranges": {"train": [0, len(td)]}, "stand": paper().to_dict(),
+    ...         "mdp": {"observation": ["flatness_1", "flatness_2", "flatness_3", "flatness_4"]}}
     >>> lim = operating_limits(td, meta, flatness_limit=60.0)
     >>> lim["observation"]["low"], len(lim["max_rate"]), lim["rate_percentile"]
     ([-60.0, -60.0, -60.0, -60.0], 4, 99.9)
@@ -36,32 +37,29 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from flatness import schema
-from flatness.data.mdp import absolute_setpoints, policy_observation
+from flatness.data.mdp import PREVIOUS_PREFIX, absolute_setpoints, policy_observation
 from flatness.data.replay import split_view
-from flatness.schema import ConfigError
+from flatness.schema import ACTUAL_SUFFIX, ConfigError
+from flatness.stand import Stand
 
 ACTUAL_MARGIN = 0.1  # of the actuator's range, beyond its bounds: an implausible position
-PREVIOUS_PREFIX = "previous_"  # a history frame's setpoints in force (flatness.data.mdp)
 
 
 def observation_limits(
-    names: list[str] | tuple[str, ...],
-    flatness_limit: float,
-    bounds: Mapping[str, tuple[float, float]] | None = None,
+    names: list[str] | tuple[str, ...], flatness_limit: float, stand: Stand
 ) -> tuple[list[float], list[float]]:
     """The plausible ``[low, high]`` of each observation signal (see the module docstring)."""
-    bounds = schema.resolve_bounds() if bounds is None else bounds
+    bounds = stand.bounds
     low, high = [], []
     for full in names:
         name = full.split("[")[0]  # a history's "<signal>[t-<lag>]"
         if name.startswith(PREVIOUS_PREFIX) and name[len(PREVIOUS_PREFIX) :] in bounds:
-            name = name[len(PREVIOUS_PREFIX) :] + schema.ACTUAL_SUFFIX  # a setpoint in force
-        if name in schema.FLATNESS_NAMES:
+            name = name[len(PREVIOUS_PREFIX) :] + ACTUAL_SUFFIX  # a setpoint in force
+        if name in stand.flatness_names:
             low.append(-float(flatness_limit))
             high.append(float(flatness_limit))
-        elif name.endswith(schema.ACTUAL_SUFFIX) and name[: -len(schema.ACTUAL_SUFFIX)] in bounds:
-            lo, hi = bounds[name[: -len(schema.ACTUAL_SUFFIX)]]
+        elif name.endswith(ACTUAL_SUFFIX) and name[: -len(ACTUAL_SUFFIX)] in bounds:
+            lo, hi = bounds[name[: -len(ACTUAL_SUFFIX)]]
             margin = ACTUAL_MARGIN * (hi - lo)
             low.append(float(lo - margin))
             high.append(float(hi + margin))
@@ -76,20 +74,19 @@ def operating_limits(
     flatness_limit: float,
     rate_percentile: float = 99.9,
     split: str = "train",
-    bounds: Mapping[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
 ) -> dict[str, Any]:
     """Observation ranges, the logged setpoint rate limit and the preset, as plain lists.
 
     ``td`` holds the dataset's transitions with ``coil_id`` and ``step``; ``meta`` its
     ``split_ranges`` and ``mdp``. Increments are read as the setpoints they set
     (:func:`flatness.data.mdp.absolute_setpoints`); the observation ranges are those of what
-    the policy observes (a history MDP's stacked frames).
+    the policy observes (a history MDP's stacked frames). ``stand``: default the one
+    ``meta`` records.
     """
     if not 0.0 < rate_percentile <= 100.0:
         raise ConfigError(f"rate_percentile must be in (0, 100], got {rate_percentile!r}")
-    if bounds is None and "schema" in meta:
-        bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-    bounds = schema.resolve_bounds() if bounds is None else bounds
+    stand = Stand.from_meta(meta) if stand is None else stand
     start, stop = meta["split_ranges"][split]
     part = td[start:stop]
     action = absolute_setpoints(part["observation"], part["action"], meta)
@@ -106,13 +103,13 @@ def operating_limits(
     change = np.abs(np.diff(action, axis=0))[consecutive]
     rate = np.percentile(change, rate_percentile, axis=0)
     # an actuator the log never moves still gets a finite, positive limit
-    span = np.array([bounds[n][1] - bounds[n][0] for n in schema.ACTION_NAMES])
+    span = np.array([a.span for a in stand.actuators])
     rate = np.maximum(rate, 1e-6 * span)
     first = np.ones(len(coil), dtype=bool)
     first[1:] = coil[1:] != coil[:-1]
     preset = np.median(action[first], axis=0)
     names = policy_observation(meta)[0] if "normalisation" in meta else meta["mdp"]["observation"]
-    obs_low, obs_high = observation_limits(names, flatness_limit, bounds)
+    obs_low, obs_high = observation_limits(names, flatness_limit, stand)
     return {
         "observation": {
             "names": list(names),

@@ -1,21 +1,21 @@
 """The MDP builder: from a per-step log to transitions in TorchRL's offline layout.
 
-``paper`` (Deng et al. 2023): observation = the four flatness values, action = the four
-actuator setpoints, reward = ``-mean_i |flatness_i - target_i|`` of the next observation,
-``target`` being ``mdp.target`` (the flatness target at the four sensors, in I; default
-:data:`flatness.schema.DEFAULT_TARGET`; the paper's zero gives its Eq. 9). ``markov``: the
-observation also holds the four actual actuator positions (columns ``<actuator>_actual``),
-which makes the state Markov under actuator lag. ``history``: a policy with memory; each
-sample gives one *frame* (the four flatness values, the four setpoints in force when they
-were measured, i.e. the previous action, and the four actual positions where the log has
-them) and the policy observes the last ``mdp.history`` frames side by side, oldest first,
-as TorchRL's ``CatFrames`` stacks them at run time (padded at a piece's first transition
-by repeating its first frame; never across a coil, a piece or a split). The dataset stores
-the frames once (``observation`` and ``("next", "observation")`` are frames); the stacked
-observation is built where it is used (:func:`history_index`, :func:`stack_history`: the
-replay buffer on sampling, ``CatFrames`` in the environments). All of them observe the
-measured flatness itself,
-as the paper does; the one target sets the reward and the factory PI of the simulated mill
+The signals are the stand's (:class:`flatness.stand.Stand`; the paper's four flatness
+zones and four actuators by default). ``paper`` (Deng et al. 2023): observation = the
+flatness values, action = the actuator setpoints, reward = ``-mean_i |flatness_i -
+target_i|`` of the next observation, ``target`` being ``mdp.target`` (the flatness target at
+the zones, in I; default the stand's; the paper's zero gives its Eq. 9). ``markov``: the
+observation also holds the actual actuator positions (columns ``<actuator>_actual``), which
+makes the state Markov under actuator lag. ``history``: a policy with memory; each sample
+gives one *frame* (the flatness values, the setpoints in force when they were measured,
+i.e. the previous action, and the actual positions where the log has them) and the policy
+observes the last ``mdp.history`` frames side by side, oldest first, as TorchRL's
+``CatFrames`` stacks them at run time (padded at a piece's first transition by repeating its
+first frame; never across a coil, a piece or a split). The dataset stores the frames once
+(``observation`` and ``("next", "observation")`` are frames); the stacked observation is
+built where it is used (:func:`history_index`, :func:`stack_history`: the replay buffer on
+sampling, ``CatFrames`` in the environments). All of them observe the measured flatness
+itself, as the paper does; the one target sets the reward and the factory PI of the simulated mill
 alike (:class:`flatness.controllers.pi.PIController`).
 
 Transitions never cross a coil boundary; the last transition of a coil is *truncated*
@@ -24,7 +24,6 @@ Transitions never cross a coil boundary; the last transition of a coil is *trunc
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -33,34 +32,65 @@ import pandas as pd
 import torch
 from tensordict import TensorDict
 
-from flatness import schema
 from flatness.schema import ConfigError
+from flatness.stand import Stand, paper
 
 MDPS = ("paper", "markov", "history")
-PREVIOUS_NAMES = tuple(f"previous_{name}" for name in schema.ACTION_NAMES)
+PREVIOUS_PREFIX = "previous_"  # a history frame's setpoints in force: previous_<actuator>
 DEFAULT_HISTORY = 8
 
 
-def observation_names(mdp: str, actual: bool = True) -> tuple[str, ...]:
+def previous_names(stand: Stand) -> tuple[str, ...]:
+    return tuple(PREVIOUS_PREFIX + name for name in stand.action_names)
+
+
+def observation_names(mdp: str, actual: bool = True, stand: Stand | None = None) -> tuple[str, ...]:
     """Names of the stored observation entries for ``mdp`` (for ``history``: of one frame,
-    with the actual positions if ``actual``, i.e. where the log has them)."""
+    with the actual positions if ``actual``, i.e. where the log has them) on ``stand``
+    (default the paper's)."""
+    stand = paper() if stand is None else stand
     if mdp == "paper":
-        return schema.FLATNESS_NAMES
+        return stand.flatness_names
     if mdp == "markov":
-        return schema.FLATNESS_NAMES + schema.ACTUAL_NAMES
+        return stand.flatness_names + stand.actual_names
     if mdp == "history":
-        return schema.FLATNESS_NAMES + PREVIOUS_NAMES + (schema.ACTUAL_NAMES if actual else ())
+        actual_names = stand.actual_names if actual else ()
+        return stand.flatness_names + previous_names(stand) + actual_names
     raise ConfigError(f"mdp.name must be one of {MDPS}, got {mdp!r}")
 
 
-def log_columns(mdp: str, actual: bool = True) -> tuple[str, ...]:
+def log_columns(mdp: str, actual: bool = True, stand: Stand | None = None) -> tuple[str, ...]:
     """The log's columns an observation of ``mdp`` is made of (for ``history``: the
     flatness and, if ``actual``, the actual positions; the previous setpoints come from the
     setpoint columns)."""
-    return tuple(n for n in observation_names(mdp, actual) if n not in PREVIOUS_NAMES)
+    names = observation_names(mdp, actual, stand)
+    return tuple(n for n in names if not n.startswith(PREVIOUS_PREFIX))
 
 
-PREVIOUS = slice(schema.N_FLATNESS, schema.N_FLATNESS + schema.N_ACTIONS)  # in a frame
+Sizes = Stand | Mapping[str, Any] | tuple[int, int]
+
+
+def frame_sizes(stand: Sizes) -> tuple[int, int]:
+    """``(zones, actuators)`` of a stand, of the stand a dataset's ``meta`` records, or
+    given as such a pair."""
+    if isinstance(stand, tuple):
+        return int(stand[0]), int(stand[1])
+    if isinstance(stand, Stand):
+        return stand.n_flatness, stand.n_actions
+    record = stand["stand"]
+    return len(record["zones"]), len(record["actuators"])
+
+
+def previous_slice(stand: Sizes) -> slice:
+    """Where a history frame holds the setpoints in force: after the flatness values."""
+    zones, actuators = frame_sizes(stand)
+    return slice(zones, zones + actuators)
+
+
+def actual_slice(stand: Sizes) -> slice:
+    """Where a history frame holds the actual positions (where the log has them)."""
+    zones, actuators = frame_sizes(stand)
+    return slice(zones + actuators, zones + 2 * actuators)
 
 
 def absolute_setpoints(obs: torch.Tensor, action: torch.Tensor, meta: Mapping[str, Any]):
@@ -68,7 +98,7 @@ def absolute_setpoints(obs: torch.Tensor, action: torch.Tensor, meta: Mapping[st
     force (a history frame's ``previous_*`` entries) plus the increment."""
     if meta.get("mdp", {}).get("action_kind", "absolute") == "absolute":
         return action
-    return obs[..., PREVIOUS] + action
+    return obs[..., previous_slice(meta)] + action
 
 
 def policy_observation(meta: Mapping[str, Any]) -> tuple[list[str], dict[str, list[float]]]:
@@ -88,10 +118,11 @@ def increment_integration(meta: Mapping[str, Any]) -> dict[str, Any] | None:
     if mdp.get("action_kind", "absolute") == "absolute":
         return None
     frame = len(mdp["frame"])
-    start = frame * (int(mdp["history"]) - 1) + PREVIOUS.start
+    previous = previous_slice(meta)
+    start = frame * (int(mdp["history"]) - 1) + previous.start
     inc = mdp["increment"]
     return {
-        "previous": [start, start + schema.N_ACTIONS],
+        "previous": [start, start + previous.stop - previous.start],
         "low": list(inc["setpoint_low"]),
         "high": list(inc["setpoint_high"]),
     }
@@ -163,11 +194,12 @@ def check_mdp(
     mdp: str,
     action: str = "absolute",
     target: Sequence[float] | None = None,
-    bounds: Mapping[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
 ) -> tuple[float, ...]:
-    """Reject an unknown mdp or action kind, or a target that is not four finite values
-    inside the flatness ranges (Table 1, or ``bounds``), naming the config key; returns
-    the target (default :data:`flatness.schema.DEFAULT_TARGET`)."""
+    """Reject an unknown mdp or action kind, or a target that is not one finite value per
+    zone inside its range (the stand's, default the paper's), naming the config key;
+    returns the target (default the stand's)."""
+    stand = paper() if stand is None else stand
     observation_names(mdp)
     if action not in ACTIONS:
         raise ConfigError(f"mdp.action must be one of {ACTIONS}, got {action!r}")
@@ -177,37 +209,28 @@ def check_mdp(
             "increments must observe the setpoints in force, which only the history MDP's "
             "frames hold"
         )
-    target = schema.DEFAULT_TARGET if target is None else target
+    if target is None:
+        return stand.target
     try:
-        values = tuple(float(v) for v in target)
+        values = [float(v) for v in target]
     except (TypeError, ValueError) as err:
-        raise ConfigError(f"mdp.target must be 4 numbers [I], got {target!r}") from err
-    if len(values) != schema.N_FLATNESS or not all(math.isfinite(v) for v in values):
-        raise ConfigError(f"mdp.target must be 4 finite numbers [I], got {list(target)!r}")
-    ranges = schema.resolve_bounds(dict(bounds or {}))
-    for name, v in zip(schema.FLATNESS_NAMES, values, strict=True):
-        low, high = ranges[name]
-        if not low <= v <= high:
-            raise ConfigError(
-                f"mdp.target: {v} I for {name} is outside its plausible range [{low}, {high}] "
-                "(Table 1 or bounds.<signal>); give the flatness target at the 4 sensors in I"
-            )
-    return values
+        raise ConfigError(
+            f"mdp.target must be {stand.n_flatness} numbers [I], got {target!r}"
+        ) from err
+    return stand.check_target(values, "mdp.target")
 
 
-def reward(
-    next_flatness: np.ndarray, target: Sequence[float] = schema.DEFAULT_TARGET
-) -> np.ndarray:
-    """``-mean_i |flatness_i - target_i|`` per row (paper Eq. 9 at zero target), ``[n, 1]``."""
-    err = next_flatness[:, : schema.N_FLATNESS] - np.asarray(target, np.float32)
+def reward(next_flatness: np.ndarray, target: Sequence[float]) -> np.ndarray:
+    """``-mean_i |flatness_i - target_i|`` per row over the zones of ``target`` (the first
+    entries of ``next_flatness``; paper Eq. 9 at zero target), ``[n, 1]``."""
+    err = next_flatness[:, : len(target)] - np.asarray(target, np.float32)
     return -np.abs(err).mean(-1, keepdims=True).astype(np.float32)
 
 
-def action_bounds(
-    action: str, bounds: dict[str, tuple[float, float]] | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bounds of the stored action: the schema bounds, or +-range for increments."""
-    low, high = schema.action_bounds(bounds)
+def action_bounds(action: str, stand: Stand | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds of the stored action: the stand's (default the paper's), or +-range for
+    increments."""
+    low, high = (paper() if stand is None else stand).action_bounds()
     if action == "increment":
         span = high - low
         return -span, span
@@ -233,17 +256,19 @@ def transition_arrays(
     piece: np.ndarray,
     coil: np.ndarray,
     step: np.ndarray,
-    action: str = "absolute",
-    target: Sequence[float] = schema.DEFAULT_TARGET,
+    action: str,
+    target: Sequence[float],
     previous: bool = False,
 ) -> dict[tuple[str, ...], np.ndarray]:
     """:func:`transitions` as numpy arrays keyed like the TensorDict (tuples of names).
     ``previous``: the observation is a history frame, the previous row's setpoints after
-    the four flatness values (``obs``: flatness, then the actual positions if any)."""
+    the flatness values, one per zone of ``target`` (``obs``: flatness, then the actual
+    positions if any)."""
     i = transition_rows(piece, action, previous)
     if previous:
+        zones = len(target)
         prev = np.concatenate((setpoint[:1], setpoint[:-1]))
-        obs = np.concatenate((obs[:, : schema.N_FLATNESS], prev, obs[:, schema.N_FLATNESS :]), 1)
+        obs = np.concatenate((obs[:, :zones], prev, obs[:, zones:]), 1)
     same = piece[1:] == piece[:-1]
     last = np.ones(len(piece), dtype=bool)
     last[:-1] = ~same  # the last row of its piece
@@ -276,21 +301,21 @@ def transitions(
     piece: np.ndarray,
     coil: np.ndarray,
     step: np.ndarray,
-    action: str = "absolute",
-    target: Sequence[float] = schema.DEFAULT_TARGET,
+    action: str,
+    target: Sequence[float],
     previous: bool = False,
 ) -> TensorDict:
     """Transitions between consecutive rows of the same piece (episode) of a coil.
 
     Args:
         obs: ``[N, d]`` observation rows, physical units.
-        setpoint: ``[N, 4]`` actuator setpoints of the same rows.
+        setpoint: ``[N, actuators]`` actuator setpoints of the same rows.
         piece: ``[N]`` episode index; rows of a piece are consecutive samples.
         coil: ``[N]`` coil code stored as ``coil_id``.
         step: ``[N]`` sample index within the coil.
         action: ``"absolute"`` (the setpoint) or ``"increment"`` (setpoint minus the
             previous setpoint; the first row of a piece then has no transition).
-        target: the flatness target at the 4 sensors [I] the reward measures against.
+        target: the flatness target at the zones [I] the reward measures against.
         previous: history frames (see :func:`transition_arrays`).
     """
     arrays = transition_arrays(obs, setpoint, piece, coil, step, action, target, previous)
@@ -305,6 +330,7 @@ def build_transitions(
     mdp: str = "paper",
     action: str = "absolute",
     target: Sequence[float] | None = None,
+    stand: Stand | None = None,
 ) -> tuple[TensorDict, list]:
     """Turn a clean per-step log held in memory into a transition TensorDict.
 
@@ -316,8 +342,9 @@ def build_transitions(
         mdp: ``"paper"``, ``"markov"`` or ``"history"`` (frames, with the actual positions
             where the log has them).
         action: ``"absolute"`` or ``"increment"``.
-        target: ``mdp.target``, the flatness target of the reward [I] (default
-            :data:`flatness.schema.DEFAULT_TARGET`).
+        target: ``mdp.target``, the flatness target of the reward [I] (default the
+            stand's).
+        stand: the stand whose signals the log holds (default the paper's).
 
     Returns:
         ``(td, coil_ids)``: ``td`` has batch ``[n]`` and keys ``observation``, ``action``,
@@ -331,16 +358,17 @@ def build_transitions(
         >>> td.batch_size, int(td["next", "truncated"].sum()), coils
         (torch.Size([6]), 2, [1, 2])
     """
-    target = check_mdp(mdp, action, target)
-    obs_names = log_columns(mdp, all(n in log for n in schema.ACTUAL_NAMES))
-    missing = [c for c in ("coil_id", "step", *obs_names, *schema.ACTION_NAMES) if c not in log]
+    stand = paper() if stand is None else stand
+    target = check_mdp(mdp, action, target, stand)
+    obs_names = log_columns(mdp, all(n in log for n in stand.actual_names), stand)
+    missing = [c for c in ("coil_id", "step", *obs_names, *stand.action_names) if c not in log]
     if missing:
         raise ValueError(f"mdp {mdp!r} needs column(s) {missing}, which the log does not have")
     log = log.sort_values(["coil_id", "step"], kind="stable")
     codes, coil_ids = pd.factorize(log["coil_id"], sort=True)
     td = transitions(
         log[list(obs_names)].to_numpy(np.float32),
-        log[list(schema.ACTION_NAMES)].to_numpy(np.float32),
+        log[list(stand.action_names)].to_numpy(np.float32),
         codes,
         codes,
         log["step"].to_numpy(np.int64),

@@ -28,11 +28,11 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from flatness import schema
 from flatness.data.mdp import check_history
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
+from flatness.stand import Stand
 
 MDPS = ("paper", "markov", "history")
 
@@ -45,10 +45,10 @@ class MillEnv(EnvBase):
         params: :class:`~flatness.plant.mill.MillParams` (physics and disturbances).
         coil_length: steps per coil; the step that reaches it is truncated.
         mdp: ``"paper"`` (observation = 4 flatness) or ``"markov"`` (+ 4 actuator positions).
-        bounds: signal bounds ``{name: (low, high)}``; default the schema's Table 1.
+        stand: the stand's description (signals, bounds, target); default the paper's.
         seed: seed of the plant's generator.
         target: the flatness target at the 4 sensors [I] the reward measures against
-            (``mdp.target``; default :data:`flatness.schema.DEFAULT_TARGET`).
+            (``mdp.target``; default the stand's).
         history: ``mdp="history"``: the frames a policy observes stacked (``mdp.history``).
         actual: ``mdp="history"``: the frames hold the actual positions.
 
@@ -63,7 +63,7 @@ class MillEnv(EnvBase):
         params: MillParams | None = None,
         coil_length: int = 1000,
         mdp: str = "paper",
-        bounds: dict[str, tuple[float, float]] | None = None,
+        stand: Stand | None = None,
         seed: int | None = None,
         device: str | torch.device = "cpu",
         target: list[float] | tuple[float, ...] | None = None,
@@ -81,10 +81,11 @@ class MillEnv(EnvBase):
         self.mdp = mdp
         self.history = check_history(history) if mdp == "history" else None
         self.actual = mdp == "markov" or (mdp == "history" and actual)
-        self.target = target_tensor(target)
-        self.plant = MillPlant(params, batch_size=batch_size, bounds=bounds, seed=seed)
+        self.plant = MillPlant(params, batch_size=batch_size, stand=stand, seed=seed)
+        self.stand = stand = self.plant.stand
+        self.target = target_tensor(target, stand)
         self.setpoint = self.plant.position.clone()  # in force (history frames)
-        obs_dim = schema.N_FLATNESS + schema.N_ACTIONS * (int(self.actual) + int(mdp == "history"))
+        obs_dim = stand.n_flatness + stand.n_actions * (int(self.actual) + int(mdp == "history"))
         set_flatness_specs(self, obs_dim, self.plant.low, self.plant.high)
         if seed is not None:
             self.set_seed(seed)

@@ -33,7 +33,7 @@ Example:
     >>> from torchrl.envs.utils import check_env_specs
     >>> from flatness.envs.offset_free_env import OffsetFreeEnv
     >>> from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
-    >>> model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, 12)
+    >>> model = OffsetFreeEnsemble(OffsetFreeParams(ensemble_size=3, num_elites=2), True, 12, 4, 4)
     >>> env = OffsetFreeEnv(model, torch.zeros(5, 12), (-torch.ones(4), torch.ones(4)),
     ...                     batch_size=4, horizon=10, seed=0)
     >>> check_env_specs(env)
@@ -49,14 +49,12 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from flatness import schema
-from flatness.data.mdp import PREVIOUS, absolute_setpoints, history_index, piece_offsets
+from flatness.data.mdp import absolute_setpoints, actual_slice, history_index, piece_offsets
 from flatness.envs.pnn_env import check_model_env_args, draw_from_pool
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
-
-F = schema.N_FLATNESS
+from flatness.stand import Stand
 
 
 def context_windows(part: TensorDictBase, rows: torch.Tensor, length: int) -> torch.Tensor:
@@ -106,7 +104,8 @@ class OffsetFreeEnv(EnvBase):
         self.pool = pool.to(device)
         self.horizon, self.mode, self.draw = horizon, mode, draw
         self.history, self.increments = history, increments
-        self.target = target_tensor(target).to(device)
+        self.zones = F = model.zones
+        self.target = target_tensor(target, F).to(device)
         self._cursor = 0
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
         self.low, self.high = low, high
@@ -114,9 +113,9 @@ class OffsetFreeEnv(EnvBase):
         self.generator.manual_seed(0 if seed is None else int(seed))
         p = self.model.params
         b, k = batch_size, self.n_elites
-        # B as [K, lags * 4 actuators, 4 sensors] for one matmul per step
+        # B as [K, lags * actuators, sensors] for one matmul per step
         self.B_flat = self.model.B.reshape(k, -1, F).contiguous()
-        self.du = torch.zeros(b, p.lags, schema.N_ACTIONS, device=device)  # newest first
+        self.du = torch.zeros(b, p.lags, model.actuators, device=device)  # newest first
         self.dw = torch.zeros(k, b, p.ar_order, F, device=device)  # newest first
         self.frame = torch.zeros(b, model.frame, device=device)
         self.member = torch.zeros(b, dtype=torch.long, device=device)
@@ -173,7 +172,7 @@ class OffsetFreeEnv(EnvBase):
         du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
         self.du = du if rows is None else torch.where(rows[:, None, None], du, self.du)
         if self.dw.shape[2]:
-            dy = y_new - self.frame[:, :F]
+            dy = y_new - self.frame[:, : self.zones]
             new = (dy.unsqueeze(0) - response).unsqueeze(2)
             dw = torch.cat((new, self.dw[:, :, :-1]), 2)
             self.dw = dw if rows is None else torch.where(rows[None, :, None, None], dw, self.dw)
@@ -187,8 +186,8 @@ class OffsetFreeEnv(EnvBase):
             nxt = windows[:, t]
             du_new = self.model.inputs(nxt) - self.model.inputs(self.frame)
             du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
-            _, response = self._predict(du, self.dw, self.frame[:, :F])
-            self._advance(rows, du_new, nxt[:, :F], response)
+            _, response = self._predict(du, self.dw, self.frame[:, : self.zones])
+            self._advance(rows, du_new, nxt[:, : self.zones], response)
             self.frame = torch.where(rows[:, None], nxt, self.frame)
 
     # ------------------------------------------------------------------ EnvBase
@@ -212,7 +211,7 @@ class OffsetFreeEnv(EnvBase):
         action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
         m, frame = self.model, self.frame
         if m.actual:
-            position = frame[:, PREVIOUS.stop : PREVIOUS.stop + schema.N_ACTIONS]
+            position = frame[:, actual_slice((m.zones, m.actuators))]
             position = torch.minimum(
                 torch.maximum(m.actuate(position, action), self.low), self.high
             )
@@ -222,10 +221,10 @@ class OffsetFreeEnv(EnvBase):
             du_new = action - m.inputs(frame)
         du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
         if self.replay is None:
-            mean, response = self._predict(du, self.dw, frame[:, :F])
+            mean, response = self._predict(du, self.dw, frame[:, : self.zones])
         else:  # no disturbance forecast: the log's own follows
             response = self._response(du)
-            mean = self._replayed(response, frame[:, :F])
+            mean = self._replayed(response, frame[:, : self.zones])
         centre = mean.mean(0)
         disagreement = (mean - centre).square().mean(0).sqrt().mean(-1, keepdim=True)
         if self.mode == "mean":
@@ -255,7 +254,7 @@ class OffsetFreeEnv(EnvBase):
         nxt = frames[self.replay_row + self.step_count]
         du_new = self.model.inputs(nxt) - self.model.inputs(self.logged)
         self.du_logged = torch.cat((du_new.unsqueeze(1), self.du_logged[:, :-1]), 1)
-        change = nxt[:, :F] - self.logged[:, :F]
+        change = nxt[:, : self.zones] - self.logged[:, : self.zones]
         self.logged = nxt
         return y + change + response - self._response(self.du_logged)
 
@@ -283,7 +282,7 @@ def open_loop(
     env = OffsetFreeEnv(
         model,
         pool.repeat_interleave(particles, 0),
-        schema.action_bounds({e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}),
+        Stand.from_meta(meta).action_bounds(),
         batch_size=n * particles,
         horizon=k,
         draw="in_order",

@@ -43,9 +43,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from flatness import schema
 from flatness.data.dataset import SPLITS
-from flatness.data.mdp import PREVIOUS, absolute_setpoints, piece_offsets
+from flatness.data.mdp import absolute_setpoints, piece_offsets, previous_slice
 from flatness.data.replay import split_view
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.pnn import PNNEnsemble
@@ -166,7 +165,9 @@ class PNNEnv(EnvBase):
         mode: ``"ts1"`` (random elite per row and step, sampled) or ``"mean"``.
         draw: how resets take initial states from the pool, ``"random"`` or ``"in_order"``.
         seed: seed of the env's generator (initial states, elites, noise).
-        target: the flatness target at the 4 sensors [I] of the reward (``mdp.target``).
+        target: the flatness target at the zones [I] of the reward (``mdp.target``).
+        zones: how many of the observation's first entries are flatness (default: as many
+            as ``target`` has, else the whole observation, as in the paper's MDP).
         history: a history MDP's ``mdp.history``: the observation is one frame (the
             flatness, then the setpoints in force, then the actual positions if any), whose
             setpoints in the next state are the action as taken (clamped), not a prediction;
@@ -192,6 +193,7 @@ class PNNEnv(EnvBase):
         target: Sequence[float] | None = None,
         history: int | None = None,
         increments: bool = False,
+        zones: int | None = None,
     ) -> None:
         check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
@@ -207,10 +209,17 @@ class PNNEnv(EnvBase):
         self.history, self.increments = history, increments
         if increments and history is None:
             raise ConfigError("increments need a history MDP's frames (history=...)")
-        self.target = target_tensor(target).to(device)
-        self._cursor = 0  # next pool entry for draw="in_order"
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
         self.low, self.high = low, high
+        if zones is None and target is None and history is not None:
+            raise ConfigError("a history MDP's frames need the zones (target=... or zones=...)")
+        if zones is None:
+            zones = len(list(target)) if target is not None else model.obs_dim
+        self.zones = int(zones)
+        self.target = target_tensor(target, self.zones).to(device)
+        # a history frame's setpoints in force follow its flatness
+        self.previous = previous_slice((self.zones, len(low)))
+        self._cursor = 0  # next pool entry for draw="in_order"
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(0 if seed is None else int(seed))
         b, d = batch_size, model.obs_dim
@@ -234,13 +243,13 @@ class PNNEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
         model, obs = self.model, self.obs
-        given = action - obs[..., PREVIOUS] if self.increments else action
+        given = action - obs[..., self.previous] if self.increments else action
         with torch.no_grad():
             x = model.normalize_inputs(obs, given).expand(self.n_elites, -1, -1)
             delta, raw = model.forward_normalized(x, bound=False)  # [K, B, D]
         mean = obs + model.delta_mean + model.delta_std * delta  # each elite's next-obs mean
         ensemble_mean = mean.mean(0)
-        flat = (mean - ensemble_mean)[..., : schema.N_FLATNESS]
+        flat = (mean - ensemble_mean)[..., : self.zones]
         disagreement = flat.square().mean(0).sqrt().mean(-1, keepdim=True)
         if self.mode == "mean":
             nxt = ensemble_mean
@@ -253,7 +262,8 @@ class PNNEnv(EnvBase):
             nxt = mean[k, self._rows] + model.delta_std * (0.5 * logvar).exp() * noise
         nxt, clipped = self.model.clip(nxt)
         if self.history is not None:  # the setpoints in force: the action as taken
-            nxt = torch.cat((nxt[..., : PREVIOUS.start], action, nxt[..., PREVIOUS.stop :]), -1)
+            start, stop = self.previous.start, self.previous.stop
+            nxt = torch.cat((nxt[..., :start], action, nxt[..., stop:]), -1)
         self.clip_count += clipped
         self.obs = nxt
         self.step_count += 1

@@ -10,21 +10,21 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from flatness import schema
+from flatness.stand import Stand, paper
 
 
 def set_flatness_specs(
     env: EnvBase, obs_dim: int, low: torch.Tensor, high: torch.Tensor, *extra: str
 ) -> None:
     """The specs every flatness environment shares (MillEnv, PNNEnv): ``observation``
-    ``[B, obs_dim]``, ``flatness`` ``[B, 4]`` (the measured flatness, whatever the
-    observation holds; what evaluations score), plus ``[B, 1]`` entries named in ``extra``,
-    the bounded physical action, a ``[B, 1]`` reward and the done / terminated / truncated
-    flags."""
+    ``[B, obs_dim]``, ``flatness`` ``[B, zones]`` (the measured flatness, whatever the
+    observation holds; what evaluations score; as many zones as ``env.target`` has), plus
+    ``[B, 1]`` entries named in ``extra``, the bounded physical action, a ``[B, 1]`` reward
+    and the done / terminated / truncated flags."""
     b, dev = int(env.batch_size[0]), env.device
     entries = {
         "observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev),
-        "flatness": Unbounded(shape=(b, schema.N_FLATNESS), dtype=torch.float32, device=dev),
+        "flatness": Unbounded(shape=(b, len(env.target)), dtype=torch.float32, device=dev),
     }
     entries.update({k: Unbounded(shape=(b, 1), dtype=torch.float32, device=dev) for k in extra})
     env.observation_spec = Composite(**entries, shape=(b,))
@@ -44,21 +44,21 @@ def flatness_output(
     env: EnvBase, observation: torch.Tensor, truncated: torch.Tensor | None = None, **extra
 ) -> TensorDict:
     """A reset output (``truncated=None``) or a step output with the reward
-    ``-mean_i |flatness_i - target_i|`` of the observation's first four entries (paper Eq. 9
-    at zero target; ``env.target``, ``mdp.target``), and those four at ``flatness``; never
-    terminated."""
-    dev = env.device
+    ``-mean_i |flatness_i - target_i|`` of the observation's first entries, one per zone
+    (paper Eq. 9 at zero target; ``env.target``, ``mdp.target``), and those at ``flatness``;
+    never terminated."""
+    dev, zones = env.device, len(env.target)
     false = torch.zeros(*env.batch_size, 1, dtype=torch.bool, device=dev)
     out = {
         "observation": observation.to(dev),
-        "flatness": observation[..., : schema.N_FLATNESS].to(dev),
+        "flatness": observation[..., :zones].to(dev),
         **{k: v.to(dev) for k, v in extra.items()},
     }
     if truncated is None:
         out.update(done=false, terminated=false.clone(), truncated=false.clone())
     else:
         truncated = truncated.reshape(*env.batch_size, 1).to(dev)
-        err = observation[..., : schema.N_FLATNESS] - env.target.to(observation)
+        err = observation[..., :zones] - env.target.to(observation)
         out.update(
             reward=-err.abs().mean(-1, keepdim=True).to(dev),
             done=truncated.clone(),
@@ -68,11 +68,17 @@ def flatness_output(
     return TensorDict(out, batch_size=env.batch_size, device=dev)
 
 
-def target_tensor(target) -> torch.Tensor:
-    """``mdp.target`` as the ``[4]`` tensor an environment holds (default
-    :data:`flatness.schema.DEFAULT_TARGET`)."""
-    target = schema.DEFAULT_TARGET if target is None else target
+def target_tensor(target, stand: Stand | int | None = None) -> torch.Tensor:
+    """``mdp.target`` as the ``[zones]`` tensor an environment holds: default the stand's
+    (the paper's stand when none is given; zero at each zone where ``stand`` is a number of
+    zones, as a model's environment knows it)."""
+    if isinstance(stand, int):
+        default, zones = (0.0,) * stand, stand
+    else:
+        stand = paper() if stand is None else stand
+        default, zones = stand.target, stand.n_flatness
+    target = default if target is None else target
     t = torch.as_tensor(list(target), dtype=torch.float32).reshape(-1)
-    if t.shape != (schema.N_FLATNESS,) or not torch.isfinite(t).all():
-        raise ValueError(f"target must be {schema.N_FLATNESS} finite values [I], got {target!r}")
+    if t.shape != (zones,) or not torch.isfinite(t).all():
+        raise ValueError(f"target must be {zones} finite values [I], got {target!r}")
     return t

@@ -37,7 +37,7 @@ import torch
 from tensordict import TensorDictBase
 
 from flatness.data.limits import train_setpoints
-from flatness.data.mdp import PREVIOUS
+from flatness.data.mdp import previous_slice
 
 QUANTILE = 0.99
 MARGIN = 0.04  # points of outside steps a policy may have beyond its baseline's share
@@ -59,7 +59,7 @@ def ood_reference(
         "ratio": RATIO,
     }
     if meta["mdp"].get("name") == "history":  # the setpoints in force are in the frames
-        step = (sp - obs[:, PREVIOUS]).abs().max(0).values
+        step = (sp - obs[:, previous_slice(meta)]).abs().max(0).values
         ref["max_change"] = step.tolist()
     return ref
 

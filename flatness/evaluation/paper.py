@@ -18,6 +18,7 @@ from flatness.evaluation.rollout import (
 )
 from flatness.evaluation.statistics import N_BOOT, paired_bootstrap, percent_change
 from flatness.evaluation.testbed import Testbed
+from flatness.stand import Stand
 
 
 def compare_with_pi(
@@ -28,7 +29,7 @@ def compare_with_pi(
     env_seed: int,
     pi_params: PIParams | None = None,
     sample_period_s: float = 0.2,
-    bounds: dict[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
     n_boot: int = N_BOOT,
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """``policy`` and the factory PI on two fresh envs from ``make_env(seed)``.
@@ -49,9 +50,7 @@ def compare_with_pi(
         env = make_env(env_seed)
         target = env_target(env)
         actor = (
-            policy
-            if name == "policy"
-            else factory_pi(env, pi_seed, params, sample_period_s, bounds)
+            policy if name == "policy" else factory_pi(env, pi_seed, params, sample_period_s, stand)
         )
         rollouts[name] = closed_loop(env, actor, steps)
     stats = {k: flatness_stats(v, target) for k, v in rollouts.items()}

@@ -34,29 +34,30 @@ from flatness.controllers.pi import PIController, PIParams, quiet_pi_params, ret
 from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral
 from flatness.schema import ConfigError
+from flatness.stand import Stand, paper
 
 Factory = Callable[[Any], Any]
 
 
 @dataclass
 class Context:
-    """What a zoo builder gets: the batch, the sample period, the bounds, the target."""
+    """What a zoo builder gets: the batch, the sample period, the stand, the target."""
 
     batch_size: int
     sample_period_s: float
-    bounds: dict[str, tuple[float, float]]
+    stand: Stand
     target: list[float]
 
 
-def _pi(params: PIParams, dt: float, bounds, seed: int, target=None) -> Factory:
+def _pi(params: PIParams, dt: float, stand, seed: int, target=None) -> Factory:
     def make(env):
         if target is None:
-            return factory_pi(env, seed, params, dt, bounds)
+            return factory_pi(env, seed, params, dt, stand)
         return PIController(
             params,
             batch_size=int(env.batch_size[0]),
             sample_period_s=dt,
-            bounds=bounds,
+            stand=stand,
             seed=seed,
             observation_key="flatness",
             target=list(target),
@@ -65,46 +66,52 @@ def _pi(params: PIParams, dt: float, bounds, seed: int, target=None) -> Factory:
     return make
 
 
-def default_zoo(pi: PIParams, mill: Any, dt: float, bounds, seed: int) -> dict[str, Factory]:
-    """The non-learned candidates: 8 PI variants, holding, 6 integral controllers."""
+def default_zoo(
+    pi: PIParams, mill: Any, dt: float, stand: Stand | None, seed: int
+) -> dict[str, Factory]:
+    """The non-learned candidates on ``stand`` (default the paper's): 8 PI variants,
+    holding, 6 integral controllers."""
+    stand = paper() if stand is None else stand
     lam = list(pi.closed_loop_time_s)
     zoo = {
-        "pi": _pi(pi, dt, bounds, seed),
-        "pi_quiet": _pi(quiet_pi_params(pi), dt, bounds, seed),
-        "pi_retargeted": _pi(quiet_pi_params(pi), dt, bounds, seed, schema.TABLE1_TARGET),
+        "pi": _pi(pi, dt, stand, seed),
+        "pi_quiet": _pi(quiet_pi_params(pi), dt, stand, seed),
+        "pi_retargeted": _pi(quiet_pi_params(pi), dt, stand, seed, schema.TABLE1_TARGET),
         "pi_deadband_half": _pi(
             dataclasses.replace(quiet_pi_params(pi), deadband=[d / 2 for d in pi.deadband]),
             dt,
-            bounds,
+            stand,
             seed,
         ),
         "pi_deadband_zero": _pi(
-            dataclasses.replace(quiet_pi_params(pi), deadband=[0.0] * 4), dt, bounds, seed
+            dataclasses.replace(quiet_pi_params(pi), deadband=[0.0] * 4), dt, stand, seed
         ),
         "pi_slow": _pi(
             dataclasses.replace(quiet_pi_params(pi), closed_loop_time_s=[2 * v for v in lam]),
             dt,
-            bounds,
+            stand,
             seed,
         ),
         "pi_fast": _pi(
             dataclasses.replace(quiet_pi_params(pi), closed_loop_time_s=[v / 4 for v in lam]),
             dt,
-            bounds,
+            stand,
             seed,
         ),
         "hold": lambda env: HoldSetpoints(),
     }
     if mill is not None:
-        zoo["pi_retuned"] = _pi(retuned_pi_params(pi, mill), dt, bounds, seed)
+        zoo["pi_retuned"] = _pi(retuned_pi_params(pi, mill), dt, stand, seed)
     for g in INTEGRAL_GAINS:
-        zoo[f"integral_{g:g}"] = integral(g, pi_loop_law(pi), bounds)
+        zoo[f"integral_{g:g}"] = integral(g, pi_loop_law(pi, stand), stand)
     return zoo
 
 
-def load_user_zoo(path: str | Path, dt: float, bounds) -> dict[str, Factory]:
+def load_user_zoo(path: str | Path, dt: float, stand: Stand | None) -> dict[str, Factory]:
     """The candidates of a user's file: its ``zoo(context)`` returns ``{name: policy}``;
-    each name becomes a factory that calls ``zoo`` anew (fresh state per evaluation)."""
+    each name becomes a factory that calls ``zoo`` anew (fresh state per evaluation).
+    ``stand``: the stand the candidates control (default the paper's), ``context.stand``."""
+    stand = paper() if stand is None else stand
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"--zoo {path}: no such file")
@@ -118,9 +125,9 @@ def load_user_zoo(path: str | Path, dt: float, bounds) -> dict[str, Factory]:
         )
 
     def context(env) -> Context:
-        return Context(int(env.batch_size[0]), dt, bounds, env_target(env).tolist())
+        return Context(int(env.batch_size[0]), dt, stand, env_target(env).tolist())
 
-    probe = build(Context(1, dt, bounds, list(schema.DEFAULT_TARGET)))
+    probe = build(Context(1, dt, stand, list(stand.target)))
     if not isinstance(probe, dict) or not probe:
         raise ConfigError(f"--zoo {path}: zoo(context) must return a non-empty {{name: policy}}")
     return {f"user:{name}": (lambda env, name=name: build(context(env))[name]) for name in probe}

@@ -9,34 +9,30 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from flatness import schema
 from flatness.evaluation.protocols import PROTOCOLS
+from flatness.stand import Stand
 
 
 def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
     """How the report labels the traced signals: for each flatness and actuator signal its
-    schema name, its tag (the column of the mill's log it came from: ``data.columns`` of a
-    historian export, the schema name for the simulator), unit, bounds and description."""
+    name on the stand, its tag (the column of the mill's log it came from: ``data.columns``
+    of a historian export, the signal's name for the simulator), unit, bounds and
+    description."""
     columns = (meta.get("source", {}).get("config") or {}).get("columns") or {}
-    out = []
-    for kind, entries in (
-        ("flatness", meta["schema"]["flatness"]),
-        ("action", meta["schema"]["actions"]),
-    ):
-        for e in entries:
-            sig = schema.SIGNALS[e["name"]]
-            out.append(
-                {
-                    "name": e["name"],
-                    "kind": kind,
-                    "tag": columns.get(e["name"]) or e["name"],
-                    "unit": e["unit"],
-                    "low": e["low"],
-                    "high": e["high"],
-                    "description": sig.description,
-                }
-            )
-    return out
+    stand = Stand.from_meta(meta)
+    return [
+        {
+            "name": s.name,
+            "kind": kind,
+            "tag": columns.get(s.name) or s.name,
+            "unit": s.unit,
+            "low": s.low,
+            "high": s.high,
+            "description": s.description,
+        }
+        for kind, signals in (("flatness", stand.zones), ("action", stand.actuators))
+        for s in signals
+    ]
 
 
 def trace_start(view: TensorDictBase, meta: dict[str, Any], observation: torch.Tensor):

@@ -24,8 +24,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import CatFrames, Compose, EnvBase, InitTracker, TransformedEnv
 
-from flatness import schema
 from flatness.controllers.pi import PIController, PIParams
+from flatness.stand import Stand
 
 
 @torch.no_grad()
@@ -56,27 +56,25 @@ def history_transform(history: int | None) -> Compose:
 
 
 def next_flatness(rollout: TensorDictBase) -> torch.Tensor:
-    """The measured flatness after each step: ``("next", "flatness")`` where the env gives it
-    (every flatness env), else the first four entries of the next observation."""
-    if ("next", "flatness") in rollout.keys(True):
-        return rollout["next", "flatness"]
-    return rollout["next", "observation"][..., : schema.N_FLATNESS]
+    """The measured flatness after each step, ``("next", "flatness")`` (every flatness env
+    gives it)."""
+    return rollout["next", "flatness"]
 
 
 def flatness_stats(rollout: TensorDictBase, target: torch.Tensor | None = None) -> dict[str, Any]:
     """Mean and std of |flatness - target| per state over all rows and steps (``target``:
-    ``mdp.target``, default :data:`flatness.schema.DEFAULT_TARGET`; what the reward
-    measures), and the mean return."""
+    ``mdp.target``, default zero at every zone; what the reward measures), and the mean
+    return."""
     flat = next_flatness(rollout)
-    target = torch.tensor(schema.DEFAULT_TARGET) if target is None else target
+    target = torch.zeros(flat.shape[-1]) if target is None else target
     ret = rollout["next", "reward"].sum(-2).mean()
     return {**error_stats((flat - target.to(flat)).abs()), "return": float(ret)}
 
 
 def error_stats(err: torch.Tensor) -> dict[str, Any]:
-    """Mean and std per state of |flatness - target| samples ``err`` (``[..., 4]``, over
+    """Mean and std per state of |flatness - target| samples ``err`` (``[..., zones]``, over
     every row and step), and the mean over all of them."""
-    flat = err.reshape(-1, schema.N_FLATNESS)
+    flat = err.reshape(-1, err.shape[-1])
     return {
         "mean_abs": flat.mean(0).tolist(),
         "std_abs": flat.std(0).tolist(),
@@ -90,11 +88,11 @@ def pi_return(
     pi_seed: int,
     pi_params: PIParams | None = None,
     sample_period_s: float = 0.2,
-    bounds: dict[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
 ) -> float:
     """The factory PI's mean return on ``env``: the baseline of the learning curve when
     ``env`` is built like the curve's evaluation env (same episodes, same random numbers)."""
-    pi = factory_pi(env, pi_seed, pi_params, sample_period_s, bounds)
+    pi = factory_pi(env, pi_seed, pi_params, sample_period_s, stand)
     return flatness_stats(closed_loop(env, pi, steps), env_target(env))["return"]
 
 
@@ -103,15 +101,16 @@ def factory_pi(
     pi_seed: int,
     pi_params: PIParams | None = None,
     sample_period_s: float = 0.2,
-    bounds: dict[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
 ) -> PIController:
-    """The factory PI (``pi_params``, default :class:`PIParams`) for every row of ``env``,
-    regulating to the env's own target (``mdp.target``): one target for reward and PI."""
+    """The factory PI (``pi_params``, default :class:`PIParams`) for every row of ``env``
+    on ``stand`` (default the paper's), regulating to the env's own target (``mdp.target``):
+    one target for reward and PI."""
     return PIController(
         pi_params if pi_params is not None else PIParams(),
         batch_size=int(env.batch_size[0]),
         sample_period_s=sample_period_s,
-        bounds=bounds,
+        stand=stand,
         seed=pi_seed,
         observation_key="flatness",
         target=env_target(env).tolist(),
@@ -122,4 +121,6 @@ def env_target(env: EnvBase) -> torch.Tensor:
     """The flatness target an environment's reward measures against (``mdp.target``)."""
     base = getattr(env, "base_env", env)
     target = getattr(base, "target", None)
-    return torch.tensor(schema.DEFAULT_TARGET) if target is None else target.detach().cpu()
+    if target is None:
+        raise ValueError(f"{type(base).__name__} has no flatness target (env.target)")
+    return target.detach().cpu()

@@ -26,6 +26,7 @@ from flatness.evaluation.statistics import N_BOOT, gap_closed, paired_bootstrap,
 from flatness.evaluation.testbed import Testbed
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral, plant_baselines
 from flatness.objectives.fqe import FQEParams, fqe_scores
+from flatness.stand import Stand
 
 
 def steady_window(rollout: TensorDictBase, start: int) -> TensorDictBase:
@@ -43,7 +44,7 @@ def steady_comparison(
     env_seed: int,
     pi_params: PIParams | None = None,
     sample_period_s: float = 0.2,
-    bounds: dict[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
     baselines: dict[str, Any] | None = None,
     n_boot: int = N_BOOT,
     setpoints: Any = None,
@@ -80,7 +81,7 @@ def steady_comparison(
     kinds: dict[str, Any] = {"pi": None, "policy": lambda env: policy, **(baselines or {})}
     windows, target, groups = _windows(
         make_env, kinds, start, horizon, (pi_seed, env_seed), params, sample_period_s,
-        bounds, setpoints, groups,
+        stand, setpoints, groups,
     )  # fmt: skip
     err = {k: next_flatness(v) - target for k, v in windows.items()}
     stats = {k: flatness_stats(v, target) for k, v in windows.items()}
@@ -120,7 +121,7 @@ def _windows(
     seeds: tuple[int, int],
     params: PIParams,
     sample_period_s: float,
-    bounds: dict[str, tuple[float, float]] | None,
+    stand: Stand | None,
     setpoints: Any,
     groups: Any,
 ) -> tuple[dict[str, TensorDictBase], torch.Tensor, torch.Tensor | None]:
@@ -132,7 +133,7 @@ def _windows(
     for name, factory in kinds.items():
         env = make_env(env_seed)
         target = env_target(env)
-        warm = factory_pi(env, pi_seed, params, sample_period_s, bounds)
+        warm = factory_pi(env, pi_seed, params, sample_period_s, stand)
         ctrl = None if factory is None else factory(env)
         given = None if setpoints is None else (lambda env=env: setpoints(env))
         if start == 0:  # no head end: the PI itself takes over from the given setpoints
@@ -178,7 +179,7 @@ def log_tuned_integral(
     scores = []
     for gain in grid:
         env = bench.pnn_env(episodes, seed, steady=True)
-        ctrl = integral(gain, bench.integral_law, kw["bounds"])(env)
+        ctrl = integral(gain, bench.integral_law, kw["stand"])(env)
         handover = Handover(None, ctrl, 0, lambda env=env: bench.logged_setpoints(env))
         rollout = closed_loop(env, handover, p.steady_horizon)
         scores.append(flatness_stats(rollout, env_target(env))["mean_abs_all"])
@@ -270,7 +271,7 @@ def in_model(
     ref = bench.out_of_data_reference()
     baselines = {} if clone is None else {"clone": lambda env: clone}
     if log_tuned is not None:
-        baselines["integral_log_tuned"] = integral(log_tuned, bench.integral_law, kw["bounds"])
+        baselines["integral_log_tuned"] = integral(log_tuned, bench.integral_law, kw["stand"])
     extra = {"baselines": baselines} if baselines else {}
     steady, tr = steady_comparison(
         lambda s: bench.pnn_env(p.final_episodes, s, steady=True),
@@ -361,7 +362,7 @@ def on_plant(
     params = bench.pi_params if bench.pi_params is not None else PIParams()
     kw = bench.pi_kwargs
     baselines = plant_baselines(
-        params, bench.mill, p.seed, kw["sample_period_s"], kw["bounds"], log_tuned
+        params, bench.mill, p.seed, kw["sample_period_s"], kw["stand"], log_tuned
     )
     if limited is not None:  # the policy as its export runs it, from the handover on
         baselines["policy_rate_limited"] = lambda env: AsExported(limited)
@@ -393,7 +394,7 @@ def fqe_opinion(bench: Testbed, policy: Any) -> dict[str, Any]:
     zoo = {
         "policy": lambda env: policy,
         "pi": lambda env: factory_pi(
-            env, p.seed, kw["pi_params"], kw["sample_period_s"], kw["bounds"]
+            env, p.seed, kw["pi_params"], kw["sample_period_s"], kw["stand"]
         ),
     }
     params = FQEParams(seed=p.seed, steps=p.fqe_steps)

@@ -11,7 +11,6 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from flatness import schema
 from flatness.controllers.integral import identified_law, pi_loop_law
 from flatness.controllers.pi import PIParams
 from flatness.data.mdp import absolute_setpoints
@@ -23,6 +22,7 @@ from flatness.evaluation.protocols import EvalParams
 from flatness.evaluation.rollout import env_target, error_stats
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
+from flatness.stand import Stand
 
 
 class Testbed:
@@ -73,17 +73,17 @@ class Testbed:
             if params.protocol == "steady":
                 raise
             # eval.protocol=paper: the steady protocol is left out where the data is short
-        bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+        self.stand = stand = Stand.from_meta(meta)
         # what every env takes: absolute setpoints (an increment policy integrates its own)
-        self.low, self.high = schema.action_bounds(bounds)
-        self.target = meta["mdp"].get("target")  # mdp.target; None: a dataset from before it
+        self.low, self.high = stand.action_bounds()
+        self.target = meta["mdp"]["target"]  # mdp.target
         self.pi_kwargs = {
             "pi_params": pi_params,
             "sample_period_s": meta["sample_period_s"],
-            "bounds": bounds,
+            "stand": stand,
         }
         self.ood_ref = None  # the out-of-data reference, calibrated at the first use
-        self.integral_law = integral_law(model, pi_params)
+        self.integral_law = integral_law(model, pi_params, stand)
 
     def window_pool(self, rows: torch.Tensor) -> torch.Tensor:
         """What the model env starts from at the evaluation split's ``rows``: the states, or
@@ -144,9 +144,9 @@ class Testbed:
         self, rows: torch.Tensor, target: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The logged |flatness - target| over the windows ``rows`` (:meth:`logged_rows`:
-        ``[episodes, steady_horizon, 4]``, aligned with the episodes' rollouts' next
+        ``[episodes, steady_horizon, zones]``, aligned with the episodes' rollouts' next
         flatness) and the test coil each window lies on."""
-        flat = self.test["next", "observation"][rows][..., : schema.N_FLATNESS].float()
+        flat = self.test["next", "observation"][rows][..., : self.stand.n_flatness].float()
         return (flat - target).abs(), self.test["coil_id"][rows[:, 0]]
 
     def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
@@ -190,6 +190,7 @@ class Testbed:
                 (self.low, self.high),
                 batch_size=len(obs),
                 draw="in_order",
+                target=self.target,
                 history=self.history,
                 increments=self.increments,
             ),
@@ -206,10 +207,11 @@ class Testbed:
             self.mill,
             coil_length=max(length, self.coil_length),
             mdp=self.meta["mdp"]["name"],
+            stand=self.stand,
             seed=seed,
             target=self.target,
             history=self.history or 1,
-            actual=schema.ACTUAL_NAMES[0] in self.meta["mdp"]["observation"],
+            actual=self.stand.actual_names[0] in self.meta["mdp"]["observation"],
         )
 
     def out_of_data_reference(self) -> dict[str, Any]:
@@ -220,13 +222,13 @@ class Testbed:
         return self.ood_ref
 
 
-def integral_law(model: Any, pi_params: PIParams | None) -> torch.Tensor | None:
+def integral_law(model: Any, pi_params: PIParams | None, stand: Stand) -> torch.Tensor | None:
     """The law of the simple yardstick (:class:`flatness.controllers.integral.
     IntegralController`): the factory PI's loops on its setup model where it is known (the
     simulated mill), else the steady gains the offset-free model identified from the log (a
     mill's own data; the elites' mean), else None (the PNN identifies no gains)."""
     if pi_params is not None:
-        return pi_loop_law(pi_params)
+        return pi_loop_law(pi_params, stand)
     if isinstance(model, OffsetFreeEnsemble):
-        return identified_law(model.steady_gains(model.elites).mean(0))
+        return identified_law(model.steady_gains(model.elites).mean(0), stand)
     return None

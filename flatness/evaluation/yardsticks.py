@@ -14,6 +14,7 @@ from flatness.controllers.integral import IntegralController, pi_loop_law
 from flatness.controllers.oracle import OneStepMPC
 from flatness.controllers.pi import PIParams, quiet_pi_params, retuned_pi_params
 from flatness.evaluation.rollout import env_target, factory_pi
+from flatness.stand import Stand, paper
 
 
 def plant_baselines(
@@ -21,7 +22,7 @@ def plant_baselines(
     mill: Any,
     seed: int,
     sample_period_s: float,
-    bounds: dict[str, tuple[float, float]] | None,
+    stand: Stand | None,
     log_tuned: float | None = None,
 ) -> dict[str, Any]:
     """The yardsticks of the steady protocol on the true plant, as controller factories:
@@ -31,7 +32,7 @@ def plant_baselines(
     its gain tuned from the log: :func:`flatness.evaluation.steady.log_tuned_integral`)."""
 
     def pi(params):
-        return lambda env: factory_pi(env, seed, params, sample_period_s, bounds)
+        return lambda env: factory_pi(env, seed, params, sample_period_s, stand)
 
     out = {
         "pi_quiet": pi(quiet_pi_params(pi_params)),
@@ -40,15 +41,18 @@ def plant_baselines(
         "hold": lambda env: HoldSetpoints(),
     }
     if log_tuned is not None:
-        out["integral_log_tuned"] = integral(log_tuned, pi_loop_law(pi_params), bounds)
+        law = pi_loop_law(pi_params, paper() if stand is None else stand)
+        out["integral_log_tuned"] = integral(log_tuned, law, stand)
     return out
 
 
-def integral(gain: float, law: Any, bounds) -> Any:
+def integral(gain: float, law: Any, stand: Stand | None) -> Any:
     """A factory of the :class:`IntegralController` of ``gain`` on ``law`` (``[actuators,
-    sensors]``, :mod:`flatness.controllers.integral`) for an env, aimed at its target."""
+    sensors]``, :mod:`flatness.controllers.integral`) for an env on ``stand`` (default the
+    paper's), aimed at its target."""
+    stand = paper() if stand is None else stand
     return lambda env: IntegralController(
-        gain, law, bounds, env_target(env).tolist(), int(env.batch_size[0])
+        gain, law, stand, env_target(env).tolist(), int(env.batch_size[0])
     )
 
 

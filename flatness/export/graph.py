@@ -11,10 +11,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from flatness import schema
 from flatness.controllers.residual import ActionOf
 from flatness.data.limits import observation_limits
 from flatness.data.validate import ValidationParams
+from flatness.stand import Stand
 from flatness.training.policy import load_policy, policy_info
 
 FORMATS = {"torchscript": ".torchscript.pt", "onnx": ".onnx"}  # never policy.pt itself
@@ -47,7 +47,7 @@ class ExportablePolicy(nn.Module):
         preset,
         max_rate=None,
         obs_names=(),
-        action_names=schema.ACTION_NAMES,
+        action_names=(),
         increment=None,
     ):
         super().__init__()
@@ -76,7 +76,7 @@ class ExportablePolicy(nn.Module):
         self.register_buffer("tolerance", BOUND_TOLERANCE * (self.high - self.low))
         self.n_obs, self.n_act = len(self.obs_low), len(self.low)
         self.obs_names = ", ".join(obs_names) or f"{self.n_obs} signals"
-        self.action_names = ", ".join(action_names)
+        self.action_names = ", ".join(action_names) or f"{self.n_act} setpoints"
 
     def check(self, observation: torch.Tensor, previous_action: torch.Tensor) -> None:
         """Refuse inputs of the wrong shape or kind, naming the expected signals."""
@@ -159,6 +159,16 @@ def setpoint_bounds(info: dict[str, Any]) -> tuple[list[float], list[float]]:
     return (inc["low"], inc["high"]) if inc else (info["low"], info["high"])
 
 
+def policy_stand(policy_path: str | Path, info: dict[str, Any]) -> Stand:
+    """The stand a policy file was trained for (its ``stand``, the dataset's description)."""
+    if not info.get("stand"):
+        raise ValueError(
+            f"{policy_path}: the policy file names no stand (written without its dataset's "
+            "description); export it with the limits stored or retrain it"
+        )
+    return Stand.from_dict(info["stand"], key=f"{policy_path} stand")
+
+
 def exportable(
     policy_path: str | Path,
     max_rate=None,
@@ -180,9 +190,7 @@ def exportable(
         obs_low, obs_high = limits["observation"]["low"], limits["observation"]["high"]
     else:
         obs_low, obs_high = observation_limits(
-            names,
-            ValidationParams.flatness_limit,
-            dict(zip(info["action_names"], zip(low, high, strict=True), strict=True)),
+            names, ValidationParams.flatness_limit, policy_stand(policy_path, info)
         )
     preset = limits.get("preset") if preset is None else preset
     if preset is None:

@@ -10,8 +10,10 @@ from typing import Any
 import numpy as np
 import yaml
 
-from flatness import schema
+from flatness.data.mdp import PREVIOUS_PREFIX
 from flatness.export.graph import ExportablePolicy, setpoint_bounds, stored_limits
+from flatness.schema import ACTUAL_SUFFIX
+from flatness.stand import Stand
 
 SIDE_CAR_FORMAT = "flatness-exported-policy-2"
 
@@ -38,8 +40,18 @@ def _previous_note(info: dict[str, Any]) -> str:
     return "the setpoints applied last"
 
 
-def _units(names) -> list[str]:
-    return [schema.SIGNALS[n].unit if n in schema.SIGNALS else "" for n in names]
+def _units(names, stand: Stand | None) -> list[str]:
+    """The stand's unit of each entry (a history's ``<signal>[t-<lag>]``, a setpoint in
+    force ``previous_<actuator>``, an actual position ``<actuator>_actual``); "" where the
+    policy file names no stand."""
+    signals = stand.signals if stand is not None else {}
+
+    def base(name: str) -> str:
+        name = name.split("[")[0]
+        name = name[len(PREVIOUS_PREFIX) :] if name.startswith(PREVIOUS_PREFIX) else name
+        return name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
+
+    return [signals[base(n)].unit if base(n) in signals else "" for n in names]
 
 
 def sidecar(
@@ -53,6 +65,7 @@ def sidecar(
     """The JSON beside an exported file; ``info`` is the policy file's
     :func:`~flatness.training.policy.policy_info`."""
     obs, act = info["observation_names"], info["action_names"]
+    stand = Stand.from_dict(info["stand"], "policy stand") if info.get("stand") else None
     run_dir = Path(info.get("info", {}).get("run_dir", policy_path.parent))
     config = None
     if (run_dir / "config.yaml").is_file():
@@ -65,7 +78,7 @@ def sidecar(
             "shape": ["batch", len(names)],
             "dtype": "float32",
             "signals": list(names),
-            "units": _units(names),
+            "units": _units(names, stand),
             **extra,
         }
 

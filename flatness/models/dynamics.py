@@ -29,7 +29,6 @@ import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from flatness import schema
 from flatness.cache import (
     atomic_directory,
     cache_entry,
@@ -40,7 +39,7 @@ from flatness.cache import (
     write_json_atomic,
 )
 from flatness.data.dataset import load_dataset
-from flatness.data.limits import PREVIOUS_PREFIX
+from flatness.data.mdp import PREVIOUS_PREFIX
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import open_loop
 from flatness.models.offset_free import (
@@ -52,10 +51,11 @@ from flatness.models.offset_free import (
 from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
 from flatness.models.quality import model_quality, quality_lines
 from flatness.params import Params
-from flatness.schema import ConfigError
+from flatness.schema import ACTUAL_SUFFIX, ConfigError
+from flatness.stand import Stand
 
 MODELS = ("pnn", "offset_free")
-CACHE_VERSION = 3  # bump when fitting or the quality report changes what a config produces
+CACHE_VERSION = 4  # bump when fitting or the quality report changes what a config produces
 
 
 @dataclass
@@ -82,11 +82,12 @@ class QualitySettings(Params):
 
 
 def schema_observation_range(meta: dict[str, Any]) -> tuple[list[float], list[float]]:
-    """Table 1 ranges (as stored with the dataset) of each observation entry."""
-    ranges = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["flatness"]}
-    for e in meta["schema"]["actions"]:
-        ranges[e["name"] + schema.ACTUAL_SUFFIX] = (e["low"], e["high"])
-        ranges[PREVIOUS_PREFIX + e["name"]] = (e["low"], e["high"])  # history frames
+    """The stand's ranges (as stored with the dataset) of each observation entry."""
+    stand = Stand.from_meta(meta)
+    ranges = {z.name: (z.low, z.high) for z in stand.zones}
+    for a in stand.actuators:
+        ranges[a.name + ACTUAL_SUFFIX] = (a.low, a.high)
+        ranges[PREVIOUS_PREFIX + a.name] = (a.low, a.high)  # history frames
     names = meta["mdp"]["observation"]
     return [ranges[n][0] for n in names], [ranges[n][1] for n in names]
 

@@ -22,7 +22,7 @@ Example:
     >>> from tensordict.nn import TensorDictModule
     >>> from flatness.models import make_critics
     >>> stats = {"mean": [0.0] * 4, "std": [1.0] * 4}
-    >>> critics = make_critics(3, stats, hidden_sizes=[32, 32])
+    >>> critics = make_critics(3, stats, 4, hidden_sizes=[32, 32])
     >>> params = TensorDict.lazy_stack(
     ...     [TensorDict.from_module(c) for c in critics]).contiguous()
     >>> plan = plan_of(critics[0])

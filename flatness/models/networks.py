@@ -156,7 +156,7 @@ def scaled_action_spec(action_dim: int) -> Bounded:
 
 def make_actor(
     obs_stats: Mapping[str, Sequence[float]],
-    action_dim: int = 4,
+    action_dim: int,
     hidden_sizes: Sequence[int] = (256, 256),
     activation: str = "relu",
 ) -> Actor:
@@ -168,7 +168,7 @@ def make_actor(
 
 def make_tanh_normal_actor(
     obs_stats: Mapping[str, Sequence[float]],
-    action_dim: int = 4,
+    action_dim: int,
     hidden_sizes: Sequence[int] = (256, 256),
     activation: str = "relu",
 ) -> ProbabilisticActor:
@@ -198,7 +198,7 @@ def make_tanh_normal_actor(
 def make_critics(
     n: int,
     obs_stats: Mapping[str, Sequence[float]],
-    action_dim: int = 4,
+    action_dim: int,
     hidden_sizes: Sequence[int] = (256, 256),
     activation: str = "relu",
 ) -> list[ValueOperator]:

@@ -72,13 +72,19 @@ from typing import Any
 import torch
 from torch import nn
 
-from flatness import schema
-from flatness.data.mdp import PREVIOUS, absolute_setpoints, piece_offsets
+from flatness.data.mdp import (
+    Sizes,
+    absolute_setpoints,
+    actual_slice,
+    frame_sizes,
+    piece_offsets,
+    previous_slice,
+)
 from flatness.params import Params
+from flatness.schema import ACTUAL_SUFFIX
+from flatness.stand import Stand
 
 LOG_2PI = math.log(2 * math.pi)
-F = schema.N_FLATNESS
-A = schema.N_ACTIONS
 
 
 @dataclass
@@ -143,27 +149,30 @@ def half_of(ids: torch.Tensor, coils: str) -> torch.Tensor:
     return keep
 
 
-def input_series(frames: torch.Tensor, actual: bool) -> torch.Tensor:
+def input_series(frames: torch.Tensor, actual: bool, sizes: Sizes) -> torch.Tensor:
     """The input series ``u`` of history frames ``[..., frame]``: the actual positions
-    (``actual``) or the setpoints in force."""
-    if actual:
-        return frames[..., PREVIOUS.stop : PREVIOUS.stop + A]
-    return frames[..., PREVIOUS]
+    (``actual``) or the setpoints in force; ``sizes``: ``(zones, actuators)`` of the stand,
+    the stand, or a dataset's meta."""
+    return frames[..., (actual_slice if actual else previous_slice)(sizes)]
 
 
 class OffsetFreeEnsemble(nn.Module):
     """The fitted members (buffers only: nothing here is trained by gradients).
 
-    ``B`` ``[E, lags - delay, 4 actuators, 4 sensors]`` in I per physical input unit, ``phi``
-    ``[E, ar_order, 4 sensors predicted, 4 sensors predicting]`` (the disturbance
-    autoregression ``Φ_j``), ``noise_chol`` ``[E, 4, 4]`` (the lower Cholesky factor of the
-    innovations' covariance ``Σ``); the actuator model ``gain`` / ``rate`` ``[4]`` when
-    ``actual`` (the input series is the actual positions).
+    ``B`` ``[E, lags - delay, actuators, sensors]`` in I per physical input unit, ``phi``
+    ``[E, ar_order, sensors predicted, sensors predicting]`` (the disturbance
+    autoregression ``Φ_j``), ``noise_chol`` ``[E, sensors, sensors]`` (the lower Cholesky
+    factor of the innovations' covariance ``Σ``); the actuator model ``gain`` / ``rate``
+    ``[actuators]`` when ``actual`` (the input series is the actual positions). ``zones``
+    and ``actuators``: the stand's sizes (a frame holds the zones' flatness first).
     """
 
-    def __init__(self, params: OffsetFreeParams, actual: bool, frame: int) -> None:
+    def __init__(
+        self, params: OffsetFreeParams, actual: bool, frame: int, zones: int, actuators: int
+    ) -> None:
         super().__init__()
         self.params, self.actual, self.frame = params, bool(actual), int(frame)
+        self.zones, self.actuators = F, A = int(zones), int(actuators)
         e, nl = params.ensemble_size, params.lags - params.delay
         self.register_buffer("B", torch.zeros(e, nl, A, F))
         self.register_buffer("phi", torch.zeros(e, params.ar_order, F, F))
@@ -178,13 +187,13 @@ class OffsetFreeEnsemble(nn.Module):
 
     @property
     def noise_sd(self) -> torch.Tensor:
-        """Each member's one-step innovation standard deviation per sensor ``[E, 4]``."""
+        """Each member's one-step innovation standard deviation per sensor ``[E, zones]``."""
         return self.noise_chol.square().sum(-1).sqrt()
 
     def inputs(self, frames: torch.Tensor) -> torch.Tensor:
         """The input series ``u`` of frames ``[..., frame]``: actual positions or setpoints
         in force."""
-        return input_series(frames, self.actual)
+        return input_series(frames, self.actual, (self.zones, self.actuators))
 
     def actuate(self, position: torch.Tensor, setpoint: torch.Tensor) -> torch.Tensor:
         """The actuator model: the positions one sample after ``setpoint`` was sent."""
@@ -192,7 +201,7 @@ class OffsetFreeEnsemble(nn.Module):
         return position + torch.maximum(torch.minimum(move, self.rate), -self.rate)
 
     def steady_gains(self, members: torch.Tensor | None = None) -> torch.Tensor:
-        """The steady-state gains ``[M, 4 sensors, 4 actuators]`` (I per kN or mm)."""
+        """The steady-state gains ``[M, sensors, actuators]`` (I per kN or mm)."""
         b = self.B if members is None else self.B[members]
         return b.sum(1).transpose(-1, -2)
 
@@ -202,7 +211,7 @@ class OffsetFreeEnsemble(nn.Module):
         params = OffsetFreeParams(
             **{**asdict(self.params), "ensemble_size": len(members), "num_elites": len(members)}
         )
-        out = OffsetFreeEnsemble(params, self.actual, self.frame)
+        out = OffsetFreeEnsemble(params, self.actual, self.frame, self.zones, self.actuators)
         for name in ("B", "phi", "noise_chol"):
             getattr(out, name).copy_(getattr(self, name)[members])
         out.gain.copy_(self.gain)
@@ -216,6 +225,8 @@ class OffsetFreeEnsemble(nn.Module):
                 "params": asdict(self.params),
                 "actual": self.actual,
                 "frame": self.frame,
+                "zones": self.zones,
+                "actuators": self.actuators,
                 "metrics": metrics or {},
             },
             path,
@@ -224,7 +235,8 @@ class OffsetFreeEnsemble(nn.Module):
     @classmethod
     def load(cls, path: str | Path) -> tuple[OffsetFreeEnsemble, dict[str, Any]]:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-        model = cls(OffsetFreeParams(**blob["params"]), blob["actual"], blob["frame"])
+        sizes = blob["zones"], blob["actuators"]
+        model = cls(OffsetFreeParams(**blob["params"]), blob["actual"], blob["frame"], *sizes)
         model.load_state_dict(blob["state_dict"])
         return model.eval(), blob["metrics"]
 
@@ -246,9 +258,11 @@ def series(part, meta: dict[str, Any], actual: bool) -> Series:
     """The differenced series of a history-MDP dataset slice (frames in ``observation``)."""
     obs = part["observation"].double()
     nxt = part["next", "observation"].double()
+    sizes = frame_sizes(meta)
+    zones = sizes[0]
     return Series(
-        dy=nxt[:, :F] - obs[:, :F],
-        du=input_series(nxt, actual) - input_series(obs, actual),
+        dy=nxt[:, :zones] - obs[:, :zones],
+        du=input_series(nxt, actual, sizes) - input_series(obs, actual, sizes),
         offsets=piece_offsets(part["coil_id"], part["step"]),
         step=part["step"].reshape(-1),
         coil=part["coil_id"].reshape(-1),
@@ -257,8 +271,8 @@ def series(part, meta: dict[str, Any], actual: bool) -> Series:
 
 def _columns(s: Series, params: OffsetFreeParams, rows: torch.Tensor) -> torch.Tensor:
     """``Z`` of the fit rows: for shifts ``j = 0..ar_order`` the input-change lags at row
-    ``r - j`` (``(lags - delay) * 4`` columns each), then the flatness changes at ``r - j``
-    (4 each)."""
+    ``r - j`` (``(lags - delay) * actuators`` columns each), then the flatness changes at
+    ``r - j`` (one per zone)."""
     p = params
     ks = torch.arange(p.delay, p.lags)
     xs, ys = [], []
@@ -295,10 +309,11 @@ def coil_grams(s: Series, params: OffsetFreeParams) -> tuple[torch.Tensor, torch
 
 
 class _Layout:
-    """Where the blocks of ``Z`` lie."""
+    """Where the blocks of ``Z`` lie, for ``zones`` sensors and ``actuators`` inputs."""
 
-    def __init__(self, params: OffsetFreeParams) -> None:
-        self.nx = (params.lags - params.delay) * A
+    def __init__(self, params: OffsetFreeParams, zones: int, actuators: int) -> None:
+        self.f = zones
+        self.nx = (params.lags - params.delay) * actuators
         self.p = params.ar_order
         self.ny0 = self.nx * (self.p + 1)
 
@@ -306,7 +321,12 @@ class _Layout:
         return slice(j * self.nx, (j + 1) * self.nx)
 
     def y(self, j: int, i: int) -> int:
-        return self.ny0 + j * F + i
+        return self.ny0 + j * self.f + i
+
+    @classmethod
+    def of_response(cls, params: OffsetFreeParams, b: torch.Tensor) -> _Layout:
+        """The layout of a member whose input response is ``b`` ``[nx, zones]``."""
+        return cls(params, b.shape[1], b.shape[0] // (params.lags - params.delay))
 
 
 def _sensor_forms(lay: _Layout, b: torch.Tensor, i: int, n: int) -> torch.Tensor:
@@ -332,9 +352,12 @@ def _solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tensor:
     return torch.linalg.solve(gram + ridge * scale * eye, rhs)
 
 
-def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams):
-    """``(B [nx, 4], phi [P, 4], residual variance [4])`` from one Gram matrix."""
-    lay, n = _Layout(params), len(gram)
+def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams, zones: int):
+    """``(B [nx, zones], phi [P, zones], residual variance [zones])`` from one Gram matrix
+    of ``zones`` sensors (:func:`coil_grams`)."""
+    n, q = len(gram), params.ar_order + 1
+    actuators = (n // q - zones) // (params.lags - params.delay)
+    lay, F = _Layout(params, zones, actuators), zones
     b = torch.zeros(lay.nx, F, dtype=torch.float64)
     phi = torch.zeros(lay.p, F, dtype=torch.float64)
     var = torch.zeros(F, dtype=torch.float64)
@@ -361,22 +384,23 @@ def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams):
 
 def _disturbance_forms(lay: _Layout, b: torch.Tensor, n: int) -> torch.Tensor:
     """Coefficients over ``Z`` of the implied disturbance changes ``Δw(r - j) = Δy(r - j) -
-    X_j b``, ``[(ar_order + 1) * 4, n]``: shift ``j`` major, sensor minor."""
-    w = torch.stack([_sensor_forms(lay, b[:, i], i, n) for i in range(F)], 1)
-    return w.reshape((lay.p + 1) * F, n)
+    X_j b``, ``[(ar_order + 1) * zones, n]``: shift ``j`` major, sensor minor."""
+    w = torch.stack([_sensor_forms(lay, b[:, i], i, n) for i in range(lay.f)], 1)
+    return w.reshape((lay.p + 1) * lay.f, n)
 
 
 def disturbance_model(
     gram: torch.Tensor, count: float, b, phi, var, params: OffsetFreeParams
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The disturbance autoregression ``Φ`` ``[P, 4, 4]`` (predicted sensor, predicting
-    sensor) and the innovations' covariance ``Σ`` ``[4, 4]`` of a member whose input
-    response is ``b`` (``OffsetFreeParams.disturbance``): ``diagonal`` takes the per-sensor
-    ``phi`` ``[P, 4]`` and ``var`` ``[4]`` of :func:`gls`; ``vector`` fits the vector
-    autoregression of the implied disturbance change by least squares."""
+    """The disturbance autoregression ``Φ`` ``[P, zones, zones]`` (predicted sensor,
+    predicting sensor) and the innovations' covariance ``Σ`` ``[zones, zones]`` of a member
+    whose input response is ``b`` (``OffsetFreeParams.disturbance``): ``diagonal`` takes the
+    per-sensor ``phi`` ``[P, zones]`` and ``var`` ``[zones]`` of :func:`gls`; ``vector``
+    fits the vector autoregression of the implied disturbance change by least squares."""
     if params.disturbance == "diagonal":
         return torch.diag_embed(phi), torch.diag(var)
-    lay = _Layout(params)
+    lay = _Layout.of_response(params, b)
+    F = lay.f
     w = _disturbance_forms(lay, b, len(gram))
     gw = w @ gram @ w.T
     now, past = slice(0, F), slice(F, None)
@@ -392,9 +416,10 @@ def disturbance_model(
 
 def member_nll(gram: torch.Tensor, count: float, b, phi, sigma, params) -> float:
     """Mean one-step Gaussian NLL per value of a member (input response ``b``, disturbance
-    autoregression ``phi`` ``[P, 4, 4]``, innovations' covariance ``sigma`` ``[4, 4]``) on
-    rows whose Gram is ``gram``."""
-    lay = _Layout(params)
+    autoregression ``phi`` ``[P, zones, zones]``, innovations' covariance ``sigma``
+    ``[zones, zones]``) on rows whose Gram is ``gram``."""
+    lay = _Layout.of_response(params, b)
+    F = lay.f
     w = _disturbance_forms(lay, b, len(gram))
     residual = w[:F] - torch.einsum("jio,jon->in", phi, w[F:].reshape(lay.p, F, -1))
     moment = residual @ gram @ residual.T / max(count, 1.0)
@@ -408,12 +433,13 @@ def fit_actuators(part, actual: bool, meta: dict[str, Any]) -> tuple[torch.Tenso
     """The actuator model ``(gain, rate)`` from the logged setpoints and positions: the
     least-squares share of the gap closed per sample, and the largest logged move per sample
     (the model never moves an actuator faster than the log shows one moving)."""
+    A = frame_sizes(meta)[1]
     if not actual:
         return torch.ones(A), torch.full((A,), math.inf)
     obs = part["observation"].double()
     nxt = part["next", "observation"].double()
-    pos = obs[:, PREVIOUS.stop : PREVIOUS.stop + A]
-    moved = nxt[:, PREVIOUS.stop : PREVIOUS.stop + A] - pos
+    pos = obs[:, actual_slice(meta)]
+    moved = nxt[:, actual_slice(meta)] - pos
     sp = absolute_setpoints(obs, part["action"].double(), meta)
     gap = sp - pos
     gain = (moved * gap).sum(0) / (gap * gap).sum(0).clamp_min(1e-30)
@@ -442,7 +468,8 @@ def fit_offset_free(
     t0 = time.perf_counter()
     train = train_half(train, params.coils)
     frame = len(meta["mdp"]["frame"])
-    actual = any(n.endswith(schema.ACTUAL_SUFFIX) for n in meta["mdp"]["frame"])
+    F, A = frame_sizes(meta)
+    actual = any(n.endswith(ACTUAL_SUFFIX) for n in meta["mdp"]["frame"])
     s_train, s_val = series(train, meta, actual), series(val, meta, actual)
     scale = s_train.du.std(0).clamp_min(1e-12)  # conditioning only
     s_train.du, s_val.du = s_train.du / scale, s_val.du / scale
@@ -450,7 +477,7 @@ def fit_offset_free(
     val_gram, val_count = coil_grams(s_val, params)
     val_gram, val_count = val_gram.sum(0), float(val_count.sum())
     gen = torch.Generator().manual_seed(params.seed)
-    model = OffsetFreeEnsemble(params, actual, frame)
+    model = OffsetFreeEnsemble(params, actual, frame, F, A)
     nll, nl = [], params.lags - params.delay
     for e in range(params.ensemble_size):
         c = len(grams)
@@ -458,7 +485,7 @@ def fit_offset_free(
         weights = torch.bincount(pick, minlength=c).double()
         gram = (weights[:, None, None] * grams).sum(0)
         count = float((weights * counts).sum())
-        b, phi, var = gls(gram, count, params)
+        b, phi, var = gls(gram, count, params, F)
         phi, sigma = disturbance_model(gram, count, b, phi, var, params)
         nll.append(member_nll(val_gram, val_count, b, phi, sigma, params))
         unscaled = b.reshape(nl, A, F) / scale.reshape(1, A, 1)
@@ -517,8 +544,8 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
     target = s.du[rows - p.delay]
     coef = torch.linalg.lstsq(x, target).solution
     resid = target - x @ coef
-    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-    span = torch.tensor([bounds[n][1] - bounds[n][0] for n in schema.ACTION_NAMES]).double()
+    stand = Stand.from_meta(meta)
+    span = torch.tensor([a.span for a in stand.actuators]).double()
     move_sd = target.std(0)
     moving = move_sd > 1e-9 * span  # an actuator that never moves determines nothing
     share = torch.where(moving, resid.var(0) / target.var(0).clamp_min(1e-30), 0.0)
@@ -526,21 +553,21 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
     gains = model.steady_gains(model.elites).double()  # [K, sensors, actuators]
     mean = gains.mean(0)
     main = mean.abs().argmax(0)
-    cols = torch.arange(A)
+    cols = torch.arange(stand.n_actions)
     g = mean[main, cols]
-    spread = gains[:, main, cols].std(0) if len(gains) > 1 else torch.zeros(A)
+    spread = gains[:, main, cols].std(0) if len(gains) > 1 else torch.zeros(stand.n_actions)
     rel = spread / g.abs().clamp_min(1e-30)
     noise = model.noise_sd[model.elites].double().mean(0)  # [sensors]
     snr = g.abs() * indep / noise[main].clamp_min(1e-30)
     return {
-        "actuators": list(schema.ACTION_NAMES),
+        "actuators": list(stand.action_names),
         "independent_share": share.tolist(),
         "independent_sd": indep.tolist(),
         "independent_frac": (indep / span).tolist(),
         "move_sd": move_sd.tolist(),
         "range": span.tolist(),
         "gain_sensor": [
-            schema.FLATNESS_NAMES[int(i)] if m else "any sensor"
+            stand.flatness_names[int(i)] if m else "any sensor"
             for i, m in zip(main, moving, strict=True)
         ],
         "gain": g.tolist(),

@@ -30,8 +30,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from flatness.data.mdp import PREVIOUS_PREFIX
 from flatness.models.pnn import LOG_2PI, PNNEnsemble
-from flatness.schema import FLATNESS_NAMES
+from flatness.schema import ACTUAL_SUFFIX
 
 Windows = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # s_t [n, D], a [n, k, A], s_t+k [n, D]
 
@@ -199,7 +200,12 @@ def beats_baselines(report: dict[str, Any], k: int = 1) -> bool:
     e = report["horizons"][str(k)]
     own = e[report.get("model", "pnn")]
     names = report.get("names", [])
-    dims = [i for i, n in enumerate(names) if n in FLATNESS_NAMES] or range(len(own["rmse"]))
+    flatness = [
+        i
+        for i, n in enumerate(names)
+        if not n.startswith(PREVIOUS_PREFIX) and not n.endswith(ACTUAL_SUFFIX)
+    ]
+    dims = flatness or range(len(own["rmse"]))
     return all(
         own["rmse"][i] < min(e["linear"]["rmse"][i], e["persistence"]["rmse"][i]) for i in dims
     ) and all(math.isfinite(own["nll"][i]) for i in dims)

@@ -42,11 +42,11 @@ from torch import nn
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import SoftUpdate
 
-from flatness import schema
-from flatness.data.mdp import PREVIOUS, absolute_setpoints, history_index, piece_offsets
+from flatness.data.mdp import absolute_setpoints, history_index, piece_offsets, previous_slice
 from flatness.data.replay import split_view
 from flatness.params import Params
 from flatness.schema import ConfigError
+from flatness.stand import Stand
 
 
 class _Critic(nn.Module):
@@ -203,7 +203,7 @@ def markov_actions(
     td = TensorDict(
         {
             "observation": observation,
-            "flatness": observation[:, -frame : -frame + schema.N_FLATNESS],
+            "flatness": observation[:, -frame : -frame + len(target)],
             "is_init": torch.zeros(n, 1, dtype=torch.bool),
         },
         [n],
@@ -230,15 +230,14 @@ def fqe_scores(
     history, frame = int(mdp["history"]), len(mdp["frame"])
     norm = meta["normalisation"]["policy_observation"]
     mean, std = torch.tensor(norm["mean"]), torch.tensor(norm["std"]).clamp_min(1e-6)
-    low, high = schema.action_bounds(
-        {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-    )
+    low, high = Stand.from_meta(meta).action_bounds()
     scale = lambda a: 2 * (a - low) / (high - low) - 1  # noqa: E731
-    target = mdp.get("target") or list(schema.DEFAULT_TARGET)
+    target = mdp["target"]
+    previous = previous_slice(meta)
     part = split_view(td, meta, split)
     obs, nxt = _stacked(part, history)
     logged = absolute_setpoints(part["observation"].float(), part["action"].float(), meta)
-    nxt_in_force = part["next", "observation"].float()[:, PREVIOUS]
+    nxt_in_force = part["next", "observation"].float()[:, previous]
     base = TensorDict(
         {
             "observation": (obs - mean) / std,
@@ -251,7 +250,7 @@ def fqe_scores(
     )
     ev = split_view(td, meta, eval_split)
     ev_obs, _ = _stacked(ev, history)
-    ev_obs, ev_in_force = ev_obs[start_rows], ev["observation"].float()[start_rows][:, PREVIOUS]
+    ev_obs, ev_in_force = ev_obs[start_rows], ev["observation"].float()[start_rows][:, previous]
     out = {}
     for name, factory in zoo.items():
         data = base.clone()

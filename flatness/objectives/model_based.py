@@ -34,7 +34,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 
-from flatness import schema
 from flatness.data.mdp import history_index, increment_integration, piece_offsets
 from flatness.data.replay import policy_history, split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
@@ -42,6 +41,7 @@ from flatness.envs.pnn_env import PNNEnv
 from flatness.models.networks import Integrate, Unscale
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.params import Params
+from flatness.stand import Stand
 
 KEYS = (
     "observation",
@@ -230,8 +230,7 @@ def model_rollouts(
     history = policy_history(meta)
     offsets = piece_offsets(train["coil_id"], train["step"])
     frames = train["observation"]
-    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
-    low, high = schema.action_bounds(bounds)
+    low, high = Stand.from_meta(meta).action_bounds()
     norm = meta["normalisation"]["action"]
     unscale = Unscale(torch.tensor(norm["low"]), torch.tensor(norm["high"]))
     inc = increment_integration(meta) if increment is None else increment

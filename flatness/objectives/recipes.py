@@ -320,7 +320,7 @@ def read_teacher(
 def build_algorithm(
     algo: AlgoSpec | Mapping | DictConfig,
     obs_stats: Mapping[str, Sequence[float]],
-    action_dim: int = 4,
+    action_dim: int,
     on_nonfinite: str = "stop",
     device: str | torch.device = "cpu",
     base: torch.nn.Module | None = None,
@@ -331,7 +331,7 @@ def build_algorithm(
     Example:
         >>> algo = {"name": "sql", "networks": {"hidden_sizes": [32, 32]},
         ...         "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 4}}
-        >>> loss, updater = build_algorithm(algo, {"mean": [0.0] * 4, "std": [1.0] * 4})
+        >>> loss, updater = build_algorithm(algo, {"mean": [0.0] * 4, "std": [1.0] * 4}, 4)
         >>> type(loss).__name__, loss.num_qvalue_nets, [g.name for g in updater.groups]
         ('SQLLoss', 4, ['critic', 'actor'])
     """
@@ -343,7 +343,7 @@ def build_algorithm(
 def make_loss(
     algo: AlgoSpec | Mapping | DictConfig,
     obs_stats: Mapping[str, Sequence[float]],
-    action_dim: int = 4,
+    action_dim: int,
     base: torch.nn.Module | None = None,
 ) -> LossModule:
     """Build the networks and the loss of an algorithm config, with γ set.
@@ -359,11 +359,11 @@ def make_loss(
         >>> stats = {"mean": [0.0] * 4, "std": [1.0] * 4}
         >>> algo = {"name": "sql", "networks": {"hidden_sizes": [32, 32]},
         ...         "loss": {"_target_": "flatness.objectives.SQLLoss", "num_qvalue_nets": 4}}
-        >>> loss = make_loss(algo, stats)
+        >>> loss = make_loss(algo, stats, 4)
         >>> type(loss).__name__, loss.num_qvalue_nets
         ('SQLLoss', 4)
         >>> iql = {"name": "iql", "loss": {"_target_": "torchrl.objectives.IQLLoss"}}
-        >>> type(make_loss(iql, stats)).__name__
+        >>> type(make_loss(iql, stats, 4)).__name__
         'IQLLoss'
     """
     spec = read_algo(algo)

@@ -162,7 +162,7 @@ class Updater:
         >>> stats = {"mean": [0.0] * 4, "std": [1.0] * 4}
         >>> algo = {"name": "td3bc", "networks": {"hidden_sizes": [32, 32]},
         ...         "loss": {"_target_": "torchrl.objectives.TD3BCLoss"}}
-        >>> updater = make_updater(make_loss(algo, stats), algo)
+        >>> updater = make_updater(make_loss(algo, stats, 4), algo)
         >>> n = 64
         >>> batch = TensorDict({"observation": torch.randn(n, 4),
         ...     "action": torch.rand(n, 4) * 2 - 1, ("next", "observation"): torch.randn(n, 4),

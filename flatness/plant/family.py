@@ -32,7 +32,7 @@ Which PI runs the mill is the family's part, ``controller``:
   its own, so the mill and the logging are the factory part's draws of the same seed): the
   setup model near the truth (each of the drawn mill's efficiency entries times a factor in
   ``commissioned_efficiency``, each actuator's time constant times a factor in
-  ``commissioned_time_constant``, the drawn dead time itself, the mill's sensor positions),
+  ``commissioned_time_constant``, the drawn dead time itself; its sensor model is the stand's),
   the deadbands times a factor in ``commissioned_deadband`` and the closed-loop time
   constants times a factor in ``commissioned_closed_loop`` (both below 1: narrower, faster).
   These are the mills on which a learned controller may have little room, where "do not
@@ -247,7 +247,6 @@ def _commissioned(
     ]
     drawn["commissioned_time_constant_factor"] = f.round(4).tolist()
     changes["nominal_delay_steps"] = mill.measurement_delay_steps  # a bump test shows it
-    changes["sensor_positions"] = list(mill.sensor_positions)
     k = float(factor("commissioned_deadband"))
     changes["deadband"] = [d * k for d in controller.deadband]
     drawn["commissioned_deadband_factor"] = round(k, 4)

@@ -16,18 +16,18 @@ shape components with zero mean across the width, the Legendre polynomials
 * ``P3 = (5x^3 - 3x) / 2``           cubic / asymmetric
 * ``P4 = (35x^4 - 30x^2 + 3) / 8``   quartic: ``< 0`` quarter buckle
 
-with coefficients ``c = (c1, c2, c3, c4)`` in I. Four sensors (the paper's reference
-points) read the profile at fixed positions ``sensor_positions``: ``y = S c`` with
-``S[k, j] = P_j(x_k)``. The default positions avoid the zeros of ``P4`` so that all four
-components are observable.
+with coefficients ``c = (c1, c2, c3, c4)`` in I. The stand's zones (its description,
+:class:`flatness.stand.Stand`; the paper's four reference points by default) read the
+profile at their positions: ``y = S c`` with ``S[k, j] = P_j(x_k)``. The paper's positions
+avoid the zeros of ``P4`` so that all four components are observable.
 
 **Roll bite.** At step ``t`` the profile leaving the roll bite is
 
     c(t) = c_dist(t) + E(F, w, h) (a(t) - a_ref)
 
 where ``a = (F, S_wr, S_ir, tilt)`` are the *actual* actuator positions, ``a_ref`` the
-reference operating point and ``E`` the 4x4 efficiency (influence) matrix, components x
-actuators, in I per kN or I per mm:
+reference operating point (the stand's ``reference``) and ``E`` the 4x4 efficiency
+(influence) matrix, components x actuators, in I per kN or I per mm:
 
 * rolling force ``F`` deflects the roll stack: more force, longer edges
   (``eff_force``, ``+`` on P2, the opposite sign of bending);
@@ -45,8 +45,8 @@ the force column with ``(w / width_ref_mm) ** width_exponent``, the tilt column 
 ``w / width_ref_mm``; ``w`` is the coil's width and ``h`` its relative hardness.
 
 **Actuators.** Each actuator follows its setpoint with a first-order lag
-(``actuator_time_constant_s``), a rate limit (``actuator_rate_limit`` per second) and
-saturates at the schema bounds.
+(``actuator_time_constant_s``), a rate limit (the stand's ``rate_limit`` per second) and
+saturates at the stand's bounds.
 
 **Hard-to-control factors** in ``c_dist`` (all in I, per component unless noted):
 
@@ -92,9 +92,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from flatness import schema
 from flatness.params import Params
 from flatness.schema import ConfigError
+from flatness.stand import Stand, paper
 
 COMPONENT_NAMES = ("tilt", "quadratic", "cubic", "quartic")
 
@@ -107,6 +107,41 @@ INFLUENCE_SIGNS: dict[str, dict[str, int]] = {
     "ir_bending_kN": {"edge - quarter": -1},  # quarters and centre longer
     "roll_tilt_mm": {"operator - drive": +1},  # drive side opened: operator side longer
 }
+
+
+# The simulator's actuators: the columns of its efficiency matrix, in this order.
+ACTUATOR_NAMES = tuple(INFLUENCE_SIGNS)
+
+
+def check_twin(stand: Stand, key: str = "stand") -> Stand:
+    """``stand`` if the simulator can be its twin, else a :class:`ConfigError` naming the key.
+
+    The simulator has four shape components and the four actuators of
+    :data:`ACTUATOR_NAMES`; a stand's zones must tell the components apart.
+    """
+    if stand.action_names != ACTUATOR_NAMES or stand.disturbances:
+        raise ConfigError(
+            f"{key}: the simulator models the actuators {', '.join(ACTUATOR_NAMES)}, all "
+            f"moved by the flatness controller; stand {stand.name!r} has "
+            f"{', '.join(stand.action_names)}"
+            + (
+                f" and the measured disturbances {', '.join(stand.disturbance_names)}"
+                if stand.disturbances
+                else ""
+            )
+        )
+    if stand.n_flatness != 4:
+        raise ConfigError(
+            f"{key}.zones: the simulator reads four zones (its four shape components); "
+            f"stand {stand.name!r} has {stand.n_flatness}"
+        )
+    s = legendre_basis(torch.tensor(stand.positions, dtype=torch.float64))
+    if abs(torch.linalg.det(s).item()) < 1e-3:
+        raise ConfigError(
+            f"{key}.zones: the positions {list(stand.positions)} cannot tell the four shape "
+            "components apart (move one off the others, or off a zero of the quartic)"
+        )
+    return stand
 
 
 def legendre_basis(x: torch.Tensor) -> torch.Tensor:
@@ -127,15 +162,15 @@ class MillParams(Params):
     """Parameters of the simulated stand: unit and meaning beside each, physics in the module doc.
 
     Vectors of four are per shape component (tilt, quadratic, cubic, quartic) unless the
-    name says actuator, in which case they follow :data:`flatness.schema.ACTION_NAMES`.
+    name says actuator, in which case they follow :data:`ACTUATOR_NAMES`. What the stand
+    *has* (its sensors' positions, its actuators' bounds, rate limits and operating point)
+    is its description, :class:`flatness.stand.Stand`; these are its physics.
     """
 
     # --- timing and sensors
     sample_period_s: float = 0.2  # [s] sample period of plant, shapemeter and controller
-    sensor_positions: list[float] = _vec(-0.9, -0.6, 0.6, 0.9)  # [-] x of the 4 sensors
     measurement_delay_steps: int = 2  # [samples] roll bite -> shapemeter transport delay
     # --- operating point
-    reference_actuators: list[float] = _vec(7252.0, 84.5, 128.5, 0.085)  # a_ref [kN, kN, kN, mm]
     width_range_mm: list[float] = _vec(1000.0, 1400.0)  # [mm] strip widths, uniform per coil
     width_ref_mm: float = 1200.0  # [mm] width at which the efficiencies eff_* hold
     width_exponent: float = 1.5  # [-] efficiency of bending and force ~ (w / w_ref)^this
@@ -149,7 +184,6 @@ class MillParams(Params):
     bending_force_coeff_per_kN: float = 8e-4  # [1/kN] relative bending efficiency lost per kN
     # --- actuators, per actuator (force, WR bending, IR bending, tilt)
     actuator_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)  # [s] first-order lag
-    actuator_rate_limit: list[float] = _vec(500.0, 40.0, 60.0, 0.1)  # [kN/s or mm/s]
     initial_actuator_sd_frac: float = 0.1  # [-] std of the positions at a coil start / range
     # --- disturbances, per component, in I
     incoming_mean: list[float] = _vec(0.0, -0.2, -0.4, -2.7)  # [I] mean incoming profile
@@ -181,13 +215,7 @@ class MillParams(Params):
             "broadband_time_s",
             "head_time_constant_s",
             "actuator_time_constant_s",
-            "actuator_rate_limit",
         )
-        if any(not -1.0 <= v <= 1.0 for v in self.sensor_positions):
-            raise self.error(key, "sensor_positions", "must lie in [-1, 1] (normalised width)")
-        s = legendre_basis(torch.tensor(self.sensor_positions, dtype=torch.float64))
-        if abs(torch.linalg.det(s).item()) < 1e-3:
-            raise self.error(key, "sensor_positions", "cannot tell the four shape components apart")
         delay = self.measurement_delay_steps
         if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
             raise self.error(key, "measurement_delay_steps", "must be an integer >= 0")
@@ -214,7 +242,7 @@ class MillPlant:
     Args:
         params: physical parameters (:class:`MillParams`).
         batch_size: number of coils rolled in parallel.
-        bounds: actuator bounds ``{name: (low, high)}``; default Table 1.
+        stand: the stand's description (its sensors and actuators); default the paper's.
         seed: seed of the plant's own generator (disturbances only).
         dtype: float dtype of the state.
 
@@ -227,29 +255,30 @@ class MillPlant:
         self,
         params: MillParams | None = None,
         batch_size: int = 1,
-        bounds: dict[str, tuple[float, float]] | None = None,
+        stand: Stand | None = None,
         seed: int | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         self.params = p = params if params is not None else MillParams()
         p.check("mill")
+        self.stand = stand = check_twin(paper() if stand is None else stand)
         if batch_size < 1:
             raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
         self.batch_size = batch_size
         self.dtype = dtype
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
-        self.low, self.high = schema.action_bounds(bounds, dtype=dtype)
+        self.low, self.high = stand.action_bounds(dtype=dtype)
 
         def t(v: object) -> torch.Tensor:
             return torch.as_tensor(v, dtype=dtype)
 
         dt = p.sample_period_s
         self.dt = dt
-        self.sensor_matrix = legendre_basis(t(p.sensor_positions))  # [4 sensors, 4 comps]
-        self.a_ref = t(p.reference_actuators)
+        self.sensor_matrix = legendre_basis(t(stand.positions))  # [4 sensors, 4 comps]
+        self.a_ref = t(stand.reference)
         self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
         self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
-        self._max_rate = t(p.actuator_rate_limit) * dt
+        self._max_rate = t(stand.rate_limits) * dt
         self._drift_phi = math.exp(-dt / p.incoming_drift_time_s)
         self._bb_phi = math.exp(-dt / p.broadband_time_s)
         self._thermal_gain = 1.0 - math.exp(-dt / p.thermal_time_constant_s)

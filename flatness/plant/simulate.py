@@ -23,10 +23,10 @@ import pandas as pd
 import torch
 from tensordict import TensorDict
 
-from flatness import schema
 from flatness.controllers.pi import PIController, PIParams
-from flatness.plant.mill import MillParams, MillPlant
+from flatness.plant.mill import MillParams, MillPlant, check_twin
 from flatness.schema import ConfigError
+from flatness.stand import Stand, paper
 
 
 def chunk_seeds(seed: int, chunk: int) -> tuple[int, int]:
@@ -41,7 +41,7 @@ def simulate_log(
     seed: int = 0,
     mill: MillParams | None = None,
     controller: PIParams | None = None,
-    bounds: dict[str, tuple[float, float]] | None = None,
+    stand: Stand | None = None,
     batch_coils: int | None = None,
     coil_gap_s: float = 60.0,
     on_step: Callable[[int], None] | None = None,
@@ -54,12 +54,12 @@ def simulate_log(
         coil_length: samples per coil (``T >= 2``, so that each coil has a transition).
         seed: one seed for everything; the same seed gives the same log.
         mill, controller: plant and PI parameters (defaults: the embedded mill).
-        bounds: signal bounds overrides, ``{name: (low, high)}``.
+        stand: the stand's description (its signals, bounds and target); default the paper's.
         batch_coils: coils simulated in parallel (default: all at once).
         coil_gap_s: idle time between coils on the log's clock.
         on_step: called with the number of coil-samples done after each step (progress).
-        target: the flatness target at the 4 sensors [I] the PI regulates to (``mdp.target``;
-            default :data:`flatness.schema.DEFAULT_TARGET`).
+        target: the flatness target at the sensors [I] the PI regulates to (``mdp.target``;
+            default the stand's).
 
     Returns:
         The per-step log as a DataFrame, sorted by coil then step.
@@ -76,13 +76,14 @@ def simulate_log(
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ConfigError(f"data.batch_coils must be an integer >= 1, got {batch_coils!r}")
     mill = mill if mill is not None else MillParams()
+    stand = check_twin(paper() if stand is None else stand)
     dt = mill.sample_period_s
     frames = []
     for chunk, start in enumerate(range(0, num_coils, batch)):
         n = min(batch, num_coils - start)
         plant_seed, ctrl_seed = chunk_seeds(seed, chunk)
-        plant = MillPlant(mill, batch_size=n, bounds=bounds, seed=plant_seed)
-        pi = PIController(controller, n, dt, bounds=bounds, seed=ctrl_seed, target=target)
+        plant = MillPlant(mill, batch_size=n, stand=stand, seed=plant_seed)
+        pi = PIController(controller, n, dt, stand=stand, seed=ctrl_seed, target=target)
         callback = None if on_step is None else (lambda n=n: on_step(n))
         obs, act = roll_coils(plant, pi, coil_length, callback)
         obs, act = obs.numpy(), act.numpy()  # [n, T, 8], [n, T, 4]
@@ -93,12 +94,12 @@ def simulate_log(
             "step": np.tile(step, n).astype(np.int64),
             "time_s": (coil[:, None] * (coil_length * dt + coil_gap_s) + step[None] * dt).ravel(),
         }
-        for j, name in enumerate(schema.FLATNESS_NAMES):
+        for j, name in enumerate(stand.flatness_names):
             cols[name] = obs[..., j].ravel()
-        for j, name in enumerate(schema.ACTION_NAMES):
+        for j, name in enumerate(stand.action_names):
             cols[name] = act[..., j].ravel()
-        for j, name in enumerate(schema.ACTUAL_NAMES):
-            cols[name] = obs[..., schema.N_FLATNESS + j].ravel()
+        for j, name in enumerate(stand.actual_names):
+            cols[name] = obs[..., stand.n_flatness + j].ravel()
         cols["width_mm"] = np.repeat(plant.width_mm.numpy(), coil_length)
         frames.append(pd.DataFrame(cols))
     return pd.concat(frames, ignore_index=True)

@@ -12,8 +12,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from flatness import schema
-from flatness.report.frame import ordered_groups
+from flatness.report.frame import ordered_groups, zone_count
 from flatness.report.style import model_word, pi_name
 
 
@@ -73,7 +72,7 @@ def group_table(runs: pd.DataFrame) -> pd.DataFrame:
                     f"{where}_p_beats_pi": float((g[col] > pi).mean()),
                 }
             )
-            for i in range(schema.N_FLATNESS):
+            for i in range(zone_count(g)):
                 row[f"{where}_mean_change_{i + 1}"] = float(
                     g[f"{where}_mean_change_{i + 1}"].mean()
                 )

@@ -12,8 +12,7 @@ from typing import Any
 
 import pandas as pd
 
-from flatness import schema
-from flatness.evaluation.results import generic_pi
+from flatness.evaluation.results import generic_pi, trace_signals
 from flatness.evaluation.steady import fidelity_note
 from flatness.evaluation.verdict import verdict_lines
 from flatness.runs import RunDir
@@ -76,7 +75,7 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
             row[f"{where}_episodes"] = res.get("episodes")
             row["horizon"] = row["horizon"] or res.get("steps")
             ci = res.get("ci95", {})
-            for i in range(schema.N_FLATNESS):
+            for i in range(len(res["mean_abs_change_pct"])):
                 row[f"{where}_mean_change_{i + 1}"] = res["mean_abs_change_pct"][i]
                 row[f"{where}_std_change_{i + 1}"] = res["std_abs_change_pct"][i]
                 row[f"{where}_policy_mean_{i + 1}"] = res["policy"]["mean_abs"][i]
@@ -165,31 +164,25 @@ def run_signals(summary: dict[str, Any]) -> tuple[list[dict[str, Any]], float | 
     """The run's signals (tag in the mill's log, unit, bounds) and its sample period [s].
 
     From the summary's ``traces`` entry; a run from before it was stored falls back to its
-    dataset's ``meta.json`` (when still there) and the schema."""
+    dataset's ``meta.json`` (when still there)."""
     tr = summary.get("traces") or {}
     if tr.get("signals"):
         return tr["signals"], tr.get("sample_period_s")
     meta_path = Path(summary.get("dataset", "")) / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    columns = (meta.get("source", {}).get("config") or {}).get("columns") or {}
-    bounds = {
-        e["name"]: e
-        for e in meta.get("schema", {}).get("flatness", [])
-        + meta.get("schema", {}).get("actions", [])
-    }
-    signals = [
-        {
-            "name": sig.name,
-            "kind": "flatness" if sig in schema.FLATNESS else "action",
-            "tag": columns.get(sig.name) or sig.name,
-            "unit": sig.unit,
-            "low": bounds.get(sig.name, {}).get("low", sig.low),
-            "high": bounds.get(sig.name, {}).get("high", sig.high),
-            "description": sig.description,
-        }
-        for sig in schema.FLATNESS + schema.ACTUATORS
+    if "stand" not in meta:
+        return [], meta.get("sample_period_s")
+    return trace_signals(meta), meta.get("sample_period_s")
+
+
+def zone_count(runs: pd.DataFrame) -> int:
+    """How many flatness zones the runs' per-zone columns (``<where>_..._<i>``) cover."""
+    found = [
+        int(m.group(1))
+        for c in runs.columns
+        if (m := re.search(r"_(?:mean_change|policy_mean|pi_mean)_(\d+)$", str(c)))
     ]
-    return signals, meta.get("sample_period_s")
+    return max(found, default=0)
 
 
 def natural_key(label: str) -> list[Any]:

@@ -15,7 +15,6 @@ import matplotlib.pyplot as plt
 import pandas as pd
 from matplotlib.figure import Figure
 
-from flatness import schema
 from flatness.evaluation.steady import CLONE_TOLERANCE_PCT
 from flatness.report.aggregate import (
     _rho_text,
@@ -34,7 +33,14 @@ from flatness.report.figures import (
     fig_reality_gap,
     fig_traces,
 )
-from flatness.report.frame import _column, _unique, load_runs, ordered_groups, run_signals
+from flatness.report.frame import (
+    _column,
+    _unique,
+    load_runs,
+    ordered_groups,
+    run_signals,
+    zone_count,
+)
 from flatness.report.style import _seconds, model_word, pi_name, where_text
 from flatness.report.tables import _md_row, change_table, markdown_table
 from flatness.runs import find_runs
@@ -219,7 +225,7 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
         return []
     if "own_policy_mean_1" not in runs:  # the test coils were too short for steady rolling
         return []
-    n = schema.N_FLATNESS
+    n = zone_count(runs)
     md = [
         "## Against the mill's own controller (steady rolling in the learned model)",
         "",
@@ -294,7 +300,7 @@ def _yardsticks_md(runs: pd.DataFrame) -> list[str]:
     PI -> oracle gap it closes."""
     if "plant_oracle_mean_1" not in runs:
         return []
-    n = schema.N_FLATNESS
+    n = zone_count(runs)
     head = "| | " + " | ".join(f"flatness_{i + 1}" for i in range(n)) + " |"
     md = [
         "## Yardsticks on the true plant (steady rolling)",

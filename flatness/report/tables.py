@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from flatness import schema
 from flatness.report.frame import ordered_groups
 from flatness.report.style import where_text
 
@@ -38,6 +37,7 @@ def change_table(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> str:
     """% change of mean / STD of |flatness| against PI per group, where and reference point,
     mean over seeds with the 95 % interval (the outermost over seeds)."""
     tags = [s["tag"] for s in signals if s["kind"] == "flatness"]
+    zones = len(tags)
     lines = [
         "| group | where | statistic | " + " | ".join(tags) + " |",
         "|" + "---|" * (3 + len(tags)),
@@ -49,7 +49,7 @@ def change_table(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> str:
                 continue
             for stat in ("mean", "std"):
                 cells = []
-                for i in range(1, schema.N_FLATNESS + 1):
+                for i in range(1, zones + 1):
                     cell = f"{g[f'{where}_{stat}_change_{i}'].mean():+.1f}"
                     lo, hi = f"{where}_{stat}_change_lo_{i}", f"{where}_{stat}_change_hi_{i}"
                     if lo in g and g[lo].notna().all():

@@ -98,6 +98,7 @@ class Agent:
         loss, updater = build_algorithm(
             settings.algo,
             obs_stats,
+            len(meta["mdp"]["action"]),
             on_nonfinite=settings.schedule.on_nonfinite,
             device=settings.device,
             base=None if base is None else base.net,
@@ -222,6 +223,8 @@ class Agent:
             self.high,
             info,
             observation_names=policy_observation(meta)[0],
+            action_names=meta["mdp"]["action"],
+            stand=meta["stand"],
             increment=self.increment,
         )
 
@@ -302,6 +305,8 @@ class MPCAgent:
                 "mpc": asdict(self.settings.algo.params),
             },
             observation_names=policy_observation(meta)[0],
+            action_names=meta["mdp"]["action"],
+            stand=meta["stand"],
         )
 
 

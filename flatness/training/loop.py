@@ -13,7 +13,7 @@ Example:
     >>> from flatness.runs import Metrics, RunDir
     >>> algo = {"name": "bc", "networks": {"hidden_sizes": [16]},
     ...         "loss": {"_target_": "torchrl.objectives.BCLoss"}}
-    >>> _, updater = build_algorithm(algo, {"mean": [0.0] * 4, "std": [1.0] * 4})
+    >>> _, updater = build_algorithm(algo, {"mean": [0.0] * 4, "std": [1.0] * 4}, 4)
     >>> obs, act = torch.randn(32, 4), torch.rand(32, 4) * 2 - 1
     >>> batch = TensorDict({"observation": obs, "action": act}, [32])
     >>> run = RunDir(tempfile.mkdtemp())

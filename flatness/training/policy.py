@@ -13,7 +13,7 @@ Example:
     >>> from tensordict import TensorDict
     >>> from flatness.models import make_actor
     >>> stats = {"mean": [0.0] * 4, "std": [1.0] * 4}
-    >>> actor = make_actor(stats, hidden_sizes=[16])
+    >>> actor = make_actor(stats, 4, hidden_sizes=[16])
     >>> low, high = torch.zeros(4), torch.ones(4) * 10
     >>> path = tempfile.mktemp(suffix=".pt")
     >>> save_policy(path, actor, "deterministic", {"hidden_sizes": [16], "activation": "relu"},
@@ -33,7 +33,6 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from flatness import schema
 from flatness.cache import replace_atomically
 from flatness.controllers.mpc import make_mpc_actor
 from flatness.controllers.residual import make_residual_actor
@@ -57,14 +56,24 @@ def save_policy(
     low: torch.Tensor,
     high: torch.Tensor,
     info: Mapping[str, Any] | None = None,
-    observation_names: Sequence[str] = schema.FLATNESS_NAMES,
+    observation_names: Sequence[str] | None = None,
     increment: Mapping[str, Any] | None = None,
+    action_names: Sequence[str] | None = None,
+    stand: Mapping[str, Any] | None = None,
 ) -> None:
     """Write the policy file atomically (``info``: provenance, e.g. algo and run dir).
     ``increment``: a policy of setpoint increments, how it integrates them
     (:func:`flatness.data.mdp.increment_integration`; ``low``/``high`` are then the
-    increments' spread)."""
+    increments' spread). ``observation_names`` and ``action_names``: the entries' names
+    (the stand's signals; default ``observation_<i>`` and ``action_<j>``); ``stand``: the
+    description of the stand they belong to (:meth:`flatness.stand.Stand.to_dict`), for the
+    export's units and plausibility ranges."""
     path = Path(path)
+    n_obs, n_act = len(obs_stats.get("mean", [])), len(torch.as_tensor(low).reshape(-1))
+    if observation_names is None:
+        observation_names = [f"observation_{i}" for i in range(n_obs)]
+    if action_names is None:
+        action_names = [f"action_{j}" for j in range(n_act)]
     blob = {
         "format_version": FORMAT_VERSION,
         "kind": kind,
@@ -74,7 +83,8 @@ def save_policy(
         "high": torch.as_tensor(high, dtype=torch.float32).tolist(),
         "observation_names": list(observation_names),
         "increment": None if increment is None else dict(increment),
-        "action_names": list(schema.ACTION_NAMES),
+        "action_names": list(action_names),
+        "stand": None if stand is None else dict(stand),
         "state_dict": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
         "info": dict(info or {}),
     }

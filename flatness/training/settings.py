@@ -77,7 +77,9 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
     every error names its key. The loss is built once on placeholder statistics, so that
     its options are checked too before the dataset is built."""
     algo = read_mpc(config["algo"]) or read_algo(config["algo"])
-    request = dataset_request(config["data"], config["mdp"], config.get("bounds"))
+    request = dataset_request(
+        config["data"], config["mdp"], config.get("bounds"), config.get("stand")
+    )
     logger = LoggerSettings(**(config.get("logger") or {}))
     if logger.backend not in LOGGERS:
         raise ConfigError(f"logger.backend must be one of {LOGGERS}, got {logger.backend!r}")
@@ -98,12 +100,14 @@ def read_settings(config: dict[str, Any]) -> RunSettings:
     check_protocol(settings)
     for what, _ in algo.mpc_designs:  # a learned MPC designed for the run: its frames
         check_mpc(settings, what)
-    dim = len(observation_names(request.mdp)) * (request.history if request.mdp == "history" else 1)
+    frame = len(observation_names(request.mdp, stand=request.stand))
+    dim = frame * (request.history if request.mdp == "history" else 1)
     placeholder = {"mean": [0.0] * dim, "std": [1.0] * dim}
+    actions = request.stand.n_actions
     if algo.trained:  # a designed controller has no loss
-        make_loss(algo, placeholder)
+        make_loss(algo, placeholder, actions)
     if settings.clone is not None:  # the clone trains after the main loop: checked now
-        make_loss(settings.clone, placeholder)
+        make_loss(settings.clone, placeholder, actions)
     return settings
 
 

@@ -1,7 +1,8 @@
 # A mill's own historian export: a CSV or Parquet file, or a directory of them.
 #   flatness-data data=historian data.path=mill_log.parquet
-# Map the file's column names to the schema's (flatness/schema.py) and give unit factors
-# that turn the file's values into schema units, e.g. for a force logged in MN and a tilt
+# Map the file's column names to the stand's signals (stand=paper by default,
+# flatness/conf/stand/paper.yaml) and give unit factors that turn the file's values into
+# the stand's units, e.g. for a force logged in MN and a tilt
 # in µm:
 #   data.columns.rolling_force_kN=RF_MN data.units.rolling_force_kN=1000
 #   data.columns.roll_tilt_mm=TILT_UM data.units.roll_tilt_mm=0.001
@@ -15,24 +16,14 @@ defaults:
 source: historian
 path: ???
 format: auto          # auto (by the file name) | csv | parquet
-columns:
-  coil_id: coil_id
-  time_s: time_s
-  flatness_1: flatness_1
-  flatness_2: flatness_2
-  flatness_3: flatness_3
-  flatness_4: flatness_4
-  rolling_force_kN: rolling_force_kN
-  wr_bending_kN: wr_bending_kN
-  ir_bending_kN: ir_bending_kN
-  roll_tilt_mm: roll_tilt_mm
-  # optional: read where the file has a column of this name (or map it to another name, or
-  # null to leave it unread); the report lists the file's columns that are not read
-  step: step          # the sample index within the coil (else from time_s)
-  rolling_force_kN_actual: rolling_force_kN_actual  # actual positions: mdp=markov, history
-  wr_bending_kN_actual: wr_bending_kN_actual
-  ir_bending_kN_actual: ir_bending_kN_actual
-  roll_tilt_mm_actual: roll_tilt_mm_actual
+# data.columns.<signal>=<file column>: where the file has a signal of the stand (stand=...,
+# flatness/conf/stand/): its flatness zones, actuators and measured disturbances (required),
+# coil_id and time_s (required), step and the <actuator>_actual positions (optional: read
+# where the file has a column of that name; null leaves one unread). A signal not named here
+# is looked for under its own name; the report lists the file's columns that are not read.
+columns: {}
+# data.units.<signal>=<factor>: what turns the file's value into the stand's unit (1: not named)
+units: {}
 csv_sep: ","          # e.g. "data.csv_sep=';'"
 csv_decimal: "."      # "data.csv_decimal=','" for a decimal comma
 csv_encoding: utf-8   # e.g. cp1252 for a Windows export

@@ -14,7 +14,8 @@ The finding kinds and their policies are described in :mod:`.policies`. Modules:
 * :mod:`.formatting`: values and times as the report shows them (:func:`format_time`).
 * :mod:`.arrays`: small helpers on column dicts and row masks.
 
-Imports: only :mod:`flatness.schema`, :mod:`flatness.params`, :mod:`flatness.data.historian`
+Imports: only :mod:`flatness.schema`, :mod:`flatness.stand`, :mod:`flatness.params`,
+:mod:`flatness.data.historian`
 and the package's own modules (nothing above the data floor).
 """
 

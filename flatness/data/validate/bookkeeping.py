@@ -7,10 +7,10 @@ from typing import Any
 
 import numpy as np
 
-from flatness import schema
 from flatness.data.historian import TIME
 from flatness.data.validate.formatting import _shown, format_time
 from flatness.data.validate.units import unit_factor
+from flatness.schema import ACTUAL_SUFFIX
 
 
 class Bookkeeping:
@@ -64,12 +64,13 @@ class Bookkeeping:
             self._fixes[key] = self._fixes.get(key, 0) + n
 
     def _count_outside_table1(self, cols: dict[str, np.ndarray], idx: np.ndarray) -> None:
-        """Count the kept rows (``idx``, after every fix) whose flatness is outside Table 1."""
-        for name in schema.FLATNESS_NAMES:
+        """Count the kept rows (``idx``, after every fix) whose flatness is outside the
+        stand's plausible range."""
+        for name in self.stand.flatness_names:
             if name in cols:
                 tlo, thi = self.bounds[name]
                 v = cols[name][idx]
-                self.report.flatness_outside_table1[name] += int(((v < tlo) | (v > thi)).sum())
+                self.report.flatness_outside_range[name] += int(((v < tlo) | (v > thi)).sum())
 
     def _summarise(self) -> None:
         """After the last chunk: per-file periods, hints that need every coil, the fix
@@ -164,21 +165,22 @@ class Bookkeeping:
             )
         if kind == "nan":
             return f"the column is mostly empty: check data.columns.{name}."
-        base = name[: -len(schema.ACTUAL_SUFFIX)] if name.endswith(schema.ACTUAL_SUFFIX) else name
+        base = name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
         lo, hi = (
             self.bounds[base]
-            if base in schema.ACTION_NAMES
+            if base in self.bounded
             else (-self.p.flatness_limit, self.p.flatness_limit)
         )
         vmin, vmax = self._range.get(name, [np.nan, np.nan])
-        unit = schema.SIGNALS[base].unit if base in schema.SIGNALS else ""
+        signals = self.stand.signals
+        unit = signals[base].unit if base in signals else ""
         current = float(self.units.get(base, 1.0))
         seen = (
             f"its values span [{vmin:.4g}, {vmax:.4g}] {unit} (after data.units.{base}="
             f"{current:g}), the bounds are [{lo:g}, {hi:g}] {unit}"
         )
         factor = None
-        if base in schema.ACTION_NAMES and self._sample.get(name):
+        if base in self.bounded and self._sample.get(name):
             factor = unit_factor(np.concatenate(self._sample[name]), (lo, hi))
         if factor is None:
             return f"{seen}: this looks like a unit error: check data.units.{base}."

@@ -26,6 +26,21 @@ from flatness.data.validate.policies import POLICIES, ValidationParams
 from flatness.data.validate.report import Finding, ValidationReport
 from flatness.data.validate.row_checks import RowChecks
 from flatness.data.validate.time_checks import TimeChecks
+from flatness.schema import ConfigError
+from flatness.stand import Stand
+
+
+def _stuck_signals(params: ValidationParams, stand: Stand) -> tuple[str, ...]:
+    """``data.validation.stuck_signals``, checked against the stand (null: its zones)."""
+    if params.stuck_signals is None:
+        return stand.flatness_names
+    for name in params.stuck_signals:
+        if name not in stand.signals:
+            raise ConfigError(
+                f"data.validation.stuck_signals names {name!r}, not a signal of stand "
+                f"{stand.name!r} ({', '.join(stand.signals)})"
+            )
+    return tuple(params.stuck_signals)
 
 
 class Cleaner(RowChecks, TimeChecks, CoilChecks, Bookkeeping):
@@ -33,7 +48,7 @@ class Cleaner(RowChecks, TimeChecks, CoilChecks, Bookkeeping):
 
     Args:
         params: thresholds and policies.
-        bounds: signal bounds ``{name: (low, high)}``.
+        stand: the stand whose signals the files hold (their bounds, which are flatness).
         files: the files (or the names the report gives them), for its row references.
         file_columns: schema name -> the file's column name, for the report.
         need_values: False to emit only coils, pieces and steps (a counting pass).
@@ -43,7 +58,7 @@ class Cleaner(RowChecks, TimeChecks, CoilChecks, Bookkeeping):
     def __init__(
         self,
         params: ValidationParams,
-        bounds: Mapping[str, tuple[float, float]],
+        stand: Stand,
         files: Sequence[Path | str],
         file_columns: Mapping[str, str],
         need_values: bool = True,
@@ -51,7 +66,11 @@ class Cleaner(RowChecks, TimeChecks, CoilChecks, Bookkeeping):
     ) -> None:
         self.need_values = need_values
         self.p = params
-        self.bounds = bounds
+        self.stand = stand
+        self.bounds = stand.bounds
+        # the signals checked against their bounds: what the stand moves or measures
+        self.bounded = frozenset(stand.action_names + stand.disturbance_names)
+        self.stuck_signals = _stuck_signals(params, stand)
         self.units = dict(units or {})
         self.file_names = [str(f) for f in files]
         self.colname = dict(file_columns)
@@ -62,6 +81,7 @@ class Cleaner(RowChecks, TimeChecks, CoilChecks, Bookkeeping):
             sample_period_from="data.validation.sample_period_s"
             if params.sample_period_s is not None
             else "",
+            flatness_outside_range={n: 0 for n in stand.flatness_names},
         )
         self.period = params.sample_period_s
         self._carry: dict[str, np.ndarray] | None = None

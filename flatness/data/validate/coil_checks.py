@@ -28,7 +28,7 @@ class CoilChecks:
         p = self.p
         n = len(keep)
         piece_start = self._piece_starts(keep, brk, new_coil, soft)
-        for name in p.stuck_signals:
+        for name in self.stuck_signals:
             if name not in cols:
                 continue
             v = cols[name]

@@ -5,7 +5,7 @@ for all; ``data.validation.policy.<kind>`` chooses another):
 
 * ``non_numeric``: a signal holds text that is not a number. error, drop_rows
 * ``nan``: a signal or the coil id is missing, NaN or Inf. error, drop_rows
-* ``out_of_bounds``: an actuator outside its schema bounds, or a flatness beyond
+* ``out_of_bounds``: an actuator outside its bounds on the stand, or a flatness beyond
   +-``flatness_limit`` I (a sensor fault). error, drop_rows, clip
 * ``duplicate_time``: the timestamp equals the previous one of the coil (often an exact copy
   of the previous row, an export artefact). error, drop_rows; a dropped duplicate does not
@@ -40,7 +40,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from flatness import schema
 from flatness.params import Params
 from flatness.schema import ConfigError
 
@@ -59,7 +58,7 @@ POLICIES: dict[str, tuple[str, ...]] = {
 DESCRIPTION = {
     "non_numeric": "text that is not a number",
     "nan": "missing, NaN or Inf value(s)",
-    "out_of_bounds": "value(s) outside the schema bounds",
+    "out_of_bounds": "value(s) outside the stand's bounds",
     "duplicate_time": "duplicated timestamp(s)",
     "non_monotonic_time": "timestamp(s) going back in time",
     "gap": "gap(s) longer than max_gap_periods sample periods",
@@ -81,7 +80,8 @@ class ValidationParams(Params):
     max_gap_periods: float = 3.0  # a step longer than this many sample periods is a gap
     min_coil_length: int = 20  # [samples] shorter coil pieces are findings
     stuck_window: int = 50  # [samples] a flatness constant this long is a stuck sensor
-    stuck_signals: list[str] = field(default_factory=lambda: list(schema.FLATNESS_NAMES))
+    # the signals checked for a stuck sensor; null: the stand's flatness zones
+    stuck_signals: list[str] | None = None
     flatness_limit: float = 60.0  # [I] |flatness| beyond this is a sensor fault
     sample_period_s: float | None = None  # None: the median step of the first coils
     sample_period_tolerance: float = 0.05  # a coil whose median step is off by more is found
@@ -101,9 +101,10 @@ class ValidationParams(Params):
                 raise self.error(key, name, "must be an integer >= 2")
         if self.sample_period_s is not None and not self.sample_period_s > 0:
             raise self.error(key, "sample_period_s", "must be > 0 or null (inferred)")
-        for name in self.stuck_signals:
-            if name not in schema.SIGNALS:
-                raise self.error(key, "stuck_signals", f"names unknown signal {name!r}")
+        if self.stuck_signals is not None and not all(
+            isinstance(n, str) for n in self.stuck_signals
+        ):
+            raise self.error(key, "stuck_signals", "must be a list of signal names or null")
         for kind, policy in self.policy.items():
             if kind not in POLICIES:
                 raise ConfigError(

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from flatness import schema
 from flatness.data.validate.policies import DESCRIPTION, POLICIES
+from flatness.schema import ACTUAL_SUFFIX
 
 
 @dataclass
@@ -50,9 +50,8 @@ class ValidationReport:
     sample_period_s: float | None = None
     sample_period_from: str = ""
     file_sample_periods_s: dict[str, float] = field(default_factory=dict)
-    flatness_outside_table1: dict[str, int] = field(
-        default_factory=lambda: {n: 0 for n in schema.FLATNESS_NAMES}
-    )
+    # per flatness zone: the kept rows outside the stand's plausible range (counted)
+    flatness_outside_range: dict[str, int] = field(default_factory=dict)
     # fixes above data.validation.max_fix_fraction: each stops the run
     too_many_fixes: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -90,7 +89,7 @@ class ValidationReport:
             "findings": {k: f.to_dict() for k, f in self.findings.items()},
             "too_many_fixes": self.too_many_fixes,
             "warnings": self.warnings,
-            "flatness_outside_table1": self.flatness_outside_table1,
+            "flatness_outside_range": self.flatness_outside_range,
             "columns": self.columns,
         }
 
@@ -157,11 +156,12 @@ def report_lines(report: Mapping[str, Any], cached: bool = False) -> list[str]:
             out.append(f"      {ex['file']} row {ex['row']} column {ex['column']}: {ex['value']}")
     for t in report.get("too_many_fixes", []):
         out.append(f"  STOP: {t['message']}")
-    outside = {k: v for k, v in report["flatness_outside_table1"].items() if v}
+    outside = {k: v for k, v in report["flatness_outside_range"].items() if v}
     if outside:
         out.append(
-            f"  flatness outside the Table 1 ranges (kept, counted): {outside} (the paper's data, "
-            "not limits; its flatness_4 <= 0.5 I is that of a mill aiming at tight edges)"
+            f"  flatness outside the stand's plausible ranges (kept, counted): {outside} "
+            "(stand.zones.<zone>.low / high: on stand=paper the paper's Table 1, its data, not "
+            "limits; its flatness_4 <= 0.5 I is that of a mill aiming at tight edges)"
         )
     out.extend(column_lines(report.get("columns") or {}))
     for w in report.get("warnings", []):
@@ -173,7 +173,7 @@ def column_lines(columns: Mapping[str, Any]) -> list[str]:
     """What of the file's columns the run reads, leaves unread and reads but does not use."""
     if not columns:
         return []
-    optional = [n for n in columns["read"] if n == "step" or n.endswith(schema.ACTUAL_SUFFIX)]
+    optional = [n for n in columns["read"] if n == "step" or n.endswith(ACTUAL_SUFFIX)]
     out = [
         f"  columns: {len(columns['read'])} signals read"
         + (f", the optional {', '.join(optional)} among them" if optional else "")

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from flatness import schema
 from flatness.data.historian import TIME, RawChunk
 from flatness.data.validate.arrays import _take
 from flatness.data.validate.units import unit_hint
+from flatness.schema import ACTUAL_SUFFIX
 
 SAMPLE = 10_000  # first values of each actuator kept to suggest a unit factor
 
@@ -63,14 +63,12 @@ class RowChecks:
         # bounds
         clip = self.p.policy_of("out_of_bounds") == "clip"
         for name, v in raw.numeric.items():
-            base = (
-                name[: -len(schema.ACTUAL_SUFFIX)] if name.endswith(schema.ACTUAL_SUFFIX) else name
-            )
-            if base in schema.ACTION_NAMES:
+            base = name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
+            if base in self.bounded:
                 lo, hi = self.bounds[base]
                 tol = 1e-6 * (hi - lo)  # float32 rounding of a value at its bound
                 lo, hi = lo - tol, hi + tol
-            elif base in schema.FLATNESS_NAMES:
+            elif base in self.stand.flatness_names:
                 lo, hi = -self.p.flatness_limit, self.p.flatness_limit
             else:
                 continue
@@ -80,7 +78,7 @@ class RowChecks:
                 f = self.report.findings["out_of_bounds"]
                 self._flag("out_of_bounds", bad, cols, name, drops=True)
                 self._count_fix("out_of_bounds", name, fi, bad)
-                if not f.hint and base in schema.ACTION_NAMES:
+                if not f.hint and base in self.bounded:
                     f.hint = unit_hint(base, v[bad], self.bounds[base], self.units.get(base, 1))
                 if clip:
                     cols[name] = np.clip(v, lo, hi)

@@ -11,8 +11,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from flatness import schema
-from flatness.report.frame import _column, _unique, _where, ordered_groups
+from flatness.report.frame import _column, _unique, _where, ordered_groups, zone_count
 from flatness.report.style import PI_COLOR, STYLE, _position, group_colors, pi_name, where_text
 
 
@@ -24,7 +23,8 @@ def fig_mean_std(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> Figure:
     colors = group_colors(runs)
     flat_sigs = [s for s in signals if s["kind"] == "flatness"]
     ticks = [f"{s['tag']}\n{_position(s)}" for s in flat_sigs]
-    x = np.arange(schema.N_FLATNESS)
+    zones = len(flat_sigs) or zone_count(runs)
+    x = np.arange(zones)
     episodes = _unique(_column(runs, f"{where}_episodes"))
     horizon = _unique(_column(runs, "horizon"))
     size = f", {int(episodes)} episodes × {int(horizon)} samples" if episodes and horizon else ""
@@ -33,11 +33,11 @@ def fig_mean_std(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> Figure:
         width = 0.8 / (len(names) + 1)
         for col, (stat, word) in enumerate((("mean", "mean"), ("std", "STD"))):
             ax = axes[0, col]
-            pi = [runs[f"{where}_pi_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
+            pi = [runs[f"{where}_pi_{stat}_{i + 1}"].mean() for i in range(zones)]
             ax.bar(x, pi, width, label=pi_name(runs), color=PI_COLOR)
             for j, name in enumerate(names):
                 g = runs[runs.group == name]
-                v = [g[f"{where}_policy_{stat}_{i + 1}"].mean() for i in range(schema.N_FLATNESS)]
+                v = [g[f"{where}_policy_{stat}_{i + 1}"].mean() for i in range(zones)]
                 ax.bar(x + (j + 1) * width, v, width, label=name, color=colors[name])
             ax.set_xticks(x + width * len(names) / 2, ticks)
             ax.set_ylabel(f"{word} of |flatness| [I]")
@@ -56,13 +56,14 @@ def _change_panel(
     """The % change of the ``stat`` of |flatness| against PI per group, with the paired
     bootstrap 95 % intervals as whiskers and the value on each bar."""
     names, colors = ordered_groups(runs), group_colors(runs)
-    x = np.arange(schema.N_FLATNESS)
+    zones = len(ticks)
+    x = np.arange(zones)
     w2 = 0.8 / len(names)
     intervals = False
     for j, name in enumerate(names):
         g = runs[runs.group == name]
-        v = np.array([g[f"{where}_{stat}_change_{i + 1}"].mean() for i in range(schema.N_FLATNESS)])
-        lo_cols = [f"{where}_{stat}_change_lo_{i + 1}" for i in range(schema.N_FLATNESS)]
+        v = np.array([g[f"{where}_{stat}_change_{i + 1}"].mean() for i in range(zones)])
+        lo_cols = [f"{where}_{stat}_change_lo_{i + 1}" for i in range(zones)]
         err = None
         if all(c in g for c in lo_cols) and g[lo_cols].notna().all().all():
             lo = np.array([g[c].min() for c in lo_cols])

@@ -11,7 +11,6 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from flatness import schema
 from flatness.evaluation.results import generic_pi
 from flatness.report.frame import run_signals
 from flatness.report.style import (
@@ -46,7 +45,7 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     n_episodes, horizon = tr[f"{key}_policy_flatness"].shape[:2]
     t = (first + np.arange(1, horizon + 1)) * scale  # flatness measured after each step
     if f"{key}_initial_observation" in tr:  # the common start, at t = first
-        start = tr[f"{key}_initial_observation"][k, : schema.N_FLATNESS]
+        start = tr[f"{key}_initial_observation"][k, : flat["pi"].shape[-1]]
         flat = {who: np.vstack([start, v]) for who, v in flat.items()}
         t = (first + np.arange(0, horizon + 1)) * scale
     actions = (

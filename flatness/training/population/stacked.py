@@ -47,7 +47,7 @@ Example:
     >>> members = []
     >>> for seed in (0, 1, 2):
     ...     _ = torch.manual_seed(seed)
-    ...     members.append(build_algorithm(algo, stats))
+    ...     members.append(build_algorithm(algo, stats, 4))
     >>> population = Population([loss for loss, _ in members], [u for _, u in members])
     >>> n = 32
     >>> batch = TensorDict({"observation": torch.randn(3, n, 4),

@@ -1,0 +1,331 @@
+"""A stand described as data: what it measures, what the flatness controller moves, what it
+must leave to other loops.
+
+A :class:`Stand` is the one home of what a stand *has*, in the roles APC engineers use:
+
+* **controlled** (``zones``): the flatness the shapemeter reports, one entry per zone: its
+  position across the width (normalised, ``x = -1`` drive side, ``+1`` operator side), its
+  unit and its plausible range;
+* **manipulated** (``actuators``): the actuators the flatness controller owns: unit,
+  bounds (the range a policy may command), rate limit (per second) and the reference
+  operating point (the centre of the presets and of the simulator's linearisation);
+* **measured disturbances** (``disturbances``): signals that are logged and fed forward,
+  never moved (the rolling force under gauge control, strip width, speed, tension);
+* the **target** curve: the flatness wanted at each zone.
+
+Every stage reads its signals from a stand: the log's columns, the MDPs' observation and
+action, the simulator's sensors and actuators, the controllers' sizes, the export's names.
+The dataset's ``meta.json`` records its stand (:meth:`Stand.to_meta`), so every stage
+downstream of a dataset reads the stand back from there (:meth:`Stand.from_meta`).
+
+The shipped descriptions are the YAML files of ``flatness/conf/stand/`` (the Hydra group
+``stand``); :func:`shipped` reads one without Hydra, and :func:`paper` is the paper's stand
+(Deng et al. 2023, Table 1), the default. A mill with other ranges overrides them per
+description (``stand.actuators.rolling_force_kN.low=7000``), or by name with the root key
+``bounds`` (``bounds.rolling_force_kN=[7000,7600]``, :meth:`Stand.with_bounds`).
+
+Example:
+    >>> from flatness.stand import paper
+    >>> stand = paper()
+    >>> stand.action_names
+    ('rolling_force_kN', 'wr_bending_kN', 'ir_bending_kN', 'roll_tilt_mm')
+    >>> stand.with_bounds({"rolling_force_kN": [7000, 7600]}).bounds["rolling_force_kN"]
+    (7000.0, 7600.0)
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.resources
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import torch
+import yaml
+
+from flatness.schema import ACTUAL_SUFFIX, ID_COLUMNS, ConfigError, Signal
+
+STAND_PACKAGE = "flatness.conf"  # the shipped descriptions: flatness/conf/stand/<name>.yaml
+
+
+@dataclass(frozen=True)
+class Zone(Signal):
+    """A controlled signal: flatness at one zone of the shapemeter."""
+
+    position: float = 0.0  # [-] normalised width, -1 drive side, +1 operator side
+
+
+@dataclass(frozen=True)
+class Actuator(Signal):
+    """A manipulated signal: an actuator the flatness controller moves."""
+
+    rate_limit: float = math.inf  # [unit per second] the fastest the actuator follows
+    reference: float = 0.0  # [unit] the operating point: presets' centre, linearisation
+
+
+_FIELDS = {
+    "zones": ("position", "unit", "low", "high", "description"),
+    "actuators": ("unit", "low", "high", "rate_limit", "reference", "description"),
+    "disturbances": ("unit", "low", "high", "description"),
+}
+_REQUIRED = {
+    "zones": ("position", "unit", "low", "high"),
+    "actuators": ("unit", "low", "high", "rate_limit", "reference"),
+    "disturbances": ("unit", "low", "high"),
+}
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
+    where = f"{key}.{kind}.{name}"
+    if not isinstance(entry, Mapping):
+        raise ConfigError(f"{where} must be a mapping of {', '.join(_FIELDS[kind])}")
+    unknown = sorted(set(entry) - set(_FIELDS[kind]))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(_FIELDS[kind])}")
+    missing = [f for f in _REQUIRED[kind] if entry.get(f) is None]
+    if missing:
+        raise ConfigError(f"{where}.{missing[0]} is required")
+    values = {
+        f: (str(v) if f in ("unit", "description") else _number(v, f"{where}.{f}"))
+        for f, v in entry.items()
+        if v is not None
+    }
+    if not values["low"] < values["high"]:
+        raise ConfigError(
+            f"{where}: low must be below high, got [{values['low']}, {values['high']}]"
+        )
+    if kind == "zones" and not -1.0 <= values["position"] <= 1.0:
+        raise ConfigError(
+            f"{where}.position must lie in [-1, 1] (normalised width: -1 drive side, "
+            f"+1 operator side), got {values['position']}"
+        )
+    if kind == "actuators" and not values["rate_limit"] > 0:
+        raise ConfigError(f"{where}.rate_limit must be > 0, got {values['rate_limit']}")
+    cls = {"zones": Zone, "actuators": Actuator, "disturbances": Signal}[kind]
+    values.setdefault("description", name)
+    return cls(name=name, **values)
+
+
+@dataclass(frozen=True)
+class Stand:
+    """A stand's signals in their roles; see the module doc. Build with :meth:`from_dict`."""
+
+    name: str
+    zones: tuple[Zone, ...]
+    actuators: tuple[Actuator, ...]
+    disturbances: tuple[Signal, ...]
+    target: tuple[float, ...]
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], key: str = "stand") -> Stand:
+        """A description from its config mapping (``stand.*``); a bad value raises
+        :class:`ConfigError` naming its key."""
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"{key} must be a mapping (a stand description), got {values!r}")
+        known = ("name", "zones", "actuators", "disturbances", "target")
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ConfigError(f"{key}: unknown key {unknown[0]!r}; known: {', '.join(known)}")
+        groups: dict[str, tuple[Any, ...]] = {}
+        for kind in ("zones", "actuators", "disturbances"):
+            entries = values.get(kind) or {}
+            if not isinstance(entries, Mapping):
+                raise ConfigError(f"{key}.{kind} must map signal names to their descriptions")
+            groups[kind] = tuple(_signal(kind, str(n), e, key) for n, e in entries.items())
+        for kind in ("zones", "actuators"):
+            if not groups[kind]:
+                raise ConfigError(f"{key}.{kind}: a stand needs at least one")
+        names = [s.name for g in groups.values() for s in g]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ConfigError(f"{key}: signal {twice[0]!r} is named in two roles")
+        clash = [n for n in names if n in ID_COLUMNS or n.endswith(ACTUAL_SUFFIX)]
+        if clash:
+            raise ConfigError(
+                f"{key}: {clash[0]!r} cannot name a signal (the log's {ID_COLUMNS} and the "
+                f"'{ACTUAL_SUFFIX}' suffix of actual positions are taken)"
+            )
+        zones = groups["zones"]
+        target = values.get("target")
+        target = [0.0] * len(zones) if target is None else target
+        if not isinstance(target, Sequence) or len(target) != len(zones):
+            raise ConfigError(
+                f"{key}.target must hold one value per zone ({len(zones)}), got {target!r}"
+            )
+        stand = cls(
+            name=str(values.get("name") or "unnamed"),
+            zones=zones,
+            actuators=groups["actuators"],
+            disturbances=groups["disturbances"],
+            target=tuple(_number(v, f"{key}.target") for v in target),
+        )
+        stand.check_target(stand.target, f"{key}.target")
+        return stand
+
+    # --- names and sizes
+    @property
+    def flatness_names(self) -> tuple[str, ...]:
+        return tuple(z.name for z in self.zones)
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.actuators)
+
+    @property
+    def disturbance_names(self) -> tuple[str, ...]:
+        return tuple(d.name for d in self.disturbances)
+
+    @property
+    def actual_names(self) -> tuple[str, ...]:
+        """The optional columns of the actuators' actual positions beside the setpoints."""
+        return tuple(n + ACTUAL_SUFFIX for n in self.action_names)
+
+    @property
+    def log_columns(self) -> tuple[str, ...]:
+        """The columns a log of this stand has (other columns may follow)."""
+        return ID_COLUMNS + self.flatness_names + self.action_names + self.disturbance_names
+
+    @property
+    def n_flatness(self) -> int:
+        return len(self.zones)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.actuators)
+
+    @property
+    def signals(self) -> dict[str, Signal]:
+        """Every signal by name, zones first, then actuators, then disturbances."""
+        return {s.name: s for s in self.zones + self.actuators + self.disturbances}
+
+    # --- values
+    @property
+    def bounds(self) -> dict[str, tuple[float, float]]:
+        """``{name: (low, high)}`` of every signal."""
+        return {n: (s.low, s.high) for n, s in self.signals.items()}
+
+    def action_bounds(
+        self, dtype: torch.dtype = torch.float32
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Low and high actuator bounds as tensors of shape ``[n_actions]``."""
+        low = torch.tensor([a.low for a in self.actuators], dtype=dtype)
+        high = torch.tensor([a.high for a in self.actuators], dtype=dtype)
+        return low, high
+
+    @property
+    def positions(self) -> tuple[float, ...]:
+        return tuple(z.position for z in self.zones)
+
+    @property
+    def rate_limits(self) -> tuple[float, ...]:
+        return tuple(a.rate_limit for a in self.actuators)
+
+    @property
+    def reference(self) -> tuple[float, ...]:
+        return tuple(a.reference for a in self.actuators)
+
+    def check_target(self, target: Sequence[float], key: str) -> tuple[float, ...]:
+        """``target`` as floats, one finite value per zone inside its range, or a
+        :class:`ConfigError` naming ``key``."""
+        values = tuple(float(v) for v in target)
+        if len(values) != self.n_flatness or not all(math.isfinite(v) for v in values):
+            raise ConfigError(
+                f"{key} must be {self.n_flatness} finite values [I], one per zone of stand "
+                f"{self.name!r} ({', '.join(self.flatness_names)}), got {list(target)!r}"
+            )
+        for zone, v in zip(self.zones, values, strict=True):
+            if not zone.low <= v <= zone.high:
+                raise ConfigError(
+                    f"{key}: {v} I for {zone.name} is outside its plausible range "
+                    f"[{zone.low}, {zone.high}] (stand.zones.{zone.name}, or "
+                    f"bounds.{zone.name}); give the flatness target at the zones in I"
+                )
+        return values
+
+    def with_bounds(self, overrides: Mapping[str, object] | None, key: str = "bounds") -> Stand:
+        """This stand with ``{signal: [low, high]}`` ranges replaced (``None`` keeps one).
+
+        Raises:
+            ConfigError: unknown signal, not a pair of numbers, or ``low >= high``.
+        """
+        signals = self.signals
+        new = dict(signals)
+        for name, value in dict(overrides or {}).items():
+            if value is None:
+                continue
+            if name not in signals:
+                raise ConfigError(
+                    f"{key}.{name}: unknown signal of stand {self.name!r}; its signals are "
+                    f"{', '.join(signals)}"
+                )
+            try:
+                low, high = (float(v) for v in value)  # type: ignore[union-attr]
+            except (TypeError, ValueError):
+                raise ConfigError(
+                    f"{key}.{name} must be a pair [low, high] of numbers, got {value!r}"
+                ) from None
+            if not low < high:
+                raise ConfigError(
+                    f"{key}.{name}: low must be below high, got [{low}, {high}]; the stand "
+                    f"has [{signals[name].low}, {signals[name].high}]"
+                )
+            new[name] = replace(signals[name], low=low, high=high)
+        return replace(
+            self,
+            zones=tuple(new[z.name] for z in self.zones),  # type: ignore[misc]
+            actuators=tuple(new[a.name] for a in self.actuators),  # type: ignore[misc]
+            disturbances=tuple(new[d.name] for d in self.disturbances),
+        )
+
+    # --- the dataset's record
+    def to_dict(self) -> dict[str, Any]:
+        """The description as plain data, as :meth:`from_dict` reads it (``meta.json``)."""
+
+        def entry(s: Signal, kind: str) -> dict[str, Any]:
+            return {f: getattr(s, f) for f in _FIELDS[kind]}
+
+        return {
+            "name": self.name,
+            "zones": {z.name: entry(z, "zones") for z in self.zones},
+            "actuators": {a.name: entry(a, "actuators") for a in self.actuators},
+            "disturbances": {d.name: entry(d, "disturbances") for d in self.disturbances},
+            "target": list(self.target),
+        }
+
+    @classmethod
+    def from_meta(cls, meta: Mapping[str, Any]) -> Stand:
+        """The stand a dataset was built for, from its ``meta.json``."""
+        return cls.from_dict(meta["stand"], key="meta.json stand")
+
+
+def shipped_names() -> tuple[str, ...]:
+    """The descriptions shipped with the package (``stand=<name>``)."""
+    folder = importlib.resources.files(STAND_PACKAGE) / "stand"
+    return tuple(sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml")))
+
+
+@functools.cache
+def shipped(name: str) -> Stand:
+    """A shipped description, ``flatness/conf/stand/<name>.yaml``, read without Hydra."""
+    if name not in shipped_names():
+        raise ConfigError(
+            f"stand={name}: no such description; shipped: {', '.join(shipped_names())}"
+        )
+    text = (importlib.resources.files(STAND_PACKAGE) / "stand" / f"{name}.yaml").read_text()
+    values = yaml.safe_load(text)
+    values.pop("defaults", None)
+    return Stand.from_dict(values, key=f"stand={name}")
+
+
+def paper() -> Stand:
+    """The paper's stand (Deng et al. 2023, Table 1): four reference points, four actuators
+    all moved by the flatness controller; the default of every stage."""
+    return shipped("paper")

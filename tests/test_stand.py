@@ -1,0 +1,113 @@
+"""The stand's description (flatness.stand): the paper's Table 1 as data, overrides, the
+guards on a description a user writes, and its round trip through a dataset's meta."""
+
+import copy
+
+import pytest
+import torch
+
+from flatness import schema
+from flatness.cli.compose import compose_config
+from flatness.cli.config import dataset_request_of
+from flatness.schema import ConfigError
+from flatness.stand import Stand, paper, shipped, shipped_names
+
+
+def test_the_paper_stand_is_table1():
+    stand = paper()
+    b = stand.bounds
+    assert b["flatness_1"] == (-4.5, 21.0)
+    assert b["flatness_4"] == (-20.0, 0.5)
+    assert b["rolling_force_kN"] == (7056.0, 7448.0)
+    assert b["roll_tilt_mm"] == (-0.01, 0.18)
+    assert stand.log_columns[:3] == ("coil_id", "step", "time_s")
+    assert stand.n_flatness == stand.n_actions == 4
+    assert stand.positions == (-0.9, -0.6, 0.6, 0.9)
+    assert stand.target == (0.0, 0.0, 0.0, 0.0)
+    assert stand.disturbances == ()
+    assert "paper" in shipped_names()
+
+
+def test_bound_overrides_and_errors():
+    stand = paper().with_bounds({"rolling_force_kN": [7000, 7600]})
+    assert stand.bounds["rolling_force_kN"] == (7000.0, 7600.0)
+    assert paper().bounds["rolling_force_kN"] == (7056.0, 7448.0)  # the shipped one unchanged
+    low, _ = stand.action_bounds()
+    assert float(low[0]) == 7000.0
+    with pytest.raises(ConfigError, match=r"bounds.wr_bending_kN: low must be below high"):
+        paper().with_bounds({"wr_bending_kN": [104, 65]})
+    with pytest.raises(ConfigError, match=r"bounds.wr_bending_kN: low must be below high"):
+        paper().with_bounds({"wr_bending_kN": [80, 80]})
+    with pytest.raises(ConfigError, match=r"bounds.speed: unknown signal of stand 'paper'"):
+        paper().with_bounds({"speed": [0, 1]})
+    with pytest.raises(ConfigError, match=r"bounds.roll_tilt_mm must be a pair"):
+        paper().with_bounds({"roll_tilt_mm": 3})
+
+
+DROP = object()  # the key is removed
+ZONE = {"position": 0.0, "unit": "I", "low": -1, "high": 1}
+MEASURED = {"unit": "I", "low": 0, "high": 1}
+
+
+@pytest.mark.parametrize(
+    "path, value, message",
+    [
+        ("zones.flatness_2.position", 1.2, r"zones.flatness_2.position must lie in \[-1, 1\]"),
+        ("zones.flatness_1.unit", DROP, r"stand.zones.flatness_1.unit is required"),
+        ("actuators.wr_bending_kN.rate_limit", 0, r"wr_bending_kN.rate_limit must be > 0"),
+        ("actuators.wr_bending_kN.low", 200.0, r"wr_bending_kN: low must be below high"),
+        ("actuators.wr_bending_kN.gain", 1.0, r"wr_bending_kN: unknown key 'gain'"),
+        ("zones.flatness_3.low", float("nan"), r"zones.flatness_3.low must be a finite number"),
+        ("target", [0.0, 0.0, 0.0], r"stand.target must hold one value per zone \(4\)"),
+        ("target", [0.0, 0.0, 0.0, 5.0], r"stand.target: 5.0 I for flatness_4 is outside"),
+        ("disturbances.flatness_1", MEASURED, r"'flatness_1' is named in two roles"),
+        ("zones.step", ZONE, r"'step' cannot name a signal"),
+        ("actuators", {}, r"stand.actuators: a stand needs at least one"),
+        ("rolls", 2, r"stand: unknown key 'rolls'"),
+    ],
+)
+def test_a_bad_description_is_refused_naming_its_key(path, value, message):
+    d = copy.deepcopy(paper().to_dict())
+    *parents, last = path.split(".")
+    node = d
+    for key in parents:
+        node = node[key]
+    if value is DROP:
+        node.pop(last)
+    else:
+        node[last] = value
+    with pytest.raises(ConfigError, match=message):
+        Stand.from_dict(d, "stand")
+
+
+def test_the_description_round_trips_through_the_meta():
+    stand = paper().with_bounds({"ir_bending_kN": [80, 170]})
+    assert Stand.from_meta({"stand": stand.to_dict()}) == stand
+    assert shipped("paper") is paper()  # read once
+
+
+def test_the_config_group_is_the_shipped_description():
+    """``stand=paper`` composed by Hydra, overridden by key and by the root ``bounds``, is
+    the description the code reads without Hydra, changed only where it was told."""
+    cfg = compose_config(
+        "stand.actuators.wr_bending_kN.rate_limit=20", "bounds.rolling_force_kN=[7000,7600]"
+    )
+    stand = dataset_request_of(cfg).stand
+    assert stand.rate_limits == (500.0, 20.0, 60.0, 0.1)
+    assert stand.bounds["rolling_force_kN"] == (7000.0, 7600.0)
+    untouched = dataset_request_of(compose_config()).stand
+    assert untouched == paper()
+
+
+def test_a_stand_the_pipeline_cannot_follow_yet_is_refused_by_name():
+    cfg = compose_config("+stand.disturbances.strip_width_mm={unit: mm, low: 800, high: 2000}")
+    with pytest.raises(ConfigError, match=r"stand.disturbances: .*strip_width_mm"):
+        dataset_request_of(cfg)
+
+
+def test_action_scaling_roundtrip():
+    low, high = paper().action_bounds()
+    a = torch.stack([low, high, (low + high) / 2])
+    s = schema.scale_action(a, low, high)
+    assert torch.allclose(s[:, 0], torch.tensor([-1.0, 1.0, 0.0]))
+    assert torch.allclose(schema.unscale_action(s, low, high), a)
