@@ -167,9 +167,10 @@ def _examples(command: str, needle: str = "") -> list:
 
 @pytest.fixture(scope="module")
 def mill_log(tmp_path_factory):
-    """A generated historian log in the two forms the pages show: ``mill_log.parquet`` with
-    the schema's column names, and ``export/`` as a plant's CSV export (';' separated, ','
-    decimals, its own column names, the force in MN and the tilt in µm), two files."""
+    """A generated historian log in the three forms the pages show: ``mill_log.parquet``
+    with the stand's column names, ``export/`` as a plant's CSV export (';' separated, ','
+    decimals, its own column names, the force in MN and the tilt in µm), two files, and
+    ``shapemeter_long.csv``, one row per zone and sample under the shapemeter's labels."""
     from flatness.plant.simulate import simulate_log
 
     d = tmp_path_factory.mktemp("mill")
@@ -184,6 +185,14 @@ def mill_log(tmp_path_factory):
     for name, part in (("a.csv", coils[:6]), ("b.csv", coils[6:])):
         rows = export[export["COIL_NO"].isin(part)]
         rows.to_csv(d / "export" / name, sep=";", decimal=",", index=False)
+    tags = ("DS_EDGE", "DS_QUARTER", "OS_QUARTER", "OS_EDGE")
+    labels = dict(zip(PAPER.flatness_names, tags, strict=True))
+    rest = [c for c in log.columns if c not in labels]
+    long = log.melt(id_vars=rest, value_vars=list(labels), var_name="ZONE", value_name="FLAT_I")
+    long["ZONE"] = long["ZONE"].map(labels)
+    long.sort_values(["coil_id", "step"], kind="stable").to_csv(
+        d / "shapemeter_long.csv", index=False
+    )
     plain = _run("flatness.cli.data", ["data=historian", "data.path=mill_log.parquet"], d)
     assert plain.returncode == 0, plain.stderr[-2000:]
     return d, len(log), _signal_table(plain.stdout)

@@ -121,6 +121,51 @@ def test_the_report_names_the_columns_not_read_and_not_used(tmp_path):
     assert "step" in report["columns"]["not_read"] and "step" not in report["columns"]["read"]
 
 
+def _long(log: pd.DataFrame, labels: dict[str, str]) -> pd.DataFrame:
+    """The log in the long layout: a row per zone and sample, the zone's label in ``zone``,
+    its flatness in ``value``, every other column repeated on the sample's rows."""
+    rest = [c for c in log.columns if c not in PAPER.flatness_names]
+    long = log.melt(id_vars=rest, value_vars=list(labels), var_name="zone", value_name="value")
+    long["zone"] = long["zone"].map(labels)
+    long["order"] = long["zone"].map({v: i for i, v in enumerate(labels.values())})
+    long = long.sort_values(["coil_id", "step", "order"], kind="stable").drop(columns="order")
+    return long.reset_index(drop=True)
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_a_long_export_gives_the_same_dataset_as_the_wide_one(tmp_path, suffix):
+    """One log, one dataset, whatever the layout: the simulator's log written as one row per
+    zone and sample (zones by their own labels, read in chunks that cut samples apart) gives
+    the transitions, split and normalisation of the wide file; a label that is no zone, a
+    zone twice in a sample, a sample without a zone are each named."""
+    wide_log = simulate_log(num_coils=5, coil_length=120, seed=3)
+    wide = write(wide_log, tmp_path / f"wide{suffix}")
+    labels = {"flatness_1": "DS", "flatness_2": "DQ", "flatness_3": "OQ", "flatness_4": "OS"}
+    long = write(_long(wide_log, labels), tmp_path / f"long{suffix}")
+    maps = [f"data.columns.{z}={label}" for z, label in labels.items()]
+    layout = ["data.layout=long", "data.value_column=value", "data.chunk_rows=1001", *maps]
+    a_path, meta_a, _ = report_of(tmp_path, wide, "mdp=history", "mdp.history=4")
+    b_path, meta_b, _ = report_of(tmp_path, long, "mdp=history", "mdp.history=4", *layout)
+    a, _ = load_dataset(a_path)
+    b, _ = load_dataset(b_path)
+    assert (a == b).all()
+    for key in ("split", "normalisation", "content_hash", "coil_ids", "mdp", "stand"):
+        assert meta_a[key] == meta_b[key], key
+    assert meta_b["validation"]["rows_read"] == len(wide_log)  # samples, not file rows
+    fails = tmp_path / "fails"  # no dataset of these may be written
+    fails.mkdir()
+    bad = _long(wide_log, labels)
+    bad.loc[5, "zone"] = "XX"
+    msg = assert_fails(fails, write(bad, tmp_path / f"bad{suffix}"), "zone 'XX'", *layout)
+    assert "row 5" in msg and "data.columns.<zone>=<label>" in msg
+    twice = _long(wide_log, labels)
+    twice.loc[6, "zone"] = "DS"  # row 6 is sample 1's third zone (OQ)
+    twice = write(twice, tmp_path / f"twice{suffix}")
+    assert_fails(fails, twice, r"row 6: zone 'DS' twice", *layout)
+    lacking = write(_long(wide_log, labels).drop(index=[9]), tmp_path / f"lacking{suffix}")
+    assert_fails(fails, lacking, r"missing, NaN or Inf.*column (DQ|flatness_2)", *layout)
+
+
 def test_a_log_is_read_against_the_stand_s_signals(tmp_path, log):
     """The columns are the stand's: a log without one of its signals is refused naming the
     signal and the key to map it with; a mapping or a unit of a signal the stand does not have

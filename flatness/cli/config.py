@@ -92,6 +92,9 @@ class HistorianDataConfig:
     format: str = "auto"
     columns: dict[str, str | None] = field(default_factory=lambda: dict(_SPEC.columns))
     units: dict[str, float] = field(default_factory=lambda: dict(_SPEC.units))
+    layout: str = _SPEC.layout  # wide: a column per zone; long: a row per zone and sample
+    zone_column: str = _SPEC.zone_column  # long: each row's zone
+    value_column: str = _SPEC.value_column  # long: its flatness
     csv_sep: str = _SPEC.csv_sep
     csv_decimal: str = _SPEC.csv_decimal
     csv_encoding: str = _SPEC.csv_encoding

@@ -49,7 +49,18 @@ from flatness.stand import Stand, paper
 
 CACHE_VERSION = 5  # bump when the simulator or the builder changes what a config produces
 SUMMARY_SAMPLE = 2_000_000  # rows for the percentiles of the summary (min / max are exact)
-SPEC_KEYS = ("columns", "units", "format", "csv_sep", "csv_decimal", "csv_encoding", "chunk_rows")
+SPEC_KEYS = (
+    "columns",
+    "units",
+    "layout",
+    "zone_column",
+    "value_column",
+    "format",
+    "csv_sep",
+    "csv_decimal",
+    "csv_encoding",
+    "chunk_rows",
+)
 
 
 def _history_line(mdp: dict[str, Any], stand: Stand) -> str:

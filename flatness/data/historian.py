@@ -30,6 +30,7 @@ from flatness.stand import Stand, paper
 PARQUET_SUFFIXES = (".parquet", ".pq")
 CSV_SUFFIXES = (".csv", ".txt", ".csv.gz")
 FORMATS = ("auto", "csv", "parquet")
+LAYOUTS = ("wide", "long")
 TIME = "time_s"
 
 
@@ -64,17 +65,29 @@ class HistorianSpec(Params):
     factor that turns the file's value into the stand's unit (``time_s``: seconds per file
     unit; a datetime column needs none; 1 where not named). Actual positions use their
     actuator's factor.
+
+    ``layout``: ``wide``, one column per flatness zone, or ``long``, one row per zone and
+    sample: ``zone_column`` names each row's zone (the zone's name, or what
+    ``columns.<zone>`` maps it to, e.g. ``data.columns.flatness_1=DS_EDGE``), ``value_column``
+    holds its flatness, and the other columns repeat the sample's values (read from its
+    first row). A sample is the consecutive rows of one coil and time.
     """
 
     columns: dict[str, str | None] = field(default_factory=dict)
     units: dict[str, float] = field(default_factory=dict)
+    layout: str = "wide"
+    zone_column: str = "zone"
+    value_column: str = "flatness"
     format: str = "auto"
     csv_sep: str = ","
     csv_decimal: str = "."
     csv_encoding: str = "utf-8"
     chunk_rows: int = 250_000
+    zones: tuple[str, ...] = ()  # the stand's flatness zones (for_stand), not a config key
 
     def check_values(self, key: str) -> None:
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"{key}.layout must be one of {LAYOUTS}, got {self.layout!r}")
         if not isinstance(self.columns, dict) or not isinstance(self.units, dict):
             raise ConfigError(f"{key}.columns and {key}.units must map signal names")
         for name, factor in self.units.items():
@@ -114,11 +127,26 @@ class HistorianSpec(Params):
                     f"{key}.units.{name}: not a signal of stand {stand.name!r} with a unit; "
                     f"use one of {', '.join(with_unit)}"
                 )
-        return dataclasses.replace(self, columns=columns)
+        return dataclasses.replace(self, columns=columns, zones=stand.flatness_names)
 
     def file_columns(self) -> dict[str, str]:
-        """Signal name -> file column for every mapped signal."""
+        """Signal name -> file column for every mapped signal (in the long layout a zone's
+        "column" is its label in ``zone_column``)."""
         return {k: v for k, v in self.columns.items() if v}
+
+    def zone_labels(self) -> dict[str, str]:
+        """The long layout's zone labels: ``{label in zone_column: zone name}``."""
+        return {str(self.columns.get(z) or z): z for z in self.zones}
+
+    def header_columns(self) -> dict[str, str]:
+        """The config key (after ``data.``) and the file column of every column the file
+        must have: the mapped signals' (``columns.<signal>``), and in the long layout the
+        zone and value columns in place of the zones'."""
+        cols = {f"columns.{k}": v for k, v in self.file_columns().items()}
+        if self.layout == "long":
+            cols = {k: v for k, v in cols.items() if k[len("columns.") :] not in self.zones}
+            cols.update(zone_column=self.zone_column, value_column=self.value_column)
+        return cols
 
     def resolve(self, present: list[str], wanted: tuple[str, ...] | None = None) -> HistorianSpec:
         """This spec for a file whose header is ``present``: an optional signal under its
@@ -198,7 +226,7 @@ def _csv_header(path: Path, spec: HistorianSpec) -> pd.Index:
 def check_header(path: Path, present: list[str], spec: HistorianSpec) -> None:
     """Raise :class:`DataError` naming the config keys whose columns ``present`` lacks."""
     is_csv = file_format(path, spec.format) != "parquet"
-    missing = {k: v for k, v in spec.file_columns().items() if v not in present}
+    missing = {k: v for k, v in spec.header_columns().items() if v not in present}
     if not missing:
         return
     hint = ""
@@ -210,7 +238,7 @@ def check_header(path: Path, present: list[str], spec: HistorianSpec) -> None:
                     f' (on the command line: "data.csv_sep={sep!r}").'
                 )
                 break
-    lines = ", ".join(f"data.columns.{k} (looked for {v!r})" for k, v in missing.items())
+    lines = ", ".join(f"data.{k} (looked for {v!r})" for k, v in missing.items())
     shown = ", ".join(repr(c) for c in present[:20])
     raise DataError(
         f"{path}: missing column(s) for {lines}. The file has {shown}"
@@ -226,7 +254,7 @@ def _read_parquet(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
     except (pa.ArrowException, OSError) as err:
         raise DataError(f"{path}: cannot read as Parquet ({err}); is the file complete?") from None
     check_header(path, names, spec)
-    wanted = list(dict.fromkeys(spec.file_columns().values()))
+    wanted = list(dict.fromkeys(spec.header_columns().values()))
     try:
         for batch in pf.iter_batches(batch_size=spec.chunk_rows, columns=wanted):
             yield _batch_frame(batch)
@@ -248,7 +276,7 @@ def _batch_frame(batch: pa.RecordBatch) -> pd.DataFrame:
 def _read_csv(path: Path, spec: HistorianSpec) -> Iterator[pd.DataFrame]:
     opts = {"sep": spec.csv_sep, "decimal": spec.csv_decimal, "encoding": spec.csv_encoding}
     check_header(path, [str(c) for c in _csv_header(path, spec)], spec)
-    wanted = list(dict.fromkeys(spec.file_columns().values()))
+    wanted = list(dict.fromkeys(spec.header_columns().values()))
     try:
         yield from pd.read_csv(path, usecols=wanted, chunksize=spec.chunk_rows, **opts)
     except (UnicodeDecodeError, pd.errors.ParserError, ValueError) as err:
@@ -342,7 +370,10 @@ def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
         reader = _read_csv if is_csv else _read_parquet
         decimal = spec.csv_decimal if is_csv else "."
         row0 = 0
-        for frame in reader(path, spec):
+        frames = _numbered(reader(path, spec))
+        if spec.layout == "long":
+            frames = _widened(frames, spec, path)
+        for frame, rows in frames:
             n = len(frame)
             numeric, bad_text, text = {}, {}, {}
             is_datetime = False
@@ -366,7 +397,7 @@ def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
                 bad_text=bad_text,
                 text=text,
                 file=np.full(n, index, dtype=np.int32),
-                row=np.arange(row0, row0 + n, dtype=np.int64),
+                row=rows,
                 time_raw=frame[cols[TIME]].to_numpy(),
                 time_is_datetime=is_datetime,
                 decimal=decimal if is_csv else None,
@@ -374,3 +405,72 @@ def iter_chunks(files: list[Path], spec: HistorianSpec) -> Iterator[RawChunk]:
             row0 += n
         if row0 == 0:
             raise DataError(f"{path}: the file has a header but no rows")
+
+
+def _numbered(frames: Iterator[pd.DataFrame]) -> Iterator[tuple[pd.DataFrame, np.ndarray]]:
+    """Each frame with the file rows (0-based, after the header) its rows came from."""
+    row0 = 0
+    for frame in frames:
+        yield frame, np.arange(row0, row0 + len(frame), dtype=np.int64)
+        row0 += len(frame)
+
+
+def _widened(
+    frames: Iterator[tuple[pd.DataFrame, np.ndarray]], spec: HistorianSpec, path: Path
+) -> Iterator[tuple[pd.DataFrame, np.ndarray]]:
+    """A long layout's frames as wide ones: one row per sample (the consecutive rows of one
+    coil and time), a column per zone label holding its flatness, the other columns from the
+    sample's first row, whose file row it keeps. A sample cut by a chunk's end waits for the
+    next chunk. A label that is no zone, or a zone twice in one sample, raises
+    :class:`DataError` naming the file and the row."""
+    labels = spec.zone_labels()
+    coil, time = spec.columns["coil_id"], spec.columns[TIME]
+    carry: tuple[pd.DataFrame, np.ndarray] | None = None
+    for frame, rows in frames:
+        if carry is not None:
+            frame = pd.concat([carry[0], frame], ignore_index=True)
+            rows = np.concatenate([carry[1], rows])
+        frame = frame.reset_index(drop=True)
+        new = np.ones(len(frame), dtype=bool)
+        same_coil = frame[coil].to_numpy()[1:] == frame[coil].to_numpy()[:-1]
+        new[1:] = ~(same_coil & (frame[time].to_numpy()[1:] == frame[time].to_numpy()[:-1]))
+        starts = np.flatnonzero(new)
+        last = starts[-1] if len(starts) else len(frame)
+        carry = (frame.iloc[last:], rows[last:])
+        if last:
+            yield _pivot(frame.iloc[:last], rows[:last], new[:last], labels, spec, path)
+    if carry is not None and len(carry[0]):
+        new = np.zeros(len(carry[0]), dtype=bool)
+        new[0] = True
+        yield _pivot(carry[0], carry[1], new, labels, spec, path)
+
+
+def _pivot(frame, rows, new, labels, spec, path) -> tuple[pd.DataFrame, np.ndarray]:
+    """One frame of whole samples (``new``: a sample's first row) in the wide layout."""
+    gid = np.cumsum(new) - 1
+    first = np.flatnonzero(new)
+    label = frame[spec.zone_column].astype(str).to_numpy()
+    unknown = ~np.isin(label, list(labels))
+    if unknown.any():
+        i = int(np.flatnonzero(unknown)[0])
+        raise DataError(
+            f"{path} row {rows[i]}: zone {label[i]!r} in column {spec.zone_column!r} is no zone "
+            f"of the stand ({', '.join(labels.values())}); map a zone to its label with "
+            f"data.columns.<zone>=<label>"
+        )
+    wide = frame.iloc[first].drop(columns=[spec.zone_column, spec.value_column])
+    wide = wide.reset_index(drop=True)
+    value = frame[spec.value_column].to_numpy()
+    for text in labels:
+        at = np.flatnonzero(label == text)
+        counts = np.bincount(gid[at], minlength=len(first))
+        if len(at) and counts.max() > 1:
+            twice = at[gid[at] == int(counts.argmax())][1]
+            raise DataError(
+                f"{path} row {rows[twice]}: zone {text!r} twice in one sample (coil and time); "
+                "each sample holds each zone once"
+            )
+        col = np.full(len(first), np.nan, dtype=value.dtype if value.dtype == object else float)
+        col[gid[at]] = value[at]
+        wide[text] = col  # a zone the sample lacks: NaN, a finding of validation
+    return wide, rows[first]

@@ -275,7 +275,7 @@ def resolve_columns(
     return resolved, {
         "file": name or str(files[0]),
         "read": read,
-        "not_read": [c for c in present if c not in has.values()],
+        "not_read": [c for c in present if c not in everything.header_columns().values()],
         "not_used": unused,
         "not_used_by": mdp,
     }

@@ -24,6 +24,12 @@ format: auto          # auto (by the file name) | csv | parquet
 columns: {}
 # data.units.<signal>=<factor>: what turns the file's value into the stand's unit (1: not named)
 units: {}
+# wide: a column per flatness zone; long: a row per zone and sample, the zone's label in
+# zone_column (its name, or data.columns.<zone>=<label>), its flatness in value_column, the
+# other columns repeated on each of the sample's rows (a sample: one coil and time)
+layout: wide
+zone_column: zone
+value_column: flatness
 csv_sep: ","          # e.g. "data.csv_sep=';'"
 csv_decimal: "."      # "data.csv_decimal=','" for a decimal comma
 csv_encoding: utf-8   # e.g. cp1252 for a Windows export

@@ -180,8 +180,8 @@ def column_lines(columns: Mapping[str, Any]) -> list[str]:
     ]
     if columns["not_read"]:
         out.append(
-            f"  the file's columns not read: {', '.join(columns['not_read'])} (no schema signal "
-            "is mapped to them; map one with data.columns.<signal>=<column>)"
+            f"  the file's columns not read: {', '.join(columns['not_read'])} (no signal of "
+            "the stand is mapped to them; map one with data.columns.<signal>=<column>)"
         )
     if columns["not_used"]:
         out.append(
