@@ -34,6 +34,7 @@ class Signal:
     low: float
     high: float
     description: str
+    label: str = ""  # a short name for figures' axes; "" : the name
 
     @property
     def span(self) -> float:

@@ -66,9 +66,9 @@ class Actuator(Signal):
 
 
 _FIELDS = {
-    "zones": ("position", "unit", "low", "high", "description"),
-    "actuators": ("unit", "low", "high", "rate_limit", "reference", "description"),
-    "disturbances": ("unit", "low", "high", "description"),
+    "zones": ("position", "unit", "low", "high", "description", "label"),
+    "actuators": ("unit", "low", "high", "rate_limit", "reference", "description", "label"),
+    "disturbances": ("unit", "low", "high", "description", "label"),
 }
 _REQUIRED = {
     "zones": ("position", "unit", "low", "high"),
@@ -94,7 +94,7 @@ def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
     if missing:
         raise ConfigError(f"{where}.{missing[0]} is required")
     values = {
-        f: (str(v) if f in ("unit", "description") else _number(v, f"{where}.{f}"))
+        f: (str(v) if f in ("unit", "description", "label") else _number(v, f"{where}.{f}"))
         for f, v in entry.items()
         if v is not None
     }

@@ -29,6 +29,7 @@ def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
             "low": s.low,
             "high": s.high,
             "description": s.description,
+            "label": s.label or s.name,
         }
         for kind, signals in (("flatness", stand.zones), ("action", stand.actuators))
         for s in signals

@@ -42,14 +42,6 @@ PALETTE = (
 )
 
 
-SHORT = {
-    "rolling_force_kN": "rolling force",
-    "wr_bending_kN": "WR bending",
-    "ir_bending_kN": "IR bending",
-    "roll_tilt_mm": "tilting",
-}
-
-
 WHERE = {"pnn": "in the PNN model", "plant": "on the true plant"}
 
 

@@ -18,7 +18,6 @@ from flatness.report.style import (
     MODEL_WORDS,
     PALETTE,
     PI_COLOR,
-    SHORT,
     STYLE,
     panel_title,
     pi_label,
@@ -134,7 +133,7 @@ def _plot_setpoints(axes, t, actions, signals, style) -> None:
         lo, hi = min(both.min(), sig["low"]), max(both.max(), sig["high"])
         ax.set_ylim(lo - 0.06 * (hi - lo), hi + 0.06 * (hi - lo))
         ax.set_title(f"{panel_title(sig)}, setpoint")
-        ax.set_ylabel(f"{SHORT.get(sig['name'], sig['name'])} [{sig['unit']}]")
+        ax.set_ylabel(f"{sig.get('label') or sig['name']} [{sig['unit']}]")
 
 
 def _shared_legend(fig: Figure, axes) -> None:
