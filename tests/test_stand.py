@@ -3,6 +3,7 @@ guards on a description a user writes, and its round trip through a dataset's me
 
 import copy
 
+import pandas as pd
 import pytest
 import torch
 
@@ -111,3 +112,28 @@ def test_action_scaling_roundtrip():
     s = schema.scale_action(a, low, high)
     assert torch.allclose(s[:, 0], torch.tensor([-1.0, 1.0, 0.0]))
     assert torch.allclose(schema.unscale_action(s, low, high), a)
+
+
+def test_the_stand_s_values_reach_the_simulated_log_and_the_dataset(tmp_path):
+    """What the stand says the simulator obeys, and the dataset records: an actuator's rate
+    limit bounds its logged moves, a narrowed range its logged setpoints, and the meta's
+    description is the one given (read back as it was written)."""
+    from flatness.cli.compose import build_and_load
+
+    cfg = compose_config(
+        "data.num_coils=4",
+        "data.coil_length=150",
+        "stand.actuators.wr_bending_kN.rate_limit=5",
+        "bounds.ir_bending_kN=[100,150]",
+        cache_dir=tmp_path,
+    )
+    path, td, meta = build_and_load(cfg)
+    stand = Stand.from_meta(meta)
+    assert stand == dataset_request_of(cfg).stand
+    assert stand.rate_limits[1] == 5.0 and stand.bounds["ir_bending_kN"] == (100.0, 150.0)
+    log = pd.read_parquet(path / "log.parquet")
+    moves = log.groupby("coil_id")["wr_bending_kN_actual"].diff().abs().dropna()
+    assert moves.max() <= 5.0 * 0.2 + 1e-3  # the plant's rate limit, per 0.2 s sample
+    assert moves.max() > 0.5  # and it does move, up to the limit
+    ir = log["ir_bending_kN"]
+    assert ir.min() >= 100.0 and ir.max() <= 150.0
