@@ -24,6 +24,7 @@ from flatness.cli.compose import build_and_load, compose_config
 from flatness.data.replay import split_view
 from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
 from flatness.plant.mill import MillParams, legendre_basis
+from flatness.stand import paper
 
 LINEAR = [
     "data.mill.hardness_sd=0.0",
@@ -45,7 +46,7 @@ def main() -> None:
     ap.add_argument("--dither", type=float, nargs="+", default=[0.01, 0.03])
     args = ap.parse_args()
     mill = MillParams()
-    sensors = legendre_basis(torch.tensor(mill.sensor_positions)).double()
+    sensors = legendre_basis(torch.tensor(paper().positions)).double()
     eff = np.stack([mill.eff_force, mill.eff_wr, mill.eff_ir, mill.eff_tilt], -1)
     true = sensors @ torch.tensor(eff).double()  # [sensors, actuators]
     main_sensor, cols = true.abs().argmax(0), torch.arange(4)

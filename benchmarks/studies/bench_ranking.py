@@ -87,6 +87,7 @@ def main() -> None:
     )
     from flatness.models.dynamics import evaluation_model, read_model_config
     from flatness.objectives.fqe import fqe_scores
+    from flatness.stand import Stand
 
     t_start = time.perf_counter()
     overrides = ["mdp=history", *args.overrides]
@@ -95,14 +96,14 @@ def main() -> None:
     config, request = settings.config, settings.dataset
     path, td, meta = build_and_load(cfg)
     dt = meta["sample_period_s"]
-    bounds = {e["name"]: (e["low"], e["high"]) for e in meta["schema"]["actions"]}
+    stand = Stand.from_meta(meta)
     pi_params, mill = request.controller, request.mill
     ep = EvalParams.from_dict({**config["eval"], "final_episodes": args.episodes}, "eval")
     start, horizon, seed = ep.steady_start, ep.steady_horizon, ep.seed
 
-    zoo = default_zoo(pi_params, mill, dt, bounds, seed)
+    zoo = default_zoo(pi_params, mill, dt, stand, seed)
     if args.zoo:
-        zoo.update(load_user_zoo(args.zoo, dt, bounds))
+        zoo.update(load_user_zoo(args.zoo, dt, stand))
     zoo.update(learned(overrides, td, meta, args.steps, args.seed))
     print(f"zoo: {len(zoo)} controllers", flush=True)
 
@@ -115,6 +116,7 @@ def main() -> None:
             mill,
             coil_length=start + horizon,
             mdp="history",
+            stand=stand,
             seed=s,
             target=meta["mdp"].get("target"),
             history=history,
@@ -129,7 +131,7 @@ def main() -> None:
             start,
             horizon,
             seed,
-            warmup=lambda env: factory_pi(env, seed, pi_params, dt, bounds),
+            warmup=lambda env: factory_pi(env, seed, pi_params, dt, stand),
         )
     }
     print(f"plant: {time.perf_counter() - t0:.0f} s", flush=True)
