@@ -12,7 +12,7 @@ from flatness.controllers.oracle import OneStepMPC
 from flatness.controllers.pi import PIController, PIParams
 from flatness.envs import MillEnv
 from flatness.plant import MillParams, MillPlant
-from flatness.plant.mill import INFLUENCE_SIGNS
+from flatness.plant.mill import INFLUENCE_SIGNS, legendre_basis
 from flatness.plant.simulate import roll_coils, simulate_log
 from flatness.schema import ConfigError
 from flatness.stand import Stand, paper
@@ -313,8 +313,9 @@ def test_bad_mill_params_name_the_key(values, message):
 
 
 def test_the_simulator_is_a_twin_only_of_a_stand_it_can_be():
-    """The plant reads four zones that tell its four shape components apart and has the
-    four actuators by name; another stand is refused naming the key, before any rolling."""
+    """The plant reads at least four zones that tell its four shape components apart and
+    has the four actuators by name; another stand is refused naming the key, before any
+    rolling."""
     d = PAPER.to_dict()
     d["zones"]["flatness_2"]["position"] = d["zones"]["flatness_1"]["position"]
     with pytest.raises(ConfigError, match=r"stand.zones: the positions .* cannot tell"):
@@ -323,6 +324,10 @@ def test_the_simulator_is_a_twin_only_of_a_stand_it_can_be():
     d["actuators"].pop("ir_bending_kN")
     with pytest.raises(ConfigError, match=r"stand: the simulator models the actuators"):
         PIController(stand=Stand.from_dict(d))
+    with pytest.raises(ConfigError, match=r"stand.zones: the simulator reads at least four"):
+        MillPlant(stand=_wider([-0.9, 0.0, 0.9]))
+    with pytest.raises(ConfigError, match=r"stand.zones: the positions .* cannot tell"):
+        MillPlant(stand=_wider([-0.9, -0.9, 0.3, 0.3, 0.9, 0.9]))  # three places, six zones
 
 
 @pytest.mark.parametrize(
@@ -552,3 +557,41 @@ def test_a_commissioned_pi_rolls_its_mill_flatter_than_the_factory_pi(seed):
         steady = log[log["step"] >= 50]
         mean[part] = steady[list(PAPER.flatness_names)].abs().mean().to_numpy()
     assert (mean["commissioned"] < mean["factory"]).all(), mean
+
+
+def _wider(positions) -> Stand:
+    """The paper's stand with its zones at ``positions`` (the same ranges and target)."""
+    d = PAPER.to_dict()
+    zone = dict(d["zones"]["flatness_1"], low=-25.0, high=25.0)
+    d["zones"] = {f"zone_{i}": dict(zone, position=x) for i, x in enumerate(positions)}
+    d["target"] = [0.0] * len(positions)
+    return Stand.from_dict(d)
+
+
+def test_a_wider_shapemeter_s_twin_reads_the_same_strip():
+    """The twin of a stand with more zones rolls the same strip as the four-zone one: under
+    the same setpoints and seed its first four shape components are the four-zone twin's,
+    and without noise or finer components it reads at the paper's positions what the paper's
+    twin reads; the components beyond the quartic, drawn, are what the other zones add."""
+    positions = [-0.9, -0.75, -0.6, -0.2, 0.2, 0.6, 0.75, 0.9]
+    at_paper = [positions.index(x) for x in PAPER.positions]
+    wide = _wider(positions)
+    quiet = MillParams(sensor_noise_sd=0.0, higher_order_sd=0.0, higher_order_drift_sd=0.0)
+    four, eight = MillPlant(quiet, 3, PAPER, seed=5), MillPlant(quiet, 3, wide, seed=5)
+    assert four.order == 4 and eight.order == 8
+    low, high = PAPER.action_bounds()
+    g = torch.Generator().manual_seed(2)
+    y4, y8 = four.reset(), eight.reset()
+    for _ in range(40):
+        sp = low + (high - low) * torch.rand(3, 4, generator=g)
+        y4, y8 = four.step(sp), eight.step(sp)
+        assert torch.allclose(eight.profile_buffer[..., :4], four.profile_buffer, atol=1e-5)
+        assert torch.allclose(y8[:, at_paper], y4, atol=1e-4)
+    finer = MillPlant(MillParams(sensor_noise_sd=0.0), 3, wide, seed=5)
+    finer.reset()
+    for _ in range(5):
+        y = finer.step(low + (high - low) * torch.rand(3, 4, generator=g))
+    c = finer.profile_buffer[-1]  # what the shapemeter sees now
+    assert c[:, 4:].abs().min() > 0  # the finer components are there
+    assert torch.allclose(y, c @ finer.sensor_matrix.T, atol=1e-4)
+    assert torch.allclose(finer.sensor_matrix[:, :4], legendre_basis(torch.tensor(positions)))

@@ -6,6 +6,7 @@ import copy
 import pandas as pd
 import pytest
 import torch
+import yaml
 
 from flatness import schema
 from flatness.cli.compose import compose_config
@@ -137,3 +138,40 @@ def test_the_stand_s_values_reach_the_simulated_log_and_the_dataset(tmp_path):
     assert moves.max() > 0.5  # and it does move, up to the limit
     ir = log["ir_bending_kN"]
     assert ir.min() >= 100.0 and ir.max() <= 150.0
+
+
+def test_a_user_s_own_wider_stand_runs_end_to_end(tmp_path):
+    """A stand described in the user's own config dir (eight zones across the width, the
+    paper's actuators) through ``flatness-train experiment=recommended`` as a user runs it:
+    every per-zone figure has its eight zones, the report draws the flatness as a map, and the
+    exported controller reads the eight zones by name and unit."""
+    import json
+
+    from helpers import cli
+
+    from flatness.export import export
+
+    d = copy.deepcopy(paper().to_dict())
+    positions = [-0.9, -0.7, -0.45, -0.15, 0.15, 0.45, 0.7, 0.9]
+    zone = dict(d["zones"]["flatness_1"], low=-25.0, high=25.0)
+    d["name"] = "wide8"
+    d["zones"] = {f"zone_{i + 1}": dict(zone, position=x) for i, x in enumerate(positions)}
+    d["target"] = [0.0] * 8
+    (tmp_path / "conf" / "stand").mkdir(parents=True)
+    (tmp_path / "conf" / "stand" / "wide8.yaml").write_text(yaml.safe_dump(d, sort_keys=False))
+    args = ["--config-dir", str(tmp_path / "conf"), "experiment=recommended", "stand=wide8"]
+    args += ["data.num_coils=12", "data.coil_length=160", "eval.final_episodes=4"]
+    args += ["eval.steady_horizon=80", "hydra.run.dir=run", f"paths.cache_dir={tmp_path}/c"]
+    done = cli(*args, cwd=tmp_path, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    steady = summary["final"]["plant"]["steady"]
+    assert len(steady["policy"]["mean_abs"]) == len(steady["mean_abs_change_pct"]) == 8
+    assert (tmp_path / "run" / "report" / "traces.png").is_file()
+    onnx = export(tmp_path / "run" / "policy.pt")
+    side = json.loads(onnx.with_name(onnx.name + ".json").read_text())
+    obs = side["inputs"]["observation"]
+    zones = {n.split("[")[0]: u for n, u in zip(obs["signals"], obs["units"], strict=True)}
+    zones = {n: u for n, u in zones.items() if n.startswith("zone_")}
+    assert zones == dict.fromkeys(d["zones"], "I")
+    assert side["outputs"]["action"]["signals"] == list(paper().action_names)

@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness.controllers.pi import PIParams
-from flatness.plant.mill import COMPONENT_NAMES, legendre_basis
+from flatness.plant.mill import COMPONENT_NAMES, shape_inverse
 from flatness.stand import Stand
 
 # the actuator another loop owns (gauge control): the simple controller holds it
@@ -25,7 +25,7 @@ def pi_loop_law(pi: PIParams, stand: Stand) -> torch.Tensor:
     """``[actuators, sensors]``: each looped actuator cancels its shape component
     (``c = S^-1 y``, the stand's sensor model) by the setup model's efficiency, as the
     factory PI's loops pair them."""
-    s_inv = torch.linalg.inv(legendre_basis(torch.tensor(stand.positions)))
+    s_inv = shape_inverse(stand.positions)
     eff = pi.nominal_efficiency()
     k = torch.zeros(stand.n_actions, stand.n_flatness)  # actuators x sensors
     for act, comp in pi.loops.items():

@@ -7,7 +7,8 @@ How it works, per sample:
 
 1. **Decomposition.** The four measured flatness values are split into the four shape
    components (tilt, quadratic, cubic, quartic) with the *nominal* sensor model
-   ``c_hat = S^-1 y`` (same Legendre basis as the plant, see :mod:`flatness.plant.mill`).
+   ``c_hat = S^-1 y`` (same Legendre basis as the plant, see :mod:`flatness.plant.mill`;
+   the least-squares fit ``S^+ y`` where the stand has more zones than four).
 2. **Error.** ``e = c_hat - S^-1 target``, ``target`` being the flatness target at the
    four sensors (``mdp.target``: the one target of the reward, the observation and this
    controller; default the stand's ``target``, zero on the paper's stand, its goal;
@@ -70,7 +71,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness.params import Params
-from flatness.plant.mill import ACTUATOR_NAMES, COMPONENT_NAMES, check_twin, legendre_basis
+from flatness.plant.mill import ACTUATOR_NAMES, COMPONENT_NAMES, check_twin, shape_inverse
 from flatness.stand import Stand, paper
 
 
@@ -207,7 +208,7 @@ class PIController(TensorDictModuleBase):
         self.low, self.high = stand.action_bounds()
         self.span = self.high - self.low
         f32 = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
-        self.sensor_inverse = torch.linalg.inv(legendre_basis(f32(stand.positions)))
+        self.sensor_inverse = shape_inverse(stand.positions)  # [4 components, zones]
         # the target curve in shape components, by the PI's own (nominal) sensor model
         self.target_flatness = f32(list(stand.target if target is None else target))
         self.target = self.sensor_inverse @ self.target_flatness
@@ -304,7 +305,7 @@ class PIController(TensorDictModuleBase):
         self._bumpless = True
 
     def control(self, flatness: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
-        """One PI sample: measured flatness ``[B, 4]`` -> actuator setpoints ``[B, 4]``."""
+        """One PI sample: measured flatness ``[B, zones]`` -> actuator setpoints ``[B, 4]``."""
         is_init = self._coil_starts(flatness, is_init)
         e_force, op_start, op_act, op_offset, op_len, e_dither = self._draws()
         if is_init.any():
@@ -330,7 +331,7 @@ class PIController(TensorDictModuleBase):
         """Check the input's shape; the rows where a coil starts (all of them on the first
         sample when the input has no ``is_init``)."""
         b = self.batch_size
-        if flatness.shape != (b, 4):
+        if flatness.shape != (b, self.stand.n_flatness):
             raise ValueError(
                 f"PIController was built for batch_size={b}; got flatness of shape "
                 f"{tuple(flatness.shape)}"

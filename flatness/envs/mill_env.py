@@ -117,4 +117,4 @@ class MillEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        self.plant.generator.manual_seed(0 if seed is None else int(seed))
+        self.plant.reseed(seed)

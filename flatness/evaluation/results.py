@@ -30,6 +30,7 @@ def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
             "high": s.high,
             "description": s.description,
             "label": s.label or s.name,
+            **({"position": s.position} if kind == "flatness" else {}),
         }
         for kind, signals in (("flatness", stand.zones), ("action", stand.actuators))
         for s in signals

@@ -116,13 +116,14 @@ ACTUATOR_NAMES = tuple(INFLUENCE_SIGNS)
 def check_twin(stand: Stand, key: str = "stand") -> Stand:
     """``stand`` if the simulator can be its twin, else a :class:`ConfigError` naming the key.
 
-    The simulator has four shape components and the four actuators of
-    :data:`ACTUATOR_NAMES`; a stand's zones must tell the components apart.
+    The simulator has the four actuators of :data:`ACTUATOR_NAMES` and the four shape
+    components they reach (more where the stand has more zones, :func:`shape_order`); a
+    stand's zones must tell those four apart.
     """
     if stand.action_names != ACTUATOR_NAMES or stand.disturbances:
         raise ConfigError(
-            f"{key}: the simulator models the actuators {', '.join(ACTUATOR_NAMES)}, all "
-            f"moved by the flatness controller; stand {stand.name!r} has "
+            f"{key}: the simulator models the actuators {', '.join(ACTUATOR_NAMES)}, in this "
+            f"order, all moved by the flatness controller; stand {stand.name!r} has "
             f"{', '.join(stand.action_names)}"
             + (
                 f" and the measured disturbances {', '.join(stand.disturbance_names)}"
@@ -130,13 +131,13 @@ def check_twin(stand: Stand, key: str = "stand") -> Stand:
                 else ""
             )
         )
-    if stand.n_flatness != 4:
+    if stand.n_flatness < 4:
         raise ConfigError(
-            f"{key}.zones: the simulator reads four zones (its four shape components); "
-            f"stand {stand.name!r} has {stand.n_flatness}"
+            f"{key}.zones: the simulator reads at least four zones (its four shape "
+            f"components the actuators reach); stand {stand.name!r} has {stand.n_flatness}"
         )
     s = legendre_basis(torch.tensor(stand.positions, dtype=torch.float64))
-    if abs(torch.linalg.det(s).item()) < 1e-3:
+    if torch.linalg.det(s.T @ s).clamp_min(0).sqrt().item() < 1e-3:  # |det s| when square
         raise ConfigError(
             f"{key}.zones: the positions {list(stand.positions)} cannot tell the four shape "
             "components apart (move one off the others, or off a zero of the quartic)"
@@ -144,13 +145,33 @@ def check_twin(stand: Stand, key: str = "stand") -> Stand:
     return stand
 
 
-def legendre_basis(x: torch.Tensor) -> torch.Tensor:
-    """Shape components ``P1..P4`` at positions ``x``: shape ``[*x.shape, 4]``."""
+MAX_ORDER = 8  # the highest shape component the simulator has (P8, with 8 zones or more)
+FINE_SEED_OFFSET = 7919  # the second generator's seed: the plant's seed plus this
+
+
+def shape_order(stand: Stand) -> int:
+    """How many shape components the twin of ``stand`` has: the four the actuators reach,
+    and beyond the quartic one more per zone beyond four, up to ``P8`` (a profile detail
+    finer than the zones is not seen)."""
+    return min(max(stand.n_flatness, 4), MAX_ORDER)
+
+
+def legendre_basis(x: torch.Tensor, order: int = 4) -> torch.Tensor:
+    """Shape components ``P1..P<order>`` at positions ``x``: shape ``[*x.shape, order]``
+    (beyond ``P4`` by Bonnet's recursion)."""
     x2 = x * x
-    return torch.stack(
-        (x, 0.5 * (3 * x2 - 1), 0.5 * (5 * x2 - 3) * x, (35 * x2 * x2 - 30 * x2 + 3) / 8),
-        dim=-1,
-    )
+    cols = [x, 0.5 * (3 * x2 - 1), 0.5 * (5 * x2 - 3) * x, (35 * x2 * x2 - 30 * x2 + 3) / 8]
+    for n in range(4, order):  # P_{n+1} from P_n and P_{n-1}
+        cols.append(((2 * n + 1) * x * cols[n - 1] - n * cols[n - 2]) / (n + 1))
+    return torch.stack(cols[:order], dim=-1)
+
+
+def shape_inverse(positions: tuple[float, ...] | list[float]) -> torch.Tensor:
+    """``[4, zones]``: the map from the zones' flatness to the four shape components the
+    actuators reach (a setup model's decomposition): the inverse where there are four zones,
+    the least-squares fit where there are more."""
+    s = legendre_basis(torch.tensor(positions, dtype=torch.float32))
+    return torch.linalg.inv(s) if s.shape[0] == 4 else torch.linalg.pinv(s)
 
 
 def _vec(*values: float) -> list[float]:
@@ -203,6 +224,10 @@ class MillParams(Params):
     step_rate_per_s: float = 0.0125  # [1/s] rate of step disturbances (speed changes)
     step_sd: list[float] = _vec(0.4, 1.0, 0.3, 0.8)  # [I] std of one step
     sensor_noise_sd: float = 0.2  # [I] white noise of each sensor
+    # --- the components beyond the quartic (P5..P8), only where the stand has more than four
+    # zones (shape_order): profile details no actuator of the simulator reaches
+    higher_order_sd: float = 0.4  # [I] coil-to-coil std of each one
+    higher_order_drift_sd: float = 0.15  # [I] std of its drift along a coil (AR(1))
 
     def check_values(self, key: str) -> None:
         self.require_positive(
@@ -243,7 +268,10 @@ class MillPlant:
         params: physical parameters (:class:`MillParams`).
         batch_size: number of coils rolled in parallel.
         stand: the stand's description (its sensors and actuators); default the paper's.
-        seed: seed of the plant's own generator (disturbances only).
+        seed: seed of the plant's own generators (disturbances only): one for the four
+            shape components and the paper's four zones, one for what a stand of more
+            zones adds (the components beyond the quartic, the other zones' noise), so
+            that a wide shapemeter's twin rolls the same strip as the four-zone one.
         dtype: float dtype of the state.
 
     The state is public so that reference controllers and tests can read the truth:
@@ -266,7 +294,8 @@ class MillPlant:
             raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
         self.batch_size = batch_size
         self.dtype = dtype
-        self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        self.generator, self.generator_fine = torch.Generator(), torch.Generator()
+        self.reseed(seed)
         self.low, self.high = stand.action_bounds(dtype=dtype)
 
         def t(v: object) -> torch.Tensor:
@@ -274,7 +303,9 @@ class MillPlant:
 
         dt = p.sample_period_s
         self.dt = dt
-        self.sensor_matrix = legendre_basis(t(stand.positions))  # [4 sensors, 4 comps]
+        self.order = shape_order(stand)  # K shape components, 4 where there are 4 zones
+        self.zones = stand.n_flatness
+        self.sensor_matrix = legendre_basis(t(stand.positions), self.order)  # [zones, K]
         self.a_ref = t(stand.reference)
         self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
         self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
@@ -308,11 +339,29 @@ class MillPlant:
         self.broadband = z(b, 4)
         self.head = z(b, 4)
         self.steps = z(b, 4)
-        self.profile_buffer = z(self._buffer_len, b, 4)  # [0] newest roll-bite profile
-        self.measured = z(b, 4)
+        self.profile_buffer = z(self._buffer_len, b, self.order)  # [0] newest roll-bite profile
+        self.measured = z(b, self.zones)
+        # the components beyond the quartic (order > 4): per-coil level and drift
+        self.higher = z(b, self.order - 4)
+        self.higher_drift = z(b, self.order - 4)
+
+    def reseed(self, seed: int | None) -> None:
+        """Seed both generators (``None``: 0)."""
+        seed = 0 if seed is None else int(seed)
+        self.generator.manual_seed(seed)
+        self.generator_fine.manual_seed(seed + FINE_SEED_OFFSET)
 
     def _randn(self, *shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=self.generator, dtype=self.dtype)
+
+    def _fine(self, b: int, n: int) -> torch.Tensor:
+        """``[b, n]`` draws of the second generator (what a wider stand adds)."""
+        return torch.randn(b, n, generator=self.generator_fine, dtype=self.dtype)
+
+    def _zone_noise(self, b: int) -> torch.Tensor:
+        """Unit sensor noise ``[b, zones]``: four from the main stream, the rest after."""
+        four = self._randn(b, min(self.zones, 4))
+        return four if self.zones <= 4 else torch.cat((four, self._fine(b, self.zones - 4)), -1)
 
     def _rand(self, *shape: int) -> torch.Tensor:
         return torch.rand(*shape, generator=self.generator, dtype=self.dtype)
@@ -335,8 +384,15 @@ class MillPlant:
         pos = self.a_ref + p.initial_actuator_sd_frac * span * self._randn(b, 4)
         vib = t(p.vibration_sd) * self._randn(b, 4)
         bb = t(p.broadband_sd) * self._randn(b, 4)
+        extra = self.order - 4
+        if extra:  # from the second generator: a four-zone stand draws none
+            higher = p.higher_order_sd * self._fine(b, extra)
+            higher_drift = p.higher_order_drift_sd * self._fine(b, extra)
         if n == 0:
             return self.measured.clone()
+        if extra:
+            self.higher[idx] = higher[idx]
+            self.higher_drift[idx] = higher_drift[idx]
         self.width_mm[idx] = width[idx]
         self.hardness[idx] = hardness[idx]
         self.incoming[idx] = incoming[idx]
@@ -351,13 +407,14 @@ class MillPlant:
         self.step_count[idx] = 0
         c0 = self.roll_bite_profile()[idx]
         self.profile_buffer[:, idx] = c0
-        noise = p.sensor_noise_sd * self._randn(b, 4)
+        noise = p.sensor_noise_sd * self._zone_noise(b)
         self.measured[idx] = (c0 @ self.sensor_matrix.T) + noise[idx]
         return self.measured.clone()
 
     # ---------------------------------------------------------------- physics
     def efficiency(self, position: torch.Tensor | None = None) -> torch.Tensor:
-        """True efficiency matrix ``E`` ``[B, 4 comps, 4 actuators]`` at the operating point."""
+        """True efficiency matrix ``E`` ``[B, K comps, 4 actuators]`` at the operating point
+        (zero on the components beyond the quartic)."""
         p = self.params
         pos = self.position if position is None else position
         w = self.width_mm / p.width_ref_mm
@@ -365,13 +422,20 @@ class MillPlant:
         bend = wf * (1 - p.bending_force_coeff_per_kN * (pos[:, 0] - self.a_ref[0]))
         bend = bend * (1 - self.hardness)
         scale = torch.stack((wf, bend, bend, w), dim=-1)  # per actuator [B, 4]
-        return self._eff.unsqueeze(0) * scale.unsqueeze(1)
+        eff = self._eff.unsqueeze(0) * scale.unsqueeze(1)
+        if self.order > 4:
+            eff = torch.cat((eff, eff.new_zeros(len(eff), self.order - 4, 4)), 1)
+        return eff
+
+    def _with_higher(self, four: torch.Tensor, higher: torch.Tensor) -> torch.Tensor:
+        """The four components' profile and, where the twin has them, those beyond."""
+        return four if self.order == 4 else torch.cat((four, higher), -1)
 
     def disturbance(self) -> torch.Tensor:
-        """Current disturbance profile ``c_dist`` ``[B, 4]`` (I, per component)."""
+        """Current disturbance profile ``c_dist`` ``[B, K]`` (I, per component)."""
         p = self.params
         t = lambda v: torch.as_tensor(v, dtype=self.dtype)  # noqa: E731
-        return (
+        four = (
             self.incoming
             + self.drift
             + self.hardness.unsqueeze(-1) * t(p.hardness_crown)
@@ -381,6 +445,7 @@ class MillPlant:
             + self.head
             + self.steps
         )
+        return self._with_higher(four, self.higher + self.higher_drift)
 
     def roll_bite_profile(self, position: torch.Tensor | None = None) -> torch.Tensor:
         """Profile components leaving the roll bite for actuator ``position`` (default: actual)."""
@@ -400,7 +465,7 @@ class MillPlant:
         p = self.params
         t = lambda v: torch.as_tensor(v, dtype=self.dtype)  # noqa: E731
         thermal = self.thermal + self._thermal_gain * (1 - self.thermal)
-        return (
+        four = (
             self.incoming
             + self._drift_phi * self.drift
             + self.hardness.unsqueeze(-1) * t(p.hardness_crown)
@@ -411,6 +476,7 @@ class MillPlant:
             + self._head_decay * self.head
             + self.steps
         )
+        return self._with_higher(four, self.higher + self._drift_phi * self.higher_drift)
 
     def step(self, setpoint: torch.Tensor) -> torch.Tensor:
         """Apply actuator setpoints ``[B, 4]`` for one sample; returns measured flatness."""
@@ -421,7 +487,8 @@ class MillPlant:
         e_drift, e_vib, e_bb = self._randn(b, 4), self._randn(b, 4), self._randn(b, 4)
         step_event = self._rand(b) < self._step_prob
         e_step = self._randn(b, 4)
-        e_noise = self._randn(b, 4)
+        e_noise = self._zone_noise(b)
+        e_higher = self._fine(b, self.order - 4) if self.order > 4 else None
 
         self.position = self.actuator_response(setpoint.to(self.dtype))
         self.drift = (
@@ -437,6 +504,11 @@ class MillPlant:
             + math.sqrt(1 - self._bb_phi**2) * t(p.broadband_sd) * e_bb
         )
         self.head = self._head_decay * self.head
+        if e_higher is not None:
+            self.higher_drift = (
+                self._drift_phi * self.higher_drift
+                + math.sqrt(1 - self._drift_phi**2) * p.higher_order_drift_sd * e_higher
+            )
         self.steps = self.steps + step_event.unsqueeze(-1) * t(p.step_sd) * e_step
         self.step_count += 1
 

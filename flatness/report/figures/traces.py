@@ -60,17 +60,10 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     flat_sigs = [s for s in signals if s["kind"] == "flatness"]
     act_sigs = [s for s in signals if s["kind"] == "action"]
     with plt.rc_context(STYLE):
-        ncols = 2 if actions is not None else 1
-        fig, axes = plt.subplots(
-            4,
-            ncols,
-            figsize=(6.2 * ncols + 1, 10),
-            sharex=True,
-            squeeze=False,
-            layout="constrained",
-        )
+        maps = len(flat_sigs) >= MAP_ZONES
+        fig, axes, timed = _grid(2 if actions is not None else 1, maps)
         for ax in axes.flat:
-            if head and head[1] > head[0]:
+            if head and head[1] > head[0] and ax in timed:
                 ax.axvspan(
                     head[0] * scale,
                     head[1] * scale,
@@ -79,17 +72,11 @@ def fig_traces(run: Path, label: str) -> Figure | None:
                     label="head end: PI holds its presets",
                 )
             ax.grid(alpha=0.3)
-        for i, sig in enumerate(flat_sigs):
-            ax = axes[i, 0]
-            for who in ("pi", "policy"):
-                ax.plot(t, flat[who][:, i], **style[who])
-            ax.axhline(0, color="k", lw=0.6)
-            ax.set_title(panel_title(sig))
-            ax.set_ylabel(f"flatness [{sig['unit']}]")
+        (_flatness_maps if maps else _flatness_lines)(fig, axes[:, 0], t, flat, flat_sigs, style)
         if actions is not None:
             ta = (first + np.arange(0, horizon + 1)) * scale  # setpoint k: from t_k to t_k+1
             _plot_setpoints(axes[:, 1], ta, actions, act_sigs, style)
-        for ax in axes[-1]:
+        for ax in axes[-1] if not maps else (axes[1, 0], *axes[-1, 1:]):
             ax.set_xlabel(f"time [{unit}]")
         _shared_legend(fig, axes)
         period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
@@ -119,6 +106,65 @@ def _trace_window(tr, summary: dict[str, Any], where: str):
     res = final.get(where, {})
     res = res.get("paper", res)
     return where, False, 0, res.get("phases", {}).get("head", {}).get("steps")
+
+
+MAP_ZONES = 5  # from this many zones on, the flatness is a map, zones across the width
+
+
+def _grid(ncols: int, maps: bool):
+    """The figure's 4 x ``ncols`` panels and those whose x axis is time (shared): all of
+    them, but the profiles across the width beside the maps."""
+    fig, axes = plt.subplots(
+        4,
+        ncols,
+        figsize=(6.2 * ncols + 1, 10),
+        sharex=not maps,
+        squeeze=False,
+        layout="constrained",
+    )
+    timed = [ax for ax in axes.flat if not maps or ax not in (axes[2, 0], axes[3, 0])]
+    if maps:
+        for ax in timed[1:]:
+            ax.sharex(timed[0])
+    return fig, axes, timed
+
+
+def _flatness_lines(fig: Figure, axes, t, flat, signals, style) -> None:
+    """The signed flatness of PI and policy at each of (at most four) zones."""
+    for i, sig in enumerate(signals):
+        ax = axes[i]
+        for who in ("pi", "policy"):
+            ax.plot(t, flat[who][:, i], **style[who])
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_title(panel_title(sig))
+        ax.set_ylabel(f"flatness [{sig['unit']}]")
+
+
+def _flatness_maps(fig: Figure, axes, t, flat, signals, style) -> None:
+    """Where four lines no longer serve: the flatness of PI and policy as maps (zones
+    across the width against time, one colour scale), the mean |flatness| across the width
+    over the episode, and the profile across the width at its first and last sample."""
+    pos = np.array([s.get("position", i) for i, s in enumerate(signals)], dtype=float)
+    unit = signals[0]["unit"]
+    lim = max(float(np.abs(v).max()) for v in flat.values()) or 1.0
+    for ax, who in zip(axes[:2], ("pi", "policy"), strict=True):
+        mesh = ax.pcolormesh(
+            t, pos, flat[who].T, cmap="RdBu_r", vmin=-lim, vmax=lim, shading="nearest"
+        )
+        ax.set_title(f"{style[who]['label']}: flatness across the width")
+        ax.set_ylabel("position across the width [-]")
+    fig.colorbar(mesh, ax=list(axes[:2]), label=f"flatness [{unit}]", shrink=0.8)
+    for who in ("pi", "policy"):
+        kw = {k: v for k, v in style[who].items() if k != "lw"}
+        axes[2].plot(pos, np.abs(flat[who]).mean(0), marker=".", **kw)
+        axes[3].plot(pos, flat[who][0], ls=":", color=kw["color"])
+        axes[3].plot(pos, flat[who][-1], marker=".", **kw)
+    axes[2].set_title("mean |flatness| across the width over the episode")
+    axes[2].set_ylabel(f"|flatness| [{unit}]")
+    axes[3].set_title("the profile at the episode's first sample (dotted) and its last")
+    axes[3].set_ylabel(f"flatness [{unit}]")
+    axes[2].sharex(axes[3])
+    axes[3].set_xlabel("position across the width [-] (drive side -1, operator side +1)")
 
 
 def _plot_setpoints(axes, t, actions, signals, style) -> None:
