@@ -10,7 +10,9 @@ A :class:`Stand` is the one home of what a stand *has*, in the roles APC enginee
   bounds (the range a policy may command), rate limit (per second) and the reference
   operating point (the centre of the presets and of the simulator's linearisation);
 * **measured disturbances** (``disturbances``): signals that are logged and fed forward,
-  never moved (the rolling force under gauge control, strip width, speed, tension);
+  never moved (the rolling force under gauge control, strip width, speed, tension); the
+  description holds them, but no stage follows them yet, so a run on a stand that declares
+  any is refused naming the key (:func:`flatness.data.build.read_stand`);
 * the **target** curve: the flatness wanted at each zone.
 
 Every stage reads its signals from a stand: the log's columns, the MDPs' observation and
