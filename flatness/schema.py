@@ -58,6 +58,12 @@ ID_COLUMNS: tuple[str, ...] = ("coil_id", "step", "time_s")
 ACTUAL_SUFFIX = "_actual"
 
 
+def signal_of_column(name: str) -> str:
+    """The signal a log column belongs to: an actual position ``<actuator>_actual`` to its
+    actuator, any other column to itself."""
+    return name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
+
+
 def scale_action(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     """Map physical actions to ``[-1, 1]`` affinely by the bounds."""
     return 2.0 * (action - low) / (high - low) - 1.0

@@ -17,7 +17,7 @@ A :class:`Stand` is the one home of what a stand *has*, in the roles APC enginee
 
 Every stage reads its signals from a stand: the log's columns, the MDPs' observation and
 action, the simulator's sensors and actuators, the controllers' sizes, the export's names.
-The dataset's ``meta.json`` records its stand (:meth:`Stand.to_meta`), so every stage
+The dataset's ``meta.json`` records its stand (:meth:`Stand.to_dict`), so every stage
 downstream of a dataset reads the stand back from there (:meth:`Stand.from_meta`).
 
 The shipped descriptions are the YAML files of ``flatness/conf/stand/`` (the Hydra group
@@ -322,9 +322,7 @@ def shipped(name: str) -> Stand:
             f"stand={name}: no such description; shipped: {', '.join(shipped_names())}"
         )
     text = (importlib.resources.files(STAND_PACKAGE) / "stand" / f"{name}.yaml").read_text()
-    values = yaml.safe_load(text)
-    values.pop("defaults", None)
-    return Stand.from_dict(values, key=f"stand={name}")
+    return Stand.from_dict(yaml.safe_load(text), key=f"stand={name}")
 
 
 def paper() -> Stand:

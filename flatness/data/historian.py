@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from flatness.params import Params
-from flatness.schema import ACTUAL_SUFFIX, ConfigError
+from flatness.schema import ACTUAL_SUFFIX, ConfigError, signal_of_column
 from flatness.stand import Stand, paper
 
 PARQUET_SUFFIXES = (".parquet", ".pq")
@@ -163,8 +163,7 @@ class HistorianSpec(Params):
     def factor(self, name: str) -> float:
         if name == "step":
             return 1.0
-        base = name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
-        return float(self.units.get(base, 1.0))
+        return float(self.units.get(signal_of_column(name), 1.0))
 
 
 def list_files(path: str | Path, fmt: str = "auto") -> list[Path]:

@@ -37,9 +37,9 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from flatness.data.mdp import PREVIOUS_PREFIX, absolute_setpoints, policy_observation
+from flatness.data.mdp import absolute_setpoints, policy_observation, signal_of
 from flatness.data.replay import split_view
-from flatness.schema import ACTUAL_SUFFIX, ConfigError
+from flatness.schema import ConfigError
 from flatness.stand import Stand
 
 ACTUAL_MARGIN = 0.1  # of the actuator's range, beyond its bounds: an implausible position
@@ -53,13 +53,12 @@ def observation_limits(
     low, high = [], []
     for full in names:
         name = full.split("[")[0]  # a history's "<signal>[t-<lag>]"
-        if name.startswith(PREVIOUS_PREFIX) and name[len(PREVIOUS_PREFIX) :] in bounds:
-            name = name[len(PREVIOUS_PREFIX) :] + ACTUAL_SUFFIX  # a setpoint in force
+        base = signal_of(name)  # a setpoint in force or an actual position: its actuator
         if name in stand.flatness_names:
             low.append(-float(flatness_limit))
             high.append(float(flatness_limit))
-        elif name.endswith(ACTUAL_SUFFIX) and name[: -len(ACTUAL_SUFFIX)] in bounds:
-            lo, hi = bounds[name[: -len(ACTUAL_SUFFIX)]]
+        elif base != name and base in bounds:
+            lo, hi = bounds[base]
             margin = ACTUAL_MARGIN * (hi - lo)
             low.append(float(lo - margin))
             high.append(float(hi + margin))

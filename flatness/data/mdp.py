@@ -32,12 +32,21 @@ import pandas as pd
 import torch
 from tensordict import TensorDict
 
-from flatness.schema import ConfigError
+from flatness.schema import ConfigError, signal_of_column
 from flatness.stand import Stand, paper
 
 MDPS = ("paper", "markov", "history")
 PREVIOUS_PREFIX = "previous_"  # a history frame's setpoints in force: previous_<actuator>
 DEFAULT_HISTORY = 8
+
+
+def signal_of(entry: str) -> str:
+    """The stand's signal an observation entry is made of: a history's ``<name>[t-<lag>]``
+    its ``<name>``'s, a setpoint in force ``previous_<actuator>`` and an actual position
+    ``<actuator>_actual`` their actuator."""
+    name = entry.split("[")[0]
+    name = name[len(PREVIOUS_PREFIX) :] if name.startswith(PREVIOUS_PREFIX) else name
+    return signal_of_column(name)
 
 
 def previous_names(stand: Stand) -> tuple[str, ...]:

@@ -10,9 +10,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from flatness.data.mdp import PREVIOUS_PREFIX
+from flatness.data.mdp import signal_of
 from flatness.export.graph import ExportablePolicy, setpoint_bounds, stored_limits
-from flatness.schema import ACTUAL_SUFFIX
 from flatness.stand import Stand
 
 SIDE_CAR_FORMAT = "flatness-exported-policy-2"
@@ -45,13 +44,7 @@ def _units(names, stand: Stand | None) -> list[str]:
     force ``previous_<actuator>``, an actual position ``<actuator>_actual``); "" where the
     policy file names no stand."""
     signals = stand.signals if stand is not None else {}
-
-    def base(name: str) -> str:
-        name = name.split("[")[0]
-        name = name[len(PREVIOUS_PREFIX) :] if name.startswith(PREVIOUS_PREFIX) else name
-        return name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
-
-    return [signals[base(n)].unit if base(n) in signals else "" for n in names]
+    return [signals[signal_of(n)].unit if signal_of(n) in signals else "" for n in names]
 
 
 def sidecar(

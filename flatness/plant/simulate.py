@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 
 from flatness.controllers.pi import PIController, PIParams
-from flatness.plant.mill import MillParams, MillPlant, check_twin
+from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
 from flatness.stand import Stand, paper
 
@@ -76,7 +76,7 @@ def simulate_log(
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ConfigError(f"data.batch_coils must be an integer >= 1, got {batch_coils!r}")
     mill = mill if mill is not None else MillParams()
-    stand = check_twin(paper() if stand is None else stand)
+    stand = paper() if stand is None else stand  # the plant checks it is the twin
     dt = mill.sample_period_s
     frames = []
     for chunk, start in enumerate(range(0, num_coils, batch)):

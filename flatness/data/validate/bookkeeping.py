@@ -10,7 +10,7 @@ import numpy as np
 from flatness.data.historian import TIME
 from flatness.data.validate.formatting import _shown, format_time
 from flatness.data.validate.units import unit_factor
-from flatness.schema import ACTUAL_SUFFIX
+from flatness.schema import signal_of_column
 
 
 class Bookkeeping:
@@ -165,7 +165,7 @@ class Bookkeeping:
             )
         if kind == "nan":
             return f"the column is mostly empty: check data.columns.{name}."
-        base = name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
+        base = signal_of_column(name)
         lo, hi = (
             self.bounds[base]
             if base in self.bounded

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flatness.data.historian import is_optional
 from flatness.data.validate.policies import DESCRIPTION, POLICIES
-from flatness.schema import ACTUAL_SUFFIX
 
 
 @dataclass
@@ -173,7 +173,7 @@ def column_lines(columns: Mapping[str, Any]) -> list[str]:
     """What of the file's columns the run reads, leaves unread and reads but does not use."""
     if not columns:
         return []
-    optional = [n for n in columns["read"] if n == "step" or n.endswith(ACTUAL_SUFFIX)]
+    optional = [n for n in columns["read"] if is_optional(n)]
     out = [
         f"  columns: {len(columns['read'])} signals read"
         + (f", the optional {', '.join(optional)} among them" if optional else "")

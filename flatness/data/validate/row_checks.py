@@ -9,7 +9,7 @@ import pandas as pd
 from flatness.data.historian import TIME, RawChunk
 from flatness.data.validate.arrays import _take
 from flatness.data.validate.units import unit_hint
-from flatness.schema import ACTUAL_SUFFIX
+from flatness.schema import signal_of_column
 
 SAMPLE = 10_000  # first values of each actuator kept to suggest a unit factor
 
@@ -63,7 +63,7 @@ class RowChecks:
         # bounds
         clip = self.p.policy_of("out_of_bounds") == "clip"
         for name, v in raw.numeric.items():
-            base = name[: -len(ACTUAL_SUFFIX)] if name.endswith(ACTUAL_SUFFIX) else name
+            base = signal_of_column(name)
             if base in self.bounded:
                 lo, hi = self.bounds[base]
                 tol = 1e-6 * (hi - lo)  # float32 rounding of a value at its bound
