@@ -178,7 +178,7 @@ class PIController(TensorDictModuleBase):
             default the paper's.
         seed: seed of the controller's own generator (shifts, operators, dither, force).
         observation_key: where the four flatness values are (first four entries).
-        target: the flatness target at the four sensors [I] (``mdp.target``); default the
+        target: the flatness target at the zones [I] (``mdp.target``); default the
             stand's.
 
     The controller keeps per-coil state (integrators, force schedule, operator

@@ -222,11 +222,19 @@ class Agent:
             self.low,
             self.high,
             info,
-            observation_names=policy_observation(meta)[0],
-            action_names=meta["mdp"]["action"],
-            stand=meta["stand"],
+            **policy_signals(meta),
             increment=self.increment,
         )
+
+
+def policy_signals(meta: dict[str, Any]) -> dict[str, Any]:
+    """What a ``policy.pt`` records of the dataset's signals (:func:`save_policy`): the
+    observation's entries and the actions by name, and the stand's description."""
+    return {
+        "observation_names": policy_observation(meta)[0],
+        "action_names": meta["mdp"]["action"],
+        "stand": meta["stand"],
+    }
 
 
 def design_for_run(
@@ -304,9 +312,7 @@ class MPCAgent:
                 "controller_model": self.design.model_entry,
                 "mpc": asdict(self.settings.algo.params),
             },
-            observation_names=policy_observation(meta)[0],
-            action_names=meta["mdp"]["action"],
-            stand=meta["stand"],
+            **policy_signals(meta),
         )
 
 
