@@ -10,9 +10,11 @@ A :class:`Stand` is the one home of what a stand *has*, in the roles APC enginee
   bounds (the range a policy may command), rate limit (per second) and the reference
   operating point (the centre of the presets and of the simulator's linearisation);
 * **measured disturbances** (``disturbances``): signals that are logged and fed forward,
-  never moved (the rolling force under gauge control, strip width, speed, tension); the
-  description holds them, but no stage follows them yet, so a run on a stand that declares
-  any is refused naming the key (:func:`flatness.data.build.read_stand`);
+  never moved (the rolling force under gauge control, strip width, speed, tension): every
+  observation holds them after the flatness controller's own signals, the learned model takes
+  them as known inputs, and no controller writes them. One that is an actuator of another
+  loop (the force under AGC) gives, for the simulated twin, its rate limit and operating
+  point too;
 * the **target** curve: the flatness wanted at each zone.
 
 Every stage reads its signals from a stand: the log's columns, the MDPs' observation and
@@ -67,10 +69,21 @@ class Actuator(Signal):
     reference: float = 0.0  # [unit] the operating point: presets' centre, linearisation
 
 
+@dataclass(frozen=True)
+class Disturbance(Signal):
+    """A measured disturbance: logged and fed forward, never moved by the flatness
+    controller. Where it is an actuator another loop moves (the rolling force under gauge
+    control), its ``rate_limit`` and operating point ``reference`` describe it as an
+    actuator's do (the simulated twin needs them)."""
+
+    rate_limit: float = math.inf  # [unit per second] the fastest the other loop moves it
+    reference: float | None = None  # [unit] its operating point, where it is an actuator
+
+
 _FIELDS = {
     "zones": ("position", "unit", "low", "high", "description", "label"),
     "actuators": ("unit", "low", "high", "rate_limit", "reference", "description", "label"),
-    "disturbances": ("unit", "low", "high", "description", "label"),
+    "disturbances": ("unit", "low", "high", "rate_limit", "reference", "description", "label"),
 }
 _REQUIRED = {
     "zones": ("position", "unit", "low", "high"),
@@ -109,9 +122,9 @@ def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
             f"{where}.position must lie in [-1, 1] (normalised width: -1 drive side, "
             f"+1 operator side), got {values['position']}"
         )
-    if kind == "actuators" and not values["rate_limit"] > 0:
+    if "rate_limit" in values and not values["rate_limit"] > 0:
         raise ConfigError(f"{where}.rate_limit must be > 0, got {values['rate_limit']}")
-    cls = {"zones": Zone, "actuators": Actuator, "disturbances": Signal}[kind]
+    cls = {"zones": Zone, "actuators": Actuator, "disturbances": Disturbance}[kind]
     values.setdefault("description", name)
     return cls(name=name, **values)
 
@@ -123,7 +136,7 @@ class Stand:
     name: str
     zones: tuple[Zone, ...]
     actuators: tuple[Actuator, ...]
-    disturbances: tuple[Signal, ...]
+    disturbances: tuple[Disturbance, ...]
     target: tuple[float, ...]
 
     @classmethod
@@ -202,6 +215,10 @@ class Stand:
     @property
     def n_actions(self) -> int:
         return len(self.actuators)
+
+    @property
+    def n_disturbances(self) -> int:
+        return len(self.disturbances)
 
     @property
     def signals(self) -> dict[str, Signal]:
@@ -284,7 +301,7 @@ class Stand:
             self,
             zones=tuple(new[z.name] for z in self.zones),  # type: ignore[misc]
             actuators=tuple(new[a.name] for a in self.actuators),  # type: ignore[misc]
-            disturbances=tuple(new[d.name] for d in self.disturbances),
+            disturbances=tuple(new[d.name] for d in self.disturbances),  # type: ignore[misc]
         )
 
     # --- the dataset's record
@@ -292,7 +309,10 @@ class Stand:
         """The description as plain data, as :meth:`from_dict` reads it (``meta.json``)."""
 
         def entry(s: Signal, kind: str) -> dict[str, Any]:
-            return {f: getattr(s, f) for f in _FIELDS[kind]}
+            values = {f: getattr(s, f) for f in _FIELDS[kind]}
+            if kind == "disturbances":  # what it does not describe stays unsaid (JSON)
+                values = {f: v for f, v in values.items() if v is not None and v != math.inf}
+            return values
 
         return {
             "name": self.name,

@@ -49,11 +49,17 @@ def test_killed_dataset_and_pnn_writes_leave_nothing_a_later_run_reads(tmp_path)
     complete and intact."""
     cache = tmp_path / "cache"
     cmd = [sys.executable, "-m", "flatness.cli.model", f"paths.cache_dir={cache}", *SMALL]
+    # the kills fall inside a job's run, however fast this machine is today: its length
+    # measured once, on a cache of its own
+    t0 = time.perf_counter()
+    whole = [*cmd[:3], f"paths.cache_dir={tmp_path / 'timed'}", *SMALL]
+    subprocess.run(whole, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    seconds = time.perf_counter() - t0
     rng = random.Random(9)
     kills = attempts = 0
     while kills < 5 and attempts < 12:
         attempts += 1
-        kills += kill_at_random(cmd, rng, 2.0, 6.0)
+        kills += kill_at_random(cmd, rng, 0.3 * seconds, 0.95 * seconds)
         for entry in final_entries(cache, "dataset"):
             assert is_complete(entry) and verify_dataset(entry) is None, entry
         for entry in final_entries(cache, "pnn"):

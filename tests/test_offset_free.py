@@ -39,7 +39,8 @@ from flatness.evaluation.ranking import (
 from flatness.models.dynamics import evaluation_model, model_lines, read_model_config
 from flatness.models.offset_free import COILS, OffsetFreeParams, fit_offset_free
 from flatness.objectives.fqe import FQEParams, discounted_returns, fit_fqe
-from flatness.plant.mill import MillParams, legendre_basis
+from flatness.plant.mill import MillParams
+from flatness.plant.twin import legendre_basis
 from flatness.schema import ConfigError
 from flatness.stand import paper
 

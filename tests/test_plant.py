@@ -12,10 +12,10 @@ from flatness.controllers.oracle import OneStepMPC
 from flatness.controllers.pi import PIController, PIParams
 from flatness.envs import MillEnv
 from flatness.plant import MillParams, MillPlant
-from flatness.plant.mill import INFLUENCE_SIGNS, legendre_basis
 from flatness.plant.simulate import roll_coils, simulate_log
+from flatness.plant.twin import INFLUENCE_SIGNS, legendre_basis
 from flatness.schema import ConfigError
-from flatness.stand import Stand, paper
+from flatness.stand import Stand, paper, shipped
 
 PAPER = paper()
 
@@ -321,9 +321,17 @@ def test_the_simulator_is_a_twin_only_of_a_stand_it_can_be():
     with pytest.raises(ConfigError, match=r"stand.zones: the positions .* cannot tell"):
         MillPlant(stand=Stand.from_dict(d))
     d = PAPER.to_dict()
-    d["actuators"].pop("ir_bending_kN")
-    with pytest.raises(ConfigError, match=r"stand: the simulator models the actuators"):
+    d["actuators"]["skew_mm"] = d["actuators"].pop("roll_tilt_mm")
+    with pytest.raises(ConfigError, match=r"stand.actuators.skew_mm: the simulator has no"):
         PIController(stand=Stand.from_dict(d))
+    d = PAPER.to_dict()
+    d["actuators"].pop("rolling_force_kN")
+    with pytest.raises(ConfigError, match=r"stand: the simulator needs the rolling force"):
+        MillPlant(stand=Stand.from_dict(d))
+    d = shipped("agc").to_dict()
+    d["disturbances"]["rolling_force_kN"].pop("reference")
+    with pytest.raises(ConfigError, match=r"disturbances.rolling_force_kN: .* reference"):
+        MillPlant(stand=Stand.from_dict(d))
     with pytest.raises(ConfigError, match=r"stand.zones: the simulator reads at least four"):
         MillPlant(stand=_wider([-0.9, 0.0, 0.9]))
     with pytest.raises(ConfigError, match=r"stand.zones: the positions .* cannot tell"):

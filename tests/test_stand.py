@@ -101,10 +101,10 @@ def test_the_config_group_is_the_shipped_description():
     assert untouched == paper()
 
 
-def test_a_stand_the_pipeline_cannot_follow_yet_is_refused_by_name():
+def test_a_disturbance_the_twin_cannot_measure_is_refused_by_name():
     cfg = compose_config("+stand.disturbances.strip_width_mm={unit: mm, low: 800, high: 2000}")
-    with pytest.raises(ConfigError, match=r"stand.disturbances: .*strip_width_mm"):
-        dataset_request_of(cfg)
+    with pytest.raises(ConfigError, match=r"stand.disturbances.strip_width_mm: the simulator"):
+        dataset_request_of(cfg)  # the simulated log's stand, checked before any rolling
 
 
 def test_action_scaling_roundtrip():

@@ -23,7 +23,8 @@ import torch
 from flatness.cli.compose import build_and_load, compose_config
 from flatness.data.replay import split_view
 from flatness.models.offset_free import OffsetFreeParams, fit_offset_free
-from flatness.plant.mill import MillParams, legendre_basis
+from flatness.plant.mill import MillParams
+from flatness.plant.twin import legendre_basis
 from flatness.stand import paper
 
 LINEAR = [

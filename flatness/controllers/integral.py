@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness.controllers.pi import PIParams
-from flatness.plant.mill import COMPONENT_NAMES, shape_inverse
+from flatness.plant.twin import ACTUATOR_NAMES, COMPONENT_NAMES, shape_inverse
 from flatness.stand import Stand
 
 # the actuator another loop owns (gauge control): the simple controller holds it
@@ -29,9 +29,11 @@ def pi_loop_law(pi: PIParams, stand: Stand) -> torch.Tensor:
     eff = pi.nominal_efficiency()
     k = torch.zeros(stand.n_actions, stand.n_flatness)  # actuators x sensors
     for act, comp in pi.loops.items():
+        if act not in stand.action_names:
+            continue  # no such loop on this stand (the PI's own rule)
         j = stand.action_names.index(act)
         c = COMPONENT_NAMES.index(comp)
-        k[j] = s_inv[c] / eff[c, j]
+        k[j] = s_inv[c] / eff[c, ACTUATOR_NAMES.index(act)]
     return k
 
 

@@ -12,7 +12,8 @@ setpoints moved by ``δ`` now and were then held:
     ŷ_k(t+h) = y(t) + free_k(h) + d_k(h) + G_k(h) (s(t-1) + δ - u(t))
 
 * ``free_k(h)``: what the input changes already made will still do (the impulse response's
-  tail);
+  tail), the measured disturbances' among them (the force under gauge control: a known
+  input, held at its last value over the horizon, never moved by the MPC);
 * ``d_k(h)``: the disturbance change forecast by the member's AR model from the disturbance
   changes its observer saw in the window (``Δy - B Δu``). Starting from the measured ``y(t)``
   makes the prediction offset-free: whatever the disturbance level is, the controller acts
@@ -66,10 +67,10 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from flatness.data.limits import logged_range, operating_limits
-from flatness.data.mdp import previous_slice
+from flatness.data.mdp import input_series, previous_slice
 from flatness.models.dynamics import ModelSettings, evaluation_model
 from flatness.models.networks import physical_policy
-from flatness.models.offset_free import input_series, other_half
+from flatness.models.offset_free import other_half
 from flatness.params import Params
 from flatness.schema import ConfigError
 from flatness.stand import Stand
@@ -153,10 +154,12 @@ def response_matrices(
     B: torch.Tensor, delay: int, c: torch.Tensor, horizon: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The prediction's two linear maps from impulse responses ``B`` ``[K, lags - delay,
-    actuators, sensors]``: ``free`` ``[K, horizon, lags - 1, actuators, sensors]`` (the effect
+    inputs, sensors]``: ``free`` ``[K, horizon, lags - 1, inputs, sensors]`` (the effect
     on ``y(t+h)`` of the past input change ``Δu(t-q)``) and ``forced`` ``[K, horizon,
-    actuators, sensors]`` (of a held setpoint change, input changes ``c``)."""
+    actuators, sensors]`` (of a held setpoint change of the first ``actuators`` inputs, the
+    columns of ``c``: input changes ``c``)."""
     k, nl, A, F = B.shape
+    own = c.shape[-1]
     lags = nl + delay
     full = torch.zeros(k, lags + horizon + 1, A, F, dtype=torch.float64)
     full[:, delay:lags] = B.double()
@@ -164,12 +167,12 @@ def response_matrices(
     for h in range(1, horizon + 1):
         for q in range(lags - 1):
             free[:, h - 1, q] = full[:, q + 1 : q + h + 1].sum(1)
-    forced = torch.zeros(k, horizon, A, F, dtype=torch.float64)
+    forced = torch.zeros(k, horizon, own, F, dtype=torch.float64)
     for h in range(1, horizon + 1):
         for m in range(1, h + 1):
             # input changes at t+1 .. t+m-1 reach y(t+m) through B_{m-j}
             for j in range(1, m):
-                forced[:, h - 1] += full[:, m - j] * c[j - 1].unsqueeze(-1)
+                forced[:, h - 1] += full[:, m - j, :own] * c[j - 1].unsqueeze(-1)
     return free, forced
 
 
@@ -178,8 +181,9 @@ class LearnedMPC(nn.Module):
     scaled to ``[-1, 1]`` between ``low`` and ``high`` (see the module docstring).
 
     Build it with :meth:`from_model`; its ``config`` (the constructor's arguments) and its
-    buffers are what ``policy.pt`` stores. ``zones`` and ``actuators``: the stand's sizes
-    (a frame holds the zones' flatness first, then the setpoints in force).
+    buffers are what ``policy.pt`` stores. ``zones``, ``actuators`` and ``disturbances``:
+    the stand's sizes (a frame holds the zones' flatness first, then the setpoints in force,
+    its measured disturbances last; the MPC moves the actuators only).
     """
 
     def __init__(
@@ -195,6 +199,7 @@ class LearnedMPC(nn.Module):
         sweeps: int,
         zones: int,
         actuators: int,
+        disturbances: int = 0,
     ) -> None:
         super().__init__()
         if lags < 2:
@@ -216,16 +221,18 @@ class LearnedMPC(nn.Module):
             "sweeps": sweeps,
             "zones": zones,
             "actuators": actuators,
+            "disturbances": disturbances,
         }
         self.zones, self.actuators = F, A = int(zones), int(actuators)
+        self.disturbances = D = int(disturbances)
         self.previous = previous_slice((F, A))
         self.lags, self.delay, self.ar_order = lags, delay, ar_order
         self.frame, self.window, self.actual = frame, window, bool(actual)
         self.horizon, self.sweeps = horizon, sweeps
         k, nl = n_members, lags - delay
-        self.register_buffer("B", torch.zeros(k, nl, A, F))
+        self.register_buffer("B", torch.zeros(k, nl, A + D, F))
         self.register_buffer("phi", torch.zeros(k, ar_order, F, F))  # the model's Φ_j
-        self.register_buffer("free", torch.zeros(k, horizon, max(lags - 1, 1), A, F))
+        self.register_buffer("free", torch.zeros(k, horizon, max(lags - 1, 1), A + D, F))
         self.register_buffer("forced", torch.zeros(k, horizon, A, F))  # scaled by span
         self.register_buffer("hessian", torch.eye(A))
         self.register_buffer("hessian_inv", torch.eye(A))  # no linalg.solve: ONNX lacks it
@@ -259,7 +266,7 @@ class LearnedMPC(nn.Module):
             B, phi = B.mean(0, keepdim=True), phi.mean(0, keepdim=True)
         mpc = cls(
             len(B), p.lags, p.delay, p.ar_order, model.frame, window, model.actual,
-            params.horizon, params.sweeps, model.zones, model.actuators,
+            params.horizon, params.sweeps, *model.sizes,
         )  # fmt: skip
         F, A = model.zones, model.actuators
         c = step_weights(model.gain, model.actual, params.horizon)
@@ -288,11 +295,12 @@ class LearnedMPC(nn.Module):
         self, observation: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``ŷ_k(t+h) - target`` with the setpoints held where they are, ``[K, B, horizon,
-        zones]``, the setpoints in force ``s(t-1)`` and the input ``u(t)`` (``[B, actuators]``
-        each)."""
+        zones]``, the setpoints in force ``s(t-1)`` and the actuators' input ``u(t)``
+        (``[B, actuators]`` each)."""
         F = self.zones
         frames = observation.reshape(observation.shape[0], -1, self.frame)[:, -self.window :]
-        y, u = frames[..., :F], input_series(frames, self.actual, (F, self.actuators))
+        sizes = (F, self.actuators, self.disturbances)
+        y, u = frames[..., :F], input_series(frames, self.actual, sizes)
         dy, du = y[:, 1:] - y[:, :-1], u[:, 1:] - u[:, :-1]  # index i: the change into frame i+1
         n = du.shape[1]  # the newest change is du[:, n-1] = Δu(t)
         # input changes Δu(t-q), q = 0 .. lags-2, newest first
@@ -318,7 +326,7 @@ class LearnedMPC(nn.Module):
             cum.append(drift)
         forecast = torch.stack(cum, 2)  # [K, B, horizon, F]
         error = y[:, -1].unsqueeze(0).unsqueeze(2) + free + forecast - self.target
-        return error, frames[:, -1, self.previous], u[:, -1]
+        return error, frames[:, -1, self.previous], u[:, -1, : self.actuators]
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         error, previous, u_now = self.predicted_error(observation)

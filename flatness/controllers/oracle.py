@@ -15,6 +15,9 @@ point and ``a'`` the actuator positions after one sample. The solution is clippe
 the actuators can reach in one sample (lag, rate limit, bounds) and turned into a
 setpoint by inverting the first-order lag.
 
+It moves the stand's actuators only (the plant's ``manipulated``); the others (the force
+under gauge control) it takes as they stand, held over the sample.
+
 It is an oracle: it sees disturbance states that no sensor measures. It is no bound on what
 a controller can reach: it looks one sample ahead, so a multi-step controller on measured
 flatness beats it where the dead time is long (``docs/results.md``). It is a yardstick of
@@ -64,27 +67,37 @@ class OneStepMPC(TensorDictModuleBase):
         self.plant: MillPlant = env.plant
         target = self.plant.stand.target if target is None else target
         self.target = torch.tensor(list(target), dtype=self.plant.dtype)
-        span = self.plant.high - self.plant.low
+        self.own = self.plant.manipulated
+        self.others = torch.tensor(
+            [j for j in range(4) if j not in self.own.tolist()], dtype=torch.long
+        )
+        span = (self.plant.high - self.plant.low)[self.own]
         self.penalty = move_penalty * torch.diag(1.0 / span**2)
 
     def setpoint(self) -> torch.Tensor:
-        """Setpoints ``[B, 4]`` for the plant's current state."""
-        plant = self.plant
+        """Setpoints of the stand's actuators ``[B, actuators]`` for the plant's current
+        state."""
+        plant, own = self.plant, self.own
         s = plant.sensor_matrix
         a = plant.position
-        m = s @ plant.efficiency(a)  # [B, sensors, actuators]
+        m = s @ plant.efficiency(a)  # [B, sensors, the twin's actuators]
         r = plant.expected_disturbance_next() @ s.T - self.target  # [B, sensors]
-        z0 = a - plant.a_ref
+        if len(self.others):  # what the stand does not move, held where it is
+            held = (a - plant.a_ref)[:, self.others].unsqueeze(-1)
+            r = r + (m[:, :, self.others] @ held).squeeze(-1)
+        m, a, ref = m[:, :, own], a[:, own], plant.a_ref[own]
+        z0 = a - ref
         lhs = m.transpose(-1, -2) @ m + self.penalty
         rhs = -(m.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1) + z0 @ self.penalty
-        want = plant.a_ref + torch.linalg.solve(lhs, rhs)
+        want = ref + torch.linalg.solve(lhs, rhs)
         # what one sample can reach: lag towards a bound, rate limit
-        lag, rate = plant._lag, plant._max_rate
-        lo = a + torch.maximum(lag * (plant.low - a), -rate)
-        hi = a + torch.minimum(lag * (plant.high - a), rate)
+        lag, rate = plant._lag[own], plant._max_rate[own]
+        low, high = plant.low[own], plant.high[own]
+        lo = a + torch.maximum(lag * (low - a), -rate)
+        hi = a + torch.minimum(lag * (high - a), rate)
         reach = torch.minimum(torch.maximum(want, lo), hi)
         sp = a + (reach - a) / lag
-        return torch.minimum(torch.maximum(sp, plant.low), plant.high)
+        return torch.minimum(torch.maximum(sp, low), high)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set("action", self.setpoint().to(tensordict.get("observation").dtype))

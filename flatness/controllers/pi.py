@@ -29,11 +29,14 @@ How it works, per sample:
 4. **Anti-windup.** The integrator runs only up to the value that puts the setpoint at an
    actuator limit, never beyond (clamping), and stays within the bounds; setpoints are
    clamped to the bounds.
-5. **Rolling force** is not a flatness loop (it belongs to thickness control): it follows
-   a per-coil pass-schedule level ``force_schedule_mean_kN + force_schedule_sd_kN N(0,1)``
-   plus a slow wander (``force_wander_sd_kN``, ``force_wander_time_s``), and the work-roll
-   bending gets the classic force-bending feedforward compensation with nominal gains
-   (``force_bending_compensation``).
+5. **Rolling force** is not a flatness loop (it belongs to thickness control). Where the
+   stand makes it the flatness controller's actuator (the paper's), the PI sets it on the
+   mill's pass schedule (:class:`~flatness.plant.mill.MillParams`: a per-coil level
+   ``force_schedule_mean_kN + force_schedule_sd_kN N(0,1)`` plus a slow wander,
+   ``force_wander_sd_kN``, ``force_wander_time_s``); where it is a measured disturbance
+   (gauge control owns it), the PI reads it (``disturbance_key``) and leaves it alone.
+   Either way the work-roll bending gets the classic force-bending feedforward compensation
+   with nominal gains (``force_bending_compensation``), from the force at the coil's start.
 6. **Shifts, operators, dither.** Each coil is rolled by one of the shifts, whose tuning
    multiplies ``lambda`` by ``shift_lambda_factors[k]`` (times a lognormal jitter
    ``tuning_jitter_sd``). Operators intervene at rate ``operator_rate_per_s``: one loop goes
@@ -71,7 +74,15 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness.params import Params
-from flatness.plant.mill import ACTUATOR_NAMES, COMPONENT_NAMES, check_twin, shape_inverse
+from flatness.plant.mill import MillParams
+from flatness.plant.twin import (
+    ACTUATOR_NAMES,
+    COMPONENT_NAMES,
+    check_twin,
+    shape_inverse,
+    twin_actuators,
+    twin_index,
+)
 from flatness.stand import Stand, paper
 
 
@@ -83,14 +94,16 @@ def _vec(*values: object) -> list:
 class PIParams(Params):
     """Parameters of the factory PI controller: unit and meaning beside each.
 
-    Vectors of four follow :data:`flatness.plant.mill.ACTUATOR_NAMES` when per actuator,
+    Vectors of four follow :data:`flatness.plant.twin.ACTUATOR_NAMES` when per actuator,
     the shape components (tilt, quadratic, cubic, quartic) when per component. Its sensor
     model (the zones' positions) and the presets' centre (the actuators' ``reference``) are
     the stand's (:class:`flatness.stand.Stand`), on which it was commissioned.
     """
 
     deadband: list[float] = _vec(1.5, 0.8, 0.3, 3.5)  # [I] per component; wide on the quartic
-    # actuator -> shape component it regulates; actuators not named follow their schedule
+    # actuator -> shape component it regulates; actuators not named follow their schedule,
+    # and a loop of an actuator the stand does not give the flatness controller (a 4-high
+    # stand's intermediate roll, a force under gauge control) does not run
     loops: dict[str, str] = field(
         default_factory=lambda: {
             "wr_bending_kN": "quadratic",
@@ -108,10 +121,6 @@ class PIParams(Params):
     closed_loop_time_s: list[float] = _vec(2.0, 2.0, 3.0, 2.0)  # [s] lambda per actuator
     shift_lambda_factors: list[float] = _vec(0.6, 1.0, 1.8)  # [-] lambda factor per shift
     tuning_jitter_sd: float = 0.15  # [-] lognormal std of lambda per coil and loop
-    force_schedule_mean_kN: float = 7250.0  # [kN] mean pass-schedule rolling force
-    force_schedule_sd_kN: float = 55.0  # [kN] coil-to-coil std of the scheduled force
-    force_wander_sd_kN: float = 15.0  # [kN] std of the slow force wander (thickness control)
-    force_wander_time_s: float = 20.0  # [s] correlation time of the force wander
     force_bending_compensation: bool = True  # feed force changes forward to WR bending
     preset_sd_frac: float = 0.08  # [-] std of the setup model's presets / range
     operator_rate_per_s: float = 0.02  # [1/s] rate of operator interventions
@@ -146,7 +155,6 @@ class PIParams(Params):
             "nominal_time_constant_s",
             "closed_loop_time_s",
             "shift_lambda_factors",
-            "force_wander_time_s",
         )
         if self.start_delay_s < 0:
             raise self.error(key, "start_delay_s", "must be >= 0")
@@ -177,9 +185,13 @@ class PIController(TensorDictModuleBase):
         stand: the stand's description (sensors, actuator bounds, presets' centre, target);
             default the paper's.
         seed: seed of the controller's own generator (shifts, operators, dither, force).
-        observation_key: where the four flatness values are (first four entries).
+        observation_key: where the zones' flatness values are (the first entries).
         target: the flatness target at the zones [I] (``mdp.target``); default the
             stand's.
+        mill: the mill's parameters, for its pass schedule (where the PI sets the force);
+            default :class:`~flatness.plant.mill.MillParams`'.
+        disturbance_key: where the measured disturbances are (the force under gauge
+            control; read where the stand has any).
 
     The controller keeps per-coil state (integrators, force schedule, operator
     interventions) and resets a row when the input's ``"is_init"`` is True.
@@ -194,18 +206,24 @@ class PIController(TensorDictModuleBase):
         seed: int | None = None,
         observation_key: str = "observation",
         target: list[float] | tuple[float, ...] | None = None,
+        mill: MillParams | None = None,
+        disturbance_key: str = "disturbance",
     ) -> None:
         super().__init__()
         self.params = p = params if params is not None else PIParams()
         p.check("controller")
-        self.in_keys = [observation_key, "is_init"]
+        self.stand = stand = check_twin(paper() if stand is None else stand)
+        self.gauge = twin_index(stand.disturbance_names)  # the force, under gauge control
+        self.manipulated = twin_index(stand.action_names)
+        self.in_keys = [observation_key, "is_init"] + ([disturbance_key] if len(self.gauge) else [])
         self.out_keys = ["action"]
-        self.observation_key = observation_key
+        self.observation_key, self.disturbance_key = observation_key, disturbance_key
         self.batch_size = batch_size
         self.dt = dt = float(sample_period_s)
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
-        self.stand = stand = check_twin(paper() if stand is None else stand)
-        self.low, self.high = stand.action_bounds()
+        self.schedule = mill if mill is not None else MillParams()
+        twin = twin_actuators(stand)
+        self.low, self.high = torch.tensor(twin["low"]), torch.tensor(twin["high"])
         self.span = self.high - self.low
         f32 = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
         self.sensor_inverse = shape_inverse(stand.positions)  # [4 components, zones]
@@ -218,6 +236,8 @@ class PIController(TensorDictModuleBase):
         self.loop_component = torch.zeros(4, dtype=torch.int64)
         self.loop_gain = torch.zeros(4)
         for act, comp in p.loops.items():
+            if act not in stand.action_names:
+                continue  # the stand does not give it to the flatness controller
             j, k = ACTUATOR_NAMES.index(act), COMPONENT_NAMES.index(comp)
             self.loop_component[j], self.loop_gain[j] = k, eff[k, j]
         self.looped = self.loop_gain != 0
@@ -229,8 +249,8 @@ class PIController(TensorDictModuleBase):
         wr = ACTUATOR_NAMES.index("wr_bending_kN")
         if p.force_bending_compensation and eff[1, wr] != 0 and not self.looped[0]:
             self.ff_gain = float(-eff[1, 0] / eff[1, wr])
-        self.force_phi = math.exp(-dt / p.force_wander_time_s)
-        self.reference = f32(stand.reference)
+        self.force_phi = math.exp(-dt / self.schedule.force_wander_time_s)
+        self.reference = f32(twin["reference"])
         self.operator_offset = f32(p.operator_offset_frac)
         self._alloc()
 
@@ -246,7 +266,8 @@ class PIController(TensorDictModuleBase):
         self.op_actuator = torch.zeros(b, dtype=torch.int64)
         self.op_setpoint = torch.zeros(b)
         self.steps_in_coil = torch.zeros(b, dtype=torch.int64)
-        self.setpoint = self.reference.expand(b, 4).clone()
+        self._sp = self.reference.expand(b, 4).clone()  # the twin's four, ACTUATOR_NAMES order
+        self._preset_pending = torch.zeros(b, dtype=torch.bool)  # force preset: next sample
         self.initialised = False
         self._bumpless = False  # warm_start(): set the integrators at the next sample
 
@@ -261,7 +282,8 @@ class PIController(TensorDictModuleBase):
         p, b = self.params, self.batch_size
         shifts = torch.randint(len(p.shift_lambda_factors), (b,), generator=self.generator)
         jitter = torch.exp(p.tuning_jitter_sd * self._randn(b, 4))
-        force = p.force_schedule_mean_kN + p.force_schedule_sd_kN * self._randn(b)
+        sched = self.schedule
+        force = sched.force_schedule_mean_kN + sched.force_schedule_sd_kN * self._randn(b)
         preset = self.reference + p.preset_sd_frac * self.span * self._randn(b, 4)
         idx = mask.reshape(b).nonzero().squeeze(-1)
         if idx.numel() == 0:
@@ -275,57 +297,92 @@ class PIController(TensorDictModuleBase):
         self.force_wander[idx] = 0.0
         preset = torch.minimum(torch.maximum(preset, self.low), self.high)
         self.integrator[idx] = preset[idx]
-        self.setpoint[idx] = preset[idx]
+        self._sp[idx] = preset[idx]
+        self._preset_pending[idx] = len(self.gauge) > 0  # the force measured at the start
         self.op_remaining[idx] = 0
         self.steps_in_coil[idx] = 0
 
     def warm_start(self, setpoints: torch.Tensor) -> None:
         """Take over mid-coil, in automatic and bumplessly, from the setpoints in force
-        (``[B, 4]``, physical units), e.g. the logged setpoints where a steady-rolling
-        evaluation starts.
+        (``[B, actuators]`` of the stand, physical units), e.g. the logged setpoints where a
+        steady-rolling evaluation starts.
 
         Every row gets a coil's shift and tuning as at a coil start (from this controller's
         generator), its loops past the head-end hold, no operator intervention running, the
-        rolling force's schedule level at the given force, and, at the next sample, its
+        rolling force's schedule level at the given force (where gauge control owns it, its
+        feedforward's reference at the force measured next), and, at the next sample, its
         integrators set so that the output continues from ``setpoints`` (that sample's
         proportional term taken out): the first action differs from ``setpoints`` only by
         one integration step and the dither. The next call must not mark a coil start
         (``is_init`` false), or the coil's presets replace all this.
         """
         b = self.batch_size
-        sp = torch.as_tensor(setpoints, dtype=torch.float32).reshape(b, 4)
+        given = torch.as_tensor(setpoints, dtype=torch.float32).reshape(b, -1)
+        sp = self.reference.expand(b, 4).clone()
+        sp[:, self.manipulated] = given
         sp = torch.minimum(torch.maximum(sp, self.low), self.high)
         self.reset_rows(torch.ones(b, dtype=torch.bool))
         self.force_level, self.force_preset = sp[:, 0].clone(), sp[:, 0].clone()
         self.force_wander = torch.zeros(b)
-        self.integrator, self.setpoint = sp.clone(), sp.clone()
+        self.integrator, self._sp = sp.clone(), sp.clone()
         self.steps_in_coil = torch.full((b,), round(self.params.start_delay_s / self.dt))
         self.op_remaining = torch.zeros(b, dtype=torch.int64)
         self.initialised = True
         self._bumpless = True
 
-    def control(self, flatness: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
-        """One PI sample: measured flatness ``[B, zones]`` -> actuator setpoints ``[B, 4]``."""
+    @property
+    def setpoint(self) -> torch.Tensor:
+        """The setpoints in force of the stand's actuators ``[B, actuators]``."""
+        return self._sp[:, self.manipulated]
+
+    def control(
+        self,
+        flatness: torch.Tensor,
+        is_init: torch.Tensor | None = None,
+        disturbance: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """One PI sample: measured flatness ``[B, zones]`` (and, where gauge control owns the
+        force, the measured ``disturbance`` ``[B, disturbances]``) -> the setpoints of the
+        stand's actuators ``[B, actuators]``."""
         is_init = self._coil_starts(flatness, is_init)
         e_force, op_start, op_act, op_offset, op_len, e_dither = self._draws()
         if is_init.any():
             self.reset_rows(is_init)
         err_loop = self._loop_error(flatness)
         d_int, prop = self._pi_terms(err_loop)
-        force, ff = self._rolling_force(e_force)
+        force, ff = self._rolling_force(e_force, self._measured_force(disturbance))
         if self._bumpless:  # warm start: the output continues from the setpoints in force
-            self.integrator = torch.where(self.looped, self.setpoint - prop - ff, self.integrator)
+            self.integrator = torch.where(self.looped, self._sp - prop - ff, self.integrator)
             self._bumpless = False
         active = self.op_remaining > 0
         auto = self._automatic_setpoints(d_int, prop, ff, force, active)
         start = op_start & ~active & ~is_init.reshape(self.batch_size)
+        start &= self.span[op_act] > 0  # an operator moves only what the stand gives him
+        if len(self.gauge):
+            start &= op_act != self.gauge[0]
         if start.any():
             self._start_interventions(start, op_act, op_offset, op_len)
         setpoint = self._operator_setpoints(auto, prop, ff)
         setpoint = setpoint + self.params.dither_frac * self.span * e_dither
         setpoint = torch.minimum(torch.maximum(setpoint, self.low), self.high)
-        self.setpoint = setpoint
-        return setpoint.clone()
+        self._sp = setpoint
+        return self.setpoint.clone()
+
+    def _measured_force(self, disturbance: torch.Tensor | None) -> torch.Tensor | None:
+        """The measured force ``[B]`` where gauge control owns it (None where the PI sets
+        it); sets the feedforward's reference of the rows a coil or a warm start began."""
+        if not len(self.gauge):
+            return None
+        if disturbance is None:
+            raise KeyError(
+                f"PIController on stand {self.stand.name!r} reads the measured "
+                f"{', '.join(self.stand.disturbance_names)} at {self.disturbance_key!r}"
+            )
+        force = disturbance.reshape(self.batch_size, -1)[:, 0].float()
+        pending = self._preset_pending | self._bumpless
+        self.force_preset = torch.where(pending, force, self.force_preset)
+        self._preset_pending = torch.zeros_like(self._preset_pending)
+        return force
 
     def _coil_starts(self, flatness: torch.Tensor, is_init: torch.Tensor | None) -> torch.Tensor:
         """Check the input's shape; the rows where a coil starts (all of them on the first
@@ -380,14 +437,16 @@ class PIController(TensorDictModuleBase):
         prop = torch.where(self.looped, -(kp * err_loop) / gain, torch.zeros(()))
         return d_int, prop
 
-    def _rolling_force(self, e_force: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Step 5: the rolling force from the pass schedule + wander ``[B]``, and the
-        force-bending feedforward ``[B, 4]``."""
+    def _rolling_force(
+        self, e_force: torch.Tensor, measured: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step 5: the rolling force ``[B]`` (``measured``, or the pass schedule + wander)
+        and the force-bending feedforward ``[B, 4]``."""
         self.force_wander = (
             self.force_phi * self.force_wander
-            + math.sqrt(1 - self.force_phi**2) * self.params.force_wander_sd_kN * e_force
+            + math.sqrt(1 - self.force_phi**2) * self.schedule.force_wander_sd_kN * e_force
         )
-        force = self.force_level + self.force_wander
+        force = self.force_level + self.force_wander if measured is None else measured
         ff = torch.zeros(self.batch_size, 4)
         ff[:, 1] = self.ff_gain * (force - self.force_preset)
         return force, ff
@@ -432,8 +491,7 @@ class PIController(TensorDictModuleBase):
         self.op_remaining[rows] = steps[rows]
         self.op_actuator[rows] = acts
         self.op_setpoint[rows] = (
-            self.setpoint[rows, acts]
-            + self.operator_offset[acts] * self.span[acts] * op_offset[rows]
+            self._sp[rows, acts] + self.operator_offset[acts] * self.span[acts] * op_offset[rows]
         )
 
     def _operator_setpoints(
@@ -472,7 +530,8 @@ class PIController(TensorDictModuleBase):
         is_init = tensordict.get("is_init", None)
         if is_init is not None:
             is_init = is_init.reshape(self.batch_size)
-        action = self.control(obs[..., : self.stand.n_flatness], is_init)
+        dist = tensordict.get(self.disturbance_key) if len(self.gauge) else None
+        action = self.control(obs[..., : self.stand.n_flatness], is_init, dist)
         tensordict.set("action", action.to(obs.dtype))
         return tensordict
 

@@ -42,8 +42,9 @@ from flatness.data.ingest import ingest
 from flatness.data.mdp import DEFAULT_HISTORY, check_history, check_mdp
 from flatness.data.validate import ValidationParams
 from flatness.plant.family import FamilyParams, draw_mill, family_key
-from flatness.plant.mill import MillParams, check_twin
+from flatness.plant.mill import MillParams
 from flatness.plant.simulate import simulate_log
+from flatness.plant.twin import check_twin
 from flatness.schema import ConfigError
 from flatness.stand import Stand, paper
 
@@ -215,14 +216,7 @@ def read_stand(
         stand = paper()
     elif not isinstance(stand, Stand):
         stand = Stand.from_dict(stand, "stand")
-    stand = stand.with_bounds(dict(bounds or {}))
-    if stand.disturbances:
-        raise ConfigError(
-            f"stand.disturbances: stand {stand.name!r} declares the measured disturbances "
-            f"{', '.join(stand.disturbance_names)}; this version's MDPs, models and "
-            "controllers do not feed disturbances forward yet: describe the stand without them"
-        )
-    return stand
+    return stand.with_bounds(dict(bounds or {}))
 
 
 def dataset_request(

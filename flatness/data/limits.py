@@ -6,7 +6,8 @@ itself does not know, and the mill's own log tells them:
 * ``observation``: the plausible range of each observation signal. Flatness beyond
   ``data.validation.flatness_limit`` (±60 I by default) is a sensor fault, as validation
   treats it; an actual actuator position (``markov`` mdp) more than 10 % of the actuator's
-  range outside its bounds is one too.
+  range outside its bounds is one too, and so is a measured disturbance (the force under
+  gauge control) that far outside its plausible range.
 * ``max_rate``: a high percentile (``rate_percentile``, 99.9 by default) of the logged
   setpoint change per sample, per actuator, over consecutive samples of the same coil in
   the train split: how fast the mill's own controller and operators move each actuator.
@@ -57,7 +58,7 @@ def observation_limits(
         if name in stand.flatness_names:
             low.append(-float(flatness_limit))
             high.append(float(flatness_limit))
-        elif base != name and base in bounds:
+        elif (base != name and base in bounds) or name in stand.disturbance_names:
             lo, hi = bounds[base]
             margin = ACTUAL_MARGIN * (hi - lo)
             low.append(float(lo - margin))

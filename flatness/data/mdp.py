@@ -14,9 +14,12 @@ observes the last ``mdp.history`` frames side by side, oldest first, as TorchRL'
 first frame; never across a coil, a piece or a split). The dataset stores the frames once
 (``observation`` and ``("next", "observation")`` are frames); the stacked observation is
 built where it is used (:func:`history_index`, :func:`stack_history`: the replay buffer on
-sampling, ``CatFrames`` in the environments). All of them observe the measured flatness
-itself, as the paper does; the one target sets the reward and the factory PI of the simulated mill
-alike (:class:`flatness.controllers.pi.PIController`).
+sampling, ``CatFrames`` in the environments). Every observation and frame ends with the
+stand's measured disturbances (``stand.disturbances``: the force under gauge control), which
+a policy reads and never sets: the action holds the setpoints of the stand's actuators only.
+All of them observe the measured flatness itself, as the paper does; the one target sets the
+reward and the factory PI of the simulated mill alike
+(:class:`flatness.controllers.pi.PIController`).
 
 Transitions never cross a coil boundary; the last transition of a coil is *truncated*
 (rolling goes on), never *terminated*.
@@ -56,16 +59,18 @@ def previous_names(stand: Stand) -> tuple[str, ...]:
 def observation_names(mdp: str, actual: bool = True, stand: Stand | None = None) -> tuple[str, ...]:
     """Names of the stored observation entries for ``mdp`` (for ``history``: of one frame,
     with the actual positions if ``actual``, i.e. where the log has them) on ``stand``
-    (default the paper's)."""
+    (default the paper's); every one ends with the stand's measured disturbances."""
     stand = paper() if stand is None else stand
     if mdp == "paper":
-        return stand.flatness_names
-    if mdp == "markov":
-        return stand.flatness_names + stand.actual_names
-    if mdp == "history":
+        own: tuple[str, ...] = stand.flatness_names
+    elif mdp == "markov":
+        own = stand.flatness_names + stand.actual_names
+    elif mdp == "history":
         actual_names = stand.actual_names if actual else ()
-        return stand.flatness_names + previous_names(stand) + actual_names
-    raise ConfigError(f"mdp.name must be one of {MDPS}, got {mdp!r}")
+        own = stand.flatness_names + previous_names(stand) + actual_names
+    else:
+        raise ConfigError(f"mdp.name must be one of {MDPS}, got {mdp!r}")
+    return own + stand.disturbance_names
 
 
 def log_columns(mdp: str, actual: bool = True, stand: Stand | None = None) -> tuple[str, ...]:
@@ -81,13 +86,29 @@ Sizes = Stand | Mapping[str, Any] | tuple[int, int]
 
 def frame_sizes(stand: Sizes) -> tuple[int, int]:
     """``(zones, actuators)`` of a stand, of the stand a dataset's ``meta`` records, or
-    given as such a pair."""
+    given as such a pair (or a triple ending in the disturbances)."""
     if isinstance(stand, tuple):
         return int(stand[0]), int(stand[1])
     if isinstance(stand, Stand):
         return stand.n_flatness, stand.n_actions
     record = stand["stand"]
     return len(record["zones"]), len(record["actuators"])
+
+
+def disturbance_count(stand: Sizes) -> int:
+    """How many measured disturbances a stand (as :func:`frame_sizes` takes it) has: the
+    last entries of every observation and frame."""
+    if isinstance(stand, tuple):
+        return int(stand[2]) if len(stand) > 2 else 0
+    if isinstance(stand, Stand):
+        return stand.n_disturbances
+    return len(stand["stand"].get("disturbances") or {})
+
+
+def disturbance_part(obs: torch.Tensor, stand: Sizes) -> torch.Tensor:
+    """The measured disturbances an observation or frame ``[..., n]`` ends with."""
+    d = disturbance_count(stand)
+    return obs[..., obs.shape[-1] - d :]
 
 
 def previous_slice(stand: Sizes) -> slice:
@@ -100,6 +121,16 @@ def actual_slice(stand: Sizes) -> slice:
     """Where a history frame holds the actual positions (where the log has them)."""
     zones, actuators = frame_sizes(stand)
     return slice(zones + actuators, zones + 2 * actuators)
+
+
+def input_series(frames: torch.Tensor, actual: bool, sizes: Sizes) -> torch.Tensor:
+    """The input series ``u`` of history frames ``[..., frame]``: the actual positions
+    (``actual``) or the setpoints in force, then the measured disturbances; ``sizes``:
+    ``(zones, actuators[, disturbances])`` of the stand, the stand, or a dataset's meta."""
+    own = frames[..., (actual_slice if actual else previous_slice)(sizes)]
+    if not disturbance_count(sizes):
+        return own
+    return torch.cat((own, disturbance_part(frames, sizes)), -1)
 
 
 def absolute_setpoints(obs: torch.Tensor, action: torch.Tensor, meta: Mapping[str, Any]):

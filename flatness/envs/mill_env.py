@@ -1,16 +1,18 @@
 """``MillEnv``: the simulated stand as a TorchRL environment (the ground truth).
 
-Observation: the four measured flatness values (``mdp="paper"``), or those followed by the
-four actual actuator positions (``mdp="markov"``, Markov under actuator lag), or one frame
+Observation: the stand's measured flatness values (``mdp="paper"``), or those followed by
+its actual actuator positions (``mdp="markov"``, Markov under actuator lag), or one frame
 of the history MDP (``mdp="history"``: the flatness, the setpoints in force when it was
 measured, i.e. the last action as the plant took it, clamped to the bounds, or the
 actuator positions at a coil start, and the actual positions if ``actual``), which
-:func:`flatness.evaluation.closed_loop` stacks ``history`` deep with TorchRL's ``CatFrames``.
-Every step also gives the measured flatness at ``flatness``. Action: the
-four actuator setpoints in physical units, bounded by the schema (the plant saturates
-there). Reward: ``-mean_i |flatness_i - target_i|`` of the next measurement (paper Eq. 9
-at zero target; ``mdp.target``). A coil ends
-after ``coil_length`` steps as *truncated*; it is never *terminated* (rolling goes on).
+:func:`flatness.evaluation.closed_loop` stacks ``history`` deep with TorchRL's ``CatFrames``;
+every one ends with the stand's measured disturbances (the force under gauge control).
+Every step also gives the measured flatness at ``flatness`` and the disturbances at
+``disturbance``. Action: the setpoints of the stand's actuators in physical units, bounded
+by the stand (the plant saturates there); what gauge control owns the plant moves itself.
+Reward: ``-mean_i |flatness_i - target_i|`` of the next measurement (paper Eq. 9 at zero
+target; ``mdp.target``). A coil ends after ``coil_length`` steps as *truncated*; it is never
+*terminated* (rolling goes on).
 
 Example:
     >>> from torchrl.envs.utils import check_env_specs
@@ -83,10 +85,12 @@ class MillEnv(EnvBase):
         self.actual = mdp == "markov" or (mdp == "history" and actual)
         self.plant = MillPlant(params, batch_size=batch_size, stand=stand, seed=seed)
         self.stand = stand = self.plant.stand
+        self.n_disturbances = stand.n_disturbances
         self.target = target_tensor(target, stand)
-        self.setpoint = self.plant.position.clone()  # in force (history frames)
+        self.setpoint = self.plant.actual.clone()  # in force (history frames)
         obs_dim = stand.n_flatness + stand.n_actions * (int(self.actual) + int(mdp == "history"))
-        set_flatness_specs(self, obs_dim, self.plant.low, self.plant.high)
+        obs_dim += stand.n_disturbances
+        set_flatness_specs(self, obs_dim, self.plant.action_low, self.plant.action_high)
         if seed is not None:
             self.set_seed(seed)
 
@@ -95,7 +99,8 @@ class MillEnv(EnvBase):
         if self.mdp == "history":
             parts.append(self.setpoint)
         if self.actual:
-            parts.append(self.plant.position)
+            parts.append(self.plant.actual)
+        parts.append(self.plant.measured_disturbance)
         return torch.cat(parts, -1).to(self.device)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
@@ -104,13 +109,14 @@ class MillEnv(EnvBase):
             mask = tensordict.get("_reset").reshape(self.batch_size).cpu()
         measured = self.plant.reset(mask)
         rows = torch.ones(self.batch_size, dtype=torch.bool) if mask is None else mask
-        self.setpoint = torch.where(rows.unsqueeze(-1), self.plant.position, self.setpoint)
+        self.setpoint = torch.where(rows.unsqueeze(-1), self.plant.actual, self.setpoint)
         return flatness_output(self, self._observation(measured))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").cpu()
         sp = action.to(self.plant.position.dtype)
-        self.setpoint = torch.minimum(torch.maximum(sp, self.plant.low), self.plant.high)
+        low, high = self.plant.action_low, self.plant.action_high
+        self.setpoint = torch.minimum(torch.maximum(sp, low), high)
         measured = self.plant.step(action)
         return flatness_output(
             self, self._observation(measured), self.plant.step_count >= self.coil_length

@@ -13,10 +13,12 @@ constructor, so that the evaluation code takes either.
   rest (no recent changes), as at a coil start.
 * **Step.** The action (absolute setpoints, clamped to the bounds) becomes the input change:
   the setpoints themselves, or, for a model on actual positions, its actuator model's next
-  positions. Every elite predicts the next flatness from its impulse response and its own
-  disturbance estimate; ``mode="ts1"`` follows one elite per episode (drawn at reset; a
-  disturbance state belongs to a member) and samples its Gaussian, ``mode="mean"`` takes the
-  elites' mean. Each member's observer then updates from the realised flatness.
+  positions. The measured disturbances (the frame's last entries, e.g. the force under gauge
+  control) are no action: they follow the log (``replay``, or a ``disturbance`` entry beside
+  the action) or are held. Every elite predicts the next flatness from its impulse response
+  and its own disturbance estimate; ``mode="ts1"`` follows one elite per episode (drawn at
+  reset; a disturbance state belongs to a member) and samples its Gaussian, ``mode="mean"``
+  takes the elites' mean. Each member's observer then updates from the realised flatness.
 * ``model_disagreement``: the std across the elites of the predicted next flatness, averaged
   over the four values (I), as the PNN's.
 * **Replaying the log's disturbance** (``replay``): given the logged frames after each
@@ -49,7 +51,13 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from flatness.data.mdp import absolute_setpoints, actual_slice, history_index, piece_offsets
+from flatness.data.mdp import (
+    absolute_setpoints,
+    actual_slice,
+    disturbance_part,
+    history_index,
+    piece_offsets,
+)
 from flatness.envs.pnn_env import check_model_env_args, draw_from_pool
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.models.offset_free import OffsetFreeEnsemble
@@ -88,6 +96,7 @@ class OffsetFreeEnv(EnvBase):
         history: int | None = None,
         increments: bool = False,
         replay: tuple[torch.Tensor, torch.Tensor] | None = None,
+        disturbances: int | None = None,
     ) -> None:
         check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
@@ -105,6 +114,12 @@ class OffsetFreeEnv(EnvBase):
         self.horizon, self.mode, self.draw = horizon, mode, draw
         self.history, self.increments = history, increments
         self.zones = F = model.zones
+        self.n_disturbances = model.disturbances  # ``disturbances``: as PNNEnv's, the model's
+        if disturbances is not None and disturbances != model.disturbances:
+            raise ConfigError(
+                f"disturbances={disturbances}, but the model has {model.disturbances} inputs "
+                "of measured disturbances"
+            )
         self.target = target_tensor(target, F).to(device)
         self._cursor = 0
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
@@ -115,7 +130,8 @@ class OffsetFreeEnv(EnvBase):
         b, k = batch_size, self.n_elites
         # B as [K, lags * actuators, sensors] for one matmul per step
         self.B_flat = self.model.B.reshape(k, -1, F).contiguous()
-        self.du = torch.zeros(b, p.lags, model.actuators, device=device)  # newest first
+        inputs = model.actuators + model.disturbances
+        self.du = torch.zeros(b, p.lags, inputs, device=device)  # newest first
         self.dw = torch.zeros(k, b, p.ar_order, F, device=device)  # newest first
         self.frame = torch.zeros(b, model.frame, device=device)
         self.member = torch.zeros(b, dtype=torch.long, device=device)
@@ -210,21 +226,24 @@ class OffsetFreeEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
         m, frame = self.model, self.frame
+        logged = None if self.replay is None else self._logged_next()
+        dist = self._disturbance_next(tensordict, logged)
         if m.actual:
-            position = frame[:, actual_slice((m.zones, m.actuators))]
+            position = frame[:, actual_slice(m.sizes)]
             position = torch.minimum(
                 torch.maximum(m.actuate(position, action), self.low), self.high
             )
-            du_new = position - m.inputs(frame)
+            inputs = torch.cat((position, dist), -1)
         else:
             position = None
-            du_new = action - m.inputs(frame)
+            inputs = torch.cat((action, dist), -1)
+        du_new = inputs - m.inputs(frame)
         du = torch.cat((du_new.unsqueeze(1), self.du[:, :-1]), 1)
-        if self.replay is None:
+        if logged is None:
             mean, response = self._predict(du, self.dw, frame[:, : self.zones])
         else:  # no disturbance forecast: the log's own follows
             response = self._response(du)
-            mean = self._replayed(response, frame[:, : self.zones])
+            mean = self._replayed(response, frame[:, : self.zones], logged)
         centre = mean.mean(0)
         disagreement = (mean - centre).square().mean(0).sqrt().mean(-1, keepdim=True)
         if self.mode == "mean":
@@ -236,7 +255,7 @@ class OffsetFreeEnv(EnvBase):
             noise = torch.randn(centre.shape, generator=self.generator, device=self.device)
             y = mean[k, self._rows] + torch.einsum("bgf,bf->bg", m.noise_chol[k], noise)
         self._advance(None, du_new, y, response)
-        parts = [y, action] + ([position] if position is not None else [])
+        parts = [y, action] + ([position] if position is not None else []) + [dist]
         self.frame = torch.cat(parts, -1)
         self.step_count += 1
         return flatness_output(
@@ -246,12 +265,28 @@ class OffsetFreeEnv(EnvBase):
             model_disagreement=disagreement,
         )
 
-    def _replayed(self, response: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Every elite's next flatness ``[K, B, 4]`` on the log's disturbance: the logged
-        flatness change plus the response to the env's input changes (``response``) less the
-        response to the logged ones; advances the logged frame."""
+    def _logged_next(self) -> torch.Tensor:
+        """The logged frame that follows the current one of each episode (``replay``)."""
         frames, _ = self.replay
-        nxt = frames[self.replay_row + self.step_count]
+        return frames[self.replay_row + self.step_count]
+
+    def _disturbance_next(self, tensordict: TensorDictBase, logged) -> torch.Tensor:
+        """The measured disturbances of the next frame ``[B, disturbances]``: the log's
+        (``logged``, replaying), the input's ``disturbance`` entry where it has one (the
+        logged values, in an open-loop check), else those in force, held."""
+        d = self.model.disturbances
+        if logged is not None:
+            return logged[:, self.model.frame - d :]
+        given = tensordict.get("disturbance", None) if d else None
+        if given is not None:
+            return given.to(self.frame).reshape(len(self.frame), d)
+        return self.frame[:, self.model.frame - d :]
+
+    def _replayed(self, response: torch.Tensor, y: torch.Tensor, nxt: torch.Tensor):
+        """Every elite's next flatness ``[K, B, 4]`` on the log's disturbance: the logged
+        flatness change (to the logged frame ``nxt``) plus the response to the env's input
+        changes (``response``) less the response to the logged ones; advances the logged
+        frame."""
         du_new = self.model.inputs(nxt) - self.model.inputs(self.logged)
         self.du_logged = torch.cat((du_new.unsqueeze(1), self.du_logged[:, :-1]), 1)
         change = nxt[:, : self.zones] - self.logged[:, : self.zones]
@@ -294,6 +329,9 @@ def open_loop(
         rows = starts + j
         sp = absolute_setpoints(obs[rows], act[rows], meta).repeat_interleave(particles, 0)
         td["action"] = sp
+        if model.disturbances:  # the logged disturbances, as the log measured them next
+            nxt = part["next", "observation"][rows].float()
+            td["disturbance"] = disturbance_part(nxt, meta).repeat_interleave(particles, 0)
         td = env.step(td)["next"]
     s = td["observation"].reshape(n, particles, -1)
     return s.mean(1), s.var(1, correction=1).clamp_min(1e-12)

@@ -168,6 +168,8 @@ class PNNEnv(EnvBase):
         target: the flatness target at the zones [I] of the reward (``mdp.target``).
         zones: how many of the observation's first entries are flatness (default: as many
             as ``target`` has, else the whole observation, as in the paper's MDP).
+        disturbances: how many of the observation's last entries are measured disturbances
+            (the stand's; given at ``disturbance`` for a controller that feeds them forward).
         history: a history MDP's ``mdp.history``: the observation is one frame (the
             flatness, then the setpoints in force, then the actual positions if any), whose
             setpoints in the next state are the action as taken (clamped), not a prediction;
@@ -194,6 +196,7 @@ class PNNEnv(EnvBase):
         history: int | None = None,
         increments: bool = False,
         zones: int | None = None,
+        disturbances: int = 0,
     ) -> None:
         check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
@@ -204,6 +207,7 @@ class PNNEnv(EnvBase):
         super().__init__(batch_size=torch.Size([batch_size]), device=device)
         self.model = model.select(model.elites).to(device)  # only the elites, contiguous
         self.n_elites = len(model.elites)
+        self.n_disturbances = int(disturbances)  # the observation's last entries
         self.pool = pool.to(device)
         self.horizon, self.mode, self.draw = horizon, mode, draw
         self.history, self.increments = history, increments

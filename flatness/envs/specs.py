@@ -18,14 +18,19 @@ def set_flatness_specs(
 ) -> None:
     """The specs every flatness environment shares (MillEnv, PNNEnv): ``observation``
     ``[B, obs_dim]``, ``flatness`` ``[B, zones]`` (the measured flatness, whatever the
-    observation holds; what evaluations score; as many zones as ``env.target`` has), plus
-    ``[B, 1]`` entries named in ``extra``, the bounded physical action, a ``[B, 1]`` reward
-    and the done / terminated / truncated flags."""
+    observation holds; what evaluations score; as many zones as ``env.target`` has), the
+    measured ``disturbance`` ``[B, env.n_disturbances]`` where the stand has any (the
+    observation's last entries; what a controller feeds forward), plus ``[B, 1]`` entries
+    named in ``extra``, the bounded physical action, a ``[B, 1]`` reward and the done /
+    terminated / truncated flags."""
     b, dev = int(env.batch_size[0]), env.device
     entries = {
         "observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev),
         "flatness": Unbounded(shape=(b, len(env.target)), dtype=torch.float32, device=dev),
     }
+    d = n_disturbances(env)
+    if d:
+        entries["disturbance"] = Unbounded(shape=(b, d), dtype=torch.float32, device=dev)
     entries.update({k: Unbounded(shape=(b, 1), dtype=torch.float32, device=dev) for k in extra})
     env.observation_spec = Composite(**entries, shape=(b,))
     env.action_spec = Bounded(
@@ -54,6 +59,9 @@ def flatness_output(
         "flatness": observation[..., :zones].to(dev),
         **{k: v.to(dev) for k, v in extra.items()},
     }
+    d = n_disturbances(env)
+    if d:
+        out["disturbance"] = observation[..., -d:].to(dev)
     if truncated is None:
         out.update(done=false, terminated=false.clone(), truncated=false.clone())
     else:
@@ -66,6 +74,11 @@ def flatness_output(
             truncated=truncated,
         )
     return TensorDict(out, batch_size=env.batch_size, device=dev)
+
+
+def n_disturbances(env: EnvBase) -> int:
+    """How many measured disturbances an environment's observation ends with."""
+    return int(getattr(env, "n_disturbances", 0))
 
 
 def target_tensor(target, stand: Stand | int | None = None) -> torch.Tensor:

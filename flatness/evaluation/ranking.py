@@ -30,7 +30,7 @@ from tensordict import TensorDictBase
 from flatness import schema
 from flatness.controllers.handover import Handover, HoldSetpoints
 from flatness.controllers.integral import pi_loop_law
-from flatness.controllers.pi import PIController, PIParams, quiet_pi_params, retuned_pi_params
+from flatness.controllers.pi import PIParams, quiet_pi_params, retuned_pi_params
 from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral
 from flatness.schema import ConfigError
@@ -50,20 +50,7 @@ class Context:
 
 
 def _pi(params: PIParams, dt: float, stand, seed: int, target=None) -> Factory:
-    def make(env):
-        if target is None:
-            return factory_pi(env, seed, params, dt, stand)
-        return PIController(
-            params,
-            batch_size=int(env.batch_size[0]),
-            sample_period_s=dt,
-            stand=stand,
-            seed=seed,
-            observation_key="flatness",
-            target=list(target),
-        )
-
-    return make
+    return lambda env: factory_pi(env, seed, params, dt, stand, target)
 
 
 def default_zoo(

@@ -102,10 +102,13 @@ def factory_pi(
     pi_params: PIParams | None = None,
     sample_period_s: float = 0.2,
     stand: Stand | None = None,
+    target: list[float] | None = None,
 ) -> PIController:
     """The factory PI (``pi_params``, default :class:`PIParams`) for every row of ``env``
-    on ``stand`` (default the paper's), regulating to the env's own target (``mdp.target``):
-    one target for reward and PI."""
+    on ``stand`` (default the paper's), regulating to the env's own target (``mdp.target``:
+    one target for reward and PI) or to ``target``; on the simulated mill, on its pass
+    schedule."""
+    plant = getattr(getattr(env, "base_env", env), "plant", None)
     return PIController(
         pi_params if pi_params is not None else PIParams(),
         batch_size=int(env.batch_size[0]),
@@ -113,7 +116,8 @@ def factory_pi(
         stand=stand,
         seed=pi_seed,
         observation_key="flatness",
-        target=env_target(env).tolist(),
+        target=env_target(env).tolist() if target is None else list(target),
+        mill=None if plant is None else plant.params,
     )
 
 

@@ -110,6 +110,7 @@ class Testbed:
             target=self.target,
             history=self.history,
             increments=self.increments,
+            disturbances=self.stand.n_disturbances,
             **log,
         )
 
@@ -193,6 +194,7 @@ class Testbed:
                 target=self.target,
                 history=self.history,
                 increments=self.increments,
+                disturbances=self.stand.n_disturbances,
             ),
             obs,
             absolute_setpoints(obs, test["action"].float(), self.meta),
@@ -230,5 +232,6 @@ def integral_law(model: Any, pi_params: PIParams | None, stand: Stand) -> torch.
     if pi_params is not None:
         return pi_loop_law(pi_params, stand)
     if isinstance(model, OffsetFreeEnsemble):
-        return identified_law(model.steady_gains(model.elites).mean(0), stand)
+        gains = model.steady_gains(model.elites).mean(0)[:, : stand.n_actions]
+        return identified_law(gains, stand)
     return None

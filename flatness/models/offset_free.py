@@ -11,7 +11,9 @@ disturbance as an explicit state, estimated from the history (a disturbance obse
 
 ``y`` is the measured flatness, ``u`` the input series: the actual actuator positions where
 the log has them (then an actuator model ``a' = a + clip(g (s - a), ±r)``, fitted on the log,
-turns the setpoints ``s`` into positions), else the setpoints in force. ``Δw`` is the
+turns the setpoints ``s`` into positions), else the setpoints in force, followed by the
+stand's measured disturbances (the force under gauge control: known inputs, which no
+controller sets). ``Δw`` is the
 disturbance change the inputs do not explain; any constant per-coil offset drops out of the
 differences, so the model is offset-free. A model env keeps, per member, the recent ``Δw``
 it has observed (``Δy - B Δu`` along the history) and predicts the next from them.
@@ -73,12 +75,12 @@ import torch
 from torch import nn
 
 from flatness.data.mdp import (
-    Sizes,
     absolute_setpoints,
     actual_slice,
+    disturbance_count,
     frame_sizes,
+    input_series,
     piece_offsets,
-    previous_slice,
 )
 from flatness.params import Params
 from flatness.schema import ACTUAL_SUFFIX
@@ -149,32 +151,34 @@ def half_of(ids: torch.Tensor, coils: str) -> torch.Tensor:
     return keep
 
 
-def input_series(frames: torch.Tensor, actual: bool, sizes: Sizes) -> torch.Tensor:
-    """The input series ``u`` of history frames ``[..., frame]``: the actual positions
-    (``actual``) or the setpoints in force; ``sizes``: ``(zones, actuators)`` of the stand,
-    the stand, or a dataset's meta."""
-    return frames[..., (actual_slice if actual else previous_slice)(sizes)]
-
-
 class OffsetFreeEnsemble(nn.Module):
     """The fitted members (buffers only: nothing here is trained by gradients).
 
-    ``B`` ``[E, lags - delay, actuators, sensors]`` in I per physical input unit, ``phi``
+    ``B`` ``[E, lags - delay, inputs, sensors]`` in I per physical input unit (the inputs:
+    the ``actuators``, then the ``disturbances``), ``phi``
     ``[E, ar_order, sensors predicted, sensors predicting]`` (the disturbance
     autoregression ``Φ_j``), ``noise_chol`` ``[E, sensors, sensors]`` (the lower Cholesky
     factor of the innovations' covariance ``Σ``); the actuator model ``gain`` / ``rate``
-    ``[actuators]`` when ``actual`` (the input series is the actual positions). ``zones``
-    and ``actuators``: the stand's sizes (a frame holds the zones' flatness first).
+    ``[actuators]`` when ``actual`` (the input series is the actual positions). ``zones``,
+    ``actuators`` and ``disturbances``: the stand's sizes (a frame holds the zones'
+    flatness first, its measured disturbances last).
     """
 
     def __init__(
-        self, params: OffsetFreeParams, actual: bool, frame: int, zones: int, actuators: int
+        self,
+        params: OffsetFreeParams,
+        actual: bool,
+        frame: int,
+        zones: int,
+        actuators: int,
+        disturbances: int = 0,
     ) -> None:
         super().__init__()
         self.params, self.actual, self.frame = params, bool(actual), int(frame)
         self.zones, self.actuators = F, A = int(zones), int(actuators)
+        self.disturbances = int(disturbances)
         e, nl = params.ensemble_size, params.lags - params.delay
-        self.register_buffer("B", torch.zeros(e, nl, A, F))
+        self.register_buffer("B", torch.zeros(e, nl, A + self.disturbances, F))
         self.register_buffer("phi", torch.zeros(e, params.ar_order, F, F))
         self.register_buffer("noise_chol", torch.zeros(e, F, F))
         self.register_buffer("gain", torch.ones(A))
@@ -190,10 +194,15 @@ class OffsetFreeEnsemble(nn.Module):
         """Each member's one-step innovation standard deviation per sensor ``[E, zones]``."""
         return self.noise_chol.square().sum(-1).sqrt()
 
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        """``(zones, actuators, disturbances)``."""
+        return self.zones, self.actuators, self.disturbances
+
     def inputs(self, frames: torch.Tensor) -> torch.Tensor:
         """The input series ``u`` of frames ``[..., frame]``: actual positions or setpoints
-        in force."""
-        return input_series(frames, self.actual, (self.zones, self.actuators))
+        in force, then the measured disturbances."""
+        return input_series(frames, self.actual, self.sizes)
 
     def actuate(self, position: torch.Tensor, setpoint: torch.Tensor) -> torch.Tensor:
         """The actuator model: the positions one sample after ``setpoint`` was sent."""
@@ -201,7 +210,8 @@ class OffsetFreeEnsemble(nn.Module):
         return position + torch.maximum(torch.minimum(move, self.rate), -self.rate)
 
     def steady_gains(self, members: torch.Tensor | None = None) -> torch.Tensor:
-        """The steady-state gains ``[M, sensors, actuators]`` (I per kN or mm)."""
+        """The steady-state gains ``[M, sensors, inputs]`` (I per kN or mm; the actuators'
+        first, then the measured disturbances')."""
         b = self.B if members is None else self.B[members]
         return b.sum(1).transpose(-1, -2)
 
@@ -211,7 +221,7 @@ class OffsetFreeEnsemble(nn.Module):
         params = OffsetFreeParams(
             **{**asdict(self.params), "ensemble_size": len(members), "num_elites": len(members)}
         )
-        out = OffsetFreeEnsemble(params, self.actual, self.frame, self.zones, self.actuators)
+        out = OffsetFreeEnsemble(params, self.actual, self.frame, *self.sizes)
         for name in ("B", "phi", "noise_chol"):
             getattr(out, name).copy_(getattr(self, name)[members])
         out.gain.copy_(self.gain)
@@ -227,6 +237,7 @@ class OffsetFreeEnsemble(nn.Module):
                 "frame": self.frame,
                 "zones": self.zones,
                 "actuators": self.actuators,
+                "disturbances": self.disturbances,
                 "metrics": metrics or {},
             },
             path,
@@ -235,7 +246,7 @@ class OffsetFreeEnsemble(nn.Module):
     @classmethod
     def load(cls, path: str | Path) -> tuple[OffsetFreeEnsemble, dict[str, Any]]:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-        sizes = blob["zones"], blob["actuators"]
+        sizes = blob["zones"], blob["actuators"], blob.get("disturbances", 0)
         model = cls(OffsetFreeParams(**blob["params"]), blob["actual"], blob["frame"], *sizes)
         model.load_state_dict(blob["state_dict"])
         return model.eval(), blob["metrics"]
@@ -258,11 +269,10 @@ def series(part, meta: dict[str, Any], actual: bool) -> Series:
     """The differenced series of a history-MDP dataset slice (frames in ``observation``)."""
     obs = part["observation"].double()
     nxt = part["next", "observation"].double()
-    sizes = frame_sizes(meta)
-    zones = sizes[0]
+    zones = frame_sizes(meta)[0]
     return Series(
         dy=nxt[:, :zones] - obs[:, :zones],
-        du=input_series(nxt, actual, sizes) - input_series(obs, actual, sizes),
+        du=input_series(nxt, actual, meta) - input_series(obs, actual, meta),
         offsets=piece_offsets(part["coil_id"], part["step"]),
         step=part["step"].reshape(-1),
         coil=part["coil_id"].reshape(-1),
@@ -469,6 +479,7 @@ def fit_offset_free(
     train = train_half(train, params.coils)
     frame = len(meta["mdp"]["frame"])
     F, A = frame_sizes(meta)
+    D = disturbance_count(meta)
     actual = any(n.endswith(ACTUAL_SUFFIX) for n in meta["mdp"]["frame"])
     s_train, s_val = series(train, meta, actual), series(val, meta, actual)
     scale = s_train.du.std(0).clamp_min(1e-12)  # conditioning only
@@ -477,7 +488,7 @@ def fit_offset_free(
     val_gram, val_count = coil_grams(s_val, params)
     val_gram, val_count = val_gram.sum(0), float(val_count.sum())
     gen = torch.Generator().manual_seed(params.seed)
-    model = OffsetFreeEnsemble(params, actual, frame, F, A)
+    model = OffsetFreeEnsemble(params, actual, frame, F, A, D)
     nll, nl = [], params.lags - params.delay
     for e in range(params.ensemble_size):
         c = len(grams)
@@ -488,7 +499,7 @@ def fit_offset_free(
         b, phi, var = gls(gram, count, params, F)
         phi, sigma = disturbance_model(gram, count, b, phi, var, params)
         nll.append(member_nll(val_gram, val_count, b, phi, sigma, params))
-        unscaled = b.reshape(nl, A, F) / scale.reshape(1, A, 1)
+        unscaled = b.reshape(nl, A + D, F) / scale.reshape(1, A + D, 1)
         model.B[e] = unscaled.float()
         model.phi[e] = phi.float()
         model.noise_chol[e] = torch.linalg.cholesky(sigma).float()
@@ -541,16 +552,16 @@ def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> d
     past_u = s.du[(rows - p.delay).unsqueeze(-1) - ks].reshape(len(rows), -1)
     past_y = s.dy[(rows - p.delay).unsqueeze(-1) - torch.arange(1, p.ar_order + 1)]
     x = torch.cat((past_u, past_y.reshape(len(rows), -1), torch.ones(len(rows), 1)), -1)
-    target = s.du[rows - p.delay]
+    stand = Stand.from_meta(meta)
+    target = s.du[rows - p.delay, : stand.n_actions]  # the actuators' (not a disturbance's)
     coef = torch.linalg.lstsq(x, target).solution
     resid = target - x @ coef
-    stand = Stand.from_meta(meta)
     span = torch.tensor([a.span for a in stand.actuators]).double()
     move_sd = target.std(0)
     moving = move_sd > 1e-9 * span  # an actuator that never moves determines nothing
     share = torch.where(moving, resid.var(0) / target.var(0).clamp_min(1e-30), 0.0)
     indep = torch.where(moving, resid.std(0), 0.0)
-    gains = model.steady_gains(model.elites).double()  # [K, sensors, actuators]
+    gains = model.steady_gains(model.elites).double()[..., : stand.n_actions]  # [K, F, A]
     mean = gains.mean(0)
     main = mean.abs().argmax(0)
     cols = torch.arange(stand.n_actions)

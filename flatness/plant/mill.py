@@ -46,7 +46,15 @@ the force column with ``(w / width_ref_mm) ** width_exponent``, the tilt column 
 
 **Actuators.** Each actuator follows its setpoint with a first-order lag
 (``actuator_time_constant_s``), a rate limit (the stand's ``rate_limit`` per second) and
-saturates at the stand's bounds.
+saturates at the stand's bounds. A stand has some of the four, in any order (its
+``actuators``); one it lacks stays at zero (a 4-high stand has no intermediate roll).
+
+**Gauge control.** Where the stand lists the rolling force among its measured
+``disturbances``, the flatness controller does not move it: the twin's gauge loop does, on
+the pass schedule (a per-coil level ``force_schedule_mean_kN + force_schedule_sd_kN N(0,1)``
+plus a slow AR(1) wander, ``force_wander_sd_kN``, ``force_wander_time_s``), drawn from a
+generator of its own, so that every controller of a comparison rolls under the same force;
+the measured force is the actual one.
 
 **Hard-to-control factors** in ``c_dist`` (all in I, per component unless noted):
 
@@ -93,85 +101,19 @@ from dataclasses import dataclass, field
 import torch
 
 from flatness.params import Params
+from flatness.plant.twin import (
+    ACTUATOR_NAMES,
+    check_twin,
+    legendre_basis,
+    shape_order,
+    twin_actuators,
+    twin_index,
+)
 from flatness.schema import ConfigError
 from flatness.stand import Stand, paper
 
-COMPONENT_NAMES = ("tilt", "quadratic", "cubic", "quartic")
-
-# The documented direction of each actuator at the sensors, checked by the tests:
-# ``edge - quarter`` is the mean of sensors 1 and 4 minus the mean of sensors 2 and 3,
-# ``operator - drive`` is sensor 4 minus sensor 1. +1: raising the actuator raises it.
-INFLUENCE_SIGNS: dict[str, dict[str, int]] = {
-    "rolling_force_kN": {"edge - quarter": +1},  # roll-stack deflection: edges longer
-    "wr_bending_kN": {"edge - quarter": -1},  # bending crowns the rolls: centre longer
-    "ir_bending_kN": {"edge - quarter": -1},  # quarters and centre longer
-    "roll_tilt_mm": {"operator - drive": +1},  # drive side opened: operator side longer
-}
-
-
-# The simulator's actuators: the columns of its efficiency matrix, in this order.
-ACTUATOR_NAMES = tuple(INFLUENCE_SIGNS)
-
-
-def check_twin(stand: Stand, key: str = "stand") -> Stand:
-    """``stand`` if the simulator can be its twin, else a :class:`ConfigError` naming the key.
-
-    The simulator has the four actuators of :data:`ACTUATOR_NAMES` and the four shape
-    components they reach (more where the stand has more zones, :func:`shape_order`); a
-    stand's zones must tell those four apart.
-    """
-    if stand.action_names != ACTUATOR_NAMES or stand.disturbances:
-        raise ConfigError(
-            f"{key}: the simulator models the actuators {', '.join(ACTUATOR_NAMES)}, in this "
-            f"order, all moved by the flatness controller; stand {stand.name!r} has "
-            f"{', '.join(stand.action_names)}"
-            + (
-                f" and the measured disturbances {', '.join(stand.disturbance_names)}"
-                if stand.disturbances
-                else ""
-            )
-        )
-    if stand.n_flatness < 4:
-        raise ConfigError(
-            f"{key}.zones: the simulator reads at least four zones (its four shape "
-            f"components the actuators reach); stand {stand.name!r} has {stand.n_flatness}"
-        )
-    s = legendre_basis(torch.tensor(stand.positions, dtype=torch.float64))
-    if torch.linalg.det(s.T @ s).clamp_min(0).sqrt().item() < 1e-3:  # |det s| when square
-        raise ConfigError(
-            f"{key}.zones: the positions {list(stand.positions)} cannot tell the four shape "
-            "components apart (move one off the others, or off a zero of the quartic)"
-        )
-    return stand
-
-
-MAX_ORDER = 8  # the highest shape component the simulator has (P8, with 8 zones or more)
 FINE_SEED_OFFSET = 7919  # the second generator's seed: the plant's seed plus this
-
-
-def shape_order(stand: Stand) -> int:
-    """How many shape components the twin of ``stand`` has: the four the actuators reach,
-    and beyond the quartic one more per zone beyond four, up to ``P8`` (a profile detail
-    finer than the zones is not seen)."""
-    return min(max(stand.n_flatness, 4), MAX_ORDER)
-
-
-def legendre_basis(x: torch.Tensor, order: int = 4) -> torch.Tensor:
-    """Shape components ``P1..P<order>`` at positions ``x``: shape ``[*x.shape, order]``
-    (beyond ``P4`` by Bonnet's recursion)."""
-    x2 = x * x
-    cols = [x, 0.5 * (3 * x2 - 1), 0.5 * (5 * x2 - 3) * x, (35 * x2 * x2 - 30 * x2 + 3) / 8]
-    for n in range(4, order):  # P_{n+1} from P_n and P_{n-1}
-        cols.append(((2 * n + 1) * x * cols[n - 1] - n * cols[n - 2]) / (n + 1))
-    return torch.stack(cols[:order], dim=-1)
-
-
-def shape_inverse(positions: tuple[float, ...] | list[float]) -> torch.Tensor:
-    """``[4, zones]``: the map from the zones' flatness to the four shape components the
-    actuators reach (a setup model's decomposition): the inverse where there are four zones,
-    the least-squares fit where there are more."""
-    s = legendre_basis(torch.tensor(positions, dtype=torch.float32))
-    return torch.linalg.inv(s) if s.shape[0] == 4 else torch.linalg.pinv(s)
+GAUGE_SEED_OFFSET = 104729  # the gauge loop's generator's seed: the plant's plus this
 
 
 def _vec(*values: float) -> list[float]:
@@ -206,6 +148,13 @@ class MillParams(Params):
     # --- actuators, per actuator (force, WR bending, IR bending, tilt)
     actuator_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)  # [s] first-order lag
     initial_actuator_sd_frac: float = 0.1  # [-] std of the positions at a coil start / range
+    # --- the pass schedule: where the rolling force goes when the flatness controller does
+    # not move it (the factory PI follows it on the paper's stand; gauge control, in the
+    # twin, where the force is a measured disturbance)
+    force_schedule_mean_kN: float = 7250.0  # [kN] mean pass-schedule rolling force
+    force_schedule_sd_kN: float = 55.0  # [kN] coil-to-coil std of the scheduled force
+    force_wander_sd_kN: float = 15.0  # [kN] std of the slow force wander (thickness control)
+    force_wander_time_s: float = 20.0  # [s] correlation time of the force wander
     # --- disturbances, per component, in I
     incoming_mean: list[float] = _vec(0.0, -0.2, -0.4, -2.7)  # [I] mean incoming profile
     incoming_coil_sd: list[float] = _vec(1.3, 1.2, 0.4, 1.8)  # [I] coil-to-coil std
@@ -240,6 +189,7 @@ class MillParams(Params):
             "broadband_time_s",
             "head_time_constant_s",
             "actuator_time_constant_s",
+            "force_wander_time_s",
         )
         delay = self.measurement_delay_steps
         if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
@@ -271,12 +221,16 @@ class MillPlant:
         seed: seed of the plant's own generators (disturbances only): one for the four
             shape components and the paper's four zones, one for what a stand of more
             zones adds (the components beyond the quartic, the other zones' noise), so
-            that a wide shapemeter's twin rolls the same strip as the four-zone one.
+            that a wide shapemeter's twin rolls the same strip as the four-zone one, and
+            one for the gauge loop's force, where gauge control owns it.
         dtype: float dtype of the state.
 
     The state is public so that reference controllers and tests can read the truth:
-    ``position`` (actual actuator positions ``[B, 4]``), ``width_mm``, ``hardness``,
-    ``step_count`` and the disturbance states.
+    ``position`` (actual positions of the twin's four actuators ``[B, 4]``, in
+    :data:`ACTUATOR_NAMES` order; ``low``, ``high``, ``a_ref`` alike), ``width_mm``,
+    ``hardness``, ``step_count`` and the disturbance states. What the stand sees:
+    :attr:`actual` (its actuators' positions), :attr:`measured_disturbance`; what it sets:
+    :meth:`step`'s setpoints of its actuators, between ``action_low`` and ``action_high``.
     """
 
     def __init__(
@@ -295,8 +249,14 @@ class MillPlant:
         self.batch_size = batch_size
         self.dtype = dtype
         self.generator, self.generator_fine = torch.Generator(), torch.Generator()
+        self.generator_gauge = torch.Generator()
         self.reseed(seed)
-        self.low, self.high = stand.action_bounds(dtype=dtype)
+        twin = twin_actuators(stand)
+        self.low = torch.tensor(twin["low"], dtype=dtype)
+        self.high = torch.tensor(twin["high"], dtype=dtype)
+        self.action_low, self.action_high = stand.action_bounds(dtype=dtype)
+        self.manipulated = twin_index(stand.action_names)  # the stand's actuators
+        self.gauge = twin_index(stand.disturbance_names)  # those gauge control moves
 
         def t(v: object) -> torch.Tensor:
             return torch.as_tensor(v, dtype=dtype)
@@ -306,10 +266,11 @@ class MillPlant:
         self.order = shape_order(stand)  # K shape components, 4 where there are 4 zones
         self.zones = stand.n_flatness
         self.sensor_matrix = legendre_basis(t(stand.positions), self.order)  # [zones, K]
-        self.a_ref = t(stand.reference)
+        self.a_ref = t(twin["reference"])
         self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
         self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
-        self._max_rate = t(stand.rate_limits) * dt
+        self._max_rate = t(twin["rate"]) * dt
+        self._force_phi = math.exp(-dt / p.force_wander_time_s)
         self._drift_phi = math.exp(-dt / p.incoming_drift_time_s)
         self._bb_phi = math.exp(-dt / p.broadband_time_s)
         self._thermal_gain = 1.0 - math.exp(-dt / p.thermal_time_constant_s)
@@ -344,12 +305,32 @@ class MillPlant:
         # the components beyond the quartic (order > 4): per-coil level and drift
         self.higher = z(b, self.order - 4)
         self.higher_drift = z(b, self.order - 4)
+        # the gauge loop's pass-schedule level and wander of the force, where it owns it
+        self.force_level = z(b)
+        self.force_wander = z(b)
 
     def reseed(self, seed: int | None) -> None:
-        """Seed both generators (``None``: 0)."""
+        """Seed the generators (``None``: 0)."""
         seed = 0 if seed is None else int(seed)
         self.generator.manual_seed(seed)
         self.generator_fine.manual_seed(seed + FINE_SEED_OFFSET)
+        self.generator_gauge.manual_seed(seed + GAUGE_SEED_OFFSET)
+
+    @property
+    def actual(self) -> torch.Tensor:
+        """The actual positions of the stand's actuators ``[B, actuators]``."""
+        return self.position[:, self.manipulated]
+
+    @property
+    def measured_disturbance(self) -> torch.Tensor:
+        """The stand's measured disturbances ``[B, disturbances]``: the actual positions of
+        the actuators gauge control moves."""
+        return self.position[:, self.gauge]
+
+    def _gauge(self, b: int) -> torch.Tensor:
+        """``[b]`` draws of the gauge loop's generator (none where it owns nothing)."""
+        n = b if len(self.gauge) else 0
+        return torch.randn(n, generator=self.generator_gauge, dtype=self.dtype)
 
     def _randn(self, *shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=self.generator, dtype=self.dtype)
@@ -388,8 +369,14 @@ class MillPlant:
         if extra:  # from the second generator: a four-zone stand draws none
             higher = p.higher_order_sd * self._fine(b, extra)
             higher_drift = p.higher_order_drift_sd * self._fine(b, extra)
+        level = p.force_schedule_mean_kN + p.force_schedule_sd_kN * self._gauge(b)
         if n == 0:
             return self.measured.clone()
+        if len(self.gauge):
+            force = ACTUATOR_NAMES.index("rolling_force_kN")
+            lo, hi = self.low[force].item(), self.high[force].item()
+            self.force_level[idx] = level.clamp(lo, hi)[idx]
+            self.force_wander[idx] = 0.0
         if extra:
             self.higher[idx] = higher[idx]
             self.higher_drift[idx] = higher_drift[idx]
@@ -478,8 +465,25 @@ class MillPlant:
         )
         return self._with_higher(four, self.higher + self._drift_phi * self.higher_drift)
 
+    def twin_setpoint(self, setpoint: torch.Tensor, e_gauge: torch.Tensor) -> torch.Tensor:
+        """The setpoints ``[B, 4]`` of the twin's actuators: the stand's ``setpoint``
+        ``[B, actuators]`` for its own, the gauge loop's force (schedule level plus the
+        wander advanced by ``e_gauge``) where gauge control owns it, zero where the stand
+        has none."""
+        sp = torch.zeros(self.batch_size, 4, dtype=self.dtype)
+        sp[:, self.manipulated] = setpoint
+        if len(self.gauge):
+            p = self.params
+            phi = self._force_phi
+            self.force_wander = (
+                phi * self.force_wander + math.sqrt(1 - phi**2) * p.force_wander_sd_kN * e_gauge
+            )
+            sp[:, self.gauge[0]] = self.force_level + self.force_wander
+        return sp
+
     def step(self, setpoint: torch.Tensor) -> torch.Tensor:
-        """Apply actuator setpoints ``[B, 4]`` for one sample; returns measured flatness."""
+        """Apply the stand's actuator setpoints ``[B, actuators]`` for one sample; returns
+        measured flatness."""
         p = self.params
         t = lambda v: torch.as_tensor(v, dtype=self.dtype)  # noqa: E731
         b = self.batch_size
@@ -489,8 +493,10 @@ class MillPlant:
         e_step = self._randn(b, 4)
         e_noise = self._zone_noise(b)
         e_higher = self._fine(b, self.order - 4) if self.order > 4 else None
+        e_gauge = self._gauge(b)
 
-        self.position = self.actuator_response(setpoint.to(self.dtype))
+        setpoint = self.twin_setpoint(setpoint.to(self.dtype), e_gauge)
+        self.position = self.actuator_response(setpoint)
         self.drift = (
             self._drift_phi * self.drift
             + math.sqrt(1 - self._drift_phi**2) * t(p.incoming_drift_sd) * e_drift

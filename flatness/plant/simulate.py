@@ -1,13 +1,13 @@
 """Roll the PI-controlled simulated mill over many coils and log it like a historian.
 
 The output is the per-step log of docs/architecture.md (one row per sample: ``coil_id, step,
-time_s``, the four flatness values, the four actuator setpoints) plus the actual actuator
-positions (``<actuator>_actual``) and the strip width (``width_mm``), which a historian
-export may or may not carry.
+time_s``, the stand's flatness zones, its actuators' setpoints and its measured
+disturbances) plus the actual actuator positions (``<actuator>_actual``) and the strip
+width (``width_mm``), which a historian export may or may not carry.
 
 Row ``t`` of a coil holds the flatness measured at sample ``t``, the setpoints the
-controller sent after seeing it, and the actuator positions at the time of the
-measurement.
+controller sent after seeing it, and the actuator positions and measured disturbances at
+the time of the measurement.
 
 The plant is rolled directly (:func:`roll_coils`), as :class:`~flatness.envs.MillEnv` under
 TorchRL's ``InitTracker`` rolls it (the same random numbers; tested), so that the plant's
@@ -83,10 +83,10 @@ def simulate_log(
         n = min(batch, num_coils - start)
         plant_seed, ctrl_seed = chunk_seeds(seed, chunk)
         plant = MillPlant(mill, batch_size=n, stand=stand, seed=plant_seed)
-        pi = PIController(controller, n, dt, stand=stand, seed=ctrl_seed, target=target)
+        pi = PIController(controller, n, dt, stand=stand, seed=ctrl_seed, target=target, mill=mill)
         callback = None if on_step is None else (lambda n=n: on_step(n))
         obs, act = roll_coils(plant, pi, coil_length, callback)
-        obs, act = obs.numpy(), act.numpy()  # [n, T, 8], [n, T, 4]
+        obs, act = obs.numpy(), act.numpy()  # [n, T, zones + 2 A + D], [n, T, A]
         coil = np.arange(start, start + n)
         step = np.arange(coil_length)
         cols: dict[str, np.ndarray] = {
@@ -98,6 +98,8 @@ def simulate_log(
             cols[name] = obs[..., j].ravel()
         for j, name in enumerate(stand.action_names):
             cols[name] = act[..., j].ravel()
+        for j, name in enumerate(stand.disturbance_names):
+            cols[name] = obs[..., stand.n_flatness + stand.n_actions + j].ravel()
         for j, name in enumerate(stand.actual_names):
             cols[name] = obs[..., stand.n_flatness + j].ravel()
         cols["width_mm"] = np.repeat(plant.width_mm.numpy(), coil_length)
@@ -113,9 +115,11 @@ def roll_coils(
     on_step: Callable[[], None] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Start a coil in every row of ``plant`` and roll ``steps`` samples under
-    ``controller`` (a TensorDict module reading ``observation`` and ``is_init``, writing
-    ``action``): ``(observations [B, T, 8], setpoints [B, T, 4])``, each observation the
-    measured flatness and the actual positions before the setpoints that follow it.
+    ``controller`` (a TensorDict module reading ``observation``, ``is_init`` and, where the
+    stand has them, the measured ``disturbance``, writing ``action``): ``(observations [B,
+    T, zones + actuators + disturbances], setpoints [B, T, actuators])``, each observation
+    the measured flatness, the actual positions and the measured disturbances before the
+    setpoints that follow it.
 
     Example:
         >>> plant = MillPlant(batch_size=2, seed=0)
@@ -128,8 +132,10 @@ def roll_coils(
     is_init = torch.ones(b, 1, dtype=torch.bool)
     observations, actions = [], []
     for _ in range(steps):
-        observation = torch.cat((measured, plant.position), -1)
-        td = TensorDict({"observation": observation, "is_init": is_init}, batch_size=[b])
+        disturbance = plant.measured_disturbance
+        observation = torch.cat((measured, plant.actual, disturbance), -1)
+        entries = {"observation": observation, "is_init": is_init, "disturbance": disturbance}
+        td = TensorDict(entries, batch_size=[b])
         action = controller(td).get("action")
         observations.append(observation)
         actions.append(action)

@@ -168,8 +168,11 @@ def _flatness_maps(fig: Figure, axes, t, flat, signals, style) -> None:
 
 
 def _plot_setpoints(axes, t, actions, signals, style) -> None:
-    """Each actuator's setpoint of PI and policy as a step trace, with its bounds."""
-    for j, (ax, sig) in enumerate(zip(axes, signals, strict=True)):
+    """Each actuator's setpoint of PI and policy as a step trace, with its bounds (a stand
+    of fewer actuators than panels leaves the others empty)."""
+    for ax in axes[len(signals) :]:
+        ax.set_axis_off()
+    for j, (ax, sig) in enumerate(zip(axes, signals, strict=False)):
         for who in ("pi", "policy"):
             a = actions[who][:, j]
             ax.step(t, np.append(a, a[-1]), where="post", **style[who])

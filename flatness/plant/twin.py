@@ -1,0 +1,134 @@
+"""What the simulated stand is made of, and which stands it can be the twin of.
+
+The simulator (:mod:`flatness.plant.mill`) has four actuators (:data:`ACTUATOR_NAMES`, the
+columns of its efficiency matrix) and shape components (:data:`COMPONENT_NAMES`, the
+Legendre polynomials of :func:`legendre_basis`; more beyond the quartic where a stand has more
+zones, :func:`shape_order`). A stand's description (:class:`flatness.stand.Stand`) names
+some of those actuators, in any order, and may leave the rolling force to gauge control
+(:data:`GAUGE_OWNED`); :func:`check_twin` says whether the simulator can be its twin, and
+:func:`twin_actuators` / :func:`twin_index` map the stand's signals onto the simulator's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from flatness.schema import ConfigError
+from flatness.stand import Stand
+
+COMPONENT_NAMES = ("tilt", "quadratic", "cubic", "quartic")
+
+# The documented direction of each actuator at the sensors, checked by the tests:
+# ``edge - quarter`` is the mean of sensors 1 and 4 minus the mean of sensors 2 and 3,
+# ``operator - drive`` is sensor 4 minus sensor 1. +1: raising the actuator raises it.
+INFLUENCE_SIGNS: dict[str, dict[str, int]] = {
+    "rolling_force_kN": {"edge - quarter": +1},  # roll-stack deflection: edges longer
+    "wr_bending_kN": {"edge - quarter": -1},  # bending crowns the rolls: centre longer
+    "ir_bending_kN": {"edge - quarter": -1},  # quarters and centre longer
+    "roll_tilt_mm": {"operator - drive": +1},  # drive side opened: operator side longer
+}
+
+
+# The simulator's actuators: the columns of its efficiency matrix, in this order.
+ACTUATOR_NAMES = tuple(INFLUENCE_SIGNS)
+
+
+GAUGE_OWNED = ("rolling_force_kN",)  # the twin's actuators another loop can own: AGC
+
+
+def check_twin(stand: Stand, key: str = "stand") -> Stand:
+    """``stand`` if the simulator can be its twin, else a :class:`ConfigError` naming the key.
+
+    The simulator has the four actuators of :data:`ACTUATOR_NAMES` and the four shape
+    components they reach (more where the stand has more zones, :func:`shape_order`). A
+    stand's actuators are some of them, in any order; one it lacks (a 4-high stand's
+    intermediate-roll bending) is held at its operating point. The rolling force is the
+    flatness controller's or, as a measured disturbance, gauge control's (:data:`GAUGE_OWNED`:
+    the twin runs it on its pass schedule). The zones must tell the four components apart.
+    """
+    known = ", ".join(ACTUATOR_NAMES)
+    for name in stand.action_names:
+        if name not in ACTUATOR_NAMES:
+            raise ConfigError(
+                f"{key}.actuators.{name}: the simulator has no such actuator; it models "
+                f"{known} (a stand may have some of them, in any order)"
+            )
+    for d in stand.disturbances:
+        if d.name not in GAUGE_OWNED:
+            raise ConfigError(
+                f"{key}.disturbances.{d.name}: the simulator measures no such disturbance; "
+                f"its measured disturbances are the actuators another loop owns: "
+                f"{', '.join(GAUGE_OWNED)} (under gauge control)"
+            )
+        if d.reference is None or not math.isfinite(d.rate_limit):
+            raise ConfigError(
+                f"{key}.disturbances.{d.name}: the simulator runs it as an actuator of gauge "
+                "control and needs its reference (operating point) and rate_limit"
+            )
+    if "rolling_force_kN" not in stand.action_names + stand.disturbance_names:
+        raise ConfigError(
+            f"{key}: the simulator needs the rolling force, rolling_force_kN, as an actuator "
+            "or as a measured disturbance (under gauge control)"
+        )
+    if stand.n_flatness < 4:
+        raise ConfigError(
+            f"{key}.zones: the simulator reads at least four zones (its four shape "
+            f"components the actuators reach); stand {stand.name!r} has {stand.n_flatness}"
+        )
+    s = legendre_basis(torch.tensor(stand.positions, dtype=torch.float64))
+    if torch.linalg.det(s.T @ s).clamp_min(0).sqrt().item() < 1e-3:  # |det s| when square
+        raise ConfigError(
+            f"{key}.zones: the positions {list(stand.positions)} cannot tell the four shape "
+            "components apart (move one off the others, or off a zero of the quartic)"
+        )
+    return stand
+
+
+def twin_actuators(stand: Stand) -> dict[str, list[float]]:
+    """Per actuator of the twin (:data:`ACTUATOR_NAMES`), from the stand: ``low``, ``high``,
+    ``rate`` (per second) and ``reference``; one the stand lacks is held at zero (its
+    bounds both zero)."""
+    signals = {s.name: s for s in stand.actuators + stand.disturbances}
+    out: dict[str, list[float]] = {"low": [], "high": [], "rate": [], "reference": []}
+    for name in ACTUATOR_NAMES:
+        s = signals.get(name)
+        out["low"].append(s.low if s else 0.0)
+        out["high"].append(s.high if s else 0.0)
+        out["rate"].append(s.rate_limit if s else math.inf)
+        out["reference"].append(s.reference if s else 0.0)  # type: ignore[union-attr]
+    return out
+
+
+def twin_index(names: tuple[str, ...]) -> torch.Tensor:
+    """Where the stand's signals ``names`` sit among the twin's actuators."""
+    return torch.tensor([ACTUATOR_NAMES.index(n) for n in names], dtype=torch.long)
+
+
+MAX_ORDER = 8  # the highest shape component the simulator has (P8, with 8 zones or more)
+
+
+def shape_order(stand: Stand) -> int:
+    """How many shape components the twin of ``stand`` has: the four the actuators reach,
+    and beyond the quartic one more per zone beyond four, up to ``P8`` (a profile detail
+    finer than the zones is not seen)."""
+    return min(max(stand.n_flatness, 4), MAX_ORDER)
+
+
+def legendre_basis(x: torch.Tensor, order: int = 4) -> torch.Tensor:
+    """Shape components ``P1..P<order>`` at positions ``x``: shape ``[*x.shape, order]``
+    (beyond ``P4`` by Bonnet's recursion)."""
+    x2 = x * x
+    cols = [x, 0.5 * (3 * x2 - 1), 0.5 * (5 * x2 - 3) * x, (35 * x2 * x2 - 30 * x2 + 3) / 8]
+    for n in range(4, order):  # P_{n+1} from P_n and P_{n-1}
+        cols.append(((2 * n + 1) * x * cols[n - 1] - n * cols[n - 2]) / (n + 1))
+    return torch.stack(cols[:order], dim=-1)
+
+
+def shape_inverse(positions: tuple[float, ...] | list[float]) -> torch.Tensor:
+    """``[4, zones]``: the map from the zones' flatness to the four shape components the
+    actuators reach (a setup model's decomposition): the inverse where there are four zones,
+    the least-squares fit where there are more."""
+    s = legendre_basis(torch.tensor(positions, dtype=torch.float32))
+    return torch.linalg.inv(s) if s.shape[0] == 4 else torch.linalg.pinv(s)
