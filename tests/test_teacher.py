@@ -15,7 +15,7 @@ from flatness.models import make_actor, make_critics
 from flatness.models.networks import Integrate, Unscale
 from flatness.objectives import SQLLoss, read_algo
 from flatness.schema import ConfigError
-from flatness.stand import paper
+from flatness.stand import Stand, paper
 
 PAPER = paper()
 
@@ -266,13 +266,14 @@ def test_a_distilled_policy_of_increments_keeps_to_its_teachers_range(tmp_path):
     info = policy_info(run / "policy.pt")
     inc = info["increment"]
     assert inc["low"] == pytest.approx(low.tolist()) and inc["high"] == pytest.approx(high.tolist())
-    bounds = PAPER.action_bounds()
+    stand = Stand.from_meta(meta)  # the recommended stand's: the force gauge control's
+    bounds = stand.action_bounds()
     assert (torch.tensor(inc["high"]) - torch.tensor(inc["low"]) < bounds[1] - bounds[0]).all()
     traces = np.load(run / "eval_traces.npz")
-    written = traces["plant_steady_policy_action"].reshape(-1, 4)
+    written = traces["plant_steady_policy_action"].reshape(-1, stand.n_actions)
     tol = 1e-4 * (high - low).numpy()
     assert (written >= low.numpy() - tol).all() and (written <= high.numpy() + tol).all()
     out = export(run / "policy.pt", "onnx", tmp_path / "p.onnx")
     sidecar = json.loads(Path(f"{out}.json").read_text())
-    written_bounds = np.array([sidecar["bounds"][n] for n in PAPER.action_names])
+    written_bounds = np.array([sidecar["bounds"][n] for n in stand.action_names])
     assert np.allclose(written_bounds, np.stack((low.numpy(), high.numpy()), 1))
