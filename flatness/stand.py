@@ -8,7 +8,8 @@ A :class:`Stand` is the one home of what a stand *has*, in the roles APC enginee
   unit and its plausible range;
 * **manipulated** (``actuators``): the actuators the flatness controller owns: unit,
   bounds (the range a policy may command), rate limit (per second) and the reference
-  operating point (the centre of the presets and of the simulator's linearisation);
+  operating point (the centre of the presets and of the simulator's linearisation); a local
+  actuator (a spray zone of the work rolls' cooling) also its position across the width;
 * **measured disturbances** (``disturbances``): signals that are logged and fed forward,
   never moved (the rolling force under gauge control, strip width, speed, tension): every
   observation holds them after the flatness controller's own signals, the learned model takes
@@ -63,10 +64,12 @@ class Zone(Signal):
 
 @dataclass(frozen=True)
 class Actuator(Signal):
-    """A manipulated signal: an actuator the flatness controller moves."""
+    """A manipulated signal: an actuator the flatness controller moves. A local actuator (a
+    spray zone of the roll cooling) gives its ``position`` across the width too."""
 
     rate_limit: float = math.inf  # [unit per second] the fastest the actuator follows
     reference: float = 0.0  # [unit] the operating point: presets' centre, linearisation
+    position: float | None = None  # [-] a local actuator's centre across the width
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,16 @@ class Disturbance(Signal):
 
 _FIELDS = {
     "zones": ("position", "unit", "low", "high", "description", "label"),
-    "actuators": ("unit", "low", "high", "rate_limit", "reference", "description", "label"),
+    "actuators": (
+        "unit",
+        "low",
+        "high",
+        "rate_limit",
+        "reference",
+        "description",
+        "label",
+        "position",
+    ),
     "disturbances": ("unit", "low", "high", "rate_limit", "reference", "description", "label"),
 }
 _REQUIRED = {
@@ -117,7 +129,7 @@ def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
         raise ConfigError(
             f"{where}: low must be below high, got [{values['low']}, {values['high']}]"
         )
-    if kind == "zones" and not -1.0 <= values["position"] <= 1.0:
+    if "position" in values and not -1.0 <= values["position"] <= 1.0:
         raise ConfigError(
             f"{where}.position must lie in [-1, 1] (normalised width: -1 drive side, "
             f"+1 operator side), got {values['position']}"
@@ -312,6 +324,8 @@ class Stand:
             values = {f: getattr(s, f) for f in _FIELDS[kind]}
             if kind == "disturbances":  # what it does not describe stays unsaid (JSON)
                 values = {f: v for f, v in values.items() if v is not None and v != math.inf}
+            elif kind == "actuators" and values["position"] is None:
+                del values["position"]  # not a local actuator
             return values
 
         return {

@@ -37,6 +37,7 @@ FLOORS = {
     "flatness.plant": 1,
     # the controllers' room stands on two floors: those the plant's log needs on the plant's
     "flatness.controllers.pi": 1,
+    "flatness.controllers.spray": 1,
     "flatness.controllers.integral": 1,
     "flatness.controllers.oracle": 1,
     "flatness.controllers.protocol": 1,

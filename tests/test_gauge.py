@@ -3,6 +3,7 @@ that the flatness controller reads, feeds forward and never moves; an actuator a
 (a 4-high stand's intermediate roll) is nobody's."""
 
 import json
+import math
 
 import pandas as pd
 import pytest
@@ -18,7 +19,7 @@ from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
 from flatness.plant import MillParams, MillPlant
 from flatness.plant.simulate import roll_coils, simulate_log
 from flatness.plant.twin import ACTUATOR_NAMES
-from flatness.stand import shipped
+from flatness.stand import Stand, shipped
 
 AGC, FOUR_HIGH = shipped("agc"), shipped("four_high")
 FORCE = ACTUATOR_NAMES.index("rolling_force_kN")
@@ -173,3 +174,51 @@ def test_a_four_high_mill_s_own_log_trains_evaluates_and_exports(tmp_path):
     obs = side["inputs"]["observation"]
     units = {n.split("[")[0]: u for n, u in zip(obs["signals"], obs["units"], strict=True)}
     assert units["rolling_force_kN"] == "kN"
+
+
+WIDE = shipped("wide")
+
+
+def _without_sprays(stand):
+    d = stand.to_dict()
+    d["actuators"] = {n: a for n, a in d["actuators"].items() if "position" not in a}
+    return Stand.from_dict(d)
+
+
+def test_a_spray_zone_acts_locally_through_the_roll_s_thermal_lag():
+    """The wide stand's spray zones: held at their reference they change nothing (the same
+    strip as the stand without them, sample for sample); a step of one zone's flow reaches
+    the shapemeter after its delay, grows with the roll's thermal lag towards the documented
+    footprint, shortest at the zones under it, and no other zone's flow moves."""
+    from flatness.plant.twin import spray_footprint
+
+    p = MillParams()
+    hold = torch.tensor(WIDE.reference).expand(2, WIDE.n_actions).clone()
+    plain = MillPlant(p, batch_size=2, stand=_without_sprays(WIDE), seed=4)
+    wide, stepped = (MillPlant(p, batch_size=2, stand=WIDE, seed=4) for _ in range(2))
+    for plant in (plain, wide, stepped):
+        plant.reset()
+    j = WIDE.action_names.index("spray_3")
+    step = hold.clone()
+    step[:, j] += 20.0
+    own = [k for k, a in enumerate(WIDE.actuators) if a.position is None]
+    diffs = []
+    for _ in range(60):
+        y0 = plain.step(hold[:, own])
+        assert torch.equal(wide.step(hold), y0)
+        diffs.append(stepped.step(step) - y0)
+    diffs = torch.stack(diffs, 1)  # [B, T, zones]
+    delay = p.measurement_delay_steps
+    assert (diffs[:, :delay] == 0).all()
+    tau = p.spray_time_constant_s / p.sample_period_s  # [samples]
+    early, late = diffs[:, delay + 5].abs().max(), diffs[:, -1].abs().max()
+    assert early < 0.9 * late  # still growing after the valve's ramp: the thermal lag
+    positions = torch.tensor(WIDE.positions)
+    expected = p.spray_efficiency * 20.0 * spray_footprint(positions, [-0.375], p.spray_width)
+    settled = 1 - math.exp(-(60 - delay - 5) / tau)
+    assert torch.allclose(diffs[:, -1], expected[:, 0] * settled, rtol=0.05, atol=1e-3)
+    nearest = (positions - WIDE.actuators[j].position).abs().argmin()
+    assert int(diffs[0, -1].argmin()) == int(nearest)  # coolant: shorter fibres there
+    others = [k for k, a in enumerate(WIDE.actuators) if a.position is not None and k != j]
+    assert torch.equal(stepped.actual[:, others], hold[:, others])
+    assert torch.equal(stepped.actual[:, j], step[:, j])

@@ -15,8 +15,9 @@ point and ``a'`` the actuator positions after one sample. The solution is clippe
 the actuators can reach in one sample (lag, rate limit, bounds) and turned into a
 setpoint by inverting the first-order lag.
 
-It moves the stand's actuators only (the plant's ``manipulated``); the others (the force
-under gauge control) it takes as they stand, held over the sample.
+It moves the stand's bending and tilting actuators only (the plant's ``manipulated``); the
+others (the force under gauge control) it takes as they stand, held over the sample, and it
+holds the spray zones' flows where they are (their thermal lag is beyond a one-sample look).
 
 It is an oracle: it sees disturbance states that no sensor measures. It is no bound on what
 a controller can reach: it looks one sample ahead, so a multi-step controller on measured
@@ -97,7 +98,13 @@ class OneStepMPC(TensorDictModuleBase):
         hi = a + torch.minimum(lag * (high - a), rate)
         reach = torch.minimum(torch.maximum(want, lo), hi)
         sp = a + (reach - a) / lag
-        return torch.minimum(torch.maximum(sp, low), high)
+        sp = torch.minimum(torch.maximum(sp, low), high)
+        if not plant.sprays.n:
+            return sp
+        out = torch.empty(len(sp), plant.stand.n_actions, dtype=sp.dtype)
+        out[:, plant.bending] = sp
+        out[:, list(plant.sprays.columns)] = plant.sprays.flow  # held where they are
+        return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set("action", self.setpoint().to(tensordict.get("observation").dtype))

@@ -73,11 +73,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from flatness.controllers.spray import SprayLoops
 from flatness.params import Params
 from flatness.plant.mill import MillParams
 from flatness.plant.twin import (
     ACTUATOR_NAMES,
     COMPONENT_NAMES,
+    bending_columns,
     check_twin,
     shape_inverse,
     twin_actuators,
@@ -128,6 +130,11 @@ class PIParams(Params):
     operator_duration_s: list[float] = _vec(3.0, 15.0)  # [s] uniform duration of one
     dither_frac: float = 0.01  # [-] std of the white dither on every setpoint / range
     start_delay_s: float = 4.0  # [s] loops held at the presets after the coil head
+    # --- the spray zones' loops, where the stand has spray zones (flatness.controllers.spray)
+    spray_deadband: float = 0.3  # [I] on the error left at a spray zone's place
+    spray_closed_loop_time_s: float = 8.0  # [s] lambda of the spray zones' integral action
+    nominal_spray_efficiency: float = -0.04  # [I per unit of flow] the setup model's
+    nominal_spray_width: float = 0.1  # [-] the setup model's footprint of a spray zone
 
     def check_values(self, key: str) -> None:
         if not isinstance(self.loops, dict):
@@ -155,7 +162,11 @@ class PIParams(Params):
             "nominal_time_constant_s",
             "closed_loop_time_s",
             "shift_lambda_factors",
+            "spray_closed_loop_time_s",
+            "nominal_spray_width",
         )
+        if self.nominal_spray_efficiency == 0:
+            raise self.error(key, "nominal_spray_efficiency", "must not be 0")
         if self.start_delay_s < 0:
             raise self.error(key, "start_delay_s", "must be >= 0")
         if any(d < 0 for d in self.deadband):
@@ -214,7 +225,10 @@ class PIController(TensorDictModuleBase):
         p.check("controller")
         self.stand = stand = check_twin(paper() if stand is None else stand)
         self.gauge = twin_index(stand.disturbance_names)  # the force, under gauge control
-        self.manipulated = twin_index(stand.action_names)
+        self.bending = list(bending_columns(stand))  # the stand's columns of the twin's own
+        self.manipulated = twin_index(tuple(stand.action_names[j] for j in self.bending))
+        self.sprays = SprayLoops(stand, p, batch_size, float(sample_period_s))
+        self._flows = self.sprays.reference.expand(batch_size, self.sprays.n).clone()
         self.in_keys = [observation_key, "is_init"] + ([disturbance_key] if len(self.gauge) else [])
         self.out_keys = ["action"]
         self.observation_key, self.disturbance_key = observation_key, disturbance_key
@@ -299,6 +313,7 @@ class PIController(TensorDictModuleBase):
         self.integrator[idx] = preset[idx]
         self._sp[idx] = preset[idx]
         self._preset_pending[idx] = len(self.gauge) > 0  # the force measured at the start
+        self.sprays.reset(mask.reshape(b))
         self.op_remaining[idx] = 0
         self.steps_in_coil[idx] = 0
 
@@ -319,12 +334,14 @@ class PIController(TensorDictModuleBase):
         b = self.batch_size
         given = torch.as_tensor(setpoints, dtype=torch.float32).reshape(b, -1)
         sp = self.reference.expand(b, 4).clone()
-        sp[:, self.manipulated] = given
+        sp[:, self.manipulated] = given[:, self.bending]
         sp = torch.minimum(torch.maximum(sp, self.low), self.high)
         self.reset_rows(torch.ones(b, dtype=torch.bool))
         self.force_level, self.force_preset = sp[:, 0].clone(), sp[:, 0].clone()
         self.force_wander = torch.zeros(b)
         self.integrator, self._sp = sp.clone(), sp.clone()
+        self.sprays.warm_start(given[:, list(self.sprays.columns)])
+        self._flows = self.sprays.integrator.clone()
         self.steps_in_coil = torch.full((b,), round(self.params.start_delay_s / self.dt))
         self.op_remaining = torch.zeros(b, dtype=torch.int64)
         self.initialised = True
@@ -333,7 +350,12 @@ class PIController(TensorDictModuleBase):
     @property
     def setpoint(self) -> torch.Tensor:
         """The setpoints in force of the stand's actuators ``[B, actuators]``."""
-        return self._sp[:, self.manipulated]
+        if not self.sprays.n:
+            return self._sp[:, self.manipulated]
+        out = torch.empty(self.batch_size, self.stand.n_actions)
+        out[:, self.bending] = self._sp[:, self.manipulated]
+        out[:, list(self.sprays.columns)] = self._flows
+        return out
 
     def control(
         self,
@@ -366,6 +388,10 @@ class PIController(TensorDictModuleBase):
         setpoint = setpoint + self.params.dither_frac * self.span * e_dither
         setpoint = torch.minimum(torch.maximum(setpoint, self.low), self.high)
         self._sp = setpoint
+        if self.sprays.n:  # the spray zones last: what the bending loops leave
+            e_spray = self._randn(self.batch_size, self.sprays.n)
+            error = flatness.float() - self.target_flatness
+            self._flows = self.sprays.control(error, self._holding, e_spray)
         return self.setpoint.clone()
 
     def _measured_force(self, disturbance: torch.Tensor | None) -> torch.Tensor | None:
@@ -423,6 +449,7 @@ class PIController(TensorDictModuleBase):
         err = torch.sign(err) * torch.clamp(err.abs() - self.deadband, min=0.0)
         err_loop = err[:, self.loop_component]  # [B, 4] error seen by each actuator's loop
         holding = self.steps_in_coil < round(self.params.start_delay_s / self.dt)
+        self._holding = holding
         err_loop = torch.where(holding.unsqueeze(-1), torch.zeros(()), err_loop)
         self.steps_in_coil += 1
         return err_loop

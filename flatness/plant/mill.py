@@ -101,8 +101,10 @@ from dataclasses import dataclass, field
 import torch
 
 from flatness.params import Params
+from flatness.plant.sprays import SprayZones
 from flatness.plant.twin import (
     ACTUATOR_NAMES,
+    bending_columns,
     check_twin,
     legendre_basis,
     shape_order,
@@ -177,6 +179,11 @@ class MillParams(Params):
     # zones (shape_order): profile details no actuator of the simulator reaches
     higher_order_sd: float = 0.4  # [I] coil-to-coil std of each one
     higher_order_drift_sd: float = 0.15  # [I] std of its drift along a coil (AR(1))
+    # --- the spray zones of the work rolls' cooling, where the stand has them (its actuators
+    # with a position across the width; flatness.plant.sprays)
+    spray_efficiency: float = -0.05  # [I per unit of flow] more coolant: shorter fibres there
+    spray_width: float = 0.12  # [-] std of a zone's footprint across the normalised width
+    spray_time_constant_s: float = 3.0  # [s] the roll surface's thermal response
 
     def check_values(self, key: str) -> None:
         self.require_positive(
@@ -190,6 +197,8 @@ class MillParams(Params):
             "head_time_constant_s",
             "actuator_time_constant_s",
             "force_wander_time_s",
+            "spray_width",
+            "spray_time_constant_s",
         )
         delay = self.measurement_delay_steps
         if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
@@ -255,8 +264,10 @@ class MillPlant:
         self.low = torch.tensor(twin["low"], dtype=dtype)
         self.high = torch.tensor(twin["high"], dtype=dtype)
         self.action_low, self.action_high = stand.action_bounds(dtype=dtype)
-        self.manipulated = twin_index(stand.action_names)  # the stand's actuators
+        self.bending = list(bending_columns(stand))  # the stand's columns of the twin's own
+        self.manipulated = twin_index(tuple(stand.action_names[j] for j in self.bending))
         self.gauge = twin_index(stand.disturbance_names)  # those gauge control moves
+        self.sprays = SprayZones(stand, p, batch_size, p.measurement_delay_steps, dtype)
 
         def t(v: object) -> torch.Tensor:
             return torch.as_tensor(v, dtype=dtype)
@@ -318,8 +329,14 @@ class MillPlant:
 
     @property
     def actual(self) -> torch.Tensor:
-        """The actual positions of the stand's actuators ``[B, actuators]``."""
-        return self.position[:, self.manipulated]
+        """The actual positions of the stand's actuators ``[B, actuators]`` (a spray zone's:
+        its flow)."""
+        if not self.sprays.n:
+            return self.position[:, self.manipulated]
+        out = torch.empty(self.batch_size, self.stand.n_actions, dtype=self.dtype)
+        out[:, self.bending] = self.position[:, self.manipulated]
+        out[:, list(self.sprays.columns)] = self.sprays.flow
+        return out
 
     @property
     def measured_disturbance(self) -> torch.Tensor:
@@ -394,6 +411,7 @@ class MillPlant:
         self.step_count[idx] = 0
         c0 = self.roll_bite_profile()[idx]
         self.profile_buffer[:, idx] = c0
+        self.sprays.reset(idx)
         noise = p.sensor_noise_sd * self._zone_noise(b)
         self.measured[idx] = (c0 @ self.sensor_matrix.T) + noise[idx]
         return self.measured.clone()
@@ -466,10 +484,10 @@ class MillPlant:
         return self._with_higher(four, self.higher + self._drift_phi * self.higher_drift)
 
     def twin_setpoint(self, setpoint: torch.Tensor, e_gauge: torch.Tensor) -> torch.Tensor:
-        """The setpoints ``[B, 4]`` of the twin's actuators: the stand's ``setpoint``
-        ``[B, actuators]`` for its own, the gauge loop's force (schedule level plus the
-        wander advanced by ``e_gauge``) where gauge control owns it, zero where the stand
-        has none."""
+        """The setpoints ``[B, 4]`` of the twin's actuators: the stand's ``setpoint`` of
+        them (its columns of the twin's own, ``[B, len(bending)]``), the gauge loop's force
+        (schedule level plus the wander advanced by ``e_gauge``) where gauge control owns
+        it, zero where the stand has none."""
         sp = torch.zeros(self.batch_size, 4, dtype=self.dtype)
         sp[:, self.manipulated] = setpoint
         if len(self.gauge):
@@ -495,8 +513,11 @@ class MillPlant:
         e_higher = self._fine(b, self.order - 4) if self.order > 4 else None
         e_gauge = self._gauge(b)
 
-        setpoint = self.twin_setpoint(setpoint.to(self.dtype), e_gauge)
-        self.position = self.actuator_response(setpoint)
+        setpoint = setpoint.to(self.dtype)
+        sprayed = self.sprays.step(setpoint[:, list(self.sprays.columns)])
+        self.position = self.actuator_response(
+            self.twin_setpoint(setpoint[:, self.bending], e_gauge)
+        )
         self.drift = (
             self._drift_phi * self.drift
             + math.sqrt(1 - self._drift_phi**2) * t(p.incoming_drift_sd) * e_drift
@@ -522,4 +543,6 @@ class MillPlant:
         self.profile_buffer = torch.cat((c.unsqueeze(0), self.profile_buffer[:-1]), 0)
         delayed = self.profile_buffer[-1]
         self.measured = delayed @ self.sensor_matrix.T + p.sensor_noise_sd * e_noise
+        if self.sprays.n:
+            self.measured = self.measured + sprayed
         return self.measured.clone()

@@ -44,16 +44,19 @@ def check_twin(stand: Stand, key: str = "stand") -> Stand:
     The simulator has the four actuators of :data:`ACTUATOR_NAMES` and the four shape
     components they reach (more where the stand has more zones, :func:`shape_order`). A
     stand's actuators are some of them, in any order; one it lacks (a 4-high stand's
-    intermediate-roll bending) is held at its operating point. The rolling force is the
+    intermediate-roll bending) is held at its operating point. An actuator with a
+    ``position`` across the width is a spray zone of the work rolls' cooling (a local
+    influence through the roll's thermal lag, :mod:`flatness.plant.mill`). The rolling force is the
     flatness controller's or, as a measured disturbance, gauge control's (:data:`GAUGE_OWNED`:
     the twin runs it on its pass schedule). The zones must tell the four components apart.
     """
     known = ", ".join(ACTUATOR_NAMES)
-    for name in stand.action_names:
-        if name not in ACTUATOR_NAMES:
+    for a in stand.actuators:
+        if a.name not in ACTUATOR_NAMES and a.position is None:
             raise ConfigError(
-                f"{key}.actuators.{name}: the simulator has no such actuator; it models "
-                f"{known} (a stand may have some of them, in any order)"
+                f"{key}.actuators.{a.name}: the simulator has no such actuator; it models "
+                f"{known} (a stand may have some of them, in any order) and spray zones "
+                "(an actuator with a position across the width)"
             )
     for d in stand.disturbances:
         if d.name not in GAUGE_OWNED:
@@ -99,6 +102,28 @@ def twin_actuators(stand: Stand) -> dict[str, list[float]]:
         out["rate"].append(s.rate_limit if s else math.inf)
         out["reference"].append(s.reference if s else 0.0)  # type: ignore[union-attr]
     return out
+
+
+def spray_zones(stand: Stand) -> tuple[int, ...]:
+    """Which of the stand's actuators are spray zones (those with a position), in order."""
+    return tuple(j for j, a in enumerate(stand.actuators) if a.position is not None)
+
+
+def bending_columns(stand: Stand) -> tuple[int, ...]:
+    """Which of the stand's actuators are the simulator's own (:data:`ACTUATOR_NAMES`)."""
+    return tuple(j for j, a in enumerate(stand.actuators) if a.position is None)
+
+
+def spray_footprint(positions, centres, width: float) -> torch.Tensor:
+    """``[zones, sprays]``: a spray zone's unit influence at the zones ``positions``: a
+    Gaussian of std ``width`` around its centre, less its mean across the strip (flatness is
+    the elongation about the strip's mean, so a local cooling shortens its fibres against
+    the others)."""
+    x = torch.as_tensor(positions, dtype=torch.float32).unsqueeze(-1)
+    c = torch.as_tensor(centres, dtype=torch.float32)
+    grid = torch.linspace(-1.0, 1.0, 201).unsqueeze(-1)
+    bump = torch.exp(-0.5 * ((x - c) / width) ** 2)
+    return bump - torch.exp(-0.5 * ((grid - c) / width) ** 2).mean(0)
 
 
 def twin_index(names: tuple[str, ...]) -> torch.Tensor:
