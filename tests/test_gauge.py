@@ -222,3 +222,28 @@ def test_a_spray_zone_acts_locally_through_the_roll_s_thermal_lag():
     others = [k for k, a in enumerate(WIDE.actuators) if a.position is not None and k != j]
     assert torch.equal(stepped.actual[:, others], hold[:, others])
     assert torch.equal(stepped.actual[:, j], step[:, j])
+
+
+@pytest.mark.slow
+def test_the_wide_stand_runs_end_to_end(tmp_path):
+    """``stand=wide`` (24 zones, bending, tilting, 8 spray zones, the force under gauge
+    control) through ``flatness-train experiment=recommended``: every per-zone figure has its
+    24 zones, the plant's recorded setpoints are the 11 actuators', and the export reads the
+    force and writes the 11 setpoints by name."""
+    import numpy as np
+    from helpers import cli
+
+    from flatness.export import export
+
+    args = ["experiment=recommended", "stand=wide", "data.num_coils=12", "data.coil_length=200"]
+    args += ["eval.final_episodes=4", "eval.steady_horizon=80", "hydra.run.dir=run"]
+    done = cli(*args, f"paths.cache_dir={tmp_path}/c", cwd=tmp_path, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert len(summary["final"]["plant"]["steady"]["mean_abs_change_pct"]) == 24
+    traces = np.load(tmp_path / "run" / "eval_traces.npz")
+    assert traces["plant_steady_policy_action"].shape[-1] == WIDE.n_actions == 11
+    onnx = export(tmp_path / "run" / "policy.pt")
+    side = json.loads(onnx.with_name(onnx.name + ".json").read_text())
+    assert side["outputs"]["action"]["signals"] == list(WIDE.action_names)
+    assert any(n.startswith("rolling_force_kN") for n in side["inputs"]["observation"]["signals"])

@@ -807,3 +807,44 @@ def test_a_numeric_value_in_a_finding_reads_as_in_the_file_not_as_float32_noise(
     path = write_mill_csv(frame, tmp_path / "mill.csv")
     msg = assert_fails(tmp_path, path, "outside", *MILL)
     assert "row 5 (line 7) column WRB_KN (value 123.45679)" in msg  # not 123.45678710937500
+
+
+@pytest.mark.parametrize("layout", ["wide", "long"])
+def test_the_wide_stand_s_export_gives_the_twin_s_own_dataset(tmp_path, layout):
+    """One log, one dataset on a stand of 24 zones, 11 actuators (8 spray zones) and the
+    force under gauge control: its simulated log read back as a historian export, one
+    column per zone or one row per zone and sample, with nothing but the stand given, is the
+    simulator path's dataset."""
+    from flatness.stand import shipped
+
+    wide = shipped("wide")
+    common = ["stand=wide", "mdp=history", "mdp.history=4", "data.validation.min_coil_length=2"]
+    synth, meta_s, _ = build(
+        compose_config(
+            "data.num_coils=4", "data.coil_length=40", *common, cache_dir=tmp_path / "cache"
+        )
+    )
+    path = synth / "log.parquet"
+    extra = []
+    if layout == "long":
+        log = pd.read_parquet(path)
+        labels = {z: z for z in wide.flatness_names}
+        rest = [c for c in log.columns if c not in labels]
+        long = log.melt(id_vars=rest, value_vars=list(labels), var_name="zone", value_name="v")
+        long["order"] = long["zone"].map({z: i for i, z in enumerate(labels)})
+        long = long.sort_values(["coil_id", "step", "order"], kind="stable").drop(columns="order")
+        path = tmp_path / "long.parquet"
+        long.reset_index(drop=True).to_parquet(path)
+        extra = ["data.layout=long", "data.value_column=v"]
+    hist, meta_h, _ = build(
+        compose_config(
+            "data=historian", f"data.path={path}", *common, *extra, cache_dir=tmp_path / "cache"
+        )
+    )
+    a, _ = load_dataset(synth)
+    b, _ = load_dataset(hist)
+    assert (a == b).all()
+    for key in ("split", "normalisation", "content_hash", "coil_ids", "mdp", "stand"):
+        assert meta_s[key] == meta_h[key], key
+    assert meta_h["mdp"]["frame"][-1] == "rolling_force_kN"
+    assert len(meta_h["mdp"]["frame"]) == 24 + 11 + 11 + 1

@@ -11,5 +11,6 @@
 * ``bench_pnn`` — fitting the PNN and rolling out ``PNNEnv``;
 * ``bench_offset_free`` — fitting the offset-free model and rolling out ``OffsetFreeEnv``;
 * ``bench_model_based`` — model-based SQL and the residual on the MPC against model-free SQL;
-* ``bench_mpc`` — one step of the learned MPC: eager, TorchScript, ONNX.
+* ``bench_mpc`` — one step of the learned MPC: eager, TorchScript, ONNX;
+* ``bench_stands`` — the exported MPC's control step and SQL's update rate, per stand.
 """

@@ -35,7 +35,7 @@ from tensordict import TensorDict
 from flatness.cli.compose import build_and_load, compose_config
 from flatness.cli.config import run_settings
 from flatness.data.limits import operating_limits
-from flatness.data.mdp import history_index, piece_offsets
+from flatness.data.mdp import history_index, piece_offsets, previous_slice
 from flatness.data.replay import split_view
 from flatness.export import ExportedController, export
 from flatness.runs import RunDir
@@ -101,7 +101,7 @@ def main() -> None:
         for b in args.batch:
             n = len(obs_all) // b * b
             obs = [obs_all[i : i + b] for i in range(0, n, b)]
-            prev = [o.reshape(b, window, -1)[:, -1, 4:8] for o in obs]
+            prev = [o.reshape(b, window, -1)[:, -1, previous_slice(meta)] for o in obs]
             rows_in = list(zip(obs, prev, strict=True))
             with torch.no_grad():
                 cases = {
@@ -131,12 +131,15 @@ def _distilled_shape(settings, run, meta, td, agent):
     names, stats = policy_observation(meta)
     hidden = shipped_algo("mpc_sql")["networks"]["hidden_sizes"]
     torch.manual_seed(0)
-    actor = make_actor(stats, 4, hidden_sizes=hidden)
+    actor = make_actor(stats, len(meta["mdp"]["action"]), hidden_sizes=hidden)
     path = run / "distilled.pt"
     info = {"limits": _limits(settings, td, meta)}
     networks = {"hidden_sizes": hidden}
     bounds = agent.design.low, agent.design.high
-    save_policy(path, actor, "deterministic", networks, stats, *bounds, info, names)
+    save_policy(
+        path, actor, "deterministic", networks, stats, *bounds, info, names,
+        action_names=meta["mdp"]["action"], stand=meta["stand"],
+    )  # fmt: skip
     return path
 
 
