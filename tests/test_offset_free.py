@@ -228,18 +228,19 @@ def test_the_model_env_rolls_the_disturbance_it_was_given():
     assert torch.allclose(resid.T @ resid / len(resid), sigma, atol=0.05)
 
 
-def _replay_env(seed: int = 0, **kw):
+def _replay_env(seed: int = 0, disturbances: int = 0, **kw):
     """An env of a two-member model on setpoints (no actuator model) with random responses,
-    replaying 3 logged windows of 30 frames: ``(env, frames, rows)``."""
+    replaying 3 logged windows of 30 frames: ``(env, frames, rows)``; ``disturbances``:
+    measured disturbances at the frames' end, inputs of the model as the setpoints are."""
     from flatness.models.offset_free import OffsetFreeEnsemble
 
     params = OffsetFreeParams(lags=4, delay=1, ar_order=2, ensemble_size=2, num_elites=2)
-    model = OffsetFreeEnsemble(params, False, 8, 4, 4)
+    model = OffsetFreeEnsemble(params, False, 8 + disturbances, 4, 4, disturbances)
     gen = torch.Generator().manual_seed(seed)
     model.B.copy_(0.2 * torch.randn(model.B.shape, generator=gen))
     model.phi.copy_(0.3 * torch.randn(model.phi.shape, generator=gen))
     model.noise_chol.copy_(torch.eye(4).expand(2, 4, 4))
-    frames = torch.randn(3 * 40, 8, generator=gen)
+    frames = torch.randn(3 * 40, 8 + disturbances, generator=gen)
     starts = torch.tensor([10, 50, 90])
     pool = torch.stack([frames[r - params.context + 1 : r + 1] for r in starts])
     lo, hi = -torch.full((4,), 1e6), torch.full((4,), 1e6)
@@ -253,16 +254,20 @@ def _replay_env(seed: int = 0, **kw):
 def test_replaying_the_log_s_disturbance_reproduces_the_log_and_adds_only_the_response():
     """On the log's own disturbance (``replay``), a controller that sets the logged setpoints
     gets the logged flatness exactly, in either mode, whatever the members' disturbance
-    models; one that sets them plus a constant step gets the logged flatness plus the
-    member's step response to it (superposition, by brute force from ``B``)."""
-    for mode in ("ts1", "mean"):
-        env, frames, starts = _replay_env(mode=mode)
+    models, and with a measured disturbance among the inputs (the force under gauge
+    control: it follows the log, the controller does not set it); one that sets them plus a
+    constant step gets the logged flatness plus the member's step response to it
+    (superposition, by brute force from ``B``)."""
+    for mode, d in (("ts1", 0), ("mean", 0), ("ts1", 1)):
+        env, frames, starts = _replay_env(mode=mode, disturbances=d)
         td = env.reset()
         assert torch.equal(td["observation"], frames[starts])
         for t in range(25):
             td["action"] = frames[starts + 1 + t, 4:8]
             td = env.step(td)["next"]
-            assert torch.allclose(td["observation"][:, :4], frames[starts + 1 + t, :4], atol=1e-5)
+            logged = frames[starts + 1 + t]
+            assert torch.allclose(td["observation"][:, :4], logged[:, :4], atol=1e-5)
+            assert torch.equal(td["observation"][:, 8:], logged[:, 8:])  # the log's force
     env, frames, starts = _replay_env(mode="ts1")
     td = env.reset()
     step = torch.tensor([0.0, 0.5, 0.0, -0.3])
