@@ -243,6 +243,7 @@ def test_the_wide_stand_runs_end_to_end(tmp_path):
     assert len(summary["final"]["plant"]["steady"]["mean_abs_change_pct"]) == 24
     traces = np.load(tmp_path / "run" / "eval_traces.npz")
     assert traces["plant_steady_policy_action"].shape[-1] == WIDE.n_actions == 11
+    assert (tmp_path / "run" / "report" / "traces.png").is_file()  # 11 setpoints as maps
     onnx = export(tmp_path / "run" / "policy.pt")
     side = json.loads(onnx.with_name(onnx.name + ".json").read_text())
     assert side["outputs"]["action"]["signals"] == list(WIDE.action_names)

@@ -504,3 +504,28 @@ def test_the_seed_table_names_what_it_cannot_read(tmp_path, capsys):
         with pytest.raises(SystemExit) as end:
             main(argv)
         assert end.value.code == 2, argv
+
+
+def test_more_actuators_than_panels_are_drawn_as_maps_none_left_out():
+    """A stand of more than four actuators (spray zones): every actuator's setpoint is in the
+    maps, in % of its own range, and in the per-actuator panels, none dropped."""
+    import matplotlib.pyplot as plt
+
+    from flatness.report.figures.traces import _grid, _setpoint_maps
+
+    names = [f"spray_{j}" for j in range(7)]
+    signals = [{"name": n, "low": 0.0, "high": 100.0 + 10 * j} for j, n in enumerate(names)]
+    rng = np.random.default_rng(0)
+    actions = {w: rng.uniform(0, 100, size=(30, 7)) for w in ("pi", "policy")}
+    style = {w: {"color": "k", "label": w, "lw": 1} for w in ("pi", "policy")}
+    fig, axes, timed = _grid(2, False, True)
+    _setpoint_maps(fig, axes[:, 1], np.arange(30) * 0.2, actions, signals, style)
+    span = np.array([s["high"] - s["low"] for s in signals])
+    for ax, who in zip(axes[:2, 1], ("pi", "policy"), strict=True):
+        shown = np.asarray(ax.collections[0].get_array()).reshape(7, 30)
+        np.testing.assert_allclose(shown, (100 * actions[who] / span).T)
+        assert [t.get_text() for t in ax.get_yticklabels()] == names
+    means = axes[2, 1].get_lines()[1].get_ydata()
+    np.testing.assert_allclose(means, (100 * actions["policy"] / span).mean(0))
+    assert axes[2, 1] not in timed and axes[0, 1] in timed
+    plt.close(fig)

@@ -1,5 +1,6 @@
 """The traces: one episode of a policy against the PI from the same start, signed flatness
-per reference point beside the actuator setpoints with their bounds.
+per reference point beside the actuator setpoints with their bounds (five zones or more, and
+more than four actuators, as maps).
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     act_sigs = [s for s in signals if s["kind"] == "action"]
     with plt.rc_context(STYLE):
         maps = len(flat_sigs) >= MAP_ZONES
-        fig, axes, timed = _grid(2 if actions is not None else 1, maps)
+        many = actions is not None and len(act_sigs) > 4  # more than the panels: as maps
+        fig, axes, timed = _grid(2 if actions is not None else 1, maps, many)
         for ax in axes.flat:
             if head and head[1] > head[0] and ax in timed:
                 ax.axvspan(
@@ -75,9 +77,15 @@ def fig_traces(run: Path, label: str) -> Figure | None:
         (_flatness_maps if maps else _flatness_lines)(fig, axes[:, 0], t, flat, flat_sigs, style)
         if actions is not None:
             ta = (first + np.arange(0, horizon + 1)) * scale  # setpoint k: from t_k to t_k+1
-            _plot_setpoints(axes[:, 1], ta, actions, act_sigs, style)
+            if many:
+                _setpoint_maps(fig, axes[:, 1], ta[:-1], actions, act_sigs, style)
+            else:
+                _plot_setpoints(axes[:, 1], ta, actions, act_sigs, style)
         for ax in axes[-1] if not maps else (axes[1, 0], *axes[-1, 1:]):
-            ax.set_xlabel(f"time [{unit}]")
+            if ax in timed:
+                ax.set_xlabel(f"time [{unit}]")
+        if many:
+            axes[1, 1].set_xlabel(f"time [{unit}]")
         _shared_legend(fig, axes)
         period = f", {horizon} samples × {dt:.3g} s" if dt else f", {horizon} samples"
         word = MODEL_WORDS.get((summary.get("pnn") or {}).get("model", "pnn"), "PNN")
@@ -111,19 +119,22 @@ def _trace_window(tr, summary: dict[str, Any], where: str):
 MAP_ZONES = 5  # from this many zones on, the flatness is a map, zones across the width
 
 
-def _grid(ncols: int, maps: bool):
+def _grid(ncols: int, maps: bool, setpoint_maps: bool = False):
     """The figure's 4 x ``ncols`` panels and those whose x axis is time (shared): all of
-    them, but the profiles across the width beside the maps."""
+    them, but the profiles across the width beside the flatness maps and the per-actuator
+    panels beside the setpoints' maps."""
     fig, axes = plt.subplots(
         4,
         ncols,
         figsize=(6.2 * ncols + 1, 10),
-        sharex=not maps,
+        sharex=not (maps or setpoint_maps),
         squeeze=False,
         layout="constrained",
     )
-    timed = [ax for ax in axes.flat if not maps or ax not in (axes[2, 0], axes[3, 0])]
-    if maps:
+    other = [axes[2, 0], axes[3, 0]] if maps else []
+    other += [axes[2, 1], axes[3, 1]] if setpoint_maps else []
+    timed = [ax for ax in axes.flat if all(ax is not o for o in other)]
+    if maps or setpoint_maps:
         for ax in timed[1:]:
             ax.sharex(timed[0])
     return fig, axes, timed
@@ -168,11 +179,11 @@ def _flatness_maps(fig: Figure, axes, t, flat, signals, style) -> None:
 
 
 def _plot_setpoints(axes, t, actions, signals, style) -> None:
-    """Each actuator's setpoint of PI and policy as a step trace, with its bounds (a stand
-    of fewer actuators than panels leaves the others empty)."""
+    """Each actuator's setpoint of PI and policy as a step trace, with its bounds (at most
+    four; a stand of fewer leaves the other panels empty)."""
     for ax in axes[len(signals) :]:
         ax.set_axis_off()
-    for j, (ax, sig) in enumerate(zip(axes, signals, strict=False)):
+    for j, (ax, sig) in enumerate(zip(axes[: len(signals)], signals, strict=True)):
         for who in ("pi", "policy"):
             a = actions[who][:, j]
             ax.step(t, np.append(a, a[-1]), where="post", **style[who])
@@ -183,6 +194,34 @@ def _plot_setpoints(axes, t, actions, signals, style) -> None:
         ax.set_ylim(lo - 0.06 * (hi - lo), hi + 0.06 * (hi - lo))
         ax.set_title(f"{panel_title(sig)}, setpoint")
         ax.set_ylabel(f"{sig.get('label') or sig['name']} [{sig['unit']}]")
+
+
+def _setpoint_maps(fig: Figure, axes, t, actions, signals, style) -> None:
+    """Where one panel per actuator no longer serves: each actuator's setpoint of PI and
+    policy as maps (actuators against time, in % of each one's range), and per actuator its
+    mean and its standard deviation over the episode, in % of its range."""
+    low = np.array([s["low"] for s in signals], dtype=float)
+    span = np.array([s["high"] for s in signals], dtype=float) - low
+    pct = {who: 100.0 * (np.asarray(a, dtype=float) - low) / span for who, a in actions.items()}
+    names = [s.get("label") or s["name"] for s in signals]
+    rows = np.arange(len(signals))
+    for ax, who in zip(axes[:2], ("pi", "policy"), strict=True):
+        mesh = ax.pcolormesh(
+            t, rows, pct[who].T, cmap="viridis", vmin=0, vmax=100, shading="nearest"
+        )
+        ax.set_yticks(rows, names, fontsize=9)
+        ax.set_title(f"{style[who]['label']}: setpoints")
+    fig.colorbar(mesh, ax=list(axes[:2]), label="setpoint [% of its range]", shrink=0.8)
+    for who in ("pi", "policy"):
+        kw = {k: v for k, v in style[who].items() if k != "lw"}
+        axes[2].plot(rows, pct[who].mean(0), marker="o", ls="", **kw)
+        axes[3].plot(rows, pct[who].std(0), marker="o", ls="", **kw)
+    axes[2].set_title("mean setpoint over the episode")
+    axes[2].set_ylabel("[% of its range]")
+    axes[3].set_title("its standard deviation over the episode (the moves)")
+    axes[3].set_ylabel("[% of its range]")
+    for ax in axes[2:]:
+        ax.set_xticks(rows, names, rotation=45, ha="right", fontsize=9)
 
 
 def _shared_legend(fig: Figure, axes) -> None:
