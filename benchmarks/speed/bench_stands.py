@@ -28,9 +28,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
+from benchmarks.speed.bench_mpc import timed
 from flatness.cli.compose import build_and_load, compose_config
 from flatness.cli.config import run_settings
 from flatness.data.limits import operating_limits
@@ -40,20 +40,6 @@ from flatness.export import ExportedController, export
 from flatness.runs import RunDir
 from flatness.training import MPCAgent
 from flatness.training.agent import Agent
-
-
-def timed(fn, inputs, calls: int) -> tuple[float, float]:
-    """Median and 99th percentile of one call [ms] over ``calls`` calls."""
-    for x in inputs[:20]:
-        fn(x)
-    out = []
-    for i in range(calls):
-        x = inputs[i % len(inputs)]
-        t0 = time.perf_counter()
-        fn(x)
-        out.append(time.perf_counter() - t0)
-    ms = 1000 * np.asarray(out)
-    return float(np.median(ms)), float(np.percentile(ms, 99))
 
 
 def control_step(stand: str, coils: int, calls: int, tmp: str) -> None:
