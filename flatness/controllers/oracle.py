@@ -43,6 +43,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from flatness.plant.mill import MillPlant
+from flatness.plant.twin import in_stand_order
 
 
 class OneStepMPC(TensorDictModuleBase):
@@ -99,12 +100,7 @@ class OneStepMPC(TensorDictModuleBase):
         reach = torch.minimum(torch.maximum(want, lo), hi)
         sp = a + (reach - a) / lag
         sp = torch.minimum(torch.maximum(sp, low), high)
-        if not plant.sprays.n:
-            return sp
-        out = torch.empty(len(sp), plant.stand.n_actions, dtype=sp.dtype)
-        out[:, plant.bending] = sp
-        out[:, list(plant.sprays.columns)] = plant.sprays.flow  # held where they are
-        return out
+        return in_stand_order(sp, plant.sprays.flow, plant.stand)  # the sprays held
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set("action", self.setpoint().to(tensordict.get("observation").dtype))

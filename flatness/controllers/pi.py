@@ -65,7 +65,6 @@ Example:
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -79,11 +78,11 @@ from flatness.plant.mill import MillParams
 from flatness.plant.twin import (
     ACTUATOR_NAMES,
     COMPONENT_NAMES,
-    bending_columns,
     check_twin,
+    in_stand_order,
     shape_inverse,
     twin_actuators,
-    twin_index,
+    twin_columns,
 )
 from flatness.stand import Stand, paper
 
@@ -224,9 +223,10 @@ class PIController(TensorDictModuleBase):
         self.params = p = params if params is not None else PIParams()
         p.check("controller")
         self.stand = stand = check_twin(paper() if stand is None else stand)
-        self.gauge = twin_index(stand.disturbance_names)  # the force, under gauge control
-        self.bending = list(bending_columns(stand))  # the stand's columns of the twin's own
-        self.manipulated = twin_index(tuple(stand.action_names[j] for j in self.bending))
+        # the stand's columns of the twin's own, where they sit, the force under gauge control
+        self.bending, self.manipulated, self.gauge = twin_columns(stand)
+        self.operable = torch.zeros(4, dtype=torch.bool)  # what an operator may take over
+        self.operable[self.manipulated] = True
         self.sprays = SprayLoops(stand, p, batch_size, float(sample_period_s))
         self._flows = self.sprays.reference.expand(batch_size, self.sprays.n).clone()
         self.in_keys = [observation_key, "is_init"] + ([disturbance_key] if len(self.gauge) else [])
@@ -263,7 +263,6 @@ class PIController(TensorDictModuleBase):
         wr = ACTUATOR_NAMES.index("wr_bending_kN")
         if p.force_bending_compensation and eff[1, wr] != 0 and not self.looped[0]:
             self.ff_gain = float(-eff[1, 0] / eff[1, wr])
-        self.force_phi = math.exp(-dt / self.schedule.force_wander_time_s)
         self.reference = f32(twin["reference"])
         self.operator_offset = f32(p.operator_offset_frac)
         self._alloc()
@@ -296,8 +295,7 @@ class PIController(TensorDictModuleBase):
         p, b = self.params, self.batch_size
         shifts = torch.randint(len(p.shift_lambda_factors), (b,), generator=self.generator)
         jitter = torch.exp(p.tuning_jitter_sd * self._randn(b, 4))
-        sched = self.schedule
-        force = sched.force_schedule_mean_kN + sched.force_schedule_sd_kN * self._randn(b)
+        force = self.schedule.schedule_level(self._randn(b))
         preset = self.reference + p.preset_sd_frac * self.span * self._randn(b, 4)
         idx = mask.reshape(b).nonzero().squeeze(-1)
         if idx.numel() == 0:
@@ -350,12 +348,7 @@ class PIController(TensorDictModuleBase):
     @property
     def setpoint(self) -> torch.Tensor:
         """The setpoints in force of the stand's actuators ``[B, actuators]``."""
-        if not self.sprays.n:
-            return self._sp[:, self.manipulated]
-        out = torch.empty(self.batch_size, self.stand.n_actions)
-        out[:, self.bending] = self._sp[:, self.manipulated]
-        out[:, list(self.sprays.columns)] = self._flows
-        return out
+        return in_stand_order(self._sp[:, self.manipulated], self._flows, self.stand)
 
     def control(
         self,
@@ -379,9 +372,7 @@ class PIController(TensorDictModuleBase):
         active = self.op_remaining > 0
         auto = self._automatic_setpoints(d_int, prop, ff, force, active)
         start = op_start & ~active & ~is_init.reshape(self.batch_size)
-        start &= self.span[op_act] > 0  # an operator moves only what the stand gives him
-        if len(self.gauge):
-            start &= op_act != self.gauge[0]
+        start &= self.operable[op_act]  # an operator moves only what the stand gives him
         if start.any():
             self._start_interventions(start, op_act, op_offset, op_len)
         setpoint = self._operator_setpoints(auto, prop, ff)
@@ -469,10 +460,7 @@ class PIController(TensorDictModuleBase):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Step 5: the rolling force ``[B]`` (``measured``, or the pass schedule + wander)
         and the force-bending feedforward ``[B, 4]``."""
-        self.force_wander = (
-            self.force_phi * self.force_wander
-            + math.sqrt(1 - self.force_phi**2) * self.schedule.force_wander_sd_kN * e_force
-        )
+        self.force_wander = self.schedule.wander_step(self.force_wander, e_force, self.dt)
         force = self.force_level + self.force_wander if measured is None else measured
         ff = torch.zeros(self.batch_size, 4)
         ff[:, 1] = self.ff_gain * (force - self.force_preset)

@@ -33,7 +33,7 @@ class SprayLoops:
     def __init__(self, stand: Stand, params, batch: int, dt: float) -> None:
         self.columns = spray_zones(stand)
         sprays = [stand.actuators[j] for j in self.columns]
-        self.n, self.batch, self.dt = len(sprays), batch, dt
+        self.n = len(sprays)
         self.low = torch.tensor([a.low for a in sprays])
         self.high = torch.tensor([a.high for a in sprays])
         self.reference = torch.tensor([a.reference for a in sprays])

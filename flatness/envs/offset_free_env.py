@@ -274,13 +274,13 @@ class OffsetFreeEnv(EnvBase):
         """The measured disturbances of the next frame ``[B, disturbances]``: the log's
         (``logged``, replaying), the input's ``disturbance`` entry where it has one (the
         logged values, in an open-loop check), else those in force, held."""
-        d = self.model.disturbances
+        sizes, d = self.model.sizes, self.model.disturbances
         if logged is not None:
-            return logged[:, self.model.frame - d :]
+            return disturbance_part(logged, sizes)
         given = tensordict.get("disturbance", None) if d else None
         if given is not None:
             return given.to(self.frame).reshape(len(self.frame), d)
-        return self.frame[:, self.model.frame - d :]
+        return disturbance_part(self.frame, sizes)
 
     def _replayed(self, response: torch.Tensor, y: torch.Tensor, nxt: torch.Tensor):
         """Every elite's next flatness ``[K, B, 4]`` on the log's disturbance: the logged

@@ -104,12 +104,12 @@ from flatness.params import Params
 from flatness.plant.sprays import SprayZones
 from flatness.plant.twin import (
     ACTUATOR_NAMES,
-    bending_columns,
     check_twin,
+    in_stand_order,
     legendre_basis,
     shape_order,
     twin_actuators,
-    twin_index,
+    twin_columns,
 )
 from flatness.schema import ConfigError
 from flatness.stand import Stand, paper
@@ -184,6 +184,16 @@ class MillParams(Params):
     spray_efficiency: float = -0.05  # [I per unit of flow] more coolant: shorter fibres there
     spray_width: float = 0.12  # [-] std of a zone's footprint across the normalised width
     spray_time_constant_s: float = 3.0  # [s] the roll surface's thermal response
+
+    def schedule_level(self, e: torch.Tensor) -> torch.Tensor:
+        """A coil's pass-schedule force level [kN] for unit draws ``e``."""
+        return self.force_schedule_mean_kN + self.force_schedule_sd_kN * e
+
+    def wander_step(self, wander: torch.Tensor, e: torch.Tensor, dt: float) -> torch.Tensor:
+        """The force's wander [kN] one sample of ``dt`` later for unit draws ``e``: AR(1) of
+        std ``force_wander_sd_kN`` and correlation time ``force_wander_time_s``."""
+        phi = math.exp(-dt / self.force_wander_time_s)
+        return phi * wander + math.sqrt(1 - phi**2) * self.force_wander_sd_kN * e
 
     def check_values(self, key: str) -> None:
         self.require_positive(
@@ -264,9 +274,8 @@ class MillPlant:
         self.low = torch.tensor(twin["low"], dtype=dtype)
         self.high = torch.tensor(twin["high"], dtype=dtype)
         self.action_low, self.action_high = stand.action_bounds(dtype=dtype)
-        self.bending = list(bending_columns(stand))  # the stand's columns of the twin's own
-        self.manipulated = twin_index(tuple(stand.action_names[j] for j in self.bending))
-        self.gauge = twin_index(stand.disturbance_names)  # those gauge control moves
+        # the stand's columns of the twin's own, where they sit, those gauge control moves
+        self.bending, self.manipulated, self.gauge = twin_columns(stand)
         self.sprays = SprayZones(stand, p, batch_size, p.measurement_delay_steps, dtype)
 
         def t(v: object) -> torch.Tensor:
@@ -281,7 +290,6 @@ class MillPlant:
         self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
         self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
         self._max_rate = t(twin["rate"]) * dt
-        self._force_phi = math.exp(-dt / p.force_wander_time_s)
         self._drift_phi = math.exp(-dt / p.incoming_drift_time_s)
         self._bb_phi = math.exp(-dt / p.broadband_time_s)
         self._thermal_gain = 1.0 - math.exp(-dt / p.thermal_time_constant_s)
@@ -331,12 +339,7 @@ class MillPlant:
     def actual(self) -> torch.Tensor:
         """The actual positions of the stand's actuators ``[B, actuators]`` (a spray zone's:
         its flow)."""
-        if not self.sprays.n:
-            return self.position[:, self.manipulated]
-        out = torch.empty(self.batch_size, self.stand.n_actions, dtype=self.dtype)
-        out[:, self.bending] = self.position[:, self.manipulated]
-        out[:, list(self.sprays.columns)] = self.sprays.flow
-        return out
+        return in_stand_order(self.position[:, self.manipulated], self.sprays.flow, self.stand)
 
     @property
     def measured_disturbance(self) -> torch.Tensor:
@@ -386,7 +389,7 @@ class MillPlant:
         if extra:  # from the second generator: a four-zone stand draws none
             higher = p.higher_order_sd * self._fine(b, extra)
             higher_drift = p.higher_order_drift_sd * self._fine(b, extra)
-        level = p.force_schedule_mean_kN + p.force_schedule_sd_kN * self._gauge(b)
+        level = p.schedule_level(self._gauge(b))
         if n == 0:
             return self.measured.clone()
         if len(self.gauge):
@@ -491,11 +494,7 @@ class MillPlant:
         sp = torch.zeros(self.batch_size, 4, dtype=self.dtype)
         sp[:, self.manipulated] = setpoint
         if len(self.gauge):
-            p = self.params
-            phi = self._force_phi
-            self.force_wander = (
-                phi * self.force_wander + math.sqrt(1 - phi**2) * p.force_wander_sd_kN * e_gauge
-            )
+            self.force_wander = self.params.wander_step(self.force_wander, e_gauge, self.dt)
             sp[:, self.gauge[0]] = self.force_level + self.force_wander
         return sp
 
@@ -514,7 +513,8 @@ class MillPlant:
         e_gauge = self._gauge(b)
 
         setpoint = setpoint.to(self.dtype)
-        sprayed = self.sprays.step(setpoint[:, list(self.sprays.columns)])
+        # the spray zones (none on most stands: nothing to roll there)
+        sprayed = self.sprays.step(setpoint[:, list(self.sprays.columns)]) if self.sprays.n else 0
         self.position = self.actuator_response(
             self.twin_setpoint(setpoint[:, self.bending], e_gauge)
         )

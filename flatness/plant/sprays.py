@@ -46,10 +46,10 @@ class SprayZones:
             stand.positions, centres, params.spray_width
         ).to(dtype)  # [zones, sprays], I per unit of flow
         self._gain = 1.0 - math.exp(-params.sample_period_s / params.spray_time_constant_s)
-        self.batch, self.zones, self.dtype = batch, stand.n_flatness, dtype
+        self.dtype = dtype
         self.flow = self.reference.expand(batch, self.n).clone()
         self.heat = torch.zeros(batch, self.n, dtype=dtype)
-        self.buffer = torch.zeros(delay + 1, batch, self.zones, dtype=dtype)  # [0] newest
+        self.buffer = torch.zeros(delay + 1, batch, stand.n_flatness, dtype=dtype)  # [0] newest
 
     def reset(self, idx: torch.Tensor) -> None:
         """New coils in the rows ``idx``: the flows at their reference, the rolls' surface at

@@ -126,6 +126,28 @@ def spray_footprint(positions, centres, width: float) -> torch.Tensor:
     return bump - torch.exp(-0.5 * ((grid - c) / width) ** 2).mean(0)
 
 
+def twin_columns(stand: Stand) -> tuple[list[int], torch.Tensor, torch.Tensor]:
+    """How the stand's signals sit on the twin's actuators: the stand's columns of the
+    twin's own actuators (:func:`bending_columns`), where those sit among the twin's four,
+    and where the ones gauge control moves (its disturbances) sit."""
+    bending = list(bending_columns(stand))
+    own = twin_index(tuple(stand.action_names[j] for j in bending))
+    return bending, own, twin_index(stand.disturbance_names)
+
+
+def in_stand_order(own: torch.Tensor, flows: torch.Tensor, stand: Stand) -> torch.Tensor:
+    """``[B, actuators]`` in the stand's order from the values of its columns of the twin's
+    own actuators ``own`` (``[B, len(bending_columns)]``) and of its spray zones ``flows``
+    (``[B, len(spray_zones)]``)."""
+    sprays = list(spray_zones(stand))
+    if not sprays:
+        return own
+    out = torch.empty(len(own), stand.n_actions, dtype=own.dtype)
+    out[:, list(bending_columns(stand))] = own
+    out[:, sprays] = flows.to(own.dtype)
+    return out
+
+
 def twin_index(names: tuple[str, ...]) -> torch.Tensor:
     """Where the stand's signals ``names`` sit among the twin's actuators."""
     return torch.tensor([ACTUATOR_NAMES.index(n) for n in names], dtype=torch.long)
