@@ -9,7 +9,11 @@ A :class:`Stand` is the one home of what a stand *has*, in the roles APC enginee
 * **manipulated** (``actuators``): the actuators the flatness controller owns: unit,
   bounds (the range a policy may command), rate limit (per second) and the reference
   operating point (the centre of the presets and of the simulator's linearisation); a local
-  actuator (a spray zone of the work rolls' cooling) also its position across the width;
+  actuator (a spray zone of the work rolls' cooling) also its position across the width. A
+  **trim** of an actuator another loop owns (``trims: rolling_force_kN``) is the deviation
+  the flatness controller may add to that loop's own setpoint: its bounds are the declared
+  trim (``low <= 0 <= high``), and the other loop's own setpoint stays a measured
+  disturbance;
 * **measured disturbances** (``disturbances``): signals that are logged and fed forward,
   never moved (the rolling force under gauge control, strip width, speed, tension): every
   observation holds them after the flatness controller's own signals, the learned model takes
@@ -53,6 +57,9 @@ import yaml
 from flatness.schema import ACTUAL_SUFFIX, ID_COLUMNS, ConfigError, Signal
 
 STAND_PACKAGE = "flatness.conf"  # the shipped descriptions: flatness/conf/stand/<name>.yaml
+# the zone groups across the width, centre to edge: a zone is in the first group whose
+# bound its |position| lies below (the edges: the rest)
+ZONE_GROUPS = (("centre", 0.25), ("quarters", 0.75), ("edges", math.inf))
 
 
 @dataclass(frozen=True)
@@ -70,6 +77,7 @@ class Actuator(Signal):
     rate_limit: float = math.inf  # [unit per second] the fastest the actuator follows
     reference: float = 0.0  # [unit] the operating point: presets' centre, linearisation
     position: float | None = None  # [-] a local actuator's centre across the width
+    trims: str | None = None  # the measured disturbance (another loop's setpoint) it trims
 
 
 @dataclass(frozen=True)
@@ -94,6 +102,7 @@ _FIELDS = {
         "description",
         "label",
         "position",
+        "trims",
     ),
     "disturbances": ("unit", "low", "high", "rate_limit", "reference", "description", "label"),
 }
@@ -121,7 +130,9 @@ def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
     if missing:
         raise ConfigError(f"{where}.{missing[0]} is required")
     values = {
-        f: (str(v) if f in ("unit", "description", "label") else _number(v, f"{where}.{f}"))
+        f: (
+            str(v) if f in ("unit", "description", "label", "trims") else _number(v, f"{where}.{f}")
+        )
         for f, v in entry.items()
         if v is not None
     }
@@ -139,6 +150,34 @@ def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
     cls = {"zones": Zone, "actuators": Actuator, "disturbances": Disturbance}[kind]
     values.setdefault("description", name)
     return cls(name=name, **values)
+
+
+def _check_trims(actuators: tuple[Any, ...], disturbances: tuple[Any, ...], key: str) -> None:
+    """A trim names one of the stand's measured disturbances, at most one trim each, and
+    bounds a deviation: ``low <= 0 <= high``, its reference inside, no position."""
+    trimmed: dict[str, str] = {}
+    names = [d.name for d in disturbances]
+    for a in actuators:
+        if a.trims is None:
+            continue
+        where = f"{key}.actuators.{a.name}.trims"
+        if a.trims not in names:
+            raise ConfigError(
+                f"{where}: {a.trims!r} is not a measured disturbance of the stand (a trim "
+                f"adds to another loop's setpoint, logged as a disturbance); its "
+                f"disturbances: {', '.join(names) or 'none'}"
+            )
+        if a.trims in trimmed:
+            raise ConfigError(f"{where}: {a.trims} is trimmed by {trimmed[a.trims]} already")
+        trimmed[a.trims] = a.name
+        if a.position is not None:
+            raise ConfigError(f"{where}: a trim has no position across the width")
+        if not a.low <= 0.0 <= a.high or not a.low <= a.reference <= a.high:
+            raise ConfigError(
+                f"{key}.actuators.{a.name}: a trim is a deviation from {a.trims}'s own "
+                f"setpoint: its low <= 0 <= high and its reference inside them, got "
+                f"[{a.low}, {a.high}] and reference {a.reference}"
+            )
 
 
 @dataclass(frozen=True)
@@ -187,6 +226,7 @@ class Stand:
             raise ConfigError(
                 f"{key}.target must hold one value per zone ({len(zones)}), got {target!r}"
             )
+        _check_trims(groups["actuators"], groups["disturbances"], key)
         stand = cls(
             name=str(values.get("name") or "unnamed"),
             zones=zones,
@@ -254,6 +294,15 @@ class Stand:
     @property
     def positions(self) -> tuple[float, ...]:
         return tuple(z.position for z in self.zones)
+
+    def zone_groups(self) -> dict[str, tuple[int, ...]]:
+        """The stand's zones per group across the width (:data:`ZONE_GROUPS`), only the
+        groups it has zones in: the paper's stand has quarters (±0.6) and edges (±0.9)."""
+        out: dict[str, list[int]] = {}
+        for i, zone in enumerate(self.zones):
+            name = next(n for n, bound in ZONE_GROUPS if abs(zone.position) < bound)
+            out.setdefault(name, []).append(i)
+        return {n: tuple(out[n]) for n, _ in ZONE_GROUPS if n in out}
 
     @property
     def rate_limits(self) -> tuple[float, ...]:
@@ -324,8 +373,8 @@ class Stand:
             values = {f: getattr(s, f) for f in _FIELDS[kind]}
             if kind == "disturbances":  # what it does not describe stays unsaid (JSON)
                 values = {f: v for f, v in values.items() if v is not None and v != math.inf}
-            elif kind == "actuators" and values["position"] is None:
-                del values["position"]  # not a local actuator
+            elif kind == "actuators":  # not a local actuator, not a trim: unsaid
+                values = {f: v for f, v in values.items() if v is not None}
             return values
 
         return {

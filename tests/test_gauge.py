@@ -248,3 +248,82 @@ def test_the_wide_stand_runs_end_to_end(tmp_path):
     side = json.loads(onnx.with_name(onnx.name + ".json").read_text())
     assert side["outputs"]["action"]["signals"] == list(WIDE.action_names)
     assert any(n.startswith("rolling_force_kN") for n in side["inputs"]["observation"]["signals"])
+
+
+def _trimmed(trim_kN=20.0):
+    """The AGC stand with a declared trim of the force: ``±trim_kN`` on gauge control's own
+    setpoint."""
+    values = AGC.to_dict()
+    values["name"] = "agc_trim"
+    values["actuators"]["force_trim_kN"] = {
+        "unit": "kN",
+        "low": -trim_kN,
+        "high": trim_kN,
+        "rate_limit": 100.0,
+        "reference": 0.0,
+        "trims": "rolling_force_kN",
+    }
+    return Stand.from_dict(values)
+
+
+class _Wild:
+    """Setpoints far outside every bound (the trim's too), their sign turning every 20
+    samples."""
+
+    def __init__(self, stand):
+        self.n, self.calls = stand.n_actions, 0
+
+    def __call__(self, td):
+        self.calls += 1
+        sign = 1.0 if (self.calls // 20) % 2 else -1.0
+        td["action"] = torch.full((*td.batch_size, self.n), sign * 1e5)
+        return td
+
+
+class _Recorded:
+    """``policy`` (None: random moves inside the bounds), recording the plant's actual force
+    before each of its moves."""
+
+    def __init__(self, env, policy):
+        self.env, self.policy, self.force = env, policy, []
+
+    def __call__(self, td):
+        self.force.append(self.env.base_env.plant.position[:, FORCE].clone())
+        if self.policy is None:
+            return td.update(self.env.full_action_spec.rand())
+        return self.policy(td)
+
+
+def test_a_trimmed_actuator_never_leaves_its_trim():
+    """A declared trim of the force: on the plant, whatever the controller commands (the PI,
+    the oracle, random moves inside the bounds, setpoints far outside them), the recorded force
+    never leaves the force of the same stand without the trim (gauge control's alone, the
+    same coils and random numbers) by more than the declared trim; gauge control's part (the
+    measured disturbance) is the same under every controller and as without the trim; and the
+    trim is used: random moves move it both ways, wild setpoints to both of its bounds."""
+    trimmed, trim = _trimmed(20.0), 20.0
+    policies = {
+        "pi": lambda env: PIController(batch_size=4, stand=trimmed, seed=1),
+        "oracle": lambda env: OneStepMPC(env.base_env),
+        "random": lambda env: None,
+        "wild": lambda env: _Wild(trimmed),
+    }
+    untrimmed = _Recorded(None, None)
+    td0, _ = _rolled(lambda env: setattr(untrimmed, "env", env) or untrimmed, stand=AGC)
+    alone = torch.stack(untrimmed.force, 1)  # [B, T] the force gauge control sets alone
+    for name, make in policies.items():
+        rec = _Recorded(None, None)
+
+        def wrapped(env, make=make, rec=rec):
+            rec.env, rec.policy = env, make(env)
+            return rec
+
+        td, plant = _rolled(wrapped, stand=trimmed)
+        force = torch.stack(rec.force, 1)
+        deviation = force - alone
+        assert deviation.abs().max() <= trim + 1e-2, name
+        # gauge control's part, the force less the trim (float32 at 7000 kN: 0.5 N apart)
+        assert torch.allclose(td["next", "disturbance"], td0["next", "disturbance"], atol=2e-3)
+        if name in ("random", "wild"):  # used, both ways; wild setpoints to its bounds
+            reach = 0.99 if name == "wild" else 0.5
+            assert deviation.max() > reach * trim and deviation.min() < -reach * trim, name

@@ -370,6 +370,24 @@ def test_sweep_of_two_seeds_reports_without_nan_and_without_a_self_comparison(ru
     assert "Spearman ρ: needs ≥ 3 runs (here 2)" in md and "E episodes" not in md
     assert not re.search(r"\bnan\b", md, re.IGNORECASE)
     assert "16 episodes × 50 samples (10 s)" in md and "32 episodes" in md
+    # per zone group across the width: the change of the group's mean, as the summary has it
+    groups = {"quarters": (1, 2), "edges": (0, 3)}
+    changes = {}
+    for seed in (0, 1):
+        for where in ("pnn", "plant"):
+            res = runs["summaries"][seed]["final"][where]["steady"]
+            want = {
+                n: 100 * (sum(res["policy"]["mean_abs"][i] for i in idx)
+                          / sum(res["pi"]["mean_abs"][i] for i in idx) - 1)
+                for n, idx in groups.items()
+            }  # fmt: skip
+            assert res["zone_groups"] == pytest.approx(want), (seed, where)
+            changes.setdefault(where, []).append(want["edges"])
+    rows = md.splitlines()
+    edges = [row for row in rows if "on the true plant" in row and row.startswith("| **")]
+    plant = changes["plant"]
+    shown = f"{sum(plant) / 2:+.1f} [{min(plant):+.1f}, {max(plant):+.1f}]"
+    assert "## Per zone group across the width" in md and shown in edges[-1]
 
 
 def test_improvement_table_compares_groups_only_when_there_are_two():

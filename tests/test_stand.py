@@ -11,8 +11,9 @@ import yaml
 from flatness import schema
 from flatness.cli.compose import compose_config
 from flatness.cli.config import dataset_request_of
+from flatness.evaluation.statistics import group_change
 from flatness.schema import ConfigError
-from flatness.stand import Stand, paper, shipped, shipped_names
+from flatness.stand import ZONE_GROUPS, Stand, paper, shipped, shipped_names
 
 
 def test_the_paper_stand_is_table1():
@@ -80,6 +81,34 @@ def test_a_bad_description_is_refused_naming_its_key(path, value, message):
         node[last] = value
     with pytest.raises(ConfigError, match=message):
         Stand.from_dict(d, "stand")
+
+
+TRIM = {"unit": "kN", "low": -20, "high": 20, "rate_limit": 100, "reference": 0}
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"trims": "strip_speed"}, r"force_trim_kN.trims: 'strip_speed' is not a measured dist"),
+        ({"low": 5.0}, r"force_trim_kN: a trim is a deviation from rolling_force_kN's own"),
+        ({"reference": 30.0}, r"its reference inside them, got \[-20.0, 20.0\] and reference"),
+        ({"position": 0.5}, r"force_trim_kN.trims: a trim has no position"),
+    ],
+)
+def test_a_bad_trim_is_refused_naming_its_key(change, message):
+    """A trim adds to another loop's setpoint: it names one of the stand's disturbances and
+    bounds a deviation around zero."""
+    d = copy.deepcopy(shipped("agc").to_dict())
+    d["actuators"]["force_trim_kN"] = {**TRIM, "trims": "rolling_force_kN", **change}
+    with pytest.raises(ConfigError, match=message):
+        Stand.from_dict(d, "stand")
+    d["actuators"]["force_trim_kN"] = {**TRIM, "trims": "rolling_force_kN"}
+    d["actuators"]["second_trim_kN"] = {**TRIM, "trims": "rolling_force_kN"}
+    with pytest.raises(ConfigError, match=r"rolling_force_kN is trimmed by force_trim_kN already"):
+        Stand.from_dict(d, "stand")
+    del d["actuators"]["second_trim_kN"]
+    stand = Stand.from_dict(d, "stand")
+    assert Stand.from_meta({"stand": stand.to_dict()}) == stand  # the trim in the record
 
 
 def test_the_description_round_trips_through_the_meta():
@@ -175,3 +204,21 @@ def test_a_user_s_own_wider_stand_runs_end_to_end(tmp_path):
     zones = {n: u for n, u in zones.items() if n.startswith("zone_")}
     assert zones == dict.fromkeys(d["zones"], "I")
     assert side["outputs"]["action"]["signals"] == list(paper().action_names)
+
+
+def test_zone_groups_across_the_width():
+    """Zones are grouped by |position|: the paper's reference points into quarters (±0.6)
+    and edges (±0.9), no centre; the wide stand's 24 zones symmetrically into each group,
+    every zone in one; a group's change is that of its mean |flatness - target| (zones
+    weighed alike), not the mean of its zones' % changes."""
+    assert paper().zone_groups() == {"quarters": (1, 2), "edges": (0, 3)}
+    wide = shipped("wide")
+    groups = wide.zone_groups()
+    assert list(groups) == ["centre", "quarters", "edges"]
+    assert sorted(i for idx in groups.values() for i in idx) == list(range(wide.n_flatness))
+    for name, idx in groups.items():
+        where = sorted(round(wide.positions[i], 6) for i in idx)
+        assert where == sorted(-x for x in where), name  # symmetric about the centre
+        assert all(abs(x) < b for x in where for n, b in ZONE_GROUPS if n == name)
+    change = group_change({"both": (0, 1), "one": (1,)}, [2.0, 3.0], [1.0, 3.0])
+    assert change == {"both": 25.0, "one": 0.0}  # (2 + 3) / (1 + 3): +25 %, not +50 %

@@ -17,7 +17,8 @@ setpoint by inverting the first-order lag.
 
 It moves the stand's bending and tilting actuators only (the plant's ``manipulated``); the
 others (the force under gauge control) it takes as they stand, held over the sample, and it
-holds the spray zones' flows where they are (their thermal lag is beyond a one-sample look).
+holds the spray zones' flows where they are (their thermal lag is beyond a one-sample look)
+and a trim of the force where it is.
 
 It is an oracle: it sees disturbance states that no sensor measures. It is no bound on what
 a controller can reach: it looks one sample ahead, so a multi-step controller on measured
@@ -100,7 +101,8 @@ class OneStepMPC(TensorDictModuleBase):
         reach = torch.minimum(torch.maximum(want, lo), hi)
         sp = a + (reach - a) / lag
         sp = torch.minimum(torch.maximum(sp, low), high)
-        return in_stand_order(sp, plant.sprays.flow, plant.stand)  # the sprays held
+        # the sprays and a trim held where they are
+        return in_stand_order(sp, plant.sprays.flow, plant.stand, plant.trims.value)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set("action", self.setpoint().to(tensordict.get("observation").dtype))

@@ -21,6 +21,18 @@ def percent_change(value: list[float], reference: list[float]) -> list[float]:
     ]
 
 
+def group_change(
+    groups: dict[str, tuple[int, ...]], value: list[float], reference: list[float]
+) -> dict[str, float]:
+    """Per group of states (``{name: indices}``, e.g. a stand's zone groups), the % change
+    of the group's mean of ``value`` against the same mean of ``reference`` (the states of a
+    steady window hold the same number of samples each: the group's mean |flatness - target|)."""
+    return {
+        name: percent_change([sum(value[i] for i in idx)], [sum(reference[i] for i in idx)])[0]
+        for name, idx in groups.items()
+    }
+
+
 N_BOOT = 2000  # bootstrap resamples of every interval of a comparison
 
 

@@ -22,11 +22,17 @@ from flatness.evaluation.rollout import (
     flatness_stats,
     next_flatness,
 )
-from flatness.evaluation.statistics import N_BOOT, gap_closed, paired_bootstrap, percent_change
+from flatness.evaluation.statistics import (
+    N_BOOT,
+    gap_closed,
+    group_change,
+    paired_bootstrap,
+    percent_change,
+)
 from flatness.evaluation.testbed import Testbed
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral, plant_baselines
 from flatness.objectives.fqe import FQEParams, fqe_scores
-from flatness.stand import Stand
+from flatness.stand import Stand, paper
 
 
 def steady_window(rollout: TensorDictBase, start: int) -> TensorDictBase:
@@ -96,6 +102,10 @@ def steady_comparison(
         "policy": stats["policy"],
         "pi": stats["pi"],
         **_against(stats, err, "pi", n_boot, env_seed, groups),
+        # the change of mean |flatness - target| per zone group across the width
+        "zone_groups": group_change(
+            (stand or paper()).zone_groups(), stats["policy"]["mean_abs"], stats["pi"]["mean_abs"]
+        ),
         "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
     }
     for base in result["baselines"].values():

@@ -102,6 +102,7 @@ import torch
 
 from flatness.params import Params
 from flatness.plant.sprays import SprayZones
+from flatness.plant.trims import Trims
 from flatness.plant.twin import (
     ACTUATOR_NAMES,
     check_twin,
@@ -289,6 +290,7 @@ class MillPlant:
         self.a_ref = t(twin["reference"])
         self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
         self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
+        self.trims = Trims(stand, self._lag, dt, batch_size, dtype)
         self._max_rate = t(twin["rate"]) * dt
         self._drift_phi = math.exp(-dt / p.incoming_drift_time_s)
         self._bb_phi = math.exp(-dt / p.broadband_time_s)
@@ -339,13 +341,18 @@ class MillPlant:
     def actual(self) -> torch.Tensor:
         """The actual positions of the stand's actuators ``[B, actuators]`` (a spray zone's:
         its flow)."""
-        return in_stand_order(self.position[:, self.manipulated], self.sprays.flow, self.stand)
+        own = self.position[:, self.manipulated]
+        return in_stand_order(own, self.sprays.flow, self.stand, self.trims.value)
 
     @property
     def measured_disturbance(self) -> torch.Tensor:
         """The stand's measured disturbances ``[B, disturbances]``: the actual positions of
-        the actuators gauge control moves."""
-        return self.position[:, self.gauge]
+        the actuators gauge control moves, less the flatness controller's trim of them
+        (gauge control's own part)."""
+        out = self.position[:, self.gauge]
+        if self.trims.n:
+            out[:, list(self.trims.disturbances)] -= self.trims.value
+        return out
 
     def _gauge(self, b: int) -> torch.Tensor:
         """``[b]`` draws of the gauge loop's generator (none where it owns nothing)."""
@@ -411,6 +418,9 @@ class MillPlant:
         self.vib_prev[idx] = vib[idx] * self._phi1 / (1 - self._phi2)
         self.broadband[idx] = bb[idx]
         self.position[idx] = torch.minimum(torch.maximum(pos[idx], self.low), self.high)
+        if self.trims.n:  # gauge control's part as drawn, the trims at their reference
+            self.trims.reset(idx)
+            self.position[idx.unsqueeze(-1), self.trims.twin] += self.trims.reference
         self.step_count[idx] = 0
         c0 = self.roll_bite_profile()[idx]
         self.profile_buffer[:, idx] = c0
@@ -515,9 +525,15 @@ class MillPlant:
         setpoint = setpoint.to(self.dtype)
         # the spray zones (none on most stands: nothing to roll there)
         sprayed = self.sprays.step(setpoint[:, list(self.sprays.columns)]) if self.sprays.n else 0
-        self.position = self.actuator_response(
-            self.twin_setpoint(setpoint[:, self.bending], e_gauge)
-        )
+        twin_sp = self.twin_setpoint(setpoint[:, self.bending], e_gauge)
+        if self.trims.n:  # gauge control's part and the trim follow each its own setpoint
+            trim = self.trims.value
+            self.position[:, self.trims.twin] -= trim
+            self.position = self.actuator_response(twin_sp)
+            trim = self.trims.step(setpoint[:, list(self.trims.columns)])
+            self.position[:, self.trims.twin] += trim
+        else:
+            self.position = self.actuator_response(twin_sp)
         self.drift = (
             self._drift_phi * self.drift
             + math.sqrt(1 - self._drift_phi**2) * t(p.incoming_drift_sd) * e_drift

@@ -6,7 +6,8 @@ Legendre polynomials of :func:`legendre_basis`; more beyond the quartic where a 
 zones, :func:`shape_order`). A stand's description (:class:`flatness.stand.Stand`) names
 some of those actuators, in any order, and may leave the rolling force to gauge control
 (:data:`GAUGE_OWNED`); :func:`check_twin` says whether the simulator can be its twin, and
-:func:`twin_actuators` / :func:`twin_index` map the stand's signals onto the simulator's.
+:func:`twin_actuators` / :func:`twin_index` map the stand's signals onto the simulator's; a
+stand's trim of the force (:func:`trim_columns`) adds to what gauge control sets.
 """
 
 from __future__ import annotations
@@ -52,11 +53,12 @@ def check_twin(stand: Stand, key: str = "stand") -> Stand:
     """
     known = ", ".join(ACTUATOR_NAMES)
     for a in stand.actuators:
-        if a.name not in ACTUATOR_NAMES and a.position is None:
+        if a.name not in ACTUATOR_NAMES and a.position is None and a.trims is None:
             raise ConfigError(
                 f"{key}.actuators.{a.name}: the simulator has no such actuator; it models "
-                f"{known} (a stand may have some of them, in any order) and spray zones "
-                "(an actuator with a position across the width)"
+                f"{known} (a stand may have some of them, in any order), spray zones "
+                "(an actuator with a position across the width) and the trim of the force "
+                "under gauge control (trims: rolling_force_kN)"
             )
     for d in stand.disturbances:
         if d.name not in GAUGE_OWNED:
@@ -111,7 +113,15 @@ def spray_zones(stand: Stand) -> tuple[int, ...]:
 
 def bending_columns(stand: Stand) -> tuple[int, ...]:
     """Which of the stand's actuators are the simulator's own (:data:`ACTUATOR_NAMES`)."""
-    return tuple(j for j, a in enumerate(stand.actuators) if a.position is None)
+    return tuple(j for j, a in enumerate(stand.actuators) if a.position is None and a.trims is None)
+
+
+def trim_columns(stand: Stand) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The stand's trims: which of its actuators they are, and which of its disturbances
+    (the other loop's own setpoint, under gauge control) each trims."""
+    cols = tuple(j for j, a in enumerate(stand.actuators) if a.trims is not None)
+    names = stand.disturbance_names
+    return cols, tuple(names.index(stand.actuators[j].trims) for j in cols)  # type: ignore[arg-type]
 
 
 def spray_footprint(positions, centres, width: float) -> torch.Tensor:
@@ -135,16 +145,23 @@ def twin_columns(stand: Stand) -> tuple[list[int], torch.Tensor, torch.Tensor]:
     return bending, own, twin_index(stand.disturbance_names)
 
 
-def in_stand_order(own: torch.Tensor, flows: torch.Tensor, stand: Stand) -> torch.Tensor:
+def in_stand_order(
+    own: torch.Tensor, flows: torch.Tensor, stand: Stand, trims: torch.Tensor | None = None
+) -> torch.Tensor:
     """``[B, actuators]`` in the stand's order from the values of its columns of the twin's
-    own actuators ``own`` (``[B, len(bending_columns)]``) and of its spray zones ``flows``
-    (``[B, len(spray_zones)]``)."""
-    sprays = list(spray_zones(stand))
-    if not sprays:
+    own actuators ``own`` (``[B, len(bending_columns)]``), of its spray zones ``flows``
+    (``[B, len(spray_zones)]``) and of its trims ``trims`` (``[B, len(trim_columns[0])]``,
+    needed where it has any)."""
+    sprays, cols = list(spray_zones(stand)), list(trim_columns(stand)[0])
+    if not sprays and not cols:
         return own
     out = torch.empty(len(own), stand.n_actions, dtype=own.dtype)
     out[:, list(bending_columns(stand))] = own
     out[:, sprays] = flows.to(own.dtype)
+    if cols:
+        if trims is None:
+            raise ValueError(f"stand {stand.name!r} has trims ({cols}): give their values")
+        out[:, cols] = trims.to(own.dtype)
     return out
 
 

@@ -67,6 +67,8 @@ def load_runs(runs: list[RunDir]) -> pd.DataFrame:
                 row["window"] = f"{res['steps'][0]}-{res['steps'][1]}"
             for i, g in enumerate(res.get("gap_closed", [])):
                 row[f"{where}_gap_closed_{i + 1}"] = g
+            for name, c in res.get("zone_groups", {}).items():  # across the width
+                row[f"{where}_group_change_{name}"] = c
             for name, base in res.get("baselines", {}).items():
                 for i, v in enumerate(base["mean_abs"]):
                     row[f"{where}_{name}_mean_{i + 1}"] = v

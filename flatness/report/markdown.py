@@ -44,6 +44,7 @@ from flatness.report.frame import (
 from flatness.report.style import _seconds, model_word, pi_name, where_text
 from flatness.report.tables import _md_row, change_table, markdown_table
 from flatness.runs import find_runs
+from flatness.stand import ZONE_GROUPS
 
 
 @dataclass
@@ -162,7 +163,7 @@ def report(root: Path, out: Path | None = None) -> Path:
             for ext in ("png", "pdf"):
                 (out / f"{name}.{ext}").unlink(missing_ok=True)
     md = _scores_md(rep, root) + _own_data_md(rep.runs, rep.signals) + _yardsticks_md(rep.runs)
-    md += _verdict_md(rep.runs)
+    md += _zone_groups_md(rep.runs) + _verdict_md(rep.runs)
     md += _improvement_md(rep)
     md += _figures_md(rep) + _gap_md(rep.gap)
     md += ["", "## Model uncertainty", ""]
@@ -272,6 +273,34 @@ def _change_row(label: str, g: pd.DataFrame, key: str, n: int) -> str:
         for i in range(1, n + 1)
     ]
     return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def _zone_groups_md(runs: pd.DataFrame) -> list[str]:
+    """Each group's change of mean |flatness - target| against the PI per zone group
+    across the width (:meth:`flatness.stand.Stand.zone_groups`), in the learned model and on
+    the true plant: the means over seeds, the seeds' range beside them."""
+    names = [n for n, _ in ZONE_GROUPS if f"pnn_group_change_{n}" in runs]
+    if not names:
+        return []
+    md = [
+        "## Per zone group across the width",
+        "",
+        f"Change of mean |flatness − target| against the {pi_name(runs)} [%] over each group's "
+        "zones (centre |x| < 0.25, quarters < 0.75, edges beyond), steady rolling; the mean "
+        "over seeds [their lowest, highest].",
+        "",
+        "| | " + " | ".join(names) + " |",
+        "|---" * (len(names) + 1) + "|",
+    ]
+    for name in ordered_groups(runs):
+        g = runs[runs.group == name]
+        for where in ("pnn", "plant"):
+            cols = [f"{where}_group_change_{n}" for n in names]
+            if not all(c in g for c in cols):
+                continue
+            cells = [f"{g[c].mean():+.1f} [{g[c].min():+.1f}, {g[c].max():+.1f}]" for c in cols]
+            md.append(f"| **{name}**, {where_text(where, runs)} | " + " | ".join(cells) + " |")
+    return md + [""]
 
 
 def _verdict_md(runs: pd.DataFrame) -> list[str]:

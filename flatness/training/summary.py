@@ -162,6 +162,7 @@ def _protocol_lines(
         _row("mean |flatness - target|  policy", res["policy"]["mean_abs"]),
         _row("                          PI", res["pi"]["mean_abs"]),
         *_change_rows(res, "PI"),
+        *_zone_group_rows(res),
     ]
     names = {
         "logged": "logged behaviour (same windows)",
@@ -195,6 +196,14 @@ def _protocol_lines(
                 )
             )
     return lines
+
+
+def _zone_group_rows(res: dict[str, Any]) -> list[str]:
+    """The change against the PI per zone group across the width, centre to edge."""
+    if not res.get("zone_groups"):
+        return []
+    shown = ", ".join(f"{n} {c:+.1f}" for n, c in res["zone_groups"].items())
+    return [f"    change vs PI per zone group [%]  {shown}"]
 
 
 def _replayed_rows(res: dict[str, Any]) -> list[str]:

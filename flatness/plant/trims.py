@@ -1,0 +1,49 @@
+"""A stand's trims of what another loop owns: the deviation the flatness controller may add
+to gauge control's own force setpoint (:func:`flatness.plant.twin.trim_columns`).
+
+The twin's force then follows the sum of the two, as one hydraulic actuator does: gauge
+control's part (its pass schedule and wander, :meth:`~flatness.plant.mill.MillPlant.twin_setpoint`)
+and the trim, each through the force's first-order lag, the trim within its own declared
+bounds and rate limit. What the shapemeter's controller measures as the disturbance is gauge
+control's part (the force less the trim); the trim's actual value is its own position. A
+trim's setpoint outside its bounds is clamped to them: whatever a controller commands, the
+force never leaves gauge control's own by more than the declared trim. No random numbers.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from flatness.plant.twin import trim_columns, twin_index
+from flatness.stand import Stand
+
+
+class Trims:
+    """The trims of ``stand`` on a ``batch`` of coils: their actual values ``value`` ``[B,
+    trims]``; ``lag`` ``[4]``: the twin's actuators' one-sample lag factors."""
+
+    def __init__(self, stand: Stand, lag: torch.Tensor, dt: float, batch: int, dtype) -> None:
+        self.columns, self.disturbances = trim_columns(stand)  # the stand's, which each trims
+        trims = [stand.actuators[j] for j in self.columns]
+        self.n = len(trims)
+        t = lambda v: torch.tensor(v, dtype=dtype)  # noqa: E731
+        self.low, self.high = t([a.low for a in trims]), t([a.high for a in trims])
+        self.reference = t([a.reference for a in trims])
+        self._max_rate = t([a.rate_limit for a in trims]) * dt
+        # where the trimmed actuators sit among the twin's four, and their lag
+        self.twin = twin_index(tuple(stand.disturbance_names[k] for k in self.disturbances))
+        self._lag = lag[self.twin].to(dtype)
+        self.value = self.reference.expand(batch, self.n).clone()
+
+    def reset(self, idx: torch.Tensor) -> None:
+        """New coils in the rows ``idx``: the trims at their reference."""
+        self.value[idx] = self.reference
+
+    def step(self, setpoint: torch.Tensor) -> torch.Tensor:
+        """One sample for the trims' ``setpoint`` ``[B, trims]``: clamped to the declared
+        bounds, through the lag and the rate limit; returns the new ``value``."""
+        sp = torch.minimum(torch.maximum(setpoint.to(self.value.dtype), self.low), self.high)
+        move = self._lag * (sp - self.value)
+        move = torch.maximum(torch.minimum(move, self._max_rate), -self._max_rate)
+        self.value = torch.minimum(torch.maximum(self.value + move, self.low), self.high)
+        return self.value
