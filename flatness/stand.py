@@ -56,6 +56,7 @@ import yaml
 
 from flatness.schema import ACTUAL_SUFFIX, ID_COLUMNS, ConfigError, Signal
 
+STRESS_UNITS = ("N/mm2", "MPa")  # a zone reporting tension stress (its modulus_GPa with it)
 STAND_PACKAGE = "flatness.conf"  # the shipped descriptions: flatness/conf/stand/<name>.yaml
 # the zone groups across the width, centre to edge: a zone is in the first group whose
 # bound its |position| lies below (the edges: the rest)
@@ -64,9 +65,22 @@ ZONE_GROUPS = (("centre", 0.25), ("quarters", 0.75), ("edges", math.inf))
 
 @dataclass(frozen=True)
 class Zone(Signal):
-    """A controlled signal: flatness at one zone of the shapemeter."""
+    """A controlled signal: flatness at one zone of the shapemeter, in I-units. A shapemeter
+    that reports tension stress (``unit`` one of :data:`STRESS_UNITS`, the deviation of the
+    zone's tension from the strip's mean) gives the strip's Young's modulus ``modulus_GPa``:
+    the log's values are converted to I on reading (:attr:`to_i`), the exported controller
+    converts its input alike, and everything between, the zone's ``low``/``high`` and the
+    target among it, is in I."""
 
     position: float = 0.0  # [-] normalised width, -1 drive side, +1 operator side
+    modulus_GPa: float | None = None  # [GPa] the strip's, where the zone reports stress
+
+    @property
+    def to_i(self) -> float:
+        """The factor from the shapemeter's unit to I: 1 for I; for tension stress
+        ``-100 / E[GPa]`` (a fibre 1 I = 1e-5 longer than the mean carries ``E 1e-5`` less
+        tension: at 210 GPa, 2.1 N/mm2 less)."""
+        return 1.0 if self.modulus_GPa is None else -100.0 / self.modulus_GPa
 
 
 @dataclass(frozen=True)
@@ -92,7 +106,7 @@ class Disturbance(Signal):
 
 
 _FIELDS = {
-    "zones": ("position", "unit", "low", "high", "description", "label"),
+    "zones": ("position", "unit", "low", "high", "description", "label", "modulus_GPa"),
     "actuators": (
         "unit",
         "low",
@@ -147,9 +161,34 @@ def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
         )
     if "rate_limit" in values and not values["rate_limit"] > 0:
         raise ConfigError(f"{where}.rate_limit must be > 0, got {values['rate_limit']}")
+    if kind == "zones":
+        _check_zone_unit(values, where)
     cls = {"zones": Zone, "actuators": Actuator, "disturbances": Disturbance}[kind]
     values.setdefault("description", name)
     return cls(name=name, **values)
+
+
+def _check_zone_unit(values: dict[str, Any], where: str) -> None:
+    """A zone reports I, or tension stress with the strip's modulus to convert it by."""
+    unit, modulus = values["unit"], values.get("modulus_GPa")
+    if unit == "I":
+        if modulus is not None:
+            raise ConfigError(
+                f"{where}.modulus_GPa: a zone in I needs no modulus; give it with a tension "
+                f"stress unit ({', '.join(STRESS_UNITS)}) only"
+            )
+    elif unit in STRESS_UNITS:
+        if modulus is None or not modulus > 0:
+            raise ConfigError(
+                f"{where}.modulus_GPa is required (> 0) for a zone in tension stress ({unit}): "
+                "the strip's Young's modulus, e.g. 210 for steel, converts it to I"
+            )
+        values["unit"] = "N/mm2"  # MPa is N/mm2: one name in the record
+    else:
+        raise ConfigError(
+            f"{where}.unit: a zone reports I or tension stress ({', '.join(STRESS_UNITS)}), "
+            f"got {unit!r}"
+        )
 
 
 def _check_trims(actuators: tuple[Any, ...], disturbances: tuple[Any, ...], key: str) -> None:
@@ -373,7 +412,7 @@ class Stand:
             values = {f: getattr(s, f) for f in _FIELDS[kind]}
             if kind == "disturbances":  # what it does not describe stays unsaid (JSON)
                 values = {f: v for f, v in values.items() if v is not None and v != math.inf}
-            elif kind == "actuators":  # not a local actuator, not a trim: unsaid
+            elif kind in ("actuators", "zones"):  # what it is not (local, a trim, stress): unsaid
                 values = {f: v for f, v in values.items() if v is not None}
             return values
 

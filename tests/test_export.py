@@ -46,7 +46,7 @@ def limits():
     return operating_limits(td, meta, flatness_limit=LIMIT)
 
 
-def write_policy(path, limits=None, gain=3.0):
+def write_policy(path, limits=None, gain=3.0, stand=PAPER):
     torch.manual_seed(0)
     actor = make_actor(STATS, 4, **NETWORKS)
     with torch.no_grad():
@@ -57,7 +57,7 @@ def write_policy(path, limits=None, gain=3.0):
         info["limits"] = limits
     save_policy(
         path, actor, "deterministic", NETWORKS, STATS, LOW, HIGH, info, PAPER.flatness_names,
-        action_names=PAPER.action_names, stand=PAPER.to_dict(),
+        action_names=PAPER.action_names, stand=stand.to_dict(),
     )  # fmt: skip
     return path
 
@@ -120,6 +120,31 @@ def test_the_exportable_module_is_the_policy_where_inputs_are_plausible(policy_f
     torch.testing.assert_close(action[ok], reference["action"])
     assert torch.equal(action[~valid], previous[~valid])  # failed sensors: hold
     assert ((action >= LOW) & (action <= HIGH)).all() and torch.isfinite(action).all()
+
+
+def test_a_shapemeter_in_tension_stress_feeds_the_export_in_its_own_unit(tmp_path, limits):
+    """A policy of a stand whose zones report tension stress (N/mm2, 210 GPa) reads I: its
+    export takes what the shapemeter gives, -2.1 N/mm2 per I, and acts as the policy on the
+    same flatness in I; the sidecar gives the zones' unit and plausible range in N/mm2."""
+    values = PAPER.to_dict()
+    for zone in values["zones"].values():
+        zone.update(unit="N/mm2", modulus_GPa=210.0)
+    stress = type(PAPER).from_dict(values)
+    path = write_policy(tmp_path / "policy.pt", limits, stand=stress)
+    module = exportable(path)
+    flat = torch.randn(64, 4, generator=torch.Generator().manual_seed(2)) * 5
+    previous = LOW + torch.rand(64, 4, generator=torch.Generator().manual_seed(3)) * SPAN
+    action, valid = module(-2.1 * flat, previous)
+    reference = load_policy(path)(TensorDict({"observation": flat}, [64]))
+    assert valid.all()
+    torch.testing.assert_close(action, reference["action"], rtol=1e-4, atol=1e-4)
+    _, valid = module(flat.new_full((1, 4), -2.1 * 61.0), previous[:1])
+    assert not valid.any()  # 61 I: beyond the plausible range, converted
+    out = export(path, "onnx", tmp_path / "stress.onnx")
+    side = json.loads(out.with_name(out.name + ".json").read_text())
+    obs = side["inputs"]["observation"]
+    assert obs["units"] == ["N/mm2"] * 4
+    assert obs["plausible"]["flatness_1"] == pytest.approx([-2.1 * LIMIT, 2.1 * LIMIT])
 
 
 def test_a_bad_previous_action_is_invalid_and_falls_back_to_the_preset(policy_file, limits):

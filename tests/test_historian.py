@@ -848,3 +848,50 @@ def test_the_wide_stand_s_export_gives_the_twin_s_own_dataset(tmp_path, layout):
         assert meta_s[key] == meta_h[key], key
     assert meta_h["mdp"]["frame"][-1] == "rolling_force_kN"
     assert len(meta_h["mdp"]["frame"]) == 24 + 11 + 11 + 1
+
+
+STRESS = [
+    o
+    for z in ("flatness_1", "flatness_2", "flatness_3", "flatness_4")
+    for o in (f"stand.zones.{z}.unit=N/mm2", f"+stand.zones.{z}.modulus_GPa=210")
+]
+
+
+def test_a_shapemeter_in_tension_stress_gives_the_dataset_in_i(tmp_path):
+    """A stand whose shapemeter reports tension stress (N/mm2, the strip's modulus given):
+    its twin logs the zones as the mill does, -2.1 N/mm2 per I at 210 GPa (a longer fibre
+    carries less tension); read back, the simulator path's dataset and the historian
+    export's are the four-zone twin's in I; the record keeps what the shapemeter reports."""
+    common = ["stand=agc", "mdp=history", "mdp.history=4", "data.validation.min_coil_length=2"]
+    sim = ["data.num_coils=4", "data.coil_length=60"]
+    cache = tmp_path / "cache"
+    plain, meta_i, _ = build(compose_config(*common, *sim, cache_dir=cache))
+    stress, meta_s, _ = build(compose_config(*common, *sim, *STRESS, cache_dir=cache))
+    log_i, log_s = pd.read_parquet(plain / "log.parquet"), pd.read_parquet(stress / "log.parquet")
+    zones = ["flatness_1", "flatness_2", "flatness_3", "flatness_4"]
+    assert np.allclose(log_s[zones], -2.1 * log_i[zones], rtol=1e-5, atol=1e-5)
+    others = [c for c in log_i.columns if c not in zones]
+    assert log_s[others].equals(log_i[others])
+    a, _ = load_dataset(plain)
+    b, _ = load_dataset(stress)
+    for key in ("observation", ("next", "observation"), "action", ("next", "reward")):
+        assert torch.allclose(a[key], b[key], rtol=1e-5, atol=1e-5), key
+    zone = meta_s["stand"]["zones"]["flatness_1"]
+    assert zone["unit"] == "N/mm2" and zone["modulus_GPa"] == 210
+    hist, meta_h, _ = build(
+        compose_config(
+            "data=historian", f"data.path={stress / 'log.parquet'}", *common, *STRESS,
+            cache_dir=cache,
+        )
+    )  # fmt: skip
+    c, _ = load_dataset(hist)
+    assert (b == c).all() and meta_h["stand"] == meta_s["stand"]
+    absolute = log_s.assign(**{z: log_s[z] + 150.0 for z in zones})  # the mean tension kept
+    absolute.to_parquet(tmp_path / "absolute.parquet")
+    with pytest.raises(DataError, match=r"deviation from the strip's mean tension"):
+        build(
+            compose_config(
+                "data=historian", f"data.path={tmp_path / 'absolute.parquet'}", *common, *STRESS,
+                cache_dir=cache,
+            )
+        )  # fmt: skip

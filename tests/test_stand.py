@@ -222,3 +222,23 @@ def test_zone_groups_across_the_width():
         assert all(abs(x) < b for x in where for n, b in ZONE_GROUPS if n == name)
     change = group_change({"both": (0, 1), "one": (1,)}, [2.0, 3.0], [1.0, 3.0])
     assert change == {"both": 25.0, "one": 0.0}  # (2 + 3) / (1 + 3): +25 %, not +50 %
+
+
+@pytest.mark.parametrize(
+    "zone, message",
+    [
+        ({"unit": "N/mm2"}, r"flatness_2.modulus_GPa is required \(> 0\) for a zone in tension"),
+        ({"unit": "MPa", "modulus_GPa": 0}, r"flatness_2.modulus_GPa is required"),
+        ({"modulus_GPa": 210}, r"flatness_2.modulus_GPa: a zone in I needs no modulus"),
+        ({"unit": "kN"}, r"flatness_2.unit: a zone reports I or tension stress"),
+    ],
+)
+def test_a_zone_reports_i_or_tension_stress_with_its_modulus(zone, message):
+    d = copy.deepcopy(paper().to_dict())
+    d["zones"]["flatness_2"].update(zone)
+    with pytest.raises(ConfigError, match=message):
+        Stand.from_dict(d, "stand")
+    d["zones"]["flatness_2"].update(unit="MPa", modulus_GPa=200)
+    stand = Stand.from_dict(d, "stand")
+    assert stand.zones[1].unit == "N/mm2" and stand.zones[1].to_i == -0.5
+    assert stand.zones[0].to_i == 1.0 and Stand.from_meta({"stand": stand.to_dict()}) == stand

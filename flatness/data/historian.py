@@ -64,7 +64,8 @@ class HistorianSpec(Params):
     name must be there; ``None`` leaves it unread. ``units`` maps a signal's name to the
     factor that turns the file's value into the stand's unit (``time_s``: seconds per file
     unit; a datetime column needs none; 1 where not named). Actual positions use their
-    actuator's factor.
+    actuator's factor. A zone that reports tension stress (:class:`flatness.stand.Zone`) is
+    converted to I after its factor (kN/mm2, say, to N/mm2 with 1000).
 
     ``layout``: ``wide``, one column per flatness zone, or ``long``, one row per zone and
     sample: ``zone_column`` names each row's zone (the zone's name, or what
@@ -84,6 +85,7 @@ class HistorianSpec(Params):
     csv_encoding: str = "utf-8"
     chunk_rows: int = 250_000
     zones: tuple[str, ...] = ()  # the stand's flatness zones (for_stand), not a config key
+    zone_to_i: tuple[float, ...] = ()  # each zone's factor to I (Zone.to_i), likewise
 
     def check_values(self, key: str) -> None:
         if self.layout not in LAYOUTS:
@@ -127,7 +129,10 @@ class HistorianSpec(Params):
                     f"{key}.units.{name}: not a signal of stand {stand.name!r} with a unit; "
                     f"use one of {', '.join(with_unit)}"
                 )
-        return dataclasses.replace(self, columns=columns, zones=stand.flatness_names)
+        to_i = tuple(z.to_i for z in stand.zones)
+        return dataclasses.replace(
+            self, columns=columns, zones=stand.flatness_names, zone_to_i=to_i
+        )
 
     def file_columns(self) -> dict[str, str]:
         """Signal name -> file column for every mapped signal (in the long layout a zone's
@@ -161,9 +166,14 @@ class HistorianSpec(Params):
         return dataclasses.replace(self, columns=columns)
 
     def factor(self, name: str) -> float:
+        """What a value of the column ``name`` is multiplied by on reading: ``units``' factor
+        and, for a zone that reports tension stress, its conversion to I."""
         if name == "step":
             return 1.0
-        return float(self.units.get(signal_of_column(name), 1.0))
+        factor = float(self.units.get(signal_of_column(name), 1.0))
+        if name in self.zones and self.zone_to_i:
+            factor *= self.zone_to_i[self.zones.index(name)]
+        return factor
 
 
 def list_files(path: str | Path, fmt: str = "auto") -> list[Path]:

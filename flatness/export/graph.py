@@ -13,6 +13,7 @@ from torch import nn
 
 from flatness.controllers.residual import ActionOf
 from flatness.data.limits import observation_limits
+from flatness.data.mdp import signal_of
 from flatness.data.validate import ValidationParams
 from flatness.stand import Stand
 from flatness.training.policy import load_policy, policy_info
@@ -49,10 +50,15 @@ class ExportablePolicy(nn.Module):
         obs_names=(),
         action_names=(),
         increment=None,
+        input_scale=None,
     ):
         super().__init__()
         self.actor_net = actor_net
         f32 = torch.float32
+        # what each observation entry is multiplied by on entry: a zone that reports tension
+        # stress to I (Zone.to_i), 1 for the rest; everything after in the policy's units
+        scale = torch.ones(len(obs_low)) if input_scale is None else input_scale
+        self.register_buffer("input_scale", torch.as_tensor(scale, dtype=f32))
         # a policy of increments: the actor's [-1, 1] maps to [-spread, spread], added to
         # previous_action (the setpoints in force)
         self.increments = increment is not None
@@ -112,7 +118,7 @@ class ExportablePolicy(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         if not torch.jit.is_tracing():  # the traced ONNX graph has fixed types and widths
             self.check(observation, previous_action)
-        observation = observation.to(torch.float32)
+        observation = observation.to(torch.float32) * self.input_scale
         previous_action = previous_action.to(torch.float32)
         # the observation: finite and plausible, else the row is invalid
         plausible = (observation >= self.obs_low) & (observation <= self.obs_high)
@@ -136,6 +142,14 @@ class ExportablePolicy(nn.Module):
         action = torch.minimum(torch.maximum(action, safe - self.max_rate), safe + self.max_rate)
         action = torch.minimum(torch.maximum(action, self.low), self.high)
         return action, valid
+
+
+def input_scale(names: list[str], info: dict[str, Any]) -> list[float]:
+    """Per observation entry, the factor from what the mill feeds to what the policy reads:
+    a zone's conversion from tension stress to I (:attr:`flatness.stand.Zone.to_i`), 1 for
+    the rest and where the policy file names no stand."""
+    zones = {z.name: z for z in Stand.from_dict(info["stand"]).zones} if info.get("stand") else {}
+    return [zones[signal_of(n)].to_i if signal_of(n) in zones else 1.0 for n in names]
 
 
 def stored_limits(info: dict[str, Any]) -> dict[str, Any] | None:
@@ -210,6 +224,7 @@ def exportable(
             names,
             info["action_names"],
             None if not info.get("increment") else (info["low"], info["high"]),
+            input_scale(names, info),
         )
         .eval()
         .requires_grad_(False)

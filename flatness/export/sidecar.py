@@ -75,9 +75,13 @@ def sidecar(
             **extra,
         }
 
+    # in what the mill feeds: a zone in tension stress has its range converted from I
+    scale = module.input_scale.tolist()
     plausible = {
-        n: [lo, hi]
-        for n, lo, hi in zip(obs, module.obs_low.tolist(), module.obs_high.tolist(), strict=True)
+        n: sorted([lo / k, hi / k])
+        for n, lo, hi, k in zip(
+            obs, module.obs_low.tolist(), module.obs_high.tolist(), scale, strict=True
+        )
     }
     return {
         "format": SIDE_CAR_FORMAT,

@@ -62,7 +62,8 @@ def simulate_log(
             default the stand's).
 
     Returns:
-        The per-step log as a DataFrame, sorted by coil then step.
+        The per-step log as a DataFrame, sorted by coil then step; a zone that reports
+        tension stress in N/mm2, as the mill logs it (:attr:`flatness.stand.Zone.to_i`).
 
     Example:
         >>> log = simulate_log(num_coils=2, coil_length=5, seed=0)
@@ -94,8 +95,8 @@ def simulate_log(
             "step": np.tile(step, n).astype(np.int64),
             "time_s": (coil[:, None] * (coil_length * dt + coil_gap_s) + step[None] * dt).ravel(),
         }
-        for j, name in enumerate(stand.flatness_names):
-            cols[name] = obs[..., j].ravel()
+        for j, zone in enumerate(stand.zones):  # in the shapemeter's unit, as a mill logs it
+            cols[zone.name] = obs[..., j].ravel() / np.float32(zone.to_i)
         for j, name in enumerate(stand.action_names):
             cols[name] = act[..., j].ravel()
         for j, name in enumerate(stand.disturbance_names):

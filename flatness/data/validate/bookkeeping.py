@@ -179,6 +179,16 @@ class Bookkeeping:
             f"its values span [{vmin:.4g}, {vmax:.4g}] {unit} (after data.units.{base}="
             f"{current:g}), the bounds are [{lo:g}, {hi:g}] {unit}"
         )
+        modulus = getattr(signals.get(base), "modulus_GPa", None)
+        if modulus is not None:  # a zone in tension stress, read as I
+            return (
+                f"its values span [{vmin:.4g}, {vmax:.4g}] I, converted from {unit} at "
+                f"{modulus:g} GPa (after data.units.{base}={current:g}), the bounds are "
+                f"[{lo:g}, {hi:g}] I: the zone is to report its tension's deviation from the "
+                "strip's mean tension (absolute tensions read far beyond the bounds: remove "
+                f"the mean), in {unit}; check data.units.{base} and the modulus "
+                f"(stand.zones.{base}.modulus_GPa)."
+            )
         factor = None
         if base in self.bounded and self._sample.get(name):
             factor = unit_factor(np.concatenate(self._sample[name]), (lo, hi))

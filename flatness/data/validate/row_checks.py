@@ -8,7 +8,7 @@ import pandas as pd
 
 from flatness.data.historian import TIME, RawChunk
 from flatness.data.validate.arrays import _take
-from flatness.data.validate.units import unit_hint
+from flatness.data.validate.units import stress_hint, unit_hint
 from flatness.schema import signal_of_column
 
 SAMPLE = 10_000  # first values of each actuator kept to suggest a unit factor
@@ -78,7 +78,10 @@ class RowChecks:
                 f = self.report.findings["out_of_bounds"]
                 self._flag("out_of_bounds", bad, cols, name, drops=True)
                 self._count_fix("out_of_bounds", name, fi, bad)
-                if not f.hint and base in self.bounded:
+                modulus = getattr(self.stand.signals.get(base), "modulus_GPa", None)
+                if not f.hint and modulus is not None:  # a zone in tension stress
+                    f.hint = stress_hint(base, self.stand.signals[base].unit, modulus)
+                elif not f.hint and base in self.bounded:
                     f.hint = unit_hint(base, v[bad], self.bounds[base], self.units.get(base, 1))
                 if clip:
                     cols[name] = np.clip(v, lo, hi)

@@ -30,3 +30,13 @@ def unit_hint(
     if factor is None:
         return ""
     return f"{name} looks like it is in another unit: try data.units.{name}={current * factor:g}."
+
+
+def stress_hint(name: str, unit: str, modulus_gpa: float) -> str:
+    """What to check where a zone that reports tension stress reads outside its range."""
+    return (
+        f"{name} reports tension stress ({unit}), read as I at {modulus_gpa:g} GPa: the log is "
+        "to hold each zone's deviation from the strip's mean tension (absolute tensions read "
+        f"far outside the range: remove the mean); check data.units.{name} and "
+        f"stand.zones.{name}.modulus_GPa."
+    )
