@@ -327,3 +327,53 @@ def test_a_trimmed_actuator_never_leaves_its_trim():
         if name in ("random", "wild"):  # used, both ways; wild setpoints to its bounds
             reach = 0.99 if name == "wild" else 0.5
             assert deviation.max() > reach * trim and deviation.min() < -reach * trim, name
+
+
+def _six_high():
+    """The AGC stand with the intermediate roll's shifting (a 6-high stand)."""
+    values = AGC.to_dict()
+    values["name"] = "six_high"
+    values["actuators"]["ir_shift_mm"] = {
+        "unit": "mm",
+        "low": -100.0,
+        "high": 100.0,
+        "rate_limit": 10.0,
+        "reference": 0.0,
+    }
+    return Stand.from_dict(values)
+
+
+def test_a_roll_shifting_acts_through_its_efficiency_and_draws_no_random_numbers():
+    """Held at its reference, the shifting changes nothing: the 6-high stand rolls the AGC
+    stand's strip reading for reading. Moved 50 mm inward within its rate limit, what the
+    zones read changes by the shift's efficiency at the coil's width, the edges shorter
+    against the quarters (SHIFT_SIGNS), and by nothing else."""
+    from flatness.plant.twin import SHIFT_SIGNS, legendre_basis
+
+    six = _six_high()
+    hold = torch.tensor([AGC.reference]).expand(3, -1)
+    plain, shifted = (
+        MillPlant(batch_size=3, stand=AGC, seed=7),
+        MillPlant(batch_size=3, stand=six, seed=7),
+    )
+    plain.reset(), shifted.reset()
+    for k in range(60):
+        target = 0.0 if k < 10 else 50.0
+        a = plain.step(hold)
+        b = shifted.step(torch.cat((hold, torch.full((3, 1), target)), -1))
+        if k < 10:
+            assert torch.equal(a, b), k
+    assert torch.allclose(shifted.shifts.value, torch.full((3, 1), 50.0))
+    assert shifted.actual[:, -1].tolist() == [50.0] * 3
+    p = MillParams()
+    scale = (plain.width_mm / p.width_ref_mm) ** p.width_exponent
+    comps = 50.0 * scale.unsqueeze(-1) * torch.tensor(p.eff_shift)
+    want = comps @ legendre_basis(torch.tensor(AGC.positions)).T
+    assert torch.allclose(b - a, want, atol=1e-4)
+    edge_quarter = (want[:, [0, 3]].mean(1) - want[:, [1, 2]].mean(1)).sign()
+    assert (edge_quarter == SHIFT_SIGNS["ir_shift_mm"]["edge - quarter"]).all()
+    assert (want.abs().max() > 0.3).item()  # the check has something to see
+    with pytest.raises(Exception, match=r"shifts the roll of ir_bending_kN"):
+        values = six.to_dict()
+        del values["actuators"]["ir_bending_kN"]
+        MillPlant(stand=Stand.from_dict(values))

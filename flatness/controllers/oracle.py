@@ -18,7 +18,7 @@ setpoint by inverting the first-order lag.
 It moves the stand's bending and tilting actuators only (the plant's ``manipulated``); the
 others (the force under gauge control) it takes as they stand, held over the sample, and it
 holds the spray zones' flows where they are (their thermal lag is beyond a one-sample look)
-and a trim of the force where it is.
+and a trim of the force and a roll shifting where they are.
 
 It is an oracle: it sees disturbance states that no sensor measures. It is no bound on what
 a controller can reach: it looks one sample ahead, so a multi-step controller on measured
@@ -85,6 +85,8 @@ class OneStepMPC(TensorDictModuleBase):
         a = plant.position
         m = s @ plant.efficiency(a)  # [B, sensors, the twin's actuators]
         r = plant.expected_disturbance_next() @ s.T - self.target  # [B, sensors]
+        if plant.shifts.n:  # a roll shifting, held: what it makes stays
+            r = r + plant.shifts.profile(plant.width_mm) @ s.T
         if len(self.others):  # what the stand does not move, held where it is
             held = (a - plant.a_ref)[:, self.others].unsqueeze(-1)
             r = r + (m[:, :, self.others] @ held).squeeze(-1)
@@ -101,8 +103,10 @@ class OneStepMPC(TensorDictModuleBase):
         reach = torch.minimum(torch.maximum(want, lo), hi)
         sp = a + (reach - a) / lag
         sp = torch.minimum(torch.maximum(sp, low), high)
-        # the sprays and a trim held where they are
-        return in_stand_order(sp, plant.sprays.flow, plant.stand, plant.trims.value)
+        # the sprays, a trim and a shifting held where they are
+        return in_stand_order(
+            sp, plant.stand, plant.sprays.flow, plant.trims.value, plant.shifts.value
+        )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set("action", self.setpoint().to(tensordict.get("observation").dtype))

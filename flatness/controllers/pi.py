@@ -37,7 +37,8 @@ How it works, per sample:
    (gauge control owns it), the PI reads it (``disturbance_key``) and leaves it alone.
    Either way the work-roll bending gets the classic force-bending feedforward compensation
    with nominal gains (``force_bending_compensation``), from the force at the coil's start.
-   A declared trim of the force (``trims``) the PI holds at its reference, plus the dither.
+   A declared trim of the force (``trims``) and a roll shifting the PI holds at their
+   reference, plus the dither (mills set the shift between coils, by width).
 6. **Shifts, operators, dither.** Each coil is rolled by one of the shifts, whose tuning
    multiplies ``lambda`` by ``shift_lambda_factors[k]`` (times a lognormal jitter
    ``tuning_jitter_sd``). Operators intervene at rate ``operator_rate_per_s``: one loop goes
@@ -80,9 +81,9 @@ from flatness.plant.twin import (
     ACTUATOR_NAMES,
     COMPONENT_NAMES,
     check_twin,
+    columns_of,
     in_stand_order,
     shape_inverse,
-    trim_columns,
     twin_actuators,
     twin_columns,
 )
@@ -231,11 +232,13 @@ class PIController(TensorDictModuleBase):
         self.operable[self.manipulated] = True
         self.sprays = SprayLoops(stand, p, batch_size, float(sample_period_s))
         self._flows = self.sprays.reference.expand(batch_size, self.sprays.n).clone()
-        # a trim of the force under gauge control: held at its reference, dithered
-        trims = list(trim_columns(stand)[0])
-        self.trim_low, self.trim_high = (v[trims] for v in stand.action_bounds())
-        self.trim_reference = torch.tensor([stand.actuators[j].reference for j in trims])
-        self._trims = self.trim_reference.expand(batch_size, len(trims)).clone()
+        # a trim of the force under gauge control, a roll shifting: held at the reference,
+        # dithered (the trims' columns first, then the shiftings')
+        self.n_trims = len(columns_of(stand, "trim"))
+        held = list(columns_of(stand, "trim") + columns_of(stand, "shift"))
+        self.held_low, self.held_high = (v[held] for v in stand.action_bounds())
+        self.held_reference = torch.tensor([stand.actuators[j].reference for j in held])
+        self._held = self.held_reference.expand(batch_size, len(held)).clone()
         self.in_keys = [observation_key, "is_init"] + ([disturbance_key] if len(self.gauge) else [])
         self.out_keys = ["action"]
         self.observation_key, self.disturbance_key = observation_key, disturbance_key
@@ -355,7 +358,8 @@ class PIController(TensorDictModuleBase):
     @property
     def setpoint(self) -> torch.Tensor:
         """The setpoints in force of the stand's actuators ``[B, actuators]``."""
-        return in_stand_order(self._sp[:, self.manipulated], self._flows, self.stand, self._trims)
+        trims, shifts = self._held[:, : self.n_trims], self._held[:, self.n_trims :]
+        return in_stand_order(self._sp[:, self.manipulated], self.stand, self._flows, trims, shifts)
 
     def control(
         self,
@@ -390,11 +394,11 @@ class PIController(TensorDictModuleBase):
             e_spray = self._randn(self.batch_size, self.sprays.n)
             error = flatness.float() - self.target_flatness
             self._flows = self.sprays.control(error, self._holding, e_spray)
-        if len(self.trim_reference):  # a trim: its reference and the dither, no loop
-            e_trim = self._randn(self.batch_size, len(self.trim_reference))
-            span = self.trim_high - self.trim_low
-            trim = self.trim_reference + self.params.dither_frac * span * e_trim
-            self._trims = torch.minimum(torch.maximum(trim, self.trim_low), self.trim_high)
+        if len(self.held_reference):  # a trim, a shifting: its reference and the dither
+            e_held = self._randn(self.batch_size, len(self.held_reference))
+            span = self.held_high - self.held_low
+            held = self.held_reference + self.params.dither_frac * span * e_held
+            self._held = torch.minimum(torch.maximum(held, self.held_low), self.held_high)
         return self.setpoint.clone()
 
     def _measured_force(self, disturbance: torch.Tensor | None) -> torch.Tensor | None:

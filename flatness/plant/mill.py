@@ -101,6 +101,7 @@ from dataclasses import dataclass, field
 import torch
 
 from flatness.params import Params
+from flatness.plant.shifts import Shifts
 from flatness.plant.sprays import SprayZones
 from flatness.plant.trims import Trims
 from flatness.plant.twin import (
@@ -147,6 +148,9 @@ class MillParams(Params):
     eff_wr: list[float] = _vec(0.0, -0.35, 0.0, 0.05)  # [I/kN] work-roll bending
     eff_ir: list[float] = _vec(0.0, -0.05, 0.0, -0.12)  # [I/kN] intermediate-roll bending
     eff_tilt: list[float] = _vec(60.0, 0.0, 8.0, 0.0)  # [I/mm] roll-gap tilting
+    # [I/mm] intermediate-roll shifting (a 6-high stand's, where it has ir_shift_mm): the
+    # tapered end inward shortens the edges, a full range of ±100 mm about ±2.5 I at them
+    eff_shift: list[float] = _vec(0.0, -0.02, 0.0, -0.015)
     bending_force_coeff_per_kN: float = 8e-4  # [1/kN] relative bending efficiency lost per kN
     # --- actuators, per actuator (force, WR bending, IR bending, tilt)
     actuator_time_constant_s: list[float] = _vec(0.3, 0.4, 0.6, 0.5)  # [s] first-order lag
@@ -291,6 +295,7 @@ class MillPlant:
         self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
         self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
         self.trims = Trims(stand, self._lag, dt, batch_size, dtype)
+        self.shifts = Shifts(stand, p, batch_size, shape_order(stand), dtype)
         self._max_rate = t(twin["rate"]) * dt
         self._drift_phi = math.exp(-dt / p.incoming_drift_time_s)
         self._bb_phi = math.exp(-dt / p.broadband_time_s)
@@ -342,7 +347,9 @@ class MillPlant:
         """The actual positions of the stand's actuators ``[B, actuators]`` (a spray zone's:
         its flow)."""
         own = self.position[:, self.manipulated]
-        return in_stand_order(own, self.sprays.flow, self.stand, self.trims.value)
+        return in_stand_order(
+            own, self.stand, self.sprays.flow, self.trims.value, self.shifts.value
+        )
 
     @property
     def measured_disturbance(self) -> torch.Tensor:
@@ -418,6 +425,7 @@ class MillPlant:
         self.vib_prev[idx] = vib[idx] * self._phi1 / (1 - self._phi2)
         self.broadband[idx] = bb[idx]
         self.position[idx] = torch.minimum(torch.maximum(pos[idx], self.low), self.high)
+        self.shifts.reset(idx)
         if self.trims.n:  # gauge control's part as drawn, the trims at their reference
             self.trims.reset(idx)
             self.position[idx.unsqueeze(-1), self.trims.twin] += self.trims.reference
@@ -466,10 +474,12 @@ class MillPlant:
         return self._with_higher(four, self.higher + self.higher_drift)
 
     def roll_bite_profile(self, position: torch.Tensor | None = None) -> torch.Tensor:
-        """Profile components leaving the roll bite for actuator ``position`` (default: actual)."""
+        """Profile components leaving the roll bite for actuator ``position`` (default: actual)
+        and the roll shifting where the stand has it."""
         pos = self.position if position is None else position
         eff = self.efficiency(pos)
-        return self.disturbance() + (eff @ (pos - self.a_ref).unsqueeze(-1)).squeeze(-1)
+        out = self.disturbance() + (eff @ (pos - self.a_ref).unsqueeze(-1)).squeeze(-1)
+        return out + self.shifts.profile(self.width_mm) if self.shifts.n else out
 
     def actuator_response(self, setpoint: torch.Tensor) -> torch.Tensor:
         """Positions after one sample for ``setpoint``: saturation, lag, rate limit."""
@@ -525,6 +535,8 @@ class MillPlant:
         setpoint = setpoint.to(self.dtype)
         # the spray zones (none on most stands: nothing to roll there)
         sprayed = self.sprays.step(setpoint[:, list(self.sprays.columns)]) if self.sprays.n else 0
+        if self.shifts.n:
+            self.shifts.step(setpoint[:, list(self.shifts.columns)])
         twin_sp = self.twin_setpoint(setpoint[:, self.bending], e_gauge)
         if self.trims.n:  # gauge control's part and the trim follow each its own setpoint
             trim = self.trims.value

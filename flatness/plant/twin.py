@@ -13,6 +13,7 @@ stand's trim of the force (:func:`trim_columns`) adds to what gauge control sets
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 
@@ -53,12 +54,18 @@ def check_twin(stand: Stand, key: str = "stand") -> Stand:
     """
     known = ", ".join(ACTUATOR_NAMES)
     for a in stand.actuators:
-        if a.name not in ACTUATOR_NAMES and a.position is None and a.trims is None:
+        if actuator_kind(a) == "twin" and a.name not in ACTUATOR_NAMES:
             raise ConfigError(
                 f"{key}.actuators.{a.name}: the simulator has no such actuator; it models "
                 f"{known} (a stand may have some of them, in any order), spray zones "
-                "(an actuator with a position across the width) and the trim of the force "
-                "under gauge control (trims: rolling_force_kN)"
+                "(an actuator with a position across the width), the trim of the force "
+                f"under gauge control (trims: rolling_force_kN) and {', '.join(SHIFTS)}"
+            )
+        roll = SHIFTS.get(a.name)
+        if actuator_kind(a) == "shift" and roll not in stand.action_names:
+            raise ConfigError(
+                f"{key}.actuators.{a.name}: shifts the roll of {roll}, which the stand does "
+                f"not have among its actuators"
             )
     for d in stand.disturbances:
         if d.name not in GAUGE_OWNED:
@@ -106,20 +113,45 @@ def twin_actuators(stand: Stand) -> dict[str, list[float]]:
     return out
 
 
+# the twin's roll shifting: a shift actuator's name and the roll whose shift it is
+SHIFTS = {"ir_shift_mm": "ir_bending_kN"}
+# its documented direction at the sensors, as INFLUENCE_SIGNS (tested): shifting the
+# intermediate roll's tapered end inward (+) shortens the contact beyond the strip edge, so
+# the roll stack deflects less at the edges and they get shorter
+SHIFT_SIGNS = {"ir_shift_mm": {"edge - quarter": -1}}
+ACTUATOR_KINDS = ("twin", "spray", "trim", "shift")
+
+
+def actuator_kind(actuator: Any) -> str:
+    """What an actuator of a stand is on the twin: one of the twin's own (``twin``,
+    :data:`ACTUATOR_NAMES`), a spray zone (``spray``: it has a position across the width), a
+    trim of what gauge control owns (``trim``) or a roll shifting (``shift``, :data:`SHIFTS`)."""
+    if actuator.position is not None:
+        return "spray"
+    if actuator.trims is not None:
+        return "trim"
+    return "shift" if actuator.name in SHIFTS else "twin"
+
+
+def columns_of(stand: Stand, kind: str) -> tuple[int, ...]:
+    """Which of the stand's actuators are of ``kind`` (:data:`ACTUATOR_KINDS`), in order."""
+    return tuple(j for j, a in enumerate(stand.actuators) if actuator_kind(a) == kind)
+
+
 def spray_zones(stand: Stand) -> tuple[int, ...]:
     """Which of the stand's actuators are spray zones (those with a position), in order."""
-    return tuple(j for j, a in enumerate(stand.actuators) if a.position is not None)
+    return columns_of(stand, "spray")
 
 
 def bending_columns(stand: Stand) -> tuple[int, ...]:
     """Which of the stand's actuators are the simulator's own (:data:`ACTUATOR_NAMES`)."""
-    return tuple(j for j, a in enumerate(stand.actuators) if a.position is None and a.trims is None)
+    return columns_of(stand, "twin")
 
 
 def trim_columns(stand: Stand) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """The stand's trims: which of its actuators they are, and which of its disturbances
     (the other loop's own setpoint, under gauge control) each trims."""
-    cols = tuple(j for j, a in enumerate(stand.actuators) if a.trims is not None)
+    cols = columns_of(stand, "trim")
     names = stand.disturbance_names
     return cols, tuple(names.index(stand.actuators[j].trims) for j in cols)  # type: ignore[arg-type]
 
@@ -146,22 +178,26 @@ def twin_columns(stand: Stand) -> tuple[list[int], torch.Tensor, torch.Tensor]:
 
 
 def in_stand_order(
-    own: torch.Tensor, flows: torch.Tensor, stand: Stand, trims: torch.Tensor | None = None
+    own: torch.Tensor,
+    stand: Stand,
+    sprays: torch.Tensor | None = None,
+    trims: torch.Tensor | None = None,
+    shifts: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``[B, actuators]`` in the stand's order from the values of its columns of the twin's
-    own actuators ``own`` (``[B, len(bending_columns)]``), of its spray zones ``flows``
-    (``[B, len(spray_zones)]``) and of its trims ``trims`` (``[B, len(trim_columns[0])]``,
-    needed where it has any)."""
-    sprays, cols = list(spray_zones(stand)), list(trim_columns(stand)[0])
-    if not sprays and not cols:
+    own actuators ``own`` (``[B, len(bending_columns)]``) and of its spray zones, trims and
+    shiftings (each ``[B, columns of that kind]``, needed where it has any)."""
+    parts = {"spray": sprays, "trim": trims, "shift": shifts}
+    cols = {kind: list(columns_of(stand, kind)) for kind in parts}
+    if not any(cols.values()):
         return own
     out = torch.empty(len(own), stand.n_actions, dtype=own.dtype)
     out[:, list(bending_columns(stand))] = own
-    out[:, sprays] = flows.to(own.dtype)
-    if cols:
-        if trims is None:
-            raise ValueError(f"stand {stand.name!r} has trims ({cols}): give their values")
-        out[:, cols] = trims.to(own.dtype)
+    for kind, values in parts.items():
+        if cols[kind]:
+            if values is None:
+                raise ValueError(f"stand {stand.name!r} has {kind} columns {cols[kind]}: give them")
+            out[:, cols[kind]] = values.to(own.dtype)
     return out
 
 
