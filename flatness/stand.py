@@ -397,12 +397,14 @@ class Stand:
                     f"has [{signals[name].low}, {signals[name].high}]"
                 )
             new[name] = replace(signals[name], low=low, high=high)
-        return replace(
+        stand = replace(
             self,
             zones=tuple(new[z.name] for z in self.zones),  # type: ignore[misc]
             actuators=tuple(new[a.name] for a in self.actuators),  # type: ignore[misc]
             disturbances=tuple(new[d.name] for d in self.disturbances),  # type: ignore[misc]
         )
+        _check_trims(stand.actuators, stand.disturbances, key)  # a trim's new range too
+        return stand
 
     # --- the dataset's record
     def to_dict(self) -> dict[str, Any]:

@@ -109,6 +109,8 @@ def test_a_bad_trim_is_refused_naming_its_key(change, message):
     del d["actuators"]["second_trim_kN"]
     stand = Stand.from_dict(d, "stand")
     assert Stand.from_meta({"stand": stand.to_dict()}) == stand  # the trim in the record
+    with pytest.raises(ConfigError, match=r"force_trim_kN: a trim is a deviation"):
+        stand.with_bounds({"force_trim_kN": [5, 20]})  # the root bounds checked alike
 
 
 def test_the_description_round_trips_through_the_meta():

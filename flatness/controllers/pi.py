@@ -336,7 +336,8 @@ class PIController(TensorDictModuleBase):
         feedforward's reference at the force measured next), and, at the next sample, its
         integrators set so that the output continues from ``setpoints`` (that sample's
         proportional term taken out): the first action differs from ``setpoints`` only by
-        one integration step and the dither. The next call must not mark a coil start
+        one integration step and the dither (a trim or a shifting: at its reference, where
+        the PI holds it, plus the dither). The next call must not mark a coil start
         (``is_init`` false), or the coil's presets replace all this.
         """
         b = self.batch_size

@@ -25,7 +25,7 @@ def trace_signals(meta: dict[str, Any]) -> list[dict[str, Any]]:
             "name": s.name,
             "kind": kind,
             "tag": columns.get(s.name) or s.name,
-            "unit": s.unit,
+            "unit": "I" if kind == "flatness" else s.unit,  # zones in I, whatever reports
             "low": s.low,
             "high": s.high,
             "description": s.description,

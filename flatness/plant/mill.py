@@ -539,8 +539,9 @@ class MillPlant:
             self.shifts.step(setpoint[:, list(self.shifts.columns)])
         twin_sp = self.twin_setpoint(setpoint[:, self.bending], e_gauge)
         if self.trims.n:  # gauge control's part and the trim follow each its own setpoint
-            trim = self.trims.value
-            self.position[:, self.trims.twin] -= trim
+            gauge_part = self.position.clone()  # a new tensor: what was read stays as read
+            gauge_part[:, self.trims.twin] -= self.trims.value
+            self.position = gauge_part
             self.position = self.actuator_response(twin_sp)
             trim = self.trims.step(setpoint[:, list(self.trims.columns)])
             self.position[:, self.trims.twin] += trim
