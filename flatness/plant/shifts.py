@@ -15,23 +15,17 @@ from __future__ import annotations
 
 import torch
 
-from flatness.plant.twin import columns_of
+from flatness.plant.twin import ActuatorGroup
 from flatness.stand import Stand
 
 
-class Shifts:
+class Shifts(ActuatorGroup):
     """The roll shiftings of ``stand`` on a ``batch`` of coils: their positions ``value``
     ``[B, shifts]`` and the shape components they make (:meth:`profile`)."""
 
     def __init__(self, stand: Stand, params, batch: int, order: int, dtype) -> None:
-        self.columns = columns_of(stand, "shift")  # which of the stand's actuators
-        shifts = [stand.actuators[j] for j in self.columns]
-        self.n = len(shifts)
-        t = lambda v: torch.tensor(v, dtype=dtype)  # noqa: E731
-        self.low, self.high = t([a.low for a in shifts]), t([a.high for a in shifts])
-        self.reference = t([a.reference for a in shifts])
-        self._max_rate = t([a.rate_limit for a in shifts]) * params.sample_period_s
-        eff = t(params.eff_shift)  # [4] I per mm, per shape component
+        super().__init__(stand, "shift", params.sample_period_s, dtype)
+        eff = torch.tensor(params.eff_shift, dtype=dtype)  # [4] I per mm, per shape component
         if order > 4:  # no effect on the components beyond the quartic
             eff = torch.cat((eff, eff.new_zeros(order - 4)))
         self.efficiency = eff.expand(self.n, order)  # [shifts, K]
@@ -46,9 +40,7 @@ class Shifts:
     def step(self, setpoint: torch.Tensor) -> torch.Tensor:
         """One sample for the shifts' ``setpoint`` ``[B, shifts]``: clamped to the bounds,
         within the rate limit; returns the new ``value``."""
-        sp = torch.minimum(torch.maximum(setpoint.to(self.value.dtype), self.low), self.high)
-        move = torch.maximum(torch.minimum(sp - self.value, self._max_rate), -self._max_rate)
-        self.value = torch.minimum(torch.maximum(self.value + move, self.low), self.high)
+        self.value = self.follow(self.value, setpoint)
         return self.value
 
     def profile(self, width_mm: torch.Tensor) -> torch.Tensor:

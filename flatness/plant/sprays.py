@@ -24,24 +24,18 @@ import math
 
 import torch
 
-from flatness.plant.twin import spray_footprint, spray_zones
+from flatness.plant.twin import ActuatorGroup, spray_footprint
 from flatness.stand import Stand
 
 
-class SprayZones:
+class SprayZones(ActuatorGroup):
     """The spray zones of ``stand`` (its actuators with a position) on a ``batch`` of coils:
     flows, the roll's thermal state, and the flatness they make at the zones, delayed by
     ``delay`` samples."""
 
     def __init__(self, stand: Stand, params, batch: int, delay: int, dtype=torch.float32):
-        self.columns = spray_zones(stand)  # which of the stand's actuators
-        sprays = [stand.actuators[j] for j in self.columns]
-        self.n = len(sprays)
-        t = lambda v: torch.tensor(v, dtype=dtype)  # noqa: E731
-        self.low, self.high = t([a.low for a in sprays]), t([a.high for a in sprays])
-        self.reference = t([a.reference for a in sprays])
-        self._max_rate = t([a.rate_limit for a in sprays]) * params.sample_period_s
-        centres = [a.position for a in sprays]
+        super().__init__(stand, "spray", params.sample_period_s, dtype)
+        centres = [stand.actuators[j].position for j in self.columns]
         self.influence = params.spray_efficiency * spray_footprint(
             stand.positions, centres, params.spray_width
         ).to(dtype)  # [zones, sprays], I per unit of flow
@@ -61,9 +55,7 @@ class SprayZones:
     def step(self, setpoint: torch.Tensor) -> torch.Tensor:
         """One sample for the flows' ``setpoint`` ``[B, sprays]``: the flatness they make at
         the zones as the shapemeter sees it now ``[B, zones]``."""
-        sp = torch.minimum(torch.maximum(setpoint.to(self.dtype), self.low), self.high)
-        move = torch.maximum(torch.minimum(sp - self.flow, self._max_rate), -self._max_rate)
-        self.flow = torch.minimum(torch.maximum(self.flow + move, self.low), self.high)
+        self.flow = self.follow(self.flow, setpoint.to(self.dtype))
         self.heat = self.heat + self._gain * (self.flow - self.reference - self.heat)
         now = self.heat @ self.influence.T
         self.buffer = torch.cat((now.unsqueeze(0), self.buffer[:-1]), 0)

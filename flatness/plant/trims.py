@@ -14,22 +14,17 @@ from __future__ import annotations
 
 import torch
 
-from flatness.plant.twin import trim_columns, twin_index
+from flatness.plant.twin import ActuatorGroup, trim_columns, twin_index
 from flatness.stand import Stand
 
 
-class Trims:
+class Trims(ActuatorGroup):
     """The trims of ``stand`` on a ``batch`` of coils: their actual values ``value`` ``[B,
     trims]``; ``lag`` ``[4]``: the twin's actuators' one-sample lag factors."""
 
     def __init__(self, stand: Stand, lag: torch.Tensor, dt: float, batch: int, dtype) -> None:
-        self.columns, self.disturbances = trim_columns(stand)  # the stand's, which each trims
-        trims = [stand.actuators[j] for j in self.columns]
-        self.n = len(trims)
-        t = lambda v: torch.tensor(v, dtype=dtype)  # noqa: E731
-        self.low, self.high = t([a.low for a in trims]), t([a.high for a in trims])
-        self.reference = t([a.reference for a in trims])
-        self._max_rate = t([a.rate_limit for a in trims]) * dt
+        super().__init__(stand, "trim", dt, dtype)
+        self.disturbances = trim_columns(stand)[1]  # which of the stand's each trims
         # where the trimmed actuators sit among the twin's four, and their lag
         self.twin = twin_index(tuple(stand.disturbance_names[k] for k in self.disturbances))
         self._lag = lag[self.twin].to(dtype)
@@ -42,8 +37,5 @@ class Trims:
     def step(self, setpoint: torch.Tensor) -> torch.Tensor:
         """One sample for the trims' ``setpoint`` ``[B, trims]``: clamped to the declared
         bounds, through the lag and the rate limit; returns the new ``value``."""
-        sp = torch.minimum(torch.maximum(setpoint.to(self.value.dtype), self.low), self.high)
-        move = self._lag * (sp - self.value)
-        move = torch.maximum(torch.minimum(move, self._max_rate), -self._max_rate)
-        self.value = torch.minimum(torch.maximum(self.value + move, self.low), self.high)
+        self.value = self.follow(self.value, setpoint, self._lag)
         return self.value

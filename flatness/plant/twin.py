@@ -138,6 +138,33 @@ def columns_of(stand: Stand, kind: str) -> tuple[int, ...]:
     return tuple(j for j, a in enumerate(stand.actuators) if actuator_kind(a) == kind)
 
 
+class ActuatorGroup:
+    """The stand's actuators of one ``kind`` (:data:`ACTUATOR_KINDS`) that the twin rolls
+    beside its own four: their ``columns`` among the stand's, how many (``n``), their bounds,
+    reference and rate limit per sample of ``dt`` seconds, and how a position follows its
+    setpoint (:meth:`follow`)."""
+
+    def __init__(self, stand: Stand, kind: str, dt: float, dtype: torch.dtype) -> None:
+        self.columns = columns_of(stand, kind)
+        group = [stand.actuators[j] for j in self.columns]
+        self.n = len(group)
+        t = lambda v: torch.tensor(v, dtype=dtype)  # noqa: E731
+        self.low, self.high = t([a.low for a in group]), t([a.high for a in group])
+        self.reference = t([a.reference for a in group])
+        self._max_rate = t([a.rate_limit for a in group]) * dt
+
+    def follow(
+        self, value: torch.Tensor, setpoint: torch.Tensor, lag: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The positions ``value`` after one sample for ``setpoint`` (both ``[B, n]``): the
+        setpoint clamped to the bounds, the move (through ``lag``, where given) within the
+        rate limit, the result inside the bounds."""
+        sp = torch.minimum(torch.maximum(setpoint.to(value.dtype), self.low), self.high)
+        move = sp - value if lag is None else lag * (sp - value)
+        move = torch.maximum(torch.minimum(move, self._max_rate), -self._max_rate)
+        return torch.minimum(torch.maximum(value + move, self.low), self.high)
+
+
 def spray_zones(stand: Stand) -> tuple[int, ...]:
     """Which of the stand's actuators are spray zones (those with a position), in order."""
     return columns_of(stand, "spray")
