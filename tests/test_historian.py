@@ -886,12 +886,16 @@ def test_a_shapemeter_in_tension_stress_gives_the_dataset_in_i(tmp_path):
     )  # fmt: skip
     c, _ = load_dataset(hist)
     assert (b == c).all() and meta_h["stand"] == meta_s["stand"]
-    absolute = log_s.assign(**{z: log_s[z] + 150.0 for z in zones})  # the mean tension kept
-    absolute.to_parquet(tmp_path / "absolute.parquet")
-    with pytest.raises(DataError, match=r"deviation from the strip's mean tension"):
-        build(
-            compose_config(
-                "data=historian", f"data.path={tmp_path / 'absolute.parquet'}", *common, *STRESS,
-                cache_dir=cache,
-            )
+    for mean, where in ((150.0, "outside"), (30.0, "inside")):  # kept the mean tension
+        absolute = log_s.assign(**{z: log_s[z] + mean for z in zones})  # beyond / inside range
+        absolute.to_parquet(tmp_path / f"absolute{mean:g}.parquet")
+        message = r"deviation from the strip's mean tension" if where == "outside" else (
+            r"average \+30\.\d+ N/mm2 across the width in the median row"
         )  # fmt: skip
+        with pytest.raises(DataError, match=message):
+            build(
+                compose_config(
+                    "data=historian", f"data.path={tmp_path / f'absolute{mean:g}.parquet'}",
+                    *common, *STRESS, cache_dir=cache,
+                )
+            )  # fmt: skip

@@ -6,12 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from flatness.data.historian import TIME, RawChunk
+from flatness.data.historian import TIME, DataError, RawChunk
 from flatness.data.validate.arrays import _take
 from flatness.data.validate.units import stress_hint, unit_hint
 from flatness.schema import signal_of_column
 
 SAMPLE = 10_000  # first values of each actuator kept to suggest a unit factor
+# [I] the largest mean across the width, in the median row of a chunk, of zones that report
+# tension stress: their deviations from the strip's mean average near zero across it (a few
+# reference points of a strongly crowned profile, some I); absolute tensions, 50-250 N/mm2
+# in cold rolling, read as 24-120 I
+MEAN_TENSION_LIMIT = 10.0
 
 
 class RowChecks:
@@ -89,11 +94,33 @@ class RowChecks:
                 elif f.policy == "drop_rows":
                     drop |= bad
                 # error: keep the rows, so that the checks below still see them
+        self._check_mean_tension(raw, fi)
         # holes: a kept row right after a dropped one starts a new piece
         prev_dropped = np.concatenate(([self._prev_dropped], drop[:-1]))
         self._prev_dropped = bool(drop[-1]) if n else self._prev_dropped
         cols["_hole"] = prev_dropped
         return _take(cols, ~drop)
+
+    def _check_mean_tension(self, raw: RawChunk, fi: int) -> None:
+        """Zones that report tension stress give its deviation from the strip's mean: a
+        chunk whose median row holds a mean across them beyond :data:`MEAN_TENSION_LIMIT`
+        (in I) holds absolute tensions, or an offset: refused naming the file and the fix."""
+        zones = [z for z in self.stand.zones if z.modulus_GPa is not None]
+        values = [raw.numeric[z.name] for z in zones if z.name in raw.numeric]
+        if len(values) < 2 or not len(raw):
+            return
+        with np.errstate(all="ignore"):
+            mean = np.nanmedian(np.nanmean(np.stack(values, -1), -1))
+        if np.isfinite(mean) and abs(mean) > MEAN_TENSION_LIMIT:
+            unit, stress = zones[0].unit, mean / zones[0].to_i
+            raise DataError(
+                f"{self.file_names[fi]}: the zones in tension stress "
+                f"({', '.join(z.name for z in zones)}) average {stress:+.4g} {unit} across the "
+                f"width in the median row (from file row {int(raw.row[0])} on): a shapemeter's "
+                "zone is to give its tension's deviation from the strip's mean tension; "
+                "remove each sample's mean across the zones, or check data.units and "
+                "stand.zones.<zone>.modulus_GPa"
+            )
 
     def _observe(self, name: str, v: np.ndarray) -> None:
         """The range of a signal's finite values, and its first values (for a unit hint)."""
