@@ -40,9 +40,9 @@ def test_the_counts_on_known_cases():
     rows = [
         # a win in every state, half the gap everywhere, recommended: the good case
         bench_mills.mill_row(summary([-30, -40, -10, -50], [0.6, 0.7, 0.5, 0.8], [-20] * 4)),
-        # recommended (detuned: its changes beyond the verdict's margin, its intervals ending
-        # within it), yet the plant finds it worse in one state: a false go
-        bench_mills.mill_row(summary([-30, -40, +0.5, -50], [0.6, 0.7, -0.1, 0.8], [-6] * 4)),
+        # recommended (detuned: its intervals end within the verdict's margin of zero), yet the
+        # plant finds it worse in one state: a false go
+        bench_mills.mill_row(summary([-30, -40, +0.5, -50], [0.6, 0.7, -0.1, 0.8], [-5] * 4)),
         # the model sees a loss in one state: not recommended, so no false go
         bench_mills.mill_row(summary([+5, -40, -30, -50], [-0.1, 0.7, 0.5, 0.8], [1, -5, -5, -5])),
         # better everywhere in the model, but its rollouts leave the data: withheld

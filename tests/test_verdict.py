@@ -99,21 +99,6 @@ def test_an_interval_must_end_the_margin_below_zero_for_a_sure_gain():
             VerdictParams.from_dict({"margin_pct": bad}, "eval.verdict")
 
 
-def test_a_gain_smaller_than_the_model_s_error_is_no_gain():
-    """A state the model finds better by less than the margin (its own error on the tuning
-    mills) could be worse on the plant whatever its interval says: do not deploy, naming the
-    state; at least the margin better with an interval ending within it: detuned; without a
-    margin a narrow interval below zero is a sure gain, however small."""
-    narrow = steady(change=(-40, -3.0, -45, -30), upper=[-35, -1.0, -40, -25])
-    v = verdict(ident([0.05] * 4), narrow, VerdictParams(margin_pct=5.2))
-    assert v["verdict"] == "do not deploy" and v["plan"] == []
-    assert "better than the PI by less than 5.2 points (the model's error) in state 2" in v["text"]
-    wider = steady(change=(-40, -6.0, -45, -30), upper=[-35, -1.0, -40, -25])
-    v = verdict(ident([0.05] * 4), wider, VerdictParams(margin_pct=5.2))
-    assert v["verdict"] == "recommend with detuning", v["text"]
-    assert verdict(ident([0.05] * 4), narrow, P)["verdict"] == "recommend"
-
-
 def test_the_model_finding_no_gain_in_one_state_or_leaving_the_data_means_do_not_deploy():
     v = verdict(ident([0.05] * 4), steady(change=(-40, -50, 0.0, -30)), P)
     assert v["verdict"] == "do not deploy"

@@ -12,16 +12,14 @@ against the PI per state, its 95 % interval and the out-of-data warning). It ans
   and its rollouts where the data is;
 * ``recommend with detuning``: the same, but a gain only loosely determined (its spread
   above ``eval.verdict.detune_gain_spread``) or an interval of the model's change ending
-  less than the margin below zero (the change itself at least the margin below it): start
-  with the exported controller's rate limit at :data:`DETUNE_RATE` of the logged one
-  (``flatness-export --max-rate``; ``detune_max_rate``) until the logging plan's coils are
-  in. The learned MPC's move penalty is no such knob: its moves are rate-limited, and within
-  a wide range of penalties its plant scores hardly move (docs/results.md, "The verdict on
-  the family");
+  less than the margin below zero: start with the exported controller's rate limit at
+  :data:`DETUNE_RATE` of the logged one (``flatness-export --max-rate``; ``detune_max_rate``)
+  until the logging plan's coils are in. The learned MPC's move penalty is no such knob: its
+  moves are rate-limited, and within a wide range of penalties its plant scores hardly move
+  (docs/results.md, "The verdict on the family");
 * ``do not deploy``: the log does not identify an actuator's effect (its spread above
   ``eval.verdict.verdict_gain_spread``, or the actuator never moved), or the model finds
-  the controller no better than the PI in some state, or better by less than the margin
-  (a gain the model's own error could undo), or its rollouts leave the data.
+  the controller no better than the PI in some state, or its rollouts leave the data.
 
 Every verdict but a plain ``recommend`` comes with a logging plan (:func:`logging_plan`):
 which actuator to excite, with what amplitude, over how many coils, for its gain's spread
@@ -159,14 +157,6 @@ def _kind(
             "do not deploy",
             f"the learned model finds the controller no better than {against} in state "
             f"{states(worse)}",
-            [],
-        )
-    small = [i for i, c in enumerate(change) if c > -params.margin_pct]
-    if small:  # a gain the model's own error could undo: no gain to stand on
-        return (
-            "do not deploy",
-            f"the learned model finds the controller better than {against} by less than "
-            f"{params.margin_pct:g} points (the model's error) in state {states(small)}",
             [],
         )
     if steady.get("ood_warning"):
