@@ -86,7 +86,7 @@ class OneStepMPC(TensorDictModuleBase):
         m = s @ plant.efficiency(a)  # [B, sensors, the twin's actuators]
         r = plant.expected_disturbance_next() @ s.T - self.target  # [B, sensors]
         if plant.shifts.n:  # a roll shifting, held: what it makes stays
-            r = r + plant.shifts.profile(plant.width_mm) @ s.T
+            r = r + plant.shifts.profile(plant.params.width_factor(plant.width_mm)) @ s.T
         if len(self.others):  # what the stand does not move, held where it is
             held = (a - plant.a_ref)[:, self.others].unsqueeze(-1)
             r = r + (m[:, :, self.others] @ held).squeeze(-1)
@@ -105,7 +105,7 @@ class OneStepMPC(TensorDictModuleBase):
         sp = torch.minimum(torch.maximum(sp, low), high)
         # the sprays, a trim and a shifting held where they are
         return in_stand_order(
-            sp, plant.stand, plant.sprays.flow, plant.trims.value, plant.shifts.value
+            sp, plant.stand, plant.sprays.value, plant.trims.value, plant.shifts.value
         )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

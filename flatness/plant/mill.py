@@ -190,6 +190,11 @@ class MillParams(Params):
     spray_width: float = 0.12  # [-] std of a zone's footprint across the normalised width
     spray_time_constant_s: float = 3.0  # [s] the roll surface's thermal response
 
+    def width_factor(self, width_mm: torch.Tensor) -> torch.Tensor:
+        """How the force's, the bendings' and a shifting's efficiency scale with the strip's
+        width: ``(width / width_ref_mm) ** width_exponent``."""
+        return (width_mm / self.width_ref_mm) ** self.width_exponent
+
     def schedule_level(self, e: torch.Tensor) -> torch.Tensor:
         """A coil's pass-schedule force level [kN] for unit draws ``e``."""
         return self.force_schedule_mean_kN + self.force_schedule_sd_kN * e
@@ -348,7 +353,7 @@ class MillPlant:
         its flow)."""
         own = self.position[:, self.manipulated]
         return in_stand_order(
-            own, self.stand, self.sprays.flow, self.trims.value, self.shifts.value
+            own, self.stand, self.sprays.value, self.trims.value, self.shifts.value
         )
 
     @property
@@ -443,8 +448,8 @@ class MillPlant:
         (zero on the components beyond the quartic)."""
         p = self.params
         pos = self.position if position is None else position
-        w = self.width_mm / p.width_ref_mm
-        wf = w**p.width_exponent
+        w = self.width_mm / p.width_ref_mm  # the tilt's efficiency: linear in the width
+        wf = p.width_factor(self.width_mm)
         bend = wf * (1 - p.bending_force_coeff_per_kN * (pos[:, 0] - self.a_ref[0]))
         bend = bend * (1 - self.hardness)
         scale = torch.stack((wf, bend, bend, w), dim=-1)  # per actuator [B, 4]
@@ -479,7 +484,9 @@ class MillPlant:
         pos = self.position if position is None else position
         eff = self.efficiency(pos)
         out = self.disturbance() + (eff @ (pos - self.a_ref).unsqueeze(-1)).squeeze(-1)
-        return out + self.shifts.profile(self.width_mm) if self.shifts.n else out
+        if not self.shifts.n:
+            return out
+        return out + self.shifts.profile(self.params.width_factor(self.width_mm))
 
     def actuator_response(self, setpoint: torch.Tensor) -> torch.Tensor:
         """Positions after one sample for ``setpoint``: saturation, lag, rate limit."""
@@ -536,14 +543,14 @@ class MillPlant:
         # the spray zones (none on most stands: nothing to roll there)
         sprayed = self.sprays.step(setpoint[:, list(self.sprays.columns)]) if self.sprays.n else 0
         if self.shifts.n:
-            self.shifts.step(setpoint[:, list(self.shifts.columns)])
+            self.shifts.move(setpoint[:, list(self.shifts.columns)])
         twin_sp = self.twin_setpoint(setpoint[:, self.bending], e_gauge)
         if self.trims.n:  # gauge control's part and the trim follow each its own setpoint
             gauge_part = self.position.clone()  # a new tensor: what was read stays as read
             gauge_part[:, self.trims.twin] -= self.trims.value
             self.position = gauge_part
             self.position = self.actuator_response(twin_sp)
-            trim = self.trims.step(setpoint[:, list(self.trims.columns)])
+            trim = self.trims.move(setpoint[:, list(self.trims.columns)])
             self.position[:, self.trims.twin] += trim
         else:
             self.position = self.actuator_response(twin_sp)

@@ -30,33 +30,32 @@ from flatness.stand import Stand
 
 class SprayZones(ActuatorGroup):
     """The spray zones of ``stand`` (its actuators with a position) on a ``batch`` of coils:
-    flows, the roll's thermal state, and the flatness they make at the zones, delayed by
+    flows (``value``), the roll's thermal state, and the flatness they make at the zones, delayed by
     ``delay`` samples."""
 
     def __init__(self, stand: Stand, params, batch: int, delay: int, dtype=torch.float32):
-        super().__init__(stand, "spray", params.sample_period_s, dtype)
+        super().__init__(stand, "spray", params.sample_period_s, batch, dtype)
         centres = [stand.actuators[j].position for j in self.columns]
         self.influence = params.spray_efficiency * spray_footprint(
             stand.positions, centres, params.spray_width
         ).to(dtype)  # [zones, sprays], I per unit of flow
         self._gain = 1.0 - math.exp(-params.sample_period_s / params.spray_time_constant_s)
         self.dtype = dtype
-        self.flow = self.reference.expand(batch, self.n).clone()
         self.heat = torch.zeros(batch, self.n, dtype=dtype)
         self.buffer = torch.zeros(delay + 1, batch, stand.n_flatness, dtype=dtype)  # [0] newest
 
     def reset(self, idx: torch.Tensor) -> None:
         """New coils in the rows ``idx``: the flows at their reference, the rolls' surface at
         its steady state."""
-        self.flow[idx] = self.reference
+        super().reset(idx)
         self.heat[idx] = 0.0
         self.buffer[:, idx] = 0.0
 
     def step(self, setpoint: torch.Tensor) -> torch.Tensor:
         """One sample for the flows' ``setpoint`` ``[B, sprays]``: the flatness they make at
         the zones as the shapemeter sees it now ``[B, zones]``."""
-        self.flow = self.follow(self.flow, setpoint.to(self.dtype))
-        self.heat = self.heat + self._gain * (self.flow - self.reference - self.heat)
+        flow = self.move(setpoint.to(self.dtype))
+        self.heat = self.heat + self._gain * (flow - self.reference - self.heat)
         now = self.heat @ self.influence.T
         self.buffer = torch.cat((now.unsqueeze(0), self.buffer[:-1]), 0)
         return self.buffer[-1]

@@ -20,22 +20,11 @@ from flatness.stand import Stand
 
 class Trims(ActuatorGroup):
     """The trims of ``stand`` on a ``batch`` of coils: their actual values ``value`` ``[B,
-    trims]``; ``lag`` ``[4]``: the twin's actuators' one-sample lag factors."""
+    trims]``, following their setpoints (:meth:`move`) through the lag of the actuator they
+    trim (``lag`` ``[4]``: the twin's actuators' one-sample lag factors)."""
 
     def __init__(self, stand: Stand, lag: torch.Tensor, dt: float, batch: int, dtype) -> None:
-        super().__init__(stand, "trim", dt, dtype)
         self.disturbances = trim_columns(stand)[1]  # which of the stand's each trims
-        # where the trimmed actuators sit among the twin's four, and their lag
+        # where the trimmed actuators sit among the twin's four: they follow through its lag
         self.twin = twin_index(tuple(stand.disturbance_names[k] for k in self.disturbances))
-        self._lag = lag[self.twin].to(dtype)
-        self.value = self.reference.expand(batch, self.n).clone()
-
-    def reset(self, idx: torch.Tensor) -> None:
-        """New coils in the rows ``idx``: the trims at their reference."""
-        self.value[idx] = self.reference
-
-    def step(self, setpoint: torch.Tensor) -> torch.Tensor:
-        """One sample for the trims' ``setpoint`` ``[B, trims]``: clamped to the declared
-        bounds, through the lag and the rate limit; returns the new ``value``."""
-        self.value = self.follow(self.value, setpoint, self._lag)
-        return self.value
+        super().__init__(stand, "trim", dt, batch, dtype, lag=lag[self.twin].to(dtype))

@@ -140,11 +140,20 @@ def columns_of(stand: Stand, kind: str) -> tuple[int, ...]:
 
 class ActuatorGroup:
     """The stand's actuators of one ``kind`` (:data:`ACTUATOR_KINDS`) that the twin rolls
-    beside its own four: their ``columns`` among the stand's, how many (``n``), their bounds,
-    reference and rate limit per sample of ``dt`` seconds, and how a position follows its
-    setpoint (:meth:`follow`)."""
+    beside its own four, on a ``batch`` of coils: their ``columns`` among the stand's, how
+    many (``n``), their bounds, reference and rate limit per sample of ``dt`` seconds, their
+    positions ``value`` ``[batch, n]`` and how those follow a setpoint (:meth:`move`; through
+    the one-sample ``lag`` factors ``[n]`` where given)."""
 
-    def __init__(self, stand: Stand, kind: str, dt: float, dtype: torch.dtype) -> None:
+    def __init__(
+        self,
+        stand: Stand,
+        kind: str,
+        dt: float,
+        batch: int,
+        dtype: torch.dtype,
+        lag: torch.Tensor | None = None,
+    ) -> None:
         self.columns = columns_of(stand, kind)
         group = [stand.actuators[j] for j in self.columns]
         self.n = len(group)
@@ -152,17 +161,22 @@ class ActuatorGroup:
         self.low, self.high = t([a.low for a in group]), t([a.high for a in group])
         self.reference = t([a.reference for a in group])
         self._max_rate = t([a.rate_limit for a in group]) * dt
+        self._lag = lag
+        self.value = self.reference.expand(batch, self.n).clone()
 
-    def follow(
-        self, value: torch.Tensor, setpoint: torch.Tensor, lag: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """The positions ``value`` after one sample for ``setpoint`` (both ``[B, n]``): the
-        setpoint clamped to the bounds, the move (through ``lag``, where given) within the
-        rate limit, the result inside the bounds."""
-        sp = torch.minimum(torch.maximum(setpoint.to(value.dtype), self.low), self.high)
-        move = sp - value if lag is None else lag * (sp - value)
+    def reset(self, idx: torch.Tensor) -> None:
+        """New coils in the rows ``idx``: the positions at their reference."""
+        self.value[idx] = self.reference
+
+    def move(self, setpoint: torch.Tensor) -> torch.Tensor:
+        """One sample for ``setpoint`` ``[B, n]``: clamped to the bounds, the move (through
+        the lag, where there is one) within the rate limit, the result inside the bounds;
+        returns the new ``value``."""
+        sp = torch.minimum(torch.maximum(setpoint.to(self.value.dtype), self.low), self.high)
+        move = sp - self.value if self._lag is None else self._lag * (sp - self.value)
         move = torch.maximum(torch.minimum(move, self._max_rate), -self._max_rate)
-        return torch.minimum(torch.maximum(value + move, self.low), self.high)
+        self.value = torch.minimum(torch.maximum(self.value + move, self.low), self.high)
+        return self.value
 
 
 def spray_zones(stand: Stand) -> tuple[int, ...]:

@@ -282,12 +282,14 @@ def _zone_groups_md(runs: pd.DataFrame) -> list[str]:
     names = [n for n, _ in ZONE_GROUPS if f"pnn_group_change_{n}" in runs]
     if not names:
         return []
+    bounds = ", ".join(
+        f"{n} |x| < {b:g}" if math.isfinite(b) else f"{n} beyond" for n, b in ZONE_GROUPS
+    )
     md = [
         "## Per zone group across the width",
         "",
         f"Change of mean |flatness − target| against the {pi_name(runs)} [%] over each group's "
-        "zones (centre |x| < 0.25, quarters < 0.75, edges beyond), steady rolling; the mean "
-        "over seeds [their lowest, highest].",
+        f"zones ({bounds}), steady rolling; the mean over seeds [their lowest, highest].",
         "",
         "| | " + " | ".join(names) + " |",
         "|---" * (len(names) + 1) + "|",

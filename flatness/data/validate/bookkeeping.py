@@ -9,7 +9,7 @@ import numpy as np
 
 from flatness.data.historian import TIME
 from flatness.data.validate.formatting import _shown, format_time
-from flatness.data.validate.units import unit_factor
+from flatness.data.validate.units import stress_hint, unit_factor
 from flatness.schema import signal_of_column
 
 
@@ -182,12 +182,9 @@ class Bookkeeping:
         modulus = getattr(signals.get(base), "modulus_GPa", None)
         if modulus is not None:  # a zone in tension stress, read as I
             return (
-                f"its values span [{vmin:.4g}, {vmax:.4g}] I, converted from {unit} at "
-                f"{modulus:g} GPa (after data.units.{base}={current:g}), the bounds are "
-                f"[{lo:g}, {hi:g}] I: the zone is to report its tension's deviation from the "
-                "strip's mean tension (absolute tensions read far beyond the bounds: remove "
-                f"the mean), in {unit}; check data.units.{base} and the modulus "
-                f"(stand.zones.{base}.modulus_GPa)."
+                f"its values span [{vmin:.4g}, {vmax:.4g}] I (after data.units.{base}="
+                f"{current:g}), the bounds are [{lo:g}, {hi:g}] I: "
+                + stress_hint(base, unit, modulus)
             )
         factor = None
         if base in self.bounded and self._sample.get(name):
