@@ -5,7 +5,13 @@ A :class:`Stand` is the one home of what a stand *has*, in the roles APC enginee
 
 * **controlled** (``zones``): the flatness the shapemeter reports, one entry per zone: its
   position across the width (normalised, ``x = -1`` drive side, ``+1`` operator side), its
-  unit and its plausible range;
+  unit and its plausible range. The zones of a measuring roll sit at fixed places on the
+  roll instead (``position_mm`` from the mill's centre line, ``span_mm`` wide): a strip
+  narrower than the roll leaves the outer zones uncovered, coil by coil, from its width
+  (the log's :data:`STRIP_WIDTH` column, :meth:`Stand.coverage`); an uncovered zone has no
+  reading and is masked, never read as flatness. Such a stand gives the strip's
+  ``nominal_width_mm``, at which its zones' normalised positions (their groups, the order
+  of the report's maps) are stated;
 * **manipulated** (``actuators``): the actuators the flatness controller owns: unit,
   bounds (the range a policy may command), rate limit (per second) and the reference
   operating point (the centre of the presets and of the simulator's linearisation); a local
@@ -51,11 +57,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
+import numpy as np
 import torch
 import yaml
 
 from flatness.schema import ACTUAL_SUFFIX, ID_COLUMNS, ConfigError, Signal
 
+STRIP_WIDTH = "width_mm"  # the log's column of the strip's width [mm], per sample
 STRESS_UNITS = ("N/mm2", "MPa")  # a zone reporting tension stress (its modulus_GPa with it)
 STAND_PACKAGE = "flatness.conf"  # the shipped descriptions: flatness/conf/stand/<name>.yaml
 # the zone groups across the width, centre to edge: a zone is in the first group whose
@@ -74,6 +82,17 @@ class Zone(Signal):
 
     position: float = 0.0  # [-] normalised width, -1 drive side, +1 operator side
     modulus_GPa: float | None = None  # [GPa] the strip's, where the zone reports stress
+    position_mm: float | None = None  # [mm] a measuring roll's zone: its centre on the roll
+    span_mm: float | None = None  # [mm] and its width there
+
+    @property
+    def reach_mm(self) -> float:
+        """How far from the centre line the zone reaches (a measuring roll's zone; the
+        strip covers it where its half width is at least this): ``|position_mm| +
+        span_mm / 2``; 0 for a zone at a normalised position (always covered)."""
+        if self.position_mm is None or self.span_mm is None:
+            return 0.0
+        return abs(self.position_mm) + self.span_mm / 2
 
     @property
     def to_i(self) -> float:
@@ -106,7 +125,17 @@ class Disturbance(Signal):
 
 
 _FIELDS = {
-    "zones": ("position", "unit", "low", "high", "description", "label", "modulus_GPa"),
+    "zones": (
+        "position",
+        "unit",
+        "low",
+        "high",
+        "description",
+        "label",
+        "modulus_GPa",
+        "position_mm",
+        "span_mm",
+    ),
     "actuators": (
         "unit",
         "low",
@@ -121,7 +150,7 @@ _FIELDS = {
     "disturbances": ("unit", "low", "high", "rate_limit", "reference", "description", "label"),
 }
 _REQUIRED = {
-    "zones": ("position", "unit", "low", "high"),
+    "zones": ("unit", "low", "high"),
     "actuators": ("unit", "low", "high", "rate_limit", "reference"),
     "disturbances": ("unit", "low", "high"),
 }
@@ -163,6 +192,7 @@ def _signal(kind: str, name: str, entry: Any, key: str) -> Signal:
         raise ConfigError(f"{where}.rate_limit must be > 0, got {values['rate_limit']}")
     if kind == "zones":
         _check_zone_unit(values, where)
+        _check_zone_place(values, where)
     cls = {"zones": Zone, "actuators": Actuator, "disturbances": Disturbance}[kind]
     values.setdefault("description", name)
     return cls(name=name, **values)
@@ -189,6 +219,56 @@ def _check_zone_unit(values: dict[str, Any], where: str) -> None:
             f"{where}.unit: a zone reports I or tension stress ({', '.join(STRESS_UNITS)}), "
             f"got {unit!r}"
         )
+
+
+def _check_zone_place(values: dict[str, Any], where: str) -> None:
+    """A zone sits at a normalised ``position``, or on a measuring roll at ``position_mm``
+    with its ``span_mm``: one of the two."""
+    if "position_mm" not in values and "span_mm" not in values:
+        if "position" not in values:
+            raise ConfigError(
+                f"{where}.position is required (normalised, -1 drive side, +1 operator "
+                "side), or position_mm and span_mm for a measuring roll's zone"
+            )
+        return
+    if "position" in values:
+        raise ConfigError(
+            f"{where}: give position (normalised) or position_mm and span_mm (a measuring "
+            "roll's zone, mm from the centre line), not both"
+        )
+    for f in ("position_mm", "span_mm"):
+        if f not in values:
+            raise ConfigError(f"{where}.{f} is required with a measuring roll's zone")
+    if not values["span_mm"] > 0:
+        raise ConfigError(f"{where}.span_mm must be > 0 (its width), got {values['span_mm']}")
+
+
+def _measuring_roll(zones: tuple[Any, ...], nominal: Any, key: str) -> tuple[Any, ...]:
+    """The zones with their normalised positions on a strip of the ``nominal`` width, where
+    they sit on a measuring roll (all of them, or none)."""
+    in_mm = [z for z in zones if z.position_mm is not None]
+    if not in_mm:
+        if nominal is not None:
+            raise ConfigError(
+                f"{key}.nominal_width_mm: only a stand whose zones are on a measuring roll "
+                "(position_mm, span_mm) has one; drop it"
+            )
+        return zones
+    if len(in_mm) < len(zones):
+        other = next(z for z in zones if z.position_mm is None)
+        raise ConfigError(
+            f"{key}.zones.{other.name}: give every zone in mm (position_mm, span_mm) or "
+            "every zone normalised (position), not some of each"
+        )
+    if nominal is None:
+        raise ConfigError(
+            f"{key}.nominal_width_mm is required where the zones are on a measuring roll: "
+            "the strip width [mm] at which its zones' places across the strip are stated"
+        )
+    half = _number(nominal, f"{key}.nominal_width_mm") / 2
+    if not half > 0:
+        raise ConfigError(f"{key}.nominal_width_mm must be > 0, got {nominal}")
+    return tuple(replace(z, position=z.position_mm / half) for z in zones)
 
 
 def _check_trims(actuators: tuple[Any, ...], disturbances: tuple[Any, ...], key: str) -> None:
@@ -228,6 +308,7 @@ class Stand:
     actuators: tuple[Actuator, ...]
     disturbances: tuple[Disturbance, ...]
     target: tuple[float, ...]
+    nominal_width_mm: float | None = None  # [mm] where the zones are on a measuring roll
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any], key: str = "stand") -> Stand:
@@ -235,7 +316,7 @@ class Stand:
         :class:`ConfigError` naming its key."""
         if not isinstance(values, Mapping):
             raise ConfigError(f"{key} must be a mapping (a stand description), got {values!r}")
-        known = ("name", "zones", "actuators", "disturbances", "target")
+        known = ("name", "zones", "actuators", "disturbances", "target", "nominal_width_mm")
         unknown = sorted(set(values) - set(known))
         if unknown:
             raise ConfigError(f"{key}: unknown key {unknown[0]!r}; known: {', '.join(known)}")
@@ -258,7 +339,8 @@ class Stand:
                 f"{key}: {clash[0]!r} cannot name a signal (the log's {ID_COLUMNS} and the "
                 f"'{ACTUAL_SUFFIX}' suffix of actual positions are taken)"
             )
-        zones = groups["zones"]
+        nominal = values.get("nominal_width_mm")
+        zones = _measuring_roll(groups["zones"], nominal, key)
         target = values.get("target")
         target = [0.0] * len(zones) if target is None else target
         if not isinstance(target, Sequence) or len(target) != len(zones):
@@ -272,6 +354,7 @@ class Stand:
             actuators=groups["actuators"],
             disturbances=groups["disturbances"],
             target=tuple(_number(v, f"{key}.target") for v in target),
+            nominal_width_mm=None if nominal is None else float(nominal),
         )
         stand.check_target(stand.target, f"{key}.target")
         return stand
@@ -342,6 +425,23 @@ class Stand:
             name = next(n for n, bound in ZONE_GROUPS if abs(zone.position) < bound)
             out.setdefault(name, []).append(i)
         return {n: tuple(out[n]) for n, _ in ZONE_GROUPS if n in out}
+
+    @property
+    def partial(self) -> bool:
+        """Whether a strip may leave some of the zones uncovered (a measuring roll's)."""
+        return self.nominal_width_mm is not None
+
+    def coverage(self, width_mm: Any) -> Any:
+        """Which zones a strip of ``width_mm`` (``[...]``, numpy or torch) covers,
+        ``[..., zones]`` bool: a measuring roll's zone whose whole span lies on the strip
+        (:attr:`Zone.reach_mm` at most half the width); every zone at a normalised position.
+        A width that is not finite covers none."""
+        reach = [z.reach_mm for z in self.zones]
+        if isinstance(width_mm, torch.Tensor):
+            half = width_mm.unsqueeze(-1) / 2
+            return half >= torch.tensor(reach, dtype=half.dtype)
+        half = np.asarray(width_mm, dtype=np.float64)[..., None] / 2
+        return half >= np.asarray(reach)
 
     @property
     def rate_limits(self) -> tuple[float, ...]:
@@ -416,6 +516,8 @@ class Stand:
                 values = {f: v for f, v in values.items() if v is not None and v != math.inf}
             elif kind in ("actuators", "zones"):  # what it is not (local, a trim, stress): unsaid
                 values = {f: v for f, v in values.items() if v is not None}
+            if kind == "zones" and s.position_mm is not None:  # derived from the mm
+                values.pop("position")
             return values
 
         return {
@@ -424,6 +526,7 @@ class Stand:
             "actuators": {a.name: entry(a, "actuators") for a in self.actuators},
             "disturbances": {d.name: entry(d, "disturbances") for d in self.disturbances},
             "target": list(self.target),
+            **({"nominal_width_mm": self.nominal_width_mm} if self.partial else {}),
         }
 
     @classmethod

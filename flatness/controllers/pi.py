@@ -8,7 +8,8 @@ How it works, per sample:
 1. **Decomposition.** The four measured flatness values are split into the four shape
    components (tilt, quadratic, cubic, quartic) with the *nominal* sensor model
    ``c_hat = S^-1 y`` (same Legendre basis as the plant, see :mod:`flatness.plant.mill`;
-   the least-squares fit ``S^+ y`` where the stand has more zones than four).
+   the least-squares fit ``S^+ y`` where the stand has more zones than four; on a measuring
+   roll over the zones the coil's strip covers, at their places on it: it knows the width).
 2. **Error.** ``e = c_hat - S^-1 target``, ``target`` being the flatness target at the
    four sensors (``mdp.target``: the one target of the reward, the observation and this
    controller; default the stand's ``target``, zero on the paper's stand, its goal;
@@ -84,10 +85,11 @@ from flatness.plant.twin import (
     columns_of,
     in_stand_order,
     shape_inverse,
+    strip_error,
     twin_actuators,
     twin_columns,
 )
-from flatness.stand import Stand, paper
+from flatness.stand import STRIP_WIDTH, Stand, paper
 
 
 def _vec(*values: object) -> list:
@@ -96,13 +98,11 @@ def _vec(*values: object) -> list:
 
 @dataclass
 class PIParams(Params):
-    """Parameters of the factory PI controller: unit and meaning beside each.
-
-    Vectors of four follow :data:`flatness.plant.twin.ACTUATOR_NAMES` when per actuator,
-    the shape components (tilt, quadratic, cubic, quartic) when per component. Its sensor
-    model (the zones' positions) and the presets' centre (the actuators' ``reference``) are
-    the stand's (:class:`flatness.stand.Stand`), on which it was commissioned.
-    """
+    """Parameters of the factory PI controller: unit and meaning beside each. Vectors of
+    four follow :data:`flatness.plant.twin.ACTUATOR_NAMES` when per actuator, the shape
+    components (tilt, quadratic, cubic, quartic) when per component. Its sensor model (the
+    zones' positions) and the presets' centre (the actuators' ``reference``) are the
+    stand's (:class:`flatness.stand.Stand`), on which it was commissioned."""
 
     deadband: list[float] = _vec(1.5, 0.8, 0.3, 3.5)  # [I] per component; wide on the quartic
     # actuator -> shape component it regulates; actuators not named follow their schedule,
@@ -239,7 +239,8 @@ class PIController(TensorDictModuleBase):
         self.held_low, self.held_high = (v[held] for v in stand.action_bounds())
         self.held_reference = torch.tensor([stand.actuators[j].reference for j in held])
         self._held = self.held_reference.expand(batch_size, len(held)).clone()
-        self.in_keys = [observation_key, "is_init"] + ([disturbance_key] if len(self.gauge) else [])
+        keys = [disturbance_key] * bool(len(self.gauge)) + [STRIP_WIDTH] * stand.partial
+        self.in_keys = [observation_key, "is_init", *keys]
         self.out_keys = ["action"]
         self.observation_key, self.disturbance_key = observation_key, disturbance_key
         self.batch_size = batch_size
@@ -367,15 +368,16 @@ class PIController(TensorDictModuleBase):
         flatness: torch.Tensor,
         is_init: torch.Tensor | None = None,
         disturbance: torch.Tensor | None = None,
+        width_mm: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """One PI sample: measured flatness ``[B, zones]`` (and, where gauge control owns the
-        force, the measured ``disturbance`` ``[B, disturbances]``) -> the setpoints of the
-        stand's actuators ``[B, actuators]``."""
+        force, the measured ``disturbance`` ``[B, disturbances]``; on a measuring roll the
+        strips' ``width_mm``) -> the setpoints of the stand's actuators ``[B, actuators]``."""
         is_init = self._coil_starts(flatness, is_init)
         e_force, op_start, op_act, op_offset, op_len, e_dither = self._draws()
         if is_init.any():
             self.reset_rows(is_init)
-        err_loop = self._loop_error(flatness)
+        err_loop = self._loop_error(flatness, width_mm)
         d_int, prop = self._pi_terms(err_loop)
         force, ff = self._rolling_force(e_force, self._measured_force(disturbance))
         if self._bumpless:  # warm start: the output continues from the setpoints in force
@@ -449,11 +451,13 @@ class PIController(TensorDictModuleBase):
         e_dither = self._randn(b, 4)
         return e_force, op_start, op_act, op_offset, op_len, e_dither
 
-    def _loop_error(self, flatness: torch.Tensor) -> torch.Tensor:
-        """Steps 1-2 and 7: decomposition, error and deadband; the error each actuator's loop
-        sees ``[B, 4]``, zero while the loops are on hold after the coil head."""
-        c_hat = flatness.float() @ self.sensor_inverse.T
-        err = c_hat - self.target
+    def _loop_error(self, flatness: torch.Tensor, width: torch.Tensor | None) -> torch.Tensor:
+        """Steps 1-2 and 7: decomposition (a measuring roll's: the zones a strip of ``width``
+        covers), error, deadband; each loop's error ``[B, 4]``, zero while on hold."""
+        if width is None:
+            err = flatness.float() @ self.sensor_inverse.T - self.target
+        else:
+            err = strip_error(self.stand, flatness, self.target_flatness, width)
         err = torch.sign(err) * torch.clamp(err.abs() - self.deadband, min=0.0)
         err_loop = err[:, self.loop_component]  # [B, 4] error seen by each actuator's loop
         holding = self.steps_in_coil < round(self.params.start_delay_s / self.dt)
@@ -563,7 +567,8 @@ class PIController(TensorDictModuleBase):
         if is_init is not None:
             is_init = is_init.reshape(self.batch_size)
         dist = tensordict.get(self.disturbance_key) if len(self.gauge) else None
-        action = self.control(obs[..., : self.stand.n_flatness], is_init, dist)
+        width = tensordict.get(STRIP_WIDTH) if self.stand.partial else None
+        action = self.control(obs[..., : self.stand.n_flatness], is_init, dist, width)
         tensordict.set("action", action.to(obs.dtype))
         return tensordict
 

@@ -87,7 +87,7 @@ def signal_summary(td: TensorDictBase, meta: dict[str, Any]) -> dict[str, Any]:
 
     Over the transitions' observations (flatness) and actions: min, max and the mean
     |flatness| exactly, the 0.5 / 99.5 percentiles on an evenly strided sample of at most
-    ``SUMMARY_SAMPLE`` rows.
+    ``SUMMARY_SAMPLE`` rows; a zone over the rows whose strip covers it (a measuring roll's).
     """
     n = td.batch_size[0]
     stride = max(1, n // SUMMARY_SAMPLE)
@@ -100,21 +100,29 @@ def signal_summary(td: TensorDictBase, meta: dict[str, Any]) -> dict[str, Any]:
     ]
     lo = np.full(len(names), np.inf)
     hi = np.full(len(names), -np.inf)
-    abs_sum = np.zeros(z)
+    abs_sum, count = np.zeros(z), np.zeros(z)
+    covered = td.get("coverage", None)
+
+    def rows(part: slice) -> np.ndarray:
+        x = np.concatenate((obs[part, :z].numpy(), act[part].numpy()), 1).astype(np.float64)
+        if covered is not None:  # a zone off the strip holds the target: not flatness
+            x[:, :z] = np.where(covered[part].numpy(), x[:, :z], np.nan)
+        return x
+
     for start in range(0, n, 1 << 20):
-        x = np.concatenate(
-            (obs[start : start + (1 << 20), :z].numpy(), act[start : start + (1 << 20)].numpy()), 1
-        ).astype(np.float64)
-        lo, hi = np.minimum(lo, x.min(0)), np.maximum(hi, x.max(0))
-        abs_sum += np.abs(x[:, :z]).sum(0)
-    sample = np.concatenate((obs[::stride, :z].numpy(), act[::stride].numpy()), 1)
-    q = np.quantile(sample.astype(np.float64), [0.005, 0.995], axis=0)
+        x = rows(slice(start, start + (1 << 20)))
+        lo, hi = np.fmin(lo, np.nanmin(x, 0)), np.fmax(hi, np.nanmax(x, 0))
+        abs_sum += np.nansum(np.abs(x[:, :z]), 0)
+        count += np.isfinite(x[:, :z]).sum(0)
+    q = np.nanquantile(rows(slice(None, None, stride)), [0.005, 0.995], axis=0)
     return {
         "ranges": {
             name: {"min": lo[j], "p0.5": q[0, j], "p99.5": q[1, j], "max": hi[j]}
             for j, name in enumerate(names)
         },
-        "mean_abs_flatness": dict(zip(stand.flatness_names, (abs_sum / n).tolist(), strict=True)),
+        "mean_abs_flatness": dict(
+            zip(stand.flatness_names, (abs_sum / np.maximum(count, 1)).tolist(), strict=True)
+        ),
         "percentile_sample_stride": stride,
     }
 

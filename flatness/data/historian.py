@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 
 from flatness.params import Params
 from flatness.schema import ACTUAL_SUFFIX, ConfigError, signal_of_column
-from flatness.stand import Stand, paper
+from flatness.stand import STRIP_WIDTH, Stand, paper
 
 PARQUET_SUFFIXES = (".parquet", ".pq")
 CSV_SUFFIXES = (".csv", ".txt", ".csv.gz")
@@ -39,8 +39,11 @@ class DataError(ValueError):
 
 
 def required_signals(stand: Stand) -> tuple[str, ...]:
-    """What every log of ``stand`` must have: the coil, the time and the stand's signals."""
-    return ("coil_id", TIME, *stand.flatness_names, *stand.action_names, *stand.disturbance_names)
+    """What every log of ``stand`` must have: the coil, the time and the stand's signals;
+    on a measuring roll the strip's width too (which zones each sample's strip covers)."""
+    width = (STRIP_WIDTH,) if stand.partial else ()
+    signals = (*stand.flatness_names, *stand.action_names, *stand.disturbance_names)
+    return ("coil_id", TIME, *signals, *width)
 
 
 def optional_signals(stand: Stand) -> tuple[str, ...]:
@@ -122,7 +125,7 @@ class HistorianSpec(Params):
                     f"{key}.columns.{name} must name the file's column for {name} (a signal "
                     f"of stand {stand.name!r}, required)"
                 )
-        with_unit = (TIME, *stand.signals)
+        with_unit = (TIME, *stand.signals, *((STRIP_WIDTH,) if stand.partial else ()))
         for name in self.units:
             if name not in with_unit:
                 raise ConfigError(

@@ -87,7 +87,7 @@ class TransitionWriter:
     through file handles instead of a mapping keeps the process's memory flat.
     """
 
-    def __init__(self, prefix: Path, n: int, obs_dim: int, action_dim: int) -> None:
+    def __init__(self, prefix: Path, n: int, obs_dim: int, action_dim: int, zones: int = 0) -> None:
         f32 = torch.zeros((), dtype=torch.float32)
         flag = torch.zeros((), dtype=torch.bool)
         i64 = torch.zeros((), dtype=torch.int64)
@@ -110,6 +110,9 @@ class TransitionWriter:
             },
             batch_size=[n],
         )
+        if zones:  # a measuring roll's: which zones each row's strip covers
+            layout["coverage"] = flag.expand(n, zones)
+            layout["next", "coverage"] = flag.expand(n, zones)
         mapped = layout.memmap_like(prefix)
         self.files = {}
         self.row_bytes = {}
@@ -412,7 +415,8 @@ def _write_transitions(
     ``names``: the log columns of the observation and the stored observation's entries."""
     obs_names, frame_names = names
     actions = inputs.stand.action_names
-    writer = TransitionWriter(prefix, layout.n, len(frame_names), len(actions))
+    zones = inputs.stand.n_flatness if inputs.stand.partial else 0
+    writer = TransitionWriter(prefix, layout.n, len(frame_names), len(actions), zones)
     moments = {
         "observation": Moments(len(frame_names)),
         "action": Moments(len(actions)),
@@ -421,7 +425,11 @@ def _write_transitions(
     fixed = ValidationParams(**{**validation.__dict__, "sample_period_s": report.sample_period_s})
     try:
         cleaner = inputs.cleaner(fixed)
-        kind = (*mdp_kind, inputs.previous and len(frame_names) > len(obs_names))
+        kind = (
+            *mdp_kind,
+            inputs.previous and len(frame_names) > len(obs_names),
+            inputs.stand.partial,
+        )
         for batch in inputs.batches(cleaner):
             _write_batch(writer, moments, batch, layout, (obs_names, actions), kind)
     finally:
@@ -435,12 +443,13 @@ def _write_batch(
     batch: CleanBatch,
     layout: _Layout,
     names: tuple[Sequence[str], Sequence[str]],
-    mdp_kind: tuple[str, Sequence[float], bool],
+    mdp_kind: tuple[str, Sequence[float], bool, bool],
 ) -> None:
     """Write the transitions of one batch at their places; the train ones go into ``moments``.
     ``names``: the log columns of the observation and of the setpoints; ``mdp_kind``: the
-    action kind, the reward's target and whether observations are history frames."""
-    action, target, frames = mdp_kind
+    action kind, the reward's target, whether observations are history frames and whether
+    the strip may leave zones uncovered (a measuring roll's)."""
+    action, target, frames, partial = mdp_kind
     obs_names, action_names = names
     codes = pd.Index(layout.coil_ids).get_indexer(batch.coil).astype(np.int64)
     arrays = transition_arrays(
@@ -452,6 +461,7 @@ def _write_batch(
         action,
         target,
         frames,
+        partial,
     )
     c = arrays[("coil_id",)]
     if not len(c):

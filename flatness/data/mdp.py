@@ -260,11 +260,18 @@ def check_mdp(
     return stand.check_target(values, "mdp.target")
 
 
-def reward(next_flatness: np.ndarray, target: Sequence[float]) -> np.ndarray:
+def reward(
+    next_flatness: np.ndarray, target: Sequence[float], coverage: np.ndarray | None = None
+) -> np.ndarray:
     """``-mean_i |flatness_i - target_i|`` per row over the zones of ``target`` (the first
-    entries of ``next_flatness``; paper Eq. 9 at zero target), ``[n, 1]``."""
-    err = next_flatness[:, : len(target)] - np.asarray(target, np.float32)
-    return -np.abs(err).mean(-1, keepdims=True).astype(np.float32)
+    entries of ``next_flatness``; paper Eq. 9 at zero target), ``[n, 1]``; where
+    ``coverage`` ``[n, zones]`` says which zones the strip covers, over those only (0 where
+    it covers none)."""
+    err = np.abs(next_flatness[:, : len(target)] - np.asarray(target, np.float32))
+    if coverage is None:
+        return -err.mean(-1, keepdims=True).astype(np.float32)
+    count = np.maximum(coverage.sum(-1, keepdims=True), 1)
+    return -(np.where(coverage, err, 0.0).sum(-1, keepdims=True) / count).astype(np.float32)
 
 
 def action_bounds(action: str, stand: Stand | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -299,14 +306,23 @@ def transition_arrays(
     action: str,
     target: Sequence[float],
     previous: bool = False,
+    partial: bool = False,
 ) -> dict[tuple[str, ...], np.ndarray]:
     """:func:`transitions` as numpy arrays keyed like the TensorDict (tuples of names).
     ``previous``: the observation is a history frame, the previous row's setpoints after
     the flatness values, one per zone of ``target`` (``obs``: flatness, then the actual
-    positions if any)."""
+    positions if any). ``partial``: a measuring roll's stand, whose zones without a value
+    (NaN after validation) are those the strip does not cover: they hold the target in the
+    observation, ``coverage`` (and ``("next", "coverage")``) says which zones are covered,
+    and the reward averages over those only."""
+    zones = len(target)
+    covered = None
+    if partial:
+        covered = np.isfinite(obs[:, :zones])
+        obs = obs.copy()
+        obs[:, :zones] = np.where(covered, obs[:, :zones], np.asarray(target, obs.dtype))
     i = transition_rows(piece, action, previous)
     if previous:
-        zones = len(target)
         prev = np.concatenate((setpoint[:1], setpoint[:-1]))
         obs = np.concatenate((obs[:, :zones], prev, obs[:, zones:]), 1)
     same = piece[1:] == piece[:-1]
@@ -319,20 +335,25 @@ def transition_arrays(
     def false() -> np.ndarray:
         return np.zeros((n, 1), dtype=bool)
 
-    return {
+    next_covered = None if covered is None else covered[i + 1]
+    out = {
         ("observation",): np.ascontiguousarray(obs[i], np.float32),
         ("action",): np.ascontiguousarray(act, np.float32),
         ("done",): false(),
         ("terminated",): false(),
         ("truncated",): false(),
         ("next", "observation"): np.ascontiguousarray(obs[i + 1], np.float32),
-        ("next", "reward"): reward(obs[i + 1], target),
+        ("next", "reward"): reward(obs[i + 1], target, next_covered),
         ("next", "done"): truncated.copy(),
         ("next", "terminated"): false(),
         ("next", "truncated"): truncated,
         ("coil_id",): coil[i].astype(np.int64),
         ("step",): step[i].astype(np.int64),
     }
+    if covered is not None:
+        out[("coverage",)] = np.ascontiguousarray(covered[i])
+        out[("next", "coverage")] = np.ascontiguousarray(next_covered)
+    return out
 
 
 def transitions(

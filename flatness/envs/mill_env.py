@@ -34,7 +34,7 @@ from flatness.data.mdp import check_history
 from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
-from flatness.stand import Stand
+from flatness.stand import STRIP_WIDTH, Stand
 
 MDPS = ("paper", "markov", "history")
 
@@ -90,11 +90,14 @@ class MillEnv(EnvBase):
         self.setpoint = self.plant.actual.clone()  # in force (history frames)
         obs_dim = stand.n_flatness + stand.n_actions * (int(self.actual) + int(mdp == "history"))
         obs_dim += stand.n_disturbances
-        set_flatness_specs(self, obs_dim, self.plant.action_low, self.plant.action_high)
+        low, high = self.plant.action_low, self.plant.action_high
+        set_flatness_specs(self, obs_dim, low, high, coverage=stand.partial)
         if seed is not None:
             self.set_seed(seed)
 
     def _observation(self, measured: torch.Tensor) -> torch.Tensor:
+        if self.stand.partial:  # a zone the strip leaves holds the target, as in a dataset
+            measured = torch.where(self.plant.covered, measured, self.target.to(measured))
         parts = [measured]
         if self.mdp == "history":
             parts.append(self.setpoint)
@@ -110,7 +113,14 @@ class MillEnv(EnvBase):
         measured = self.plant.reset(mask)
         rows = torch.ones(self.batch_size, dtype=torch.bool) if mask is None else mask
         self.setpoint = torch.where(rows.unsqueeze(-1), self.plant.actual, self.setpoint)
-        return flatness_output(self, self._observation(measured))
+        return flatness_output(self, self._observation(measured), **self._coverage())
+
+    def _coverage(self) -> dict[str, torch.Tensor]:
+        """Which zones the strips cover and their widths, on a measuring roll's stand."""
+        if not self.stand.partial:
+            return {}
+        width = self.plant.width_mm.unsqueeze(-1).float()
+        return {"coverage": self.plant.covered.clone(), STRIP_WIDTH: width}
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").cpu()
@@ -118,9 +128,8 @@ class MillEnv(EnvBase):
         low, high = self.plant.action_low, self.plant.action_high
         self.setpoint = torch.minimum(torch.maximum(sp, low), high)
         measured = self.plant.step(action)
-        return flatness_output(
-            self, self._observation(measured), self.plant.step_count >= self.coil_length
-        )
+        done = self.plant.step_count >= self.coil_length
+        return flatness_output(self, self._observation(measured), done, **self._coverage())
 
     def _set_seed(self, seed: int | None) -> None:
         self.plant.reseed(seed)

@@ -10,11 +10,16 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from flatness.stand import Stand, paper
+from flatness.stand import STRIP_WIDTH, Stand, paper
 
 
 def set_flatness_specs(
-    env: EnvBase, obs_dim: int, low: torch.Tensor, high: torch.Tensor, *extra: str
+    env: EnvBase,
+    obs_dim: int,
+    low: torch.Tensor,
+    high: torch.Tensor,
+    *extra: str,
+    coverage: bool = False,
 ) -> None:
     """The specs every flatness environment shares (MillEnv, PNNEnv): ``observation``
     ``[B, obs_dim]``, ``flatness`` ``[B, zones]`` (the measured flatness, whatever the
@@ -22,7 +27,9 @@ def set_flatness_specs(
     measured ``disturbance`` ``[B, env.n_disturbances]`` where the stand has any (the
     observation's last entries; what a controller feeds forward), plus ``[B, 1]`` entries
     named in ``extra``, the bounded physical action, a ``[B, 1]`` reward and the done /
-    terminated / truncated flags."""
+    terminated / truncated flags; with ``coverage`` (a measuring roll's stand) which zones
+    the strip covers, ``coverage`` ``[B, zones]``, and the strip's width ``[B, 1]``
+    (:data:`flatness.stand.STRIP_WIDTH`)."""
     b, dev = int(env.batch_size[0]), env.device
     entries = {
         "observation": Unbounded(shape=(b, obs_dim), dtype=torch.float32, device=dev),
@@ -32,6 +39,10 @@ def set_flatness_specs(
     if d:
         entries["disturbance"] = Unbounded(shape=(b, d), dtype=torch.float32, device=dev)
     entries.update({k: Unbounded(shape=(b, 1), dtype=torch.float32, device=dev) for k in extra})
+    if coverage:
+        zones = len(env.target)
+        entries["coverage"] = Categorical(2, shape=(b, zones), dtype=torch.bool, device=dev)
+        entries[STRIP_WIDTH] = Unbounded(shape=(b, 1), dtype=torch.float32, device=dev)
     env.observation_spec = Composite(**entries, shape=(b,))
     env.action_spec = Bounded(
         low=low.to(dev).expand(b, -1).clone(),
@@ -45,13 +56,27 @@ def set_flatness_specs(
     env.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(b,))
 
 
+def zone_mean(values: torch.Tensor, coverage: torch.Tensor | None = None) -> torch.Tensor:
+    """The mean over the zones (the last dimension) of ``values``, over the covered ones
+    where ``coverage`` says which (0 where none is), ``[..., 1]``."""
+    if coverage is None:
+        return values.mean(-1, keepdim=True)
+    c = coverage.to(values.dtype)
+    return (values * c).sum(-1, keepdim=True) / c.sum(-1, keepdim=True).clamp_min(1.0)
+
+
 def flatness_output(
-    env: EnvBase, observation: torch.Tensor, truncated: torch.Tensor | None = None, **extra
+    env: EnvBase,
+    observation: torch.Tensor,
+    truncated: torch.Tensor | None = None,
+    coverage: torch.Tensor | None = None,
+    **extra,
 ) -> TensorDict:
     """A reset output (``truncated=None``) or a step output with the reward
     ``-mean_i |flatness_i - target_i|`` of the observation's first entries, one per zone
     (paper Eq. 9 at zero target; ``env.target``, ``mdp.target``), and those at ``flatness``;
-    never terminated."""
+    never terminated. ``coverage`` ``[B, zones]``: the zones the strip covers (a measuring
+    roll's), the only ones the reward averages over, given beside (``coverage``)."""
     dev, zones = env.device, len(env.target)
     false = torch.zeros(*env.batch_size, 1, dtype=torch.bool, device=dev)
     out = {
@@ -59,6 +84,8 @@ def flatness_output(
         "flatness": observation[..., :zones].to(dev),
         **{k: v.to(dev) for k, v in extra.items()},
     }
+    if coverage is not None:
+        out["coverage"] = coverage.to(dev)
     d = n_disturbances(env)
     if d:
         out["disturbance"] = observation[..., -d:].to(dev)
@@ -68,7 +95,7 @@ def flatness_output(
         truncated = truncated.reshape(*env.batch_size, 1).to(dev)
         err = observation[..., :zones] - env.target.to(observation)
         out.update(
-            reward=-err.abs().mean(-1, keepdim=True).to(dev),
+            reward=-zone_mean(err.abs(), coverage).to(dev),
             done=truncated.clone(),
             terminated=torch.zeros_like(truncated),
             truncated=truncated,

@@ -75,7 +75,8 @@ the measured force is the actual one.
 
 **Measurement.** The shapemeter sits downstream of the roll bite: the sensors see the
 profile ``measurement_delay_steps`` samples late, plus white sensor noise of std
-``sensor_noise_sd`` (I).
+``sensor_noise_sd`` (I); a measuring roll's zones where the coil's strip covers them
+(:mod:`flatness.plant.shapemeter`).
 
 All random draws come from the plant's own ``torch.Generator`` in an order that does not
 depend on the actions, so two controllers run from the same seed see the same coils and
@@ -101,6 +102,7 @@ from dataclasses import dataclass, field
 import torch
 
 from flatness.params import Params
+from flatness.plant.shapemeter import Shapemeter
 from flatness.plant.shifts import Shifts
 from flatness.plant.sprays import SprayZones
 from flatness.plant.trims import Trims
@@ -108,7 +110,6 @@ from flatness.plant.twin import (
     ACTUATOR_NAMES,
     check_twin,
     in_stand_order,
-    legendre_basis,
     shape_order,
     twin_actuators,
     twin_columns,
@@ -295,7 +296,6 @@ class MillPlant:
         self.dt = dt
         self.order = shape_order(stand)  # K shape components, 4 where there are 4 zones
         self.zones = stand.n_flatness
-        self.sensor_matrix = legendre_basis(t(stand.positions), self.order)  # [zones, K]
         self.a_ref = t(twin["reference"])
         self._eff = torch.stack([t(p.eff_force), t(p.eff_wr), t(p.eff_ir), t(p.eff_tilt)], -1)
         self._lag = 1.0 - torch.exp(-dt / t(p.actuator_time_constant_s))
@@ -333,6 +333,8 @@ class MillPlant:
         self.steps = z(b, 4)
         self.profile_buffer = z(self._buffer_len, b, self.order)  # [0] newest roll-bite profile
         self.measured = z(b, self.zones)
+        self.shapemeter = Shapemeter(self.stand, self.order, b, self.dtype)
+        self.read = self.shapemeter.read
         # the components beyond the quartic (order > 4): per-coil level and drift
         self.higher = z(b, self.order - 4)
         self.higher_drift = z(b, self.order - 4)
@@ -420,6 +422,7 @@ class MillPlant:
             self.higher[idx] = higher[idx]
             self.higher_drift[idx] = higher_drift[idx]
         self.width_mm[idx] = width[idx]
+        self.shapemeter.reset(idx, width[idx])
         self.hardness[idx] = hardness[idx]
         self.incoming[idx] = incoming[idx]
         self.drift[idx] = drift[idx]
@@ -439,8 +442,19 @@ class MillPlant:
         self.profile_buffer[:, idx] = c0
         self.sprays.reset(idx)
         noise = p.sensor_noise_sd * self._zone_noise(b)
-        self.measured[idx] = (c0 @ self.sensor_matrix.T) + noise[idx]
+        self.measured[idx] = self.shapemeter.report(self.read(c0, idx) + noise[idx], idx)
         return self.measured.clone()
+
+    @property
+    def sensor_matrix(self) -> torch.Tensor:
+        """What the zones read of the shape components: ``[zones, K]``, or per coil
+        ``[B, zones, K]`` on a measuring roll (:class:`Shapemeter`)."""
+        return self.shapemeter.matrix
+
+    @property
+    def covered(self) -> torch.Tensor:
+        """Which zones each coil's strip covers ``[B, zones]`` (all but a measuring roll's)."""
+        return self.shapemeter.covered
 
     # ---------------------------------------------------------------- physics
     def efficiency(self, position: torch.Tensor | None = None) -> torch.Tensor:
@@ -578,7 +592,6 @@ class MillPlant:
         c = self.roll_bite_profile()
         self.profile_buffer = torch.cat((c.unsqueeze(0), self.profile_buffer[:-1]), 0)
         delayed = self.profile_buffer[-1]
-        self.measured = delayed @ self.sensor_matrix.T + p.sensor_noise_sd * e_noise
-        if self.sprays.n:
-            self.measured = self.measured + sprayed
+        measured = self.read(delayed) + p.sensor_noise_sd * e_noise
+        self.measured = self.shapemeter.report(measured + sprayed if self.sprays.n else measured)
         return self.measured.clone()

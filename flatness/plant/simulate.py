@@ -26,7 +26,7 @@ from tensordict import TensorDict
 from flatness.controllers.pi import PIController, PIParams
 from flatness.plant.mill import MillParams, MillPlant
 from flatness.schema import ConfigError
-from flatness.stand import Stand, paper
+from flatness.stand import STRIP_WIDTH, Stand, paper
 
 
 def chunk_seeds(seed: int, chunk: int) -> tuple[int, int]:
@@ -103,7 +103,7 @@ def simulate_log(
             cols[name] = obs[..., stand.n_flatness + stand.n_actions + j].ravel()
         for j, name in enumerate(stand.actual_names):
             cols[name] = obs[..., stand.n_flatness + j].ravel()
-        cols["width_mm"] = np.repeat(plant.width_mm.numpy(), coil_length)
+        cols[STRIP_WIDTH] = np.repeat(plant.width_mm.numpy(), coil_length)
         frames.append(pd.DataFrame(cols))
     return pd.concat(frames, ignore_index=True)
 
@@ -136,6 +136,7 @@ def roll_coils(
         disturbance = plant.measured_disturbance
         observation = torch.cat((measured, plant.actual, disturbance), -1)
         entries = {"observation": observation, "is_init": is_init, "disturbance": disturbance}
+        entries[STRIP_WIDTH] = plant.width_mm.unsqueeze(-1)  # the PI's on a measuring roll
         td = TensorDict(entries, batch_size=[b])
         action = controller(td).get("action")
         observations.append(observation)

@@ -89,13 +89,42 @@ def check_twin(stand: Stand, key: str = "stand") -> Stand:
             f"{key}.zones: the simulator reads at least four zones (its four shape "
             f"components the actuators reach); stand {stand.name!r} has {stand.n_flatness}"
         )
-    s = legendre_basis(torch.tensor(stand.positions, dtype=torch.float64))
-    if torch.linalg.det(s.T @ s).clamp_min(0).sqrt().item() < 1e-3:  # |det s| when square
+    if stand.partial and spray_zones(stand):
         raise ConfigError(
-            f"{key}.zones: the positions {list(stand.positions)} cannot tell the four shape "
+            f"{key}.actuators.{stand.actuators[spray_zones(stand)[0]].name}: the simulator "
+            "has no spray zones beside a measuring roll's zones (position_mm) yet: give the "
+            "zones normalised positions, or leave the sprays out"
+        )
+    # a measuring roll's zones: those a strip of the nominal width covers
+    positions = [x for x in stand.positions if abs(x) <= 1.0]
+    s = legendre_basis(torch.tensor(positions, dtype=torch.float64))
+    if len(positions) < 4 or torch.linalg.det(s.T @ s).clamp_min(0).sqrt().item() < 1e-3:
+        raise ConfigError(
+            f"{key}.zones: the positions {positions} cannot tell the four shape "
             "components apart (move one off the others, or off a zero of the quartic)"
         )
     return stand
+
+
+def strip_sensors(stand: Stand, width_mm: torch.Tensor, order: int) -> tuple[torch.Tensor, ...]:
+    """Per coil of ``width_mm`` ``[B]``, what the shapemeter reads of the shape components,
+    ``[B, zones, order]``, and which zones the strip covers, ``[B, zones]`` (bool). A
+    measuring roll's zone reads the profile at its centre's place on the strip, ``x =
+    position_mm / (width / 2)``; an uncovered zone reads nothing (its row zero: the twin
+    reports no value there)."""
+    covered = stand.coverage(width_mm)
+    mm = torch.tensor([z.position_mm for z in stand.zones], dtype=width_mm.dtype)
+    x = (mm / (width_mm.unsqueeze(-1) / 2)).clamp(-1.0, 1.0)
+    return legendre_basis(x, order) * covered.unsqueeze(-1), covered
+
+
+def strip_error(stand: Stand, flatness, target, width_mm: torch.Tensor) -> torch.Tensor:
+    """The four shape components' error ``[B, 4]`` a setup model decomposes from a measuring
+    roll's zones ``flatness - target`` ``[B, zones]`` on strips of ``width_mm`` ``[B]``: the
+    least-squares fit over the zones each strip covers, at their places on it."""
+    s, covered = strip_sensors(stand, width_mm.reshape(-1).float(), 4)
+    err = torch.where(covered, flatness.float() - target, 0.0).nan_to_num()
+    return (torch.linalg.pinv(s) @ err.unsqueeze(-1)).squeeze(-1)
 
 
 def twin_actuators(stand: Stand) -> dict[str, list[float]]:

@@ -10,7 +10,8 @@ import numpy as np
 from flatness.data.historian import TIME
 from flatness.data.validate.formatting import _shown, format_time
 from flatness.data.validate.units import stress_hint, unit_factor
-from flatness.schema import signal_of_column
+from flatness.schema import ConfigError, signal_of_column
+from flatness.stand import STRIP_WIDTH
 
 
 class Bookkeeping:
@@ -72,10 +73,28 @@ class Bookkeeping:
                 v = cols[name][idx]
                 self.report.flatness_outside_range[name] += int(((v < tlo) | (v > thi)).sum())
 
+    def _check_covered(self) -> None:
+        """A measuring roll's zone that the strip of no row read covers: the description's
+        place of the zone, or the log's widths, is wrong."""
+        widths = self._range.get(STRIP_WIDTH)
+        for zone in self.stand.zones:
+            counts = self.report.off_strip.get(zone.name)
+            if counts is None or counts["covered"]:
+                continue
+            seen = f"{widths[0]:.6g}-{widths[1]:.6g} mm" if widths else "none finite"
+            raise ConfigError(
+                f"stand.zones.{zone.name}.position_mm: the zone ({zone.position_mm:g} mm, "
+                f"{zone.span_mm:g} mm wide) lies outside the strip of every row read (the "
+                f"log's {STRIP_WIDTH}: {seen}); correct its position_mm / span_mm, or the "
+                f"strip width's column (data.columns.{STRIP_WIDTH}) and unit "
+                f"(data.units.{STRIP_WIDTH})"
+            )
+
     def _summarise(self) -> None:
         """After the last chunk: per-file periods, hints that need every coil, the fix
         limits and the file-order warning."""
         r = self.report
+        self._check_covered()
         names = self.file_names
         by_file: dict[int, list[float]] = {}
         for fi, period, _ in self._coil_periods:

@@ -58,6 +58,9 @@ class ValidationReport:
     # the first file's columns: read (signal -> column), not read, and signals not used by
     # the MDP (:func:`flatness.data.ingest.resolve_columns`)
     columns: dict[str, Any] = field(default_factory=dict)
+    # a measuring roll's zones per zone: the rows read whose strip left it uncovered (no
+    # flatness there, masked) and of them those that held a value all the same (not read)
+    off_strip: dict[str, dict[str, int]] = field(default_factory=dict)
 
     @property
     def fatal(self) -> list[Finding]:
@@ -91,6 +94,7 @@ class ValidationReport:
             "warnings": self.warnings,
             "flatness_outside_range": self.flatness_outside_range,
             "columns": self.columns,
+            **({"off_strip": self.off_strip} if self.off_strip else {}),
         }
 
     def error_message(self, report_path: str | None = None) -> str:
@@ -163,9 +167,27 @@ def report_lines(report: Mapping[str, Any], cached: bool = False) -> list[str]:
             "(stand.zones.<zone>.low / high: on stand=paper the paper's Table 1, its data, not "
             "limits; its flatness_4 <= 0.5 I is that of a mill aiming at tight edges)"
         )
+    out.extend(off_strip_lines(report.get("off_strip") or {}, report["rows_read"]))
     out.extend(column_lines(report.get("columns") or {}))
     for w in report.get("warnings", []):
         out.append(f"  warning: {w}")
+    return out
+
+
+def off_strip_lines(off_strip: Mapping[str, Mapping[str, int]], rows: int) -> list[str]:
+    """The measuring roll's zones the strip left uncovered: how often, and the values given
+    there that were not read."""
+    off = {z: c for z, c in off_strip.items() if c["samples"]}
+    if not off:
+        return []
+    share = ", ".join(f"{z} {c['samples'] / max(rows, 1):.0%}" for z, c in off.items())
+    out = [f"  zones off the strip (no flatness there, masked; share of the rows): {share}"]
+    given = {z: c["values_not_read"] for z, c in off.items() if c["values_not_read"]}
+    if given:
+        out.append(
+            f"  values logged at zones off the strip, not read as flatness: {given} (the "
+            "shapemeter's output beyond the strip's edge; the strip width says which)"
+        )
     return out
 
 

@@ -10,6 +10,7 @@ from flatness.data.historian import TIME, DataError, RawChunk
 from flatness.data.validate.arrays import _take
 from flatness.data.validate.units import stress_hint, unit_hint
 from flatness.schema import signal_of_column
+from flatness.stand import STRIP_WIDTH
 
 SAMPLE = 10_000  # first values of each actuator kept to suggest a unit factor
 # [I] the largest mean across the width, in the median row of a chunk, of zones that report
@@ -24,6 +25,7 @@ class RowChecks:
     the state set by :class:`~flatness.data.validate.cleaner.Cleaner`."""
 
     def _row_level(self, raw: RawChunk) -> dict[str, np.ndarray]:
+        off = self._mask_off_strip(raw)
         cols: dict[str, np.ndarray] = {"_coil": raw.coil, "_file": raw.file, "_row": raw.row}
         cols.update(raw.numeric)
         if raw.time_raw is not None:
@@ -40,6 +42,7 @@ class RowChecks:
         drop = np.zeros(n, dtype=bool)
         # non-numeric text
         for name, bad in raw.bad_text.items():
+            bad = bad & ~off[name] if name in off else bad  # beyond the strip's edge: not read
             if bad.any():
                 text = raw.text.get(name)
                 self._flag("non_numeric", bad, cols, name, values=text, drops=True)
@@ -60,7 +63,7 @@ class RowChecks:
         self._count_fix("nan", "coil_id", fi, coil_missing & ~drop)
         drop |= coil_missing
         for name, v in raw.numeric.items():
-            bad = ~np.isfinite(v) & ~drop
+            bad = ~np.isfinite(v) & ~drop & (~off[name] if name in off else True)
             if bad.any():
                 self._flag("nan", bad, cols, name, drops=True)
                 self._count_fix("nan", name, fi, bad)
@@ -100,6 +103,30 @@ class RowChecks:
         self._prev_dropped = bool(drop[-1]) if n else self._prev_dropped
         cols["_hole"] = prev_dropped
         return _take(cols, ~drop)
+
+    def _mask_off_strip(self, raw: RawChunk) -> dict[str, np.ndarray]:
+        """A measuring roll's zones that a row's strip (its :data:`STRIP_WIDTH`) leaves
+        uncovered have no flatness: NaN there, a value the shapemeter gave all the same not
+        read (counted in the report); returns the uncovered rows per zone."""
+        width = raw.numeric.get(STRIP_WIDTH)
+        if not self.stand.partial or width is None:
+            return {}
+        covered = self.stand.coverage(width)
+        self._observe(STRIP_WIDTH, width)
+        off = {}
+        for k, zone in enumerate(self.stand.zones):
+            v = raw.numeric.get(zone.name)
+            if v is None:
+                continue
+            off[zone.name] = o = ~covered[:, k]
+            counts = self.report.off_strip.setdefault(
+                zone.name, {"samples": 0, "values_not_read": 0, "covered": 0}
+            )
+            counts["samples"] += int(o.sum())
+            counts["values_not_read"] += int((o & np.isfinite(v)).sum())
+            counts["covered"] += int((~o & np.isfinite(width)).sum())
+            raw.numeric[zone.name] = np.where(o, np.nan, v).astype(v.dtype)
+        return off
 
     def _check_mean_tension(self, raw: RawChunk, fi: int) -> None:
         """Zones that report tension stress give its deviation from the strip's mean: a
