@@ -186,6 +186,8 @@ class LearnedMPC(nn.Module):
     its measured disturbances last; the MPC moves the actuators only).
     """
 
+    __constants__ = ["coverage"]  # TorchScript: a measuring roll's cost, or none, at export
+
     def __init__(
         self,
         n_members: int,
@@ -200,6 +202,7 @@ class LearnedMPC(nn.Module):
         zones: int,
         actuators: int,
         disturbances: int = 0,
+        coverage: bool = False,
     ) -> None:
         super().__init__()
         if lags < 2:
@@ -222,8 +225,10 @@ class LearnedMPC(nn.Module):
             "zones": zones,
             "actuators": actuators,
             "disturbances": disturbances,
+            "coverage": bool(coverage),
         }
         self.zones, self.actuators = F, A = int(zones), int(actuators)
+        self.coverage = bool(coverage)  # a measuring roll's: the cost over the covered zones
         self.disturbances = D = int(disturbances)
         self.previous = previous_slice((F, A))
         self.lags, self.delay, self.ar_order = lags, delay, ar_order
@@ -242,6 +247,9 @@ class LearnedMPC(nn.Module):
         self.register_buffer("limit_low", torch.zeros(A))  # the setpoints it may choose
         self.register_buffer("limit_high", torch.ones(A))
         self.register_buffer("max_rate", torch.ones(A))
+        if coverage:  # per number of covered zones c (the c of least reach): H_c, its inverse
+            self.register_buffer("pattern_hessian", torch.eye(A).repeat(F + 1, 1, 1))
+            self.register_buffer("pattern_hessian_inv", torch.eye(A).repeat(F + 1, 1, 1))
 
     @classmethod
     def from_model(
@@ -254,11 +262,14 @@ class LearnedMPC(nn.Module):
         target: Sequence[float],
         window: int,
         limits: tuple[torch.Tensor, torch.Tensor] | None = None,
+        reach: Sequence[float] | None = None,
     ) -> LearnedMPC:
         """The MPC of a fitted :class:`~flatness.models.offset_free.OffsetFreeEnsemble`'s
         elites, for setpoints within ``low``..``high`` (``limits``: a narrower range, e.g.
         the logged one, clipped to the bounds) moving at most ``max_rate`` per sample
-        towards ``target``, reading the last ``window`` frames."""
+        towards ``target``, reading the last ``window`` frames. ``reach``: a measuring
+        roll's zones' reach (:attr:`flatness.stand.Zone.reach_mm`): its cost is then over the
+        zones the strip covers, which a strip covers from the least reach on."""
         p = model.params
         elites = model.elites
         B, phi = model.B[elites].double(), model.phi[elites].double()
@@ -266,7 +277,7 @@ class LearnedMPC(nn.Module):
             B, phi = B.mean(0, keepdim=True), phi.mean(0, keepdim=True)
         mpc = cls(
             len(B), p.lags, p.delay, p.ar_order, model.frame, window, model.actual,
-            params.horizon, params.sweeps, *model.sizes,
+            params.horizon, params.sweeps, *model.sizes, reach is not None,
         )  # fmt: skip
         F, A = model.zones, model.actuators
         c = step_weights(model.gain, model.actual, params.horizon)
@@ -283,12 +294,27 @@ class LearnedMPC(nn.Module):
             ("max_rate", max_rate),
         ):  # fmt: skip
             getattr(mpc, name).copy_(torch.as_tensor(value, dtype=torch.float32))
+        if reach is not None:
+            mpc._pattern_hessians(forced, params.move_penalty, reach)
         lo, hi = (low, high) if limits is None else limits
         lo = torch.maximum(torch.as_tensor(lo, dtype=torch.float32), mpc.low)
         hi = torch.minimum(torch.as_tensor(hi, dtype=torch.float32), mpc.high)
         mpc.limit_low.copy_(torch.minimum(lo, hi))
         mpc.limit_high.copy_(hi)
         return mpc.eval()
+
+    def _pattern_hessians(self, forced: torch.Tensor, penalty: float, reach) -> None:
+        """The QP's Hessian and its inverse where the strip covers the ``c`` zones of least
+        ``reach``, for ``c = 0 .. zones`` (a strip covers a measuring roll's zones from the
+        centre line out); the cost per covered zone as the full cost's per zone."""
+        per_zone = torch.einsum("khaf,khbf->fab", forced, forced)  # [F, A, A]
+        order = torch.argsort(torch.as_tensor(list(reach), dtype=torch.float64), stable=True)
+        eye = torch.eye(self.actuators, dtype=torch.float64)
+        for c in range(self.zones + 1):
+            scale = 1.0 / (forced.shape[0] * self.horizon * max(c, 1))
+            h = scale * per_zone[order[:c]].sum(0) + penalty * eye
+            self.pattern_hessian[c] = h.float()
+            self.pattern_hessian_inv[c] = torch.linalg.inv(h).float()
 
     # ------------------------------------------------------------------ prediction
     def predicted_error(
@@ -328,30 +354,53 @@ class LearnedMPC(nn.Module):
         error = y[:, -1].unsqueeze(0).unsqueeze(2) + free + forecast - self.target
         return error, frames[:, -1, self.previous], u[:, -1, : self.actuators]
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, observation: torch.Tensor, coverage: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Setpoints in ``[-1, 1]`` for ``observation``; on a measuring roll's stand
+        (``config["coverage"]``) ``coverage`` ``[B, zones]`` says which zones the strip
+        covers, the only ones the cost weighs."""
         error, previous, u_now = self.predicted_error(observation)
         offset = previous - u_now
         span = self.high - self.low
         # the residual at δ = 0 includes the pending offset s(t-1) - u(t) through G
         error = error + torch.einsum("ba,khaf->kbhf", offset / span, self.forced)
-        scale = 1.0 / (error.shape[0] * self.horizon * self.zones)
-        grad = scale * torch.einsum("kbhf,khaf->ba", error, self.forced)
+        if self.coverage and coverage is not None:
+            w = coverage.to(error.dtype)
+            count = w.sum(-1)
+            scale = 1.0 / (error.shape[0] * self.horizon * count.clamp_min(1.0))
+            grad = scale.unsqueeze(-1) * torch.einsum("kbhf,khaf,bf->ba", error, self.forced, w)
+            c = count.long()
+            hessian, hessian_inv = self.pattern_hessian[c], self.pattern_hessian_inv[c]
+        else:
+            scale = 1.0 / (error.shape[0] * self.horizon * self.zones)
+            grad = scale * torch.einsum("kbhf,khaf->ba", error, self.forced)
+            hessian, hessian_inv = self.hessian, self.hessian_inv
         rate = self.max_rate / span
         # the limits' interval clamped into the rate limit's: a setpoint in force outside
         # the limits moves back in at the rate limit
         lo = torch.minimum(torch.maximum((self.limit_low - previous) / span, -rate), rate)
         hi = torch.minimum(torch.maximum((self.limit_high - previous) / span, -rate), rate)
-        x = -grad @ self.hessian_inv  # symmetric
+        batched = hessian.dim() == 3
+        x = _times(grad, hessian_inv, batched).neg()  # symmetric
         x = torch.minimum(torch.maximum(x, lo), hi)
         for _ in range(self.sweeps):
             for j in range(self.actuators):
-                g = x @ self.hessian[j] + grad[:, j]
-                xj = x[:, j] - g / self.hessian[j, j]
+                g = _times(x, hessian[..., j, :], batched) + grad[:, j]
+                xj = x[:, j] - g / hessian[..., j, j]
                 xj = torch.minimum(torch.maximum(xj, lo[:, j]), hi[:, j])
                 x = torch.cat((x[:, :j], xj.unsqueeze(1), x[:, j + 1 :]), 1)
         setpoint = previous + x * span
         setpoint = torch.minimum(torch.maximum(setpoint, self.low), self.high)
         return 2.0 * (setpoint - self.low) / span - 1.0
+
+
+def _times(x: torch.Tensor, m: torch.Tensor, batched: bool) -> torch.Tensor:
+    """``x @ m`` ``[B, A]`` for one ``m`` (``[A, A]``, or a row ``[A]``), or with one per row
+    of ``x`` (``batched``: ``[B, A, A]`` or ``[B, A]``, a measuring roll's Hessian per row)."""
+    if not batched:
+        return x @ m
+    return (x.unsqueeze(1) @ m).squeeze(1) if m.dim() == 3 else (x * m).sum(-1)
 
 
 def make_mpc_actor(obs_stats: dict[str, Any] | None, action_dim: int, **config: Any) -> nn.Module:
@@ -361,7 +410,14 @@ def make_mpc_actor(obs_stats: dict[str, Any] | None, action_dim: int, **config: 
         raise ValueError(
             f"the MPC writes {config['actuators']} setpoints, got action_dim={action_dim}"
         )
-    return TensorDictModule(LearnedMPC(**config), in_keys=["observation"], out_keys=["action"])
+    net = LearnedMPC(**config)
+    return TensorDictModule(net, in_keys=mpc_in_keys(net), out_keys=["action"])
+
+
+def mpc_in_keys(net: LearnedMPC) -> list[str]:
+    """What the MPC reads: the observation, and on a measuring roll's stand which zones the
+    strip covers (``coverage``, the env's and the dataset's)."""
+    return ["observation", "coverage"] if net.coverage else ["observation"]
 
 
 @dataclass
@@ -376,7 +432,7 @@ class DesignedMPC:
     seconds: float
 
     def actor(self) -> TensorDictModule:
-        return TensorDictModule(self.net, in_keys=["observation"], out_keys=["action"]).eval()
+        return TensorDictModule(self.net, in_keys=mpc_in_keys(self.net), out_keys=["action"]).eval()
 
     def policy(self, max_rate: list[float] | None = None):
         """The MPC in physical units behind the same guard as a trained actor."""
@@ -414,7 +470,8 @@ def design_mpc(
     target = meta["mdp"]["target"]
     window = int(meta["mdp"]["history"])
     logged = logged_range(td, meta) if params.bounds == "logged" else None
-    net = LearnedMPC.from_model(fitted, params, low, high, rate, target, window, logged)
+    reach = [z.reach_mm for z in stand.zones] if stand.partial else None
+    net = LearnedMPC.from_model(fitted, params, low, high, rate, target, window, logged, reach)
     seconds = time.perf_counter() - t0
     if progress:
         print(

@@ -84,9 +84,10 @@ class OneStepMPC(TensorDictModuleBase):
         s = plant.sensor_matrix
         a = plant.position
         m = s @ plant.efficiency(a)  # [B, sensors, the twin's actuators]
-        r = plant.expected_disturbance_next() @ s.T - self.target  # [B, sensors]
+        r = plant.read(plant.expected_disturbance_next()) - self.target  # [B, sensors]
+        r = r * plant.covered  # a zone off the strip (a measuring roll's) counts for nothing
         if plant.shifts.n:  # a roll shifting, held: what it makes stays
-            r = r + plant.shifts.profile(plant.params.width_factor(plant.width_mm)) @ s.T
+            r = r + plant.read(plant.shifts.profile(plant.params.width_factor(plant.width_mm)))
         if len(self.others):  # what the stand does not move, held where it is
             held = (a - plant.a_ref)[:, self.others].unsqueeze(-1)
             r = r + (m[:, :, self.others] @ held).squeeze(-1)

@@ -48,7 +48,7 @@ from flatness.data.mdp import (
 )
 from flatness.data.validate import CleanBatch, Cleaner, ValidationParams, ValidationReport
 from flatness.schema import ConfigError
-from flatness.stand import Stand, paper
+from flatness.stand import STRIP_WIDTH, Stand, paper
 
 
 def _sort_key(coil: Any) -> tuple[str, Any]:
@@ -113,6 +113,7 @@ class TransitionWriter:
         if zones:  # a measuring roll's: which zones each row's strip covers
             layout["coverage"] = flag.expand(n, zones)
             layout["next", "coverage"] = flag.expand(n, zones)
+            layout[STRIP_WIDTH] = f32.expand(n, 1)
         mapped = layout.memmap_like(prefix)
         self.files = {}
         self.row_bytes = {}
@@ -450,6 +451,7 @@ def _write_batch(
     action kind, the reward's target, whether observations are history frames and whether
     the strip may leave zones uncovered (a measuring roll's)."""
     action, target, frames, partial = mdp_kind
+    width = batch.values[STRIP_WIDTH] if partial else None
     obs_names, action_names = names
     codes = pd.Index(layout.coil_ids).get_indexer(batch.coil).astype(np.int64)
     arrays = transition_arrays(
@@ -461,7 +463,7 @@ def _write_batch(
         action,
         target,
         frames,
-        partial,
+        width,
     )
     c = arrays[("coil_id",)]
     if not len(c):

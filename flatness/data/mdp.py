@@ -36,7 +36,7 @@ import torch
 from tensordict import TensorDict
 
 from flatness.schema import ConfigError, signal_of_column
-from flatness.stand import Stand, paper
+from flatness.stand import STRIP_WIDTH, Stand, paper
 
 MDPS = ("paper", "markov", "history")
 PREVIOUS_PREFIX = "previous_"  # a history frame's setpoints in force: previous_<actuator>
@@ -306,18 +306,19 @@ def transition_arrays(
     action: str,
     target: Sequence[float],
     previous: bool = False,
-    partial: bool = False,
+    width: np.ndarray | None = None,
 ) -> dict[tuple[str, ...], np.ndarray]:
     """:func:`transitions` as numpy arrays keyed like the TensorDict (tuples of names).
     ``previous``: the observation is a history frame, the previous row's setpoints after
     the flatness values, one per zone of ``target`` (``obs``: flatness, then the actual
-    positions if any). ``partial``: a measuring roll's stand, whose zones without a value
-    (NaN after validation) are those the strip does not cover: they hold the target in the
-    observation, ``coverage`` (and ``("next", "coverage")``) says which zones are covered,
-    and the reward averages over those only."""
+    positions if any). ``width``: a measuring roll's stand's strip width per row [mm],
+    whose zones without a value (NaN after validation) are those the strip does not cover:
+    they hold the target in the observation, ``coverage`` (and ``("next", "coverage")``)
+    says which zones are covered, the reward averages over those only, and the width is
+    kept beside (:data:`flatness.stand.STRIP_WIDTH`: the factory PI's decomposition)."""
     zones = len(target)
     covered = None
-    if partial:
+    if width is not None:
         covered = np.isfinite(obs[:, :zones])
         obs = obs.copy()
         obs[:, :zones] = np.where(covered, obs[:, :zones], np.asarray(target, obs.dtype))
@@ -353,6 +354,7 @@ def transition_arrays(
     if covered is not None:
         out[("coverage",)] = np.ascontiguousarray(covered[i])
         out[("next", "coverage")] = np.ascontiguousarray(next_covered)
+        out[(STRIP_WIDTH,)] = np.ascontiguousarray(width[i, None], np.float32)
     return out
 
 

@@ -59,10 +59,15 @@ from flatness.data.mdp import (
     piece_offsets,
 )
 from flatness.envs.pnn_env import check_model_env_args, draw_from_pool
-from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
+from flatness.envs.specs import (
+    PoolCoverage,
+    flatness_output,
+    set_flatness_specs,
+    target_tensor,
+)
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
-from flatness.stand import Stand
+from flatness.stand import STRIP_WIDTH, Stand
 
 
 def context_windows(part: TensorDictBase, rows: torch.Tensor, length: int) -> torch.Tensor:
@@ -97,6 +102,7 @@ class OffsetFreeEnv(EnvBase):
         increments: bool = False,
         replay: tuple[torch.Tensor, torch.Tensor] | None = None,
         disturbances: int | None = None,
+        coverage: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> None:
         check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
@@ -121,6 +127,7 @@ class OffsetFreeEnv(EnvBase):
                 "of measured disturbances"
             )
         self.target = target_tensor(target, F).to(device)
+        self.strip = PoolCoverage(self, coverage, len(pool))  # a measuring roll's
         self._cursor = 0
         low, high = (torch.as_tensor(x, dtype=torch.float32).to(device) for x in action_bounds)
         self.low, self.high = low, high
@@ -138,7 +145,8 @@ class OffsetFreeEnv(EnvBase):
         self.step_count = torch.zeros(b, dtype=torch.long, device=device)
         self.drawn = torch.zeros(b, dtype=torch.long, device=device)
         self._rows = torch.arange(b, device=device)
-        set_flatness_specs(self, model.frame, low, high, "model_disagreement")
+        covered = coverage is not None
+        set_flatness_specs(self, model.frame, low, high, "model_disagreement", coverage=covered)
         self.replay = None
         if replay is not None:
             self._set_replay(*replay)
@@ -209,6 +217,7 @@ class OffsetFreeEnv(EnvBase):
     # ------------------------------------------------------------------ EnvBase
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         rows, idx = draw_from_pool(self, tensordict)
+        self.strip.reset(rows, idx)
         member = torch.randint(
             self.n_elites, self.batch_size, generator=self.generator, device=self.device
         )
@@ -221,7 +230,9 @@ class OffsetFreeEnv(EnvBase):
             self.replay_row = torch.where(rows, self.replay[1][idx], self.replay_row)
         self.step_count = torch.where(rows, 0, self.step_count)
         zero = torch.zeros(*self.batch_size, 1, device=self.device)
-        return flatness_output(self, self.frame.clone(), model_disagreement=zero)
+        return flatness_output(
+            self, self.frame.clone(), model_disagreement=zero, **self.strip.output()
+        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
@@ -245,7 +256,7 @@ class OffsetFreeEnv(EnvBase):
             response = self._response(du)
             mean = self._replayed(response, frame[:, : self.zones], logged)
         centre = mean.mean(0)
-        disagreement = (mean - centre).square().mean(0).sqrt().mean(-1, keepdim=True)
+        disagreement = self.strip.mean((mean - centre).square().mean(0).sqrt())
         if self.mode == "mean":
             y = centre
         elif self.replay is not None:  # the log's disturbance: nothing drawn
@@ -254,6 +265,7 @@ class OffsetFreeEnv(EnvBase):
             k = self.member
             noise = torch.randn(centre.shape, generator=self.generator, device=self.device)
             y = mean[k, self._rows] + torch.einsum("bgf,bf->bg", m.noise_chol[k], noise)
+        y = self.strip.fill(y)  # a zone off the strip holds the target, as logged
         self._advance(None, du_new, y, response)
         parts = [y, action] + ([position] if position is not None else []) + [dist]
         self.frame = torch.cat(parts, -1)
@@ -263,6 +275,7 @@ class OffsetFreeEnv(EnvBase):
             self.frame.clone(),
             self.step_count >= self.horizon,
             model_disagreement=disagreement,
+            **self.strip.output(),
         )
 
     def _logged_next(self) -> torch.Tensor:
@@ -314,6 +327,10 @@ def open_loop(
     behind it (:func:`context_windows`). ``([n, frame], [n, frame])``."""
     n = len(starts)
     pool = context_windows(part, starts, model.context)
+    strip = {}
+    if "coverage" in part.keys():  # a measuring roll's: the zones off the strip as logged
+        covered, width = part["coverage"][starts], part[STRIP_WIDTH][starts].reshape(-1)
+        strip["coverage"] = tuple(x.repeat_interleave(particles, 0) for x in (covered, width))
     env = OffsetFreeEnv(
         model,
         pool.repeat_interleave(particles, 0),
@@ -322,6 +339,8 @@ def open_loop(
         horizon=k,
         draw="in_order",
         seed=seed,
+        target=meta["mdp"]["target"] if strip else None,
+        **strip,
     )
     td = env.reset()
     obs, act = part["observation"].float(), part["action"].float()

@@ -46,7 +46,7 @@ from torchrl.envs import EnvBase
 from flatness.data.dataset import SPLITS
 from flatness.data.mdp import absolute_setpoints, piece_offsets, previous_slice
 from flatness.data.replay import split_view
-from flatness.envs.specs import flatness_output, set_flatness_specs, target_tensor
+from flatness.envs.specs import PoolCoverage, flatness_output, set_flatness_specs, target_tensor
 from flatness.models.pnn import PNNEnsemble
 from flatness.schema import ConfigError
 
@@ -74,7 +74,13 @@ def initial_states(
     obs = part["observation"].float().clone()
     if start == "any":
         return obs
-    return obs[piece_offsets(part["coil_id"], part["step"]) == 0]
+    return obs[initial_rows(part)]
+
+
+def initial_rows(part: TensorDictBase) -> torch.Tensor:
+    """The rows of a split's view that start a coil or a piece of one (where
+    :func:`initial_states` starts episodes with ``start="coil"``)."""
+    return (piece_offsets(part["coil_id"], part["step"]) == 0).nonzero().squeeze(-1)
 
 
 def steady_windows(
@@ -197,6 +203,7 @@ class PNNEnv(EnvBase):
         increments: bool = False,
         zones: int | None = None,
         disturbances: int = 0,
+        coverage: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> None:
         check_model_env_args(batch_size, horizon, mode, draw)
         pool = torch.as_tensor(initial_states, dtype=torch.float32)
@@ -221,6 +228,7 @@ class PNNEnv(EnvBase):
             zones = len(list(target)) if target is not None else model.obs_dim
         self.zones = int(zones)
         self.target = target_tensor(target, self.zones).to(device)
+        self.strip = PoolCoverage(self, coverage, len(pool))  # a measuring roll's
         # a history frame's setpoints in force follow its flatness
         self.previous = previous_slice((self.zones, len(low)))
         self._cursor = 0  # next pool entry for draw="in_order"
@@ -232,17 +240,21 @@ class PNNEnv(EnvBase):
         self.drawn = torch.zeros(b, dtype=torch.long, device=device)  # pool rows at reset
         self.clip_count = torch.zeros(b, dtype=torch.long, device=device)  # since each reset
         self._rows = torch.arange(b, device=device)
-        set_flatness_specs(self, d, low, high, "model_disagreement")
+        covered = coverage is not None
+        set_flatness_specs(self, d, low, high, "model_disagreement", coverage=covered)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         rows, idx = draw_from_pool(self, tensordict)
+        self.strip.reset(rows, idx)
         start = self.pool[idx]
         self.drawn = torch.where(rows, idx, self.drawn)
         self.obs = torch.where(rows.unsqueeze(-1), start, self.obs)
         self.step_count = torch.where(rows, 0, self.step_count)
         self.clip_count = torch.where(rows, 0, self.clip_count)
         zero = torch.zeros(*self.batch_size, 1, device=self.device)
-        return flatness_output(self, self.obs.clone(), model_disagreement=zero)
+        return flatness_output(
+            self, self.obs.clone(), model_disagreement=zero, **self.strip.output()
+        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = torch.maximum(torch.minimum(tensordict.get("action"), self.high), self.low)
@@ -254,7 +266,7 @@ class PNNEnv(EnvBase):
         mean = obs + model.delta_mean + model.delta_std * delta  # each elite's next-obs mean
         ensemble_mean = mean.mean(0)
         flat = (mean - ensemble_mean)[..., : self.zones]
-        disagreement = flat.square().mean(0).sqrt().mean(-1, keepdim=True)
+        disagreement = self.strip.mean(flat.square().mean(0).sqrt())
         if self.mode == "mean":
             nxt = ensemble_mean
         else:  # TS1: one elite per row, its Gaussian sampled (variance only where needed)
@@ -265,14 +277,17 @@ class PNNEnv(EnvBase):
             noise = torch.randn(obs.shape, generator=self.generator, device=self.device)
             nxt = mean[k, self._rows] + model.delta_std * (0.5 * logvar).exp() * noise
         nxt, clipped = self.model.clip(nxt)
+        if self.strip.pool is not None:  # the zones off the strip: the target, as logged
+            nxt = torch.cat((self.strip.fill(nxt[..., : self.zones]), nxt[..., self.zones :]), -1)
         if self.history is not None:  # the setpoints in force: the action as taken
             start, stop = self.previous.start, self.previous.stop
             nxt = torch.cat((nxt[..., :start], action, nxt[..., stop:]), -1)
         self.clip_count += clipped
         self.obs = nxt
         self.step_count += 1
+        done = self.step_count >= self.horizon
         return flatness_output(
-            self, nxt.clone(), self.step_count >= self.horizon, model_disagreement=disagreement
+            self, nxt.clone(), done, model_disagreement=disagreement, **self.strip.output()
         )
 
     def _set_seed(self, seed: int | None) -> None:

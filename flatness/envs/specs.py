@@ -10,6 +10,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from flatness.schema import ConfigError
 from flatness.stand import STRIP_WIDTH, Stand, paper
 
 
@@ -122,3 +123,51 @@ def target_tensor(target, stand: Stand | int | None = None) -> torch.Tensor:
     if t.shape != (zones,) or not torch.isfinite(t).all():
         raise ValueError(f"target must be {zones} finite values [I], got {target!r}")
     return t
+
+
+class PoolCoverage:
+    """What a learned model's env (PNNEnv, OffsetFreeEnv) knows of the strip on a measuring
+    roll's stand: per entry of its pool of starts which zones the strip covers and its width
+    (``coverage``: ``([N, zones] bool, [N] mm)``, the dataset's at those rows), and per
+    episode the drawn start's, held for the episode (a coil's strip). A zone off the strip
+    holds the target in the emitted observation, as in the dataset, and the reward and the
+    disturbance average over the covered ones only; without ``coverage`` (every other
+    stand) it does nothing."""
+
+    def __init__(self, env: EnvBase, coverage, pool_size: int) -> None:
+        self.pool = None
+        if coverage is None:
+            return
+        covered, width = (torch.as_tensor(x).to(env.device) for x in coverage)
+        if covered.shape != (pool_size, len(env.target)) or width.shape != (pool_size,):
+            raise ConfigError(
+                f"coverage must be ([{pool_size}, {len(env.target)}] bool, [{pool_size}] mm) "
+                f"for a pool of {pool_size} starts, got {tuple(covered.shape)}, "
+                f"{tuple(width.shape)}"
+            )
+        self.pool = (covered.bool(), width.float())
+        self.target = env.target
+        self.covered = torch.ones(*env.batch_size, len(env.target), dtype=torch.bool)
+        self.width = torch.zeros(*env.batch_size, 1)
+
+    def reset(self, rows: torch.Tensor, idx: torch.Tensor) -> None:
+        """Episodes of ``rows`` start from the pool's entries ``idx``."""
+        if self.pool is not None:
+            self.covered = torch.where(rows[:, None], self.pool[0][idx], self.covered)
+            self.width = torch.where(rows[:, None], self.pool[1][idx, None], self.width)
+
+    def fill(self, flatness: torch.Tensor) -> torch.Tensor:
+        """``flatness`` ``[..., B, zones]`` with the target at the zones off the strip."""
+        if self.pool is None:
+            return flatness
+        return torch.where(self.covered, flatness, self.target.to(flatness))
+
+    def mean(self, values: torch.Tensor) -> torch.Tensor:
+        """The mean over the zones of ``values`` ``[B, zones]``, over the covered ones."""
+        return zone_mean(values, None if self.pool is None else self.covered)
+
+    def output(self) -> dict[str, torch.Tensor]:
+        """What a step or reset output carries beside (``flatness_output``'s arguments)."""
+        if self.pool is None:
+            return {}
+        return {"coverage": self.covered.clone(), STRIP_WIDTH: self.width.clone()}

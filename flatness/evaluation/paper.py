@@ -16,7 +16,12 @@ from flatness.evaluation.rollout import (
     flatness_stats,
     next_flatness,
 )
-from flatness.evaluation.statistics import N_BOOT, paired_bootstrap, percent_change
+from flatness.evaluation.statistics import (
+    N_BOOT,
+    finite_mean,
+    paired_bootstrap,
+    percent_change,
+)
 from flatness.evaluation.testbed import Testbed
 from flatness.stand import Stand
 
@@ -61,8 +66,8 @@ def compare_with_pi(
     for phase, sl in (("head", slice(0, head)), ("rest", slice(head, steps))):
         if sl.start == sl.stop:
             continue
-        mp = err["policy"][:, sl].abs().mean((0, 1)).tolist()
-        mq = err["pi"][:, sl].abs().mean((0, 1)).tolist()
+        mp = finite_mean(err["policy"][:, sl].abs(), (0, 1)).tolist()
+        mq = finite_mean(err["pi"][:, sl].abs(), (0, 1)).tolist()
         phases[phase] = {
             "steps": [sl.start, sl.stop],
             "policy_mean_abs": mp,

@@ -32,6 +32,7 @@ from flatness.controllers.handover import Handover, HoldSetpoints
 from flatness.controllers.integral import pi_loop_law
 from flatness.controllers.pi import PIParams, quiet_pi_params, retuned_pi_params
 from flatness.evaluation.rollout import closed_loop, env_target, factory_pi, next_flatness
+from flatness.evaluation.statistics import finite_mean
 from flatness.evaluation.yardsticks import INTEGRAL_GAINS, integral
 from flatness.schema import ConfigError
 from flatness.stand import Stand, paper
@@ -145,7 +146,10 @@ def steady_scores(
         rollout = closed_loop(env, Handover(warm, ctrl, start, given), start + horizon)
         window = rollout[:, start:]
         err = (next_flatness(window) - env_target(env)).abs()
-        entry = {"mean_abs": float(err.mean()), "mean_abs_per_state": err.mean((0, 1)).tolist()}
+        entry = {
+            "mean_abs": float(finite_mean(err)),
+            "mean_abs_per_state": finite_mean(err, (0, 1)).tolist(),
+        }
         if ("next", "model_disagreement") in window.keys(True):
             entry["disagreement"] = float(window["next", "model_disagreement"].mean())
         if ood is not None:

@@ -57,8 +57,12 @@ def history_transform(history: int | None) -> Compose:
 
 def next_flatness(rollout: TensorDictBase) -> torch.Tensor:
     """The measured flatness after each step, ``("next", "flatness")`` (every flatness env
-    gives it)."""
-    return rollout["next", "flatness"]
+    gives it); NaN at a zone the strip does not cover (``("next", "coverage")``, a measuring
+    roll's), so that no statistic reads it as flatness."""
+    flat = rollout["next", "flatness"]
+    if ("next", "coverage") not in rollout.keys(True):
+        return flat
+    return torch.where(rollout["next", "coverage"], flat, torch.nan)
 
 
 def flatness_stats(rollout: TensorDictBase, target: torch.Tensor | None = None) -> dict[str, Any]:
@@ -73,12 +77,24 @@ def flatness_stats(rollout: TensorDictBase, target: torch.Tensor | None = None) 
 
 def error_stats(err: torch.Tensor) -> dict[str, Any]:
     """Mean and std per state of |flatness - target| samples ``err`` (``[..., zones]``, over
-    every row and step), and the mean over all of them."""
+    every row and step), and the mean over all of them; a sample that is NaN (a zone off
+    the strip) is not one (a state without any: NaN)."""
     flat = err.reshape(-1, err.shape[-1])
+    ok = torch.isfinite(flat)
+    if ok.all():
+        return {
+            "mean_abs": flat.mean(0).tolist(),
+            "std_abs": flat.std(0).tolist(),
+            "mean_abs_all": float(flat.mean()),
+        }
+    n = ok.sum(0).to(flat.dtype)
+    x = torch.where(ok, flat, 0.0)
+    mean = x.sum(0) / n
+    var = torch.where(ok, flat - mean, 0.0).square().sum(0) / (n - 1)
     return {
-        "mean_abs": flat.mean(0).tolist(),
-        "std_abs": flat.std(0).tolist(),
-        "mean_abs_all": float(flat.mean()),
+        "mean_abs": mean.tolist(),
+        "std_abs": var.sqrt().tolist(),
+        "mean_abs_all": float(x.sum() / ok.sum()),
     }
 
 

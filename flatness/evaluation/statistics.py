@@ -21,14 +21,31 @@ def percent_change(value: list[float], reference: list[float]) -> list[float]:
     ]
 
 
+def finite_mean(x: torch.Tensor, dim: int | tuple[int, ...] | None = None) -> torch.Tensor:
+    """``x.mean(dim)`` over its finite entries (NaN: a zone a strip leaves uncovered)."""
+    if torch.isfinite(x).all():
+        return x.mean() if dim is None else x.mean(dim)
+    return x.nanmean() if dim is None else x.nanmean(dim)
+
+
 def group_change(
-    groups: dict[str, tuple[int, ...]], value: list[float], reference: list[float]
+    groups: dict[str, tuple[int, ...]],
+    value: list[float],
+    reference: list[float],
+    counts: list[float] | None = None,
 ) -> dict[str, float]:
     """Per group of states (``{name: indices}``, e.g. a stand's zone groups), the % change
-    of the group's mean of ``value`` against the same mean of ``reference`` (the states of a
-    steady window hold the same number of samples each: the group's mean |flatness - target|)."""
+    of the group's mean of ``value`` against the same mean of ``reference``: the group's
+    mean |flatness - target| over its samples, each state weighed by its ``counts``
+    (default: the same number each, as in a steady window; a zone a strip leaves uncovered
+    has fewer, none: left out)."""
+    w = [1.0] * len(value) if counts is None else [float(c) for c in counts]
+
+    def total(x: list[float], idx: tuple[int, ...]) -> float:
+        return sum(x[i] * w[i] for i in idx if w[i])
+
     return {
-        name: percent_change([sum(value[i] for i in idx)], [sum(reference[i] for i in idx)])[0]
+        name: percent_change([total(value, idx)], [total(reference, idx)])[0]
         for name, idx in groups.items()
     }
 
@@ -51,7 +68,8 @@ def paired_bootstrap(
     for both (the pairing), and the percentile interval at ``level`` is returned per state.
     ``groups`` (``[episodes]``, e.g. the coil each episode starts on): whole groups are
     resampled instead, all the episodes of a drawn group together, so that episodes of one
-    coil, which are not independent, count as the one piece of evidence they are.
+    coil, which are not independent, count as the one piece of evidence they are. A NaN
+    sample (a zone a strip leaves uncovered: the same for both, same coils) is none.
     """
     g = torch.Generator().manual_seed(seed)
     b, t = policy_abs.shape[:2]
@@ -67,11 +85,14 @@ def paired_bootstrap(
     )
     weight = counts @ member  # [n_boot, episodes]: how often each episode is in a resample
     n = weight.sum(1, keepdim=True) * t  # samples in a resample, per state
+    ok = torch.isfinite(policy_abs) & torch.isfinite(pi_abs)  # NaN: a zone off the strip
+    if not ok.all():  # the samples of a state in a resample: those that are
+        n = weight @ ok.double().sum(1)
 
     def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # a resample's mean and (unbiased) STD from its episodes' sums and sums of squares,
         # in float64: [n_boot, S] without forming the [n_boot, b*T, S] resamples
-        x = x.double()
+        x = x.double() if ok.all() else torch.where(ok, x.double(), 0.0)
         s1, s2 = weight @ x.sum(1), weight @ x.square().sum(1)
         var = ((s2 - s1.square() / n) / (n - 1).clamp_min(1)).clamp_min(0)
         return s1 / n, var.sqrt()

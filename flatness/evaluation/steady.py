@@ -104,7 +104,10 @@ def steady_comparison(
         **_against(stats, err, "pi", n_boot, env_seed, groups),
         # the change of mean |flatness - target| per zone group across the width
         "zone_groups": group_change(
-            (stand or paper()).zone_groups(), stats["policy"]["mean_abs"], stats["pi"]["mean_abs"]
+            (stand or paper()).zone_groups(),
+            stats["policy"]["mean_abs"],
+            stats["pi"]["mean_abs"],
+            zone_counts(err["pi"]),
         ),
         "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
     }
@@ -121,6 +124,13 @@ def steady_comparison(
     # where the window starts, the same for every controller (at the handover)
     traces["initial_observation"] = windows["policy"]["observation"][:, 0].clone()
     return result, traces
+
+
+def zone_counts(err: torch.Tensor) -> list[int] | None:
+    """The samples per zone of ``err`` ``[episodes, steps, zones]`` where a strip left some
+    uncovered (NaN); None where every zone has every sample."""
+    ok = torch.isfinite(err)
+    return None if ok.all() else ok.sum((0, 1)).tolist()
 
 
 def _windows(

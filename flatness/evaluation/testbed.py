@@ -17,12 +17,13 @@ from flatness.data.mdp import absolute_setpoints
 from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
+from flatness.envs.pnn_env import initial_rows
 from flatness.evaluation.ood import logged_disagreement, ood_reference, ood_share
 from flatness.evaluation.protocols import EvalParams
 from flatness.evaluation.rollout import env_target, error_stats
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
-from flatness.stand import Stand
+from flatness.stand import STRIP_WIDTH, Stand
 
 
 class Testbed:
@@ -53,6 +54,7 @@ class Testbed:
         self.td = td
         self.pool = initial_states(td, meta, params.split, params.start)
         self.test = split_view(td, meta, params.split)
+        self.pool_rows = initial_rows(self.test) if params.start == "coil_start" else None
         mdp = meta["mdp"]
         self.history = int(mdp["history"]) if mdp["name"] == "history" else None
         self.increments = mdp["action_kind"] == "increment"
@@ -99,6 +101,7 @@ class Testbed:
         disturbance after each, :meth:`replay_env`)."""
         p = self.params
         log = {"replay": (self.test["next", "observation"], self.steady_rows)} if replay else {}
+        log.update(self.coverage_at(self.steady_rows if steady else self.pool_rows))
         return self.env_class(
             self.model,
             self.steady_start_pool if steady else self.pool,
@@ -122,6 +125,15 @@ class Testbed:
         if self.context is None or self.steady_pool is None:
             return None
         return self.pnn_env(batch_size, seed, steady=True, replay=True)
+
+    def coverage_at(self, rows: torch.Tensor | None) -> dict[str, Any]:
+        """A model env's ``coverage`` of its starts at the evaluation split's ``rows`` (None:
+        every row) on a measuring roll's stand (which zones the strip covers, its width);
+        nothing on any other."""
+        if "coverage" not in self.test.keys():
+            return {}
+        part = self.test if rows is None else self.test[rows]
+        return {"coverage": (part["coverage"], part[STRIP_WIDTH].reshape(-1))}
 
     def logged_setpoints(self, env) -> torch.Tensor:
         """The setpoints logged at the states a steady PNNEnv drew at its last reset."""
@@ -148,6 +160,8 @@ class Testbed:
         ``[episodes, steady_horizon, zones]``, aligned with the episodes' rollouts' next
         flatness) and the test coil each window lies on."""
         flat = self.test["next", "observation"][rows][..., : self.stand.n_flatness].float()
+        if "coverage" in self.test.keys():  # a zone off the strip: no flatness (NaN)
+            flat = torch.where(self.test["next", "coverage"][rows], flat, torch.nan)
         return (flat - target).abs(), self.test["coil_id"][rows[:, 0]]
 
     def logged_behaviour(self, episodes: int, seed: int) -> dict[str, Any]:
@@ -195,6 +209,7 @@ class Testbed:
                 history=self.history,
                 increments=self.increments,
                 disturbances=self.stand.n_disturbances,
+                **self.coverage_at(rows),
             ),
             obs,
             absolute_setpoints(obs, test["action"].float(), self.meta),

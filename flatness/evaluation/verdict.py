@@ -1,7 +1,7 @@
 """The tool's verdict on a controller, from the log alone, before anything touches the mill.
 
 :func:`verdict` reads two things the log gives: the identifiability of the offset-free model
-(:func:`flatness.models.offset_free.identifiability`: per actuator, the spread of its gain
+(:func:`flatness.models.identifiability.identifiability`: per actuator, the spread of its gain
 over the ensemble's bootstrap over coils, and the excitation the log holds) and the learned
 model's steady-rolling verdict on the controller (its change of mean |flatness - target|
 against the PI per state, its 95 % interval and the out-of-data warning). It answers one of
@@ -131,11 +131,15 @@ def _kind(
 ) -> tuple[str, str, list[str]]:
     """``(verdict, reason, the unidentified pairs)`` by the rules of the module docstring."""
     change = [float(c) for c in steady["mean_abs_change_pct"]]
-    worse = [i for i, c in enumerate(change) if not c < 0]
+    # a zone no strip of the evaluation covers (a measuring roll's): no evidence either way
+    unjudged = [i for i, c in enumerate(change) if math.isnan(c)]
+    worse = [i for i, c in enumerate(change) if not c < 0 and i not in unjudged]
     ci = (steady.get("ci95") or {}).get("mean_abs_change_pct")
     # no interval (a mill's own data without its behaviour clone): no state is sure
     upper = [float(hi) for _, hi in ci] if ci else [math.inf] * len(change)
-    unsure = [i for i, hi in enumerate(upper) if hi >= -params.margin_pct and i not in worse]
+    unsure = [
+        i for i, hi in enumerate(upper) if hi >= -params.margin_pct and i not in worse + unjudged
+    ]
     states = lambda idx: ", ".join(str(i + 1) for i in idx)  # noqa: E731
     if ident is None:
         return "do not deploy", "no identifiability figure (model=offset_free gives it)", []
@@ -174,6 +178,8 @@ def _kind(
         else:
             what = "reaches zero"
         parts.append(f"the model's interval {what} in state {states(unsure)}")
+    if unjudged:
+        parts.append(f"no strip of the evaluation covers state {states(unjudged)} (not judged)")
     if parts:
         return "recommend with detuning", "; ".join(parts), []
     return "recommend", f"every gain determined, better than {against} in every state", []

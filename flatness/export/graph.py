@@ -36,7 +36,15 @@ class ExportablePolicy(nn.Module):
     call (``None``: none). See the module docstring for the behaviour.
     """
 
-    __constants__ = ["obs_names", "action_names", "n_obs", "n_act", "increments"]
+    __constants__ = [
+        "obs_names",
+        "action_names",
+        "n_obs",
+        "n_act",
+        "increments",
+        "partial",
+        "coverage_input",
+    ]
 
     def __init__(
         self,
@@ -51,9 +59,17 @@ class ExportablePolicy(nn.Module):
         action_names=(),
         increment=None,
         input_scale=None,
+        strip=None,
     ):
         super().__init__()
         self.actor_net = actor_net
+        # a measuring roll's stand (strip: StripInput's buffers): a zone given as NaN is off
+        # the strip, filled with its target; the actor given which zones are covered
+        self.partial = strip is not None
+        self.coverage_input = bool(strip is not None and strip["coverage_input"])
+        for name, default in STRIP_BUFFERS.items():
+            value = default if strip is None else strip[name]
+            self.register_buffer(name, torch.as_tensor(value))
         f32 = torch.float32
         # what each observation entry is multiplied by on entry: a zone that reports tension
         # stress to I (Zone.to_i), 1 for the rest; everything after in the policy's units
@@ -120,12 +136,25 @@ class ExportablePolicy(nn.Module):
             self.check(observation, previous_action)
         observation = observation.to(torch.float32) * self.input_scale
         previous_action = previous_action.to(torch.float32)
+        covered = torch.zeros(0, dtype=torch.bool)
+        strip_ok = torch.ones(observation.size(0), dtype=torch.bool)
+        if self.partial:  # NaN at a zone: off the strip, if the strip's coverage can be that
+            present = ~torch.isnan(observation)
+            covered = present[:, self.newest]  # [B, zones], the newest frame's
+            count = covered.sum(-1, keepdim=True)
+            nested = (covered == (self.rank < count)).all(-1)  # covered from the centre out
+            agree = ((present == covered[:, self.entry_zone]) | ~self.zone_mask).all(-1)
+            strip_ok = nested & agree & (count.squeeze(-1) > 0)
+            observation = torch.where(self.zone_mask & ~present, self.fill, observation)
         # the observation: finite and plausible, else the row is invalid
         plausible = (observation >= self.obs_low) & (observation <= self.obs_high)
-        obs_ok = plausible.all(-1)  # False for NaN too (comparisons with NaN are false)
+        obs_ok = plausible.all(-1) & strip_ok  # False for NaN too (comparisons with NaN are false)
         # invalid rows are computed on zeros so that nothing non-finite enters the net
         clean = torch.where(obs_ok.unsqueeze(-1), observation, torch.zeros_like(observation))
-        scaled = self.actor_net(clean).clamp(-1.0, 1.0)
+        if self.coverage_input:
+            scaled = self.actor_net(clean, covered).clamp(-1.0, 1.0)
+        else:
+            scaled = self.actor_net(clean).clamp(-1.0, 1.0)
         action = self.step_low + 0.5 * (scaled + 1.0) * (self.step_high - self.step_low)
         # the previous setpoints: finite and inside the bounds (within rounding), per actuator
         prev_in = (previous_action >= self.low - self.tolerance) & (
@@ -142,6 +171,40 @@ class ExportablePolicy(nn.Module):
         action = torch.minimum(torch.maximum(action, safe - self.max_rate), safe + self.max_rate)
         action = torch.minimum(torch.maximum(action, self.low), self.high)
         return action, valid
+
+
+# the buffers of a measuring roll's input (strip_input), and their value on any other stand
+STRIP_BUFFERS = {
+    "zone_mask": torch.zeros(0, dtype=torch.bool),  # [n_obs]: a zone's entry
+    "entry_zone": torch.zeros(0, dtype=torch.long),  # [n_obs]: its zone (0 elsewhere)
+    "newest": torch.zeros(0, dtype=torch.long),  # [zones]: the newest frame's entries
+    "fill": torch.zeros(0),  # [n_obs]: the zone's target where it is off the strip
+    "rank": torch.zeros(0, dtype=torch.long),  # [zones]: its place in the reach order
+}
+
+
+def strip_input(names: list[str], stand: Stand, target, coverage_input: bool) -> dict | None:
+    """What the exported controller of a measuring roll's stand needs to read a zone given
+    as NaN as off the strip (:data:`STRIP_BUFFERS`; ``coverage_input``: the actor reads
+    which zones are covered, the learned MPC); None on any other stand."""
+    if not stand.partial:
+        return None
+    zone_of = {z.name: i for i, z in enumerate(stand.zones)}
+    entry = [zone_of.get(signal_of(n), -1) for n in names]
+    newest = [max(j for j, e in enumerate(entry) if e == i) for i in range(stand.n_flatness)]
+    reach = torch.tensor([z.reach_mm for z in stand.zones], dtype=torch.float64)
+    order = torch.argsort(reach, stable=True)
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(len(order))
+    fill = [float(target[e]) if e >= 0 else 0.0 for e in entry]
+    return {
+        "zone_mask": torch.tensor([e >= 0 for e in entry]),
+        "entry_zone": torch.tensor([max(e, 0) for e in entry]),
+        "newest": torch.tensor(newest),
+        "fill": torch.tensor(fill, dtype=torch.float32),
+        "rank": rank,
+        "coverage_input": coverage_input,
+    }
 
 
 def input_scale(names: list[str], info: dict[str, Any]) -> list[float]:
@@ -210,6 +273,17 @@ def exportable(
     if preset is None:
         raise ValueError(f"{policy_path}: no preset stored with the policy; give --preset")
     actor = policy[0].module
+    stand = Stand.from_dict(info["stand"]) if info.get("stand") else None
+    strip = None
+    if stand is not None and stand.partial:
+        if info["kind"] == "residual":
+            raise ValueError(
+                f"{policy_path}: a residual on a measuring roll's stand (zones a strip may "
+                "leave uncovered) is not exported; export its base MPC or a trained actor"
+            )
+        coverage = bool(getattr(actor, "coverage", False))  # the learned MPC's cost
+        target = (info.get("info") or {}).get("mdp", {}).get("target") or stand.target
+        strip = strip_input(names, stand, target, coverage)
     if info["kind"] == "residual":  # the action alone, the base's computed inside
         actor = ActionOf(actor)
     return (
@@ -225,6 +299,7 @@ def exportable(
             info["action_names"],
             None if not info.get("increment") else (info["low"], info["high"]),
             input_scale(names, info),
+            strip,
         )
         .eval()
         .requires_grad_(False)

@@ -52,7 +52,10 @@ def export(
     example = (torch.zeros(1, module.n_obs), torch.tensor([setpoint_bounds(info)[0]]))
     if fmt == "torchscript":
         # the actor traced, the guard around it scripted: its input checks stay in the file
-        module.actor_net = torch.jit.trace(module.actor_net, example[:1])
+        inputs = example[:1]
+        if module.coverage_input:  # a measuring roll's MPC: which zones the strip covers
+            inputs += (torch.ones(1, len(module.newest), dtype=torch.bool),)
+        module.actor_net = torch.jit.trace(module.actor_net, inputs)
         scripted = torch.jit.script(module)
         replace_atomically(output, lambda tmp: scripted.save(str(tmp)))
     else:

@@ -42,12 +42,8 @@ from flatness.data.dataset import load_dataset
 from flatness.data.mdp import PREVIOUS_PREFIX
 from flatness.data.replay import split_view
 from flatness.envs.offset_free_env import open_loop
-from flatness.models.offset_free import (
-    OffsetFreeEnsemble,
-    OffsetFreeParams,
-    fit_offset_free,
-    identifiability,
-)
+from flatness.models.identifiability import identifiability
+from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams, fit_offset_free
 from flatness.models.pnn import PNNEnsemble, PNNParams, arrays, fit_pnn, observation_range
 from flatness.models.quality import model_quality, quality_lines
 from flatness.params import Params

@@ -67,7 +67,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -82,9 +82,9 @@ from flatness.data.mdp import (
     input_series,
     piece_offsets,
 )
+from flatness.models.coverage import SensorCoverage, coil_cover
 from flatness.params import Params
 from flatness.schema import ACTUAL_SUFFIX
-from flatness.stand import Stand
 
 LOG_2PI = math.log(2 * math.pi)
 
@@ -263,6 +263,7 @@ class Series:
     offsets: torch.Tensor
     step: torch.Tensor
     coil: torch.Tensor
+    covered: torch.Tensor | None = None  # [rows, zones]: a measuring roll's coverage
 
 
 def series(part, meta: dict[str, Any], actual: bool) -> Series:
@@ -276,6 +277,7 @@ def series(part, meta: dict[str, Any], actual: bool) -> Series:
         offsets=piece_offsets(part["coil_id"], part["step"]),
         step=part["step"].reshape(-1),
         coil=part["coil_id"].reshape(-1),
+        covered=part["coverage"] & part["next", "coverage"] if "coverage" in part.keys() else None,
     )
 
 
@@ -362,18 +364,22 @@ def _solve(gram: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tensor:
     return torch.linalg.solve(gram + ridge * scale * eye, rhs)
 
 
-def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams, zones: int):
+def gls(gram: torch.Tensor, count, params: OffsetFreeParams, zones: int):
     """``(B [nx, zones], phi [P, zones], residual variance [zones])`` from one Gram matrix
-    of ``zones`` sensors (:func:`coil_grams`)."""
-    n, q = len(gram), params.ar_order + 1
+    of ``zones`` sensors (:func:`coil_grams`), or one per sensor ``[zones, n, n]`` with its
+    ``count`` ``[zones]`` (of the coils that cover it, :mod:`flatness.models.coverage`)."""
+    per_sensor = gram.dim() == 3
+    n, q = gram.shape[-1], params.ar_order + 1
     actuators = (n // q - zones) // (params.lags - params.delay)
     lay, F = _Layout(params, zones, actuators), zones
     b = torch.zeros(lay.nx, F, dtype=torch.float64)
     phi = torch.zeros(lay.p, F, dtype=torch.float64)
     var = torch.zeros(F, dtype=torch.float64)
     q = lay.p + 1
-    gxx_blocks = gram[: lay.ny0, : lay.ny0].reshape(q, lay.nx, q, lay.nx)
+    grams = gram
     for i in range(F):
+        gram, cnt = (grams[i], float(count[i])) if per_sensor else (grams, count)
+        gxx_blocks = gram[: lay.ny0, : lay.ny0].reshape(q, lay.nx, q, lay.nx)
         gxy_blocks = gram[: lay.ny0, [lay.y(m, i) for m in range(q)]].reshape(q, lay.nx, q)
         for _ in range(params.gls_iterations):
             # B given φ: filtered inputs against the filtered flatness change
@@ -388,7 +394,7 @@ def gls(gram: torch.Tensor, count: float, params: OffsetFreeParams, zones: int):
             gw = w @ gram @ w.T
             phi[:, i] = _solve(gw[1:, 1:], gw[1:, 0], params.ridge)
         v = _residual_vector(lay, b[:, i], phi[:, i], i, n)
-        var[i] = (v @ gram @ v) / max(count, 1.0)
+        var[i] = (v @ gram @ v) / max(cnt, 1.0)
     return b, phi, var.clamp_min(1e-12)
 
 
@@ -485,8 +491,13 @@ def fit_offset_free(
     scale = s_train.du.std(0).clamp_min(1e-12)  # conditioning only
     s_train.du, s_val.du = s_train.du / scale, s_val.du / scale
     grams, counts = coil_grams(s_train, params)
-    val_gram, val_count = coil_grams(s_val, params)
-    val_gram, val_count = val_gram.sum(0), float(val_count.sum())
+    val_grams, val_counts = coil_grams(s_val, params)
+    val_gram, val_count = val_grams.sum(0), float(val_counts.sum())
+    cov = None  # a measuring roll's: each sensor on the coils that cover it
+    if s_train.covered is not None:
+        params = replace(params, disturbance="diagonal")
+        cover = [coil_cover(x.covered, x.coil, fit_rows(x, params)) for x in (s_train, s_val)]
+        cov = SensorCoverage((cover[0], grams, counts), (cover[1], val_grams, val_counts))
     gen = torch.Generator().manual_seed(params.seed)
     model = OffsetFreeEnsemble(params, actual, frame, F, A, D)
     nll, nl = [], params.lags - params.delay
@@ -494,11 +505,18 @@ def fit_offset_free(
         c = len(grams)
         pick = torch.randint(0, c, (c,), generator=gen) if params.bootstrap else torch.arange(c)
         weights = torch.bincount(pick, minlength=c).double()
-        gram = (weights[:, None, None] * grams).sum(0)
-        count = float((weights * counts).sum())
+        if cov is None:
+            gram = (weights[:, None, None] * grams).sum(0)
+            count = float((weights * counts).sum())
+        else:
+            gram, count = cov.member(weights)
         b, phi, var = gls(gram, count, params, F)
         phi, sigma = disturbance_model(gram, count, b, phi, var, params)
-        nll.append(member_nll(val_gram, val_count, b, phi, sigma, params))
+        nll.append(
+            member_nll(val_gram, val_count, b, phi, sigma, params)
+            if cov is None
+            else cov.nll(_residual_vector, _Layout.of_response(params, b), b, phi, var)
+        )
         unscaled = b.reshape(nl, A + D, F) / scale.reshape(1, A + D, 1)
         model.B[e] = unscaled.float()
         model.phi[e] = phi.float()
@@ -517,74 +535,6 @@ def fit_offset_free(
         "val_nll_per_member": nll,
         "elites": model.elites.tolist(),
         "input": "actual positions" if actual else "setpoints in force",
-        "disturbance": params.disturbance,
+        "disturbance": params.disturbance,  # diagonal where the strip leaves zones
     }
     return model.eval(), log
-
-
-# --------------------------------------------------------------------------- report
-def identifiability(model: OffsetFreeEnsemble, train, meta: dict[str, Any]) -> dict[str, Any]:
-    """How well the log determines each actuator's effect (what the verdict of
-    :mod:`flatness.evaluation.verdict` rests on), per actuator:
-
-    * ``independent_share``: the share of the variance of its input changes that the recent
-      flatness and input changes (what a feedback controller acts on) do not explain, by
-      least squares: dither, operator moves and schedules, the excitation that tells an
-      actuator's effect apart from the disturbance it answered;
-    * ``independent_sd``: that excitation's standard deviation per sample, in the actuator's
-      unit, and ``independent_frac``: the same as a share of the actuator's range
-      (``range``: its bounds' span); ``move_sd``: all its moves' standard deviation;
-    * ``gain``: the elites' mean steady-state gain on the sensor where it is largest
-      (``gain_sensor``), and ``gain_rel_sd``: the elites' spread of it (members fitted on
-      bootstrap resamples of the train coils) relative to its size; None (and the sensor
-      ``"any sensor"``) where the actuator never moves in the log: nothing determines it;
-    * ``excitation_snr``: the flatness the independent excitation moves on that sensor
-      (``|gain| · independent_sd``) against the disturbance's one-step standard deviation
-      there (``disturbance_sd``, per sensor: the model's innovation, the elites' mean).
-
-    ``coils``: the train coils the spread was resampled from; ``spread_measured``: whether
-    there is a spread at all (more than one elite, each on its own bootstrap resample).
-    """
-    p = model.params
-    s = series(train, meta, model.actual)
-    rows = fit_rows(s, p)
-    ks = torch.arange(1, p.lags)
-    past_u = s.du[(rows - p.delay).unsqueeze(-1) - ks].reshape(len(rows), -1)
-    past_y = s.dy[(rows - p.delay).unsqueeze(-1) - torch.arange(1, p.ar_order + 1)]
-    x = torch.cat((past_u, past_y.reshape(len(rows), -1), torch.ones(len(rows), 1)), -1)
-    stand = Stand.from_meta(meta)
-    target = s.du[rows - p.delay, : stand.n_actions]  # the actuators' (not a disturbance's)
-    coef = torch.linalg.lstsq(x, target).solution
-    resid = target - x @ coef
-    span = torch.tensor([a.span for a in stand.actuators]).double()
-    move_sd = target.std(0)
-    moving = move_sd > 1e-9 * span  # an actuator that never moves determines nothing
-    share = torch.where(moving, resid.var(0) / target.var(0).clamp_min(1e-30), 0.0)
-    indep = torch.where(moving, resid.std(0), 0.0)
-    gains = model.steady_gains(model.elites).double()[..., : stand.n_actions]  # [K, F, A]
-    mean = gains.mean(0)
-    main = mean.abs().argmax(0)
-    cols = torch.arange(stand.n_actions)
-    g = mean[main, cols]
-    spread = gains[:, main, cols].std(0) if len(gains) > 1 else torch.zeros(stand.n_actions)
-    rel = spread / g.abs().clamp_min(1e-30)
-    noise = model.noise_sd[model.elites].double().mean(0)  # [sensors]
-    snr = g.abs() * indep / noise[main].clamp_min(1e-30)
-    return {
-        "actuators": list(stand.action_names),
-        "independent_share": share.tolist(),
-        "independent_sd": indep.tolist(),
-        "independent_frac": (indep / span).tolist(),
-        "move_sd": move_sd.tolist(),
-        "range": span.tolist(),
-        "gain_sensor": [
-            stand.flatness_names[int(i)] if m else "any sensor"
-            for i, m in zip(main, moving, strict=True)
-        ],
-        "gain": g.tolist(),
-        "gain_rel_sd": [float(r) if m else None for r, m in zip(rel, moving, strict=True)],
-        "disturbance_sd": noise.tolist(),
-        "excitation_snr": snr.tolist(),
-        "coils": int(torch.unique(s.coil[rows]).numel()),
-        "spread_measured": bool(len(gains) > 1 and p.bootstrap),
-    }

@@ -3,6 +3,7 @@ of it at the end (:func:`summary_lines`)."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -113,8 +114,16 @@ def run_verdict(
     return out
 
 
+def _num(v: float, fmt: str) -> str:
+    """``v`` in ``fmt``; "–" where it is no number (a zone no strip of the run covered)."""
+    if math.isfinite(v):
+        return f"{v:{fmt}}"
+    width = int(fmt.lstrip("+").split(".")[0] or 0)
+    return "–".rjust(width)
+
+
 def _row(label: str, values: list[float], fmt: str = "6.3f") -> str:
-    return f"    {label:34s}" + " ".join(f"{v:{fmt}}" for v in values)
+    return f"    {label:34s}" + " ".join(_num(v, fmt) for v in values)
 
 
 def _protocol_lines(
@@ -202,7 +211,7 @@ def _zone_group_rows(res: dict[str, Any]) -> list[str]:
     """The change against the PI per zone group across the width, centre to edge."""
     if not res.get("zone_groups"):
         return []
-    shown = ", ".join(f"{n} {c:+.1f}" for n, c in res["zone_groups"].items())
+    shown = ", ".join(f"{n} {_num(c, '+.1f')}" for n, c in res["zone_groups"].items())
     return [f"    change vs PI per zone group [%]  {shown}"]
 
 
@@ -225,7 +234,9 @@ def _change_rows(res: dict[str, Any], name: str) -> list[str]:
         _row(f"change vs {name}, mean [%]", res["mean_abs_change_pct"], "+6.1f"),
         _row(f"change vs {name}, STD [%]", res["std_abs_change_pct"], "+6.1f"),
         "    95 % interval of the mean change  "
-        + " ".join(f"[{x:+.1f},{y:+.1f}]" for x, y in res["ci95"]["mean_abs_change_pct"]),
+        + " ".join(
+            f"[{_num(x, '+.1f')},{_num(y, '+.1f')}]" for x, y in res["ci95"]["mean_abs_change_pct"]
+        ),
     ]
 
 

@@ -5,9 +5,11 @@ more than four actuators, as maps).
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
@@ -154,20 +156,24 @@ def _flatness_lines(fig: Figure, axes, t, flat, signals, style) -> None:
 def _flatness_maps(fig: Figure, axes, t, flat, signals, style) -> None:
     """Where four lines no longer serve: the flatness of PI and policy as maps (zones
     across the width against time, one colour scale), the mean |flatness| across the width
-    over the episode, and the profile across the width at its first and last sample."""
+    over the episode, and the profile across the width at its first and last sample; a
+    zone off the strip (a measuring roll's, NaN) grey in the maps, left out of the lines."""
     pos = np.array([s.get("position", i) for i, s in enumerate(signals)], dtype=float)
     unit = signals[0]["unit"]
-    lim = max(float(np.abs(v).max()) for v in flat.values()) or 1.0
+    finite = [np.abs(v)[np.isfinite(v)] for v in flat.values()]
+    lim = max((float(v.max()) for v in finite if v.size), default=0.0) or 1.0
+    cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="0.8")
     for ax, who in zip(axes[:2], ("pi", "policy"), strict=True):
-        mesh = ax.pcolormesh(
-            t, pos, flat[who].T, cmap="RdBu_r", vmin=-lim, vmax=lim, shading="nearest"
-        )
+        mesh = ax.pcolormesh(t, pos, flat[who].T, cmap=cmap, vmin=-lim, vmax=lim, shading="nearest")
         ax.set_title(f"{style[who]['label']}: flatness across the width")
         ax.set_ylabel("position across the width [-]")
     fig.colorbar(mesh, ax=list(axes[:2]), label=f"flatness [{unit}]", shrink=0.8)
     for who in ("pi", "policy"):
         kw = {k: v for k, v in style[who].items() if k != "lw"}
-        axes[2].plot(pos, np.abs(flat[who]).mean(0), marker=".", **kw)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a zone never covered: NaN
+            mean = np.nanmean(np.abs(flat[who]), 0)
+        axes[2].plot(pos, mean, marker=".", **kw)
         axes[3].plot(pos, flat[who][0], ls=":", color=kw["color"])
         axes[3].plot(pos, flat[who][-1], marker=".", **kw)
     axes[2].set_title("mean |flatness| across the width over the episode")
