@@ -103,7 +103,10 @@ def paired_bootstrap(
     lo, hi = (1 - level) / 2, 1 - (1 - level) / 2
 
     def interval(x: torch.Tensor) -> list[list[float]]:
-        qs = torch.quantile(x.double(), torch.tensor([lo, hi], dtype=torch.float64), dim=0)
+        # a resample without a sample of a state (its zone off the strip on every episode
+        # drawn) has no change there: the interval is over those that have
+        quantile = torch.quantile if ok.all() else torch.nanquantile
+        qs = quantile(x.double(), torch.tensor([lo, hi], dtype=torch.float64), dim=0)
         return qs.T.tolist()
 
     return {

@@ -102,13 +102,7 @@ def steady_comparison(
         "policy": stats["policy"],
         "pi": stats["pi"],
         **_against(stats, err, "pi", n_boot, env_seed, groups),
-        # the change of mean |flatness - target| per zone group across the width
-        "zone_groups": group_change(
-            (stand or paper()).zone_groups(),
-            stats["policy"]["mean_abs"],
-            stats["pi"]["mean_abs"],
-            zone_counts(err["pi"]),
-        ),
+        "zone_groups": _zone_groups(stand, stats, err["pi"]),
         "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
     }
     for base in result["baselines"].values():
@@ -124,6 +118,15 @@ def steady_comparison(
     # where the window starts, the same for every controller (at the handover)
     traces["initial_observation"] = windows["policy"]["observation"][:, 0].clone()
     return result, traces
+
+
+def _zone_groups(stand: Stand | None, stats: dict[str, Any], err: torch.Tensor):
+    """The change of mean |flatness - target| per zone group across the width, each zone
+    weighed by its samples (fewer where a strip left it uncovered)."""
+    groups = (stand or paper()).zone_groups()
+    return group_change(
+        groups, stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], zone_counts(err)
+    )
 
 
 def zone_counts(err: torch.Tensor) -> list[int] | None:

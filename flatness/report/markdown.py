@@ -42,7 +42,7 @@ from flatness.report.frame import (
     zone_count,
 )
 from flatness.report.style import _seconds, model_word, pi_name, where_text
-from flatness.report.tables import _md_row, change_table, markdown_table
+from flatness.report.tables import _md_row, change_table, markdown_table, signed
 from flatness.runs import find_runs
 from flatness.stand import ZONE_GROUPS
 
@@ -250,7 +250,7 @@ def _own_data_md(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> list[str]
             md.append(_md_row(label, [runs[f"own_{name}_mean_{i + 1}"].mean() for i in range(n)]))
     if "own_clone_fidelity_1" in runs:
         worst = [runs[f"own_clone_fidelity_{i + 1}"].max() for i in range(n)]
-        cells = " | ".join(f"{v:+.1f}" for v in worst)
+        cells = " | ".join(signed(v) for v in worst)
         md.append(f"| behaviour clone vs logged behaviour [%] (worst seed) | {cells} |")
     for name in ordered_groups(runs):
         g = runs[runs.group == name]
@@ -268,8 +268,8 @@ def _change_row(label: str, g: pd.DataFrame, key: str, n: int) -> str:
     :func:`flatness.report.frame.load_runs`): the mean over seeds [the outermost bounds of
     the seeds' paired bootstrap intervals]."""
     cells = [
-        f"{g[f'{key}_{i}'].mean():+.1f} [{g[f'{key}_lo_{i}'].min():+.1f}, "
-        f"{g[f'{key}_hi_{i}'].max():+.1f}]"
+        f"{signed(g[f'{key}_{i}'].mean())} [{signed(g[f'{key}_lo_{i}'].min())}, "
+        f"{signed(g[f'{key}_hi_{i}'].max())}]"
         for i in range(1, n + 1)
     ]
     return f"| {label} | " + " | ".join(cells) + " |"
@@ -300,7 +300,9 @@ def _zone_groups_md(runs: pd.DataFrame) -> list[str]:
             cols = [f"{where}_group_change_{n}" for n in names]
             if not all(c in g for c in cols):
                 continue
-            cells = [f"{g[c].mean():+.1f} [{g[c].min():+.1f}, {g[c].max():+.1f}]" for c in cols]
+            cells = [
+                f"{signed(g[c].mean())} [{signed(g[c].min())}, {signed(g[c].max())}]" for c in cols
+            ]
             md.append(f"| **{name}**, {where_text(where, runs)} | " + " | ".join(cells) + " |")
     return md + [""]
 

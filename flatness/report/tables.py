@@ -20,6 +20,11 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def signed(v: float) -> str:
+    """A signed change to one decimal, "–" where there is none (a zone off every strip)."""
+    return "–" if math.isnan(v) else f"{v:+.1f}"
+
+
 def markdown_table(df: pd.DataFrame, columns: list[str]) -> str:
     cols = [c for c in columns if c in df]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -50,10 +55,10 @@ def change_table(runs: pd.DataFrame, signals: list[dict[str, Any]]) -> str:
             for stat in ("mean", "std"):
                 cells = []
                 for i in range(1, zones + 1):
-                    cell = f"{g[f'{where}_{stat}_change_{i}'].mean():+.1f}"
+                    cell = signed(g[f"{where}_{stat}_change_{i}"].mean())
                     lo, hi = f"{where}_{stat}_change_lo_{i}", f"{where}_{stat}_change_hi_{i}"
                     if lo in g and g[lo].notna().all():
-                        cell += f" [{g[lo].min():+.1f}, {g[hi].max():+.1f}]"
+                        cell += f" [{signed(g[lo].min())}, {signed(g[hi].max())}]"
                     cells.append(cell)
                 lines.append(
                     f"| {name} | {where_text(where, runs)} | {stat.replace('std', 'STD')} | "
