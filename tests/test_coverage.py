@@ -215,16 +215,23 @@ def test_a_stand_says_where_its_zones_are_once():
     assert Stand.from_dict(ROLL.to_dict()) == ROLL
 
 
-def test_a_log_without_the_width_or_with_a_zone_no_strip_covers_is_refused(tmp_path, log):
+def test_a_log_without_the_width_or_with_no_zone_covered_is_refused(tmp_path, log):
     """The width says which zones a sample covers: a measuring roll's log without it is
-    refused naming the column and the key; a zone that no row's strip covers (a position in
-    mm off by a factor, a width in m) is refused naming the zone's key."""
+    refused naming the column and the key; one whose strips cover no zone at all (a width
+    in metres) is refused naming the width's keys; a zone that no strip of the log reaches
+    (a roll wider than the mill's widest strip) is said by its key and stays masked."""
     with pytest.raises((ConfigError, DataError), match=r"width_mm"):
         _ingest(tmp_path, log.drop(columns=[STRIP_WIDTH]), "nowidth")
     in_m = log.copy()
-    in_m[STRIP_WIDTH] = in_m[STRIP_WIDTH] / 1000.0  # metres: no zone covered
-    with pytest.raises(ConfigError, match=r"stand.zones.zone_01.position_mm: the zone"):
+    in_m[STRIP_WIDTH] = in_m[STRIP_WIDTH] / 1000.0
+    with pytest.raises(ConfigError, match=r"no row's strip covers any zone.*data.units.width_mm"):
         _ingest(tmp_path, in_m, "metres")
+    narrow = log.copy()
+    narrow[STRIP_WIDTH] = narrow[STRIP_WIDTH].clip(upper=1300.0)
+    td, _, report = _ingest(tmp_path, narrow, "narrow_only")
+    never = [w for w in report.warnings if "beyond the strip of every row" in w]
+    assert [w.split(".")[2] for w in never] == ["zone_01", "zone_26"]
+    assert not td["coverage"][:, [0, 25]].any()
 
 
 @pytest.mark.parametrize("layout", ["wide", "long"])
@@ -360,3 +367,52 @@ def test_each_zone_s_model_is_fitted_on_the_coils_that_cover_it(tmp_path):
     alone, _ = fit_offset_free(td[cov], td[cov], meta, params)
     assert torch.allclose(model.B[0, ..., k], alone.B[0, ..., k], rtol=1e-3, atol=1e-6)
     assert not torch.allclose(model.B[0, ..., 12], alone.B[0, ..., 12], rtol=1e-3, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_the_measuring_roll_runs_end_to_end_and_its_export_reads_nan_off_the_strip(tmp_path):
+    """``stand=measuring_roll`` through ``flatness-train experiment=recommended`` as a user
+    runs it: the plant's per-zone figures have no value where no coil's strip reached, the
+    zone groups are those figures' sample-weighed change, and the exported ONNX controller,
+    fed the log's own rows with NaN off the strip, answers valid setpoints inside its
+    bounds."""
+    import json
+
+    import onnxruntime as ort
+    from helpers import cli
+
+    from flatness.data.dataset import load_dataset
+    from flatness.envs.offset_free_env import context_windows
+    from flatness.export import export
+
+    args = ["experiment=recommended", "stand=measuring_roll", "data.num_coils=16"]
+    args += ["data.coil_length=200", "eval.final_episodes=4", "eval.steady_horizon=80"]
+    done = cli(
+        *args, "hydra.run.dir=run", f"paths.cache_dir={tmp_path}/c", cwd=tmp_path, timeout=900
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    steady = summary["final"]["plant"]["steady"]
+    assert len(steady["mean_abs_change_pct"]) == 26 and set(steady["zone_groups"]) == {
+        "centre",
+        "quarters",
+        "edges",
+    }
+    onnx = export(tmp_path / "run" / "policy.pt")
+    side = json.loads(onnx.with_name(onnx.name + ".json").read_text())
+    entry = next(p for p in (tmp_path / "c" / "dataset").iterdir() if (p / "meta.json").is_file())
+    td, meta = load_dataset(entry)
+    window = int(meta["mdp"]["history"])
+    assert len(side["inputs"]["observation"]["signals"]) == window * len(meta["mdp"]["frame"])
+    rows = torch.arange(window + 10, len(td), 97)
+    frames = context_windows(td, rows, window)  # [n, window, frame], oldest first
+    cov = td["coverage"][rows]
+    frames[..., :26] = torch.where(cov[:, None], frames[..., :26], torch.nan)
+    obs = frames.reshape(len(rows), -1).numpy()
+    assert np.isnan(obs).any()
+    low, high = (t.numpy() for t in ROLL.action_bounds())
+    previous = np.tile((low + high) / 2, (len(obs), 1)).astype(np.float32)
+    session = ort.InferenceSession(str(onnx))
+    action, valid = session.run(None, {"observation": obs, "previous_action": previous})
+    assert np.isfinite(action).all() and ((action >= low) & (action <= high)).all()
+    assert valid.all()

@@ -74,21 +74,31 @@ class Bookkeeping:
                 self.report.flatness_outside_range[name] += int(((v < tlo) | (v > thi)).sum())
 
     def _check_covered(self) -> None:
-        """A measuring roll's zone that the strip of no row read covers: the description's
-        place of the zone, or the log's widths, is wrong."""
+        """A measuring roll's zones that the strip of no row read covers: none at all (the
+        width's column or unit is wrong) stops the read; one beyond every strip (a roll
+        wider than the mill's widest strip, or a wrong place) is said, and stays masked."""
+        counts = {z.name: self.report.off_strip.get(z.name) for z in self.stand.zones}
+        if not self.stand.partial or any(c is None for c in counts.values()):
+            return
         widths = self._range.get(STRIP_WIDTH)
-        for zone in self.stand.zones:
-            counts = self.report.off_strip.get(zone.name)
-            if counts is None or counts["covered"]:
-                continue
-            seen = f"{widths[0]:.6g}-{widths[1]:.6g} mm" if widths else "none finite"
+        seen = f"{widths[0]:.6g}-{widths[1]:.6g} mm" if widths else "none finite"
+        if not any(c["covered"] for c in counts.values()):
             raise ConfigError(
-                f"stand.zones.{zone.name}.position_mm: the zone ({zone.position_mm:g} mm, "
-                f"{zone.span_mm:g} mm wide) lies outside the strip of every row read (the "
-                f"log's {STRIP_WIDTH}: {seen}); correct its position_mm / span_mm, or the "
-                f"strip width's column (data.columns.{STRIP_WIDTH}) and unit "
-                f"(data.units.{STRIP_WIDTH})"
+                f"no row's strip covers any zone of stand {self.stand.name!r} (the log's "
+                f"{STRIP_WIDTH}: {seen}; its narrowest zone reaches "
+                f"{min(z.reach_mm for z in self.stand.zones):g} mm from the centre line): check "
+                f"the strip width's column (data.columns.{STRIP_WIDTH}) and unit "
+                f"(data.units.{STRIP_WIDTH}: 1000 for metres), or stand.zones.<zone>.position_mm"
             )
+        for zone in self.stand.zones:
+            if not counts[zone.name]["covered"]:
+                self.report.warnings.append(
+                    f"stand.zones.{zone.name}.position_mm: the zone ({zone.position_mm:g} mm, "
+                    f"{zone.span_mm:g} mm wide) lies beyond the strip of every row read "
+                    f"({STRIP_WIDTH} {seen}): it has no flatness in this log and stays masked "
+                    "(no figure, not judged); if its place is wrong, correct position_mm / "
+                    "span_mm"
+                )
 
     def _summarise(self) -> None:
         """After the last chunk: per-file periods, hints that need every coil, the fix
