@@ -416,3 +416,63 @@ def test_the_measuring_roll_runs_end_to_end_and_its_export_reads_nan_off_the_str
     action, valid = session.run(None, {"observation": obs, "previous_action": previous})
     assert np.isfinite(action).all() and ((action >= low) & (action <= high)).all()
     assert valid.all()
+
+
+@pytest.mark.parametrize("kind", ["pnn", "offset_free"])
+def test_a_model_env_holds_its_start_s_coverage(kind):
+    """The learned models' envs on a measuring roll's stand: each episode keeps the coverage
+    and width of the start it drew; a zone off the strip holds the target in every emitted
+    observation (whatever the model predicts there), the reward and the disagreement are the
+    covered zones' means, and the factory PI reads the strip's width."""
+    from torchrl.envs.utils import check_env_specs
+
+    from flatness.envs import PNNEnv
+    from flatness.envs.offset_free_env import OffsetFreeEnv
+    from flatness.models.offset_free import OffsetFreeEnsemble, OffsetFreeParams
+    from flatness.models.pnn import PNNEnsemble, PNNParams
+
+    n, width = 5, torch.tensor([1000.0, 1100.0, 1200.0, 1300.0, 1352.0])
+    covered = ROLL.coverage(width)
+    low, high = ROLL.action_bounds()
+    if kind == "pnn":
+        model = PNNEnsemble(27, 3, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
+        pool = torch.cat((torch.zeros(n, 26), torch.full((n, 1), 7252.0)), -1)
+        env = PNNEnv(
+            model,
+            pool,
+            (low, high),
+            batch_size=n,
+            horizon=6,
+            draw="in_order",
+            target=[0.3] * 26,
+            disturbances=1,
+            coverage=(covered, width),
+            seed=0,
+        )
+    else:
+        params = OffsetFreeParams(lags=3, ar_order=1, ensemble_size=2, num_elites=2)
+        model = OffsetFreeEnsemble(params, False, 30, 26, 3, 1)
+        model.B.normal_(0.0, 0.1)
+        pool = torch.cat(
+            (torch.zeros(n, 26), (low + high).expand(n, 3) / 2, torch.full((n, 1), 7252.0)), -1
+        )
+        env = OffsetFreeEnv(
+            model,
+            pool,
+            (low, high),
+            batch_size=n,
+            horizon=6,
+            draw="in_order",
+            target=[0.3] * 26,
+            coverage=(covered, width),
+            seed=0,
+        )
+    check_env_specs(env)
+    roll = env.rollout(6, break_when_any_done=False)
+    assert (roll["flatness"][:, 0][~covered] == 0.3).all()  # the start's too
+    flat, cov = roll["next", "flatness"], roll["next", "coverage"]
+    assert torch.equal(cov, covered[:, None].expand_as(cov))
+    assert (flat[~cov] == 0.3).all() and (flat[cov] != 0.3).any()
+    want = -((flat - 0.3).abs() * cov).sum(-1) / cov.sum(-1)
+    assert torch.allclose(roll["next", "reward"].squeeze(-1), want)
+    assert torch.equal(roll[STRIP_WIDTH][:, 0, 0], width)

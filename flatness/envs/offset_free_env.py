@@ -224,6 +224,7 @@ class OffsetFreeEnv(EnvBase):
         self.member = torch.where(rows, member, self.member)
         self.drawn = torch.where(rows, idx, self.drawn)
         self._warm(rows, self.pool[idx])
+        self.frame = self.strip.filled(self.frame, self.zones)
         if self.replay is not None:
             self.logged = torch.where(rows[:, None], self.frame, self.logged)
             self.du_logged = torch.where(rows[:, None, None], self.du, self.du_logged)

@@ -248,7 +248,7 @@ class PNNEnv(EnvBase):
         self.strip.reset(rows, idx)
         start = self.pool[idx]
         self.drawn = torch.where(rows, idx, self.drawn)
-        self.obs = torch.where(rows.unsqueeze(-1), start, self.obs)
+        self.obs = self.strip.filled(torch.where(rows.unsqueeze(-1), start, self.obs), self.zones)
         self.step_count = torch.where(rows, 0, self.step_count)
         self.clip_count = torch.where(rows, 0, self.clip_count)
         zero = torch.zeros(*self.batch_size, 1, device=self.device)
@@ -277,8 +277,7 @@ class PNNEnv(EnvBase):
             noise = torch.randn(obs.shape, generator=self.generator, device=self.device)
             nxt = mean[k, self._rows] + model.delta_std * (0.5 * logvar).exp() * noise
         nxt, clipped = self.model.clip(nxt)
-        if self.strip.pool is not None:  # the zones off the strip: the target, as logged
-            nxt = torch.cat((self.strip.fill(nxt[..., : self.zones]), nxt[..., self.zones :]), -1)
+        nxt = self.strip.filled(nxt, self.zones)  # the zones off the strip: the target
         if self.history is not None:  # the setpoints in force: the action as taken
             start, stop = self.previous.start, self.previous.stop
             nxt = torch.cat((nxt[..., :start], action, nxt[..., stop:]), -1)

@@ -162,6 +162,13 @@ class PoolCoverage:
             return flatness
         return torch.where(self.covered, flatness, self.target.to(flatness))
 
+    def filled(self, observation: torch.Tensor, zones: int) -> torch.Tensor:
+        """``observation`` ``[B, ...]`` with the target at its first ``zones`` entries where
+        they are off the strip (the start of an episode, as the dataset holds it)."""
+        if self.pool is None:
+            return observation
+        return torch.cat((self.fill(observation[:, :zones]), observation[:, zones:]), -1)
+
     def mean(self, values: torch.Tensor) -> torch.Tensor:
         """The mean over the zones of ``values`` ``[B, zones]``, over the covered ones."""
         return zone_mean(values, None if self.pool is None else self.covered)

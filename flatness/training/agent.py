@@ -28,6 +28,7 @@ from flatness.objectives import NonFiniteError, build_algorithm
 from flatness.objectives.model_based import ModelRollouts, model_rollouts
 from flatness.runs import RunDir, load_checkpoint, rng_state, set_rng_state
 from flatness.schema import ConfigError
+from flatness.stand import Stand
 from flatness.training.loop import Loop
 from flatness.training.policy import save_policy
 from flatness.training.settings import RunSettings, check_resume
@@ -331,6 +332,14 @@ def build_agent(settings: RunSettings, path: Path, td, meta, model, progress: bo
     needs designed first (the base of ``algo.residual``, the teacher of ``algo.teacher``)."""
     if not settings.algo.trained:
         return MPCAgent.build(settings, path, td, meta, model, progress)
+    if settings.algo.mpc_designs and Stand.from_meta(meta).partial:
+        what = settings.algo.mpc_designs[0][0]
+        raise ConfigError(
+            f"{what}: a learned MPC inside a trained actor is not built for a measuring "
+            "roll's stand (zones a strip leaves uncovered: its cost needs each sample's "
+            "coverage, which the residual and the teacher do not pass); train without it, or "
+            "use algo=mpc"
+        )
     designed = {
         what: design_for_run(settings, params, path, td, meta, progress)
         for what, params in settings.algo.mpc_designs
