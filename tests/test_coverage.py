@@ -398,6 +398,8 @@ def test_the_measuring_roll_runs_end_to_end_and_its_export_reads_nan_off_the_str
         "quarters",
         "edges",
     }
+    report = (tmp_path / "run" / "report" / "report.md").read_text()
+    assert "nan" not in report.lower()  # a zone no strip reached: "–", never a number
     onnx = export(tmp_path / "run" / "policy.pt")
     side = json.loads(onnx.with_name(onnx.name + ".json").read_text())
     entry = next(p for p in (tmp_path / "c" / "dataset").iterdir() if (p / "meta.json").is_file())

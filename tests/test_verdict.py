@@ -303,3 +303,20 @@ def test_a_mill_s_own_data_is_judged_against_its_own_controller():
     v = run_verdict(ident([0.05] * 4), {"pi": GENERIC_PI, "pnn": {"steady": no_clone}}, settings)
     assert v["verdict"] == "do not deploy"
     assert "no better than the mill's logged behaviour in state 3" in v["reason"]
+
+
+def test_a_zone_no_strip_covered_is_not_judged_but_no_number_is_no_win():
+    """A measuring roll's zone that no strip of the evaluation covered (its samples 0) has
+    no change: not judged, a reason to detune, never a win; a change that is no number for
+    any other reason (a zone with samples) is no better than the PI."""
+    nan = float("nan")
+    change = (-40.0, -50.0, nan, -30.0)
+    s = steady(change, upper=[-35.0, -45.0, nan, -25.0])
+    s["zone_samples"] = [100, 100, 0, 100]
+    v = verdict(ident([0.05, 0.04, 0.08, 0.06]), s, P)
+    assert v["verdict"] == "recommend with detuning"
+    assert "no strip of the evaluation covers state 3 (not judged)" in v["reason"]
+    s["zone_samples"] = [100, 100, 100, 100]
+    assert verdict(ident([0.05, 0.04, 0.08, 0.06]), s, P)["verdict"] == "do not deploy"
+    del s["zone_samples"]
+    assert verdict(ident([0.05, 0.04, 0.08, 0.06]), s, P)["verdict"] == "do not deploy"

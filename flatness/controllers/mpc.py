@@ -225,7 +225,7 @@ class LearnedMPC(nn.Module):
             "zones": zones,
             "actuators": actuators,
             "disturbances": disturbances,
-            "coverage": bool(coverage),
+            **({"coverage": True} if coverage else {}),  # a measuring roll's cost
         }
         self.zones, self.actuators = F, A = int(zones), int(actuators)
         self.coverage = bool(coverage)  # a measuring roll's: the cost over the covered zones
@@ -365,7 +365,11 @@ class LearnedMPC(nn.Module):
         span = self.high - self.low
         # the residual at δ = 0 includes the pending offset s(t-1) - u(t) through G
         error = error + torch.einsum("ba,khaf->kbhf", offset / span, self.forced)
-        if self.coverage and coverage is not None:
+        if self.coverage:
+            if coverage is None:
+                raise ValueError(
+                    "a measuring roll's MPC needs which zones the strip covers (coverage)"
+                )
             w = coverage.to(error.dtype)
             count = w.sum(-1)
             scale = 1.0 / (error.shape[0] * self.horizon * count.clamp_min(1.0))

@@ -454,7 +454,7 @@ class PIController(TensorDictModuleBase):
     def _loop_error(self, flatness: torch.Tensor, width: torch.Tensor | None) -> torch.Tensor:
         """Steps 1-2 and 7: decomposition (a measuring roll's: the zones a strip of ``width``
         covers), error, deadband; each loop's error ``[B, 4]``, zero while on hold."""
-        if width is None:
+        if not self.stand.partial:
             err = flatness.float() @ self.sensor_inverse.T - self.target
         else:
             err = strip_error(self.stand, flatness, self.target_flatness, width)

@@ -147,8 +147,9 @@ class PoolCoverage:
             )
         self.pool = (covered.bool(), width.float())
         self.target = env.target
-        self.covered = torch.ones(*env.batch_size, len(env.target), dtype=torch.bool)
-        self.width = torch.zeros(*env.batch_size, 1)
+        dev = env.device
+        self.covered = torch.ones(*env.batch_size, len(env.target), dtype=torch.bool, device=dev)
+        self.width = torch.zeros(*env.batch_size, 1, device=dev)
 
     def reset(self, rows: torch.Tensor, idx: torch.Tensor) -> None:
         """Episodes of ``rows`` start from the pool's entries ``idx``."""

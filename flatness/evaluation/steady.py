@@ -103,6 +103,8 @@ def steady_comparison(
         "pi": stats["pi"],
         **_against(stats, err, "pi", n_boot, env_seed, groups),
         "zone_groups": _zone_groups(stand, stats, err["pi"]),
+        # a measuring roll's: the samples per zone its strips covered (0: no figure)
+        **({"zone_samples": counts} if (counts := zone_counts(err["pi"])) else {}),
         "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
     }
     for base in result["baselines"].values():

@@ -131,8 +131,10 @@ def _kind(
 ) -> tuple[str, str, list[str]]:
     """``(verdict, reason, the unidentified pairs)`` by the rules of the module docstring."""
     change = [float(c) for c in steady["mean_abs_change_pct"]]
-    # a zone no strip of the evaluation covers (a measuring roll's): no evidence either way
-    unjudged = [i for i, c in enumerate(change) if math.isnan(c)]
+    # a zone no strip of the evaluation covers (a measuring roll's): no evidence either way;
+    # any other change that is no number is no better than the baseline
+    samples = steady.get("zone_samples") or [1] * len(change)
+    unjudged = [i for i, c in enumerate(change) if math.isnan(c) and not samples[i]]
     worse = [i for i, c in enumerate(change) if not c < 0 and i not in unjudged]
     ci = (steady.get("ci95") or {}).get("mean_abs_change_pct")
     # no interval (a mill's own data without its behaviour clone): no state is sure

@@ -67,9 +67,8 @@ class ExportablePolicy(nn.Module):
         # the strip, filled with its target; the actor given which zones are covered
         self.partial = strip is not None
         self.coverage_input = bool(strip is not None and strip["coverage_input"])
-        for name, default in STRIP_BUFFERS.items():
-            value = default if strip is None else strip[name]
-            self.register_buffer(name, torch.as_tensor(value))
+        for name in STRIP_BUFFERS if strip is not None else ():
+            self.register_buffer(name, torch.as_tensor(strip[name]))
         f32 = torch.float32
         # what each observation entry is multiplied by on entry: a zone that reports tension
         # stress to I (Zone.to_i), 1 for the rest; everything after in the policy's units
@@ -129,6 +128,19 @@ class ExportablePolicy(nn.Module):
         ):
             raise ValueError("observation and previous_action must be real numbers (float32)")
 
+    def _off_strip(self, observation: torch.Tensor):
+        """A measuring roll's observation ``[B, n_obs]`` with its zones given as NaN (off the
+        strip) filled with their target, whether each row's coverage can be a strip's (covered
+        from the centre line out, the same in every frame, some zone covered), and the newest
+        frame's coverage ``[B, zones]``."""
+        present = ~torch.isnan(observation)
+        covered = present[:, self.newest]
+        count = covered.sum(-1, keepdim=True)
+        nested = (covered == (self.rank < count)).all(-1)
+        agree = ((present == covered[:, self.entry_zone]) | ~self.zone_mask).all(-1)
+        ok = nested & agree & (count.squeeze(-1) > 0)
+        return torch.where(self.zone_mask & ~present, self.fill, observation), ok, covered
+
     def forward(
         self, observation: torch.Tensor, previous_action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -136,22 +148,19 @@ class ExportablePolicy(nn.Module):
             self.check(observation, previous_action)
         observation = observation.to(torch.float32) * self.input_scale
         previous_action = previous_action.to(torch.float32)
-        covered = torch.zeros(0, dtype=torch.bool)
-        strip_ok = torch.ones(observation.size(0), dtype=torch.bool)
+        covered: torch.Tensor | None = None
+        strip_ok: torch.Tensor | None = None
         if self.partial:  # NaN at a zone: off the strip, if the strip's coverage can be that
-            present = ~torch.isnan(observation)
-            covered = present[:, self.newest]  # [B, zones], the newest frame's
-            count = covered.sum(-1, keepdim=True)
-            nested = (covered == (self.rank < count)).all(-1)  # covered from the centre out
-            agree = ((present == covered[:, self.entry_zone]) | ~self.zone_mask).all(-1)
-            strip_ok = nested & agree & (count.squeeze(-1) > 0)
-            observation = torch.where(self.zone_mask & ~present, self.fill, observation)
+            observation, strip_ok, covered = self._off_strip(observation)
         # the observation: finite and plausible, else the row is invalid
         plausible = (observation >= self.obs_low) & (observation <= self.obs_high)
-        obs_ok = plausible.all(-1) & strip_ok  # False for NaN too (comparisons with NaN are false)
+        obs_ok = plausible.all(-1)  # False for NaN too (comparisons with NaN are false)
+        if strip_ok is not None:
+            obs_ok = obs_ok & strip_ok
         # invalid rows are computed on zeros so that nothing non-finite enters the net
         clean = torch.where(obs_ok.unsqueeze(-1), observation, torch.zeros_like(observation))
         if self.coverage_input:
+            assert covered is not None
             scaled = self.actor_net(clean, covered).clamp(-1.0, 1.0)
         else:
             scaled = self.actor_net(clean).clamp(-1.0, 1.0)
@@ -173,13 +182,13 @@ class ExportablePolicy(nn.Module):
         return action, valid
 
 
-# the buffers of a measuring roll's input (strip_input), and their value on any other stand
+# the buffers of a measuring roll's input (strip_input; on no other stand's export)
 STRIP_BUFFERS = {
-    "zone_mask": torch.zeros(0, dtype=torch.bool),  # [n_obs]: a zone's entry
-    "entry_zone": torch.zeros(0, dtype=torch.long),  # [n_obs]: its zone (0 elsewhere)
-    "newest": torch.zeros(0, dtype=torch.long),  # [zones]: the newest frame's entries
-    "fill": torch.zeros(0),  # [n_obs]: the zone's target where it is off the strip
-    "rank": torch.zeros(0, dtype=torch.long),  # [zones]: its place in the reach order
+    "zone_mask": "[n_obs]: a zone's entry",
+    "entry_zone": "[n_obs]: its zone (0 elsewhere)",
+    "newest": "[zones]: the newest frame's entries",
+    "fill": "[n_obs]: the zone's target where it is off the strip",
+    "rank": "[zones]: its place in the reach order",
 }
 
 

@@ -49,19 +49,28 @@ class SensorCoverage:
         self.val_grams, self.val_counts = sensor_grams(val_grams, val_counts, val_cover, ones)
 
     def member(self, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A member's per-sensor Gram matrices and rows for its coils' ``weights`` ``[C]``."""
-        return sensor_grams(self.grams, self.counts, self.cover, weights)
+        """A member's per-sensor Gram matrices and rows for its coils' ``weights`` ``[C]``;
+        a sensor that none of the member's coils cover (a resample without the wide coils)
+        on every train coil instead, so that no member's response of it is a blank."""
+        gram, count = sensor_grams(self.grams, self.counts, self.cover, weights)
+        empty = count == 0
+        if empty.any():
+            ones = torch.ones_like(weights, dtype=torch.float64)
+            every, rows = sensor_grams(self.grams, self.counts, self.cover, ones)
+            gram[empty], count[empty] = every[empty], rows[empty]
+        return gram, count
 
     def nll(self, residual_vector, layout, b, phi, var: torch.Tensor) -> float:
         """The mean one-step Gaussian NLL per value of a member (input response ``b``) with
         a per-sensor disturbance model (``phi`` ``[P, zones, zones]`` diagonal, innovations'
         variance ``var`` ``[zones]``), each sensor on the validation rows of the coils that
-        cover it; ``residual_vector(layout, b_i, phi_i, i, n)``: the coefficients of sensor
+        cover it (one that no validation coil covers left out); ``residual_vector(layout, b_i, phi_i, i, n)``: the coefficients of sensor
         ``i``'s one-step residual over ``Z``
         (:func:`flatness.models.offset_free._residual_vector`)."""
         total, n = 0.0, self.val_grams.shape[-1]
-        for i in range(len(var)):
+        judged = [i for i in range(len(var)) if self.val_counts[i] > 0]  # a zone on val coils
+        for i in judged:
             v = residual_vector(layout, b[:, i], phi[:, i, i], i, n)
-            moment = (v @ self.val_grams[i] @ v) / self.val_counts[i].clamp_min(1.0)
+            moment = (v @ self.val_grams[i] @ v) / self.val_counts[i]
             total += float(0.5 * (moment / var[i] + var[i].log() + LOG_2PI))
-        return total / len(var)
+        return total / max(len(judged), 1)

@@ -46,7 +46,7 @@ from flatness.data.mdp import absolute_setpoints, history_index, piece_offsets, 
 from flatness.data.replay import split_view
 from flatness.params import Params
 from flatness.schema import ConfigError
-from flatness.stand import Stand
+from flatness.stand import STRIP_WIDTH, Stand
 
 
 class _Critic(nn.Module):
@@ -191,10 +191,16 @@ def _stacked(part: TensorDictBase, history: int) -> tuple[torch.Tensor, torch.Te
 
 @torch.no_grad()
 def markov_actions(
-    factory: Any, observation: torch.Tensor, setpoints: torch.Tensor, target, frame: int
+    factory: Any,
+    observation: torch.Tensor,
+    setpoints: torch.Tensor,
+    target,
+    frame: int,
+    strip: dict[str, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """A controller's action at each of a batch of logged (stacked) observations, a stateful
-    one warm-started from the setpoints in force there (FQE sees a policy only so)."""
+    one warm-started from the setpoints in force there (FQE sees a policy only so);
+    ``strip``: a measuring roll's coverage and strip width at them (:func:`strip_at`)."""
     n = len(observation)
     env = SimpleNamespace(batch_size=torch.Size([n]), target=torch.as_tensor(target))
     ctrl = factory(env)
@@ -205,10 +211,20 @@ def markov_actions(
             "observation": observation,
             "flatness": observation[:, -frame : -frame + len(target)],
             "is_init": torch.zeros(n, 1, dtype=torch.bool),
+            **(strip or {}),
         },
         [n],
     )
     return ctrl(td).get("action").float()
+
+
+def strip_at(part, key: tuple[str, ...] = ("coverage",), rows=None) -> dict[str, torch.Tensor]:
+    """A measuring roll's coverage (``key``: of the observation or the next) and the strip's
+    width at a dataset slice's rows (all, or ``rows``); nothing on any other stand."""
+    if "coverage" not in part.keys():
+        return {}
+    out = {"coverage": part[key], STRIP_WIDTH: part[STRIP_WIDTH]}
+    return out if rows is None else {k: v[rows] for k, v in out.items()}
 
 
 def fqe_scores(
@@ -251,14 +267,16 @@ def fqe_scores(
     ev = split_view(td, meta, eval_split)
     ev_obs, _ = _stacked(ev, history)
     ev_obs, ev_in_force = ev_obs[start_rows], ev["observation"].float()[start_rows][:, previous]
+    nxt_strip = strip_at(part, ("next", "coverage"))
+    ev_strip = strip_at(ev, rows=start_rows)
     out = {}
     for name, factory in zoo.items():
         data = base.clone()
         data["next", "policy_action"] = scale(
-            markov_actions(factory, nxt, nxt_in_force, target, frame)
+            markov_actions(factory, nxt, nxt_in_force, target, frame, nxt_strip)
         )
         loss = fit_fqe(data, params)
-        a0 = scale(markov_actions(factory, ev_obs, ev_in_force, target, frame))
+        a0 = scale(markov_actions(factory, ev_obs, ev_in_force, target, frame, ev_strip))
         value = loss.value((ev_obs - mean) / std, a0).mean()
         out[name] = float(-(1 - params.gamma) * value)
     return out

@@ -41,7 +41,7 @@ from flatness.envs.pnn_env import PNNEnv
 from flatness.models.networks import Integrate, Unscale
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.params import Params
-from flatness.stand import Stand
+from flatness.stand import STRIP_WIDTH, Stand
 
 KEYS = (
     "observation",
@@ -253,7 +253,14 @@ def model_rollouts(
             target=mdp.get("target"),
             history=history,
             increments=mdp.get("action_kind") == "increment",
+            **strip_of(rows),
         )
+
+    def strip_of(rows: torch.Tensor) -> dict[str, Any]:
+        """A measuring roll's starts' coverage and width (nothing on any other stand)."""
+        if "coverage" not in train.keys():
+            return {}
+        return {"coverage": (train["coverage"][rows], train[STRIP_WIDTH][rows].reshape(-1))}
 
     def start_observation(rows: torch.Tensor) -> torch.Tensor:
         if history is None:

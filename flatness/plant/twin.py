@@ -122,6 +122,8 @@ def strip_error(stand: Stand, flatness, target, width_mm: torch.Tensor) -> torch
     """The four shape components' error ``[B, 4]`` a setup model decomposes from a measuring
     roll's zones ``flatness - target`` ``[B, zones]`` on strips of ``width_mm`` ``[B]``: the
     least-squares fit over the zones each strip covers, at their places on it."""
+    if width_mm is None:
+        raise ValueError(f"a measuring roll's setup model needs the strip's width ({stand.name})")
     s, covered = strip_sensors(stand, width_mm.reshape(-1).float(), 4)
     err = torch.where(covered, flatness.float() - target, 0.0).nan_to_num()
     return (torch.linalg.pinv(s) @ err.unsqueeze(-1)).squeeze(-1)
