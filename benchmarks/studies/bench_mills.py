@@ -32,8 +32,10 @@ clone on the user's path), and the tool's verdict from the log
 deploy`` with the reason); for the user's path also whether its dataset is the simulator
 path's (the content hash). At the end, per path: the share of mills where the controller is
 at least 10 % better than the PI in every state, the share where it closes at least half of
-the gap in every state, the false-go count (the tool recommends the controller, detuned or
-not, and the plant finds it worse than the PI in any state), the false no-go count (the
+the gap in every state (a state without a figure, a measuring roll's zone that no strip of
+the plant's coils covered, is none of the mill's), the false-go count (the tool recommends
+the controller, detuned or not, and the plant finds it worse than the PI in any state), the
+false no-go count (the
 tool says do not deploy on a mill where the plant finds the controller at least 10 % better
 than the PI in every state), the coverage (over mills and states, the share where the
 model's 95 % interval of the change it judged holds the plant's change against the PI) and
@@ -104,7 +106,9 @@ def mill_row(
     model = v.get("model_change_pct") or steady["mean_abs_change_pct"]
     interval = v.get("model_ci95") if v else (steady.get("ci95") or {}).get("mean_abs_change_pct")
     rec = recommendation(summary)
-    win = all(c <= WIN for c in change)
+    # a state with no figure: a measuring roll's zone no strip of the plant's coils covered
+    judged = [i for i, c in enumerate(change) if not math.isnan(c)]
+    win = all(change[i] <= WIN for i in judged)
     return {
         "change": change,
         "gap": gap,
@@ -116,8 +120,8 @@ def mill_row(
         # the log already gets on the plant, per state (None before the yardstick existed)
         "simple": (v.get("simple_share") or {}).get("plant"),
         "win": win,
-        "gap_half": all(g >= GAP for g in gap),
-        "false_go": rec.startswith("recommend") and any(c > 0 for c in change),
+        "gap_half": all(gap[i] >= GAP for i in judged),
+        "false_go": rec.startswith("recommend") and any(change[i] > 0 for i in judged),
         "false_no_go": rec == "do not deploy" and win,
         "drawn": drawn or {},
     }
@@ -128,6 +132,8 @@ def coverage(rows: list[dict[str, Any]]) -> tuple[int, int]:
     held = total = 0
     for r in rows:
         for (lo, hi), c in zip(r["interval"] or [], r["change"], strict=False):
+            if math.isnan(c):  # no figure on the plant (a zone no strip covered)
+                continue
             total += 1
             held += lo <= c <= hi
     return held, total
@@ -139,7 +145,10 @@ def margin(rows: list[dict[str, Any]], share: float = COVER) -> float | None:
     ``share`` of them have ``plant <= upper + m`` (the verdict's ``eval.verdict.margin_pct``
     is set from the tuning mills' figure); None without intervals."""
     excess = sorted(
-        c - hi for r in rows for (_, hi), c in zip(r["interval"] or [], r["change"], strict=False)
+        c - hi
+        for r in rows
+        for (_, hi), c in zip(r["interval"] or [], r["change"], strict=False)
+        if not math.isnan(c)  # no figure on the plant
     )
     if not excess:
         return None
