@@ -436,21 +436,12 @@ def test_a_model_env_holds_its_start_s_coverage(kind):
     n, width = 5, torch.tensor([1000.0, 1100.0, 1200.0, 1300.0, 1352.0])
     covered = ROLL.coverage(width)
     low, high = ROLL.action_bounds()
+    common = {"batch_size": n, "horizon": 6, "draw": "in_order", "target": [0.3] * 26}
+    common.update(coverage=(covered, width), seed=0)
     if kind == "pnn":
         model = PNNEnsemble(27, 3, PNNParams(ensemble_size=3, num_elites=2, hidden_sizes=[16]))
         pool = torch.cat((torch.zeros(n, 26), torch.full((n, 1), 7252.0)), -1)
-        env = PNNEnv(
-            model,
-            pool,
-            (low, high),
-            batch_size=n,
-            horizon=6,
-            draw="in_order",
-            target=[0.3] * 26,
-            disturbances=1,
-            coverage=(covered, width),
-            seed=0,
-        )
+        env = PNNEnv(model, pool, (low, high), disturbances=1, **common)
     else:
         params = OffsetFreeParams(lags=3, ar_order=1, ensemble_size=2, num_elites=2)
         model = OffsetFreeEnsemble(params, False, 30, 26, 3, 1)
@@ -458,17 +449,7 @@ def test_a_model_env_holds_its_start_s_coverage(kind):
         pool = torch.cat(
             (torch.zeros(n, 26), (low + high).expand(n, 3) / 2, torch.full((n, 1), 7252.0)), -1
         )
-        env = OffsetFreeEnv(
-            model,
-            pool,
-            (low, high),
-            batch_size=n,
-            horizon=6,
-            draw="in_order",
-            target=[0.3] * 26,
-            coverage=(covered, width),
-            seed=0,
-        )
+        env = OffsetFreeEnv(model, pool, (low, high), **common)
     check_env_specs(env)
     roll = env.rollout(6, break_when_any_done=False)
     assert (roll["flatness"][:, 0][~covered] == 0.3).all()  # the start's too

@@ -63,11 +63,12 @@ from flatness.envs.specs import (
     PoolCoverage,
     flatness_output,
     set_flatness_specs,
+    start_coverage,
     target_tensor,
 )
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
-from flatness.stand import STRIP_WIDTH, Stand
+from flatness.stand import Stand
 
 
 def context_windows(part: TensorDictBase, rows: torch.Tensor, length: int) -> torch.Tensor:
@@ -328,10 +329,9 @@ def open_loop(
     behind it (:func:`context_windows`). ``([n, frame], [n, frame])``."""
     n = len(starts)
     pool = context_windows(part, starts, model.context)
-    strip = {}
-    if "coverage" in part.keys():  # a measuring roll's: the zones off the strip as logged
-        covered, width = part["coverage"][starts], part[STRIP_WIDTH][starts].reshape(-1)
-        strip["coverage"] = tuple(x.repeat_interleave(particles, 0) for x in (covered, width))
+    strip = start_coverage(part, starts)  # a measuring roll's: the zones off the strip
+    if strip:
+        strip["coverage"] = tuple(x.repeat_interleave(particles, 0) for x in strip["coverage"])
     env = OffsetFreeEnv(
         model,
         pool.repeat_interleave(particles, 0),

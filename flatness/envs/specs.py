@@ -5,6 +5,8 @@ environments apart."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -123,6 +125,18 @@ def target_tensor(target, stand: Stand | int | None = None) -> torch.Tensor:
     if t.shape != (zones,) or not torch.isfinite(t).all():
         raise ValueError(f"target must be {zones} finite values [I], got {target!r}")
     return t
+
+
+def start_coverage(part, rows: torch.Tensor | None = None) -> dict[str, Any]:
+    """A model env's ``coverage`` argument (:class:`PoolCoverage`) for starts at ``rows``
+    (None: every row) of a dataset slice ``part``: which zones each start's strip covers and
+    its width, on a measuring roll's stand; nothing on any other (no ``coverage`` stored)."""
+    if "coverage" not in part.keys():
+        return {}
+    covered, width = part["coverage"], part[STRIP_WIDTH].reshape(-1)
+    if rows is not None:
+        covered, width = covered[rows], width[rows]
+    return {"coverage": (covered, width)}
 
 
 class PoolCoverage:

@@ -91,6 +91,7 @@ def steady_comparison(
     )  # fmt: skip
     err = {k: next_flatness(v) - target for k, v in windows.items()}
     stats = {k: flatness_stats(v, target) for k, v in windows.items()}
+    counts = zone_counts(err["pi"])
     for k, v in windows.items() if ood is not None else ():
         stats[k]["ood"] = ood(v)  # the share of its steps out of the data
     result = {
@@ -102,9 +103,9 @@ def steady_comparison(
         "policy": stats["policy"],
         "pi": stats["pi"],
         **_against(stats, err, "pi", n_boot, env_seed, groups),
-        "zone_groups": _zone_groups(stand, stats, err["pi"]),
+        "zone_groups": _zone_groups(stand, stats, counts),
         # a measuring roll's: the samples per zone its strips covered (0: no figure)
-        **({"zone_samples": counts} if (counts := zone_counts(err["pi"])) else {}),
+        **({"zone_samples": counts} if counts else {}),
         "baselines": {k: dict(stats[k]) for k in kinds if k not in ("pi", "policy")},
     }
     for base in result["baselines"].values():
@@ -122,13 +123,11 @@ def steady_comparison(
     return result, traces
 
 
-def _zone_groups(stand: Stand | None, stats: dict[str, Any], err: torch.Tensor):
+def _zone_groups(stand: Stand | None, stats: dict[str, Any], counts: list[int] | None):
     """The change of mean |flatness - target| per zone group across the width, each zone
-    weighed by its samples (fewer where a strip left it uncovered)."""
+    weighed by its samples ``counts`` (fewer where a strip left it uncovered)."""
     groups = (stand or paper()).zone_groups()
-    return group_change(
-        groups, stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], zone_counts(err)
-    )
+    return group_change(groups, stats["policy"]["mean_abs"], stats["pi"]["mean_abs"], counts)
 
 
 def zone_counts(err: torch.Tensor) -> list[int] | None:

@@ -18,12 +18,13 @@ from flatness.data.replay import split_view
 from flatness.envs import MillEnv, PNNEnv, initial_states, steady_windows
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import initial_rows
+from flatness.envs.specs import start_coverage
 from flatness.evaluation.ood import logged_disagreement, ood_reference, ood_share
 from flatness.evaluation.protocols import EvalParams
 from flatness.evaluation.rollout import env_target, error_stats
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.schema import ConfigError
-from flatness.stand import STRIP_WIDTH, Stand
+from flatness.stand import Stand
 
 
 class Testbed:
@@ -101,7 +102,7 @@ class Testbed:
         disturbance after each, :meth:`replay_env`)."""
         p = self.params
         log = {"replay": (self.test["next", "observation"], self.steady_rows)} if replay else {}
-        log.update(self.coverage_at(self.steady_rows if steady else self.pool_rows))
+        log.update(start_coverage(self.test, self.steady_rows if steady else self.pool_rows))
         return self.env_class(
             self.model,
             self.steady_start_pool if steady else self.pool,
@@ -125,15 +126,6 @@ class Testbed:
         if self.context is None or self.steady_pool is None:
             return None
         return self.pnn_env(batch_size, seed, steady=True, replay=True)
-
-    def coverage_at(self, rows: torch.Tensor | None) -> dict[str, Any]:
-        """A model env's ``coverage`` of its starts at the evaluation split's ``rows`` (None:
-        every row) on a measuring roll's stand (which zones the strip covers, its width);
-        nothing on any other."""
-        if "coverage" not in self.test.keys():
-            return {}
-        part = self.test if rows is None else self.test[rows]
-        return {"coverage": (part["coverage"], part[STRIP_WIDTH].reshape(-1))}
 
     def logged_setpoints(self, env) -> torch.Tensor:
         """The setpoints logged at the states a steady PNNEnv drew at its last reset."""
@@ -209,7 +201,7 @@ class Testbed:
                 history=self.history,
                 increments=self.increments,
                 disturbances=self.stand.n_disturbances,
-                **self.coverage_at(rows),
+                **start_coverage(self.test, rows),
             ),
             obs,
             absolute_setpoints(obs, test["action"].float(), self.meta),

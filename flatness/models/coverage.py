@@ -64,9 +64,9 @@ class SensorCoverage:
         """The mean one-step Gaussian NLL per value of a member (input response ``b``) with
         a per-sensor disturbance model (``phi`` ``[P, zones, zones]`` diagonal, innovations'
         variance ``var`` ``[zones]``), each sensor on the validation rows of the coils that
-        cover it (one that no validation coil covers left out); ``residual_vector(layout, b_i, phi_i, i, n)``: the coefficients of sensor
-        ``i``'s one-step residual over ``Z``
-        (:func:`flatness.models.offset_free._residual_vector`)."""
+        cover it (one that no validation coil covers left out);
+        ``residual_vector(layout, b_i, phi_i, i, n)``: the coefficients of sensor ``i``'s
+        one-step residual over ``Z`` (:func:`flatness.models.offset_free._residual_vector`)."""
         total, n = 0.0, self.val_grams.shape[-1]
         judged = [i for i in range(len(var)) if self.val_counts[i] > 0]  # a zone on val coils
         for i in judged:

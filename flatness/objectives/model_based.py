@@ -38,10 +38,11 @@ from flatness.data.mdp import history_index, increment_integration, piece_offset
 from flatness.data.replay import policy_history, split_view
 from flatness.envs.offset_free_env import OffsetFreeEnv, context_windows
 from flatness.envs.pnn_env import PNNEnv
+from flatness.envs.specs import start_coverage
 from flatness.models.networks import Integrate, Unscale
 from flatness.models.offset_free import OffsetFreeEnsemble
 from flatness.params import Params
-from flatness.stand import STRIP_WIDTH, Stand
+from flatness.stand import Stand
 
 KEYS = (
     "observation",
@@ -253,14 +254,8 @@ def model_rollouts(
             target=mdp.get("target"),
             history=history,
             increments=mdp.get("action_kind") == "increment",
-            **strip_of(rows),
+            **start_coverage(train, rows),
         )
-
-    def strip_of(rows: torch.Tensor) -> dict[str, Any]:
-        """A measuring roll's starts' coverage and width (nothing on any other stand)."""
-        if "coverage" not in train.keys():
-            return {}
-        return {"coverage": (train["coverage"][rows], train[STRIP_WIDTH][rows].reshape(-1))}
 
     def start_observation(rows: torch.Tensor) -> torch.Tensor:
         if history is None:

@@ -95,7 +95,7 @@ def check_twin(stand: Stand, key: str = "stand") -> Stand:
             "has no spray zones beside a measuring roll's zones (position_mm) yet: give the "
             "zones normalised positions, or leave the sprays out"
         )
-    # a measuring roll's zones: those a strip of the nominal width covers
+    # a measuring roll's zones: those whose centres lie on a strip of the nominal width
     positions = [x for x in stand.positions if abs(x) <= 1.0]
     s = legendre_basis(torch.tensor(positions, dtype=torch.float64))
     if len(positions) < 4 or torch.linalg.det(s.T @ s).clamp_min(0).sqrt().item() < 1e-3:

@@ -12,6 +12,7 @@ import pandas as pd
 
 from flatness.report.frame import ordered_groups
 from flatness.report.style import where_text
+from flatness.training.summary import figure_text
 
 
 def _fmt(v: Any) -> str:
@@ -22,7 +23,7 @@ def _fmt(v: Any) -> str:
 
 def signed(v: float) -> str:
     """A signed change to one decimal, "–" where there is none (a zone off every strip)."""
-    return "–" if math.isnan(v) else f"{v:+.1f}"
+    return figure_text(v, "+.1f")
 
 
 def markdown_table(df: pd.DataFrame, columns: list[str]) -> str:

@@ -114,7 +114,7 @@ def run_verdict(
     return out
 
 
-def _num(v: float, fmt: str) -> str:
+def figure_text(v: float, fmt: str) -> str:
     """``v`` in ``fmt``; "–" where it is no number (a zone no strip of the run covered)."""
     if math.isfinite(v):
         return f"{v:{fmt}}"
@@ -123,7 +123,7 @@ def _num(v: float, fmt: str) -> str:
 
 
 def _row(label: str, values: list[float], fmt: str = "6.3f") -> str:
-    return f"    {label:34s}" + " ".join(_num(v, fmt) for v in values)
+    return f"    {label:34s}" + " ".join(figure_text(v, fmt) for v in values)
 
 
 def _protocol_lines(
@@ -211,7 +211,7 @@ def _zone_group_rows(res: dict[str, Any]) -> list[str]:
     """The change against the PI per zone group across the width, centre to edge."""
     if not res.get("zone_groups"):
         return []
-    shown = ", ".join(f"{n} {_num(c, '+.1f')}" for n, c in res["zone_groups"].items())
+    shown = ", ".join(f"{n} {figure_text(c, '+.1f')}" for n, c in res["zone_groups"].items())
     return [f"    change vs PI per zone group [%]  {shown}"]
 
 
@@ -235,7 +235,8 @@ def _change_rows(res: dict[str, Any], name: str) -> list[str]:
         _row(f"change vs {name}, STD [%]", res["std_abs_change_pct"], "+6.1f"),
         "    95 % interval of the mean change  "
         + " ".join(
-            f"[{_num(x, '+.1f')},{_num(y, '+.1f')}]" for x, y in res["ci95"]["mean_abs_change_pct"]
+            f"[{figure_text(x, '+.1f')},{figure_text(y, '+.1f')}]"
+            for x, y in res["ci95"]["mean_abs_change_pct"]
         ),
     ]
 

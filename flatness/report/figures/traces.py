@@ -47,7 +47,7 @@ def fig_traces(run: Path, label: str) -> Figure | None:
     n_episodes, horizon = tr[f"{key}_policy_flatness"].shape[:2]
     t = (first + np.arange(1, horizon + 1)) * scale  # flatness measured after each step
     if f"{key}_initial_observation" in tr:  # the common start, at t = first
-        start = tr[f"{key}_initial_observation"][k, : flat["pi"].shape[-1]].astype(float)
+        start = tr[f"{key}_initial_observation"][k, : flat["pi"].shape[-1]]
         # a zone off the strip (a measuring roll's: no value on any step) has none at the
         # start either (the observation holds the target there)
         start = np.where(np.isnan(flat["pi"]).all(0), np.nan, start)
